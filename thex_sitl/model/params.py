@@ -1,0 +1,205 @@
+"""Vehicle parameters: loaded from a TOML file into a frozen, validated object.
+
+Every value in the file carries its unit in the key name (``mass_kg``, ``speed_max_rps``);
+this module converts to SI with propeller speeds in rad/s, once.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from thex_sitl.model.so3 import Array, rpy_to_rot
+
+RPS_TO_RAD_S = 2.0 * math.pi
+
+
+class ParameterError(ValueError):
+    """A parameter file is missing a key, or holds a value of the wrong type or range."""
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Physical parameters of the hexarotor, SI units, propeller speeds in rad/s.
+
+    Rotor i (0..5) sits at azimuth ψ_i = ψ_0 + i·60°, tilted by s_i·α about its arm with
+    s_i = (-1)^i; thrust_i = c_f ω_i², reaction torque_i = spin_i · c_tau · ω_i² along the thrust axis.
+    """
+
+    name: str
+    mass_kg: float
+    inertia_kg_m2: Array  # 3x3, body frame, about the CoM
+    arm_length_m: float
+    tilt_rad: float
+    first_arm_azimuth_rad: float
+    c_f: float  # N/(rad/s)^2
+    c_tau: float  # N m/(rad/s)^2
+    spin: Array  # (6,), ±1
+    omega_min_rad_s: float
+    omega_max_rad_s: float
+    thrust_rate_min_N_s: float
+    thrust_rate_max_N_s: float
+    motor_time_constant_s: float
+    p_ee_B_m: Array  # end-effector tip, body frame
+    p_ft_B_m: Array  # FT sensor origin, body frame
+    R_B_ft: Array  # FT sensor frame -> body
+    ft_force_range_N: float
+    ft_torque_range_N_m: float
+    source: str = field(default="<memory>", compare=False)
+
+    @property
+    def inertia_diag(self) -> Array:
+        return np.diag(self.inertia_kg_m2).copy()
+
+    @property
+    def M(self) -> Array:
+        """6x6 generalised mass matrix diag(m I3, I) (eq. 1)."""
+        M = np.zeros((6, 6))
+        M[:3, :3] = self.mass_kg * np.eye(3)
+        M[3:, 3:] = self.inertia_kg_m2
+        return M
+
+    @property
+    def omega2_rate_min(self) -> float:
+        """Lowest d(ω²)/dt per rotor, (rad/s)²/s, from the thrust-rate limit."""
+        return self.thrust_rate_min_N_s / self.c_f
+
+    @property
+    def omega2_rate_max(self) -> float:
+        """Highest d(ω²)/dt per rotor, (rad/s)²/s, from the thrust-rate limit."""
+        return self.thrust_rate_max_N_s / self.c_f
+
+    def scaled(self, mass_factor: float = 1.0, inertia_factors: Array | None = None) -> VehicleParams:
+        """A copy with mass and inertia multiplied (used for model errors and overweight plants)."""
+        f = np.ones(3) if inertia_factors is None else np.asarray(inertia_factors, dtype=float)
+        return replace(
+            self,
+            mass_kg=self.mass_kg * mass_factor,
+            inertia_kg_m2=np.diag(np.diag(self.inertia_kg_m2) * f),
+        )
+
+
+def _get(table: dict[str, Any], key: str, where: str) -> Any:
+    if key not in table:
+        raise ParameterError(f"{where}: missing key '{key}'")
+    return table[key]
+
+
+def _number(table: dict[str, Any], key: str, where: str, *, positive: bool = False,
+            nonnegative: bool = False) -> float:
+    v = _get(table, key, where)
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ParameterError(f"{where}: '{key}' must be a number, got {type(v).__name__} {v!r}")
+    x = float(v)
+    if not math.isfinite(x):
+        raise ParameterError(f"{where}: '{key}' must be finite, got {v!r}")
+    if positive and x <= 0:
+        raise ParameterError(f"{where}: '{key}' must be > 0, got {v!r}")
+    if nonnegative and x < 0:
+        raise ParameterError(f"{where}: '{key}' must be >= 0, got {v!r}")
+    return x
+
+
+def _vector(table: dict[str, Any], key: str, where: str, n: int, *, positive: bool = False) -> Array:
+    v = _get(table, key, where)
+    if not isinstance(v, list) or len(v) != n:
+        raise ParameterError(f"{where}: '{key}' must be a list of {n} numbers, got {v!r}")
+    out = []
+    for i, x in enumerate(v):
+        out.append(_number({f"{key}[{i}]": x}, f"{key}[{i}]", where, positive=positive))
+    return np.array(out)
+
+
+def _section(doc: dict[str, Any], name: str, where: str) -> dict[str, Any]:
+    sec = _get(doc, name, where)
+    if not isinstance(sec, dict):
+        raise ParameterError(f"{where}: '[{name}]' must be a table")
+    return sec
+
+
+def parse_vehicle(doc: dict[str, Any], source: str = "<memory>") -> VehicleParams:
+    """Validate a parsed vehicle TOML document; errors name ``source`` and the key."""
+    body = _section(doc, "body", source)
+    rot = _section(doc, "rotors", source)
+    ee = _section(doc, "end_effector", source)
+    ft = _section(doc, "ft_sensor", source)
+    wb, wr, we, wf = (f"{source} [body]", f"{source} [rotors]", f"{source} [end_effector]",
+                      f"{source} [ft_sensor]")
+
+    count = _get(rot, "count", wr)
+    if count != 6 or isinstance(count, bool):
+        raise ParameterError(f"{wr}: 'count' must be 6 (hexarotor), got {count!r}")
+    spin = _vector(rot, "spin", wr, 6)
+    if not np.all(np.abs(spin) == 1.0):
+        raise ParameterError(f"{wr}: 'spin' entries must be +1 or -1, got {spin.tolist()}")
+    c_f_rps = _number(rot, "thrust_coeff_N_per_rps2", wr, positive=True)
+    c_f = c_f_rps / RPS_TO_RAD_S**2
+    n_min = _number(rot, "speed_min_rps", wr, positive=True)
+    n_max = _number(rot, "speed_max_rps", wr, positive=True)
+    if n_max <= n_min:
+        raise ParameterError(f"{wr}: 'speed_max_rps' ({n_max}) must exceed 'speed_min_rps' ({n_min})")
+    r_min = _number(rot, "thrust_rate_min_N_s", wr)
+    r_max = _number(rot, "thrust_rate_max_N_s", wr, positive=True)
+    if r_min >= 0:
+        raise ParameterError(f"{wr}: 'thrust_rate_min_N_s' must be < 0, got {r_min}")
+    tilt = _number(rot, "tilt_deg", wr)
+    if not 0.0 <= abs(tilt) < 90.0:
+        raise ParameterError(f"{wr}: 'tilt_deg' must lie in (-90, 90), got {tilt}")
+    name = doc.get("name", Path(source).stem)
+    if not isinstance(name, str):
+        raise ParameterError(f"{source}: 'name' must be a string, got {name!r}")
+
+    params = VehicleParams(
+        name=name,
+        mass_kg=_number(body, "mass_kg", wb, positive=True),
+        inertia_kg_m2=np.diag(_vector(body, "inertia_diag_kg_m2", wb, 3, positive=True)),
+        arm_length_m=_number(rot, "arm_length_m", wr, positive=True),
+        tilt_rad=math.radians(tilt),
+        first_arm_azimuth_rad=math.radians(_number(rot, "first_arm_azimuth_deg", wr)),
+        c_f=c_f,
+        c_tau=_number(rot, "drag_to_thrust_m", wr, positive=True) * c_f,
+        spin=spin,
+        omega_min_rad_s=n_min * RPS_TO_RAD_S,
+        omega_max_rad_s=n_max * RPS_TO_RAD_S,
+        thrust_rate_min_N_s=r_min,
+        thrust_rate_max_N_s=r_max,
+        motor_time_constant_s=_number(rot, "motor_time_constant_s", wr, positive=True),
+        p_ee_B_m=_vector(ee, "position_B_m", we, 3),
+        p_ft_B_m=_vector(ft, "position_B_m", wf, 3),
+        R_B_ft=rpy_to_rot(np.radians(_vector(ft, "rpy_B_deg", wf, 3))),
+        ft_force_range_N=_number(ft, "force_range_N", wf, positive=True),
+        ft_torque_range_N_m=_number(ft, "torque_range_N_m", wf, positive=True),
+        source=source,
+    )
+    # Imported here: wrench depends on this module's dataclass.
+    from thex_sitl.model.wrench import wrench_map
+
+    G = wrench_map(params)
+    if np.linalg.matrix_rank(G) < 6:
+        raise ParameterError(f"{source}: the rotor geometry gives a rank-deficient wrench map G")
+    return params
+
+
+def load_vehicle(path: str | Path) -> VehicleParams:
+    """Load and validate a vehicle parameter file."""
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError as exc:
+        raise ParameterError(f"{p}: vehicle file not found") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError(f"{p}: not valid TOML: {exc}") from exc
+    return parse_vehicle(doc, source=str(p))
+
+
+def default_vehicle() -> VehicleParams:
+    """The shipped Fiber-THex parameters (``sitl_models/fiber_thex/vehicle.toml``)."""
+    from sitl_models import data_path
+
+    return load_vehicle(data_path("fiber_thex", "vehicle.toml"))
