@@ -5,5 +5,5 @@ from pathlib import Path
 
 
 def data_path(*parts: str) -> Path:
-    """Path of a data file shipped in this package, e.g. ``data_path("tasks", "constrained.toml")``."""
+    """Path of a shipped data file, e.g. ``data_path("tasks", "constrained.toml")``."""
     return Path(str(files(__name__).joinpath(*parts)))

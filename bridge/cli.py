@@ -1,0 +1,129 @@
+"""Subcommands ``plant``, ``controller``, ``demo``, ``hil-check`` of ``thex-sitl``.
+
+Registered by ``thex_sitl.cli.build_parser`` through :func:`add_commands`. Every option can also
+come from the environment (``THEX_<OPTION>``, e.g. ``THEX_CONNECT``, ``THEX_LINK``,
+``THEX_CLOCK``), which is how ``docker-compose.yml`` configures the services.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from typing import Any
+
+import bridge  # noqa: F401  (sets MAVLINK20=1 before pymavlink is imported)
+
+PX4_LINKS = ("udp:127.0.0.1:14580:14540", "udp:127.0.0.1:18570:14550")
+
+
+def _env(name: str, default: Any) -> Any:
+    return os.environ.get(f"THEX_{name.upper()}", default)
+
+
+def _spec(args: argparse.Namespace) -> Any:
+    from thex_sitl.sim.runner import RunSpec
+
+    return RunSpec(task=args.task, level=args.level, noise=args.noise,
+                   model_error=args.model_error, seed=args.seed, solver=args.solver,
+                   motors=args.motors, plant=args.plant, duration_s=args.duration)
+
+
+def _run_options(p: argparse.ArgumentParser) -> None:
+    from thex_sitl.cli import _add_run_options
+
+    _add_run_options(p)
+    # environment defaults for the compose file
+    p.set_defaults(task=_env("task", "push-and-slide"), level=_env("level", "jerk"),
+                   seed=int(_env("seed", 0)), noise=_env("noise", "none"))
+
+
+def cmd_plant(args: argparse.Namespace) -> int:
+    from bridge.plant_node import PlantOptions, main
+
+    links = args.link or _env("link", ",".join(PX4_LINKS)).split(",")
+    opts = PlantOptions(links=links, clock=args.clock, ft=args.ft, zenoh_config=args.zenoh_config,
+                        zenoh_key=args.zenoh_key, exit_after_flight=args.exit_after_flight,
+                        tlog=args.tlog, quiet=args.quiet)
+    return main(_spec(args), opts)
+
+
+def cmd_controller(args: argparse.Namespace) -> int:
+    from bridge.controller_node import ControllerOptions, main
+
+    opts = ControllerOptions(url=args.connect, ft=args.ft, shadow=args.shadow, out=args.out,
+                             plots=not args.no_plots, zenoh_config=args.zenoh_config,
+                             zenoh_key=args.zenoh_key, tlog=args.tlog,
+                             heartbeat_timeout_s=args.heartbeat_timeout, quiet=args.quiet)
+    return main(_spec(args), opts)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from bridge.demo import demo
+
+    return demo(args)
+
+
+def cmd_hil_check(args: argparse.Namespace) -> int:
+    from bridge.hilcheck import main
+
+    return main(args)
+
+
+def _zenoh_opts(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--zenoh-config", default=_env("zenoh_config", None),
+                   help="Zenoh JSON5 config (default: loopback-only peer, bridge/zenoh_loopback.json5)")
+    p.add_argument("--zenoh-key", default=_env("zenoh_key", None),
+                   help="key expression of the FT topic (default rt/thex/ft/wrench)")
+
+
+def add_commands(sub: Any) -> None:
+    p = sub.add_parser("plant", help="PX4-like autopilot emulator around the simulated hexarotor")
+    _run_options(p)
+    p.add_argument("--link", action="append", default=None,
+                   help="MAVLink link, repeatable: udp:HOST:PORT[:REMOTE_PORT], tcpin:HOST:PORT, "
+                        "tcp:HOST:PORT, serial:DEVICE[:BAUD] (default PX4's two UDP links "
+                        + ", ".join(PX4_LINKS) + ")")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=_env("clock", "lockstep"))
+    p.add_argument("--ft", choices=("mavlink", "zenoh", "both"), default=_env("ft", "mavlink"),
+                   help="where the FT sensor is published")
+    _zenoh_opts(p)
+    p.add_argument("--exit-after-flight", action="store_true",
+                   default=bool(int(_env("exit_after_flight", 0))),
+                   help="exit when disarmed after having flown")
+    p.add_argument("--tlog", default=None, help="record the first link to this .tlog")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_plant)
+
+    p = sub.add_parser("controller", help="fly a task over MAVLink with the core's controller")
+    _run_options(p)
+    p.add_argument("--connect", default=_env("connect", "udp:127.0.0.1:14540"),
+                   help="udp:HOST:PORT (listen, PX4 streams to it), udpout:, tcp:, /dev/ttyACM0, "
+                        "serial:DEVICE:BAUD")
+    p.add_argument("--ft", choices=("mavlink", "zenoh"), default=_env("ft", "mavlink"))
+    _zenoh_opts(p)
+    p.add_argument("--shadow", action="store_true",
+                   help="compute and log commands from live telemetry, send nothing, never arm")
+    p.add_argument("--out", default=_env("out", None), help="directory for log, metrics, plots")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--tlog", default=None, help="record the link to this .tlog")
+    p.add_argument("--heartbeat-timeout", type=float, default=20.0)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_controller)
+
+    p = sub.add_parser("demo", help="plant + controller as two processes over MAVLink loopback")
+    p.add_argument("--out", default="out/demo", help="directory for log, metrics, plots")
+    p.add_argument("--level", choices=("acc", "jerk"), default="jerk")
+    p.add_argument("--task", default="push-and-slide")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--no-plots", action="store_true")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("hil-check", help="check a real autopilot link before flying")
+    p.add_argument("--connect", required=True, help="DEVICE, serial:DEVICE:BAUD, udp:..., tcp:...")
+    p.add_argument("--task", default="push-and-slide")
+    p.add_argument("--ft", choices=("mavlink", "zenoh"), default="mavlink")
+    _zenoh_opts(p)
+    p.add_argument("--duration", type=float, default=3.0, help="seconds per measurement")
+    p.add_argument("--rate", type=float, default=250.0, help="requested stream rate, Hz")
+    p.set_defaults(func=cmd_hil_check)

@@ -1,0 +1,365 @@
+"""``thex-sitl controller --connect URL``: the core's controller flying over MAVLink.
+
+Sequence: wait for the autopilot's HEARTBEAT; request the streams it needs at the control rate
+(ODOMETRY, HIGHRES_IMU, ESC_STATUS, FT_SAMPLE unless FT comes over Zenoh, and the simulator's
+SIM_GROUND_TRUTH — a real autopilot refuses it and the log then holds the estimates); wait
+for the first complete measurement and ``reset`` the controller; stream hold setpoints
+(PX4 wants > 1 s of stream), switch to offboard, arm; then one controller step per new
+measurement (a HIGHRES_IMU sample completes a period). At the end of the task, or on Ctrl-C /
+SIGTERM: hover setpoints, mode Hold, disarm, files closed, summary printed.
+
+``--shadow`` computes and logs commands from live telemetry and sends nothing (no arming).
+The controller object is built by the core's ``build_controller`` with the run's seed, exactly
+as ``simulate`` builds it.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from queue import Empty
+from typing import Any
+
+import numpy as np
+
+from bridge import codec as C
+from bridge.link import Endpoint
+from bridge.loop import ControllerSide, Truth, truth_of
+from thex_sitl.sim.runner import RunResult, RunSpec
+
+NEEDED = ("ODOMETRY", "HIGHRES_IMU", "ESC_STATUS")
+MSG_IDS = {"HIGHRES_IMU": 105, "ODOMETRY": 331, "ESC_STATUS": 291, "FT_SAMPLE": 54001,
+           "SIM_GROUND_TRUTH": 54003}
+
+
+class ControllerError(RuntimeError):
+    pass
+
+
+@dataclass
+class ControllerOptions:
+    url: str
+    ft: str = "mavlink"
+    shadow: bool = False
+    out: str | None = None
+    plots: bool = True
+    zenoh_config: str | None = None
+    zenoh_key: str | None = None
+    heartbeat_timeout_s: float = 20.0
+    stall_timeout_s: float = 5.0
+    tlog: str | None = None
+    quiet: bool = False
+    max_steps: int | None = None  # shadow: stop after this many samples
+
+
+@dataclass
+class LoopStats:
+    latency_us: list[float] = field(default_factory=list)
+    imu_times_s: list[float] = field(default_factory=list)
+    setpoints_sent: int = 0
+    resends: int = 0
+    truth: bool = False
+    wall_s: float = 0.0
+
+
+class ControllerNode:
+    def __init__(self, spec: RunSpec, opts: ControllerOptions) -> None:
+        self.spec = spec
+        self.opts = opts
+        self.side = ControllerSide(spec)
+        self.dt = self.side.dt_s
+        self.ep = Endpoint(opts.url, 245, 190)  # PX4's API-link client ids
+        if opts.tlog:
+            self.ep.open_tlog(opts.tlog)
+        self.d = self.ep.d
+        self.tel = C.Telemetry()
+        self.target = (1, 1)
+        self.stop_requested = False
+        self.stats = LoopStats()
+        self.armed = False
+        self.t_hb = 0.0
+        self.t_status = 0.0
+        self.last_imu_seen = -1
+        self.imu_arrival = 0.0
+        self.imu_fresh = False
+        self.acks: dict[int, int] = {}
+        self.texts: list[str] = []
+        self.autopilot_hb: Any = None
+        self.zsub: Any = None
+        if opts.ft == "zenoh":
+            from bridge import zenoh_ft
+
+            self.zsub = zenoh_ft.FtSubscriber(opts.zenoh_config, opts.zenoh_key)
+
+    def log(self, text: str) -> None:
+        if not self.opts.quiet:
+            print(f"[controller] {text}", flush=True)
+
+    # ------------------------------------------------------------------ I/O
+    def pump(self, timeout_s: float) -> None:
+        now = time.monotonic()
+        if now >= self.t_hb:  # companion-computer heartbeat, 1 Hz
+            self.ep.send(self.d.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3))
+            self.t_hb = now + 1.0
+        for msg in self.ep.poll(timeout_s):
+            t = self.tel.update(msg)
+            if t == "HIGHRES_IMU":
+                self.imu_arrival = time.perf_counter()
+                self.imu_fresh = True
+            elif t == "HEARTBEAT":
+                if msg.autopilot != 8 and msg.get_srcComponent() == 1:
+                    self.autopilot_hb = msg
+                    self.target = (msg.get_srcSystem(), msg.get_srcComponent())
+            elif t == "COMMAND_ACK":
+                self.acks[msg.command] = msg.result
+            elif t == "STATUSTEXT":
+                txt = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+                self.texts.append(txt.rstrip("\x00"))
+        if self.zsub is not None:
+            while True:
+                try:
+                    t_us, ft = self.zsub.queue.get_nowait()
+                except Empty:
+                    break
+                self.tel.set_ft(t_us, ft)
+
+    def command(self, cmd: int, *params: float, retries: int = 3, timeout_s: float = 1.0,
+                keep_streaming: Any = None) -> int | None:
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        for attempt in range(retries):
+            self.acks.pop(cmd, None)
+            self.ep.send(self.d.MAVLink_command_long_message(*self.target, cmd, attempt, *p))
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                self.pump(0.02)
+                if keep_streaming is not None:
+                    keep_streaming()
+                if cmd in self.acks:
+                    return self.acks[cmd]
+        return None
+
+    def send_setpoint(self, cmd: Any, omega: Any, seq: int, t_usec: int) -> None:
+        self.ep.send(C.setpoint_message(self.d, cmd, omega, seq, t_usec, *self.target))
+        self.stats.setpoints_sent += 1
+
+    # ------------------------------------------------------------------ phases
+    def wait_heartbeat(self) -> None:
+        deadline = time.monotonic() + self.opts.heartbeat_timeout_s
+        while self.autopilot_hb is None:
+            if time.monotonic() > deadline or self.stop_requested:
+                raise ControllerError(f"no autopilot heartbeat on {self.opts.url} within "
+                                      f"{self.opts.heartbeat_timeout_s:.0f} s")
+            self.pump(0.1)
+        hb = self.autopilot_hb
+        self.log(f"autopilot {self.target[0]}/{self.target[1]}: type {hb.type}, autopilot "
+                 f"{hb.autopilot}, custom_mode {hb.custom_mode}")
+
+    def request_streams(self) -> None:
+        interval = int(round(self.dt * 1e6))
+        names = list(NEEDED) + (["FT_SAMPLE"] if self.opts.ft == "mavlink" else [])
+        for name in names:
+            r = self.command(511, MSG_IDS[name], interval)
+            if r != 0:
+                self.log(f"warning: rate request for {name} answered {r}")
+        r = self.command(511, MSG_IDS["SIM_GROUND_TRUTH"], interval, retries=1, timeout_s=0.5)
+        self.stats.truth = r == 0
+        self.log("ground truth: " + ("simulator's SIM_GROUND_TRUTH" if self.stats.truth else
+                                     "not available (logging estimates)"))
+
+    def ready(self, strict_after: int) -> bool:
+        """A complete sample: fresh IMU newer than ``strict_after`` µs with matching odometry."""
+        tel = self.tel
+        if not self.imu_fresh or tel.imu_usec <= strict_after:
+            return False
+        if tel.odom_usec < 0 or tel.omega_rad_s is None:
+            return False
+        late = time.perf_counter() - self.imu_arrival > 2.0 * self.dt
+        if tel.odom_usec != tel.imu_usec and not late:
+            return False
+        if self.stats.truth and tel.truth_usec != tel.imu_usec and not late:
+            return False
+        if self.opts.ft == "zenoh" and tel.ft_usec != tel.imu_usec:
+            return time.perf_counter() - self.imu_arrival > 0.2
+        return True
+
+    def wait_sample(self, strict_after: int, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not self.ready(strict_after):
+            if self.stop_requested or time.monotonic() > deadline:
+                return False
+            self.pump(0.0005 if self.imu_fresh else 0.05)
+        self.imu_fresh = False
+        return True
+
+    def truth(self) -> Truth | None:
+        if self.stats.truth and self.tel.truth is not None:
+            return truth_of(self.tel)
+        return None
+
+    # ------------------------------------------------------------------ main
+    def run(self) -> RunResult:
+        try:
+            return self._run()
+        finally:
+            self.close()
+
+    def _run(self) -> RunResult:
+        self.wait_heartbeat()
+        self.request_streams()
+        if not self.wait_sample(-1, 10.0):
+            raise ControllerError("no complete telemetry sample (ODOMETRY + HIGHRES_IMU + "
+                                  "ESC_STATUS) within 10 s")
+        side = self.side
+        meas = self.tel.measurement()
+        side.reset(meas)
+        if self.opts.shadow:
+            return self.shadow(meas)
+        hold = side.ctrl.mem.omega_cmd.copy()
+        t_hold = [0.0]
+
+        def stream_hold() -> None:  # seq 0 repeated: never advances a lockstep simulation
+            now = time.monotonic()
+            if now >= t_hold[0]:
+                self.send_setpoint(None, hold, 0, C.usec(meas.t_s))
+                t_hold[0] = now + 0.02
+
+        t_end = time.monotonic() + 1.2
+        while time.monotonic() < t_end and not self.stop_requested:
+            stream_hold()
+            self.pump(0.005)
+        r = self.command(176, 1, 6, 0, keep_streaming=stream_hold)
+        if r != 0:
+            raise ControllerError(f"offboard mode refused (MAV_RESULT {r})")
+        r = self.command(400, 1, keep_streaming=stream_hold)
+        if r != 0:
+            raise ControllerError(f"arming refused (MAV_RESULT {r}): {self.texts[-1:]}")
+        self.armed = True
+        self.log("armed in offboard, flying")
+        try:
+            self.fly(meas)
+        finally:
+            self.safe_stop()
+        return side.result()
+
+    def fly(self, meas: Any) -> None:
+        side, st = self.side, self.stats
+        t0_us = C.usec(meas.t_s)
+        truth = self.truth()
+        wall0 = time.perf_counter()
+        k = 0
+        last_us = t0_us
+        while k < side.n and not self.stop_requested:
+            t_meas_us = C.usec(meas.t_s)
+            cmd = side.step(k, meas, truth, t_ref_s=(t_meas_us - t0_us) * 1e-6)
+            self.send_setpoint(cmd, cmd.omega_rad_s, k + 1, t_meas_us)
+            if k > 0:
+                st.latency_us.append((time.perf_counter() - self.imu_arrival) * 1e6)
+            st.imu_times_s.append(meas.t_s)
+            now = time.monotonic()
+            if now >= self.t_status:
+                self.ep.send(C.status_message(self.d, cmd, t_meas_us))
+                self.t_status = now + 0.1
+            k += 1
+            if k >= side.n:
+                break
+            last_us = t_meas_us
+            waited = 0.0
+            while not self.wait_sample(last_us, 0.5):
+                if self.stop_requested:
+                    return
+                waited += 0.5
+                if waited >= self.opts.stall_timeout_s:
+                    raise ControllerError(f"telemetry stalled for {waited:.1f} s at step {k}")
+                # lockstep: the setpoint or its telemetry was lost; resend (same seq = no step)
+                self.send_setpoint(cmd, cmd.omega_rad_s, k, t_meas_us)
+                st.resends += 1
+            meas = self.tel.measurement(use_ft=True)
+            truth = self.truth()
+            if self.tel.imu_usec - t0_us > int(round(k * self.dt * 1e6)) + 1:
+                k = int(round((self.tel.imu_usec - t0_us) * 1e-6 / self.dt))  # real time: skipped
+        st.wall_s = time.perf_counter() - wall0
+
+    def shadow(self, meas: Any) -> RunResult:
+        side = self.side
+        t0 = meas.t_s
+        k = 0
+        limit = self.opts.max_steps or side.n
+        wall0 = time.perf_counter()
+        while k < min(limit, side.n) and not self.stop_requested:
+            cmd = side.step(k, meas, self.truth(), t_ref_s=max(0.0, meas.t_s - t0))
+            self.stats.latency_us.append((time.perf_counter() - self.imu_arrival) * 1e6)
+            self.stats.imu_times_s.append(meas.t_s)
+            self.ep.send(C.status_message(self.d, cmd, C.usec(meas.t_s), extra_faults=16))
+            k += 1
+            if not self.wait_sample(-1, self.opts.stall_timeout_s):
+                break
+            meas = self.tel.measurement()
+        self.stats.wall_s = time.perf_counter() - wall0
+        return side.result()
+
+    def safe_stop(self) -> None:
+        """Hover setpoints, Hold mode, disarm (each step bounded in time)."""
+        try:
+            meas = self.tel.measurement()
+            R = np.asarray(_rot(meas.q_WB))
+            hover = np.sqrt(self.side.ctrl._hover_omega2(R, np.zeros(3)))
+            for _ in range(3):
+                self.send_setpoint(None, hover, 0, C.usec(meas.t_s))
+            self.command(176, 1, 4, 3, retries=2, timeout_s=0.5)  # Hold
+            self.command(400, 0, retries=2, timeout_s=0.5)
+            self.armed = False
+            self.log("hover setpoint sent, Hold, disarmed")
+        except OSError as exc:
+            self.log(f"safe stop incomplete: {exc}")
+
+    def close(self) -> None:
+        self.ep.close()
+        if self.zsub is not None:
+            self.zsub.close()
+
+
+def _rot(q: Any) -> Any:
+    from thex_sitl.model.so3 import quat_to_rot
+
+    return quat_to_rot(np.asarray(q, dtype=float))
+
+
+def main(spec: RunSpec, opts: ControllerOptions) -> int:
+    from thex_sitl.sim.metrics import format_summary
+    from thex_sitl.sim.output import write_outputs
+
+    node = ControllerNode(spec, opts)
+
+    def stop(*_: Any) -> None:
+        node.stop_requested = True
+
+    old = signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        result = node.run()
+    except ControllerError as exc:
+        print(f"thex-sitl controller: {exc}", flush=True)
+        return 1
+    finally:
+        signal.signal(signal.SIGINT, old)
+    m = result.metrics
+    st = node.stats
+    wall = max(st.wall_s, 1e-9)
+    lat = np.array(st.latency_us) if st.latency_us else np.zeros(1)
+    mode = "shadow" if opts.shadow else "flight"
+    print(format_summary(m, f"  {mode} over {opts.url}: {m.steps} steps, {m.duration_s:.1f} s "
+                            f"simulated in {wall:.2f} s ({m.duration_s / wall:.1f}x real time)"),
+          flush=True)
+    print(f"  link: {st.setpoints_sent} setpoints sent, {st.resends} resends, telemetry->setpoint "
+          f"latency median {np.median(lat):.0f} µs, p99 {np.percentile(lat, 99):.0f} µs; "
+          f"rx lost {node.ep.stats.lost}, bad {node.ep.stats.bad_data}", flush=True)
+    if opts.out is not None:
+        paths = write_outputs(result, Path(opts.out), plots=opts.plots)
+        print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),
+              flush=True)
+    if node.stop_requested:
+        return 130
+    return 0 if m.steps > 0 and math.isfinite(m.rms_x) else 1

@@ -1,0 +1,61 @@
+"""``thex-sitl demo``: the plant and the controller as two processes over MAVLink on loopback.
+
+Free loopback UDP ports are picked at start; the plant runs the lockstep clock and exits after
+the flight; the controller prints the summary and writes log, metrics and plots to ``--out``.
+Both processes are killed on any exit path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+from bridge.link import free_port
+
+
+def _cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "thex_sitl.cli", *args]
+
+
+def spawn_pair(plant_args: list[str], ctrl_args: list[str], env: dict[str, str] | None = None
+               ) -> tuple[subprocess.Popen[bytes], list[str]]:
+    """Start a lockstep plant on free UDP ports; return it and the controller's --connect args."""
+    p_plant, p_ctrl = free_port(), free_port()
+    plant = subprocess.Popen(_cmd("plant", "--link", f"udp:127.0.0.1:{p_plant}:{p_ctrl}",
+                                  "--exit-after-flight", "--quiet", *plant_args), env=env)
+    return plant, [*ctrl_args, "--connect", f"udp:127.0.0.1:{p_ctrl}"]
+
+
+def demo(args: argparse.Namespace) -> int:
+    common = ["--task", args.task, "--level", args.level, "--seed", str(args.seed)]
+    if args.duration is not None:
+        common += ["--duration", str(args.duration)]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in [os.getcwd(), env.get("PYTHONPATH", "")] if p)
+    print(f"thex-sitl demo: {args.task} at the {args.level} level, plant and controller as two "
+          "processes over MAVLink (UDP loopback, lockstep)", flush=True)
+    t0 = time.perf_counter()
+    plant, ctrl_args = spawn_pair(common, common, env)
+    ctrl = None
+    try:
+        out = ["--out", args.out] + (["--no-plots"] if args.no_plots else [])
+        ctrl = subprocess.Popen(_cmd("controller", *ctrl_args, *out), env=env)
+        rc = ctrl.wait()
+        try:
+            plant.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            pass
+        print(f"thex-sitl demo: done in {time.perf_counter() - t0:.1f} s (controller exit {rc})",
+              flush=True)
+        return rc
+    finally:
+        for p in (ctrl, plant):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(timeout=3)
+                except subprocess.TimeoutExpired:
+                    p.kill()

@@ -1,0 +1,536 @@
+"""``thex-sitl plant``: a PX4-class autopilot emulator flying the core's simulated hexarotor.
+
+To anything speaking MAVLink it looks like PX4 (REFERENCE §6, §9): HEARTBEAT (type 13
+HEXAROTOR, autopilot 12 PX4, PX4 custom-mode encoding), telemetry streams whose rates
+MAV_CMD_SET_MESSAGE_INTERVAL changes, COMMAND_ACK for every COMMAND_LONG/INT, AUTOPILOT_VERSION
+and HOME_POSITION on request, a small parameter set, arm/disarm, offboard entry only with a
+setpoint stream, and the offboard-loss failsafe (COM_OF_LOSS_T, COM_OBL_RC_ACT).
+
+Clocks. ``lockstep``: while armed in offboard, simulation time advances one control period per
+*new* PROPELLER_SPEED_SETPOINT (a resend with the same ``seq`` only repeats the telemetry);
+deterministic and as fast as the loop allows. ``realtime``: while armed the simulation advances
+with the wall clock at the control rate, holding the last setpoint. In both clocks the vehicle
+is frozen while disarmed (it is spawned hovering, as the task defines), and when armed outside
+offboard (Hold, Position after a failsafe, Land) an internal PD fallback controller flies it in
+real time. Failsafe timing uses the wall clock in both clocks (a dead controller stops lockstep).
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import signal
+import struct
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bridge import codec as C
+from bridge.link import Endpoint
+from bridge.loop import SimSide
+from thex_sitl.model.so3 import quat_to_rot
+from thex_sitl.model.wrench import wrench_map
+from thex_sitl.sim.runner import RunSpec
+
+# PX4 modes: custom_mode = main << 16 | sub << 24
+MAIN_POSCTL, MAIN_AUTO, MAIN_OFFBOARD = 3, 4, 6
+SUB_LOITER, SUB_LAND = 3, 6
+MODE_HOLD = MAIN_AUTO << 16 | SUB_LOITER << 24  # 50593792
+MODE_POSITION = MAIN_POSCTL << 16  # 196608
+MODE_OFFBOARD = MAIN_OFFBOARD << 16  # 393216
+MODE_LAND = MAIN_AUTO << 16 | SUB_LAND << 24
+MODE_NAMES = {MODE_HOLD: "Hold", MODE_POSITION: "Position", MODE_OFFBOARD: "Offboard",
+              MODE_LAND: "Land"}
+# base_mode bits: 1 custom, 4 auto, 8 guided, 16 stabilize, 64 manual input, 128 armed
+BASE_BITS = {MODE_HOLD: 1 | 4 | 8 | 16, MODE_LAND: 1 | 4 | 8 | 16, MODE_POSITION: 1 | 16 | 64,
+             MODE_OFFBOARD: 1 | 16}
+MAV_RESULT_ACCEPTED, MAV_RESULT_TEMP_REJECTED, MAV_RESULT_DENIED = 0, 1, 2
+MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED = 3, 4
+
+STREAM_IDS = {105: "HIGHRES_IMU", 31: "ATTITUDE_QUATERNION", 30: "ATTITUDE", 331: "ODOMETRY",
+              32: "LOCAL_POSITION_NED", 291: "ESC_STATUS", 54001: "FT_SAMPLE",
+              54003: "SIM_GROUND_TRUTH", 242: "HOME_POSITION"}
+STREAM_NUMS = {v: k for k, v in STREAM_IDS.items()}
+DEFAULT_RATES_HZ = {"HIGHRES_IMU": 50.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE": 50.0,
+                    "ODOMETRY": 30.0, "LOCAL_POSITION_NED": 30.0, "ESC_STATUS": 10.0,
+                    "FT_SAMPLE": 50.0, "SIM_GROUND_TRUTH": 0.0, "HOME_POSITION": 0.5}
+BURST_ORDER = ("SIM_GROUND_TRUTH", "HOME_POSITION", *C.ALL_STREAMS)
+IDLE_RATE_CAP_HZ = 50.0
+OFFBOARD_STREAM_MIN_S = 1.0  # PX4: a setpoint stream for > 1 s before offboard
+OFFBOARD_STREAM_GAP_S = 0.5  # and at >= 2 Hz
+
+INT32, REAL32 = 6, 9  # MAV_PARAM_TYPE
+
+
+def default_params(omega_max: float, c_f: float) -> dict[str, tuple[float, int]]:
+    p: dict[str, tuple[float, int]] = {
+        "COM_OF_LOSS_T": (1.0, REAL32), "COM_OBL_RC_ACT": (0, INT32),
+        "COM_RC_IN_MODE": (1, INT32), "IMU_INTEG_RATE": (250, INT32),
+        "MAV_SYS_ID": (1, INT32), "MAV_COMP_ID": (1, INT32), "MAV_TYPE": (13, INT32),
+        "CA_AIRFRAME": (0, INT32), "CA_ROTOR_COUNT": (6, INT32),
+        "MPC_XY_P": (1.0, REAL32), "MPC_Z_P": (1.0, REAL32), "MPC_LAND_SPEED": (0.7, REAL32),
+        "SYS_HITL": (0, INT32), "THEX_OMEGA_MAX": (omega_max, REAL32),
+    }
+    for i in range(6):  # PX4 actuator model: thrust = CT u², u = ω/ω_max  ⇒  CT = c_f ω_max²
+        p[f"CA_ROTOR{i}_CT"] = (c_f * omega_max**2, REAL32)
+    return p
+
+
+def encode_param(value: float, ptype: int) -> float:
+    """PX4 byte-wise encoding: integers travel as their bytes in the float field."""
+    if ptype == INT32:
+        return float(struct.unpack("<f", struct.pack("<i", int(value)))[0])
+    return float(value)
+
+
+def decode_param(value: float, ptype: int) -> float:
+    if ptype == INT32:
+        return float(struct.unpack("<i", struct.pack("<f", value))[0])
+    return float(value)
+
+
+@dataclass
+class PlantOptions:
+    links: list[str]
+    clock: str = "lockstep"
+    ft: str = "mavlink"  # mavlink, zenoh, both
+    zenoh_config: str | None = None
+    zenoh_key: str | None = None
+    sysid: int = 1
+    exit_after_flight: bool = False
+    tlog: str | None = None
+    quiet: bool = False
+
+
+class FallbackController:
+    """PD position/attitude hold with exact allocation ω² = G⁻¹[Rᵀ f_W; τ_B] (fully actuated).
+
+    Gains: position ω_n = 2 rad/s, ζ = 1; attitude k_R = 36, k_ω = 12 (s⁻², s⁻¹)."""
+
+    def __init__(self, sim: SimSide) -> None:
+        p = sim.params
+        self.m = p.mass_kg
+        self.J = np.asarray(p.inertia_kg_m2, dtype=float)
+        self.Ginv = np.linalg.inv(wrench_map(p))
+        self.w2_min, self.w2_max = p.omega_min_rad_s**2, p.omega_max_rad_s**2
+        self.p_hold = np.zeros(3)
+        self.yaw = 0.0
+        self.descend_m_s = 0.0
+
+    def hold_here(self, p_W: Any, q_WB: Any, descend_m_s: float = 0.0) -> None:
+        self.p_hold = np.array(p_W, dtype=float)
+        R = quat_to_rot(np.asarray(q_WB, dtype=float))
+        self.yaw = math.atan2(R[1, 0], R[0, 0])
+        self.descend_m_s = descend_m_s
+
+    def omega(self, meas: Any, dt: float) -> np.ndarray:
+        self.p_hold[2] -= self.descend_m_s * dt
+        R = quat_to_rot(meas.q_WB)
+        a = 4.0 * (self.p_hold - meas.p_W) - 4.0 * meas.v_W
+        f_W = self.m * (a + np.array([0.0, 0.0, 9.81]))
+        cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+        Rd = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+        E = Rd.T @ R - R.T @ Rd
+        e_R = 0.5 * np.array([E[2, 1], E[0, 2], E[1, 0]])
+        w = meas.gyro_B
+        tau = self.J @ (-36.0 * e_R - 12.0 * w) + np.cross(w, self.J @ w)
+        w2 = self.Ginv @ np.concatenate([R.T @ f_W, tau])
+        return np.sqrt(np.clip(w2, self.w2_min, self.w2_max))
+
+
+class PlantNode:
+    def __init__(self, spec: RunSpec, opts: PlantOptions) -> None:
+        self.spec = spec
+        self.opts = opts
+        self.sim = SimSide(spec)
+        self.d = C_d = __import__("bridge.dialect", fromlist=["load"]).load()
+        self.d = C_d
+        self.dt = self.sim.dt_s
+        self.eps: list[Endpoint] = [Endpoint(u, opts.sysid, 1) for u in opts.links]
+        if opts.tlog:
+            self.eps[0].open_tlog(opts.tlog)
+        p = self.sim.params
+        self.params = default_params(float(p.omega_max_rad_s), float(getattr(p, "c_f", 0.0) or 0.0))
+        self.rates_hz = dict(DEFAULT_RATES_HZ)
+        self.next_due: dict[str, float] = {}
+        self.armed = False
+        self.mode = MODE_HOLD
+        self.failsafe = False
+        self.flown = False
+        self.omega_hold = np.array(self.sim.plant.state.omega_rad_s, dtype=float)
+        self.last_sp_wall = -math.inf
+        self.stream_start_wall = -math.inf
+        self.last_seq: int | None = None
+        self.setpoints = 0
+        self.steps = 0
+        self.fallback = FallbackController(self.sim)
+        self.t_next_step = 0.0
+        self.t_next_hb = 0.0
+        self.t_next_idle: dict[str, float] = {}
+        self.home = np.array(self.sim.task.initial_position_W, dtype=float)
+        self.running = True
+        self.zpub: Any = None
+        if opts.ft in ("zenoh", "both"):
+            from bridge import zenoh_ft
+
+            self.zpub = zenoh_ft.FtPublisher(opts.zenoh_config, opts.zenoh_key)
+
+    # ------------------------------------------------------------------ helpers
+    def log(self, text: str) -> None:
+        if not self.opts.quiet:
+            print(f"[plant] {text}", flush=True)
+
+    def t_usec(self) -> int:
+        return C.usec(self.sim.meas.t_s)
+
+    def send_all(self, msgs: list[Any], ep: Endpoint | None = None) -> None:
+        for e in [ep] if ep is not None else self.eps:
+            e.send_many(msgs)
+
+    def statustext(self, severity: int, text: str) -> None:
+        self.send_all([self.d.MAVLink_statustext_message(severity, text.encode())])
+        self.log(text)
+
+    def heartbeat(self) -> Any:
+        base = BASE_BITS.get(self.mode, 1) | (128 if self.armed else 0)
+        status = 5 if self.failsafe else (4 if self.armed else 3)
+        return self.d.MAVLink_heartbeat_message(13, 12, base, self.mode, status, 3)
+
+    @property
+    def sim_running_lockstep(self) -> bool:
+        return self.opts.clock == "lockstep" and self.armed and self.mode == MODE_OFFBOARD
+
+    def offboard_signal(self, now: float) -> bool:
+        return (now - self.last_sp_wall < self.param("COM_OF_LOSS_T")
+                and now - self.stream_start_wall >= OFFBOARD_STREAM_MIN_S)
+
+    def param(self, name: str) -> float:
+        return float(self.params[name][0])
+
+    # ------------------------------------------------------------------ telemetry
+    def stream_msgs(self, names: list[str]) -> list[Any]:
+        meas = self.sim.meas
+        t = self.t_usec()
+        out: list[Any] = []
+        tel = C.telemetry_messages(self.d, meas, t, [n for n in names if n in C.ALL_STREAMS])
+        for n in names:
+            if n == "SIM_GROUND_TRUTH":
+                tr = self.sim.truth()
+                out.append(C.truth_message(self.d, t, tr.p_W, tr.v_W, tr.q_WB,
+                                           self.sim.plant.state.w_B, tr.omega_rad_s, tr.wrench_C,
+                                           tr.in_contact))
+            elif n == "HOME_POSITION":
+                out.append(self.home_msg())
+            elif n in tel:
+                m = tel[n]
+                out += m if isinstance(m, list) else [m]
+        return out
+
+    def home_msg(self) -> Any:
+        x, y, z = C.w_to_ned(self.home)
+        return self.d.MAVLink_home_position_message(473977420, 85455940, 488000, x, y, z,
+                                                    [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                                    self.t_usec())
+
+    def after_step(self) -> None:
+        """Send the streams due at the new simulation time; publish FT on Zenoh."""
+        t = self.sim.meas.t_s
+        due = []
+        for n in BURST_ORDER:
+            hz = self.rates_hz.get(n, 0.0)
+            if hz <= 0.0:
+                continue
+            nd = self.next_due.get(n, 0.0)
+            if t + 1e-9 >= nd:
+                due.append(n)
+                iv = 1.0 / hz
+                nd += iv
+                self.next_due[n] = nd if nd > t - iv else t + iv
+        if self.zpub is not None and self.sim.meas.ft_S is not None:
+            self.zpub.publish(self.sim.meas.t_s, self.sim.meas.ft_S)
+        if self.opts.ft == "zenoh" and "FT_SAMPLE" in due:
+            due.remove("FT_SAMPLE")
+        if due:
+            self.send_all(self.stream_msgs(due))
+
+    def idle_streams(self, now: float) -> None:
+        """Frozen simulation: repeat the current sample at the requested rates (≤ 50 Hz)."""
+        due = []
+        for n in BURST_ORDER:
+            hz = min(self.rates_hz.get(n, 0.0), IDLE_RATE_CAP_HZ)
+            if hz <= 0.0:
+                continue
+            if now >= self.t_next_idle.get(n, 0.0):
+                due.append(n)
+                self.t_next_idle[n] = now + 1.0 / hz
+        if self.opts.ft == "zenoh" and "FT_SAMPLE" in due:
+            due.remove("FT_SAMPLE")
+            if self.zpub is not None and self.sim.meas.ft_S is not None:
+                self.zpub.publish(self.sim.meas.t_s, self.sim.meas.ft_S)
+        if due:
+            self.send_all(self.stream_msgs(due))
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, omega: Any) -> None:
+        self.sim.step(np.asarray(omega, dtype=float))
+        self.steps += 1
+        self.flown = True
+        self.after_step()
+
+    # ------------------------------------------------------------------ messages
+    def handle(self, msg: Any, ep: Endpoint, now: float) -> None:
+        t = msg.get_type()
+        if t == "PROPELLER_SPEED_SETPOINT":
+            if msg.target_system not in (0, self.opts.sysid):
+                return
+            if now - self.last_sp_wall > OFFBOARD_STREAM_GAP_S:
+                self.stream_start_wall = now
+            self.last_sp_wall = now
+            self.setpoints += 1
+            new = msg.seq != self.last_seq
+            self.last_seq = msg.seq
+            omega = C.omega_from_setpoint(msg)
+            if not np.all(np.isfinite(omega)):
+                return
+            self.omega_hold = omega
+            if self.sim_running_lockstep:
+                if new:
+                    self.step(omega)
+                else:  # a resend: the telemetry may have been lost, repeat it
+                    self.send_all(self.stream_msgs([n for n in BURST_ORDER
+                                                    if self.rates_hz.get(n, 0) > 0]), ep)
+        elif t in ("COMMAND_LONG", "COMMAND_INT"):
+            self.command(msg, ep, now)
+        elif t == "PARAM_REQUEST_LIST":
+            names = list(self.params)
+            ep.send_many([self.param_value(n, i, len(names)) for i, n in enumerate(names)])
+        elif t == "PARAM_REQUEST_READ":
+            names = list(self.params)
+            pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            pid = pid.rstrip("\x00")
+            if 0 <= msg.param_index < len(names):
+                pid = names[msg.param_index]
+            if pid in self.params:
+                ep.send(self.param_value(pid, names.index(pid), len(names)))
+        elif t == "PARAM_SET":
+            pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            pid = pid.rstrip("\x00")
+            if pid in self.params:
+                ptype = self.params[pid][1]
+                self.params[pid] = (decode_param(msg.param_value, ptype), ptype)
+                names = list(self.params)
+                self.send_all([self.param_value(pid, names.index(pid), len(names))])
+        elif t == "TIMESYNC":
+            if msg.tc1 == 0:
+                ep.send(self.d.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1))
+
+    def param_value(self, name: str, index: int, count: int) -> Any:
+        v, ptype = self.params[name]
+        return self.d.MAVLink_param_value_message(name.encode(), encode_param(v, ptype), ptype,
+                                                  count, index)
+
+    def ack(self, msg: Any, ep: Endpoint, result: int) -> None:
+        ep.send(self.d.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                                   msg.get_srcComponent()))
+
+    def command(self, msg: Any, ep: Endpoint, now: float) -> None:
+        if msg.target_system not in (0, self.opts.sysid):
+            return
+        c = msg.command
+        p1, p2 = float(msg.param1), float(msg.param2)
+        d = self.d
+        if c == 400:  # MAV_CMD_COMPONENT_ARM_DISARM
+            if p1 >= 0.5:
+                if self.mode == MODE_OFFBOARD and not self.offboard_signal(now):
+                    self.ack(msg, ep, MAV_RESULT_DENIED)
+                    self.statustext(4, "Arming denied: no offboard signal")
+                    return
+                if not self.armed:
+                    self.armed = True
+                    self.failsafe = False
+                    self.t_next_step = now + self.dt
+                    m = self.sim.meas
+                    self.fallback.hold_here(m.p_W, m.q_WB)
+                self.ack(msg, ep, MAV_RESULT_ACCEPTED)
+                self.statustext(6, "Armed by external command")
+            else:
+                was = self.armed
+                self.armed = False
+                self.ack(msg, ep, MAV_RESULT_ACCEPTED)
+                if was:
+                    self.statustext(6, "Disarmed by external command")
+                    if self.opts.exit_after_flight and self.flown:
+                        self.running = False
+            self.send_all([self.heartbeat()])
+        elif c == 176:  # MAV_CMD_DO_SET_MODE: param2 main mode, param3 sub mode
+            main, sub = int(p2), int(msg.param3)
+            mode = {(6, 0): MODE_OFFBOARD, (3, 0): MODE_POSITION, (4, 3): MODE_HOLD,
+                    (4, 6): MODE_LAND}.get((main, sub if main == 4 else 0))
+            if mode is None:
+                self.ack(msg, ep, MAV_RESULT_UNSUPPORTED)
+                return
+            if mode == MODE_OFFBOARD and self.armed and not self.offboard_signal(now):
+                self.ack(msg, ep, MAV_RESULT_TEMP_REJECTED)
+                self.statustext(4, "Switching to Offboard is currently not available")
+                return
+            self.set_mode(mode)
+            self.ack(msg, ep, MAV_RESULT_ACCEPTED)
+        elif c == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL: param1 id, param2 µs (-1 off, 0 default)
+            name = STREAM_IDS.get(int(p1))
+            if name is None:
+                self.ack(msg, ep, MAV_RESULT_FAILED)
+                return
+            if p2 < 0:
+                self.rates_hz[name] = 0.0
+            elif p2 == 0:
+                self.rates_hz[name] = DEFAULT_RATES_HZ[name]
+            else:
+                self.rates_hz[name] = min(1e6 / p2, 1.0 / self.dt)  # capped by the sim loop
+            self.next_due.pop(name, None)
+            self.t_next_idle.pop(name, None)
+            self.ack(msg, ep, MAV_RESULT_ACCEPTED)
+        elif c == 510:  # MAV_CMD_GET_MESSAGE_INTERVAL
+            name = STREAM_IDS.get(int(p1))
+            if name is None:
+                self.ack(msg, ep, MAV_RESULT_FAILED)
+                return
+            hz = self.rates_hz[name]
+            self.ack(msg, ep, MAV_RESULT_ACCEPTED)
+            ep.send(d.MAVLink_message_interval_message(int(p1), int(1e6 / hz) if hz > 0 else -1))
+        elif c in (512, 520, 410):  # REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME
+            mid = int(p1) if c == 512 else (148 if c == 520 else 242)
+            if mid == 148:
+                self.ack(msg, ep, MAV_RESULT_ACCEPTED)
+                ep.send(self.autopilot_version())
+            elif mid in STREAM_IDS or mid == 0:
+                self.ack(msg, ep, MAV_RESULT_ACCEPTED)
+                ep.send_many([self.heartbeat()] if mid == 0 else
+                             self.stream_msgs([STREAM_IDS[mid]]))
+            else:
+                self.ack(msg, ep, MAV_RESULT_FAILED)
+        else:
+            self.ack(msg, ep, MAV_RESULT_UNSUPPORTED)
+
+    def autopilot_version(self) -> Any:
+        d = self.d
+        caps = (d.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | d.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                | d.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | d.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
+        ver = (1 << 24) | (16 << 16) | (0 << 8) | 255  # 1.16.0 release
+        return d.MAVLink_autopilot_version_message(caps, ver, ver, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                   0, 0, 0x7E5C, [0] * 18)
+
+    def set_mode(self, mode: int) -> None:
+        if mode == self.mode:
+            return
+        self.mode = mode
+        m = self.sim.meas
+        self.fallback.hold_here(m.p_W, m.q_WB, self.param("MPC_LAND_SPEED") if mode == MODE_LAND
+                                else 0.0)
+        self.t_next_step = time.monotonic() + self.dt
+        self.send_all([self.heartbeat()])
+        self.log(f"mode {MODE_NAMES.get(mode, mode)}")
+
+    # ------------------------------------------------------------------ main loop
+    def check_failsafe(self, now: float) -> None:
+        if not (self.armed and self.mode == MODE_OFFBOARD):
+            return
+        if now - self.last_sp_wall <= self.param("COM_OF_LOSS_T"):
+            return
+        action = int(self.param("COM_OBL_RC_ACT"))
+        self.failsafe = True
+        self.statustext(2, "Failsafe activated")
+        if action == 7:
+            self.armed = False
+            self.set_mode(MODE_HOLD)
+        elif action == 4:
+            self.set_mode(MODE_LAND)
+        else:
+            self.set_mode(MODE_POSITION)
+
+    def free_run(self, now: float) -> None:
+        """Real-time stepping: offboard holds the last setpoint, other modes fly the fallback."""
+        if not self.armed:
+            return
+        if self.opts.clock == "lockstep" and self.mode == MODE_OFFBOARD:
+            return
+        if now - self.t_next_step > 0.2:  # fell far behind (suspended): resync, don't burst
+            self.t_next_step = now
+        n = 0
+        while now >= self.t_next_step and n < 50:
+            if self.mode == MODE_OFFBOARD:
+                omega = self.omega_hold
+            else:
+                omega = self.fallback.omega(self.sim.meas, self.dt)
+                if self.mode == MODE_LAND and self.sim.meas.p_W[2] <= 0.05:
+                    self.armed = False
+                    self.statustext(6, "Landing detected")
+                    self.set_mode(MODE_HOLD)
+                    return
+            self.step(omega)
+            self.t_next_step += self.dt
+            n += 1
+
+    def run(self) -> int:
+        self.log(f"task {self.spec.task}, {self.opts.clock} clock, seed {self.spec.seed}, "
+                 f"noise {self.spec.noise}, links {', '.join(self.opts.links)}")
+        fd_map: dict[int, Endpoint] = {}
+        while self.running:
+            now = time.monotonic()
+            if now >= self.t_next_hb:
+                self.send_all([self.heartbeat()])
+                self.t_next_hb = now + 1.0
+            self.check_failsafe(now)
+            self.free_run(now)
+            if not self.armed or (self.opts.clock == "lockstep" and self.mode == MODE_OFFBOARD
+                                  and now - self.last_sp_wall > 0.1):
+                self.idle_streams(now)
+            # wait for input until the next deadline
+            deadline = self.t_next_hb
+            if self.armed and not self.sim_running_lockstep:
+                deadline = min(deadline, self.t_next_step)
+            elif not self.armed or now - self.last_sp_wall > 0.1:
+                deadline = min(deadline, now + 0.02)
+            else:
+                deadline = min(deadline, now + 0.05)
+            fd_map.clear()
+            for ep in self.eps:
+                for fd in ep.fds():
+                    fd_map[fd] = ep
+            timeout = max(0.0, deadline - time.monotonic())
+            try:
+                r, _, _ = select.select(list(fd_map), [], [], timeout)
+            except InterruptedError:
+                continue
+            for fd in r:
+                ep = fd_map[fd]
+                for msg in ep.read(fd):
+                    self.handle(msg, ep, time.monotonic())
+        self.close()
+        return 0
+
+    def close(self) -> None:
+        for ep in self.eps:
+            ep.close()
+        if self.zpub is not None:
+            self.zpub.close()
+        self.log(f"stopped after {self.steps} steps, {self.setpoints} setpoints")
+
+
+def main(spec: RunSpec, opts: PlantOptions) -> int:
+    node = PlantNode(spec, opts)
+
+    def stop(*_: Any) -> None:
+        node.running = False
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    try:
+        return node.run()
+    except KeyboardInterrupt:
+        node.close()
+        return 0
+    finally:
+        sys.stdout.flush()

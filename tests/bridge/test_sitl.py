@@ -1,0 +1,131 @@
+"""Real processes on loopback: plant + controller over UDP (lockstep equivalence with the
+in-process run), TCP, a pty pair, Zenoh FT; the demo command."""
+
+from __future__ import annotations
+
+import os
+import pty
+import select
+import threading
+import tty
+from pathlib import Path
+
+import pytest
+from bridge_helpers import Procs, cli, read_metrics
+
+from bridge.link import free_port
+from bridge.loop import run_wire
+from thex_sitl.sim.runner import RunSpec, run
+
+TIMING = ("qp_time_median_us", "qp_time_p99_us")
+# Wire is float32: positions ~1 m carry ~6e-8 m of rounding; we allow 1e-3 relative + 2e-6 abs.
+RTOL, ATOL = 1e-3, 2e-6
+
+
+def _fly(procs: Procs, tmp: Path, plant_link: str, connect: str, extra: list[str],
+         plant_extra: list[str] | None = None) -> dict[str, float]:
+    plant = procs.start(cli("plant", "--link", plant_link, "--exit-after-flight", "--quiet",
+                            *extra, *(plant_extra or [])))
+    ctrl = procs.start(cli("controller", "--connect", connect, "--out", str(tmp), "--no-plots",
+                           "--quiet", *extra))
+    out, _ = ctrl.communicate(timeout=120)
+    assert ctrl.returncode == 0, out
+    assert "RMS_x" in out
+    plant.wait(timeout=10)
+    assert plant.returncode == 0
+    return read_metrics(tmp)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("level", ["acc", "jerk"])
+def test_lockstep_sitl_equals_in_process(procs: Procs, tmp_path: Path, level: str) -> None:
+    dur = "4.5"  # approach + touch: the contact switch is inside the window
+    spec = RunSpec(task="push-and-slide", level=level, duration_s=float(dur), seed=3)
+    ref = run(spec).metrics.to_dict()
+    wire = run_wire(spec, codec=True).metrics.to_dict()
+    p1, p2 = free_port(), free_port()
+    sitl = _fly(procs, tmp_path, f"udp:127.0.0.1:{p1}:{p2}", f"udp:127.0.0.1:{p2}",
+                ["--task", "push-and-slide", "--level", level, "--duration", dur, "--seed", "3"])
+    for k, v in ref.items():
+        if k in TIMING:
+            continue
+        # SITL == the float32-codec loop in one process (reference time k·dt vs µs stamps
+        # differ by an ulp), i.e. the two processes add nothing but the float32 wire
+        assert sitl[k] == (wire[k] if wire[k] is None else pytest.approx(wire[k], rel=1e-9)), k
+        if v is None or isinstance(v, int):
+            assert sitl[k] == v, k
+        else:
+            assert sitl[k] == pytest.approx(v, rel=RTOL, abs=ATOL), k
+    assert ref["contact_events"] >= 1
+
+
+def test_wire_loop_without_codec_is_run_bit_for_bit() -> None:
+    spec = RunSpec(task="push-and-slide", level="jerk", duration_s=0.5, noise="imu", seed=5)
+    a, b = run(spec), run_wire(spec, codec=False)
+    for k, v in a.metrics.to_dict().items():
+        if k not in TIMING:
+            assert b.metrics.to_dict()[k] == v, k
+
+
+@pytest.mark.slow
+def test_tcp_transport(procs: Procs, tmp_path: Path) -> None:
+    port = free_port(1)
+    m = _fly(procs, tmp_path, f"tcpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{port}",
+             ["--task", "unconstrained", "--duration", "0.5"])
+    assert m["steps"] == 500 and m["rms_x"] < 0.05
+
+
+def _pty_pair() -> tuple[str, str, threading.Event]:
+    """Two linked serial devices (what ``socat pty,raw pty,raw`` makes): bytes written to one
+    come out of the other, relayed between the two pty masters by a thread."""
+    m1, s1 = pty.openpty()
+    m2, s2 = pty.openpty()
+    for fd in (s1, s2):
+        tty.setraw(fd)
+    stop = threading.Event()
+
+    def relay() -> None:
+        try:
+            while not stop.is_set():
+                r, _, _ = select.select([m1, m2], [], [], 0.05)
+                for fd in r:
+                    try:
+                        data = os.read(fd, 65536)
+                    except OSError:
+                        continue
+                    os.write(m2 if fd == m1 else m1, data)
+        finally:
+            for fd in (m1, m2, s1, s2):
+                os.close(fd)
+
+    threading.Thread(target=relay, daemon=True).start()
+    return os.ttyname(s1), os.ttyname(s2), stop
+
+
+@pytest.mark.slow
+def test_serial_pty_transport(procs: Procs, tmp_path: Path) -> None:
+    dev_plant, dev_ctrl, stop = _pty_pair()
+    try:
+        m = _fly(procs, tmp_path, f"serial:{dev_plant}:921600", f"serial:{dev_ctrl}:921600",
+                 ["--task", "unconstrained", "--duration", "0.3"])
+    finally:
+        stop.set()
+    assert m["steps"] == 300 and m["rms_x"] < 0.05
+
+
+@pytest.mark.slow
+def test_ft_over_zenoh(procs: Procs, tmp_path: Path) -> None:
+    zport = str(free_port(1))
+    os.environ["THEX_ZENOH_PORT"] = zport
+    try:
+        p1, p2 = free_port(), free_port()
+        args = ["--task", "push-and-slide", "--duration", "4.5", "--ft", "zenoh"]
+        m = _fly(procs, tmp_path, f"udp:127.0.0.1:{p1}:{p2}", f"udp:127.0.0.1:{p2}", args)
+    finally:
+        del os.environ["THEX_ZENOH_PORT"]
+    ref = run(RunSpec(task="push-and-slide", duration_s=4.5)).metrics
+    # FT only over Zenoh: the contact is detected and the force tracked (the make/break count
+    # of a chattering contact is sensitive to float32 rounding, so only its existence is checked)
+    assert m["contact_events"] >= 1 and ref.contact_events >= 1
+    assert m["rms_wrench"] == pytest.approx(ref.rms_wrench, rel=0.2)
+    assert m["rms_x"] == pytest.approx(ref.rms_x, rel=0.2, abs=1e-4)

@@ -1,0 +1,69 @@
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from sitl_models import data_path
+from thex_sitl.model.params import ParameterError, default_vehicle, load_vehicle, parse_vehicle
+
+
+def _doc():
+    with data_path("fiber_thex", "vehicle.toml").open("rb") as fh:
+        return tomllib.load(fh)
+
+
+def test_shipped_vehicle_loads_with_si_units():
+    p = default_vehicle()
+    assert p.mass_kg == 2.0
+    assert math.isclose(p.c_f, 9.9e-4 / (2 * math.pi) ** 2)
+    assert math.isclose(p.omega_max_rad_s, 110 * 2 * math.pi)
+    assert math.isclose(p.c_tau / p.c_f, 0.0192)
+    np.testing.assert_allclose(np.diag(p.inertia_kg_m2), [0.0619, 0.4647, 0.4716])
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "message"),
+    [
+        ("body", "mass_kg", -1.0, "'mass_kg' must be > 0"),
+        ("body", "mass_kg", float("nan"), "'mass_kg' must be finite"),
+        ("body", "mass_kg", "2.0", "'mass_kg' must be a number"),
+        ("body", "inertia_diag_kg_m2", [1.0, 2.0], "list of 3 numbers"),
+        ("rotors", "speed_max_rps", 10.0, "must exceed 'speed_min_rps'"),
+        ("rotors", "spin", [1, 1, 1, 1, 1, 2], "+1 or -1"),
+        ("rotors", "count", 4, "'count' must be 6"),
+        ("rotors", "thrust_rate_min_N_s", 5.0, "must be < 0"),
+    ],
+)
+def test_bad_values_name_file_and_key(section, key, value, message):
+    doc = _doc()
+    doc[section][key] = value
+    with pytest.raises(ParameterError, match="vehicle.toml") as exc:
+        parse_vehicle(doc, source="vehicle.toml")
+    assert message in str(exc.value)
+
+
+def test_missing_key_and_missing_file(tmp_path):
+    doc = _doc()
+    del doc["rotors"]["tilt_deg"]
+    with pytest.raises(ParameterError, match=r"\[rotors\]: missing key 'tilt_deg'"):
+        parse_vehicle(doc, source="x.toml")
+    with pytest.raises(ParameterError, match="not found"):
+        load_vehicle(tmp_path / "nope.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("mass_kg = = 3\n")
+    with pytest.raises(ParameterError, match="not valid TOML"):
+        load_vehicle(bad)
+
+
+def test_params_are_frozen():
+    p = default_vehicle()
+    with pytest.raises(AttributeError):
+        p.mass_kg = 3.0  # type: ignore[misc]
+
+
+def test_coplanar_untilted_rotors_are_rejected_as_rank_deficient():
+    doc = _doc()
+    doc["rotors"]["tilt_deg"] = 0.0
+    with pytest.raises(ParameterError, match="rank-deficient"):
+        parse_vehicle(doc, source="flat.toml")

@@ -1,0 +1,99 @@
+"""The ``thex-sitl`` command."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+TASK_CHOICES = ("unconstrained", "constrained", "push-and-slide")
+
+
+class UserError(Exception):
+    """A mistake the user can fix: printed as one line, exit status 2, no traceback."""
+
+
+def _task_arg(value: str) -> str:
+    if value in TASK_CHOICES or value.replace("_", "-") in TASK_CHOICES:
+        return value.replace("_", "-")
+    if value.endswith(".toml"):
+        if not Path(value).is_file():
+            raise argparse.ArgumentTypeError(f"task file not found: {value}")
+        return value
+    raise argparse.ArgumentTypeError(
+        f"unknown task {value!r}; choose one of {', '.join(TASK_CHOICES)} or give a .toml file")
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    from thex_sitl.sim.runner import MODEL_ERROR_CHOICES, NOISE_CHOICES, PLANT_CHOICES
+
+    p.add_argument("--task", type=_task_arg, default="push-and-slide",
+                   help=f"{', '.join(TASK_CHOICES)}, or a task .toml file (default push-and-slide)")
+    p.add_argument("--level", choices=("acc", "jerk"), default="jerk", help="controller level")
+    p.add_argument("--noise", choices=NOISE_CHOICES, default="none",
+                   help="thesis noise condition: FT power 0.01 or IMU power 0.001")
+    p.add_argument("--model-error", choices=MODEL_ERROR_CHOICES, default="none",
+                   help="controller-side error on M or G (up to ±7%%, one draw per seed)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the run's random generator")
+    p.add_argument("--solver", choices=("daqp", "osqp", "quadprog"), default="daqp")
+    p.add_argument("--motors", choices=("ideal", "first_order"), default="ideal",
+                   help="plant motor model (the thesis used ideal actuators)")
+    p.add_argument("--plant", choices=PLANT_CHOICES, default="native", help="plant backend")
+    p.add_argument("--duration", type=float, default=None, help="seconds (default: the task's)")
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from thex_sitl.sim.metrics import format_summary
+    from thex_sitl.sim.output import write_outputs
+    from thex_sitl.sim.runner import RunSpec, run
+
+    spec = RunSpec(task=args.task, level=args.level, noise=args.noise,
+                   model_error=args.model_error, seed=args.seed, solver=args.solver,
+                   motors=args.motors, plant=args.plant, duration_s=args.duration)
+    print(f"thex-sitl simulate: task {spec.task}, {spec.level} level, noise {spec.noise}, "
+          f"model error {spec.model_error}, seed {spec.seed}, solver {spec.solver}, "
+          f"{spec.plant} plant, {spec.motors} motors")
+    t0 = time.perf_counter()
+    result = run(spec)
+    wall = time.perf_counter() - t0
+    m = result.metrics
+    print(format_summary(m, f"  {m.steps} steps, {m.duration_s:.1f} s simulated in {wall:.2f} s "
+                            f"({m.duration_s / wall:.1f}x real time)"))
+    if args.out is not None:
+        paths = write_outputs(result, Path(args.out), plots=not args.no_plots)
+        print(f"  wrote {len(paths)} files to {args.out}: " + ", ".join(p.name for p in paths))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="thex-sitl", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = sub.add_parser("simulate", help="fly a task in-process and report the thesis' metrics")
+    _add_run_options(p)
+    p.add_argument("--out", default=None, help="directory for log.csv, metrics.json and plots")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.set_defaults(func=cmd_simulate)
+    __import__("bridge.cli", fromlist=["add_commands"]).add_commands(sub)  # SITL subcommands
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except UserError as exc:
+        print(f"thex-sitl: {exc}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError) as exc:
+        # Parameter/task file problems carry the file and key in the message.
+        print(f"thex-sitl: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("thex-sitl: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,101 @@
+"""Metrics of a closed-loop run: the thesis' RMS columns plus propeller-speed continuity and QP time.
+
+Definitions (documented in the README):
+- RMS_x, RMS_y, RMS_z: RMS over the whole run of p_ref − p (m, inertial frame).
+- RMS_φ, RMS_θ, RMS_ψ: RMS of the components of the attitude error vmap(R_ref, R) (rad, body frame).
+- RMS_wrench: RMS over the samples where the task wants contact of ‖w_sel − w_ref,sel‖ (N / N m),
+  with w the *true* contact wrench (C frame) and sel the contact type's components.
+- max_domega: max over the run of max_i |ω_i(k) − ω_i(k−1)| of the commands (rad/s per step);
+  max_omega_dot = max_domega / dt (rad/s²); the same restricted to ±window around each instant at
+  which true contact is made or broken (``contact_*``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from thex_sitl.model.so3 import Array
+
+CONTACT_WINDOW_S = 0.05
+
+
+@dataclass(frozen=True)
+class RunMetrics:
+    rms_x: float
+    rms_y: float
+    rms_z: float
+    rms_phi: float
+    rms_theta: float
+    rms_psi: float
+    rms_wrench: float | None
+    max_domega_rad_s: float
+    max_omega_dot_rad_s2: float
+    contact_events: int
+    contact_max_domega_rad_s: float | None
+    qp_time_median_us: float
+    qp_time_p99_us: float
+    solver_failures: int
+    saturated_steps: int
+    duration_s: float
+    steps: int
+
+    def to_dict(self) -> dict[str, float | int | None]:
+        return asdict(self)
+
+
+def _rms(x: Array) -> float:
+    return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
+
+
+def compute_metrics(t_s: Array, p_err: Array, att_err: Array, wrench_err_norm: Array,
+                    wants_contact: Array, omega_cmd: Array, true_contact: Array, qp_us: Array,
+                    solved: Array, saturated: Array) -> RunMetrics:
+    """All arrays are per control step (length N); p_err and att_err are (N, 3)."""
+    dt = float(t_s[1] - t_s[0]) if len(t_s) > 1 else 1.0
+    d_om = np.abs(np.diff(omega_cmd, axis=0)).max(axis=1) if len(t_s) > 1 else np.zeros(1)
+    events = np.flatnonzero(np.diff(true_contact.astype(np.int8)) != 0) + 1
+    contact_max = None
+    if events.size:
+        half = max(1, int(round(CONTACT_WINDOW_S / dt)))
+        mask = np.zeros(len(d_om), dtype=bool)
+        for e in events:
+            mask[max(0, e - 1 - half): e - 1 + half] = True
+        contact_max = float(d_om[mask].max())
+    rms_w = _rms(wrench_err_norm[wants_contact]) if np.any(wants_contact) else None
+    return RunMetrics(
+        rms_x=_rms(p_err[:, 0]), rms_y=_rms(p_err[:, 1]), rms_z=_rms(p_err[:, 2]),
+        rms_phi=_rms(att_err[:, 0]), rms_theta=_rms(att_err[:, 1]), rms_psi=_rms(att_err[:, 2]),
+        rms_wrench=rms_w,
+        max_domega_rad_s=float(d_om.max()),
+        max_omega_dot_rad_s2=float(d_om.max() / dt),
+        contact_events=int(events.size),
+        contact_max_domega_rad_s=contact_max,
+        qp_time_median_us=float(np.median(qp_us)),
+        qp_time_p99_us=float(np.percentile(qp_us, 99)),
+        solver_failures=int(np.count_nonzero(~solved)),
+        saturated_steps=int(np.count_nonzero(saturated)),
+        duration_s=float(t_s[-1] - t_s[0] + dt),
+        steps=len(t_s),
+    )
+
+
+def format_summary(m: RunMetrics, title: str) -> str:
+    """One screen of text: the thesis' columns, continuity, QP time."""
+    def f(x: float | None) -> str:
+        return "      -   " if x is None else f"{x:10.4e}"
+
+    lines = [
+        title,
+        "  RMS_x      RMS_y      RMS_z      RMS_phi    RMS_theta  RMS_psi    RMS_wrench",
+        "  " + " ".join(f(v) for v in (m.rms_x, m.rms_y, m.rms_z, m.rms_phi, m.rms_theta,
+                                       m.rms_psi, m.rms_wrench)),
+        f"  propeller speeds: max |Δω| per step {m.max_domega_rad_s:.3f} rad/s "
+        f"(max |ω̇| {m.max_omega_dot_rad_s2:.0f} rad/s²)",
+        f"  around {m.contact_events} contact make/break events: max |Δω| per step "
+        + ("-" if m.contact_max_domega_rad_s is None else f"{m.contact_max_domega_rad_s:.3f} rad/s"),
+        f"  QP (build + solve): median {m.qp_time_median_us:.1f} µs, p99 {m.qp_time_p99_us:.1f} µs; "
+        f"solver failures {m.solver_failures}; saturated steps {m.saturated_steps}",
+    ]
+    return "\n".join(lines)

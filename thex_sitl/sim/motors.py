@@ -1,0 +1,185 @@
+"""Motor (propeller-speed) models of the plant: what the rotors actually do with a speed command.
+
+Two models, selectable by name with :func:`make_motors`:
+
+- ``"ideal"``: ω = clip(ω_cmd, ω_min, ω_max), instantly (the thesis' results used ideal actuators).
+- ``"first_order"``: τ ω̇ = ω_cmd − ω with speed limits and the vehicle's thrust-rate limits.
+
+Both flag ``saturated`` when a speed or rate limit was active on the last step. Speeds are in
+rad/s, per rotor, shape (6,).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from thex_sitl.model.params import VehicleParams
+from thex_sitl.model.so3 import Array
+from thex_sitl.types import as_array
+
+
+@runtime_checkable
+class MotorModel(Protocol):
+    """Maps propeller-speed commands to actual speeds, one control period at a time."""
+
+    def reset(self, omega0: Array) -> None:
+        """Set the actual speeds (rad/s, (6,), finite and >= 0; not clipped)."""
+        ...
+
+    def step(self, omega_cmd: Array, dt_s: float) -> Array:
+        """Advance ``dt_s`` seconds under the command (rad/s, (6,)); return the final speeds."""
+        ...
+
+    @property
+    def omega_rad_s(self) -> Array:
+        """Current actual speeds (rad/s, (6,)); a copy."""
+        ...
+
+    @property
+    def saturated(self) -> bool:
+        """A speed or rate limit was active on the last step."""
+        ...
+
+
+def _check_speeds(omega: object, name: str) -> Array:
+    w = as_array(omega, 6, name)
+    if not np.all(np.isfinite(w)) or np.any(w < 0.0):
+        raise ValueError(f"{name} must be finite and >= 0 rad/s, got {w.tolist()}")
+    return w.copy()
+
+
+class IdealMotors:
+    """ω = clip(ω_cmd, ω_min, ω_max), reached instantly (no dynamics)."""
+
+    def __init__(self, params: VehicleParams) -> None:
+        self._lo = float(params.omega_min_rad_s)
+        self._hi = float(params.omega_max_rad_s)
+        self._omega = np.full(6, self._lo)
+        self._saturated = False
+
+    def reset(self, omega0: Array) -> None:
+        self._omega = _check_speeds(omega0, "omega0")
+        self._saturated = False
+
+    def step(self, omega_cmd: Array, dt_s: float) -> Array:
+        lo, hi = self._lo, self._hi
+        cmd = omega_cmd.tolist() if isinstance(omega_cmd, np.ndarray) else list(omega_cmd)
+        if len(cmd) != 6:
+            raise ValueError(f"omega_cmd must have 6 entries, got {len(cmd)}")
+        sat = False
+        out = self._omega
+        for i in range(6):
+            c = cmd[i]
+            if c < lo:
+                c, sat = lo, True
+            elif c > hi:
+                c, sat = hi, True
+            elif c != c:  # NaN command: hold the idle speed rather than propagate NaN
+                c, sat = lo, True
+            out[i] = c
+        self._saturated = sat
+        return out.copy()
+
+    @property
+    def omega_rad_s(self) -> Array:
+        return self._omega.copy()
+
+    @property
+    def saturated(self) -> bool:
+        return self._saturated
+
+
+class FirstOrderMotors:
+    """First-order lag τ ω̇ = ω_cmd − ω with speed and thrust-rate limits.
+
+    Per step of length Δt, for each rotor:
+
+    1. the command is clipped to [ω_min, ω_max];
+    2. exact discretisation of the lag: ω⁺ = ω_c + (ω − ω_c) e^{−Δt/τ};
+    3. rate limit from the thrust-rate limits Ḟ ∈ [Ḟ_min, Ḟ_max] (N/s, per rotor). With
+       F = c_f ω², ω̇ = Ḟ / (2 c_f ω); integrated over the step this is
+       ω⁺² − ω² ∈ [Ḟ_min, Ḟ_max] Δt / c_f, which is what is enforced (exact in thrust,
+       and well defined at ω = 0);
+
+    The lag moves ω towards the clipped command and the rate limit only slows it, so a rotor that
+    starts inside [ω_min, ω_max] stays inside; one reset outside (e.g. at rest) returns at the
+    rate limit rather than jumping.
+    """
+
+    def __init__(self, params: VehicleParams, time_constant_s: float | None = None) -> None:
+        tau = params.motor_time_constant_s if time_constant_s is None else time_constant_s
+        if not (math.isfinite(tau) and tau > 0.0):
+            raise ValueError(f"time_constant_s must be > 0, got {tau}")
+        self.time_constant_s = float(tau)
+        self._lo = float(params.omega_min_rad_s)
+        self._hi = float(params.omega_max_rad_s)
+        self._dw2_min_per_s = float(params.omega2_rate_min)  # (rad/s)²/s, < 0
+        self._dw2_max_per_s = float(params.omega2_rate_max)  # (rad/s)²/s, > 0
+        self._omega = [self._lo] * 6
+        self._saturated = False
+        self._dt_cache = (-1.0, 0.0)
+
+    def reset(self, omega0: Array) -> None:
+        self._omega = _check_speeds(omega0, "omega0").tolist()
+        self._saturated = False
+
+    def step(self, omega_cmd: Array, dt_s: float) -> Array:
+        if dt_s != self._dt_cache[0]:
+            if not dt_s > 0.0:
+                raise ValueError(f"dt_s must be > 0, got {dt_s}")
+            self._dt_cache = (dt_s, math.exp(-dt_s / self.time_constant_s))
+        decay = self._dt_cache[1]
+        lo, hi = self._lo, self._hi
+        dmin = self._dw2_min_per_s * dt_s
+        dmax = self._dw2_max_per_s * dt_s
+        cmd = omega_cmd.tolist() if isinstance(omega_cmd, np.ndarray) else list(omega_cmd)
+        if len(cmd) != 6:
+            raise ValueError(f"omega_cmd must have 6 entries, got {len(cmd)}")
+        w = self._omega
+        sat = False
+        for i in range(6):
+            c = cmd[i]
+            if c < lo:
+                c, sat = lo, True
+            elif c > hi:
+                c, sat = hi, True
+            elif c != c:
+                c, sat = lo, True
+            wi = w[i]
+            wn = c + (wi - c) * decay
+            w2 = wi * wi
+            d2 = wn * wn - w2
+            if d2 > dmax:
+                wn, sat = math.sqrt(w2 + dmax), True
+            elif d2 < dmin:
+                wn, sat = math.sqrt(max(w2 + dmin, 0.0)), True
+            w[i] = wn
+        self._saturated = sat
+        return np.array(w)
+
+    @property
+    def omega_rad_s(self) -> Array:
+        return np.array(self._omega)
+
+    @property
+    def saturated(self) -> bool:
+        return self._saturated
+
+
+MOTOR_MODELS: dict[str, type[IdealMotors] | type[FirstOrderMotors]] = {
+    "ideal": IdealMotors,
+    "first_order": FirstOrderMotors,
+}
+
+
+def make_motors(name: str, params: VehicleParams) -> MotorModel:
+    """Motor model by name: ``"ideal"`` or ``"first_order"``."""
+    try:
+        cls = MOTOR_MODELS[name]
+    except KeyError:
+        choices = ", ".join(repr(k) for k in MOTOR_MODELS)
+        raise ValueError(f"unknown motor model {name!r}; choose one of {choices}") from None
+    return cls(params)

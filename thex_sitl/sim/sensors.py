@@ -1,0 +1,285 @@
+"""Sensors of the simulated vehicle: true signals from the plant plus noise, bias and saturation.
+
+Noise semantics. A :class:`NoiseSpec` gives either a standard deviation ``std`` (per sample) or a
+Simulink-style ``power``: the "Noise power" of Simulink's Band-Limited White Noise block, i.e. the
+height of the power spectral density (unit² · s). That block draws independent Gaussian samples
+of variance ``power / Ts`` at its sample time Ts, so
+
+    σ = √(power / Ts),
+
+with Ts the sensor suite's noise sample time (default: the control period ``dt_s``). At
+Ts = 1 ms the thesis' FT power 0.01 gives σ ≈ 3.16 N (N m on the torque axes) and its IMU power
+0.001 gives σ = 1 m/s² (accelerometer) and 1 rad/s (gyro): halving Ts multiplies σ by √2.
+
+Randomness comes only from the ``numpy.random.Generator`` passed in. Every
+:meth:`SensorSuite.measure` draws one fixed-size block of standard normals (all channels, even
+noiseless ones), so the noise of one channel does not depend on which other channels are noisy
+(common random numbers across noise configurations), and the same seed reproduces a run bit
+for bit.
+
+Channels (sizes): position 3, velocity 3, attitude 3 (small-angle rotation vector, body frame:
+q_meas = q ⊗ exp(δθ)), gyro 3, accelerometer 3, propeller speeds 6, FT force 3, FT torque 3,
+angular acceleration 3.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from thex_sitl.model.environment import Wall
+from thex_sitl.model.params import VehicleParams
+from thex_sitl.model.so3 import Array, hat
+from thex_sitl.model.wrench import G_W
+from thex_sitl.types import Measurement, State
+
+# Layout of the per-sample standard-normal block: (channel, size), in draw order.
+_CHANNELS: tuple[tuple[str, int], ...] = (
+    ("position", 3),
+    ("velocity", 3),
+    ("attitude", 3),
+    ("gyro", 3),
+    ("accel", 3),
+    ("omega", 6),
+    ("ft_force", 3),
+    ("ft_torque", 3),
+    ("wdot", 3),
+)
+_N_NOISE = sum(n for _, n in _CHANNELS)
+assert _N_NOISE == 30  # measure() uses the fixed offsets of this layout
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """Additive Gaussian noise of one channel: give ``power`` (Simulink) or ``std``, not both.
+
+    power: PSD height of Simulink's Band-Limited White Noise (unit² · s); σ = √(power / Ts).
+    std:   per-sample standard deviation (channel units).
+    bias:  constant offset (channel units), a scalar for every axis or one value per axis.
+    """
+
+    power: float | None = None
+    std: float | None = None
+    bias: float | tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.power is not None and self.std is not None:
+            raise ValueError("NoiseSpec: give either power or std, not both")
+        for name in ("power", "std"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"NoiseSpec: {name} must be finite and >= 0, got {v!r}")
+        if self.bias is not None and not isinstance(self.bias, int | float):
+            object.__setattr__(self, "bias", tuple(float(b) for b in self.bias))
+
+    def std_at(self, sample_time_s: float) -> float:
+        """Per-sample standard deviation at sample time Ts (s)."""
+        if not sample_time_s > 0.0:
+            raise ValueError(f"sample_time_s must be > 0, got {sample_time_s}")
+        if self.power is not None:
+            return math.sqrt(self.power / sample_time_s)
+        return 0.0 if self.std is None else float(self.std)
+
+    def bias_vector(self, n: int) -> Array:
+        """The bias as an (n,) array (zeros if none)."""
+        if self.bias is None:
+            return np.zeros(n)
+        if isinstance(self.bias, int | float):
+            return np.full(n, float(self.bias))
+        b = np.asarray(self.bias, dtype=float)
+        if b.shape != (n,):
+            raise ValueError(f"NoiseSpec: bias must be a scalar or have {n} entries, got {b.shape}")
+        return b
+
+
+NO_NOISE = NoiseSpec()
+
+
+class SensedPlant(Protocol):
+    """What the sensors read from a plant (:class:`~thex_sitl.sim.plant.Plant` or a backend)."""
+
+    @property
+    def state(self) -> State: ...
+
+    def accelerations(self) -> tuple[Array, Array]: ...
+
+    def contact_wrench_C(self) -> Array: ...
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Noise of every channel (default: none) and which optional samples exist.
+
+    ft_enabled: an FT sample is produced (else ``Measurement.ft_S`` is None).
+    wdot_enabled: an angular-acceleration sample is produced (else ``Measurement.wdot_B`` is None).
+    """
+
+    position: NoiseSpec = field(default=NO_NOISE)  # m
+    velocity: NoiseSpec = field(default=NO_NOISE)  # m/s
+    attitude: NoiseSpec = field(default=NO_NOISE)  # rad, small-angle rotation about body axes
+    gyro: NoiseSpec = field(default=NO_NOISE)  # rad/s
+    accel: NoiseSpec = field(default=NO_NOISE)  # m/s², specific force
+    omega: NoiseSpec = field(default=NO_NOISE)  # rad/s, propeller speeds
+    ft_force: NoiseSpec = field(default=NO_NOISE)  # N
+    ft_torque: NoiseSpec = field(default=NO_NOISE)  # N m
+    wdot: NoiseSpec = field(default=NO_NOISE)  # rad/s²
+    ft_enabled: bool = True
+    wdot_enabled: bool = False
+
+
+THESIS_NOISE_POWER_FT = 0.01  # Simulink noise power on the six FT channels (thesis, section 5)
+THESIS_NOISE_POWER_IMU = 0.001  # Simulink noise power on accelerometer and gyro (thesis, section 5)
+
+
+def thesis_noise(name: str) -> SensorConfig:
+    """The thesis' noise cases: ``"none"``; ``"ft"``: power 0.01 on the three FT force and three
+    FT torque channels; ``"imu"``: power 0.001 on the three accelerometer and three gyro channels.
+    Position, velocity, attitude and propeller speeds stay exact in all three (as in the thesis)."""
+    if name == "none":
+        return SensorConfig()
+    if name == "ft":
+        ft = NoiseSpec(power=THESIS_NOISE_POWER_FT)
+        return SensorConfig(ft_force=ft, ft_torque=ft)
+    if name == "imu":
+        imu = NoiseSpec(power=THESIS_NOISE_POWER_IMU)
+        return SensorConfig(gyro=imu, accel=imu)
+    raise ValueError(f"unknown thesis noise case {name!r}; choose one of 'none', 'ft', 'imu'")
+
+
+def _rot(q: Array) -> Array:
+    """R_WB of a unit quaternion (float arithmetic; quicker than building from numpy scalars)."""
+    w, x, y, z = q.tolist()
+    return np.array(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ]
+    ).reshape(3, 3)
+
+
+def _quat_exp_mul(q: Array, dtheta: Sequence[float]) -> Array:
+    """q ⊗ exp(δθ): rotate q by the body-frame rotation vector δθ (rad)."""
+    ax, ay, az = dtheta
+    th = math.sqrt(ax * ax + ay * ay + az * az)
+    if th == 0.0:
+        return q.copy()
+    c, s = math.cos(0.5 * th), math.sin(0.5 * th) / th
+    bw, bx, by, bz = c, s * ax, s * ay, s * az
+    aw, qx, qy, qz = (float(v) for v in q)
+    out = np.array(
+        [
+            aw * bw - qx * bx - qy * by - qz * bz,
+            aw * bx + qx * bw + qy * bz - qz * by,
+            aw * by - qx * bz + qy * bw + qz * bx,
+            aw * bz + qx * by - qy * bx + qz * bw,
+        ]
+    )
+    return out / math.sqrt(float(out @ out))
+
+
+class SensorSuite:
+    """Samples a :class:`~thex_sitl.sim.plant.Plant` into a :class:`~thex_sitl.types.Measurement`.
+
+    Signals (true value, then + noise + bias):
+
+    - motion capture: p_W, v_W, q_WB (attitude noise as a body-frame small rotation);
+    - IMU: gyro_B = ω_B, accel_B = Rᵀ (a_W − g_W) (specific force; +g along body z at hover);
+    - ESC telemetry: propeller speeds;
+    - FT sensor (origin ``params.p_ft_B_m``, axes ``params.R_B_ft``): the wrench the end-effector
+      applies to the environment, read from ``plant.contact_wrench_C()`` (C frame, moments about
+      the tip) and the wall's R_WC: with f_B = Rᵀ R_WC f_C and m_tip_B = Rᵀ R_WC m_C,
+      f_S = R_B_ftᵀ f_B and m_S = R_B_ftᵀ (m_tip_B + (p_ee_B − p_ft_B) × f_B). The stick is
+      massless (no inertial load). Each axis saturates at ±``ft_force_range_N`` /
+      ±``ft_torque_range_N_m`` after the noise;
+    - optional ω̇_B (true angular acceleration), off by default.
+    """
+
+    def __init__(
+        self,
+        params: VehicleParams,
+        config: SensorConfig,
+        rng: np.random.Generator,
+        dt_s: float,
+        sample_time_s: float | None = None,
+        wall: Wall | None = None,
+    ) -> None:
+        """``sample_time_s``: Ts of the noise (default ``dt_s``). ``wall``: whose contact frame
+        the plant's wrench is expressed in; default: the plant's own ``wall`` attribute."""
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        self.params = params
+        self.config = config
+        self.dt_s = float(dt_s)
+        self.sample_time_s = self.dt_s if sample_time_s is None else float(sample_time_s)
+        self._rng = rng
+        self._wall = wall
+        std = []
+        bias = []
+        for name, n in _CHANNELS:
+            spec: NoiseSpec = getattr(config, name)
+            std.append(np.full(n, spec.std_at(self.sample_time_s)))
+            bias.append(spec.bias_vector(n))
+        self._std = np.concatenate(std)
+        self._bias = np.concatenate(bias)
+        self._attitude_noisy = bool(np.any(self._std[6:9] != 0.0) or np.any(self._bias[6:9] != 0.0))
+        self._R_ft_B = np.asarray(params.R_B_ft, dtype=float).T.copy()  # body -> sensor
+        # (p_ee − p_ft)^ in sensor axes: m_S = R_ft_B (r × f_B)
+        r = np.asarray(params.p_ee_B_m, dtype=float) - np.asarray(params.p_ft_B_m, dtype=float)
+        self._M_ft = self._R_ft_B @ hat(r)
+        self._ft_range = np.array([params.ft_force_range_N] * 3 + [params.ft_torque_range_N_m] * 3)
+
+    def ft_true_S(self, plant: SensedPlant, R_WB: Array | None = None) -> Array:
+        """Noise-free, unsaturated FT wrench (6,) [N; N m] in the sensor frame and origin."""
+        w_C = plant.contact_wrench_C()
+        out = np.zeros(6)
+        if not np.any(w_C):
+            return out
+        wall = self._wall if self._wall is not None else getattr(plant, "wall", None)
+        if wall is None:
+            raise ValueError("SensorSuite: the plant reports a contact wrench but no wall is known")
+        R = _rot(plant.state.q_WB) if R_WB is None else R_WB
+        A = R.T @ wall.R_WC  # C -> B
+        f_B = A @ w_C[:3]
+        out[:3] = self._R_ft_B @ f_B
+        out[3:] = self._M_ft @ f_B + self._R_ft_B @ (A @ w_C[3:])
+        return out
+
+    def measure(self, plant: SensedPlant) -> Measurement:
+        """One sample of every channel at the plant's current state."""
+        st = plant.state
+        a_W, wdot_B = plant.accelerations()
+        R = _rot(st.q_WB)
+        e = self._std * self._rng.standard_normal(_N_NOISE) + self._bias
+        # offsets follow _CHANNELS: p 0, v 3, attitude 6, gyro 9, accel 12, omega 15, ft 21, wdot 27
+        if self._attitude_noisy:
+            q = _quat_exp_mul(st.q_WB, e[6:9].tolist())
+        else:
+            q = st.q_WB.copy()
+        cfg = self.config
+        ft: Array | None = None
+        if cfg.ft_enabled:
+            ft = self.ft_true_S(plant, R)
+            ft += e[21:27]
+            np.clip(ft, -self._ft_range, self._ft_range, out=ft)
+        return Measurement(
+            t_s=st.t_s,
+            p_W=st.p_W + e[0:3],
+            v_W=st.v_W + e[3:6],
+            q_WB=q,
+            gyro_B=st.w_B + e[9:12],
+            accel_B=R.T @ (a_W - G_W) + e[12:15],
+            omega_rad_s=st.omega_rad_s + e[15:21],
+            ft_S=ft,
+            wdot_B=(wdot_B + e[27:30]) if cfg.wdot_enabled else None,
+        )
