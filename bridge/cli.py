@@ -49,11 +49,13 @@ def cmd_plant(args: argparse.Namespace) -> int:
 
 def cmd_controller(args: argparse.Namespace) -> int:
     from bridge.controller_node import ControllerOptions, main
+    from bridge.px4.cli import controller_px4_options
 
     opts = ControllerOptions(url=args.connect, ft=args.ft, shadow=args.shadow, out=args.out,
                              plots=not args.no_plots, zenoh_config=args.zenoh_config,
                              zenoh_key=args.zenoh_key, tlog=args.tlog,
-                             heartbeat_timeout_s=args.heartbeat_timeout, quiet=args.quiet)
+                             heartbeat_timeout_s=args.heartbeat_timeout, quiet=args.quiet,
+                             **controller_px4_options(args))
     return main(_spec(args), opts)
 
 
@@ -71,12 +73,15 @@ def cmd_hil_check(args: argparse.Namespace) -> int:
 
 def _zenoh_opts(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", default=_env("zenoh_config", None),
-                   help="Zenoh JSON5 config (default: loopback-only peer, bridge/zenoh_loopback.json5)")
+                   help="Zenoh JSON5 config "
+                        "(default: loopback-only peer, bridge/zenoh_loopback.json5)")
     p.add_argument("--zenoh-key", default=_env("zenoh_key", None),
                    help="key expression of the FT topic (default rt/thex/ft/wrench)")
 
 
 def add_commands(sub: Any) -> None:
+    from bridge.px4.cli import add_controller_px4_args, add_px4_commands
+
     p = sub.add_parser("plant", help="PX4-like autopilot emulator around the simulated hexarotor")
     _run_options(p)
     p.add_argument("--link", action="append", default=None,
@@ -108,6 +113,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--tlog", default=None, help="record the link to this .tlog")
     p.add_argument("--heartbeat-timeout", type=float, default=20.0)
     p.add_argument("--quiet", action="store_true")
+    add_controller_px4_args(p)
     p.set_defaults(func=cmd_controller)
 
     p = sub.add_parser("demo", help="plant + controller as two processes over MAVLink loopback")
@@ -127,3 +133,5 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--duration", type=float, default=3.0, help="seconds per measurement")
     p.add_argument("--rate", type=float, default=250.0, help="requested stream rate, Hz")
     p.set_defaults(func=cmd_hil_check)
+
+    add_px4_commands(sub)

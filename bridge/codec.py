@@ -75,7 +75,7 @@ def _rotate_inv(q: Any, v: Any) -> tuple[float, float, float]:
 
 def usec(t_s: float) -> int:
     """Seconds → integer µs (rounded, so k·dt maps to exact multiples)."""
-    return int(round(t_s * 1e6))
+    return round(t_s * 1e6)
 
 
 # ---------------------------------------------------------------- plant side: Measurement → wire
@@ -129,7 +129,7 @@ _NAN21 = [math.nan] * 21
 
 
 def esc_messages(d: ModuleType, omega_rad_s: Any, time_usec: int) -> list[Any]:
-    rpm = [int(round(float(o) * RAD_S_TO_RPM)) for o in omega_rad_s] + [0, 0]
+    rpm = [round(float(o) * RAD_S_TO_RPM) for o in omega_rad_s] + [0, 0]
     z = [0.0] * 4
     return [d.MAVLink_esc_status_message(0, time_usec, rpm[0:4], z, z),
             d.MAVLink_esc_status_message(4, time_usec, rpm[4:8], z, z)]
@@ -157,7 +157,7 @@ def _euler_frd(q: tuple[float, float, float, float]) -> tuple[float, float, floa
     return roll, pitch, yaw
 
 
-# ---------------------------------------------------------------- controller side: wire → Measurement
+# ------------------------------------------------------------ controller side: wire → Measurement
 @dataclass
 class Telemetry:
     """Latest decoded telemetry, core frames and units (mutable accumulator, no I/O)."""
@@ -253,7 +253,8 @@ def omega_from_setpoint(msg: Any) -> Array:
 
 def command_from_setpoint(msg: Any) -> Command:
     """The Command a setpoint carries (solver report unknown on this side: status "remote")."""
-    return Command(msg.time_usec * 1e-6, omega_from_setpoint(msg), LEVEL_NAMES.get(msg.level, "none"),
+    return Command(msg.time_usec * 1e-6, omega_from_setpoint(msg),
+                   LEVEL_NAMES.get(msg.level, "none"),
                    SolveInfo("remote", 0, 0.0, 0.0), bool(msg.flags & FLAG_CONTACT),
                    bool(msg.flags & FLAG_SATURATED))
 

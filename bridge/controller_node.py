@@ -53,6 +53,10 @@ class ControllerOptions:
     tlog: str | None = None
     quiet: bool = False
     max_steps: int | None = None  # shadow: stop after this many samples
+    commands: str = "mavlink"  # or "px4-zenoh" (bridge.px4.zenoh_px4)
+    telemetry: str = "mavlink"  # or "px4-zenoh"
+    px4_locator: str | None = None
+    px4_xcdr1: bool = False
 
 
 @dataclass
@@ -93,6 +97,11 @@ class ControllerNode:
             from bridge import zenoh_ft
 
             self.zsub = zenoh_ft.FtSubscriber(opts.zenoh_config, opts.zenoh_key)
+        self.px4: Any = None
+        if opts.commands != "mavlink" or opts.telemetry != "mavlink":
+            from bridge.px4.zenoh_px4 import Px4Io
+
+            self.px4 = Px4Io.for_controller(self.side.params, opts)
 
     def log(self, text: str) -> None:
         if not self.opts.quiet:
@@ -105,6 +114,8 @@ class ControllerNode:
             self.ep.send(self.d.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3))
             self.t_hb = now + 1.0
         for msg in self.ep.poll(timeout_s):
+            if self.px4 is not None and self.px4.ignores(msg):
+                continue
             t = self.tel.update(msg)
             if t == "HIGHRES_IMU":
                 self.imu_arrival = time.perf_counter()
@@ -125,6 +136,9 @@ class ControllerNode:
                 except Empty:
                     break
                 self.tel.set_ft(t_us, ft)
+        if self.px4 is not None and self.px4.pump(self.tel):
+            self.imu_arrival = time.perf_counter()
+            self.imu_fresh = True
 
     def command(self, cmd: int, *params: float, retries: int = 3, timeout_s: float = 1.0,
                 keep_streaming: Any = None) -> int | None:
@@ -142,6 +156,9 @@ class ControllerNode:
         return None
 
     def send_setpoint(self, cmd: Any, omega: Any, seq: int, t_usec: int) -> None:
+        if self.px4 is not None and self.px4.send(omega, t_usec):
+            self.stats.setpoints_sent += 1
+            return
         self.ep.send(C.setpoint_message(self.d, cmd, omega, seq, t_usec, *self.target))
         self.stats.setpoints_sent += 1
 
@@ -158,7 +175,7 @@ class ControllerNode:
                  f"{hb.autopilot}, custom_mode {hb.custom_mode}")
 
     def request_streams(self) -> None:
-        interval = int(round(self.dt * 1e6))
+        interval = round(self.dt * 1e6)
         names = list(NEEDED) + (["FT_SAMPLE"] if self.opts.ft == "mavlink" else [])
         for name in names:
             r = self.command(511, MSG_IDS[name], interval)
@@ -278,8 +295,8 @@ class ControllerNode:
                 st.resends += 1
             meas = self.tel.measurement(use_ft=True)
             truth = self.truth()
-            if self.tel.imu_usec - t0_us > int(round(k * self.dt * 1e6)) + 1:
-                k = int(round((self.tel.imu_usec - t0_us) * 1e-6 / self.dt))  # real time: skipped
+            if self.tel.imu_usec - t0_us > round(k * self.dt * 1e6) + 1:
+                k = round((self.tel.imu_usec - t0_us) * 1e-6 / self.dt)  # real time: skipped
         st.wall_s = time.perf_counter() - wall0
 
     def shadow(self, meas: Any) -> RunResult:
@@ -319,6 +336,8 @@ class ControllerNode:
         self.ep.close()
         if self.zsub is not None:
             self.zsub.close()
+        if self.px4 is not None:
+            self.px4.close()
 
 
 def _rot(q: Any) -> Any:

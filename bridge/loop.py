@@ -53,11 +53,12 @@ def rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
 
 def n_steps(spec: RunSpec, task: Task) -> int:
     dt = 1.0 / task.control_rate_hz
-    return int(round((spec.duration_s or task.duration_s) / dt))
+    return round((spec.duration_s or task.duration_s) / dt)
 
 
 class SimSide:
-    """Plant + sensors of one run; ``meas`` is the current sample, ``step(ω)`` advances one period."""
+    """Plant + sensors of one run; ``meas`` is the current sample, ``step(ω)`` advances one
+    period."""
 
     def __init__(self, spec: RunSpec, params: VehicleParams | None = None,
                  task: Task | None = None) -> None:
@@ -112,7 +113,8 @@ class ControllerSide:
 
     def step(self, k: int, meas: Measurement, truth: Truth | None,
              t_ref_s: float | None = None) -> Command:
-        """Control period k: reference at k·dt (or at ``t_ref_s``), one controller step, log row k."""
+        """Control period k: reference at k·dt (or at ``t_ref_s``), one controller step, log
+        row k."""
         ref = self.traj.at(k * self.dt_s if t_ref_s is None else t_ref_s)
         cmd = self.ctrl.step(meas, ref)
         if k < self.n:

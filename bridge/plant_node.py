@@ -58,7 +58,7 @@ DEFAULT_RATES_HZ = {"HIGHRES_IMU": 50.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE"
                     "ODOMETRY": 30.0, "LOCAL_POSITION_NED": 30.0, "ESC_STATUS": 10.0,
                     "FT_SAMPLE": 50.0, "SIM_GROUND_TRUTH": 0.0, "HOME_POSITION": 0.5}
 BURST_ORDER = ("SIM_GROUND_TRUTH", "HOME_POSITION", *C.ALL_STREAMS)
-IDLE_RATE_CAP_HZ = 50.0
+IDLE_RATE_CAP_HZ = 1000.0  # disarmed, PX4 streams at the requested rates too (REFERENCE §9)
 OFFBOARD_STREAM_MIN_S = 1.0  # PX4: a setpoint stream for > 1 s before offboard
 OFFBOARD_STREAM_GAP_S = 0.5  # and at >= 2 Hz
 
@@ -257,15 +257,17 @@ class PlantNode:
             self.send_all(self.stream_msgs(due))
 
     def idle_streams(self, now: float) -> None:
-        """Frozen simulation: repeat the current sample at the requested rates (≤ 50 Hz)."""
+        """Frozen simulation: repeat the current sample at the requested rates (≤ 1/dt)."""
         due = []
         for n in BURST_ORDER:
             hz = min(self.rates_hz.get(n, 0.0), IDLE_RATE_CAP_HZ)
             if hz <= 0.0:
                 continue
-            if now >= self.t_next_idle.get(n, 0.0):
+            nd = self.t_next_idle.get(n, 0.0)
+            if now >= nd:
                 due.append(n)
-                self.t_next_idle[n] = now + 1.0 / hz
+                nd += 1.0 / hz  # fixed schedule: wake-up jitter must not lower the rate
+                self.t_next_idle[n] = nd if nd > now else now + 1.0 / hz
         if self.opts.ft == "zenoh" and "FT_SAMPLE" in due:
             due.remove("FT_SAMPLE")
             if self.zpub is not None and self.sim.meas.ft_S is not None:
@@ -417,7 +419,8 @@ class PlantNode:
     def autopilot_version(self) -> Any:
         d = self.d
         caps = (d.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | d.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                | d.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | d.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
+                | d.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | d.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
         ver = (1 << 24) | (16 << 16) | (0 << 8) | 255  # 1.16.0 release
         return d.MAVLink_autopilot_version_message(caps, ver, ver, 0, 0, [0] * 8, [0] * 8, [0] * 8,
                                                    0, 0, 0x7E5C, [0] * 18)
@@ -492,7 +495,7 @@ class PlantNode:
             if self.armed and not self.sim_running_lockstep:
                 deadline = min(deadline, self.t_next_step)
             elif not self.armed or now - self.last_sp_wall > 0.1:
-                deadline = min(deadline, now + 0.02)
+                deadline = min(deadline, now + 0.02, *self.t_next_idle.values())
             else:
                 deadline = min(deadline, now + 0.05)
             fd_map.clear()

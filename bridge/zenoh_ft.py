@@ -29,7 +29,7 @@ FRAME_ID = "thex_ft"
 
 def encode_wrench_stamped(t_s: float, ft: Any, frame_id: str = FRAME_ID) -> bytes:
     sec = int(t_s // 1)
-    nsec = int(round((t_s - sec) * 1e9))
+    nsec = round((t_s - sec) * 1e9)
     if nsec >= 1_000_000_000:
         sec, nsec = sec + 1, nsec - 1_000_000_000
     fid = frame_id.encode() + b"\x00"
@@ -87,7 +87,8 @@ class FtSubscriber:
 
         self.queue: queue.Queue[tuple[int, tuple[float, ...]]] = queue.Queue()
         self.session = zenoh.open(make_config(config, "connect"))
-        self.sub = self.session.declare_subscriber(key or DEFAULT_KEY, zenoh.handlers.FifoChannel(4096))
+        self.sub = self.session.declare_subscriber(key or DEFAULT_KEY,
+                                                   zenoh.handlers.FifoChannel(4096))
         self._stop = False
         self.thread = threading.Thread(target=self._drain, daemon=True)
         self.thread.start()
@@ -99,7 +100,7 @@ class FtSubscriber:
             except Exception:  # channel closed on shutdown
                 return
             t_s, _, ft = decode_wrench_stamped(bytes(sample.payload.to_bytes()))
-            self.queue.put((int(round(t_s * 1e6)), ft))
+            self.queue.put((round(t_s * 1e6), ft))
 
     def close(self) -> None:
         self._stop = True

@@ -66,6 +66,54 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_campaign_command(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("campaign", help="run a campaign file (many runs; resumable) and report "
+                       "the thesis' tables")
+    p.add_argument("file", help="campaign .toml (e.g. sitl_models/campaigns/thesis_tables.toml)")
+    p.add_argument("--out", required=True, help="result directory (runs.jsonl, tables.md, ...); "
+                   "rerun the same command to resume")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: all cores; dask: LocalCluster size)")
+    p.add_argument("--executor", choices=("local", "dask"), default="local",
+                   help="local process pool, or a dask.distributed cluster")
+    p.add_argument("--scheduler", default=None,
+                   help="dask scheduler address (default: start a LocalCluster on loopback)")
+    p.add_argument("--retry-failed", action="store_true", help="rerun runs recorded as failed")
+    p.add_argument("--report-only", action="store_true",
+                   help="only (re)write the report from the runs already recorded")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_campaign)
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from thex_sitl.sim.campaign import ResultStore, load_campaign, run_campaign
+    from thex_sitl.sim.report import write_report
+
+    campaign = load_campaign(args.file)
+    n = sum(r.runs for r in campaign.rows)
+    if args.report_only:
+        store = ResultStore(args.out, campaign)
+        store.open()
+        paths = write_report(campaign, store, plots=not args.no_plots)
+        print(f"thex-sitl campaign: wrote {', '.join(p.name for p in paths)} to {args.out}")
+        return 0
+    print(f"thex-sitl campaign {campaign.name}: {len(campaign.rows)} rows, {n} runs, "
+          f"hash {campaign.hash[:12]} -> {args.out}")
+    out = run_campaign(campaign, args.out, workers=args.workers, executor=args.executor,
+                       scheduler=args.scheduler, retry_failed=args.retry_failed,
+                       progress=not args.no_progress, plots=not args.no_plots)
+    rate = out.sim_s / out.wall_s if out.wall_s > 0 else float("nan")
+    print(f"  {out.ran} runs this session ({out.done_before} already done), {out.failed} failed, "
+          f"{out.wall_s:.1f} s wall, {out.sim_s:.0f} s simulated ({rate:.1f}x real time overall)")
+    if out.interrupted:
+        print("thex-sitl campaign: interrupted; finished runs are saved, rerun the same command "
+              "to resume", file=sys.stderr)
+        return 130
+    print(f"  report: {Path(args.out) / 'tables.md'}")
+    return 1 if out.failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="thex-sitl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -74,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="directory for log.csv, metrics.json and plots")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=cmd_simulate)
+    _add_campaign_command(sub)
     __import__("bridge.cli", fromlist=["add_commands"]).add_commands(sub)  # SITL subcommands
     return parser
 

@@ -52,7 +52,7 @@ def _meas(rng: np.random.Generator) -> Measurement:
     q = rng.normal(size=4)
     return Measurement(t_s=1.234, p_W=rng.normal(size=3), v_W=rng.normal(size=3),
                        q_WB=q / np.linalg.norm(q), gyro_B=rng.normal(size=3),
-                       accel_B=rng.normal(size=3) + [0, 0, 9.81],
+                       accel_B=rng.normal(size=3) + np.array([0.0, 0.0, 9.81]),
                        omega_rad_s=rng.uniform(300, 900, 6), ft_S=rng.normal(size=6) * 5)
 
 

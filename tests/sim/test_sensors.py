@@ -88,7 +88,8 @@ def test_thesis_presets() -> None:
     assert ft.ft_force.power == 0.01 and ft.ft_torque.power == 0.01
     assert ft.accel == NoiseSpec() and ft.gyro == NoiseSpec()
     imu = thesis_noise("imu")
-    assert imu.accel.power == 0.001 and imu.gyro.power == 0.001
+    assert imu.accel.power == 0.001 and imu.wdot.power == 0.001
+    assert imu.gyro == NoiseSpec()  # the gyro is part of the attitude estimate (thesis 3.3.4)
     assert imu.ft_force == NoiseSpec() and imu.position == NoiseSpec()
     with pytest.raises(ValueError, match="'none', 'ft', 'imu'"):
         thesis_noise("gps")
@@ -98,7 +99,7 @@ def test_thesis_presets() -> None:
     ("case", "fields", "power"),
     [
         ("ft", ("ft_force", "ft_torque"), 0.01),
-        ("imu", ("gyro", "accel"), 0.001),
+        ("imu", ("accel",), 0.001),
     ],
 )
 def test_sample_std_matches_power_over_ts(
@@ -131,7 +132,9 @@ def test_sample_std_matches_power_over_ts(
         assert np.all(np.abs(e.mean(axis=0)) < 5 * sigma / math.sqrt(n))
         # independent axes
         assert abs(np.asarray(np.corrcoef(e.T))[0, 1]) < 0.05
-    np.testing.assert_array_equal(np.array(samples["p_W"]), 0.0)  # untouched channel
+    np.testing.assert_array_equal(np.array(samples["p_W"]), 0.0)  # untouched channels
+    if case == "imu":
+        np.testing.assert_array_equal(np.array(samples["gyro"]), 0.0)
 
 
 def test_attitude_noise_is_a_small_body_rotation_of_the_given_std(params: VehicleParams) -> None:

@@ -65,6 +65,10 @@ class ControllerConfig:
     omega2_source: str = "command"
     wdot_source: str = "model"
     wdot_filter_hz: float = 50.0  # for "differentiated"
+    # First-order low-pass on the IMU (gyro, accelerometer) and FT samples before they are used,
+    # both levels alike; 0 passes them through unfiltered (the thesis describes no filter).
+    imu_filter_hz: float = 0.0
+    ft_filter_hz: float = 0.0
     # Fault handling: previous command for this many failed solves, then a hover allocation.
     hold_last_command_periods: int = 20
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from thex_sitl.control.config import ControllerConfig
 from thex_sitl.control.reference import Reference
-from thex_sitl.model.so3 import Array, vmap
+from thex_sitl.model.so3 import Array, skew_part
 
 
 def desired_acceleration(cfg: ControllerConfig, ref: Reference, p_W: Array, v_W: Array, R: Array,
@@ -22,7 +22,7 @@ def desired_acceleration(cfg: ControllerConfig, ref: Reference, p_W: Array, v_W:
     out = np.empty(6)
     out[:3] = ref.a_W + cfg.acc_kv * (ref.v_W - v_W) + cfg.acc_kp * (ref.p_W - p_W)
     out[3:] = (R_e @ ref.wdot_B_ref + cfg.acc_kw * (R_e @ ref.w_B_ref - w_B)
-               + cfg.acc_kR * vmap(ref.R_WB_ref, R))
+               + cfg.acc_kR * skew_part(R_e))  # skew_part(Rᵀ R_ref) = vmap(R_ref, R)
     return out
 
 
@@ -34,7 +34,7 @@ def desired_jerk(cfg: ControllerConfig, ref: Reference, p_W: Array, v_W: Array, 
     out[:3] = (ref.j_W + cfg.jerk_ka * (ref.a_W - a_W) + cfg.jerk_kv * (ref.v_W - v_W)
                + cfg.jerk_kp * (ref.p_W - p_W))
     out[3:] = (R_e @ ref.wddot_B_ref + cfg.jerk_kwdot * (R_e @ ref.wdot_B_ref - wdot_B)
-               + cfg.jerk_kw * (R_e @ ref.w_B_ref - w_B) + cfg.jerk_kR * vmap(ref.R_WB_ref, R))
+               + cfg.jerk_kw * (R_e @ ref.w_B_ref - w_B) + cfg.jerk_kR * skew_part(R_e))
     return out
 
 

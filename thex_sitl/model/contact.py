@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from thex_sitl.model.environment import ContactParams, ContactType
-from thex_sitl.model.so3 import Array, hat
+from thex_sitl.model.so3 import Array, cross3, hat
 
 #: Largest |tanh ξ_k| that :func:`gamma_inverse_checked` returns (keeps atanh finite).
 TANH_CLAMP = 1.0 - 1e-6
@@ -56,11 +56,6 @@ _PARTS: dict[ContactType, tuple[bool, bool, bool, bool]] = {
 }
 
 
-def _cross(a: Array, b: Array) -> Array:
-    """a × b for 3-vectors (np.cross costs ~10 µs on tiny arrays; this ~1 µs)."""
-    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _type(params: ContactParams, contact_type: ContactType | None) -> ContactType:
@@ -83,7 +78,7 @@ def ee_twist_C(v_W: Array, R: Array, w_B: Array, R_WC: Array, p_ee_B: Array) -> 
     v_ee_W = v_W + R (ω_B × p_ee_B),  ω_ee_W = R ω_B, both rotated by R_CW = R_WCᵀ.
     """
     out = np.empty(6)
-    out[:3] = R_WC.T @ (v_W + R @ _cross(w_B, p_ee_B))
+    out[:3] = R_WC.T @ (v_W + R @ cross3(w_B, p_ee_B))
     out[3:] = R_WC.T @ (R @ w_B)
     return out
 
@@ -108,7 +103,7 @@ def contact_jacobian(R: Array, R_WC: Array, p_ee_B: Array, contact_type: Contact
         n_W = R_WC[:, 0]
         J = np.empty((1, 6))
         J[0, :3] = n_W
-        J[0, 3:] = _cross(p_ee_B, R.T @ n_W)
+        J[0, 3:] = cross3(p_ee_B, R.T @ n_W)
         return J
     return ee_jacobian_full(R, R_WC, p_ee_B)[_SEL_INDEX[contact_type]]
 
@@ -123,7 +118,7 @@ def contact_jacobian_dot(
     if contact_type is ContactType.NORMAL:
         # Row 0: −rᵀ hat(ω) hat(p) = (p × (r × ω))ᵀ with r = Rᵀ x_C.
         Jd1 = np.zeros((1, 6))
-        Jd1[0, 3:] = _cross(p_ee_B, _cross(R.T @ R_WC[:, 0], w_B))
+        Jd1[0, 3:] = cross3(p_ee_B, cross3(R.T @ R_WC[:, 0], w_B))
         return Jd1
     R_CB_w = R_WC.T @ R @ hat(w_B)
     Jd = np.zeros((6, 6))
@@ -145,12 +140,12 @@ def contact_wrench_to_robot(
         n_W = R_WC[:, 0]
         f_n = float(w_sel[0])
         out[:3] = -f_n * n_W
-        out[3:] = -f_n * _cross(p_ee_B, R.T @ n_W)
+        out[3:] = -f_n * cross3(p_ee_B, R.T @ n_W)
         return out
     w6 = embed_selected(w_sel, contact_type)
     f_W = R_WC @ w6[:3]
     out[:3] = -f_W
-    out[3:] = -_cross(p_ee_B, R.T @ f_W) - R.T @ (R_WC @ w6[3:])
+    out[3:] = -cross3(p_ee_B, R.T @ f_W) - R.T @ (R_WC @ w6[3:])
     return out
 
 
@@ -186,7 +181,7 @@ def ft_to_contact(
     """
     R_CB = R_WC.T @ R
     f_B = R_B_ft @ ft_S[:3]
-    m_tip_B = R_B_ft @ ft_S[3:] + _cross(p_ft_B - p_ee_B, f_B)
+    m_tip_B = R_B_ft @ ft_S[3:] + cross3(p_ft_B - p_ee_B, f_B)
     out = np.empty(6)
     out[:3] = R_CB @ f_B
     out[3:] = R_CB @ m_tip_B
@@ -200,7 +195,7 @@ def contact_to_ft(
     contact wrench w_C (C frame, moments about the tip)."""
     R_BC = R.T @ R_WC
     f_B = R_BC @ w_C[:3]
-    m_ft_B = R_BC @ w_C[3:] + _cross(p_ee_B - p_ft_B, f_B)
+    m_ft_B = R_BC @ w_C[3:] + cross3(p_ee_B - p_ft_B, f_B)
     out = np.empty(6)
     out[:3] = R_B_ft.T @ f_B
     out[3:] = R_B_ft.T @ m_ft_B

@@ -26,13 +26,14 @@ def vee(S: Array) -> Array:
 
 def quat_to_rot(q: Array) -> Array:
     """R_WB from a unit quaternion q_WB = (w, x, y, z)."""
-    w, x, y, z = q
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q
+    xx, yy, zz, xy, xz, yz, wx, wy, wz = x * x, y * y, z * z, x * y, x * z, y * z, w * x, w * y, w * z
     return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
+        (
+            (1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)),
+            (2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)),
+            (2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)),
+        )
     )
 
 
@@ -128,4 +129,16 @@ def vmap(R_ref: Array, R_meas: Array) -> Array:
     ``vmap(R_ref, R) = ½ (Rᵀ R_ref − R_refᵀ R)^∨ = −e_R`` with e_R of Lee, Leok & McClamroch (2010).
     For small errors it equals log(Rᵀ R_ref)^∨, so ``+K_R vmap`` is a restoring feedback.
     """
-    return 0.5 * vee(R_meas.T @ R_ref - R_ref.T @ R_meas)
+    return skew_part(R_meas.T @ R_ref)
+
+
+def skew_part(E: Array) -> Array:
+    """½ (E − Eᵀ)^∨; ``vmap(R_ref, R) == skew_part(Rᵀ R_ref)``."""
+    return np.array((E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1])) * 0.5
+
+
+def cross3(a: Array, b: Array) -> Array:
+    """a × b for 3-vectors; np.cross costs ~10 µs on tiny arrays, this ~1 µs (hot paths)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))

@@ -14,7 +14,7 @@ import numpy as np
 from thex_sitl.control.config import ControllerConfig
 from thex_sitl.control.controllers import ControllerModel, QpController, make_controller
 from thex_sitl.model.params import VehicleParams, default_vehicle
-from thex_sitl.model.so3 import Array, quat_to_rot, vmap
+from thex_sitl.model.so3 import Array, quat_to_rot
 from thex_sitl.sim.metrics import RunMetrics, compute_metrics
 from thex_sitl.sim.model_error import perturb_model
 from thex_sitl.sim.motors import make_motors
@@ -145,18 +145,18 @@ def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = 
     wall = task.wall
     sel = list(task.contact.contact_type.selected)
 
+    R_ref = np.zeros((n, 3, 3))
+    q_true = np.zeros((n, 4))
     for k in range(n):
         ref = traj.at(k * dt)
         cmd = ctrl.step(meas, ref)
         st = plant.state
-        R = quat_to_rot(st.q_WB)
         log.t_s[k] = st.t_s
         log.p_ref_W[k] = ref.p_W
         log.p_W[k] = st.p_W
         log.v_W[k] = st.v_W
-        log.att_err_B[k] = vmap(ref.R_WB_ref, R)
-        log.rpy_ref[k] = _rpy(ref.R_WB_ref)
-        log.rpy[k] = _rpy(R)
+        R_ref[k] = ref.R_WB_ref
+        q_true[k] = st.q_WB
         log.p_meas_W[k] = meas.p_W
         log.accel_meas_B[k] = meas.accel_B
         log.gyro_meas_B[k] = meas.gyro_B
@@ -164,8 +164,7 @@ def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = 
         log.omega_true[k] = st.omega_rad_s
         log.wrench_ref_C[k] = ref.wrench_C
         log.wrench_true_C[k] = plant.contact_wrench_C()
-        if wall is not None and meas.ft_S is not None:
-            log.wrench_meas_C[k] = ctrl._measured_contact_wrench(meas, quat_to_rot(meas.q_WB))
+        log.wrench_meas_C[k] = ctrl.last_contact_wrench_meas_C
         log.wants_contact[k] = ref.contact
         log.true_contact[k] = plant.in_contact()
         log.ctrl_contact[k] = cmd.in_contact
@@ -180,6 +179,10 @@ def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = 
         plant.step(cmd.omega_rad_s)
         meas = sensors.measure(plant)
 
+    R_true = quats_to_rots(q_true)
+    log.att_err_B[:] = vmaps(R_ref, R_true)
+    log.rpy_ref[:] = rots_to_rpy(R_ref)
+    log.rpy[:] = rots_to_rpy(R_true)
     werr = np.linalg.norm(log.wrench_true_C[:, sel] - log.wrench_ref_C[:, sel], axis=1)
     metrics = compute_metrics(log.t_s, log.p_ref_W - log.p_W, log.att_err_B, werr, log.wants_contact,
                               log.omega_cmd, log.true_contact, log.qp_build_us + log.qp_solve_us,
@@ -193,10 +196,34 @@ def _hover(params: VehicleParams, task: Task) -> Array:
     return hover_omega2(params, quat_to_rot(task.initial_q_WB))
 
 
-def _rpy(R: Array) -> Array:
-    from thex_sitl.model.so3 import rot_to_rpy
+def quats_to_rots(q: Array) -> Array:
+    """(N, 4) quaternions (w, x, y, z) -> (N, 3, 3) rotation matrices (vectorised)."""
+    w, x, y, z = q.T
+    R = np.empty((len(q), 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - w * z)
+    R[:, 0, 2] = 2 * (x * z + w * y)
+    R[:, 1, 0] = 2 * (x * y + w * z)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - w * x)
+    R[:, 2, 0] = 2 * (x * z - w * y)
+    R[:, 2, 1] = 2 * (y * z + w * x)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
 
-    return rot_to_rpy(R)
+
+def vmaps(R_ref: Array, R: Array) -> Array:
+    """Row-wise :func:`thex_sitl.model.so3.vmap` for (N, 3, 3) stacks."""
+    E = np.einsum("nji,njk->nik", R, R_ref)  # Rᵀ R_ref
+    S = E - np.transpose(E, (0, 2, 1))
+    return 0.5 * np.stack([S[:, 2, 1], S[:, 0, 2], S[:, 1, 0]], axis=1)
+
+
+def rots_to_rpy(R: Array) -> Array:
+    """Row-wise :func:`thex_sitl.model.so3.rot_to_rpy` for (N, 3, 3) stacks."""
+    return np.stack([np.arctan2(R[:, 2, 1], R[:, 2, 2]),
+                     np.arcsin(np.clip(-R[:, 2, 0], -1.0, 1.0)),
+                     np.arctan2(R[:, 1, 0], R[:, 0, 0])], axis=1)
 
 
 def with_overrides(spec: RunSpec, **kw: Any) -> RunSpec:

@@ -132,13 +132,20 @@ class SensorConfig:
 
 
 THESIS_NOISE_POWER_FT = 0.01  # Simulink noise power on the six FT channels (thesis, section 5)
-THESIS_NOISE_POWER_IMU = 0.001  # Simulink noise power on accelerometer and gyro (thesis, section 5)
+THESIS_NOISE_POWER_IMU = 0.001  # Simulink noise power on the IMU accelerations (thesis, section 5)
 
 
 def thesis_noise(name: str) -> SensorConfig:
-    """The thesis' noise cases: ``"none"``; ``"ft"``: power 0.01 on the three FT force and three
-    FT torque channels; ``"imu"``: power 0.001 on the three accelerometer and three gyro channels.
-    Position, velocity, attitude and propeller speeds stay exact in all three (as in the thesis)."""
+    """The thesis' noise cases (section 5), Simulink "power" semantics (variance = power / Ts).
+
+    ``"none"``; ``"ft"``: power 0.01 on the three FT force and three FT torque channels;
+    ``"imu"``: power 0.001 on the three accelerometer channels and on the angular-acceleration
+    channel (the latter only matters when that sample is enabled and used). The gyro stays
+    exact: in the thesis, "IMU information is not included at the acceleration level" (3.3.4)
+    although that level feeds back ω, so its IMU signals are the accelerations a_meas and ω̇_meas
+    that only the jerk level consumes (3.3.3). Position, velocity, attitude, gyro and propeller
+    speeds stay exact in all three cases.
+    """
     if name == "none":
         return SensorConfig()
     if name == "ft":
@@ -146,7 +153,7 @@ def thesis_noise(name: str) -> SensorConfig:
         return SensorConfig(ft_force=ft, ft_torque=ft)
     if name == "imu":
         imu = NoiseSpec(power=THESIS_NOISE_POWER_IMU)
-        return SensorConfig(gyro=imu, accel=imu)
+        return SensorConfig(accel=imu, wdot=imu)
     raise ValueError(f"unknown thesis noise case {name!r}; choose one of 'none', 'ft', 'imu'")
 
 

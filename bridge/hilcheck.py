@@ -1,0 +1,391 @@
+"""``thex-sitl hil-check --connect DEVICE``: is this autopilot link fit to carry the controller?
+
+Read-only on the vehicle: nothing is armed, no mode is changed, no setpoint is sent. Checks, in
+order (each PASS or FAIL; the exit status is 0 when all pass, 1 otherwise):
+
+- ``heartbeat``: a HEARTBEAT from component 1 within 5 s; identity (sys/comp id, MAV_TYPE,
+  MAV_AUTOPILOT, custom mode) and its rate over the measurement window (≥ 0.5 Hz).
+- ``identity``: AUTOPILOT_VERSION answered to MAV_CMD_REQUEST_MESSAGE(148) (falls back to
+  MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES), with the MAVLink 2 capability bit.
+- ``rate <MSG>``: for every stream the controller needs (HIGHRES_IMU, ODOMETRY, ESC_STATUS and
+  FT_SAMPLE unless FT comes over Zenoh) MAV_CMD_SET_MESSAGE_INTERVAL is ACCEPTED and the
+  achieved rate (arrivals / window) is ≥ 90 % of the requested one.
+- ``latency``: TIMESYNC round trips at 20 Hz; ≥ 90 % answered and p95 RTT ≤ 20 ms.
+- ``packet loss``: sequence gaps of the autopilot's frames ≤ 1 % and no undecodable bytes.
+- ``FT stream``: FT samples (MAVLink FT_SAMPLE or the Zenoh topic) arrive, are finite, flagged
+  valid and not saturated, with no gap longer than 10 nominal periods (at least 100 ms).
+- ``signing``: whether the autopilot's frames carry a MAVLink 2 signature (read from the frame
+  header; verifying it needs the key). PASS when consistent (all signed or none); a mix means
+  a downgrade window (REFERENCE §7).
+- ``shadow run``: the core's controller (``controller --shadow``) on live telemetry for the
+  window: ≥ 90 % of the expected steps, every QP solved, commands finite and within the motor
+  bounds, p99 solve time below one control period.
+
+Requested rates are set back to the autopilot's defaults (interval 0) at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+import bridge  # noqa: F401  (MAVLINK20=1)
+from bridge.link import Endpoint
+
+STREAM_IDS = {"HIGHRES_IMU": 105, "ODOMETRY": 331, "ESC_STATUS": 291, "FT_SAMPLE": 54001}
+MAV_TYPES = {1: "FIXED_WING", 2: "QUADROTOR", 13: "HEXAROTOR", 14: "OCTOROTOR"}
+MAV_AUTOPILOTS = {3: "ARDUPILOTMEGA", 12: "PX4", 0: "GENERIC"}
+MAV_PROTOCOL_CAPABILITY_MAVLINK2 = 8192
+RATE_FRACTION_MIN = 0.9
+LOSS_MAX = 0.01
+RTT_P95_MAX_MS = 20.0
+GCS_SYSID, GCS_COMPID = 255, 190  # a ground station's ids (PX4's GCS link client)
+
+
+@dataclass(frozen=True)
+class Check:
+    name: str
+    ok: bool
+    measured: str
+    required: str
+
+
+class Probe:
+    """A ground-station-like MAVLink client: sends a 1 Hz heartbeat, records what arrives."""
+
+    def __init__(self, url: str, sysid: int = GCS_SYSID, compid: int = GCS_COMPID) -> None:
+        self.ep = Endpoint(url, sysid, compid)
+        self.d = self.ep.d
+        self.target = (1, 1)
+        self.t_hb = 0.0
+        self.recording = False
+        self.records: dict[str, list[tuple[float, Any]]] = defaultdict(list)
+        self.acks: dict[int, int] = {}
+        self.frames_signed = 0
+        self.frames_unsigned = 0
+        self.autopilot_hb: Any = None
+        self._pending: list[Any] = []  # received, not yet looked at by ``wait``
+
+    def pump(self, timeout_s: float = 0.0) -> list[Any]:
+        now = time.monotonic()
+        if now >= self.t_hb:
+            self.ep.send(self.d.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))  # GCS, INVALID
+            self.t_hb = now + 1.0
+        msgs = self.ep.poll(0.0 if self._pending else timeout_s)
+        t = time.monotonic()
+        for m in msgs:
+            typ = m.get_type()
+            if typ == "HEARTBEAT" and m.autopilot != 8 and m.get_srcComponent() == 1:
+                if self.autopilot_hb is None:
+                    self.target = (m.get_srcSystem(), m.get_srcComponent())
+                self.autopilot_hb = m
+            elif typ == "COMMAND_ACK":
+                self.acks[m.command] = m.result
+            if self.recording:
+                self.records[typ].append((t, m))
+                if (m.get_srcSystem(), m.get_srcComponent()) == self.target:
+                    hdr = getattr(m, "_header", None)
+                    if hdr is not None and hdr.incompat_flags & 1:
+                        self.frames_signed += 1
+                    else:
+                        self.frames_unsigned += 1
+        out, self._pending = self._pending + msgs, []
+        return out
+
+    def wait(self, typ: str, timeout_s: float, pred: Any = None) -> Any:
+        """The first ``typ`` message (satisfying ``pred``) within ``timeout_s``, else None."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            msgs = self.pump(max(0.0, min(0.05, deadline - time.monotonic())))
+            for i, m in enumerate(msgs):
+                if m.get_type() == typ and (pred is None or pred(m)):
+                    self._pending = msgs[i + 1:] + self._pending
+                    return m
+            if time.monotonic() >= deadline:
+                return None
+
+    def command(self, cmd: int, *params: float, timeout_s: float = 1.0,
+                retries: int = 3) -> int | None:
+        """COMMAND_LONG with retries (confirmation counts up); the MAV_RESULT or None."""
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        for attempt in range(retries):
+            self.acks.pop(cmd, None)
+            self.ep.send(self.d.MAVLink_command_long_message(*self.target, cmd, attempt, *p))
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                self.pump(0.01)
+                if cmd in self.acks:
+                    return self.acks[cmd]
+        return None
+
+    def close(self) -> None:
+        self.ep.close()
+
+
+@dataclass
+class HilOptions:
+    url: str
+    task: str = "push-and-slide"
+    ft: str = "mavlink"
+    zenoh_config: str | None = None
+    zenoh_key: str | None = None
+    duration_s: float = 3.0
+    rate_hz: float = 250.0
+    heartbeat_timeout_s: float = 5.0
+    results: dict[str, Any] = field(default_factory=dict)
+
+
+def _fmt_version(v: int) -> str:
+    return f"{(v >> 24) & 0xFF}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}"
+
+
+def signing_state(signed: int, unsigned: int) -> tuple[bool, str]:
+    """(consistent, text) from counts of signed / unsigned frames of the autopilot."""
+    if signed and unsigned:
+        return False, f"MIXED: {signed} signed, {unsigned} unsigned frames"
+    if signed:
+        return True, f"signed ({signed} frames)"
+    return True, f"unsigned ({unsigned} frames; link open to any sender)"
+
+
+def run_checks(opts: HilOptions) -> list[Check]:
+    checks: list[Check] = []
+    probe = Probe(opts.url)
+    try:
+        hb = probe.wait("HEARTBEAT", opts.heartbeat_timeout_s,
+                        lambda m: m.autopilot != 8 and m.get_srcComponent() == 1)
+        if hb is None:
+            checks.append(Check("heartbeat", False, f"none on {opts.url}",
+                                f"HEARTBEAT of comp 1 within {opts.heartbeat_timeout_s:.0f} s"))
+            return checks
+        sysid, compid = probe.target
+        ident = (f"sys {sysid} comp {compid}, {MAV_TYPES.get(hb.type, hb.type)}, "
+                 f"{MAV_AUTOPILOTS.get(hb.autopilot, hb.autopilot)}, mode {hb.custom_mode}, "
+                 f"{'armed' if hb.base_mode & 128 else 'disarmed'}")
+
+        # identity
+        r = probe.command(512, 148, timeout_s=1.0)
+        av = probe.wait("AUTOPILOT_VERSION", 1.0)
+        if av is None:
+            probe.command(520, 1, timeout_s=1.0)
+            av = probe.wait("AUTOPILOT_VERSION", 1.0)
+        if av is None:
+            checks.append(Check("identity", False, f"no AUTOPILOT_VERSION (ack {r})",
+                                "AUTOPILOT_VERSION on request, MAVLink 2"))
+        else:
+            mav2 = bool(av.capabilities & MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+            checks.append(Check("identity", mav2,
+                                f"sw {_fmt_version(av.flight_sw_version)}, caps "
+                                f"0x{av.capabilities:x}{'' if mav2 else ' (no MAVLINK2)'}",
+                                "AUTOPILOT_VERSION on request, MAVLink 2"))
+
+        # stream rates
+        streams = ["HIGHRES_IMU", "ODOMETRY", "ESC_STATUS"]
+        if opts.ft == "mavlink":
+            streams.append("FT_SAMPLE")
+        interval_us = 1e6 / opts.rate_hz
+        acks = {n: probe.command(511, STREAM_IDS[n], interval_us) for n in streams}
+        zsub: Any = None
+        if opts.ft == "zenoh":
+            from bridge import zenoh_ft
+
+            zsub = zenoh_ft.FtSubscriber(opts.zenoh_config, opts.zenoh_key)
+        t_settle = time.monotonic() + 0.3
+        while time.monotonic() < t_settle:
+            probe.pump(0.01)
+        if zsub is not None:
+            while not zsub.queue.empty():
+                zsub.queue.get_nowait()
+
+        # measurement window: count arrivals, ping TIMESYNC at 20 Hz
+        st = probe.ep.stats
+        rx0, lost0, bad0 = st.rx_msgs, st.lost, st.bad_data
+        probe.recording = True
+        pings: dict[int, float] = {}
+        rtts_ms: list[float] = []
+        t0 = time.monotonic()
+        t_end = t0 + opts.duration_s
+        t_ping = t0
+        while True:
+            now = time.monotonic()
+            if now >= t_end:
+                break
+            if now >= t_ping:
+                ts1 = time.monotonic_ns()
+                pings[ts1] = now
+                probe.ep.send(probe.d.MAVLink_timesync_message(0, ts1))
+                t_ping = now + 0.05
+            for m in probe.pump(min(0.01, max(0.0, t_end - now))):
+                if m.get_type() == "TIMESYNC" and m.tc1 != 0 and m.ts1 in pings:
+                    rtts_ms.append((time.monotonic() - pings.pop(m.ts1)) * 1e3)
+        window = time.monotonic() - t0
+        probe.recording = False
+        # late TIMESYNC answers still count as answered (their RTT is what it is)
+        t_late = time.monotonic() + 0.1
+        while pings and time.monotonic() < t_late:
+            for m in probe.pump(0.01):
+                if m.get_type() == "TIMESYNC" and m.tc1 != 0 and m.ts1 in pings:
+                    rtts_ms.append((time.monotonic() - pings.pop(m.ts1)) * 1e3)
+        rec = probe.records
+        n_hb = sum(1 for _, m in rec["HEARTBEAT"] if m.get_srcComponent() == compid)
+        hb_hz = n_hb / window
+        checks.insert(0, Check("heartbeat", hb_hz >= 0.5, f"{ident}; {hb_hz:.1f} Hz",
+                               "comp 1 HEARTBEAT, ≥ 0.5 Hz"))
+        for n in streams:
+            if n == "ESC_STATUS":  # two messages per sample on a hexarotor (index 0 and 4)
+                count = sum(1 for _, m in rec[n] if m.index == 0)
+            else:
+                count = len(rec[n])
+            hz = count / window
+            ok = acks[n] == 0 and hz >= RATE_FRACTION_MIN * opts.rate_hz
+            checks.append(Check(f"rate {n}", ok,
+                                f"requested {opts.rate_hz:.0f} Hz (ack {acks[n]}), achieved "
+                                f"{hz:.1f} Hz ({100 * hz / opts.rate_hz:.0f} %)",
+                                f"ACCEPTED, ≥ {100 * RATE_FRACTION_MIN:.0f} % of requested"))
+
+        n_pings = len(rtts_ms) + len(pings)
+        if rtts_ms:
+            a = np.array(rtts_ms)
+            p50, p95 = float(np.median(a)), float(np.percentile(a, 95))
+            ok = len(rtts_ms) >= 0.9 * n_pings and p95 <= RTT_P95_MAX_MS
+            checks.append(Check("latency", ok, f"TIMESYNC RTT median {p50:.2f} ms, p95 "
+                                f"{p95:.2f} ms, {len(rtts_ms)}/{n_pings} answered",
+                                f"≥ 90 % answered, p95 ≤ {RTT_P95_MAX_MS:.0f} ms"))
+        else:
+            checks.append(Check("latency", False, f"0/{n_pings} TIMESYNC answered",
+                                "TIMESYNC answered"))
+
+        rx, lost, bad = st.rx_msgs - rx0, st.lost - lost0, st.bad_data - bad0
+        frac = lost / max(1, rx + lost)
+        checks.append(Check("packet loss", frac <= LOSS_MAX and bad == 0,
+                            f"{lost} lost of {rx + lost} ({100 * frac:.2f} %), {bad} bad",
+                            f"≤ {100 * LOSS_MAX:.0f} % sequence gaps, no bad data"))
+
+        checks.append(_ft_check(opts, rec["FT_SAMPLE"], zsub, window))
+        if zsub is not None:
+            zsub.close()
+
+        ok, text = signing_state(probe.frames_signed, probe.frames_unsigned)
+        checks.append(Check("signing", ok, text, "all frames signed or none"))
+    finally:
+        probe.close()
+
+    checks.append(_shadow_check(opts))
+    _restore_rates(opts.url, streams)
+    return checks
+
+
+def _ft_check(opts: HilOptions, samples: list[tuple[float, Any]], zsub: Any,
+              window: float) -> Check:
+    req = f"finite, valid, unsaturated, no stale gap, ≥ {100 * RATE_FRACTION_MIN:.0f} % rate"
+    times: list[float] = []
+    vals: list[tuple[float, ...]] = []
+    valid = True
+    if zsub is not None:
+        from queue import Empty
+
+        while True:
+            try:
+                _, ft = zsub.queue.get_nowait()
+            except Empty:
+                break
+            vals.append(tuple(ft))
+        src = "Zenoh"
+        hz_req = None  # the publisher's rate is not ours to set
+    else:
+        for t, m in samples:
+            times.append(t)
+            vals.append((*m.force, *m.torque))
+            valid = valid and bool(m.status & 1) and not (m.status & 2)
+        src = "FT_SAMPLE"
+        hz_req = opts.rate_hz
+    if not vals:
+        return Check("FT stream", False, f"no {src} samples", req)
+    finite = bool(np.all(np.isfinite(np.array(vals))))
+    hz = len(vals) / window
+    gap = max(np.diff(times)) if len(times) > 1 else 0.0
+    gap_max = max(10.0 / opts.rate_hz, 0.1)  # stale: what a desktop scheduler never does
+    ok = finite and valid and gap <= gap_max and (hz_req is None
+                                                  or hz >= RATE_FRACTION_MIN * hz_req)
+    return Check("FT stream", ok, f"{src} {hz:.1f} Hz, max gap {1e3 * gap:.1f} ms, "
+                 f"{'finite' if finite else 'NON-FINITE'}, {'valid' if valid else 'INVALID'}",
+                 req)
+
+
+def _shadow_check(opts: HilOptions) -> Check:
+    from bridge.controller_node import ControllerError, ControllerNode, ControllerOptions
+    from thex_sitl.sim.runner import RunSpec
+
+    spec = RunSpec(task=opts.task)
+    req = "≥ 90 % steps, all QP solved, ω finite in bounds, p99 solve < dt"
+    try:
+        node = ControllerNode(spec, ControllerOptions(
+            url=opts.url, ft=opts.ft, shadow=True, plots=False, zenoh_config=opts.zenoh_config,
+            zenoh_key=opts.zenoh_key, heartbeat_timeout_s=opts.heartbeat_timeout_s,
+            stall_timeout_s=2.0, quiet=True, max_steps=1))
+        expected = int(opts.duration_s * min(opts.rate_hz, 1.0 / node.dt))
+        node.opts.max_steps = expected
+        with np.errstate(divide="ignore", invalid="ignore"):  # frozen sim: dt = 0 in metrics
+            result = node.run()
+    except (ControllerError, OSError) as exc:
+        return Check("shadow run", False, f"failed: {exc}", req)
+    log = result.log
+    steps = len(log.t_s)
+    p = node.side.params
+    om = log.omega_cmd
+    finite = bool(np.all(np.isfinite(om)))
+    in_bounds = finite and bool(np.all((om >= p.omega_min_rad_s - 1e-6)
+                                       & (om <= p.omega_max_rad_s + 1e-6)))
+    solved = bool(np.all(log.qp_solved))
+    t_us = log.qp_build_us + log.qp_solve_us
+    p99 = float(np.percentile(t_us, 99)) if steps else math.inf
+    lat = np.array(node.stats.latency_us) if node.stats.latency_us else np.zeros(1)
+    ok = steps >= 0.9 * expected and solved and in_bounds and p99 < node.dt * 1e6
+    return Check("shadow run", ok,
+                 f"{steps}/{expected} steps, solved {int(np.sum(log.qp_solved))}, ω "
+                 f"{'in bounds' if in_bounds else 'OUT OF BOUNDS'}, QP p99 {p99:.0f} µs, "
+                 f"telemetry→command median {np.median(lat):.0f} µs", req)
+
+
+def _restore_rates(url: str, streams: list[str]) -> None:
+    try:
+        probe = Probe(url)
+    except OSError:
+        return
+    try:
+        if probe.wait("HEARTBEAT", 2.0, lambda m: m.get_srcComponent() == 1) is not None:
+            for n in [*streams, "SIM_GROUND_TRUTH"]:
+                probe.command(511, STREAM_IDS.get(n, 54003), 0, timeout_s=0.3, retries=1)
+    finally:
+        probe.close()
+
+
+def format_table(checks: list[Check]) -> str:
+    w = max(len(c.name) for c in checks)
+    wm = max(len(c.measured) for c in checks)
+    lines = [f"{'check':<{w}}  result  {'measured':<{wm}}  requirement",
+             f"{'-' * w}  ------  {'-' * wm}  -----------"]
+    for c in checks:
+        lines.append(f"{c.name:<{w}}  {'PASS' if c.ok else 'FAIL':<6}  {c.measured:<{wm}}  "
+                     f"{c.required}")
+    failed = [c.name for c in checks if not c.ok]
+    lines.append(f"hil-check: {'PASS' if not failed else 'FAIL'} ({len(checks) - len(failed)}/"
+                 f"{len(checks)} passed{'; failed: ' + ', '.join(failed) if failed else ''})")
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    opts = HilOptions(url=args.connect, task=args.task, ft=args.ft,
+                      zenoh_config=args.zenoh_config, zenoh_key=args.zenoh_key,
+                      duration_s=args.duration, rate_hz=args.rate)
+    print(f"thex-sitl hil-check on {opts.url}: {opts.duration_s:.1f} s per measurement, "
+          f"streams requested at {opts.rate_hz:.0f} Hz", flush=True)
+    checks = run_checks(opts)
+    print(format_table(checks), flush=True)
+    return 0 if checks and all(c.ok for c in checks) else 1

@@ -1,0 +1,148 @@
+"""uORB messages as PX4's Zenoh bridge puts them on the wire (CDR, little-endian).
+
+Payload = 4-byte encapsulation header ``00 01 00 00`` + the message fields in ``.msg`` order,
+little-endian, each field aligned to its own size counted from the first byte after the header,
+except that 8-byte fields are aligned to 4 (XCDR2 rule, what PX4 main of 2025-07 emits despite
+its XCDR1 header; REFERENCE §10). ``xcdr1=True`` aligns 8-byte fields to 8 (later upstream
+code). No trailing padding. Arrays are fixed-size (no length prefix).
+
+The layouts below are transcribed from PX4's ``msg/*.msg`` (constants omitted). For the five
+messages used here every 8-byte field sits at offset 0 or 8, so both alignment rules give the
+same bytes; the option matters for other messages.
+
+Encoding/decoding goes through one precompiled :class:`struct.Struct` per (message, rule) with
+explicit pad bytes, so a message costs one ``pack``/``unpack_from`` call.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+from typing import Any
+
+HEADER = b"\x00\x01\x00\x00"  # CDR_LE encapsulation, options 0
+
+# type name -> (struct code, size in bytes)
+_TYPES: dict[str, tuple[str, int]] = {
+    "bool": ("?", 1), "uint8": ("B", 1), "int8": ("b", 1), "uint16": ("H", 2), "int16": ("h", 2),
+    "uint32": ("I", 4), "int32": ("i", 4), "float32": ("f", 4), "uint64": ("Q", 8),
+    "int64": ("q", 8), "float64": ("d", 8),
+}
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    type: str
+    count: int = 1  # > 1: fixed-size array
+
+
+@dataclass(frozen=True)
+class MsgLayout:
+    """A uORB message: fields in ``.msg`` order; ``offsets``/``size`` after the CDR header."""
+
+    topic: str
+    fields: tuple[Field, ...]
+    xcdr1: bool = False
+    offsets: tuple[int, ...] = field(init=False)
+    size: int = field(init=False)
+    _struct: struct.Struct = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        fmt = "<"
+        off = 0
+        offsets = []
+        for f in self.fields:
+            code, n = _TYPES[f.type]
+            align = n if (n < 8 or self.xcdr1) else 4
+            pad = (-off) % align
+            fmt += "x" * pad
+            off += pad
+            offsets.append(off)
+            fmt += (str(f.count) if f.count > 1 else "") + code
+            off += n * f.count
+        object.__setattr__(self, "offsets", tuple(offsets))
+        object.__setattr__(self, "size", off)
+        object.__setattr__(self, "_struct", struct.Struct(fmt))
+        assert self._struct.size == off
+
+    def with_rule(self, xcdr1: bool) -> MsgLayout:
+        return self if xcdr1 == self.xcdr1 else MsgLayout(self.topic, self.fields, xcdr1)
+
+    def offset(self, name: str) -> int:
+        for f, o in zip(self.fields, self.offsets, strict=True):
+            if f.name == name:
+                return o
+        raise KeyError(name)
+
+    def encode(self, values: dict[str, Any]) -> bytes:
+        """Header + body. Missing fields are zero; arrays are sequences of ``count`` items."""
+        flat: list[Any] = []
+        for f in self.fields:
+            v = values.get(f.name, 0)
+            if f.count > 1:
+                seq = [0] * f.count if isinstance(v, int) else list(v)
+                if len(seq) != f.count:
+                    raise ValueError(f"{self.topic}.{f.name}: expected {f.count} values")
+                flat += seq
+            else:
+                flat.append(v)
+        return HEADER + self._struct.pack(*flat)
+
+    def decode(self, buf: bytes) -> dict[str, Any]:
+        """Fields of a payload (header checked; trailing bytes beyond ``size`` are ignored)."""
+        if len(buf) < 4 + self.size:
+            raise ValueError(f"{self.topic}: payload of {len(buf)} B, need {4 + self.size}")
+        if buf[:2] != HEADER[:2]:
+            raise ValueError(f"{self.topic}: not CDR little-endian (header {buf[:4].hex()})")
+        flat = self._struct.unpack_from(buf, 4)
+        out: dict[str, Any] = {}
+        i = 0
+        for f in self.fields:
+            if f.count > 1:
+                out[f.name] = flat[i:i + f.count]
+                i += f.count
+            else:
+                out[f.name] = flat[i]
+                i += 1
+        return out
+
+
+def _msg(topic: str, *spec: tuple[str, str] | tuple[str, str, int]) -> MsgLayout:
+    return MsgLayout(topic, tuple(Field(*s) for s in spec))
+
+
+OFFBOARD_CONTROL_MODE = _msg(
+    "offboard_control_mode", ("timestamp", "uint64"), ("position", "bool"), ("velocity", "bool"),
+    ("acceleration", "bool"), ("attitude", "bool"), ("body_rate", "bool"),
+    ("thrust_and_torque", "bool"), ("direct_actuator", "bool"))
+
+ACTUATOR_MOTORS = _msg(
+    "actuator_motors", ("timestamp", "uint64"), ("timestamp_sample", "uint64"),
+    ("reversible_flags", "uint16"), ("control", "float32", 12))
+
+VEHICLE_ODOMETRY = _msg(
+    "vehicle_odometry", ("timestamp", "uint64"), ("timestamp_sample", "uint64"),
+    ("pose_frame", "uint8"), ("position", "float32", 3), ("q", "float32", 4),
+    ("velocity_frame", "uint8"), ("velocity", "float32", 3), ("angular_velocity", "float32", 3),
+    ("position_variance", "float32", 3), ("orientation_variance", "float32", 3),
+    ("velocity_variance", "float32", 3), ("reset_counter", "uint8"), ("quality", "int8"))
+
+SENSOR_COMBINED = _msg(
+    "sensor_combined", ("timestamp", "uint64"), ("gyro_rad", "float32", 3),
+    ("gyro_integral_dt", "uint32"), ("accelerometer_timestamp_relative", "int32"),
+    ("accelerometer_m_s2", "float32", 3), ("accelerometer_integral_dt", "uint32"),
+    ("accelerometer_clipping", "uint8"), ("gyro_clipping", "uint8"),
+    ("accel_calibration_count", "uint8"), ("gyro_calibration_count", "uint8"))
+
+VEHICLE_ATTITUDE = _msg(
+    "vehicle_attitude", ("timestamp", "uint64"), ("timestamp_sample", "uint64"),
+    ("q", "float32", 4), ("delta_q_reset", "float32", 4), ("quat_reset_counter", "uint8"))
+
+LAYOUTS = {m.topic: m for m in (OFFBOARD_CONTROL_MODE, ACTUATOR_MOTORS, VEHICLE_ODOMETRY,
+                                 SENSOR_COMBINED, VEHICLE_ATTITUDE)}
+
+# vehicle_odometry frame enums (msg/versioned/VehicleOdometry.msg)
+POSE_FRAME_NED, POSE_FRAME_FRD = 1, 2
+VELOCITY_FRAME_NED, VELOCITY_FRAME_FRD, VELOCITY_FRAME_BODY_FRD = 1, 2, 3
+NUM_CONTROLS = 12

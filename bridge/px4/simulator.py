@@ -1,0 +1,346 @@
+"""``thex-sitl px4-sim``: the core plant speaking PX4's simulator protocol (simulator_mavlink).
+
+Protocol (PX4 ``src/modules/simulation/simulator_mavlink``; REFERENCE §6). This process listens
+on TCP 4560 + instance; PX4 connects, sends HEARTBEAT and MAV_CMD_SET_MESSAGE_INTERVAL(115,
+5000 µs) (HIL_STATE_QUATERNION every 5 ms). After PX4's first message the simulator streams:
+
+- HIL_SENSOR (107), id 0, every step: accel (m/s², body FRD specific force) and gyro (rad/s,
+  FRD) always (``fields_updated`` 0x7 | 0x38); magnetometer (gauss, FRD: a constant field
+  B_NED rotated into the body, Bᴮ = R_NED_FRDᵀ B_NED) every ``mag_period`` steps (0x1C0);
+  barometer every ``baro_period`` steps (0x1A00 = abs_pressure 0x200 | pressure_alt 0x800 |
+  temperature 0x1000): ISA troposphere at h = home_alt + z_W,
+  p = 1013.25 (1 − 2.25577e-5 h)^5.25588 hPa, T = 15 − 0.0065 h °C, pressure_alt = h.
+- HIL_GPS (113) every ``gps_period`` steps: fix 3, lat/lon (degE7) from the home and a local
+  tangent plane (lat = lat₀ + x_N/R, lon = lon₀ + y_E/(R cos lat₀), R = 6378137 m), alt mm AMSL,
+  vn/ve/vd and ground speed cm/s, cog cdeg, eph/epv cm, 10 satellites.
+- HIL_STATE_QUATERNION (115) as ground truth at the interval PX4 asked for (off until asked):
+  q FRD→NED, rates FRD, lat/lon/alt, NED velocity cm/s, body specific force in mG.
+
+Everything comes from the core plant and sensor suite of the run (same noise models and seed
+as ``simulate``); frames through :mod:`bridge.codec` (W→NED and FLU→FRD are (x, −y, −z)).
+
+Actuators. PX4 answers with HIL_ACTUATOR_CONTROLS (93): controls[0..5] = motor outputs
+u ∈ [0, 1], ``mode`` bit 128 armed, ``flags`` bit 0 lockstep. Propeller speed command
+ω_i = clip(u_i ω_max, ω_min, ω_max), consistent with the airframe's CA_ROTORi_CT = c_f ω_max²
+(thrust = CT u² = c_f ω²). Disarmed, the plant is frozen at its spawn state (there is no ground
+model) while time still advances.
+
+Clock. Simulation time = k·dt, k the step count, sent as HIL_SENSOR.time_usec (PX4 sets its
+clock from it). Until PX4's first HIL_ACTUATOR_CONTROLS (boot), HIL_SENSOR is sent every
+``boot_period_s`` of wall time (plant frozen). Lockstep (flags bit 0): exactly one plant step
+(+dt) per HIL_ACTUATOR_CONTROLS, and the next HIL_SENSOR only once PX4 has answered the latest
+one (its answer's time_usec, PX4's clock, is not older than that sensor). Without the lockstep
+flag the simulation runs on the wall clock holding the last controls.
+
+FT. The wall and the FT sensor stay ours: each FT sample goes out over Zenoh
+(``rt/thex/ft/wrench``, :mod:`bridge.zenoh_ft`) and, with ``ft_link``, as FT_SAMPLE (plus
+SIM_GROUND_TRUTH) on a separate MAVLink link.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import select
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bridge import codec as C
+from bridge.link import Endpoint
+from bridge.loop import SimSide
+from thex_sitl.model.params import VehicleParams
+from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.task import Task, load_task
+
+ACCEL_BITS, GYRO_BITS, MAG_BITS, BARO_BITS = 0x7, 0x38, 0x1C0, 0x1A00
+MSG_HIL_STATE_QUATERNION = 115
+EARTH_RADIUS_M = 6378137.0
+G0 = 9.80665
+LOCKSTEP_FLAG = 1
+ARMED_FLAG = 128
+
+
+# ---------------------------------------------------------------- pure models
+def isa_pressure_hpa(alt_m: float) -> float:
+    """ISA troposphere static pressure (hPa) at geometric altitude ``alt_m`` (AMSL)."""
+    return 1013.25 * (1.0 - 2.25577e-5 * alt_m) ** 5.25588
+
+
+def isa_temperature_c(alt_m: float) -> float:
+    return 15.0 - 0.0065 * alt_m
+
+
+def geodetic(home: tuple[float, float, float], ned: Any) -> tuple[float, float, float]:
+    """(lat°, lon°, alt m AMSL) of a local NED offset from home (local tangent plane)."""
+    lat0, lon0, alt0 = home
+    dlat = math.degrees(float(ned[0]) / EARTH_RADIUS_M)
+    dlon = math.degrees(float(ned[1]) / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+    return lat0 + dlat, lon0 + dlon, alt0 - float(ned[2])
+
+
+def mag_body_frd(q_ned_frd: Any, b_ned_gauss: Any) -> tuple[float, float, float]:
+    """Body-FRD field (gauss): Bᴮ = R_NED_FRDᵀ B_NED."""
+    return C._rotate_inv(q_ned_frd, b_ned_gauss)
+
+
+@dataclass
+class Px4SimOptions:
+    host: str = "127.0.0.1"
+    port: int = 4560  # + instance
+    instance: int = 0
+    home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)  # PX4's default home
+    # WMM-like field at the default home: |B| 0.481 G, inclination 63.5°, declination 2.9° E
+    mag_ned_gauss: tuple[float, float, float] = (0.2144, 0.0109, 0.4305)
+    mag_rate_hz: float = 100.0
+    baro_rate_hz: float = 50.0
+    gps_rate_hz: float = 10.0
+    rate_hz: float | None = None  # simulation (HIL_SENSOR) rate; default: the task's
+    boot_period_s: float | None = None  # wall period of HIL_SENSOR before lockstep; default dt
+    ft: str = "zenoh"  # zenoh | none
+    zenoh_config: str | None = None
+    zenoh_key: str | None = None
+    ft_link: str | None = None  # MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH
+    max_steps: int | None = None
+    exit_on_disconnect: bool = True
+    quiet: bool = False
+
+
+@dataclass
+class SimStats:
+    sensors_sent: int = 0
+    actuators_received: int = 0
+    steps: int = 0
+    boot_sensors: int = 0
+    lockstep: bool | None = None
+    armed: bool = False
+
+
+class Px4Simulator:
+    def __init__(self, spec: RunSpec, opts: Px4SimOptions, params: VehicleParams | None = None,
+                 task: Task | None = None) -> None:
+        self.opts = opts
+        task = task or load_task(spec.task)
+        if opts.rate_hz is not None:
+            task = dataclasses.replace(task, control_rate_hz=float(opts.rate_hz))
+        self.sim = SimSide(spec, params, task)
+        p = self.sim.params
+        self.omega_min, self.omega_max = float(p.omega_min_rad_s), float(p.omega_max_rad_s)
+        self.dt = self.sim.dt_s
+        self.dt_us = C.usec(self.dt)
+        self.k = 0  # simulation time = k dt
+        self.ep = Endpoint(f"tcpin:{opts.host}:{opts.port + opts.instance}", 1, 1)
+        self.d = self.ep.d
+        self.periods = {name: max(1, round(1.0 / (hz * self.dt))) for name, hz in
+                        (("mag", opts.mag_rate_hz), ("baro", opts.baro_rate_hz),
+                         ("gps", opts.gps_rate_hz))}
+        self.state_period: int | None = None  # HIL_STATE_QUATERNION, steps (set by PX4)
+        self.boot_period_s = self.dt if opts.boot_period_s is None else opts.boot_period_s
+        self.stats = SimStats()
+        self.started = False
+        self.last_sent_us = -1
+        self.controls: list[float] = [0.0] * 16
+        self.running = True
+        self.zpub: Any = None
+        if opts.ft == "zenoh":
+            from bridge import zenoh_ft
+
+            self.zpub = zenoh_ft.FtPublisher(opts.zenoh_config, opts.zenoh_key)
+        self.ft_ep = Endpoint(opts.ft_link, 1, 1) if opts.ft_link else None
+
+    # ------------------------------------------------------------------ helpers
+    def log(self, text: str) -> None:
+        if not self.opts.quiet:
+            print(f"[px4-sim] {text}", flush=True)
+
+    @property
+    def t_usec(self) -> int:
+        return self.k * self.dt_us
+
+    def omega_of(self, controls: Any) -> np.ndarray:
+        """ω = clip(u ω_max, ω_min, ω_max) for motors 0..5 (NaN = off → ω_min)."""
+        from bridge.px4.zenoh_px4 import omega_from_controls
+
+        return omega_from_controls(controls, self.omega_min, self.omega_max)
+
+    # ------------------------------------------------------------------ messages
+    def sensor_messages(self) -> list[Any]:
+        """HIL_SENSOR (+ HIL_GPS, HIL_STATE_QUATERNION when due) at the current time."""
+        d, meas, k, t = self.d, self.sim.meas, self.k, self.t_usec
+        st = self.sim.plant.state
+        a = C.flu_to_frd(meas.accel_B)
+        w = C.flu_to_frd(meas.gyro_B)
+        q_true = C.q_wb_to_ned_frd(st.q_WB)
+        fields = ACCEL_BITS | GYRO_BITS
+        mag = (0.0, 0.0, 0.0)
+        if k % self.periods["mag"] == 0:
+            fields |= MAG_BITS
+            mag = mag_body_frd(q_true, self.opts.mag_ned_gauss)
+        p_ned = C.w_to_ned(meas.p_W)
+        lat, lon, alt = geodetic(self.opts.home, p_ned)
+        press, p_alt, temp = 0.0, 0.0, 0.0
+        if k % self.periods["baro"] == 0:
+            fields |= BARO_BITS
+            press, p_alt, temp = isa_pressure_hpa(alt), alt, isa_temperature_c(alt)
+        out = [d.MAVLink_hil_sensor_message(t, a[0], a[1], a[2], w[0], w[1], w[2], mag[0],
+                                            mag[1], mag[2], press, 0.0, p_alt, temp, fields, 0)]
+        if k % self.periods["gps"] == 0:
+            vn, ve, vd = C.w_to_ned(meas.v_W)
+            cog = int(round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100)) % 36000
+            out.append(d.MAVLink_hil_gps_message(
+                t, 3, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1e3)), 30, 40,
+                int(round(math.hypot(vn, ve) * 100)), int(round(vn * 100)), int(round(ve * 100)),
+                int(round(vd * 100)), cog, 10, 0, 0))
+        if self.state_period is not None and k % self.state_period == 0:
+            out.append(self.state_message(t))
+        return out
+
+    def state_message(self, t: int) -> Any:
+        st = self.sim.plant.state
+        q = C.q_wb_to_ned_frd(st.q_WB)
+        w = C.flu_to_frd(st.w_B)
+        lat, lon, alt = geodetic(self.opts.home, C.w_to_ned(st.p_W))
+        v = C.w_to_ned(st.v_W)
+        a_W, _ = self.sim.plant.accelerations()
+        R = _rot(st.q_WB)
+        f_B = C.flu_to_frd(R.T @ (np.asarray(a_W) - np.array([0.0, 0.0, -9.81])))
+        i16 = lambda x: max(-32768, min(32767, int(round(x))))  # noqa: E731
+        return self.d.MAVLink_hil_state_quaternion_message(
+            t, list(q), w[0], w[1], w[2], int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round(alt * 1e3)), i16(v[0] * 100), i16(v[1] * 100), i16(v[2] * 100), 0, 0,
+            i16(f_B[0] / G0 * 1000), i16(f_B[1] / G0 * 1000), i16(f_B[2] / G0 * 1000))
+
+    def send_sensors(self) -> None:
+        self.ep.send_many(self.sensor_messages())
+        self.last_sent_us = self.t_usec
+        self.stats.sensors_sent += 1
+        meas = self.sim.meas
+        if self.zpub is not None and meas.ft_S is not None:
+            self.zpub.publish(self.t_usec * 1e-6, meas.ft_S)
+        if self.ft_ep is not None:
+            tr = self.sim.truth()
+            msgs = [C.truth_message(self.d, self.t_usec, tr.p_W, tr.v_W, tr.q_WB,
+                                    self.sim.plant.state.w_B, tr.omega_rad_s, tr.wrench_C,
+                                    tr.in_contact)]
+            if meas.ft_S is not None:
+                msgs.append(C.ft_message(self.d, meas.ft_S, self.t_usec))
+            self.ft_ep.send_many(msgs)
+
+    # ------------------------------------------------------------------ stepping
+    def advance(self, armed: bool, controls: Any) -> None:
+        """One period: the plant steps with ω(u) when armed, is frozen (re-sampled) otherwise."""
+        if armed:
+            self.sim.step(self.omega_of(controls))
+            self.stats.steps += 1
+        else:
+            self.sim.meas = self.sim.sensors.measure(self.sim.plant)
+        self.k += 1
+
+    def handle(self, msg: Any) -> None:
+        t = msg.get_type()
+        if not self.started and t in ("HEARTBEAT", "COMMAND_LONG"):
+            self.started = True
+            self.log(f"PX4 connected (first message {t}); streaming HIL_SENSOR at "
+                     f"{1.0 / self.dt:.0f} Hz simulation rate")
+        if t == "COMMAND_LONG" and int(msg.command) == 511:
+            if int(msg.param1) == MSG_HIL_STATE_QUATERNION:
+                iv = float(msg.param2)
+                self.state_period = None if iv < 0 else max(1, round(iv * 1e-6 / self.dt))
+        elif t == "HIL_ACTUATOR_CONTROLS":
+            self.on_actuators(msg)
+
+    def on_actuators(self, msg: Any) -> None:
+        st = self.stats
+        st.actuators_received += 1
+        self.controls = list(msg.controls)
+        st.armed = bool(int(msg.mode) & ARMED_FLAG)
+        lockstep = bool(int(msg.flags) & LOCKSTEP_FLAG)
+        if st.lockstep is None:
+            st.lockstep = lockstep
+            self.log("lockstep with PX4" if lockstep else "PX4 without lockstep: wall clock")
+            self.t_next = time.monotonic() + self.dt
+        if not st.lockstep:
+            return  # wall-clock mode: the loop steps with the latest controls
+        self.advance(st.armed, self.controls)
+        if int(msg.time_usec) >= self.last_sent_us:  # PX4 has caught up with our latest sample
+            self.send_sensors()
+        if self.opts.max_steps is not None and self.k >= self.opts.max_steps:
+            self.running = False
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> int:
+        self.log(f"listening on tcp {self.opts.host}:{self.opts.port + self.opts.instance} "
+                 f"(dt {self.dt * 1e3:g} ms)")
+        self.t_next = 0.0
+        was_connected = False
+        while self.running:
+            now = time.monotonic()
+            st = self.stats
+            if self.started and st.lockstep is None and now >= self.t_next:
+                if st.boot_sensors > 0:
+                    self.advance(False, self.controls)  # boot: time runs, plant frozen
+                self.send_sensors()
+                st.boot_sensors += 1
+                self.t_next = now + self.boot_period_s
+            elif st.lockstep is False and now >= self.t_next:
+                self.advance(st.armed, self.controls)
+                self.send_sensors()
+                self.t_next = max(self.t_next + self.dt, now - 0.2)
+            timeout = 0.05
+            if self.started and st.lockstep is not True:
+                timeout = max(0.0, min(timeout, self.t_next - time.monotonic()))
+            fds = self.ep.fds()
+            try:
+                r, _, _ = select.select(fds, [], [], timeout)
+            except InterruptedError:
+                continue
+            for fd in r:
+                for msg in self.ep.read(fd):
+                    self.handle(msg)
+                    if not self.running:
+                        break
+            connected = self.ep.connected
+            if was_connected and not connected:
+                self.log("PX4 disconnected")
+                if self.opts.exit_on_disconnect:
+                    break
+                self.started = False
+                self.stats.lockstep = None
+            was_connected = connected
+        self.close()
+        return 0
+
+    def close(self) -> None:
+        st = self.stats
+        self.log(f"stopped at t = {self.t_usec * 1e-6:.3f} s: {st.sensors_sent} HIL_SENSOR, "
+                 f"{st.actuators_received} HIL_ACTUATOR_CONTROLS, {st.steps} plant steps")
+        self.ep.close()
+        if self.ft_ep is not None:
+            self.ft_ep.close()
+        if self.zpub is not None:
+            self.zpub.close()
+            self.zpub = None
+
+
+def _rot(q: Any) -> np.ndarray:
+    from thex_sitl.model.so3 import quat_to_rot
+
+    return quat_to_rot(np.asarray(q, dtype=float))
+
+
+def main(spec: RunSpec, opts: Px4SimOptions) -> int:
+    node = Px4Simulator(spec, opts)
+
+    def stop(*_: Any) -> None:
+        node.running = False
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    try:
+        return node.run()
+    finally:
+        sys.stdout.flush()

@@ -1,0 +1,282 @@
+"""The controller's commands into a real PX4, and its telemetry out of it, over PX4's Zenoh bridge.
+
+PX4 side (REFERENCE §10; shipped in ``sitl_models/px4/``): ``zenoh/sub.csv`` maps
+``rt/fmu/in/offboard_control_mode`` and ``rt/fmu/in/actuator_motors`` into uORB,
+``zenoh/pub.csv`` maps ``vehicle_odometry``, ``sensor_combined``, ``vehicle_attitude`` to
+``rt/fmu/out/<topic>``, ``zenoh/net.txt`` is ``client;udp/127.0.0.1:7447``. PX4's zenoh-pico
+is a *client* that connects once and does not reconnect, so this side opens a peer session that
+*listens* on the locator (start it before PX4).
+
+Commands. Each propeller-speed command ω (rad/s) becomes ``offboard_control_mode`` with
+``direct_actuator = true`` and ``actuator_motors`` with ``control[i] = clip(ω_i / ω_max, 0, 1)``
+for the six motors and NaN (motor off / unused) for 6..11. This is the airframe's thrust model:
+PX4 ``CA_ROTORi_CT = c_f ω_max²`` and thrust = CT u² = c_f ω² with u = ω/ω_max (and the
+airframe keeps ``THR_MDL_FAC = 0`` so PX4's output stage passes u unchanged).
+
+Telemetry (frames via :mod:`bridge.codec`: NED→W and FRD→FLU are (x, −y, −z), q_NED_FRD ↔ q_WB
+flips the y and z components): ``sensor_combined`` → accel_B (specific force), gyro_B;
+``vehicle_odometry`` → p_W, v_W (NED or body-FRD velocity frame), q_WB, ω_B;
+``vehicle_attitude`` → q_WB (newer attitude overrides the odometry's). PX4's topics are not
+synchronous: a ``sensor_combined`` sample completes a control period and the latest odometry /
+attitude / FT sample is held with it. PX4 publishes no propeller speeds on these topics: the
+measurement carries the last commanded speeds (hover speeds before the first command).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bridge import codec as C
+from bridge.px4 import cdr
+
+DEFAULT_LOCATOR = "udp/127.0.0.1:7447"
+KEY_IN = "rt/fmu/in/"  # Zenoh → PX4 (sub.csv)
+KEY_OUT = "rt/fmu/out/"  # PX4 → Zenoh (pub.csv)
+SUB_TOPICS = ("offboard_control_mode", "actuator_motors")
+PUB_TOPICS = ("vehicle_odometry", "sensor_combined", "vehicle_attitude")
+N_MOTORS = 6
+
+
+# ---------------------------------------------------------------- sessions
+def session_config(locator: str = DEFAULT_LOCATOR, role: str = "listen") -> Any:
+    """A loopback-style peer config that listens on (or connects to) ``locator``, no scouting."""
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("listen/endpoints" if role == "listen" else "connect/endpoints",
+                     f'["{locator}"]')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    return cfg
+
+
+def open_session(locator: str = DEFAULT_LOCATOR, role: str = "listen") -> Any:
+    import zenoh
+
+    return zenoh.open(session_config(locator, role))
+
+
+# ---------------------------------------------------------------- pure encode / decode
+def motor_controls(omega_rad_s: Any, omega_max_rad_s: float) -> list[float]:
+    """actuator_motors.control[12]: u_i = clip(ω_i/ω_max, 0, 1) for 6 motors, NaN for 6..11."""
+    inv = 1.0 / omega_max_rad_s
+    u = [min(1.0, max(0.0, float(w) * inv)) for w in omega_rad_s[:N_MOTORS]]
+    return u + [math.nan] * (cdr.NUM_CONTROLS - N_MOTORS)
+
+
+def omega_from_controls(control: Any, omega_min_rad_s: float, omega_max_rad_s: float) -> np.ndarray:
+    """ω_i = u_i ω_max clipped to [ω_min, ω_max] (NaN = motor off → the lower limit)."""
+    out = np.empty(N_MOTORS)
+    for i in range(N_MOTORS):
+        u = float(control[i])
+        w = 0.0 if math.isnan(u) else u * omega_max_rad_s
+        out[i] = min(omega_max_rad_s, max(omega_min_rad_s, w))
+    return out
+
+
+def encode_offboard_mode(t_usec: int, xcdr1: bool = False) -> bytes:
+    return cdr.OFFBOARD_CONTROL_MODE.with_rule(xcdr1).encode(
+        {"timestamp": t_usec, "direct_actuator": True})
+
+
+def encode_actuator_motors(t_usec: int, t_sample_usec: int, control: list[float],
+                           xcdr1: bool = False) -> bytes:
+    return cdr.ACTUATOR_MOTORS.with_rule(xcdr1).encode(
+        {"timestamp": t_usec, "timestamp_sample": t_sample_usec, "reversible_flags": 0,
+         "control": control})
+
+
+@dataclass(frozen=True)
+class OdomSample:
+    t_usec: int
+    p_W: tuple[float, float, float]
+    v_W: tuple[float, float, float]
+    q_WB: tuple[float, float, float, float]
+    w_B: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    t_usec: int
+    accel_B: tuple[float, float, float]  # m/s², specific force, FLU
+    gyro_B: tuple[float, float, float]  # rad/s, FLU
+
+
+def decode_odometry(buf: bytes, xcdr1: bool = False) -> OdomSample:
+    """vehicle_odometry (pose NED, velocity NED or body FRD) → core frames."""
+    m = cdr.VEHICLE_ODOMETRY.with_rule(xcdr1).decode(buf)
+    if m["pose_frame"] not in (cdr.POSE_FRAME_NED, cdr.POSE_FRAME_FRD):
+        raise ValueError(f"vehicle_odometry: unsupported pose_frame {m['pose_frame']}")
+    q_ned = m["q"]
+    v = m["velocity"]
+    if m["velocity_frame"] == cdr.VELOCITY_FRAME_BODY_FRD:
+        v = C._rotate(q_ned, v)
+    elif m["velocity_frame"] not in (cdr.VELOCITY_FRAME_NED, cdr.VELOCITY_FRAME_FRD):
+        raise ValueError(f"vehicle_odometry: unsupported velocity_frame {m['velocity_frame']}")
+    return OdomSample(int(m["timestamp_sample"] or m["timestamp"]), C.ned_to_w(m["position"]),
+                      C.ned_to_w(v), C.q_ned_frd_to_wb(q_ned), C.frd_to_flu(m["angular_velocity"]))
+
+
+def decode_sensor_combined(buf: bytes, xcdr1: bool = False) -> ImuSample:
+    m = cdr.SENSOR_COMBINED.with_rule(xcdr1).decode(buf)
+    return ImuSample(int(m["timestamp"]), C.frd_to_flu(m["accelerometer_m_s2"]),
+                     C.frd_to_flu(m["gyro_rad"]))
+
+
+def decode_attitude(buf: bytes, xcdr1: bool = False) -> tuple[int, tuple[float, ...]]:
+    m = cdr.VEHICLE_ATTITUDE.with_rule(xcdr1).decode(buf)
+    return int(m["timestamp_sample"] or m["timestamp"]), C.q_ned_frd_to_wb(m["q"])
+
+
+# encoders of PX4's outputs (what a PX4 publishes; used by stand-ins and fixtures)
+def encode_odometry(t_usec: int, p_W: Any, v_W: Any, q_WB: Any, w_B: Any,
+                    velocity_frame: int = cdr.VELOCITY_FRAME_NED, xcdr1: bool = False) -> bytes:
+    q = C.q_wb_to_ned_frd(q_WB)
+    v = C.w_to_ned(v_W)
+    if velocity_frame == cdr.VELOCITY_FRAME_BODY_FRD:
+        v = C._rotate_inv(q, v)
+    nan3 = [math.nan] * 3
+    return cdr.VEHICLE_ODOMETRY.with_rule(xcdr1).encode({
+        "timestamp": t_usec, "timestamp_sample": t_usec, "pose_frame": cdr.POSE_FRAME_NED,
+        "position": C.w_to_ned(p_W), "q": q, "velocity_frame": velocity_frame, "velocity": v,
+        "angular_velocity": C.flu_to_frd(w_B), "position_variance": nan3,
+        "orientation_variance": nan3, "velocity_variance": nan3})
+
+
+def encode_sensor_combined(t_usec: int, accel_B: Any, gyro_B: Any, dt_usec: int = 4000,
+                           xcdr1: bool = False) -> bytes:
+    return cdr.SENSOR_COMBINED.with_rule(xcdr1).encode({
+        "timestamp": t_usec, "gyro_rad": C.flu_to_frd(gyro_B), "gyro_integral_dt": dt_usec,
+        "accelerometer_timestamp_relative": 0, "accelerometer_m_s2": C.flu_to_frd(accel_B),
+        "accelerometer_integral_dt": dt_usec})
+
+
+# ---------------------------------------------------------------- controller-side endpoints
+class Px4MotorSink:
+    """Publishes offboard_control_mode{direct_actuator} + actuator_motors per command."""
+
+    def __init__(self, session: Any, omega_max_rad_s: float, key_prefix: str = KEY_IN,
+                 xcdr1: bool = False) -> None:
+        self.omega_max = float(omega_max_rad_s)
+        self.xcdr1 = xcdr1
+        self.pub_mode = session.declare_publisher(key_prefix + "offboard_control_mode")
+        self.pub_motors = session.declare_publisher(key_prefix + "actuator_motors")
+        self.sent = 0
+
+    def send(self, omega_rad_s: Any, t_usec: int) -> list[float]:
+        u = motor_controls(omega_rad_s, self.omega_max)
+        self.pub_mode.put(encode_offboard_mode(t_usec, self.xcdr1))  # the offboard signal
+        self.pub_motors.put(encode_actuator_motors(t_usec, t_usec, u, self.xcdr1))
+        self.sent += 1
+        return u
+
+    def close(self) -> None:
+        self.pub_mode.undeclare()
+        self.pub_motors.undeclare()
+
+
+class Px4TelemetrySource:
+    """Subscribes to PX4's output topics; decoded samples land in ``queue`` as (kind, sample)."""
+
+    def __init__(self, session: Any, key_prefix: str = KEY_OUT, xcdr1: bool = False) -> None:
+        self.queue: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self.errors = 0
+        self._lock = threading.Lock()
+        decoders = {"sensor_combined": decode_sensor_combined,
+                    "vehicle_odometry": decode_odometry, "vehicle_attitude": decode_attitude}
+        self.subs = [session.declare_subscriber(key_prefix + topic, self._handler(topic, dec, xcdr1))
+                     for topic, dec in decoders.items()]
+
+    def _handler(self, topic: str, dec: Any, xcdr1: bool) -> Any:
+        def on_sample(sample: Any) -> None:
+            try:
+                self.queue.put((topic, dec(bytes(sample.payload.to_bytes()), xcdr1)))
+            except ValueError:
+                with self._lock:
+                    self.errors += 1
+        return on_sample
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+
+
+class Px4Io:
+    """What ``controller --commands px4-zenoh`` / ``--telemetry px4-zenoh`` plugs in.
+
+    ``send`` returns True when commands go to PX4 over Zenoh (the MAVLink setpoint is then not
+    sent); ``ignores`` drops MAVLink telemetry that PX4's Zenoh topics replace; ``pump`` folds
+    queued Zenoh samples into a :class:`bridge.codec.Telemetry` and returns True when a new
+    ``sensor_combined`` sample completed a period.
+    """
+
+    MAVLINK_REPLACED = frozenset({"HIGHRES_IMU", "ODOMETRY", "ESC_STATUS"})
+
+    def __init__(self, omega_max_rad_s: float, omega_hover_rad_s: Any, commands: bool,
+                 telemetry: bool, locator: str = DEFAULT_LOCATOR, xcdr1: bool = False,
+                 session: Any = None) -> None:
+        self.own_session = session is None
+        self.session = open_session(locator, "listen") if session is None else session
+        self.sink = Px4MotorSink(self.session, omega_max_rad_s, xcdr1=xcdr1) if commands else None
+        self.source = Px4TelemetrySource(self.session, xcdr1=xcdr1) if telemetry else None
+        self.omega_last = [float(w) for w in omega_hover_rad_s]
+        self.have_odom = False
+
+    @classmethod
+    def for_controller(cls, params: Any, opts: Any) -> Px4Io:
+        from thex_sitl.model.wrench import hover_omega2
+
+        return cls(float(params.omega_max_rad_s), np.sqrt(hover_omega2(params)),
+                   opts.commands == "px4-zenoh", opts.telemetry == "px4-zenoh",
+                   opts.px4_locator or DEFAULT_LOCATOR, opts.px4_xcdr1)
+
+    def send(self, omega_rad_s: Any, t_usec: int) -> bool:
+        self.omega_last = [float(w) for w in omega_rad_s]
+        if self.sink is None:
+            return False
+        self.sink.send(omega_rad_s, t_usec)
+        return True
+
+    def ignores(self, msg: Any) -> bool:
+        return self.source is not None and msg.get_type() in self.MAVLINK_REPLACED
+
+    def pump(self, tel: C.Telemetry) -> bool:
+        if self.source is None:
+            return False
+        fresh = False
+        while True:
+            try:
+                kind, s = self.source.queue.get_nowait()
+            except queue.Empty:
+                break
+            if kind == "sensor_combined":
+                tel.imu_usec, tel.accel_B, tel.gyro_B = s.t_usec, s.accel_B, s.gyro_B
+                fresh = True
+            elif kind == "vehicle_odometry":
+                tel.p_W, tel.v_W, tel.q_WB = s.p_W, s.v_W, s.q_WB
+                self.have_odom = True
+            else:
+                tel.q_WB = s[1]
+        if fresh:  # asynchronous topics: hold the latest odometry / FT with this IMU sample
+            if self.have_odom:
+                tel.odom_usec = tel.imu_usec
+            tel.omega_rad_s = list(self.omega_last)
+            tel.esc_usec = tel.imu_usec
+            if tel.ft_S is not None:
+                tel.ft_usec = tel.imu_usec
+        return fresh
+
+    def close(self) -> None:
+        if self.sink is not None:
+            self.sink.close()
+        if self.source is not None:
+            self.source.close()
+        if self.own_session:
+            self.session.close()

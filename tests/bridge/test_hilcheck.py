@@ -1,0 +1,120 @@
+"""``thex-sitl hil-check`` against ``thex-sitl plant`` standing in for a flight controller on a
+serial port (a pty pair), and its signing detection on signed frames."""
+
+from __future__ import annotations
+
+import os
+import pty
+import re
+import select
+import threading
+import tty
+
+import pytest
+from bridge_helpers import Procs, cli
+
+from bridge import dialect
+from bridge.hilcheck import signing_state
+from bridge.link import free_port
+
+CHECKS = ("heartbeat", "identity", "rate HIGHRES_IMU", "rate ODOMETRY", "rate ESC_STATUS",
+          "rate FT_SAMPLE", "latency", "packet loss", "FT stream", "signing", "shadow run")
+
+
+def _pty_pair() -> tuple[str, str, threading.Event]:
+    """Two linked serial devices: bytes written to one come out of the other (relay thread)."""
+    m1, s1 = pty.openpty()
+    m2, s2 = pty.openpty()
+    for fd in (s1, s2):
+        tty.setraw(fd)
+    stop = threading.Event()
+
+    def relay() -> None:
+        try:
+            while not stop.is_set():
+                r, _, _ = select.select([m1, m2], [], [], 0.05)
+                for fd in r:
+                    try:
+                        data = os.read(fd, 65536)
+                    except OSError:
+                        continue
+                    os.write(m2 if fd == m1 else m1, data)
+        finally:
+            for fd in (m1, m2, s1, s2):
+                os.close(fd)
+
+    threading.Thread(target=relay, daemon=True).start()
+    return os.ttyname(s1), os.ttyname(s2), stop
+
+
+def _rows(out: str) -> dict[str, tuple[str, str]]:
+    rows = {}
+    for name in CHECKS:
+        m = re.search(rf"^{re.escape(name)}\s+(PASS|FAIL)\s+(.*)$", out, re.M)
+        assert m is not None, (name, out)
+        rows[name] = (m.group(1), m.group(2))
+    return rows
+
+
+def _hil(procs: Procs, plant_extra: list[str], check_extra: list[str]) -> tuple[int, str]:
+    dev_plant, dev_check, stop = _pty_pair()
+    try:
+        procs.start(cli("plant", "--link", f"serial:{dev_plant}:921600", "--quiet",
+                        *plant_extra))
+        chk = procs.start(cli("hil-check", "--connect", f"serial:{dev_check}:921600",
+                              "--duration", "1.5", "--rate", "200", *check_extra))
+        out, _ = chk.communicate(timeout=60)
+    finally:
+        stop.set()
+    return chk.returncode, out
+
+
+@pytest.mark.slow
+def test_hil_check_passes_on_the_plant_over_a_pty(procs: Procs) -> None:
+    rc, out = _hil(procs, [], [])
+    rows = _rows(out)
+    assert rc == 0, out
+    assert all(r[0] == "PASS" for r in rows.values()), out
+    assert "HEXAROTOR, PX4" in rows["heartbeat"][1] and "disarmed" in rows["heartbeat"][1]
+    assert rows["identity"][1].startswith("sw 1.16.0")
+    for n in ("HIGHRES_IMU", "ODOMETRY", "ESC_STATUS", "FT_SAMPLE"):
+        hz = float(re.search(r"achieved ([\d.]+) Hz", rows[f"rate {n}"][1]).group(1))  # type: ignore[union-attr]
+        assert 180.0 <= hz <= 215.0, (n, hz)  # 200 Hz requested: achieved, not exceeded
+    assert rows["signing"][1].startswith("unsigned")
+    steps = re.search(r"(\d+)/(\d+) steps", rows["shadow run"][1])
+    assert steps is not None and int(steps.group(2)) == 300  # 1.5 s at 200 Hz
+    assert "hil-check: PASS (11/11 passed)" in out
+
+
+@pytest.mark.slow
+def test_hil_check_fails_the_missing_ft_stream_only(procs: Procs,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    # FT published on Zenoh only: the autopilot ACKs the FT_SAMPLE rate but never sends it
+    monkeypatch.setenv("THEX_ZENOH_PORT", str(free_port(1)))
+    rc, out = _hil(procs, ["--ft", "zenoh"], [])
+    rows = _rows(out)
+    assert rc == 1, out
+    failed = {n for n, r in rows.items() if r[0] == "FAIL"}
+    assert failed == {"rate FT_SAMPLE", "FT stream"}, out
+    assert "no FT_SAMPLE samples" in rows["FT stream"][1]
+    assert "hil-check: FAIL (9/11 passed; failed: rate FT_SAMPLE, FT stream)" in out
+
+
+def test_signing_state_reads_the_frame_header() -> None:
+    d = dialect.load()
+    tx, rx = d.MAVLink(None, 1, 1), d.MAVLink(None, 1, 1)
+    tx.signing.secret_key = bytes(range(32))
+    tx.signing.sign_outgoing = True
+    tx.signing.link_id = 0
+    tx.signing.timestamp = 1
+    hb = d.MAVLink_heartbeat_message(13, 12, 29, 0, 3, 3)
+    signed = rx.parse_buffer(hb.pack(tx))
+    tx.signing.sign_outgoing = False
+    unsigned = rx.parse_buffer(hb.pack(tx))
+    assert signed is not None and unsigned is not None
+    # the receiver has no key: the signature is not verified, but the header says signed
+    assert signed[0]._header.incompat_flags & 1 == 1 and not signed[0]._signed
+    assert unsigned[0]._header.incompat_flags & 1 == 0
+    assert signing_state(5, 0) == (True, "signed (5 frames)")
+    assert signing_state(0, 5)[0] and signing_state(0, 5)[1].startswith("unsigned")
+    assert signing_state(3, 2)[0] is False

@@ -1,0 +1,53 @@
+"""The shipped PX4 airframe is current and its CA_ROTORi_* reproduce the core's wrench map."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from bridge.px4 import airframe as A
+from bridge.px4 import zenoh_px4 as Z
+from thex_sitl.model.params import load_vehicle
+from thex_sitl.model.wrench import hover_omega2, wrench_map
+
+SHIPPED = A.OUT_DIR
+
+
+def _params_of(text: str) -> dict[str, float]:
+    return {m[1]: float(m[2]) for m in re.finditer(r"^param set-default (\w+) (\S+)$", text, re.M)}
+
+
+def test_shipped_files_are_current() -> None:
+    for name, text in A.generated_files().items():
+        assert (SHIPPED / name).read_text() == text, f"{name} is stale: python -m bridge.px4.airframe"
+
+
+def test_airframe_effectiveness_equals_core_wrench_map() -> None:
+    p = load_vehicle(A.VEHICLE_TOML)
+    prm = _params_of((SHIPPED / A.AIRFRAME_NAME).read_text())
+    assert (prm["CA_AIRFRAME"], prm["CA_ROTOR_COUNT"], prm["MAV_TYPE"]) == (0, 6, 13)
+    rotors = [{k: prm[f"CA_ROTOR{i}_{k}"] for k in ("PX", "PY", "PZ", "AX", "AY", "AZ", "CT",
+                                                     "KM")} for i in range(6)]
+    E = A.px4_effectiveness(rotors)  # PX4's formula on the file PX4 reads (6-digit rounding)
+    G = wrench_map(p) * p.omega_max_rad_s**2  # per unit u² (ω = u ω_max)
+    T = np.diag([1.0, -1.0, -1.0])
+    want = np.vstack([T @ G[3:], T @ G[:3]])  # PX4 rows: moment, then thrust, FRD
+    assert E == pytest.approx(want, rel=2e-5, abs=2e-5 * np.abs(want).max())
+    # hover: u_i = ω_i/ω_max gives thrust (0, 0, −m g) FRD and zero moment
+    u2 = hover_omega2(p) / p.omega_max_rad_s**2
+    wrench = E @ u2
+    assert wrench[3:] == pytest.approx([0.0, 0.0, -p.mass_kg * 9.81], abs=1e-3)
+    assert wrench[:3] == pytest.approx([0.0, 0.0, 0.0], abs=1e-3)
+    # KM sign: spin +1 (reaction torque along +thrust, i.e. a CW propeller) → KM < 0 in PX4
+    assert all((prm[f"CA_ROTOR{i}_KM"] < 0) == (p.spin[i] > 0) for i in range(6))
+    assert prm["MPC_THR_HOVER"] == pytest.approx(np.sqrt(u2).mean(), abs=0.006)
+
+
+def test_zenoh_config_files_match_the_bridge_keys() -> None:
+    sub = (SHIPPED / "sub.csv").read_text().split()
+    pub = (SHIPPED / "pub.csv").read_text().split()
+    assert sub == [f"rt/fmu/in/{t};{t}" for t in ("offboard_control_mode", "actuator_motors")]
+    assert sorted(pub) == sorted(f"{Z.KEY_OUT}{t};{t}" for t in Z.PUB_TOPICS)
+    assert (SHIPPED / "net.txt").read_text().strip() == "client;udp/127.0.0.1:7447"

@@ -1,0 +1,105 @@
+"""Closed-loop behaviour of both controllers on the three thesis tasks (in-process plant).
+
+Tolerances are what the shipped gains reach with ideal actuators and no noise (README,
+"Closed-loop results"); they are loose enough to survive small numerical changes and tight
+enough to catch a broken controller (a sign error diverges by metres).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from thex_sitl.sim.runner import RunResult, RunSpec, run
+
+pytestmark = pytest.mark.slow
+
+_CACHE: dict[tuple[str, str], RunResult] = {}
+
+
+def _run(task: str, level: str) -> RunResult:
+    key = (task, level)
+    if key not in _CACHE:
+        _CACHE[key] = run(RunSpec(task=task, level=level))
+    return _CACHE[key]
+
+
+@pytest.mark.parametrize("level", ["acc", "jerk"])
+def test_unconstrained_tracks_position_and_attitude(level: str) -> None:
+    m = _run("unconstrained", level).metrics
+    assert max(m.rms_x, m.rms_y, m.rms_z) < 1e-4  # m
+    assert max(m.rms_phi, m.rms_theta, m.rms_psi) < 1e-4  # rad
+    assert m.rms_wrench is None and m.contact_events == 0
+    assert m.solver_failures == 0
+
+
+@pytest.mark.parametrize("level", ["acc", "jerk"])
+@pytest.mark.parametrize("task", ["constrained", "push-and-slide"])
+def test_contact_tasks_converge_and_track_force(task: str, level: str) -> None:
+    res = _run(task, level)
+    m, log = res.metrics, res.log
+    assert m.solver_failures == 0
+    # x carries the 2 cm press-through offset of the approach reference while in contact.
+    assert m.rms_x < 0.03
+    assert max(m.rms_y, m.rms_z) < 3e-3
+    assert max(m.rms_phi, m.rms_theta) < 1e-3
+    # Yaw: sliding friction at the tip (unknown to the "normal" contact model) twists the vehicle.
+    assert m.rms_psi < 1e-2
+    assert m.rms_wrench is not None and m.rms_wrench < 1.2  # N, includes the impact transient
+    # Contact is made and, at the end, broken; the controller used its constrained formulation.
+    assert log.true_contact.any() and not log.true_contact[-1]
+    assert log.ctrl_contact.any()
+    # Steady pushing: true and measured normal force equal the reference (2.5 N).
+    hold = (log.wrench_ref_C[:, 0] > 2.5 - 1e-9) & log.ctrl_contact
+    assert hold.sum() > 500
+    f_true = log.wrench_true_C[hold, 0]
+    f_meas = log.wrench_meas_C[hold, 0]
+    np.testing.assert_allclose(f_true, 2.5, atol=0.05)
+    np.testing.assert_allclose(f_meas, f_true, atol=1e-9)  # no noise: FT reads the truth
+
+
+def test_push_and_slide_slides_along_the_wall_while_pushing() -> None:
+    log = _run("push-and-slide", "jerk").log
+    sliding = (log.p_ref_W[:, 1] > 0.05) & (log.p_ref_W[:, 1] < 0.45) & log.ctrl_contact
+    assert sliding.sum() > 1000
+    assert np.all(log.true_contact[sliding])  # never loses contact while sliding
+    assert np.abs(log.p_W[sliding, 1] - log.p_ref_W[sliding, 1]).max() < 5e-3
+    assert np.abs(log.wrench_true_C[sliding, 0] - log.wrench_ref_C[sliding, 0]).max() < 0.2
+
+
+@pytest.mark.parametrize("task", ["constrained", "push-and-slide"])
+def test_jerk_level_is_continuous_through_contact_and_acc_level_is_not(task: str) -> None:
+    """Thesis claim 5, same scenario for both levels: around contact making and breaking the
+    jerk level's command changes by at most a rotor-rate-limited step, the acceleration level's
+    jumps by an order of magnitude more."""
+    acc, jerk = _run(task, "acc").metrics, _run(task, "jerk").metrics
+    assert acc.contact_events >= 2 and jerk.contact_events >= 2
+    assert acc.contact_max_domega_rad_s is not None and jerk.contact_max_domega_rad_s is not None
+    # Rotor-rate limit per 1 ms step at hover speed: dF/dt 25 N/s -> dω = 25/(2 c_f ω) dt ≈ 1.3 rad/s.
+    assert jerk.max_domega_rad_s < 5.0
+    assert acc.contact_max_domega_rad_s > 20 * jerk.contact_max_domega_rad_s
+
+
+def test_same_seed_same_run_bit_for_bit_with_noise() -> None:
+    spec = RunSpec(task="constrained", level="jerk", noise="ft", model_error="M", seed=7,
+                   duration_s=5.0)
+    a, b = run(spec), run(spec)
+    np.testing.assert_array_equal(a.log.omega_cmd, b.log.omega_cmd)
+    c = run(RunSpec(task="constrained", level="jerk", noise="ft", model_error="M", seed=8,
+                    duration_s=5.0))
+    assert not np.array_equal(a.log.omega_cmd, c.log.omega_cmd)
+
+
+@pytest.mark.parametrize("solver", ["osqp", "quadprog"])
+def test_other_solvers_fly_the_same_run(solver: str) -> None:
+    base = run(RunSpec(task="constrained", level="jerk", duration_s=6.0))
+    other = run(RunSpec(task="constrained", level="jerk", duration_s=6.0, solver=solver))
+    assert other.metrics.solver_failures == 0
+    np.testing.assert_allclose(other.log.p_W, base.log.p_W, atol=1e-6)
+    np.testing.assert_allclose(other.log.wrench_true_C, base.log.wrench_true_C, atol=1e-4)
+
+
+def test_first_order_motors_still_fly_the_task() -> None:
+    m = run(RunSpec(task="push-and-slide", level="jerk", motors="first_order")).metrics
+    assert m.solver_failures == 0
+    assert max(m.rms_y, m.rms_z) < 0.01 and m.rms_wrench is not None and m.rms_wrench < 1.5
