@@ -33,8 +33,10 @@ def _run_options(p: argparse.ArgumentParser) -> None:
 
     _add_run_options(p)
     # environment defaults for the compose file
+    dur = _env("duration", "")
     p.set_defaults(task=_env("task", "push-and-slide"), level=_env("level", "jerk"),
-                   seed=int(_env("seed", 0)), noise=_env("noise", "none"))
+                   seed=int(_env("seed", 0)), noise=_env("noise", "none"),
+                   duration=float(dur) if dur else None)
 
 
 def cmd_plant(args: argparse.Namespace) -> int:

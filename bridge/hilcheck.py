@@ -117,11 +117,9 @@ class Probe:
         for attempt in range(retries):
             self.acks.pop(cmd, None)
             self.ep.send(self.d.MAVLink_command_long_message(*self.target, cmd, attempt, *p))
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                self.pump(0.01)
-                if cmd in self.acks:
-                    return self.acks[cmd]
+            ack = self.wait("COMMAND_ACK", timeout_s, lambda m: m.command == cmd)
+            if ack is not None:
+                return int(ack.result)
         return None
 
     def close(self) -> None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+
 import numpy as np
 
 from thex_sitl.model.params import VehicleParams, load_vehicle
@@ -40,8 +41,18 @@ def rotor_params(p: VehicleParams) -> list[dict[str, float]]:
     for i in range(6):
         P = T_FRD @ pos[i]
         A = T_FRD @ axes[i]
-        out.append({"PX": P[0], "PY": P[1], "PZ": P[2], "AX": A[0], "AY": A[1], "AZ": A[2],
-                    "CT": ct, "KM": -float(p.spin[i]) * p.c_tau / p.c_f})
+        out.append(
+            {
+                "PX": P[0],
+                "PY": P[1],
+                "PZ": P[2],
+                "AX": A[0],
+                "AY": A[1],
+                "AZ": A[2],
+                "CT": ct,
+                "KM": -float(p.spin[i]) * p.c_tau / p.c_f,
+            }
+        )
     return out
 
 

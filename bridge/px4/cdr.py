@@ -24,9 +24,17 @@ HEADER = b"\x00\x01\x00\x00"  # CDR_LE encapsulation, options 0
 
 # type name -> (struct code, size in bytes)
 _TYPES: dict[str, tuple[str, int]] = {
-    "bool": ("?", 1), "uint8": ("B", 1), "int8": ("b", 1), "uint16": ("H", 2), "int16": ("h", 2),
-    "uint32": ("I", 4), "int32": ("i", 4), "float32": ("f", 4), "uint64": ("Q", 8),
-    "int64": ("q", 8), "float64": ("d", 8),
+    "bool": ("?", 1),
+    "uint8": ("B", 1),
+    "int8": ("b", 1),
+    "uint16": ("H", 2),
+    "int16": ("h", 2),
+    "uint32": ("I", 4),
+    "int32": ("i", 4),
+    "float32": ("f", 4),
+    "uint64": ("Q", 8),
+    "int64": ("q", 8),
+    "float64": ("d", 8),
 }
 
 
@@ -100,7 +108,7 @@ class MsgLayout:
         i = 0
         for f in self.fields:
             if f.count > 1:
-                out[f.name] = flat[i:i + f.count]
+                out[f.name] = flat[i : i + f.count]
                 i += f.count
             else:
                 out[f.name] = flat[i]
@@ -113,34 +121,69 @@ def _msg(topic: str, *spec: tuple[str, str] | tuple[str, str, int]) -> MsgLayout
 
 
 OFFBOARD_CONTROL_MODE = _msg(
-    "offboard_control_mode", ("timestamp", "uint64"), ("position", "bool"), ("velocity", "bool"),
-    ("acceleration", "bool"), ("attitude", "bool"), ("body_rate", "bool"),
-    ("thrust_and_torque", "bool"), ("direct_actuator", "bool"))
+    "offboard_control_mode",
+    ("timestamp", "uint64"),
+    ("position", "bool"),
+    ("velocity", "bool"),
+    ("acceleration", "bool"),
+    ("attitude", "bool"),
+    ("body_rate", "bool"),
+    ("thrust_and_torque", "bool"),
+    ("direct_actuator", "bool"),
+)
 
 ACTUATOR_MOTORS = _msg(
-    "actuator_motors", ("timestamp", "uint64"), ("timestamp_sample", "uint64"),
-    ("reversible_flags", "uint16"), ("control", "float32", 12))
+    "actuator_motors",
+    ("timestamp", "uint64"),
+    ("timestamp_sample", "uint64"),
+    ("reversible_flags", "uint16"),
+    ("control", "float32", 12),
+)
 
 VEHICLE_ODOMETRY = _msg(
-    "vehicle_odometry", ("timestamp", "uint64"), ("timestamp_sample", "uint64"),
-    ("pose_frame", "uint8"), ("position", "float32", 3), ("q", "float32", 4),
-    ("velocity_frame", "uint8"), ("velocity", "float32", 3), ("angular_velocity", "float32", 3),
-    ("position_variance", "float32", 3), ("orientation_variance", "float32", 3),
-    ("velocity_variance", "float32", 3), ("reset_counter", "uint8"), ("quality", "int8"))
+    "vehicle_odometry",
+    ("timestamp", "uint64"),
+    ("timestamp_sample", "uint64"),
+    ("pose_frame", "uint8"),
+    ("position", "float32", 3),
+    ("q", "float32", 4),
+    ("velocity_frame", "uint8"),
+    ("velocity", "float32", 3),
+    ("angular_velocity", "float32", 3),
+    ("position_variance", "float32", 3),
+    ("orientation_variance", "float32", 3),
+    ("velocity_variance", "float32", 3),
+    ("reset_counter", "uint8"),
+    ("quality", "int8"),
+)
 
 SENSOR_COMBINED = _msg(
-    "sensor_combined", ("timestamp", "uint64"), ("gyro_rad", "float32", 3),
-    ("gyro_integral_dt", "uint32"), ("accelerometer_timestamp_relative", "int32"),
-    ("accelerometer_m_s2", "float32", 3), ("accelerometer_integral_dt", "uint32"),
-    ("accelerometer_clipping", "uint8"), ("gyro_clipping", "uint8"),
-    ("accel_calibration_count", "uint8"), ("gyro_calibration_count", "uint8"))
+    "sensor_combined",
+    ("timestamp", "uint64"),
+    ("gyro_rad", "float32", 3),
+    ("gyro_integral_dt", "uint32"),
+    ("accelerometer_timestamp_relative", "int32"),
+    ("accelerometer_m_s2", "float32", 3),
+    ("accelerometer_integral_dt", "uint32"),
+    ("accelerometer_clipping", "uint8"),
+    ("gyro_clipping", "uint8"),
+    ("accel_calibration_count", "uint8"),
+    ("gyro_calibration_count", "uint8"),
+)
 
 VEHICLE_ATTITUDE = _msg(
-    "vehicle_attitude", ("timestamp", "uint64"), ("timestamp_sample", "uint64"),
-    ("q", "float32", 4), ("delta_q_reset", "float32", 4), ("quat_reset_counter", "uint8"))
+    "vehicle_attitude",
+    ("timestamp", "uint64"),
+    ("timestamp_sample", "uint64"),
+    ("q", "float32", 4),
+    ("delta_q_reset", "float32", 4),
+    ("quat_reset_counter", "uint8"),
+)
 
-LAYOUTS = {m.topic: m for m in (OFFBOARD_CONTROL_MODE, ACTUATOR_MOTORS, VEHICLE_ODOMETRY,
-                                 SENSOR_COMBINED, VEHICLE_ATTITUDE)}
+LAYOUTS = {
+    m.topic: m
+    for m in (OFFBOARD_CONTROL_MODE, ACTUATOR_MOTORS, VEHICLE_ODOMETRY, SENSOR_COMBINED, VEHICLE_ATTITUDE)
+}
 
 # vehicle_odometry frame enums (msg/versioned/VehicleOdometry.msg)
 POSE_FRAME_NED, POSE_FRAME_FRD = 1, 2

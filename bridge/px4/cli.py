@@ -23,61 +23,117 @@ def cmd_px4_sim(args: argparse.Namespace) -> int:
     from bridge.px4.simulator import Px4SimOptions, main
 
     opts = Px4SimOptions(
-        host=args.host, port=args.port, instance=args.instance, home=_floats(args.home, 3),  # type: ignore[arg-type]
+        host=args.host,
+        port=args.port,
+        instance=args.instance,
+        home=_floats(args.home, 3),  # type: ignore[arg-type]
         mag_ned_gauss=_floats(args.mag_ned, 3),  # type: ignore[arg-type]
-        rate_hz=args.rate, boot_period_s=args.boot_period, ft=args.ft,
-        zenoh_config=args.zenoh_config, zenoh_key=args.zenoh_key, ft_link=args.ft_link,
-        max_steps=args.max_steps, exit_on_disconnect=not args.keep_listening, quiet=args.quiet)
+        rate_hz=args.rate,
+        boot_period_s=args.boot_period,
+        ft=args.ft,
+        zenoh_config=args.zenoh_config,
+        zenoh_key=args.zenoh_key,
+        ft_link=args.ft_link,
+        max_steps=args.max_steps,
+        exit_on_disconnect=not args.keep_listening,
+        quiet=args.quiet,
+    )
     return main(_spec(args), opts)
 
 
 def add_px4_commands(sub: Any) -> None:
     from bridge.cli import _run_options, _zenoh_opts
 
-    p = sub.add_parser("px4-sim", help="the simulated hexarotor as PX4's simulator "
-                                       "(simulator_mavlink over TCP 4560, lockstep)")
+    p = sub.add_parser(
+        "px4-sim",
+        help="the simulated hexarotor as PX4's simulator (simulator_mavlink over TCP 4560, lockstep)",
+    )
     _run_options(p)
-    p.add_argument("--host", default=_env("px4_sim_host", "127.0.0.1"),
-                   help="address to listen on (0.0.0.0 for a PX4 on another host)")
-    p.add_argument("--port", type=int, default=int(_env("px4_sim_port", 4560)),
-                   help="base TCP port (PX4 connects to 4560 + instance)")
+    p.add_argument(
+        "--host",
+        default=_env("px4_sim_host", "127.0.0.1"),
+        help="address to listen on (0.0.0.0 for a PX4 on another host)",
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        default=int(_env("px4_sim_port", 4560)),
+        help="base TCP port (PX4 connects to 4560 + instance)",
+    )
     p.add_argument("--instance", type=int, default=int(_env("px4_instance", 0)))
-    p.add_argument("--home", default="47.397742,8.545594,488.0",
-                   help="home lat,lon (deg), alt (m AMSL): the origin of W")
-    p.add_argument("--mag-ned", default="0.2144,0.0109,0.4305",
-                   help="earth magnetic field N,E,D in gauss (match the home's WMM values)")
-    p.add_argument("--rate", type=float, default=None,
-                   help="simulation / HIL_SENSOR rate in Hz (default: the task's control rate)")
-    p.add_argument("--boot-period", type=float, default=None,
-                   help="wall seconds between HIL_SENSOR before PX4's first actuator message "
-                        "(default: one simulation period, i.e. real time)")
-    p.add_argument("--ft", choices=("zenoh", "none"), default=_env("ft", "zenoh"),
-                   help="publish FT samples on Zenoh (rt/thex/ft/wrench)")
+    p.add_argument(
+        "--home", default="47.397742,8.545594,488.0", help="home lat,lon (deg), alt (m AMSL): the origin of W"
+    )
+    p.add_argument(
+        "--mag-ned",
+        default="0.2144,0.0109,0.4305",
+        help="earth magnetic field N,E,D in gauss (match the home's WMM values)",
+    )
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help="simulation / HIL_SENSOR rate in Hz (default: the task's control rate)",
+    )
+    p.add_argument(
+        "--boot-period",
+        type=float,
+        default=None,
+        help="wall seconds between HIL_SENSOR before PX4's first actuator message "
+        "(default: one simulation period, i.e. real time)",
+    )
+    p.add_argument(
+        "--ft",
+        choices=("zenoh", "none"),
+        default=_env("ft", "zenoh"),
+        help="publish FT samples on Zenoh (rt/thex/ft/wrench)",
+    )
     _zenoh_opts(p)
-    p.add_argument("--ft-link", default=None,
-                   help="optional MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH (e.g. udpout:...)")
+    p.add_argument(
+        "--ft-link",
+        default=None,
+        help="optional MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH (e.g. udpout:...)",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
-    p.add_argument("--keep-listening", action="store_true",
-                   help="accept a new PX4 connection after a disconnect instead of exiting")
+    p.add_argument(
+        "--keep-listening",
+        action="store_true",
+        help="accept a new PX4 connection after a disconnect instead of exiting",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_px4_sim)
 
 
 def add_controller_px4_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--commands", choices=("mavlink", "px4-zenoh"),
-                   default=_env("commands", "mavlink"),
-                   help="px4-zenoh: offboard_control_mode{direct_actuator} + actuator_motors "
-                        "(u = ω/ω_max) over PX4's Zenoh bridge; arming and mode stay on MAVLink")
-    p.add_argument("--telemetry", choices=("mavlink", "px4-zenoh"),
-                   default=_env("telemetry", "mavlink"),
-                   help="px4-zenoh: sensor_combined, vehicle_odometry, vehicle_attitude from "
-                        "PX4's Zenoh bridge")
-    p.add_argument("--px4-locator", default=_env("px4_locator", None),
-                   help="Zenoh locator this side listens on for PX4 (default udp/127.0.0.1:7447)")
-    p.add_argument("--px4-xcdr1", action="store_true",
-                   help="8-byte fields aligned to 8 (later upstream PX4) instead of 4 (2025-07)")
+    p.add_argument(
+        "--commands",
+        choices=("mavlink", "px4-zenoh"),
+        default=_env("commands", "mavlink"),
+        help="px4-zenoh: offboard_control_mode{direct_actuator} + actuator_motors "
+        "(u = ω/ω_max) over PX4's Zenoh bridge; arming and mode stay on MAVLink",
+    )
+    p.add_argument(
+        "--telemetry",
+        choices=("mavlink", "px4-zenoh"),
+        default=_env("telemetry", "mavlink"),
+        help="px4-zenoh: sensor_combined, vehicle_odometry, vehicle_attitude from PX4's Zenoh bridge",
+    )
+    p.add_argument(
+        "--px4-locator",
+        default=_env("px4_locator", None),
+        help="Zenoh locator this side listens on for PX4 (default udp/127.0.0.1:7447)",
+    )
+    p.add_argument(
+        "--px4-xcdr1",
+        action="store_true",
+        help="8-byte fields aligned to 8 (later upstream PX4) instead of 4 (2025-07)",
+    )
 
 
 def controller_px4_options(args: argparse.Namespace) -> dict[str, Any]:
-    return {"commands": args.commands, "telemetry": args.telemetry,
-            "px4_locator": args.px4_locator, "px4_xcdr1": args.px4_xcdr1}
+    return {
+        "commands": args.commands,
+        "telemetry": args.telemetry,
+        "px4_locator": args.px4_locator,
+        "px4_xcdr1": args.px4_xcdr1,
+    }

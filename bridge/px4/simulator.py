@@ -121,8 +121,13 @@ class SimStats:
 
 
 class Px4Simulator:
-    def __init__(self, spec: RunSpec, opts: Px4SimOptions, params: VehicleParams | None = None,
-                 task: Task | None = None) -> None:
+    def __init__(
+        self,
+        spec: RunSpec,
+        opts: Px4SimOptions,
+        params: VehicleParams | None = None,
+        task: Task | None = None,
+    ) -> None:
         self.opts = opts
         task = task or load_task(spec.task)
         if opts.rate_hz is not None:
@@ -135,9 +140,14 @@ class Px4Simulator:
         self.k = 0  # simulation time = k dt
         self.ep = Endpoint(f"tcpin:{opts.host}:{opts.port + opts.instance}", 1, 1)
         self.d = self.ep.d
-        self.periods = {name: max(1, round(1.0 / (hz * self.dt))) for name, hz in
-                        (("mag", opts.mag_rate_hz), ("baro", opts.baro_rate_hz),
-                         ("gps", opts.gps_rate_hz))}
+        self.periods = {
+            name: max(1, round(1.0 / (hz * self.dt)))
+            for name, hz in (
+                ("mag", opts.mag_rate_hz),
+                ("baro", opts.baro_rate_hz),
+                ("gps", opts.gps_rate_hz),
+            )
+        }
         self.state_period: int | None = None  # HIL_STATE_QUATERNION, steps (set by PX4)
         self.boot_period_s = self.dt if opts.boot_period_s is None else opts.boot_period_s
         self.stats = SimStats()
@@ -186,15 +196,48 @@ class Px4Simulator:
         if k % self.periods["baro"] == 0:
             fields |= BARO_BITS
             press, p_alt, temp = isa_pressure_hpa(alt), alt, isa_temperature_c(alt)
-        out = [d.MAVLink_hil_sensor_message(t, a[0], a[1], a[2], w[0], w[1], w[2], mag[0],
-                                            mag[1], mag[2], press, 0.0, p_alt, temp, fields, 0)]
+        out = [
+            d.MAVLink_hil_sensor_message(
+                t,
+                a[0],
+                a[1],
+                a[2],
+                w[0],
+                w[1],
+                w[2],
+                mag[0],
+                mag[1],
+                mag[2],
+                press,
+                0.0,
+                p_alt,
+                temp,
+                fields,
+                0,
+            )
+        ]
         if k % self.periods["gps"] == 0:
             vn, ve, vd = C.w_to_ned(meas.v_W)
-            cog = int(round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100)) % 36000
-            out.append(d.MAVLink_hil_gps_message(
-                t, 3, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1e3)), 30, 40,
-                int(round(math.hypot(vn, ve) * 100)), int(round(vn * 100)), int(round(ve * 100)),
-                int(round(vd * 100)), cog, 10, 0, 0))
+            cog = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100) % 36000
+            out.append(
+                d.MAVLink_hil_gps_message(
+                    t,
+                    3,
+                    round(lat * 1e7),
+                    round(lon * 1e7),
+                    round(alt * 1e3),
+                    30,
+                    40,
+                    round(math.hypot(vn, ve) * 100),
+                    round(vn * 100),
+                    round(ve * 100),
+                    round(vd * 100),
+                    cog,
+                    10,
+                    0,
+                    0,
+                )
+            )
         if self.state_period is not None and k % self.state_period == 0:
             out.append(self.state_message(t))
         return out
@@ -208,11 +251,25 @@ class Px4Simulator:
         a_W, _ = self.sim.plant.accelerations()
         R = _rot(st.q_WB)
         f_B = C.flu_to_frd(R.T @ (np.asarray(a_W) - np.array([0.0, 0.0, -9.81])))
-        i16 = lambda x: max(-32768, min(32767, int(round(x))))  # noqa: E731
+        i16 = lambda x: max(-32768, min(32767, round(x)))  # noqa: E731
         return self.d.MAVLink_hil_state_quaternion_message(
-            t, list(q), w[0], w[1], w[2], int(round(lat * 1e7)), int(round(lon * 1e7)),
-            int(round(alt * 1e3)), i16(v[0] * 100), i16(v[1] * 100), i16(v[2] * 100), 0, 0,
-            i16(f_B[0] / G0 * 1000), i16(f_B[1] / G0 * 1000), i16(f_B[2] / G0 * 1000))
+            t,
+            list(q),
+            w[0],
+            w[1],
+            w[2],
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round(alt * 1e3),
+            i16(v[0] * 100),
+            i16(v[1] * 100),
+            i16(v[2] * 100),
+            0,
+            0,
+            i16(f_B[0] / G0 * 1000),
+            i16(f_B[1] / G0 * 1000),
+            i16(f_B[2] / G0 * 1000),
+        )
 
     def send_sensors(self) -> None:
         self.ep.send_many(self.sensor_messages())
@@ -223,9 +280,19 @@ class Px4Simulator:
             self.zpub.publish(self.t_usec * 1e-6, meas.ft_S)
         if self.ft_ep is not None:
             tr = self.sim.truth()
-            msgs = [C.truth_message(self.d, self.t_usec, tr.p_W, tr.v_W, tr.q_WB,
-                                    self.sim.plant.state.w_B, tr.omega_rad_s, tr.wrench_C,
-                                    tr.in_contact)]
+            msgs = [
+                C.truth_message(
+                    self.d,
+                    self.t_usec,
+                    tr.p_W,
+                    tr.v_W,
+                    tr.q_WB,
+                    self.sim.plant.state.w_B,
+                    tr.omega_rad_s,
+                    tr.wrench_C,
+                    tr.in_contact,
+                )
+            ]
             if meas.ft_S is not None:
                 msgs.append(C.ft_message(self.d, meas.ft_S, self.t_usec))
             self.ft_ep.send_many(msgs)
@@ -244,8 +311,10 @@ class Px4Simulator:
         t = msg.get_type()
         if not self.started and t in ("HEARTBEAT", "COMMAND_LONG"):
             self.started = True
-            self.log(f"PX4 connected (first message {t}); streaming HIL_SENSOR at "
-                     f"{1.0 / self.dt:.0f} Hz simulation rate")
+            self.log(
+                f"PX4 connected (first message {t}); streaming HIL_SENSOR at "
+                f"{1.0 / self.dt:.0f} Hz simulation rate"
+            )
         if t == "COMMAND_LONG" and int(msg.command) == 511:
             if int(msg.param1) == MSG_HIL_STATE_QUATERNION:
                 iv = float(msg.param2)
@@ -273,8 +342,10 @@ class Px4Simulator:
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> int:
-        self.log(f"listening on tcp {self.opts.host}:{self.opts.port + self.opts.instance} "
-                 f"(dt {self.dt * 1e3:g} ms)")
+        self.log(
+            f"listening on tcp {self.opts.host}:{self.opts.port + self.opts.instance} "
+            f"(dt {self.dt * 1e3:g} ms)"
+        )
         self.t_next = 0.0
         was_connected = False
         while self.running:
@@ -316,8 +387,10 @@ class Px4Simulator:
 
     def close(self) -> None:
         st = self.stats
-        self.log(f"stopped at t = {self.t_usec * 1e-6:.3f} s: {st.sensors_sent} HIL_SENSOR, "
-                 f"{st.actuators_received} HIL_ACTUATOR_CONTROLS, {st.steps} plant steps")
+        self.log(
+            f"stopped at t = {self.t_usec * 1e-6:.3f} s: {st.sensors_sent} HIL_SENSOR, "
+            f"{st.actuators_received} HIL_ACTUATOR_CONTROLS, {st.steps} plant steps"
+        )
         self.ep.close()
         if self.ft_ep is not None:
             self.ft_ep.close()

@@ -50,8 +50,7 @@ def session_config(locator: str = DEFAULT_LOCATOR, role: str = "listen") -> Any:
 
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
-    cfg.insert_json5("listen/endpoints" if role == "listen" else "connect/endpoints",
-                     f'["{locator}"]')
+    cfg.insert_json5("listen/endpoints" if role == "listen" else "connect/endpoints", f'["{locator}"]')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
     return cfg
@@ -82,15 +81,15 @@ def omega_from_controls(control: Any, omega_min_rad_s: float, omega_max_rad_s: f
 
 
 def encode_offboard_mode(t_usec: int, xcdr1: bool = False) -> bytes:
-    return cdr.OFFBOARD_CONTROL_MODE.with_rule(xcdr1).encode(
-        {"timestamp": t_usec, "direct_actuator": True})
+    return cdr.OFFBOARD_CONTROL_MODE.with_rule(xcdr1).encode({"timestamp": t_usec, "direct_actuator": True})
 
 
-def encode_actuator_motors(t_usec: int, t_sample_usec: int, control: list[float],
-                           xcdr1: bool = False) -> bytes:
+def encode_actuator_motors(
+    t_usec: int, t_sample_usec: int, control: list[float], xcdr1: bool = False
+) -> bytes:
     return cdr.ACTUATOR_MOTORS.with_rule(xcdr1).encode(
-        {"timestamp": t_usec, "timestamp_sample": t_sample_usec, "reversible_flags": 0,
-         "control": control})
+        {"timestamp": t_usec, "timestamp_sample": t_sample_usec, "reversible_flags": 0, "control": control}
+    )
 
 
 @dataclass(frozen=True)
@@ -120,14 +119,18 @@ def decode_odometry(buf: bytes, xcdr1: bool = False) -> OdomSample:
         v = C._rotate(q_ned, v)
     elif m["velocity_frame"] not in (cdr.VELOCITY_FRAME_NED, cdr.VELOCITY_FRAME_FRD):
         raise ValueError(f"vehicle_odometry: unsupported velocity_frame {m['velocity_frame']}")
-    return OdomSample(int(m["timestamp_sample"] or m["timestamp"]), C.ned_to_w(m["position"]),
-                      C.ned_to_w(v), C.q_ned_frd_to_wb(q_ned), C.frd_to_flu(m["angular_velocity"]))
+    return OdomSample(
+        int(m["timestamp_sample"] or m["timestamp"]),
+        C.ned_to_w(m["position"]),
+        C.ned_to_w(v),
+        C.q_ned_frd_to_wb(q_ned),
+        C.frd_to_flu(m["angular_velocity"]),
+    )
 
 
 def decode_sensor_combined(buf: bytes, xcdr1: bool = False) -> ImuSample:
     m = cdr.SENSOR_COMBINED.with_rule(xcdr1).decode(buf)
-    return ImuSample(int(m["timestamp"]), C.frd_to_flu(m["accelerometer_m_s2"]),
-                     C.frd_to_flu(m["gyro_rad"]))
+    return ImuSample(int(m["timestamp"]), C.frd_to_flu(m["accelerometer_m_s2"]), C.frd_to_flu(m["gyro_rad"]))
 
 
 def decode_attitude(buf: bytes, xcdr1: bool = False) -> tuple[int, tuple[float, ...]]:
@@ -136,34 +139,59 @@ def decode_attitude(buf: bytes, xcdr1: bool = False) -> tuple[int, tuple[float, 
 
 
 # encoders of PX4's outputs (what a PX4 publishes; used by stand-ins and fixtures)
-def encode_odometry(t_usec: int, p_W: Any, v_W: Any, q_WB: Any, w_B: Any,
-                    velocity_frame: int = cdr.VELOCITY_FRAME_NED, xcdr1: bool = False) -> bytes:
+def encode_odometry(
+    t_usec: int,
+    p_W: Any,
+    v_W: Any,
+    q_WB: Any,
+    w_B: Any,
+    velocity_frame: int = cdr.VELOCITY_FRAME_NED,
+    xcdr1: bool = False,
+) -> bytes:
     q = C.q_wb_to_ned_frd(q_WB)
     v = C.w_to_ned(v_W)
     if velocity_frame == cdr.VELOCITY_FRAME_BODY_FRD:
         v = C._rotate_inv(q, v)
     nan3 = [math.nan] * 3
-    return cdr.VEHICLE_ODOMETRY.with_rule(xcdr1).encode({
-        "timestamp": t_usec, "timestamp_sample": t_usec, "pose_frame": cdr.POSE_FRAME_NED,
-        "position": C.w_to_ned(p_W), "q": q, "velocity_frame": velocity_frame, "velocity": v,
-        "angular_velocity": C.flu_to_frd(w_B), "position_variance": nan3,
-        "orientation_variance": nan3, "velocity_variance": nan3})
+    return cdr.VEHICLE_ODOMETRY.with_rule(xcdr1).encode(
+        {
+            "timestamp": t_usec,
+            "timestamp_sample": t_usec,
+            "pose_frame": cdr.POSE_FRAME_NED,
+            "position": C.w_to_ned(p_W),
+            "q": q,
+            "velocity_frame": velocity_frame,
+            "velocity": v,
+            "angular_velocity": C.flu_to_frd(w_B),
+            "position_variance": nan3,
+            "orientation_variance": nan3,
+            "velocity_variance": nan3,
+        }
+    )
 
 
-def encode_sensor_combined(t_usec: int, accel_B: Any, gyro_B: Any, dt_usec: int = 4000,
-                           xcdr1: bool = False) -> bytes:
-    return cdr.SENSOR_COMBINED.with_rule(xcdr1).encode({
-        "timestamp": t_usec, "gyro_rad": C.flu_to_frd(gyro_B), "gyro_integral_dt": dt_usec,
-        "accelerometer_timestamp_relative": 0, "accelerometer_m_s2": C.flu_to_frd(accel_B),
-        "accelerometer_integral_dt": dt_usec})
+def encode_sensor_combined(
+    t_usec: int, accel_B: Any, gyro_B: Any, dt_usec: int = 4000, xcdr1: bool = False
+) -> bytes:
+    return cdr.SENSOR_COMBINED.with_rule(xcdr1).encode(
+        {
+            "timestamp": t_usec,
+            "gyro_rad": C.flu_to_frd(gyro_B),
+            "gyro_integral_dt": dt_usec,
+            "accelerometer_timestamp_relative": 0,
+            "accelerometer_m_s2": C.flu_to_frd(accel_B),
+            "accelerometer_integral_dt": dt_usec,
+        }
+    )
 
 
 # ---------------------------------------------------------------- controller-side endpoints
 class Px4MotorSink:
     """Publishes offboard_control_mode{direct_actuator} + actuator_motors per command."""
 
-    def __init__(self, session: Any, omega_max_rad_s: float, key_prefix: str = KEY_IN,
-                 xcdr1: bool = False) -> None:
+    def __init__(
+        self, session: Any, omega_max_rad_s: float, key_prefix: str = KEY_IN, xcdr1: bool = False
+    ) -> None:
         self.omega_max = float(omega_max_rad_s)
         self.xcdr1 = xcdr1
         self.pub_mode = session.declare_publisher(key_prefix + "offboard_control_mode")
@@ -189,10 +217,15 @@ class Px4TelemetrySource:
         self.queue: queue.Queue[tuple[str, Any]] = queue.Queue()
         self.errors = 0
         self._lock = threading.Lock()
-        decoders = {"sensor_combined": decode_sensor_combined,
-                    "vehicle_odometry": decode_odometry, "vehicle_attitude": decode_attitude}
-        self.subs = [session.declare_subscriber(key_prefix + topic, self._handler(topic, dec, xcdr1))
-                     for topic, dec in decoders.items()]
+        decoders = {
+            "sensor_combined": decode_sensor_combined,
+            "vehicle_odometry": decode_odometry,
+            "vehicle_attitude": decode_attitude,
+        }
+        self.subs = [
+            session.declare_subscriber(key_prefix + topic, self._handler(topic, dec, xcdr1))
+            for topic, dec in decoders.items()
+        ]
 
     def _handler(self, topic: str, dec: Any, xcdr1: bool) -> Any:
         def on_sample(sample: Any) -> None:
@@ -201,6 +234,7 @@ class Px4TelemetrySource:
             except ValueError:
                 with self._lock:
                     self.errors += 1
+
         return on_sample
 
     def close(self) -> None:
@@ -219,9 +253,16 @@ class Px4Io:
 
     MAVLINK_REPLACED = frozenset({"HIGHRES_IMU", "ODOMETRY", "ESC_STATUS"})
 
-    def __init__(self, omega_max_rad_s: float, omega_hover_rad_s: Any, commands: bool,
-                 telemetry: bool, locator: str = DEFAULT_LOCATOR, xcdr1: bool = False,
-                 session: Any = None) -> None:
+    def __init__(
+        self,
+        omega_max_rad_s: float,
+        omega_hover_rad_s: Any,
+        commands: bool,
+        telemetry: bool,
+        locator: str = DEFAULT_LOCATOR,
+        xcdr1: bool = False,
+        session: Any = None,
+    ) -> None:
         self.own_session = session is None
         self.session = open_session(locator, "listen") if session is None else session
         self.sink = Px4MotorSink(self.session, omega_max_rad_s, xcdr1=xcdr1) if commands else None
@@ -233,9 +274,14 @@ class Px4Io:
     def for_controller(cls, params: Any, opts: Any) -> Px4Io:
         from thex_sitl.model.wrench import hover_omega2
 
-        return cls(float(params.omega_max_rad_s), np.sqrt(hover_omega2(params)),
-                   opts.commands == "px4-zenoh", opts.telemetry == "px4-zenoh",
-                   opts.px4_locator or DEFAULT_LOCATOR, opts.px4_xcdr1)
+        return cls(
+            float(params.omega_max_rad_s),
+            np.sqrt(hover_omega2(params)),
+            opts.commands == "px4-zenoh",
+            opts.telemetry == "px4-zenoh",
+            opts.px4_locator or DEFAULT_LOCATOR,
+            opts.px4_xcdr1,
+        )
 
     def send(self, omega_rad_s: Any, t_usec: int) -> bool:
         self.omega_last = [float(w) for w in omega_rad_s]

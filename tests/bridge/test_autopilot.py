@@ -200,8 +200,9 @@ def test_realtime_clock_follows_the_wall_clock_holding_the_last_setpoint(gcs: Pr
     steps = np.diff(t_us)
     assert len(t_us) > 100 and np.all(steps[1:] == 4000)
     assert (t_us[-1] - t_us[0]) * 1e-6 == pytest.approx(wall, rel=0.15, abs=0.02)
-    hb = _hb(gcs, lambda m: True)
-    assert hb is not None and hb.custom_mode == MODE_OFFBOARD  # type: ignore[attr-defined]
+    # still in offboard during the window (no failsafe yet: the last setpoint is held)
+    assert not any("Failsafe" in m.text for _, m in gcs.records["STATUSTEXT"])
+    assert all(m.custom_mode == MODE_OFFBOARD for _, m in gcs.records["HEARTBEAT"])
     gcs.command(400, 0)
 
 

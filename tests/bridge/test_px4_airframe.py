@@ -28,8 +28,10 @@ def test_airframe_effectiveness_equals_core_wrench_map() -> None:
     p = load_vehicle(A.VEHICLE_TOML)
     prm = _params_of((SHIPPED / A.AIRFRAME_NAME).read_text())
     assert (prm["CA_AIRFRAME"], prm["CA_ROTOR_COUNT"], prm["MAV_TYPE"]) == (0, 6, 13)
-    rotors = [{k: prm[f"CA_ROTOR{i}_{k}"] for k in ("PX", "PY", "PZ", "AX", "AY", "AZ", "CT",
-                                                     "KM")} for i in range(6)]
+    rotors = [
+        {k: prm[f"CA_ROTOR{i}_{k}"] for k in ("PX", "PY", "PZ", "AX", "AY", "AZ", "CT", "KM")}
+        for i in range(6)
+    ]
     E = A.px4_effectiveness(rotors)  # PX4's formula on the file PX4 reads (6-digit rounding)
     G = wrench_map(p) * p.omega_max_rad_s**2  # per unit u² (ω = u ω_max)
     T = np.diag([1.0, -1.0, -1.0])

@@ -38,7 +38,7 @@ def test_shipped_vehicle_loads_with_si_units():
 def test_bad_values_name_file_and_key(section, key, value, message):
     doc = _doc()
     doc[section][key] = value
-    with pytest.raises(ParameterError, match="vehicle.toml") as exc:
+    with pytest.raises(ParameterError, match=r"vehicle\.toml") as exc:
         parse_vehicle(doc, source="vehicle.toml")
     assert message in str(exc.value)
 

@@ -2,8 +2,19 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from thex_sitl.model.so3 import (expm_so3, hat, log_so3, quat_derivative, quat_mul, quat_to_rot,
-                                 rot_to_quat, rot_to_rpy, rpy_to_rot, vee, vmap)
+from thex_sitl.model.so3 import (
+    expm_so3,
+    hat,
+    log_so3,
+    quat_derivative,
+    quat_mul,
+    quat_to_rot,
+    rot_to_quat,
+    rot_to_rpy,
+    rpy_to_rot,
+    vee,
+    vmap,
+)
 
 vec3 = st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3).map(np.array)
 
@@ -46,7 +57,8 @@ def test_quaternion_derivative_matches_rdot_equals_r_hat_w():
     q /= np.linalg.norm(q)
     w = rng.normal(size=3)
     h = 1e-6
-    Rdot_fd = (quat_to_rot(q + h * quat_derivative(q, w)) - quat_to_rot(q - h * quat_derivative(q, w))) / (2 * h)
+    qd = quat_derivative(q, w)
+    Rdot_fd = (quat_to_rot(q + h * qd) - quat_to_rot(q - h * qd)) / (2 * h)
     np.testing.assert_allclose(Rdot_fd, quat_to_rot(q) @ hat(w), atol=1e-8)
 
 

@@ -2,8 +2,16 @@ import numpy as np
 
 from thex_sitl.model.params import default_vehicle
 from thex_sitl.model.so3 import expm_so3, hat
-from thex_sitl.model.wrench import (G_v, G_v_dot, coriolis_wrench, coriolis_wrench_dot,
-                                    gravity_wrench, hover_omega2, rotor_geometry, wrench_map)
+from thex_sitl.model.wrench import (
+    G_v,
+    G_v_dot,
+    coriolis_wrench,
+    coriolis_wrench_dot,
+    gravity_wrench,
+    hover_omega2,
+    rotor_geometry,
+    wrench_map,
+)
 
 P = default_vehicle()
 

@@ -14,16 +14,17 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from typing import Any
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from thex_sitl.model import contact as contact_terms
 from thex_sitl.control.config import ControllerConfig
 from thex_sitl.control.feedback import constrain_normal, desired_acceleration, desired_jerk
 from thex_sitl.control.qp import QpProblem
 from thex_sitl.control.reference import Reference
 from thex_sitl.control.solvers import QpSolver, make_solver
+from thex_sitl.model import contact as contact_terms
 from thex_sitl.model.environment import ContactParams, Wall
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array, cross3, quat_to_rot
@@ -40,7 +41,7 @@ class ControllerModel:
     params: VehicleParams
     G: Array  # 6x6 wrench map used by the controller
     wall: Wall | None = None
-    contact: ContactParams = ContactParams()
+    contact: ContactParams = field(default_factory=ContactParams)
     contact_on_N: float = 1.0  # enter the constrained formulation above this measured normal force
     contact_off_N: float = 0.3  # leave it below this (hysteresis)
 
@@ -102,7 +103,7 @@ class QpController:
         if cfg.imu_filter_hz <= 0.0 and cfg.ft_filter_hz <= 0.0:
             return meas
         st = self.mem.filtered
-        changes: dict[str, Array | None] = {}
+        changes: dict[str, Any] = {}
         for name, hz in (("gyro_B", cfg.imu_filter_hz), ("accel_B", cfg.imu_filter_hz),
                          ("ft_S", cfg.ft_filter_hz)):
             x = getattr(meas, name)
@@ -172,8 +173,7 @@ class QpController:
                              info.build_time_us)
         else:
             mem.failures = 0
-        lo, hi = float(omega2.min()), float(omega2.max())
-        saturated = lo < self.omega2_min or hi > self.omega2_max
+        saturated = bool(omega2.min() < self.omega2_min or omega2.max() > self.omega2_max)
         clipped = np.clip(omega2, self.omega2_min, self.omega2_max) if saturated else omega2
         omega = np.sqrt(clipped)
         mem.omega2 = clipped

@@ -86,5 +86,4 @@ def hover_omega2(p: VehicleParams, R: Array | None = None) -> Array:
     R = np.eye(3) if R is None else R
     G = wrench_map(p)
     rhs = -gravity_wrench(p.mass_kg)
-    omega2: Array = np.linalg.solve(G_v(G, R), rhs)
-    return omega2
+    return np.asarray(np.linalg.solve(G_v(G, R), rhs), dtype=np.float64)

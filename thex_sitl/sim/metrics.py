@@ -58,7 +58,7 @@ def compute_metrics(t_s: Array, p_err: Array, att_err: Array, wrench_err_norm: A
     events = np.flatnonzero(np.diff(true_contact.astype(np.int8)) != 0) + 1
     contact_max = None
     if events.size:
-        half = max(1, int(round(CONTACT_WINDOW_S / dt)))
+        half = max(1, round(CONTACT_WINDOW_S / dt))
         mask = np.zeros(len(d_om), dtype=bool)
         for e in events:
             mask[max(0, e - 1 - half): e - 1 + half] = True
@@ -74,7 +74,7 @@ def compute_metrics(t_s: Array, p_err: Array, att_err: Array, wrench_err_norm: A
         contact_max_domega_rad_s=contact_max,
         qp_time_median_us=float(np.median(qp_us)),
         qp_time_p99_us=float(np.percentile(qp_us, 99)),
-        solver_failures=int(np.count_nonzero(~solved)),
+        solver_failures=int(np.count_nonzero(np.logical_not(solved))),
         saturated_steps=int(np.count_nonzero(saturated)),
         duration_s=float(t_s[-1] - t_s[0] + dt),
         steps=len(t_s),

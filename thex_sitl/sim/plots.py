@@ -7,10 +7,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from thex_sitl.sim.runner import RunResult  # noqa: E402
+from thex_sitl.sim.runner import RunResult
 
 
 def _shade_contact(ax: plt.Axes, t: np.ndarray, contact: np.ndarray) -> None:

@@ -130,7 +130,7 @@ def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = 
     rng_model, rng_sensors = rng.spawn(2)
     dt = 1.0 / task.control_rate_hz
     duration = spec.duration_s or task.duration_s
-    n = int(round(duration / dt))
+    n = round(duration / dt)
 
     traj = task.reference()
     plant = build_plant(spec, params, task)
@@ -142,7 +142,6 @@ def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = 
     ctrl.reset(meas)
     log = RunLog.allocate(n)
     statuses: dict[str, int] = {}
-    wall = task.wall
     sel = list(task.contact.contact_type.selected)
 
     R_ref = np.zeros((n, 3, 3))

@@ -1,0 +1,254 @@
+"""``px4-sim`` against a stand-in PX4 written to simulator_mavlink's protocol: a TCP client that
+sends HEARTBEAT and SET_MESSAGE_INTERVAL(115, 5000 µs), then answers every HIL_SENSOR with
+HIL_ACTUATOR_CONTROLS (time_usec = PX4's clock = the sensor's time, lockstep flag)."""
+
+from __future__ import annotations
+
+import math
+import select
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+from bridge_helpers import Procs, cli
+
+from bridge import dialect
+from bridge.link import free_port
+from bridge.px4 import simulator as S
+from thex_sitl.sim.runner import RunSpec
+
+DT_US = 1000  # the tasks run at 1 kHz
+
+
+@dataclass
+class StandIn:
+    port: int
+    u: list[float]
+    mode: int = 1 | 128  # custom | armed
+    flags: int = 1  # lockstep
+    delay_every: int = 0  # hold back every n-th answer for delay_s
+    delay_s: float = 0.03
+    sensors: list[Any] = field(default_factory=list)
+    others: list[Any] = field(default_factory=list)
+    early: list[Any] = field(default_factory=list)  # HIL_SENSOR while an answer was held back
+    before_hb: int = 0
+
+    def run(self, n: int, timeout_s: float = 20.0) -> None:
+        d = dialect.load()
+        mav = d.MAVLink(None, 1, 1)
+        mav.robust_parsing = True
+        deadline = time.monotonic() + 5.0
+        while True:
+            try:
+                s = socket.create_connection(("127.0.0.1", self.port), timeout=1.0)
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.02)
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        # PX4 connects, then its sender thread sends a HEARTBEAT: nothing may arrive before it
+        r, _, _ = select.select([s], [], [], 0.3)
+        self.before_hb = len(mav.parse_buffer(s.recv(65536)) or []) if r else 0
+        s.sendall(d.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3).pack(mav))
+        s.sendall(d.MAVLink_command_long_message(0, 0, 511, 0, 115, 5000, 0, 0, 0, 0, 0).pack(mav))
+        end = time.monotonic() + timeout_s
+        try:
+            while len(self.sensors) < n and time.monotonic() < end:
+                data = s.recv(65536)
+                if not data:
+                    break
+                for m in mav.parse_buffer(data) or []:
+                    if m.get_type() != "HIL_SENSOR":
+                        self.others.append(m)
+                        continue
+                    self.sensors.append(m)
+                    k = len(self.sensors)
+                    if self.delay_every and k % self.delay_every == 0:
+                        r, _, _ = select.select([s], [], [], self.delay_s)
+                        if r:  # anything sent before our answer must not be a HIL_SENSOR
+                            for e in mav.parse_buffer(s.recv(65536)) or []:
+                                (self.early if e.get_type() == "HIL_SENSOR" else self.others).append(e)
+                    if len(self.sensors) >= n:
+                        continue  # keep the rest of this buffer (GPS/state of the last sample)
+                    s.sendall(
+                        d.MAVLink_hil_actuator_controls_message(
+                            m.time_usec, [*self.u, *[0.0] * (16 - len(self.u))], self.mode, self.flags
+                        ).pack(mav)
+                    )
+        finally:
+            s.close()
+
+    def of(self, name: str) -> list[Any]:
+        return [m for m in self.others if m.get_type() == name]
+
+
+@pytest.fixture
+def make_sim() -> Iterator[Any]:
+    started: list[tuple[S.Px4Simulator, threading.Thread]] = []
+
+    def make(task: str = "unconstrained", **kw: Any) -> S.Px4Simulator:
+        port = free_port(socket.SOCK_STREAM)
+        opts = S.Px4SimOptions(port=port, ft="none", boot_period_s=0.5, quiet=True, **kw)
+        sim = S.Px4Simulator(RunSpec(task=task), opts)
+        th = threading.Thread(target=sim.run, daemon=True)
+        th.start()
+        started.append((sim, th))
+        return sim
+
+    yield make
+    for sim, th in started:
+        sim.running = False
+        th.join(timeout=5)
+
+
+def hover_u(sim: S.Px4Simulator) -> list[float]:
+    return [float(w) / sim.omega_max for w in sim.sim.plant.state.omega_rad_s]
+
+
+def test_fields_units_and_groups(make_sim: Any) -> None:
+    sim = make_sim()
+    p0 = sim.sim.plant.state.p_W.copy()
+    px4 = StandIn(sim.opts.port, hover_u(sim))
+    px4.run(201)
+    assert px4.before_hb == 0  # the simulator waits for PX4's first message
+    sens = px4.sensors
+    assert len(sens) == 201
+    for k, m in enumerate(sens):
+        assert m.id == 0 and m.time_usec == k * DT_US
+        assert m.fields_updated & 0x3F == 0x3F  # accel 0x7 | gyro 0x38 every sample
+        assert bool(m.fields_updated & 0x1C0) == (k % 10 == 0)  # mag 100 Hz, whole group
+        assert m.fields_updated & 0x1C0 in (0, 0x1C0)
+        assert m.fields_updated & 0x1A00 in (0, 0x1A00) and bool(m.fields_updated & 0x1A00) == (
+            k % 20 == 0
+        )  # baro 50 Hz: abs_pressure 0x200 | pressure_alt 0x800 | temp 0x1000
+        # hover, level: specific force −g along body z (FRD), no rotation
+        assert (m.xacc, m.yacc, m.zacc) == pytest.approx((0.0, 0.0, -9.81), abs=1e-4)
+        assert (m.xgyro, m.ygyro, m.zgyro) == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
+    m0 = sens[0]
+    assert (m0.xmag, m0.ymag, m0.zmag) == pytest.approx(sim.opts.mag_ned_gauss, abs=1e-6)
+    alt = sim.opts.home[2] + p0[2]  # W is z-up: altitude AMSL = home + z_W
+    assert m0.abs_pressure == pytest.approx(1013.25 * (1 - 2.25577e-5 * alt) ** 5.25588, rel=1e-6)
+    assert 900.0 < m0.abs_pressure < 1013.25  # hPa, not Pa
+    assert m0.pressure_alt == pytest.approx(alt, abs=1e-3)
+    assert m0.temperature == pytest.approx(15.0 - 0.0065 * alt, abs=1e-4)
+    gps = px4.of("HIL_GPS")
+    assert [g.time_usec for g in gps] == [0, 100_000, 200_000]  # 10 Hz
+    g = gps[0]
+    assert (g.fix_type, g.satellites_visible) == (3, 10) and 0 < g.eph < 100 and 0 < g.epv < 100
+    assert g.lat == round(sim.opts.home[0] * 1e7) and g.lon == round(sim.opts.home[1] * 1e7)
+    assert g.alt == round(alt * 1000) and (g.vn, g.ve, g.vd, g.vel) == (0, 0, 0, 0)
+    st = px4.of("HIL_STATE_QUATERNION")  # requested at 5000 µs
+    assert [s.time_usec for s in st] == list(range(0, 200_001, 5000))
+    assert list(st[0].attitude_quaternion) == pytest.approx([1, 0, 0, 0])
+    assert st[0].zacc == pytest.approx(-1000 * 9.81 / 9.80665, abs=1)  # mG, specific force FRD
+
+
+def test_lockstep_one_step_per_answer(make_sim: Any) -> None:
+    sim = make_sim()
+    px4 = StandIn(sim.opts.port, hover_u(sim), delay_every=25)
+    px4.run(151)
+    times = [m.time_usec for m in px4.sensors]
+    assert np.all(np.diff(times) == DT_US)  # +dt per HIL_ACTUATOR_CONTROLS, exactly
+    assert px4.early == []  # no HIL_SENSOR before the previous one was answered
+    time.sleep(0.1)
+    st = sim.stats
+    assert st.lockstep is True and st.steps == st.actuators_received == 150
+    assert st.sensors_sent == 151
+
+
+def test_hover_equilibrium_and_climb(make_sim: Any) -> None:
+    sim = make_sim()
+    p0 = sim.sim.plant.state.p_W.copy()
+    u = hover_u(sim)
+    StandIn(sim.opts.port, u).run(301)
+    time.sleep(0.1)
+    assert np.abs(sim.sim.plant.state.p_W - p0).max() < 1e-6  # float32 u: ~1e-8 m
+    sim2 = make_sim()
+    px4 = StandIn(sim2.opts.port, [1.05 * x for x in u])  # 10 % more thrust: climbs ~0.49 m/s²
+    px4.run(501)
+    time.sleep(0.1)
+    dz = sim2.sim.plant.state.p_W[2] - p0[2]
+    a_expect = 9.81 * (1.05**2 - 1.0)
+    assert dz == pytest.approx(0.5 * a_expect * 0.5**2, rel=0.02)
+    baro = [m for m in px4.sensors if m.fields_updated & 0x1A00]
+    assert baro[-1].abs_pressure < baro[0].abs_pressure  # climbing: pressure falls
+    assert baro[-1].pressure_alt - baro[0].pressure_alt == pytest.approx(dz, rel=0.05)
+    vd = [g.vd for g in px4.of("HIL_GPS")]
+    assert vd[0] == 0 and vd[-1] == pytest.approx(-100 * a_expect * 0.5, rel=0.05)  # cm/s at 0.5 s
+
+
+def test_disarmed_plant_is_frozen_while_time_runs(make_sim: Any) -> None:
+    sim = make_sim()
+    p0 = sim.sim.plant.state.p_W.copy()
+    px4 = StandIn(sim.opts.port, [0.0] * 6, mode=1)  # not armed: motors off
+    px4.run(101)
+    assert px4.sensors[-1].time_usec == 100 * DT_US
+    time.sleep(0.1)
+    assert sim.stats.steps == 0 and np.array_equal(sim.sim.plant.state.p_W, p0)
+
+
+def test_pure_models() -> None:
+    assert S.isa_pressure_hpa(0.0) == 1013.25
+    assert S.isa_pressure_hpa(1000.0) == pytest.approx(898.75, abs=0.05)  # ISA table
+    assert S.isa_temperature_c(1000.0) == pytest.approx(8.5)
+    lat, lon, alt = S.geodetic((45.0, 10.0, 100.0), (111.32, 78.71, -5.0))
+    assert lat - 45.0 == pytest.approx(1e-3, rel=2e-3)  # ~111.3 km per degree
+    assert lon - 10.0 == pytest.approx(1e-3, rel=2e-3) and alt == 105.0
+    c, s = math.cos(0.3), math.sin(0.3)  # yaw 0.6 rad in NED
+    b = S.mag_body_frd((c, 0.0, 0.0, s), (0.2, 0.0, 0.4))
+    assert b == pytest.approx((0.2 * math.cos(0.6), -0.2 * math.sin(0.6), 0.4))
+
+
+@pytest.mark.slow
+def test_px4_sim_process_with_ft_over_zenoh(procs: Procs, monkeypatch: pytest.MonkeyPatch) -> None:
+    from bridge import zenoh_ft
+
+    port, zport = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
+    monkeypatch.setenv("THEX_ZENOH_PORT", str(zport))  # Procs passes os.environ on
+    plant = procs.start(
+        cli(
+            "px4-sim",
+            "--task",
+            "push-and-slide",
+            "--port",
+            str(port),
+            "--max-steps",
+            "199",
+            "--boot-period",
+            "0.5",
+            "--keep-listening",
+            "--quiet",
+        )
+    )
+    deadline = time.monotonic() + 30
+    while True:  # listening (the probe's disconnect is tolerated by --keep-listening)
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            break
+        except OSError:
+            assert time.monotonic() < deadline and plant.poll() is None
+            time.sleep(0.1)
+    sub = zenoh_ft.FtSubscriber()  # the FT publisher is up before the TCP listener
+    try:
+        time.sleep(0.5)
+        px4 = StandIn(port, [0.5] * 6)
+        px4.run(200, timeout_s=30)
+        out, _ = plant.communicate(timeout=20)
+        assert plant.returncode == 0, out
+        assert len(px4.sensors) == 200
+        assert [m.time_usec for m in px4.sensors] == [k * DT_US for k in range(200)]
+        time.sleep(0.2)
+        got = []
+        while not sub.queue.empty():
+            got.append(sub.queue.get())
+    finally:
+        sub.close()
+    assert len(got) >= 150  # one FT sample per HIL_SENSOR (Zenoh may drop the first few)
+    assert all(t % DT_US == 0 for t, _ in got) and len(got[0][1]) == 6
+    assert [t for t, _ in got] == sorted(t for t, _ in got)

@@ -1,0 +1,146 @@
+"""Real Zenoh sessions on loopback (UDP, as PX4 should use): the controller's PX4 sink/source,
+byte for byte, the controller-node dispatch, and a short closed loop through a stand-in PX4."""
+
+from __future__ import annotations
+
+import math
+import queue
+import socket
+import struct
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from bridge import codec as C
+from bridge.link import free_port
+from bridge.loop import ControllerSide, SimSide
+from bridge.px4 import cdr
+from bridge.px4 import zenoh_px4 as Z
+from thex_sitl.sim.runner import RunSpec, run
+
+
+def _locator() -> str:
+    return f"udp/127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
+
+
+def _collect(session: Any, key: str) -> queue.Queue[bytes]:
+    q: queue.Queue[bytes] = queue.Queue()
+    session.declare_subscriber(key, lambda s: q.put(bytes(s.payload.to_bytes())))
+    return q
+
+
+def test_sink_bytes_on_the_wire() -> None:
+    loc = _locator()
+    ctrl = Z.open_session(loc, "listen")
+    px4 = Z.open_session(loc, "connect")  # PX4's zenoh-pico is the client
+    try:
+        qm, qo = _collect(px4, "rt/fmu/in/actuator_motors"), _collect(px4, "rt/fmu/in/offboard_control_mode")
+        sink = Z.Px4MotorSink(ctrl, 700.0)
+        time.sleep(0.5)
+        omega = [350.0, 700.0, 0.0, 1400.0, 70.0, 7.0]
+        sink.send(omega, 123_456)
+        m, o = qm.get(timeout=5), qo.get(timeout=5)
+        u = [0.5, 1.0, 0.0, 1.0, 0.1, 0.01]
+        want = bytearray(4 + 68)
+        want[:4] = b"\x00\x01\x00\x00"
+        struct.pack_into("<QQH", want, 4, 123_456, 123_456, 0)
+        struct.pack_into("<12f", want, 4 + 20, *u, *[math.nan] * 6)
+        assert m == bytes(want)
+        assert o == b"\x00\x01\x00\x00" + struct.pack("<Q", 123_456) + bytes(6) + b"\x01"
+    finally:
+        ctrl.close()
+        px4.close()
+
+
+def test_controller_node_dispatch() -> None:
+    from bridge.controller_node import ControllerNode, ControllerOptions
+
+    loc = _locator()
+    spec = RunSpec(task="unconstrained")
+    opts = ControllerOptions(
+        url=f"udp:127.0.0.1:{free_port()}",
+        commands="px4-zenoh",
+        telemetry="px4-zenoh",
+        px4_locator=loc,
+        quiet=True,
+    )
+    node = ControllerNode(spec, opts)
+    px4 = Z.open_session(loc, "connect")
+    try:
+        qm = _collect(px4, "rt/fmu/in/actuator_motors")
+        pub_imu = px4.declare_publisher("rt/fmu/out/sensor_combined")
+        pub_odo = px4.declare_publisher("rt/fmu/out/vehicle_odometry")
+        time.sleep(0.5)
+        wmax = node.side.params.omega_max_rad_s
+        node.send_setpoint(None, np.full(6, 0.25 * wmax), 1, 42)
+        got = cdr.ACTUATOR_MOTORS.decode(qm.get(timeout=5))
+        assert got["control"][:6] == pytest.approx([0.25] * 6) and node.ep.stats.tx_msgs == 0
+        # PX4 telemetry → the node's measurement (core frames), commanded ω as speeds
+        pub_odo.put(Z.encode_odometry(9000, (1.0, 2.0, 3.0), (0.1, 0.0, 0.0), (1, 0, 0, 0), (0, 0, 0)))
+        time.sleep(0.05)
+        pub_imu.put(Z.encode_sensor_combined(10_000, (0.0, 0.0, 9.81), (0.0, 0.1, 0.0)))
+        assert node.wait_sample(-1, 5.0)
+        meas = node.tel.measurement()
+        assert meas.t_s == pytest.approx(0.01) and meas.p_W == pytest.approx([1.0, 2.0, 3.0])
+        assert meas.v_W == pytest.approx([0.1, 0, 0], abs=1e-7)
+        assert meas.gyro_B == pytest.approx([0, 0.1, 0]) and meas.accel_B[2] == pytest.approx(9.81)
+        assert meas.omega_rad_s == pytest.approx([0.25 * wmax] * 6)
+    finally:
+        node.close()
+        px4.close()
+
+
+@pytest.mark.slow
+def test_closed_loop_through_a_standin_px4() -> None:
+    """Controller → actuator_motors over Zenoh → stand-in PX4 (u → ω, core plant) →
+    vehicle_odometry + sensor_combined over Zenoh → controller, lockstep, 0.4 s at 1 kHz."""
+    spec = RunSpec(task="unconstrained", duration_s=0.4, seed=1)
+    loc = _locator()
+    side = ControllerSide(spec)
+    p = side.params
+    io = Z.Px4Io(p.omega_max_rad_s, np.zeros(6), True, True, loc)
+    px4 = Z.open_session(loc, "connect")
+    sim = SimSide(spec)
+    try:
+        io.omega_last = list(sim.plant.state.omega_rad_s)
+        cmds = _collect(px4, "rt/fmu/in/actuator_motors")
+        pub_imu = px4.declare_publisher("rt/fmu/out/sensor_combined")
+        pub_odo = px4.declare_publisher("rt/fmu/out/vehicle_odometry")
+        time.sleep(0.5)
+
+        def publish() -> None:  # odometry first: the IMU sample completes the period
+            m, st = sim.meas, sim.plant.state
+            t = C.usec(m.t_s)
+            pub_odo.put(Z.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B))
+            pub_imu.put(Z.encode_sensor_combined(t, m.accel_B, m.gyro_B, 1000))
+
+        tel = C.Telemetry()
+
+        def sample(after: int) -> Any:
+            deadline = time.monotonic() + 5
+            while not (io.pump(tel) and tel.imu_usec > after):
+                assert time.monotonic() < deadline, "telemetry lost"
+                time.sleep(0.0001)
+            return tel.measurement(use_ft=False)
+
+        publish()
+        meas = sample(-1)
+        side.reset(meas)
+        for k in range(side.n):
+            cmd = side.step(k, meas, None)
+            io.send(cmd.omega_rad_s, C.usec(meas.t_s))
+            m = cdr.ACTUATOR_MOTORS.decode(cmds.get(timeout=5))
+            sim.step(Z.omega_from_controls(m["control"], p.omega_min_rad_s, p.omega_max_rad_s))
+            publish()
+            meas = sample(C.usec(meas.t_s))
+        res = side.result()
+    finally:
+        io.close()
+        px4.close()
+    ref = run(spec)
+    assert res.log.t_s[-1] == pytest.approx(ref.log.t_s[-1])
+    # same controller, same plant: only the float32 wire differs
+    assert res.log.p_W == pytest.approx(ref.log.p_W, abs=1e-5)
+    assert res.log.omega_cmd == pytest.approx(ref.log.omega_cmd, rel=1e-4, abs=1e-2)
