@@ -123,7 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=cmd_simulate)
     _add_campaign_command(sub)
-    __import__("bridge.cli", fromlist=["add_commands"]).add_commands(sub)  # SITL subcommands
+    from bridge.cli import add_commands  # the SITL subcommands: plant, controller, demo, ...
+
+    add_commands(sub)
     return parser
 
 
@@ -133,6 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except UserError as exc:
+        print(f"thex-sitl: {exc}", file=sys.stderr)
+        return 2
+    except ImportError as exc:
+        # Optional extras (jsbsim, pymavlink, zenoh, dask) say which package to install.
         print(f"thex-sitl: {exc}", file=sys.stderr)
         return 2
     except (ValueError, FileNotFoundError) as exc:

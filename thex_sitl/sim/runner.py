@@ -13,6 +13,7 @@ import numpy as np
 
 from thex_sitl.control.config import ControllerConfig
 from thex_sitl.control.controllers import ControllerModel, QpController, make_controller
+from thex_sitl.control.reference import Reference
 from thex_sitl.model.params import VehicleParams, default_vehicle
 from thex_sitl.model.so3 import Array, quat_to_rot
 from thex_sitl.sim.metrics import RunMetrics, compute_metrics
@@ -21,6 +22,7 @@ from thex_sitl.sim.motors import make_motors
 from thex_sitl.sim.plant import Plant
 from thex_sitl.sim.sensors import SensorSuite, thesis_noise
 from thex_sitl.sim.task import Task, load_task
+from thex_sitl.types import Command, Measurement
 
 NOISE_CHOICES = ("none", "ft", "imu")
 MODEL_ERROR_CHOICES = ("none", "M", "G")
@@ -122,50 +124,120 @@ def build_controller(spec: RunSpec, params: VehicleParams, task: Task,
     return make_controller(model, cfg)
 
 
-def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = None) -> RunResult:
-    """Fly one task in-process and return the log and metrics."""
-    params = params or default_vehicle()
-    task = task or load_task(spec.task)
-    rng = np.random.default_rng(np.random.SeedSequence(spec.seed))
-    rng_model, rng_sensors = rng.spawn(2)
-    dt = 1.0 / task.control_rate_hz
-    duration = spec.duration_s or task.duration_s
-    n = round(duration / dt)
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth logged next to a measurement (never given to the controller)."""
 
-    traj = task.reference()
-    plant = build_plant(spec, params, task)
-    plant.reset(task.initial_position_W, task.initial_q_WB,
-                omega_rad_s=np.sqrt(_hover(params, task)))
-    sensors = SensorSuite(params, thesis_noise(spec.noise), rng_sensors, dt, wall=task.wall)
-    ctrl = build_controller(spec, params, task, rng_model)
-    meas = sensors.measure(plant)
-    ctrl.reset(meas)
-    log = RunLog.allocate(n)
-    statuses: dict[str, int] = {}
-    sel = list(task.contact.contact_type.selected)
+    t_s: float
+    p_W: Array
+    v_W: Array
+    q_WB: Array
+    omega_rad_s: Array
+    wrench_C: Array
+    in_contact: bool
 
-    R_ref = np.zeros((n, 3, 3))
-    q_true = np.zeros((n, 4))
-    for k in range(n):
-        ref = traj.at(k * dt)
-        cmd = ctrl.step(meas, ref)
-        st = plant.state
-        log.t_s[k] = st.t_s
+
+def spawn_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """(rng_model, rng_sensors) of a run: the controller's model-error draw and the sensors'
+    noise come from independent streams of one SeedSequence, so splitting the loop across two
+    processes (SITL) draws exactly the same numbers as the in-process run."""
+    rng_model, rng_sensors = np.random.default_rng(np.random.SeedSequence(seed)).spawn(2)
+    return rng_model, rng_sensors
+
+
+def n_steps(spec: RunSpec, task: Task) -> int:
+    """Control periods of a run."""
+    return round((spec.duration_s or task.duration_s) * task.control_rate_hz)
+
+
+class SimSide:
+    """The simulated half of the loop: plant + sensors (+ the sensors' random stream).
+
+    ``meas`` is the current measurement; ``step(ω)`` advances one control period and returns
+    the next one. The MAVLink plant process and the PX4 simulator wrap this same object."""
+
+    def __init__(self, spec: RunSpec, params: VehicleParams | None = None,
+                 task: Task | None = None) -> None:
+        self.spec = spec
+        self.params = params or default_vehicle()
+        self.task = task or load_task(spec.task)
+        self.dt_s = 1.0 / self.task.control_rate_hz
+        _, rng_sensors = spawn_rngs(spec.seed)
+        self.plant = build_plant(spec, self.params, self.task)
+        self.plant.reset(self.task.initial_position_W, self.task.initial_q_WB,
+                         omega_rad_s=np.sqrt(_hover(self.params, self.task)))
+        self.sensors = SensorSuite(self.params, thesis_noise(spec.noise), rng_sensors, self.dt_s,
+                                   wall=self.task.wall)
+        self.k = 0
+        self.meas: Measurement = self.sensors.measure(self.plant)
+
+    def step(self, omega_rad_s: Array) -> Measurement:
+        self.plant.step(omega_rad_s)
+        self.k += 1
+        self.meas = self.sensors.measure(self.plant)
+        return self.meas
+
+    def truth(self) -> Truth:
+        st = self.plant.state
+        return Truth(st.t_s, st.p_W, st.v_W, st.q_WB, st.omega_rad_s,
+                     self.plant.contact_wrench_C(), self.plant.in_contact())
+
+
+class ControllerSide:
+    """The control half of the loop: the controller (same object in every loop), the task's
+    reference, and the run's log, filled row by row."""
+
+    def __init__(self, spec: RunSpec, params: VehicleParams | None = None,
+                 task: Task | None = None) -> None:
+        self.spec = spec
+        self.params = params or default_vehicle()
+        self.task = task or load_task(spec.task)
+        self.dt_s = 1.0 / self.task.control_rate_hz
+        rng_model, _ = spawn_rngs(spec.seed)
+        self.ctrl: QpController = build_controller(spec, self.params, self.task, rng_model)
+        self.traj = self.task.reference()
+        self.n = n_steps(spec, self.task)
+        self.log = RunLog.allocate(self.n)
+        self._R_ref = np.zeros((self.n, 3, 3))
+        self._q_true = np.zeros((self.n, 4))
+        self.statuses: dict[str, int] = {}
+        self.rows = 0
+
+    def reset(self, meas: Measurement) -> None:
+        self.ctrl.reset(meas)
+
+    def step(self, k: int, meas: Measurement, truth: Truth | None,
+             t_ref_s: float | None = None) -> Command:
+        """Control period k: reference at k·dt (or at ``t_ref_s``), one controller step, log row k."""
+        ref = self.traj.at(k * self.dt_s if t_ref_s is None else t_ref_s)
+        cmd = self.ctrl.step(meas, ref)
+        if k < self.n:
+            self.log_row(k, ref, meas, cmd, truth)
+        return cmd
+
+    def log_row(self, k: int, ref: Reference, meas: Measurement, cmd: Command,
+                truth: Truth | None) -> None:
+        log = self.log
+        w_meas_C = self.ctrl.last_contact_wrench_meas_C
+        if truth is None:  # a real vehicle: log what the controller believes
+            truth = Truth(meas.t_s, meas.p_W, meas.v_W, meas.q_WB, meas.omega_rad_s, w_meas_C,
+                          bool(self.ctrl.in_contact))
+        log.t_s[k] = truth.t_s
         log.p_ref_W[k] = ref.p_W
-        log.p_W[k] = st.p_W
-        log.v_W[k] = st.v_W
-        R_ref[k] = ref.R_WB_ref
-        q_true[k] = st.q_WB
+        log.p_W[k] = truth.p_W
+        log.v_W[k] = truth.v_W
+        self._R_ref[k] = ref.R_WB_ref
+        self._q_true[k] = truth.q_WB
         log.p_meas_W[k] = meas.p_W
         log.accel_meas_B[k] = meas.accel_B
         log.gyro_meas_B[k] = meas.gyro_B
         log.omega_cmd[k] = cmd.omega_rad_s
-        log.omega_true[k] = st.omega_rad_s
+        log.omega_true[k] = truth.omega_rad_s
         log.wrench_ref_C[k] = ref.wrench_C
-        log.wrench_true_C[k] = plant.contact_wrench_C()
-        log.wrench_meas_C[k] = ctrl.last_contact_wrench_meas_C
+        log.wrench_true_C[k] = truth.wrench_C
+        log.wrench_meas_C[k] = w_meas_C
         log.wants_contact[k] = ref.contact
-        log.true_contact[k] = plant.in_contact()
+        log.true_contact[k] = truth.in_contact
         log.ctrl_contact[k] = cmd.in_contact
         info = cmd.info
         log.qp_solved[k] = info.ok
@@ -174,19 +246,41 @@ def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = 
         log.qp_build_us[k] = info.build_time_us
         log.qp_solve_us[k] = info.solve_time_us
         log.saturated[k] = cmd.saturated
-        statuses[info.status] = statuses.get(info.status, 0) + 1
-        plant.step(cmd.omega_rad_s)
-        meas = sensors.measure(plant)
+        self.statuses[info.status] = self.statuses.get(info.status, 0) + 1
+        self.rows = max(self.rows, k + 1)
 
-    R_true = quats_to_rots(q_true)
-    log.att_err_B[:] = vmaps(R_ref, R_true)
-    log.rpy_ref[:] = rots_to_rpy(R_ref)
-    log.rpy[:] = rots_to_rpy(R_true)
+    def result(self) -> RunResult:
+        """RunResult of the rows logged so far (a flight cut short keeps its first rows)."""
+        n = self.rows
+        log = self.log if n == self.n else RunLog(**{k: v[:n] for k, v in vars(self.log).items()})
+        R_true = quats_to_rots(self._q_true[:n])
+        log.att_err_B[:] = vmaps(self._R_ref[:n], R_true)
+        log.rpy_ref[:] = rots_to_rpy(self._R_ref[:n])
+        log.rpy[:] = rots_to_rpy(R_true)
+        return RunResult(self.spec, log, metrics_of(log, self.task), dict(self.statuses))
+
+
+def metrics_of(log: RunLog, task: Task) -> RunMetrics:
+    """The run's metrics from its log (thex_sitl.sim.metrics documents the definitions)."""
+    sel = list(task.contact.contact_type.selected)
     werr = np.linalg.norm(log.wrench_true_C[:, sel] - log.wrench_ref_C[:, sel], axis=1)
-    metrics = compute_metrics(log.t_s, log.p_ref_W - log.p_W, log.att_err_B, werr, log.wants_contact,
-                              log.omega_cmd, log.true_contact, log.qp_build_us + log.qp_solve_us,
-                              log.qp_solved, log.saturated)
-    return RunResult(spec, log, metrics, statuses)
+    return compute_metrics(log.t_s, log.p_ref_W - log.p_W, log.att_err_B, werr, log.wants_contact,
+                           log.omega_cmd, log.true_contact, log.qp_build_us + log.qp_solve_us,
+                           log.qp_solved, log.saturated)
+
+
+def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = None) -> RunResult:
+    """Fly one task in-process and return the log and metrics."""
+    params = params or default_vehicle()
+    task = task or load_task(spec.task)
+    sim = SimSide(spec, params, task)
+    ctl = ControllerSide(spec, params, task)
+    meas = sim.meas
+    ctl.reset(meas)
+    for k in range(ctl.n):
+        cmd = ctl.step(k, meas, sim.truth())
+        meas = sim.step(cmd.omega_rad_s)
+    return ctl.result()
 
 
 def _hover(params: VehicleParams, task: Task) -> Array:
