@@ -1,4 +1,5 @@
-"""The ``thex-sitl`` command."""
+"""thex-sitl: acceleration- and jerk-level QP control of a tilted hexarotor in contact, in-process
+and over MAVLink."""
 
 from __future__ import annotations
 
@@ -41,6 +42,31 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="plant motor model (the thesis used ideal actuators)")
     p.add_argument("--plant", choices=PLANT_CHOICES, default="native", help="plant backend")
     p.add_argument("--duration", type=float, default=None, help="seconds (default: the task's)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="controller TOML ([controller] table: gains, weights, holonomic, ...; "
+                        "keys as thex_sitl.control.config.ControllerConfig)")
+
+
+def _controller_overrides(path: str | None) -> dict[str, object]:
+    """The [controller] table of a TOML file, validated against ControllerConfig."""
+    if path is None:
+        return {}
+    import tomllib
+
+    from thex_sitl.control.config import config_from_dict
+
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError as exc:
+        raise UserError(f"controller config not found: {path}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{path}: not valid TOML: {exc}") from exc
+    table = doc.get("controller", doc)
+    if not isinstance(table, dict):
+        raise UserError(f"{path}: [controller] must be a table")
+    config_from_dict(table, source=path)  # raises naming the file and the bad key
+    return table
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -50,7 +76,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     spec = RunSpec(task=args.task, level=args.level, noise=args.noise,
                    model_error=args.model_error, seed=args.seed, solver=args.solver,
-                   motors=args.motors, plant=args.plant, duration_s=args.duration)
+                   motors=args.motors, plant=args.plant, duration_s=args.duration,
+                   controller=_controller_overrides(args.config))
     print(f"thex-sitl simulate: task {spec.task}, {spec.level} level, noise {spec.noise}, "
           f"model error {spec.model_error}, seed {spec.seed}, solver {spec.solver}, "
           f"{spec.plant} plant, {spec.motors} motors")

@@ -10,7 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from thex_sitl.sim.runner import RunResult, RunSpec, run
+from thex_sitl.model.params import default_vehicle
+from thex_sitl.model.so3 import expm_so3, rot_to_quat
+from thex_sitl.model.wrench import wrench_map
+from thex_sitl.sim.runner import RunResult, RunSpec, quats_to_rots, run
 
 pytestmark = pytest.mark.slow
 
@@ -56,6 +59,14 @@ def test_contact_tasks_converge_and_track_force(task: str, level: str) -> None:
     f_meas = log.wrench_meas_C[hold, 0]
     np.testing.assert_allclose(f_true, 2.5, atol=0.05)
     np.testing.assert_allclose(f_meas, f_true, atol=1e-9)  # no noise: FT reads the truth
+    # ... and the rotors' thrust balances it: the actuation force along the wall normal equals
+    # the push (the wall pushes back with the same force), vertical thrust carries the weight.
+    params = default_vehicle()
+    G = wrench_map(params)
+    R = quats_to_rots(np.array([rot_to_quat(expm_so3(np.zeros(3)))]))[0]  # level (tracked)
+    thrust_W = (R @ G[:3] @ (log.omega_true[hold] ** 2).T).T
+    np.testing.assert_allclose(thrust_W[:, 0], f_true, atol=0.05)
+    np.testing.assert_allclose(thrust_W[:, 2], params.mass_kg * 9.81, rtol=1e-3)
 
 
 def test_push_and_slide_slides_along_the_wall_while_pushing() -> None:
@@ -103,3 +114,35 @@ def test_first_order_motors_still_fly_the_task() -> None:
     m = run(RunSpec(task="push-and-slide", level="jerk", motors="first_order")).metrics
     assert m.solver_failures == 0
     assert max(m.rms_y, m.rms_z) < 0.01 and m.rms_wrench is not None and m.rms_wrench < 1.5
+
+
+@pytest.mark.parametrize("holonomic", ["a_con", "equality", "inequality", "task"])
+def test_every_holonomic_option_of_the_acceleration_level_makes_stable_contact(holonomic: str) -> None:
+    """Thesis 3.2.4's four ways to handle J_con a = −J̇_con ν all push 2.5 N."""
+    res = run(RunSpec(task="constrained", level="acc", duration_s=7.4,
+                      controller={"holonomic": holonomic}))
+    log = res.log
+    hold = (log.wrench_ref_C[:, 0] > 2.5 - 1e-9) & log.ctrl_contact
+    assert res.metrics.solver_failures == 0 and hold.sum() > 500
+    np.testing.assert_allclose(log.wrench_true_C[hold, 0], 2.5, atol=0.1)
+
+
+@pytest.mark.parametrize(("option", "value"), [("omega2_source", "measured"),
+                                               ("wdot_source", "differentiated"),
+                                               ("wdot_source", "measured")])
+def test_jerk_level_feedback_sources_all_fly_the_contact_task(option: str, value: str) -> None:
+    res = run(RunSpec(task="constrained", level="jerk", duration_s=7.4, controller={option: value}))
+    log = res.log
+    hold = (log.wrench_ref_C[:, 0] > 2.5 - 1e-9) & log.ctrl_contact
+    assert res.metrics.solver_failures == 0 and hold.sum() > 500
+    np.testing.assert_allclose(log.wrench_true_C[hold, 0], 2.5, atol=0.1)
+    assert res.metrics.max_domega_rad_s < 5.0
+
+
+def test_ignoring_the_holonomic_constraint_mistracks_the_force() -> None:
+    """Thesis 3.2.4: without it the QP's a* (towards the press-through reference) violates the
+    contact and the controller pushes harder than asked (measured: 3.8 N for 2.5 N)."""
+    log = run(RunSpec(task="constrained", level="acc", duration_s=7.4,
+                      controller={"holonomic": "none"})).log
+    hold = (log.wrench_ref_C[:, 0] > 2.5 - 1e-9) & log.ctrl_contact
+    assert np.abs(log.wrench_true_C[hold, 0] - 2.5).mean() > 0.5

@@ -14,11 +14,13 @@ import numpy as np
 from thex_sitl.control.config import ControllerConfig
 from thex_sitl.control.controllers import ControllerModel, QpController, make_controller
 from thex_sitl.control.reference import Reference
+from thex_sitl.control.supervisor import SafetySupervisor, SupervisorConfig
 from thex_sitl.model.params import VehicleParams, default_vehicle
 from thex_sitl.model.so3 import Array, quat_to_rot
 from thex_sitl.sim.metrics import RunMetrics, compute_metrics
 from thex_sitl.sim.model_error import perturb_model
 from thex_sitl.sim.motors import make_motors
+from thex_sitl.sim.faults import FaultInjector, FaultSchedule
 from thex_sitl.sim.plant import Plant
 from thex_sitl.sim.sensors import SensorSuite, thesis_noise
 from thex_sitl.sim.task import Task, load_task
@@ -44,6 +46,11 @@ class RunSpec:
     plant: str = "native"
     duration_s: float | None = None  # default: the task's
     controller: dict[str, Any] = field(default_factory=dict)  # ControllerConfig overrides
+    # Fault injection (thex_sitl.sim.faults: Fault or (t_start, t_end, kind, params)) and the
+    # safety supervisor (thex_sitl.control.supervisor) around the controller, on by default.
+    faults: tuple[Any, ...] = ()
+    supervised: bool = True
+    supervisor: dict[str, Any] = field(default_factory=dict)  # SupervisorConfig overrides
 
     def __post_init__(self) -> None:
         for name, value, valid in (("noise", self.noise, NOISE_CHOICES),
@@ -98,6 +105,7 @@ class RunResult:
     log: RunLog
     metrics: RunMetrics
     statuses: dict[str, int]
+    supervisor: SafetySupervisor | None = None  # its counters, events and flag_log
 
 
 def build_plant(spec: RunSpec, params: VehicleParams, task: Task) -> Plant:
@@ -163,7 +171,8 @@ class SimSide:
         self.task = task or load_task(spec.task)
         self.dt_s = 1.0 / self.task.control_rate_hz
         _, rng_sensors = spawn_rngs(spec.seed)
-        self.plant = build_plant(spec, self.params, self.task)
+        plant_params = FaultSchedule.of(spec.faults).plant_params(self.params)  # overweight
+        self.plant = build_plant(spec, plant_params, self.task)
         self.plant.reset(self.task.initial_position_W, self.task.initial_q_WB,
                          omega_rad_s=np.sqrt(_hover(self.params, self.task)))
         self.sensors = SensorSuite(self.params, thesis_noise(spec.noise), rng_sensors, self.dt_s,
@@ -194,7 +203,10 @@ class ControllerSide:
         self.task = task or load_task(spec.task)
         self.dt_s = 1.0 / self.task.control_rate_hz
         rng_model, _ = spawn_rngs(spec.seed)
-        self.ctrl: QpController = build_controller(spec, self.params, self.task, rng_model)
+        self.ctrl: QpController | SafetySupervisor = build_controller(spec, self.params, self.task,
+                                                                      rng_model)
+        if spec.supervised:
+            self.ctrl = SafetySupervisor(self.ctrl, SupervisorConfig(**spec.supervisor))
         self.traj = self.task.reference()
         self.n = n_steps(spec, self.task)
         self.log = RunLog.allocate(self.n)
@@ -207,10 +219,14 @@ class ControllerSide:
         self.ctrl.reset(meas)
 
     def step(self, k: int, meas: Measurement, truth: Truth | None,
-             t_ref_s: float | None = None) -> Command:
-        """Control period k: reference at k·dt (or at ``t_ref_s``), one controller step, log row k."""
+             t_ref_s: float | None = None, missing: frozenset[str] = frozenset()) -> Command:
+        """Control period k: reference at k·dt (or at ``t_ref_s``), one controller step, log row k.
+        ``missing``: channel groups that did not arrive (used by the supervisor)."""
         ref = self.traj.at(k * self.dt_s if t_ref_s is None else t_ref_s)
-        cmd = self.ctrl.step(meas, ref)
+        if missing and isinstance(self.ctrl, SafetySupervisor):
+            cmd = self.ctrl.step(meas, ref, missing)
+        else:
+            cmd = self.ctrl.step(meas, ref)
         if k < self.n:
             self.log_row(k, ref, meas, cmd, truth)
         return cmd
@@ -257,7 +273,8 @@ class ControllerSide:
         log.att_err_B[:] = vmaps(self._R_ref[:n], R_true)
         log.rpy_ref[:] = rots_to_rpy(self._R_ref[:n])
         log.rpy[:] = rots_to_rpy(R_true)
-        return RunResult(self.spec, log, metrics_of(log, self.task), dict(self.statuses))
+        sup = self.ctrl if isinstance(self.ctrl, SafetySupervisor) else None
+        return RunResult(self.spec, log, metrics_of(log, self.task), dict(self.statuses), sup)
 
 
 def metrics_of(log: RunLog, task: Task) -> RunMetrics:
@@ -277,8 +294,15 @@ def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = 
     ctl = ControllerSide(spec, params, task)
     meas = sim.meas
     ctl.reset(meas)
+    schedule = FaultSchedule.of(spec.faults)
+    inner = ctl.ctrl.controller if isinstance(ctl.ctrl, SafetySupervisor) else ctl.ctrl
+    inj = FaultInjector(schedule, sim.plant, inner, (params.ft_force_range_N,
+                                                     params.ft_torque_range_N_m)) if schedule else None
+    missing: frozenset[str] = frozenset()
     for k in range(ctl.n):
-        cmd = ctl.step(k, meas, sim.truth())
+        if inj is not None:
+            meas, missing = inj.apply(k * sim.dt_s, meas)
+        cmd = ctl.step(k, meas, sim.truth(), missing=missing)
         meas = sim.step(cmd.omega_rad_s)
     return ctl.result()
 
