@@ -6,7 +6,8 @@ MAVLink controller process) runs the same checks. Per control period (dt = ``cfg
 
 1. **Timestamp**: a sample whose ``t_s`` is not finite, goes back, repeats, or jumps forward by
    more than ``max_time_jump_s`` is rejected whole (counted ``sample:timestamp_*``). A forward jump
-   is accepted (``timestamp_resync`` event) when the next sample continues from it.
+   is accepted (``timestamp`` ``resync`` event) once ``resync_samples`` consecutive samples
+   continue from it (a short burst of future stamps cannot lock the genuine stream out).
 2. **Validation** of each channel group before anything reaches the QP: *pose* (p_W, v_W, q_WB),
    *imu* (gyro_B, accel_B; a bad ``wdot_B`` is only dropped), *ft* (ft_S; ``None`` = no sample),
    *esc* (omega_rad_s). NaN/Inf, |p| ≥ p_max, |v| ≥ v_max, | |q| − 1 | > quat_tol (smaller errors
@@ -25,9 +26,10 @@ MAVLink controller process) runs the same checks. Per control period (dt = ``cfg
                                                                              last attitude × thrust
                                                                              factor (descending),
                                                                              rate-limited
-   imu    last good gyro / accel            gyro from the pose's quaternion  as degraded, and any
-                                            difference, accel from the model contact task aborted
-                                            f_B = G_f ω²_cmd / m             (retreat)
+   imu    last good gyro / accel            gyro from the pose's quaternion  as degraded
+                                            difference, accel from the model
+                                            f_B = G_f ω²_cmd / m; a contact
+                                            task is aborted (retreat)
    ft     last good sample                  no FT (controller leaves contact as degraded
                                             mode); retreat if in contact
    esc    last command                      last command                     last command
@@ -38,7 +40,8 @@ MAVLink controller process) runs the same checks. Per control period (dt = ``cfg
 4. **Contact safety** (needs the controller model's wall, normal n into the wall):
 
    - *retreat*: FT ≥ degraded while in contact or while the task wants contact (FT loss or
-     saturation), IMU ``safe`` while in contact, contact lost while pushing (controller was in
+     saturation), IMU ≥ degraded while in contact or wanting it (the jerk level
+     cannot regulate a force on a model-based acceleration), contact lost while pushing (controller was in
      contact mode, the task pushes with f_ref ≥ contact_on_N, and the measured force fell below the
      off threshold: e.g. the wall is gone), or the measured tip more than ``overrun_m`` past the
      known wall plane: the reference becomes p(t) = p₀ − n·min(v_r (t − t₀), d_r) with
@@ -47,7 +50,9 @@ MAVLink controller process) runs the same checks. Per control period (dt = ``cfg
      gone (FT/IMU ok for ``recovery_s``; for contact loss / overrun when the task stops wanting
      contact);
    - *blend*: after a release (and after pose recovery) the reference is the task's plus an offset
-     that shrinks at ``blend_speed_m_s``, so the vehicle never lunges back to the task reference;
+     that shrinks at ``blend_speed_m_s`` (velocity reference adjusted to match), so the vehicle
+     never lunges back to the task reference; contact and wrench stay the task's, so a
+     re-approach to the wall happens at the blend speed;
    - *wall guard*: a reference whose tip (p_ref + R_ref p_ee) is more than ``wall_guard_m`` past the
      wall plane is clamped onto that plane offset, with the into-wall components of v, a, j removed.
 5. **QP**: the controller's own fallback handles failures (previous command for
@@ -115,15 +120,28 @@ class FaultFlag(IntFlag):
     OUTPUT_CLAMPED = 1 << 20
 
 
-_TIER_BITS = {
-    "pose": (FaultFlag.NONE, FaultFlag.POSE_HOLD, FaultFlag.POSE_DEGRADED, FaultFlag.POSE_SAFE),
-    "imu": (FaultFlag.NONE, FaultFlag.IMU_HOLD, FaultFlag.IMU_DEGRADED, FaultFlag.IMU_SAFE),
-    "ft": (FaultFlag.NONE, FaultFlag.FT_HOLD, FaultFlag.FT_DEGRADED, FaultFlag.FT_SAFE),
-    "esc": (FaultFlag.NONE, FaultFlag.ESC_STALE, FaultFlag.ESC_STALE, FaultFlag.ESC_STALE),
+# FaultFlag values as plain ints: enum arithmetic costs microseconds per operation.
+_SAMPLE_REJECTED = int(FaultFlag.SAMPLE_REJECTED)
+_CHANNEL_REJECTED = int(FaultFlag.CHANNEL_REJECTED)
+_RETREAT = int(FaultFlag.RETREAT)
+_CONTACT_LOST = int(FaultFlag.CONTACT_LOST)
+_BLEND = int(FaultFlag.BLEND)
+_WALL_GUARD = int(FaultFlag.WALL_GUARD)
+_SAFE_HOVER = int(FaultFlag.SAFE_HOVER)
+_QP_FALLBACK = int(FaultFlag.QP_FALLBACK)
+_QP_OVER_BUDGET = int(FaultFlag.QP_OVER_BUDGET)
+_OUTPUT_CLAMPED = int(FaultFlag.OUTPUT_CLAMPED)
+_MOTOR_SATURATED = int(FaultFlag.MOTOR_SATURATED)
+_TIER_BITS: dict[str, tuple[int, int, int, int]] = {
+    "pose": (0, int(FaultFlag.POSE_HOLD), int(FaultFlag.POSE_DEGRADED), int(FaultFlag.POSE_SAFE)),
+    "imu": (0, int(FaultFlag.IMU_HOLD), int(FaultFlag.IMU_DEGRADED), int(FaultFlag.IMU_SAFE)),
+    "ft": (0, int(FaultFlag.FT_HOLD), int(FaultFlag.FT_DEGRADED), int(FaultFlag.FT_SAFE)),
+    "esc": (0, int(FaultFlag.ESC_STALE), int(FaultFlag.ESC_STALE), int(FaultFlag.ESC_STALE)),
 }
 # Flags whose transitions are events (tiers are logged as tier events instead).
-_EVENT_FLAGS = (FaultFlag.RETREAT, FaultFlag.CONTACT_LOST, FaultFlag.BLEND, FaultFlag.SAFE_HOVER,
-                FaultFlag.QP_FALLBACK, FaultFlag.QP_OVER_BUDGET, FaultFlag.MOTOR_SATURATED)
+_EVENT_FLAGS = tuple((int(f), str(f.name).lower()) for f in (
+    FaultFlag.CONTACT_LOST, FaultFlag.BLEND, FaultFlag.SAFE_HOVER,
+    FaultFlag.QP_FALLBACK, FaultFlag.QP_OVER_BUDGET, FaultFlag.MOTOR_SATURATED))
 
 
 @dataclass(frozen=True)
@@ -138,6 +156,7 @@ class SupervisorConfig:
     esc_factor: float = 1.2  # ESC speeds must lie in [0, esc_factor · ω_max]
     ft_saturation_rel: float = 1.0e-3  # |axis| ≥ range (1 − this): saturated
     max_time_jump_s: float = 0.5  # a forward jump larger than this is implausible
+    resync_samples: int = 20  # ... unless this many consecutive samples continue from it
     hold_periods: int = 5  # tier "hold" lasts this many periods
     safe_after_s: float = 0.5  # tier "safe" after this long without a good sample
     safe_thrust_factor: float = 0.97  # pose-safe hover: thrust = factor · m g (slow descent)
@@ -216,6 +235,11 @@ class SafetySupervisor:
         return getattr(self.controller, name)
 
     @property
+    def fault_flags(self) -> FaultFlag:
+        """Flags of the last period."""
+        return FaultFlag(self._flags)
+
+    @property
     def in_contact(self) -> bool:
         return self.controller.in_contact
 
@@ -230,11 +254,13 @@ class SafetySupervisor:
         self.counters: dict[str, int] = {}
         self.events: list[tuple[float, str, str]] = []
         self.events_dropped = 0
-        self.fault_flags = FaultFlag.NONE
+        self._flags = 0
         self.flag_log: list[int] = []
         self._t_last: float | None = None
         self._t_clock = 0.0
         self._t_jump: float | None = None
+        self._first = True
+        self._jump_count = 0
         self._p = np.zeros(3)
         self._v = np.zeros(3)
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
@@ -247,7 +273,7 @@ class SafetySupervisor:
         self._blend: Array | None = None
         self._ok_run = {g: 0 for g in GROUPS}  # consecutive ok periods
         self._sat_clean = 0
-        self._persist = FaultFlag.NONE
+        self._persist = 0
         self._pose_safe_seen = False
 
     def reset(self, meas: Measurement) -> None:
@@ -282,14 +308,20 @@ class SafetySupervisor:
         d = t - self._t_last
         if d < -1e-9:
             return "timestamp_back"
-        if d <= 1e-9:
+        if d <= 1e-9 and not self._first:  # the first step may reuse the reset sample
             return "timestamp_repeat"
         if d > self.cfg.max_time_jump_s:
+            # Accept a forward jump only once resync_samples consecutive samples continue from
+            # it, so a short burst of future timestamps cannot lock out the genuine stream.
             cand = self._t_jump
             if cand is not None and 0.0 < t - cand <= self.cfg.max_time_jump_s:
-                self._t_jump = None
-                self._event("timestamp", "resync")
-                return None
+                self._jump_count += 1
+                if self._jump_count >= self.cfg.resync_samples:
+                    self._t_jump = None
+                    self._event("timestamp", "resync")
+                    return None
+            else:
+                self._jump_count = 1
             self._t_jump = t
             return "timestamp_jump"
         self._t_jump = None
@@ -308,7 +340,8 @@ class SafetySupervisor:
         p, v, q = self._vec(meas.p_W, 3), self._vec(meas.v_W, 3), self._vec(meas.q_WB, 4)
         if p is None or v is None or q is None:
             return "malformed"
-        pp, vv, qq = float(p @ p), float(v @ v), float(q @ q)
+        with np.errstate(over="ignore", invalid="ignore"):  # huge values overflow to inf: rejected
+            pp, vv, qq = float(p @ p), float(v @ v), float(q @ q)
         if not (math.isfinite(pp) and math.isfinite(vv) and math.isfinite(qq)):
             return "nonfinite"
         if pp >= cfg.p_max_m**2:
@@ -327,7 +360,8 @@ class SafetySupervisor:
         g, a = self._vec(meas.gyro_B, 3), self._vec(meas.accel_B, 3)
         if g is None or a is None:
             return "malformed"
-        gg, aa = float(g @ g), float(a @ a)
+        with np.errstate(over="ignore", invalid="ignore"):
+            gg, aa = float(g @ g), float(a @ a)
         if not (math.isfinite(gg) and math.isfinite(aa)):
             return "nonfinite"
         if gg >= self.cfg.gyro_max_rad_s**2:
@@ -341,7 +375,8 @@ class SafetySupervisor:
         om = self._vec(meas.omega_rad_s, 6)
         if om is None:
             return "malformed"
-        lo, hi = float(om.min()), float(om.max())
+        ol = om.tolist()
+        lo, hi = min(ol), max(ol)
         if not (math.isfinite(lo) and math.isfinite(hi)):
             return "nonfinite"
         if lo < 0.0 or hi > self.cfg.esc_factor * self._om_max:
@@ -371,15 +406,20 @@ class SafetySupervisor:
     def step(self, meas: Measurement, ref: Reference, missing: Collection[str] = ()) -> Command:
         """One supervised control period (see the module docstring)."""
         cfg, dt, ctrl = self.cfg, self.dt_s, self.controller
-        flags = FaultFlag.NONE
-        t_reason = self._check_time(float(meas.t_s)) if self._t_last is not None else None
-        if t_reason is None and self._t_last is not None:
-            self._t_last = self._t_clock = float(meas.t_s)
+        flags = 0
+        try:
+            t_in = float(meas.t_s)
+        except (TypeError, ValueError):
+            t_in = math.nan
+        t_reason = self._check_time(t_in) if self._t_last is not None else "uninitialised"
+        self._first = False
+        if t_reason is None:
+            self._t_last = self._t_clock = t_in
         else:
             self._t_clock += dt
-            self._reject("sample:" + (t_reason or "uninitialised"))
-            flags |= FaultFlag.SAMPLE_REJECTED
-        fresh = t_reason is None and self._t_last is not None
+            self._reject("sample:" + t_reason)
+            flags |= _SAMPLE_REJECTED
+        fresh = t_reason is None
 
         # Validate each group; a group that is missing, rejected or in a rejected sample ages.
         good: dict[str, bool] = {}
@@ -390,7 +430,7 @@ class SafetySupervisor:
                 reason = check(meas)
                 if reason is not None:
                     self._reject(f"{g}:{reason}")
-                    flags |= FaultFlag.CHANNEL_REJECTED
+                    flags |= _CHANNEL_REJECTED
                     ok = False
             good[g] = ok
         ft_ok = fresh and "ft" not in missing and meas.ft_S is not None
@@ -398,7 +438,7 @@ class SafetySupervisor:
             reason = self._check_ft(meas.ft_S)
             if reason is not None:
                 self._reject(f"ft:{reason}")
-                flags |= FaultFlag.CHANNEL_REJECTED
+                flags |= _CHANNEL_REJECTED
                 ft_ok = False
         good["ft"] = ft_ok
         for g in GROUPS:
@@ -416,7 +456,6 @@ class SafetySupervisor:
             pose_t = 3
 
         # Build the controller's measurement from good, held or predicted values.
-        R_prev = quat_to_rot(self._q)
         if imu_t == 0:
             self._gyro, self._accel = self._imu_in
         elif imu_t >= 2:
@@ -430,10 +469,9 @@ class SafetySupervisor:
         else:
             self._q_prev_good = None
             if pose_t >= 2 and imu_t <= 1:  # dead reckoning on the IMU
-                self._v = self._v + (R_prev @ self._accel + G_W) * dt
+                self._v = self._v + (quat_to_rot(self._q) @ self._accel + G_W) * dt
             self._p = self._p + self._v * dt
             self._q = _integrate_quat(self._q, self._gyro, dt)
-        R_now = quat_to_rot(self._q)
         if ft_t == 0:
             self._ft = self._ft_in
         ft = self._ft if ft_t <= 1 else None
@@ -463,9 +501,9 @@ class SafetySupervisor:
             why = None
             if ft_t >= 2 and (ctrl.in_contact or ref.contact):
                 why = "ft_lost"
-            elif imu_t >= 3 and (ctrl.in_contact or ref.contact):
+            elif imu_t >= 2 and (ctrl.in_contact or ref.contact):
                 why = "imu_lost"
-            elif pose_t == 0 and wall.penetration_m(self._p + R_now @ self._p_ee) > cfg.overrun_m:
+            elif pose_t == 0 and wall.penetration_m(self._p + _rotate(self._q, self._p_ee)) > cfg.overrun_m:
                 why = "wall_overrun"
             if why is not None and self._override is None:
                 self._start_retreat(why, ref, wall.normal_W)
@@ -480,23 +518,23 @@ class SafetySupervisor:
         ref_c = ref
         if self._override is not None:
             ref_c = self._retreat_ref(ref)
-            flags |= FaultFlag.RETREAT
+            flags |= _RETREAT
             if self._override.reason == "contact_lost":
-                flags |= FaultFlag.CONTACT_LOST
+                flags |= _CONTACT_LOST
         elif self._blend is not None:
             ref_c = self._blend_ref(ref)
-            flags |= FaultFlag.BLEND
+            flags |= _BLEND
         if wall is not None:
             ref_c, clamped = self._wall_guard(ref_c, wall)
             if clamped:
-                flags |= FaultFlag.WALL_GUARD
+                flags |= _WALL_GUARD
                 self._count(self.counters, "wall_guard")
 
         # The command: safe hover without pose, else the (possibly overridden) controller.
         was_contact = ctrl.in_contact
         if pose_t >= 3:
             cmd = self._safe_hover()
-            flags |= FaultFlag.SAFE_HOVER
+            flags |= _SAFE_HOVER
             self._blend = None
             self._pose_safe_seen = True
         else:
@@ -508,9 +546,9 @@ class SafetySupervisor:
             info = cmd.info
             self._count(self.counters, "qp:" + info.status)
             if not info.ok:
-                flags |= FaultFlag.QP_FALLBACK
+                flags |= _QP_FALLBACK
             if info.solve_time_us + info.build_time_us > cfg.qp_budget_us:
-                flags |= FaultFlag.QP_OVER_BUDGET
+                flags |= _QP_OVER_BUDGET
                 self._count(self.counters, "qp_over_budget")
             if (wall is not None and was_contact and ref_c.contact and not ctrl.in_contact
                     and ft_t == 0 and float(ref.wrench_C[0]) >= ctrl.model.contact_on_N
@@ -562,8 +600,7 @@ class SafetySupervisor:
             return ref
         e_dot = e * (-self.cfg.blend_speed_m_s / ne)
         self._blend = e * (1.0 - step / ne)
-        return replace(ref, p_W=ref.p_W + e, v_W=ref.v_W + e_dot, contact=False,
-                       wrench_C=np.zeros(6), wrench_dot_C=np.zeros(6))
+        return replace(ref, p_W=ref.p_W + e, v_W=ref.v_W + e_dot)
 
     def _wall_guard(self, ref: Reference, wall: Any) -> tuple[Reference, bool]:
         n = wall.normal_W
@@ -590,8 +627,8 @@ class SafetySupervisor:
         return Command(self._t_clock, om, self.level, SolveInfo("safe_hover", 0, 0.0, 0.0),
                        False, False)
 
-    def _guard_output(self, cmd: Command) -> tuple[Command, FaultFlag]:
-        flags = FaultFlag.NONE
+    def _guard_output(self, cmd: Command) -> tuple[Command, int]:
+        flags = 0
         om = cmd.omega_rad_s
         changed = False
         s = float(om.sum()) if isinstance(om, np.ndarray) and om.shape == (6,) else math.nan
@@ -599,16 +636,18 @@ class SafetySupervisor:
             om = self._omega_sent.copy()
             self._count(self.counters, "nonfinite_command")
             changed = True
-        lo_v, hi_v = float(om.min()), float(om.max())
+        ol = om.tolist()
+        lo_v, hi_v = min(ol), max(ol)
         if lo_v < self._om_min or hi_v > self._om_max:
             om = np.clip(om, self._om_min, self._om_max)
             changed = True
         if self.level == "jerk":
             prev2 = self._omega_sent * self._omega_sent
             w2 = om * om
-            dw = w2 - prev2
+            dl = (w2 - prev2).tolist()
             tol = self.cfg.rate_tol
-            if float(dw.min()) < self._rate_lo - tol or float(dw.max()) > self._rate_hi + tol:
+            if min(dl) < self._rate_lo - tol or max(dl) > self._rate_hi + tol:
+                dw = w2 - prev2
                 w2 = np.clip(prev2 + np.clip(dw, self._rate_lo, self._rate_hi),
                              self._w2_min, self._w2_max)
                 om = np.sqrt(w2)
@@ -618,33 +657,35 @@ class SafetySupervisor:
             mem.omega_cmd = om.copy()
             mem.omega2 = om * om
         if changed:
-            flags |= FaultFlag.OUTPUT_CLAMPED
+            flags |= _OUTPUT_CLAMPED
             self._count(self.counters, "output_clamped")
-        sat = cmd.saturated or float(om.max()) >= self._om_max * (1 - 1e-4) or float(
-            om.min()) <= self._om_min * (1 + 1e-4)
+        if changed:
+            ol = om.tolist()
+            lo_v, hi_v = min(ol), max(ol)
+        sat = cmd.saturated or hi_v >= self._om_max * (1 - 1e-4) or lo_v <= self._om_min * (1 + 1e-4)
         if sat:
             self._count(self.counters, "saturated")
             self._sat_clean = 0
-            flags |= FaultFlag.MOTOR_SATURATED
+            flags |= _MOTOR_SATURATED
         else:
             self._sat_clean += 1
-            if (self._persist & FaultFlag.MOTOR_SATURATED
+            if (self._persist & _MOTOR_SATURATED
                     and self._sat_clean < self.cfg.saturation_clear_periods):
-                flags |= FaultFlag.MOTOR_SATURATED
+                flags |= _MOTOR_SATURATED
         self._omega_sent = om
         if changed or sat != cmd.saturated:
             cmd = replace(cmd, omega_rad_s=om, saturated=sat)
         return cmd, flags
 
-    def _finish_flags(self, flags: FaultFlag) -> None:
+    def _finish_flags(self, flags: int) -> None:
         changed = (flags ^ self._persist)
         if changed:
-            for f in _EVENT_FLAGS:
+            for f, name in _EVENT_FLAGS:
                 if changed & f:
-                    self._event(str(f.name).lower(), "set" if flags & f else "cleared")
+                    self._event(name, "set" if flags & f else "cleared")
         self._persist = flags
-        self.fault_flags = flags
-        self.flag_log.append(int(flags))
+        self._flags = flags
+        self.flag_log.append(flags)
 
 
 def _integrate_quat(q: Array, w: Array, dt: float) -> Array:
@@ -666,3 +707,12 @@ def _gyro_from_quats(q0: Array, q1: Array, dt: float) -> Array:
     z = aw * bz - ax * by + ay * bx - az * bw
     s = 2.0 / dt if w >= 0 else -2.0 / dt
     return np.array([x * s, y * s, z * s])
+
+
+def _rotate(q: Array, v: Array) -> Array:
+    """R(q) v for a unit quaternion (w, x, y, z), on floats."""
+    w, x, y, z = q.tolist()
+    vx, vy, vz = v.tolist()
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return np.array([vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz,
+                     vz + w * tz + x * ty - y * tx])

@@ -17,10 +17,10 @@ from thex_sitl.control.reference import Reference
 from thex_sitl.control.supervisor import SafetySupervisor, SupervisorConfig
 from thex_sitl.model.params import VehicleParams, default_vehicle
 from thex_sitl.model.so3 import Array, quat_to_rot
+from thex_sitl.sim.faults import FaultInjector, FaultSchedule
 from thex_sitl.sim.metrics import RunMetrics, compute_metrics
 from thex_sitl.sim.model_error import perturb_model
 from thex_sitl.sim.motors import make_motors
-from thex_sitl.sim.faults import FaultInjector, FaultSchedule
 from thex_sitl.sim.plant import Plant
 from thex_sitl.sim.sensors import SensorSuite, thesis_noise
 from thex_sitl.sim.task import Task, load_task
