@@ -21,13 +21,14 @@ EE_X = float(P.p_ee_B_m[0])
 
 
 def _task(duration_s: float = 3.0) -> Task:
-    wp = [(0.0, 0.97, 0.0), (0.6, 1.02, 0.0), (1.2, 1.02, 2.5), (3.0, 1.02, 2.5), (3.5, 1.02, 0.0),
-          (4.5, 0.8, 0.0)]
+    wp = [(0.0, 0.97, 0.0), (0.6, 1.02, 0.0), (1.2, 1.02, 2.5), (3.0, 1.02, 2.5),
+          (3.5, 1.02, 0.0), (4.5, 0.8, 0.0)]
     doc = {
         "name": "near-wall", "duration_s": max(duration_s, 4.5),
         "initial": {"position_W_m": [0.97, 0.0, 1.0], "rpy_deg": [0.0, 0.0, 0.0]},
         "wall": {"point_W_m": [WALL_X, 0.0, 0.0], "rpy_WC_deg": [0.0, 0.0, 0.0],
-                 "stiffness_N_m": 1.0e4, "damping_N_s_m": 150.0, "viscous_friction_N_s_m": 2.0, "coulomb_mu": 0.0},
+                 "stiffness_N_m": 1.0e4, "damping_N_s_m": 150.0, "viscous_friction_N_s_m": 2.0,
+                 "coulomb_mu": 0.0},
         "contact": {"type": "normal", "f_min_N": 0.5, "mu_s": 0.5, "cone_sides": 8,
                     "detect_on_N": 1.0, "detect_off_N": 0.3, "windows_s": [[0.3, 3.5]]},
         "waypoint": [{"t_s": t, "position_W_m": [x, 0.0, 1.0], "rpy_deg": [0.0, 0.0, 0.0],
@@ -177,7 +178,8 @@ def test_qp_failure_hold_then_hover_allocation_within_limits() -> None:
     om = res.log.omega_cmd
     np.testing.assert_array_equal(om[K_F:K_F + 20], np.repeat(om[K_F - 1:K_F], 20, axis=0))
     fl = _flags(res)
-    assert (fl[K_F:2100] & FaultFlag.QP_FALLBACK).all() and not (fl[2101:] & FaultFlag.QP_FALLBACK).any()
+    assert (fl[K_F:2100] & FaultFlag.QP_FALLBACK).all()
+    assert not (fl[2101:] & FaultFlag.QP_FALLBACK).any()
     assert [e[2] for e in _events(res, "qp_fallback")] == ["set", "cleared"]
     _finite_and_bounded(res)
     _rate_ok(res)
@@ -216,12 +218,14 @@ def test_bad_timestamps_rejected_and_counted(kind: str, reason: str) -> None:
     sup = res.supervisor
     assert sup is not None and sup.rejected == {reason: 3}
     fl = _flags(res)
-    assert (fl[500:503] & FaultFlag.SAMPLE_REJECTED).all() and not (fl[503:] & FaultFlag.SAMPLE_REJECTED).any()
+    assert (fl[500:503] & FaultFlag.SAMPLE_REJECTED).all()
+    assert not (fl[503:] & FaultFlag.SAMPLE_REJECTED).any()
     _finite_and_bounded(res)
 
 
 def test_schedule_from_tuples_and_validation() -> None:
-    s = FaultSchedule.of([(0.0, 1.0, "drop", {"group": "ft"}), Fault(0.0, 1.0, "overweight", {"factor": 2.0})])
+    s = FaultSchedule.of([(0.0, 1.0, "drop", {"group": "ft"}),
+                          Fault(0.0, 1.0, "overweight", {"factor": 2.0})])
     assert len(s.faults) == 2 and s.plant_params(P).mass_kg == pytest.approx(2 * P.mass_kg)
     with pytest.raises(ValueError):
         Fault(0.0, 1.0, "drop", {"group": "gps"})

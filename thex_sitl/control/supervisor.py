@@ -329,19 +329,28 @@ class SafetySupervisor:
 
     @staticmethod
     def _vec(x: object, n: int) -> Array | None:
+        if type(x) is np.ndarray and x.shape == (n,) and x.dtype == np.float64:
+            return x  # the common case, without a conversion
         try:
             a = np.asarray(x, dtype=float)
         except (TypeError, ValueError):
             return None
         return a if a.shape == (n,) else None
 
+    @staticmethod
+    def _norm2(x: Array) -> float:
+        """‖x‖² in Python floats: inf/NaN propagate without numpy overflow warnings."""
+        total = 0.0
+        for c in x.tolist():
+            total += c * c
+        return total
+
     def _check_pose(self, meas: Measurement) -> str | None:
         cfg = self.cfg
         p, v, q = self._vec(meas.p_W, 3), self._vec(meas.v_W, 3), self._vec(meas.q_WB, 4)
         if p is None or v is None or q is None:
             return "malformed"
-        with np.errstate(over="ignore", invalid="ignore"):  # huge values overflow to inf: rejected
-            pp, vv, qq = float(p @ p), float(v @ v), float(q @ q)
+        pp, vv, qq = self._norm2(p), self._norm2(v), self._norm2(q)  # huge values -> inf: rejected
         if not (math.isfinite(pp) and math.isfinite(vv) and math.isfinite(qq)):
             return "nonfinite"
         if pp >= cfg.p_max_m**2:
@@ -360,8 +369,7 @@ class SafetySupervisor:
         g, a = self._vec(meas.gyro_B, 3), self._vec(meas.accel_B, 3)
         if g is None or a is None:
             return "malformed"
-        with np.errstate(over="ignore", invalid="ignore"):
-            gg, aa = float(g @ g), float(a @ a)
+        gg, aa = self._norm2(g), self._norm2(a)
         if not (math.isfinite(gg) and math.isfinite(aa)):
             return "nonfinite"
         if gg >= self.cfg.gyro_max_rad_s**2:

@@ -53,7 +53,8 @@ def compute_metrics(t_s: Array, p_err: Array, att_err: Array, wrench_err_norm: A
                     wants_contact: Array, omega_cmd: Array, true_contact: Array, qp_us: Array,
                     solved: Array, saturated: Array) -> RunMetrics:
     """All arrays are per control step (length N); p_err and att_err are (N, 3)."""
-    dt = float(t_s[1] - t_s[0]) if len(t_s) > 1 else 1.0
+    steps = np.diff(t_s)
+    dt = float(np.median(steps)) if steps.size and np.median(steps) > 0 else 1.0  # control period
     d_om = np.abs(np.diff(omega_cmd, axis=0)).max(axis=1) if len(t_s) > 1 else np.zeros(1)
     events = np.flatnonzero(np.diff(true_contact.astype(np.int8)) != 0) + 1
     contact_max = None

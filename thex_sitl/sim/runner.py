@@ -214,6 +214,7 @@ class ControllerSide:
         self._q_true = np.zeros((self.n, 4))
         self.statuses: dict[str, int] = {}
         self.rows = 0
+        self._logged = np.zeros(self.n, dtype=bool)  # a real-time loop may skip periods
 
     def reset(self, meas: Measurement) -> None:
         self.ctrl.reset(meas)
@@ -264,14 +265,20 @@ class ControllerSide:
         log.saturated[k] = cmd.saturated
         self.statuses[info.status] = self.statuses.get(info.status, 0) + 1
         self.rows = max(self.rows, k + 1)
+        self._logged[k] = True
 
     def result(self) -> RunResult:
-        """RunResult of the rows logged so far (a flight cut short keeps its first rows)."""
-        n = self.rows
-        log = self.log if n == self.n else RunLog(**{k: v[:n] for k, v in vars(self.log).items()})
-        R_true = quats_to_rots(self._q_true[:n])
-        log.att_err_B[:] = vmaps(self._R_ref[:n], R_true)
-        log.rpy_ref[:] = rots_to_rpy(self._R_ref[:n])
+        """RunResult of the rows logged so far: a flight cut short keeps its first rows, periods
+        a real-time loop skipped are left out."""
+        rows = self._logged
+        if rows.all():
+            log, R_ref, q = self.log, self._R_ref, self._q_true
+        else:
+            log = RunLog(**{k: v[rows] for k, v in vars(self.log).items()})
+            R_ref, q = self._R_ref[rows], self._q_true[rows]
+        R_true = quats_to_rots(q)
+        log.att_err_B[:] = vmaps(R_ref, R_true)
+        log.rpy_ref[:] = rots_to_rpy(R_ref)
         log.rpy[:] = rots_to_rpy(R_true)
         sup = self.ctrl if isinstance(self.ctrl, SafetySupervisor) else None
         return RunResult(self.spec, log, metrics_of(log, self.task), dict(self.statuses), sup)
