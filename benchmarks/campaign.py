@@ -63,27 +63,34 @@ def main() -> int:
     ap.add_argument("--duration-s", type=float, default=None, help="shorten every run (s)")
     ap.add_argument("--full", action="store_true", help="run the whole campaign")
     ap.add_argument("--workers", type=int, default=2, help="workers for --full")
-    ap.add_argument("--from", dest="from_dir", default=None,
-                    help="report the wall time recorded in an existing campaign directory")
+    ap.add_argument(
+        "--from",
+        dest="from_dir",
+        default=None,
+        help="report the wall time recorded in an existing campaign directory",
+    )
     a = ap.parse_args()
     full = load_campaign(a.campaign)
     items = full.items()
     sim_full = sum(it.sim_duration_s for it in items)
-    print(f"thesis campaign: {len(full.rows)} rows, {len(items)} runs, "
-          f"{sim_full:.0f} s simulated")
+    print(f"thesis campaign: {len(full.rows)} rows, {len(items)} runs, {sim_full:.0f} s simulated")
 
     if a.from_dir:
         meta = json.loads((Path(a.from_dir) / "campaign.json").read_text())
         for s in meta.get("sessions", []):
             rate = s["sim_s"] / s["wall_s"] if s["wall_s"] else float("nan")
-            print(f"  recorded session: {s['ran']} runs, {s['executor']} x{s['workers']}, "
-                  f"{s['wall_s']:.1f} s wall ({rate:.1f}x real time)")
+            print(
+                f"  recorded session: {s['ran']} runs, {s['executor']} x{s['workers']}, "
+                f"{s['wall_s']:.1f} s wall ({rate:.1f}x real time)"
+            )
         return 0
 
     if a.full:
         wall, sim, ran = _timed(full, a.workers)
-        print(f"  full campaign, {a.workers} workers: {ran} runs, {wall:.1f} s wall "
-              f"({wall / 60:.1f} min; {sim / wall:.1f}x real time overall)")
+        print(
+            f"  full campaign, {a.workers} workers: {ran} runs, {wall:.1f} s wall "
+            f"({wall / 60:.1f} min; {sim / wall:.1f}x real time overall)"
+        )
         return 0
 
     frac = _fraction(full, a.runs_per_row, a.duration_s)
@@ -92,13 +99,17 @@ def main() -> int:
     for w in (1, 2):
         wall, sim, ran = _timed(frac, w)
         walls[w] = (wall, sim)
-        print(f"  measured fraction, {w} worker(s): {ran} runs, {sim:.0f} s simulated, "
-              f"{wall:.1f} s wall ({sim / wall:.1f}x real time overall)")
+        print(
+            f"  measured fraction, {w} worker(s): {ran} runs, {sim:.0f} s simulated, "
+            f"{wall:.1f} s wall ({sim / wall:.1f}x real time overall)"
+        )
     speedup = walls[1][0] / walls[2][0]
     est = walls[2][0] * sim_full / walls[2][1]
     print(f"  speed-up 1 -> 2 workers: {speedup:.2f}x")
-    print(f"  full campaign with 2 workers (extrapolated from {n} runs): {est:.0f} s "
-          f"({est / 60:.1f} min); target <= 10 min")
+    print(
+        f"  full campaign with 2 workers (extrapolated from {n} runs): {est:.0f} s "
+        f"({est / 60:.1f} min); target <= 10 min"
+    )
     return 0
 
 

@@ -45,7 +45,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
     links = args.link or _env("link", ",".join(PX4_LINKS)).split(",")
     opts = PlantOptions(links=links, clock=args.clock, ft=args.ft, zenoh_config=args.zenoh_config,
                         zenoh_key=args.zenoh_key, exit_after_flight=args.exit_after_flight,
-                        tlog=args.tlog, quiet=args.quiet)
+                        tlog=args.tlog, quiet=args.quiet, signing_key=args.signing_key,
+                        peers=args.peer, events=args.events)
     return main(_spec(args), opts)
 
 
@@ -57,6 +58,8 @@ def cmd_controller(args: argparse.Namespace) -> int:
                              plots=not args.no_plots, zenoh_config=args.zenoh_config,
                              zenoh_key=args.zenoh_key, tlog=args.tlog,
                              heartbeat_timeout_s=args.heartbeat_timeout, quiet=args.quiet,
+                             signing_key=args.signing_key, peer=args.peer, events=args.events,
+                             resend_timeout_s=args.resend_timeout,
                              **controller_px4_options(args))
     return main(_spec(args), opts)
 
@@ -81,6 +84,15 @@ def _zenoh_opts(p: argparse.ArgumentParser) -> None:
                    help="key expression of the FT topic (default rt/thex/ft/wrench)")
 
 
+def _record_opts(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--events", default=_env("events", None),
+                   help="JSON-lines event log: rejected inputs, faults, counters "
+                        "(default: next to --tlog, NAME.events.jsonl)")
+    p.add_argument("--signing-key", default=_env("signing_key", None), metavar="FILE",
+                   help="MAVLink 2 signing key file: 32 raw bytes or 64 hex characters; signs "
+                        "everything sent, rejects unsigned input except HEARTBEAT/RADIO_STATUS")
+
+
 def add_commands(sub: Any) -> None:
     from bridge.px4.cli import add_controller_px4_args, add_px4_commands
 
@@ -98,6 +110,9 @@ def add_commands(sub: Any) -> None:
                    default=bool(int(_env("exit_after_flight", 0))),
                    help="exit when disarmed after having flown")
     p.add_argument("--tlog", default=None, help="record the first link to this .tlog")
+    _record_opts(p)
+    p.add_argument("--peer", action="append", default=None, metavar="SYS:COMP",
+                   help="accept MAVLink only from these ids, repeatable (default: anyone)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_plant)
 
@@ -114,6 +129,11 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--tlog", default=None, help="record the link to this .tlog")
     p.add_argument("--heartbeat-timeout", type=float, default=20.0)
+    _record_opts(p)
+    p.add_argument("--peer", default=_env("peer", "auto"), metavar="SYS:COMP",
+                   help="the autopilot's ids (default auto: the first autopilot HEARTBEAT)")
+    p.add_argument("--resend-timeout", type=float, default=0.5,
+                   help="lockstep: resend the last setpoint after this many s without telemetry")
     p.add_argument("--quiet", action="store_true")
     add_controller_px4_args(p)
     p.set_defaults(func=cmd_controller)

@@ -28,6 +28,7 @@ import numpy as np
 from bridge import codec as C
 from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
+from bridge.record import EventLog, events_path_for
 from thex_sitl.sim.runner import RunResult, RunSpec
 
 NEEDED = ("ODOMETRY", "HIGHRES_IMU", "ESC_STATUS")
@@ -57,6 +58,10 @@ class ControllerOptions:
     telemetry: str = "mavlink"  # or "px4-zenoh"
     px4_locator: str | None = None
     px4_xcdr1: bool = False
+    signing_key: str | None = None  # key file (bridge.signing.load_key)
+    peer: str = "auto"  # "SYS:COMP", or lock onto the first autopilot HEARTBEAT
+    events: str | None = None  # event log (default: next to the tlog)
+    resend_timeout_s: float = 0.5  # lockstep: resend the setpoint after this long without data
 
 
 @dataclass
@@ -75,9 +80,26 @@ class ControllerNode:
         self.opts = opts
         self.side = ControllerSide(spec)
         self.dt = self.side.dt_s
-        self.ep = Endpoint(opts.url, 245, 190)  # PX4's API-link client ids
+        ev_path = opts.events or (str(events_path_for(opts.tlog)) if opts.tlog else None)
+        self.events: EventLog | None = EventLog(ev_path) if ev_path else None
+        key = None
+        if opts.signing_key:
+            from bridge.signing import load_key
+
+            key = load_key(opts.signing_key)
+        peers = None
+        if opts.peer != "auto":
+            sysid, _, comp = opts.peer.partition(":")
+            peers = {(int(sysid), int(comp or 1))}
+        # PX4's API-link client ids
+        self.ep = Endpoint(opts.url, 245, 190, signing_key=key, peers=peers,
+                           on_reject=self.on_reject)
         if opts.tlog:
             self.ep.open_tlog(opts.tlog)
+        self.qp_batch: list[tuple[int, int, int]] = []  # (step, status code, solve µs)
+        self.t_qp_flush = 0.0
+        self.t_counters = 0.0
+        self.sup_seen = 0
         self.d = self.ep.d
         self.tel = C.Telemetry()
         self.target = (1, 1)
@@ -107,9 +129,49 @@ class ControllerNode:
         if not self.opts.quiet:
             print(f"[controller] {text}", flush=True)
 
+    # ------------------------------------------------------------------ record
+    def on_reject(self, reason: str, data: Any, msg: Any) -> None:
+        if self.events is None:
+            return
+        src = [msg.get_srcSystem(), msg.get_srcComponent()] if msg is not None else None
+        self.events.write("reject", reason=reason, src=src,
+                          msgid=msg.get_msgId() if msg is not None else None,
+                          len=len(data), head=bytes(data[:16]).hex())
+
+    def record_step(self, k: int, cmd: Any) -> None:
+        """QP status and solve time of every step, written in batches at most 0.1 s old."""
+        if self.events is None:
+            return
+        info = cmd.info
+        self.qp_batch.append((k, C.qp_status_code(info.status), round(info.solve_time_us)))
+        if len(self.qp_batch) >= 100 or time.monotonic() >= self.t_qp_flush:
+            self.flush_record()
+
+    def flush_record(self) -> None:
+        ev = self.events
+        if ev is None:
+            return
+        if self.qp_batch:
+            b = self.qp_batch
+            ev.write("qp", k0=b[0][0], status=[x[1] for x in b], solve_us=[x[2] for x in b])
+            self.qp_batch = []
+        sup = getattr(self.side.ctrl, "events", None)  # SafetySupervisor's (t, fault, state)
+        if isinstance(sup, list) and len(sup) > self.sup_seen:
+            for item in sup[self.sup_seen:]:
+                ev.write("supervisor", event=list(item) if isinstance(item, tuple) else item)
+            self.sup_seen = len(sup)
+        now = time.monotonic()
+        self.t_qp_flush = now + 0.1
+        if now >= self.t_counters:
+            ev.write("counters", **self.ep.stats.counters())
+            self.t_counters = now + 1.0
+        ev.tick()
+
     # ------------------------------------------------------------------ I/O
     def pump(self, timeout_s: float) -> None:
         now = time.monotonic()
+        if self.events is not None and now >= self.t_qp_flush:
+            self.flush_record()
         if now >= self.t_hb:  # companion-computer heartbeat, 1 Hz
             self.ep.send(self.d.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3))
             self.t_hb = now + 1.0
@@ -124,6 +186,10 @@ class ControllerNode:
                 if msg.autopilot != 8 and msg.get_srcComponent() == 1:
                     self.autopilot_hb = msg
                     self.target = (msg.get_srcSystem(), msg.get_srcComponent())
+                    if self.ep.peers is None:  # --peer auto: from now on only this autopilot
+                        self.ep.peers = {self.target}
+                        if self.events is not None:
+                            self.events.write("peer", peer=list(self.target))
             elif t == "COMMAND_ACK":
                 self.acks[msg.command] = msg.result
             elif t == "STATUSTEXT":
@@ -164,6 +230,13 @@ class ControllerNode:
 
     # ------------------------------------------------------------------ phases
     def wait_heartbeat(self) -> None:
+        text = "link " + self.ep.describe()
+        if "NOT loopback" in text:
+            print(f"[controller] warning: {text}", flush=True)
+        self.log(text)
+        if self.events is not None:
+            self.events.write("start", process="controller", link=self.ep.describe(),
+                              peer=self.opts.peer, signing=self.opts.signing_key is not None)
         deadline = time.monotonic() + self.opts.heartbeat_timeout_s
         while self.autopilot_hb is None:
             if time.monotonic() > deadline or self.stop_requested:
@@ -272,6 +345,7 @@ class ControllerNode:
             t_meas_us = C.usec(meas.t_s)
             cmd = side.step(k, meas, truth, t_ref_s=(t_meas_us - t0_us) * 1e-6)
             self.send_setpoint(cmd, cmd.omega_rad_s, k + 1, t_meas_us)
+            self.record_step(k, cmd)
             if k > 0:
                 st.latency_us.append((time.perf_counter() - self.imu_arrival) * 1e6)
             st.imu_times_s.append(meas.t_s)
@@ -284,10 +358,11 @@ class ControllerNode:
                 break
             last_us = t_meas_us
             waited = 0.0
-            while not self.wait_sample(last_us, 0.5):
+            wait_s = self.opts.resend_timeout_s
+            while not self.wait_sample(last_us, wait_s):
                 if self.stop_requested:
                     return
-                waited += 0.5
+                waited += wait_s
                 if waited >= self.opts.stall_timeout_s:
                     raise ControllerError(f"telemetry stalled for {waited:.1f} s at step {k}")
                 # lockstep: the setpoint or its telemetry was lost; resend (same seq = no step)
@@ -333,6 +408,11 @@ class ControllerNode:
             self.log(f"safe stop incomplete: {exc}")
 
     def close(self) -> None:
+        if self.events is not None and not self.events.f.closed:
+            self.flush_record()
+            self.events.write("stats", **self.ep.stats.counters(), resends=self.stats.resends,
+                              setpoints_sent=self.stats.setpoints_sent)
+            self.events.close()
         self.ep.close()
         if self.zsub is not None:
             self.zsub.close()

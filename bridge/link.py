@@ -11,6 +11,18 @@ Connection strings (the same for ``thex-sitl plant --link`` and ``controller --c
 
 Frames are parsed with the dialect's own ``MAVLink`` class with robust parsing (junk becomes a
 counted bad-data event, never a stall). Sequence gaps per (sysid, compid) are counted as lost.
+
+Receive pipeline (``read``), every rejection counted in ``stats.rejected[reason]`` and passed to
+``on_reject`` (the flight record): ``bad_prefix`` (a run of bytes that is not a frame start),
+``bad_crc`` (complete frame, CRC with CRC_EXTRA wrong), ``bad_length`` (a datagram ends inside a
+frame: declared length longer than the bytes, or a payload longer than the message), ``bad_flags``
+(unknown incompat flags), ``bad_decode``, ``unknown_msg`` (id not in the dialect: its CRC cannot
+be checked), ``foreign_sender`` (sysid/compid not in ``peers``), and with signing
+``mavlink1``, ``unsigned``, ``bad_signature``, ``replay``, ``stale_stream``
+(:mod:`bridge.signing`). After a bad frame the parser rescans from the byte after its start
+(a corrupted length cannot swallow the next genuine frame); a UDP datagram is parsed on its
+own (a truncated frame never joins the next datagram). Nothing received can raise.
+A UDP peer address is learned only from a datagram that held an accepted frame.
 """
 
 from __future__ import annotations
@@ -26,6 +38,8 @@ from types import ModuleType
 from typing import Any
 
 from bridge import dialect
+from bridge import signing as S
+from bridge.record import Tlog
 
 _BAUDS = {b: getattr(termios, f"B{b}") for b in (9600, 19200, 38400, 57600, 115200, 230400,
                                                  460800, 500000, 921600, 1000000, 1500000,
@@ -42,6 +56,46 @@ class LinkStats:
     lost: int = 0
     signed: int = 0
     last_seq: dict[tuple[int, int], int] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)  # reason -> count
+
+    def counters(self) -> dict[str, Any]:
+        return {"rx_msgs": self.rx_msgs, "tx_msgs": self.tx_msgs, "rx_bytes": self.rx_bytes,
+                "tx_bytes": self.tx_bytes, "bad_data": self.bad_data, "lost": self.lost,
+                "signed": self.signed, "rejected": dict(self.rejected)}
+
+
+FRAME_REASONS = ("bad_crc", "bad_length", "bad_flags", "bad_decode", "unknown_msg",
+                 "foreign_sender", "mavlink1", "unsigned", "bad_signature", "replay",
+                 "stale_stream")
+
+
+def classify(reason: str) -> str:
+    """pymavlink's BAD_DATA reason text → a counter name."""
+    r = reason.lower()
+    if r.startswith("bad prefix") or "prefix" in r:
+        return "bad_prefix"
+    if "crc" in r:
+        return "bad_crc"
+    if "length" in r:
+        return "bad_length"
+    if "incompat" in r:
+        return "bad_flags"
+    if "signature" in r:
+        return "bad_signature"
+    return "bad_decode"
+
+
+def _reset_parser(mav: Any) -> None:
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = 8  # HEADER_LEN_V1 + 2, pymavlink's idle state
+
+
+def is_loopback(host: str) -> bool:
+    try:
+        return socket.gethostbyname(host or "127.0.0.1").startswith("127.")
+    except OSError:
+        return False
 
 
 def parse_url(url: str) -> tuple[str, list[str]]:
@@ -69,21 +123,32 @@ class Endpoint:
     """A MAVLink endpoint: ``send(msg)``, ``poll(timeout) -> [msg]``, ``fds()``, ``close()``."""
 
     def __init__(self, url: str, src_system: int = 1, src_component: int = 1,
-                 connect_timeout_s: float = 10.0) -> None:
+                 connect_timeout_s: float = 10.0, signing_key: bytes | None = None,
+                 peers: set[tuple[int, int]] | None = None, on_reject: Any = None) -> None:
+        """``signing_key``: sign every frame sent, verify every frame received
+        (:class:`bridge.signing.Verifier`); ``peers``: accept only these (sysid, compid)
+        (None: anyone); ``on_reject(reason, frame_bytes, msg_or_None)``: called per rejection."""
         self.d: ModuleType = dialect.load()
         self.url = url
         self.src_system = src_system
         self.src_component = src_component
         self.stats = LinkStats()
+        self.peers = peers
+        self.on_reject = on_reject
+        self.verifier = S.Verifier(signing_key) if signing_key is not None else None
         self.kind, args = parse_url(url)
+        self.bind_host: str | None = None
         self._peers: list[Any] = []  # UDP destinations
         self._chans: dict[int, _Channel] = {}
         self._listen: socket.socket | None = None
         self._udp: socket.socket | None = None
         self._tx = self._new_mav()  # one sequence counter per endpoint (PX4: per link)
-        self.tlog: Any = None
+        if signing_key is not None:
+            S.setup_outgoing(self._tx, signing_key)
+        self.tlog: Tlog | None = None
         if self.kind in ("udp", "udpin"):
             host, port = args[0] or "127.0.0.1", int(args[1])
+            self.bind_host = host
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             s.bind((host, port))
             s.setblocking(False)
@@ -93,7 +158,8 @@ class Endpoint:
             self._add(_Channel(self._new_mav(), s.fileno(), "udp", s))
         elif self.kind == "udpout":
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1" if args[0] in ("127.0.0.1", "localhost") else "", 0))
+            self.bind_host = "127.0.0.1" if is_loopback(args[0]) else "0.0.0.0"
+            s.bind((self.bind_host, 0))
             s.setblocking(False)
             self._udp = s
             self._peers.append((args[0], int(args[1])))
@@ -101,7 +167,8 @@ class Endpoint:
         elif self.kind == "tcpin":
             s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            s.bind((args[0] or "127.0.0.1", int(args[1])))
+            self.bind_host = args[0] or "127.0.0.1"
+            s.bind((self.bind_host, int(args[1])))
             s.listen(4)
             s.setblocking(False)
             self._listen = s
@@ -117,6 +184,7 @@ class Endpoint:
                     time.sleep(0.05)
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             s.setblocking(False)
+            self.bind_host = s.getsockname()[0]
             self._add(_Channel(self._new_mav(), s.fileno(), "tcp", s))
         else:  # serial
             dev = args[0]
@@ -128,6 +196,17 @@ class Endpoint:
                 attrs[4] = attrs[5] = _BAUDS[baud]
             termios.tcsetattr(fd, termios.TCSANOW, attrs)
             self._add(_Channel(self._new_mav(), fd, "serial"))
+
+    def describe(self) -> str:
+        """Where this endpoint is reachable from, for the start-up banner."""
+        if self.bind_host is None:
+            return f"{self.url} (serial device)"
+        if is_loopback(self.bind_host):
+            where = "loopback only"
+        else:
+            where = f"NOT loopback: bound to {self.bind_host}, reachable from the network"
+        sig = "signed" if self.verifier is not None else "unsigned"
+        return f"{self.url} ({where}; {sig})"
 
     # ------------------------------------------------------------------ plumbing
     def _new_mav(self) -> Any:
@@ -152,22 +231,31 @@ class Endpoint:
     def pack(self, msg: Any) -> bytes:
         return bytes(msg.pack(self._tx))
 
+    def _sync_sign_clock(self) -> None:
+        # pymavlink adds 1 per signed frame and never looks at the clock again: keep the stamp at
+        # least at wall-clock time, so a restarted or second signer never trails our stream
+        sg = self._tx.signing
+        if sg.sign_outgoing:
+            sg.timestamp = max(sg.timestamp, S.clock_timestamp())
+
     def send(self, msg: Any) -> None:
+        self._sync_sign_clock()
         buf = msg.pack(self._tx)
         self._tx.seq = (self._tx.seq + 1) % 256
         self.send_bytes(buf)
         self.stats.tx_msgs += 1
         if self.tlog is not None:
-            self._tlog_write(buf)
+            self.tlog.write(buf)
 
     def send_many(self, msgs: list[Any]) -> None:
         """Pack several messages into one write (one datagram on UDP)."""
         bufs = []
+        self._sync_sign_clock()
         for msg in msgs:
             bufs.append(msg.pack(self._tx))
             self._tx.seq = (self._tx.seq + 1) % 256
             if self.tlog is not None:
-                self._tlog_write(bufs[-1])
+                self.tlog.write(bufs[-1])
         self.stats.tx_msgs += len(bufs)
         self.send_bytes(b"".join(bufs))
 
@@ -244,19 +332,74 @@ class Endpoint:
                     self._drop(ch)
                 break
             self.stats.rx_bytes += len(data)
-            msgs = ch.mav.parse_buffer(data)
-            if msgs:
-                for m in msgs:
-                    if m.get_type() == "BAD_DATA":
-                        self.stats.bad_data += 1
-                        continue
-                    self._count(m)
-                    out.append(m)
-                    if self.tlog is not None:
-                        self._tlog_write(m.get_msgbuf())
+            n0 = len(out)
+            try:
+                self._ingest(ch, data, out)
+            except Exception as exc:  # never let received bytes kill the loop
+                self._reject(f"parser_error:{type(exc).__name__}", data, None)
+                _reset_parser(ch.mav)
+            if ch.kind == "udp" and len(out) > n0 and addr not in self._peers:
+                self._peers.append(addr)
             if ch.kind == "udp" and len(out) > 256:
                 break
+        if self.tlog is not None:
+            self.tlog.tick()
         return out
+
+    def _ingest(self, ch: _Channel, data: bytes, out: list[Any]) -> None:
+        mav = ch.mav
+        pending: bytes = data
+        while True:
+            m = mav.parse_char(pending)
+            pending = b""
+            if m is None:
+                break
+            if m.get_msgId() == -1:  # BAD_DATA
+                self.stats.bad_data += 1
+                reason = classify(str(m.reason))
+                self._reject(reason, m.data, None)
+                if reason != "bad_prefix" and len(m.data) > 1:
+                    # rescan from the byte after the bad frame's start marker
+                    pending = bytes(m.data[1:]) + bytes(mav.buf[mav.buf_index:])
+                    _reset_parser(mav)
+                continue
+            why = self._check(m)
+            if why is not None:
+                self._reject(why, m.get_msgbuf(), m)
+                continue
+            self._count(m)
+            out.append(m)
+            if self.tlog is not None:
+                self.tlog.write(m.get_msgbuf())
+        if ch.kind == "udp" and mav.buf_len() > 0:
+            self._reject("bad_length", bytes(mav.buf[mav.buf_index:]), None)  # truncated
+            _reset_parser(mav)
+
+    def _check(self, m: Any) -> str | None:
+        if m.get_type().startswith("UNKNOWN"):
+            return "unknown_msg"
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        if self.peers is not None and src not in self.peers:
+            return "foreign_sender"
+        buf = m.get_msgbuf()
+        if self.verifier is not None:
+            r = self.verifier.check(buf, m.get_msgId(), src[0], src[1])
+            if r is not None:
+                return r
+            if buf[2] & S.IFLAG_SIGNED:
+                m._signed = True
+        elif buf[0] == 0xFD and buf[2] & S.IFLAG_SIGNED:
+            m._signed = True
+        unpacker = getattr(m, "unpacker", None)
+        if unpacker is not None and m._header.mlen > unpacker.size:
+            return "bad_length"  # longer than the message (the C library's max-length check)
+        return None
+
+    def _reject(self, reason: str, data: Any, m: Any) -> None:
+        rej = self.stats.rejected
+        rej[reason] = rej.get(reason, 0) + 1
+        if self.on_reject is not None:
+            self.on_reject(reason, data, m)
 
     def _count(self, m: Any) -> None:
         st = self.stats
@@ -272,12 +415,9 @@ class Endpoint:
 
     # ------------------------------------------------------------------ telemetry log
     def open_tlog(self, path: str) -> None:
-        """Record every frame sent and received, in MAVProxy's .tlog format (µs stamp + frame)."""
-        self.tlog = open(path, "wb")
-
-    def _tlog_write(self, data: bytes) -> None:
-        stamp = int(time.time() * 1e6)
-        self.tlog.write(stamp.to_bytes(8, "big") + bytes(data))
+        """Record every frame sent and received, in MAVProxy's .tlog format (µs stamp + frame),
+        append-only, flushed at least every 0.1 s (:class:`bridge.record.Tlog`)."""
+        self.tlog = Tlog(path)
 
     def close(self) -> None:
         for ch in list(self._chans.values()):

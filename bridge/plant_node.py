@@ -31,6 +31,7 @@ import numpy as np
 from bridge import codec as C
 from bridge.link import Endpoint
 from bridge.loop import SimSide
+from bridge.record import EventLog, events_path_for
 from thex_sitl.model.so3 import quat_to_rot
 from thex_sitl.model.wrench import wrench_map
 from thex_sitl.sim.runner import RunSpec
@@ -103,6 +104,14 @@ class PlantOptions:
     exit_after_flight: bool = False
     tlog: str | None = None
     quiet: bool = False
+    signing_key: str | None = None  # key file (bridge.signing.load_key)
+    peers: list[str] | None = None  # "SYS:COMP" accepted senders (None: anyone, as PX4)
+    events: str | None = None  # event log (default: next to the tlog)
+
+
+def parse_peer(text: str) -> tuple[int, int]:
+    sysid, _, comp = text.partition(":")
+    return int(sysid), int(comp or 0)
 
 
 class FallbackController:
@@ -149,9 +158,20 @@ class PlantNode:
         self.d = C_d = __import__("bridge.dialect", fromlist=["load"]).load()
         self.d = C_d
         self.dt = self.sim.dt_s
-        self.eps: list[Endpoint] = [Endpoint(u, opts.sysid, 1) for u in opts.links]
+        ev_path = opts.events or (str(events_path_for(opts.tlog)) if opts.tlog else None)
+        self.events: EventLog | None = EventLog(ev_path) if ev_path else None
+        key = None
+        if opts.signing_key:
+            from bridge.signing import load_key
+
+            key = load_key(opts.signing_key)
+        peers = {parse_peer(x) for x in opts.peers} if opts.peers else None
+        self.eps: list[Endpoint] = [Endpoint(u, opts.sysid, 1, signing_key=key, peers=peers,
+                                             on_reject=self.on_reject) for u in opts.links]
         if opts.tlog:
             self.eps[0].open_tlog(opts.tlog)
+        self.t_counters = 0.0
+        self.rejected_setpoints = 0
         p = self.sim.params
         self.params = default_params(float(p.omega_max_rad_s), float(getattr(p, "c_f", 0.0) or 0.0))
         self.rates_hz = dict(DEFAULT_RATES_HZ)
@@ -182,6 +202,22 @@ class PlantNode:
     def log(self, text: str) -> None:
         if not self.opts.quiet:
             print(f"[plant] {text}", flush=True)
+
+    def event(self, ev: str, **fields: Any) -> None:
+        if self.events is not None:
+            self.events.write(ev, t_sim_s=round(self.sim.meas.t_s, 6), **fields)
+
+    def on_reject(self, reason: str, data: Any, msg: Any) -> None:
+        if self.events is None:
+            return
+        src = [msg.get_srcSystem(), msg.get_srcComponent()] if msg is not None else None
+        self.events.write("reject", reason=reason, src=src,
+                          msgid=msg.get_msgId() if msg is not None else None,
+                          len=len(data), head=bytes(data[:16]).hex())
+
+    def counters(self) -> dict[str, Any]:
+        return {"links": [ep.stats.counters() for ep in self.eps], "steps": self.steps,
+                "setpoints": self.setpoints, "rejected_setpoints": self.rejected_setpoints}
 
     def t_usec(self) -> int:
         return C.usec(self.sim.meas.t_s)
@@ -295,8 +331,12 @@ class PlantNode:
             new = msg.seq != self.last_seq
             self.last_seq = msg.seq
             omega = C.omega_from_setpoint(msg)
-            if not np.all(np.isfinite(omega)):
-                return
+            p = self.sim.params
+            if not (np.all(np.isfinite(omega)) and np.all(omega >= 0.0)
+                    and np.all(omega <= 1.5 * p.omega_max_rad_s)):
+                self.rejected_setpoints += 1
+                self.event("reject", reason="setpoint_out_of_range", seq=int(msg.seq))
+                return  # a finite but absurd setpoint is refused, not clamped
             self.omega_hold = omega
             if self.sim_running_lockstep:
                 if new:
@@ -351,6 +391,7 @@ class PlantNode:
                     self.statustext(4, "Arming denied: no offboard signal")
                     return
                 if not self.armed:
+                    self.event("arm", armed=True)
                     self.armed = True
                     self.failsafe = False
                     self.t_next_step = now + self.dt
@@ -361,6 +402,8 @@ class PlantNode:
             else:
                 was = self.armed
                 self.armed = False
+                if was:
+                    self.event("arm", armed=False)
                 self.ack(msg, ep, MAV_RESULT_ACCEPTED)
                 if was:
                     self.statustext(6, "Disarmed by external command")
@@ -435,6 +478,7 @@ class PlantNode:
         self.t_next_step = time.monotonic() + self.dt
         self.send_all([self.heartbeat()])
         self.log(f"mode {MODE_NAMES.get(mode, mode)}")
+        self.event("mode", mode=MODE_NAMES.get(mode, str(mode)), custom_mode=mode)
 
     # ------------------------------------------------------------------ main loop
     def check_failsafe(self, now: float) -> None:
@@ -443,6 +487,8 @@ class PlantNode:
         if now - self.last_sp_wall <= self.param("COM_OF_LOSS_T"):
             return
         action = int(self.param("COM_OBL_RC_ACT"))
+        self.event("fault", fault="offboard_loss", state="failsafe",
+                   since_last_setpoint_s=round(now - self.last_sp_wall, 4), action=action)
         self.failsafe = True
         self.statustext(2, "Failsafe activated")
         if action == 7:
@@ -479,9 +525,25 @@ class PlantNode:
     def run(self) -> int:
         self.log(f"task {self.spec.task}, {self.opts.clock} clock, seed {self.spec.seed}, "
                  f"noise {self.spec.noise}, links {', '.join(self.opts.links)}")
+        for ep in self.eps:
+            text = "link " + ep.describe()
+            if "NOT loopback" in text:
+                print(f"[plant] warning: {text}", file=sys.stderr, flush=True)
+            self.log(text)
+        self.event("start", process="plant", links=[ep.describe() for ep in self.eps],
+                   clock=self.opts.clock, peers=self.opts.peers,
+                   signing=self.opts.signing_key is not None)
         fd_map: dict[int, Endpoint] = {}
         while self.running:
             now = time.monotonic()
+            if self.events is not None:
+                if now >= self.t_counters:
+                    self.events.write("counters", **self.counters())
+                    self.t_counters = now + 1.0
+                self.events.tick()
+            for ep in self.eps:
+                if ep.tlog is not None:
+                    ep.tlog.tick()
             if now >= self.t_next_hb:
                 self.send_all([self.heartbeat()])
                 self.t_next_hb = now + 1.0
@@ -515,6 +577,9 @@ class PlantNode:
         return 0
 
     def close(self) -> None:
+        if self.events is not None and not self.events.f.closed:
+            self.events.write("stats", **self.counters())
+            self.events.close()
         for ep in self.eps:
             ep.close()
         if self.zpub is not None:

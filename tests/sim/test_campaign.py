@@ -83,8 +83,9 @@ def _metrics(out: Path) -> dict[str, dict[str, Any]]:
         except json.JSONDecodeError:
             continue
         recs[r["run_id"]] = r
-    return {k: {m: v for m, v in (r["metrics"] or {}).items() if m not in TIMING_KEYS}
-            for k, r in recs.items()}
+    return {
+        k: {m: v for m, v in (r["metrics"] or {}).items() if m not in TIMING_KEYS} for k, r in recs.items()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -102,11 +103,15 @@ def test_seeds_depend_on_identity_only(tmp_path: Path) -> None:
     items = c.items()
     seeds = {it.run_id: it.spec.seed for it in items}
     # Reordering the grids (and so the runs) changes no seed.
-    doc = parse_campaign({"campaign": {"seed": 11, "runs": 2, "duration_s": 0.25},
-                          "grid": [{"levels": ["jerk", "acc"], "tasks": "constrained",
-                                    "model_error": "G"},
-                                   {"levels": ["jerk", "acc"], "tasks": "constrained",
-                                    "noise": ["ft", "none"]}]})
+    doc = parse_campaign(
+        {
+            "campaign": {"seed": 11, "runs": 2, "duration_s": 0.25},
+            "grid": [
+                {"levels": ["jerk", "acc"], "tasks": "constrained", "model_error": "G"},
+                {"levels": ["jerk", "acc"], "tasks": "constrained", "noise": ["ft", "none"]},
+            ],
+        }
+    )
     assert {it.run_id: it.spec.seed for it in doc.items()} == seeds
     # Common random numbers: the acc and jerk twins share a seed, everything else differs.
     for it in items:
@@ -115,8 +120,7 @@ def test_seeds_depend_on_identity_only(tmp_path: Path) -> None:
     assert len({seeds[k] for k in seeds if k.startswith("acc/")}) == 6
     other = parse_campaign({**c.doc, "campaign": {**c.doc["campaign"], "seed": 12}})
     assert not set(seeds.values()) & {it.spec.seed for it in other.items()}
-    indep = parse_campaign({**c.doc, "campaign": {**c.doc["campaign"],
-                                                   "common_random_numbers": False}})
+    indep = parse_campaign({**c.doc, "campaign": {**c.doc["campaign"], "common_random_numbers": False}})
     assert len({it.spec.seed for it in indep.items()}) == 12
     assert spawn_seed(11, "x") == spawn_seed(11, "x") != spawn_seed(11, "y")
 
@@ -130,34 +134,74 @@ def test_combined_rms_is_rms_over_all_samples() -> None:
 
 
 def test_local_pool_and_dask_give_identical_metrics(
-        tmp_path: Path, reference: dict[str, dict[str, Any]]) -> None:
+    tmp_path: Path, reference: dict[str, dict[str, Any]]
+) -> None:
     c = load_campaign(_write(tmp_path))
-    local = run_campaign(c, tmp_path / "local", workers=2, executor="local", progress=False,
-                         report=False)
-    dask = run_campaign(c, tmp_path / "dask", workers=2, executor="dask", progress=False,
-                        report=False)
+    local = run_campaign(c, tmp_path / "local", workers=2, executor="local", progress=False, report=False)
+    import logging
+
+    from distributed import LocalCluster
+
+    with LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    ) as cluster:
+        dask = run_campaign(
+            c,
+            tmp_path / "dask",
+            executor="dask",
+            scheduler=cluster.scheduler_address,
+            progress=False,
+            report=False,
+        )
+        n_workers = len(cluster.scheduler_info["workers"])
+    assert n_workers == 2
     assert local.ran == dask.ran == 12
     ml, md = _metrics(tmp_path / "local"), _metrics(tmp_path / "dask")
     assert ml == md == reference
     # The runs really are different: noise and model error change the figures.
     assert ml["acc/constrained/none/G/default/000"] != ml["acc/constrained/none/G/default/001"]
     assert ml["acc/constrained/none/G/default/000"] != ml["acc/constrained/none/none/default/000"]
-    pids = {json.loads(x)["pid"] for x in (tmp_path / "dask/runs.jsonl").read_text().split("\n")
-            if x}
+    pids = {json.loads(x)["pid"] for x in (tmp_path / "dask/runs.jsonl").read_text().split("\n") if x}
     assert os.getpid() not in pids
 
 
 def test_killed_campaign_resumes_without_recomputing(
-        tmp_path: Path, reference: dict[str, dict[str, Any]]) -> None:
+    tmp_path: Path, reference: dict[str, dict[str, Any]]
+) -> None:
     counter = tmp_path / "counter.txt"
     cfile = _write(tmp_path, 'runner = "test_campaign:counting_run"')
     out = tmp_path / "out"
-    env = {**os.environ, "THEX_CAMPAIGN_COUNTER": str(counter), "THEX_CAMPAIGN_SLEEP": "0.15",
-           "PYTHONPATH": os.pathsep.join([str(HERE), str(REPO)])}
+    env = {
+        **os.environ,
+        "THEX_CAMPAIGN_COUNTER": str(counter),
+        "THEX_CAMPAIGN_SLEEP": "0.15",
+        "PYTHONPATH": os.pathsep.join([str(HERE), str(REPO)]),
+    }
     proc = subprocess.Popen(
-        [sys.executable, "-m", "thex_sitl.cli", "campaign", str(cfile), "--out", str(out),
-         "--workers", "2", "--no-progress", "--no-plots"], cwd=REPO, env=env,
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        [
+            sys.executable,
+            "-m",
+            "thex_sitl.cli",
+            "campaign",
+            str(cfile),
+            "--out",
+            str(out),
+            "--workers",
+            "2",
+            "--no-progress",
+            "--no-plots",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     try:
         deadline = time.monotonic() + 60
         runs = out / "runs.jsonl"
@@ -179,7 +223,7 @@ def test_killed_campaign_resumes_without_recomputing(
         del os.environ["THEX_CAMPAIGN_COUNTER"]
     assert res.done_before == len(before) and res.ran == 12 - len(before)
     lines = runs.read_text().splitlines()
-    assert lines[:len(before)] == list(before.values())  # finished records untouched
+    assert lines[: len(before)] == list(before.values())  # finished records untouched
     assert len({json.loads(x)["run_id"] for x in lines}) == len(lines) == 12
     # No finished run ran again: the resume invoked the runner exactly for the missing ones.
     calls_after = counter.read_text().splitlines()[n_calls_before:]
@@ -189,21 +233,39 @@ def test_killed_campaign_resumes_without_recomputing(
     assert _metrics(out) == reference
 
 
-def test_ctrl_c_stops_cleanly_and_resumes(
-        tmp_path: Path, reference: dict[str, dict[str, Any]]) -> None:
+def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path, reference: dict[str, dict[str, Any]]) -> None:
     cfile = _write(tmp_path, 'runner = "test_campaign:counting_run"')
     out = tmp_path / "out"
-    env = {**os.environ, "THEX_CAMPAIGN_COUNTER": str(tmp_path / "n.txt"),
-           "THEX_CAMPAIGN_SLEEP": "0.15", "PYTHONPATH": os.pathsep.join([str(HERE), str(REPO)])}
+    env = {
+        **os.environ,
+        "THEX_CAMPAIGN_COUNTER": str(tmp_path / "n.txt"),
+        "THEX_CAMPAIGN_SLEEP": "0.15",
+        "PYTHONPATH": os.pathsep.join([str(HERE), str(REPO)]),
+    }
     proc = subprocess.Popen(
-        [sys.executable, "-m", "thex_sitl.cli", "campaign", str(cfile), "--out", str(out),
-         "--workers", "2", "--no-progress", "--no-plots"], cwd=REPO, env=env,
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+        [
+            sys.executable,
+            "-m",
+            "thex_sitl.cli",
+            "campaign",
+            str(cfile),
+            "--out",
+            str(out),
+            "--workers",
+            "2",
+            "--no-progress",
+            "--no-plots",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            if (out / "runs.jsonl").exists() and len(
-                    (out / "runs.jsonl").read_text().splitlines()) >= 2:
+            if (out / "runs.jsonl").exists() and len((out / "runs.jsonl").read_text().splitlines()) >= 2:
                 break
             time.sleep(0.02)
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
@@ -216,29 +278,37 @@ def test_ctrl_c_stops_cleanly_and_resumes(
     assert b"Traceback" not in err
     n_before = len(_metrics(out))
     assert 2 <= n_before < 12
-    with pytest.raises(ProcessLookupError):  # no worker outlived the coordinator
+    # No worker outlives the coordinator (orphaned zombies take a moment to be reaped).
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    with pytest.raises(ProcessLookupError):
         os.killpg(proc.pid, 0)
     os.environ["THEX_CAMPAIGN_COUNTER"] = str(tmp_path / "n.txt")
     try:
-        res = run_campaign(load_campaign(cfile), out, executor="inline", progress=False,
-                           report=False)
+        res = run_campaign(load_campaign(cfile), out, executor="inline", progress=False, report=False)
     finally:
         del os.environ["THEX_CAMPAIGN_COUNTER"]
     assert res.done_before == n_before and res.ran == 12 - n_before
     assert _metrics(out) == reference
 
 
-def test_failing_run_recorded_others_complete(
-        tmp_path: Path, reference: dict[str, dict[str, Any]]) -> None:
+def test_failing_run_recorded_others_complete(tmp_path: Path, reference: dict[str, dict[str, Any]]) -> None:
     sys.path.insert(0, str(HERE))  # the spawned workers import the hook from this module
     try:
         cfile = _write(tmp_path, 'runner = "test_campaign:failing_run"')
-        res = run_campaign(load_campaign(cfile), tmp_path / "o", workers=2, progress=False,
-                           report=True, plots=False)
+        res = run_campaign(
+            load_campaign(cfile), tmp_path / "o", workers=2, progress=False, report=True, plots=False
+        )
     finally:
         sys.path.remove(str(HERE))
-    recs = {json.loads(x)["run_id"]: json.loads(x)
-            for x in (tmp_path / "o/runs.jsonl").read_text().splitlines()}
+    recs = {
+        json.loads(x)["run_id"]: json.loads(x) for x in (tmp_path / "o/runs.jsonl").read_text().splitlines()
+    }
     bad = {k for k, r in recs.items() if r["status"] == "error"}
     assert bad == {"acc/constrained/none/G/default/000", "acc/constrained/none/G/default/001"}
     assert res.failed == 2 and len(recs) == 12
@@ -250,8 +320,9 @@ def test_failing_run_recorded_others_complete(
     md = (tmp_path / "o/tables.md").read_text()
     assert "injected failure" in md and "| 2 (2) |" in md
     # A rerun does not repeat recorded failures unless asked.
-    again = run_campaign(load_campaign(cfile), tmp_path / "o", executor="inline",
-                         progress=False, report=False)
+    again = run_campaign(
+        load_campaign(cfile), tmp_path / "o", executor="inline", progress=False, report=False
+    )
     assert again.ran == 0
 
 
@@ -263,8 +334,7 @@ def test_report_has_thesis_layout_and_numbers(tmp_path: Path) -> None:
     assert "| Constrained | FT |  | ours |" in md
     assert "| | | | thesis | 7.210e-02 | 7.210e-02 | 7.210e-02 | 1.019e-07" in md  # Table 1
     assert "4.267e-01" in md  # Table 2, constrained / G, RMS_wrench
-    for f in ("tables.csv", "runs.csv", "bars_rms.png", "bars_continuity.png",
-              "propeller_traces.png"):
+    for f in ("tables.csv", "runs.csv", "bars_rms.png", "bars_continuity.png", "propeller_traces.png"):
         assert (tmp_path / "o" / f).stat().st_size > 0
     assert "identical to the campaign's record" in md  # the trace re-run reproduces its run
     rows = (tmp_path / "o/tables.csv").read_text().splitlines()
@@ -273,15 +343,18 @@ def test_report_has_thesis_layout_and_numbers(tmp_path: Path) -> None:
 
 def test_edited_campaign_is_detected(tmp_path: Path) -> None:
     cfile = _write(tmp_path)
-    run_campaign(load_campaign(cfile), tmp_path / "o", executor="inline", progress=False,
-                 report=False)
+    run_campaign(load_campaign(cfile), tmp_path / "o", executor="inline", progress=False, report=False)
     cfile.write_text(cfile.read_text().replace("seed = 11", "seed = 12"))
     with pytest.raises(CampaignError, match=r"different campaign.*edited"):
         run_campaign(load_campaign(cfile), tmp_path / "o", executor="inline", progress=False)
     # Comments do not change the hash.
     cfile.write_text("# a comment\n" + SMALL.format(extra=""))
-    assert run_campaign(load_campaign(cfile), tmp_path / "o", executor="inline",
-                        progress=False, report=False).ran == 0
+    assert (
+        run_campaign(
+            load_campaign(cfile), tmp_path / "o", executor="inline", progress=False, report=False
+        ).ran
+        == 0
+    )
 
 
 def test_torn_last_line_is_ignored_and_rerun(tmp_path: Path) -> None:
@@ -290,30 +363,45 @@ def test_torn_last_line_is_ignored_and_rerun(tmp_path: Path) -> None:
     run_campaign(load_campaign(cfile), out, executor="inline", progress=False, report=False)
     lines = (out / "runs.jsonl").read_text().splitlines()
     (out / "runs.jsonl").write_text("\n".join(lines[:-1]) + "\n" + lines[-1][:40])  # torn write
-    res = run_campaign(load_campaign(cfile), out, executor="inline", progress=False,
-                       report=False)
+    res = run_campaign(load_campaign(cfile), out, executor="inline", progress=False, report=False)
     assert res.ran == 1
     assert len(ResultStore(out, load_campaign(cfile)).records()) == 12
 
 
-@pytest.mark.parametrize(("text", "match"), [
-    ("[campaign]\nruns = 2\n[[grid]]\nlevels='acc'\ntasks='constrained'\n", "missing 'seed'"),
-    ("[campaign]\nseed = 1\n", "no \\[\\[grid\\]\\]"),
-    ("[campaign]\nseed = 1\n[[grid]]\nlevels='acc'\ntasks='wall'\n", "unknown task 'wall'"),
-    ("[campaign]\nseed = 1\n[[grid]]\nlevels='acc'\ntasks='constrained'\nnoise='gps'\n",
-     "noise: unknown value 'gps'"),
-    ("[campaign]\nseed = 1\nrun = 3\n[[grid]]\nlevels='acc'\ntasks='constrained'\n",
-     "unknown key\\(s\\) 'run'"),
-    ("[campaign]\nseed = 1\n[noise_power]\nft = 0.02\n[[grid]]\nlevels='acc'\n"
-     "tasks='constrained'\n", "thesis' noise power 0.01 only"),
-    ("[campaign]\nseed = 1\n[gains.hi]\nacc_kpp = 3\n[[grid]]\nlevels='acc'\n"
-     "tasks='constrained'\ngains='hi'\n", "unknown controller key 'acc_kpp'"),
-    ("[campaign]\nseed = 1\n[[grid]]\nlevels='acc'\ntasks='constrained'\ngains='hi'\n",
-     "gains: unknown value 'hi'"),
-    ("[campaign]\nseed = 1\nruns = 0\n[[grid]]\nlevels='acc'\ntasks='constrained'\n",
-     "runs: expected an integer >= 1"),
-    ("[campaign\nseed = 1\n", "not valid TOML"),
-])
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("[campaign]\nruns = 2\n[[grid]]\nlevels='acc'\ntasks='constrained'\n", "missing 'seed'"),
+        ("[campaign]\nseed = 1\n", "no \\[\\[grid\\]\\]"),
+        ("[campaign]\nseed = 1\n[[grid]]\nlevels='acc'\ntasks='wall'\n", "unknown task 'wall'"),
+        (
+            "[campaign]\nseed = 1\n[[grid]]\nlevels='acc'\ntasks='constrained'\nnoise='gps'\n",
+            "noise: unknown value 'gps'",
+        ),
+        (
+            "[campaign]\nseed = 1\nrun = 3\n[[grid]]\nlevels='acc'\ntasks='constrained'\n",
+            "unknown key\\(s\\) 'run'",
+        ),
+        (
+            "[campaign]\nseed = 1\n[noise_power]\nft = 0.02\n[[grid]]\nlevels='acc'\ntasks='constrained'\n",
+            "thesis' noise power 0.01 only",
+        ),
+        (
+            "[campaign]\nseed = 1\n[gains.hi]\nacc_kpp = 3\n[[grid]]\nlevels='acc'\n"
+            "tasks='constrained'\ngains='hi'\n",
+            "unknown controller key 'acc_kpp'",
+        ),
+        (
+            "[campaign]\nseed = 1\n[[grid]]\nlevels='acc'\ntasks='constrained'\ngains='hi'\n",
+            "gains: unknown value 'hi'",
+        ),
+        (
+            "[campaign]\nseed = 1\nruns = 0\n[[grid]]\nlevels='acc'\ntasks='constrained'\n",
+            "runs: expected an integer >= 1",
+        ),
+        ("[campaign\nseed = 1\n", "not valid TOML"),
+    ],
+)
 def test_bad_campaign_files_give_clear_errors(tmp_path: Path, text: str, match: str) -> None:
     p = tmp_path / "bad.toml"
     p.write_text(text)
@@ -321,8 +409,7 @@ def test_bad_campaign_files_give_clear_errors(tmp_path: Path, text: str, match: 
         load_campaign(p)
 
 
-def test_cli_reports_bad_file_in_one_line(tmp_path: Path,
-                                          capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_reports_bad_file_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from thex_sitl.cli import main
 
     p = tmp_path / "bad.toml"

@@ -27,7 +27,7 @@ from thex_sitl.control.solvers import QpSolver, make_solver
 from thex_sitl.model import contact as contact_terms
 from thex_sitl.model.environment import ContactParams, Wall
 from thex_sitl.model.params import VehicleParams
-from thex_sitl.model.so3 import Array, cross3, quat_to_rot
+from thex_sitl.model.so3 import Array, cross3, hat, quat_to_rot
 from thex_sitl.model.wrench import G_W, wrench_map
 from thex_sitl.types import Command, Measurement, SolveInfo
 
@@ -87,6 +87,12 @@ class QpController:
         self.n_c = len(self.sel)
         self.mem = _Memory()
         self.last_contact_wrench_meas_C = np.zeros(6)  # for logs: what the last step measured
+        # FT sample (sensor frame and origin) -> [force; moment about the tip] in body axes.
+        T = np.zeros((6, 6))
+        T[:3, :3] = T[3:, 3:] = p.R_B_ft
+        T[3:, :3] = hat(p.p_ft_B_m - p.p_ee_B_m) @ p.R_B_ft
+        self._ft_to_tip_B = T
+        self._R_CW = model.wall.R_WC.T.copy() if model.wall is not None else np.eye(3)
 
     # -- lifecycle -------------------------------------------------------------------------
     def reset(self, meas: Measurement) -> None:
@@ -129,9 +135,10 @@ class QpController:
         if meas.ft_S is None or self.model.wall is None or not meas.ft_S.any():
             w = np.zeros(6)
         else:
-            p = self.model.params
-            w = contact_terms.ft_to_contact(meas.ft_S, R, self.model.wall.R_WC, p.p_ft_B_m,
-                                            p.R_B_ft, p.p_ee_B_m)
+            # contact_terms.ft_to_contact, with its constant sensor-to-tip part precomputed.
+            w_B = self._ft_to_tip_B @ meas.ft_S
+            R_CB = self._R_CW @ R
+            w = np.concatenate((R_CB @ w_B[:3], R_CB @ w_B[3:]))
         self.last_contact_wrench_meas_C = w
         return w
 
@@ -173,8 +180,11 @@ class QpController:
                              info.build_time_us)
         else:
             mem.failures = 0
-        saturated = bool(omega2.min() < self.omega2_min or omega2.max() > self.omega2_max)
-        clipped = np.clip(omega2, self.omega2_min, self.omega2_max) if saturated else omega2
+        lo, hi = float(omega2.min()), float(omega2.max())
+        clipped = (np.clip(omega2, self.omega2_min, self.omega2_max)
+                   if lo < self.omega2_min or hi > self.omega2_max else omega2)
+        # Saturated: a rotor at (or clipped to) a speed limit; the QP's bounds put ω² exactly on it.
+        saturated = lo <= self.omega2_min * (1 + 1e-6) or hi >= self.omega2_max * (1 - 1e-6)
         omega = np.sqrt(clipped)
         mem.omega2 = clipped
         mem.omega_cmd = omega

@@ -56,9 +56,20 @@ META_FILE = "campaign.json"
 # The noise powers the core's thex_sitl.sim.sensors.thesis_noise implements (thesis section 5).
 CORE_NOISE_POWER = {"ft": 0.01, "imu": 0.001}
 
-_CAMPAIGN_KEYS = {"name", "description", "seed", "runs", "deterministic_runs",
-                  "common_random_numbers", "model_error_max", "solver", "motors", "plant",
-                  "duration_s", "runner"}
+_CAMPAIGN_KEYS = {
+    "name",
+    "description",
+    "seed",
+    "runs",
+    "deterministic_runs",
+    "common_random_numbers",
+    "model_error_max",
+    "solver",
+    "motors",
+    "plant",
+    "duration_s",
+    "runner",
+}
 _GRID_KEYS = {"levels", "tasks", "noise", "model_error", "gains", "runs"}
 _TOP_KEYS = {"campaign", "noise_power", "gains", "grid", "report"}
 _REPORT_KEYS = {"trace_task"}
@@ -130,11 +141,19 @@ class Campaign:
                 durations[row.task] = load_task(row.task).duration_s
             sim_s = self.duration_s or durations[row.task]
             for i in range(row.runs):
-                spec = RunSpec(task=row.task, level=row.level, noise=row.noise,
-                               model_error=row.model_error, model_error_max=self.model_error_max,
-                               seed=self.run_seed(row, i), solver=self.solver, motors=self.motors,
-                               plant=self.plant, duration_s=self.duration_s,
-                               controller=dict(self.gains[row.gains]))
+                spec = RunSpec(
+                    task=row.task,
+                    level=row.level,
+                    noise=row.noise,
+                    model_error=row.model_error,
+                    model_error_max=self.model_error_max,
+                    seed=self.run_seed(row, i),
+                    solver=self.solver,
+                    motors=self.motors,
+                    plant=self.plant,
+                    duration_s=self.duration_s,
+                    controller=dict(self.gains[row.gains]),
+                )
                 out.append(RunItem(f"{row.key}/{i:03d}", row, i, spec, sim_s))
         return out
 
@@ -149,7 +168,7 @@ class Campaign:
 def spawn_seed(campaign_seed: int, identity: str) -> int:
     """A 64-bit run seed from the campaign seed and the run's identity text (order-free)."""
     digest = hashlib.sha256(identity.encode()).digest()
-    words = tuple(int.from_bytes(digest[4 * k: 4 * k + 4], "little") for k in range(4))
+    words = tuple(int.from_bytes(digest[4 * k : 4 * k + 4], "little") for k in range(4))
     ss = np.random.SeedSequence(entropy=campaign_seed, spawn_key=words)
     return int.from_bytes(ss.generate_state(2, np.uint32).tobytes(), "little")
 
@@ -197,8 +216,9 @@ def _int(v: Any, where: str, lo: int) -> int:
 def _unknown(table: dict[str, Any], valid: set[str], where: str) -> None:
     extra = sorted(set(table) - valid)
     if extra:
-        raise CampaignError(f"{where}: unknown key(s) {', '.join(map(repr, extra))} "
-                            f"(valid: {', '.join(sorted(valid))})")
+        raise CampaignError(
+            f"{where}: unknown key(s) {', '.join(map(repr, extra))} (valid: {', '.join(sorted(valid))})"
+        )
 
 
 def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
@@ -219,20 +239,16 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
         det_runs = _int(det_runs, f"{source} [campaign].deterministic_runs", 1)
     mem = c.get("model_error_max", 0.07)
     if not isinstance(mem, int | float) or not 0.0 <= mem < 1.0:
-        raise CampaignError(f"{source} [campaign].model_error_max: expected 0 <= value < 1, "
-                            f"got {mem!r}")
+        raise CampaignError(f"{source} [campaign].model_error_max: expected 0 <= value < 1, got {mem!r}")
     dur = c.get("duration_s")
     if dur is not None and (not isinstance(dur, int | float) or not dur > 0):
         raise CampaignError(f"{source} [campaign].duration_s: expected seconds > 0, got {dur!r}")
-    solver = _strs(c.get("solver", "daqp"), f"{source} [campaign].solver",
-                   ("daqp", "osqp", "quadprog"))[0]
-    motors = _strs(c.get("motors", "ideal"), f"{source} [campaign].motors",
-                   ("ideal", "first_order"))[0]
+    solver = _strs(c.get("solver", "daqp"), f"{source} [campaign].solver", ("daqp", "osqp", "quadprog"))[0]
+    motors = _strs(c.get("motors", "ideal"), f"{source} [campaign].motors", ("ideal", "first_order"))[0]
     plant = _strs(c.get("plant", "native"), f"{source} [campaign].plant", PLANT_CHOICES)[0]
     runner = c.get("runner", DEFAULT_RUNNER)
     if not isinstance(runner, str) or ":" not in runner:
-        raise CampaignError(f"{source} [campaign].runner: expected 'module:function', "
-                            f"got {runner!r}")
+        raise CampaignError(f"{source} [campaign].runner: expected 'module:function', got {runner!r}")
     crn = c.get("common_random_numbers", True)
     if not isinstance(crn, bool):
         raise CampaignError(f"{source} [campaign].common_random_numbers: expected true/false")
@@ -245,12 +261,12 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
         if not isinstance(v, int | float) or not math.isclose(v, CORE_NOISE_POWER[k]):
             raise CampaignError(
                 f"{source} [noise_power].{k} = {v!r}: the simulator implements the thesis' "
-                f"noise power {CORE_NOISE_POWER[k]} only (thex_sitl.sim.sensors.thesis_noise)")
+                f"noise power {CORE_NOISE_POWER[k]} only (thex_sitl.sim.sensors.thesis_noise)"
+            )
 
     gains_doc = doc.get("gains", {})
     if not isinstance(gains_doc, dict) or not all(isinstance(v, dict) for v in gains_doc.values()):
-        raise CampaignError(f"{source} [gains]: expected tables [gains.<name>] of controller "
-                            "overrides")
+        raise CampaignError(f"{source} [gains]: expected tables [gains.<name>] of controller overrides")
     gains: dict[str, dict[str, Any]] = {"default": {}}
     for name, table in gains_doc.items():
         if "/" in name:
@@ -278,8 +294,7 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
         tasks = [t.replace("_", "-") for t in _strs(g["tasks"], f"{where}.tasks")]
         for t in tasks:
             if t not in TASK_CHOICES:
-                raise CampaignError(f"{where}.tasks: unknown task {t!r} "
-                                    f"(valid: {', '.join(TASK_CHOICES)})")
+                raise CampaignError(f"{where}.tasks: unknown task {t!r} (valid: {', '.join(TASK_CHOICES)})")
         noises = _strs(g.get("noise", "none"), f"{where}.noise", NOISE_CHOICES)
         models = _strs(g.get("model_error", "none"), f"{where}.model_error", MODEL_ERROR_CHOICES)
         gsets = _strs(g.get("gains", "default"), f"{where}.gains", gains)
@@ -297,7 +312,8 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
                                 raise CampaignError(
                                     f"{where}: row {row.key} also in grid #{rows[row.key][1]} "
                                     f"with a different number of runs ({rows[row.key][0].runs} "
-                                    f"vs {n})")
+                                    f"vs {n})"
+                                )
                             rows.setdefault(row.key, (row, gi))
 
     report = doc.get("report", {})
@@ -309,11 +325,23 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
         trace_task = _strs(trace_task, f"{source} [report].trace_task", TASK_CHOICES)[0]
 
     return Campaign(
-        name=str(c.get("name", Path(source).stem)), description=str(c.get("description", "")),
-        seed=seed, rows=tuple(r for r, _ in rows.values()), gains=gains,
-        common_random_numbers=crn, model_error_max=float(mem), solver=solver, motors=motors,
-        plant=plant, duration_s=None if dur is None else float(dur), runner=runner,
-        trace_task=trace_task, hash=campaign_hash(doc), source=source, doc=doc)
+        name=str(c.get("name", Path(source).stem)),
+        description=str(c.get("description", "")),
+        seed=seed,
+        rows=tuple(r for r, _ in rows.values()),
+        gains=gains,
+        common_random_numbers=crn,
+        model_error_max=float(mem),
+        solver=solver,
+        motors=motors,
+        plant=plant,
+        duration_s=None if dur is None else float(dur),
+        runner=runner,
+        trace_task=trace_task,
+        hash=campaign_hash(doc),
+        source=source,
+        doc=doc,
+    )
 
 
 # --------------------------------------------------------------------------- one run (worker)
@@ -342,20 +370,35 @@ def execute_run(payload: dict[str, Any]) -> dict[str, Any]:
     t0 = time.perf_counter()
     try:
         result = resolve_runner(payload["runner"])(RunSpec(**payload["spec"]))
-        rec.update(status="ok", metrics=result.metrics.to_dict(),
-                   statuses=dict(result.statuses), error=None, traceback=None)
+        rec.update(
+            status="ok",
+            metrics=result.metrics.to_dict(),
+            statuses=dict(result.statuses),
+            error=None,
+            traceback=None,
+        )
     except Exception as exc:  # a failing run is data, not a reason to stop the campaign
-        rec.update(status="error", metrics=None, statuses=None,
-                   error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
+        rec.update(
+            status="error",
+            metrics=None,
+            statuses=None,
+            error=f"{type(exc).__name__}: {exc}",
+            traceback=traceback.format_exc(),
+        )
     rec["wall_s"] = time.perf_counter() - t0
     rec["finished_unix"] = time.time()
     return rec
 
 
 def payload_of(item: RunItem, campaign: Campaign) -> dict[str, Any]:
-    return {"run_id": item.run_id, "row": item.row.key, "index": item.index,
-            "spec": asdict(item.spec), "runner": campaign.runner,
-            "campaign_hash": campaign.hash}
+    return {
+        "run_id": item.run_id,
+        "row": item.row.key,
+        "index": item.index,
+        "spec": asdict(item.spec),
+        "runner": campaign.runner,
+        "campaign_hash": campaign.hash,
+    }
 
 
 # --------------------------------------------------------------------------- result store
@@ -383,14 +426,23 @@ class ResultStore:
                     f"{meta.get('source')!r} with hash {str(meta.get('hash'))[:12]}, but "
                     f"{self.campaign.source} now has hash {self.campaign.hash[:12]} (the file "
                     "was edited, or this is another campaign). Restore the file, or use a new "
-                    "--out directory.")
+                    "--out directory."
+                )
         elif self.runs_path.exists():
-            raise CampaignError(f"{self.dir}: has {RUNS_FILE} but no {META_FILE}; refusing to "
-                                "mix results of an unknown campaign")
+            raise CampaignError(
+                f"{self.dir}: has {RUNS_FILE} but no {META_FILE}; refusing to "
+                "mix results of an unknown campaign"
+            )
         else:
-            meta = {"format": FORMAT_VERSION, "name": self.campaign.name,
-                    "source": self.campaign.source, "hash": self.campaign.hash,
-                    "created_unix": time.time(), "campaign": self.campaign.doc, "sessions": []}
+            meta = {
+                "format": FORMAT_VERSION,
+                "name": self.campaign.name,
+                "source": self.campaign.source,
+                "hash": self.campaign.hash,
+                "created_unix": time.time(),
+                "campaign": self.campaign.doc,
+                "sessions": [],
+            }
             _write_atomic(self.meta_path, json.dumps(meta, indent=2, default=str))
         # A run killed while its line was being written leaves a partial last line: end it so
         # the next record starts on its own line (the partial one is ignored when loading).
@@ -476,8 +528,9 @@ def _local(payloads: list[dict[str, Any]], workers: int) -> Iterator[dict[str, A
     todo = {p["run_id"]: p for p in payloads}
     breaks = 0
     while todo:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                   initializer=_ignore_sigint)
+        pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_ignore_sigint
+        )
         try:
             futs = {pool.submit(execute_run, p): rid for rid, p in todo.items()}
             pending = set(futs)
@@ -497,9 +550,12 @@ def _local(payloads: list[dict[str, Any]], workers: int) -> Iterator[dict[str, A
                 if breaks > 3:
                     raise CampaignError(
                         f"the worker pool broke {breaks} times (a worker process died); "
-                        f"{len(todo)} runs unfinished; rerun the same command to resume")
-                print(f"thex-sitl campaign: a worker died; restarting the pool "
-                      f"({len(todo)} runs left)", file=sys.stderr)
+                        f"{len(todo)} runs unfinished; rerun the same command to resume"
+                    )
+                print(
+                    f"thex-sitl campaign: a worker died; restarting the pool ({len(todo)} runs left)",
+                    file=sys.stderr,
+                )
         finally:
             _stop_pool(pool)
 
@@ -516,8 +572,7 @@ def _stop_pool(pool: Any) -> None:
             p.join(timeout=5)
 
 
-def _dask(payloads: list[dict[str, Any]], workers: int,
-          scheduler: str | None) -> Iterator[dict[str, Any]]:
+def _dask(payloads: list[dict[str, Any]], workers: int, scheduler: str | None) -> Iterator[dict[str, Any]]:
     """Submit to a dask.distributed scheduler (or a loopback LocalCluster of ``workers``
     single-threaded worker processes). A run whose worker died beyond dask's retries
     (KilledWorker) is recorded as failed."""
@@ -526,32 +581,49 @@ def _dask(payloads: list[dict[str, Any]], workers: int,
 
         from distributed import Client, LocalCluster, as_completed
     except ImportError as exc:
-        raise CampaignError("--executor dask needs dask.distributed: "
-                            "pip install 'thex-sitl[dask]'") from exc
+        raise CampaignError("--executor dask needs dask.distributed: pip install 'thex-sitl[dask]'") from exc
     cluster = None
     if scheduler:
         client = Client(scheduler)
     else:
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               host="127.0.0.1", dashboard_address=None,
-                               silence_logs=logging.ERROR)
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
         client = Client(cluster)
     session = uuid.uuid4().hex[:8]
     futs: dict[Any, dict[str, Any]] = {}
     try:
-        futs = {client.submit(execute_run, p, key=f"thex-{session}-{p['run_id']}", pure=False):
-                p for p in payloads}
+        futs = {
+            client.submit(execute_run, p, key=f"thex-{session}-{p['run_id']}", pure=False): p
+            for p in payloads
+        }
         for f in as_completed(list(futs)):
             try:
                 yield f.result()
             except Exception as exc:  # KilledWorker, lost scheduler, ...
                 p = futs[f]
-                yield {"run_id": p["run_id"], "row": p["row"], "index": p["index"],
-                       "seed": p["spec"]["seed"], "campaign_hash": p["campaign_hash"],
-                       "status": "error", "metrics": None, "statuses": None,
-                       "error": f"{type(exc).__name__}: {exc}",
-                       "traceback": traceback.format_exc(), "host": None, "pid": None,
-                       "started_unix": None, "finished_unix": time.time(), "wall_s": None}
+                yield {
+                    "run_id": p["run_id"],
+                    "row": p["row"],
+                    "index": p["index"],
+                    "seed": p["spec"]["seed"],
+                    "campaign_hash": p["campaign_hash"],
+                    "status": "error",
+                    "metrics": None,
+                    "statuses": None,
+                    "error": f"{type(exc).__name__}: {exc}",
+                    "traceback": traceback.format_exc(),
+                    "host": None,
+                    "pid": None,
+                    "started_unix": None,
+                    "finished_unix": time.time(),
+                    "wall_s": None,
+                }
     finally:
         with contextlib.suppress(Exception):
             client.cancel(list(futs))
@@ -575,10 +647,18 @@ class CampaignOutcome:
     out_dir: Path
 
 
-def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None = None,
-                 executor: str = "local", scheduler: str | None = None,
-                 retry_failed: bool = False, progress: bool = True,
-                 report: bool = True, plots: bool = True) -> CampaignOutcome:
+def run_campaign(
+    campaign: Campaign,
+    out_dir: str | Path,
+    *,
+    workers: int | None = None,
+    executor: str = "local",
+    scheduler: str | None = None,
+    retry_failed: bool = False,
+    progress: bool = True,
+    report: bool = True,
+    plots: bool = True,
+) -> CampaignOutcome:
     """Run every run of ``campaign`` not yet recorded in ``out_dir``, then write the report.
 
     On KeyboardInterrupt the workers are stopped, the finished runs stay recorded and the
@@ -595,16 +675,18 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None
     store.open()
     items = campaign.items()
     records = store.records()
-    skip = {rid for rid, r in records.items()
-            if r.get("status") == "ok" or (r.get("status") == "error" and not retry_failed)}
+    skip = {
+        rid
+        for rid, r in records.items()
+        if r.get("status") == "ok" or (r.get("status") == "error" and not retry_failed)
+    }
     todo = [it for it in items if it.run_id not in skip]
     # Longest runs first: a better finish on few workers (LPT); results do not depend on order.
     todo.sort(key=lambda it: -it.sim_duration_s)
     payloads = [payload_of(it, campaign) for it in todo]
     sim_of = {it.run_id: it.sim_duration_s for it in todo}
     ids = {it.run_id for it in items}
-    failed = sum(1 for rid, r in records.items() if rid in ids and r.get("status") == "error"
-                 and rid in skip)
+    failed = sum(1 for rid, r in records.items() if rid in ids and r.get("status") == "error" and rid in skip)
 
     bar = _progress(len(items), len(items) - len(todo), failed, campaign.name, progress)
     t0 = time.perf_counter()
@@ -634,11 +716,22 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, *, workers: int | None
             stream.close()  # type: ignore[attr-defined]
         bar.close()
     wall = time.perf_counter() - t0
-    store.add_session({"started_unix": started, "wall_s": wall, "ran": ran, "sim_s": sim_s,
-                       "executor": executor, "workers": workers, "scheduler": scheduler,
-                       "interrupted": interrupted, "python": sys.version.split()[0]})
-    outcome = CampaignOutcome(len(items), len(items) - len(todo), ran, failed, wall, sim_s,
-                              interrupted, Path(out_dir))
+    store.add_session(
+        {
+            "started_unix": started,
+            "wall_s": wall,
+            "ran": ran,
+            "sim_s": sim_s,
+            "executor": executor,
+            "workers": workers,
+            "scheduler": scheduler,
+            "interrupted": interrupted,
+            "python": sys.version.split()[0],
+        }
+    )
+    outcome = CampaignOutcome(
+        len(items), len(items) - len(todo), ran, failed, wall, sim_s, interrupted, Path(out_dir)
+    )
     if report and not interrupted:
         from thex_sitl.sim.report import write_report
 
@@ -659,8 +752,15 @@ class _Bar:
             try:
                 from tqdm import tqdm
 
-                self._tqdm = tqdm(total=total, initial=initial, unit="run", desc=name,
-                                  dynamic_ncols=True, smoothing=0.05, file=sys.stderr)
+                self._tqdm = tqdm(
+                    total=total,
+                    initial=initial,
+                    unit="run",
+                    desc=name,
+                    dynamic_ncols=True,
+                    smoothing=0.05,
+                    file=sys.stderr,
+                )
                 self._tqdm.set_postfix(failed=failed)
             except ImportError:
                 pass
@@ -677,8 +777,7 @@ class _Bar:
                 el = time.perf_counter() - self._t0
                 rate = (self.n - self._n0) / el if el > 0 else 0.0
                 eta = (self.total - self.n) / rate if rate > 0 else float("nan")
-                print(f"{self.n}/{self.total} runs, {failed} failed, ETA {eta:.0f} s",
-                      file=sys.stderr)
+                print(f"{self.n}/{self.total} runs, {failed} failed, ETA {eta:.0f} s", file=sys.stderr)
 
     def write(self, msg: str) -> None:
         if self._tqdm is not None:

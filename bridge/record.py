@@ -1,0 +1,129 @@
+"""The flight record: an append-only .tlog of every MAVLink frame and a JSON-lines event log.
+
+``.tlog`` (MAVProxy / MAVExplorer format): per frame an 8-byte big-endian Unix timestamp in µs,
+then the raw frame bytes exactly as sent or received (signed frames keep their trailer).
+
+``*.events.jsonl``: one JSON object per line, ``{"t": unix_s, "ev": KIND, ...}``. Kinds:
+``start`` (process, links, options), ``reject`` (reason, src [sys, comp], msgid, len, head hex:
+every rejected input), ``counters`` (link counters, every 1 s and at exit as ``stats``),
+``qp`` (controller: batches of per-step status codes and solve times), ``fault`` (a fault
+transition: name, state, sim time), ``mode``, ``arm``, ``supervisor`` (the controller's
+supervisor events, when it exposes them).
+
+Both files are opened for appending and flushed to the operating system at least every
+``flush_interval_s`` (0.1 s) while the process runs (``tick`` is called from the main loops and
+on every write), so a process killed with SIGKILL leaves both readable up to ~0.1 s before its
+death. Not fsync'd: a power cut may lose what the kernel had not written yet.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+FLUSH_INTERVAL_S = 0.1
+
+
+def events_path_for(tlog: str | Path) -> Path:
+    """``flight.tlog`` → ``flight.events.jsonl`` (next to it)."""
+    p = Path(tlog)
+    return p.with_name((p.stem if p.suffix == ".tlog" else p.name) + ".events.jsonl")
+
+
+class Tlog:
+    def __init__(self, path: str | Path, flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
+        self.path = Path(path)
+        self.f = open(self.path, "ab")
+        self.flush_interval_s = flush_interval_s
+        self.t_flush = time.monotonic()
+        self.frames = 0
+
+    def write(self, frame: bytes | bytearray) -> None:
+        self.f.write(int(time.time() * 1e6).to_bytes(8, "big") + bytes(frame))
+        self.frames += 1
+        self.tick()
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        if now - self.t_flush >= self.flush_interval_s:
+            self.f.flush()
+            self.t_flush = now
+
+    def close(self) -> None:
+        if not self.f.closed:
+            self.f.close()
+
+
+def _clean(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return repr(v)  # JSON has no NaN/Inf: keep the record valid JSON
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if hasattr(v, "item"):  # numpy scalars
+        return _clean(v.item())
+    return v
+
+
+class EventLog:
+    def __init__(self, path: str | Path, flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
+        self.path = Path(path)
+        self.f = open(self.path, "a", encoding="utf-8")
+        self.flush_interval_s = flush_interval_s
+        self.t_flush = time.monotonic()
+
+    def write(self, ev: str, **fields: Any) -> None:
+        rec = {"t": round(time.time(), 6), "ev": ev, **fields}
+        try:
+            line = json.dumps(rec, separators=(",", ":"), allow_nan=False)
+        except (TypeError, ValueError):
+            line = json.dumps(_clean(rec), separators=(",", ":"), default=str)
+        self.f.write(line + "\n")
+        self.tick()
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        if now - self.t_flush >= self.flush_interval_s:
+            self.f.flush()
+            self.t_flush = now
+
+    def close(self) -> None:
+        if not self.f.closed:
+            self.f.close()
+
+
+def read_events(path: str | Path) -> list[dict[str, Any]]:
+    """All complete lines of an event log (a torn last line from a kill is skipped)."""
+    out = []
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def read_tlog(path: str | Path) -> list[tuple[int, bytes]]:
+    """(µs stamp, frame) pairs of a .tlog, split with the frame lengths (no CRC check)."""
+    data = Path(path).read_bytes()
+    out = []
+    i = 0
+    while i + 8 + 3 <= len(data):
+        stamp = int.from_bytes(data[i:i + 8], "big")
+        j = i + 8
+        magic = data[j]
+        if magic == 0xFD:
+            n = 12 + data[j + 1] + (13 if data[j + 2] & 1 else 0)
+        elif magic == 0xFE:
+            n = 8 + data[j + 1]
+        else:
+            break
+        if j + n > len(data):
+            break  # torn last frame of a killed process
+        out.append((stamp, data[j:j + n]))
+        i = j + n
+    return out
