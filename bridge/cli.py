@@ -154,6 +154,8 @@ def add_commands(sub: Any) -> None:
     _zenoh_opts(p)
     p.add_argument("--duration", type=float, default=3.0, help="seconds per measurement")
     p.add_argument("--rate", type=float, default=250.0, help="requested stream rate, Hz")
+    p.add_argument("--max-gap", type=float, default=0.1,
+                   help="FT stream: longest gap between samples that still passes, s")
     p.set_defaults(func=cmd_hil_check)
 
     add_px4_commands(sub)

@@ -327,6 +327,18 @@ class ControllerNode:
         if r != 0:
             raise ControllerError(f"arming refused (MAV_RESULT {r}): {self.texts[-1:]}")
         self.armed = True
+        # A real-time autopilot's clock ran while it was disarmed: start the flight (and the
+        # controller's timestamp checks) from a sample taken after arming. A lockstep simulator
+        # sends none (its clock waits for our first setpoint), so the wait is short.
+        t_wait = time.monotonic() + 0.3
+        while time.monotonic() < t_wait and not self.stop_requested:
+            stream_hold()
+            if self.ready(C.usec(meas.t_s)):
+                self.imu_fresh = False
+                meas = self.tel.measurement()
+                side.reset(meas)
+                break
+            self.pump(0.002)
         self.log("armed in offboard, flying")
         try:
             self.fly(meas)

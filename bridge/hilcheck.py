@@ -135,6 +135,7 @@ class HilOptions:
     zenoh_key: str | None = None
     duration_s: float = 3.0
     rate_hz: float = 250.0
+    max_gap_s: float = 0.1  # FT stream: longest silence that still counts as healthy
     heartbeat_timeout_s: float = 5.0
     results: dict[str, Any] = field(default_factory=dict)
 
@@ -308,7 +309,7 @@ def _ft_check(opts: HilOptions, samples: list[tuple[float, Any]], zsub: Any,
     finite = bool(np.all(np.isfinite(np.array(vals))))
     hz = len(vals) / window
     gap = max(np.diff(times)) if len(times) > 1 else 0.0
-    gap_max = max(10.0 / opts.rate_hz, 0.1)  # stale: what a desktop scheduler never does
+    gap_max = max(10.0 / opts.rate_hz, opts.max_gap_s)  # stale: longer than a scheduler hiccup
     ok = finite and valid and gap <= gap_max and (hz_req is None
                                                   or hz >= RATE_FRACTION_MIN * hz_req)
     return Check("FT stream", ok, f"{src} {hz:.1f} Hz, max gap {1e3 * gap:.1f} ms, "
@@ -381,7 +382,8 @@ def format_table(checks: list[Check]) -> str:
 def main(args: argparse.Namespace) -> int:
     opts = HilOptions(url=args.connect, task=args.task, ft=args.ft,
                       zenoh_config=args.zenoh_config, zenoh_key=args.zenoh_key,
-                      duration_s=args.duration, rate_hz=args.rate)
+                      duration_s=args.duration, rate_hz=args.rate,
+                      max_gap_s=args.max_gap)
     print(f"thex-sitl hil-check on {opts.url}: {opts.duration_s:.1f} s per measurement, "
           f"streams requested at {opts.rate_hz:.0f} Hz", flush=True)
     checks = run_checks(opts)

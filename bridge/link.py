@@ -315,8 +315,6 @@ class Endpoint:
                 if ch.kind == "udp":
                     assert ch.sock is not None
                     data, addr = ch.sock.recvfrom(65536)
-                    if addr not in self._peers:
-                        self._peers.append(addr)
                 elif ch.kind == "tcp":
                     assert ch.sock is not None
                     data = ch.sock.recv(65536)
@@ -338,7 +336,11 @@ class Endpoint:
             except Exception as exc:  # never let received bytes kill the loop
                 self._reject(f"parser_error:{type(exc).__name__}", data, None)
                 _reset_parser(ch.mav)
-            if ch.kind == "udp" and len(out) > n0 and addr not in self._peers:
+            # Learn a UDP peer only from a datagram with an accepted frame, and with signing on
+            # only from an authenticated one (HEARTBEAT may pass unsigned, PX4-like).
+            if (ch.kind == "udp" and addr not in self._peers
+                    and any(self.verifier is None or getattr(m, "_signed", False)
+                            for m in out[n0:])):
                 self._peers.append(addr)
             if ch.kind == "udp" and len(out) > 256:
                 break

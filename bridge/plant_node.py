@@ -177,6 +177,9 @@ class PlantNode:
         self.rates_hz = dict(DEFAULT_RATES_HZ)
         self.next_due: dict[str, float] = {}
         self.armed = False
+        self.frozen_us = 0  # µs of wall time spent disarmed (telemetry clock offset)
+        self._frozen_since: float | None = None
+        self._frozen_base = 0
         self.mode = MODE_HOLD
         self.failsafe = False
         self.flown = False
@@ -220,7 +223,21 @@ class PlantNode:
                 "setpoints": self.setpoints, "rejected_setpoints": self.rejected_setpoints}
 
     def t_usec(self) -> int:
-        return C.usec(self.sim.meas.t_s)
+        """Telemetry time. ``realtime``: simulation time plus the wall time spent disarmed
+        (frozen), so the sensor clock keeps running while the vehicle sits still, as a real
+        autopilot's does. ``lockstep``: simulation time only (PX4's lockstep clock is the
+        simulator's, and stands still with it)."""
+        return C.usec(self.sim.meas.t_s) + self.frozen_us
+
+    def track_frozen_clock(self, now: float) -> None:
+        if self.opts.clock != "realtime":
+            return
+        if not self.armed:
+            if self._frozen_since is None:
+                self._frozen_since, self._frozen_base = now, self.frozen_us
+            self.frozen_us = self._frozen_base + round((now - self._frozen_since) * 1e6)
+        else:
+            self._frozen_since = None
 
     def send_all(self, msgs: list[Any], ep: Endpoint | None = None) -> None:
         for e in [ep] if ep is not None else self.eps:
@@ -286,7 +303,7 @@ class PlantNode:
                 nd += iv
                 self.next_due[n] = nd if nd > t - iv else t + iv
         if self.zpub is not None and self.sim.meas.ft_S is not None:
-            self.zpub.publish(self.sim.meas.t_s, self.sim.meas.ft_S)
+            self.zpub.publish(self.t_usec() * 1e-6, self.sim.meas.ft_S)
         if self.opts.ft == "zenoh" and "FT_SAMPLE" in due:
             due.remove("FT_SAMPLE")
         if due:
@@ -307,7 +324,7 @@ class PlantNode:
         if self.opts.ft == "zenoh" and "FT_SAMPLE" in due:
             due.remove("FT_SAMPLE")
             if self.zpub is not None and self.sim.meas.ft_S is not None:
-                self.zpub.publish(self.sim.meas.t_s, self.sim.meas.ft_S)
+                self.zpub.publish(self.t_usec() * 1e-6, self.sim.meas.ft_S)
         if due:
             self.send_all(self.stream_msgs(due))
 
@@ -547,6 +564,7 @@ class PlantNode:
             if now >= self.t_next_hb:
                 self.send_all([self.heartbeat()])
                 self.t_next_hb = now + 1.0
+            self.track_frozen_clock(now)
             self.check_failsafe(now)
             self.free_run(now)
             if not self.armed or (self.opts.clock == "lockstep" and self.mode == MODE_OFFBOARD

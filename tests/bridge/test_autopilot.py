@@ -190,8 +190,13 @@ def _imu_times(gcs: Probe, seconds: float) -> tuple[list[int], float]:
 def test_realtime_clock_follows_the_wall_clock_holding_the_last_setpoint(gcs: Probe) -> None:
     omega = _hover_omega(gcs)
     assert gcs.command(511, 105, 4000) == 0  # 250 Hz
-    t_frozen, _ = _imu_times(gcs, 0.5)
-    assert len(set(t_frozen)) == 1  # disarmed: the vehicle is frozen at its spawn state
+    t_frozen, wall_frozen = _imu_times(gcs, 0.5)
+    samples = {(m.xacc, m.yacc, m.zacc, m.xgyro) for _, m in gcs.records["HIGHRES_IMU"]}
+    # disarmed: the vehicle is frozen at its spawn state, but its sensor clock keeps running
+    # (as a real autopilot's), so samples are new in time and identical in value
+    assert len(samples) == 1 and len(t_frozen) > 50
+    assert np.all(np.diff(t_frozen) > 0)
+    assert (t_frozen[-1] - t_frozen[0]) * 1e-6 == pytest.approx(wall_frozen, abs=0.1)
     _stream(gcs, omega, 1.2)
     assert gcs.command(176, 1, 6) == 0 and gcs.command(400, 1) == 0
     # no new setpoints for 0.6 s (< COM_OF_LOSS_T): simulated time still runs with the wall

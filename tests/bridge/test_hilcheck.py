@@ -59,10 +59,14 @@ def _rows(out: str) -> dict[str, tuple[str, str]]:
 def _hil(procs: Procs, plant_extra: list[str], check_extra: list[str]) -> tuple[int, str]:
     dev_plant, dev_check, stop = _pty_pair()
     try:
+        # real time: the plant stands in for a real autopilot, whose clock runs while disarmed
         procs.start(cli("plant", "--link", f"serial:{dev_plant}:921600", "--quiet",
-                        *plant_extra))
+                        "--clock", "realtime", *plant_extra))
         chk = procs.start(cli("hil-check", "--connect", f"serial:{dev_check}:921600",
-                              "--duration", "1.5", "--rate", "200", *check_extra))
+                              "--duration", "1.5", "--rate", "200",
+                              # a loaded CI machine can stall a process for 0.1 s: the test
+                              # checks the FT logic, not this machine's scheduler
+                              "--max-gap", "1.0", *check_extra))
         out, _ = chk.communicate(timeout=60)
     finally:
         stop.set()

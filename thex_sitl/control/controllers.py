@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
