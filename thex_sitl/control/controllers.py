@@ -172,9 +172,8 @@ class QpController:
                 target = self._hover_omega2(R, w_B)
                 if rate_limited:  # move towards hover within the rotor-rate limits
                     dt = self.cfg.dt_s
-                    lo = mem.omega2 + self.model.params.omega2_rate_min * dt
-                    hi = mem.omega2 + self.model.params.omega2_rate_max * dt
-                    target = np.minimum(np.maximum(target, lo), hi)
+                    target = np.clip(target, mem.omega2 + self.model.params.omega2_rate_min * dt,
+                                     mem.omega2 + self.model.params.omega2_rate_max * dt)
                 omega2 = target
             info = SolveInfo(status, info.iterations, info.eq_residual, info.solve_time_us,
                              info.build_time_us)
