@@ -32,6 +32,7 @@ from bridge.record import EventLog, events_path_for
 from thex_sitl.sim.runner import RunResult, RunSpec
 
 NEEDED = ("ODOMETRY", "HIGHRES_IMU", "ESC_STATUS")
+PX4_OFFBOARD_MODE = 6 << 16  # HEARTBEAT custom_mode of PX4's OFFBOARD main mode
 MSG_IDS = {"HIGHRES_IMU": 105, "ODOMETRY": 331, "ESC_STATUS": 291, "FT_SAMPLE": 54001,
            "SIM_GROUND_TRUTH": 54003}
 
@@ -114,6 +115,8 @@ class ControllerNode:
         self.acks: dict[int, int] = {}
         self.texts: list[str] = []
         self.autopilot_hb: Any = None
+        self.seen_offboard = False  # a HEARTBEAT has reported OFFBOARD
+        self.left_offboard = False  # ... and a later one did not: stop flying
         self.zsub: Any = None
         if opts.ft == "zenoh":
             from bridge import zenoh_ft
@@ -185,6 +188,17 @@ class ControllerNode:
             elif t == "HEARTBEAT":
                 if msg.autopilot != 8 and msg.get_srcComponent() == 1:
                     self.autopilot_hb = msg
+                    if msg.custom_mode == PX4_OFFBOARD_MODE:
+                        self.seen_offboard = True
+                    elif self.seen_offboard and not self.left_offboard:
+                        # the autopilot left offboard (failsafe, pilot, GCS): it no longer
+                        # takes our setpoints, so the flight is over
+                        self.left_offboard = True
+                        self.log(f"autopilot left offboard (custom_mode {msg.custom_mode}): "
+                                 "stopping")
+                        if self.events is not None:
+                            self.events.write("fault", fault="left_offboard", state="stop",
+                                              custom_mode=int(msg.custom_mode))
                     self.target = (msg.get_srcSystem(), msg.get_srcComponent())
                     if self.ep.peers is None:  # --peer auto: from now on only this autopilot
                         self.ep.peers = {self.target}
@@ -353,7 +367,7 @@ class ControllerNode:
         wall0 = time.perf_counter()
         k = 0
         last_us = t0_us
-        while k < side.n and not self.stop_requested:
+        while k < side.n and not self.stop_requested and not self.left_offboard:
             t_meas_us = C.usec(meas.t_s)
             cmd = side.step(k, meas, truth, t_ref_s=(t_meas_us - t0_us) * 1e-6)
             self.send_setpoint(cmd, cmd.omega_rad_s, k + 1, t_meas_us)

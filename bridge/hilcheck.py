@@ -136,6 +136,7 @@ class HilOptions:
     duration_s: float = 3.0
     rate_hz: float = 250.0
     max_gap_s: float = 0.1  # FT stream: longest silence that still counts as healthy
+    min_rate_fraction: float = RATE_FRACTION_MIN  # achieved / requested stream rate that passes
     heartbeat_timeout_s: float = 5.0
     results: dict[str, Any] = field(default_factory=dict)
 
@@ -242,11 +243,11 @@ def run_checks(opts: HilOptions) -> list[Check]:
             else:
                 count = len(rec[n])
             hz = count / window
-            ok = acks[n] == 0 and hz >= RATE_FRACTION_MIN * opts.rate_hz
+            ok = acks[n] == 0 and hz >= opts.min_rate_fraction * opts.rate_hz
             checks.append(Check(f"rate {n}", ok,
                                 f"requested {opts.rate_hz:.0f} Hz (ack {acks[n]}), achieved "
                                 f"{hz:.1f} Hz ({100 * hz / opts.rate_hz:.0f} %)",
-                                f"ACCEPTED, ≥ {100 * RATE_FRACTION_MIN:.0f} % of requested"))
+                                f"ACCEPTED, ≥ {100 * opts.min_rate_fraction:.0f} % of requested"))
 
         n_pings = len(rtts_ms) + len(pings)
         if rtts_ms:
@@ -282,7 +283,7 @@ def run_checks(opts: HilOptions) -> list[Check]:
 
 def _ft_check(opts: HilOptions, samples: list[tuple[float, Any]], zsub: Any,
               window: float) -> Check:
-    req = f"finite, valid, unsaturated, no stale gap, ≥ {100 * RATE_FRACTION_MIN:.0f} % rate"
+    req = f"finite, valid, unsaturated, no stale gap, ≥ {100 * opts.min_rate_fraction:.0f} % rate"
     times: list[float] = []
     vals: list[tuple[float, ...]] = []
     valid = True
@@ -311,7 +312,7 @@ def _ft_check(opts: HilOptions, samples: list[tuple[float, Any]], zsub: Any,
     gap = max(np.diff(times)) if len(times) > 1 else 0.0
     gap_max = max(10.0 / opts.rate_hz, opts.max_gap_s)  # stale: longer than a scheduler hiccup
     ok = finite and valid and gap <= gap_max and (hz_req is None
-                                                  or hz >= RATE_FRACTION_MIN * hz_req)
+                                                  or hz >= opts.min_rate_fraction * hz_req)
     return Check("FT stream", ok, f"{src} {hz:.1f} Hz, max gap {1e3 * gap:.1f} ms, "
                  f"{'finite' if finite else 'NON-FINITE'}, {'valid' if valid else 'INVALID'}",
                  req)
@@ -383,7 +384,7 @@ def main(args: argparse.Namespace) -> int:
     opts = HilOptions(url=args.connect, task=args.task, ft=args.ft,
                       zenoh_config=args.zenoh_config, zenoh_key=args.zenoh_key,
                       duration_s=args.duration, rate_hz=args.rate,
-                      max_gap_s=args.max_gap)
+                      max_gap_s=args.max_gap, min_rate_fraction=args.min_rate)
     print(f"thex-sitl hil-check on {opts.url}: {opts.duration_s:.1f} s per measurement, "
           f"streams requested at {opts.rate_hz:.0f} Hz", flush=True)
     checks = run_checks(opts)

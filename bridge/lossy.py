@@ -8,6 +8,9 @@ datagram in both directions for ``--burst-ms``, starting every ``--burst-every-s
 (exponential gaps; the first after ``--burst-start-s``); ``--bursts N`` caps their number.
 Seeded (``--seed``) so a run's drop pattern is reproducible. On SIGTERM it writes
 ``--stats FILE`` (JSON: forwarded/dropped per direction, bursts) and exits.
+``--wait-signal``: forward everything until the relay gets SIGUSR1; the drop model (random loss,
+and the burst schedule counted from the signal) applies from then on, so a test can let the
+pre-flight handshake through untouched and start the faults once the vehicle is armed.
 """
 
 from __future__ import annotations
@@ -36,16 +39,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     fwd = _addr(args.forward)
     plant: Any = None
     st: dict[str, Any] = {"up_fwd": 0, "up_drop": 0, "down_fwd": 0, "down_drop": 0,
-                          "bursts": [], "loss": args.loss, "burst_ms": args.burst_ms}
+                          "bursts": [], "loss": args.loss, "burst_ms": args.burst_ms,
+                          "activated": not args.wait_signal}
     stop = [False]
+    go = [not args.wait_signal, False]  # drop model active, activation pending
 
     def on_term(*_: Any) -> None:
         stop[0] = True
 
+    def on_usr1(*_: Any) -> None:
+        if not go[0]:
+            go[0] = go[1] = True
+
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
+    signal.signal(signal.SIGUSR1, on_usr1)
     t0 = time.monotonic()
-    next_burst = t0 + args.burst_start_s if args.burst_ms > 0 else float("inf")
+    next_burst = t0 + args.burst_start_s if args.burst_ms > 0 and go[0] else float("inf")
     burst_end = -1.0
     while not stop[0]:
         try:
@@ -53,6 +63,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         except InterruptedError:
             continue
         now = time.monotonic()
+        if go[1]:  # SIGUSR1 arrived: the drop model starts now
+            go[1] = False
+            t0 = now
+            st["activated"] = True
+            if args.burst_ms > 0:
+                next_burst = now + args.burst_start_s
         if now >= next_burst and len(st["bursts"]) < args.bursts:
             burst_end = now + args.burst_ms * 1e-3
             st["bursts"].append(round(now - t0, 4))
@@ -66,7 +82,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             up = s is a  # plant → controller
             if up:
                 plant = src
-            drop = now < burst_end or rng.random() < args.loss
+            drop = go[0] and (now < burst_end or rng.random() < args.loss)
             key = "up" if up else "down"
             if drop or (not up and plant is None):
                 st[key + "_drop"] += 1
@@ -91,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--burst-start-s", type=float, default=0.0, help="first burst after this")
     p.add_argument("--bursts", type=int, default=1_000_000, help="at most this many bursts")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--wait-signal", action="store_true",
+                   help="drop nothing until SIGUSR1 (the drop model starts then)")
     p.add_argument("--stats", default=None, help="write counts here (JSON) at exit")
     args = p.parse_args(argv)
     st = run(args)

@@ -68,10 +68,25 @@ def signature_of(key: bytes, frame_without_sig: bytes | bytearray) -> bytes:
     return hashlib.sha256(bytes(key) + bytes(frame_without_sig)).digest()[:6]
 
 
-def sign_frame(key: bytes, frame: bytes | bytearray, timestamp: int, link_id: int = 0) -> bytes:
-    """Sign an unsigned MAVLink 2 frame (sets the signed flag; the CRC does not cover it)."""
-    buf = bytearray(frame)
+def sign_frame(key: bytes, frame: bytes | bytearray, timestamp: int, link_id: int = 0,
+               crc_extra: int | None = None) -> bytes:
+    """Sign an unsigned MAVLink 2 frame (for tests and tools: craft a frame with any stamp).
+
+    Sets the signed incompat flag and recomputes the CRC, which covers the header including
+    that flag (CRC-16/MCRF4XX over ``frame[1:-2]`` then ``crc_extra``; the message's
+    ``crc_extra`` is looked up in the thex dialect unless given)."""
+    from pymavlink.generator.mavcrc import x25crc
+
+    buf = bytearray(frame[:-2])
     buf[2] |= IFLAG_SIGNED
+    if crc_extra is None:
+        from bridge import dialect
+
+        msg_id = buf[7] | buf[8] << 8 | buf[9] << 16
+        crc_extra = int(dialect.load().mavlink_map[msg_id].crc_extra)
+    crc = x25crc(bytes(buf[1:]))
+    crc.accumulate(bytes([crc_extra]))
+    buf += crc.crc.to_bytes(2, "little")
     buf += bytes([link_id]) + int(timestamp).to_bytes(6, "little")
     return bytes(buf + signature_of(key, buf))
 

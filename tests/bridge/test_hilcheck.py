@@ -66,7 +66,7 @@ def _hil(procs: Procs, plant_extra: list[str], check_extra: list[str]) -> tuple[
                               "--duration", "1.5", "--rate", "200",
                               # a loaded CI machine can stall a process for 0.1 s: the test
                               # checks the FT logic, not this machine's scheduler
-                              "--max-gap", "1.0", *check_extra))
+                              "--max-gap", "1.0", "--min-rate", "0.5", *check_extra))
         out, _ = chk.communicate(timeout=60)
     finally:
         stop.set()

@@ -1,0 +1,186 @@
+"""Packet loss and outages between controller and plant through ``bridge.lossy`` (UDP loopback).
+
+Topology: plant ``udp:127.0.0.1:P1:R`` → relay ``--listen 127.0.0.1:R --forward 127.0.0.1:P2``
+→ controller ``udp:127.0.0.1:P2``. The relay starts dropping when the plant has armed
+(``--wait-signal`` + SIGUSR1), so the pre-flight handshake is not what is tested. Lockstep clock:
+a lost setpoint or a lost telemetry datagram costs a resend after ``--resend-timeout`` (same
+``seq``: no extra step), so the flight itself is unchanged and only the wall time grows; a
+total outage longer than COM_OF_LOSS_T makes the plant take its offboard-loss failsafe.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from bridge_helpers import Procs, cli, read_metrics
+
+from bridge import dialect
+from bridge.link import free_port
+from bridge.loop import run_wire
+from bridge.record import events_path_for, read_events, read_tlog
+from thex_sitl.sim.runner import RunSpec
+
+MODE_POSITION = 3 << 16
+RESEND_S = "0.02"
+_REF: dict[float, dict[str, Any]] = {}
+
+
+def _reference(duration_s: float) -> dict[str, Any]:
+    """The lossless flight (the in-process codec loop, as the fuzz test uses)."""
+    if duration_s not in _REF:
+        spec = RunSpec(task="unconstrained", level="jerk", duration_s=duration_s, seed=2)
+        _REF[duration_s] = run_wire(spec, codec=True).metrics.to_dict()
+    return _REF[duration_s]
+
+
+def _wait_event(path: Path, ev: str, timeout_s: float, **match: Any) -> dict[str, Any] | None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists():
+            for e in read_events(path):
+                if e["ev"] == ev and all(e.get(k) == v for k, v in match.items()):
+                    return e
+        time.sleep(0.05)
+    return None
+
+
+class Flight:
+    def __init__(self, procs: Procs, tmp_path: Path, relay_args: list[str],
+                 duration_s: float) -> None:
+        p1, p2, r = free_port(), free_port(), free_port()
+        self.tmp = tmp_path
+        self.relay_stats = tmp_path / "relay.json"
+        self.pt, self.ct = tmp_path / "plant.tlog", tmp_path / "ctrl.tlog"
+        self.relay = procs.start([sys.executable,
+                                  "-m", "bridge.lossy", "--listen", f"127.0.0.1:{r}",
+                                  "--forward", f"127.0.0.1:{p2}", "--seed", "5",
+                                  "--wait-signal", "--stats", str(self.relay_stats),
+                                  *relay_args])
+        self.plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{r}", "--quiet",
+                                     "--task", "unconstrained", "--seed", "2",
+                                     "--exit-after-flight", "--tlog", str(self.pt)))
+        self.ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
+                                    "--task", "unconstrained", "--seed", "2",
+                                    "--duration", str(duration_s), "--no-plots",
+                                    "--out", str(tmp_path), "--tlog", str(self.ct),
+                                    "--resend-timeout", RESEND_S))
+        self.armed = _wait_event(events_path_for(self.pt), "arm", 40.0, armed=True)
+        assert self.armed is not None, "the plant never armed"
+        self.relay.send_signal(signal.SIGUSR1)  # the faults start now
+
+    def finish(self, timeout_s: float = 60.0) -> tuple[str, dict[str, Any]]:
+        try:
+            out, _ = self.ctrl.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.ctrl.kill()
+            out, _ = self.ctrl.communicate()
+            raise AssertionError("controller did not finish: " + out) from None
+        self.relay.send_signal(signal.SIGTERM)
+        self.relay.wait(timeout=10)
+        return out, json.loads(self.relay_stats.read_text())
+
+    def ctrl_stats(self) -> dict[str, Any]:
+        stats = read_events(events_path_for(self.ct))[-1]
+        assert stats["ev"] == "stats"
+        return stats
+
+
+# (relay options, flight duration s, minimal resends per step)
+CASES = {
+    "loss_1pct": (["--loss", "0.01"], 1.0, 0.0),
+    "loss_5pct": (["--loss", "0.05"], 1.0, 0.02),
+    "loss_20pct": (["--loss", "0.20"], 0.5, 0.15),
+    "bursts_50ms": (["--burst-ms", "50", "--burst-every-s", "0.2"], 1.0, 0.0),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(CASES))
+def test_lockstep_flight_through_lossy_link_is_unchanged(procs: Procs, tmp_path: Path,
+                                                         case: str) -> None:
+    relay_args, duration_s, min_resends_per_step = CASES[case]
+    fl = Flight(procs, tmp_path, relay_args, duration_s)
+    out, relay = fl.finish()
+    assert fl.ctrl.returncode == 0, out
+    fl.plant.wait(timeout=15)
+    assert relay["activated"]
+    dropped = relay["up_drop"] + relay["down_drop"]
+    total = dropped + relay["up_fwd"] + relay["down_fwd"]
+    assert dropped > 0 and total > 2000  # the fault was really injected
+    if relay_args[0] == "--loss":
+        loss = float(relay_args[1])
+        # drops happen only after arming (the pre-flight traffic is forwarded untouched); a step
+        # costs at least one datagram each way
+        steps_ = round(duration_s * 1000)
+        assert dropped / total < 1.6 * loss and dropped > 0.5 * loss * 2 * steps_, relay
+    else:
+        assert len(relay["bursts"]) >= 1
+
+    got = read_metrics(tmp_path)
+    steps = round(duration_s * 1000)
+    assert got["steps"] == steps
+    for k, v in _reference(duration_s).items():  # exactly the lossless flight
+        if k not in ("qp_time_median_us", "qp_time_p99_us"):
+            assert got[k] == (v if v is None else pytest.approx(v, rel=1e-9)), k
+    st = fl.ctrl_stats()
+    assert st["resends"] >= max(1, min_resends_per_step * steps), st["resends"]
+    pev = read_events(events_path_for(fl.pt))
+    assert not any(e["ev"] == "fault" for e in pev)  # no failsafe at these loss levels
+    # every setpoint seq 1..N reached the plant, in order (resends repeat a seq)
+    d = dialect.load()
+    rx = d.MAVLink(None, 0, 0)
+    seqs = []
+    for _, frame in read_tlog(fl.pt):
+        for m in rx.parse_buffer(frame) or []:
+            if m.get_type() == "PROPELLER_SPEED_SETPOINT" and m.seq > 0:
+                if not seqs or m.seq != seqs[-1]:
+                    seqs.append(m.seq)
+    assert seqs[:steps] == list(range(1, steps + 1))
+    print(f"\n{case}: relay {relay['up_drop']}+{relay['down_drop']} dropped of {total}, "
+          f"bursts {len(relay['bursts'])}, controller resends {st['resends']}")
+
+
+@pytest.mark.slow
+def test_total_outage_longer_than_com_of_loss_t_triggers_offboard_failsafe(
+        procs: Procs, tmp_path: Path) -> None:
+    # one 1.5 s total outage (both directions), starting 0.4 s after the plant armed
+    fl = Flight(procs, tmp_path, ["--burst-ms", "1500", "--bursts", "1",
+                                  "--burst-start-s", "0.4"], 2.0)
+    ppath = events_path_for(fl.pt)
+    fs = _wait_event(ppath, "fault", 10.0)
+    assert fs is not None and fs["fault"] == "offboard_loss" and fs["state"] == "failsafe"
+    assert 1.0 <= fs["since_last_setpoint_s"] < 1.5
+    assert fs["action"] == 0  # COM_OBL_RC_ACT default: Position
+    assert _wait_event(ppath, "mode", 5.0, mode="Position") is not None
+    time.sleep(0.3)  # let the tlog flush the heartbeats that follow
+    out, relay = fl.finish(timeout_s=60.0)
+    assert len(relay["bursts"]) == 1
+    ev = read_events(ppath)
+    mode = next(e for e in ev if e["ev"] == "mode" and e["mode"] == "Position")
+    assert mode["t"] >= fs["t"]
+    # the plant's HEARTBEAT reports Position (custom_mode 3 << 16) and failsafe state from then
+    d = dialect.load()
+    rx = d.MAVLink(None, 0, 0)
+    hbs = []
+    for stamp, frame in read_tlog(fl.pt):
+        for m in rx.parse_buffer(frame) or []:
+            if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1:
+                hbs.append((stamp * 1e-6, m))
+    after = [m for t, m in hbs if t >= fs["t"] - 1e-3]
+    before = [m for t, m in hbs if t < fs["t"] - 0.05 and m.base_mode & 128]
+    assert before and all(m.custom_mode == 6 << 16 for m in before)  # armed in offboard
+    assert after and after[0].custom_mode == MODE_POSITION and after[0].system_status == 5
+    # the controller notices the autopilot left offboard and stops instead of flying on
+    cev = read_events(events_path_for(fl.ct))
+    left = [e for e in cev if e["ev"] == "fault" and e.get("fault") == "left_offboard"]
+    assert left and left[0]["custom_mode"] == MODE_POSITION
+    assert fl.ctrl.returncode == 0
+    print(f"\noutage: failsafe {fs['since_last_setpoint_s']} s after the last setpoint; "
+          f"controller rc {fl.ctrl.returncode}: {out.strip().splitlines()[-2:]}")
