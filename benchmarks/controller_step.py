@@ -1,7 +1,7 @@
 """Timing of one full control step (QP built + solved) per level, solver and contact state,
 and of whole closed-loop runs as a multiple of real time. Prints figures; never asserts.
 
-    python benchmarks/controller_step.py [--steps 3000] [--runs 1]
+    python benchmarks/controller_step.py [--steps 15000] [--solvers daqp,osqp,quadprog] [--repeat 3]
 
 Method: fly the push-and-slide task in-process, replay the recorded measurements and references
 through a fresh controller and time each ``step`` with perf_counter_ns (so every solver sees the
@@ -61,6 +61,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=15000, help="control steps recorded (max: task)")
     ap.add_argument("--solvers", default="daqp,osqp,quadprog")
+    ap.add_argument("--repeat", type=int, default=3, help="closed-loop runs per task and level")
     args = ap.parse_args()
 
     print("One control step (measurement in -> command out, QP built + solved), push-and-slide")
@@ -74,15 +75,19 @@ def main() -> None:
                     print(f"{level:6} {solver:9} {phase:8} {x.size:6d} {np.median(x):10.1f} "
                           f"{np.percentile(x, 99):9.1f}")
 
-    print("\nClosed loop in-process (plant + sensors + controller + log), daqp, 1 kHz control")
+    print("\nClosed loop in-process (plant + sensors + supervisor + controller + log), daqp, 1 kHz;")
+    print(f"median of {args.repeat} runs (best in brackets)")
     print(f"{'task':15} {'level':6} {'sim s':>6} {'wall s':>7} {'x real time':>12}")
     for task in ("unconstrained", "constrained", "push-and-slide"):
         for level in ("acc", "jerk"):
-            t0 = time.perf_counter()
-            r = run(RunSpec(task=task, level=level))
-            wall = time.perf_counter() - t0
-            sim = r.metrics.duration_s
-            print(f"{task:15} {level:6} {sim:6.1f} {wall:7.2f} {sim / wall:12.1f}")
+            walls = []
+            for _ in range(args.repeat):
+                t0 = time.perf_counter()
+                r = run(RunSpec(task=task, level=level))
+                walls.append(time.perf_counter() - t0)
+            sim, wall = r.metrics.duration_s, float(np.median(walls))
+            print(f"{task:15} {level:6} {sim:6.1f} {wall:7.2f} {sim / wall:12.1f} "
+                  f"({sim / min(walls):.1f})")
 
 
 if __name__ == "__main__":
