@@ -4,7 +4,7 @@
 What JSBSim does: the 6-DoF rigid-body integration (its ``FGPropagate``), with the aircraft and
 planet generated from the same :class:`VehicleParams` (:mod:`thex_sitl.sim.jsbsim_model`).
 What stays in Python: the motor model (:mod:`thex_sitl.sim.motors`) and the compliant wall
-(the core plant's own contact law, see :func:`core_contact_force`). Each
+(the core plant's own contact law, :func:`thex_sitl.sim.plant.contact_law`). Each
 control period the rotor thrusts c_f ω_i² and drag torques c_τ ω_i² are written to the 12 rotor
 ``external_reactions`` and the wall force to the ``contact`` one, at the end-effector tip.
 
@@ -45,8 +45,6 @@ import numpy as np
 from thex_sitl.model.environment import Wall
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array, quat_to_rot, rot_to_quat
-from thex_sitl.model.wrench import hover_omega2
-from thex_sitl.sim import plant as core_plant
 from thex_sitl.sim.jsbsim_model import (
     FT_M,
     LBF_N,
@@ -56,7 +54,7 @@ from thex_sitl.sim.jsbsim_model import (
     write_model,
 )
 from thex_sitl.sim.motors import IdealMotors, MotorModel
-from thex_sitl.sim.plant import ContactForce
+from thex_sitl.sim.plant import ContactForce, contact_law, initial_state
 from thex_sitl.types import State, as_array
 
 INSTALL_HINT = "pip install 'thex-sitl[jsbsim]'"
@@ -83,22 +81,6 @@ def import_jsbsim() -> Any:
             "(or use the native plant)"
         ) from exc
     return jsbsim
-
-
-def core_contact_force(params: VehicleParams, wall: Wall) -> ContactForce:
-    """The core plant's own contact law (wall force on the robot, W, N) for ``wall``.
-
-    Not duplicated here, so both backends push on the same wall. The core exposes it under
-    different names while it is being written; take the public one when it exists.
-    """
-    for name in ("make_contact_force", "_make_contact_force"):
-        make = getattr(core_plant, name, None)
-        if make is not None:
-            return make(wall)  # type: ignore[no-any-return, unused-ignore]
-    force = core_plant._compile_dynamics(params, wall)[2]
-    if force is None:  # pragma: no cover - the core compiles it whenever there is a wall
-        raise RuntimeError("the core plant provided no contact law for a wall")
-    return force
 
 
 def _local_axes_W(lat: float, lon: float) -> tuple[float, ...]:
@@ -304,7 +286,7 @@ class JsbsimPlant:
             self._contact_force = None
             self._n, self._c0 = (0.0, 0.0, 0.0), 0.0
         else:
-            self._contact_force = core_contact_force(self.params, wall)
+            self._contact_force = contact_law(self.params, wall)
             n = wall.normal_W
             self._n = (float(n[0]), float(n[1]), float(n[2]))
             self._c0 = float(np.dot(wall.point_W, n))
@@ -321,18 +303,7 @@ class JsbsimPlant:
         t_s: float = 0.0,
     ) -> None:
         """Set the true state. ``omega_rad_s`` defaults to the level-hover speeds √(hover ω²)."""
-        p = as_array(p_W, 3, "p_W")
-        q = as_array(q_WB, 4, "q_WB")
-        nq = float(np.linalg.norm(q))
-        if not (math.isfinite(nq) and nq > 0.0):
-            raise ValueError(f"q_WB must be a non-zero quaternion, got {q.tolist()}")
-        q = q / nq
-        v = np.zeros(3) if v_W is None else as_array(v_W, 3, "v_W")
-        w = np.zeros(3) if w_B is None else as_array(w_B, 3, "w_B")
-        if omega_rad_s is None:
-            omega = np.sqrt(np.maximum(hover_omega2(self.params), 0.0))
-        else:
-            omega = as_array(omega_rad_s, 6, "omega_rad_s")
+        p, q, v, w, omega = initial_state(self.params, p_W, q_WB, v_W, w_B, omega_rad_s)
         self._motors.reset(omega)
         self._omega = np.array(omega, dtype=float)
         R = quat_to_rot(q)

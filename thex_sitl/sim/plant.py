@@ -222,6 +222,33 @@ def _compile_dynamics(
     return ns["rhs"], ns["integrate"], ns.get("contact_force")  # type: ignore[return-value]
 
 
+def contact_law(params: VehicleParams, wall: Wall) -> ContactForce:
+    """The wall's force on the robot, contact_force(d, v_ee) -> (Fx, Fy, Fz) in W (N), compiled
+    from the same source as the integrated dynamics (other backends use it too)."""
+    force = _compile_dynamics(params, wall)[2]
+    assert force is not None  # compiled whenever there is a wall
+    return force
+
+
+def initial_state(params: VehicleParams, p_W: Array, q_WB: Array, v_W: Array | None,
+                  w_B: Array | None, omega_rad_s: Array | None
+                  ) -> tuple[Array, Array, Array, Array, Array]:
+    """Checked (p, unit q, v, w, ω) for ``reset``: v and w default to rest, ω to the level-hover
+    speeds √(hover ω²). Shared by every plant backend."""
+    p = as_array(p_W, 3, "p_W")
+    q = as_array(q_WB, 4, "q_WB")
+    nq = float(np.linalg.norm(q))
+    if not (math.isfinite(nq) and nq > 0.0):
+        raise ValueError(f"q_WB must be a non-zero quaternion, got {q.tolist()}")
+    v = np.zeros(3) if v_W is None else as_array(v_W, 3, "v_W")
+    w = np.zeros(3) if w_B is None else as_array(w_B, 3, "w_B")
+    if omega_rad_s is None:
+        omega = np.sqrt(np.maximum(hover_omega2(params), 0.0))
+    else:
+        omega = as_array(omega_rad_s, 6, "omega_rad_s")
+    return p, q / nq, v, w, omega
+
+
 class Plant:
     """Simulated hexarotor (true state), advanced one control period per :meth:`step`.
 
@@ -301,18 +328,7 @@ class Plant:
         t_s: float = 0.0,
     ) -> None:
         """Set the true state. ``omega_rad_s`` defaults to the level-hover speeds √(hover ω²)."""
-        p = as_array(p_W, 3, "p_W")
-        q = as_array(q_WB, 4, "q_WB")
-        nq = float(np.linalg.norm(q))
-        if not (math.isfinite(nq) and nq > 0.0):
-            raise ValueError(f"q_WB must be a non-zero quaternion, got {q.tolist()}")
-        q = q / nq
-        v = np.zeros(3) if v_W is None else as_array(v_W, 3, "v_W")
-        w = np.zeros(3) if w_B is None else as_array(w_B, 3, "w_B")
-        if omega_rad_s is None:
-            omega = np.sqrt(np.maximum(hover_omega2(self.params), 0.0))
-        else:
-            omega = as_array(omega_rad_s, 6, "omega_rad_s")
+        p, q, v, w, omega = initial_state(self.params, p_W, q_WB, v_W, w_B, omega_rad_s)
         self._motors.reset(omega)
         self._omega = np.array(omega, dtype=float)
         self._u = tuple((self._G @ (self._omega * self._omega)).tolist())
