@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import json
 import os
+import pty
+import select
 import subprocess
 import sys
+import threading
+import tty
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -44,3 +48,30 @@ class Procs:
 
 def read_metrics(out: Path) -> dict[str, float]:
     return json.loads((out / "metrics.json").read_text())["metrics"]
+
+
+def pty_pair() -> tuple[str, str, threading.Event]:
+    """Two linked serial devices (what ``socat pty,raw pty,raw`` makes): bytes written to one
+    come out of the other, relayed between the two pty masters by a thread."""
+    m1, s1 = pty.openpty()
+    m2, s2 = pty.openpty()
+    for fd in (s1, s2):
+        tty.setraw(fd)
+    stop = threading.Event()
+
+    def relay() -> None:
+        try:
+            while not stop.is_set():
+                r, _, _ = select.select([m1, m2], [], [], 0.05)
+                for fd in r:
+                    try:
+                        data = os.read(fd, 65536)
+                    except OSError:
+                        continue
+                    os.write(m2 if fd == m1 else m1, data)
+        finally:
+            for fd in (m1, m2, s1, s2):
+                os.close(fd)
+
+    threading.Thread(target=relay, daemon=True).start()
+    return os.ttyname(s1), os.ttyname(s2), stop

@@ -3,15 +3,10 @@ serial port (a pty pair), and its signing detection on signed frames."""
 
 from __future__ import annotations
 
-import os
-import pty
 import re
-import select
-import threading
-import tty
 
 import pytest
-from bridge_helpers import Procs, cli
+from bridge_helpers import Procs, cli, pty_pair
 
 from bridge import dialect
 from bridge.hilcheck import signing_state
@@ -19,32 +14,6 @@ from bridge.link import free_port
 
 CHECKS = ("heartbeat", "identity", "rate HIGHRES_IMU", "rate ODOMETRY", "rate ESC_STATUS",
           "rate FT_SAMPLE", "latency", "packet loss", "FT stream", "signing", "shadow run")
-
-
-def _pty_pair() -> tuple[str, str, threading.Event]:
-    """Two linked serial devices: bytes written to one come out of the other (relay thread)."""
-    m1, s1 = pty.openpty()
-    m2, s2 = pty.openpty()
-    for fd in (s1, s2):
-        tty.setraw(fd)
-    stop = threading.Event()
-
-    def relay() -> None:
-        try:
-            while not stop.is_set():
-                r, _, _ = select.select([m1, m2], [], [], 0.05)
-                for fd in r:
-                    try:
-                        data = os.read(fd, 65536)
-                    except OSError:
-                        continue
-                    os.write(m2 if fd == m1 else m1, data)
-        finally:
-            for fd in (m1, m2, s1, s2):
-                os.close(fd)
-
-    threading.Thread(target=relay, daemon=True).start()
-    return os.ttyname(s1), os.ttyname(s2), stop
 
 
 def _rows(out: str) -> dict[str, tuple[str, str]]:
@@ -57,7 +26,7 @@ def _rows(out: str) -> dict[str, tuple[str, str]]:
 
 
 def _hil(procs: Procs, plant_extra: list[str], check_extra: list[str]) -> tuple[int, str]:
-    dev_plant, dev_check, stop = _pty_pair()
+    dev_plant, dev_check, stop = pty_pair()
     try:
         # real time: the plant stands in for a real autopilot, whose clock runs while disarmed
         procs.start(cli("plant", "--link", f"serial:{dev_plant}:921600", "--quiet",

@@ -4,14 +4,10 @@ in-process run), TCP, a pty pair, Zenoh FT; the demo command."""
 from __future__ import annotations
 
 import os
-import pty
-import select
-import threading
-import tty
 from pathlib import Path
 
 import pytest
-from bridge_helpers import Procs, cli, read_metrics
+from bridge_helpers import Procs, cli, pty_pair, read_metrics
 
 from bridge.link import free_port
 from bridge.loop import run_wire
@@ -75,36 +71,9 @@ def test_tcp_transport(procs: Procs, tmp_path: Path) -> None:
     assert m["steps"] == 500 and m["rms_x"] < 0.05
 
 
-def _pty_pair() -> tuple[str, str, threading.Event]:
-    """Two linked serial devices (what ``socat pty,raw pty,raw`` makes): bytes written to one
-    come out of the other, relayed between the two pty masters by a thread."""
-    m1, s1 = pty.openpty()
-    m2, s2 = pty.openpty()
-    for fd in (s1, s2):
-        tty.setraw(fd)
-    stop = threading.Event()
-
-    def relay() -> None:
-        try:
-            while not stop.is_set():
-                r, _, _ = select.select([m1, m2], [], [], 0.05)
-                for fd in r:
-                    try:
-                        data = os.read(fd, 65536)
-                    except OSError:
-                        continue
-                    os.write(m2 if fd == m1 else m1, data)
-        finally:
-            for fd in (m1, m2, s1, s2):
-                os.close(fd)
-
-    threading.Thread(target=relay, daemon=True).start()
-    return os.ttyname(s1), os.ttyname(s2), stop
-
-
 @pytest.mark.slow
 def test_serial_pty_transport(procs: Procs, tmp_path: Path) -> None:
-    dev_plant, dev_ctrl, stop = _pty_pair()
+    dev_plant, dev_ctrl, stop = pty_pair()
     try:
         m = _fly(procs, tmp_path, f"serial:{dev_plant}:921600", f"serial:{dev_ctrl}:921600",
                  ["--task", "unconstrained", "--duration", "0.3"])
