@@ -117,6 +117,7 @@ class ControllerNode:
         self.autopilot_hb: Any = None
         self.seen_offboard = False  # a HEARTBEAT has reported OFFBOARD
         self.left_offboard = False  # ... and a later one did not: stop flying
+        self.stopping = False  # safe_stop leaves offboard itself: not a fault
         self.zsub: Any = None
         if opts.ft == "zenoh":
             from bridge import zenoh_ft
@@ -190,7 +191,7 @@ class ControllerNode:
                     self.autopilot_hb = msg
                     if msg.custom_mode == PX4_OFFBOARD_MODE:
                         self.seen_offboard = True
-                    elif self.seen_offboard and not self.left_offboard:
+                    elif self.seen_offboard and not self.left_offboard and not self.stopping:
                         # the autopilot left offboard (failsafe, pilot, GCS): it no longer
                         # takes our setpoints, so the flight is over
                         self.left_offboard = True
@@ -420,6 +421,7 @@ class ControllerNode:
 
     def safe_stop(self) -> None:
         """Hover setpoints, Hold mode, disarm (each step bounded in time)."""
+        self.stopping = True
         try:
             meas = self.tel.measurement()
             R = np.asarray(_rot(meas.q_WB))

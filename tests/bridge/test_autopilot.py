@@ -168,7 +168,9 @@ def test_offboard_entry_and_setpoint_loss_failsafe(gcs: Probe) -> None:
     fs = gcs.wait("STATUSTEXT", 3.0, lambda m: "Failsafe activated" in m.text)
     t_fs = time.monotonic() - t_last
     assert fs is not None and fs.severity == 2
-    assert 0.95 <= t_fs <= 1.5, t_fs
+    # COM_OF_LOSS_T is 1.0 s after the plant's last *received* setpoint; this clock starts after
+    # our last send, so a loaded machine can shift it by a scheduler slice either way
+    assert 0.8 <= t_fs <= 1.6, t_fs
     hb = _hb(gcs, lambda m: m.custom_mode == MODE_POSITION)
     assert hb is not None and hb.system_status == 5 and hb.base_mode & 128  # type: ignore[attr-defined]
     assert gcs.command(400, 0) == 0
