@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -64,7 +65,7 @@ class _Memory:
         self.filtered: dict[str, Array] = {}  # low-pass states of the pre-filter
 
 
-class QpController:
+class QpController(ABC):
     """Common machinery: kinematics of the measurement, contact switching, fallbacks."""
 
     level = "base"
@@ -195,8 +196,9 @@ class QpController:
             return None, info
         return u * scale, info
 
-    def step(self, meas: Measurement, ref: Reference) -> Command:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def step(self, meas: Measurement, ref: Reference) -> Command:
+        """One control period: measurement in, bounded propeller-speed command out."""
 
 
 class _Workspace:
