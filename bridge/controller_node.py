@@ -299,6 +299,21 @@ class ControllerNode:
         self.imu_fresh = False
         return True
 
+    def stale_groups(self) -> frozenset[str]:
+        """Channel groups whose latest sample is older than this period's IMU sample (a stream
+        that stopped or fell behind): the supervisor's timeout tiers act on them instead of
+        taking a repeated old value for fresh."""
+        tel = self.tel
+        t_old = tel.imu_usec - round(1.5 * self.dt * 1e6)
+        missing = []
+        if tel.odom_usec < t_old:
+            missing.append("pose")
+        if tel.esc_usec < t_old:
+            missing.append("esc")
+        if tel.ft_usec < t_old:
+            missing.append("ft")
+        return frozenset(missing)
+
     def truth(self) -> Truth | None:
         if self.stats.truth and self.tel.truth is not None:
             return truth_of(self.tel)
@@ -370,7 +385,8 @@ class ControllerNode:
         last_us = t0_us
         while k < side.n and not self.stop_requested and not self.left_offboard:
             t_meas_us = C.usec(meas.t_s)
-            cmd = side.step(k, meas, truth, t_ref_s=(t_meas_us - t0_us) * 1e-6)
+            cmd = side.step(k, meas, truth, t_ref_s=(t_meas_us - t0_us) * 1e-6,
+                            missing=self.stale_groups())
             self.send_setpoint(cmd, cmd.omega_rad_s, k + 1, t_meas_us)
             self.record_step(k, cmd)
             if k > 0:

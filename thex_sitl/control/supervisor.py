@@ -181,11 +181,12 @@ class SupervisorConfig:
 
 
 class _Group:
-    __slots__ = ("age", "name", "tier")
+    __slots__ = ("age", "name", "t_good", "tier")
 
     def __init__(self, name: str) -> None:
         self.name = name
-        self.age = 0
+        self.age = 0  # control periods since the last good sample
+        self.t_good: float | None = None  # supervisor clock of the last good sample, s
         self.tier = 0
 
 
@@ -451,7 +452,14 @@ class SafetySupervisor:
         good["ft"] = ft_ok
         for g in GROUPS:
             grp = self.groups[g]
-            grp.age = 0 if good[g] else grp.age + 1
+            if good[g]:
+                grp.age, grp.t_good = 0, self._t_clock
+            else:
+                # Periods by the clock, not by steps taken: a loop that falls behind (real time)
+                # must not stretch the tiers.
+                by_clock = (round((self._t_clock - grp.t_good) / dt)
+                            if grp.t_good is not None else 0)
+                grp.age = max(grp.age + 1, by_clock)
             n = grp.age
             tier = 0 if n == 0 else 1 if n <= cfg.hold_periods else 2 if n <= self._safe_periods else 3
             if tier != grp.tier:
