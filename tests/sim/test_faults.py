@@ -125,7 +125,9 @@ def test_wall_removed_while_pushing_no_runaway() -> None:
     assert np.abs(v[K_F:]).max() < 0.25
     assert v[2500:, 0].max() <= 0.0 + 1e-3 and tip[-1] < WALL_X - 0.03  # retreated
     assert [e[2] for e in _events(res, "retreat")] == ["contact_lost"]
-    assert (_flags(res)[K_F + 5:] & FaultFlag.CONTACT_LOST).all()
+    # flagged once the controller has stayed out of contact mode for contact_lost_s (50 ms): a
+    # noisy FT sample below the off threshold is not a lost wall
+    assert (_flags(res)[K_F + 5 + 50:] & FaultFlag.CONTACT_LOST).all()
     assert not res.log.true_contact[K_F + 1:].any()
     _finite_and_bounded(res)
     _rate_ok(res)
@@ -231,3 +233,12 @@ def test_schedule_from_tuples_and_validation() -> None:
         Fault(0.0, 1.0, "drop", {"group": "gps"})
     with pytest.raises(ValueError):
         Fault(1.0, 1.0, "nan", {"field": "p_W"})
+
+
+def test_thesis_ft_noise_is_not_mistaken_for_a_lost_wall() -> None:
+    """σ = 3.16 N FT noise on a 2.5 N push often dips below the contact-off threshold for a
+    sample or two: the supervisor must not abort the push (it would retreat from the wall)."""
+    res = run(RunSpec(task="constrained", level="jerk", noise="ft", seed=11))
+    assert res.supervisor is not None
+    assert not [e for e in res.supervisor.events if e[1] == "retreat"]
+    assert res.metrics.rms_x < 0.02  # stays on the wall (x error = the 2 cm press-through)

@@ -164,6 +164,9 @@ class SupervisorConfig:
     retreat_distance_m: float = 0.15
     blend_speed_m_s: float = 0.1  # rate at which an override offset is blended away
     recovery_s: float = 0.2  # a lost FT / IMU must be ok this long before a retreat is released
+    # The controller must stay out of contact mode this long (while the task wants contact) before
+    # it counts as contact lost: a noisy FT sample below the off threshold is not a lost wall.
+    contact_lost_s: float = 0.05
     wall_guard_m: float = 0.03  # reference tip at most this far past the wall plane
     overrun_m: float = 0.04  # measured tip this far past the wall plane triggers a retreat
     qp_budget_us: float = 1000.0  # build + solve time budget
@@ -271,6 +274,7 @@ class SafetySupervisor:
         self._ft: Array | None = None
         self._omega_sent = np.zeros(6)
         self._override: _Override | None = None
+        self._out_of_contact_since: float | None = None  # supervisor clock, s
         self._blend: Array | None = None
         self._ok_run = {g: 0 for g in GROUPS}  # consecutive ok periods
         self._sat_clean = 0
@@ -566,9 +570,16 @@ class SafetySupervisor:
             if info.solve_time_us + info.build_time_us > cfg.qp_budget_us:
                 flags |= _QP_OVER_BUDGET
                 self._count(self.counters, "qp_over_budget")
-            if (wall is not None and was_contact and ref_c.contact and not ctrl.in_contact
-                    and ft_t == 0 and float(ref.wrench_C[0]) >= ctrl.model.contact_on_N
+            wants = (wall is not None and ref_c.contact and ft_t == 0
+                     and float(ref.wrench_C[0]) >= ctrl.model.contact_on_N)
+            if not wants or ctrl.in_contact:
+                self._out_of_contact_since = None
+            elif was_contact and self._out_of_contact_since is None:
+                self._out_of_contact_since = self._t_clock
+            if (wall is not None and self._out_of_contact_since is not None
+                    and self._t_clock - self._out_of_contact_since >= cfg.contact_lost_s - 1e-9
                     and self._override is None):
+                self._out_of_contact_since = None
                 self._start_retreat("contact_lost", ref, wall.normal_W)
         cmd, out_flags = self._guard_output(cmd)
         flags |= out_flags
