@@ -3,7 +3,7 @@ supervisor walks its timeout tiers for that group and recovers when the stream r
 
 Real-time clock (a lockstep simulator would simply wait for the missing sample). A third party
 on a second plant link turns ODOMETRY off and on with MAV_CMD_SET_MESSAGE_INTERVAL, as a
-misconfigured ground station could.
+misconfigured ground station could (1.5 s of wall time).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def test_pose_stream_lost_in_flight_walks_the_tiers_and_recovers(procs: Procs,
                     f"udp:127.0.0.1:{p3}:{p4}", "--clock", "realtime", "--quiet",
                     "--task", "unconstrained", "--exit-after-flight", "--tlog", str(pt)))
     ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
-                           "--task", "unconstrained", "--duration", "3.0", "--no-plots",
+                           "--task", "unconstrained", "--duration", "5.0", "--no-plots",
                            "--out", str(tmp_path), "--tlog", str(ct)))
     gcs = Probe(f"udp:127.0.0.1:{p4}")
     try:
@@ -49,9 +49,9 @@ def test_pose_stream_lost_in_flight_walks_the_tiers_and_recovers(procs: Procs,
         time.sleep(0.5)
         assert gcs.command(511, ODOMETRY, -1) == 0  # pose stream off ...
         t_off = time.monotonic()
-        while time.monotonic() < t_off + 0.8:
+        while time.monotonic() < t_off + 1.5:  # > 0.5 s of simulated time even if the plant lags
             gcs.pump(0.01)
-        assert gcs.command(511, ODOMETRY, 1000) == 0  # ... and back at 1 kHz after 0.8 s
+        assert gcs.command(511, ODOMETRY, 1000) == 0  # ... and back at 1 kHz after 1.5 s
         out, _ = ctrl.communicate(timeout=60)
     finally:
         gcs.close()
@@ -61,14 +61,16 @@ def test_pose_stream_lost_in_flight_walks_the_tiers_and_recovers(procs: Procs,
     # hold (predict) for 5 periods — skipped when the real-time loop falls more than 5 periods
     # behind in one step — then degraded, the safe action 0.5 s after the last pose, and back
     first = [x for x in pose if x != "hold"][:3]
-    assert first == ["degraded", "safe", "ok"], events
+    assert first == ["degraded", "safe", "ok"], [e for e in events if e[1] != "qp_over_budget"]
     assert pose[0] in ("hold", "degraded")
     t = {}
     for t_, group, state in events:
         if group == "pose":
             t.setdefault(state, t_)
     start = t.get("hold", t["degraded"])
-    # by the measurement clock: safe 0.5 s after the stream stopped, ok once it is back (0.8 s of
+    # by the measurement clock: safe 0.5 s after the stream stopped, ok once it is back (1.5 s of
     # wall time, longer in simulated time when a loaded machine makes the real-time plant lag)
-    assert 0.4 <= t["safe"] - start <= 0.6
+    # (the first event can come late when the loop lags, so only an upper bound here; the exact
+    # tier times are asserted in-process in tests/sim/test_faults.py)
+    assert 0.0 < t["safe"] - start <= 0.6
     assert t["ok"] > t["safe"]
