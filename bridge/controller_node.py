@@ -28,7 +28,8 @@ import numpy as np
 from bridge import codec as C
 from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
-from bridge.record import EventLog, events_path_for
+from bridge.record import EventLog, event_log_for
+from bridge.signing import load_key
 from thex_sitl.sim.runner import RunResult, RunSpec
 
 NEEDED = ("ODOMETRY", "HIGHRES_IMU", "ESC_STATUS")
@@ -81,13 +82,8 @@ class ControllerNode:
         self.opts = opts
         self.side = ControllerSide(spec)
         self.dt = self.side.dt_s
-        ev_path = opts.events or (str(events_path_for(opts.tlog)) if opts.tlog else None)
-        self.events: EventLog | None = EventLog(ev_path) if ev_path else None
-        key = None
-        if opts.signing_key:
-            from bridge.signing import load_key
-
-            key = load_key(opts.signing_key)
+        self.events: EventLog | None = event_log_for(opts.events, opts.tlog)
+        key = load_key(opts.signing_key) if opts.signing_key else None
         peers = None
         if opts.peer != "auto":
             sysid, _, comp = opts.peer.partition(":")

@@ -29,9 +29,11 @@ from typing import Any
 import numpy as np
 
 from bridge import codec as C
+from bridge import dialect
 from bridge.link import Endpoint
 from bridge.loop import SimSide
-from bridge.record import EventLog, events_path_for
+from bridge.record import EventLog, event_log_for
+from bridge.signing import load_key
 from thex_sitl.model.so3 import quat_to_rot
 from thex_sitl.model.wrench import wrench_map
 from thex_sitl.sim.runner import RunSpec
@@ -155,16 +157,10 @@ class PlantNode:
         self.spec = spec
         self.opts = opts
         self.sim = SimSide(spec)
-        self.d = C_d = __import__("bridge.dialect", fromlist=["load"]).load()
-        self.d = C_d
+        self.d = dialect.load()
         self.dt = self.sim.dt_s
-        ev_path = opts.events or (str(events_path_for(opts.tlog)) if opts.tlog else None)
-        self.events: EventLog | None = EventLog(ev_path) if ev_path else None
-        key = None
-        if opts.signing_key:
-            from bridge.signing import load_key
-
-            key = load_key(opts.signing_key)
+        self.events: EventLog | None = event_log_for(opts.events, opts.tlog)
+        key = load_key(opts.signing_key) if opts.signing_key else None
         peers = {parse_peer(x) for x in opts.peers} if opts.peers else None
         self.eps: list[Endpoint] = [Endpoint(u, opts.sysid, 1, signing_key=key, peers=peers,
                                              on_reject=self.on_reject) for u in opts.links]

@@ -33,18 +33,16 @@ def events_path_for(tlog: str | Path) -> Path:
     return p.with_name((p.stem if p.suffix == ".tlog" else p.name) + ".events.jsonl")
 
 
-class Tlog:
-    def __init__(self, path: str | Path, flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
+class _AppendOnlyFile:
+    """An append-only file flushed to the OS at most ``flush_interval_s`` after a write, so a
+    killed process leaves a record up to its last fraction of a second."""
+
+    def __init__(self, path: str | Path, mode: str,
+                 flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
         self.path = Path(path)
-        self.f = open(self.path, "ab")
+        self.f: Any = open(self.path, mode, encoding=None if "b" in mode else "utf-8")
         self.flush_interval_s = flush_interval_s
         self.t_flush = time.monotonic()
-        self.frames = 0
-
-    def write(self, frame: bytes | bytearray) -> None:
-        self.f.write(int(time.time() * 1e6).to_bytes(8, "big") + bytes(frame))
-        self.frames += 1
-        self.tick()
 
     def tick(self) -> None:
         now = time.monotonic()
@@ -55,6 +53,17 @@ class Tlog:
     def close(self) -> None:
         if not self.f.closed:
             self.f.close()
+
+
+class Tlog(_AppendOnlyFile):
+    def __init__(self, path: str | Path, flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
+        super().__init__(path, "ab", flush_interval_s)
+        self.frames = 0
+
+    def write(self, frame: bytes | bytearray) -> None:
+        self.f.write(int(time.time() * 1e6).to_bytes(8, "big") + bytes(frame))
+        self.frames += 1
+        self.tick()
 
 
 def _clean(v: Any) -> Any:
@@ -69,12 +78,9 @@ def _clean(v: Any) -> Any:
     return v
 
 
-class EventLog:
+class EventLog(_AppendOnlyFile):
     def __init__(self, path: str | Path, flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
-        self.path = Path(path)
-        self.f = open(self.path, "a", encoding="utf-8")
-        self.flush_interval_s = flush_interval_s
-        self.t_flush = time.monotonic()
+        super().__init__(path, "a", flush_interval_s)
 
     def write(self, ev: str, **fields: Any) -> None:
         rec = {"t": round(time.time(), 6), "ev": ev, **fields}
@@ -85,15 +91,11 @@ class EventLog:
         self.f.write(line + "\n")
         self.tick()
 
-    def tick(self) -> None:
-        now = time.monotonic()
-        if now - self.t_flush >= self.flush_interval_s:
-            self.f.flush()
-            self.t_flush = now
 
-    def close(self) -> None:
-        if not self.f.closed:
-            self.f.close()
+def event_log_for(events: str | None, tlog: str | None) -> EventLog | None:
+    """The process's events log: ``--events FILE``, else next to ``--tlog``, else none."""
+    path = events or (str(events_path_for(tlog)) if tlog else None)
+    return EventLog(path) if path else None
 
 
 def read_events(path: str | Path) -> list[dict[str, Any]]:
