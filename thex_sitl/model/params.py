@@ -7,7 +7,6 @@ this module converts to SI with propeller speeds in rad/s, once.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -15,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from thex_sitl.model.so3 import Array, rpy_to_rot
+from thex_sitl.tomlio import read_toml
 
 RPS_TO_RAD_S = 2.0 * math.pi
 
@@ -187,15 +187,7 @@ def parse_vehicle(doc: dict[str, Any], source: str = "<memory>") -> VehicleParam
 
 def load_vehicle(path: str | Path) -> VehicleParams:
     """Load and validate a vehicle parameter file."""
-    p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError as exc:
-        raise ParameterError(f"{p}: vehicle file not found") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{p}: not valid TOML: {exc}") from exc
-    return parse_vehicle(doc, source=str(p))
+    return parse_vehicle(read_toml(path, "vehicle file", ParameterError), source=str(Path(path)))
 
 
 def default_vehicle() -> VehicleParams:

@@ -34,7 +34,6 @@ import signal
 import socket
 import sys
 import time
-import tomllib
 import traceback
 import uuid
 from collections.abc import Callable, Iterable, Iterator
@@ -45,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from thex_sitl.sim.runner import MODEL_ERROR_CHOICES, NOISE_CHOICES, PLANT_CHOICES, RunSpec
+from thex_sitl.tomlio import read_toml
 
 FORMAT_VERSION = 1
 LEVEL_CHOICES = ("acc", "jerk")
@@ -177,17 +177,7 @@ def spawn_seed(campaign_seed: int, identity: str) -> int:
 
 
 def load_campaign(path: str | Path) -> Campaign:
-    p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError as exc:
-        raise CampaignError(f"{p}: campaign file not found") from exc
-    except IsADirectoryError as exc:
-        raise CampaignError(f"{p}: is a directory, not a campaign file") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise CampaignError(f"{p}: not valid TOML: {exc}") from exc
-    return parse_campaign(doc, source=str(p))
+    return parse_campaign(read_toml(path, "campaign file", CampaignError), source=str(Path(path)))
 
 
 def campaign_hash(doc: dict[str, Any]) -> str:

@@ -46,7 +46,6 @@ Controller gains do not belong here: the controller has its own configuration.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -56,6 +55,7 @@ import numpy as np
 from thex_sitl.control.reference import ReferenceTrajectory
 from thex_sitl.model.environment import ContactParams, ContactType, Wall
 from thex_sitl.model.so3 import Array, rot_to_quat, rpy_to_rot
+from thex_sitl.tomlio import read_toml
 from thex_sitl.types import State
 
 
@@ -467,13 +467,4 @@ def load_task(name_or_path: str | Path) -> Task:
                 f"unknown task {key!r}; valid names: {', '.join(TASK_FILES)}, "
                 "or a path to a .toml task file"
             )
-    try:
-        with path.open("rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError as exc:
-        raise TaskError(f"{path}: task file not found") from exc
-    except IsADirectoryError as exc:
-        raise TaskError(f"{path}: is a directory, not a task file") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise TaskError(f"{path}: not valid TOML: {exc}") from exc
-    return parse_task(doc, source=str(path))
+    return parse_task(read_toml(path, "task file", TaskError), source=str(path))
