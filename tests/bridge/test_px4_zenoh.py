@@ -114,6 +114,12 @@ def test_closed_loop_through_a_standin_px4() -> None:
             m, st = sim.meas, sim.plant.state
             t = C.usec(m.t_s)
             pub_odo.put(Z.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B))
+            # the two topics are independent: let this odometry arrive before the IMU sample that
+            # completes the period (a loaded machine can otherwise reorder them)
+            deadline = time.monotonic() + 5
+            while io.source.queue.empty():
+                assert time.monotonic() < deadline, "odometry lost"
+                time.sleep(0.0001)
             pub_imu.put(Z.encode_sensor_combined(t, m.accel_B, m.gyro_B, 1000))
 
         tel = C.Telemetry()
