@@ -20,16 +20,16 @@ from typing import Any
 
 import numpy as np
 
+from thex_sitl.control import kernels
 from thex_sitl.control.config import ControllerConfig
-from thex_sitl.control.feedback import constrain_normal, desired_acceleration, desired_jerk
 from thex_sitl.control.qp import QpProblem
 from thex_sitl.control.reference import Reference
 from thex_sitl.control.solvers import QpSolver, make_solver
 from thex_sitl.model import contact as contact_terms
 from thex_sitl.model.environment import ContactParams, Wall
 from thex_sitl.model.params import VehicleParams
-from thex_sitl.model.so3 import Array, cross3, hat, quat_to_rot
-from thex_sitl.model.wrench import G_W, wrench_map
+from thex_sitl.model.so3 import Array, cross3, hat
+from thex_sitl.model.wrench import wrench_map
 from thex_sitl.types import Command, Measurement, SolveInfo
 
 FORCE_SCALE_N = 10.0
@@ -60,7 +60,8 @@ class _Memory:
         self.omega_cmd = np.zeros(6)  # last command, rad/s
         self.in_contact = False
         self.failures = 0
-        self.gyro_prev: Array | None = None
+        self.gyro_prev = np.zeros(3)  # state of the "differentiated" ω̇ source
+        self.has_gyro_prev = False
         self.wdot_filtered = np.zeros(3)
         self.filtered: dict[str, Array] = {}  # low-pass states of the pre-filter
 
@@ -93,7 +94,46 @@ class QpController(ABC):
         T[:3, :3] = T[3:, 3:] = p.R_B_ft
         T[3:, :3] = hat(p.p_ft_B_m - p.p_ee_B_m) @ p.R_B_ft
         self._ft_to_tip_B = T
-        self._R_CW = model.wall.R_WC.T.copy() if model.wall is not None else np.eye(3)
+        self._K = self._pack_model()
+        self._R = np.empty((3, 3))  # R_WB of the current period (filled by the kernels)
+        self._w_B = np.zeros(3)  # gyro of the current period
+        self._zeros6 = np.zeros(6)
+
+    def _pack_model(self) -> np.ndarray[Any, np.dtype[np.void]]:
+        """Everything the kernels need, as one record of kernels.MODEL_DTYPE (built once)."""
+        mdl, cfg, p = self.model, self.cfg, self.model.params
+        K = np.zeros(1, dtype=kernels.MODEL_DTYPE)
+        k = K[0]
+        k["G"], k["inertia"], k["inertia_inv"] = self.G, self.inertia, self.inertia_inv
+        k["p_ee"], k["ft_to_tip"], k["mass"] = p.p_ee_B_m, self._ft_to_tip_B, p.mass_kg
+        k["has_wall"] = mdl.wall is not None
+        if mdl.wall is not None:
+            k["R_WC"], k["R_CW"] = mdl.wall.R_WC, mdl.wall.R_WC.T
+            k["wall_point"] = mdl.wall.point_W
+        k["contact_on_N"], k["contact_off_N"] = mdl.contact_on_N, mdl.contact_off_N
+        cp, (fric, tors, cz, cy) = contact_terms.packed_contact(mdl.contact)
+        k["cp"], k["fric"], k["tors"], k["cz"], k["cy"] = cp, fric, tors, cz, cy
+        k["n_c"] = self.n_c
+        k["sel"][: self.n_c] = self.sel
+        k["f_min"], k["eps_f"] = mdl.contact.f_min_N, contact_terms.EPS_F_N
+        k["omega2_min"], k["omega2_max"] = self.omega2_min, self.omega2_max
+        k["rate_lo"], k["rate_hi"] = p.omega2_rate_min, p.omega2_rate_max
+        k["s2"], k["sf"], k["dt"] = self.omega2_scale, FORCE_SCALE_N, cfg.dt_s
+        if self.level == "acc":
+            k["kp"], k["kv"], k["kR"], k["kw"] = cfg.acc_kp, cfg.acc_kv, cfg.acc_kR, cfg.acc_kw
+            k["k_contact"] = cfg.acc_k_contact
+        else:
+            k["kp"], k["kv"], k["ka"] = cfg.jerk_kp, cfg.jerk_kv, cfg.jerk_ka
+            k["kR"], k["kw"], k["kwdot"] = cfg.jerk_kR, cfg.jerk_kw, cfg.jerk_kwdot
+            k["k_contact"] = cfg.jerk_k_contact
+        k["w_motion"], k["w_wrench"], k["w_reg"] = cfg.w_motion, cfg.w_wrench, cfg.w_regularization
+        k["force_margin"] = cfg.jerk_force_margin_N
+        k["holonomic"] = kernels.HOLONOMIC[cfg.holonomic]
+        k["holonomic_delta"], k["w_constraint"] = cfg.holonomic_delta, cfg.w_constraint
+        k["omega2_source"] = kernels.OMEGA2_SOURCE[cfg.omega2_source]
+        k["wdot_source"] = kernels.WDOT_SOURCE[cfg.wdot_source]
+        k["wdot_alpha"] = 1.0 - math.exp(-2 * math.pi * cfg.wdot_filter_hz * cfg.dt_s)
+        return K
 
     # -- lifecycle -------------------------------------------------------------------------
     def reset(self, meas: Measurement) -> None:
@@ -131,26 +171,26 @@ class QpController(ABC):
         return self.mem.in_contact
 
     # -- helpers ---------------------------------------------------------------------------
-    def _measured_contact_wrench(self, meas: Measurement, R: Array) -> Array:
-        """Measured wrench applied to the environment, C frame, moments about the tip."""
-        if meas.ft_S is None or self.model.wall is None or not meas.ft_S.any():
-            w = np.zeros(6)
-        else:
-            # contact_terms.ft_to_contact, with its constant sensor-to-tip part precomputed.
-            w_B = self._ft_to_tip_B @ meas.ft_S
-            R_CB = self._R_CW @ R
-            w = np.concatenate((R_CB @ w_B[:3], R_CB @ w_B[3:]))
+    def _begin(self, meas: Measurement, ref: Reference) -> bool:
+        """R of the period, the measured contact wrench (``last_contact_wrench_meas_C``) and the
+        contact mode; returns whether the constrained formulation is used."""
+        ft = meas.ft_S
+        w = np.empty(6)
+        mem = self.mem
+        mem.in_contact = kernels.measure_contact(
+            meas.q_WB, self._zeros6 if ft is None else ft, ft is not None, ref.contact,
+            mem.in_contact, self._K, self._R, w)
         self.last_contact_wrench_meas_C = w
-        return w
+        return mem.in_contact
 
-    def _update_contact_mode(self, ref: Reference, f_n_meas: float) -> None:
-        if self.model.wall is None:
-            self.mem.in_contact = False
-            return
-        if not self.mem.in_contact:
-            self.mem.in_contact = ref.contact and f_n_meas > self.model.contact_on_N
-        else:
-            self.mem.in_contact = ref.contact and f_n_meas > self.model.contact_off_N
+    def measured_contact_wrench(self, meas: Measurement) -> Array:
+        """Measured wrench applied to the environment, C frame, moments about the tip (zero
+        without a wall or an FT sample): the FT sample through the sensor-to-tip transform."""
+        w = np.empty(6)
+        ft = meas.ft_S
+        kernels.measure_contact(meas.q_WB, self._zeros6 if ft is None else ft, ft is not None,
+                                False, False, self._K, np.empty((3, 3)), w)
+        return w
 
     def _hover_omega2(self, R: Array, w_B: Array) -> Array:
         Gv = self.G.copy()
@@ -159,42 +199,45 @@ class QpController(ABC):
         rhs[3:] += cross3(w_B, self.inertia @ w_B)
         return np.clip(np.linalg.solve(Gv, rhs), self.omega2_min, self.omega2_max)
 
-    def _finish(self, t_s: float, omega2: Array | None, info: SolveInfo, R: Array, w_B: Array,
+    def _finish(self, t_s: float, u: Array | None, info: SolveInfo, base: Array, dt: float,
                 rate_limited: bool) -> Command:
-        """Turn a solved ω² into a bounded command, or apply the documented fallback."""
+        """Turn a solved QP (ω² = base + s₂ u[6:12] dt) into a bounded command, or apply the
+        documented fallback: the previous command for ``hold_last_command_periods`` failed
+        periods, then the hover allocation (rate-limited at the jerk level)."""
         mem = self.mem
-        if omega2 is None or not math.isfinite(float(omega2.sum())):  # sum: NaN/inf if any is
+        omega = np.empty(6)
+        omega2 = np.empty(6)
+        flag = -1
+        if u is not None and info.ok:
+            flag = kernels.bound_command(u, base, self.omega2_scale, dt, self._K, omega2, omega)
+        if flag < 0:
             mem.failures += 1
             if mem.failures <= self.cfg.hold_last_command_periods:
                 status = f"hold_previous({info.status})"
-                omega2 = mem.omega_cmd * mem.omega_cmd
+                target = mem.omega_cmd * mem.omega_cmd
             else:
                 status = f"hover_allocation({info.status})"
-                target = self._hover_omega2(R, w_B)
+                target = self._hover_omega2(self._R, self._w_B)
                 if rate_limited:  # move towards hover within the rotor-rate limits
-                    dt = self.cfg.dt_s
-                    target = np.clip(target, mem.omega2 + self.model.params.omega2_rate_min * dt,
-                                     mem.omega2 + self.model.params.omega2_rate_max * dt)
-                omega2 = target
+                    dt_s = self.cfg.dt_s
+                    target = np.clip(target, mem.omega2 + self.model.params.omega2_rate_min * dt_s,
+                                     mem.omega2 + self.model.params.omega2_rate_max * dt_s)
             info = SolveInfo(status, info.iterations, info.eq_residual, info.solve_time_us,
                              info.build_time_us)
+            flag = kernels.clip_command(np.asarray(target, dtype=float), self._K, omega2, omega)
+            if flag < 0:  # no finite fallback either (non-finite attitude): keep the last command
+                omega, omega2, flag = mem.omega_cmd.copy(), mem.omega2.copy(), 0
         else:
             mem.failures = 0
-        lo, hi = float(omega2.min()), float(omega2.max())
-        clipped = (np.clip(omega2, self.omega2_min, self.omega2_max)
-                   if lo < self.omega2_min or hi > self.omega2_max else omega2)
-        # Saturated: a rotor at (or clipped to) a speed limit; the QP's bounds put ω² exactly on it.
-        saturated = lo <= self.omega2_min * (1 + 1e-6) or hi >= self.omega2_max * (1 - 1e-6)
-        omega = np.sqrt(clipped)
-        mem.omega2 = clipped
+        mem.omega2 = omega2
         mem.omega_cmd = omega
-        return Command(t_s, omega, self.level, info, mem.in_contact, saturated)
+        return Command(t_s, omega, self.level, info, mem.in_contact, flag == 1)
 
-    def _solve(self, problem: QpProblem, scale: Array) -> tuple[Array | None, SolveInfo]:
+    def _solve(self, problem: QpProblem, build_us: float) -> tuple[Array | None, SolveInfo]:
+        """Solve (u in the problem's scaled variables) and attach the build time."""
         u, info = self.solver.solve(problem)
-        if u is None:
-            return None, info
-        return u * scale, info
+        return u, SolveInfo(info.status, info.iterations, info.eq_residual, info.solve_time_us,
+                            build_us)
 
     @abstractmethod
     def step(self, meas: Measurement, ref: Reference) -> Command:
@@ -239,6 +282,8 @@ class AccelerationController(QpController):
         self._free.lb[6:12] = self.omega2_min / s2
         self._free.ub[6:12] = self.omega2_max / s2
         self._contact: _Workspace | None = None
+        self._n_stab = 0
+        self._H_base = self._free.H.copy()
         if model.wall is not None:
             ct = model.contact.contact_type
             C, clo, chi = contact_terms.linear_stability_constraints(model.contact, ct)
@@ -258,59 +303,17 @@ class AccelerationController(QpController):
 
     def step(self, meas: Measurement, ref: Reference) -> Command:
         t0 = time.perf_counter_ns()
-        cfg, mdl = self.cfg, self.model
         meas = self._prefilter(meas)
-        R = quat_to_rot(meas.q_WB)
-        w_B = meas.gyro_B
-        w_meas_C = self._measured_contact_wrench(meas, R)
-        self._update_contact_mode(ref, float(w_meas_C[0]))
-        contact = self.mem.in_contact and self._contact is not None
+        self._w_B = meas.gyro_B
+        contact = self._begin(meas, ref) and self._contact is not None
         ws = self._contact if contact and self._contact is not None else self._free
-        s2, sf = self.omega2_scale, FORCE_SCALE_N
-
-        a_star = desired_acceleration(cfg, ref, meas.p_W, meas.v_W, R, w_B)
-        ws.A_eq[:3, 6:12] = (R @ self.G[:3]) * -s2
-        ws.b_eq[:] = self.w_g
-        ws.b_eq[3:] -= cross3(w_B, self.inertia @ w_B)
-        ws.c[6:12] = self.mem.omega2 * (-cfg.w_regularization / s2)
-
-        if contact:
-            assert mdl.wall is not None
-            ct = mdl.contact.contact_type
-            p_ee = mdl.params.p_ee_B_m
-            J = contact_terms.contact_jacobian(R, mdl.wall.R_WC, p_ee, ct)
-            Jd = contact_terms.contact_jacobian_dot(R, w_B, mdl.wall.R_WC, p_ee, ct)
-            nu = np.concatenate([meas.v_W, w_B])
-            bias = Jd @ nu
-            ws.A_eq[:, 12:] = J.T * sf
-            # Wrench task (17-19) with FT feedback.
-            w_ref = ref.wrench_C[self.sel]
-            w_star = w_ref + cfg.acc_k_contact * (w_ref - w_meas_C[self.sel])
-            ws.c[12:] = w_star * (-cfg.w_wrench * sf)
-            # Holonomic constraint J_con a = −J̇_con ν (3.2.4).
-            if cfg.holonomic == "a_con":
-                d = mdl.wall.penetration_m(meas.p_W + R @ p_ee)
-                target = -cfg.acc_kv[0] * float(J[0] @ nu) - cfg.acc_kp[0] * d - float(bias[0])
-                a_star = constrain_normal(a_star, mdl.wall.normal_W, J[0, 3:], target)
-            elif cfg.holonomic in ("equality", "inequality"):
-                delta = 0.0 if cfg.holonomic == "equality" else cfg.holonomic_delta
-                k0 = self._n_stab
-                ws.A_in[k0:, :6] = J
-                ws.lb_A[k0:] = -bias - delta
-                ws.ub_A[k0:] = -bias + delta
-            elif cfg.holonomic == "task":
-                ws.H[:6, :6] = self._H_base[:6, :6] + cfg.w_constraint * (J.T @ J)
-                ws.c[:6] = cfg.w_constraint * (J.T @ bias)
-
-        if cfg.holonomic == "task" and contact:
-            ws.c[:6] -= cfg.w_motion * a_star
-        else:
-            ws.c[:6] = cfg.w_motion * -a_star
-        build_us = (time.perf_counter_ns() - t0) / 1e3
-        u, info = self._solve(ws.problem, ws.scale)
-        info = SolveInfo(info.status, info.iterations, info.eq_residual, info.solve_time_us, build_us)
-        omega2 = None if u is None or not info.ok else u[6:12]
-        return self._finish(meas.t_s, omega2, info, R, w_B, rate_limited=False)
+        kernels.acc_build(self._K, self._R, self.last_contact_wrench_meas_C, contact, meas.p_W,
+                          meas.v_W, meas.gyro_B, self.mem.omega2, ref.p_W, ref.v_W, ref.a_W,
+                          ref.R_WB_ref, ref.w_B_ref, ref.wdot_B_ref, ref.wrench_C, ws.H,
+                          self._H_base, self._n_stab, ws.A_eq, ws.b_eq, ws.c, ws.A_in, ws.lb_A,
+                          ws.ub_A)
+        u, info = self._solve(ws.problem, (time.perf_counter_ns() - t0) / 1e3)
+        return self._finish(meas.t_s, u, info, self._zeros6, 1.0, rate_limited=False)
 
 
 class JerkController(QpController):
@@ -334,116 +337,32 @@ class JerkController(QpController):
             ws.lb[12:] = -cfg.jerk_xi_dot_max
             ws.ub[12:] = cfg.jerk_xi_dot_max
             self._contact = ws
-        p = model.params
-        self._rate_lo = p.omega2_rate_min
-        self._rate_hi = p.omega2_rate_max
-
-    def _angular_acceleration(self, meas: Measurement, R: Array, w_con_C: Array | None,
-                              omega2: Array) -> Array:
-        cfg = self.cfg
-        if cfg.wdot_source == "measured" and meas.wdot_B is not None:
-            return np.asarray(meas.wdot_B, dtype=float)
-        if cfg.wdot_source == "differentiated":
-            mem = self.mem
-            if mem.gyro_prev is not None:
-                raw = (meas.gyro_B - mem.gyro_prev) / cfg.dt_s
-                alpha = 1.0 - math.exp(-2 * math.pi * cfg.wdot_filter_hz * cfg.dt_s)
-                mem.wdot_filtered = mem.wdot_filtered + alpha * (raw - mem.wdot_filtered)
-            mem.gyro_prev = np.array(meas.gyro_B, dtype=float)
-            return mem.wdot_filtered
-        # "model": invert eq. 1 with the measured rates, rotor speeds and the contact wrench as
-        # the contact model knows it (the selected components, projected into K: w_con_C).
-        w = meas.gyro_B
-        tau = self.G[3:] @ omega2 - cross3(w, self.inertia @ w)
-        if w_con_C is not None and self.model.wall is not None:
-            A = R.T @ self.model.wall.R_WC
-            tau = tau - cross3(self.model.params.p_ee_B_m, A @ w_con_C[:3]) - A @ w_con_C[3:]
-        wdot: Array = self.inertia_inv @ tau
-        return wdot
+        self._omega2_measured = cfg.omega2_source == "measured"
+        self._differentiated = cfg.wdot_source == "differentiated"
 
     def step(self, meas: Measurement, ref: Reference) -> Command:
         t0 = time.perf_counter_ns()
-        cfg, mdl, mem = self.cfg, self.model, self.mem
-        dt = cfg.dt_s
+        mem = self.mem
         meas = self._prefilter(meas)
-        R = quat_to_rot(meas.q_WB)
-        w_B = meas.gyro_B
-        w_meas_C = self._measured_contact_wrench(meas, R)
-        self._update_contact_mode(ref, float(w_meas_C[0]))
-        contact = mem.in_contact and self._contact is not None
+        self._w_B = meas.gyro_B
+        contact = self._begin(meas, ref) and self._contact is not None
         ws = self._contact if contact and self._contact is not None else self._free
-        s2 = self.omega2_scale
-
-        if cfg.omega2_source == "measured":
-            om = np.asarray(meas.omega_rad_s, dtype=float)
+        if self._omega2_measured:
+            om = meas.omega_rad_s
             omega2 = om * om
         else:
             omega2 = mem.omega2
-        a_W = R @ meas.accel_B + G_W
-        xi = w_con = w_con_C = None
-        if contact:
-            ct = mdl.contact.contact_type
-            # ξ_meas = γ⁻¹(w_meas) (eq. 41), projected into the image of γ when outside it.
-            xi, _ = contact_terms.gamma_inverse_checked(w_meas_C[self.sel], mdl.contact, ct)
-            w_con = contact_terms.gamma(xi, mdl.contact, ct)
-            w_con_C = np.zeros(6)
-            w_con_C[self.sel] = w_con
-        wdot = self._angular_acceleration(meas, R, w_con_C, omega2)
-        j_star = desired_jerk(cfg, ref, meas.p_W, meas.v_W, a_W, R, w_B, wdot)
-
-        RG = R @ self.G[:3]
-        ws.A_eq[:3, 6:12] = RG * -s2
-        # RHS: ẇ_c + Ġ_v ω² − J̇_conᵀ w_con (eq. 37 with our sign of w_con).
-        Iw = self.inertia @ w_B
-        ws.b_eq[:3] = R @ cross3(w_B, self.G[:3] @ omega2)
-        ws.b_eq[3:] = -cross3(wdot, Iw) - cross3(w_B, self.inertia @ wdot)
-        # Rotor-rate bounds: hardware thrust-rate limits and eqs. 33-34, tightest of both.
-        lo = np.maximum((self.omega2_min - omega2) / dt, self._rate_lo)
-        hi = np.minimum((self.omega2_max - omega2) / dt, self._rate_hi)
-        ws.ub[6:12] = hi / s2
-        ws.lb[6:12] = np.minimum(lo, hi) / s2  # ω² outside its range: keep feasible
-
-        if contact:
-            assert mdl.wall is not None and xi is not None and w_con is not None
-            ct = mdl.contact.contact_type
-            p_ee = mdl.params.p_ee_B_m
-            J = contact_terms.contact_jacobian(R, mdl.wall.R_WC, p_ee, ct)
-            Jd = contact_terms.contact_jacobian_dot(R, w_B, mdl.wall.R_WC, p_ee, ct)
-            Phi = contact_terms.gamma_jacobian(xi, mdl.contact, ct)
-            ws.A_eq[:, 12:] = J.T @ Phi
-            ws.b_eq -= Jd.T @ w_con
-            # Wrench task on ξ̇ (38-41) with feed-forward of the reference's rate.
-            w_ref = ref.wrench_C[self.sel]
-            w_ref_dot = ref.wrench_dot_C[self.sel]
-            floor = mdl.contact.f_min_N + cfg.jerk_force_margin_N
-            if w_ref[0] < floor:  # below the floor the reference is constant: no feed-forward
-                w_ref = w_ref.copy()
-                w_ref[0] = floor
-                w_ref_dot = np.zeros(self.n_c)
-            xi_ref, _ = contact_terms.gamma_inverse_checked(w_ref, mdl.contact, ct)
-            Phi_ref = contact_terms.gamma_jacobian(xi_ref, mdl.contact, ct)
-            if self.n_c == 1:
-                xi_dot_ref = w_ref_dot / Phi_ref[0, 0]
-            else:
-                xi_dot_ref = np.linalg.solve(Phi_ref, w_ref_dot)
-            xi_dot_star = xi_dot_ref + cfg.jerk_k_contact * (xi_ref - xi)
-            ws.c[12:] = xi_dot_star * -cfg.w_wrench
-            # Contact-consistent jerk along the normal (eq. 43, generalised).
-            nu = np.concatenate([meas.v_W, w_B])
-            d = mdl.wall.penetration_m(meas.p_W + R @ p_ee)
-            vn = float(J[0] @ nu)
-            an = float(J[0, :3] @ a_W + J[0, 3:] @ wdot + Jd[0] @ nu)
-            target = -cfg.jerk_ka[0] * an - cfg.jerk_kv[0] * vn - cfg.jerk_kp[0] * d
-            j_star = constrain_normal(j_star, mdl.wall.normal_W, J[0, 3:], target)
-
-        ws.c[:6] = cfg.w_motion * -j_star
-        build_us = (time.perf_counter_ns() - t0) / 1e3
-        u, info = self._solve(ws.problem, ws.scale)
-        info = SolveInfo(info.status, info.iterations, info.eq_residual, info.solve_time_us, build_us)
-        new_omega2 = None
-        if u is not None and info.ok:
-            new_omega2 = omega2 + u[6:12] * dt
-        return self._finish(meas.t_s, new_omega2, info, R, w_B, rate_limited=True)
+        wdot = meas.wdot_B
+        kernels.jerk_build(self._K, self._R, self.last_contact_wrench_meas_C, contact, meas.p_W,
+                           meas.v_W, meas.gyro_B, meas.accel_B, omega2,
+                           self._zeros6 if wdot is None else wdot, wdot is not None,
+                           mem.gyro_prev, mem.has_gyro_prev, mem.wdot_filtered,
+                           ref.p_W, ref.v_W, ref.a_W, ref.j_W, ref.R_WB_ref, ref.w_B_ref,
+                           ref.wdot_B_ref, ref.wddot_B_ref, ref.wrench_C, ref.wrench_dot_C,
+                           ws.A_eq, ws.b_eq, ws.lb, ws.ub, ws.c)
+        mem.has_gyro_prev = self._differentiated
+        u, info = self._solve(ws.problem, (time.perf_counter_ns() - t0) / 1e3)
+        return self._finish(meas.t_s, u, info, omega2, self.cfg.dt_s, rate_limited=True)
 
 
 def make_controller(model: ControllerModel, cfg: ControllerConfig,

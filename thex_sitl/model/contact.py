@@ -29,8 +29,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
+from numba import njit
 
 from thex_sitl.model.environment import ContactParams, ContactType
 from thex_sitl.model.so3 import Array, cross3, hat
@@ -332,27 +334,94 @@ def linear_stability_constraints(
 # --------------------------------------------------------------------------------------------
 
 
+# The numerics of γ, Φ and γ⁻¹ are compiled (numba): the jerk-level controller calls them every
+# period. Inputs are packed by :func:`packed_contact`: ``cp`` = [f_min, μ_s, μ_x, δ_z, δ_z0, δ_y,
+# δ_y0] and the part flags (friction, torsion, CoP z, CoP y); the selected components are in the
+# order of ``contact_type.selected`` (f_x first), so NORMAL is the case with no parts.
+CP_F_MIN, CP_MU_S, CP_MU_X, CP_DZ, CP_DZ0, CP_DY, CP_DY0 = range(7)
+
+
+@lru_cache(maxsize=64)
+def packed_contact(params: ContactParams, contact_type: ContactType | None = None
+                   ) -> tuple[Array, tuple[bool, bool, bool, bool]]:
+    """(cp, parts) of a contact model for the compiled kernels (cached; cp is read-only)."""
+    ct = _type(params, contact_type)
+    z_min, z_max = params.z_range_m
+    y_min, y_max = params.y_range_m
+    cp = np.array([params.f_min_N, params.mu_s, params.mu_torsion_m,
+                   0.5 * (z_max - z_min), 0.5 * (z_max + z_min),
+                   0.5 * (y_max - y_min), 0.5 * (y_max + y_min)])
+    cp.flags.writeable = False
+    return cp, _PARTS[ct]
+
+
+@njit(cache=True)
 def _sech2(x: float) -> float:
     """sech² x = 1 − tanh² x without cancellation or overflow for large |x|."""
     e = math.exp(-2.0 * abs(x))
     return 4.0 * e / ((1.0 + e) * (1.0 + e))
 
 
-def _offsets(params: ContactParams) -> tuple[float, float, float, float]:
-    """(δ_z, δ_z0, δ_y, δ_y0): half-widths and centres of the CoP rectangle, m."""
-    z_min, z_max = params.z_range_m
-    y_min, y_max = params.y_range_m
-    return (
-        0.5 * (z_max - z_min),
-        0.5 * (z_max + z_min),
-        0.5 * (y_max - y_min),
-        0.5 * (y_max + y_min),
-    )
-
-
 def gamma_normal(xi_1: float, f_min_N: float) -> float:
     """Scalar γ for the NORMAL type: f_x = e^{ξ₁} + f_min (N)."""
     return math.exp(xi_1) + f_min_N
+
+
+@njit(cache=True)
+def gamma_into(xi: Array, cp: Array, fric: bool, tors: bool, cz: bool, cy: bool,
+               out: Array) -> None:
+    """out = γ(ξ) (see :func:`gamma`), compiled."""
+    F = math.exp(xi[0]) + cp[CP_F_MIN]
+    out[0] = F
+    j = 1
+    if fric:
+        t2, t3 = math.tanh(xi[1]), math.tanh(xi[2])
+        muF = cp[CP_MU_S] * F
+        out[1] = muF * t2 / math.sqrt(1.0 + t3 * t3)
+        out[2] = muF * t3 / math.sqrt(1.0 + t2 * t2)
+        j = 3
+    if tors:
+        out[j] = cp[CP_MU_X] * math.tanh(xi[j]) * F
+        j += 1
+    if cz:
+        out[j] = (cp[CP_DZ] * math.tanh(xi[j]) + cp[CP_DZ0]) * F
+        j += 1
+    if cy:
+        out[j] = (cp[CP_DY] * math.tanh(xi[j]) - cp[CP_DY0]) * F
+
+
+@njit(cache=True)
+def gamma_jacobian_into(xi: Array, cp: Array, fric: bool, tors: bool, cz: bool, cy: bool,
+                        Phi: Array) -> None:
+    """Phi = ∂γ/∂ξ (see :func:`gamma_jacobian`), compiled; Phi is (n_c, n_c)."""
+    Phi[:, :] = 0.0
+    E = math.exp(xi[0])
+    F = E + cp[CP_F_MIN]
+    Phi[0, 0] = E
+    j = 1
+    if fric:
+        t2, t3 = math.tanh(xi[1]), math.tanh(xi[2])
+        s2, s3 = _sech2(xi[1]), _sech2(xi[2])
+        q2, q3 = math.sqrt(1.0 + t2 * t2), math.sqrt(1.0 + t3 * t3)
+        mu = cp[CP_MU_S]
+        Phi[1, 0] = mu * t2 * E / q3
+        Phi[1, 1] = mu * s2 * F / q3
+        Phi[1, 2] = -mu * t2 * F * t3 * s3 / (q3 * q3 * q3)
+        Phi[2, 0] = mu * t3 * E / q2
+        Phi[2, 1] = -mu * t3 * F * t2 * s2 / (q2 * q2 * q2)
+        Phi[2, 2] = mu * s3 * F / q2
+        j = 3
+    if tors:
+        Phi[j, 0] = cp[CP_MU_X] * math.tanh(xi[j]) * E
+        Phi[j, j] = cp[CP_MU_X] * _sech2(xi[j]) * F
+        j += 1
+    if cz:
+        Phi[j, 0] = (cp[CP_DZ] * math.tanh(xi[j]) + cp[CP_DZ0]) * E
+        Phi[j, j] = cp[CP_DZ] * _sech2(xi[j]) * F
+        j += 1
+    if cy:
+        Phi[j, 0] = (cp[CP_DY] * math.tanh(xi[j]) - cp[CP_DY0]) * E
+        Phi[j, j] = cp[CP_DY] * _sech2(xi[j]) * F
 
 
 def gamma(xi: Array, params: ContactParams, contact_type: ContactType | None = None) -> Array:
@@ -372,29 +441,9 @@ def gamma(xi: Array, params: ContactParams, contact_type: ContactType | None = N
     arithmetic; in double precision tanh saturates to ±1 for |ξ_k| ≳ 19 (see XI_TANH_MAX).
     """
     ct = _type(params, contact_type)
-    if ct is ContactType.NORMAL:
-        return np.array([math.exp(xi[0]) + params.f_min_N])
-    fric, tors, cz, cy = _PARTS[ct]
-    F = math.exp(xi[0]) + params.f_min_N
+    cp, (fric, tors, cz, cy) = packed_contact(params, ct)
     out = np.empty(len(ct.selected))
-    out[0] = F
-    j = 1
-    if fric:
-        t2, t3 = math.tanh(xi[1]), math.tanh(xi[2])
-        muF = params.mu_s * F
-        out[1] = muF * t2 / math.sqrt(1.0 + t3 * t3)
-        out[2] = muF * t3 / math.sqrt(1.0 + t2 * t2)
-        j = 3
-    if tors:
-        out[j] = params.mu_torsion_m * math.tanh(xi[j]) * F
-        j += 1
-    if cz or cy:
-        dz, dz0, dy, dy0 = _offsets(params)
-        if cz:
-            out[j] = (dz * math.tanh(xi[j]) + dz0) * F
-            j += 1
-        if cy:
-            out[j] = (dy * math.tanh(xi[j]) - dy0) * F
+    gamma_into(np.asarray(xi, dtype=float), cp, fric, tors, cz, cy, out)
     return out
 
 
@@ -414,41 +463,10 @@ def gamma_jacobian(
     (δ_y tanh ξ₆ − δ_y0) F so that ∂M_z/∂ξ₆ > 0; ξ₆ grows as the CoP coordinate −M_z/f_x falls).
     """
     ct = _type(params, contact_type)
-    E = math.exp(xi[0])
-    if ct is ContactType.NORMAL:
-        return np.array([[E]])
-    fric, tors, cz, cy = _PARTS[ct]
-    F = E + params.f_min_N
+    cp, (fric, tors, cz, cy) = packed_contact(params, ct)
     n = len(ct.selected)
-    Phi = np.zeros((n, n))
-    Phi[0, 0] = E
-    j = 1
-    if fric:
-        t2, t3 = math.tanh(xi[1]), math.tanh(xi[2])
-        s2, s3 = _sech2(xi[1]), _sech2(xi[2])
-        q2, q3 = math.sqrt(1.0 + t2 * t2), math.sqrt(1.0 + t3 * t3)
-        mu = params.mu_s
-        Phi[1, 0] = mu * t2 * E / q3
-        Phi[1, 1] = mu * s2 * F / q3
-        Phi[1, 2] = -mu * t2 * F * t3 * s3 / (q3 * q3 * q3)
-        Phi[2, 0] = mu * t3 * E / q2
-        Phi[2, 1] = -mu * t3 * F * t2 * s2 / (q2 * q2 * q2)
-        Phi[2, 2] = mu * s3 * F / q2
-        j = 3
-    if tors:
-        mu_x = params.mu_torsion_m
-        Phi[j, 0] = mu_x * math.tanh(xi[j]) * E
-        Phi[j, j] = mu_x * _sech2(xi[j]) * F
-        j += 1
-    if cz or cy:
-        dz, dz0, dy, dy0 = _offsets(params)
-        if cz:
-            Phi[j, 0] = (dz * math.tanh(xi[j]) + dz0) * E
-            Phi[j, j] = dz * _sech2(xi[j]) * F
-            j += 1
-        if cy:
-            Phi[j, 0] = (dy * math.tanh(xi[j]) - dy0) * E
-            Phi[j, j] = dy * _sech2(xi[j]) * F
+    Phi = np.empty((n, n))
+    gamma_jacobian_into(np.asarray(xi, dtype=float), cp, fric, tors, cz, cy, Phi)
     return Phi
 
 
@@ -458,6 +476,7 @@ def gamma_jacobian_det_sign(contact_type: ContactType) -> float:
     return 1.0
 
 
+@njit(cache=True)
 def _friction_image_radius(a: float, b: float) -> float:
     """Radius of the boundary of γ's friction image along the direction of (a, b) ≠ 0.
 
@@ -472,12 +491,23 @@ def _friction_image_radius(a: float, b: float) -> float:
     return math.sqrt(2.0 / (m2 + math.sqrt(m2 * m2 + 8.0 * m2 * n * n)))
 
 
+@njit(cache=True)
 def _atanh_clamped(t: float) -> tuple[float, bool]:
     if t > TANH_CLAMP:
         return XI_TANH_MAX, True
     if t < -TANH_CLAMP:
         return -XI_TANH_MAX, True
     return math.atanh(t), False
+
+
+@njit(cache=True)
+def _normal_inverse(f_x_N: float, f_min_N: float, eps_f_N: float) -> tuple[float, bool]:
+    if not math.isfinite(f_x_N):
+        return math.log(eps_f_N), True
+    d = f_x_N - f_min_N
+    if d < eps_f_N:
+        return math.log(eps_f_N), True
+    return math.log(d), False
 
 
 def gamma_inverse_normal_checked(
@@ -487,12 +517,50 @@ def gamma_inverse_normal_checked(
 
     Non-finite f_x maps to log(eps_f) with projected = True.
     """
-    if not math.isfinite(f_x_N):
-        return math.log(eps_f_N), True
-    d = f_x_N - f_min_N
-    if d < eps_f_N:
-        return math.log(eps_f_N), True
-    return math.log(d), False
+    x, proj = _normal_inverse(float(f_x_N), float(f_min_N), float(eps_f_N))
+    return float(x), bool(proj)
+
+
+@njit(cache=True)
+def gamma_inverse_into(w: Array, cp: Array, fric: bool, tors: bool, cz: bool, cy: bool,
+                       eps_f_N: float, xi: Array) -> bool:
+    """xi = γ⁻¹(w) after the projection of :func:`gamma_inverse_checked`; returns ``projected``.
+    Compiled; ``w`` and ``xi`` have length n_c."""
+    n = w.shape[0]
+    xi[:] = 0.0
+    for k in range(n):
+        if not math.isfinite(w[k]):
+            xi[0] = math.log(eps_f_N)
+            return True
+    xi[0], projected = _normal_inverse(w[0], cp[CP_F_MIN], eps_f_N)
+    F = cp[CP_F_MIN] + math.exp(xi[0]) if projected else w[0]
+    j = 1
+    if fric:
+        muF = cp[CP_MU_S] * F
+        a, b = w[1] / muF, w[2] / muF
+        if a != 0.0 or b != 0.0:
+            r = math.hypot(a, b)
+            r_lim = _friction_image_radius(a, b) * (1.0 - _FRICTION_RADIAL_MARGIN)
+            if r > r_lim:
+                a, b = a * r_lim / r, b * r_lim / r
+                projected = True
+        den = 1.0 - a * a * b * b
+        xi[1], p2 = _atanh_clamped(a * math.sqrt((1.0 + b * b) / den))
+        xi[2], p3 = _atanh_clamped(b * math.sqrt((1.0 + a * a) / den))
+        projected = projected or p2 or p3
+        j = 3
+    if tors:
+        xi[j], p = _atanh_clamped(w[j] / (cp[CP_MU_X] * F))
+        projected = projected or p
+        j += 1
+    if cz:
+        xi[j], p = _atanh_clamped((w[j] / F - cp[CP_DZ0]) / cp[CP_DZ])
+        projected = projected or p
+        j += 1
+    if cy:
+        xi[j], p = _atanh_clamped((w[j] / F + cp[CP_DY0]) / cp[CP_DY])
+        projected = projected or p
+    return projected
 
 
 def gamma_inverse_checked(
@@ -521,49 +589,14 @@ def gamma_inverse_checked(
     if not eps_f_N > 0.0:
         raise ValueError(f"eps_f_N must be > 0, got {eps_f_N}")
     ct = _type(params, contact_type)
-    if ct is ContactType.NORMAL:
-        x1, proj = gamma_inverse_normal_checked(float(w_sel[0]), params.f_min_N, eps_f_N)
-        return np.array([x1]), proj
     n = len(ct.selected)
-    w = [float(v) for v in w_sel]
-    xi = np.zeros(n)
-    if len(w) != n:
-        raise ValueError(f"w_sel must have {n} entries for {ct.name}, got {len(w)}")
-    if not all(math.isfinite(v) for v in w):
-        xi[0] = math.log(eps_f_N)
-        return xi, True
-    fric, tors, cz, cy = _PARTS[ct]
-    xi[0], projected = gamma_inverse_normal_checked(w[0], params.f_min_N, eps_f_N)
-    F = params.f_min_N + math.exp(xi[0]) if projected else w[0]
-    j = 1
-    if fric:
-        muF = params.mu_s * F
-        a, b = w[1] / muF, w[2] / muF
-        if a != 0.0 or b != 0.0:
-            r = math.hypot(a, b)
-            r_lim = _friction_image_radius(a, b) * (1.0 - _FRICTION_RADIAL_MARGIN)
-            if r > r_lim:
-                a, b = a * r_lim / r, b * r_lim / r
-                projected = True
-        den = 1.0 - a * a * b * b
-        xi[1], p2 = _atanh_clamped(a * math.sqrt((1.0 + b * b) / den))
-        xi[2], p3 = _atanh_clamped(b * math.sqrt((1.0 + a * a) / den))
-        projected = projected or p2 or p3
-        j = 3
-    if tors:
-        xi[j], p = _atanh_clamped(w[j] / (params.mu_torsion_m * F))
-        projected = projected or p
-        j += 1
-    if cz or cy:
-        dz, dz0, dy, dy0 = _offsets(params)
-        if cz:
-            xi[j], p = _atanh_clamped((w[j] / F - dz0) / dz)
-            projected = projected or p
-            j += 1
-        if cy:
-            xi[j], p = _atanh_clamped((w[j] / F + dy0) / dy)
-            projected = projected or p
-    return xi, projected
+    w = np.array(w_sel, dtype=float).reshape(-1)
+    if w.shape[0] != n:
+        raise ValueError(f"w_sel must have {n} entries for {ct.name}, got {w.shape[0]}")
+    cp, (fric, tors, cz, cy) = packed_contact(params, ct)
+    xi = np.empty(n)
+    projected = gamma_inverse_into(w, cp, fric, tors, cz, cy, float(eps_f_N), xi)
+    return xi, bool(projected)
 
 
 def gamma_inverse(

@@ -1,0 +1,627 @@
+"""Compiled (numba) per-period numerics of the two QP controllers.
+
+:mod:`thex_sitl.control.controllers` owns configuration, memory, solver calls and fallbacks;
+these kernels turn one measurement and one reference into the QP data, in place, without
+temporary arrays (a control period has a budget of tens of µs; a numpy call on a 3-vector costs
+about 1 µs, a compiled statement nanoseconds). The equations are those documented in the
+controllers' docstrings and in thesis 3.2/3.3 (with the corrections of the README):
+
+- acceleration level, variables [a (6); ω²/s₂ (6); w_con/s_f (n_c)], eq. 11/14, bounds 12,
+- jerk level, variables [j (6); d(ω²)/dt / s₂ (6); ξ̇ (n_c)], eqs. 29/37, bounds 33-34.
+
+Feedback laws: desired acceleration a* (eq. 15) and jerk j* (eq. 42, its missing '+' signs
+restored), replaced along the wall normal by the contact-consistent value (eqs. 26, 43,
+generalised to any wall and lever arm). Errors point from the measurement towards the
+reference; rotational references enter in the current body frame through R_e = Rᵀ R_ref
+(ω_ref^B = R_e ω_d, likewise ω̇, ω̈; the transport terms of R_e vanish when tracking is exact),
+and the attitude error is skew_part(R_e) = vmap(R_ref, R).
+
+Everything the controller knows about the vehicle and its configuration is packed once into a
+record of :data:`MODEL_DTYPE` (fields named like the quantities they hold), so a kernel call
+passes one argument for it. Frames: W world z-up, B body FLU, C contact (x into the wall);
+R = R_WB; w_con is applied by the end-effector to the environment.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from thex_sitl.model.contact import gamma_into, gamma_inverse_into, gamma_jacobian_into
+from thex_sitl.model.so3 import Array
+
+GRAVITY_Z = -9.81  # m/s², g_W = (0, 0, GRAVITY_Z) (thex_sitl.model.wrench.G_W)
+
+# Options as small integers (the names are those of ControllerConfig).
+HOLONOMIC = {"a_con": 0, "equality": 1, "inequality": 2, "task": 3, "none": 4}
+OMEGA2_SOURCE = {"command": 0, "measured": 1}
+WDOT_SOURCE = {"model": 0, "measured": 1, "differentiated": 2}
+
+_f8 = np.float64
+MODEL_DTYPE = np.dtype(
+    [
+        # vehicle (controller's belief)
+        ("G", _f8, (6, 6)),  # wrench map [f_B; τ_B] = G ω²
+        ("inertia", _f8, (3, 3)),  # kg m²
+        ("inertia_inv", _f8, (3, 3)),
+        ("p_ee", _f8, 3),  # end-effector tip in B, m
+        ("ft_to_tip", _f8, (6, 6)),  # FT sample -> [force; moment about the tip], body axes
+        ("mass", _f8),  # kg
+        # wall and contact model
+        ("has_wall", np.bool_),
+        ("R_WC", _f8, (3, 3)),
+        ("R_CW", _f8, (3, 3)),
+        ("wall_point", _f8, 3),  # m
+        ("contact_on_N", _f8),  # hysteresis of the constrained formulation, N
+        ("contact_off_N", _f8),
+        ("cp", _f8, 7),  # thex_sitl.model.contact.packed_contact
+        ("fric", np.bool_),
+        ("tors", np.bool_),
+        ("cz", np.bool_),
+        ("cy", np.bool_),
+        ("n_c", np.int64),
+        ("sel", np.int64, 6),  # selected components (first n_c entries)
+        ("f_min", _f8),  # N
+        # limits and scaling
+        ("omega2_min", _f8),  # (rad/s)²
+        ("omega2_max", _f8),
+        ("rate_lo", _f8, 6),  # hardware d(ω²)/dt limits, (rad/s)²/s
+        ("rate_hi", _f8, 6),
+        ("s2", _f8),  # ω² scale of the QP variables
+        ("sf", _f8),  # force scale (acceleration level)
+        ("dt", _f8),  # control period, s
+        # feedback gains (per axis; the level's own set) and weights
+        ("kp", _f8, 3),
+        ("kv", _f8, 3),
+        ("ka", _f8, 3),  # jerk level only
+        ("kR", _f8, 3),
+        ("kw", _f8, 3),
+        ("kwdot", _f8, 3),  # jerk level only
+        ("w_motion", _f8, 6),
+        ("w_wrench", _f8),
+        ("w_reg", _f8),
+        ("k_contact", _f8),
+        ("force_margin", _f8),  # jerk level: floor of the normal-force reference above f_min, N
+        ("eps_f", _f8),  # γ⁻¹ clamp, N
+        ("holonomic", np.int64),
+        ("holonomic_delta", _f8),
+        ("w_constraint", _f8),
+        ("omega2_source", np.int64),
+        ("wdot_source", np.int64),
+        ("wdot_alpha", _f8),  # first-order filter gain of the differentiated ω̇
+    ],
+    align=True,
+)
+
+
+# ------------------------------------------------------------------------------ small algebra
+
+
+@njit(cache=True)
+def _quat_to_rot(q: Array, R: Array) -> None:
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    xx, yy, zz, xy, xz, yz, wx, wy, wz = x * x, y * y, z * z, x * y, x * z, y * z, w * x, w * y, w * z
+    R[0, 0] = 1 - 2 * (yy + zz)
+    R[0, 1] = 2 * (xy - wz)
+    R[0, 2] = 2 * (xz + wy)
+    R[1, 0] = 2 * (xy + wz)
+    R[1, 1] = 1 - 2 * (xx + zz)
+    R[1, 2] = 2 * (yz - wx)
+    R[2, 0] = 2 * (xz - wy)
+    R[2, 1] = 2 * (yz + wx)
+    R[2, 2] = 1 - 2 * (xx + yy)
+
+
+@njit(cache=True)
+def _mv3(A: Array, x: Array, out: Array) -> None:
+    for i in range(3):
+        out[i] = A[i, 0] * x[0] + A[i, 1] * x[1] + A[i, 2] * x[2]
+
+
+@njit(cache=True)
+def _mtv3(A: Array, x: Array, out: Array) -> None:
+    """out = Aᵀ x."""
+    for i in range(3):
+        out[i] = A[0, i] * x[0] + A[1, i] * x[1] + A[2, i] * x[2]
+
+
+@njit(cache=True)
+def _cross(a: Array, b: Array, out: Array) -> None:
+    a0, a1, a2, b0, b1, b2 = a[0], a[1], a[2], b[0], b[1], b[2]
+    out[0] = a1 * b2 - a2 * b1
+    out[1] = a2 * b0 - a0 * b2
+    out[2] = a0 * b1 - a1 * b0
+
+
+@njit(cache=True)
+def _mm3(A: Array, B: Array, out: Array) -> None:
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit(cache=True)
+def _mtm3(A: Array, B: Array, out: Array) -> None:
+    """out = Aᵀ B."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j]
+
+
+@njit(cache=True)
+def solve_small(A: Array, b: Array, x: Array) -> bool:
+    """x = A⁻¹ b for a small dense A (Gaussian elimination, partial pivoting); False if singular.
+    A and b are not modified."""
+    n = b.shape[0]
+    M = np.empty((n, n + 1))
+    for i in range(n):
+        for j in range(n):
+            M[i, j] = A[i, j]
+        M[i, n] = b[i]
+    for col in range(n):
+        piv = col
+        for r in range(col + 1, n):
+            if abs(M[r, col]) > abs(M[piv, col]):
+                piv = r
+        if M[piv, col] == 0.0 or not math.isfinite(M[piv, col]):
+            return False
+        if piv != col:
+            for j in range(col, n + 1):
+                M[col, j], M[piv, j] = M[piv, j], M[col, j]
+        for r in range(col + 1, n):
+            f = M[r, col] / M[col, col]
+            for j in range(col, n + 1):
+                M[r, j] -= f * M[col, j]
+    for i in range(n - 1, -1, -1):
+        s = M[i, n]
+        for j in range(i + 1, n):
+            s -= M[i, j] * x[j]
+        x[i] = s / M[i, i]
+    return True
+
+
+@njit(cache=True)
+def contact_jacobians(R: Array, w_B: Array, K: Array, J: Array, Jd: Array) -> None:
+    """J_con and J̇_con (n_c x 6, the selected rows of J_full, J̇_full; see
+    :mod:`thex_sitl.model.contact`):
+
+        J_full = [[R_CW, −R_CB hat(p_ee)], [0, R_CB]],
+        J̇_full = [[0, −R_CB hat(ω) hat(p_ee)], [0, R_CB hat(ω)]],   R_CB = R_CW R.
+    """
+    k = K[0]
+    R_CB = np.empty((3, 3))
+    _mm3(k.R_CW, R, R_CB)
+    p = k.p_ee
+    for r in range(k.n_c):
+        comp = k.sel[r]
+        i = comp % 3
+        # row i of R_CB (and of R_CB hat(ω))
+        b0, b1, b2 = R_CB[i, 0], R_CB[i, 1], R_CB[i, 2]
+        c0 = b1 * w_B[2] - b2 * w_B[1]  # (R_CB hat(ω))[i] = (Rcb_i × ... ) row: b × ω
+        c1 = b2 * w_B[0] - b0 * w_B[2]
+        c2 = b0 * w_B[1] - b1 * w_B[0]
+        if comp < 3:
+            for j in range(3):
+                J[r, j] = k.R_CW[i, j]
+                Jd[r, j] = 0.0
+            # −b hat(p) = (p × b)ᵀ... as a row: −(b × p)? b hat(p) = (bᵀ hat(p)) = (p × b)ᵀ·(−1)
+            J[r, 3] = -(b1 * p[2] - b2 * p[1])
+            J[r, 4] = -(b2 * p[0] - b0 * p[2])
+            J[r, 5] = -(b0 * p[1] - b1 * p[0])
+            Jd[r, 3] = -(c1 * p[2] - c2 * p[1])
+            Jd[r, 4] = -(c2 * p[0] - c0 * p[2])
+            Jd[r, 5] = -(c0 * p[1] - c1 * p[0])
+        else:
+            for j in range(3):
+                J[r, j] = 0.0
+                Jd[r, j] = 0.0
+            J[r, 3], J[r, 4], J[r, 5] = b0, b1, b2
+            Jd[r, 3], Jd[r, 4], Jd[r, 5] = c0, c1, c2
+
+
+# ------------------------------------------------------------------------------ shared prelude
+
+
+@njit(cache=True)
+def measure_contact(q: Array, ft: Array, has_ft: bool, ref_contact: bool, in_contact: bool,
+                    K: Array, R: Array, w_meas_C: Array) -> bool:
+    """R = R_WB(q); w_meas_C = measured wrench applied to the environment (C frame, moments about
+    the tip; zero without a wall, without an FT sample or for an all-zero sample); returns the
+    new contact mode (enter above contact_on_N, leave below contact_off_N, only while the
+    reference wants contact)."""
+    k = K[0]
+    _quat_to_rot(q, R)
+    for i in range(6):
+        w_meas_C[i] = 0.0
+    nonzero = False
+    if has_ft:
+        for i in range(6):
+            if ft[i] != 0.0:
+                nonzero = True
+    if k.has_wall and nonzero:
+        T = k.ft_to_tip
+        wB = np.empty(6)
+        for i in range(6):
+            s = 0.0
+            for j in range(6):
+                s += T[i, j] * ft[j]
+            wB[i] = s
+        R_CB = np.empty((3, 3))
+        _mm3(k.R_CW, R, R_CB)
+        for i in range(3):
+            w_meas_C[i] = R_CB[i, 0] * wB[0] + R_CB[i, 1] * wB[1] + R_CB[i, 2] * wB[2]
+            w_meas_C[3 + i] = R_CB[i, 0] * wB[3] + R_CB[i, 1] * wB[4] + R_CB[i, 2] * wB[5]
+    if not k.has_wall:
+        return False
+    if not in_contact:
+        return ref_contact and w_meas_C[0] > k.contact_on_N
+    return ref_contact and w_meas_C[0] > k.contact_off_N
+
+
+@njit(cache=True)
+def _penetration(p: Array, R: Array, k: Any) -> float:
+    """Signed penetration of the tip along the wall normal (> 0 inside), m."""
+    d = 0.0
+    for i in range(3):
+        tip = p[i] + R[i, 0] * k.p_ee[0] + R[i, 1] * k.p_ee[1] + R[i, 2] * k.p_ee[2]
+        d += (tip - k.wall_point[i]) * k.R_WC[i, 0]
+    return d
+
+
+@njit(cache=True)
+def _constrain_normal(des: Array, n_W: Array, lever: Array, target: float) -> None:
+    """In place: replace the translational part of a desired a* (or j*) along the wall normal so
+    the tip gets exactly ``target`` along n_W (eqs. 26, 43). ``lever`` is the rotational part of
+    the tip's normal row of J_con (−nᵀ R hat(p_ee)): the tip's normal acceleration is
+    n·a_t + lever·a_r."""
+    along = target - (lever[0] * des[3] + lever[1] * des[4] + lever[2] * des[5])
+    nt = n_W[0] * des[0] + n_W[1] * des[1] + n_W[2] * des[2]
+    for i in range(3):
+        des[i] = des[i] - n_W[i] * nt + n_W[i] * along
+
+
+@njit(cache=True)
+def _rotational_feedback(R: Array, R_r: Array, w_r: Array, wd_r: Array, wdd_r: Array,
+                         w_B: Array, wdot: Array, kR: Array, kw: Array, kwdot: Array,
+                         jerk: bool, out: Array) -> None:
+    """Rotational part of a* (eq. 15) or j* (eq. 42), with R_e = Rᵀ R_ref."""
+    Re = np.empty((3, 3))
+    _mtm3(R, R_r, Re)
+    a = np.empty(3)
+    b = np.empty(3)
+    c = np.empty(3)
+    _mv3(Re, w_r, a)
+    _mv3(Re, wd_r, b)
+    e0 = (Re[2, 1] - Re[1, 2]) * 0.5
+    e1 = (Re[0, 2] - Re[2, 0]) * 0.5
+    e2 = (Re[1, 0] - Re[0, 1]) * 0.5
+    if jerk:
+        _mv3(Re, wdd_r, c)
+        out[3] = c[0] + kwdot[0] * (b[0] - wdot[0]) + kw[0] * (a[0] - w_B[0]) + kR[0] * e0
+        out[4] = c[1] + kwdot[1] * (b[1] - wdot[1]) + kw[1] * (a[1] - w_B[1]) + kR[1] * e1
+        out[5] = c[2] + kwdot[2] * (b[2] - wdot[2]) + kw[2] * (a[2] - w_B[2]) + kR[2] * e2
+    else:
+        out[3] = b[0] + kw[0] * (a[0] - w_B[0]) + kR[0] * e0
+        out[4] = b[1] + kw[1] * (a[1] - w_B[1]) + kR[1] * e1
+        out[5] = b[2] + kw[2] * (a[2] - w_B[2]) + kR[2] * e2
+
+
+@njit(cache=True)
+def desired_acceleration_into(K: Array, R: Array, p: Array, v: Array, w_B: Array, p_r: Array,
+                              v_r: Array, a_r: Array, R_r: Array, w_r: Array, wd_r: Array,
+                              out: Array) -> None:
+    """a* = [a_ref + K_v(v_ref − v) + K_p(p_ref − p);  R_e ω̇_ref + K_ω(R_e ω_ref − ω) + K_R vmap]
+    (eq. 15)."""
+    k = K[0]
+    for i in range(3):
+        out[i] = a_r[i] + k.kv[i] * (v_r[i] - v[i]) + k.kp[i] * (p_r[i] - p[i])
+    _rotational_feedback(R, R_r, w_r, wd_r, wd_r, w_B, w_B, k.kR, k.kw, k.kw, False, out)
+
+
+@njit(cache=True)
+def desired_jerk_into(K: Array, R: Array, p: Array, v: Array, a_W: Array, w_B: Array,
+                      wdot: Array, p_r: Array, v_r: Array, a_r: Array, j_r: Array, R_r: Array,
+                      w_r: Array, wd_r: Array, wdd_r: Array, out: Array) -> None:
+    """j* = [j_ref + K_a(a_ref − a) + K_v(v_ref − v) + K_p(p_ref − p);
+    R_e ω̈_ref + K_ω̇(R_e ω̇_ref − ω̇) + K_ω(R_e ω_ref − ω) + K_R vmap]  (eq. 42)."""
+    k = K[0]
+    for i in range(3):
+        out[i] = (j_r[i] + k.ka[i] * (a_r[i] - a_W[i]) + k.kv[i] * (v_r[i] - v[i])
+                  + k.kp[i] * (p_r[i] - p[i]))
+    _rotational_feedback(R, R_r, w_r, wd_r, wdd_r, w_B, wdot, k.kR, k.kw, k.kwdot, True, out)
+
+
+# ------------------------------------------------------------------------------ jerk level
+
+
+@njit(cache=True)
+def jerk_build(K: Array, R: Array, w_meas_C: Array, contact: bool,
+               p: Array, v: Array, w_B: Array, accel: Array, omega2: Array,
+               wdot_meas: Array, has_wdot: bool, gyro_prev: Array, has_gyro_prev: bool,
+               wdot_filtered: Array,
+               p_r: Array, v_r: Array, a_r: Array, j_r: Array, R_r: Array, w_r: Array,
+               wd_r: Array, wdd_r: Array, f_r: Array, fd_r: Array,
+               A_eq: Array, b_eq: Array, lb: Array, ub: Array, c: Array) -> None:
+    """Fill the jerk-level QP (eq. 37 and the wrench task 38-41 in contact) in place.
+
+    ``omega2`` is the ω² the period starts from (last command or measured); ``gyro_prev`` and
+    ``wdot_filtered`` are the state of the "differentiated" ω̇ source (updated in place).
+    """
+    k = K[0]
+    dt, s2 = k.dt, k.s2
+    n_c = k.n_c
+    a_W = np.empty(3)
+    _mv3(R, accel, a_W)
+    a_W[2] += GRAVITY_Z
+
+    xi = np.zeros(6)
+    w_con = np.zeros(6)  # selected components, n_c used
+    w_con_C = np.zeros(6)
+    if contact:
+        # ξ_meas = γ⁻¹(w_meas) (eq. 41), projected into the image of γ when outside it.
+        w_sel = np.empty(n_c)
+        for r in range(n_c):
+            w_sel[r] = w_meas_C[k.sel[r]]
+        gamma_inverse_into(w_sel, k.cp, k.fric, k.tors, k.cz, k.cy, k.eps_f, xi[:n_c])
+        gamma_into(xi[:n_c], k.cp, k.fric, k.tors, k.cz, k.cy, w_con[:n_c])
+        for r in range(n_c):
+            w_con_C[k.sel[r]] = w_con[r]
+
+    # Angular acceleration (3.3.3).
+    wdot = np.empty(3)
+    Iw = np.empty(3)
+    _mv3(k.inertia, w_B, Iw)
+    if k.wdot_source == 1 and has_wdot:
+        for i in range(3):
+            wdot[i] = wdot_meas[i]
+    elif k.wdot_source == 2:
+        if has_gyro_prev:
+            for i in range(3):
+                raw = (w_B[i] - gyro_prev[i]) / dt
+                wdot_filtered[i] = wdot_filtered[i] + k.wdot_alpha * (raw - wdot_filtered[i])
+        for i in range(3):
+            gyro_prev[i] = w_B[i]
+            wdot[i] = wdot_filtered[i]
+    else:
+        # "model": invert eq. 1 with the measured rates, ω² and the contact wrench as the
+        # contact model knows it (selected components, projected into K).
+        tau = np.empty(3)
+        wxIw = np.empty(3)
+        _cross(w_B, Iw, wxIw)
+        for i in range(3):
+            s = 0.0
+            for j in range(6):
+                s += k.G[3 + i, j] * omega2[j]
+            tau[i] = s - wxIw[i]
+        if contact and k.has_wall:
+            A = np.empty((3, 3))
+            _mtm3(R, k.R_WC, A)
+            fB = np.empty(3)
+            mB = np.empty(3)
+            _mv3(A, w_con_C[:3], fB)
+            _mv3(A, w_con_C[3:], mB)
+            pxf = np.empty(3)
+            _cross(k.p_ee, fB, pxf)
+            for i in range(3):
+                tau[i] = tau[i] - pxf[i] - mB[i]
+        _mv3(k.inertia_inv, tau, wdot)
+
+    j_star = np.empty(6)
+    desired_jerk_into(K, R, p, v, a_W, w_B, wdot, p_r, v_r, a_r, j_r, R_r, w_r, wd_r, wdd_r,
+                      j_star)
+
+    # Equality rows: M j − G_v d(ω²)/dt [− J_conᵀ Φ ξ̇] = Ġ_v ω² + ẇ_c − J̇_conᵀ w_con (eq. 37).
+    f_B = np.empty(3)
+    for i in range(3):
+        s = 0.0
+        for j in range(6):
+            s += k.G[i, j] * omega2[j]
+        f_B[i] = s
+    for i in range(3):
+        for j in range(6):
+            A_eq[i, 6 + j] = (R[i, 0] * k.G[0, j] + R[i, 1] * k.G[1, j] + R[i, 2] * k.G[2, j]) * -s2
+    wxf = np.empty(3)
+    _cross(w_B, f_B, wxf)
+    _mv3(R, wxf, b_eq[:3])
+    Iwd = np.empty(3)
+    _mv3(k.inertia, wdot, Iwd)
+    t1 = np.empty(3)
+    t2 = np.empty(3)
+    _cross(wdot, Iw, t1)
+    _cross(w_B, Iwd, t2)
+    for i in range(3):
+        b_eq[3 + i] = -t1[i] - t2[i]
+
+    # Rotor-rate bounds: hardware thrust-rate limits and eqs. 33-34, tightest of both; with ω²
+    # outside its range the lower bound never exceeds the upper (stay feasible).
+    for i in range(6):
+        lo = max((k.omega2_min - omega2[i]) / dt, k.rate_lo[i])
+        hi = min((k.omega2_max - omega2[i]) / dt, k.rate_hi[i])
+        ub[6 + i] = hi / s2
+        lb[6 + i] = min(lo, hi) / s2
+
+    if contact:
+        J = np.empty((n_c, 6))
+        Jd = np.empty((n_c, 6))
+        contact_jacobians(R, w_B, K, J, Jd)
+        Phi = np.empty((n_c, n_c))
+        gamma_jacobian_into(xi[:n_c], k.cp, k.fric, k.tors, k.cz, k.cy, Phi)
+        for i in range(6):
+            for m in range(n_c):
+                s = 0.0
+                for r in range(n_c):
+                    s += J[r, i] * Phi[r, m]
+                A_eq[i, 12 + m] = s
+            s = 0.0
+            for r in range(n_c):
+                s += Jd[r, i] * w_con[r]
+            b_eq[i] -= s
+        # Wrench task on ξ̇ (38-41) with feed-forward of the reference's rate; below the floor
+        # the reference is held constant (no feed-forward).
+        w_ref = np.empty(n_c)
+        w_ref_dot = np.empty(n_c)
+        for r in range(n_c):
+            w_ref[r] = f_r[k.sel[r]]
+            w_ref_dot[r] = fd_r[k.sel[r]]
+        floor = k.f_min + k.force_margin
+        if w_ref[0] < floor:
+            w_ref[0] = floor
+            for r in range(n_c):
+                w_ref_dot[r] = 0.0
+        xi_ref = np.empty(n_c)
+        gamma_inverse_into(w_ref, k.cp, k.fric, k.tors, k.cz, k.cy, k.eps_f, xi_ref)
+        Phi_ref = np.empty((n_c, n_c))
+        gamma_jacobian_into(xi_ref, k.cp, k.fric, k.tors, k.cz, k.cy, Phi_ref)
+        xi_dot_ref = np.empty(n_c)
+        if n_c == 1:
+            xi_dot_ref[0] = w_ref_dot[0] / Phi_ref[0, 0]
+        else:
+            solve_small(Phi_ref, w_ref_dot, xi_dot_ref)  # det Φ > 0 everywhere
+        for r in range(n_c):
+            c[12 + r] = (xi_dot_ref[r] + k.k_contact * (xi_ref[r] - xi[r])) * -k.w_wrench
+        # Contact-consistent jerk along the normal (eq. 43, generalised).
+        nu = np.empty(6)
+        for i in range(3):
+            nu[i] = v[i]
+            nu[3 + i] = w_B[i]
+        d = _penetration(p, R, k)
+        vn = 0.0
+        jdn = 0.0
+        for i in range(6):
+            vn += J[0, i] * nu[i]
+            jdn += Jd[0, i] * nu[i]
+        an = (J[0, 0] * a_W[0] + J[0, 1] * a_W[1] + J[0, 2] * a_W[2]
+              + (J[0, 3] * wdot[0] + J[0, 4] * wdot[1] + J[0, 5] * wdot[2]) + jdn)
+        target = -k.ka[0] * an - k.kv[0] * vn - k.kp[0] * d
+        _constrain_normal(j_star, k.R_WC[:, 0], J[0, 3:], target)
+
+    for i in range(6):
+        c[i] = k.w_motion[i] * -j_star[i]
+
+
+# ------------------------------------------------------------------------------ acc level
+
+
+@njit(cache=True)
+def acc_build(K: Array, R: Array, w_meas_C: Array, contact: bool,
+              p: Array, v: Array, w_B: Array, omega2: Array,
+              p_r: Array, v_r: Array, a_r: Array, R_r: Array, w_r: Array, wd_r: Array, f_r: Array,
+              H: Array, H_base: Array, n_stab: int,
+              A_eq: Array, b_eq: Array, c: Array, A_in: Array, lb_A: Array, ub_A: Array) -> None:
+    """Fill the acceleration-level QP (eq. 11/14; in contact the wrench task 17-19, the
+    linearised K rows (constant, filled once) and the holonomic option of 3.2.4) in place."""
+    k = K[0]
+    s2, sf = k.s2, k.sf
+    n_c = k.n_c
+    a_star = np.empty(6)
+    desired_acceleration_into(K, R, p, v, w_B, p_r, v_r, a_r, R_r, w_r, wd_r, a_star)
+    for i in range(3):
+        for j in range(6):
+            A_eq[i, 6 + j] = (R[i, 0] * k.G[0, j] + R[i, 1] * k.G[1, j] + R[i, 2] * k.G[2, j]) * -s2
+    # RHS: w_g + w_c  (the Coriolis wrench −ω × Iω).
+    Iw = np.empty(3)
+    _mv3(k.inertia, w_B, Iw)
+    wxIw = np.empty(3)
+    _cross(w_B, Iw, wxIw)
+    b_eq[0] = 0.0
+    b_eq[1] = 0.0
+    b_eq[2] = -k.mass * 9.81
+    for i in range(3):
+        b_eq[3 + i] = -wxIw[i]
+    for j in range(6):
+        c[6 + j] = omega2[j] * (-k.w_reg / s2)
+
+    task = False
+    if contact:
+        J = np.empty((n_c, 6))
+        Jd = np.empty((n_c, 6))
+        contact_jacobians(R, w_B, K, J, Jd)
+        nu = np.empty(6)
+        for i in range(3):
+            nu[i] = v[i]
+            nu[3 + i] = w_B[i]
+        bias = np.empty(n_c)
+        for r in range(n_c):
+            s = 0.0
+            for i in range(6):
+                s += Jd[r, i] * nu[i]
+            bias[r] = s
+        for i in range(6):
+            for r in range(n_c):
+                A_eq[i, 12 + r] = J[r, i] * sf
+        # Wrench task (17-19) with FT feedback.
+        for r in range(n_c):
+            w_ref = f_r[k.sel[r]]
+            w_star = w_ref + k.k_contact * (w_ref - w_meas_C[k.sel[r]])
+            c[12 + r] = w_star * (-k.w_wrench * sf)
+        # Holonomic constraint J_con a = −J̇_con ν (3.2.4).
+        if k.holonomic == 0:  # a_con: replace a* along the normal
+            d = _penetration(p, R, k)
+            vn = 0.0
+            for i in range(6):
+                vn += J[0, i] * nu[i]
+            target = -k.kv[0] * vn - k.kp[0] * d - bias[0]
+            _constrain_normal(a_star, k.R_WC[:, 0], J[0, 3:], target)
+        elif k.holonomic == 1 or k.holonomic == 2:  # equality / inequality rows
+            delta = 0.0 if k.holonomic == 1 else k.holonomic_delta
+            for r in range(n_c):
+                for i in range(6):
+                    A_in[n_stab + r, i] = J[r, i]
+                lb_A[n_stab + r] = -bias[r] - delta
+                ub_A[n_stab + r] = -bias[r] + delta
+        elif k.holonomic == 3:  # weighted task
+            task = True
+            for i in range(6):
+                for j in range(6):
+                    s = 0.0
+                    for r in range(n_c):
+                        s += J[r, i] * J[r, j]
+                    H[i, j] = H_base[i, j] + k.w_constraint * s
+                s = 0.0
+                for r in range(n_c):
+                    s += J[r, i] * bias[r]
+                c[i] = k.w_constraint * s - k.w_motion[i] * a_star[i]
+    if not task:
+        for i in range(6):
+            c[i] = k.w_motion[i] * -a_star[i]
+
+
+# ------------------------------------------------------------------------------ command
+
+
+@njit(cache=True)
+def bound_command(u: Array, base: Array, scale: float, dt: float, K: Array, omega2_out: Array,
+                  omega_out: Array) -> int:
+    """ω² = base + (scale · u[6:12]) · dt from a solved QP, then :func:`clip_command`.
+
+    Acceleration level: base = 0, dt = 1 (u holds ω²/s₂); jerk level: base = ω² of the period,
+    u holds d(ω²)/dt / s₂. Returns −1 if ω² is not finite (nothing written), else as
+    :func:`clip_command`."""
+    w2 = np.empty(6)
+    for i in range(6):
+        w2[i] = base[i] + u[6 + i] * scale * dt
+    return clip_command(w2, K, omega2_out, omega_out)
+
+
+@njit(cache=True)
+def clip_command(w2: Array, K: Array, omega2_out: Array, omega_out: Array) -> int:
+    """omega2_out = ω² clipped to the speed range, omega_out = √ of it. Returns −1 if ω² is not
+    finite (nothing written), 1 if a rotor is at (or was clipped to) a speed limit (the QP's
+    bounds put ω² exactly on it), else 0."""
+    k = K[0]
+    lo, hi = k.omega2_min, k.omega2_max
+    for i in range(6):
+        if not math.isfinite(w2[i]):
+            return -1
+    saturated = 0
+    for i in range(6):
+        x = w2[i]
+        if x <= lo * (1 + 1e-6) or x >= hi * (1 - 1e-6):
+            saturated = 1
+        x = min(max(x, lo), hi)
+        omega2_out[i] = x
+        omega_out[i] = math.sqrt(x)
+    return saturated
