@@ -128,7 +128,8 @@ def solve_all(prob: QpProblem, solvers: dict | None = None) -> dict[str, np.ndar
         u, info = s.solve(prob)
         assert info.status == "solved", (name, info)
         assert u is not None and u.shape == (prob.n,)
-        assert info.eq_residual == pytest.approx(prob.eq_residual(u), abs=1e-15)
+        # the same residual, up to the summation order of A_eq u (a few ulps of its terms)
+        assert info.eq_residual == pytest.approx(prob.eq_residual(u), abs=1e-13)
         assert info.eq_residual < 1e-6, (name, info)
         assert prob.bound_violation(u) < 1e-7, name
         assert prob.ineq_violation(u) < 1e-7, name

@@ -99,7 +99,7 @@ class QpController(ABC):
         self._w_B = np.zeros(3)  # gyro of the current period
         self._zeros6 = np.zeros(6)
 
-    def _pack_model(self) -> np.ndarray[Any, np.dtype[np.void]]:
+    def _pack_model(self) -> kernels.ModelRecord:
         """Everything the kernels need, as one record of kernels.MODEL_DTYPE (built once)."""
         mdl, cfg, p = self.model, self.cfg, self.model.params
         K = np.zeros(1, dtype=kernels.MODEL_DTYPE)

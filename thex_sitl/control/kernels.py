@@ -33,6 +33,9 @@ from numba import njit
 from thex_sitl.model.contact import gamma_into, gamma_inverse_into, gamma_jacobian_into
 from thex_sitl.model.so3 import Array
 
+#: A one-element array of MODEL_DTYPE (what the controller packs once).
+ModelRecord = np.ndarray[Any, np.dtype[np.void]]
+
 GRAVITY_Z = -9.81  # m/s², g_W = (0, 0, GRAVITY_Z) (thex_sitl.model.wrench.G_W)
 
 # Options as small integers (the names are those of ControllerConfig).
@@ -184,7 +187,7 @@ def solve_small(A: Array, b: Array, x: Array) -> bool:
 
 
 @njit(cache=True)
-def contact_jacobians(R: Array, w_B: Array, K: Array, J: Array, Jd: Array) -> None:
+def contact_jacobians(R: Array, w_B: Array, K: ModelRecord, J: Array, Jd: Array) -> None:
     """J_con and J̇_con (n_c x 6, the selected rows of J_full, J̇_full; see
     :mod:`thex_sitl.model.contact`):
 
@@ -227,7 +230,7 @@ def contact_jacobians(R: Array, w_B: Array, K: Array, J: Array, Jd: Array) -> No
 
 @njit(cache=True)
 def measure_contact(q: Array, ft: Array, has_ft: bool, ref_contact: bool, in_contact: bool,
-                    K: Array, R: Array, w_meas_C: Array) -> bool:
+                    K: ModelRecord, R: Array, w_meas_C: Array) -> bool:
     """R = R_WB(q); w_meas_C = measured wrench applied to the environment (C frame, moments about
     the tip; zero without a wall, without an FT sample or for an all-zero sample); returns the
     new contact mode (enter above contact_on_N, leave below contact_off_N, only while the
@@ -310,7 +313,7 @@ def _rotational_feedback(R: Array, R_r: Array, w_r: Array, wd_r: Array, wdd_r: A
 
 
 @njit(cache=True)
-def desired_acceleration_into(K: Array, R: Array, p: Array, v: Array, w_B: Array, p_r: Array,
+def desired_acceleration_into(K: ModelRecord, R: Array, p: Array, v: Array, w_B: Array, p_r: Array,
                               v_r: Array, a_r: Array, R_r: Array, w_r: Array, wd_r: Array,
                               out: Array) -> None:
     """a* = [a_ref + K_v(v_ref − v) + K_p(p_ref − p);  R_e ω̇_ref + K_ω(R_e ω_ref − ω) + K_R vmap]
@@ -322,7 +325,7 @@ def desired_acceleration_into(K: Array, R: Array, p: Array, v: Array, w_B: Array
 
 
 @njit(cache=True)
-def desired_jerk_into(K: Array, R: Array, p: Array, v: Array, a_W: Array, w_B: Array,
+def desired_jerk_into(K: ModelRecord, R: Array, p: Array, v: Array, a_W: Array, w_B: Array,
                       wdot: Array, p_r: Array, v_r: Array, a_r: Array, j_r: Array, R_r: Array,
                       w_r: Array, wd_r: Array, wdd_r: Array, out: Array) -> None:
     """j* = [j_ref + K_a(a_ref − a) + K_v(v_ref − v) + K_p(p_ref − p);
@@ -338,7 +341,7 @@ def desired_jerk_into(K: Array, R: Array, p: Array, v: Array, a_W: Array, w_B: A
 
 
 @njit(cache=True)
-def jerk_build(K: Array, R: Array, w_meas_C: Array, contact: bool,
+def jerk_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
                p: Array, v: Array, w_B: Array, accel: Array, omega2: Array,
                wdot_meas: Array, has_wdot: bool, gyro_prev: Array, has_gyro_prev: bool,
                wdot_filtered: Array,
@@ -506,7 +509,7 @@ def jerk_build(K: Array, R: Array, w_meas_C: Array, contact: bool,
 
 
 @njit(cache=True)
-def acc_build(K: Array, R: Array, w_meas_C: Array, contact: bool,
+def acc_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
               p: Array, v: Array, w_B: Array, omega2: Array,
               p_r: Array, v_r: Array, a_r: Array, R_r: Array, w_r: Array, wd_r: Array, f_r: Array,
               H: Array, H_base: Array, n_stab: int,
@@ -593,7 +596,7 @@ def acc_build(K: Array, R: Array, w_meas_C: Array, contact: bool,
 
 
 @njit(cache=True)
-def bound_command(u: Array, base: Array, scale: float, dt: float, K: Array, omega2_out: Array,
+def bound_command(u: Array, base: Array, scale: float, dt: float, K: ModelRecord, omega2_out: Array,
                   omega_out: Array) -> int:
     """ω² = base + (scale · u[6:12]) · dt from a solved QP, then :func:`clip_command`.
 
@@ -607,7 +610,7 @@ def bound_command(u: Array, base: Array, scale: float, dt: float, K: Array, omeg
 
 
 @njit(cache=True)
-def clip_command(w2: Array, K: Array, omega2_out: Array, omega_out: Array) -> int:
+def clip_command(w2: Array, K: ModelRecord, omega2_out: Array, omega_out: Array) -> int:
     """omega2_out = ω² clipped to the speed range, omega_out = √ of it. Returns −1 if ω² is not
     finite (nothing written), 1 if a rotor is at (or was clipped to) a speed limit (the QP's
     bounds put ω² exactly on it), else 0."""

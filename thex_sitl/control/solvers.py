@@ -43,6 +43,7 @@ from collections import OrderedDict
 from typing import Any, Protocol
 
 import numpy as np
+from numba import njit
 
 from thex_sitl.control.qp import QpProblem
 from thex_sitl.model.so3 import Array
@@ -78,17 +79,44 @@ def _vmax(v: Array) -> float:
     return max(v.tolist())
 
 
+@njit(cache=True)
+def _residual_inf(A: Array, u: Array, b: Array) -> float:
+    """‖A u − b‖_∞, NaN if u is not finite (compiled: called after every solve)."""
+    for x in u:
+        if not math.isfinite(x):
+            return math.nan
+    r = 0.0
+    for i in range(A.shape[0]):
+        s = 0.0
+        for j in range(A.shape[1]):
+            s += A[i, j] * u[j]
+        r = max(r, abs(s - b[i]))
+    return r
+
+
 def _eq_residual(problem: QpProblem, u: Array) -> float:
-    """‖A_eq u − b_eq‖_∞, NaN if u is not finite (list reductions: faster than numpy at n < 30)."""
-    if problem.b_eq.shape[0] == 0:
-        s = sum(u.tolist())
-        return 0.0 if math.isfinite(s) else math.nan
-    r = problem.A_eq.dot(u)  # .dot: less dispatch overhead than @ on tiny arrays
-    r -= problem.b_eq
-    rl = r.tolist()
-    if not math.isfinite(sum(rl)):  # any NaN/inf in u reaches every row (inf·0 = NaN)
-        return math.nan
-    return max(map(abs, rl))
+    """‖A_eq u − b_eq‖_∞, NaN if u is not finite."""
+    return float(_residual_inf(problem.A_eq, u, problem.b_eq))
+
+
+@njit(cache=True)
+def _daqp_pack(lb_u: Array, ub_u: Array, b_eq: Array, lb_A: Array, ub_A: Array, A_eq: Array,
+               A_in: Array, bl: Array, bu: Array, A: Array) -> None:
+    """DAQP's layout: simple bounds, then the rows [A_eq; A_in] with their bounds."""
+    n, m, p = lb_u.shape[0], b_eq.shape[0], lb_A.shape[0]
+    for i in range(n):
+        bl[i], bu[i] = lb_u[i], ub_u[i]
+    for i in range(m):
+        bl[n + i] = bu[n + i] = b_eq[i]
+    if p:
+        for i in range(p):
+            bl[n + m + i], bu[n + m + i] = lb_A[i], ub_A[i]
+        for i in range(m):
+            for j in range(n):
+                A[i, j] = A_eq[i, j]
+        for i in range(p):
+            for j in range(n):
+                A[m + i, j] = A_in[i, j]
 
 
 def _within_tol(problem: QpProblem, u: Array, eq: float, feas_tol: float, full: bool) -> bool:
@@ -174,17 +202,11 @@ class _DaqpWorkspace:
         self.ready = False  # setup() done and the last solve left a usable active set
 
     def load(self, pr: QpProblem) -> None:
-        n, m = self.n, self.m
-        bu, bl = self.bu, self.bl
-        bu[:n] = pr.ub_u
-        bl[:n] = pr.lb_u
-        bu[n : n + m] = pr.b_eq
-        bl[n : n + m] = pr.b_eq
-        if self.p:
-            bu[n + m :] = pr.ub_A
-            bl[n + m :] = pr.lb_A
-            self.A[:m] = pr.A_eq
-            self.A[m:] = pr.A_in
+        if (pr.lb_u.shape[0] != self.n or pr.b_eq.shape[0] != self.m or pr.lb_A.shape[0] != self.p
+                or pr.A_eq.shape != (self.m, self.n) or pr.A_in.shape != (self.p, self.n)):
+            raise ValueError("problem shapes do not match the workspace")
+        _daqp_pack(pr.lb_u, pr.ub_u, pr.b_eq, pr.lb_A, pr.ub_A, pr.A_eq, pr.A_in, self.bl,
+                   self.bu, self.A)
 
     def rows(self, pr: QpProblem) -> Array:
         # Without inequality rows A_eq is passed as is (no copy).
