@@ -124,18 +124,36 @@ def _within_tol(problem: QpProblem, u: Array, eq: float, feas_tol: float, full: 
 
     Always the equalities; with ``full`` also the box and the general rows.
     """
-    if problem.b_eq.shape[0] and eq > feas_tol * (1.0 + max(map(abs, problem.b_eq.tolist()))):
-        return False
+    return bool(_within_tol_kernel(problem.b_eq, problem.lb_u, problem.ub_u, problem.A_in,
+                                   problem.lb_A, problem.ub_A, u, eq, feas_tol, full))
+
+
+@njit(cache=True)
+def _within_tol_kernel(b_eq: Array, lb_u: Array, ub_u: Array, A_in: Array, lb_A: Array,
+                       ub_A: Array, u: Array, eq: float, feas_tol: float, full: bool) -> bool:
+    if b_eq.shape[0]:
+        bmax = 0.0
+        for x in b_eq:
+            bmax = max(bmax, abs(x))
+        if eq > feas_tol * (1.0 + bmax):
+            return False
     if not full:
         return True
-    if _vmax(np.maximum(problem.lb_u - u, u - problem.ub_u)) > feas_tol * (
-        1.0 + max(map(abs, u.tolist()))
-    ):
+    viol, umax = -math.inf, 0.0
+    for i in range(u.shape[0]):
+        viol = max(viol, lb_u[i] - u[i], u[i] - ub_u[i])
+        umax = max(umax, abs(u[i]))
+    if viol > feas_tol * (1.0 + umax):
         return False
-    if problem.lb_A.shape[0]:
-        Au = problem.A_in.dot(u)
-        viol = np.maximum(problem.lb_A - Au, Au - problem.ub_A)
-        if _vmax(viol) > feas_tol * (1.0 + max(map(abs, Au.tolist()))):
+    if lb_A.shape[0]:
+        viol, amax = -math.inf, 0.0
+        for r in range(lb_A.shape[0]):
+            s = 0.0
+            for j in range(u.shape[0]):
+                s += A_in[r, j] * u[j]
+            viol = max(viol, lb_A[r] - s, s - ub_A[r])
+            amax = max(amax, abs(s))
+        if viol > feas_tol * (1.0 + amax):
             return False
     return True
 

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from thex_sitl.control.config import ControllerConfig
 from thex_sitl.control.controllers import ControllerModel, QpController, make_controller
@@ -90,13 +91,54 @@ class RunLog:
     saturated: Array
 
     @staticmethod
-    def allocate(n: int) -> RunLog:
-        z3 = lambda: np.zeros((n, 3))  # noqa: E731
-        z6 = lambda: np.zeros((n, 6))  # noqa: E731
+    def allocate(n: int, block: Array | None = None) -> RunLog:
+        """Zeroed log of n rows; the float columns are views of one (n, FLOAT_WIDTH) ``block``
+        (allocated if not given) so a row is written by one compiled call."""
+        block = np.zeros((n, FLOAT_WIDTH)) if block is None else block
+        cols = {name: block[:, a:b] if b - a > 1 else block[:, a] for name, (a, b) in _FLOAT_COLS.items()}
         zb = lambda: np.zeros(n, dtype=bool)  # noqa: E731
-        return RunLog(np.zeros(n), z3(), z3(), z3(), z3(), z3(), z3(), z3(), z3(), z3(), z6(), z6(),
-                      z6(), z6(), z6(), zb(), zb(), zb(), zb(), np.zeros(n, dtype=np.int32),
-                      np.zeros(n), np.zeros(n), np.zeros(n), zb())
+        return RunLog(**cols, wants_contact=zb(), true_contact=zb(), ctrl_contact=zb(),
+                      qp_solved=zb(), qp_iterations=np.zeros(n, dtype=np.int32), saturated=zb())
+
+
+# Float columns of RunLog in the row block: name -> (first, end) column; computed after the run:
+# rpy_ref, rpy, att_err_B (from the logged R_ref and q).
+_FLOAT_SIZES = (("t_s", 1), ("p_ref_W", 3), ("p_W", 3), ("v_W", 3), ("p_meas_W", 3),
+                ("accel_meas_B", 3), ("gyro_meas_B", 3), ("omega_cmd", 6), ("omega_true", 6),
+                ("wrench_ref_C", 6), ("wrench_true_C", 6), ("wrench_meas_C", 6),
+                ("qp_eq_residual", 1), ("qp_build_us", 1), ("qp_solve_us", 1),
+                ("rpy_ref", 3), ("rpy", 3), ("att_err_B", 3))
+_FLOAT_COLS: dict[str, tuple[int, int]] = {}
+_c = 0
+for _name, _size in _FLOAT_SIZES:
+    _FLOAT_COLS[_name] = (_c, _c + _size)
+    _c += _size
+FLOAT_WIDTH = _c
+del _c, _name, _size
+
+
+@njit(cache=True)
+def _write_float_row(row: Array, t: float, p_ref: Array, p: Array, v: Array, p_meas: Array,
+                     accel: Array, gyro: Array, omega_cmd: Array, omega_true: Array,
+                     w_ref: Array, w_true: Array, w_meas: Array, eq_res: float, build_us: float,
+                     solve_us: float, R_ref: Array, R_ref_row: Array, q: Array, q_row: Array) -> None:
+    """One row of the float block in the order of _FLOAT_SIZES, plus R_ref and q rows."""
+    row[0] = t
+    i = 1
+    for src in (p_ref, p, v, p_meas, accel, gyro):
+        for j in range(3):
+            row[i + j] = src[j]
+        i += 3
+    for src in (omega_cmd, omega_true, w_ref, w_true, w_meas):
+        for j in range(6):
+            row[i + j] = src[j]
+        i += 6
+    row[i], row[i + 1], row[i + 2] = eq_res, build_us, solve_us
+    for a in range(3):
+        for b in range(3):
+            R_ref_row[a, b] = R_ref[a, b]
+    for j in range(4):
+        q_row[j] = q[j]
 
 
 @dataclass
@@ -209,7 +251,8 @@ class ControllerSide:
             self.ctrl = SafetySupervisor(self.ctrl, SupervisorConfig(**spec.supervisor))
         self.traj = self.task.reference()
         self.n = n_steps(spec, self.task)
-        self.log = RunLog.allocate(self.n)
+        self._block = np.zeros((self.n, FLOAT_WIDTH))  # the float columns of the log view it
+        self.log = RunLog.allocate(self.n, self._block)
         self._R_ref = np.zeros((self.n, 3, 3))
         self._q_true = np.zeros((self.n, 4))
         self.statuses: dict[str, int] = {}
@@ -239,29 +282,17 @@ class ControllerSide:
         if truth is None:  # a real vehicle: log what the controller believes
             truth = Truth(meas.t_s, meas.p_W, meas.v_W, meas.q_WB, meas.omega_rad_s, w_meas_C,
                           bool(self.ctrl.in_contact))
-        log.t_s[k] = truth.t_s
-        log.p_ref_W[k] = ref.p_W
-        log.p_W[k] = truth.p_W
-        log.v_W[k] = truth.v_W
-        self._R_ref[k] = ref.R_WB_ref
-        self._q_true[k] = truth.q_WB
-        log.p_meas_W[k] = meas.p_W
-        log.accel_meas_B[k] = meas.accel_B
-        log.gyro_meas_B[k] = meas.gyro_B
-        log.omega_cmd[k] = cmd.omega_rad_s
-        log.omega_true[k] = truth.omega_rad_s
-        log.wrench_ref_C[k] = ref.wrench_C
-        log.wrench_true_C[k] = truth.wrench_C
-        log.wrench_meas_C[k] = w_meas_C
+        info = cmd.info
+        _write_float_row(self._block[k], truth.t_s, ref.p_W, truth.p_W, truth.v_W, meas.p_W,
+                         meas.accel_B, meas.gyro_B, cmd.omega_rad_s, truth.omega_rad_s,
+                         ref.wrench_C, truth.wrench_C, w_meas_C, info.eq_residual,
+                         info.build_time_us, info.solve_time_us, ref.R_WB_ref, self._R_ref[k],
+                         truth.q_WB, self._q_true[k])
         log.wants_contact[k] = ref.contact
         log.true_contact[k] = truth.in_contact
         log.ctrl_contact[k] = cmd.in_contact
-        info = cmd.info
         log.qp_solved[k] = info.ok
         log.qp_iterations[k] = info.iterations
-        log.qp_eq_residual[k] = info.eq_residual
-        log.qp_build_us[k] = info.build_time_us
-        log.qp_solve_us[k] = info.solve_time_us
         log.saturated[k] = cmd.saturated
         self.statuses[info.status] = self.statuses.get(info.status, 0) + 1
         self.rows = max(self.rows, k + 1)
