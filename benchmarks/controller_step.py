@@ -57,6 +57,41 @@ def time_steps(level: str, solver: str, ms: list, refs: list, ctx: tuple) -> dic
     return {"free": np.array(free), "contact": np.array(contact)}
 
 
+def breakdown(n: int = 5000) -> dict[str, tuple[float, float]]:
+    """Median/p99 µs of each part of a period, timed on the same state (repeated calls)."""
+    from thex_sitl.sim.runner import ControllerSide, SimSide
+
+    spec = RunSpec(task="push-and-slide", level="jerk")
+    sim, ctl = SimSide(spec), ControllerSide(spec)
+    ctl.reset(sim.meas)
+    meas = sim.meas
+    for k in range(6000):
+        cmd = ctl.step(k, meas, sim.truth())
+        meas = sim.step(cmd.omega_rad_s)
+    ref = ctl.traj.at(6.0)
+    inner = ctl.ctrl.controller
+    truth = sim.truth()
+    omega = cmd.omega_rad_s.copy()  # held: the plant drifts a little over the timed calls
+    parts = {
+        "plant step (motors + RK4)": lambda: sim.plant.step(omega),
+        "sensors (measure)": lambda: sim.sensors.measure(sim.plant),
+        "truth for the log": sim.truth,
+        "reference (traj.at)": lambda: ctl.traj.at(6.0),
+        "controller step (build + solve)": lambda: inner.step(meas, ref),
+        "supervisor + controller step": lambda: ctl.ctrl.step(meas, ref),
+        "log row": lambda: ctl.log_row(100, ref, meas, cmd, truth),
+    }
+    out = {}
+    for name, fn in parts.items():
+        ts = np.empty(n)
+        for i in range(n):
+            t0 = time.perf_counter_ns()
+            fn()
+            ts[i] = (time.perf_counter_ns() - t0) / 1e3
+        out[name] = (float(np.median(ts)), float(np.percentile(ts, 99)))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=15000, help="control steps recorded (max: task)")
@@ -74,6 +109,10 @@ def main() -> None:
                 if x.size:
                     print(f"{level:6} {solver:9} {phase:8} {x.size:6d} {np.median(x):10.1f} "
                           f"{np.percentile(x, 99):9.1f}")
+
+    print("\nWhere one closed-loop period goes (push-and-slide, jerk, daqp, in contact at t = 6 s):")
+    for name, us in breakdown().items():
+        print(f"  {name:34s} median {us[0]:6.1f} µs   p99 {us[1]:6.1f} µs")
 
     print("\nClosed loop in-process (plant + sensors + supervisor + controller + log), daqp, 1 kHz;")
     print(f"median of {args.repeat} runs (best in brackets)")

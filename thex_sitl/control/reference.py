@@ -26,12 +26,12 @@ holds that waypoint with zero derivatives.
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from thex_sitl.model.so3 import Array, hat, log_so3
 
@@ -149,7 +149,7 @@ class ReferenceTrajectory:
             windows.append((a, b))
 
         self._t = t
-        self._times: list[float] = t.tolist()  # bisect on a list is faster than on an array
+        self._times: list[float] = t.tolist()
         self._windows = tuple(windows)
         # Everything .at() returns is linear in u = [1, dt, dt², dt³, dt⁴, dt⁵, sin sθ, 1 − cos sθ]
         # (dt = t − t_k): polynomials for p, v, a, j, ω = ṡφ, ω̇, ω̈, w, ẇ and Rodrigues for
@@ -190,6 +190,10 @@ class ReferenceTrajectory:
             self._T.append(T)
             self._theta.append(th)
             self._M.append(M)
+        # Stacked copies for the compiled evaluation (_evaluate).
+        self._T_arr = np.array(self._T)
+        self._theta_arr = np.array(self._theta)
+        self._M_arr = np.array(self._M) if self._M else np.zeros((1, 8, _NCOL))
         self._hold_rows: list[Array] = []
         for k in (0, n - 1):
             h = np.zeros(_NCOL)
@@ -197,6 +201,7 @@ class ReferenceTrajectory:
             h[_F] = w[k]
             h[_R] = R[k].ravel()
             self._hold_rows.append(h)
+        self._hold_arr = np.array(self._hold_rows)
 
     @property
     def times_s(self) -> Array:
@@ -220,28 +225,13 @@ class ReferenceTrajectory:
         return any(a <= t_s <= b for a, b in self._windows)
 
     def at(self, t_s: float) -> Reference:
-        """The reference at time t_s (s). Cost: one bisect and one (8,) @ (8, 42) product.
+        """The reference at time t_s (s). Cost: one compiled (8,) @ (8, 42) product.
 
         The returned arrays are views of one fresh buffer: later calls never alter them.
         """
         t_s = float(t_s)
-        times = self._times
-        if t_s <= times[0]:
-            y = self._hold_rows[0].copy()
-        elif t_s >= times[-1]:
-            y = self._hold_rows[1].copy()
-        else:
-            k = bisect.bisect_right(times, t_s) - 1
-            dt = t_s - times[k]
-            tau = dt / self._T[k]
-            s = tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
-            ang = s * self._theta[k]
-            dt2 = dt * dt
-            dt3 = dt2 * dt
-            u = np.array(
-                (1.0, dt, dt2, dt3, dt3 * dt, dt3 * dt2, math.sin(ang), 1.0 - math.cos(ang))
-            )
-            y = np.dot(u, self._M[k])
+        y = np.empty(_NCOL)
+        _evaluate(t_s, self._t, self._T_arr, self._theta_arr, self._M_arr, self._hold_arr, y)
         f_x = float(y[_F.start])
         return Reference(
             t_s=t_s,
@@ -265,6 +255,33 @@ _W, _WD, _WDD = slice(12, 15), slice(15, 18), slice(18, 21)
 _F, _FD = slice(21, 27), slice(27, 33)
 _R = slice(33, 42)
 _NCOL = 42
+
+
+@njit(cache=True)
+def _evaluate(t: float, times: Array, T: Array, theta: Array, M: Array, hold: Array,
+              y: Array) -> None:
+    """y = the reference row at t: the held first/last waypoint outside [t_0, t_N], else
+    u(t) M_k on segment k with u = [1, dt, dt², dt³, dt⁴, dt⁵, sin sθ, 1 − cos sθ]."""
+    if t <= times[0]:
+        y[:] = hold[0]
+        return
+    if t >= times[-1]:
+        y[:] = hold[1]
+        return
+    k = np.searchsorted(times, t, side="right") - 1
+    dt = t - times[k]
+    tau = dt / T[k]
+    s = tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+    ang = s * theta[k]
+    dt2 = dt * dt
+    dt3 = dt2 * dt
+    u = (1.0, dt, dt2, dt3, dt3 * dt, dt3 * dt2, math.sin(ang), 1.0 - math.cos(ang))
+    Mk = M[k]
+    for j in range(y.shape[0]):
+        acc = 0.0
+        for i in range(8):
+            acc += u[i] * Mk[i, j]
+        y[j] = acc
 
 
 def _deriv(c: Array, d: int) -> Array:
