@@ -12,8 +12,9 @@ from thex_sitl.model.environment import Wall
 from thex_sitl.model.params import VehicleParams, default_vehicle
 from thex_sitl.model.so3 import Array, hat, quat_to_rot, rot_to_quat, rpy_to_rot
 from thex_sitl.model.wrench import G_W, hover_omega2, wrench_map
+from thex_sitl.sim import plant_kernels as pk
 from thex_sitl.sim.motors import FirstOrderMotors, IdealMotors, MotorModel, make_motors
-from thex_sitl.sim.plant import Plant
+from thex_sitl.sim.plant import Plant, contact_law, dynamics_constants
 
 Q_LEVEL = np.array([1.0, 0.0, 0.0, 0.0])
 F_PUSH = 3.0  # N; about the most a level 20°-tilt hexarotor of 2 kg can push sideways
@@ -115,7 +116,14 @@ def test_compiled_integrator_is_classic_rk4_of_the_rhs(params: VehicleParams) ->
     wall = yaw_wall(params, 0.0, gap_m=-0.005, coulomb_mu=0.3)
     plant = Plant(params, wall=wall, dt_s=1e-3, substeps=2)
     rng = np.random.default_rng(3)
-    rhs, h = plant._rhs, 0.5e-3
+    h = 0.5e-3
+    consts = dynamics_constants(params, wall, h)
+
+    def rhs(x: list[float], u: Array) -> list[float]:
+        out = np.empty(13)
+        pk.rhs(np.array(x), u, consts, out)
+        return out.tolist()
+
     for _ in range(5):
         q = np.array([1.0, *(0.02 * rng.normal(size=3))])
         x0 = [
@@ -124,7 +132,7 @@ def test_compiled_integrator_is_classic_rk4_of_the_rhs(params: VehicleParams) ->
             *(q / np.linalg.norm(q)),
             *rng.normal(size=3),
         ]
-        u = rng.normal(size=6).tolist()
+        u = rng.normal(size=6)
         plant.reset(np.array(x0[:3]), np.array(x0[6:10]), np.array(x0[3:6]), np.array(x0[10:]))
         assert plant.in_contact()  # the contact branch is part of what is compared
         x = list(x0)
@@ -138,7 +146,81 @@ def test_compiled_integrator_is_classic_rk4_of_the_rhs(params: VehicleParams) ->
                 for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)
             ]
             x[6:10] = (np.array(x[6:10]) / np.linalg.norm(x[6:10])).tolist()
-        np.testing.assert_allclose(plant._integrator(x0, u, h, 2), x, rtol=1e-13, atol=1e-15)
+        xk = np.array(x0)
+        pk.integrate(xk, u, consts, 2)
+        np.testing.assert_allclose(xk, x, rtol=1e-13, atol=1e-15)
+
+
+def _rhs_reference(params: VehicleParams, wall: Wall | None, x: Array, u: Array) -> Array:
+    """ẋ from the equations in the plant's docstring, with numpy (independent of the kernel)."""
+    p, v, q, w = x[0:3], x[3:6], x[6:10], x[10:13]
+    R = quat_to_rot(q / np.linalg.norm(q))
+    m, I, p_ee = params.mass_kg, params.inertia_kg_m2, params.p_ee_B_m
+    f, tau = R @ u[:3], u[3:].copy()
+    if wall is not None:
+        n = wall.normal_W
+        d = (p + R @ p_ee - wall.point_W) @ n
+        if d > 0.0:
+            v_ee = v + R @ np.cross(w, p_ee)
+            fn = max(0.0, wall.stiffness_N_m * d + wall.damping_N_s_m * (v_ee @ n))
+            vt = v_ee - (v_ee @ n) * n
+            F = -fn * n - wall.viscous_friction_N_s_m * vt
+            st = np.linalg.norm(vt)
+            if wall.coulomb_mu > 0.0 and st > 1e-12:
+                F -= wall.coulomb_mu * fn * math.tanh(st / 1e-3) * vt / st
+            f = f + F
+            tau = tau + np.cross(p_ee, R.T @ F)
+    qw, qv = q[0], q[1:]
+    dq = 0.5 * np.concatenate([[-qv @ w], qw * w + np.cross(qv, w)])
+    wdot = np.linalg.solve(I, tau - np.cross(w, I @ w))
+    return np.concatenate([v, f / m + G_W, dq, wdot])
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.3])
+def test_rhs_kernel_matches_a_numpy_reference(params: VehicleParams, mu: float) -> None:
+    wall = yaw_wall(params, 0.1, gap_m=-0.002, coulomb_mu=mu)
+    rng = np.random.default_rng(5)
+    for w in (wall, None):
+        consts = dynamics_constants(params, w, 1e-3)
+        for _ in range(20):
+            q = rng.normal(size=4)
+            x = np.concatenate([rng.normal(size=3) * 1e-3, rng.normal(size=3), q / np.linalg.norm(q),
+                                rng.normal(size=3)])
+            x[6:10] = rot_to_quat(rpy_to_rot(np.array([0.0, 0.0, 0.1]) + 0.02 * rng.normal(size=3)))
+            u = rng.normal(size=6) * np.array([3, 3, 20, 0.1, 0.1, 0.1])
+            out = np.empty(13)
+            pk.rhs(x, u, consts, out)
+            np.testing.assert_allclose(out, _rhs_reference(params, w, x, u), rtol=1e-10, atol=1e-10)
+
+
+def test_contact_law_matches_the_integrated_force(params: VehicleParams) -> None:
+    """contact_law (used by the JSBSim backend) is the force in the plant's dynamics."""
+    wall = yaw_wall(params, 0.0, gap_m=-1e-3, coulomb_mu=0.4)
+    plant = Plant(params, wall=wall)
+    plant.reset(np.zeros(3), Q_LEVEL, v_W=np.array([0.1, 0.2, -0.1]), w_B=np.array([0.1, 0, 0.2]))
+    st = plant.state
+    R = quat_to_rot(st.q_WB)
+    v_ee = st.v_W + R @ np.cross(st.w_B, params.p_ee_B_m)
+    F = contact_law(params, wall)(plant.penetration_m(), *v_ee.tolist())
+    np.testing.assert_allclose(-np.array(F), plant.contact_force_W(), rtol=1e-12, atol=1e-14)
+
+
+def test_outputs_are_independent_of_later_steps(params: VehicleParams) -> None:
+    """State and accelerations handed out stay as they were when the plant moves on, and writing
+    to a returned state does not change the plant."""
+    plant = Plant(params, wall=yaw_wall(params, 0.0, gap_m=-1e-3))
+    omega = np.sqrt(push_omega2(params, F_PUSH)) * 1.01
+    plant.reset(np.zeros(3), Q_LEVEL, omega_rad_s=omega)
+    st, (a, _), w = plant.state, plant.accelerations(), plant.contact_wrench_C()
+    copies = [st.p_W.copy(), st.q_WB.copy(), a.copy(), w.copy()]
+    st.p_W[:] = 99.0
+    assert plant.penetration_m() == pytest.approx(1e-3, rel=1e-9)
+    plant.step(omega)
+    assert not np.array_equal(plant.state.q_WB, copies[1]) or plant.state.t_s > 0.0
+    np.testing.assert_array_equal(st.q_WB, copies[1])
+    np.testing.assert_array_equal(a, copies[2])
+    np.testing.assert_array_equal(w, copies[3])
+    assert np.all(plant.state.p_W < 1.0)
 
 
 def test_rejects_bad_construction(params: VehicleParams) -> None:
@@ -358,4 +440,48 @@ def test_plant_uses_its_motor_model(params: VehicleParams) -> None:
     st = plant.step(w_h + 5.0)
     decay = math.exp(-1e-3 / params.motor_time_constant_s)
     np.testing.assert_allclose(st.omega_rad_s, w_h + 5.0 * (1.0 - decay), rtol=1e-12)
-    np.testing.assert_allclose(plant.body_wrench_B, wrench_map(params) @ st.omega_rad_s**2)
+    # atol: the kernel sums G ω² in index order, BLAS may round the ~0 entries differently
+    np.testing.assert_allclose(plant.body_wrench_B, wrench_map(params) @ st.omega_rad_s**2,
+                               rtol=1e-12, atol=1e-12)
+
+
+def _first_order_reference(params: VehicleParams, w: list[float], cmd: list[float],
+                           dt: float) -> tuple[list[float], bool]:
+    """The first-order motor step of the FirstOrderMotors docstring, plain Python."""
+    lo, hi = params.omega_min_rad_s, params.omega_max_rad_s
+    decay = math.exp(-dt / params.motor_time_constant_s)
+    dmin, dmax = params.omega2_rate_min * dt, params.omega2_rate_max * dt
+    out, sat = [], False
+    for wi, c in zip(w, cmd, strict=True):
+        if c < lo or c > hi or c != c:
+            c, sat = (hi if c > hi else lo), True
+        wn = c + (wi - c) * decay
+        if wn * wn - wi * wi > dmax:
+            wn, sat = math.sqrt(wi * wi + dmax), True
+        elif wn * wn - wi * wi < dmin:
+            wn, sat = math.sqrt(max(wi * wi + dmin, 0.0)), True
+        out.append(wn)
+    return out, sat
+
+
+def test_motor_kernels_match_a_python_reference(params: VehicleParams) -> None:
+    rng = np.random.default_rng(8)
+    m, ideal = FirstOrderMotors(params), IdealMotors(params)
+    lo, hi = params.omega_min_rad_s, params.omega_max_rad_s
+    w = rng.uniform(lo, hi, 6).tolist()
+    m.reset(np.array(w))
+    for k in range(300):
+        cmd = rng.uniform(0.5 * lo, 1.2 * hi, 6)
+        if k % 7 == 0:
+            cmd[k % 6] = math.nan
+        w, sat = _first_order_reference(params, w, cmd.tolist(), 1e-3)
+        np.testing.assert_array_equal(m.step(cmd, 1e-3), w)
+        assert m.saturated == sat
+        out = ideal.step(cmd.tolist(), 1e-3)  # lists are accepted too
+        ref = np.where(np.isnan(cmd), lo, np.clip(cmd, lo, hi))
+        np.testing.assert_array_equal(out, ref)
+        assert ideal.saturated == bool(np.any((cmd < lo) | (cmd > hi) | np.isnan(cmd)))
+    with pytest.raises(ValueError, match="6 entries"):
+        m.step(np.zeros(5), 1e-3)
+    with pytest.raises(ValueError, match="6 entries"):
+        ideal.step([1.0] * 7, 1e-3)

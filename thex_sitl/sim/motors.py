@@ -6,7 +6,8 @@ Two models, selectable by name with :func:`make_motors`:
 - ``"first_order"``: τ ω̇ = ω_cmd − ω with speed limits and the vehicle's thrust-rate limits.
 
 Both flag ``saturated`` when a speed or rate limit was active on the last step. Speeds are in
-rad/s, per rotor, shape (6,).
+rad/s, per rotor, shape (6,). The per-step update is a compiled kernel
+(:mod:`thex_sitl.sim.plant_kernels`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array
+from thex_sitl.sim import plant_kernels as pk
 from thex_sitl.types import as_array
 
 
@@ -51,12 +53,25 @@ def _check_speeds(omega: object, name: str) -> Array:
     return w.copy()
 
 
+def _command(omega_cmd: Array) -> Array:
+    """The command as a float64 (6,) array for the kernels (no copy if it already is one)."""
+    if (not isinstance(omega_cmd, np.ndarray) or omega_cmd.dtype != np.float64
+            or omega_cmd.ndim != 1):
+        omega_cmd = np.asarray(omega_cmd, dtype=float)
+    if omega_cmd.shape != (6,):
+        n = omega_cmd.shape[0] if omega_cmd.ndim else 0
+        raise ValueError(f"omega_cmd must have 6 entries, got {n}")
+    return omega_cmd
+
+
 class IdealMotors:
     """ω = clip(ω_cmd, ω_min, ω_max), reached instantly (no dynamics)."""
 
     def __init__(self, params: VehicleParams) -> None:
         self._lo = float(params.omega_min_rad_s)
         self._hi = float(params.omega_max_rad_s)
+        self._m = np.zeros(pk.N_MOTOR)
+        self._m[pk.M_LO], self._m[pk.M_HI] = self._lo, self._hi
         self._omega = np.full(6, self._lo)
         self._saturated = False
 
@@ -65,23 +80,8 @@ class IdealMotors:
         self._saturated = False
 
     def step(self, omega_cmd: Array, dt_s: float) -> Array:
-        lo, hi = self._lo, self._hi
-        cmd = omega_cmd.tolist() if isinstance(omega_cmd, np.ndarray) else list(omega_cmd)
-        if len(cmd) != 6:
-            raise ValueError(f"omega_cmd must have 6 entries, got {len(cmd)}")
-        sat = False
-        out = self._omega
-        for i in range(6):
-            c = cmd[i]
-            if c < lo:
-                c, sat = lo, True
-            elif c > hi:
-                c, sat = hi, True
-            elif c != c:  # NaN command: hold the idle speed rather than propagate NaN
-                c, sat = lo, True
-            out[i] = c
-        self._saturated = sat
-        return out.copy()
+        self._saturated = pk.ideal_motors(self._omega, _command(omega_cmd), self._m)
+        return self._omega.copy()
 
     @property
     def omega_rad_s(self) -> Array:
@@ -118,51 +118,30 @@ class FirstOrderMotors:
         self._hi = float(params.omega_max_rad_s)
         self._dw2_min_per_s = float(params.omega2_rate_min)  # (rad/s)²/s, < 0
         self._dw2_max_per_s = float(params.omega2_rate_max)  # (rad/s)²/s, > 0
-        self._omega = [self._lo] * 6
+        self._m = np.zeros(pk.N_MOTOR)
+        self._m[pk.M_LO], self._m[pk.M_HI] = self._lo, self._hi
+        self._omega = np.full(6, self._lo)
         self._saturated = False
-        self._dt_cache = (-1.0, 0.0)
+        self._dt = -1.0  # step length the per-step constants in _m are for
 
     def reset(self, omega0: Array) -> None:
-        self._omega = _check_speeds(omega0, "omega0").tolist()
+        self._omega = _check_speeds(omega0, "omega0")
         self._saturated = False
 
     def step(self, omega_cmd: Array, dt_s: float) -> Array:
-        if dt_s != self._dt_cache[0]:
+        if dt_s != self._dt:
             if not dt_s > 0.0:
                 raise ValueError(f"dt_s must be > 0, got {dt_s}")
-            self._dt_cache = (dt_s, math.exp(-dt_s / self.time_constant_s))
-        decay = self._dt_cache[1]
-        lo, hi = self._lo, self._hi
-        dmin = self._dw2_min_per_s * dt_s
-        dmax = self._dw2_max_per_s * dt_s
-        cmd = omega_cmd.tolist() if isinstance(omega_cmd, np.ndarray) else list(omega_cmd)
-        if len(cmd) != 6:
-            raise ValueError(f"omega_cmd must have 6 entries, got {len(cmd)}")
-        w = self._omega
-        sat = False
-        for i in range(6):
-            c = cmd[i]
-            if c < lo:
-                c, sat = lo, True
-            elif c > hi:
-                c, sat = hi, True
-            elif c != c:
-                c, sat = lo, True
-            wi = w[i]
-            wn = c + (wi - c) * decay
-            w2 = wi * wi
-            d2 = wn * wn - w2
-            if d2 > dmax:
-                wn, sat = math.sqrt(w2 + dmax), True
-            elif d2 < dmin:
-                wn, sat = math.sqrt(max(w2 + dmin, 0.0)), True
-            w[i] = wn
-        self._saturated = sat
-        return np.array(w)
+            self._m[pk.M_DECAY] = math.exp(-dt_s / self.time_constant_s)
+            self._m[pk.M_DW2_MIN] = self._dw2_min_per_s * dt_s
+            self._m[pk.M_DW2_MAX] = self._dw2_max_per_s * dt_s
+            self._dt = dt_s
+        self._saturated = pk.first_order_motors(self._omega, _command(omega_cmd), self._m)
+        return self._omega.copy()
 
     @property
     def omega_rad_s(self) -> Array:
-        return np.array(self._omega)
+        return self._omega.copy()
 
     @property
     def saturated(self) -> bool:

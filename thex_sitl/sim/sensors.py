@@ -25,7 +25,6 @@ angular acceleration 3.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -34,7 +33,8 @@ import numpy as np
 from thex_sitl.model.environment import Wall
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array, hat
-from thex_sitl.model.wrench import G_W
+from thex_sitl.sim import plant_kernels as pk
+from thex_sitl.sim.plant import Plant
 from thex_sitl.types import Measurement, State
 
 # Layout of the per-sample standard-normal block: (channel, size), in draw order.
@@ -158,41 +158,10 @@ def thesis_noise(name: str) -> SensorConfig:
 
 
 def _rot(q: Array) -> Array:
-    """R_WB of a unit quaternion (float arithmetic; quicker than building from numpy scalars)."""
-    w, x, y, z = q.tolist()
-    return np.array(
-        [
-            1 - 2 * (y * y + z * z),
-            2 * (x * y - w * z),
-            2 * (x * z + w * y),
-            2 * (x * y + w * z),
-            1 - 2 * (x * x + z * z),
-            2 * (y * z - w * x),
-            2 * (x * z - w * y),
-            2 * (y * z + w * x),
-            1 - 2 * (x * x + y * y),
-        ]
-    ).reshape(3, 3)
-
-
-def _quat_exp_mul(q: Array, dtheta: Sequence[float]) -> Array:
-    """q ⊗ exp(δθ): rotate q by the body-frame rotation vector δθ (rad)."""
-    ax, ay, az = dtheta
-    th = math.sqrt(ax * ax + ay * ay + az * az)
-    if th == 0.0:
-        return q.copy()
-    c, s = math.cos(0.5 * th), math.sin(0.5 * th) / th
-    bw, bx, by, bz = c, s * ax, s * ay, s * az
-    aw, qx, qy, qz = (float(v) for v in q)
-    out = np.array(
-        [
-            aw * bw - qx * bx - qy * by - qz * bz,
-            aw * bx + qx * bw + qy * bz - qz * by,
-            aw * by - qx * bz + qy * bw + qz * bx,
-            aw * bz + qx * by - qy * bx + qz * bw,
-        ]
-    )
-    return out / math.sqrt(float(out @ out))
+    """R_WB of a unit quaternion."""
+    R = np.empty((3, 3))
+    pk.rot_into(np.ascontiguousarray(q, dtype=float), R)
+    return R
 
 
 class SensorSuite:
@@ -245,48 +214,71 @@ class SensorSuite:
         r = np.asarray(params.p_ee_B_m, dtype=float) - np.asarray(params.p_ft_B_m, dtype=float)
         self._M_ft = self._R_ft_B @ hat(r)
         self._ft_range = np.array([params.ft_force_range_N] * 3 + [params.ft_torque_range_N_m] * 3)
+        c = np.zeros(pk.N_SENSOR)
+        c[pk.S_STD : pk.S_STD + 30] = self._std
+        c[pk.S_BIAS : pk.S_BIAS + 30] = self._bias
+        c[pk.S_R_FT_B : pk.S_R_FT_B + 9] = self._R_ft_B.ravel()
+        c[pk.S_M_FT : pk.S_M_FT + 9] = self._M_ft.ravel()
+        c[pk.S_FT_RANGE : pk.S_FT_RANGE + 6] = self._ft_range
+        c[pk.S_ATT_NOISY] = float(self._attitude_noisy)
+        c[pk.S_FT] = float(config.ft_enabled)
+        self._consts = c
+        self._consts_wall: object = False  # the wall whose R_WC is in _consts (False: none yet)
+        self._z = np.empty(_N_NOISE)  # the standard-normal block, drawn in place
+        self._truth = np.empty(pk.N_TRUTH)  # truth vector of plants other than Plant
+
+    def _use_wall(self, plant: SensedPlant) -> None:
+        """Put the R_WC of the wall the contact wrench is expressed in into the constants."""
+        wall = self._wall if self._wall is not None else getattr(plant, "wall", None)
+        if wall is self._consts_wall:
+            return
+        c = self._consts
+        c[pk.S_HAS_WALL] = 0.0 if wall is None else 1.0
+        if wall is not None:
+            c[pk.S_R_WC : pk.S_R_WC + 9] = np.asarray(wall.R_WC, dtype=float).ravel()
+        self._consts_wall = wall
+
+    def _truth_of(self, plant: SensedPlant) -> tuple[float, Array]:
+        """(t_s, truth vector in the plant_kernels T_* layout) of any plant."""
+        if isinstance(plant, Plant):
+            return plant.t_s, plant.truth_vector()
+        st = plant.state
+        a_W, wdot_B = plant.accelerations()
+        tv = self._truth
+        tv[0:3], tv[3:6], tv[6:10], tv[10:13] = st.p_W, st.v_W, st.q_WB, st.w_B
+        tv[pk.T_OMEGA : pk.T_OMEGA + 6] = st.omega_rad_s
+        tv[pk.T_ACC : pk.T_ACC + 3] = a_W
+        tv[pk.T_WDOT : pk.T_WDOT + 3] = wdot_B
+        tv[pk.T_WC : pk.T_WC + 6] = plant.contact_wrench_C()
+        return st.t_s, tv
 
     def ft_true_S(self, plant: SensedPlant, R_WB: Array | None = None) -> Array:
         """Noise-free, unsaturated FT wrench (6,) [N; N m] in the sensor frame and origin."""
-        w_C = plant.contact_wrench_C()
-        out = np.zeros(6)
-        if not np.any(w_C):
-            return out
-        wall = self._wall if self._wall is not None else getattr(plant, "wall", None)
-        if wall is None:
+        w_C = np.ascontiguousarray(plant.contact_wrench_C(), dtype=float)
+        self._use_wall(plant)
+        R = _rot(plant.state.q_WB) if R_WB is None else np.asarray(R_WB, dtype=float)
+        out = np.empty(6)
+        if pk.ft_true(R, w_C, self._consts, out) != 0:
             raise ValueError("SensorSuite: the plant reports a contact wrench but no wall is known")
-        R = _rot(plant.state.q_WB) if R_WB is None else R_WB
-        A = R.T @ wall.R_WC  # C -> B
-        f_B = A @ w_C[:3]
-        out[:3] = self._R_ft_B @ f_B
-        out[3:] = self._M_ft @ f_B + self._R_ft_B @ (A @ w_C[3:])
         return out
 
     def measure(self, plant: SensedPlant) -> Measurement:
         """One sample of every channel at the plant's current state."""
-        st = plant.state
-        a_W, wdot_B = plant.accelerations()
-        R = _rot(st.q_WB)
-        e = self._std * self._rng.standard_normal(_N_NOISE) + self._bias
-        # offsets follow _CHANNELS: p 0, v 3, attitude 6, gyro 9, accel 12, omega 15, ft 21, wdot 27
-        if self._attitude_noisy:
-            q = _quat_exp_mul(st.q_WB, e[6:9].tolist())
-        else:
-            q = st.q_WB.copy()
+        t_s, truth = self._truth_of(plant)
+        self._use_wall(plant)
+        z = self._rng.standard_normal(out=self._z)
+        b = np.empty(pk.N_MEAS)
+        if pk.sense(truth, z, self._consts, b) != 0:
+            raise ValueError("SensorSuite: the plant reports a contact wrench but no wall is known")
         cfg = self.config
-        ft: Array | None = None
-        if cfg.ft_enabled:
-            ft = self.ft_true_S(plant, R)
-            ft += e[21:27]
-            np.clip(ft, -self._ft_range, self._ft_range, out=ft)
         return Measurement(
-            t_s=st.t_s,
-            p_W=st.p_W + e[0:3],
-            v_W=st.v_W + e[3:6],
-            q_WB=q,
-            gyro_B=st.w_B + e[9:12],
-            accel_B=R.T @ (a_W - G_W) + e[12:15],
-            omega_rad_s=st.omega_rad_s + e[15:21],
-            ft_S=ft,
-            wdot_B=(wdot_B + e[27:30]) if cfg.wdot_enabled else None,
+            t_s=t_s,
+            p_W=b[0:3],
+            v_W=b[3:6],
+            q_WB=b[6:10],
+            gyro_B=b[10:13],
+            accel_B=b[13:16],
+            omega_rad_s=b[16:22],
+            ft_S=b[22:28] if cfg.ft_enabled else None,
+            wdot_B=b[28:31] if cfg.wdot_enabled else None,
         )
