@@ -53,10 +53,12 @@ def _check_speeds(omega: object, name: str) -> Array:
     return w.copy()
 
 
-def _command(omega_cmd: Array) -> Array:
+_F64 = np.dtype(np.float64)
+
+
+def command_array(omega_cmd: Array) -> Array:
     """The command as a float64 (6,) array for the kernels (no copy if it already is one)."""
-    if (not isinstance(omega_cmd, np.ndarray) or omega_cmd.dtype != np.float64
-            or omega_cmd.ndim != 1):
+    if type(omega_cmd) is not np.ndarray or omega_cmd.dtype is not _F64:
         omega_cmd = np.asarray(omega_cmd, dtype=float)
     if omega_cmd.shape != (6,):
         n = omega_cmd.shape[0] if omega_cmd.ndim else 0
@@ -64,8 +66,11 @@ def _command(omega_cmd: Array) -> Array:
     return omega_cmd
 
 
-class IdealMotors:
-    """ω = clip(ω_cmd, ω_min, ω_max), reached instantly (no dynamics)."""
+class _KernelMotors:
+    """Common part of the built-in models: speeds and constants in float64 arrays that a compiled
+    kernel updates (:mod:`thex_sitl.sim.plant_kernels`)."""
+
+    KERNEL: int  # which kernel steps the model (plant_kernels.MOTOR_*)
 
     def __init__(self, params: VehicleParams) -> None:
         self._lo = float(params.omega_min_rad_s)
@@ -74,14 +79,26 @@ class IdealMotors:
         self._m[pk.M_LO], self._m[pk.M_HI] = self._lo, self._hi
         self._omega = np.full(6, self._lo)
         self._saturated = False
+        self._adopted = False
 
     def reset(self, omega0: Array) -> None:
-        self._omega = _check_speeds(omega0, "omega0")
+        self._omega[:] = _check_speeds(omega0, "omega0")  # in place: the storage may be adopted
         self._saturated = False
 
-    def step(self, omega_cmd: Array, dt_s: float) -> Array:
-        self._saturated = pk.ideal_motors(self._omega, _command(omega_cmd), self._m)
-        return self._omega.copy()
+    def adopt_storage(self, omega: Array, consts: Array) -> bool:
+        """Keep the speeds and kernel constants in the given (6,) and (N_MOTOR,) arrays (a
+        plant's store, so its kernel steps this model in the same call: :attr:`KERNEL` says which
+        model, ``prepare`` must precede each such step, and the plant sets ``saturated``).
+        False, and nothing changes, if another plant already holds this model's storage."""
+        if self._adopted:
+            return False
+        omega[:] = self._omega
+        consts[:] = self._m
+        self._omega, self._m, self._adopted = omega, consts, True
+        return True
+
+    def prepare(self, dt_s: float) -> None:
+        """Set the per-step constants for steps of ``dt_s`` (none by default)."""
 
     @property
     def omega_rad_s(self) -> Array:
@@ -92,7 +109,17 @@ class IdealMotors:
         return self._saturated
 
 
-class FirstOrderMotors:
+class IdealMotors(_KernelMotors):
+    """ω = clip(ω_cmd, ω_min, ω_max), reached instantly (no dynamics)."""
+
+    KERNEL = pk.MOTOR_IDEAL
+
+    def step(self, omega_cmd: Array, dt_s: float) -> Array:
+        self._saturated = pk.ideal_motors(self._omega, command_array(omega_cmd), self._m)
+        return self._omega.copy()
+
+
+class FirstOrderMotors(_KernelMotors):
     """First-order lag τ ω̇ = ω_cmd − ω with speed and thrust-rate limits.
 
     Per step of length Δt, for each rotor:
@@ -109,26 +136,20 @@ class FirstOrderMotors:
     rate limit rather than jumping.
     """
 
+    KERNEL = pk.MOTOR_FIRST_ORDER
+
     def __init__(self, params: VehicleParams, time_constant_s: float | None = None) -> None:
         tau = params.motor_time_constant_s if time_constant_s is None else time_constant_s
         if not (math.isfinite(tau) and tau > 0.0):
             raise ValueError(f"time_constant_s must be > 0, got {tau}")
+        super().__init__(params)
         self.time_constant_s = float(tau)
-        self._lo = float(params.omega_min_rad_s)
-        self._hi = float(params.omega_max_rad_s)
         self._dw2_min_per_s = float(params.omega2_rate_min)  # (rad/s)²/s, < 0
         self._dw2_max_per_s = float(params.omega2_rate_max)  # (rad/s)²/s, > 0
-        self._m = np.zeros(pk.N_MOTOR)
-        self._m[pk.M_LO], self._m[pk.M_HI] = self._lo, self._hi
-        self._omega = np.full(6, self._lo)
-        self._saturated = False
         self._dt = -1.0  # step length the per-step constants in _m are for
 
-    def reset(self, omega0: Array) -> None:
-        self._omega = _check_speeds(omega0, "omega0")
-        self._saturated = False
-
-    def step(self, omega_cmd: Array, dt_s: float) -> Array:
+    def prepare(self, dt_s: float) -> None:
+        """Per-step constants for steps of dt_s (recomputed only when dt_s changes)."""
         if dt_s != self._dt:
             if not dt_s > 0.0:
                 raise ValueError(f"dt_s must be > 0, got {dt_s}")
@@ -136,16 +157,11 @@ class FirstOrderMotors:
             self._m[pk.M_DW2_MIN] = self._dw2_min_per_s * dt_s
             self._m[pk.M_DW2_MAX] = self._dw2_max_per_s * dt_s
             self._dt = dt_s
-        self._saturated = pk.first_order_motors(self._omega, _command(omega_cmd), self._m)
-        return self._omega.copy()
 
-    @property
-    def omega_rad_s(self) -> Array:
+    def step(self, omega_cmd: Array, dt_s: float) -> Array:
+        self.prepare(dt_s)
+        self._saturated = pk.first_order_motors(self._omega, command_array(omega_cmd), self._m)
         return self._omega.copy()
-
-    @property
-    def saturated(self) -> bool:
-        return self._saturated
 
 
 MOTOR_MODELS: dict[str, type[IdealMotors] | type[FirstOrderMotors]] = {

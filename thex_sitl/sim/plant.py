@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import cast
 
 import numpy as np
 
@@ -42,7 +43,7 @@ from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array
 from thex_sitl.model.wrench import GRAVITY_M_S2, hover_omega2, wrench_map
 from thex_sitl.sim import plant_kernels as pk
-from thex_sitl.sim.motors import IdealMotors, MotorModel
+from thex_sitl.sim.motors import FirstOrderMotors, IdealMotors, MotorModel, command_array
 from thex_sitl.types import State, as_array
 
 COULOMB_SMOOTHING_M_S = pk.COULOMB_SMOOTHING_M_S  # v_ε of the tanh regularisation of Coulomb friction
@@ -114,11 +115,22 @@ class Plant:
         self.substeps = substeps
         self._h = self.dt_s / substeps
         self._motors: MotorModel = motors if motors is not None else IdealMotors(params)
-        self._wall: Wall | None = None
-        self._consts = dynamics_constants(params, None, self._h)
-        # x (13), held body wrench u = G ω² (6), ω (6); advanced in place by the kernel
-        self._work = np.zeros(pk.N_WORK)
+        # the built-in motor models step inside the plant's kernel (one call per period)
+        # constants, work array (x, u, ω) and a built-in motor model's storage, in one array
+        self._store = np.zeros(pk.P_MOTOR_M + pk.N_MOTOR)
+        self._consts = self._store[: pk.N_CONSTS]
+        self._work = self._store[pk.P_WORK : pk.P_WORK + pk.N_WORK]
         self._work[6] = 1.0  # unit quaternion until reset
+        # the built-in motor models step inside the plant's kernel (one call per period)
+        self._fused: IdealMotors | FirstOrderMotors | None = None
+        mot = cast(IdealMotors | FirstOrderMotors, self._motors)
+        if type(mot) in (IdealMotors, FirstOrderMotors) and mot.adopt_storage(  # not subclasses
+            self._store[pk.P_MOTOR_W : pk.P_MOTOR_W + 6],
+            self._store[pk.P_MOTOR_M : pk.P_MOTOR_M + pk.N_MOTOR],
+        ):
+            self._fused = mot
+        self._wall: Wall | None = None
+        self._consts[:] = dynamics_constants(params, None, self._h)
         # truth vector of the current state (pk.T_* layout): a fresh buffer per state, never
         # written after it is published, so the arrays handed out can be views of it
         self._truth = np.zeros(pk.N_TRUTH)
@@ -140,7 +152,7 @@ class Plant:
     def _update(self, w_in: Array, mode: int, nsub: int) -> None:
         """One kernel call: new held wrench (per ``mode``), ``nsub`` RK4 steps, fresh truth."""
         truth = np.empty(pk.N_TRUTH)
-        pk.advance(self._work, w_in, mode, nsub, self._consts, truth)
+        pk.advance(self._store, w_in, mode, nsub, truth)
         self._truth = truth
         self._state = None
         self._acc = None
@@ -148,7 +160,7 @@ class Plant:
     def set_wall(self, wall: Wall | None) -> None:
         """Replace (or remove, with None) the wall; takes effect from the next evaluation."""
         self._wall = wall
-        self._consts = dynamics_constants(self.params, wall, self._h)
+        self._consts[:] = dynamics_constants(self.params, wall, self._h)
         self._update(self._work, pk.U_KEEP, 0)
 
     def reset(
@@ -173,9 +185,20 @@ class Plant:
     # ------------------------------------------------------------------ stepping
     def step(self, omega_cmd_rad_s: Array) -> State:
         """Apply a propeller-speed command for one control period and return the new state."""
-        omega = self._motors.step(omega_cmd_rad_s, self.dt_s)
+        fused = self._fused
+        if fused is not None:
+            fused.prepare(self.dt_s)
+            cmd = command_array(omega_cmd_rad_s)
+            truth = np.empty(pk.N_TRUTH)
+            fused._saturated = pk.advance_motors(self._store, cmd, fused.KERNEL, self.substeps,
+                                                 truth)
+            self._truth = truth
+            self._state = None
+            self._acc = None
+        else:
+            self._update(self._motors.step(omega_cmd_rad_s, self.dt_s), pk.U_FROM_OMEGA,
+                         self.substeps)
         self._t += self.dt_s
-        self._update(omega, pk.U_FROM_OMEGA, self.substeps)
         return self.state
 
     def step_omega2(self, omega2: Array) -> State:
@@ -199,8 +222,10 @@ class Plant:
     def state(self) -> State:
         """True state (built lazily, cached until the next step)."""
         if self._state is None:
-            b = self._truth.copy()  # the caller may write to the fields; keep the truth intact
-            self._state = State(self._t, b[0:3], b[3:6], b[6:10], b[10:13], b[13:19])
+            b = self._truth  # views of the truth's state copy: the caller may write to them
+            o = pk.T_STATE
+            self._state = State(self._t, b[o : o + 3], b[o + 3 : o + 6], b[o + 6 : o + 10],
+                                b[o + 10 : o + 13], b[o + 13 : o + 19])
         return self._state
 
     def truth_vector(self) -> Array:

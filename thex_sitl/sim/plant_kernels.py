@@ -49,6 +49,12 @@ W_U = 13
 W_OMEGA = 19
 N_WORK = 25
 
+# ---- the plant's store: one array so a kernel call passes few arguments (each costs dispatch
+# time): constants, work array, and the speeds and constants of a built-in motor model
+P_WORK = N_CONSTS
+P_MOTOR_W = P_WORK + N_WORK
+P_MOTOR_M = P_MOTOR_W + 6
+
 # ---- truth vector (one fresh buffer per state; the plant's outputs are views of it)
 T_X = 0  # p_W 0:3, v_W 3:6, q_WB 6:10, w_B 10:13
 T_OMEGA = 13  # actual rotor speeds (6)
@@ -58,7 +64,8 @@ T_DEPTH = 25  # penetration d (m), -inf without a wall
 T_F = 26  # force of the wall on the robot, W (3)
 T_WC = 29  # wrench applied to the environment, C frame (6)
 T_U = 35  # body wrench [f_B; τ_B] (6)
-N_TRUTH = 41
+T_STATE = 41  # a copy of x and ω (19) for the State handed out (its owner may write to it)
+N_TRUTH = 60
 
 # advance() modes: where the held body wrench comes from
 U_FROM_OMEGA = 0  # u = G (ω ⊙ ω), ω given
@@ -276,7 +283,7 @@ def _contact_at(x: Array, c: Array) -> tuple[float, float, float, float]:
 
 
 @njit(cache=True, error_model="numpy")
-def advance(work: Array, w_in: Array, mode: int, nsub: int, c: Array, truth: Array) -> None:
+def _advance(work: Array, w_in: Array, mode: int, nsub: int, c: Array, truth: Array) -> None:
     """Set the held wrench (``mode``: U_FROM_OMEGA, U_FROM_OMEGA2 or U_KEEP, from ``w_in``), run
     ``nsub`` RK4 steps on work[:13], then fill ``truth`` (N_TRUTH) at the new state: x, ω,
     accelerations, penetration, contact force and wrench, body wrench."""
@@ -299,8 +306,10 @@ def advance(work: Array, w_in: Array, mode: int, nsub: int, c: Array, truth: Arr
         integrate(work[:13], work[W_U:W_U + 6], c, nsub)
     for i in range(13):
         truth[T_X + i] = work[i]
+        truth[T_STATE + i] = work[i]
     for i in range(6):
         truth[T_OMEGA + i] = work[W_OMEGA + i]
+        truth[T_STATE + 13 + i] = work[W_OMEGA + i]
         truth[T_U + i] = work[W_U + i]
     k = _rhs(work[0], work[1], work[2], work[3], work[4], work[5], work[6], work[7], work[8],
              work[9], work[10], work[11], work[12], work[W_U], work[W_U + 1], work[W_U + 2],
@@ -332,6 +341,8 @@ M_DECAY = 2  # first order only
 M_DW2_MIN = 3  # (rad/s)² per step, < 0
 M_DW2_MAX = 4  # (rad/s)² per step, > 0
 N_MOTOR = 5
+MOTOR_IDEAL = 0
+MOTOR_FIRST_ORDER = 1
 
 
 @njit(cache=True, error_model="numpy")
@@ -381,6 +392,26 @@ def first_order_motors(omega: Array, cmd: Array, m: Array) -> bool:
     return sat
 
 
+@njit(cache=True, error_model="numpy")
+def advance(store: Array, w_in: Array, mode: int, nsub: int, truth: Array) -> None:
+    """:func:`_advance` on a plant store (P_* layout)."""
+    _advance(store[P_WORK : P_WORK + N_WORK], w_in, mode, nsub, store[:N_CONSTS], truth)
+
+
+@njit(cache=True, error_model="numpy")
+def advance_motors(store: Array, cmd: Array, kind: int, nsub: int, truth: Array) -> bool:
+    """Step the store's motor model (``kind``: MOTOR_IDEAL or MOTOR_FIRST_ORDER) under ``cmd``,
+    then :func:`advance` with the new speeds, in one call; returns the motors' saturation flag."""
+    omega = store[P_MOTOR_W : P_MOTOR_W + 6]
+    m = store[P_MOTOR_M : P_MOTOR_M + N_MOTOR]
+    if kind == MOTOR_IDEAL:
+        sat = ideal_motors(omega, cmd, m)
+    else:
+        sat = first_order_motors(omega, cmd, m)
+    _advance(store[P_WORK : P_WORK + N_WORK], omega, U_FROM_OMEGA, nsub, store[:N_CONSTS], truth)
+    return sat
+
+
 # ------------------------------------------------------------------------------- sensors
 
 # sensor constants (float64 array), offsets
@@ -393,7 +424,8 @@ S_R_WC = 84  # R_WC of the wall the contact wrench is expressed in, 9 row-major
 S_HAS_WALL = 93  # 1.0 if that wall is known
 S_ATT_NOISY = 94  # 1.0 if the attitude channel has noise or bias
 S_FT = 95  # 1.0 if an FT sample is produced
-N_SENSOR = 96
+S_Z = 96  # the block of 30 standard normals of the current sample (drawn in place)
+N_SENSOR = 126
 
 # measurement buffer: p 0:3, v 3:6, q 6:10, gyro 10:13, accel 13:16, ω 16:22, ft 22:28, ω̇ 28:31
 N_MEAS = 31
@@ -415,10 +447,15 @@ def _ft_true(R: tuple[float, ...], w: Array, o: int, s: Array, out: Array) -> in
         return -1
     W = S_R_WC
     # A = Rᵀ R_WC (C -> B)
-    A = np.empty(9)
-    for i in range(3):
-        for j in range(3):
-            A[3 * i + j] = R[i] * s[W + j] + R[3 + i] * s[W + 3 + j] + R[6 + i] * s[W + 6 + j]
+    A = (R[0] * s[W] + R[3] * s[W + 3] + R[6] * s[W + 6],
+         R[0] * s[W + 1] + R[3] * s[W + 4] + R[6] * s[W + 7],
+         R[0] * s[W + 2] + R[3] * s[W + 5] + R[6] * s[W + 8],
+         R[1] * s[W] + R[4] * s[W + 3] + R[7] * s[W + 6],
+         R[1] * s[W + 1] + R[4] * s[W + 4] + R[7] * s[W + 7],
+         R[1] * s[W + 2] + R[4] * s[W + 5] + R[7] * s[W + 8],
+         R[2] * s[W] + R[5] * s[W + 3] + R[8] * s[W + 6],
+         R[2] * s[W + 1] + R[5] * s[W + 4] + R[8] * s[W + 7],
+         R[2] * s[W + 2] + R[5] * s[W + 5] + R[8] * s[W + 8])
     fB0 = A[0] * w[o] + A[1] * w[o + 1] + A[2] * w[o + 2]
     fB1 = A[3] * w[o] + A[4] * w[o + 1] + A[5] * w[o + 2]
     fB2 = A[6] * w[o] + A[7] * w[o + 1] + A[8] * w[o + 2]
@@ -459,13 +496,14 @@ def ft_true(R_WB: Array, w_C: Array, s: Array, out: Array) -> int:
 
 
 @njit(cache=True, error_model="numpy")
-def sense(truth: Array, z: Array, s: Array, out: Array) -> int:
-    """One sample into out (N_MEAS) from a truth vector (T_* layout) and a block z of 30 standard
-    normals: e = σ z + bias added per channel, attitude as q ⊗ exp(δθ), FT clipped to its range
-    after the noise. Returns 0, or -1 if a contact wrench is reported but no wall is known."""
+def sense(truth: Array, s: Array, out: Array) -> int:
+    """One sample into out (N_MEAS) from a truth vector (T_* layout) and the block of 30 standard
+    normals z = s[S_Z:S_Z + 30]: e = σ z + bias added per channel, attitude as q ⊗ exp(δθ), FT
+    clipped to its range after the noise. Returns 0, or -1 if a contact wrench is reported but
+    no wall is known."""
     e = np.empty(30)
     for i in range(30):
-        e[i] = s[S_STD + i] * z[i] + s[S_BIAS + i]
+        e[i] = s[S_STD + i] * s[S_Z + i] + s[S_BIAS + i]
     qw, qx, qy, qz = truth[6], truth[7], truth[8], truth[9]
     R = _rot(qw, qx, qy, qz)
     for i in range(3):

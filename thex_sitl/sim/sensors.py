@@ -224,7 +224,7 @@ class SensorSuite:
         c[pk.S_FT] = float(config.ft_enabled)
         self._consts = c
         self._consts_wall: object = False  # the wall whose R_WC is in _consts (False: none yet)
-        self._z = np.empty(_N_NOISE)  # the standard-normal block, drawn in place
+        self._z = c[pk.S_Z : pk.S_Z + _N_NOISE]  # the standard-normal block, drawn in place
         self._truth = np.empty(pk.N_TRUTH)  # truth vector of plants other than Plant
 
     def _use_wall(self, plant: SensedPlant) -> None:
@@ -241,7 +241,7 @@ class SensorSuite:
     def _truth_of(self, plant: SensedPlant) -> tuple[float, Array]:
         """(t_s, truth vector in the plant_kernels T_* layout) of any plant."""
         if isinstance(plant, Plant):
-            return plant.t_s, plant.truth_vector()
+            return plant._t, plant._truth  # read only here (same package; saves a view)
         st = plant.state
         a_W, wdot_B = plant.accelerations()
         tv = self._truth
@@ -266,9 +266,9 @@ class SensorSuite:
         """One sample of every channel at the plant's current state."""
         t_s, truth = self._truth_of(plant)
         self._use_wall(plant)
-        z = self._rng.standard_normal(out=self._z)
+        self._rng.standard_normal(out=self._z)
         b = np.empty(pk.N_MEAS)
-        if pk.sense(truth, z, self._consts, b) != 0:
+        if pk.sense(truth, self._consts, b) != 0:
             raise ValueError("SensorSuite: the plant reports a contact wrench but no wall is known")
         cfg = self.config
         return Measurement(
