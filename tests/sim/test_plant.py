@@ -485,3 +485,29 @@ def test_motor_kernels_match_a_python_reference(params: VehicleParams) -> None:
         m.step(np.zeros(5), 1e-3)
     with pytest.raises(ValueError, match="6 entries"):
         ideal.step([1.0] * 7, 1e-3)
+
+
+def test_shared_or_subclassed_motor_models_still_step_through_their_own_step(
+        params: VehicleParams) -> None:
+    """A motor object already driven by another plant, or a subclass, is stepped by its own
+    ``step`` (not fused into the plant kernel) and gives the same speeds."""
+
+    class Slower(FirstOrderMotors):
+        def step(self, omega_cmd: Array, dt_s: float) -> Array:
+            return super().step(omega_cmd, 0.5 * dt_s)
+
+    w_h = np.sqrt(hover_omega2(params))
+    shared = FirstOrderMotors(params)
+    a, b = Plant(params, motors=shared), Plant(params, motors=shared)
+    ref = Plant(params, motors=FirstOrderMotors(params))
+    slow, slow_ref = Plant(params, motors=Slower(params)), FirstOrderMotors(params)
+    for p in (a, ref, slow):
+        p.reset(np.zeros(3), Q_LEVEL, omega_rad_s=w_h)
+    slow_ref.reset(w_h)
+    for k in range(50):
+        cmd = w_h + (20.0 if k % 10 < 5 else -20.0)
+        np.testing.assert_array_equal(a.step(cmd).omega_rad_s, ref.step(cmd).omega_rad_s)
+        assert a.motors.saturated == ref.motors.saturated
+        np.testing.assert_array_equal(slow.step(cmd).omega_rad_s, slow_ref.step(cmd, 0.5e-3))
+    b.reset(np.zeros(3), Q_LEVEL, omega_rad_s=w_h)  # b steps the shared model via its step()
+    np.testing.assert_array_equal(b.step(w_h).omega_rad_s, shared.omega_rad_s)

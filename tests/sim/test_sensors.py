@@ -343,3 +343,127 @@ def test_model_error_rejects_bad_input(params: VehicleParams) -> None:
         perturb_model(params, "M")
     with pytest.raises(ValueError, match="max_dev"):
         perturb_model(params, "G", 1.5, np.random.default_rng(0))
+
+
+# ---------------------------------------------------------------------------- compiled sensor path
+
+
+class _ProtocolOnly:
+    """A plant seen only through the SensedPlant protocol (as other backends are)."""
+
+    def __init__(self, plant: Plant) -> None:
+        self._p = plant
+        self.wall = plant.wall
+
+    @property
+    def state(self):  # type: ignore[no-untyped-def]
+        return self._p.state
+
+    def accelerations(self) -> tuple[Array, Array]:
+        return self._p.accelerations()
+
+    def contact_wrench_C(self) -> Array:
+        return self._p.contact_wrench_C()
+
+
+NOISY = SensorConfig(
+    position=NoiseSpec(std=0.01, bias=0.001),
+    velocity=NoiseSpec(std=0.02),
+    attitude=NoiseSpec(std=0.01, bias=(0.001, -0.002, 0.0)),
+    gyro=NoiseSpec(std=0.01),
+    accel=NoiseSpec(power=1e-3),
+    omega=NoiseSpec(std=1.0),
+    ft_force=NoiseSpec(power=0.01),
+    ft_torque=NoiseSpec(power=0.01, bias=0.05),
+    wdot=NoiseSpec(std=0.5),
+    wdot_enabled=True,
+)
+
+
+def _reference_measurement(params: VehicleParams, plant: Plant, cfg: SensorConfig,
+                           z: Array) -> Array:
+    """The documented sensor model with numpy, from the block z of 30 standard normals."""
+    std = np.concatenate([np.full(n, getattr(cfg, c).std_at(DT)) for c, n in
+                          (("position", 3), ("velocity", 3), ("attitude", 3), ("gyro", 3),
+                           ("accel", 3), ("omega", 6), ("ft_force", 3), ("ft_torque", 3),
+                           ("wdot", 3))])
+    bias = np.concatenate([getattr(cfg, c).bias_vector(n) for c, n in
+                           (("position", 3), ("velocity", 3), ("attitude", 3), ("gyro", 3),
+                            ("accel", 3), ("omega", 6), ("ft_force", 3), ("ft_torque", 3),
+                            ("wdot", 3))])
+    e = std * z + bias
+    st = plant.state
+    a_W, wdot_B = plant.accelerations()
+    R = quat_to_rot(st.q_WB)
+    dq = e[6:9]
+    th = np.linalg.norm(dq)
+    b = np.concatenate([[math.cos(th / 2)], math.sin(th / 2) * dq / th])
+    qa, qv = st.q_WB[0], st.q_WB[1:]
+    q = np.concatenate([[qa * b[0] - qv @ b[1:]], qa * b[1:] + b[0] * qv + np.cross(qv, b[1:])])
+    w_C = plant.contact_wrench_C()
+    assert plant.wall is not None
+    f_B = R.T @ plant.wall.R_WC @ w_C[:3]
+    R_ft = params.R_B_ft.T
+    ft = np.concatenate([R_ft @ f_B, R_ft @ np.cross(params.p_ee_B_m - params.p_ft_B_m, f_B)])
+    rng_ft = np.array([params.ft_force_range_N] * 3 + [params.ft_torque_range_N_m] * 3)
+    ft = np.clip(ft + e[21:27], -rng_ft, rng_ft)
+    return np.concatenate([st.p_W + e[0:3], st.v_W + e[3:6], q / np.linalg.norm(q),
+                           st.w_B + e[9:12], R.T @ (a_W - np.array([0, 0, -GRAVITY_M_S2])) + e[12:15],
+                           st.omega_rad_s + e[15:21], ft, wdot_B + e[27:30]])
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7])
+def test_compiled_measure_matches_a_numpy_reference(params: VehicleParams, yaw: float) -> None:
+    plant = pushing(params, yaw)
+    assert plant.in_contact()
+    suite = SensorSuite(params, NOISY, np.random.default_rng(4), DT)
+    twin = np.random.default_rng(4)
+    for _ in range(20):
+        m = suite.measure(plant)
+        ref = _reference_measurement(params, plant, NOISY, twin.standard_normal(30))
+        np.testing.assert_allclose(as_vector(m), ref, rtol=1e-12, atol=1e-12)
+        plant.step(plant.state.omega_rad_s)
+
+
+def test_one_block_of_30_normals_per_sample(params: VehicleParams) -> None:
+    """The stream is consumed exactly as rng.standard_normal(30) per sample, so seeded results
+    do not depend on how the sensors draw it."""
+    plant = hovering(params)
+    rng, twin = np.random.default_rng(9), np.random.default_rng(9)
+    suite = SensorSuite(params, NOISY, rng, DT)
+    for _ in range(7):
+        suite.measure(plant)
+        twin.standard_normal(30)
+    assert rng.bit_generator.state == twin.bit_generator.state
+
+
+def test_any_sensed_plant_gives_the_same_measurement(params: VehicleParams) -> None:
+    """The Plant fast path (its truth vector) and the SensedPlant protocol agree bit for bit."""
+    plant = pushing(params, 0.3)
+    a = SensorSuite(params, NOISY, np.random.default_rng(2), DT, wall=plant.wall)
+    b = SensorSuite(params, NOISY, np.random.default_rng(2), DT, wall=plant.wall)
+    other = _ProtocolOnly(plant)
+    for _ in range(10):
+        np.testing.assert_array_equal(as_vector(a.measure(plant)), as_vector(b.measure(other)))
+        np.testing.assert_array_equal(a.ft_true_S(plant), b.ft_true_S(other))
+        plant.step(plant.state.omega_rad_s)
+
+
+def test_measurement_arrays_are_independent(params: VehicleParams) -> None:
+    plant = hovering(params)
+    suite = SensorSuite(params, SensorConfig(), np.random.default_rng(0), DT)
+    m1 = suite.measure(plant)
+    kept = as_vector(m1).copy()
+    m1.p_W[:] = 5.0
+    m2 = suite.measure(plant)
+    np.testing.assert_array_equal(as_vector(m2), kept)
+    np.testing.assert_array_equal(plant.state.p_W, kept[0:3])
+
+
+def test_contact_wrench_without_a_known_wall_is_an_error(params: VehicleParams) -> None:
+    plant = pushing(params)
+    other = _ProtocolOnly(plant)
+    other.wall = None
+    suite = SensorSuite(params, SensorConfig(), np.random.default_rng(0), DT)
+    with pytest.raises(ValueError, match="no wall is known"):
+        suite.measure(other)
