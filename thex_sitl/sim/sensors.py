@@ -179,6 +179,11 @@ class SensorSuite:
       massless (no inertial load). Each axis saturates at ±``ft_force_range_N`` /
       ±``ft_torque_range_N_m`` after the noise;
     - optional ω̇_B (true angular acceleration), off by default.
+
+    :meth:`measure` is one compiled kernel (:func:`thex_sitl.sim.plant_kernels.sense`) on the
+    plant's truth vector (read directly from a :class:`~thex_sitl.sim.plant.Plant`, assembled
+    from the :class:`SensedPlant` protocol otherwise); the fields of a Measurement are views of
+    one fresh buffer.
     """
 
     def __init__(
