@@ -5,6 +5,12 @@ Frames: W inertial, z up (gravity -z), B body FLU at the CoM, C contact frame of
 Contact wrench sign (used everywhere): ``w_con`` is the wrench the end-effector applies *to the
 environment*; the robot feels its opposite. In steady pushing f_x^C = +f_ref > 0 and the FT
 sensor (aligned with the stick) reads a positive force along its x axis.
+
+The per-period values (State, Measurement, SolveInfo, Command, and Reference in
+thex_sitl.control.reference) are values: build a new one (``dataclasses.replace``), never assign
+to a field of one that was handed to you. They are slotted but not ``frozen`` dataclasses on
+purpose: a frozen one costs about 1 µs more to build, and the closed loop builds several per
+1 ms period on a budget of 40 µs.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import numpy as np
 from thex_sitl.model.so3 import Array
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class State:
     """True rigid-body and rotor state of the plant."""
 
@@ -28,7 +34,7 @@ class State:
     omega_rad_s: Array  # (6,) rad/s, actual propeller speeds
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Measurement:
     """What the controller receives in one control period (any field may be noisy or stale).
 
@@ -47,7 +53,7 @@ class Measurement:
     wdot_B: Array | None = None  # rad/s², angular acceleration if measured
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class SolveInfo:
     """Report of one QP solve."""
 
@@ -62,7 +68,7 @@ class SolveInfo:
         return self.status == "solved"
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Command:
     """Propeller-speed setpoint produced by a controller."""
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -204,7 +205,8 @@ def test_hold_outside_the_waypoints() -> None:
 def test_results_do_not_alias_between_calls() -> None:
     ref = _random_trajectory(7)
     a = ref.at(1.0)
-    saved = {k: np.copy(v) for k, v in vars(a).items() if isinstance(v, np.ndarray)}
+    saved = {f.name: np.copy(getattr(a, f.name)) for f in dataclasses.fields(a)
+             if isinstance(getattr(a, f.name), np.ndarray)}
     ref.at(2.0)
     ref.at(100.0)
     for k, v in saved.items():

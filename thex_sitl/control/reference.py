@@ -40,10 +40,11 @@ from thex_sitl.model.so3 import Array, hat, log_so3
 MAX_SEGMENT_ROTATION_RAD = math.pi - 1e-3
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Reference:
     """Desired motion and contact wrench at one instant.
 
+    A value (see thex_sitl.types: never assign to a field of a reference you were given).
     Rates ``w_B_ref``, ``wdot_B_ref``, ``wddot_B_ref`` are in the *desired* body frame
     (Ṙ_ref = R_ref hat(w_B_ref)). ``contact`` says the task wants the end-effector on the wall.
     """

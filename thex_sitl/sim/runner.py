@@ -91,14 +91,15 @@ class RunLog:
     saturated: Array
 
     @staticmethod
-    def allocate(n: int, block: Array | None = None) -> RunLog:
+    def allocate(n: int, block: Array | None = None, flags: Array | None = None) -> RunLog:
         """Zeroed log of n rows; the float columns are views of one (n, FLOAT_WIDTH) ``block``
-        (allocated if not given) so a row is written by one compiled call."""
+        and the flags of one (n, 5) bool ``flags`` array (allocated if not given), so a row is
+        written by one compiled call."""
         block = np.zeros((n, FLOAT_WIDTH)) if block is None else block
         cols = {name: block[:, a:b] if b - a > 1 else block[:, a] for name, (a, b) in _FLOAT_COLS.items()}
-        zb = lambda: np.zeros(n, dtype=bool)  # noqa: E731
-        return RunLog(**cols, wants_contact=zb(), true_contact=zb(), ctrl_contact=zb(),
-                      qp_solved=zb(), qp_iterations=np.zeros(n, dtype=np.int32), saturated=zb())
+        fl = np.zeros((n, len(_FLAG_NAMES)), dtype=bool) if flags is None else flags
+        cols.update((name, fl[:, i]) for i, name in enumerate(_FLAG_NAMES))
+        return RunLog(**cols, qp_iterations=np.zeros(n, dtype=np.int32))
 
 
 # Float columns of RunLog in the row block: name -> (first, end) column; computed after the run:
@@ -114,15 +115,21 @@ for _name, _size in _FLOAT_SIZES:
     _FLOAT_COLS[_name] = (_c, _c + _size)
     _c += _size
 FLOAT_WIDTH = _c
+_FLAG_NAMES = ("wants_contact", "true_contact", "ctrl_contact", "qp_solved", "saturated")
 del _c, _name, _size
 
 
 @njit(cache=True)
-def _write_float_row(row: Array, t: float, p_ref: Array, p: Array, v: Array, p_meas: Array,
-                     accel: Array, gyro: Array, omega_cmd: Array, omega_true: Array,
-                     w_ref: Array, w_true: Array, w_meas: Array, eq_res: float, build_us: float,
-                     solve_us: float, R_ref: Array, R_ref_row: Array, q: Array, q_row: Array) -> None:
-    """One row of the float block in the order of _FLOAT_SIZES, plus R_ref and q rows."""
+def _write_row(k: int, block: Array, flags: Array, iterations: Array, logged: Array,
+               R_ref_log: Array, q_log: Array,
+               t: float, p_ref: Array, p: Array, v: Array, p_meas: Array, accel: Array,
+               gyro: Array, omega_cmd: Array, omega_true: Array, w_ref: Array, w_true: Array,
+               w_meas: Array, eq_res: float, build_us: float, solve_us: float, R_ref: Array,
+               q: Array, wants: bool, true_contact: bool, ctrl_contact: bool, solved: bool,
+               saturated: bool, n_iter: int) -> None:
+    """Row k of the log: the float block in the order of _FLOAT_SIZES, the flag columns in the
+    order of _FLAG_NAMES, the iteration count, R_ref and q."""
+    row = block[k]
     row[0] = t
     i = 1
     for src in (p_ref, p, v, p_meas, accel, gyro):
@@ -136,9 +143,13 @@ def _write_float_row(row: Array, t: float, p_ref: Array, p: Array, v: Array, p_m
     row[i], row[i + 1], row[i + 2] = eq_res, build_us, solve_us
     for a in range(3):
         for b in range(3):
-            R_ref_row[a, b] = R_ref[a, b]
+            R_ref_log[k, a, b] = R_ref[a, b]
     for j in range(4):
-        q_row[j] = q[j]
+        q_log[k, j] = q[j]
+    f = flags[k]
+    f[0], f[1], f[2], f[3], f[4] = wants, true_contact, ctrl_contact, solved, saturated
+    iterations[k] = n_iter
+    logged[k] = True
 
 
 @dataclass
@@ -174,7 +185,7 @@ def build_controller(spec: RunSpec, params: VehicleParams, task: Task,
     return make_controller(model, cfg)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Truth:
     """Ground truth logged next to a measurement (never given to the controller)."""
 
@@ -252,7 +263,8 @@ class ControllerSide:
         self.traj = self.task.reference()
         self.n = n_steps(spec, self.task)
         self._block = np.zeros((self.n, FLOAT_WIDTH))  # the float columns of the log view it
-        self.log = RunLog.allocate(self.n, self._block)
+        self._flags = np.zeros((self.n, len(_FLAG_NAMES)), dtype=bool)
+        self.log = RunLog.allocate(self.n, self._block, self._flags)
         self._R_ref = np.zeros((self.n, 3, 3))
         self._q_true = np.zeros((self.n, 4))
         self.statuses: dict[str, int] = {}
@@ -277,26 +289,21 @@ class ControllerSide:
 
     def log_row(self, k: int, ref: Reference, meas: Measurement, cmd: Command,
                 truth: Truth | None) -> None:
-        log = self.log
         w_meas_C = self.ctrl.last_contact_wrench_meas_C
         if truth is None:  # a real vehicle: log what the controller believes
             truth = Truth(meas.t_s, meas.p_W, meas.v_W, meas.q_WB, meas.omega_rad_s, w_meas_C,
                           bool(self.ctrl.in_contact))
         info = cmd.info
-        _write_float_row(self._block[k], truth.t_s, ref.p_W, truth.p_W, truth.v_W, meas.p_W,
-                         meas.accel_B, meas.gyro_B, cmd.omega_rad_s, truth.omega_rad_s,
-                         ref.wrench_C, truth.wrench_C, w_meas_C, info.eq_residual,
-                         info.build_time_us, info.solve_time_us, ref.R_WB_ref, self._R_ref[k],
-                         truth.q_WB, self._q_true[k])
-        log.wants_contact[k] = ref.contact
-        log.true_contact[k] = truth.in_contact
-        log.ctrl_contact[k] = cmd.in_contact
-        log.qp_solved[k] = info.ok
-        log.qp_iterations[k] = info.iterations
-        log.saturated[k] = cmd.saturated
+        log = self.log
+        _write_row(k, self._block, self._flags, log.qp_iterations, self._logged, self._R_ref,
+                   self._q_true, truth.t_s, ref.p_W, truth.p_W, truth.v_W, meas.p_W,
+                   meas.accel_B, meas.gyro_B, cmd.omega_rad_s, truth.omega_rad_s, ref.wrench_C,
+                   truth.wrench_C, w_meas_C, info.eq_residual, info.build_time_us,
+                   info.solve_time_us, ref.R_WB_ref, truth.q_WB, ref.contact, truth.in_contact,
+                   cmd.in_contact, info.ok, cmd.saturated, info.iterations)
         self.statuses[info.status] = self.statuses.get(info.status, 0) + 1
-        self.rows = max(self.rows, k + 1)
-        self._logged[k] = True
+        if k >= self.rows:
+            self.rows = k + 1
 
     def result(self) -> RunResult:
         """RunResult of the rows logged so far: a flight cut short keeps its first rows, periods
