@@ -156,3 +156,35 @@ def test_property_no_nan_within_limits_and_rate_limits(events: list[tuple[str, i
             assert d.max() <= p.omega2_rate_max * sup.dt_s + 1.0
         w2_prev = w2
         meas = sim.step(om)
+
+
+@pytest.mark.parametrize("idx", range(6))
+def test_nan_in_any_esc_entry_rejected(idx: int) -> None:
+    sim, ctl, seen = _loop()
+    sup = ctl.ctrl
+    assert isinstance(sup, SafetySupervisor)
+    meas = sim.meas
+    for k in range(4):
+        m = meas
+        if k == 2:
+            x = np.array(meas.omega_rad_s, dtype=float)
+            x[idx] = math.nan
+            m = replace(meas, omega_rad_s=x)
+        cmd = ctl.step(k, m, None)
+        meas = sim.step(cmd.omega_rad_s)
+    assert sup.rejected == {"esc:nonfinite": 1}
+    assert all(np.all(np.isfinite(m.omega_rad_s)) for m in seen)
+
+
+def test_invalid_wdot_is_dropped_not_passed_on() -> None:
+    sim, ctl, seen = _loop()
+    sup = ctl.ctrl
+    assert isinstance(sup, SafetySupervisor)
+    meas = replace(sim.meas, wdot_B=np.zeros(3))
+    for k in range(4):
+        m = replace(meas, wdot_B=np.array([0.0, math.nan, 0.0]) if k == 2 else np.zeros(3))
+        cmd = ctl.step(k, m, None)
+        meas = sim.step(cmd.omega_rad_s)
+    assert sup.rejected == {"imu:wdot_invalid": 1}
+    assert seen[2].wdot_B is None and seen[1].wdot_B is not None and seen[3].wdot_B is not None
+    assert sup.fault_flags == FaultFlag.NONE

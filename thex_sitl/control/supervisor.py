@@ -389,9 +389,9 @@ class SafetySupervisor:
         if om is None:
             return "malformed"
         ol = om.tolist()
-        lo, hi = min(ol), max(ol)
-        if not (math.isfinite(lo) and math.isfinite(hi)):
+        if not all(math.isfinite(x) for x in ol):  # min/max would skip a NaN after the first
             return "nonfinite"
+        lo, hi = min(ol), max(ol)
         if lo < 0.0 or hi > self.cfg.esc_factor * self._om_max:
             return "out_of_range"
         return None
@@ -500,14 +500,16 @@ class SafetySupervisor:
         else:
             omega_meas = self._omega_sent
         wdot = meas.wdot_B
+        wdot_ok = True
         if wdot is not None and imu_t == 0:
             w = self._vec(wdot, 3)
             if w is None or not math.isfinite(float(w @ w)):
                 self._reject("imu:wdot_invalid")
                 wdot = None
+                wdot_ok = False
         else:
             wdot = None
-        all_good = fresh and good["pose"] and good["imu"] and good["esc"] and (
+        all_good = wdot_ok and fresh and good["pose"] and good["imu"] and good["esc"] and (
             ft_ok or (meas.ft_S is None and "ft" not in missing and ft is None))
         if all_good and self._pose_in[2] is meas.q_WB:
             meas_c = meas  # the nominal path: the controller sees exactly what arrived
