@@ -82,6 +82,7 @@ from enum import IntFlag
 from typing import Any
 
 import numpy as np
+from numba import njit, types
 
 from thex_sitl.control.controllers import QpController
 from thex_sitl.control.reference import Reference
@@ -183,14 +184,262 @@ class SupervisorConfig:
             raise ValueError("retreat_speed_m_s must be <= 0.1 m/s (no lunge)")
 
 
-class _Group:
-    __slots__ = ("age", "name", "t_good", "tier")
+# -- compiled per-period checks ------------------------------------------------------------------
+# One kernel validates every channel group, ages the groups and checks the measured tip against
+# the wall, returning one packed int (0 on the nominal path); a second one guards the output.
+# Explicit signatures: C-contiguous writable arrays match exactly (the fast dispatch); read-only
+# or strided float64 arrays convert to the second signature; anything else raises TypeError and
+# the caller converts it first. Arithmetic is the plain float code it replaced (no fastmath).
 
-    def __init__(self, name: str) -> None:
-        self.name = name
-        self.age = 0  # control periods since the last good sample
-        self.t_good: float | None = None  # supervisor clock of the last good sample, s
-        self.tier = 0
+# Reason codes per group (index = code), as counted in ``rejected``.
+_POSE_REASONS = ("", "malformed", "nonfinite", "p_out_of_range", "v_out_of_range", "q_norm")
+_IMU_REASONS = ("", "malformed", "nonfinite", "gyro_out_of_range", "accel_out_of_range")
+_ESC_REASONS = ("", "malformed", "nonfinite", "out_of_range")
+_FT_REASONS = ("", "malformed", "nonfinite", "out_of_range", "saturated")
+# Packed result of _period_kernel: reasons in bits 0-15 (4 per group, in GROUPS order with esc
+# and ft swapped: pose, imu, esc, ft), then single bits, tier changes, tiers, tier flags.
+_R_WDOT_INVALID = 1 << 16
+_R_RENORM = 1 << 17  # accepted quaternion not unit within 1e-12: renormalise
+_R_OVERRUN = 1 << 18  # measured tip more than overrun_m past the wall plane
+_R_TIER_CHANGED = 20  # + group index
+_R_TIERS = 24  # 2 bits per group index
+_R_FLAGS = 32  # the tier FaultFlag bits (0-9)
+_GATE = {"pose": 1, "imu": 2, "ft": 4, "esc": 8}  # bit per group index (GROUPS order)
+
+# _lim layout (float64): limits and constants of the period kernel.
+(_L_PP, _L_VV, _L_QTOL, _L_GG, _L_AA, _L_ESC_HI, _L_FT_OUT, _L_FT_SAT, _L_DT, _L_HOLD, _L_SAFE,
+ _L_OVERRUN, _L_PEE, _L_WALL_P, _L_WALL_N, _L_HAS_WALL, _L_N) = (
+    0, 1, 2, 3, 4, 5, 6, 12, 18, 19, 20, 21, 22, 25, 28, 31, 32)
+# _fst layout (float64): 0 supervisor clock, 1-4 t of the last good sample per group (NaN: none),
+# 5 the accepted quaternion's norm.
+_F_CLOCK, _F_T_GOOD, _F_QNORM = 0, 1, 5
+# _ist layout (int64): ages 0-3, tiers 4-7, consecutive ok periods 8-11 (GROUPS order).
+_I_AGE, _I_TIER, _I_OK_RUN = 0, 4, 8
+# _glim layout (float64): output guard constants.
+(_G_OM_MIN, _G_OM_MAX, _G_W2_MIN, _G_W2_MAX, _G_RATE_LO, _G_RATE_HI, _G_RATE_LO_TOL,
+ _G_RATE_HI_TOL, _G_SAT_HI, _G_SAT_LO, _G_N) = range(11)
+
+_VEC_ANY = types.Array(types.float64, 1, "A", readonly=True)
+
+
+@njit(cache=True)
+def _sum_squares(x: Array) -> float:
+    total = 0.0  # in order, like the Python float loop: inf/NaN propagate
+    for i in range(x.shape[0]):
+        total += x[i] * x[i]
+    return total
+
+
+@njit(cache=True)
+def _depth(p: Array, r0: float, r1: float, r2: float, lim: Array) -> float:
+    """Signed penetration of p + r along the wall normal (> 0: inside the wall)."""
+    return ((((p[0] + r0) - lim[_L_WALL_P]) * lim[_L_WALL_N]
+             + ((p[1] + r1) - lim[_L_WALL_P + 1]) * lim[_L_WALL_N + 1])
+            + ((p[2] + r2) - lim[_L_WALL_P + 2]) * lim[_L_WALL_N + 2])
+
+
+@njit(cache=True)
+def _tip_depth_q(p: Array, q: Array, nq: float, lim: Array) -> float:
+    """Penetration of the tip p + R(q/nq) p_ee (rotation by the unit quaternion (w, x, y, z))."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    if nq != 1.0:
+        w, x, y, z = w / nq, x / nq, y / nq, z / nq
+    vx, vy, vz = lim[_L_PEE], lim[_L_PEE + 1], lim[_L_PEE + 2]
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return _depth(p, vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz,
+                  vz + w * tz + x * ty - y * tx, lim)
+
+
+@njit(cache=True)
+def _check_groups(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega: Array,
+                  ft: Array, lim: Array, gate: int, fst: Array) -> int:
+    """Reason codes of the gated groups (0 = good), packed 4 bits per group (see _R_*)."""
+    code = 0
+    if gate & 1:
+        r = 0
+        if p.shape[0] != 3 or v.shape[0] != 3 or q.shape[0] != 4:
+            r = 1
+        else:
+            pp, vv, qq = _sum_squares(p), _sum_squares(v), _sum_squares(q)
+            if not (math.isfinite(pp) and math.isfinite(vv) and math.isfinite(qq)):
+                r = 2
+            elif pp >= lim[_L_PP]:
+                r = 3
+            elif vv >= lim[_L_VV]:
+                r = 4
+            else:
+                nq = math.sqrt(qq)
+                if abs(nq - 1.0) > lim[_L_QTOL]:
+                    r = 5
+                else:
+                    fst[_F_QNORM] = nq
+                    if abs(nq - 1.0) >= 1e-12:
+                        code |= _R_RENORM
+        code |= r
+    if gate & 2:
+        r = 0
+        if gyro.shape[0] != 3 or accel.shape[0] != 3:
+            r = 1
+        else:
+            gg, aa = _sum_squares(gyro), _sum_squares(accel)
+            if not (math.isfinite(gg) and math.isfinite(aa)):
+                r = 2
+            elif gg >= lim[_L_GG]:
+                r = 3
+            elif aa >= lim[_L_AA]:
+                r = 4
+        code |= r << 4
+    if gate & 8:
+        r = 0
+        if omega.shape[0] != 6:
+            r = 1
+        else:
+            lo, hi = math.inf, -math.inf
+            for i in range(6):
+                x = omega[i]
+                if not math.isfinite(x):
+                    r = 2
+                    break
+                lo, hi = min(lo, x), max(hi, x)
+            if r == 0 and (lo < 0.0 or hi > lim[_L_ESC_HI]):
+                r = 3
+        code |= r << 8
+    if gate & 4:
+        r = 0
+        if ft.shape[0] != 6:
+            r = 1
+        else:
+            for i in range(6):  # the first non-finite or out-of-range axis decides
+                x = ft[i]
+                if not math.isfinite(x):
+                    r = 2
+                    break
+                ax = abs(x)
+                if ax > lim[_L_FT_OUT + i]:
+                    r = 3
+                    break
+                if ax >= lim[_L_FT_SAT + i]:
+                    r = 4  # saturated, unless a later axis is worse
+        code |= r << 12
+    return code
+
+
+def _period_signatures() -> list[Any]:
+    return [types.int64(*(types.float64[::1],) * 9, types.float64[::1], types.int64[::1],
+                        types.int64),
+            types.int64(*(_VEC_ANY,) * 8, types.float64[::1], types.float64[::1],
+                        types.int64[::1], types.int64)]
+
+
+@njit(_period_signatures(), cache=True)
+def _period_kernel(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega: Array,
+                   ft: Array, wdot: Array, lim: Array, fst: Array, ist: Array, gate: int) -> int:
+    """Validate the gated groups, age all four, check the measured tip against the wall.
+
+    gate: bit per group index (pose 1, imu 2, ft 4, esc 8) that arrived this period, 16 if a
+    wdot sample came with it. fst[0] is this period's supervisor clock. Returns the packed code
+    (reasons, _R_* bits, tier changes, tiers, tier flags); 0 when everything is nominal.
+    """
+    chk = _check_groups(p, v, q, gyro, accel, omega, ft, lim, gate, fst)
+    code = chk & ~0xFFFF
+    # reasons come back as pose | imu << 4 | esc << 8 | ft << 12; in GROUPS index order:
+    reasons = (chk & 0xF, (chk >> 4) & 0xF, (chk >> 12) & 0xF, (chk >> 8) & 0xF)
+    code |= chk & 0xFFFF
+    t_clock = fst[_F_CLOCK]
+    hold, safe = lim[_L_HOLD], lim[_L_SAFE]
+    for g in range(4):
+        good = (gate >> g) & 1 and reasons[g] == 0
+        if good:
+            ist[_I_AGE + g] = 0
+            fst[_F_T_GOOD + g] = t_clock
+        else:
+            # Periods by the clock, not by steps taken: a loop that falls behind (real time)
+            # must not stretch the tiers.
+            t_good = fst[_F_T_GOOD + g]
+            by_clock = 0 if math.isnan(t_good) else int(np.rint((t_clock - t_good) / lim[_L_DT]))
+            ist[_I_AGE + g] = max(ist[_I_AGE + g] + 1, by_clock)
+        n = ist[_I_AGE + g]
+        tier = 0 if n == 0 else 1 if n <= hold else 2 if n <= safe else 3
+        if tier != ist[_I_TIER + g]:
+            code |= 1 << (_R_TIER_CHANGED + g)
+            ist[_I_TIER + g] = tier
+        ist[_I_OK_RUN + g] = ist[_I_OK_RUN + g] + 1 if tier == 0 else 0
+        code |= tier << (_R_TIERS + 2 * g)
+        if tier > 0:
+            # FaultFlag: 3 bits per group (hold, degraded, safe); esc has the one ESC_STALE bit
+            code |= (1 << 9 if g == 3 else 1 << (3 * g + tier - 1)) << _R_FLAGS
+    if ist[_I_TIER + 1] == 0 and gate & 16:
+        if wdot.shape[0] != 3 or not math.isfinite(_sum_squares(wdot)):
+            code |= _R_WDOT_INVALID
+    if ist[_I_TIER] == 0 and lim[_L_HAS_WALL] != 0.0:
+        d = _tip_depth_q(p, q, fst[_F_QNORM] if code & _R_RENORM else 1.0, lim)
+        if d > lim[_L_OVERRUN]:
+            code |= _R_OVERRUN
+    return code
+
+
+@njit(["float64(float64[::1], float64[:, ::1], float64[::1])",
+       types.float64(_VEC_ANY, types.Array(types.float64, 2, "A", readonly=True),
+                     types.float64[::1])], cache=True)
+def _ref_tip_depth(p: Array, R: Array, lim: Array) -> float:
+    """Penetration of the reference tip p + R p_ee."""
+    e0, e1, e2 = lim[_L_PEE], lim[_L_PEE + 1], lim[_L_PEE + 2]
+    return _depth(p, R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2,
+                  R[1, 0] * e0 + R[1, 1] * e1 + R[1, 2] * e2,
+                  R[2, 0] * e0 + R[2, 1] * e1 + R[2, 2] * e2, lim)
+
+
+@njit(["int64(float64[::1], float64[::1], float64[::1], boolean)",
+       types.int64(_VEC_ANY, types.float64[::1], types.float64[::1], types.boolean)], cache=True)
+def _guard_kernel(om: Array, sent: Array, glim: Array, jerk: bool) -> int:
+    """Guard a command against the previous one, ``sent``, which is overwritten with the result.
+
+    Returns bit 0: non-finite (previous command kept), bit 1: changed, bit 2: a speed at a bound.
+    """
+    x = np.empty(6)
+    s = 0.0
+    for i in range(6):
+        s += om[i]
+    nonfinite = not math.isfinite(s)
+    for i in range(6):
+        x[i] = sent[i] if nonfinite else om[i]
+    changed = nonfinite
+    lo, hi = x.min(), x.max()
+    om_min, om_max = glim[_G_OM_MIN], glim[_G_OM_MAX]
+    if lo < om_min or hi > om_max:
+        for i in range(6):
+            x[i] = min(max(x[i], om_min), om_max)
+        changed = True
+    if jerk:
+        d = np.empty(6)
+        for i in range(6):
+            d[i] = x[i] * x[i] - sent[i] * sent[i]
+        if d.min() < glim[_G_RATE_LO_TOL] or d.max() > glim[_G_RATE_HI_TOL]:
+            for i in range(6):
+                dw = min(max(d[i], glim[_G_RATE_LO]), glim[_G_RATE_HI])
+                w2 = min(max(sent[i] * sent[i] + dw, glim[_G_W2_MIN]), glim[_G_W2_MAX])
+                x[i] = math.sqrt(w2)
+            changed = True
+    if changed:
+        lo, hi = x.min(), x.max()
+    for i in range(6):
+        sent[i] = x[i]
+    sat = hi >= glim[_G_SAT_HI] or lo <= glim[_G_SAT_LO]
+    return int(nonfinite) | int(changed) << 1 | int(sat) << 2
+
+
+_EMPTY = np.zeros(0)
+_NO_FT = np.zeros(6)
+_NO_WDOT = np.zeros(3)
+
+
+def _as_vec(x: object, copy: bool = False) -> Array:
+    """A float64 1-D C array of x, or an empty one (malformed) when x is not a vector."""
+    try:
+        a = np.array(x, dtype=float) if copy else np.ascontiguousarray(x, dtype=float)
+    except (TypeError, ValueError):
+        return _EMPTY
+    return a if a.ndim == 1 else _EMPTY
 
 
 class _Override:
@@ -215,7 +464,7 @@ class SafetySupervisor:
 
     def __init__(self, controller: QpController, cfg: SupervisorConfig | None = None) -> None:
         self.controller = controller
-        self.cfg = cfg or SupervisorConfig()
+        self.cfg = cfg = cfg or SupervisorConfig()
         p = controller.model.params
         self.dt_s = float(controller.cfg.dt_s)
         self.level = controller.level
@@ -223,13 +472,35 @@ class SafetySupervisor:
         self._w2_min, self._w2_max = self._om_min**2, self._om_max**2
         self._rate_lo = float(p.omega2_rate_min) * self.dt_s
         self._rate_hi = float(p.omega2_rate_max) * self.dt_s
-        self._ft_range = [float(p.ft_force_range_N)] * 3 + [float(p.ft_torque_range_N_m)] * 3
         self._G_f = np.asarray(controller.G, dtype=float)[:3]
         self._G = np.asarray(controller.G, dtype=float)
         self._mass = float(p.mass_kg)
         self._p_ee = np.asarray(p.p_ee_B_m, dtype=float)
-        self._safe_periods = max(self.cfg.hold_periods + 1, round(self.cfg.safe_after_s / self.dt_s))
-        self._recovery_periods = round(self.cfg.recovery_s / self.dt_s)
+        self._safe_periods = max(cfg.hold_periods + 1, round(cfg.safe_after_s / self.dt_s))
+        self._recovery_periods = round(cfg.recovery_s / self.dt_s)
+        self._max_jump = float(cfg.max_time_jump_s)
+        self._jerk = self.level == "jerk"
+        lim = np.zeros(_L_N)
+        lim[_L_PP], lim[_L_VV], lim[_L_QTOL] = cfg.p_max_m**2, cfg.v_max_m_s**2, cfg.quat_tol
+        lim[_L_GG], lim[_L_AA] = cfg.gyro_max_rad_s**2, cfg.accel_max_m_s2**2
+        lim[_L_ESC_HI] = cfg.esc_factor * self._om_max
+        ft_range = [float(p.ft_force_range_N)] * 3 + [float(p.ft_torque_range_N_m)] * 3
+        sat = 1.0 - cfg.ft_saturation_rel
+        for i, r in enumerate(ft_range):
+            lim[_L_FT_OUT + i], lim[_L_FT_SAT + i] = r * (1.0 + 1e-9), r * sat
+        lim[_L_DT], lim[_L_HOLD], lim[_L_SAFE] = self.dt_s, cfg.hold_periods, self._safe_periods
+        lim[_L_OVERRUN] = cfg.overrun_m
+        lim[_L_PEE:_L_PEE + 3] = self._p_ee
+        self._lim = lim
+        self._wall: Any = None  # the wall whose plane is in _lim
+        glim = np.zeros(_G_N)
+        glim[_G_OM_MIN], glim[_G_OM_MAX] = self._om_min, self._om_max
+        glim[_G_W2_MIN], glim[_G_W2_MAX] = self._w2_min, self._w2_max
+        glim[_G_RATE_LO], glim[_G_RATE_HI] = self._rate_lo, self._rate_hi
+        glim[_G_RATE_LO_TOL] = self._rate_lo - cfg.rate_tol
+        glim[_G_RATE_HI_TOL] = self._rate_hi + cfg.rate_tol
+        glim[_G_SAT_HI], glim[_G_SAT_LO] = self._om_max * (1 - 1e-4), self._om_min * (1 + 1e-4)
+        self._glim = glim
         self._init_state()
 
     # -- delegation ------------------------------------------------------------------------
@@ -244,6 +515,11 @@ class SafetySupervisor:
         return FaultFlag(self._flags)
 
     @property
+    def tiers(self) -> dict[str, str]:
+        """Current tier of each group."""
+        return {g: TIERS[int(self._ist[_I_TIER + i])] for i, g in enumerate(GROUPS)}
+
+    @property
     def in_contact(self) -> bool:
         return self.controller.in_contact
 
@@ -253,7 +529,6 @@ class SafetySupervisor:
 
     # -- state -----------------------------------------------------------------------------
     def _init_state(self) -> None:
-        self.groups = {g: _Group(g) for g in GROUPS}
         self.rejected: dict[str, int] = {}
         self.counters: dict[str, int] = {}
         self.events: list[tuple[float, str, str]] = []
@@ -265,6 +540,8 @@ class SafetySupervisor:
         self._t_jump: float | None = None
         self._first = True
         self._jump_count = 0
+        self._fst = np.full(6, math.nan)  # see _F_*
+        self._ist = np.zeros(12, dtype=np.int64)  # see _I_*
         self._p = np.zeros(3)
         self._v = np.zeros(3)
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
@@ -272,11 +549,10 @@ class SafetySupervisor:
         self._gyro = np.zeros(3)
         self._accel = np.zeros(3)
         self._ft: Array | None = None
-        self._omega_sent = np.zeros(6)
+        self._omega_sent = np.zeros(6)  # the last command sent, updated in place by the guard
         self._override: _Override | None = None
         self._out_of_contact_since: float | None = None  # supervisor clock, s
         self._blend: Array | None = None
-        self._ok_run = {g: 0 for g in GROUPS}  # consecutive ok periods
         self._sat_clean = 0
         self._persist = 0
         self._pose_safe_seen = False
@@ -284,8 +560,13 @@ class SafetySupervisor:
     def reset(self, meas: Measurement) -> None:
         """Reset the supervisor and the controller from a measurement that must be valid."""
         self._init_state()
-        reasons = [r for r in (self._check_pose(meas), self._check_imu(meas), self._check_esc(meas))
-                   if r]
+        p, v, q, g, a, om = (_as_vec(x, copy=True) for x in (meas.p_W, meas.v_W, meas.q_WB, meas.gyro_B,
+                                                   meas.accel_B, meas.omega_rad_s))
+        code = _check_groups(p, v, q, g, a, om, _NO_FT, self._lim, 1 | 2 | 8, self._fst)
+        reasons = [r for r in (_POSE_REASONS[code & 0xF], _IMU_REASONS[(code >> 4) & 0xF],
+                               _ESC_REASONS[(code >> 8) & 0xF]) if r]
+        if not reasons and code & _R_RENORM:
+            self._count(self.counters, "quat_renormalised")
         if reasons or not math.isfinite(meas.t_s):
             raise ValueError(f"cannot initialise from an invalid measurement: {reasons}")
         self._t_last = self._t_clock = float(meas.t_s)
@@ -305,7 +586,7 @@ class SafetySupervisor:
     def _reject(self, key: str) -> None:
         self._count(self.rejected, key)
 
-    # -- validation (cheap float checks: the loop runs at 1 kHz) ------------------------------
+    # -- validation ------------------------------------------------------------------------
     def _check_time(self, t: float) -> str | None:
         if not math.isfinite(t):
             return "timestamp_nonfinite"
@@ -332,88 +613,22 @@ class SafetySupervisor:
         self._t_jump = None
         return None
 
-    @staticmethod
-    def _vec(x: object, n: int) -> Array | None:
-        if type(x) is np.ndarray and x.shape == (n,) and x.dtype == np.float64:
-            return x  # the common case, without a conversion
-        try:
-            a = np.asarray(x, dtype=float)
-        except (TypeError, ValueError):
-            return None
-        return a if a.shape == (n,) else None
+    def _name_rejections(self, code: int) -> None:
+        for shift, group, names in ((0, "pose", _POSE_REASONS), (4, "imu", _IMU_REASONS),
+                                    (8, "esc", _ESC_REASONS), (12, "ft", _FT_REASONS)):
+            r = (code >> shift) & 0xF
+            if r:
+                self._reject(f"{group}:{names[r]}")
 
-    @staticmethod
-    def _norm2(x: Array) -> float:
-        """‖x‖² in Python floats: inf/NaN propagate without numpy overflow warnings."""
-        total = 0.0
-        for c in x.tolist():
-            total += c * c
-        return total
-
-    def _check_pose(self, meas: Measurement) -> str | None:
-        cfg = self.cfg
-        p, v, q = self._vec(meas.p_W, 3), self._vec(meas.v_W, 3), self._vec(meas.q_WB, 4)
-        if p is None or v is None or q is None:
-            return "malformed"
-        pp, vv, qq = self._norm2(p), self._norm2(v), self._norm2(q)  # huge values -> inf: rejected
-        if not (math.isfinite(pp) and math.isfinite(vv) and math.isfinite(qq)):
-            return "nonfinite"
-        if pp >= cfg.p_max_m**2:
-            return "p_out_of_range"
-        if vv >= cfg.v_max_m_s**2:
-            return "v_out_of_range"
-        nq = math.sqrt(qq)
-        if abs(nq - 1.0) > cfg.quat_tol:
-            return "q_norm"
-        self._pose_in = (p, v, q if abs(nq - 1.0) < 1e-12 else q / nq)
-        if abs(nq - 1.0) >= 1e-12:
-            self._count(self.counters, "quat_renormalised")
-        return None
-
-    def _check_imu(self, meas: Measurement) -> str | None:
-        g, a = self._vec(meas.gyro_B, 3), self._vec(meas.accel_B, 3)
-        if g is None or a is None:
-            return "malformed"
-        gg, aa = self._norm2(g), self._norm2(a)
-        if not (math.isfinite(gg) and math.isfinite(aa)):
-            return "nonfinite"
-        if gg >= self.cfg.gyro_max_rad_s**2:
-            return "gyro_out_of_range"
-        if aa >= self.cfg.accel_max_m_s2**2:
-            return "accel_out_of_range"
-        self._imu_in = (g, a)
-        return None
-
-    def _check_esc(self, meas: Measurement) -> str | None:
-        om = self._vec(meas.omega_rad_s, 6)
-        if om is None:
-            return "malformed"
-        ol = om.tolist()
-        if not all(math.isfinite(x) for x in ol):  # min/max would skip a NaN after the first
-            return "nonfinite"
-        lo, hi = min(ol), max(ol)
-        if lo < 0.0 or hi > self.cfg.esc_factor * self._om_max:
-            return "out_of_range"
-        return None
-
-    def _check_ft(self, ft: object) -> str | None:
-        a = self._vec(ft, 6)
-        if a is None:
-            return "malformed"
-        sat = 1.0 - self.cfg.ft_saturation_rel
-        saturated = False
-        for x, r in zip(a.tolist(), self._ft_range, strict=True):
-            if not math.isfinite(x):
-                return "nonfinite"
-            ax = abs(x)
-            if ax > r * (1.0 + 1e-9):
-                return "out_of_range"
-            if ax >= r * sat:
-                saturated = True
-        if saturated:
-            return "saturated"
-        self._ft_in = a
-        return None
+    def _set_wall(self, wall: Any) -> None:
+        lim = self._lim
+        if wall is None:
+            lim[_L_HAS_WALL] = 0.0
+        else:
+            lim[_L_WALL_P:_L_WALL_P + 3] = np.asarray(wall.point_W, dtype=float)
+            lim[_L_WALL_N:_L_WALL_N + 3] = np.asarray(wall.normal_W, dtype=float)
+            lim[_L_HAS_WALL] = 1.0
+        self._wall = wall
 
     # -- the period ------------------------------------------------------------------------
     def step(self, meas: Measurement, ref: Reference, missing: Collection[str] = ()) -> Command:
@@ -424,7 +639,12 @@ class SafetySupervisor:
             t_in = float(meas.t_s)
         except (TypeError, ValueError):
             t_in = math.nan
-        t_reason = self._check_time(t_in) if self._t_last is not None else "uninitialised"
+        t_last = self._t_last
+        if t_last is not None and 1e-9 < t_in - t_last <= self._max_jump:  # the common case
+            t_reason = None
+            self._t_jump = None
+        else:
+            t_reason = self._check_time(t_in) if t_last is not None else "uninitialised"
         self._first = False
         if t_reason is None:
             self._t_last = self._t_clock = t_in
@@ -432,56 +652,63 @@ class SafetySupervisor:
             self._t_clock += dt
             self._reject("sample:" + t_reason)
             flags |= _SAMPLE_REJECTED
-        fresh = t_reason is None
 
-        # Validate each group; a group that is missing, rejected or in a rejected sample ages.
-        good: dict[str, bool] = {}
-        for g, check in (("pose", self._check_pose), ("imu", self._check_imu),
-                         ("esc", self._check_esc)):
-            ok = fresh and g not in missing
-            if ok:
-                reason = check(meas)
-                if reason is not None:
-                    self._reject(f"{g}:{reason}")
-                    flags |= _CHANNEL_REJECTED
-                    ok = False
-            good[g] = ok
-        ft_ok = fresh and "ft" not in missing and meas.ft_S is not None
-        if ft_ok:
-            reason = self._check_ft(meas.ft_S)
-            if reason is not None:
-                self._reject(f"ft:{reason}")
+        # Validate the groups that arrived (a group missing, rejected or in a rejected sample
+        # ages), age all four, and check the measured tip against the wall: one kernel call.
+        ft_in, wdot_in = meas.ft_S, meas.wdot_B
+        gate = 0
+        if t_reason is None:
+            gate = 1 | 2 | 8 | (4 if ft_in is not None else 0) | (16 if wdot_in is not None else 0)
+            if missing:
+                for g in GROUPS:
+                    if g in missing:
+                        gate &= ~_GATE[g]
+        wall = ctrl.model.wall
+        if wall is not self._wall:
+            self._set_wall(wall)
+        fst = self._fst
+        fst[_F_CLOCK] = self._t_clock
+        p, v, q, gyro, accel, omega = (meas.p_W, meas.v_W, meas.q_WB, meas.gyro_B, meas.accel_B,
+                                       meas.omega_rad_s)
+        ft = _NO_FT if ft_in is None else ft_in
+        converted = False
+        try:
+            code = _period_kernel(p, v, q, gyro, accel, omega, ft,
+                                  _NO_WDOT if wdot_in is None else wdot_in,
+                                  self._lim, fst, self._ist, gate)
+        except TypeError:  # not float64 vectors: convert (an empty array = malformed)
+            p, v, q, gyro, accel, omega = (_as_vec(x) for x in (p, v, q, gyro, accel, omega))
+            ft = _NO_FT if ft_in is None else _as_vec(ft_in)
+            code = _period_kernel(p, v, q, gyro, accel, omega, ft,
+                                  _NO_WDOT if wdot_in is None else _as_vec(wdot_in),
+                                  self._lim, fst, self._ist, gate)
+            converted = True
+        if code:
+            if code & _R_RENORM:
+                self._count(self.counters, "quat_renormalised")
+            if code & 0xFFFF:
+                self._name_rejections(code)
                 flags |= _CHANNEL_REJECTED
-                ft_ok = False
-        good["ft"] = ft_ok
-        for g in GROUPS:
-            grp = self.groups[g]
-            if good[g]:
-                grp.age, grp.t_good = 0, self._t_clock
-            else:
-                # Periods by the clock, not by steps taken: a loop that falls behind (real time)
-                # must not stretch the tiers.
-                by_clock = (round((self._t_clock - grp.t_good) / dt)
-                            if grp.t_good is not None else 0)
-                grp.age = max(grp.age + 1, by_clock)
-            n = grp.age
-            tier = 0 if n == 0 else 1 if n <= cfg.hold_periods else 2 if n <= self._safe_periods else 3
-            if tier != grp.tier:
-                self._event(g, TIERS[tier])
-                grp.tier = tier
-            self._ok_run[g] = self._ok_run[g] + 1 if tier == 0 else 0
-            flags |= _TIER_BITS[g][tier]
-        pose_t, imu_t, ft_t = (self.groups[g].tier for g in ("pose", "imu", "ft"))
+            if code >> _R_TIER_CHANGED & 0xF:
+                for i, g in enumerate(GROUPS):
+                    if code >> (_R_TIER_CHANGED + i) & 1:
+                        self._event(g, TIERS[code >> (_R_TIERS + 2 * i) & 3])
+            flags |= code >> _R_FLAGS
+        pose_t = code >> _R_TIERS & 3
+        imu_t = code >> (_R_TIERS + 2) & 3
+        ft_t = code >> (_R_TIERS + 4) & 3
+        pose_good = pose_t == 0
         if pose_t >= 2 and imu_t >= 2:
             pose_t = 3
 
         # Build the controller's measurement from good, held or predicted values.
         if imu_t == 0:
-            self._gyro, self._accel = self._imu_in
+            self._gyro, self._accel = gyro, accel
         elif imu_t >= 2:
             self._accel = (self._G_f @ (self._omega_sent * self._omega_sent)) / self._mass
-        if pose_t == 0:
-            p, v, q = self._pose_in
+        if pose_good:
+            if code & _R_RENORM:
+                q = q / float(fst[_F_QNORM])
             if imu_t >= 2 and self._q_prev_good is not None:
                 self._gyro = _gyro_from_quats(self._q_prev_good, q, dt)
             self._p, self._v, self._q = p, v, q
@@ -493,47 +720,38 @@ class SafetySupervisor:
             self._p = self._p + self._v * dt
             self._q = _integrate_quat(self._q, self._gyro, dt)
         if ft_t == 0:
-            self._ft = self._ft_in
-        ft = self._ft if ft_t <= 1 else None
-        if good["esc"]:
-            omega_meas = meas.omega_rad_s
-        else:
-            omega_meas = self._omega_sent
-        wdot = meas.wdot_B
-        wdot_ok = True
-        if wdot is not None and imu_t == 0:
-            w = self._vec(wdot, 3)
-            if w is None or not math.isfinite(float(w @ w)):
-                self._reject("imu:wdot_invalid")
-                wdot = None
-                wdot_ok = False
-        else:
+            self._ft = ft
+        ft_c = self._ft if ft_t <= 1 else None
+        wdot = wdot_in if imu_t == 0 else None
+        if code & _R_WDOT_INVALID:
+            self._reject("imu:wdot_invalid")
             wdot = None
-        all_good = wdot_ok and fresh and good["pose"] and good["imu"] and good["esc"] and (
-            ft_ok or (meas.ft_S is None and "ft" not in missing and ft is None))
-        if all_good and self._pose_in[2] is meas.q_WB:
+        esc_good = not code >> (_R_TIERS + 6) & 3
+        if (not code or (pose_good and imu_t == 0 and esc_good and not code & (_R_WDOT_INVALID | _R_RENORM)
+                         and (ft_t == 0 or (ft_in is None and ft_c is None and "ft" not in missing)))) \
+                and not converted:
             meas_c = meas  # the nominal path: the controller sees exactly what arrived
         else:
             meas_c = Measurement(self._t_clock, self._p, self._v, self._q, self._gyro, self._accel,
-                                 np.asarray(omega_meas, dtype=float), ft, wdot)
+                                 omega if esc_good else self._omega_sent.copy(), ft_c, wdot)
 
         # Contact safety: retreat triggers and releases, then blend and wall guard.
-        wall = ctrl.model.wall
         if wall is not None:
             why = None
             if ft_t >= 2 and (ctrl.in_contact or ref.contact):
                 why = "ft_lost"
             elif imu_t >= 2 and (ctrl.in_contact or ref.contact):
                 why = "imu_lost"
-            elif pose_t == 0 and wall.penetration_m(self._p + _rotate(self._q, self._p_ee)) > cfg.overrun_m:
+            elif code & _R_OVERRUN:
                 why = "wall_overrun"
             if why is not None and self._override is None:
                 self._start_retreat(why, ref, wall.normal_W)
             ov = self._override
             if ov is not None and why is None:
-                if ov.reason == "ft_lost" and self._ok_run["ft"] >= self._recovery_periods:
+                ok_run = self._ist
+                if ov.reason == "ft_lost" and ok_run[_I_OK_RUN + 2] >= self._recovery_periods:
                     self._release(ref)
-                elif ov.reason == "imu_lost" and self._ok_run["imu"] >= self._recovery_periods:
+                elif ov.reason == "imu_lost" and ok_run[_I_OK_RUN + 1] >= self._recovery_periods:
                     self._release(ref)
                 elif ov.reason in ("contact_lost", "wall_overrun") and not ref.contact:
                     self._release(ref)
@@ -632,10 +850,14 @@ class SafetySupervisor:
         return replace(ref, p_W=ref.p_W + e, v_W=ref.v_W + e_dot)
 
     def _wall_guard(self, ref: Reference, wall: Any) -> tuple[Reference, bool]:
-        n = wall.normal_W
-        d = wall.penetration_m(ref.p_W + ref.R_WB_ref @ self._p_ee)
+        try:
+            d = _ref_tip_depth(ref.p_W, ref.R_WB_ref, self._lim)
+        except TypeError:
+            d = _ref_tip_depth(_as_vec(ref.p_W), np.ascontiguousarray(ref.R_WB_ref, dtype=float),
+                               self._lim)
         if d <= self.cfg.wall_guard_m:
             return ref, False
+        n = wall.normal_W
         out = {"p_W": ref.p_W - n * (d - self.cfg.wall_guard_m)}
         for name in ("v_W", "a_W", "j_W"):
             x = getattr(ref, name)
@@ -657,30 +879,21 @@ class SafetySupervisor:
                        False, False)
 
     def _guard_output(self, cmd: Command) -> tuple[Command, int]:
+        """Finite, within [ω_min, ω_max] and (jerk level) the rotor-rate limits of the last
+        command; the controller's memory follows when the guard changed anything."""
         flags = 0
         om = cmd.omega_rad_s
-        changed = False
-        s = float(om.sum()) if isinstance(om, np.ndarray) and om.shape == (6,) else math.nan
-        if not math.isfinite(s):
-            om = self._omega_sent.copy()
+        try:
+            r = _guard_kernel(om, self._omega_sent, self._glim, self._jerk)
+        except TypeError:
+            x = (np.asarray(om, dtype=float) if isinstance(om, np.ndarray) and om.shape == (6,)
+                 else np.full(6, math.nan))  # not a speed vector: keep the previous command
+            r = _guard_kernel(np.ascontiguousarray(x), self._omega_sent, self._glim, self._jerk)
+        changed = r & 3
+        if r & 1:
             self._count(self.counters, "nonfinite_command")
-            changed = True
-        ol = om.tolist()
-        lo_v, hi_v = min(ol), max(ol)
-        if lo_v < self._om_min or hi_v > self._om_max:
-            om = np.clip(om, self._om_min, self._om_max)
-            changed = True
-        if self.level == "jerk":
-            prev2 = self._omega_sent * self._omega_sent
-            w2 = om * om
-            dl = (w2 - prev2).tolist()
-            tol = self.cfg.rate_tol
-            if min(dl) < self._rate_lo - tol or max(dl) > self._rate_hi + tol:
-                dw = w2 - prev2
-                w2 = np.clip(prev2 + np.clip(dw, self._rate_lo, self._rate_hi),
-                             self._w2_min, self._w2_max)
-                om = np.sqrt(w2)
-                changed = True
+        if changed:
+            om = self._omega_sent.copy()
         if changed or cmd.info.status == "safe_hover":
             mem = self.controller.mem  # keep the controller's memory equal to what was sent
             mem.omega_cmd = om.copy()
@@ -688,10 +901,7 @@ class SafetySupervisor:
         if changed:
             flags |= _OUTPUT_CLAMPED
             self._count(self.counters, "output_clamped")
-        if changed:
-            ol = om.tolist()
-            lo_v, hi_v = min(ol), max(ol)
-        sat = cmd.saturated or hi_v >= self._om_max * (1 - 1e-4) or lo_v <= self._om_min * (1 + 1e-4)
+        sat = cmd.saturated or bool(r & 4)
         if sat:
             self._count(self.counters, "saturated")
             self._sat_clean = 0
@@ -701,7 +911,6 @@ class SafetySupervisor:
             if (self._persist & _MOTOR_SATURATED
                     and self._sat_clean < self.cfg.saturation_clear_periods):
                 flags |= _MOTOR_SATURATED
-        self._omega_sent = om
         if changed or sat != cmd.saturated:
             cmd = replace(cmd, omega_rad_s=om, saturated=sat)
         return cmd, flags
@@ -736,12 +945,3 @@ def _gyro_from_quats(q0: Array, q1: Array, dt: float) -> Array:
     z = aw * bz - ax * by + ay * bx - az * bw
     s = 2.0 / dt if w >= 0 else -2.0 / dt
     return np.array([x * s, y * s, z * s])
-
-
-def _rotate(q: Array, v: Array) -> Array:
-    """R(q) v for a unit quaternion (w, x, y, z), on floats."""
-    w, x, y, z = q.tolist()
-    vx, vy, vz = v.tolist()
-    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-    return np.array([vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz,
-                     vz + w * tz + x * ty - y * tx])
