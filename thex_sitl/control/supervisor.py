@@ -185,41 +185,47 @@ class SupervisorConfig:
 
 
 # -- compiled per-period checks ------------------------------------------------------------------
-# One kernel validates every channel group, ages the groups and checks the measured tip against
-# the wall, returning one packed int (0 on the nominal path); a second one guards the output.
-# Explicit signatures: C-contiguous writable arrays match exactly (the fast dispatch); read-only
-# or strided float64 arrays convert to the second signature; anything else raises TypeError and
-# the caller converts it first. Arithmetic is the plain float code it replaced (no fastmath).
+# One kernel validates every channel group, ages the groups and checks the measured and the
+# reference tip against the wall, returning one packed int (0 on the nominal path); a second one
+# guards the output. Limits and state live in one float64 buffer (see _B_*): few arguments, cheap
+# dispatch. Explicit signatures: C-contiguous writable arrays match exactly (the fast dispatch);
+# read-only or strided float64 arrays convert to the second signature; anything else raises
+# TypeError and the caller converts it first. Arithmetic is the float code it replaced, in the same
+# order (no fastmath), so results are bit-identical.
 
 # Reason codes per group (index = code), as counted in ``rejected``.
 _POSE_REASONS = ("", "malformed", "nonfinite", "p_out_of_range", "v_out_of_range", "q_norm")
 _IMU_REASONS = ("", "malformed", "nonfinite", "gyro_out_of_range", "accel_out_of_range")
 _ESC_REASONS = ("", "malformed", "nonfinite", "out_of_range")
 _FT_REASONS = ("", "malformed", "nonfinite", "out_of_range", "saturated")
-# Packed result of _period_kernel: reasons in bits 0-15 (4 per group, in GROUPS order with esc
-# and ft swapped: pose, imu, esc, ft), then single bits, tier changes, tiers, tier flags.
+# Packed code of _period_kernel: reasons in bits 0-15 (4 bits each: pose, imu, esc, ft), then:
 _R_WDOT_INVALID = 1 << 16
 _R_RENORM = 1 << 17  # accepted quaternion not unit within 1e-12: renormalise
 _R_OVERRUN = 1 << 18  # measured tip more than overrun_m past the wall plane
-_R_TIER_CHANGED = 20  # + group index
-_R_TIERS = 24  # 2 bits per group index
+_R_GUARD = 1 << 19  # the task reference's tip more than wall_guard_m past the wall plane
+_R_TIER_CHANGED = 20  # + group index (GROUPS order)
+_R_TIERS = 24  # + 2 x group index, 2 bits each
 _R_FLAGS = 32  # the tier FaultFlag bits (0-9)
-_GATE = {"pose": 1, "imu": 2, "ft": 4, "esc": 8}  # bit per group index (GROUPS order)
+_GATE = {"pose": 1, "imu": 2, "ft": 4, "esc": 8}  # bit per group index; 16: a wdot sample came
 
-# _lim layout (float64): limits and constants of the period kernel.
-(_L_PP, _L_VV, _L_QTOL, _L_GG, _L_AA, _L_ESC_HI, _L_FT_OUT, _L_FT_SAT, _L_DT, _L_HOLD, _L_SAFE,
- _L_OVERRUN, _L_PEE, _L_WALL_P, _L_WALL_N, _L_HAS_WALL, _L_N) = (
-    0, 1, 2, 3, 4, 5, 6, 12, 18, 19, 20, 21, 22, 25, 28, 31, 32)
-# _fst layout (float64): 0 supervisor clock, 1-4 t of the last good sample per group (NaN: none),
-# 5 the accepted quaternion's norm.
-_F_CLOCK, _F_T_GOOD, _F_QNORM = 0, 1, 5
-# _ist layout (int64): ages 0-3, tiers 4-7, consecutive ok periods 8-11 (GROUPS order).
-_I_AGE, _I_TIER, _I_OK_RUN = 0, 4, 8
-# _glim layout (float64): output guard constants.
-(_G_OM_MIN, _G_OM_MAX, _G_W2_MIN, _G_W2_MAX, _G_RATE_LO, _G_RATE_HI, _G_RATE_LO_TOL,
- _G_RATE_HI_TOL, _G_SAT_HI, _G_SAT_LO, _G_N) = range(11)
+# The buffer: constants first (written once), then the state.
+_B_PP, _B_VV, _B_QTOL, _B_GG, _B_AA, _B_ESC_HI = 0, 1, 2, 3, 4, 5  # squared norms, limits
+_B_FT_OUT, _B_FT_SAT = 6, 12  # per FT axis: out of range above, saturated at or above
+_B_DT, _B_HOLD, _B_SAFE, _B_OVERRUN, _B_GUARD = 18, 19, 20, 21, 22
+_B_PEE, _B_WALL_P, _B_WALL_N, _B_HAS_WALL = 23, 26, 29, 32  # the wall's plane, when known
+(_B_OM_MIN, _B_OM_MAX, _B_W2_MIN, _B_W2_MAX, _B_RATE_LO, _B_RATE_HI, _B_RATE_LO_TOL,
+ _B_RATE_HI_TOL, _B_SAT_HI, _B_SAT_LO, _B_JERK) = range(33, 44)  # output guard
+_B_STATE = 44
+_B_CLOCK = 44  # this period's supervisor clock, s
+_B_T_GOOD = 45  # + group: clock of its last good sample (NaN: none yet)
+_B_QNORM = 49  # norm of the accepted quaternion
+_B_AGE, _B_TIER, _B_OK_RUN = 50, 54, 58  # + group: periods since good, tier, ok periods in a row
+_B_SENT = 62  # the last command sent, rad/s (6)
+_B_N = 68
 
 _VEC_ANY = types.Array(types.float64, 1, "A", readonly=True)
+_MAT_ANY = types.Array(types.float64, 2, "A", readonly=True)
+_BUF = types.float64[::1]
 
 
 @njit(cache=True)
@@ -231,29 +237,40 @@ def _sum_squares(x: Array) -> float:
 
 
 @njit(cache=True)
-def _depth(p: Array, r0: float, r1: float, r2: float, lim: Array) -> float:
+def _depth(p: Array, r0: float, r1: float, r2: float, buf: Array) -> float:
     """Signed penetration of p + r along the wall normal (> 0: inside the wall)."""
-    return ((((p[0] + r0) - lim[_L_WALL_P]) * lim[_L_WALL_N]
-             + ((p[1] + r1) - lim[_L_WALL_P + 1]) * lim[_L_WALL_N + 1])
-            + ((p[2] + r2) - lim[_L_WALL_P + 2]) * lim[_L_WALL_N + 2])
+    return ((((p[0] + r0) - buf[_B_WALL_P]) * buf[_B_WALL_N]
+             + ((p[1] + r1) - buf[_B_WALL_P + 1]) * buf[_B_WALL_N + 1])
+            + ((p[2] + r2) - buf[_B_WALL_P + 2]) * buf[_B_WALL_N + 2])
 
 
 @njit(cache=True)
-def _tip_depth_q(p: Array, q: Array, nq: float, lim: Array) -> float:
+def _tip_depth_q(p: Array, q: Array, nq: float, buf: Array) -> float:
     """Penetration of the tip p + R(q/nq) p_ee (rotation by the unit quaternion (w, x, y, z))."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     if nq != 1.0:
         w, x, y, z = w / nq, x / nq, y / nq, z / nq
-    vx, vy, vz = lim[_L_PEE], lim[_L_PEE + 1], lim[_L_PEE + 2]
+    vx, vy, vz = buf[_B_PEE], buf[_B_PEE + 1], buf[_B_PEE + 2]
     tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
     return _depth(p, vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz,
-                  vz + w * tz + x * ty - y * tx, lim)
+                  vz + w * tz + x * ty - y * tx, buf)
+
+
+@njit(cache=True)
+def _tip_depth_R(p: Array, R: Array, buf: Array) -> float:
+    """Penetration of the tip p + R p_ee."""
+    if p.shape[0] != 3 or R.shape[0] != 3 or R.shape[1] != 3:
+        raise ValueError("reference p_W and R_WB_ref must have shapes (3,) and (3, 3)")
+    e0, e1, e2 = buf[_B_PEE], buf[_B_PEE + 1], buf[_B_PEE + 2]
+    return _depth(p, R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2,
+                  R[1, 0] * e0 + R[1, 1] * e1 + R[1, 2] * e2,
+                  R[2, 0] * e0 + R[2, 1] * e1 + R[2, 2] * e2, buf)
 
 
 @njit(cache=True)
 def _check_groups(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega: Array,
-                  ft: Array, lim: Array, gate: int, fst: Array) -> int:
-    """Reason codes of the gated groups (0 = good), packed 4 bits per group (see _R_*)."""
+                  ft: Array, buf: Array, gate: int) -> int:
+    """Reason codes of the gated groups (0 = good), packed 4 bits per group, and _R_RENORM."""
     code = 0
     if gate & 1:
         r = 0
@@ -262,17 +279,17 @@ def _check_groups(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega
         else:
             pp, vv, qq = _sum_squares(p), _sum_squares(v), _sum_squares(q)
             if not (math.isfinite(pp) and math.isfinite(vv) and math.isfinite(qq)):
-                r = 2
-            elif pp >= lim[_L_PP]:
+                r = 2  # huge values overflow to inf: rejected here too
+            elif pp >= buf[_B_PP]:
                 r = 3
-            elif vv >= lim[_L_VV]:
+            elif vv >= buf[_B_VV]:
                 r = 4
             else:
                 nq = math.sqrt(qq)
-                if abs(nq - 1.0) > lim[_L_QTOL]:
+                if abs(nq - 1.0) > buf[_B_QTOL]:
                     r = 5
                 else:
-                    fst[_F_QNORM] = nq
+                    buf[_B_QNORM] = nq
                     if abs(nq - 1.0) >= 1e-12:
                         code |= _R_RENORM
         code |= r
@@ -284,9 +301,9 @@ def _check_groups(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega
             gg, aa = _sum_squares(gyro), _sum_squares(accel)
             if not (math.isfinite(gg) and math.isfinite(aa)):
                 r = 2
-            elif gg >= lim[_L_GG]:
+            elif gg >= buf[_B_GG]:
                 r = 3
-            elif aa >= lim[_L_AA]:
+            elif aa >= buf[_B_AA]:
                 r = 4
         code |= r << 4
     if gate & 8:
@@ -301,7 +318,7 @@ def _check_groups(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega
                     r = 2
                     break
                 lo, hi = min(lo, x), max(hi, x)
-            if r == 0 and (lo < 0.0 or hi > lim[_L_ESC_HI]):
+            if r == 0 and (lo < 0.0 or hi > buf[_B_ESC_HI]):
                 r = 3
         code |= r << 8
     if gate & 4:
@@ -315,87 +332,78 @@ def _check_groups(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega
                     r = 2
                     break
                 ax = abs(x)
-                if ax > lim[_L_FT_OUT + i]:
+                if ax > buf[_B_FT_OUT + i]:
                     r = 3
                     break
-                if ax >= lim[_L_FT_SAT + i]:
+                if ax >= buf[_B_FT_SAT + i]:
                     r = 4  # saturated, unless a later axis is worse
         code |= r << 12
     return code
 
 
-def _period_signatures() -> list[Any]:
-    return [types.int64(*(types.float64[::1],) * 9, types.float64[::1], types.int64[::1],
-                        types.int64),
-            types.int64(*(_VEC_ANY,) * 8, types.float64[::1], types.float64[::1],
-                        types.int64[::1], types.int64)]
-
-
-@njit(_period_signatures(), cache=True)
+@njit([types.int64(*(types.float64[::1],) * 9, types.float64[:, ::1], _BUF, types.int64),
+       types.int64(*(_VEC_ANY,) * 9, _MAT_ANY, _BUF, types.int64)], cache=True)
 def _period_kernel(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega: Array,
-                   ft: Array, wdot: Array, lim: Array, fst: Array, ist: Array, gate: int) -> int:
-    """Validate the gated groups, age all four, check the measured tip against the wall.
+                   ft: Array, wdot: Array, ref_p: Array, ref_R: Array, buf: Array,
+                   gate: int) -> int:
+    """Validate the gated groups, age all four, check the measured and reference tips.
 
-    gate: bit per group index (pose 1, imu 2, ft 4, esc 8) that arrived this period, 16 if a
-    wdot sample came with it. fst[0] is this period's supervisor clock. Returns the packed code
-    (reasons, _R_* bits, tier changes, tiers, tier flags); 0 when everything is nominal.
+    gate: bit per group index that arrived this period (_GATE). buf[_B_CLOCK] is this period's
+    supervisor clock. Returns the packed code (_R_*); 0 when everything is nominal.
     """
-    chk = _check_groups(p, v, q, gyro, accel, omega, ft, lim, gate, fst)
-    code = chk & ~0xFFFF
-    # reasons come back as pose | imu << 4 | esc << 8 | ft << 12; in GROUPS index order:
+    chk = _check_groups(p, v, q, gyro, accel, omega, ft, buf, gate)
+    code = chk
+    # reasons are packed pose, imu, esc, ft; GROUPS order is pose, imu, ft, esc
     reasons = (chk & 0xF, (chk >> 4) & 0xF, (chk >> 12) & 0xF, (chk >> 8) & 0xF)
-    code |= chk & 0xFFFF
-    t_clock = fst[_F_CLOCK]
-    hold, safe = lim[_L_HOLD], lim[_L_SAFE]
+    t_clock = buf[_B_CLOCK]
+    hold, safe = buf[_B_HOLD], buf[_B_SAFE]
     for g in range(4):
-        good = (gate >> g) & 1 and reasons[g] == 0
-        if good:
-            ist[_I_AGE + g] = 0
-            fst[_F_T_GOOD + g] = t_clock
+        if (gate >> g) & 1 and reasons[g] == 0:
+            age = 0.0
+            buf[_B_T_GOOD + g] = t_clock
         else:
             # Periods by the clock, not by steps taken: a loop that falls behind (real time)
-            # must not stretch the tiers.
-            t_good = fst[_F_T_GOOD + g]
-            by_clock = 0 if math.isnan(t_good) else int(np.rint((t_clock - t_good) / lim[_L_DT]))
-            ist[_I_AGE + g] = max(ist[_I_AGE + g] + 1, by_clock)
-        n = ist[_I_AGE + g]
-        tier = 0 if n == 0 else 1 if n <= hold else 2 if n <= safe else 3
-        if tier != ist[_I_TIER + g]:
+            # must not stretch the tiers. (np.rint rounds half to even, like round().)
+            t_good = buf[_B_T_GOOD + g]
+            by_clock = 0.0 if math.isnan(t_good) else np.rint((t_clock - t_good) / buf[_B_DT])
+            age = max(buf[_B_AGE + g] + 1.0, by_clock)
+        buf[_B_AGE + g] = age
+        tier = 0 if age == 0.0 else 1 if age <= hold else 2 if age <= safe else 3
+        if tier != buf[_B_TIER + g]:
             code |= 1 << (_R_TIER_CHANGED + g)
-            ist[_I_TIER + g] = tier
-        ist[_I_OK_RUN + g] = ist[_I_OK_RUN + g] + 1 if tier == 0 else 0
-        code |= tier << (_R_TIERS + 2 * g)
+            buf[_B_TIER + g] = tier
+        buf[_B_OK_RUN + g] = buf[_B_OK_RUN + g] + 1.0 if tier == 0 else 0.0
         if tier > 0:
-            # FaultFlag: 3 bits per group (hold, degraded, safe); esc has the one ESC_STALE bit
+            code |= tier << (_R_TIERS + 2 * g)
+            # FaultFlag: hold, degraded, safe bits per group; esc has the one ESC_STALE bit
             code |= (1 << 9 if g == 3 else 1 << (3 * g + tier - 1)) << _R_FLAGS
-    if ist[_I_TIER + 1] == 0 and gate & 16:
+    if buf[_B_TIER + 1] == 0.0 and gate & 16:
         if wdot.shape[0] != 3 or not math.isfinite(_sum_squares(wdot)):
             code |= _R_WDOT_INVALID
-    if ist[_I_TIER] == 0 and lim[_L_HAS_WALL] != 0.0:
-        d = _tip_depth_q(p, q, fst[_F_QNORM] if code & _R_RENORM else 1.0, lim)
-        if d > lim[_L_OVERRUN]:
-            code |= _R_OVERRUN
+    if buf[_B_HAS_WALL] != 0.0:
+        if buf[_B_TIER] == 0.0:
+            d = _tip_depth_q(p, q, buf[_B_QNORM] if code & _R_RENORM else 1.0, buf)
+            if d > buf[_B_OVERRUN]:
+                code |= _R_OVERRUN
+        if not _tip_depth_R(ref_p, ref_R, buf) <= buf[_B_GUARD]:
+            code |= _R_GUARD
     return code
 
 
-@njit(["float64(float64[::1], float64[:, ::1], float64[::1])",
-       types.float64(_VEC_ANY, types.Array(types.float64, 2, "A", readonly=True),
-                     types.float64[::1])], cache=True)
-def _ref_tip_depth(p: Array, R: Array, lim: Array) -> float:
+@njit([types.float64(types.float64[::1], types.float64[:, ::1], _BUF),
+       types.float64(_VEC_ANY, _MAT_ANY, _BUF)], cache=True)
+def _ref_tip_depth(p: Array, R: Array, buf: Array) -> float:
     """Penetration of the reference tip p + R p_ee."""
-    e0, e1, e2 = lim[_L_PEE], lim[_L_PEE + 1], lim[_L_PEE + 2]
-    return _depth(p, R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2,
-                  R[1, 0] * e0 + R[1, 1] * e1 + R[1, 2] * e2,
-                  R[2, 0] * e0 + R[2, 1] * e1 + R[2, 2] * e2, lim)
+    return _tip_depth_R(p, R, buf)
 
 
-@njit(["int64(float64[::1], float64[::1], float64[::1], boolean)",
-       types.int64(_VEC_ANY, types.float64[::1], types.float64[::1], types.boolean)], cache=True)
-def _guard_kernel(om: Array, sent: Array, glim: Array, jerk: bool) -> int:
-    """Guard a command against the previous one, ``sent``, which is overwritten with the result.
+@njit([types.int64(types.float64[::1], _BUF), types.int64(_VEC_ANY, _BUF)], cache=True)
+def _guard_kernel(om: Array, buf: Array) -> int:
+    """Guard a (6,) command against the last one sent, buf[_B_SENT:], overwritten with the result.
 
-    Returns bit 0: non-finite (previous command kept), bit 1: changed, bit 2: a speed at a bound.
+    Returns bit 0: non-finite (last command kept), bit 1: changed, bit 2: a speed at a bound.
     """
+    sent = buf[_B_SENT:_B_SENT + 6]
     x = np.empty(6)
     s = 0.0
     for i in range(6):
@@ -405,32 +413,32 @@ def _guard_kernel(om: Array, sent: Array, glim: Array, jerk: bool) -> int:
         x[i] = sent[i] if nonfinite else om[i]
     changed = nonfinite
     lo, hi = x.min(), x.max()
-    om_min, om_max = glim[_G_OM_MIN], glim[_G_OM_MAX]
+    om_min, om_max = buf[_B_OM_MIN], buf[_B_OM_MAX]
     if lo < om_min or hi > om_max:
         for i in range(6):
             x[i] = min(max(x[i], om_min), om_max)
         changed = True
-    if jerk:
+    if buf[_B_JERK] != 0.0:
         d = np.empty(6)
         for i in range(6):
             d[i] = x[i] * x[i] - sent[i] * sent[i]
-        if d.min() < glim[_G_RATE_LO_TOL] or d.max() > glim[_G_RATE_HI_TOL]:
+        if d.min() < buf[_B_RATE_LO_TOL] or d.max() > buf[_B_RATE_HI_TOL]:
             for i in range(6):
-                dw = min(max(d[i], glim[_G_RATE_LO]), glim[_G_RATE_HI])
-                w2 = min(max(sent[i] * sent[i] + dw, glim[_G_W2_MIN]), glim[_G_W2_MAX])
-                x[i] = math.sqrt(w2)
+                dw = min(max(d[i], buf[_B_RATE_LO]), buf[_B_RATE_HI])
+                x[i] = math.sqrt(min(max(sent[i] * sent[i] + dw, buf[_B_W2_MIN]), buf[_B_W2_MAX]))
             changed = True
     if changed:
         lo, hi = x.min(), x.max()
     for i in range(6):
         sent[i] = x[i]
-    sat = hi >= glim[_G_SAT_HI] or lo <= glim[_G_SAT_LO]
+    sat = hi >= buf[_B_SAT_HI] or lo <= buf[_B_SAT_LO]
     return int(nonfinite) | int(changed) << 1 | int(sat) << 2
 
 
 _EMPTY = np.zeros(0)
 _NO_FT = np.zeros(6)
 _NO_WDOT = np.zeros(3)
+_NO_R = np.eye(3)
 
 
 def _as_vec(x: object, copy: bool = False) -> Array:
@@ -479,28 +487,26 @@ class SafetySupervisor:
         self._safe_periods = max(cfg.hold_periods + 1, round(cfg.safe_after_s / self.dt_s))
         self._recovery_periods = round(cfg.recovery_s / self.dt_s)
         self._max_jump = float(cfg.max_time_jump_s)
-        self._jerk = self.level == "jerk"
-        lim = np.zeros(_L_N)
-        lim[_L_PP], lim[_L_VV], lim[_L_QTOL] = cfg.p_max_m**2, cfg.v_max_m_s**2, cfg.quat_tol
-        lim[_L_GG], lim[_L_AA] = cfg.gyro_max_rad_s**2, cfg.accel_max_m_s2**2
-        lim[_L_ESC_HI] = cfg.esc_factor * self._om_max
+        self._qp_keys: dict[str, str] = {}  # status -> "qp:" + status
+        b = self._buf = np.zeros(_B_N)
+        b[_B_PP], b[_B_VV], b[_B_QTOL] = cfg.p_max_m**2, cfg.v_max_m_s**2, cfg.quat_tol
+        b[_B_GG], b[_B_AA] = cfg.gyro_max_rad_s**2, cfg.accel_max_m_s2**2
+        b[_B_ESC_HI] = cfg.esc_factor * self._om_max
         ft_range = [float(p.ft_force_range_N)] * 3 + [float(p.ft_torque_range_N_m)] * 3
         sat = 1.0 - cfg.ft_saturation_rel
         for i, r in enumerate(ft_range):
-            lim[_L_FT_OUT + i], lim[_L_FT_SAT + i] = r * (1.0 + 1e-9), r * sat
-        lim[_L_DT], lim[_L_HOLD], lim[_L_SAFE] = self.dt_s, cfg.hold_periods, self._safe_periods
-        lim[_L_OVERRUN] = cfg.overrun_m
-        lim[_L_PEE:_L_PEE + 3] = self._p_ee
-        self._lim = lim
-        self._wall: Any = None  # the wall whose plane is in _lim
-        glim = np.zeros(_G_N)
-        glim[_G_OM_MIN], glim[_G_OM_MAX] = self._om_min, self._om_max
-        glim[_G_W2_MIN], glim[_G_W2_MAX] = self._w2_min, self._w2_max
-        glim[_G_RATE_LO], glim[_G_RATE_HI] = self._rate_lo, self._rate_hi
-        glim[_G_RATE_LO_TOL] = self._rate_lo - cfg.rate_tol
-        glim[_G_RATE_HI_TOL] = self._rate_hi + cfg.rate_tol
-        glim[_G_SAT_HI], glim[_G_SAT_LO] = self._om_max * (1 - 1e-4), self._om_min * (1 + 1e-4)
-        self._glim = glim
+            b[_B_FT_OUT + i], b[_B_FT_SAT + i] = r * (1.0 + 1e-9), r * sat
+        b[_B_DT], b[_B_HOLD], b[_B_SAFE] = self.dt_s, cfg.hold_periods, self._safe_periods
+        b[_B_OVERRUN], b[_B_GUARD] = cfg.overrun_m, cfg.wall_guard_m
+        b[_B_PEE:_B_PEE + 3] = self._p_ee
+        b[_B_OM_MIN], b[_B_OM_MAX] = self._om_min, self._om_max
+        b[_B_W2_MIN], b[_B_W2_MAX] = self._w2_min, self._w2_max
+        b[_B_RATE_LO], b[_B_RATE_HI] = self._rate_lo, self._rate_hi
+        b[_B_RATE_LO_TOL], b[_B_RATE_HI_TOL] = self._rate_lo - cfg.rate_tol, self._rate_hi + cfg.rate_tol
+        b[_B_SAT_HI], b[_B_SAT_LO] = self._om_max * (1 - 1e-4), self._om_min * (1 + 1e-4)
+        b[_B_JERK] = 1.0 if self.level == "jerk" else 0.0
+        self._omega_sent = b[_B_SENT:_B_SENT + 6]  # a view: the output guard updates it in place
+        self._wall: Any = None  # the wall whose plane is in the buffer
         self._init_state()
 
     # -- delegation ------------------------------------------------------------------------
@@ -516,8 +522,8 @@ class SafetySupervisor:
 
     @property
     def tiers(self) -> dict[str, str]:
-        """Current tier of each group."""
-        return {g: TIERS[int(self._ist[_I_TIER + i])] for i, g in enumerate(GROUPS)}
+        """The current tier of each group."""
+        return {g: TIERS[int(self._buf[_B_TIER + i])] for i, g in enumerate(GROUPS)}
 
     @property
     def in_contact(self) -> bool:
@@ -540,8 +546,10 @@ class SafetySupervisor:
         self._t_jump: float | None = None
         self._first = True
         self._jump_count = 0
-        self._fst = np.full(6, math.nan)  # see _F_*
-        self._ist = np.zeros(12, dtype=np.int64)  # see _I_*
+        b = self._buf
+        b[_B_STATE:] = 0.0
+        b[_B_T_GOOD:_B_T_GOOD + 4] = math.nan
+        b[_B_QNORM] = 1.0
         self._p = np.zeros(3)
         self._v = np.zeros(3)
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
@@ -549,7 +557,6 @@ class SafetySupervisor:
         self._gyro = np.zeros(3)
         self._accel = np.zeros(3)
         self._ft: Array | None = None
-        self._omega_sent = np.zeros(6)  # the last command sent, updated in place by the guard
         self._override: _Override | None = None
         self._out_of_contact_since: float | None = None  # supervisor clock, s
         self._blend: Array | None = None
@@ -560,9 +567,10 @@ class SafetySupervisor:
     def reset(self, meas: Measurement) -> None:
         """Reset the supervisor and the controller from a measurement that must be valid."""
         self._init_state()
-        p, v, q, g, a, om = (_as_vec(x, copy=True) for x in (meas.p_W, meas.v_W, meas.q_WB, meas.gyro_B,
-                                                   meas.accel_B, meas.omega_rad_s))
-        code = _check_groups(p, v, q, g, a, om, _NO_FT, self._lim, 1 | 2 | 8, self._fst)
+        p, v, q, g, a, om = (_as_vec(x, copy=True) for x in (meas.p_W, meas.v_W, meas.q_WB,
+                                                              meas.gyro_B, meas.accel_B,
+                                                              meas.omega_rad_s))
+        code = _check_groups(p, v, q, g, a, om, _NO_FT, self._buf, 1 | 2 | 8)
         reasons = [r for r in (_POSE_REASONS[code & 0xF], _IMU_REASONS[(code >> 4) & 0xF],
                                _ESC_REASONS[(code >> 8) & 0xF]) if r]
         if not reasons and code & _R_RENORM:
@@ -571,7 +579,7 @@ class SafetySupervisor:
             raise ValueError(f"cannot initialise from an invalid measurement: {reasons}")
         self._t_last = self._t_clock = float(meas.t_s)
         self.controller.reset(meas)
-        self._omega_sent = np.array(self.controller.mem.omega_cmd, dtype=float)
+        self._omega_sent[:] = np.asarray(self.controller.mem.omega_cmd, dtype=float)
 
     # -- records ---------------------------------------------------------------------------
     def _count(self, table: dict[str, int], key: str) -> None:
@@ -613,27 +621,33 @@ class SafetySupervisor:
         self._t_jump = None
         return None
 
-    def _name_rejections(self, code: int) -> None:
+    def _set_wall(self, wall: Any) -> None:
+        b = self._buf
+        if wall is None:
+            b[_B_HAS_WALL] = 0.0
+        else:
+            b[_B_WALL_P:_B_WALL_P + 3] = np.asarray(wall.point_W, dtype=float)
+            b[_B_WALL_N:_B_WALL_N + 3] = np.asarray(wall.normal_W, dtype=float)
+            b[_B_HAS_WALL] = 1.0
+        self._wall = wall
+
+    def _record_code(self, code: int) -> None:
+        """Counters, rejections and tier events of a non-zero period code."""
+        if code & _R_RENORM:
+            self._count(self.counters, "quat_renormalised")
         for shift, group, names in ((0, "pose", _POSE_REASONS), (4, "imu", _IMU_REASONS),
                                     (8, "esc", _ESC_REASONS), (12, "ft", _FT_REASONS)):
             r = (code >> shift) & 0xF
             if r:
                 self._reject(f"{group}:{names[r]}")
-
-    def _set_wall(self, wall: Any) -> None:
-        lim = self._lim
-        if wall is None:
-            lim[_L_HAS_WALL] = 0.0
-        else:
-            lim[_L_WALL_P:_L_WALL_P + 3] = np.asarray(wall.point_W, dtype=float)
-            lim[_L_WALL_N:_L_WALL_N + 3] = np.asarray(wall.normal_W, dtype=float)
-            lim[_L_HAS_WALL] = 1.0
-        self._wall = wall
+        for i, g in enumerate(GROUPS):
+            if code >> (_R_TIER_CHANGED + i) & 1:
+                self._event(g, TIERS[code >> (_R_TIERS + 2 * i) & 3])
 
     # -- the period ------------------------------------------------------------------------
     def step(self, meas: Measurement, ref: Reference, missing: Collection[str] = ()) -> Command:
         """One supervised control period (see the module docstring)."""
-        cfg, dt, ctrl = self.cfg, self.dt_s, self.controller
+        cfg, dt, ctrl, buf = self.cfg, self.dt_s, self.controller, self._buf
         flags = 0
         try:
             t_in = float(meas.t_s)
@@ -653,12 +667,14 @@ class SafetySupervisor:
             self._reject("sample:" + t_reason)
             flags |= _SAMPLE_REJECTED
 
-        # Validate the groups that arrived (a group missing, rejected or in a rejected sample
-        # ages), age all four, and check the measured tip against the wall: one kernel call.
+        # One kernel call: validate the groups that arrived (a group missing, rejected or in a
+        # rejected sample ages), age all four, check the measured and reference tips.
         ft_in, wdot_in = meas.ft_S, meas.wdot_B
         gate = 0
         if t_reason is None:
-            gate = 1 | 2 | 8 | (4 if ft_in is not None else 0) | (16 if wdot_in is not None else 0)
+            gate = 11 if ft_in is None else 15  # pose | imu | esc (| ft)
+            if wdot_in is not None:
+                gate |= 16
             if missing:
                 for g in GROUPS:
                     if g in missing:
@@ -666,8 +682,7 @@ class SafetySupervisor:
         wall = ctrl.model.wall
         if wall is not self._wall:
             self._set_wall(wall)
-        fst = self._fst
-        fst[_F_CLOCK] = self._t_clock
+        buf[_B_CLOCK] = self._t_clock
         p, v, q, gyro, accel, omega = (meas.p_W, meas.v_W, meas.q_WB, meas.gyro_B, meas.accel_B,
                                        meas.omega_rad_s)
         ft = _NO_FT if ft_in is None else ft_in
@@ -675,24 +690,19 @@ class SafetySupervisor:
         try:
             code = _period_kernel(p, v, q, gyro, accel, omega, ft,
                                   _NO_WDOT if wdot_in is None else wdot_in,
-                                  self._lim, fst, self._ist, gate)
+                                  ref.p_W, ref.R_WB_ref, buf, gate)
         except TypeError:  # not float64 vectors: convert (an empty array = malformed)
             p, v, q, gyro, accel, omega = (_as_vec(x) for x in (p, v, q, gyro, accel, omega))
             ft = _NO_FT if ft_in is None else _as_vec(ft_in)
             code = _period_kernel(p, v, q, gyro, accel, omega, ft,
                                   _NO_WDOT if wdot_in is None else _as_vec(wdot_in),
-                                  self._lim, fst, self._ist, gate)
+                                  _as_vec(ref.p_W),
+                                  np.ascontiguousarray(ref.R_WB_ref, dtype=float), buf, gate)
             converted = True
         if code:
-            if code & _R_RENORM:
-                self._count(self.counters, "quat_renormalised")
+            self._record_code(code)
             if code & 0xFFFF:
-                self._name_rejections(code)
                 flags |= _CHANNEL_REJECTED
-            if code >> _R_TIER_CHANGED & 0xF:
-                for i, g in enumerate(GROUPS):
-                    if code >> (_R_TIER_CHANGED + i) & 1:
-                        self._event(g, TIERS[code >> (_R_TIERS + 2 * i) & 3])
             flags |= code >> _R_FLAGS
         pose_t = code >> _R_TIERS & 3
         imu_t = code >> (_R_TIERS + 2) & 3
@@ -708,7 +718,7 @@ class SafetySupervisor:
             self._accel = (self._G_f @ (self._omega_sent * self._omega_sent)) / self._mass
         if pose_good:
             if code & _R_RENORM:
-                q = q / float(fst[_F_QNORM])
+                q = q / float(buf[_B_QNORM])
             if imu_t >= 2 and self._q_prev_good is not None:
                 self._gyro = _gyro_from_quats(self._q_prev_good, q, dt)
             self._p, self._v, self._q = p, v, q
@@ -719,17 +729,22 @@ class SafetySupervisor:
                 self._v = self._v + (quat_to_rot(self._q) @ self._accel + G_W) * dt
             self._p = self._p + self._v * dt
             self._q = _integrate_quat(self._q, self._gyro, dt)
-        if ft_t == 0:
+        if code or converted:
+            if ft_t == 0:
+                self._ft = ft
+            ft_c = self._ft if ft_t <= 1 else None
+            wdot = wdot_in if imu_t == 0 else None
+            if code & _R_WDOT_INVALID:
+                self._reject("imu:wdot_invalid")
+                wdot = None
+            esc_good = not code >> (_R_TIERS + 6) & 3
+            nominal = (pose_good and imu_t == 0 and esc_good
+                       and not code & (_R_WDOT_INVALID | _R_RENORM)
+                       and (ft_t == 0 or (ft_in is None and ft_c is None and "ft" not in missing)))
+        else:
             self._ft = ft
-        ft_c = self._ft if ft_t <= 1 else None
-        wdot = wdot_in if imu_t == 0 else None
-        if code & _R_WDOT_INVALID:
-            self._reject("imu:wdot_invalid")
-            wdot = None
-        esc_good = not code >> (_R_TIERS + 6) & 3
-        if (not code or (pose_good and imu_t == 0 and esc_good and not code & (_R_WDOT_INVALID | _R_RENORM)
-                         and (ft_t == 0 or (ft_in is None and ft_c is None and "ft" not in missing)))) \
-                and not converted:
+            nominal = True
+        if nominal and not converted:
             meas_c = meas  # the nominal path: the controller sees exactly what arrived
         else:
             meas_c = Measurement(self._t_clock, self._p, self._v, self._q, self._gyro, self._accel,
@@ -748,10 +763,9 @@ class SafetySupervisor:
                 self._start_retreat(why, ref, wall.normal_W)
             ov = self._override
             if ov is not None and why is None:
-                ok_run = self._ist
-                if ov.reason == "ft_lost" and ok_run[_I_OK_RUN + 2] >= self._recovery_periods:
+                if ov.reason == "ft_lost" and buf[_B_OK_RUN + 2] >= self._recovery_periods:
                     self._release(ref)
-                elif ov.reason == "imu_lost" and ok_run[_I_OK_RUN + 1] >= self._recovery_periods:
+                elif ov.reason == "imu_lost" and buf[_B_OK_RUN + 1] >= self._recovery_periods:
                     self._release(ref)
                 elif ov.reason in ("contact_lost", "wall_overrun") and not ref.contact:
                     self._release(ref)
@@ -764,7 +778,7 @@ class SafetySupervisor:
         elif self._blend is not None:
             ref_c = self._blend_ref(ref)
             flags |= _BLEND
-        if wall is not None:
+        if wall is not None and (code & _R_GUARD or ref_c is not ref):
             ref_c, clamped = self._wall_guard(ref_c, wall)
             if clamped:
                 flags |= _WALL_GUARD
@@ -784,12 +798,17 @@ class SafetySupervisor:
                 ref_c = self._blend_ref(ref)
             cmd = ctrl.step(meas_c, ref_c)
             info = cmd.info
-            self._count(self.counters, "qp:" + info.status)
+            status = info.status
+            key = self._qp_keys.get(status)
+            if key is None:
+                key = self._qp_keys[status] = "qp:" + status
+            counters = self.counters
+            counters[key] = counters.get(key, 0) + 1
             if not info.ok:
                 flags |= _QP_FALLBACK
             if info.solve_time_us + info.build_time_us > cfg.qp_budget_us:
                 flags |= _QP_OVER_BUDGET
-                self._count(self.counters, "qp_over_budget")
+                self._count(counters, "qp_over_budget")
             wants = (wall is not None and ref_c.contact and ft_t == 0
                      and float(ref.wrench_C[0]) >= ctrl.model.contact_on_N)
             if not wants or ctrl.in_contact:
@@ -801,10 +820,52 @@ class SafetySupervisor:
                     and self._override is None):
                 self._out_of_contact_since = None
                 self._start_retreat("contact_lost", ref, wall.normal_W)
-        cmd, out_flags = self._guard_output(cmd)
-        flags |= out_flags
-        self._finish_flags(flags)
+
+        # Output guard (see the module docstring, 6.) and the period's flags.
+        om = cmd.omega_rad_s
+        try:
+            r = _guard_kernel(om, buf)
+        except TypeError:  # not a float64 vector
+            x = (np.asarray(om, dtype=float) if isinstance(om, np.ndarray) and om.shape == (6,)
+                 else np.full(6, math.nan))  # not a speed vector: keep the last command
+            r = _guard_kernel(np.ascontiguousarray(x), buf)
+        sat = cmd.saturated or r & 4 != 0
+        if r & 3:  # changed: send (and keep the controller's memory equal to) the guarded command
+            if r & 1:
+                self._count(self.counters, "nonfinite_command")
+            om = self._omega_sent.copy()
+            self._sync_memory(om)
+            flags |= _OUTPUT_CLAMPED
+            self._count(self.counters, "output_clamped")
+            cmd = replace(cmd, omega_rad_s=om, saturated=sat)
+        else:
+            if cmd.info.status == "safe_hover":
+                self._sync_memory(om)
+            if sat != cmd.saturated:
+                cmd = replace(cmd, saturated=sat)
+        if sat:
+            self._count(self.counters, "saturated")
+            self._sat_clean = 0
+            flags |= _MOTOR_SATURATED
+        else:
+            self._sat_clean += 1
+            if (self._persist & _MOTOR_SATURATED
+                    and self._sat_clean < cfg.saturation_clear_periods):
+                flags |= _MOTOR_SATURATED
+        changed = flags ^ self._persist
+        if changed:
+            for f, name in _EVENT_FLAGS:
+                if changed & f:
+                    self._event(name, "set" if flags & f else "cleared")
+            self._persist = flags
+        self._flags = flags
+        self.flag_log.append(flags)
         return cmd
+
+    def _sync_memory(self, om: Array) -> None:
+        mem = self.controller.mem
+        mem.omega_cmd = om.copy()
+        mem.omega2 = om * om
 
     # -- overrides -------------------------------------------------------------------------
     def _start_retreat(self, reason: str, ref: Reference, n_W: Array) -> None:
@@ -851,10 +912,10 @@ class SafetySupervisor:
 
     def _wall_guard(self, ref: Reference, wall: Any) -> tuple[Reference, bool]:
         try:
-            d = _ref_tip_depth(ref.p_W, ref.R_WB_ref, self._lim)
+            d = _ref_tip_depth(ref.p_W, ref.R_WB_ref, self._buf)
         except TypeError:
             d = _ref_tip_depth(_as_vec(ref.p_W), np.ascontiguousarray(ref.R_WB_ref, dtype=float),
-                               self._lim)
+                               self._buf)
         if d <= self.cfg.wall_guard_m:
             return ref, False
         n = wall.normal_W
@@ -877,53 +938,6 @@ class SafetySupervisor:
         self._count(self.counters, "safe_hover")
         return Command(self._t_clock, om, self.level, SolveInfo("safe_hover", 0, 0.0, 0.0),
                        False, False)
-
-    def _guard_output(self, cmd: Command) -> tuple[Command, int]:
-        """Finite, within [ω_min, ω_max] and (jerk level) the rotor-rate limits of the last
-        command; the controller's memory follows when the guard changed anything."""
-        flags = 0
-        om = cmd.omega_rad_s
-        try:
-            r = _guard_kernel(om, self._omega_sent, self._glim, self._jerk)
-        except TypeError:
-            x = (np.asarray(om, dtype=float) if isinstance(om, np.ndarray) and om.shape == (6,)
-                 else np.full(6, math.nan))  # not a speed vector: keep the previous command
-            r = _guard_kernel(np.ascontiguousarray(x), self._omega_sent, self._glim, self._jerk)
-        changed = r & 3
-        if r & 1:
-            self._count(self.counters, "nonfinite_command")
-        if changed:
-            om = self._omega_sent.copy()
-        if changed or cmd.info.status == "safe_hover":
-            mem = self.controller.mem  # keep the controller's memory equal to what was sent
-            mem.omega_cmd = om.copy()
-            mem.omega2 = om * om
-        if changed:
-            flags |= _OUTPUT_CLAMPED
-            self._count(self.counters, "output_clamped")
-        sat = cmd.saturated or bool(r & 4)
-        if sat:
-            self._count(self.counters, "saturated")
-            self._sat_clean = 0
-            flags |= _MOTOR_SATURATED
-        else:
-            self._sat_clean += 1
-            if (self._persist & _MOTOR_SATURATED
-                    and self._sat_clean < self.cfg.saturation_clear_periods):
-                flags |= _MOTOR_SATURATED
-        if changed or sat != cmd.saturated:
-            cmd = replace(cmd, omega_rad_s=om, saturated=sat)
-        return cmd, flags
-
-    def _finish_flags(self, flags: int) -> None:
-        changed = (flags ^ self._persist)
-        if changed:
-            for f, name in _EVENT_FLAGS:
-                if changed & f:
-                    self._event(name, "set" if flags & f else "cleared")
-        self._persist = flags
-        self._flags = flags
-        self.flag_log.append(flags)
 
 
 def _integrate_quat(q: Array, w: Array, dt: float) -> Array:
