@@ -644,6 +644,53 @@ class SafetySupervisor:
             if code >> (_R_TIER_CHANGED + i) & 1:
                 self._event(g, TIERS[code >> (_R_TIERS + 2 * i) & 3])
 
+    def _measurement(self, meas: Measurement, code: int, converted: bool,
+                     missing: Collection[str], p: Array, v: Array, q: Array, gyro: Array,
+                     accel: Array, omega: Array, ft: Array) -> tuple[Measurement, int, int, int]:
+        """Records of the period code; the controller's measurement from good, held or
+        predicted values, and the pose (3 = safe when IMU is also lost), IMU and FT tiers."""
+        dt = self.dt_s
+        if code:
+            self._record_code(code)
+        pose_t = code >> _R_TIERS & 3
+        imu_t = code >> (_R_TIERS + 2) & 3
+        ft_t = code >> (_R_TIERS + 4) & 3
+        pose_good = pose_t == 0
+        if pose_t >= 2 and imu_t >= 2:
+            pose_t = 3
+        if imu_t == 0:
+            self._gyro, self._accel = gyro, accel
+        elif imu_t >= 2:
+            self._accel = (self._G_f @ (self._omega_sent * self._omega_sent)) / self._mass
+        if pose_good:
+            if code & _R_RENORM:
+                q = q / float(self._buf[_B_QNORM])
+            if imu_t >= 2 and self._q_prev_good is not None:
+                self._gyro = _gyro_from_quats(self._q_prev_good, q, dt)
+            self._p, self._v, self._q = p, v, q
+            self._q_prev_good = q
+        else:
+            self._q_prev_good = None
+            if pose_t >= 2 and imu_t <= 1:  # dead reckoning on the IMU
+                self._v = self._v + (quat_to_rot(self._q) @ self._accel + G_W) * dt
+            self._p = self._p + self._v * dt
+            self._q = _integrate_quat(self._q, self._gyro, dt)
+        if ft_t == 0:
+            self._ft = ft
+        ft_c = self._ft if ft_t <= 1 else None
+        wdot = meas.wdot_B if imu_t == 0 else None
+        if code & _R_WDOT_INVALID:
+            self._reject("imu:wdot_invalid")
+            wdot = None
+        esc_good = not code >> (_R_TIERS + 6) & 3
+        if (pose_good and imu_t == 0 and esc_good and not converted
+                and not code & (_R_WDOT_INVALID | _R_RENORM)
+                and (ft_t == 0 or (meas.ft_S is None and ft_c is None and "ft" not in missing))):
+            return meas, pose_t, imu_t, ft_t
+        return (Measurement(self._t_clock, self._p, self._v, self._q, self._gyro, self._accel,
+                            omega if esc_good else self._omega_sent.copy(), ft_c, wdot),
+                pose_t, imu_t, ft_t)
+
     # -- the period ------------------------------------------------------------------------
     def step(self, meas: Measurement, ref: Reference, missing: Collection[str] = ()) -> Command:
         """One supervised control period (see the module docstring)."""
@@ -699,66 +746,32 @@ class SafetySupervisor:
                                   _as_vec(ref.p_W),
                                   np.ascontiguousarray(ref.R_WB_ref, dtype=float), buf, gate)
             converted = True
-        if code:
-            self._record_code(code)
+        if not code and not converted:
+            # The nominal path: every group good and ok, nothing to predict or override; the
+            # controller sees exactly what arrived.
+            pose_t = imu_t = ft_t = 0
+            self._gyro, self._accel = gyro, accel
+            self._p, self._v, self._q = p, v, q
+            self._q_prev_good = q
+            self._ft = ft
+            meas_c = meas
+        else:
+            meas_c, pose_t, imu_t, ft_t = self._measurement(meas, code, converted, missing, p, v,
+                                                            q, gyro, accel, omega, ft)
             if code & 0xFFFF:
                 flags |= _CHANNEL_REJECTED
             flags |= code >> _R_FLAGS
-        pose_t = code >> _R_TIERS & 3
-        imu_t = code >> (_R_TIERS + 2) & 3
-        ft_t = code >> (_R_TIERS + 4) & 3
-        pose_good = pose_t == 0
-        if pose_t >= 2 and imu_t >= 2:
-            pose_t = 3
-
-        # Build the controller's measurement from good, held or predicted values.
-        if imu_t == 0:
-            self._gyro, self._accel = gyro, accel
-        elif imu_t >= 2:
-            self._accel = (self._G_f @ (self._omega_sent * self._omega_sent)) / self._mass
-        if pose_good:
-            if code & _R_RENORM:
-                q = q / float(buf[_B_QNORM])
-            if imu_t >= 2 and self._q_prev_good is not None:
-                self._gyro = _gyro_from_quats(self._q_prev_good, q, dt)
-            self._p, self._v, self._q = p, v, q
-            self._q_prev_good = q
-        else:
-            self._q_prev_good = None
-            if pose_t >= 2 and imu_t <= 1:  # dead reckoning on the IMU
-                self._v = self._v + (quat_to_rot(self._q) @ self._accel + G_W) * dt
-            self._p = self._p + self._v * dt
-            self._q = _integrate_quat(self._q, self._gyro, dt)
-        if code or converted:
-            if ft_t == 0:
-                self._ft = ft
-            ft_c = self._ft if ft_t <= 1 else None
-            wdot = wdot_in if imu_t == 0 else None
-            if code & _R_WDOT_INVALID:
-                self._reject("imu:wdot_invalid")
-                wdot = None
-            esc_good = not code >> (_R_TIERS + 6) & 3
-            nominal = (pose_good and imu_t == 0 and esc_good
-                       and not code & (_R_WDOT_INVALID | _R_RENORM)
-                       and (ft_t == 0 or (ft_in is None and ft_c is None and "ft" not in missing)))
-        else:
-            self._ft = ft
-            nominal = True
-        if nominal and not converted:
-            meas_c = meas  # the nominal path: the controller sees exactly what arrived
-        else:
-            meas_c = Measurement(self._t_clock, self._p, self._v, self._q, self._gyro, self._accel,
-                                 omega if esc_good else self._omega_sent.copy(), ft_c, wdot)
 
         # Contact safety: retreat triggers and releases, then blend and wall guard.
         if wall is not None:
             why = None
-            if ft_t >= 2 and (ctrl.in_contact or ref.contact):
-                why = "ft_lost"
-            elif imu_t >= 2 and (ctrl.in_contact or ref.contact):
-                why = "imu_lost"
-            elif code & _R_OVERRUN:
-                why = "wall_overrun"
+            if code:
+                if ft_t >= 2 and (ctrl.in_contact or ref.contact):
+                    why = "ft_lost"
+                elif imu_t >= 2 and (ctrl.in_contact or ref.contact):
+                    why = "imu_lost"
+                elif code & _R_OVERRUN:
+                    why = "wall_overrun"
             if why is not None and self._override is None:
                 self._start_retreat(why, ref, wall.normal_W)
             ov = self._override
@@ -788,6 +801,7 @@ class SafetySupervisor:
         was_contact = ctrl.in_contact
         if pose_t >= 3:
             cmd = self._safe_hover()
+            status = "safe_hover"
             flags |= _SAFE_HOVER
             self._blend = None
             self._pose_safe_seen = True
@@ -839,7 +853,7 @@ class SafetySupervisor:
             self._count(self.counters, "output_clamped")
             cmd = replace(cmd, omega_rad_s=om, saturated=sat)
         else:
-            if cmd.info.status == "safe_hover":
+            if status == "safe_hover":
                 self._sync_memory(om)
             if sat != cmd.saturated:
                 cmd = replace(cmd, saturated=sat)
