@@ -70,7 +70,14 @@ MAVLink controller process) runs the same checks. Per control period (dt = ``cfg
 Records: ``rejected`` (``group:reason`` → count), ``counters`` (statuses, fallbacks, clamps),
 ``fault_flags`` (:class:`FaultFlag` bitfield of the current period), ``events``
 [(t_s, fault, state)] for every flag or tier transition (capped at ``max_events``), and
-``flag_log`` (one int per step).
+``flag_log`` (one int per step); ``tiers`` gives each group's current tier.
+
+Implementation (the loop runs at 1 kHz): steps 2-3, the overrun check of 4 and the wall guard's
+test run in one compiled kernel (:func:`_period_kernel`, numba) that returns a packed code, 0 on
+the nominal path; step 6 is a second kernel (:func:`_guard_kernel`). Limits and state live in one
+float64 buffer. On the nominal path the controller gets the arriving measurement unchanged and no
+array is allocated; a non-zero code takes the Python path that names the reasons, records the
+events and builds the held or predicted measurement.
 """
 
 from __future__ import annotations
@@ -221,7 +228,12 @@ _B_T_GOOD = 45  # + group: clock of its last good sample (NaN: none yet)
 _B_QNORM = 49  # norm of the accepted quaternion
 _B_AGE, _B_TIER, _B_OK_RUN = 50, 54, 58  # + group: periods since good, tier, ok periods in a row
 _B_SENT = 62  # the last command sent, rad/s (6)
-_B_N = 68
+# The state the controller's measurement is built from: copies of the last good values (written
+# by the kernel, so an input array reused by its producer cannot change them), or predictions.
+_B_P, _B_V, _B_Q, _B_GYRO, _B_ACCEL, _B_FT = 68, 71, 74, 78, 81, 84
+_B_Q_PREV = 90  # the good quaternion of the previous period, when _B_Q_PREV_OK
+_B_Q_PREV_OK, _B_POSE_LAST, _B_HAS_FT = 94, 95, 96  # flags (0/1)
+_B_N = 97
 
 _VEC_ANY = types.Array(types.float64, 1, "A", readonly=True)
 _MAT_ANY = types.Array(types.float64, 2, "A", readonly=True)
@@ -377,9 +389,30 @@ def _period_kernel(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omeg
             code |= tier << (_R_TIERS + 2 * g)
             # FaultFlag: hold, degraded, safe bits per group; esc has the one ESC_STALE bit
             code |= (1 << 9 if g == 3 else 1 << (3 * g + tier - 1)) << _R_FLAGS
-    if buf[_B_TIER + 1] == 0.0 and gate & 16:
-        if wdot.shape[0] != 3 or not math.isfinite(_sum_squares(wdot)):
+    if buf[_B_TIER] == 0.0:  # keep copies of the good values (renormalised quaternion)
+        nq = buf[_B_QNORM] if code & _R_RENORM else 1.0
+        ok = buf[_B_POSE_LAST] != 0.0
+        for i in range(4):
+            if ok:
+                buf[_B_Q_PREV + i] = buf[_B_Q + i]
+            buf[_B_Q + i] = q[i] / nq if nq != 1.0 else q[i]
+        for i in range(3):
+            buf[_B_P + i] = p[i]
+            buf[_B_V + i] = v[i]
+        buf[_B_Q_PREV_OK] = 1.0 if ok else 0.0
+        buf[_B_POSE_LAST] = 1.0
+    else:
+        buf[_B_POSE_LAST] = 0.0
+    if buf[_B_TIER + 1] == 0.0:
+        for i in range(3):
+            buf[_B_GYRO + i] = gyro[i]
+            buf[_B_ACCEL + i] = accel[i]
+        if gate & 16 and (wdot.shape[0] != 3 or not math.isfinite(_sum_squares(wdot))):
             code |= _R_WDOT_INVALID
+    if buf[_B_TIER + 2] == 0.0:
+        for i in range(6):
+            buf[_B_FT + i] = ft[i]
+        buf[_B_HAS_FT] = 1.0
     if buf[_B_HAS_WALL] != 0.0:
         if buf[_B_TIER] == 0.0:
             d = _tip_depth_q(p, q, buf[_B_QNORM] if code & _R_RENORM else 1.0, buf)
@@ -506,6 +539,10 @@ class SafetySupervisor:
         b[_B_SAT_HI], b[_B_SAT_LO] = self._om_max * (1 - 1e-4), self._om_min * (1 + 1e-4)
         b[_B_JERK] = 1.0 if self.level == "jerk" else 0.0
         self._omega_sent = b[_B_SENT:_B_SENT + 6]  # a view: the output guard updates it in place
+        # Views of the measurement state (see _B_P): hand out copies only.
+        self._p, self._v, self._q = b[_B_P:_B_P + 3], b[_B_V:_B_V + 3], b[_B_Q:_B_Q + 4]
+        self._gyro, self._accel = b[_B_GYRO:_B_GYRO + 3], b[_B_ACCEL:_B_ACCEL + 3]
+        self._ft_held = b[_B_FT:_B_FT + 6]
         self._wall: Any = None  # the wall whose plane is in the buffer
         self._init_state()
 
@@ -550,13 +587,7 @@ class SafetySupervisor:
         b[_B_STATE:] = 0.0
         b[_B_T_GOOD:_B_T_GOOD + 4] = math.nan
         b[_B_QNORM] = 1.0
-        self._p = np.zeros(3)
-        self._v = np.zeros(3)
-        self._q = np.array([1.0, 0.0, 0.0, 0.0])
-        self._q_prev_good: Array | None = None
-        self._gyro = np.zeros(3)
-        self._accel = np.zeros(3)
-        self._ft: Array | None = None
+        b[_B_Q] = 1.0  # identity attitude until the first good pose
         self._override: _Override | None = None
         self._out_of_contact_since: float | None = None  # supervisor clock, s
         self._blend: Array | None = None
@@ -645,11 +676,10 @@ class SafetySupervisor:
                 self._event(g, TIERS[code >> (_R_TIERS + 2 * i) & 3])
 
     def _measurement(self, meas: Measurement, code: int, converted: bool,
-                     missing: Collection[str], p: Array, v: Array, q: Array, gyro: Array,
-                     accel: Array, omega: Array, ft: Array) -> tuple[Measurement, int, int, int]:
+                     missing: Collection[str], omega: Array) -> tuple[Measurement, int, int, int]:
         """Records of the period code; the controller's measurement from good, held or
         predicted values, and the pose (3 = safe when IMU is also lost), IMU and FT tiers."""
-        dt = self.dt_s
+        dt, buf = self.dt_s, self._buf
         if code:
             self._record_code(code)
         pose_t = code >> _R_TIERS & 3
@@ -658,26 +688,18 @@ class SafetySupervisor:
         pose_good = pose_t == 0
         if pose_t >= 2 and imu_t >= 2:
             pose_t = 3
-        if imu_t == 0:
-            self._gyro, self._accel = gyro, accel
-        elif imu_t >= 2:
-            self._accel = (self._G_f @ (self._omega_sent * self._omega_sent)) / self._mass
+        # Good groups are in the state already (the kernel copied them).
+        if imu_t >= 2:
+            self._accel[:] = (self._G_f @ (self._omega_sent * self._omega_sent)) / self._mass
         if pose_good:
-            if code & _R_RENORM:
-                q = q / float(self._buf[_B_QNORM])
-            if imu_t >= 2 and self._q_prev_good is not None:
-                self._gyro = _gyro_from_quats(self._q_prev_good, q, dt)
-            self._p, self._v, self._q = p, v, q
-            self._q_prev_good = q
+            if imu_t >= 2 and buf[_B_Q_PREV_OK]:
+                self._gyro[:] = _gyro_from_quats(buf[_B_Q_PREV:_B_Q_PREV + 4], self._q, dt)
         else:
-            self._q_prev_good = None
             if pose_t >= 2 and imu_t <= 1:  # dead reckoning on the IMU
-                self._v = self._v + (quat_to_rot(self._q) @ self._accel + G_W) * dt
-            self._p = self._p + self._v * dt
-            self._q = _integrate_quat(self._q, self._gyro, dt)
-        if ft_t == 0:
-            self._ft = ft
-        ft_c = self._ft if ft_t <= 1 else None
+                self._v[:] = self._v + (quat_to_rot(self._q) @ self._accel + G_W) * dt
+            self._p[:] = self._p + self._v * dt
+            self._q[:] = _integrate_quat(self._q, self._gyro, dt)
+        ft_c = self._ft_held.copy() if ft_t <= 1 and buf[_B_HAS_FT] else None
         wdot = meas.wdot_B if imu_t == 0 else None
         if code & _R_WDOT_INVALID:
             self._reject("imu:wdot_invalid")
@@ -687,7 +709,8 @@ class SafetySupervisor:
                 and not code & (_R_WDOT_INVALID | _R_RENORM)
                 and (ft_t == 0 or (meas.ft_S is None and ft_c is None and "ft" not in missing))):
             return meas, pose_t, imu_t, ft_t
-        return (Measurement(self._t_clock, self._p, self._v, self._q, self._gyro, self._accel,
+        return (Measurement(self._t_clock, self._p.copy(), self._v.copy(), self._q.copy(),
+                            self._gyro.copy(), self._accel.copy(),
                             omega if esc_good else self._omega_sent.copy(), ft_c, wdot),
                 pose_t, imu_t, ft_t)
 
@@ -750,14 +773,9 @@ class SafetySupervisor:
             # The nominal path: every group good and ok, nothing to predict or override; the
             # controller sees exactly what arrived.
             pose_t = imu_t = ft_t = 0
-            self._gyro, self._accel = gyro, accel
-            self._p, self._v, self._q = p, v, q
-            self._q_prev_good = q
-            self._ft = ft
             meas_c = meas
         else:
-            meas_c, pose_t, imu_t, ft_t = self._measurement(meas, code, converted, missing, p, v,
-                                                            q, gyro, accel, omega, ft)
+            meas_c, pose_t, imu_t, ft_t = self._measurement(meas, code, converted, missing, omega)
             if code & 0xFFFF:
                 flags |= _CHANNEL_REJECTED
             flags |= code >> _R_FLAGS
