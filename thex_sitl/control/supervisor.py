@@ -666,17 +666,20 @@ class SafetySupervisor:
         """Counters, rejections and tier events of a non-zero period code."""
         if code & _R_RENORM:
             self._count(self.counters, "quat_renormalised")
-        for shift, group, names in ((0, "pose", _POSE_REASONS), (4, "imu", _IMU_REASONS),
-                                    (8, "esc", _ESC_REASONS), (12, "ft", _FT_REASONS)):
-            r = (code >> shift) & 0xF
-            if r:
-                self._reject(f"{group}:{names[r]}")
-        for i, g in enumerate(GROUPS):
-            if code >> (_R_TIER_CHANGED + i) & 1:
-                self._event(g, TIERS[code >> (_R_TIERS + 2 * i) & 3])
+        if code & 0xFFFF:
+            for shift, group, names in ((0, "pose", _POSE_REASONS), (4, "imu", _IMU_REASONS),
+                                        (8, "esc", _ESC_REASONS), (12, "ft", _FT_REASONS)):
+                r = (code >> shift) & 0xF
+                if r:
+                    self._reject(f"{group}:{names[r]}")
+        if code >> _R_TIER_CHANGED & 0xF:
+            for i, g in enumerate(GROUPS):
+                if code >> (_R_TIER_CHANGED + i) & 1:
+                    self._event(g, TIERS[code >> (_R_TIERS + 2 * i) & 3])
 
     def _measurement(self, meas: Measurement, code: int, converted: bool,
-                     missing: Collection[str], omega: Array) -> tuple[Measurement, int, int, int]:
+                     missing: Collection[str], p: Array, v: Array, gyro: Array, accel: Array,
+                     omega: Array, ft: Array) -> tuple[Measurement, int, int, int]:
         """Records of the period code; the controller's measurement from good, held or
         predicted values, and the pose (3 = safe when IMU is also lost), IMU and FT tiers."""
         dt, buf = self.dt_s, self._buf
@@ -699,7 +702,7 @@ class SafetySupervisor:
                 self._v[:] = self._v + (quat_to_rot(self._q) @ self._accel + G_W) * dt
             self._p[:] = self._p + self._v * dt
             self._q[:] = _integrate_quat(self._q, self._gyro, dt)
-        ft_c = self._ft_held.copy() if ft_t <= 1 and buf[_B_HAS_FT] else None
+        ft_c = ft if ft_t == 0 else self._ft_held.copy() if ft_t == 1 and buf[_B_HAS_FT] else None
         wdot = meas.wdot_B if imu_t == 0 else None
         if code & _R_WDOT_INVALID:
             self._reject("imu:wdot_invalid")
@@ -709,8 +712,13 @@ class SafetySupervisor:
                 and not code & (_R_WDOT_INVALID | _R_RENORM)
                 and (ft_t == 0 or (meas.ft_S is None and ft_c is None and "ft" not in missing))):
             return meas, pose_t, imu_t, ft_t
-        return (Measurement(self._t_clock, self._p.copy(), self._v.copy(), self._q.copy(),
-                            self._gyro.copy(), self._accel.copy(),
+        # This period's good arrays as they are, the held or predicted state as copies.
+        if pose_good:
+            p_c, v_c = p, v
+        else:
+            p_c, v_c = self._p.copy(), self._v.copy()
+        gyro_c, accel_c = (gyro, accel) if imu_t == 0 else (self._gyro.copy(), self._accel.copy())
+        return (Measurement(self._t_clock, p_c, v_c, self._q.copy(), gyro_c, accel_c,
                             omega if esc_good else self._omega_sent.copy(), ft_c, wdot),
                 pose_t, imu_t, ft_t)
 
@@ -775,7 +783,8 @@ class SafetySupervisor:
             pose_t = imu_t = ft_t = 0
             meas_c = meas
         else:
-            meas_c, pose_t, imu_t, ft_t = self._measurement(meas, code, converted, missing, omega)
+            meas_c, pose_t, imu_t, ft_t = self._measurement(meas, code, converted, missing, p, v,
+                                                            gyro, accel, omega, ft)
             if code & 0xFFFF:
                 flags |= _CHANNEL_REJECTED
             flags |= code >> _R_FLAGS
