@@ -100,6 +100,18 @@ def _eq_residual(problem: QpProblem, u: Array) -> float:
 
 
 @njit(cache=True)
+def _copy_if_changed(H: Array, H_loaded: Array) -> bool:
+    """H_loaded = H; True if it differed (NaN in H_loaded: always)."""
+    same = True
+    for i in range(H.shape[0]):
+        for j in range(H.shape[1]):
+            if H[i, j] != H_loaded[i, j]:
+                same = False
+                H_loaded[i, j] = H[i, j]
+    return not same
+
+
+@njit(cache=True)
 def _daqp_pack(lb_u: Array, ub_u: Array, b_eq: Array, lb_A: Array, ub_A: Array, A_eq: Array,
                A_in: Array, bl: Array, bu: Array, A: Array) -> None:
     """DAQP's layout: simple bounds, then the rows [A_eq; A_in] with their bounds."""
@@ -170,12 +182,14 @@ def _finish(
     """Common tail: residuals, downgrade of bad "solved" answers, SolveInfo."""
     if u is None:
         return None, SolveInfo(status, iterations, math.inf, t_ns * 1e-3)
-    eq = _eq_residual(problem, u)
+    eq = float(_residual_inf(problem.A_eq, u, problem.b_eq))
     if math.isnan(eq):
         return None, SolveInfo(
             "numerical_error" if status == SOLVED else status, iterations, math.inf, t_ns * 1e-3
         )
-    if status == SOLVED and not _within_tol(problem, u, eq, feas_tol, full_check):
+    if status == SOLVED and not _within_tol_kernel(problem.b_eq, problem.lb_u, problem.ub_u,
+                                                   problem.A_in, problem.lb_A, problem.ub_A, u,
+                                                   eq, feas_tol, full_check):
         status = "inaccurate"
     return u, SolveInfo(status, iterations, eq, t_ns * 1e-3)
 
@@ -217,6 +231,7 @@ class _DaqpWorkspace:
         self.A = np.empty((m + p, n))
         self.sense = np.zeros(n + m + p, dtype=np.int32)
         self.sense[n : n + m] = _DAQP_EQ
+        self.H_loaded = np.full((n, n), np.nan)  # the Hessian DAQP has factorised
         self.ready = False  # setup() done and the last solve left a usable active set
 
     def load(self, pr: QpProblem) -> None:
@@ -294,10 +309,14 @@ class DaqpSolver:
         try:
             if cold:
                 # Full setup: fresh factorisation and the equality-only working set.
+                ws.H_loaded[:] = np.nan
                 ws.model.setup(H, c, A, ws.bu, ws.bl, ws.sense)
-            else:
+                _copy_if_changed(H, ws.H_loaded)
+            elif _copy_if_changed(H, ws.H_loaded):
                 # sense omitted: DAQP keeps the previous active set (warm start).
                 ws.model.update(H=H, f=c, A=A, bupper=ws.bu, blower=ws.bl)
+            else:  # same Hessian (the usual case): skip its refactorisation
+                ws.model.update(f=c, A=A, bupper=ws.bu, blower=ws.bl)
             x, _fval, flag, info = ws.model.solve()
         except (ValueError, TypeError, ArithmeticError, RuntimeError):
             return -2, None, 0

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 from numba import njit
+from numba.core.errors import NumbaError
 
 from thex_sitl.control.config import ControllerConfig
 from thex_sitl.control.controllers import ControllerModel, QpController, make_controller
@@ -117,6 +118,17 @@ for _name, _size in _FLOAT_SIZES:
 FLOAT_WIDTH = _c
 _FLAG_NAMES = ("wants_contact", "true_contact", "ctrl_contact", "qp_solved", "saturated")
 del _c, _name, _size
+
+
+def _f8(x: object) -> Array:
+    return np.ascontiguousarray(x, dtype=float)
+
+
+def _f8_all(xs: tuple[object, ...]) -> tuple[Array, Array, Array, Array, Array, Array, Array, Array,
+                                             Array, Array, Array]:
+    """The eleven logged vectors of a row as float64 arrays."""
+    a = [_f8(x) for x in xs]
+    return a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10]
 
 
 @njit(cache=True)
@@ -295,12 +307,20 @@ class ControllerSide:
                           bool(self.ctrl.in_contact))
         info = cmd.info
         log = self.log
-        _write_row(k, self._block, self._flags, log.qp_iterations, self._logged, self._R_ref,
-                   self._q_true, truth.t_s, ref.p_W, truth.p_W, truth.v_W, meas.p_W,
-                   meas.accel_B, meas.gyro_B, cmd.omega_rad_s, truth.omega_rad_s, ref.wrench_C,
-                   truth.wrench_C, w_meas_C, info.eq_residual, info.build_time_us,
-                   info.solve_time_us, ref.R_WB_ref, truth.q_WB, ref.contact, truth.in_contact,
-                   cmd.in_contact, info.ok, cmd.saturated, info.iterations)
+        vecs = (ref.p_W, truth.p_W, truth.v_W, meas.p_W, meas.accel_B, meas.gyro_B,
+                cmd.omega_rad_s, truth.omega_rad_s, ref.wrench_C, truth.wrench_C, w_meas_C)
+        args = (info.eq_residual, info.build_time_us, info.solve_time_us)
+        try:
+            _write_row(k, self._block, self._flags, log.qp_iterations, self._logged, self._R_ref,
+                       self._q_true, truth.t_s, *vecs, *args, ref.R_WB_ref, truth.q_WB,
+                       ref.contact, truth.in_contact, cmd.in_contact, info.ok, cmd.saturated,
+                       info.iterations)
+        except (TypeError, NumbaError):  # not float64 arrays (e.g. lists from a test harness)
+            _write_row(k, self._block, self._flags, log.qp_iterations, self._logged, self._R_ref,
+                       self._q_true, float(truth.t_s), *_f8_all(vecs), *args,
+                       _f8(ref.R_WB_ref), _f8(truth.q_WB), bool(ref.contact),
+                       bool(truth.in_contact), bool(cmd.in_contact), info.ok,
+                       bool(cmd.saturated), int(info.iterations))
         self.statuses[info.status] = self.statuses.get(info.status, 0) + 1
         if k >= self.rows:
             self.rows = k + 1
