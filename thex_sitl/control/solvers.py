@@ -274,10 +274,13 @@ class DaqpSolver:
         self.feas_tol = feas_tol
         self.full_check = full_check
         self._ws: OrderedDict[tuple[int, int, int], _DaqpWorkspace] = OrderedDict()
+        # id -> (problem, its checked workspace); holding the problem keeps its id unique.
+        self._checked: dict[int, tuple[QpProblem, _DaqpWorkspace]] = {}
 
     def _workspace(self, key: tuple[int, int, int]) -> _DaqpWorkspace:
         ws = self._ws.get(key)
         if ws is None:
+            self._checked.clear()  # a workspace may be evicted below
             ws = _DaqpWorkspace(*key, settings=self.settings)
             self._ws[key] = ws
             if len(self._ws) > _MAX_WORKSPACES:
@@ -285,11 +288,22 @@ class DaqpSolver:
         return ws
 
     def solve(self, problem: QpProblem) -> tuple[Array | None, SolveInfo]:
-        ws = self._workspace(problem.shape_key)
-        try:
-            ws.load(problem)
-        except ValueError:
-            return _failed("numerical_error")  # shapes inconsistent with shape_key
+        known = self._checked.get(id(problem))
+        if known is not None and known[0] is problem:
+            # A problem object seen before (a controller re-fills the same arrays every period):
+            # its shapes were checked then and cannot have changed (frozen, arrays not resized).
+            ws = known[1]
+            _daqp_pack(problem.lb_u, problem.ub_u, problem.b_eq, problem.lb_A, problem.ub_A,
+                       problem.A_eq, problem.A_in, ws.bl, ws.bu, ws.A)
+        else:
+            ws = self._workspace(problem.shape_key)
+            try:
+                ws.load(problem)
+            except ValueError:
+                return _failed("numerical_error")  # shapes inconsistent with shape_key
+            if len(self._checked) >= _MAX_WORKSPACES:
+                self._checked.clear()
+            self._checked[id(problem)] = (problem, ws)
         A = ws.rows(problem)
         H, c = problem.H, problem.c
         t0 = time.perf_counter_ns()
