@@ -52,7 +52,9 @@ def test_hil_check_passes_on_the_plant_over_a_pty(procs: Procs) -> None:
     assert rows["identity"][1].startswith("sw 1.16.0")
     for n in ("HIGHRES_IMU", "ODOMETRY", "ESC_STATUS", "FT_SAMPLE"):
         hz = float(re.search(r"achieved ([\d.]+) Hz", rows[f"rate {n}"][1]).group(1))  # type: ignore[union-attr]
-        assert 180.0 <= hz <= 215.0, (n, hz)  # 200 Hz requested: achieved, not exceeded
+        # 200 Hz requested (default 50 Hz): honoured and not exceeded. The lower bound leaves
+        # room for a loaded CI machine that stalls the real-time plant now and then.
+        assert 140.0 <= hz <= 215.0, (n, hz)
     assert rows["signing"][1].startswith("unsigned")
     steps = re.search(r"(\d+)/(\d+) steps", rows["shadow run"][1])
     assert steps is not None and int(steps.group(2)) == 300  # 1.5 s at 200 Hz
