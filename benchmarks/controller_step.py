@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -72,13 +73,15 @@ def breakdown(n: int = 5000) -> dict[str, tuple[float, float]]:
     inner = ctl.ctrl.controller
     truth = sim.truth()
     omega = cmd.omega_rad_s.copy()  # held: the plant drifts a little over the timed calls
+    fresh = iter([replace(meas, t_s=meas.t_s + (i + 1) * 1e-3) for i in range(n)])
     parts = {
         "plant step (motors + RK4)": lambda: sim.plant.step(omega),
         "sensors (measure)": lambda: sim.sensors.measure(sim.plant),
         "truth for the log": sim.truth,
         "reference (traj.at)": lambda: ctl.traj.at(6.0),
         "controller step (build + solve)": lambda: inner.step(meas, ref),
-        "supervisor + controller step": lambda: ctl.ctrl.step(meas, ref),
+        # fresh timestamps: a repeated one is rejected as stale (not the nominal path)
+        "supervisor + controller step": lambda: ctl.ctrl.step(next(fresh), ref),
         "log row": lambda: ctl.log_row(100, ref, meas, cmd, truth),
     }
     out = {}
