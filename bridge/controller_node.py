@@ -31,6 +31,7 @@ from bridge.loop import ControllerSide, Truth, truth_of
 from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
 from thex_sitl.sim.runner import RunResult, RunSpec
+from thex_sitl.warmup import warm_up
 
 NEEDED = ("ODOMETRY", "HIGHRES_IMU", "ESC_STATUS")
 PX4_OFFBOARD_MODE = 6 << 16  # HEARTBEAT custom_mode of PX4's OFFBOARD main mode
@@ -467,6 +468,7 @@ def _rot(q: Any) -> Any:
 
 
 def main(spec: RunSpec, opts: ControllerOptions) -> int:
+    warm_up()  # load/compile every kernel before a link opens and a clock runs
     from thex_sitl.sim.metrics import format_summary
     from thex_sitl.sim.output import write_outputs
 

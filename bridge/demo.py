@@ -37,6 +37,14 @@ def demo(args: argparse.Namespace) -> int:
     env["PYTHONPATH"] = os.pathsep.join(p for p in [os.getcwd(), env.get("PYTHONPATH", "")] if p)
     print(f"thex-sitl demo: {args.task} at the {args.level} level, plant and controller as two "
           "processes over MAVLink (UDP loopback, lockstep)", flush=True)
+    from thex_sitl.warmup import warm_up
+
+    # Compile the kernels once here (about 15 s on a new machine), so the two processes load
+    # them from the cache instead of both compiling at start-up.
+    warm_s = warm_up()
+    if warm_s > 5.0:
+        print(f"thex-sitl demo: compiled the numba kernels in {warm_s:.0f} s (cached for later runs)",
+              flush=True)
     t0 = time.perf_counter()
     plant, ctrl_args = spawn_pair(common, common, env)
     ctrl = None

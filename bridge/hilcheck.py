@@ -381,6 +381,9 @@ def format_table(checks: list[Check]) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
+    from thex_sitl.warmup import warm_up
+
+    warm_up()  # load/compile every kernel before a link opens and a clock runs
     opts = HilOptions(url=args.connect, task=args.task, ft=args.ft,
                       zenoh_config=args.zenoh_config, zenoh_key=args.zenoh_key,
                       duration_s=args.duration, rate_hz=args.rate,

@@ -37,6 +37,7 @@ from bridge.signing import load_key
 from thex_sitl.model.so3 import quat_to_rot
 from thex_sitl.model.wrench import wrench_map
 from thex_sitl.sim.runner import RunSpec
+from thex_sitl.warmup import warm_up
 
 # PX4 modes: custom_mode = main << 16 | sub << 24
 MAIN_POSCTL, MAIN_AUTO, MAIN_OFFBOARD = 3, 4, 6
@@ -602,6 +603,7 @@ class PlantNode:
 
 
 def main(spec: RunSpec, opts: PlantOptions) -> int:
+    warm_up()  # load/compile every kernel before a link opens and a clock runs
     node = PlantNode(spec, opts)
 
     def stop(*_: Any) -> None:

@@ -56,6 +56,7 @@ from bridge.loop import SimSide
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.sim.runner import RunSpec
 from thex_sitl.sim.task import Task, load_task
+from thex_sitl.warmup import warm_up
 
 ACCEL_BITS, GYRO_BITS, MAG_BITS, BARO_BITS = 0x7, 0x38, 0x1C0, 0x1A00
 MSG_HIL_STATE_QUATERNION = 115
@@ -406,6 +407,7 @@ def _rot(q: Any) -> np.ndarray:
 
 
 def main(spec: RunSpec, opts: Px4SimOptions) -> int:
+    warm_up()  # load/compile every kernel before a link opens and a clock runs
     node = Px4Simulator(spec, opts)
 
     def stop(*_: Any) -> None:
