@@ -30,7 +30,7 @@ from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
 from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
-from thex_sitl.sim.runner import RunResult, RunSpec
+from thex_sitl.sim.runner import RunResult, RunSpec, frozen_heap
 from thex_sitl.warmup import warm_up
 
 NEEDED = ("ODOMETRY", "HIGHRES_IMU", "ESC_STATUS")
@@ -480,7 +480,8 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
     old = signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
     try:
-        result = node.run()
+        with frozen_heap():  # set-up objects out of the collector's full passes (latency)
+            result = node.run()
     except ControllerError as exc:
         print(f"thex-sitl controller: {exc}", flush=True)
         return 1

@@ -36,7 +36,7 @@ from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
 from thex_sitl.model.so3 import quat_to_rot
 from thex_sitl.model.wrench import wrench_map
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.runner import RunSpec, frozen_heap
 from thex_sitl.warmup import warm_up
 
 # PX4 modes: custom_mode = main << 16 | sub << 24
@@ -612,7 +612,8 @@ def main(spec: RunSpec, opts: PlantOptions) -> int:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     try:
-        return node.run()
+        with frozen_heap():  # set-up objects out of the collector's full passes (latency)
+            return node.run()
     except KeyboardInterrupt:
         node.close()
         return 0

@@ -54,7 +54,7 @@ from bridge import codec as C
 from bridge.link import Endpoint
 from bridge.loop import SimSide
 from thex_sitl.model.params import VehicleParams
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.runner import RunSpec, frozen_heap
 from thex_sitl.sim.task import Task, load_task
 from thex_sitl.warmup import warm_up
 
@@ -416,6 +416,7 @@ def main(spec: RunSpec, opts: Px4SimOptions) -> int:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     try:
-        return node.run()
+        with frozen_heap():  # set-up objects out of the collector's full passes (latency)
+            return node.run()
     finally:
         sys.stdout.flush()

@@ -146,3 +146,15 @@ def test_ignoring_the_holonomic_constraint_mistracks_the_force() -> None:
                       controller={"holonomic": "none"})).log
     hold = (log.wrench_ref_C[:, 0] > 2.5 - 1e-9) & log.ctrl_contact
     assert np.abs(log.wrench_true_C[hold, 0] - 2.5).mean() > 0.5
+
+
+def test_run_leaves_the_garbage_collector_as_it_found_it() -> None:
+    """The loop freezes the heap for speed; afterwards nothing stays frozen (a campaign worker
+    runs hundreds of runs: frozen garbage would never be freed)."""
+    import gc
+
+    from thex_sitl.sim.runner import RunSpec, run
+
+    assert gc.get_freeze_count() == 0
+    run(RunSpec(task="constrained", level="jerk", duration_s=0.05))
+    assert gc.get_freeze_count() == 0

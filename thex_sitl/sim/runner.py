@@ -6,6 +6,9 @@ bit for bit (all randomness from one ``numpy.random.Generator`` per run, spawned
 
 from __future__ import annotations
 
+import gc
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -364,12 +367,26 @@ def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = 
     inj = FaultInjector(schedule, sim.plant, inner, (params.ft_force_range_N,
                                                      params.ft_torque_range_N_m)) if schedule else None
     missing: frozenset[str] = frozenset()
-    for k in range(ctl.n):
-        if inj is not None:
-            meas, missing = inj.apply(k * sim.dt_s, meas)
-        cmd = ctl.step(k, meas, sim.truth(), missing=missing)
-        meas = sim.step(cmd.omega_rad_s)
+    with frozen_heap():
+        for k in range(ctl.n):
+            if inj is not None:
+                meas, missing = inj.apply(k * sim.dt_s, meas)
+            cmd = ctl.step(k, meas, sim.truth(), missing=missing)
+            meas = sim.step(cmd.omega_rad_s)
     return ctl.result()
+
+
+@contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Keep the objects that exist now out of the cyclic garbage collector while the loop runs
+    (gc.freeze): its full collections, every few thousand periods, would traverse all of them
+    (numba, numpy, the run's set-up) and cost ~6 % of the loop. Unfrozen afterwards, so garbage
+    among them is collected as usual and nothing leaks across the runs of a campaign."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def _hover(params: VehicleParams, task: Task) -> Array:
