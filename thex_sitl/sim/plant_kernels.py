@@ -346,18 +346,26 @@ MOTOR_FIRST_ORDER = 1
 
 
 @njit(cache=True, error_model="numpy")
+def _clipped(c: float, lo: float, hi: float) -> tuple[float, bool]:
+    """The command within [lo, hi] (NaN: lo, holding the idle speed rather than propagating
+    NaN) and whether a limit was active."""
+    if c < lo:
+        return lo, True
+    if c > hi:
+        return hi, True
+    if c != c:
+        return lo, True
+    return c, False
+
+
+@njit(cache=True, error_model="numpy")
 def ideal_motors(omega: Array, cmd: Array, m: Array) -> bool:
     """omega[:] = clip(cmd, lo, hi) (NaN: lo); True if a limit was active."""
     lo, hi = m[M_LO], m[M_HI]
     sat = False
     for i in range(6):
-        c = cmd[i]
-        if c < lo:
-            c, sat = lo, True
-        elif c > hi:
-            c, sat = hi, True
-        elif c != c:  # NaN command: hold the idle speed rather than propagate NaN
-            c, sat = lo, True
+        c, s = _clipped(cmd[i], lo, hi)
+        sat = sat or s
         omega[i] = c
     return sat
 
@@ -370,13 +378,8 @@ def first_order_motors(omega: Array, cmd: Array, m: Array) -> bool:
     dmin, dmax = m[M_DW2_MIN], m[M_DW2_MAX]
     sat = False
     for i in range(6):
-        c = cmd[i]
-        if c < lo:
-            c, sat = lo, True
-        elif c > hi:
-            c, sat = hi, True
-        elif c != c:
-            c, sat = lo, True
+        c, s = _clipped(cmd[i], lo, hi)
+        sat = sat or s
         wi = omega[i]
         wn = c + (wi - c) * decay
         w2 = wi * wi
