@@ -94,11 +94,6 @@ def _residual_inf(A: Array, u: Array, b: Array) -> float:
     return r
 
 
-def _eq_residual(problem: QpProblem, u: Array) -> float:
-    """‖A_eq u − b_eq‖_∞, NaN if u is not finite."""
-    return float(_residual_inf(problem.A_eq, u, problem.b_eq))
-
-
 @njit(cache=True)
 def _copy_if_changed(H: Array, H_loaded: Array) -> bool:
     """H_loaded = H; True if it differed (NaN in H_loaded: always)."""
@@ -131,18 +126,11 @@ def _daqp_pack(lb_u: Array, ub_u: Array, b_eq: Array, lb_A: Array, ub_A: Array, 
                 A[m + i, j] = A_in[i, j]
 
 
-def _within_tol(problem: QpProblem, u: Array, eq: float, feas_tol: float, full: bool) -> bool:
-    """Residuals within feas_tol · (1 + size of the constrained quantity)?
-
-    Always the equalities; with ``full`` also the box and the general rows.
-    """
-    return bool(_within_tol_kernel(problem.b_eq, problem.lb_u, problem.ub_u, problem.A_in,
-                                   problem.lb_A, problem.ub_A, u, eq, feas_tol, full))
-
-
 @njit(cache=True)
 def _within_tol_kernel(b_eq: Array, lb_u: Array, ub_u: Array, A_in: Array, lb_A: Array,
                        ub_A: Array, u: Array, eq: float, feas_tol: float, full: bool) -> bool:
+    """Residuals within feas_tol · (1 + size of the constrained quantity)? Always the equality
+    residual ``eq``; with ``full`` also the box and the general rows."""
     if b_eq.shape[0]:
         bmax = 0.0
         for x in b_eq:
