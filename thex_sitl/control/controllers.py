@@ -29,7 +29,7 @@ from thex_sitl.model import contact as contact_terms
 from thex_sitl.model.environment import ContactParams, Wall
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array, cross3, hat
-from thex_sitl.model.wrench import wrench_map
+from thex_sitl.model.wrench import GRAVITY_M_S2, wrench_map
 from thex_sitl.types import Command, Measurement, SolveInfo
 
 FORCE_SCALE_N = 10.0
@@ -82,8 +82,8 @@ class QpController(ABC):
         self.G = np.asarray(model.G, dtype=float)
         self.omega2_min = p.omega_min_rad_s**2
         self.omega2_max = p.omega_max_rad_s**2
-        self.w_g = np.array([0.0, 0.0, -p.mass_kg * 9.81, 0.0, 0.0, 0.0])
-        hover = np.linalg.solve(self.G, np.array([0.0, 0.0, p.mass_kg * 9.81, 0, 0, 0]))
+        self.w_g = np.array([0.0, 0.0, -p.mass_kg * GRAVITY_M_S2, 0.0, 0.0, 0.0])
+        hover = np.linalg.solve(self.G, np.array([0.0, 0.0, p.mass_kg * GRAVITY_M_S2, 0, 0, 0]))
         self.omega2_scale = float(np.mean(np.abs(hover)))
         self.sel = list(model.contact.contact_type.selected)
         self.n_c = len(self.sel)

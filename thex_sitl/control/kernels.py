@@ -32,11 +32,12 @@ from numba import njit
 
 from thex_sitl.model.contact import gamma_into, gamma_inverse_into, gamma_jacobian_into
 from thex_sitl.model.so3 import Array
+from thex_sitl.model.wrench import GRAVITY_M_S2
 
 #: A one-element array of MODEL_DTYPE (what the controller packs once).
 ModelRecord = np.ndarray[Any, np.dtype[np.void]]
 
-GRAVITY_Z = -9.81  # m/s², g_W = (0, 0, GRAVITY_Z) (thex_sitl.model.wrench.G_W)
+GRAVITY_Z = -GRAVITY_M_S2  # m/s², g_W = (0, 0, GRAVITY_Z)
 
 # Options as small integers (the names are those of ControllerConfig).
 HOLONOMIC = {"a_con": 0, "equality": 1, "inequality": 2, "task": 3, "none": 4}
@@ -531,7 +532,7 @@ def acc_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
     _cross(w_B, Iw, wxIw)
     b_eq[0] = 0.0
     b_eq[1] = 0.0
-    b_eq[2] = -k.mass * 9.81
+    b_eq[2] = -k.mass * GRAVITY_M_S2
     for i in range(3):
         b_eq[3 + i] = -wxIw[i]
     for j in range(6):
