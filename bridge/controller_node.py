@@ -65,6 +65,9 @@ class ControllerOptions:
     peer: str = "auto"  # "SYS:COMP", or lock onto the first autopilot HEARTBEAT
     events: str | None = None  # event log (default: next to the tlog)
     resend_timeout_s: float = 0.5  # lockstep: resend the setpoint after this long without data
+    # Telemetry rate to request (Hz); default the control rate. A serial link may not carry
+    # the control rate: hil-check's shadow run listens at the rate it measured the link at.
+    stream_rate_hz: float | None = None
 
 
 @dataclass
@@ -260,7 +263,8 @@ class ControllerNode:
                  f"{hb.autopilot}, custom_mode {hb.custom_mode}")
 
     def request_streams(self) -> None:
-        interval = round(self.dt * 1e6)
+        rate = self.opts.stream_rate_hz
+        interval = round(self.dt * 1e6) if rate is None else round(1e6 / rate)
         names = list(NEEDED) + (["FT_SAMPLE"] if self.opts.ft == "mavlink" else [])
         for name in names:
             r = self.command(511, MSG_IDS[name], interval)

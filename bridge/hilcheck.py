@@ -329,8 +329,10 @@ def _shadow_check(opts: HilOptions) -> Check:
             url=opts.url, ft=opts.ft, shadow=True, plots=False, zenoh_config=opts.zenoh_config,
             zenoh_key=opts.zenoh_key, heartbeat_timeout_s=opts.heartbeat_timeout_s,
             stall_timeout_s=2.0, quiet=True, max_steps=1))
-        expected = int(opts.duration_s * min(opts.rate_hz, 1.0 / node.dt))
+        rate = min(opts.rate_hz, 1.0 / node.dt)
+        expected = int(opts.duration_s * rate)
         node.opts.max_steps = expected
+        node.opts.stream_rate_hz = rate  # what the rate checks showed the link carries
         with np.errstate(divide="ignore", invalid="ignore"):  # frozen sim: dt = 0 in metrics
             result = node.run()
     except (ControllerError, OSError) as exc:
@@ -347,8 +349,10 @@ def _shadow_check(opts: HilOptions) -> Check:
     p99 = float(np.percentile(t_us, 99)) if steps else math.inf
     lat = np.array(node.stats.latency_us) if node.stats.latency_us else np.zeros(1)
     ok = steps >= 0.9 * expected and solved and in_bounds and p99 < node.dt * 1e6
+    others = {k: v for k, v in result.statuses.items() if k != "solved"}
+    other_txt = f" ({', '.join(f'{v} {k}' for k, v in sorted(others.items()))})" if others else ""
     return Check("shadow run", ok,
-                 f"{steps}/{expected} steps, solved {int(np.sum(log.qp_solved))}, ω "
+                 f"{steps}/{expected} steps, solved {int(np.sum(log.qp_solved))}{other_txt}, ω "
                  f"{'in bounds' if in_bounds else 'OUT OF BOUNDS'}, QP p99 {p99:.0f} µs, "
                  f"telemetry→command median {np.median(lat):.0f} µs", req)
 
