@@ -283,9 +283,15 @@ class ControllerNode:
         if tel.odom_usec < 0 or tel.omega_rad_s is None:
             return False
         late = time.perf_counter() - self.imu_arrival > 2.0 * self.dt
-        if tel.odom_usec != tel.imu_usec and not late:
+        # Wait for this sample's odometry (and truth) only while that stream is in step: one
+        # that stopped would otherwise hold every period back by 2 dt, and with a new IMU sample
+        # each dt restarting the clock the loop would stall until the stream came back. A
+        # stream that stopped is reported as missing by stale_groups instead.
+        in_step = tel.imu_usec - round(1.5 * self.dt * 1e6)
+        if tel.odom_usec != tel.imu_usec and tel.odom_usec >= in_step and not late:
             return False
-        if self.stats.truth and tel.truth_usec != tel.imu_usec and not late:
+        if (self.stats.truth and tel.truth_usec != tel.imu_usec and tel.truth_usec >= in_step
+                and not late):
             return False
         if self.opts.ft == "zenoh" and tel.ft_usec != tel.imu_usec:
             return time.perf_counter() - self.imu_arrival > 0.2
