@@ -9,8 +9,10 @@ import select
 import subprocess
 import sys
 import threading
+import time
 import tty
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -75,3 +77,18 @@ def pty_pair() -> tuple[str, str, threading.Event]:
 
     threading.Thread(target=relay, daemon=True).start()
     return os.ttyname(s1), os.ttyname(s2), stop
+
+
+def wait_event(path: Path, ev: str, timeout_s: float, **match: Any) -> dict[str, Any] | None:
+    """The first record of kind ``ev`` (with the given field values) in the events log at
+    ``path``, polled until ``timeout_s``; None if it never appears."""
+    from bridge.record import read_events
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists():
+            for e in read_events(path):
+                if e["ev"] == ev and all(e.get(k) == v for k, v in match.items()):
+                    return e
+        time.sleep(0.05)
+    return None

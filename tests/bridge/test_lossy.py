@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from bridge_helpers import Procs, cli, read_metrics
+from bridge_helpers import Procs, cli, read_metrics, wait_event
 
 from bridge import dialect
 from bridge.link import free_port
@@ -38,17 +38,6 @@ def _reference(duration_s: float) -> dict[str, Any]:
         spec = RunSpec(task="unconstrained", level="jerk", duration_s=duration_s, seed=2)
         _REF[duration_s] = run_wire(spec, codec=True).metrics.to_dict()
     return _REF[duration_s]
-
-
-def _wait_event(path: Path, ev: str, timeout_s: float, **match: Any) -> dict[str, Any] | None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if path.exists():
-            for e in read_events(path):
-                if e["ev"] == ev and all(e.get(k) == v for k, v in match.items()):
-                    return e
-        time.sleep(0.05)
-    return None
 
 
 class Flight:
@@ -71,7 +60,7 @@ class Flight:
                                     "--duration", str(duration_s), "--no-plots",
                                     "--out", str(tmp_path), "--tlog", str(self.ct),
                                     "--resend-timeout", RESEND_S))
-        self.armed = _wait_event(events_path_for(self.pt), "arm", 40.0, armed=True)
+        self.armed = wait_event(events_path_for(self.pt), "arm", 40.0, armed=True)
         assert self.armed is not None, "the plant never armed"
         self.relay.send_signal(signal.SIGUSR1)  # the faults start now
 
@@ -156,11 +145,11 @@ def test_total_outage_longer_than_com_of_loss_t_triggers_offboard_failsafe(
     fl = Flight(procs, tmp_path, ["--burst-ms", "1500", "--bursts", "1",
                                   "--burst-start-s", "0.4"], 2.0)
     ppath = events_path_for(fl.pt)
-    fs = _wait_event(ppath, "fault", 10.0)
+    fs = wait_event(ppath, "fault", 10.0)
     assert fs is not None and fs["fault"] == "offboard_loss" and fs["state"] == "failsafe"
     assert 1.0 <= fs["since_last_setpoint_s"] < 1.5
     assert fs["action"] == 0  # COM_OBL_RC_ACT default: Position
-    assert _wait_event(ppath, "mode", 5.0, mode="Position") is not None
+    assert wait_event(ppath, "mode", 5.0, mode="Position") is not None
     time.sleep(0.3)  # let the tlog flush the heartbeats that follow
     out, relay = fl.finish(timeout_s=60.0)
     assert len(relay["bursts"]) == 1

@@ -10,22 +10,11 @@ import time
 from pathlib import Path
 
 import pytest
-from bridge_helpers import Procs, cli
+from bridge_helpers import Procs, cli, wait_event
 
 from bridge import dialect
 from bridge.link import free_port
 from bridge.record import EventLog, Tlog, events_path_for, read_events, read_tlog
-
-
-def _wait_for(path: Path, ev: str, timeout_s: float) -> dict | None:  # type: ignore[type-arg]
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if path.exists():
-            for e in read_events(path):
-                if e["ev"] == ev:
-                    return e
-        time.sleep(0.05)
-    return None
 
 
 def test_records_are_flushed_on_a_bounded_interval(tmp_path: Path) -> None:
@@ -55,12 +44,12 @@ def test_sigkill_leaves_readable_records_and_controller_loss_triggers_failsafe(
     ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
                            "--task", "unconstrained", "--duration", "60", "--no-plots",
                            "--tlog", str(ct)))
-    assert _wait_for(events_path_for(pt), "arm", 30.0) is not None
+    assert wait_event(events_path_for(pt), "arm", 30.0) is not None
     time.sleep(1.5)  # flying
     ctrl.send_signal(signal.SIGKILL)
     t_kill_ctrl = time.time()
     ctrl.wait(timeout=5)
-    fs = _wait_for(events_path_for(pt), "fault", 5.0)  # the plant outlives its controller
+    fs = wait_event(events_path_for(pt), "fault", 5.0)  # the plant outlives its controller
     time.sleep(0.3)
     plant.send_signal(signal.SIGKILL)
     t_kill_plant = time.time()

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from bridge_helpers import Procs, cli, read_metrics
+from bridge_helpers import Procs, cli, read_metrics, wait_event
 
 from bridge import dialect
 from bridge import signing as S
@@ -37,17 +37,6 @@ def _key(tmp_path: Path, seed: int = 7) -> tuple[bytes, Path]:
     path = tmp_path / "signing.key"
     path.write_text(key.hex() + "\n")
     return key, path
-
-
-def _wait_event(path: Path, ev: str, timeout_s: float) -> dict[str, Any] | None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if path.exists():
-            for e in read_events(path):
-                if e["ev"] == ev:
-                    return e
-        time.sleep(0.05)
-    return None
 
 
 class Client:
@@ -215,7 +204,7 @@ def test_forged_unsigned_replayed_and_poisoning_frames_rejected_genuine_peer_kee
     plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{port}", "--quiet",
                             "--task", "unconstrained", "--signing-key", str(key_file),
                             "--peer", "245:190", "--events", str(ev_path)))
-    assert _wait_event(ev_path, "start", 30.0) is not None
+    assert wait_event(ev_path, "start", 30.0) is not None
     d = dialect.load()
     rogue = Client(port, None)  # the controller's ids, no key
     wrong = Client(port, bytes(32))  # the controller's ids, a wrong key
