@@ -127,8 +127,11 @@ def _f8(x: object) -> Array:
     return np.ascontiguousarray(x, dtype=float)
 
 
-def _f8_all(xs: tuple[object, ...]) -> tuple[Array, Array, Array, Array, Array, Array, Array, Array,
-                                             Array, Array, Array]:
+# The eleven vectors of a log row, in the order of _FLOAT_SIZES (after t_s).
+_LogVectors = tuple[Any, Any, Any, Any, Any, Any, Any, Any, Any, Any, Any]
+
+
+def _f8_all(xs: _LogVectors) -> _LogVectors:
     """The eleven logged vectors of a row as float64 arrays."""
     a = [_f8(x) for x in xs]
     return a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10]
@@ -309,24 +312,26 @@ class ControllerSide:
             truth = Truth(meas.t_s, meas.p_W, meas.v_W, meas.q_WB, meas.omega_rad_s, w_meas_C,
                           bool(self.ctrl.in_contact))
         info = cmd.info
-        log = self.log
         vecs = (ref.p_W, truth.p_W, truth.v_W, meas.p_W, meas.accel_B, meas.gyro_B,
                 cmd.omega_rad_s, truth.omega_rad_s, ref.wrench_C, truth.wrench_C, w_meas_C)
-        args = (info.eq_residual, info.build_time_us, info.solve_time_us)
+        R, q, t = ref.R_WB_ref, truth.q_WB, truth.t_s
+        flags = (ref.contact, truth.in_contact, cmd.in_contact, info.ok, cmd.saturated)
         try:
-            _write_row(k, self._block, self._flags, log.qp_iterations, self._logged, self._R_ref,
-                       self._q_true, truth.t_s, *vecs, *args, ref.R_WB_ref, truth.q_WB,
-                       ref.contact, truth.in_contact, cmd.in_contact, info.ok, cmd.saturated,
-                       info.iterations)
+            self._write(k, t, vecs, R, q, flags, cmd)
         except (TypeError, NumbaError):  # not float64 arrays (e.g. lists from a test harness)
-            _write_row(k, self._block, self._flags, log.qp_iterations, self._logged, self._R_ref,
-                       self._q_true, float(truth.t_s), *_f8_all(vecs), *args,
-                       _f8(ref.R_WB_ref), _f8(truth.q_WB), bool(ref.contact),
-                       bool(truth.in_contact), bool(cmd.in_contact), info.ok,
-                       bool(cmd.saturated), int(info.iterations))
+            b = tuple(bool(f) for f in flags)
+            self._write(k, float(t), _f8_all(vecs), _f8(R), _f8(q), (b[0], b[1], b[2], b[3], b[4]),
+                        cmd)
         self.statuses[info.status] = self.statuses.get(info.status, 0) + 1
         if k >= self.rows:
             self.rows = k + 1
+
+    def _write(self, k: int, t: float, vecs: _LogVectors, R: Any, q: Any,
+               flags: tuple[bool, bool, bool, bool, bool], cmd: Command) -> None:
+        info = cmd.info
+        _write_row(k, self._block, self._flags, self.log.qp_iterations, self._logged, self._R_ref,
+                   self._q_true, t, *vecs, info.eq_residual, info.build_time_us,
+                   info.solve_time_us, R, q, *flags, int(info.iterations))
 
     def result(self) -> RunResult:
         """RunResult of the rows logged so far: a flight cut short keeps its first rows, periods
