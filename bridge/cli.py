@@ -25,7 +25,8 @@ def _spec(args: argparse.Namespace) -> Any:
 
     return RunSpec(task=args.task, level=args.level, noise=args.noise,
                    model_error=args.model_error, seed=args.seed, solver=args.solver,
-                   motors=args.motors, plant=args.plant, duration_s=args.duration)
+                   motors=args.motors, plant=args.plant, duration_s=args.duration,
+                   control_rate_hz=args.rate)
 
 
 def _run_options(p: argparse.ArgumentParser) -> None:

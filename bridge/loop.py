@@ -24,8 +24,9 @@ from thex_sitl.sim.runner import (
     metrics_of,
     n_steps,
     spawn_rngs,
+    task_of,
 )
-from thex_sitl.sim.task import Task, load_task
+from thex_sitl.sim.task import Task
 from thex_sitl.types import Measurement
 
 __all__ = ["ControllerSide", "SimSide", "Truth", "metrics_of", "n_steps", "run_wire",
@@ -40,7 +41,7 @@ def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = N
     from bridge import dialect
 
     params = params or default_vehicle()
-    task = task or load_task(spec.task)
+    task = task or task_of(spec)
     sim = SimSide(spec, params, task)
     ctl = ControllerSide(spec, params, task)
     d = dialect.load()

@@ -26,6 +26,16 @@ def _task_arg(value: str) -> str:
         f"unknown task {value!r}; choose one of {', '.join(TASK_CHOICES)} or give a .toml file")
 
 
+def _rate_arg(text: str) -> float:
+    try:
+        hz = float(text)
+    except ValueError:
+        hz = float("nan")
+    if not hz > 0 or hz == float("inf"):
+        raise argparse.ArgumentTypeError(f"a control rate in Hz > 0, got {text!r}")
+    return hz
+
+
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     from thex_sitl.sim.runner import MODEL_ERROR_CHOICES, NOISE_CHOICES, PLANT_CHOICES
 
@@ -42,6 +52,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="plant motor model (the thesis used ideal actuators)")
     p.add_argument("--plant", choices=PLANT_CHOICES, default="native", help="plant backend")
     p.add_argument("--duration", type=float, default=None, help="seconds (default: the task's)")
+    p.add_argument("--rate", type=_rate_arg, default=None, metavar="HZ",
+                   help="control rate (default: the task's; 250 is a PX4's IMU rate)")
     p.add_argument("--config", default=None, metavar="FILE",
                    help="controller TOML ([controller] table: gains, weights, holonomic, ...; "
                         "keys as thex_sitl.control.config.ControllerConfig)")
@@ -77,10 +89,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     spec = RunSpec(task=args.task, level=args.level, noise=args.noise,
                    model_error=args.model_error, seed=args.seed, solver=args.solver,
                    motors=args.motors, plant=args.plant, duration_s=args.duration,
-                   controller=_controller_overrides(args.config))
+                   control_rate_hz=args.rate, controller=_controller_overrides(args.config))
     print(f"thex-sitl simulate: task {spec.task}, {spec.level} level, noise {spec.noise}, "
           f"model error {spec.model_error}, seed {spec.seed}, solver {spec.solver}, "
-          f"{spec.plant} plant, {spec.motors} motors")
+          f"{spec.plant} plant, {spec.motors} motors"
+          + (f", control rate {spec.control_rate_hz:g} Hz" if spec.control_rate_hz else ""))
     t0 = time.perf_counter()
     result = run(spec)
     wall = time.perf_counter() - t0

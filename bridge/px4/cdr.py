@@ -180,9 +180,19 @@ VEHICLE_ATTITUDE = _msg(
     ("quat_reset_counter", "uint8"),
 )
 
+# The land detector's "low throttle" input (MulticopterLandDetector: -xyz[2] against a fraction
+# of MPC_THR_HOVER); nothing in PX4 publishes it in direct-actuator offboard (REFERENCE §11).
+VEHICLE_THRUST_SETPOINT = _msg(
+    "vehicle_thrust_setpoint",
+    ("timestamp", "uint64"),
+    ("timestamp_sample", "uint64"),
+    ("xyz", "float32", 3),
+)
+
 LAYOUTS = {
     m.topic: m
-    for m in (OFFBOARD_CONTROL_MODE, ACTUATOR_MOTORS, VEHICLE_ODOMETRY, SENSOR_COMBINED, VEHICLE_ATTITUDE)
+    for m in (OFFBOARD_CONTROL_MODE, ACTUATOR_MOTORS, VEHICLE_ODOMETRY, SENSOR_COMBINED, VEHICLE_ATTITUDE,
+              VEHICLE_THRUST_SETPOINT)
 }
 
 # vehicle_odometry frame enums (msg/versioned/VehicleOdometry.msg)

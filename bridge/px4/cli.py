@@ -6,6 +6,8 @@ import argparse
 import os
 from typing import Any
 
+PX4_IMU_RATE_HZ = 250.0  # a PX4's IMU / rate-loop rate (IMU_INTEG_RATE, REFERENCE §9, §11)
+
 
 def _env(name: str, default: Any) -> Any:
     return os.environ.get(f"THEX_{name.upper()}", default)
@@ -18,6 +20,15 @@ def _floats(text: str, n: int) -> tuple[float, ...]:
     return vals
 
 
+def _hil_noise(text: str) -> Any:
+    from bridge.px4.sensor_models import HilNoise
+
+    try:
+        return HilNoise.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def cmd_px4_sim(args: argparse.Namespace) -> int:
     from bridge.cli import _spec
     from bridge.px4.simulator import Px4SimOptions, main
@@ -28,13 +39,17 @@ def cmd_px4_sim(args: argparse.Namespace) -> int:
         instance=args.instance,
         home=_floats(args.home, 3),  # type: ignore[arg-type]
         mag_ned_gauss=_floats(args.mag_ned, 3),  # type: ignore[arg-type]
-        rate_hz=args.rate,
         boot_period_s=args.boot_period,
         ft=args.ft,
         zenoh_config=args.zenoh_config,
         zenoh_key=args.zenoh_key,
         ft_link=args.ft_link,
         max_steps=args.max_steps,
+        hil_noise=args.hil_noise,
+        answer_timeout_s=args.answer_timeout,
+        sync_locator=args.sync_controller,
+        sync_timeout_s=args.sync_timeout,
+        xcdr1=args.px4_xcdr1,
         exit_on_disconnect=not args.keep_listening,
         quiet=args.quiet,
     )
@@ -49,6 +64,10 @@ def add_px4_commands(sub: Any) -> None:
         help="the simulated hexarotor as PX4's simulator (simulator_mavlink over TCP 4560, lockstep)",
     )
     _run_options(p)
+    # PX4 answers every HIL_SENSOR with HIL_ACTUATOR_CONTROLS at its usual 250 Hz IMU rate, not
+    # at the tasks' 1 kHz (its rate loop is capped by IMU_GYRO_RATEMAX): --rate is the
+    # simulation / HIL_SENSOR rate
+    p.set_defaults(rate=PX4_IMU_RATE_HZ)
     p.add_argument(
         "--host",
         default=_env("px4_sim_host", "127.0.0.1"),
@@ -70,12 +89,6 @@ def add_px4_commands(sub: Any) -> None:
         help="earth magnetic field N,E,D in gauss (match the home's WMM values)",
     )
     p.add_argument(
-        "--rate",
-        type=float,
-        default=None,
-        help="simulation / HIL_SENSOR rate in Hz (default: the task's control rate)",
-    )
-    p.add_argument(
         "--boot-period",
         type=float,
         default=None,
@@ -94,6 +107,30 @@ def add_px4_commands(sub: Any) -> None:
         default=None,
         help="optional MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH (e.g. udpout:...)",
     )
+    p.add_argument(
+        "--hil-noise",
+        type=_hil_noise,
+        default=_hil_noise(_env("hil_noise", "px4")),
+        metavar="px4|off|A,G,M,B",
+        help="white noise on what PX4 reads, σ accel m/s², gyro rad/s, mag gauss, baro m "
+        "(default px4 = 0.02,0.002,0.002,0.1; PX4 flags repeated values STALE and will not arm)",
+    )
+    p.add_argument(
+        "--sync-controller",
+        nargs="?",
+        const="udp/127.0.0.1:7447",
+        default=_env("sync_controller", None),
+        metavar="LOCATOR",
+        help="deterministic chain: hold the clock until the controller's actuator_motors for "
+        "each sample has gone through PX4 (Zenoh locator of the controller's PX4 peer, "
+        "default udp/127.0.0.1:7447)",
+    )
+    p.add_argument("--sync-timeout", type=float, default=1.0,
+                   help="wall seconds without the controller's command before PX4 flies alone")
+    p.add_argument("--answer-timeout", type=float, default=0.1,
+                   help="wall seconds before stepping on when PX4 skips a lockstep answer")
+    p.add_argument("--px4-xcdr1", action="store_true",
+                   help="8-byte CDR fields aligned to 8 (later upstream PX4) instead of 4")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
     p.add_argument(
         "--keep-listening",

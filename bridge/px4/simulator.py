@@ -45,7 +45,7 @@ import select
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -53,40 +53,29 @@ import numpy as np
 from bridge import codec as C
 from bridge.link import Endpoint
 from bridge.loop import SimSide
+from bridge.px4.sensor_models import (
+    EARTH_RADIUS_M,
+    HilNoise,
+    geodetic,
+    hil_noise_rng,
+    isa_pressure_hpa,
+    isa_temperature_c,
+    mag_body_frd,
+)
+from bridge.px4.sync import ControllerSync, controls_match
 from thex_sitl.model.params import VehicleParams
-from thex_sitl.sim.runner import RunSpec, frozen_heap
-from thex_sitl.sim.task import Task, load_task
+from thex_sitl.sim.runner import RunSpec, frozen_heap, task_of
+from thex_sitl.sim.task import Task
 from thex_sitl.warmup import warm_up
+
+__all__ = ["EARTH_RADIUS_M", "HilNoise", "Px4SimOptions", "Px4Simulator", "geodetic",
+           "isa_pressure_hpa", "isa_temperature_c", "mag_body_frd"]
 
 ACCEL_BITS, GYRO_BITS, MAG_BITS, BARO_BITS = 0x7, 0x38, 0x1C0, 0x1A00
 MSG_HIL_STATE_QUATERNION = 115
-EARTH_RADIUS_M = 6378137.0
 G0 = 9.80665
 LOCKSTEP_FLAG = 1
 ARMED_FLAG = 128
-
-
-# ---------------------------------------------------------------- pure models
-def isa_pressure_hpa(alt_m: float) -> float:
-    """ISA troposphere static pressure (hPa) at geometric altitude ``alt_m`` (AMSL)."""
-    return 1013.25 * (1.0 - 2.25577e-5 * alt_m) ** 5.25588
-
-
-def isa_temperature_c(alt_m: float) -> float:
-    return 15.0 - 0.0065 * alt_m
-
-
-def geodetic(home: tuple[float, float, float], ned: Any) -> tuple[float, float, float]:
-    """(lat°, lon°, alt m AMSL) of a local NED offset from home (local tangent plane)."""
-    lat0, lon0, alt0 = home
-    dlat = math.degrees(float(ned[0]) / EARTH_RADIUS_M)
-    dlon = math.degrees(float(ned[1]) / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
-    return lat0 + dlat, lon0 + dlon, alt0 - float(ned[2])
-
-
-def mag_body_frd(q_ned_frd: Any, b_ned_gauss: Any) -> tuple[float, float, float]:
-    """Body-FRD field (gauss): Bᴮ = R_NED_FRDᵀ B_NED."""
-    return C._rotate_inv(q_ned_frd, b_ned_gauss)
 
 
 @dataclass
@@ -100,7 +89,14 @@ class Px4SimOptions:
     mag_rate_hz: float = 100.0
     baro_rate_hz: float = 50.0
     gps_rate_hz: float = 10.0
-    rate_hz: float | None = None  # simulation (HIL_SENSOR) rate; default: the task's
+    rate_hz: float | None = None  # simulation (HIL_SENSOR) rate; default: the spec's / task's
+    hil_noise: HilNoise | None = field(default_factory=HilNoise)  # None: noise-free HIL_SENSOR
+    # Lockstep: PX4 skipped its answer to a sample (it does above its rate-loop rate): step on
+    # with its last outputs after this long instead of waiting forever.
+    answer_timeout_s: float = 0.1
+    sync_locator: str | None = None  # follow the controller's actuator_motors (bridge.px4.sync)
+    sync_timeout_s: float = 1.0
+    xcdr1: bool = False
     boot_period_s: float | None = None  # wall period of HIL_SENSOR before lockstep; default dt
     ft: str = "zenoh"  # zenoh | none
     zenoh_config: str | None = None
@@ -119,6 +115,8 @@ class SimStats:
     boot_sensors: int = 0
     lockstep: bool | None = None
     armed: bool = False
+    skipped_answers: int = 0  # lockstep samples PX4 did not answer within answer_timeout_s
+    sync_steps: int = 0  # steps taken on the controller's command (ControllerSync)
 
 
 class Px4Simulator:
@@ -130,9 +128,12 @@ class Px4Simulator:
         task: Task | None = None,
     ) -> None:
         self.opts = opts
-        task = task or load_task(spec.task)
+        task = task or task_of(spec)
         if opts.rate_hz is not None:
             task = dataclasses.replace(task, control_rate_hz=float(opts.rate_hz))
+        self.log(f"simulation rate {task.control_rate_hz:g} Hz"
+                 + (f", HIL sensor noise σ {opts.hil_noise}" if opts.hil_noise else
+                    ", noise-free HIL_SENSOR (PX4 will flag its sensors STALE)"))
         self.sim = SimSide(spec, params, task)
         p = self.sim.params
         self.omega_min, self.omega_max = float(p.omega_min_rad_s), float(p.omega_max_rad_s)
@@ -156,6 +157,12 @@ class Px4Simulator:
         self.last_sent_us = -1
         self.controls: list[float] = [0.0] * 16
         self.running = True
+        self.hil_rng = hil_noise_rng(spec.seed) if opts.hil_noise is not None else None
+        self.answer: tuple[list[float], bool] | None = None  # PX4's answer to the latest sample
+        self.t_sensor_sent = 0.0  # wall time the latest sample went out
+        self.t_disengaged = -math.inf
+        self.sync = (ControllerSync(opts.sync_locator, xcdr1=opts.xcdr1, timeout_s=opts.sync_timeout_s)
+                     if opts.sync_locator else None)
         self.zpub: Any = None
         if opts.ft == "zenoh":
             from bridge import zenoh_ft
@@ -183,20 +190,27 @@ class Px4Simulator:
         """HIL_SENSOR (+ HIL_GPS, HIL_STATE_QUATERNION when due) at the current time."""
         d, meas, k, t = self.d, self.sim.meas, self.k, self.t_usec
         st = self.sim.plant.state
+        noise, rng = self.opts.hil_noise, self.hil_rng
         a = C.flu_to_frd(meas.accel_B)
         w = C.flu_to_frd(meas.gyro_B)
+        if noise is not None and rng is not None:
+            a = tuple(a + noise.accel_m_s2 * rng.standard_normal(3))
+            w = tuple(w + noise.gyro_rad_s * rng.standard_normal(3))
         q_true = C.q_wb_to_ned_frd(st.q_WB)
         fields = ACCEL_BITS | GYRO_BITS
-        mag = (0.0, 0.0, 0.0)
+        mag: tuple[float, ...] = (0.0, 0.0, 0.0)
         if k % self.periods["mag"] == 0:
             fields |= MAG_BITS
             mag = mag_body_frd(q_true, self.opts.mag_ned_gauss)
+            if noise is not None and rng is not None:
+                mag = tuple(mag + noise.mag_gauss * rng.standard_normal(3))
         p_ned = C.w_to_ned(meas.p_W)
         lat, lon, alt = geodetic(self.opts.home, p_ned)
         press, p_alt, temp = 0.0, 0.0, 0.0
         if k % self.periods["baro"] == 0:
             fields |= BARO_BITS
-            press, p_alt, temp = isa_pressure_hpa(alt), alt, isa_temperature_c(alt)
+            h = alt + (noise.baro_alt_m * rng.standard_normal() if noise and rng else 0.0)
+            press, p_alt, temp = isa_pressure_hpa(h), h, isa_temperature_c(alt)
         out = [
             d.MAVLink_hil_sensor_message(
                 t,
@@ -274,6 +288,7 @@ class Px4Simulator:
 
     def send_sensors(self) -> None:
         self.ep.send_many(self.sensor_messages())
+        self.t_sensor_sent = time.monotonic()
         self.last_sent_us = self.t_usec
         self.stats.sensors_sent += 1
         meas = self.sim.meas
@@ -335,11 +350,68 @@ class Px4Simulator:
             self.t_next = time.monotonic() + self.dt
         if not st.lockstep:
             return  # wall-clock mode: the loop steps with the latest controls
-        self.advance(st.armed, self.controls)
-        if int(msg.time_usec) >= self.last_sent_us:  # PX4 has caught up with our latest sample
-            self.send_sensors()
+        if int(msg.time_usec) >= self.last_sent_us:  # an answer to our latest sample
+            self.answer = (self.controls, st.armed)
+        self.try_step()
+
+    def try_step(self) -> None:
+        """Lockstep: one plant step and the next sample, once the current sample is answered
+        (and, with the controller sync engaged, once the controller's command for it has gone
+        through PX4)."""
+        if self.answer is None:
+            return
+        controls, armed = self.answer
+        sync = self.sync
+        if sync is not None and sync.engaged:
+            cmd = sync.command_for(self.last_sent_us, self.dt_us // 2)
+            if cmd is None or (armed and not controls_match(controls, cmd[0])):
+                return
+            self.stats.sync_steps += 1
+        self.step_and_send(armed, controls)
+
+    def step_and_send(self, armed: bool, controls: Any) -> None:
+        self.answer = None
+        self.advance(armed, controls)
+        self.send_sensors()
         if self.opts.max_steps is not None and self.k >= self.opts.max_steps:
             self.running = False
+
+    def check_sync(self, now: float) -> None:
+        """Engage the controller sync on a fresh command; give up on a silent controller."""
+        sync = self.sync
+        if sync is None:
+            return
+        if not sync.engaged:
+            if sync.last_arrival() > self.t_disengaged:
+                sync.engaged = True
+                self.log("controller's commands seen on Zenoh: holding the clock for them")
+            return
+        if now - self.t_sensor_sent > sync.timeout_s:
+            sync.engaged = False
+            sync.disengagements += 1
+            self.t_disengaged = now
+            self.log(f"no controller command through PX4 for sample t = {self.t_usec * 1e-6:.3f} s "
+                     f"within {sync.timeout_s:g} s: PX4 lockstep alone")
+
+    def check_answer(self, now: float) -> None:
+        """Lockstep: PX4 skipped its answer to the latest sample → step on with its last outputs."""
+        if self.stats.lockstep is not True or self.answer is not None:
+            return
+        since = self.t_sensor_sent
+        sync = self.sync
+        if sync is not None and sync.engaged:
+            cmd = sync.command_for(self.last_sent_us, self.dt_us // 2)
+            if cmd is None:
+                return  # waiting for the controller, not for PX4 (check_sync bounds it)
+            since = max(since, cmd[1])
+        if now - since > self.opts.answer_timeout_s:
+            st = self.stats
+            st.skipped_answers += 1
+            if st.skipped_answers in (1, 10, 100, 1000):
+                self.log(f"PX4 did not answer sample t = {self.t_usec * 1e-6:.3f} s within "
+                         f"{self.opts.answer_timeout_s:g} s ({st.skipped_answers} so far): "
+                         "stepping on with its last outputs")
+            self.step_and_send(st.armed, self.controls)
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> int:
@@ -362,15 +434,25 @@ class Px4Simulator:
                 self.advance(st.armed, self.controls)
                 self.send_sensors()
                 self.t_next = max(self.t_next + self.dt, now - 0.2)
-            timeout = 0.05
+            elif st.lockstep:
+                self.check_sync(now)
+                self.check_answer(now)
+                self.try_step()
+            timeout = 0.05 if st.lockstep is not True else 0.01  # lockstep: the timeouts' tick
             if self.started and st.lockstep is not True:
                 timeout = max(0.0, min(timeout, self.t_next - time.monotonic()))
             fds = self.ep.fds()
+            sync_fd = self.sync.rfd if self.sync is not None else None
             try:
-                r, _, _ = select.select(fds, [], [], timeout)
+                r, _, _ = select.select(fds if sync_fd is None else [*fds, sync_fd], [], [], timeout)
             except InterruptedError:
                 continue
             for fd in r:
+                if fd == sync_fd and self.sync is not None:
+                    self.sync.drain_wakeups()
+                    self.check_sync(time.monotonic())
+                    self.try_step()
+                    continue
                 for msg in self.ep.read(fd):
                     self.handle(msg)
                     if not self.running:
@@ -390,9 +472,14 @@ class Px4Simulator:
         st = self.stats
         self.log(
             f"stopped at t = {self.t_usec * 1e-6:.3f} s: {st.sensors_sent} HIL_SENSOR, "
-            f"{st.actuators_received} HIL_ACTUATOR_CONTROLS, {st.steps} plant steps"
+            f"{st.actuators_received} HIL_ACTUATOR_CONTROLS, {st.steps} plant steps, "
+            f"{st.skipped_answers} samples PX4 did not answer"
+            + (f", {st.sync_steps} steps on the controller's command, {self.sync.disengagements} "
+               "controller time-outs" if self.sync is not None else "")
         )
         self.ep.close()
+        if self.sync is not None:
+            self.sync.close()
         if self.ft_ep is not None:
             self.ft_ep.close()
         if self.zpub is not None:

@@ -1,6 +1,8 @@
 """``px4-sim`` against a stand-in PX4 written to simulator_mavlink's protocol: a TCP client that
-sends HEARTBEAT and SET_MESSAGE_INTERVAL(115, 5000 µs), then answers every HIL_SENSOR with
-HIL_ACTUATOR_CONTROLS (time_usec = PX4's clock = the sensor's time, lockstep flag)."""
+sends HEARTBEAT and SET_MESSAGE_INTERVAL(115, 5000 µs), then answers HIL_SENSOR with
+HIL_ACTUATOR_CONTROLS (time_usec = PX4's clock = the sensor's time, lockstep flag) — every
+sample, or, like a real PX4 whose rate loop is capped (IMU_GYRO_RATEMAX 400 Hz), only the samples
+its rate loop runs on (REFERENCE §11)."""
 
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ from bridge_helpers import Procs, cli
 from bridge import dialect
 from bridge.link import free_port
 from bridge.px4 import simulator as S
+from bridge.px4.sensor_models import STALE_REPEAT_COUNT
 from thex_sitl.sim.runner import RunSpec
 
 DT_US = 1000  # the tasks run at 1 kHz
@@ -37,6 +40,7 @@ class StandIn:
     others: list[Any] = field(default_factory=list)
     early: list[Any] = field(default_factory=list)  # HIL_SENSOR while an answer was held back
     before_hb: int = 0
+    rate_loop_hz: float | None = None  # answer only samples >= 1/rate_loop_hz after the last answer
 
     def run(self, n: int, timeout_s: float = 20.0) -> None:
         d = dialect.load()
@@ -76,6 +80,10 @@ class StandIn:
                                 (self.early if e.get_type() == "HIL_SENSOR" else self.others).append(e)
                     if len(self.sensors) >= n:
                         continue  # keep the rest of this buffer (GPS/state of the last sample)
+                    if self.rate_loop_hz is not None:
+                        if m.time_usec - self.t_answer < 1e6 / self.rate_loop_hz - 1:
+                            continue  # PX4's rate loop did not run on this sample: no answer
+                        self.t_answer = m.time_usec
                     s.sendall(
                         d.MAVLink_hil_actuator_controls_message(
                             m.time_usec, [*self.u, *[0.0] * (16 - len(self.u))], self.mode, self.flags
@@ -83,6 +91,8 @@ class StandIn:
                     )
         finally:
             s.close()
+
+    t_answer: int = -(10**9)
 
     def of(self, name: str) -> list[Any]:
         return [m for m in self.others if m.get_type() == name]
@@ -94,6 +104,7 @@ def make_sim() -> Iterator[Any]:
 
     def make(task: str = "unconstrained", **kw: Any) -> S.Px4Simulator:
         port = free_port(socket.SOCK_STREAM)
+        kw.setdefault("hil_noise", None)  # exact values; the noise has tests of its own
         opts = S.Px4SimOptions(port=port, ft="none", boot_period_s=0.5, quiet=True, **kw)
         sim = S.Px4Simulator(RunSpec(task=task), opts)
         th = threading.Thread(target=sim.run, daemon=True)
@@ -193,6 +204,83 @@ def test_disarmed_plant_is_frozen_while_time_runs(make_sim: Any) -> None:
     assert sim.stats.steps == 0 and np.array_equal(sim.sim.plant.state.p_W, p0)
 
 
+def longest_repeat(values: list[Any]) -> int:
+    """PX4 DataValidator's count: the longest run of exactly equal consecutive values."""
+    best = run = 1
+    for a, b in zip(values, values[1:], strict=False):
+        run = run + 1 if a == b else 1
+        best = max(best, run)
+    return best
+
+
+def sensor_groups(sens: list[Any]) -> dict[str, list[Any]]:
+    return {
+        "accel": [(m.xacc, m.yacc, m.zacc) for m in sens],
+        "gyro": [(m.xgyro, m.ygyro, m.zgyro) for m in sens],
+        "mag": [(m.xmag, m.ymag, m.zmag) for m in sens if m.fields_updated & 0x1C0],
+        "baro": [m.abs_pressure for m in sens if m.fields_updated & 0x1A00],
+    }
+
+
+def test_noise_free_sensors_go_stale_in_px4(make_sim: Any) -> None:
+    """The failure a real PX4 showed: disarmed, the plant is frozen and noise-free sensors repeat
+    exactly, which PX4's DataValidator flags STALE after 100 samples (then it will not arm)."""
+    sim = make_sim()
+    px4 = StandIn(sim.opts.port, [0.0] * 6, mode=1)
+    px4.run(2001)  # 2 s: 200 mag, 100 baro samples
+    groups = sensor_groups(px4.sensors)
+    assert all(longest_repeat(v) >= STALE_REPEAT_COUNT for v in groups.values())
+
+
+def test_default_hil_noise_keeps_px4_sensors_alive(make_sim: Any) -> None:
+    assert S.Px4SimOptions().hil_noise == S.HilNoise()  # on by default
+    noise = S.HilNoise()
+    sim = make_sim(hil_noise=noise)
+    meas0 = sim.sim.meas
+    px4 = StandIn(sim.opts.port, [0.0] * 6, mode=1)
+    px4.run(2001)
+    groups = sensor_groups(px4.sensors)
+    assert all(longest_repeat(v) < 3 for v in groups.values())  # nothing PX4 would call stale
+    acc = np.array(groups["accel"]) - np.array([0.0, 0.0, -9.81])
+    gyro, mag = np.array(groups["gyro"]), np.array(groups["mag"]) - np.array(sim.opts.mag_ned_gauss)
+    alt = np.array([m.pressure_alt for m in px4.sensors if m.fields_updated & 0x1A00])
+    for got, sigma in ((acc, noise.accel_m_s2), (gyro, noise.gyro_rad_s), (mag, noise.mag_gauss),
+                       (alt - alt.mean(), noise.baro_alt_m)):
+        assert np.std(got) == pytest.approx(sigma, rel=0.2)  # float32 fields, ≥ 100 samples
+    # what the controller sees (the core's measurement, thesis noise conditions) is untouched
+    assert np.array_equal(sim.sim.meas.accel_B, meas0.accel_B)
+
+
+def test_same_seed_same_hil_noise(make_sim: Any) -> None:
+    runs = []
+    for seed in (5, 5, 6):
+        port = free_port(socket.SOCK_STREAM)
+        sim = S.Px4Simulator(RunSpec(task="unconstrained", seed=seed),
+                             S.Px4SimOptions(port=port, ft="none", quiet=True))
+        try:
+            runs.append([m.xacc for m in sim.sensor_messages() if m.get_type() == "HIL_SENSOR"])
+        finally:
+            sim.close()
+    assert runs[0] == runs[1] and runs[0] != runs[2]
+
+
+def test_no_deadlock_when_px4_skips_answers(make_sim: Any) -> None:
+    """At the tasks' 1 kHz a real PX4 answers only the samples its 400 Hz rate loop runs on;
+    px4-sim steps on after ``answer_timeout_s`` instead of waiting forever. At 250 Hz (the
+    default) every sample is answered."""
+    sim = make_sim(answer_timeout_s=0.02)  # 1 kHz (the task's rate)
+    px4 = StandIn(sim.opts.port, hover_u(sim), rate_loop_hz=400.0)
+    px4.run(120, timeout_s=20)
+    assert len(px4.sensors) == 120
+    assert np.all(np.diff([m.time_usec for m in px4.sensors]) == DT_US)
+    assert sim.stats.skipped_answers > 40  # 3 of 5 samples unanswered
+    sim250 = make_sim(rate_hz=250.0)
+    px4 = StandIn(sim250.opts.port, hover_u(sim250), rate_loop_hz=400.0)
+    px4.run(120)
+    assert np.all(np.diff([m.time_usec for m in px4.sensors]) == 4000)
+    assert sim250.stats.skipped_answers == 0
+
+
 def test_pure_models() -> None:
     assert S.isa_pressure_hpa(0.0) == 1013.25
     assert S.isa_pressure_hpa(1000.0) == pytest.approx(898.75, abs=0.05)  # ISA table
@@ -242,7 +330,8 @@ def test_px4_sim_process_with_ft_over_zenoh(procs: Procs, monkeypatch: pytest.Mo
         out, _ = plant.communicate(timeout=20)
         assert plant.returncode == 0, out
         assert len(px4.sensors) == 200
-        assert [m.time_usec for m in px4.sensors] == [k * DT_US for k in range(200)]
+        # px4-sim's default rate is PX4's 250 Hz IMU rate, not the task's 1 kHz
+        assert [m.time_usec for m in px4.sensors] == [k * 4000 for k in range(200)]
         time.sleep(0.2)
         got = []
         while not sub.queue.empty():
@@ -250,5 +339,5 @@ def test_px4_sim_process_with_ft_over_zenoh(procs: Procs, monkeypatch: pytest.Mo
     finally:
         sub.close()
     assert len(got) >= 150  # one FT sample per HIL_SENSOR (Zenoh may drop the first few)
-    assert all(t % DT_US == 0 for t, _ in got) and len(got[0][1]) == 6
+    assert all(t % 4000 == 0 for t, _ in got) and len(got[0][1]) == 6
     assert [t for t, _ in got] == sorted(t for t, _ in got)

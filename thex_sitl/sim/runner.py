@@ -50,6 +50,7 @@ class RunSpec:
     motors: str = "ideal"
     plant: str = "native"
     duration_s: float | None = None  # default: the task's
+    control_rate_hz: float | None = None  # default: the task's (e.g. 250 to follow a PX4's IMU)
     controller: dict[str, Any] = field(default_factory=dict)  # ControllerConfig overrides
     # Fault injection (thex_sitl.sim.faults: Fault or (t_start, t_end, kind, params)) and the
     # safety supervisor (thex_sitl.control.supervisor) around the controller, on by default.
@@ -58,6 +59,8 @@ class RunSpec:
     supervisor: dict[str, Any] = field(default_factory=dict)  # SupervisorConfig overrides
 
     def __post_init__(self) -> None:
+        if self.control_rate_hz is not None and not self.control_rate_hz > 0:
+            raise ValueError(f"control_rate_hz must be > 0 Hz; got {self.control_rate_hz!r}")
         for name, value, valid in (("noise", self.noise, NOISE_CHOICES),
                                    ("model_error", self.model_error, MODEL_ERROR_CHOICES),
                                    ("plant", self.plant, PLANT_CHOICES)):
@@ -216,6 +219,14 @@ class Truth:
     in_contact: bool
 
 
+def task_of(spec: RunSpec) -> Task:
+    """The run's task: its file, with the spec's control rate when one is given."""
+    task = load_task(spec.task)
+    if spec.control_rate_hz is not None:
+        task = replace(task, control_rate_hz=float(spec.control_rate_hz))
+    return task
+
+
 def spawn_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     """(rng_model, rng_sensors) of a run: the controller's model-error draw and the sensors'
     noise come from independent streams of one SeedSequence, so splitting the loop across two
@@ -239,7 +250,7 @@ class SimSide:
                  task: Task | None = None) -> None:
         self.spec = spec
         self.params = params or default_vehicle()
-        self.task = task or load_task(spec.task)
+        self.task = task or task_of(spec)
         self.dt_s = 1.0 / self.task.control_rate_hz
         _, rng_sensors = spawn_rngs(spec.seed)
         plant_params = FaultSchedule.of(spec.faults).plant_params(self.params)  # overweight
@@ -271,7 +282,7 @@ class ControllerSide:
                  task: Task | None = None) -> None:
         self.spec = spec
         self.params = params or default_vehicle()
-        self.task = task or load_task(spec.task)
+        self.task = task or task_of(spec)
         self.dt_s = 1.0 / self.task.control_rate_hz
         rng_model, _ = spawn_rngs(spec.seed)
         self.ctrl: QpController | SafetySupervisor = build_controller(spec, self.params, self.task,
@@ -362,7 +373,7 @@ def metrics_of(log: RunLog, task: Task) -> RunMetrics:
 def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = None) -> RunResult:
     """Fly one task in-process and return the log and metrics."""
     params = params or default_vehicle()
-    task = task or load_task(spec.task)
+    task = task or task_of(spec)
     sim = SimSide(spec, params, task)
     ctl = ControllerSide(spec, params, task)
     meas = sim.meas

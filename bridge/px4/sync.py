@@ -1,0 +1,112 @@
+"""``px4-sim`` following the controller's commands: the chain plant ⇄ PX4 ⇄ controller in lockstep.
+
+PX4 and ``px4-sim`` alone are in lockstep already (HIL_SENSOR sets PX4's clock; PX4 answers
+with HIL_ACTUATOR_CONTROLS). An external controller flying through PX4's Zenoh bridge is a third
+party on its own clock: without this, PX4 and the plant run as fast as they can beside it and
+the result depends on the CPU (REFERENCE §11). With it, ``px4-sim`` subscribes to the very topic
+the controller commands PX4 with (``rt/fmu/in/actuator_motors``) and, for each sample k, holds
+the simulation clock until
+
+1. the controller's command for sample k has arrived (``timestamp_sample`` ≥ t_k − dt/2: the
+   controller stamps its command with the ``sensor_combined`` time it answers), and
+2. while PX4 is armed, PX4's HIL_ACTUATOR_CONTROLS carries that command (PX4's PWM stage
+   quantises u to 1/1000: matched within :data:`MATCH_TOL`), i.e. the command went through PX4.
+
+The plant then steps with PX4's outputs. Every party sees the same sequence of values whatever
+the machine's speed. The sync engages with the controller's first command and disengages when
+no command (or no matching output) has come for ``timeout_s`` of wall time — a dead or departed
+controller — so PX4's failsafe can fly the vehicle in PX4-only lockstep; a later command
+engages it again.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from collections import deque
+from typing import Any
+
+from bridge.px4 import cdr
+
+MATCH_TOL = 1.5e-3  # PX4 PWM outputs: integer µs over 1000..2000 → u in steps of 1e-3
+N_MOTORS = 6
+
+
+def controls_match(px4_controls: Any, u_cmd: Any, tol: float = MATCH_TOL) -> bool:
+    """PX4's HIL_ACTUATOR_CONTROLS motor outputs equal the commanded u (NaN = off = 0)."""
+    for i in range(N_MOTORS):
+        u = float(u_cmd[i])
+        u = 0.0 if math.isnan(u) else min(1.0, max(0.0, u))
+        if abs(float(px4_controls[i]) - u) > tol:
+            return False
+    return True
+
+
+class ControllerSync:
+    """Latest controller command seen on Zenoh (``actuator_motors``), with a wake-up pipe for
+    the simulator's ``select`` loop."""
+
+    def __init__(self, locator: str, key: str = "rt/fmu/in/actuator_motors", xcdr1: bool = False,
+                 timeout_s: float = 1.0) -> None:
+        from bridge.px4.zenoh_px4 import open_session
+
+        self.layout = cdr.ACTUATOR_MOTORS.with_rule(xcdr1)
+        self.timeout_s = timeout_s
+        self._lock = threading.Lock()
+        self._cmds: deque[tuple[int, tuple[float, ...], float]] = deque(maxlen=64)
+        self.rejected = 0
+        self.received = 0
+        self.engaged = False
+        self.disengagements = 0
+        self.rfd, self._wfd = os.pipe()
+        os.set_blocking(self.rfd, False)
+        os.set_blocking(self._wfd, False)
+        self.session = open_session(locator, "connect")
+        self.sub = self.session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            m = self.layout.decode(bytes(sample.payload.to_bytes()))
+            t = int(m["timestamp_sample"])
+            u = tuple(float(x) for x in m["control"][:N_MOTORS])
+        except (ValueError, TypeError, KeyError) as exc:  # struct.error is a ValueError
+            del exc
+            with self._lock:
+                self.rejected += 1
+            return
+        with self._lock:
+            self._cmds.append((t, u, time.monotonic()))
+            self.received += 1
+        try:
+            os.write(self._wfd, b"\x01")
+        except BlockingIOError:
+            pass  # the pipe is full of wake-ups already
+
+    def drain_wakeups(self) -> None:
+        try:
+            while os.read(self.rfd, 4096):
+                pass
+        except BlockingIOError:
+            pass
+
+    def command_for(self, t_usec: int, half_dt_usec: int) -> tuple[tuple[float, ...], float] | None:
+        """(u, arrival time) of the newest command for the sample at ``t_usec``, else None."""
+        with self._lock:
+            for t, u, arrived in reversed(self._cmds):
+                if t >= t_usec - half_dt_usec:
+                    return u, arrived
+        return None
+
+    def last_arrival(self) -> float:
+        with self._lock:
+            return self._cmds[-1][2] if self._cmds else -math.inf
+
+    def close(self) -> None:
+        try:
+            self.sub.undeclare()
+            self.session.close()
+        finally:
+            os.close(self.rfd)
+            os.close(self._wfd)
