@@ -6,6 +6,7 @@ its rate loop runs on (REFERENCE §11)."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import select
 import socket
@@ -207,7 +208,7 @@ def test_disarmed_plant_is_frozen_while_time_runs(make_sim: Any) -> None:
 def longest_repeat(values: list[Any]) -> int:
     """PX4 DataValidator's count: the longest run of exactly equal consecutive values."""
     best = run = 1
-    for a, b in zip(values, values[1:], strict=False):
+    for a, b in itertools.pairwise(values):
         run = run + 1 if a == b else 1
         best = max(best, run)
     return best
