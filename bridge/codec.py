@@ -86,12 +86,14 @@ CONTROL_STREAMS = ("ESC_STATUS", "FT_SAMPLE", "ODOMETRY", "HIGHRES_IMU")
 
 
 def telemetry_messages(d: ModuleType, meas: Measurement, time_usec: int,
-                       names: Any = ALL_STREAMS) -> dict[str, Any]:
+                       names: Any = ALL_STREAMS, origin_W: Any = (0.0, 0.0, 0.0)) -> dict[str, Any]:
     """The telemetry messages of one measurement, keyed by MAVLink message name (only ``names``).
 
-    ESC_STATUS is a list of two messages (index 0: rotors 0-3, index 4: rotors 4-5). FT_SAMPLE is
-    present only when ``meas.ft_S`` is not None.
+    Positions are local, as PX4's: relative to ``origin_W``, where the estimator initialised (a
+    PX4 boots its EKF where the vehicle stands). ESC_STATUS is a list of two messages (index 0:
+    rotors 0-3, index 4: rotors 4-5). FT_SAMPLE is present only when ``meas.ft_S`` is not None.
     """
+    p_local_W = np.asarray(meas.p_W, dtype=float) - np.asarray(origin_W, dtype=float)
     q = q_wb_to_ned_frd(meas.q_WB)
     w = flu_to_frd(meas.gyro_B)
     boot_ms = (time_usec // 1000) & 0xFFFFFFFF
@@ -106,13 +108,13 @@ def telemetry_messages(d: ModuleType, meas: Measurement, time_usec: int,
             out[name] = d.MAVLink_attitude_quaternion_message(
                 boot_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0] * 4)
         elif name == "ODOMETRY":
-            p = w_to_ned(meas.p_W)
+            p = w_to_ned(p_local_W)
             v_frd = _rotate_inv(q, w_to_ned(meas.v_W))  # child frame body FRD, as PX4
             out[name] = d.MAVLink_odometry_message(
                 time_usec, MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, p[0], p[1], p[2], list(q),
                 v_frd[0], v_frd[1], v_frd[2], w[0], w[1], w[2], _NAN21, _NAN21, 0, 0, 100)
         elif name == "LOCAL_POSITION_NED":
-            p = w_to_ned(meas.p_W)
+            p = w_to_ned(p_local_W)
             v = w_to_ned(meas.v_W)
             out[name] = d.MAVLink_local_position_ned_message(boot_ms, p[0], p[1], p[2], v[0], v[1],
                                                              v[2])
@@ -175,6 +177,9 @@ class Telemetry:
     ft_S: tuple[float, ...] | None = None
     truth_usec: int = -1
     truth: dict[str, Any] | None = None
+    # The autopilot's local origin in W (positions above are local, as the autopilot sends them):
+    # a PX4 starts its local frame where its estimator initialised, not at W's origin.
+    origin_W: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def update(self, msg: Any) -> str:
         """Fold one message in; return its type name."""
@@ -207,7 +212,7 @@ class Telemetry:
         """The Measurement at the IMU time (the IMU sample completes a control period)."""
         om = self.omega_rad_s if self.omega_rad_s is not None else [0.0] * 6
         return Measurement(
-            t_s=self.imu_usec * 1e-6, p_W=np.array(self.p_W), v_W=np.array(self.v_W),
+            t_s=self.imu_usec * 1e-6, p_W=np.add(self.p_W, self.origin_W), v_W=np.array(self.v_W),
             q_WB=np.array(self.q_WB), gyro_B=np.array(self.gyro_B),
             accel_B=np.array(self.accel_B), omega_rad_s=np.array(om),
             ft_S=np.array(self.ft_S) if (use_ft and self.ft_S is not None) else None)

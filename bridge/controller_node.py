@@ -8,6 +8,19 @@ for the first complete measurement and ``reset`` the controller; stream hold set
 measurement (a HIGHRES_IMU sample completes a period). At the end of the task, or on Ctrl-C /
 SIGTERM: hover setpoints, mode Hold, disarm, files closed, summary printed.
 
+What a real PX4 taught (REFERENCE §9–11), each handled here:
+
+- No ESC_STATUS without ESC telemetry: measured speeds are only required with
+  ``omega2_source = measured``; otherwise, when none arrive, the speeds are the last command's.
+- Positions are local to where the autopilot's estimator initialised: ``origin`` (default the
+  task's start position, where the SITL spawns the vehicle and PX4 boots) maps them into W.
+- The control rate follows the autopilot: with no ``--rate``, an IMU stream at another rate than
+  the task's (a PX4's 250 Hz) rebuilds the controller at the measured rate before the flight.
+- The hold stream before arming answers each new sample (a lockstep chain advances only as the
+  controller answers), for 1.2 s of the telemetry's clock (PX4 wants > 1 s of setpoints).
+- A flight ends, with hover setpoints and the results written, when the autopilot disarms or
+  leaves offboard; the reason (and its last STATUSTEXT) is printed and the exit code is 3.
+
 ``--shadow`` computes and logs commands from live telemetry and sends nothing (no arming).
 The controller object is built by the core's ``build_controller`` with the run's seed, exactly
 as ``simulate`` builds it.
@@ -15,6 +28,7 @@ as ``simulate`` builds it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import signal
 import time
@@ -30,10 +44,15 @@ from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
 from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
+from thex_sitl.model.wrench import hover_omega2
 from thex_sitl.sim.runner import RunResult, RunSpec, frozen_heap
 from thex_sitl.warmup import warm_up
 
-NEEDED = ("ODOMETRY", "HIGHRES_IMU", "ESC_STATUS")
+NEEDED = ("ODOMETRY", "HIGHRES_IMU", "ESC_STATUS")  # ESC_STATUS: requested, required only if used
+ESC_GRACE_S = 0.5  # wait this long for a first ESC_STATUS before using commanded speeds
+HOLD_STREAM_S = 1.2  # PX4: > 1 s of setpoints before it accepts offboard
+EXIT_AUTOPILOT_ENDED = 3  # the autopilot disarmed or left offboard before the task's end
+ARMED_BIT = 128  # HEARTBEAT base_mode
 PX4_OFFBOARD_MODE = 6 << 16  # HEARTBEAT custom_mode of PX4's OFFBOARD main mode
 MSG_IDS = {"HIGHRES_IMU": 105, "ODOMETRY": 331, "ESC_STATUS": 291, "FT_SAMPLE": 54001,
            "SIM_GROUND_TRUTH": 54003}
@@ -68,6 +87,9 @@ class ControllerOptions:
     # Telemetry rate to request (Hz); default the control rate. A serial link may not carry
     # the control rate: hil-check's shadow run listens at the rate it measured the link at.
     stream_rate_hz: float | None = None
+    # Where the autopilot's local position is zero, in W: "task" (its start position, where a SITL
+    # spawns and a PX4 boots), "none" (W's origin) or an explicit (x, y, z) in metres.
+    origin: str | tuple[float, float, float] = "task"
 
 
 @dataclass
@@ -86,6 +108,7 @@ class ControllerNode:
         self.opts = opts
         self.side = ControllerSide(spec)
         self.dt = self.side.dt_s
+        self.needs_esc = spec.controller.get("omega2_source") == "measured"  # else: the command's
         self.events: EventLog | None = event_log_for(opts.events, opts.tlog)
         key = load_key(opts.signing_key) if opts.signing_key else None
         peers = None
@@ -102,7 +125,13 @@ class ControllerNode:
         self.t_counters = 0.0
         self.sup_seen = 0
         self.d = self.ep.d
-        self.tel = C.Telemetry()
+        self.tel = C.Telemetry(origin_W=self._origin_W(opts.origin))
+        self.esc_seen = False
+        self.esc_from_command = False  # no ESC telemetry: the measured speeds are the command's
+        self.omega_last: list[float] | None = None
+        self.t_first_imu = -1.0
+        self.imu_stamps: list[int] = []  # the first IMU timestamps: the autopilot's rate
+        self.ended_by_autopilot: str | None = None
         self.target = (1, 1)
         self.stop_requested = False
         self.stats = LoopStats()
@@ -128,6 +157,15 @@ class ControllerNode:
             from bridge.px4.zenoh_px4 import Px4Io
 
             self.px4 = Px4Io.for_controller(self.side.params, opts)
+
+    def _origin_W(self, origin: str | tuple[float, float, float]) -> tuple[float, float, float]:
+        if origin == "task":
+            return tuple(float(x) for x in self.side.task.initial_position_W)  # type: ignore[return-value]
+        if origin == "none":
+            return (0.0, 0.0, 0.0)
+        if isinstance(origin, str) or len(origin) != 3:
+            raise ControllerError(f"origin: 'task', 'none' or x,y,z metres; got {origin!r}")
+        return (float(origin[0]), float(origin[1]), float(origin[2]))
 
     def log(self, text: str) -> None:
         if not self.opts.quiet:
@@ -179,13 +217,17 @@ class ControllerNode:
         if now >= self.t_hb:  # companion-computer heartbeat, 1 Hz
             self.ep.send(self.d.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3))
             self.t_hb = now + 1.0
-        for msg in self.ep.poll(timeout_s):
+        if self.px4 is not None and self.px4.pending is not None:  # waiting for its attitude
+            timeout_s = min(timeout_s, 0.0005)
+        for msg in self.ep.poll(timeout_s, self.px4.wake_fds() if self.px4 is not None else ()):
             if self.px4 is not None and self.px4.ignores(msg):
                 continue
             t = self.tel.update(msg)
             if t == "HIGHRES_IMU":
-                self.imu_arrival = time.perf_counter()
-                self.imu_fresh = True
+                self.on_imu_sample()
+            elif t == "ESC_STATUS":
+                self.esc_seen = True
+                self.esc_from_command = False
             elif t == "HEARTBEAT":
                 if msg.autopilot != 8 and msg.get_srcComponent() == 1:
                     self.autopilot_hb = msg
@@ -195,11 +237,13 @@ class ControllerNode:
                         # the autopilot left offboard (failsafe, pilot, GCS): it no longer
                         # takes our setpoints, so the flight is over
                         self.left_offboard = True
-                        self.log(f"autopilot left offboard (custom_mode {msg.custom_mode}): "
-                                 "stopping")
-                        if self.events is not None:
-                            self.events.write("fault", fault="left_offboard", state="stop",
+                        self.end_by_autopilot("left_offboard", f"autopilot left offboard "
+                                              f"(custom_mode {msg.custom_mode})",
                                               custom_mode=int(msg.custom_mode))
+                    if (self.armed and not self.stopping and not msg.base_mode & ARMED_BIT
+                            and not self.left_offboard):
+                        self.left_offboard = True  # disarmed: no setpoint of ours is flown now
+                        self.end_by_autopilot("disarmed", "autopilot disarmed")
                     self.target = (msg.get_srcSystem(), msg.get_srcComponent())
                     if self.ep.peers is None:  # --peer auto: from now on only this autopilot
                         self.ep.peers = {self.target}
@@ -218,8 +262,34 @@ class ControllerNode:
                     break
                 self.tel.set_ft(t_us, ft)
         if self.px4 is not None and self.px4.pump(self.tel):
-            self.imu_arrival = time.perf_counter()
-            self.imu_fresh = True
+            self.on_imu_sample()
+
+    def on_imu_sample(self) -> None:
+        """A new IMU sample (it completes a period): note its arrival and, without ESC telemetry,
+        take the last command's speeds as its measured speeds."""
+        tel = self.tel
+        self.imu_arrival = time.perf_counter()
+        self.imu_fresh = True
+        if self.t_first_imu < 0:
+            self.t_first_imu = self.imu_arrival
+        if len(self.imu_stamps) < 9 and (not self.imu_stamps or tel.imu_usec > self.imu_stamps[-1]):
+            self.imu_stamps.append(tel.imu_usec)
+        if (not self.esc_seen and not self.needs_esc and tel.omega_rad_s is None
+                and self.imu_arrival - self.t_first_imu > ESC_GRACE_S):
+            self.esc_from_command = True
+            self.log("no ESC_STATUS from the autopilot: measured speeds are the commanded ones "
+                     "(omega2_source = measured would need ESC telemetry)")
+        if self.esc_from_command:
+            tel.omega_rad_s = list(self.omega_last if self.omega_last is not None else
+                                   np.sqrt(hover_omega2(self.side.params)))
+            tel.esc_usec = tel.imu_usec
+
+    def end_by_autopilot(self, fault: str, text: str, **fields: Any) -> None:
+        last = f" (last message: {self.texts[-1]!r})" if self.texts else ""
+        self.ended_by_autopilot = text + last
+        self.log(f"{text}{last}: stopping")
+        if self.events is not None:
+            self.events.write("fault", fault=fault, state="stop", text=self.texts[-1:], **fields)
 
     def command(self, cmd: int, *params: float, retries: int = 3, timeout_s: float = 1.0,
                 keep_streaming: Any = None) -> int | None:
@@ -237,6 +307,7 @@ class ControllerNode:
         return None
 
     def send_setpoint(self, cmd: Any, omega: Any, seq: int, t_usec: int) -> None:
+        self.omega_last = [float(w) for w in omega]
         if self.px4 is not None and self.px4.send(omega, t_usec):
             self.stats.setpoints_sent += 1
             return
@@ -268,7 +339,7 @@ class ControllerNode:
         names = list(NEEDED) + (["FT_SAMPLE"] if self.opts.ft == "mavlink" else [])
         for name in names:
             r = self.command(511, MSG_IDS[name], interval)
-            if r != 0:
+            if r != 0 and (name != "ESC_STATUS" or self.needs_esc):
                 self.log(f"warning: rate request for {name} answered {r}")
         r = self.command(511, MSG_IDS["SIM_GROUND_TRUTH"], interval, retries=1, timeout_s=0.5)
         self.stats.truth = r == 0
@@ -337,26 +408,35 @@ class ControllerNode:
         self.wait_heartbeat()
         self.request_streams()
         if not self.wait_sample(-1, 10.0):
-            raise ControllerError("no complete telemetry sample (ODOMETRY + HIGHRES_IMU + "
-                                  "ESC_STATUS) within 10 s")
+            need = "ODOMETRY + HIGHRES_IMU" + (" + ESC_STATUS (omega2_source = measured)"
+                                               if self.needs_esc else "")
+            raise ControllerError(f"no complete telemetry sample ({need}) within 10 s")
+        self.follow_autopilot_rate()
         side = self.side
         meas = self.tel.measurement()
         side.reset(meas)
         if self.opts.shadow:
             return self.shadow(meas)
         hold = side.ctrl.mem.omega_cmd.copy()
-        t_hold = [0.0]
+        t_hold = [0.0, -1.0]  # next wall time, last sample answered
 
-        def stream_hold() -> None:  # seq 0 repeated: never advances a lockstep simulation
+        def stream_hold() -> None:
+            """Hold setpoints (seq 0: never advances our lockstep plant), one per new sample —
+            a lockstep chain through PX4 advances only as we answer — and at 50 Hz otherwise."""
             now = time.monotonic()
-            if now >= t_hold[0]:
-                self.send_setpoint(None, hold, 0, C.usec(meas.t_s))
-                t_hold[0] = now + 0.02
+            if now >= t_hold[0] or self.tel.imu_usec != t_hold[1]:
+                self.send_setpoint(None, hold, 0, max(self.tel.imu_usec, 0))
+                t_hold[0], t_hold[1] = now + 0.02, self.tel.imu_usec
 
-        t_end = time.monotonic() + 1.2
-        while time.monotonic() < t_end and not self.stop_requested:
+        # HOLD_STREAM_S on the telemetry's clock (the autopilot's); on the wall clock when that
+        # clock stands still (our lockstep plant waits for a flight setpoint)
+        wall0, t0_us = time.monotonic(), self.tel.imu_usec
+        while not self.stop_requested:
             stream_hold()
-            self.pump(0.005)
+            self.pump(0.001)
+            ran_s, walled_s = (self.tel.imu_usec - t0_us) * 1e-6, time.monotonic() - wall0
+            if ran_s >= HOLD_STREAM_S or (walled_s >= HOLD_STREAM_S and ran_s < 0.1) or walled_s > 10:
+                break
         r = self.command(176, 1, 6, 0, keep_streaming=stream_hold)
         if r != 0:
             raise ControllerError(f"offboard mode refused (MAV_RESULT {r})")
@@ -382,6 +462,30 @@ class ControllerNode:
         finally:
             self.safe_stop()
         return side.result()
+
+    def follow_autopilot_rate(self) -> None:
+        """No ``--rate``: an IMU stream at another rate than the task's (a PX4 gives 250 Hz)
+        rebuilds the controller at the measured rate, before anything has been flown."""
+        if self.spec.control_rate_hz is not None:
+            return
+        stamps = self.imu_stamps if self.px4 is None or self.px4.source is None else self.px4.imu_stamps
+        deadline = time.monotonic() + 1.0
+        while len(stamps) < 9 and time.monotonic() < deadline and not self.stop_requested:
+            self.pump(0.002)
+        steps = np.diff(stamps)
+        if len(steps) < 4:
+            return
+        hz = round(1e6 / float(np.median(steps)))
+        task_hz = self.side.task.control_rate_hz
+        if abs(hz - task_hz) <= 0.05 * task_hz:
+            return
+        self.log(f"telemetry at {hz} Hz (task: {task_hz:g} Hz): the control rate follows the "
+                 "autopilot")
+        if self.events is not None:
+            self.events.write("rate", task_hz=task_hz, telemetry_hz=hz)
+        self.spec = dataclasses.replace(self.spec, control_rate_hz=float(hz))
+        self.side = ControllerSide(self.spec)
+        self.dt = self.side.dt_s
 
     def fly(self, meas: Any) -> None:
         side, st = self.side, self.stats
@@ -514,4 +618,7 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
               flush=True)
     if node.stop_requested:
         return 130
+    if node.ended_by_autopilot is not None:
+        print(f"  flight ended early at step {m.steps}: {node.ended_by_autopilot}", flush=True)
+        return EXIT_AUTOPILOT_ENDED
     return 0 if m.steps > 0 and math.isfinite(m.rms_x) else 1

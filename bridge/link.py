@@ -284,16 +284,19 @@ class Endpoint:
             ch.sock.close()
 
     # ------------------------------------------------------------------ receiving
-    def poll(self, timeout_s: float = 0.0) -> list[Any]:
-        """Messages that arrive within ``timeout_s`` (returns as soon as something arrived)."""
+    def poll(self, timeout_s: float = 0.0, wake_fds: tuple[int, ...] = ()) -> list[Any]:
+        """Messages that arrive within ``timeout_s`` (returns as soon as something arrived, or
+        as soon as one of ``wake_fds`` — another source's wake-up pipe — became readable; the
+        caller drains those)."""
         fds = self.fds()
-        if not fds:
+        if not fds and not wake_fds:
             time.sleep(timeout_s)
             return []
-        r, _, _ = select.select(fds, [], [], max(0.0, timeout_s))
+        r, _, _ = select.select([*fds, *wake_fds], [], [], max(0.0, timeout_s))
         out: list[Any] = []
         for fd in r:
-            out += self.read(fd)
+            if fd not in wake_fds:
+                out += self.read(fd)
         return out
 
     def read(self, fd: int) -> list[Any]:

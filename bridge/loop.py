@@ -47,7 +47,8 @@ def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = N
     d = dialect.load()
     tx = d.MAVLink(None, 1, 1)
     rx = d.MAVLink(None, 1, 1)
-    tel = C.Telemetry()
+    x0, y0, z0 = (float(x) for x in sim.plant.state.p_W)
+    tel = C.Telemetry(origin_W=(x0, y0, z0))  # positions local to the spawn point, as PX4's
 
     def wire(msg: Any) -> Any:
         return rx.parse_buffer(msg.pack(tx))[0]
@@ -59,7 +60,7 @@ def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = N
         t_us = C.usec(sim.meas.t_s)
         tel.update(wire(C.truth_message(d, t_us, tr.p_W, tr.v_W, tr.q_WB, sim.plant.state.w_B,
                                         tr.omega_rad_s, tr.wrench_C, tr.in_contact)))
-        msgs = C.telemetry_messages(d, sim.meas, t_us, C.CONTROL_STREAMS)
+        msgs = C.telemetry_messages(d, sim.meas, t_us, C.CONTROL_STREAMS, tel.origin_W)
         for name in C.CONTROL_STREAMS:
             m = msgs.get(name)
             for one in m if isinstance(m, list) else ([m] if m is not None else []):

@@ -158,6 +158,8 @@ class PlantNode:
         self.spec = spec
         self.opts = opts
         self.sim = SimSide(spec)
+        # PX4's local frame starts where its EKF initialised: the spawn position (REFERENCE §11)
+        self.origin_W = tuple(float(x) for x in self.sim.plant.state.p_W)
         self.d = dialect.load()
         self.dt = self.sim.dt_s
         self.events: EventLog | None = event_log_for(opts.events, opts.tlog)
@@ -265,7 +267,8 @@ class PlantNode:
         meas = self.sim.meas
         t = self.t_usec()
         out: list[Any] = []
-        tel = C.telemetry_messages(self.d, meas, t, [n for n in names if n in C.ALL_STREAMS])
+        tel = C.telemetry_messages(self.d, meas, t, [n for n in names if n in C.ALL_STREAMS],
+                                   self.origin_W)
         for n in names:
             if n == "SIM_GROUND_TRUTH":
                 tr = self.sim.truth()
@@ -280,7 +283,7 @@ class PlantNode:
         return out
 
     def home_msg(self) -> Any:
-        x, y, z = C.w_to_ned(self.home)
+        x, y, z = C.w_to_ned(np.subtract(self.home, self.origin_W))  # local, as PX4's
         return self.d.MAVLink_home_position_message(473977420, 85455940, 488000, x, y, z,
                                                     [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
                                                     self.t_usec())

@@ -13,20 +13,38 @@ for the six motors and NaN (motor off / unused) for 6..11. This is the airframe'
 PX4 ``CA_ROTORi_CT = c_f ω_max²`` and thrust = CT u² = c_f ω² with u = ω/ω_max (and the
 airframe keeps ``THR_MDL_FAC = 0`` so PX4's output stage passes u unchanged).
 
+Each command also goes out as ``vehicle_thrust_setpoint`` (xyz = (0, 0, −mean u), PX4's
+normalised collective thrust with THR_MDL_FAC 0; hover ≈ MPC_THR_HOVER): PX4's land detector
+reads "low throttle" from that topic, which nothing in PX4 publishes in direct-actuator offboard,
+and without it PX4 declares the flying vehicle landed and disarms it (REFERENCE §11).
+
 Telemetry (frames via :mod:`bridge.codec`: NED→W and FRD→FLU are (x, −y, −z), q_NED_FRD ↔ q_WB
 flips the y and z components): ``sensor_combined`` → accel_B (specific force), gyro_B;
-``vehicle_odometry`` → p_W, v_W (NED or body-FRD velocity frame), q_WB, ω_B;
-``vehicle_attitude`` → q_WB (newer attitude overrides the odometry's). PX4's topics are not
-synchronous: a ``sensor_combined`` sample completes a control period and the latest odometry /
-attitude / FT sample is held with it. PX4 publishes no propeller speeds on these topics: the
-measurement carries the last commanded speeds (hover speeds before the first command).
+``vehicle_odometry`` → p_W (local to PX4's EKF origin; the controller adds its origin), v_W (NED
+or body-FRD velocity frame), q_WB, ω_B; ``vehicle_attitude`` → q_WB. PX4's topics are not
+synchronous; which values form the sample at t_k is fixed so that a lockstep chain is
+deterministic (PX4 publishes, per IMU sample, ``sensor_combined`` then EKF2's attitude then —
+every other sample — odometry, and its Zenoh module forwards in pub.csv order):
+
+- ``sensor_combined`` at t_k opens the sample; it completes with ``vehicle_attitude`` of the
+  same t_k (or after :data:`ATTITUDE_WAIT_S`, with the newest older attitude);
+- the odometry is the newest with ``timestamp_sample`` < t_k (EKF2 published it before
+  t_k's sensors existed, so it has arrived; one of t_k itself may or may not have);
+- odometry older than :data:`ODOM_MAX_AGE_US` is reported as such (the supervisor's pose
+  timeout), not held as fresh.
+
+PX4 publishes no propeller speeds on these topics: the measurement carries the last commanded
+speeds (hover speeds before the first command).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import queue
 import threading
+import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,7 +56,9 @@ from bridge.px4 import cdr
 DEFAULT_LOCATOR = "udp/127.0.0.1:7447"
 KEY_IN = "rt/fmu/in/"  # Zenoh → PX4 (sub.csv)
 KEY_OUT = "rt/fmu/out/"  # PX4 → Zenoh (pub.csv)
-SUB_TOPICS = ("offboard_control_mode", "actuator_motors")
+SUB_TOPICS = ("offboard_control_mode", "actuator_motors", "vehicle_thrust_setpoint")
+ATTITUDE_WAIT_S = 0.005  # wall time a sample waits for EKF2's attitude of the same time stamp
+ODOM_MAX_AGE_US = 25_000  # EKF2's odometry comes every 2-3 IMU samples (~125 Hz)
 PUB_TOPICS = ("vehicle_odometry", "sensor_combined", "vehicle_attitude")
 N_MOTORS = 6
 
@@ -82,6 +102,15 @@ def omega_from_controls(control: Any, omega_min_rad_s: float, omega_max_rad_s: f
 
 def encode_offboard_mode(t_usec: int, xcdr1: bool = False) -> bytes:
     return cdr.OFFBOARD_CONTROL_MODE.with_rule(xcdr1).encode({"timestamp": t_usec, "direct_actuator": True})
+
+
+def encode_thrust_setpoint(t_usec: int, control: list[float], xcdr1: bool = False) -> bytes:
+    """vehicle_thrust_setpoint: the normalised collective, −mean(u) along body z (FRD)."""
+    u = [c for c in control[:N_MOTORS] if not math.isnan(c)]
+    collective = sum(u) / N_MOTORS if u else 0.0
+    return cdr.VEHICLE_THRUST_SETPOINT.with_rule(xcdr1).encode(
+        {"timestamp": t_usec, "timestamp_sample": t_usec, "xyz": (0.0, 0.0, -collective)}
+    )
 
 
 def encode_actuator_motors(
@@ -185,6 +214,36 @@ def encode_sensor_combined(
     )
 
 
+class WakePipe:
+    """A pipe a receiving thread writes a byte to, so a ``select`` loop wakes on its samples
+    instead of sleeping through them (no busy waiting)."""
+
+    def __init__(self) -> None:
+        self.rfd, self._wfd = os.pipe()
+        os.set_blocking(self.rfd, False)
+        os.set_blocking(self._wfd, False)
+
+    def notify(self) -> None:
+        try:
+            os.write(self._wfd, b"\x01")
+        except (BlockingIOError, OSError):
+            pass  # full of wake-ups already, or closed at shutdown
+
+    def drain(self) -> None:
+        try:
+            while os.read(self.rfd, 4096):
+                pass
+        except (BlockingIOError, OSError):
+            pass
+
+    def close(self) -> None:
+        for fd in (self.rfd, self._wfd):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
 # ---------------------------------------------------------------- controller-side endpoints
 class Px4MotorSink:
     """Publishes offboard_control_mode{direct_actuator} + actuator_motors per command."""
@@ -196,17 +255,20 @@ class Px4MotorSink:
         self.xcdr1 = xcdr1
         self.pub_mode = session.declare_publisher(key_prefix + "offboard_control_mode")
         self.pub_motors = session.declare_publisher(key_prefix + "actuator_motors")
+        self.pub_thrust = session.declare_publisher(key_prefix + "vehicle_thrust_setpoint")
         self.sent = 0
 
     def send(self, omega_rad_s: Any, t_usec: int) -> list[float]:
         u = motor_controls(omega_rad_s, self.omega_max)
         self.pub_mode.put(encode_offboard_mode(t_usec, self.xcdr1))  # the offboard signal
-        self.pub_motors.put(encode_actuator_motors(t_usec, t_usec, u, self.xcdr1))
-        self.sent += 1
+        self.pub_thrust.put(encode_thrust_setpoint(t_usec, u, self.xcdr1))  # the land detector's
+        self.pub_motors.put(encode_actuator_motors(t_usec, t_usec, u, self.xcdr1))  # last: the
+        self.sent += 1  # sync of px4-sim keys on it
         return u
 
     def close(self) -> None:
         self.pub_mode.undeclare()
+        self.pub_thrust.undeclare()
         self.pub_motors.undeclare()
 
 
@@ -215,6 +277,7 @@ class Px4TelemetrySource:
 
     def __init__(self, session: Any, key_prefix: str = KEY_OUT, xcdr1: bool = False) -> None:
         self.queue: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self.wake = WakePipe()  # the control loop's select wakes on each sample
         self.errors = 0
         self._lock = threading.Lock()
         decoders = {
@@ -231,6 +294,7 @@ class Px4TelemetrySource:
         def on_sample(sample: Any) -> None:
             try:
                 self.queue.put((topic, dec(bytes(sample.payload.to_bytes()), xcdr1)))
+                self.wake.notify()
             except ValueError:
                 with self._lock:
                     self.errors += 1
@@ -240,6 +304,7 @@ class Px4TelemetrySource:
     def close(self) -> None:
         for s in self.subs:
             s.undeclare()
+        self.wake.close()
 
 
 class Px4Io:
@@ -268,7 +333,13 @@ class Px4Io:
         self.sink = Px4MotorSink(self.session, omega_max_rad_s, xcdr1=xcdr1) if commands else None
         self.source = Px4TelemetrySource(self.session, xcdr1=xcdr1) if telemetry else None
         self.omega_last = [float(w) for w in omega_hover_rad_s]
-        self.have_odom = False
+        self.pending: ImuSample | None = None  # sensor_combined waiting for its attitude
+        self.t_pending = 0.0
+        self.odoms: deque[OdomSample] = deque(maxlen=8)
+        self.attitudes: deque[tuple[int, tuple[float, ...]]] = deque(maxlen=8)
+        self.superseded = 0
+        self.attitude_late = 0
+        self.imu_stamps: list[int] = []
 
     @classmethod
     def for_controller(cls, params: Any, opts: Any) -> Px4Io:
@@ -293,31 +364,50 @@ class Px4Io:
     def ignores(self, msg: Any) -> bool:
         return self.source is not None and msg.get_type() in self.MAVLINK_REPLACED
 
+    def wake_fds(self) -> tuple[int, ...]:
+        return (self.source.wake.rfd,) if self.source is not None else ()
+
     def pump(self, tel: C.Telemetry) -> bool:
+        """Fold queued samples in; True when the sample at some t_k completed (module doc)."""
         if self.source is None:
             return False
-        fresh = False
+        self.source.wake.drain()
         while True:
             try:
                 kind, s = self.source.queue.get_nowait()
             except queue.Empty:
                 break
             if kind == "sensor_combined":
-                tel.imu_usec, tel.accel_B, tel.gyro_B = s.t_usec, s.accel_B, s.gyro_B
-                fresh = True
+                if len(self.imu_stamps) < 9:
+                    self.imu_stamps.append(s.t_usec)  # every sample: PX4's IMU rate
+                if self.pending is not None:
+                    self.superseded += 1  # real time: a newer IMU sample before this one completed
+                self.pending, self.t_pending = s, time.perf_counter()
             elif kind == "vehicle_odometry":
-                tel.p_W, tel.v_W, tel.q_WB = s.p_W, s.v_W, s.q_WB
-                self.have_odom = True
+                self.odoms.append(s)
             else:
-                tel.q_WB = s[1]
-        if fresh:  # asynchronous topics: hold the latest odometry / FT with this IMU sample
-            if self.have_odom:
-                tel.odom_usec = tel.imu_usec
-            tel.omega_rad_s = list(self.omega_last)
-            tel.esc_usec = tel.imu_usec
-            if tel.ft_S is not None:
-                tel.ft_usec = tel.imu_usec
-        return fresh
+                self.attitudes.append(s)
+        imu = self.pending
+        if imu is None:
+            return False
+        att = next((a for a in reversed(self.attitudes) if a[0] == imu.t_usec), None)
+        if att is None and time.perf_counter() - self.t_pending < ATTITUDE_WAIT_S:
+            return False
+        self.pending = None
+        if att is None:
+            self.attitude_late += 1
+            att = next((a for a in reversed(self.attitudes) if a[0] < imu.t_usec), None)
+        tel.imu_usec, tel.accel_B, tel.gyro_B = imu.t_usec, imu.accel_B, imu.gyro_B
+        odom = next((o for o in reversed(self.odoms) if o.t_usec < imu.t_usec), None)
+        if odom is not None:
+            tel.p_W, tel.v_W, tel.q_WB = odom.p_W, odom.v_W, odom.q_WB
+            # held with this sample while recent; an odometry stream that stopped shows its age
+            tel.odom_usec = tel.imu_usec if imu.t_usec - odom.t_usec <= ODOM_MAX_AGE_US else odom.t_usec
+        if att is not None:
+            tel.q_WB = att[1]  # type: ignore[assignment]
+        tel.omega_rad_s = list(self.omega_last)
+        tel.esc_usec = tel.imu_usec
+        return True  # the FT sample keeps its own time: the controller waits for t_k's
 
     def close(self) -> None:
         if self.sink is not None:

@@ -172,6 +172,7 @@ def test_total_outage_longer_than_com_of_loss_t_triggers_offboard_failsafe(
     cev = read_events(events_path_for(fl.ct))
     left = [e for e in cev if e["ev"] == "fault" and e.get("fault") == "left_offboard"]
     assert left and left[0]["custom_mode"] == MODE_POSITION
-    assert fl.ctrl.returncode == 0
+    assert fl.ctrl.returncode == 3  # results written; the autopilot ended the flight: exit 3
+    assert "flight ended early" in out and "left offboard" in out
     print(f"\noutage: failsafe {fs['since_last_setpoint_s']} s after the last setpoint; "
           f"controller rc {fl.ctrl.returncode}: {out.strip().splitlines()[-2:]}")

@@ -54,12 +54,11 @@ def test_mavsdk_discovers_reads_and_arms_the_plant(procs: Procs) -> None:
         q_exp = C.q_wb_to_ned_frd(task.initial_q_WB)
         q = _poll(tel.attitude_quaternion, lambda q: q.timestamp_us > 0 or q.w == q_exp[0])
         assert [q.w, q.x, q.y, q.z] == pytest.approx(list(q_exp), abs=1e-6)
-        pv = _poll(tel.position_velocity_ned, lambda pv: not math.isnan(pv.position.north_m)
-                   and (pv.position.north_m, pv.position.down_m) != (0.0, 0.0))
-        p_exp = C.w_to_ned(task.initial_position_W)
+        pv = _poll(tel.position_velocity_ned, lambda pv: not math.isnan(pv.position.north_m))
         got = [pv.position.north_m, pv.position.east_m, pv.position.down_m]
-        assert got == pytest.approx(list(p_exp), abs=1e-5)
-        assert pv.position.down_m < -0.5  # above the ground: NED down is negative
+        # as a PX4's: the local frame starts where the estimator initialised, the spawn point
+        # (the task's start position, 1 m up) — local (0, 0, 0), not W's (0, 0, -1) NED
+        assert got == pytest.approx([0.0, 0.0, 0.0], abs=1e-5)
         imu = _poll(tel.imu, lambda i: i.timestamp_us > 0)
         acc = imu.acceleration_frd
         # hovering level: specific force (0, 0, -g) in FRD

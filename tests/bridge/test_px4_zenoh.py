@@ -70,6 +70,7 @@ def test_controller_node_dispatch() -> None:
     px4 = Z.open_session(loc, "connect")
     try:
         qm = _collect(px4, "rt/fmu/in/actuator_motors")
+        qt = _collect(px4, "rt/fmu/in/vehicle_thrust_setpoint")
         pub_imu = px4.declare_publisher("rt/fmu/out/sensor_combined")
         pub_odo = px4.declare_publisher("rt/fmu/out/vehicle_odometry")
         time.sleep(0.5)
@@ -77,13 +78,17 @@ def test_controller_node_dispatch() -> None:
         node.send_setpoint(None, np.full(6, 0.25 * wmax), 1, 42)
         got = cdr.ACTUATOR_MOTORS.decode(qm.get(timeout=5))
         assert got["control"][:6] == pytest.approx([0.25] * 6) and node.ep.stats.tx_msgs == 0
+        # the land detector's input: collective −mean(u) along body z (no landing in flight)
+        assert cdr.VEHICLE_THRUST_SETPOINT.decode(qt.get(timeout=5))["xyz"] == pytest.approx(
+            (0.0, 0.0, -0.25))
         # PX4 telemetry → the node's measurement (core frames), commanded ω as speeds
         pub_odo.put(Z.encode_odometry(9000, (1.0, 2.0, 3.0), (0.1, 0.0, 0.0), (1, 0, 0, 0), (0, 0, 0)))
         time.sleep(0.05)
         pub_imu.put(Z.encode_sensor_combined(10_000, (0.0, 0.0, 9.81), (0.0, 0.1, 0.0)))
         assert node.wait_sample(-1, 5.0)
         meas = node.tel.measurement()
-        assert meas.t_s == pytest.approx(0.01) and meas.p_W == pytest.approx([1.0, 2.0, 3.0])
+        # PX4's local frame starts at the task's start position (0, 0, 1): W = local + origin
+        assert meas.t_s == pytest.approx(0.01) and meas.p_W == pytest.approx([1.0, 2.0, 4.0])
         assert meas.v_W == pytest.approx([0.1, 0, 0], abs=1e-7)
         assert meas.gyro_B == pytest.approx([0, 0.1, 0]) and meas.accel_B[2] == pytest.approx(9.81)
         assert meas.omega_rad_s == pytest.approx([0.25 * wmax] * 6)
@@ -107,20 +112,17 @@ def test_closed_loop_through_a_standin_px4() -> None:
         io.omega_last = list(sim.plant.state.omega_rad_s)
         cmds = _collect(px4, "rt/fmu/in/actuator_motors")
         pub_imu = px4.declare_publisher("rt/fmu/out/sensor_combined")
+        pub_att = px4.declare_publisher("rt/fmu/out/vehicle_attitude")
         pub_odo = px4.declare_publisher("rt/fmu/out/vehicle_odometry")
         time.sleep(0.5)
 
-        def publish() -> None:  # odometry first: the IMU sample completes the period
+        def publish() -> None:  # PX4's order per IMU sample: sensors, EKF2 attitude, odometry
             m, st = sim.meas, sim.plant.state
             t = C.usec(m.t_s)
-            pub_odo.put(Z.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B))
-            # the two topics are independent: let this odometry arrive before the IMU sample that
-            # completes the period (a loaded machine can otherwise reorder them)
-            deadline = time.monotonic() + 5
-            while io.source.queue.empty():
-                assert time.monotonic() < deadline, "odometry lost"
-                time.sleep(0.0001)
             pub_imu.put(Z.encode_sensor_combined(t, m.accel_B, m.gyro_B, 1000))
+            pub_att.put(cdr.VEHICLE_ATTITUDE.encode({"timestamp": t, "timestamp_sample": t,
+                                                     "q": C.q_wb_to_ned_frd(m.q_WB)}))
+            pub_odo.put(Z.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B))
 
         tel = C.Telemetry()
 
@@ -131,6 +133,10 @@ def test_closed_loop_through_a_standin_px4() -> None:
                 time.sleep(0.0001)
             return tel.measurement(use_ft=False)
 
+        # EKF2 had an estimate before the first IMU sample of the flight (the node waits for one)
+        m0 = sim.meas
+        io.odoms.append(Z.OdomSample(-1, tuple(m0.p_W), tuple(m0.v_W), tuple(m0.q_WB),
+                                     tuple(sim.plant.state.w_B)))
         publish()
         meas = sample(-1)
         side.reset(meas)
@@ -147,6 +153,8 @@ def test_closed_loop_through_a_standin_px4() -> None:
         px4.close()
     ref = run(spec)
     assert res.log.t_s[-1] == pytest.approx(ref.log.t_s[-1])
-    # same controller, same plant: only the float32 wire differs
-    assert res.log.p_W == pytest.approx(ref.log.p_W, abs=1e-5)
-    assert res.log.omega_cmd == pytest.approx(ref.log.omega_cmd, rel=1e-4, abs=1e-2)
+    # same controller, same plant; the float32 wire and the sample rule differ: the odometry of
+    # a sample is the previous one (EKF2 may publish t_k's after the controller has answered)
+    assert res.log.p_W == pytest.approx(ref.log.p_W, abs=1e-4)
+    assert res.log.omega_cmd == pytest.approx(ref.log.omega_cmd, rel=1e-3, abs=0.5)
+    assert io.superseded == 0 and io.attitude_late == 0

@@ -1,0 +1,301 @@
+"""A stand-in PX4 for CI: what a real PX4 SITL (main of 2025-07, REFERENCE §9–11) does to the
+chain ``px4-sim`` ⇄ PX4 ⇄ controller, without PX4. Run as a process::
+
+    python tests/bridge/px4_standin.py --sim-port 4560 --api-port 14540 --zenoh udp/127.0.0.1:7447
+
+Each behaviour below was measured on the real PX4 and each one broke the chain once:
+
+- simulator_mavlink: PX4 is the TCP client of the simulator; HEARTBEAT, then
+  SET_MESSAGE_INTERVAL(HIL_STATE_QUATERNION); HIL_SENSOR.time_usec sets the clock; answers are
+  HIL_ACTUATOR_CONTROLS with the lockstep flag, u in [0, 1] quantised to 1/1000 (PWM µs). PX4
+  answers a sample only when its rate loop runs (≤ 400 Hz, IMU_GYRO_RATEMAX) — or, in
+  direct-actuator offboard, when a new ``actuator_motors`` arrives.
+- Sensors: a value repeated exactly 100 times (DataValidator) makes that sensor STALE; any stale
+  sensor denies arming ("Arming denied: Resolve system health failures first").
+- Estimator: the local frame's origin is where the vehicle was when the estimator started;
+  per IMU sample the Zenoh bridge forwards ``sensor_combined``, then ``vehicle_attitude``, then
+  every other sample ``vehicle_odometry`` (EKF2's filter rate), in that order.
+- Commander: arming by MAV_CMD_COMPONENT_ARM_DISARM; offboard by DO_SET_MODE(1, 6) only with
+  an ``offboard_control_mode`` stream of > 1 s (sim time) when armed; offboard loss for
+  COM_OF_LOSS_T = 1 s → Position mode ("Failsafe activated"); the land detector declares
+  "landed" after 1.5 s without a ``vehicle_thrust_setpoint`` above 0.3 of hover and disarms
+  2 s later (COM_DISARM_LAND): "Disarmed by landing".
+- MAVLink API link (binds one port, streams to the controller's): HEARTBEAT 1 Hz (sim time),
+  COMMAND_ACK, STATUSTEXT; no ESC_STATUS (SITL has no ESC telemetry).
+
+Not modelled: PX4's own flight controllers (armed outside offboard it holds hover outputs),
+its EKF (estimates are the simulator's ground truth from HIL_STATE_QUATERNION), parameters.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import queue
+import select
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from bridge import codec as C
+from bridge.link import Endpoint
+from bridge.px4 import cdr
+from bridge.px4 import zenoh_px4 as Z
+
+STALE_COUNT = 100
+RATE_LOOP_MAX_HZ = 400.0
+COM_OF_LOSS_T_US = 1_000_000
+OFFBOARD_STREAM_MIN_US = 1_000_000
+LAND_DETECT_US = 1_500_000
+COM_DISARM_LAND_US = 2_000_000
+MPC_THR_HOVER = 0.54
+LOW_THROTTLE = 0.12 + (MPC_THR_HOVER - 0.12) * 0.3  # MPC_THR_MIN + 0.3 of the hover range
+MODE_HOLD, MODE_POSITION, MODE_OFFBOARD = 50593792, 196608, 393216
+EARTH_RADIUS_M = 6378137.0
+
+
+class StandInPx4:
+    def __init__(self, sim_port: int, api_bind: int, api_port: int, locator: str,
+                 xcdr1: bool = False) -> None:
+        self.sim = Endpoint(f"tcp:127.0.0.1:{sim_port}", 1, 1)
+        self.api = Endpoint(f"udp:127.0.0.1:{api_bind}:{api_port}", 1, 1)
+        self.d = self.sim.d
+        self.xcdr1 = xcdr1
+        self.zq: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self.rfd, self.wfd = os.pipe()
+        os.set_blocking(self.rfd, False)
+        self.session = Z.open_session(locator, "connect")
+        self.pubs = {t: self.session.declare_publisher(Z.KEY_OUT + t) for t in Z.PUB_TOPICS}
+        self.subs = [self.session.declare_subscriber(Z.KEY_IN + t, self._zenoh_cb(t))
+                     for t in Z.SUB_TOPICS]
+        self.t_us = 0
+        self.last_sensor_us = -1
+        self.last_answer_us = -(10**9)
+        self.repeats: dict[str, tuple[Any, int]] = {}
+        self.stale: set[str] = set()
+        self.origin_ned: tuple[float, float, float] | None = None
+        self.state: Any = None
+        self.imu: Any = None
+        self.n_imu = 0
+        self.armed = False
+        self.mode = MODE_HOLD
+        self.offboard_first_us = -1
+        self.offboard_last_us = -(10**12)
+        self.motors: list[float] = [0.0] * 16
+        self.thrust_us = -(10**12)
+        self.low_since_us: int | None = None
+        self.landed_us: int | None = None
+        self.t_hb_us = -(10**9)
+        self.connected = False
+
+    # ------------------------------------------------------------------ Zenoh
+    def _zenoh_cb(self, topic: str) -> Any:
+        def cb(sample: Any) -> None:
+            self.zq.put((topic, bytes(sample.payload.to_bytes())))
+            try:
+                os.write(self.wfd, b"\x01")
+            except BlockingIOError:
+                pass
+        return cb
+
+    def on_zenoh(self, topic: str, buf: bytes) -> None:
+        m = cdr.LAYOUTS[topic].with_rule(self.xcdr1).decode(buf)
+        if topic == "offboard_control_mode":
+            if self.t_us - self.offboard_last_us > COM_OF_LOSS_T_US:
+                self.offboard_first_us = self.t_us  # a new stream
+            self.offboard_last_us = self.t_us  # PX4 stamps it on reception
+        elif topic == "vehicle_thrust_setpoint":
+            if -m["xyz"][2] > LOW_THROTTLE:
+                self.thrust_us = self.t_us
+        elif topic == "actuator_motors" and self.armed and self.mode == MODE_OFFBOARD:
+            u = [0.0 if math.isnan(x) else min(1.0, max(0.0, x)) for x in m["control"][:6]]
+            self.motors = [round(x * 1000) / 1000 for x in u] + [0.0] * 10
+            self.answer()  # the output driver runs on each new actuator_motors
+
+    # ------------------------------------------------------------------ simulator link
+    def answer(self) -> None:
+        controls = self.motors if self.armed else [0.0] * 16
+        self.sim.send(self.d.MAVLink_hil_actuator_controls_message(
+            self.t_us, controls, 1 | (128 if self.armed else 0), 1))
+        self.last_answer_us = self.t_us
+
+    def check_stale(self, name: str, value: Any) -> None:
+        last, n = self.repeats.get(name, (None, 0))
+        n = n + 1 if value == last else 1
+        self.repeats[name] = (value, n)
+        if n >= STALE_COUNT and name not in self.stale:
+            self.stale.add(name)
+            self.text(3, f"{name} stale")
+
+    def on_sim(self, m: Any) -> None:
+        t = m.get_type()
+        if t == "HIL_SENSOR":
+            self.t_us = int(m.time_usec)
+            self.last_sensor_us = self.t_us
+            self.imu = m
+            self.check_stale("accel", (m.xacc, m.yacc, m.zacc))
+            self.check_stale("gyro", (m.xgyro, m.ygyro, m.zgyro))
+            if m.fields_updated & 0x1C0:
+                self.check_stale("mag", (m.xmag, m.ymag, m.zmag))
+            if m.fields_updated & 0x1A00:
+                self.check_stale("baro", m.abs_pressure)
+            self.commander()
+            flying_itself = not (self.armed and self.mode == MODE_OFFBOARD)
+            if flying_itself and self.t_us - self.last_answer_us >= 1e6 / RATE_LOOP_MAX_HZ - 1:
+                self.answer()  # the rate loop and allocator ran on this sample
+        elif t == "HIL_STATE_QUATERNION":
+            lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
+            if self.origin_ned is None:
+                self.origin_ned = (lat, lon, alt)  # the estimator starts where the vehicle stands
+            self.state = m
+            if int(m.time_usec) == self.last_sensor_us and self.imu is not None:
+                self.publish_estimates()
+
+    def local_ned(self, m: Any) -> tuple[float, float, float]:
+        assert self.origin_ned is not None
+        lat0, lon0, alt0 = self.origin_ned
+        n = math.radians(m.lat * 1e-7 - lat0) * EARTH_RADIUS_M
+        e = math.radians(m.lon * 1e-7 - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+        return n, e, -(m.alt * 1e-3 - alt0)
+
+    def publish_estimates(self) -> None:
+        imu, st, t, x = self.imu, self.state, self.t_us, self.xcdr1
+        accel = C.frd_to_flu((imu.xacc, imu.yacc, imu.zacc))
+        gyro = C.frd_to_flu((imu.xgyro, imu.ygyro, imu.zgyro))
+        self.pubs["sensor_combined"].put(Z.encode_sensor_combined(t, accel, gyro, 4000, x))
+        q_wb = C.q_ned_frd_to_wb(tuple(st.attitude_quaternion))
+        self.pubs["vehicle_attitude"].put(cdr.VEHICLE_ATTITUDE.with_rule(x).encode(
+            {"timestamp": t, "timestamp_sample": t, "q": tuple(st.attitude_quaternion),
+             "delta_q_reset": (0.0, 0.0, 0.0, 0.0)}))
+        self.n_imu += 1
+        if self.n_imu % 2 == 0:  # EKF2's filter updates every other 250 Hz sample
+            p_w = C.ned_to_w(self.local_ned(st))
+            v_w = C.ned_to_w((st.vx * 0.01, st.vy * 0.01, st.vz * 0.01))
+            w_b = C.frd_to_flu((st.rollspeed, st.pitchspeed, st.yawspeed))
+            self.pubs["vehicle_odometry"].put(Z.encode_odometry(t, p_w, v_w, q_wb, w_b, xcdr1=x))
+
+    # ------------------------------------------------------------------ commander
+    def text(self, severity: int, s: str) -> None:
+        self.api.send(self.d.MAVLink_statustext_message(severity, s.encode()[:50]))
+
+    def offboard_signal(self) -> bool:
+        return (self.t_us - self.offboard_last_us <= COM_OF_LOSS_T_US
+                and self.offboard_last_us - self.offboard_first_us >= OFFBOARD_STREAM_MIN_US)
+
+    def commander(self) -> None:
+        if self.t_us - self.t_hb_us >= 1_000_000:
+            self.heartbeat()
+        if not self.armed:
+            return
+        if self.mode == MODE_OFFBOARD and not self.offboard_signal():
+            self.mode = MODE_POSITION
+            self.text(2, "Failsafe activated")
+            self.heartbeat()
+        low = self.t_us - self.thrust_us > 100_000
+        vz = abs(self.state.vz * 0.01) if self.state is not None else 0.0
+        if low and vz < 0.5:
+            self.low_since_us = self.t_us if self.low_since_us is None else self.low_since_us
+        else:
+            self.low_since_us = self.landed_us = None
+        if self.low_since_us is not None and self.t_us - self.low_since_us >= LAND_DETECT_US:
+            self.landed_us = self.low_since_us + LAND_DETECT_US
+            if self.t_us - self.landed_us >= COM_DISARM_LAND_US:
+                self.armed = False
+                self.text(6, "Disarmed by landing")
+                self.heartbeat()
+
+    def heartbeat(self) -> None:
+        base = 1 | 16 | (128 if self.armed else 0)
+        status = 4 if self.armed else 3
+        self.api.send(self.d.MAVLink_heartbeat_message(13, 12, base, self.mode, status, 3))
+        self.t_hb_us = self.t_us
+
+    def on_api(self, m: Any) -> None:
+        if m.get_type() != "COMMAND_LONG":
+            return
+        cmd, result = int(m.command), 0
+        if cmd == 400:
+            if m.param1 == 1.0:
+                if self.stale:
+                    result = 1
+                    self.text(3, "Arming denied: Resolve system health failures first")
+                elif self.mode == MODE_OFFBOARD and not self.offboard_signal():
+                    result = 1
+                else:
+                    self.armed = True
+                    self.low_since_us = None
+                    self.text(6, "Armed by external command")
+            else:
+                self.armed = False
+        elif cmd == 176:
+            mode = int(m.param2) << 16 | (int(m.param3) << 24 if int(m.param2) == 4 else 0)
+            if mode == MODE_OFFBOARD and self.armed and not self.offboard_signal():
+                result = 1  # "Switching to Offboard is currently not available"
+            else:
+                self.mode = mode
+        elif cmd == 511:
+            result = 0 if int(m.param1) in (105, 331, 31, 32, 30) else 4
+        else:
+            result = 3
+        self.api.send(self.d.MAVLink_command_ack_message(cmd, result, 0, 0, m.get_srcSystem(),
+                                                         m.get_srcComponent()))
+        self.heartbeat()
+
+    # ------------------------------------------------------------------ loop
+    def run(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if not self.connected and self.sim.connected:
+                self.connected = True
+                self.sim.send(self.d.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3))
+                self.sim.send(self.d.MAVLink_command_long_message(0, 0, 511, 0, 115, 4000, 0, 0,
+                                                                  0, 0, 0))
+            fds = [*self.sim.fds(), *self.api.fds(), self.rfd]
+            r, _, _ = select.select(fds, [], [], 0.05)
+            for fd in r:
+                if fd == self.rfd:
+                    try:
+                        os.read(self.rfd, 4096)
+                    except BlockingIOError:
+                        pass
+                    while not self.zq.empty():
+                        self.on_zenoh(*self.zq.get_nowait())
+                elif fd in self.sim.fds():
+                    for m in self.sim.read(fd):
+                        self.on_sim(m)
+                else:
+                    for m in self.api.read(fd):
+                        self.on_api(m)
+            if self.connected and not self.sim.connected:
+                break  # the simulator went away
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+        self.sim.close()
+        self.api.close()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sim-port", type=int, default=4560)
+    ap.add_argument("--api-bind", type=int, default=14580)
+    ap.add_argument("--api-port", type=int, default=14540)
+    ap.add_argument("--zenoh", default=Z.DEFAULT_LOCATOR)
+    ap.add_argument("--seconds", type=float, default=120.0)
+    a = ap.parse_args()
+    px4 = StandInPx4(a.sim_port, a.api_bind, a.api_port, a.zenoh)
+    try:
+        px4.run(a.seconds)
+    finally:
+        px4.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""The full chain ``px4-sim`` ⇄ PX4 ⇄ controller, three real processes on loopback, with the
+stand-in PX4 of ``px4_standin.py`` (what a real PX4 did to this chain, REFERENCE §11) in PX4's
+place. ``tests/bridge/test_real_px4.py`` runs the same against a real PX4 SITL binary."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from bridge_helpers import Procs, cli, read_metrics
+
+from bridge.link import free_port
+
+STANDIN = Path(__file__).with_name("px4_standin.py")
+
+
+def start_chain(procs: Procs, out: Path, *, task: str = "constrained", duration: float = 5.0,
+                level: str = "jerk", seed: int = 0, sync: bool = True,
+                extra: tuple[str, ...] = ()) -> dict[str, Any]:
+    sim_port = free_port(socket.SOCK_STREAM)
+    api_port, api_bind = free_port(), free_port()
+    zport = free_port()
+    loc = f"udp/127.0.0.1:{zport}"
+    ft_port = free_port(socket.SOCK_STREAM)
+    common = ("--task", task, "--level", level, "--seed", str(seed), "--duration", str(duration))
+    os.environ["THEX_ZENOH_PORT"] = str(ft_port)  # the FT topic's port (restored by the test)
+    out.mkdir(parents=True, exist_ok=True)
+    ctl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{api_port}", "--commands",
+                          "px4-zenoh", "--telemetry", "px4-zenoh", "--ft", "zenoh",
+                          "--px4-locator", loc, "--out", str(out), "--no-plots",
+                          "--events", str(out / "events.jsonl"), *common, *extra))
+    sim_args = ["px4-sim", "--port", str(sim_port), "--quiet", *common]
+    if sync:
+        sim_args += ["--sync-controller", loc]
+    sim = procs.start(cli(*sim_args))
+    _wait_listening(sim_port, sim)
+    px4 = procs.start([sys.executable, str(STANDIN), "--sim-port", str(sim_port), "--api-bind",
+                       str(api_bind), "--api-port", str(api_port), "--zenoh", loc,
+                       "--seconds", "120"])
+    return {"controller": ctl, "sim": sim, "px4": px4, "locator": loc, "api_port": api_port}
+
+
+def _wait_listening(port: int, proc: subprocess.Popen[str]) -> None:
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return
+        except OSError:
+            assert time.monotonic() < deadline and proc.poll() is None, "px4-sim did not listen"
+            time.sleep(0.1)
+
+
+def fly(procs: Procs, out: Path, **kw: Any) -> tuple[int, str, dict[str, float]]:
+    chain = start_chain(procs, out, **kw)
+    try:
+        text, _ = chain["controller"].communicate(timeout=240)
+    finally:
+        procs.kill_all()
+    code = chain["controller"].returncode
+    metrics = read_metrics(out) if (out / "metrics.json").exists() else {}
+    return code, text, metrics
+
+
+@pytest.mark.slow
+def test_chain_is_deterministic_and_flies_on_px4s_terms(procs: Procs, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("THEX_ZENOH_PORT", "0")  # start_chain sets it; restored afterwards
+    runs = []
+    for i in range(2):
+        code, text, m = fly(procs, tmp_path / f"run{i}")
+        assert code == 0, text
+        runs.append((text, m))
+    text, m = runs[0]
+    assert "telemetry at 250 Hz" in text  # the control rate followed PX4's IMU
+    assert "no ESC_STATUS" in text  # and it did not wait for ESC telemetry PX4 does not have
+    assert "Disarmed by landing" not in text and "flight ended early" not in text
+    assert m["steps"] == 1250  # 5 s at 250 Hz: every sample answered, none lost
+    # PX4's local origin mapped to the task frame: no climb to "z = 0 → 1 m"
+    assert m["rms_z"] < 5e-3 and m["rms_y"] < 5e-3
+    assert m["saturated_steps"] == 0
+    # the same seed gives the same flight, to the last digit the metrics print
+    assert runs[1][1] == runs[0][1]
