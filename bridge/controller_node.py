@@ -42,6 +42,7 @@ import numpy as np
 from bridge import codec as C
 from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
+from bridge.px4.zenoh_px4 import ATTITUDE_WAIT_S
 from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
 from thex_sitl.model.wrench import hover_omega2
@@ -90,6 +91,9 @@ class ControllerOptions:
     # Where the autopilot's local position is zero, in W: "task" (its start position, where a SITL
     # spawns and a PX4 boots), "none" (W's origin) or an explicit (x, y, z) in metres.
     origin: str | tuple[float, float, float] = "task"
+    # PX4 over Zenoh: switch to offboard at this time of the autopilot's clock (s), arm 0.1 s and
+    # fly 0.2 s later — a lockstep chain then repeats to the last digit (default: when ready)
+    arm_at_s: float | None = None
 
 
 @dataclass
@@ -132,6 +136,7 @@ class ControllerNode:
         self.t_first_imu = -1.0
         self.imu_stamps: list[int] = []  # the first IMU timestamps: the autopilot's rate
         self.ended_by_autopilot: str | None = None
+        self.logged: set[str] = set()
         self.target = (1, 1)
         self.stop_requested = False
         self.stats = LoopStats()
@@ -337,6 +342,8 @@ class ControllerNode:
         rate = self.opts.stream_rate_hz
         interval = round(self.dt * 1e6) if rate is None else round(1e6 / rate)
         names = list(NEEDED) + (["FT_SAMPLE"] if self.opts.ft == "mavlink" else [])
+        if self.px4 is not None and self.px4.source is not None:  # PX4's Zenoh topics replace them
+            names = [n for n in names if n not in self.px4.MAVLINK_REPLACED]
         for name in names:
             r = self.command(511, MSG_IDS[name], interval)
             if r != 0 and (name != "ESC_STATUS" or self.needs_esc):
@@ -437,6 +444,18 @@ class ControllerNode:
             ran_s, walled_s = (self.tel.imu_usec - t0_us) * 1e-6, time.monotonic() - wall0
             if ran_s >= HOLD_STREAM_S or (walled_s >= HOLD_STREAM_S and ran_s < 0.1) or walled_s > 10:
                 break
+        if self.px4 is not None and self.px4.sink is not None:
+            meas = self.arm_in_step(hold)
+        else:
+            meas = self.arm_over_mavlink(stream_hold, meas)
+        self.log("armed in offboard, flying")
+        try:
+            self.fly(meas)
+        finally:
+            self.safe_stop()
+        return side.result()
+
+    def arm_over_mavlink(self, stream_hold: Any, meas: Any) -> Any:
         r = self.command(176, 1, 6, 0, keep_streaming=stream_hold)
         if r != 0:
             raise ControllerError(f"offboard mode refused (MAV_RESULT {r})")
@@ -453,15 +472,62 @@ class ControllerNode:
             if self.ready(C.usec(meas.t_s)):
                 self.imu_fresh = False
                 meas = self.tel.measurement()
-                side.reset(meas)
+                self.side.reset(meas)
                 break
             self.pump(0.002)
-        self.log("armed in offboard, flying")
-        try:
-            self.fly(meas)
-        finally:
-            self.safe_stop()
-        return side.result()
+        return meas
+
+    def arm_in_step(self, hold: Any) -> Any:
+        """Offboard and arming as vehicle_command over PX4's Zenoh bridge, each sent with the
+        setpoint of a fixed sample, and the flight from a fixed sample: in a lockstep chain the
+        commander then acts at the same simulated times in every run (a MAVLink command lands at
+        whatever time it happens to arrive). With ``arm_at_s`` the schedule is absolute on the
+        autopilot's clock: offboard at arm_at_s, arming 0.1 s later, the flight 0.2 s later."""
+        assert self.px4 is not None and self.px4.sink is not None
+        t_mode = self.tel.imu_usec
+        if self.opts.arm_at_s is not None:
+            if t_mode > round(self.opts.arm_at_s * 1e6):
+                self.log(f"warning: the autopilot's clock is at {t_mode * 1e-6:.3f} s, past "
+                         f"--arm-at {self.opts.arm_at_s:g} s: this run's start is not reproducible")
+            t_mode = max(t_mode, round(self.opts.arm_at_s * 1e6))
+        self.log(f"offboard at t = {t_mode * 1e-6:.3f} s of the autopilot's clock, arming 0.1 s "
+                 "and the flight 0.2 s later (over Zenoh, in step with the samples)")
+        sched = [(t_mode, 176, (1, 6, 0)), (t_mode + 100_000, 400, (1,))]
+        t_fly = t_mode + 200_000
+        answered = -1
+        wall_limit = time.monotonic() + 30.0
+        while not self.stop_requested:
+            t = self.tel.imu_usec
+            if t != answered:  # a new sample: answer it (hold), with a command when one is due
+                if not sched and t >= t_fly:
+                    if self.acks.get(176) == 0 and self.acks.get(400) == 0:
+                        break  # this sample is the flight's first: its command is the flight's
+                    for cmd, what in ((176, "offboard mode"), (400, "arming")):
+                        if cmd in self.acks and self.acks[cmd] != 0:
+                            raise ControllerError(f"{what} refused (MAV_RESULT {self.acks[cmd]}): "
+                                                  f"{self.texts[-1:]}")
+                    self.log_once("acks late", "the autopilot's COMMAND_ACK came after the "
+                                  "flight's start sample: this run's start is not reproducible")
+                if sched and t >= sched[0][0]:
+                    _, cmd, params = sched.pop(0)
+                    self.acks.pop(cmd, None)
+                    self.px4.sink.send_command(t, cmd, params, (245, 190), self.target)
+                self.send_setpoint(None, hold, 0, t)  # after the command: PX4 has it first
+                answered = t
+            if time.monotonic() > wall_limit:
+                raise ControllerError("no COMMAND_ACK for offboard and arming within 30 s "
+                                      f"(acks {self.acks}, last messages {self.texts[-2:]})")
+            self.pump(0.001)
+        self.armed = True
+        self.imu_fresh = False
+        meas = self.tel.measurement()
+        self.side.reset(meas)
+        return meas
+
+    def log_once(self, key: str, text: str) -> None:
+        if key not in self.logged:
+            self.logged.add(key)
+            self.log(text)
 
     def follow_autopilot_rate(self) -> None:
         """No ``--rate``: an IMU stream at another rate than the task's (a PX4 gives 250 Hz)
@@ -612,6 +678,11 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
     print(f"  link: {st.setpoints_sent} setpoints sent, {st.resends} resends, telemetry->setpoint "
           f"latency median {np.median(lat):.0f} µs, p99 {np.percentile(lat, 99):.0f} µs; "
           f"rx lost {node.ep.stats.lost}, bad {node.ep.stats.bad_data}", flush=True)
+    if node.px4 is not None and node.px4.source is not None:
+        io = node.px4
+        print(f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "
+              f"completed, {io.attitude_late} without their attitude (waited "
+              f"{1e3 * ATTITUDE_WAIT_S:g} ms)", flush=True)
     if opts.out is not None:
         paths = write_outputs(result, Path(opts.out), plots=opts.plots)
         print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),

@@ -189,10 +189,31 @@ VEHICLE_THRUST_SETPOINT = _msg(
     ("xyz", "float32", 3),
 )
 
+# Commands into PX4's commander in step with the setpoints (REFERENCE §11: a MAVLink command is
+# handled at whatever simulated time it happens to arrive; a Zenoh one with its sample).
+VEHICLE_COMMAND = _msg(
+    "vehicle_command",
+    ("timestamp", "uint64"),
+    ("param1", "float32"),
+    ("param2", "float32"),
+    ("param3", "float32"),
+    ("param4", "float32"),
+    ("param5", "float64"),
+    ("param6", "float64"),
+    ("param7", "float32"),
+    ("command", "uint32"),
+    ("target_system", "uint8"),
+    ("target_component", "uint8"),
+    ("source_system", "uint8"),
+    ("source_component", "uint16"),
+    ("confirmation", "uint8"),
+    ("from_external", "bool"),
+)
+
 LAYOUTS = {
     m.topic: m
     for m in (OFFBOARD_CONTROL_MODE, ACTUATOR_MOTORS, VEHICLE_ODOMETRY, SENSOR_COMBINED, VEHICLE_ATTITUDE,
-              VEHICLE_THRUST_SETPOINT)
+              VEHICLE_THRUST_SETPOINT, VEHICLE_COMMAND)
 }
 
 # vehicle_odometry frame enums (msg/versioned/VehicleOdometry.msg)

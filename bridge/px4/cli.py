@@ -29,6 +29,12 @@ def _hil_noise(text: str) -> Any:
         raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
+def _origin(text: str) -> Any:
+    if text in ("task", "none"):
+        return text
+    return _floats(text, 3)
+
+
 def cmd_px4_sim(args: argparse.Namespace) -> int:
     from bridge.cli import _spec
     from bridge.px4.simulator import Px4SimOptions, main
@@ -165,10 +171,28 @@ def add_controller_px4_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="8-byte fields aligned to 8 (later upstream PX4) instead of 4 (2025-07)",
     )
+    p.add_argument(
+        "--arm-at",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="with --commands px4-zenoh: offboard at this time of the autopilot's clock, arming "
+        "0.1 s and the flight 0.2 s later (a lockstep chain then repeats exactly)",
+    )
+    p.add_argument(
+        "--origin",
+        type=_origin,
+        default="task",
+        metavar="task|none|X,Y,Z",
+        help="where the autopilot's local position is zero, in the task frame W (default: the "
+        "task's start position, where a SITL spawns and a PX4 initialises its EKF)",
+    )
 
 
 def controller_px4_options(args: argparse.Namespace) -> dict[str, Any]:
     return {
+        "arm_at_s": args.arm_at,
+        "origin": args.origin,
         "commands": args.commands,
         "telemetry": args.telemetry,
         "px4_locator": args.px4_locator,

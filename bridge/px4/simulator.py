@@ -62,7 +62,7 @@ from bridge.px4.sensor_models import (
     isa_temperature_c,
     mag_body_frd,
 )
-from bridge.px4.sync import ControllerSync, controls_match
+from bridge.px4.sync import ControllerSync, controls_match, quantised_controls
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.sim.runner import RunSpec, frozen_heap, task_of
 from thex_sitl.sim.task import Task
@@ -75,6 +75,9 @@ ACCEL_BITS, GYRO_BITS, MAG_BITS, BARO_BITS = 0x7, 0x38, 0x1C0, 0x1A00
 MSG_HIL_STATE_QUATERNION = 115
 G0 = 9.80665
 LOCKSTEP_FLAG = 1
+# Sync: how long PX4's answer may differ from the controller's command before it is flown as it
+# is (PX4 ramps its outputs for 0.5 s after arming; its answer to a command comes in < 1 ms).
+MATCH_GRACE_S = 0.02
 ARMED_FLAG = 128
 
 
@@ -117,6 +120,8 @@ class SimStats:
     armed: bool = False
     skipped_answers: int = 0  # lockstep samples PX4 did not answer within answer_timeout_s
     sync_steps: int = 0  # steps taken on the controller's command (ControllerSync)
+    outputs_not_command: int = 0  # ... of which PX4's outputs were not the command (ramp, failsafe)
+    lagging_answers: int = 0  # ... of which PX4's answer carried the previous command
 
 
 class Px4Simulator:
@@ -161,6 +166,7 @@ class Px4Simulator:
         self.answer: tuple[list[float], bool] | None = None  # PX4's answer to the latest sample
         self.t_sensor_sent = 0.0  # wall time the latest sample went out
         self.t_disengaged = -math.inf
+        self.cmd_prev: tuple[float, ...] | None = None  # the command the last sync step flew
         self.sync = (ControllerSync(opts.sync_locator, xcdr1=opts.xcdr1, timeout_s=opts.sync_timeout_s)
                      if opts.sync_locator else None)
         self.zpub: Any = None
@@ -364,8 +370,23 @@ class Px4Simulator:
         sync = self.sync
         if sync is not None and sync.engaged:
             cmd = sync.command_for(self.last_sent_us, self.dt_us // 2)
-            if cmd is None or (armed and not controls_match(controls, cmd[0])):
+            if cmd is None:
                 return
+            if armed:
+                if controls_match(controls, cmd[0]):
+                    controls = quantised_controls(cmd[0])  # PX4 passed it on (PWM µs)
+                elif self.cmd_prev is not None and controls_match(controls, self.cmd_prev):
+                    # PX4's answer lags one sample: its lockstep lets one HIL_ACTUATOR_CONTROLS
+                    # out per step, and one it sent before this command arrived took it; PX4
+                    # passes the command on next step. Fly it as PX4 outputs it, so that the run
+                    # does not depend on which of the two answers came first.
+                    controls = quantised_controls(cmd[0])
+                    self.stats.lagging_answers += 1
+                elif time.monotonic() - cmd[1] < MATCH_GRACE_S:
+                    return  # its answer to this command is on the way
+                else:  # PX4 chose other outputs for it (its arming ramp, a failsafe): fly those
+                    self.stats.outputs_not_command += 1
+            self.cmd_prev = cmd[0]
             self.stats.sync_steps += 1
         self.step_and_send(armed, controls)
 
@@ -390,8 +411,17 @@ class Px4Simulator:
             sync.engaged = False
             sync.disengagements += 1
             self.t_disengaged = now
-            self.log(f"no controller command through PX4 for sample t = {self.t_usec * 1e-6:.3f} s "
-                     f"within {sync.timeout_s:g} s: PX4 lockstep alone")
+            cmd = sync.command_for(self.last_sent_us, self.dt_us // 2)
+            if cmd is None:
+                why = "no controller command for it"
+            elif self.answer is None:
+                why = "PX4 did not answer it"
+            else:
+                du = max(abs(float(a) - float(b)) for a, b in zip(self.answer[0][:6], cmd[0], strict=True))
+                why = (f"PX4's outputs {[round(float(x), 3) for x in self.answer[0][:6]]} are not the "
+                       f"command (max |Δu| {du:.3f}, armed {self.answer[1]})")
+            self.log(f"sample t = {self.t_usec * 1e-6:.3f} s held {sync.timeout_s:g} s: {why}; "
+                     "PX4 lockstep alone")
 
     def check_answer(self, now: float) -> None:
         """Lockstep: PX4 skipped its answer to the latest sample → step on with its last outputs."""
@@ -438,7 +468,7 @@ class Px4Simulator:
                 self.check_sync(now)
                 self.check_answer(now)
                 self.try_step()
-            timeout = 0.05 if st.lockstep is not True else 0.01  # lockstep: the timeouts' tick
+            timeout = 0.05 if st.lockstep is not True else 0.005  # lockstep: the timeouts' tick
             if self.started and st.lockstep is not True:
                 timeout = max(0.0, min(timeout, self.t_next - time.monotonic()))
             fds = self.ep.fds()
@@ -474,8 +504,10 @@ class Px4Simulator:
             f"stopped at t = {self.t_usec * 1e-6:.3f} s: {st.sensors_sent} HIL_SENSOR, "
             f"{st.actuators_received} HIL_ACTUATOR_CONTROLS, {st.steps} plant steps, "
             f"{st.skipped_answers} samples PX4 did not answer"
-            + (f", {st.sync_steps} steps on the controller's command, {self.sync.disengagements} "
-               "controller time-outs" if self.sync is not None else "")
+            + (f", {st.sync_steps} steps on the controller's command ({st.lagging_answers} with "
+               f"PX4's answer a step late, {st.outputs_not_command} with PX4's outputs other than "
+               f"the command), {self.sync.disengagements} controller time-outs"
+               if self.sync is not None else "")
         )
         self.ep.close()
         if self.sync is not None:

@@ -44,6 +44,15 @@ def controls_match(px4_controls: Any, u_cmd: Any, tol: float = MATCH_TOL) -> boo
     return True
 
 
+def quantised_controls(u_cmd: Any) -> list[float]:
+    """The motor outputs PX4 makes of a command: u clipped to [0, 1] on 1 µs of 1000..2000 PWM."""
+    out = [0.0] * 16
+    for i in range(N_MOTORS):
+        u = float(u_cmd[i])
+        out[i] = 0.0 if math.isnan(u) else round(min(1.0, max(0.0, u)) * 1000.0) / 1000.0
+    return out
+
+
 class ControllerSync:
     """Latest controller command seen on Zenoh (``actuator_motors``), with a wake-up pipe for
     the simulator's ``select`` loop."""

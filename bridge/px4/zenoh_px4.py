@@ -56,8 +56,10 @@ from bridge.px4 import cdr
 DEFAULT_LOCATOR = "udp/127.0.0.1:7447"
 KEY_IN = "rt/fmu/in/"  # Zenoh → PX4 (sub.csv)
 KEY_OUT = "rt/fmu/out/"  # PX4 → Zenoh (pub.csv)
-SUB_TOPICS = ("offboard_control_mode", "actuator_motors", "vehicle_thrust_setpoint")
-ATTITUDE_WAIT_S = 0.005  # wall time a sample waits for EKF2's attitude of the same time stamp
+SUB_TOPICS = ("offboard_control_mode", "actuator_motors", "vehicle_thrust_setpoint", "vehicle_command")
+# Wall time a sample waits for EKF2's attitude of the same time stamp (it follows sensor_combined
+# within a millisecond; a lockstep chain waits on the controller anyway, a loaded machine is slow)
+ATTITUDE_WAIT_S = 0.05
 ODOM_MAX_AGE_US = 25_000  # EKF2's odometry comes every 2-3 IMU samples (~125 Hz)
 PUB_TOPICS = ("vehicle_odometry", "sensor_combined", "vehicle_attitude")
 N_MOTORS = 6
@@ -110,6 +112,19 @@ def encode_thrust_setpoint(t_usec: int, control: list[float], xcdr1: bool = Fals
     collective = sum(u) / N_MOTORS if u else 0.0
     return cdr.VEHICLE_THRUST_SETPOINT.with_rule(xcdr1).encode(
         {"timestamp": t_usec, "timestamp_sample": t_usec, "xyz": (0.0, 0.0, -collective)}
+    )
+
+
+def encode_vehicle_command(t_usec: int, command: int, params: Any, source: tuple[int, int],
+                           target: tuple[int, int] = (1, 1), xcdr1: bool = False) -> bytes:
+    """vehicle_command as the commander takes it from any source; its ACK goes out as MAVLink
+    COMMAND_ACK to ``source`` (PX4 forwards acks to a component it has seen on a link)."""
+    p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+    return cdr.VEHICLE_COMMAND.with_rule(xcdr1).encode(
+        {"timestamp": t_usec, "param1": p[0], "param2": p[1], "param3": p[2], "param4": p[3],
+         "param5": p[4], "param6": p[5], "param7": p[6], "command": command,
+         "target_system": target[0], "target_component": target[1], "source_system": source[0],
+         "source_component": source[1], "confirmation": 0, "from_external": True}
     )
 
 
@@ -256,7 +271,14 @@ class Px4MotorSink:
         self.pub_mode = session.declare_publisher(key_prefix + "offboard_control_mode")
         self.pub_motors = session.declare_publisher(key_prefix + "actuator_motors")
         self.pub_thrust = session.declare_publisher(key_prefix + "vehicle_thrust_setpoint")
+        self.pub_command = session.declare_publisher(key_prefix + "vehicle_command")
         self.sent = 0
+
+    def send_command(self, t_usec: int, command: int, params: Any, source: tuple[int, int],
+                     target: tuple[int, int]) -> None:
+        """A vehicle_command, ahead of the setpoint of the same sample (one Zenoh session keeps
+        the order): PX4 has it in uORB before it answers that sample."""
+        self.pub_command.put(encode_vehicle_command(t_usec, command, params, source, target, self.xcdr1))
 
     def send(self, omega_rad_s: Any, t_usec: int) -> list[float]:
         u = motor_controls(omega_rad_s, self.omega_max)
@@ -269,6 +291,7 @@ class Px4MotorSink:
     def close(self) -> None:
         self.pub_mode.undeclare()
         self.pub_thrust.undeclare()
+        self.pub_command.undeclare()
         self.pub_motors.undeclare()
 
 

@@ -15,7 +15,9 @@ Each behaviour below was measured on the real PX4 and each one broke the chain o
 - Estimator: the local frame's origin is where the vehicle was when the estimator started;
   per IMU sample the Zenoh bridge forwards ``sensor_combined``, then ``vehicle_attitude``, then
   every other sample ``vehicle_odometry`` (EKF2's filter rate), in that order.
-- Commander: arming by MAV_CMD_COMPONENT_ARM_DISARM; offboard by DO_SET_MODE(1, 6) only with
+- Commander: commands over MAVLink or as ``vehicle_command`` over Zenoh (taken at the next
+  sample, acknowledged by MAVLink COMMAND_ACK); arming by MAV_CMD_COMPONENT_ARM_DISARM (denied
+  while a sensor is stale); offboard by DO_SET_MODE(1, 6) only with
   an ``offboard_control_mode`` stream of > 1 s (sim time) when armed; offboard loss for
   COM_OF_LOSS_T = 1 s → Position mode ("Failsafe activated"); the land detector declares
   "landed" after 1.5 s without a ``vehicle_thrust_setpoint`` above 0.3 of hover and disarms
@@ -91,6 +93,7 @@ class StandInPx4:
         self.landed_us: int | None = None
         self.t_hb_us = -(10**9)
         self.connected = False
+        self.commands: list[dict[str, Any]] = []  # vehicle_command from Zenoh
 
     # ------------------------------------------------------------------ Zenoh
     def _zenoh_cb(self, topic: str) -> Any:
@@ -111,6 +114,8 @@ class StandInPx4:
         elif topic == "vehicle_thrust_setpoint":
             if -m["xyz"][2] > LOW_THROTTLE:
                 self.thrust_us = self.t_us
+        elif topic == "vehicle_command":
+            self.commands.append(m)  # the commander takes it on its next cycle (sim time)
         elif topic == "actuator_motors" and self.armed and self.mode == MODE_OFFBOARD:
             u = [0.0 if math.isnan(x) else min(1.0, max(0.0, x)) for x in m["control"][:6]]
             self.motors = [round(x * 1000) / 1000 for x in u] + [0.0] * 10
@@ -187,6 +192,10 @@ class StandInPx4:
                 and self.offboard_last_us - self.offboard_first_us >= OFFBOARD_STREAM_MIN_US)
 
     def commander(self) -> None:
+        for c in self.commands:
+            self.on_command(int(c["command"]), c["param1"], c["param2"], c["param3"],
+                            int(c["source_system"]), int(c["source_component"]))
+        self.commands.clear()
         if self.t_us - self.t_hb_us >= 1_000_000:
             self.heartbeat()
         if not self.armed:
@@ -215,11 +224,15 @@ class StandInPx4:
         self.t_hb_us = self.t_us
 
     def on_api(self, m: Any) -> None:
-        if m.get_type() != "COMMAND_LONG":
-            return
-        cmd, result = int(m.command), 0
+        if m.get_type() == "COMMAND_LONG":
+            self.on_command(int(m.command), m.param1, m.param2, m.param3, m.get_srcSystem(),
+                            m.get_srcComponent())
+
+    def on_command(self, cmd: int, param1: float, param2: float, param3: float, src_sys: int,
+                   src_comp: int) -> None:
+        result = 0
         if cmd == 400:
-            if m.param1 == 1.0:
+            if param1 == 1.0:
                 if self.stale:
                     result = 1
                     self.text(3, "Arming denied: Resolve system health failures first")
@@ -232,17 +245,16 @@ class StandInPx4:
             else:
                 self.armed = False
         elif cmd == 176:
-            mode = int(m.param2) << 16 | (int(m.param3) << 24 if int(m.param2) == 4 else 0)
+            mode = int(param2) << 16 | (int(param3) << 24 if int(param2) == 4 else 0)
             if mode == MODE_OFFBOARD and self.armed and not self.offboard_signal():
                 result = 1  # "Switching to Offboard is currently not available"
             else:
                 self.mode = mode
         elif cmd == 511:
-            result = 0 if int(m.param1) in (105, 331, 31, 32, 30) else 4
+            result = 0 if int(param1) in (105, 331, 31, 32, 30) else 4
         else:
             result = 3
-        self.api.send(self.d.MAVLink_command_ack_message(cmd, result, 0, 0, m.get_srcSystem(),
-                                                         m.get_srcComponent()))
+        self.api.send(self.d.MAVLink_command_ack_message(cmd, result, 0, 0, src_sys, src_comp))
         self.heartbeat()
 
     # ------------------------------------------------------------------ loop

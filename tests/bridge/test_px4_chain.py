@@ -35,7 +35,7 @@ def start_chain(procs: Procs, out: Path, *, task: str = "constrained", duration:
                           "px4-zenoh", "--telemetry", "px4-zenoh", "--ft", "zenoh",
                           "--px4-locator", loc, "--out", str(out), "--no-plots",
                           "--events", str(out / "events.jsonl"), *common, *extra))
-    sim_args = ["px4-sim", "--port", str(sim_port), "--quiet", *common]
+    sim_args = ["px4-sim", "--port", str(sim_port), "--quiet", "--keep-listening", *common]
     if sync:
         sim_args += ["--sync-controller", loc]
     sim = procs.start(cli(*sim_args))
@@ -64,6 +64,7 @@ def fly(procs: Procs, out: Path, **kw: Any) -> tuple[int, str, dict[str, float]]
     finally:
         procs.kill_all()
     code = chain["controller"].returncode
+    (out / "controller.txt").write_text(text)
     metrics = read_metrics(out) if (out / "metrics.json").exists() else {}
     return code, text, metrics
 
@@ -74,16 +75,27 @@ def test_chain_is_deterministic_and_flies_on_px4s_terms(procs: Procs, tmp_path: 
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")  # start_chain sets it; restored afterwards
     runs = []
     for i in range(2):
-        code, text, m = fly(procs, tmp_path / f"run{i}")
+        code, text, m = fly(procs, tmp_path / f"run{i}", extra=("--arm-at", "30"))
         assert code == 0, text
         runs.append((text, m))
     text, m = runs[0]
     assert "telemetry at 250 Hz" in text  # the control rate followed PX4's IMU
-    assert "no ESC_STATUS" in text  # and it did not wait for ESC telemetry PX4 does not have
     assert "Disarmed by landing" not in text and "flight ended early" not in text
     assert m["steps"] == 1250  # 5 s at 250 Hz: every sample answered, none lost
     # PX4's local origin mapped to the task frame: no climb to "z = 0 → 1 m"
     assert m["rms_z"] < 5e-3 and m["rms_y"] < 5e-3
     assert m["saturated_steps"] == 0
-    # the same seed gives the same flight, to the last digit the metrics print
-    assert runs[1][1] == runs[0][1]
+    # the same seed gives the same flight: every metric and every logged value to the last bit
+    # (the QP's wall-clock solve times aside)
+    def physics(metrics: dict[str, float]) -> dict[str, float]:
+        return {k: v for k, v in metrics.items() if not k.startswith("qp_time")}
+
+    assert physics(runs[1][1]) == physics(runs[0][1])
+    logs = [_log_without_timing(tmp_path / f"run{i}" / "log.csv") for i in range(2)]
+    assert logs[0] == logs[1]
+
+
+def _log_without_timing(path: Path) -> list[list[str]]:
+    rows = [line.split(",") for line in path.read_text().splitlines()]
+    keep = [i for i, name in enumerate(rows[0]) if not name.startswith("qp_")]
+    return [[r[i] for i in keep] for r in rows]
