@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from bridge import codec as C
+from bridge import zenoh_rx
 from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
 from bridge.record import EventLog, event_log_for
@@ -164,12 +165,18 @@ class ControllerNode:
             for item in sup[self.sup_seen:]:
                 ev.write("supervisor", event=list(item) if isinstance(item, tuple) else item)
             self.sup_seen = len(sup)
+        zenoh_rx.record_receivers(ev, self.zenoh_receivers())
         now = time.monotonic()
         self.t_qp_flush = now + 0.1
         if now >= self.t_counters:
-            ev.write("counters", **self.ep.stats.counters())
+            ev.write("counters", **self.ep.stats.counters(),
+                     **zenoh_rx.counters_field(self.zenoh_receivers()))
             self.t_counters = now + 1.0
         ev.tick()
+
+    def zenoh_receivers(self) -> list[Any]:
+        """The Zenoh receivers (FT, PX4 telemetry) whose rejections go into the record."""
+        return [self.zsub, getattr(self.px4, "source", None)]
 
     # ------------------------------------------------------------------ I/O
     def pump(self, timeout_s: float) -> None:
@@ -462,7 +469,8 @@ class ControllerNode:
         if self.events is not None and not self.events.f.closed:
             self.flush_record()
             self.events.write("stats", **self.ep.stats.counters(), resends=self.stats.resends,
-                              setpoints_sent=self.stats.setpoints_sent)
+                              setpoints_sent=self.stats.setpoints_sent,
+                              **zenoh_rx.counters_field(self.zenoh_receivers()))
             self.events.close()
         self.ep.close()
         if self.zsub is not None:
@@ -508,6 +516,8 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
     print(f"  link: {st.setpoints_sent} setpoints sent, {st.resends} resends, telemetry->setpoint "
           f"latency median {np.median(lat):.0f} µs, p99 {np.percentile(lat, 99):.0f} µs; "
           f"rx lost {node.ep.stats.lost}, bad {node.ep.stats.bad_data}", flush=True)
+    if zsum := zenoh_rx.summary(zenoh_rx.gates_of(node.zenoh_receivers())):
+        print(zsum, flush=True)
     if opts.out is not None:
         paths = write_outputs(result, Path(opts.out), plots=opts.plots)
         print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),

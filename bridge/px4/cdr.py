@@ -20,6 +20,8 @@ import struct
 from dataclasses import dataclass, field
 from typing import Any
 
+from bridge.zenoh_rx import DecodeError
+
 HEADER = b"\x00\x01\x00\x00"  # CDR_LE encapsulation, options 0
 
 # type name -> (struct code, size in bytes)
@@ -98,11 +100,14 @@ class MsgLayout:
         return HEADER + self._struct.pack(*flat)
 
     def decode(self, buf: bytes) -> dict[str, Any]:
-        """Fields of a payload (header checked; trailing bytes beyond ``size`` are ignored)."""
+        """Fields of a payload (header checked; trailing bytes beyond ``size`` are ignored).
+        :class:`bridge.zenoh_rx.DecodeError` (a ``ValueError``) names what is wrong."""
         if len(buf) < 4 + self.size:
-            raise ValueError(f"{self.topic}: payload of {len(buf)} B, need {4 + self.size}")
+            raise DecodeError("truncated", f"{self.topic}: payload of {len(buf)} B, "
+                                           f"need {4 + self.size}")
         if buf[:2] != HEADER[:2]:
-            raise ValueError(f"{self.topic}: not CDR little-endian (header {buf[:4].hex()})")
+            raise DecodeError("bad_encapsulation", f"{self.topic}: not CDR little-endian "
+                                                   f"(header {buf[:4].hex()})")
         flat = self._struct.unpack_from(buf, 4)
         out: dict[str, Any] = {}
         i = 0

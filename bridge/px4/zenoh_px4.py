@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import math
 import queue
-import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,6 +33,7 @@ import numpy as np
 
 from bridge import codec as C
 from bridge.px4 import cdr
+from bridge.zenoh_rx import Check, DecodeError, SampleGate
 
 DEFAULT_LOCATOR = "udp/127.0.0.1:7447"
 KEY_IN = "rt/fmu/in/"  # Zenoh → PX4 (sub.csv)
@@ -112,13 +112,13 @@ def decode_odometry(buf: bytes, xcdr1: bool = False) -> OdomSample:
     """vehicle_odometry (pose NED, velocity NED or body FRD) → core frames."""
     m = cdr.VEHICLE_ODOMETRY.with_rule(xcdr1).decode(buf)
     if m["pose_frame"] not in (cdr.POSE_FRAME_NED, cdr.POSE_FRAME_FRD):
-        raise ValueError(f"vehicle_odometry: unsupported pose_frame {m['pose_frame']}")
+        raise DecodeError("bad_frame", f"vehicle_odometry: unsupported pose_frame {m['pose_frame']}")
     q_ned = m["q"]
     v = m["velocity"]
     if m["velocity_frame"] == cdr.VELOCITY_FRAME_BODY_FRD:
         v = C._rotate(q_ned, v)
     elif m["velocity_frame"] not in (cdr.VELOCITY_FRAME_NED, cdr.VELOCITY_FRAME_FRD):
-        raise ValueError(f"vehicle_odometry: unsupported velocity_frame {m['velocity_frame']}")
+        raise DecodeError("bad_frame", f"vehicle_odometry: unsupported velocity_frame {m['velocity_frame']}")
     return OdomSample(
         int(m["timestamp_sample"] or m["timestamp"]),
         C.ned_to_w(m["position"]),
@@ -211,35 +211,63 @@ class Px4MotorSink:
 
 
 class Px4TelemetrySource:
-    """Subscribes to PX4's output topics; decoded samples land in ``queue`` as (kind, sample)."""
+    """Subscribes to PX4's output topics; decoded samples land in ``queue`` as (kind, sample).
+
+    Every payload goes through its topic's :class:`bridge.zenoh_rx.SampleGate` (``gates``,
+    :func:`px4_gates`) in zenoh's callback: refused samples are counted by reason and never
+    queued; nothing a payload holds can raise out of the callback."""
 
     def __init__(self, session: Any, key_prefix: str = KEY_OUT, xcdr1: bool = False) -> None:
         self.queue: queue.Queue[tuple[str, Any]] = queue.Queue()
-        self.errors = 0
-        self._lock = threading.Lock()
-        decoders = {
-            "sensor_combined": decode_sensor_combined,
-            "vehicle_odometry": decode_odometry,
-            "vehicle_attitude": decode_attitude,
-        }
-        self.subs = [
-            session.declare_subscriber(key_prefix + topic, self._handler(topic, dec, xcdr1))
-            for topic, dec in decoders.items()
-        ]
+        self.gates = px4_gates(key_prefix, xcdr1, self.queue)
+        self.subs = [session.declare_subscriber(g.key, self._handler(g)) for g in self.gates]
 
-    def _handler(self, topic: str, dec: Any, xcdr1: bool) -> Any:
+    @property
+    def errors(self) -> int:
+        """Refused payloads, all topics."""
+        return sum(sum(g.counters()["rejected"].values()) for g in self.gates)
+
+    @staticmethod
+    def _handler(gate: SampleGate) -> Any:
         def on_sample(sample: Any) -> None:
-            try:
-                self.queue.put((topic, dec(bytes(sample.payload.to_bytes()), xcdr1)))
-            except ValueError:
-                with self._lock:
-                    self.errors += 1
+            gate.feed(sample.payload)  # never raises
 
         return on_sample
 
     def close(self) -> None:
         for s in self.subs:
             s.undeclare()
+
+
+# absolute gates on PX4's samples (REFERENCE §10 units): far beyond any flight, short of absurd
+IMU_LIMIT = 2000.0  # m/s² and rad/s (≈ 200 g, 115 000 °/s)
+ODOM_LIMIT = 1e5  # m, m/s, rad/s
+
+
+def _stamp_us(s: Any) -> int:
+    return int(s.t_usec) if not isinstance(s, tuple) else int(s[0])
+
+
+def px4_gates(key_prefix: str = KEY_OUT, xcdr1: bool = False,
+              out: queue.Queue[tuple[str, Any]] | None = None) -> list[SampleGate]:
+    """One gate per PX4 topic: sensor_combined, vehicle_odometry, vehicle_attitude. Payloads
+    may be longer than the layout (newer PX4 messages add fields) by up to 256 B."""
+    q: queue.Queue[tuple[str, Any]] = out if out is not None else queue.Queue()
+
+    def gate(topic: str, dec: Any, check: Check) -> SampleGate:
+        size = cdr.LAYOUTS[topic].size
+        return SampleGate(key_prefix + topic, lambda b: dec(b, xcdr1), check, 4 + size + 256,
+                          q, wrap=lambda s: (topic, s))
+
+    return [
+        gate("sensor_combined", decode_sensor_combined,
+             Check(_stamp_us, lambda s: (*s.accel_B, *s.gyro_B), IMU_LIMIT)),
+        gate("vehicle_odometry", decode_odometry,
+             Check(_stamp_us, lambda s: (*s.p_W, *s.v_W, *s.q_WB, *s.w_B), ODOM_LIMIT,
+                   lambda s: (s.q_WB,))),
+        gate("vehicle_attitude", decode_attitude,
+             Check(_stamp_us, lambda s: s[1], 2.0, lambda s: (s[1],))),
+    ]
 
 
 class Px4Io:

@@ -64,11 +64,15 @@ def _drain(sub: zenoh_ft.FtSubscriber) -> list[tuple[float, ...]]:
     return out
 
 
+_CLOCK = [100.0]  # sample times keep increasing across calls (the subscriber refuses stale ones)
+
+
 def _deliver(sub: zenoh_ft.FtSubscriber, pub: zenoh_ft.FtPublisher, ft: tuple[float, ...],
              n: int = 40, settle_s: float = 0.3) -> int:
     """Publish ``n`` samples of value ``ft`` over ~0.4 s; how many of them the subscriber got."""
-    for i in range(n):
-        pub.publish(100.0 + i * 1e-3, ft)
+    for _ in range(n):
+        _CLOCK[0] += 1e-3
+        pub.publish(_CLOCK[0], ft)
         time.sleep(0.01)
     time.sleep(settle_s)
     return sum(1 for x in _drain(sub) if x == ft)
@@ -85,6 +89,15 @@ def _wait_peer(pub: zenoh_ft.FtPublisher, timeout_s: float = 3.0) -> bool:
             return True
         time.sleep(0.05)
     return False
+
+
+def _wait(cond: Any, timeout_s: float = 3.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return bool(cond())
 
 
 ROGUES: dict[str, tuple[str, str] | None] = {
@@ -113,6 +126,10 @@ def test_peer_outside_acl_cannot_publish_ft_samples_the_controller_accepts(
             got = _deliver(sub, legit, GOOD, n=5, settle_s=0.1)
         assert got > 0
         assert _deliver(sub, legit, GOOD) == 40
+        legit_zid = str(legit.session.zid())
+        # the FT node's liveliness token passes the ACL: the controller knows its one publisher
+        assert _wait(lambda: legit_zid in sub.announced)
+        assert sub.publishers() == [legit_zid] and sub.take_warnings() == []
         for i, (name, cred) in enumerate(ROGUES.items()):
             rogue = zenoh_ft.FtPublisher(_publisher_config(tmp_path, port, name, cred))
             pubs.append(rogue)
@@ -124,6 +141,9 @@ def test_peer_outside_acl_cannot_publish_ft_samples_the_controller_accepts(
             assert _deliver(sub, rogue, bad) == 0, name
             # while the rogue is connected, the legitimate stream is unaffected
             assert _deliver(sub, legit, GOOD) == 40, name
+            # and the ACL also drops the rogue's token: still one publisher, no warning
+            assert sub.publishers() == [legit_zid] and sub.take_warnings() == [], name
+        assert sum(sub.gate.counters()["rejected"].values()) == 0
     finally:
         for p in pubs:
             p.close()
@@ -148,6 +168,8 @@ def test_control_without_acl_the_guest_would_get_through(tmp_path: Path) -> None
         while got == 0 and time.monotonic() < deadline:
             got = _deliver(sub, guest, bad, n=5, settle_s=0.1)
         assert got > 0
+        guest_zid = str(guest.session.zid())
+        assert _wait(lambda: guest_zid in sub.announced)
         # still, without credentials there is no session (authentication alone refuses it)
         anon = zenoh_ft.FtPublisher(_publisher_config(tmp_path, port, "anon", None))
         pubs.append(anon)
