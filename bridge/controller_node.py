@@ -194,7 +194,10 @@ class ControllerNode:
                 self.imu_arrival = time.perf_counter()
                 self.imu_fresh = True
             elif t == "HEARTBEAT":
-                if msg.autopilot != 8 and msg.get_srcComponent() == 1:
+                # With signing on, an unsigned HEARTBEAT (accepted by PX4's policy) is no
+                # autopilot's word: it must neither pick the peer nor report a mode change
+                if (msg.autopilot != 8 and msg.get_srcComponent() == 1
+                        and (self.ep.verifier is None or getattr(msg, "_signed", False))):
                     self.autopilot_hb = msg
                     if msg.custom_mode == PX4_OFFBOARD_MODE:
                         self.seen_offboard = True

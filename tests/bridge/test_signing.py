@@ -10,6 +10,7 @@ The unit tests show why :class:`bridge.signing.Verifier` exists: pymavlink 2.4.5
 
 from __future__ import annotations
 
+import math
 import random
 import signal
 import socket
@@ -282,3 +283,79 @@ def test_forged_unsigned_replayed_and_poisoning_frames_rejected_genuine_peer_kee
     assert by_reason["mavlink1"] == {76, 0} and by_reason["replay"] == {76}
     arms = [e for e in ev if e["ev"] == "arm"]
     assert [e["armed"] for e in arms] == [True, False]  # only the genuine ARM / DISARM
+
+
+@pytest.mark.slow
+def test_forged_telemetry_at_the_controller_rejected_flight_unchanged(procs: Procs,
+                                                                     tmp_path: Path) -> None:
+    """The controller's receiver, signing on, during a signed lockstep flight: a third party
+    with the plant's ids (1:1) sends telemetry (HIGHRES_IMU, ODOMETRY, FT_SAMPLE, COMMAND_ACK)
+    unsigned, signed with a wrong key and as MAVLink 1, a timestamp-poisoning ODOMETRY first, a
+    replayed genuine frame, and unsigned HEARTBEATs (accepted by policy) that claim the
+    autopilot left offboard and, from other ids, offer a different autopilot. Nothing reaches
+    the controller, each is counted by reason, nothing is answered, the flight is unchanged."""
+    _, key_file = _key(tmp_path)
+    p1, p2 = free_port(), free_port()
+    pt, ct = tmp_path / "plant.tlog", tmp_path / "ctrl.tlog"
+    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
+                            "--task", "unconstrained", "--seed", "2", "--exit-after-flight",
+                            "--signing-key", str(key_file), "--peer", "245:190",
+                            "--tlog", str(pt)))
+    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
+                           "--task", "unconstrained", "--seed", "2", "--duration", "3.0",
+                           "--no-plots", "--out", str(tmp_path), "--tlog", str(ct),
+                           "--signing-key", str(key_file)))
+    assert wait_event(pt.with_name("plant.events.jsonl"), "arm", 60.0, armed=True) is not None
+    time.sleep(0.2)  # the plant's tlog holds signed telemetry by now (flushed every 0.1 s)
+    d = dialect.load()
+    from bridge.record import read_tlog
+
+    genuine = next(f for _, f in read_tlog(pt)
+                   if f[0] == 0xFD and f[5] == 1 and f[6] == 1 and f[2] & S.IFLAG_SIGNED
+                   and int.from_bytes(f[7:10], "little") == 105)  # a signed HIGHRES_IMU
+    rogue = Client(p2, None, ids=(1, 1))
+    wrong = Client(p2, bytes(32), ids=(1, 1))
+    other = Client(p2, None, ids=(7, 1))
+    try:
+        odo = d.MAVLink_odometry_message(10**9, 1, 8, 5.0, 5.0, -50.0, [1.0, 0, 0, 0], 9.0, 0, 0,
+                                         0, 0, 0, [math.nan] * 21, [math.nan] * 21, 0, 0, 0)
+        forged = [d.MAVLink_highres_imu_message(10**9, 50.0, 0, 0, 3.0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                                0x3F),
+                  odo,
+                  d.MAVLink_ft_sample_message(10**9, [80.0, 0, 0], [0, 0, 0], 0, 1),
+                  d.MAVLink_command_ack_message(400, 0, 0, 0, 245, 190)]
+        plain = bytes(odo.pack(d.MAVLink(None, 1, 1)))
+        rogue.send(S.sign_frame(bytes(32), plain, S.TS_MAX))  # poisoning: 2⁴⁸−1, wrong key
+        for m in forged:
+            rogue.send(rogue.pack(m))  # unsigned
+            wrong.send(wrong.pack(m))  # wrong key
+        for m in (forged[0], d.MAVLink_heartbeat_message(13, 12, 1 | 16, 3 << 16, 5, 3)):
+            rogue.send(rogue.pack(m, mavlink1=True))  # MAVLink 1
+        rogue.send(genuine)  # replay of a genuine signed frame
+        # accepted unsigned by policy, but no autopilot's word with signing on: "left
+        # offboard" (Position, failsafe) from the plant's ids, a new autopilot from 7:1
+        for c in (rogue, other):
+            c.send(c.pack(d.MAVLink_heartbeat_message(13, 12, 1 | 16 | 128, 3 << 16, 5, 3)))
+        assert rogue.recv(0.5) == [] and wrong.recv(0.05) == [] and other.recv(0.05) == []
+    finally:
+        for c in (rogue, wrong, other):
+            c.close()
+    out, _ = ctrl.communicate(timeout=120)
+    plant.wait(timeout=15)
+    assert ctrl.returncode == 0, out
+    assert rogue.rx_bytes == 0 and wrong.rx_bytes == 0 and other.rx_bytes == 0
+    ev = read_events(ct.with_name("ctrl.events.jsonl"))
+    stats = ev[-1]
+    assert stats["ev"] == "stats"
+    assert stats["rejected"] == {"unsigned": 4, "bad_signature": 5, "mavlink1": 2, "replay": 1,
+                                 # the HEARTBEAT from 7:1 after the controller locked onto 1:1
+                                 "foreign_sender": 1}, stats["rejected"]
+    assert not any(e["ev"] == "fault" for e in ev)  # no "left_offboard"
+    assert [e["peer"] for e in ev if e["ev"] == "peer"] == [[1, 1]]
+    ref = run_wire(RunSpec(task="unconstrained", level="jerk", duration_s=3.0, seed=2),
+                   codec=True).metrics.to_dict()
+    got = read_metrics(tmp_path)
+    assert got["steps"] == 3000
+    for k, v in ref.items():
+        if k not in ("qp_time_median_us", "qp_time_p99_us"):
+            assert got[k] == (v if v is None else pytest.approx(v, rel=1e-9)), k

@@ -30,11 +30,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from bridge_helpers import Procs, cli, read_metrics, wait_event
 
 from bridge import zenoh_ft, zenoh_rx
 from bridge.link import free_port
 from bridge.px4 import cdr
 from bridge.px4 import zenoh_px4 as Z
+from bridge.record import events_path_for, read_events
 
 N_FUZZ = 100_000  # per key (burst tests)
 PER_GENUINE = 10  # fuzzed payloads after each genuine sample
@@ -461,3 +463,98 @@ def test_fuzz_px4_telemetry_source_burst() -> None:
         src.close()
         ctrl.close()
         px4.close()
+
+
+# ---------------------------------------------------------------------- during a flight
+FLIGHT = ["--task", "push-and-slide", "--level", "jerk", "--duration", "4.5", "--seed", "3",
+          "--ft", "zenoh"]
+FUZZ_RATE_HZ = 4000.0  # 4 payloads per simulated 1 kHz FT sample, above the flood threshold
+
+
+def _ft_flight(procs: Procs, tmp: Path, fuzz: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A lockstep FT-over-Zenoh flight (plant + controller); with ``fuzz``, a third session (a
+    client of the plant's listener, as any local process could be) publishes mutated copies of
+    the genuine samples it receives, random and stale payloads, paced, from arming until 4.0 s
+    of simulated time."""
+    import zenoh
+
+    tmp.mkdir(exist_ok=True)
+    zport = free_port(socket.SOCK_STREAM)
+    os.environ["THEX_ZENOH_PORT"] = str(zport)
+    try:
+        p1, p2 = free_port(), free_port()
+        pt, ct = tmp / "plant.tlog", tmp / "ctrl.tlog"
+        plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
+                                "--exit-after-flight", "--tlog", str(pt), *FLIGHT))
+        ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
+                               "--out", str(tmp), "--no-plots", "--tlog", str(ct), *FLIGHT))
+    finally:
+        del os.environ["THEX_ZENOH_PORT"]
+    info: dict[str, Any] = {"sent": 0}
+    if fuzz:
+        assert wait_event(events_path_for(pt), "arm", 60.0, armed=True) is not None
+        cfg = zenoh.Config.from_json5(zenoh_ft.LOOPBACK_CONFIG.read_text())
+        cfg.insert_json5("mode", '"client"')
+        cfg.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{zport}"]')
+        s = zenoh.open(cfg)
+        seen: queue.Queue[bytes] = queue.Queue()
+        sub = s.declare_subscriber(zenoh_ft.DEFAULT_KEY,  # the genuine samples, not its own
+                                   lambda x: seen.put(bytes(x.payload.to_bytes())),
+                                   allowed_origin=zenoh.Locality.REMOTE)
+        pub = s.declare_publisher(zenoh_ft.DEFAULT_KEY, congestion_control=zenoh.CongestionControl.BLOCK)
+        fz = Fuzzer(FT, seed=5)
+        t0 = time.monotonic()
+        try:
+            while ctrl.poll() is None and time.monotonic() - t0 < 60.0:
+                while not seen.empty():
+                    b = seen.get_nowait()
+                    fz.genuine(b, round(zenoh_ft.decode_wrench_stamped(b)[0] * 1e6))
+                if fz.history and fz.history[-1][1] >= 4_000_000:
+                    break
+                if fz.history:
+                    pub.put(fz.one())
+                    info["sent"] += 1
+                lag = t0 + info["sent"] / FUZZ_RATE_HZ - time.monotonic()
+                if lag > 0:
+                    time.sleep(lag)
+        finally:
+            sub.undeclare()
+            s.close()
+        info["kinds"] = fz.kinds
+    out, _ = ctrl.communicate(timeout=180)
+    plant.communicate(timeout=15)
+    assert ctrl.returncode == 0 and plant.returncode == 0, out
+    assert "Traceback" not in out
+    info["out"] = out
+    return read_metrics(tmp), {"events": read_events(events_path_for(ct)), **info}
+
+
+@pytest.mark.slow
+def test_fuzz_ft_subscriber_during_a_flight(procs: Procs, tmp_path: Path) -> None:
+    ref, ref_rec = _ft_flight(procs, tmp_path / "ref", fuzz=False)
+    got, rec = _ft_flight(procs, tmp_path / "fuzz", fuzz=True)
+    assert rec["sent"] >= 5000, rec["sent"]
+    for k, v in ref.items():  # the fuzzed flight is the undisturbed one
+        if k not in ("qp_time_median_us", "qp_time_p99_us"):
+            assert got[k] == (v if v is None else pytest.approx(v, rel=1e-9)), k
+    assert ref["contact_events"] >= 1  # FT matters in this flight: it is in contact
+    key = zenoh_ft.DEFAULT_KEY
+    for r, n_fuzz in ((ref_rec, 0), (rec, rec["sent"])):
+        ev = r["events"]
+        c = ev[-1]["zenoh"][key]
+        assert ev[-1]["ev"] == "stats"
+        # every fuzzed payload reached the controller and was refused, each with its record
+        assert sum(c["rejected"].values()) == n_fuzz, c
+        assert not any(x.startswith(("decode_error", "gate_error")) for x in c["rejected"]), c
+        assert c["received"] == c["accepted"] + c["duplicates"] + n_fuzz
+        rejects = [e for e in ev if e["ev"] == "reject" and e.get("source") == "zenoh"]
+        assert len(rejects) + c["details_dropped"] == n_fuzz
+        warnings = [e for e in ev if e["ev"] == "warning" and e.get("key") == key]
+        assert len(warnings) == (1 if n_fuzz else 0)  # the fuzzer is a second publisher
+    # one genuine sample per step reached the controller in both flights (a sample more or less
+    # before the subscription propagated or after the flight is not the fuzz's doing)
+    for r in (ref_rec, rec):
+        assert r["events"][-1]["zenoh"][key]["accepted"] >= 4500
+    assert "zenoh rt/thex/ft/wrench:" in rec["out"]  # the run summary's line
+    print(f"\nFT in flight: {rec['sent']} fuzzed; controller "
+          f"{dict(sorted(rec['events'][-1]['zenoh'][key]['rejected'].items()))}")
