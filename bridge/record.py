@@ -13,18 +13,24 @@ supervisor events, when it exposes them).
 Both files are opened for appending and flushed to the operating system at least every
 ``flush_interval_s`` (0.1 s) while the process runs (``tick`` is called from the main loops and
 on every write), so a process killed with SIGKILL leaves both readable up to ~0.1 s before its
-death. Not fsync'd: a power cut may lose what the kernel had not written yet.
+death. They are also fsync'd every ``fsync_interval_s`` (1.0 s) by a background thread per file
+(``os.fsync`` releases the GIL: the control loop never waits on the disk) and at ``close``, so
+a power cut loses at most the last ~1.1 s (flush + fsync interval). Cost:
+``python benchmarks/record_fsync.py`` (README "Failing safe").
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
 FLUSH_INTERVAL_S = 0.1
+FSYNC_INTERVAL_S = 1.0  # 0: never fsync (flush only)
 
 
 def events_path_for(tlog: str | Path) -> Path:
@@ -35,29 +41,73 @@ def events_path_for(tlog: str | Path) -> Path:
 
 class _AppendOnlyFile:
     """An append-only file flushed to the OS at most ``flush_interval_s`` after a write, so a
-    killed process leaves a record up to its last fraction of a second."""
+    killed process leaves a record up to its last fraction of a second, and fsync'd every
+    ``fsync_interval_s`` by its own daemon thread when something was flushed since the last
+    fsync (``fsyncs`` counts them, ``fsync_s`` sums their time)."""
 
-    def __init__(self, path: str | Path, mode: str,
-                 flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
+    def __init__(self, path: str | Path, mode: str, flush_interval_s: float = FLUSH_INTERVAL_S,
+                 fsync_interval_s: float = FSYNC_INTERVAL_S) -> None:
         self.path = Path(path)
         self.f: Any = open(self.path, mode, encoding=None if "b" in mode else "utf-8")
         self.flush_interval_s = flush_interval_s
+        self.fsync_interval_s = fsync_interval_s
         self.t_flush = time.monotonic()
+        self.fsyncs = 0
+        self.fsync_s = 0.0
+        self._dirty = False  # flushed to the OS since the last fsync
+        self._lock = threading.Lock()  # fsync vs close
+        self._stop = threading.Event()
+        self._syncer: threading.Thread | None = None
+        if fsync_interval_s > 0:
+            self._syncer = threading.Thread(target=self._sync_loop, daemon=True,
+                                            name=f"fsync {self.path.name}")
+            self._syncer.start()
 
     def tick(self) -> None:
         now = time.monotonic()
         if now - self.t_flush >= self.flush_interval_s:
             self.f.flush()
+            self._dirty = True
             self.t_flush = now
 
+    def sync(self) -> bool:
+        """fsync what was flushed since the last fsync; False if there was nothing."""
+        with self._lock:
+            if self.f.closed or not self._dirty:
+                return False
+            self._dirty = False
+            t0 = time.perf_counter()
+            os.fsync(self.f.fileno())
+            self.fsync_s += time.perf_counter() - t0
+            self.fsyncs += 1
+            return True
+
+    def _sync_loop(self) -> None:
+        while not self._stop.wait(self.fsync_interval_s):
+            try:
+                self.sync()
+            except OSError:  # a full or vanished disk must not end the process's loop
+                pass
+
     def close(self) -> None:
-        if not self.f.closed:
+        self._stop.set()
+        with self._lock:
+            if self.f.closed:
+                return
+            self.f.flush()
+            if self.fsync_interval_s > 0:
+                try:
+                    os.fsync(self.f.fileno())
+                    self.fsyncs += 1
+                except OSError:
+                    pass
             self.f.close()
 
 
 class Tlog(_AppendOnlyFile):
-    def __init__(self, path: str | Path, flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
-        super().__init__(path, "ab", flush_interval_s)
+    def __init__(self, path: str | Path, flush_interval_s: float = FLUSH_INTERVAL_S,
+                 fsync_interval_s: float = FSYNC_INTERVAL_S) -> None:
+        super().__init__(path, "ab", flush_interval_s, fsync_interval_s)
         self.frames = 0
 
     def write(self, frame: bytes | bytearray) -> None:
@@ -79,8 +129,9 @@ def _clean(v: Any) -> Any:
 
 
 class EventLog(_AppendOnlyFile):
-    def __init__(self, path: str | Path, flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
-        super().__init__(path, "a", flush_interval_s)
+    def __init__(self, path: str | Path, flush_interval_s: float = FLUSH_INTERVAL_S,
+                 fsync_interval_s: float = FSYNC_INTERVAL_S) -> None:
+        super().__init__(path, "a", flush_interval_s, fsync_interval_s)
 
     def write(self, ev: str, **fields: Any) -> None:
         rec = {"t": round(time.time(), 6), "ev": ev, **fields}

@@ -8,6 +8,7 @@ import json
 import signal
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 from bridge_helpers import Procs, cli, wait_event
@@ -86,3 +87,35 @@ def test_sigkill_leaves_readable_records_and_controller_loss_triggers_failsafe(
     assert steps >= max(seqs) - 300 and all(s == 0 for e in qp for s in e["status"])
     assert all(0 < t < 1e5 for e in qp for t in e["solve_us"])
     assert json.dumps(cev)  # valid JSON throughout
+
+
+def test_records_are_fsynced_at_the_stated_interval_and_at_close(tmp_path: Path,
+                                                                  monkeypatch: Any) -> None:
+    """Each record file has a syncer thread: what was flushed is fsync'd within
+    ``fsync_interval_s``; nothing flushed, no fsync; ``close`` flushes and fsyncs."""
+    import os
+
+    from bridge import record
+
+    synced: list[int] = []
+    real = os.fsync
+    monkeypatch.setattr(record.os, "fsync", lambda fd: (synced.append(fd), real(fd)))
+    ev = record.EventLog(tmp_path / "a.events.jsonl", flush_interval_s=0.0, fsync_interval_s=3600)
+    assert ev.sync() is False and synced == []  # nothing flushed yet: nothing to sync
+    ev.write("x", v=1)  # flush interval 0: flushed at once
+    assert ev.sync() is True and synced == [ev.f.fileno()] and ev.fsyncs == 1
+    assert ev.sync() is False  # nothing new
+    ev.write("x", v=2)
+    fd = ev.f.fileno()
+    ev.close()  # the last line reaches the disk at close
+    assert synced == [fd, fd] and record.read_events(ev.path)[-1]["v"] == 2
+    # the background thread does it by itself at the interval
+    tl = record.Tlog(tmp_path / "b.tlog", flush_interval_s=0.0, fsync_interval_s=0.02)
+    tl.write(b"\xfd" + bytes(20))
+    deadline = time.monotonic() + 10.0
+    while tl.fsyncs == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert tl.fsyncs >= 1 and tl._syncer is not None and tl._syncer.is_alive()
+    tl.close()
+    assert not tl._syncer.is_alive() or tl._stop.is_set()
+    assert record.FSYNC_INTERVAL_S == 1.0  # the interval the docs state

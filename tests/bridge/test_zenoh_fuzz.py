@@ -109,6 +109,8 @@ class Fuzzer:
         kind = r.choice(kinds)
         if kind == "replay" and len(self.history) < 2:
             kind = "flip"
+        if kind in ("past", "negative") and self.history[-1][1] == 0:
+            kind = "truncate"  # nothing is older than a first sample at t = 0
         self.kinds[kind] = self.kinds.get(kind, 0) + 1
         orig, t_new = self.history[-1 if kind != "replay" else r.randrange(len(self.history) - 1)]
         if kind not in ("replay", "random", "random_header", "oversized"):
@@ -558,3 +560,101 @@ def test_fuzz_ft_subscriber_during_a_flight(procs: Procs, tmp_path: Path) -> Non
     assert "zenoh rt/thex/ft/wrench:" in rec["out"]  # the run summary's line
     print(f"\nFT in flight: {rec['sent']} fuzzed; controller "
           f"{dict(sorted(rec['events'][-1]['zenoh'][key]['rejected'].items()))}")
+
+
+def _standin_flight(fuzz_per_sample: int) -> tuple[Any, dict[str, Any]]:
+    """The stand-in PX4 closed loop of ``test_px4_zenoh`` (lockstep, 0.3 s at 1 kHz, loopback
+    TCP), with ``fuzz_per_sample`` fuzzed payloads on each PX4 topic after each genuine one,
+    from the stand-in's own session (so they arrive after the sample they derive from)."""
+    import zenoh
+
+    from bridge import codec as C
+    from bridge.loop import ControllerSide, SimSide
+    from thex_sitl.sim.runner import RunSpec
+
+    spec = RunSpec(task="unconstrained", duration_s=0.3, seed=1)
+    loc = _tcp()
+    side = ControllerSide(spec)
+    p = side.params
+    io = Z.Px4Io(p.omega_max_rad_s, np.zeros(6), True, True, loc)
+    px4 = Z.open_session(loc, "connect")
+    sim = SimSide(spec)
+    fz = {t: Fuzzer(PX4_LAYOUTS[t], seed=40 + i) for i, t in enumerate(Z.PUB_TOPICS)}
+    sent = 0
+    try:
+        assert io.source is not None
+        io.omega_last = list(sim.plant.state.omega_rad_s)
+        cmds: queue.Queue[bytes] = queue.Queue()
+        px4.declare_subscriber("rt/fmu/in/actuator_motors", lambda s: cmds.put(bytes(s.payload.to_bytes())))
+        block = zenoh.CongestionControl.BLOCK
+        pubs = {t: px4.declare_publisher(Z.KEY_OUT + t, congestion_control=block) for t in Z.PUB_TOPICS}
+        time.sleep(0.5)
+
+        def publish() -> None:
+            nonlocal sent
+            m, st = sim.meas, sim.plant.state
+            t = C.usec(m.t_s)
+            genuine = {"vehicle_odometry": Z.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B),
+                       "vehicle_attitude": cdr.VEHICLE_ATTITUDE.encode(
+                           {"timestamp": t, "timestamp_sample": t, "q": C.q_wb_to_ned_frd(m.q_WB)}),
+                       "sensor_combined": Z.encode_sensor_combined(t, m.accel_B, m.gyro_B, 1000)}
+            for topic in ("vehicle_odometry", "vehicle_attitude"):
+                pubs[topic].put(genuine[topic])
+                fz[topic].genuine(genuine[topic], t)
+            deadline = time.monotonic() + 5  # odometry + attitude in before the IMU sample
+            while io.source.queue.qsize() < 2:
+                assert time.monotonic() < deadline, "odometry lost"
+                time.sleep(0.0001)
+            for topic in ("vehicle_odometry", "vehicle_attitude"):
+                for _ in range(fuzz_per_sample):
+                    pubs[topic].put(fz[topic].one())
+            fz["sensor_combined"].genuine(genuine["sensor_combined"], t)
+            pubs["sensor_combined"].put(genuine["sensor_combined"])
+            for _ in range(fuzz_per_sample):
+                pubs["sensor_combined"].put(fz["sensor_combined"].one())
+            sent += 3 * fuzz_per_sample
+
+        tel = C.Telemetry()
+
+        def sample(after: int) -> Any:
+            deadline = time.monotonic() + 5
+            while not (io.pump(tel) and tel.imu_usec > after):
+                assert time.monotonic() < deadline, "telemetry lost"
+                time.sleep(0.0001)
+            return tel.measurement(use_ft=False)
+
+        publish()
+        meas = sample(-1)
+        side.reset(meas)
+        for k in range(side.n):
+            cmd = side.step(k, meas, None)
+            io.send(cmd.omega_rad_s, C.usec(meas.t_s))
+            m = cdr.ACTUATOR_MOTORS.decode(cmds.get(timeout=5))
+            sim.step(Z.omega_from_controls(m["control"], p.omega_min_rad_s, p.omega_max_rad_s))
+            publish()
+            meas = sample(C.usec(meas.t_s))
+        gates = io.source.gates
+        n_all = (side.n + 1) * (1 + fuzz_per_sample)
+        assert _wait(lambda: all(g.received == n_all for g in gates), 30.0), [g.counters() for g in gates]
+        counters = {g.key: g.counters() for g in gates}
+        res = side.result()
+    finally:
+        io.close()
+        px4.close()
+    return res, {"sent": sent, "counters": counters}
+
+
+@pytest.mark.slow
+def test_fuzz_px4_telemetry_during_a_standin_flight() -> None:
+    ref, ref_c = _standin_flight(0)
+    got, c = _standin_flight(12)
+    assert c["sent"] >= 10_000
+    # the fuzzed flight is the undisturbed one, to the bit (the same samples reached the loop)
+    for name in ("t_s", "p_W", "rpy", "p_meas_W", "gyro_meas_B", "accel_meas_B", "omega_cmd"):
+        assert np.array_equal(getattr(got.log, name), getattr(ref.log, name)), name
+    for key, cnt in c["counters"].items():
+        assert cnt["accepted"] == ref_c["counters"][key]["accepted"] == 301, cnt
+        assert sum(cnt["rejected"].values()) == 301 * 12, cnt  # every fuzzed payload refused
+        assert not any(x.startswith(("decode_error", "gate_error")) for x in cnt["rejected"])
+        assert ref_c["counters"][key]["rejected"] == {}
+    print(f"\nPX4 stand-in flight: {c['sent']} fuzzed; {c['counters']}")
