@@ -11,6 +11,7 @@ total outage longer than COM_OF_LOSS_T makes the plant take its offboard-loss fa
 from __future__ import annotations
 
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -42,7 +43,7 @@ def _reference(duration_s: float) -> dict[str, Any]:
 
 class Flight:
     def __init__(self, procs: Procs, tmp_path: Path, relay_args: list[str],
-                 duration_s: float) -> None:
+                 duration_s: float, plant_extra: tuple[str, ...] = ()) -> None:
         p1, p2, r = free_port(), free_port(), free_port()
         self.tmp = tmp_path
         self.relay_stats = tmp_path / "relay.json"
@@ -54,7 +55,8 @@ class Flight:
                                   *relay_args])
         self.plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{r}", "--quiet",
                                      "--task", "unconstrained", "--seed", "2",
-                                     "--exit-after-flight", "--tlog", str(self.pt)))
+                                     "--exit-after-flight", "--tlog", str(self.pt),
+                                     *plant_extra))
         self.ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
                                     "--task", "unconstrained", "--seed", "2",
                                     "--duration", str(duration_s), "--no-plots",
@@ -175,3 +177,44 @@ def test_total_outage_longer_than_com_of_loss_t_triggers_offboard_failsafe(
     assert fl.ctrl.returncode == 0
     print(f"\noutage: failsafe {fs['since_last_setpoint_s']} s after the last setpoint; "
           f"controller rc {fl.ctrl.returncode}: {out.strip().splitlines()[-2:]}")
+
+
+@pytest.mark.slow
+def test_realtime_clock_lost_setpoints_hold_the_last_one_then_failsafe(
+        procs: Procs, tmp_path: Path) -> None:
+    """Real-time plant clock: a 1.5 s total outage 0.4 s after arming. While no setpoint
+    arrives the plant keeps flying (its clock runs) on the last setpoint it received, for
+    COM_OF_LOSS_T (1 s), then takes the offboard-loss failsafe (Position)."""
+    fl = Flight(procs, tmp_path, ["--burst-ms", "1500", "--bursts", "1", "--burst-start-s", "0.4"],
+                3.0, plant_extra=("--clock", "realtime"))
+    ppath = events_path_for(fl.pt)
+    fs = wait_event(ppath, "fault", 15.0)
+    assert fs is not None and fs["fault"] == "offboard_loss" and fs["state"] == "failsafe"
+    assert 1.0 <= fs["since_last_setpoint_s"] < 1.5
+    assert wait_event(ppath, "mode", 5.0, mode="Position") is not None
+    time.sleep(0.3)  # let the tlog flush
+    fl.finish(timeout_s=60.0)
+    d = dialect.load()
+    rx = d.MAVLink(None, 0, 0)
+    setpoints, esc, imu = [], [], []
+    for stamp, frame in read_tlog(fl.pt):
+        for m in rx.parse_buffer(frame) or []:
+            t = stamp * 1e-6
+            if m.get_type() == "PROPELLER_SPEED_SETPOINT" and m.seq > 0:
+                setpoints.append((t, list(m.omega)))
+            elif m.get_type() == "ESC_STATUS" and m.index == 0:
+                esc.append((t, list(m.rpm)))
+            elif m.get_type() == "HIGHRES_IMU":
+                imu.append((t, m.time_usec))
+    t_fs = fs["t"]
+    t_last, omega_last = max((s for s in setpoints if s[0] < t_fs), key=lambda s: s[0])
+    assert t_fs - t_last >= 1.0  # the outage: no setpoint in the last second before the failsafe
+    hold = [rpm for t, rpm in esc if t_last + 0.05 <= t <= t_fs - 0.01]
+    want = [round(w * 60.0 / (2.0 * math.pi)) for w in omega_last[:4]]
+    # the plant flew the whole hold on the last setpoint (ideal motors: speed = command)
+    assert len(hold) > 100 and all(rpm == want for rpm in hold), (want, hold[:3])
+    # ... with its clock running: about 1 s of simulated time passed during the hold
+    sim = [u for t, u in imu if t_last <= t <= t_fs]
+    assert (sim[-1] - sim[0]) * 1e-6 > 0.8
+    print(f"\nrealtime hold: {len(hold)} ESC samples at the last setpoint over "
+          f"{t_fs - t_last:.2f} s, {(sim[-1] - sim[0]) * 1e-6:.2f} s simulated, then failsafe")
