@@ -66,8 +66,9 @@ def main() -> None:
               f"{r['fsync_ms_each']:.2f} ms each")
     base = res["off"]["mean_us"]
     for name in ("1.0s", "0.1s"):
-        print(f"cost ratio fsync {name} / off: median {res[name]['median_us'] / res['off']['median_us']:.3f}, mean {res[name]['mean_us'] / base:.3f}, "
-              f"p99 {res[name]['p99_us'] / res['off']['p99_us']:.3f}")
+        r, o = res[name], res["off"]
+        print(f"cost ratio fsync {name} / off: median {r['median_us'] / o['median_us']:.3f}, "
+              f"mean {r['mean_us'] / base:.3f}, p99 {r['p99_us'] / o['p99_us']:.3f}")
     print(json.dumps(res))
     shutil.rmtree(root, ignore_errors=True)
 
