@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from bridge import codec as C
+from bridge import zenoh_rx
 from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
 from bridge.px4.zenoh_px4 import ATTITUDE_WAIT_S
@@ -207,12 +208,18 @@ class ControllerNode:
             for item in sup[self.sup_seen:]:
                 ev.write("supervisor", event=list(item) if isinstance(item, tuple) else item)
             self.sup_seen = len(sup)
+        zenoh_rx.record_receivers(ev, self.zenoh_receivers())
         now = time.monotonic()
         self.t_qp_flush = now + 0.1
         if now >= self.t_counters:
-            ev.write("counters", **self.ep.stats.counters())
+            ev.write("counters", **self.ep.stats.counters(),
+                     **zenoh_rx.counters_field(self.zenoh_receivers()))
             self.t_counters = now + 1.0
         ev.tick()
+
+    def zenoh_receivers(self) -> list[Any]:
+        """The Zenoh receivers (FT, PX4 telemetry) whose rejections go into the record."""
+        return [self.zsub, getattr(self.px4, "source", None)]
 
     # ------------------------------------------------------------------ I/O
     def pump(self, timeout_s: float) -> None:
@@ -234,7 +241,10 @@ class ControllerNode:
                 self.esc_seen = True
                 self.esc_from_command = False
             elif t == "HEARTBEAT":
-                if msg.autopilot != 8 and msg.get_srcComponent() == 1:
+                # With signing on, an unsigned HEARTBEAT (accepted by PX4's policy) is no
+                # autopilot's word: it must neither pick the peer nor report a mode change
+                if (msg.autopilot != 8 and msg.get_srcComponent() == 1
+                        and (self.ep.verifier is None or getattr(msg, "_signed", False))):
                     self.autopilot_hb = msg
                     if msg.custom_mode == PX4_OFFBOARD_MODE:
                         self.seen_offboard = True
@@ -632,7 +642,8 @@ class ControllerNode:
         if self.events is not None and not self.events.f.closed:
             self.flush_record()
             self.events.write("stats", **self.ep.stats.counters(), resends=self.stats.resends,
-                              setpoints_sent=self.stats.setpoints_sent)
+                              setpoints_sent=self.stats.setpoints_sent,
+                              **zenoh_rx.counters_field(self.zenoh_receivers()))
             self.events.close()
         self.ep.close()
         if self.zsub is not None:
@@ -683,6 +694,8 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
         print(f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "
               f"completed, {io.attitude_late} without their attitude (waited "
               f"{1e3 * ATTITUDE_WAIT_S:g} ms)", flush=True)
+    if zsum := zenoh_rx.summary(zenoh_rx.gates_of(node.zenoh_receivers())):
+        print(zsum, flush=True)
     if opts.out is not None:
         paths = write_outputs(result, Path(opts.out), plots=opts.plots)
         print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),
