@@ -82,7 +82,6 @@ class StandInPx4:
         self.origin_ned: tuple[float, float, float] | None = None
         self.state: Any = None
         self.imu: Any = None
-        self.n_imu = 0
         self.armed = False
         self.mode = MODE_HOLD
         self.offboard_first_us = -1
@@ -176,8 +175,7 @@ class StandInPx4:
         self.pubs["vehicle_attitude"].put(cdr.VEHICLE_ATTITUDE.with_rule(x).encode(
             {"timestamp": t, "timestamp_sample": t, "q": tuple(st.attitude_quaternion),
              "delta_q_reset": (0.0, 0.0, 0.0, 0.0)}))
-        self.n_imu += 1
-        if self.n_imu % 2 == 0:  # EKF2's filter updates every other 250 Hz sample
+        if (t // 4000) % 2 == 0:  # EKF2's filter updates every other 250 Hz sample (sim time)
             p_w = C.ned_to_w(self.local_ned(st))
             v_w = C.ned_to_w((st.vx * 0.01, st.vy * 0.01, st.vz * 0.01))
             w_b = C.frd_to_flu((st.rollspeed, st.pitchspeed, st.yawspeed))
