@@ -497,6 +497,9 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
         return 1
     finally:
         signal.signal(signal.SIGINT, old)
+    # a stop during the flight is an interrupted flight (130); one after it (compose stopping the
+    # stack while the results are written) is not: writing goes on, the flight's verdict stands
+    stopped_in_flight = node.stop_requested
     m = result.metrics
     st = node.stats
     wall = max(st.wall_s, 1e-9)
@@ -512,6 +515,6 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
         paths = write_outputs(result, Path(opts.out), plots=opts.plots)
         print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),
               flush=True)
-    if node.stop_requested:
+    if stopped_in_flight:
         return 130
     return 0 if m.steps > 0 and math.isfinite(m.rms_x) else 1
