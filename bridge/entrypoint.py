@@ -1,0 +1,93 @@
+"""Container entry point: run the command as the user who owns the checkout, so the results
+written to the bind-mounted ``out/`` folder belong to that user whatever their uid.
+
+``docker-compose.yml`` mounts the checkout's ``out/`` at ``/out`` and the compose file itself,
+read-only, at ``$THEX_OWNER_REF``. Started as root (the image's default user), this entry point
+
+1. picks the user: ``$THEX_UID[:$THEX_GID]`` when set, else the owner of ``$THEX_OWNER_REF``
+   (the host user who cloned the checkout; under a rootless engine that user is root in the
+   container and nothing changes), else the image's ``thex`` user (uid 1000);
+2. hands the results folders to that user: ``/out`` itself when the engine created it (a fresh
+   checkout has no ``out/``, so Docker creates it owned by root) and every root-owned entry under
+   ``$THEX_OUT`` (left by an older image that wrote as root);
+3. drops root (supplementary groups, gid, uid) and executes the command.
+
+Started as any other user (``docker run --user``, compose ``user:``, an engine that picks the
+uid), it executes the command unchanged.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+IMAGE_UID = 1000  # the image's `thex` user (Dockerfile)
+
+
+def target_ids(env: dict[str, str] | None = None) -> tuple[int, int]:
+    """The (uid, gid) the command runs as; see the module docstring."""
+    env = dict(os.environ) if env is None else env
+    uid_s, gid_s = env.get("THEX_UID", ""), env.get("THEX_GID", "")
+    if uid_s:
+        uid = int(uid_s)
+        return uid, int(gid_s) if gid_s else uid
+    ref = env.get("THEX_OWNER_REF", "")
+    if ref and os.path.exists(ref):
+        st = os.stat(ref)
+        return st.st_uid, int(gid_s) if gid_s else st.st_gid
+    return IMAGE_UID, int(gid_s) if gid_s else IMAGE_UID
+
+
+def hand_over(out_root: Path, out_dir: Path | None, uid: int, gid: int) -> list[Path]:
+    """Give ``out_root`` (if root-owned) and every root-owned entry of ``out_dir`` to uid:gid;
+    create ``out_dir`` for them. Returns the paths whose owner changed."""
+    changed: list[Path] = []
+    if uid == 0:
+        return changed
+
+    def own(p: Path) -> None:
+        st = p.lstat()
+        if st.st_uid == 0 and not p.is_symlink():
+            os.chown(p, uid, gid)
+            changed.append(p)
+
+    if out_root.is_dir():
+        own(out_root)
+    if out_dir is not None and (out_dir == out_root or out_root in out_dir.parents):
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for p in [out_dir, *out_dir.parents]:
+            if p == out_root:
+                break
+            own(p)
+        for dirpath, dirnames, filenames in os.walk(out_dir):
+            for name in dirnames + filenames:
+                own(Path(dirpath) / name)
+    return changed
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if not args:
+        args = ["thex-sitl", "--help"]
+    if os.geteuid() == 0:
+        uid, gid = target_ids()
+        out = os.environ.get("THEX_OUT", "")
+        hand_over(Path(os.environ.get("THEX_OUT_ROOT", "/out")), Path(out) if out else None,
+                  uid, gid)
+        if uid != 0:
+            os.setgroups([])
+            os.setgid(gid)
+            os.setuid(uid)
+            if not os.access(os.environ.get("HOME", "/"), os.W_OK):
+                os.environ["HOME"] = "/tmp"  # root's home is not theirs; matplotlib, MAVProxy
+    try:
+        os.execvp(args[0], args)
+    except OSError as exc:
+        print(f"thex-sitl entrypoint: cannot run {args[0]!r}: {exc}", file=sys.stderr)
+        return 127
+    return 0  # not reached
+
+
+if __name__ == "__main__":
+    sys.exit(main())
