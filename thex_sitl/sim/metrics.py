@@ -73,11 +73,12 @@ def compute_metrics(t_s: Array, p_err: Array, att_err: Array, wrench_err_norm: A
         max_omega_dot_rad_s2=float(d_om.max() / dt),
         contact_events=int(events.size),
         contact_max_domega_rad_s=contact_max,
-        qp_time_median_us=float(np.median(qp_us)),
-        qp_time_p99_us=float(np.percentile(qp_us, 99)),
+        qp_time_median_us=float(np.median(qp_us)) if qp_us.size else float("nan"),
+        qp_time_p99_us=float(np.percentile(qp_us, 99)) if qp_us.size else float("nan"),
         solver_failures=int(np.count_nonzero(np.logical_not(solved))),
         saturated_steps=int(np.count_nonzero(saturated)),
-        duration_s=float(t_s[-1] - t_s[0] + dt),
+        duration_s=float(t_s[-1] - t_s[0] + dt) if len(t_s) else 0.0,  # a flight stopped
+        # before its first step (SIGTERM right after arming) still gets its metrics
         steps=len(t_s),
     )
 
