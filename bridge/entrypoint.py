@@ -10,7 +10,8 @@ read-only, at ``$THEX_OWNER_REF``. Started as root (the image's default user), t
 2. hands the results folders to that user: ``/out`` itself when the engine created it (a fresh
    checkout has no ``out/``, so Docker creates it owned by root) and every root-owned entry under
    ``$THEX_OUT`` (left by an older image that wrote as root);
-3. drops root (supplementary groups, gid, uid) and executes the command.
+3. drops root (group 0 among the supplementary groups, gid, uid; groups added by the engine
+   for a device stay) and executes the command.
 
 Started as any other user (``docker run --user``, compose ``user:``, an engine that picks the
 uid), it executes the command unchanged.
@@ -76,7 +77,9 @@ def main(argv: list[str] | None = None) -> int:
         hand_over(Path(os.environ.get("THEX_OUT_ROOT", "/out")), Path(out) if out else None,
                   uid, gid)
         if uid != 0:
-            os.setgroups([])
+            # root's own group goes; groups the engine added (`group_add: [dialout]`, `docker
+            # run --group-add`, for a serial device) stay
+            os.setgroups(sorted({g for g in os.getgroups() if g != 0}))
             os.setgid(gid)
             os.setuid(uid)
             if not os.access(os.environ.get("HOME", "/"), os.W_OK):

@@ -72,11 +72,15 @@ def test_entrypoint_drops_root_and_the_user_can_write_the_results() -> None:
                "THEX_OUT": str(root / "compose"), "HOME": "/root"}
         env.pop("THEX_UID", None)
         env.pop("THEX_GID", None)
-        script = 'id -u; id -g; id -G; echo "$HOME"; echo 1 > "$THEX_OUT/log.csv"'
+        script = 'id -u; id -g; echo "$HOME"; id -G; echo 1 > "$THEX_OUT/log.csv"'
+        # started with root's group and one added for a device (as `group_add: [dialout]`)
         r = subprocess.run([sys.executable, "-m", "bridge.entrypoint", "sh", "-c", script],
-                           env=env, capture_output=True, text=True, timeout=60)
+                           env=env, capture_output=True, text=True, timeout=60,
+                           preexec_fn=lambda: os.setgroups([0, 20]))
         assert r.returncode == 0, r.stderr
-        assert r.stdout.split() == ["4321", "4322", "4322", "/tmp"]  # no supplementary groups
+        uid, gid, home, *groups = r.stdout.split()
+        assert (uid, gid, home) == ("4321", "4322", "/tmp")
+        assert sorted(groups) == ["20", "4322"]  # root's group dropped, the device's kept
         log = root / "compose" / "log.csv"
         assert (log.stat().st_uid, log.stat().st_gid) == (4321, 4322)
         assert root.stat().st_uid == 4321
