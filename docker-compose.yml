@@ -1,23 +1,37 @@
 # `docker compose up --exit-code-from controller`: the SITL for users with Docker.
-#   plant       PX4-like autopilot emulator flying the simulated hexarotor (lockstep clock)
-#   controller  the core's QP controller over MAVLink; writes log, metrics, plots to ./out/compose
-#   mavproxy    (profile "gcs": `docker compose --profile gcs up`) routes the plant's GCS link to
-#               a ground station: TCP 127.0.0.1:5760 and UDP to THEX_GCS_OUT
+#   plant       PX4-like autopilot emulator flying the simulated hexarotor (lockstep clock); it
+#               builds the image the other services reuse (one build per `up`, no pull)
+#   controller  the core's QP controller over MAVLink (in the plant's network namespace: the
+#               link is loopback); writes log, metrics, plots to ./out/compose; its exit (0
+#               after a good flight) ends the stack
+#   mavproxy    (profile "gcs": `docker compose --profile gcs up ...`) routes the plant's GCS
+#               link to a ground station: TCP 127.0.0.1:5760 and UDP to THEX_GCS_OUT; records
+#               ./out/compose/mavproxy.tlog; restarted if it fails, it cannot end the flight
+# Files in ./out belong to the owner of this file's checkout (bridge/entrypoint.py), or to
+# THEX_UID:THEX_GID when set.
 # Configuration through the environment (or an .env file next to this one):
 #   THEX_TASK, THEX_LEVEL, THEX_SEED, THEX_NOISE, THEX_DURATION, THEX_CLOCK, THEX_FT
-#   THEX_BIND (plant bind address), THEX_PLANT_HOST, THEX_API_PORT, THEX_GCS_PORT, THEX_GCS_OUT,
-#   THEX_GCS_TCP_PORT, THEX_OUT
+#   THEX_BIND (plant bind address), THEX_PLANT_HOST (the plant as the controller and MAVProxy
+#   reach it: MAVProxy over the compose network, default "plant"), THEX_API_PORT, THEX_GCS_PORT, THEX_GCS_OUT,
+#   THEX_GCS_TCP_PORT, THEX_OUT, THEX_UID, THEX_GID, THEX_EXIT_AFTER_FLIGHT
 name: thex-sitl
 
 x-thex: &thex
-  build:
-    context: .
   image: thex-sitl:latest
+  pull_policy: never  # a local image: the plant service builds it
   init: true
+
+# the results folder and the reference whose owner the files get
+x-out: &out
+  - "./out:/out"
+  - "./docker-compose.yml:/etc/thex-sitl/owner-ref:ro"
 
 services:
   plant:
     <<: *thex
+    build:
+      context: .
+    pull_policy: build  # build (from the layer cache when nothing changed), never pull
     command: ["thex-sitl", "plant"]
     environment:
       THEX_LINK: "udp:${THEX_BIND:-0.0.0.0}:${THEX_API_PORT:-14580},udp:${THEX_BIND:-0.0.0.0}:${THEX_GCS_PORT:-18570}"
@@ -27,7 +41,9 @@ services:
       THEX_LEVEL: "${THEX_LEVEL:-jerk}"
       THEX_SEED: "${THEX_SEED:-0}"
       THEX_NOISE: "${THEX_NOISE:-none}"
-      THEX_EXIT_AFTER_FLIGHT: "1"
+      # the plant waits after the flight (as an autopilot would): the controller's exit, not
+      # the plant's, ends the stack, so the controller is never stopped while it writes
+      THEX_EXIT_AFTER_FLIGHT: "${THEX_EXIT_AFTER_FLIGHT:-0}"
     expose:
       - "14580/udp"
       - "18570/udp"
@@ -35,19 +51,25 @@ services:
   controller:
     <<: *thex
     command: ["thex-sitl", "controller"]
+    # the plant's network namespace: the lockstep link runs over loopback, ~3x faster than
+    # across the compose bridge network (README, Docker)
+    network_mode: "service:plant"
     environment:
-      THEX_CONNECT: "udpout:${THEX_PLANT_HOST:-plant}:${THEX_API_PORT:-14580}"
+      THEX_CONNECT: "udpout:${THEX_PLANT_HOST:-127.0.0.1}:${THEX_API_PORT:-14580}"
       THEX_FT: "${THEX_FT:-mavlink}"
       THEX_TASK: "${THEX_TASK:-push-and-slide}"
       THEX_LEVEL: "${THEX_LEVEL:-jerk}"
       THEX_SEED: "${THEX_SEED:-0}"
       THEX_NOISE: "${THEX_NOISE:-none}"
       THEX_DURATION: "${THEX_DURATION:-}"
-      THEX_OUT: "${THEX_OUT:-/out}"
-    volumes:
-      - "./out/compose:/out"
+      THEX_OUT: "${THEX_OUT:-/out/compose}"
+      THEX_UID: "${THEX_UID:-}"
+      THEX_GID: "${THEX_GID:-}"
+      THEX_OWNER_REF: "/etc/thex-sitl/owner-ref"
+    volumes: *out
     depends_on:
       - plant
+    stop_grace_period: 30s  # stopped early (the plant failed): still writes what it has
 
   mavproxy:
     <<: *thex
@@ -59,13 +81,18 @@ services:
       - "--out=${THEX_GCS_OUT:-udpout:host.docker.internal:14550}"
       - "--non-interactive"
       - "--daemon"
-      - "--state-basedir=${THEX_OUT:-/out}"
-      - "--logfile=${THEX_OUT:-/out}/mavproxy.tlog"
+      - "--state-basedir=${THEX_OUT:-/out/compose}"
+      - "--logfile=${THEX_OUT:-/out/compose}/mavproxy.tlog"
     extra_hosts:
       - "host.docker.internal:host-gateway"
     ports:
-      - "127.0.0.1:5760:5760/tcp"
-    volumes:
-      - "./out/compose:/out"
+      - "127.0.0.1:${THEX_GCS_TCP_PORT:-5760}:${THEX_GCS_TCP_PORT:-5760}/tcp"
+    environment:
+      THEX_OUT: "${THEX_OUT:-/out/compose}"
+      THEX_UID: "${THEX_UID:-}"
+      THEX_GID: "${THEX_GID:-}"
+      THEX_OWNER_REF: "/etc/thex-sitl/owner-ref"
+    volumes: *out
+    restart: on-failure  # a restarting router does not end the stack (the flight goes on)
     depends_on:
       - plant

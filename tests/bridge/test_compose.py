@@ -1,5 +1,9 @@
-"""docker-compose.yml without a Docker engine: valid against the compose specification, and its
-services' commands, as written (with their environment), fly together as local processes."""
+"""docker-compose.yml and the Dockerfile without a Docker engine: valid against the compose
+specification, the packaging properties checked statically (one build, no pull, results owned by
+the user, shut-down order, a slim leftover-free image), and the services' commands, as written
+(with their environment), flying together as local processes.
+
+The same on a real engine: tests/bridge/test_compose_engine.py."""
 
 from __future__ import annotations
 
@@ -56,6 +60,90 @@ def test_schema_check_rejects_a_broken_compose_file(tmp_path: Path) -> None:
     assert r.returncode != 0
 
 
+def _services() -> dict[str, Any]:
+    return dict(yaml.safe_load(COMPOSE.read_text())["services"])
+
+
+def test_one_service_builds_the_image_the_others_reuse_and_nothing_is_pulled() -> None:
+    svcs = _services()
+    builders = [name for name, svc in svcs.items() if "build" in svc]
+    assert builders == ["plant"]  # two `build:` sections with one `image:` build it twice
+    image = svcs["plant"]["image"]
+    assert all(svc["image"] == image for svc in svcs.values())
+    assert svcs["plant"]["pull_policy"] == "build"  # (cached) build, never a registry pull
+    assert all(svc["pull_policy"] == "never" for name, svc in svcs.items() if name != "plant")
+
+
+def test_results_go_to_out_and_belong_to_the_checkouts_owner() -> None:
+    svcs = _services()
+    env = {"THEX_UID": "", "THEX_GID": ""}
+    for name in ("controller", "mavproxy"):
+        svc = interpolate(svcs[name], {})
+        vols = dict(v.rsplit(":", 1)[0].split(":", 1) if v.endswith(":ro") else v.split(":", 1)
+                    for v in svc["volumes"])
+        # ./out (not ./out/compose) is mounted, so the entry point can hand a root-created
+        # ./out to the user; the owner reference is this compose file, present in any checkout
+        assert vols["./out"] == "/out", name
+        ref = svc["environment"]["THEX_OWNER_REF"]
+        assert vols["./docker-compose.yml"] == ref, name
+        assert svc["environment"]["THEX_OUT"] == "/out/compose", name
+        assert {k: svc["environment"][k] for k in env} == env, name  # overridable, empty default
+        assert "user" not in svc  # starts as root to hand over ./out, then drops (entrypoint)
+    cmd = interpolate(svcs["mavproxy"]["command"], {})
+    assert "--logfile=/out/compose/mavproxy.tlog" in cmd
+    assert "--state-basedir=/out/compose" in cmd
+
+
+def test_shut_down_order_lets_the_controller_finish_and_gcs_cannot_end_the_flight() -> None:
+    svcs = _services()
+    # with --exit-code-from, the first container to exit stops the others: the plant must not
+    # exit after the flight before the controller has written its results
+    plant_env = interpolate(svcs["plant"]["environment"], {})
+    assert plant_env["THEX_EXIT_AFTER_FLIGHT"] == "0"
+    assert svcs["mavproxy"]["restart"] == "on-failure"  # a restarting container aborts nothing
+    assert svcs["controller"]["depends_on"] == ["plant"]
+    # the lockstep link over loopback in the plant's network namespace (3x the bridge's speed)
+    assert svcs["controller"]["network_mode"] == "service:plant"
+    assert interpolate(svcs["controller"]["environment"], {})["THEX_CONNECT"] == \
+        "udpout:127.0.0.1:14580"
+    grace = svcs["controller"]["stop_grace_period"]
+    assert grace.endswith("s") and int(grace[:-1]) >= 20  # stopped early: writes what it has
+
+
+def _stages(text: str) -> list[list[str]]:
+    # as Docker reads it: comment lines dropped (also inside a continuation), then joined
+    kept = "\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("#"))
+    lines = [ln for ln in kept.replace("\\\n", " ").splitlines() if ln.strip()]
+    stages: list[list[str]] = []
+    for ln in lines:
+        if ln.startswith("FROM "):
+            stages.append([])
+        stages[-1].append(ln)
+    return stages
+
+
+def test_dockerfile_runtime_stage_is_slim_compiled_and_leftover_free() -> None:
+    text = (ROOT / "Dockerfile").read_text()
+    build, runtime = _stages(text)
+    assert build[0].endswith(" AS build")
+    # no source or wheel in the runtime stage: only the build stage's virtual environment
+    copies = [ln for ln in runtime if ln.startswith(("COPY", "ADD"))]
+    assert copies == ["COPY --from=build /opt/thex-sitl/venv /opt/thex-sitl/venv"]
+    body = "\n".join(runtime)
+    assert "NUMBA_CACHE_DIR=/opt/thex-sitl/numba-cache" in body
+    assert "w.warm_up()" in body and "chmod 1777" in body  # compiled at build, any uid loads
+    assert 'ENTRYPOINT ["python3", "-m", "bridge.entrypoint"]' in runtime
+    # MAVProxy without vtk/opencv: --no-deps, then the few modules the headless router needs
+    build_body = "\n".join(build)
+    assert re.search(r'pip install --no-deps "MAVProxy', build_body)
+    assert not re.search(r"pip install (?!--no-deps)[^&]*MAVProxy", build_body)
+    ignore = [ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()
+              if ln.strip() and not ln.startswith("#")]
+    assert ignore[0] == "*"  # an allow-list: .venv, out/, .git never enter the build context
+    assert {ln[1:] for ln in ignore if ln.startswith("!")} == \
+        {"pyproject.toml", "README.md", "thex_sitl", "bridge", "sitl_models"}
+
+
 def _service_proc(procs: Procs, svc: dict[str, Any], env: dict[str, str]) -> Any:
     cmd = [str(a) for a in svc["command"]]
     exe = BIN / cmd[0]  # the console scripts the image installs, from this environment
@@ -104,7 +192,9 @@ def test_compose_services_fly_together_on_loopback(procs: Procs, tmp_path: Path)
     m = read_metrics(tmp_path)
     assert m["steps"] == 1000 and m["rms_x"] < 0.05  # 1 s at 1 kHz, hovering on its reference
     assert (tmp_path / "log.csv").exists() or any(tmp_path.glob("*.csv"))
-    plant.wait(timeout=15)  # THEX_EXIT_AFTER_FLIGHT=1: the plant ends with the flight
+    assert plant.poll() is None  # THEX_EXIT_AFTER_FLIGHT=0: the plant waits after the flight
+    plant.terminate()  # as compose stops it once the controller has exited
+    plant.wait(timeout=15)
     assert plant.returncode == 0
     mavproxy.terminate()
     mavproxy.wait(timeout=10)
@@ -115,3 +205,40 @@ def test_compose_services_fly_together_on_loopback(procs: Procs, tmp_path: Path)
     while (msg := tlog.recv_match()) is not None:
         types.add(msg.get_type())
     assert {"HEARTBEAT", "HIGHRES_IMU", "ATTITUDE_QUATERNION"} <= types
+
+
+def _read_until(p: Any, marker: str) -> str:
+    seen = ""
+    while marker not in seen:
+        line = p.stdout.readline()
+        assert line, f"{marker!r} never came:\n{seen}"
+        seen += line
+    return seen
+
+
+@pytest.mark.slow
+def test_sigterm_after_the_flight_is_not_an_error_and_during_it_is_130(procs: Procs,
+                                                                         tmp_path: Path) -> None:
+    """What compose does to the controller when another container ends first: SIGTERM. While it
+    writes its results after the flight: they are written, exit 0. During the flight: what was
+    flown is written, exit 130."""
+    import signal
+
+    from bridge_helpers import cli
+
+    for case, marker, want in (("after", "flight over", 0), ("during", "flying", 130)):
+        p1, p2 = free_port(), free_port()
+        out = tmp_path / case
+        plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
+                                "--task", "unconstrained", "--duration", "2.0"))
+        ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--out",
+                               str(out), "--task", "unconstrained", "--duration", "2.0"))
+        seen = _read_until(ctrl, marker)
+        ctrl.send_signal(signal.SIGTERM)
+        rest, _ = ctrl.communicate(timeout=60)
+        assert ctrl.returncode == want, seen + rest
+        assert "wrote " in rest and (out / "metrics.json").exists() and any(out.glob("*.png"))
+        steps = read_metrics(out)["steps"]
+        assert steps == 2000 if case == "after" else steps < 2000
+        plant.terminate()
+        plant.wait(timeout=15)
