@@ -11,9 +11,10 @@
 # THEX_UID:THEX_GID when set.
 # Configuration through the environment (or an .env file next to this one):
 #   THEX_TASK, THEX_LEVEL, THEX_SEED, THEX_NOISE, THEX_DURATION, THEX_CLOCK, THEX_FT
-#   THEX_BIND (plant bind address), THEX_PLANT_HOST (the plant as the controller and MAVProxy
-#   reach it: MAVProxy over the compose network, default "plant"), THEX_API_PORT, THEX_GCS_PORT, THEX_GCS_OUT,
-#   THEX_GCS_TCP_PORT, THEX_OUT, THEX_UID, THEX_GID, THEX_EXIT_AFTER_FLIGHT
+#   THEX_API_BIND, THEX_BIND (the plant's API and GCS link bind addresses), THEX_PLANT_HOST
+#   (the plant's address for the controller, default 127.0.0.1, and MAVProxy, default "plant"),
+#   THEX_API_PORT, THEX_GCS_PORT, THEX_GCS_OUT, THEX_GCS_TCP_PORT, THEX_OUT, THEX_UID, THEX_GID,
+#   THEX_EXIT_AFTER_FLIGHT
 name: thex-sitl
 
 x-thex: &thex
@@ -34,7 +35,9 @@ services:
     pull_policy: build  # build (from the layer cache when nothing changed), never pull
     command: ["thex-sitl", "plant"]
     environment:
-      THEX_LINK: "udp:${THEX_BIND:-0.0.0.0}:${THEX_API_PORT:-14580},udp:${THEX_BIND:-0.0.0.0}:${THEX_GCS_PORT:-18570}"
+      # API link on loopback (the controller shares this network namespace); GCS link on the
+      # compose network for MAVProxy
+      THEX_LINK: "udp:${THEX_API_BIND:-127.0.0.1}:${THEX_API_PORT:-14580},udp:${THEX_BIND:-0.0.0.0}:${THEX_GCS_PORT:-18570}"
       THEX_CLOCK: "${THEX_CLOCK:-lockstep}"
       THEX_FT: "${THEX_FT:-mavlink}"
       THEX_TASK: "${THEX_TASK:-push-and-slide}"
