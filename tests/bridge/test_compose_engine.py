@@ -50,7 +50,7 @@ def _why_not() -> str | None:
     return None
 
 
-_REASON = _why_not() if shutil.which("docker") else "no docker CLI on PATH"
+_REASON = _why_not()
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(_REASON is not None, reason=str(_REASON))]
 
 
