@@ -678,6 +678,9 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
         return 1
     finally:
         signal.signal(signal.SIGINT, old)
+    # a stop during the flight is an interrupted flight (130); one after it (compose stopping the
+    # stack while the results are written) is not: writing goes on, the flight's verdict stands
+    stopped_in_flight = node.stop_requested
     m = result.metrics
     st = node.stats
     wall = max(st.wall_s, 1e-9)
@@ -700,7 +703,7 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
         paths = write_outputs(result, Path(opts.out), plots=opts.plots)
         print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),
               flush=True)
-    if node.stop_requested:
+    if stopped_in_flight:
         return 130
     if node.ended_by_autopilot is not None:
         print(f"  flight ended early at step {m.steps}: {node.ended_by_autopilot}", flush=True)
