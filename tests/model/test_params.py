@@ -67,3 +67,42 @@ def test_coplanar_untilted_rotors_are_rejected_as_rank_deficient():
     doc["rotors"]["tilt_deg"] = 0.0
     with pytest.raises(ParameterError, match="rank-deficient"):
         parse_vehicle(doc, source="flat.toml")
+
+
+def test_vehicle_that_cannot_hover_is_refused_with_the_numbers():
+    doc = _doc()
+    doc["body"]["mass_kg"] = 7.0  # hover needs 696.9 rad/s > ω_max = 691.2
+    with pytest.raises(ParameterError) as exc:
+        parse_vehicle(doc, source="heavy.toml")
+    msg = str(exc.value)
+    assert "heavy.toml [body]: 'mass_kg' = 7" in msg and "cannot hover" in msg
+    assert "696.9 rad/s" in msg and "lifts at most" in msg
+
+
+def test_hover_margin_and_lift_capacity_are_consistent():
+    """The stated capacity is the mass at which the most loaded rotor sits exactly on the
+    margin: 1 % below it loads, 1 % above it is refused."""
+    from thex_sitl.model.allocation import THRUST_MARGIN
+    from thex_sitl.model.wrench import hover_omega2
+
+    p = default_vehicle()
+    top = (p.omega_max_rad_s**2) - THRUST_MARGIN * (p.omega_max_rad_s**2 - p.omega_min_rad_s**2)
+    m_cap = p.mass_kg * top / float(hover_omega2(p).max())
+    doc = _doc()
+    doc["body"]["mass_kg"] = 0.99 * m_cap
+    parse_vehicle(doc, source="ok.toml")
+    doc["body"]["mass_kg"] = 1.01 * m_cap
+    with pytest.raises(ParameterError, match=f"lifts at most {m_cap:.2f} kg"):
+        parse_vehicle(doc, source="heavy.toml")
+
+
+def test_nearly_under_actuated_tilt_is_refused_unless_overridden():
+    doc = _doc()
+    doc["rotors"]["tilt_deg"] = 2.8  # yaw torque per rotor vanishes at 2.818°
+    with pytest.raises(ParameterError, match=r"'tilt_deg' = 2.8: cond\(G\) = 7.9\de\+03 exceeds 100"):
+        parse_vehicle(doc, source="tilt.toml")
+    p = parse_vehicle(doc, source="tilt.toml", allow_ill_conditioned=True)
+    from thex_sitl.model.params import cond_G
+
+    assert cond_G(p) > 7e3
+    assert cond_G(default_vehicle()) == pytest.approx(8.15, abs=0.01)

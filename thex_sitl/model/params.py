@@ -13,6 +13,14 @@ from typing import Any
 
 import numpy as np
 
+from thex_sitl.model.allocation import (
+    COND_G_MAX,
+    GRAVITY_M_S2,
+    THRUST_MARGIN,
+    margin_box,
+    ray_interval,
+    wrench_map_of,
+)
 from thex_sitl.model.so3 import Array, rpy_to_rot
 from thex_sitl.tomlio import read_toml
 
@@ -122,8 +130,10 @@ def _section(doc: dict[str, Any], name: str, where: str) -> dict[str, Any]:
     return sec
 
 
-def parse_vehicle(doc: dict[str, Any], source: str = "<memory>") -> VehicleParams:
-    """Validate a parsed vehicle TOML document; errors name ``source`` and the key."""
+def parse_vehicle(doc: dict[str, Any], source: str = "<memory>", *,
+                  allow_ill_conditioned: bool = False) -> VehicleParams:
+    """Validate a parsed vehicle TOML document (fields, then :func:`check_vehicle`); errors name
+    ``source`` and the key."""
     body = _section(doc, "body", source)
     rot = _section(doc, "rotors", source)
     ee = _section(doc, "end_effector", source)
@@ -176,18 +186,64 @@ def parse_vehicle(doc: dict[str, Any], source: str = "<memory>") -> VehicleParam
         ft_torque_range_N_m=_number(ft, "torque_range_N_m", wf, positive=True),
         source=source,
     )
-    # Imported here: wrench depends on this module's dataclass.
-    from thex_sitl.model.wrench import wrench_map
-
-    G = wrench_map(params)
-    if np.linalg.matrix_rank(G) < 6:
-        raise ParameterError(f"{source}: the rotor geometry gives a rank-deficient wrench map G")
+    check_vehicle(params, rot, allow_ill_conditioned=allow_ill_conditioned)
     return params
 
 
-def load_vehicle(path: str | Path) -> VehicleParams:
+def check_vehicle(p: VehicleParams, rotors: dict[str, Any] | None = None, *,
+                  allow_ill_conditioned: bool = False) -> None:
+    """Refuse a geometry that cannot fly: G rank-deficient, cond(G) above COND_G_MAX (unless
+    ``allow_ill_conditioned``), or a level hover outside the speed box shrunk by THRUST_MARGIN.
+    Errors name the file, the key and the number."""
+    src = p.source
+    wr, wb = f"{src} [rotors]", f"{src} [body]"
+    G = wrench_map_of(p.c_f, p.c_tau, p.spin, p.arm_length_m, p.tilt_rad, p.first_arm_azimuth_rad)
+    tilt = math.degrees(p.tilt_rad)
+    if np.linalg.matrix_rank(G) < 6:
+        raise ParameterError(f"{wr}: 'tilt_deg' = {tilt:g}: the rotor geometry gives a "
+                             "rank-deficient wrench map G (the vehicle is under-actuated)")
+    cond = float(np.linalg.cond(G))
+    if cond > COND_G_MAX and not allow_ill_conditioned:
+        # Each rotor's yaw torque ∝ c_τ cos α − L c_f sin α (alternating spin and tilt).
+        a0 = math.degrees(math.atan(p.c_tau / (p.arm_length_m * p.c_f)))
+        raise ParameterError(
+            f"{wr}: 'tilt_deg' = {tilt:g}: cond(G) = {cond:.3g} exceeds {COND_G_MAX:g}, the "
+            f"vehicle is nearly under-actuated (the rotors' yaw torque vanishes at a tilt of "
+            f"{a0:.3f} deg with this arm length and drag_to_thrust_m); pass "
+            "--allow-ill-conditioned to fly it anyway")
+    lo, hi = p.omega_min_rad_s**2, p.omega_max_rad_s**2
+    mlo, mhi = margin_box(lo, hi)
+    lift = np.array([0.0, 0.0, GRAVITY_M_S2, 0.0, 0.0, 0.0])
+    w2 = np.linalg.solve(G, p.mass_kg * lift)
+    m_lo, m_hi = ray_interval(G, np.zeros(6), lift, mlo, mhi)
+    pct = f"{100 * THRUST_MARGIN:g} %"
+    if float(w2.max()) > mhi:
+        i = int(np.argmax(w2))
+        raise ParameterError(
+            f"{wb}: 'mass_kg' = {p.mass_kg:g}: the vehicle cannot hover: rotor {i} needs "
+            f"{math.sqrt(w2[i]):.1f} rad/s ({math.sqrt(w2[i]) / RPS_TO_RAD_S:.2f} rev/s), above "
+            f"speed_max_rps = {p.omega_max_rad_s / RPS_TO_RAD_S:g} less the {pct} thrust margin "
+            f"({math.sqrt(mhi) / RPS_TO_RAD_S:.2f} rev/s); with that margin it lifts at most "
+            f"{m_hi:.2f} kg")
+    if float(w2.min()) < mlo:
+        i = int(np.argmin(w2))
+        raise ParameterError(
+            f"{wb}: 'mass_kg' = {p.mass_kg:g}: the vehicle cannot hover: rotor {i} needs "
+            f"{math.sqrt(max(w2[i], 0.0)):.1f} rad/s, below speed_min_rps = "
+            f"{p.omega_min_rad_s / RPS_TO_RAD_S:g} plus the {pct} thrust margin "
+            f"({math.sqrt(mlo) / RPS_TO_RAD_S:.2f} rev/s); it needs at least {m_lo:.2f} kg")
+
+
+def cond_G(p: VehicleParams) -> float:
+    """Condition number of the wrench map G (the shipped vehicle: 8.1)."""
+    G = wrench_map_of(p.c_f, p.c_tau, p.spin, p.arm_length_m, p.tilt_rad, p.first_arm_azimuth_rad)
+    return float(np.linalg.cond(G))
+
+
+def load_vehicle(path: str | Path, *, allow_ill_conditioned: bool = False) -> VehicleParams:
     """Load and validate a vehicle parameter file."""
-    return parse_vehicle(read_toml(path, "vehicle file", ParameterError), source=str(Path(path)))
+    return parse_vehicle(read_toml(path, "vehicle file", ParameterError), source=str(Path(path)),
+                         allow_ill_conditioned=allow_ill_conditioned)
 
 
 def default_vehicle() -> VehicleParams:

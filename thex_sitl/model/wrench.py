@@ -7,47 +7,24 @@ Gravity g_W = [0, 0, -9.81] m/s², so w_g = [-m g; 0] with the thesis' g = [0, 0
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from thex_sitl.model.allocation import GRAVITY_M_S2, rotor_layout, wrench_map_of
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array, hat
 
-GRAVITY_M_S2 = 9.81
 G_W = np.array([0.0, 0.0, -GRAVITY_M_S2])  # gravitational acceleration, inertial frame (z up)
-
-
-def _rz(t: float) -> Array:
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rx(t: float) -> Array:
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
 def rotor_geometry(p: VehicleParams) -> tuple[Array, Array]:
     """(positions (6,3), unit thrust axes (6,3)) of the rotors in the body frame."""
-    pos = np.zeros((6, 3))
-    axes = np.zeros((6, 3))
-    for i in range(6):
-        psi = p.first_arm_azimuth_rad + i * math.pi / 3.0
-        s_i = 1.0 if i % 2 == 0 else -1.0
-        axes[i] = _rz(psi) @ _rx(s_i * p.tilt_rad) @ np.array([0.0, 0.0, 1.0])
-        pos[i] = p.arm_length_m * (_rz(psi) @ np.array([1.0, 0.0, 0.0]))
-    return pos, axes
+    return rotor_layout(p.arm_length_m, p.tilt_rad, p.first_arm_azimuth_rad)
 
 
 def wrench_map(p: VehicleParams) -> Array:
     """G (6x6): body-frame wrench [f_B; τ_B] = G ω² (eq. 47)."""
-    pos, axes = rotor_geometry(p)
-    G = np.zeros((6, 6))
-    for i in range(6):
-        G[:3, i] = p.c_f * axes[i]
-        G[3:, i] = p.c_f * np.cross(pos[i], axes[i]) + p.spin[i] * p.c_tau * axes[i]
-    return G
+    return wrench_map_of(p.c_f, p.c_tau, p.spin, p.arm_length_m, p.tilt_rad,
+                         p.first_arm_azimuth_rad)
 
 
 def G_v(G: Array, R: Array) -> Array:
