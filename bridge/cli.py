@@ -21,11 +21,13 @@ def _env(name: str, default: Any) -> Any:
 
 
 def _spec(args: argparse.Namespace) -> Any:
+    from thex_sitl.cli import run_spec_vehicle
     from thex_sitl.sim.runner import RunSpec
 
     return RunSpec(task=args.task, level=args.level, noise=args.noise,
                    model_error=args.model_error, seed=args.seed, solver=args.solver,
-                   motors=args.motors, plant=args.plant, duration_s=args.duration)
+                   motors=args.motors, plant=args.plant, duration_s=args.duration,
+                   **run_spec_vehicle(args))
 
 
 def _run_options(p: argparse.ArgumentParser) -> None:
@@ -35,6 +37,7 @@ def _run_options(p: argparse.ArgumentParser) -> None:
     # environment defaults for the compose file
     dur = _env("duration", "")
     p.set_defaults(task=_env("task", "push-and-slide"), level=_env("level", "jerk"),
+                   vehicle=_env("vehicle", None),
                    seed=int(_env("seed", 0)), noise=_env("noise", "none"),
                    duration=float(dur) if dur else None)
 
@@ -74,6 +77,17 @@ def cmd_hil_check(args: argparse.Namespace) -> int:
     from bridge.hilcheck import main
 
     return main(args)
+
+
+def _vehicle_opt(p: argparse.ArgumentParser, override: bool = True) -> None:
+    """--vehicle for the commands that take no other run option (demo, hil-check)."""
+    from thex_sitl.cli import _vehicle_arg
+
+    p.add_argument("--vehicle", default=_env("vehicle", None), metavar="FILE", type=_vehicle_arg,
+                   help="vehicle .toml (default: the task's, else the shipped fiber_thex)")
+    if override:
+        p.add_argument("--allow-ill-conditioned", action="store_true",
+                       help="fly a vehicle whose cond(G) exceeds 100")
 
 
 def _zenoh_opts(p: argparse.ArgumentParser) -> None:
@@ -142,6 +156,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--out", default="out/demo", help="directory for log, metrics, plots")
     p.add_argument("--level", choices=("acc", "jerk"), default="jerk")
     p.add_argument("--task", default="push-and-slide")
+    _vehicle_opt(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration", type=float, default=None)
     p.add_argument("--no-plots", action="store_true")
@@ -150,6 +165,7 @@ def add_commands(sub: Any) -> None:
     p = sub.add_parser("hil-check", help="check a real autopilot link before flying")
     p.add_argument("--connect", required=True, help="DEVICE, serial:DEVICE:BAUD, udp:..., tcp:...")
     p.add_argument("--task", default="push-and-slide")
+    _vehicle_opt(p, override=False)
     p.add_argument("--ft", choices=("mavlink", "zenoh"), default="mavlink")
     _zenoh_opts(p)
     p.add_argument("--duration", type=float, default=3.0, help="seconds per measurement")

@@ -33,6 +33,10 @@ def demo(args: argparse.Namespace) -> int:
     common = ["--task", args.task, "--level", args.level, "--seed", str(args.seed)]
     if args.duration is not None:
         common += ["--duration", str(args.duration)]
+    if args.vehicle is not None:
+        common += ["--vehicle", os.path.abspath(args.vehicle)]
+    if args.allow_ill_conditioned:
+        common += ["--allow-ill-conditioned"]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in [os.getcwd(), env.get("PYTHONPATH", "")] if p)
     print(f"thex-sitl demo: {args.task} at the {args.level} level, plant and controller as two "

@@ -130,6 +130,7 @@ class Probe:
 class HilOptions:
     url: str
     task: str = "push-and-slide"
+    vehicle: str | None = None  # vehicle .toml (None: the task's, else the shipped one)
     ft: str = "mavlink"
     zenoh_config: str | None = None
     zenoh_key: str | None = None
@@ -322,7 +323,7 @@ def _shadow_check(opts: HilOptions) -> Check:
     from bridge.controller_node import ControllerError, ControllerNode, ControllerOptions
     from thex_sitl.sim.runner import RunSpec
 
-    spec = RunSpec(task=opts.task)
+    spec = RunSpec(task=opts.task, vehicle=opts.vehicle)
     req = "≥ 90 % steps, all QP solved, ω finite in bounds, p99 solve < dt"
     try:
         node = ControllerNode(spec, ControllerOptions(
@@ -388,7 +389,7 @@ def main(args: argparse.Namespace) -> int:
     from thex_sitl.warmup import warm_up
 
     warm_up()  # load/compile every kernel before a link opens and a clock runs
-    opts = HilOptions(url=args.connect, task=args.task, ft=args.ft,
+    opts = HilOptions(url=args.connect, task=args.task, vehicle=args.vehicle, ft=args.ft,
                       zenoh_config=args.zenoh_config, zenoh_key=args.zenoh_key,
                       duration_s=args.duration, rate_hz=args.rate,
                       max_gap_s=args.max_gap, min_rate_fraction=args.min_rate)

@@ -14,18 +14,19 @@ from typing import Any
 
 import numpy as np
 
-from thex_sitl.model.params import VehicleParams, default_vehicle
+from thex_sitl.model.params import VehicleParams
 from thex_sitl.sim.runner import (
     ControllerSide,
     RunResult,
     RunSpec,
     SimSide,
     Truth,
+    load_inputs,
     metrics_of,
     n_steps,
     spawn_rngs,
 )
-from thex_sitl.sim.task import Task, load_task
+from thex_sitl.sim.task import Task
 from thex_sitl.types import Measurement
 
 __all__ = ["ControllerSide", "SimSide", "Truth", "metrics_of", "n_steps", "run_wire",
@@ -39,8 +40,7 @@ def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = N
     from bridge import codec as C
     from bridge import dialect
 
-    params = params or default_vehicle()
-    task = task or load_task(spec.task)
+    params, task = load_inputs(spec, params, task)
     sim = SimSide(spec, params, task)
     ctl = ControllerSide(spec, params, task)
     d = dialect.load()

@@ -66,3 +66,63 @@ def test_bad_task_file_is_one_line_error_without_traceback(tmp_path: Path) -> No
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert str(task) in proc.stderr and "Traceback" not in proc.stderr
+
+
+def _edited(src: Path, dst: Path, old: str, new: str, count: int = 1) -> Path:
+    text = src.read_text()
+    assert text.count(old) >= count, old
+    dst.write_text(text.replace(old, new))
+    return dst
+
+
+@pytest.mark.parametrize(("what", "needle"), [
+    ("heavy", "'mass_kg' = 7: the vehicle cannot hover"),
+    ("tilt", "'tilt_deg' = 2.8: cond(G) = 7.95e+03 exceeds 100"),
+    ("push", "'force_C_N' = [3.8, 0.0, 0.0] N"),
+])
+def test_simulate_refuses_what_cannot_fly_in_one_line(tmp_path: Path, what: str, needle: str) -> None:
+    """A 7 kg vehicle, a 2.8° tilt and a 3.8 N push each stop before the flight with one line
+    (exit status 2, no traceback) naming the file, the key and the number."""
+    from sitl_models import data_path
+
+    vehicle = data_path("fiber_thex", "vehicle.toml")
+    task = data_path("tasks", "push_and_slide.toml")
+    if what == "heavy":
+        args = ["--vehicle", str(_edited(vehicle, tmp_path / "v.toml", "mass_kg = 2.0 ", "mass_kg = 7.0 "))]
+    elif what == "tilt":
+        args = ["--vehicle",
+                str(_edited(vehicle, tmp_path / "v.toml", "tilt_deg = 20.0 ", "tilt_deg = 2.8 "))]
+    else:
+        args = ["--task", str(_edited(task, tmp_path / "t.toml", "force_C_N = [2.5, 0.0, 0.0]",
+                                      "force_C_N = [3.8, 0.0, 0.0]", 4))]
+    proc = subprocess.run([sys.executable, "-m", "thex_sitl.cli", "simulate", *args],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert needle in lines[0] and str(tmp_path) in lines[0]
+    if what == "push":
+        assert "push at most 3.128 N" in lines[0] and "[[waypoint]] #4" in lines[0]
+    assert "steps" not in proc.stdout  # nothing flew
+
+
+def test_task_vehicle_key_is_resolved_against_the_task_file(tmp_path: Path, capsys) -> None:
+    from sitl_models import data_path
+
+    vehicle = _edited(data_path("fiber_thex", "vehicle.toml"), tmp_path / "my_hex.toml",
+                      'name = "fiber_thex"', 'name = "my_hex"')
+    (tmp_path / "tasks").mkdir()
+    task = _edited(data_path("tasks", "constrained.toml"), tmp_path / "tasks" / "c.toml",
+                   'name = "constrained"', 'name = "constrained"\nvehicle = "../my_hex.toml"')
+    out = tmp_path / "run"
+    assert main(["simulate", "--task", str(task), "--duration", "0.3", "--no-plots",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert f"vehicle my_hex ({tmp_path / 'tasks' / '..' / 'my_hex.toml'})" in text
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["metrics"]["vehicle"] == "my_hex"
+    assert vehicle.name in doc["metrics"]["vehicle_file"]
+    # --vehicle wins over the task's key
+    assert main(["simulate", "--task", str(task), "--duration", "0.2",
+                 "--vehicle", str(data_path("fiber_thex", "vehicle.toml"))]) == 0
+    assert "vehicle fiber_thex" in capsys.readouterr().out

@@ -7,6 +7,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 TASK_CHOICES = ("unconstrained", "constrained", "push-and-slide")
 
@@ -26,6 +27,36 @@ def _task_arg(value: str) -> str:
         f"unknown task {value!r}; choose one of {', '.join(TASK_CHOICES)} or give a .toml file")
 
 
+def _vehicle_arg(value: str) -> str:
+    if not Path(value).is_file():
+        raise argparse.ArgumentTypeError(f"vehicle file not found: {value}")
+    return value
+
+
+def run_spec_vehicle(args: argparse.Namespace) -> dict[str, Any]:
+    """The RunSpec fields of ``--vehicle`` / ``--allow-ill-conditioned`` (every command that
+    builds a model passes these through)."""
+    return {"vehicle": getattr(args, "vehicle", None),
+            "allow_ill_conditioned": bool(getattr(args, "allow_ill_conditioned", False))}
+
+
+def describe_vehicle(params: object, label: str, allow_ill_conditioned: bool) -> str:
+    """One line: which vehicle flies, its mass, cond(G) and hover speed (and the override)."""
+    from thex_sitl.model.allocation import COND_G_MAX
+    from thex_sitl.model.params import VehicleParams, cond_G
+    from thex_sitl.model.wrench import hover_omega2
+
+    assert isinstance(params, VehicleParams)
+    cond = cond_G(params)
+    hover = float(hover_omega2(params).max()) ** 0.5
+    line = (f"  vehicle {params.name} ({label}): {params.mass_kg:g} kg, cond(G) {cond:.3g}, "
+            f"hover {hover:.1f} rad/s of {params.omega_min_rad_s:.1f}..{params.omega_max_rad_s:.1f}")
+    if cond > COND_G_MAX and allow_ill_conditioned:
+        line += (f"\n  WARNING: cond(G) = {cond:.3g} exceeds {COND_G_MAX:g}; flown only because of "
+                 "--allow-ill-conditioned")
+    return line
+
+
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     from thex_sitl.sim.runner import MODEL_ERROR_CHOICES, NOISE_CHOICES, PLANT_CHOICES
 
@@ -42,6 +73,11 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="plant motor model (the thesis used ideal actuators)")
     p.add_argument("--plant", choices=PLANT_CHOICES, default="native", help="plant backend")
     p.add_argument("--duration", type=float, default=None, help="seconds (default: the task's)")
+    p.add_argument("--vehicle", default=None, metavar="FILE", type=_vehicle_arg,
+                   help="vehicle .toml (default: the task file's 'vehicle' key, else the shipped "
+                        "sitl_models/fiber_thex/vehicle.toml)")
+    p.add_argument("--allow-ill-conditioned", action="store_true",
+                   help="fly a vehicle whose cond(G) exceeds 100 (refused otherwise; printed)")
     p.add_argument("--config", default=None, metavar="FILE",
                    help="controller TOML ([controller] table: gains, weights, holonomic, ...; "
                         "keys as thex_sitl.control.config.ControllerConfig)")
@@ -72,17 +108,19 @@ def _controller_overrides(path: str | None) -> dict[str, object]:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from thex_sitl.sim.metrics import format_summary
     from thex_sitl.sim.output import write_outputs
-    from thex_sitl.sim.runner import RunSpec, run
+    from thex_sitl.sim.runner import RunSpec, load_inputs, run, vehicle_label
 
     spec = RunSpec(task=args.task, level=args.level, noise=args.noise,
                    model_error=args.model_error, seed=args.seed, solver=args.solver,
                    motors=args.motors, plant=args.plant, duration_s=args.duration,
-                   controller=_controller_overrides(args.config))
+                   controller=_controller_overrides(args.config), **run_spec_vehicle(args))
+    params, task = load_inputs(spec)  # refuses, in one line, a vehicle or task that cannot fly
     print(f"thex-sitl simulate: task {spec.task}, {spec.level} level, noise {spec.noise}, "
           f"model error {spec.model_error}, seed {spec.seed}, solver {spec.solver}, "
           f"{spec.plant} plant, {spec.motors} motors")
+    print(describe_vehicle(params, vehicle_label(spec, task), spec.allow_ill_conditioned))
     t0 = time.perf_counter()
-    result = run(spec)
+    result = run(spec, params, task)
     wall = time.perf_counter() - t0
     m = result.metrics
     print(format_summary(m, f"  {m.steps} steps, {m.duration_s:.1f} s simulated in {wall:.2f} s "

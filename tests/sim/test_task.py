@@ -257,3 +257,41 @@ def test_contact_windows_from_the_file(tmp_path: Path) -> None:
     bad = _write_variant(tmp_path, "windows_s = [[3.8, 8.5]]", "windows_s = [[4.5, 4.0]]")
     with pytest.raises(TaskError, match=r"'windows_s\[0\]'"):
         load_task(bad)
+
+
+def test_shipped_tasks_are_reachable_and_the_stated_maximum_is_the_bound():
+    """check_reachable passes the shipped tasks; for a push beyond reach it states the largest
+    push, at which the static allocation (G_v ω² = [m g e_z; 0] + J_fullᵀ w) puts a rotor exactly
+    on the margin of the speed box, and a push 0.1 % below it is accepted."""
+    import re
+    import tomllib
+
+    from thex_sitl.model.allocation import margin_box, static_rhs
+    from thex_sitl.model.wrench import G_v, wrench_map
+    from thex_sitl.sim.task import check_reachable, parse_task
+
+    def _doc(name):
+        with data_path("tasks", name).open("rb") as fh:
+            return tomllib.load(fh)
+
+    p = default_vehicle()
+    for name in ("unconstrained", "constrained", "push-and-slide"):
+        check_reachable(load_task(name), p)
+    doc = _doc("push_and_slide.toml")
+    doc["wall"]["rpy_WC_deg"] = [0.0, 5.0, 0.0]  # wall pitched 5°: the normal tilts down
+    for wp in doc["waypoint"]:
+        if "force_C_N" in wp:
+            wp["force_C_N"] = [3.5, 0.0, 0.0]
+    task = parse_task(doc, source="pitched.toml")
+    with pytest.raises(TaskError, match=r"pitched.toml \[\[waypoint\]\] #4: 'force_C_N'") as exc:
+        check_reachable(task, p)
+    f_max = float(re.search(r"push at most ([0-9.]+) N", str(exc.value)).group(1))
+    R_WC = task.wall.R_WC
+    w = np.array([f_max, 0, 0, 0, 0, 0])
+    w2 = np.linalg.solve(G_v(wrench_map(p), np.eye(3)), static_rhs(p.mass_kg, np.eye(3), p.p_ee_B_m, R_WC, w))
+    lo, hi = margin_box(p.omega_min_rad_s**2, p.omega_max_rad_s**2)
+    assert min(w2.min() - lo, hi - w2.max()) == pytest.approx(0.0, abs=2e-3 * (hi - lo))
+    for wp in doc["waypoint"]:
+        if "force_C_N" in wp:
+            wp["force_C_N"] = [0.999 * f_max, 0.0, 0.0]
+    check_reachable(parse_task(doc, source="pitched.toml"), p)

@@ -40,6 +40,8 @@ class RunMetrics:
     saturated_steps: int
     duration_s: float
     steps: int
+    vehicle: str = ""  # VehicleParams.name
+    vehicle_file: str = ""  # the vehicle file as named by the user (thex_sitl.sim.runner.vehicle_label)
 
     def to_dict(self) -> dict[str, float | int | None]:
         return asdict(self)
@@ -89,6 +91,7 @@ def format_summary(m: RunMetrics, title: str) -> str:
 
     lines = [
         title,
+        *([f"  vehicle {m.vehicle} ({m.vehicle_file})"] if m.vehicle else []),
         "  RMS_x      RMS_y      RMS_z      RMS_phi    RMS_theta  RMS_psi    RMS_wrench",
         "  " + " ".join(f(v) for v in (m.rms_x, m.rms_y, m.rms_z, m.rms_phi, m.rms_theta,
                                        m.rms_psi, m.rms_wrench)),

@@ -20,7 +20,7 @@ from thex_sitl.control.config import ControllerConfig
 from thex_sitl.control.controllers import ControllerModel, QpController, make_controller
 from thex_sitl.control.reference import Reference
 from thex_sitl.control.supervisor import SafetySupervisor, SupervisorConfig
-from thex_sitl.model.params import VehicleParams, default_vehicle
+from thex_sitl.model.params import VehicleParams, default_vehicle, load_vehicle
 from thex_sitl.model.so3 import Array, quat_to_rot
 from thex_sitl.sim.faults import FaultInjector, FaultSchedule
 from thex_sitl.sim.metrics import RunMetrics, compute_metrics
@@ -28,7 +28,7 @@ from thex_sitl.sim.model_error import perturb_model
 from thex_sitl.sim.motors import make_motors
 from thex_sitl.sim.plant import Plant
 from thex_sitl.sim.sensors import SensorSuite, thesis_noise
-from thex_sitl.sim.task import Task, load_task
+from thex_sitl.sim.task import Task, check_reachable, load_task
 from thex_sitl.types import Command, Measurement
 
 NOISE_CHOICES = ("none", "ft", "imu")
@@ -50,6 +50,10 @@ class RunSpec:
     motors: str = "ideal"
     plant: str = "native"
     duration_s: float | None = None  # default: the task's
+    # Vehicle file (default: the task file's 'vehicle' key, else the shipped fiber_thex), and
+    # whether a cond(G) above thex_sitl.model.allocation.COND_G_MAX is accepted.
+    vehicle: str | None = None
+    allow_ill_conditioned: bool = False
     controller: dict[str, Any] = field(default_factory=dict)  # ControllerConfig overrides
     # Fault injection (thex_sitl.sim.faults: Fault or (t_start, t_end, kind, params)) and the
     # safety supervisor (thex_sitl.control.supervisor) around the controller, on by default.
@@ -224,6 +228,26 @@ def spawn_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     return rng_model, rng_sensors
 
 
+def load_inputs(spec: RunSpec, params: VehicleParams | None = None,
+                task: Task | None = None) -> tuple[VehicleParams, Task]:
+    """(vehicle, task) of a run: those given, else loaded from the spec (vehicle: ``spec.vehicle``,
+    else the task file's ``vehicle`` key, else the shipped one), checked against each other
+    before anything flies (:func:`thex_sitl.sim.task.check_reachable`; the vehicle's own checks
+    run when it is loaded). Raises ParameterError / TaskError (ValueError) naming file and key."""
+    task = task or load_task(spec.task)
+    if params is None:
+        path = spec.vehicle or task.vehicle_path
+        params = (default_vehicle() if path is None
+                  else load_vehicle(path, allow_ill_conditioned=spec.allow_ill_conditioned))
+    check_reachable(task, params)
+    return params, task
+
+
+def vehicle_label(spec: RunSpec, task: Task) -> str:
+    """The vehicle file of a run as the user named it (no machine path for the shipped one)."""
+    return spec.vehicle or task.vehicle_path or "shipped sitl_models/fiber_thex/vehicle.toml"
+
+
 def n_steps(spec: RunSpec, task: Task) -> int:
     """Control periods of a run."""
     return round((spec.duration_s or task.duration_s) * task.control_rate_hz)
@@ -238,8 +262,7 @@ class SimSide:
     def __init__(self, spec: RunSpec, params: VehicleParams | None = None,
                  task: Task | None = None) -> None:
         self.spec = spec
-        self.params = params or default_vehicle()
-        self.task = task or load_task(spec.task)
+        self.params, self.task = load_inputs(spec, params, task)
         self.dt_s = 1.0 / self.task.control_rate_hz
         _, rng_sensors = spawn_rngs(spec.seed)
         plant_params = FaultSchedule.of(spec.faults).plant_params(self.params)  # overweight
@@ -270,8 +293,7 @@ class ControllerSide:
     def __init__(self, spec: RunSpec, params: VehicleParams | None = None,
                  task: Task | None = None) -> None:
         self.spec = spec
-        self.params = params or default_vehicle()
-        self.task = task or load_task(spec.task)
+        self.params, self.task = load_inputs(spec, params, task)
         self.dt_s = 1.0 / self.task.control_rate_hz
         rng_model, _ = spawn_rngs(spec.seed)
         self.ctrl: QpController | SafetySupervisor = build_controller(spec, self.params, self.task,
@@ -347,7 +369,9 @@ class ControllerSide:
         log.rpy_ref[:] = rots_to_rpy(R_ref)
         log.rpy[:] = rots_to_rpy(R_true)
         sup = self.ctrl if isinstance(self.ctrl, SafetySupervisor) else None
-        return RunResult(self.spec, log, metrics_of(log, self.task), dict(self.statuses), sup)
+        m = replace(metrics_of(log, self.task), vehicle=self.params.name,
+                    vehicle_file=vehicle_label(self.spec, self.task))
+        return RunResult(self.spec, log, m, dict(self.statuses), sup)
 
 
 def metrics_of(log: RunLog, task: Task) -> RunMetrics:
@@ -361,8 +385,7 @@ def metrics_of(log: RunLog, task: Task) -> RunMetrics:
 
 def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = None) -> RunResult:
     """Fly one task in-process and return the log and metrics."""
-    params = params or default_vehicle()
-    task = task or load_task(spec.task)
+    params, task = load_inputs(spec, params, task)
     sim = SimSide(spec, params, task)
     ctl = ControllerSide(spec, params, task)
     meas = sim.meas

@@ -6,6 +6,7 @@ A task file is TOML with units in the key names (see ``sitl_models/tasks/*.toml`
     description = "..."            # optional
     duration_s = 10.0
     control_rate_hz = 1000.0       # optional, default 1000
+    vehicle = "my_hex.toml"        # optional: vehicle file, relative to this task file
 
     [initial]                      # hovering at rest
     position_W_m = [0.0, 0.0, 1.0]
@@ -53,8 +54,17 @@ from typing import Any
 import numpy as np
 
 from thex_sitl.control.reference import ReferenceTrajectory
+from thex_sitl.model.allocation import (
+    THRUST_MARGIN,
+    G_v_of,
+    margin_box,
+    ray_interval,
+    static_rhs,
+    wrench_map_of,
+)
 from thex_sitl.model.environment import ContactParams, ContactType, Wall
-from thex_sitl.model.so3 import Array, rot_to_quat, rpy_to_rot
+from thex_sitl.model.params import VehicleParams
+from thex_sitl.model.so3 import Array, rot_to_quat, rot_to_rpy, rpy_to_rot
 from thex_sitl.tomlio import read_toml
 from thex_sitl.types import State
 
@@ -111,6 +121,7 @@ class Task:
     R0_WB: Array  # initial attitude
     control_rate_hz: float = 1000.0
     source: str = "<memory>"
+    vehicle_path: str | None = None  # the task's vehicle file (resolved), None: not given
 
     @property
     def dt_s(self) -> float:
@@ -273,6 +284,7 @@ _TOP_KEYS = {
     "description",
     "duration_s",
     "control_rate_hz",
+    "vehicle",
     "initial",
     "wall",
     "contact",
@@ -369,6 +381,12 @@ def parse_task(doc: dict[str, Any], source: str = "<memory>") -> Task:
     description = _string(doc, "description", source, default="")
     duration = _number(doc, "duration_s", source, positive=True)
     rate = _number(doc, "control_rate_hz", source, positive=True, default=1000.0)
+    vehicle_path = None
+    if "vehicle" in doc:
+        vehicle_path = str(Path(source).parent / _string(doc, "vehicle", source))
+        if not Path(vehicle_path).is_file():
+            raise TaskError(f"{source}: 'vehicle' = {doc['vehicle']!r}: no such file "
+                            f"({vehicle_path}; relative paths start at the task file)")
 
     w_init = f"{source} [initial]"
     initial = _table(doc, "initial", source, required=True)
@@ -445,6 +463,7 @@ def parse_task(doc: dict[str, Any], source: str = "<memory>") -> Task:
         R0_WB=R0,
         control_rate_hz=rate,
         source=source,
+        vehicle_path=vehicle_path,
     )
     try:
         task.reference()  # e.g. a > 180° turn between two waypoints
@@ -468,3 +487,41 @@ def load_task(name_or_path: str | Path) -> Task:
                 "or a path to a .toml task file"
             )
     return parse_task(read_toml(path, "task file", TaskError), source=str(path))
+
+
+def check_reachable(task: Task, vehicle: VehicleParams, margin: float = THRUST_MARGIN) -> None:
+    """Refuse a task the vehicle cannot fly: at every waypoint's reference attitude (and the
+    initial one), hovering at rest while applying the waypoint's contact wrench must keep every
+    rotor inside [ω_min², ω_max²] shrunk by ``margin`` of its width at each end (the static
+    allocation of :mod:`thex_sitl.model.allocation`, exact 1-D LP along the wrench). The error
+    names the waypoint, the key, the number and the achievable maximum."""
+    G = wrench_map_of(vehicle.c_f, vehicle.c_tau, vehicle.spin, vehicle.arm_length_m,
+                      vehicle.tilt_rad, vehicle.first_arm_azimuth_rad)
+    lo, hi = margin_box(vehicle.omega_min_rad_s**2, vehicle.omega_max_rad_s**2, margin)
+    R_WC = np.eye(3) if task.wall is None else task.wall.R_WC
+    pct = f"{100 * margin:g} %"
+    who = f"vehicle {vehicle.name!r}"
+    zero = np.zeros(6)
+    poses = [(f"{task.source} [initial]", task.R0_WB, zero)]
+    poses += [(f"{task.source} [[waypoint]] #{i}", task.waypoint_R_WB[i], task.waypoint_wrench_C[i])
+              for i in range(len(task.waypoint_t_s))]
+    for where, R, w in poses:
+        Gv = G_v_of(G, R)
+        b0 = static_rhs(vehicle.mass_kg, R, vehicle.p_ee_B_m, R_WC, zero)
+        rpy = np.round(np.degrees(rot_to_rpy(R)), 3).tolist()
+        s_lo, s_hi = ray_interval(Gv, b0, np.zeros(6), lo, hi)
+        if not s_lo <= 0.0 <= s_hi:
+            raise TaskError(f"{where}: 'rpy_deg' = {rpy}: {who} cannot hover at this attitude "
+                            f"with every rotor inside its speed range less the {pct} thrust margin")
+        if not np.any(w != 0):
+            continue
+        b1 = static_rhs(0.0, R, vehicle.p_ee_B_m, R_WC, w)
+        s_lo, s_hi = ray_interval(Gv, b0, b1, lo, hi)
+        if s_hi < 1.0:
+            f = np.round(w[:3], 4).tolist()
+            cap = max(s_hi, 0.0)
+            raise TaskError(
+                f"{where}: 'force_C_N' = {f} N (torque_C_N_m = {np.round(w[3:], 4).tolist()}) is "
+                f"out of reach of {who} at 'rpy_deg' = {rpy}: along this wrench it can push at "
+                f"most {cap * float(np.linalg.norm(w[:3])):.3f} N ({100 * cap:.0f} % of the "
+                f"reference) with every rotor inside its speed range less the {pct} thrust margin")
