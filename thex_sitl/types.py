@@ -77,7 +77,14 @@ class Command:
     level: str  # "acc" or "jerk"
     info: SolveInfo
     in_contact: bool = False  # the controller used its constrained formulation
-    saturated: bool = False  # a speed or rate bound was active
+    saturated: bool = False  # a bound was active: saturation != 0
+    saturation: int = 0  # which bounds: SAT_SPEED | SAT_RATE | SAT_CONTACT bits
+
+
+#: Bits of Command.saturation: a rotor at a speed limit (ω_min, ω_max); a rotor's d(ω²)/dt at
+#: the hardware thrust-rate limit (jerk level); a face of the contact-stability set active
+#: (acceleration level: a row of the linearised K; jerk level: a ξ̇ bound).
+SAT_SPEED, SAT_RATE, SAT_CONTACT = 1, 2, 4
 
 
 def as_array(x: object, n: int, name: str) -> Array:

@@ -158,3 +158,47 @@ def test_run_leaves_the_garbage_collector_as_it_found_it() -> None:
     assert gc.get_freeze_count() == 0
     run(RunSpec(task="constrained", level="jerk", duration_s=0.05))
     assert gc.get_freeze_count() == 0
+
+
+def _steady(log) -> np.ndarray:
+    """True normal force in the 0.2 s holds before the slide starts (t = 7 s) and ends (12 s)."""
+    t = log.t_s
+    sel = ((t > 6.8) & (t < 7.0)) | ((t > 11.8) & (t < 12.0))
+    return log.wrench_true_C[sel, 0]
+
+
+@pytest.mark.parametrize("level", ["acc", "jerk"])
+def test_steady_push_has_no_force_bias(level: str) -> None:
+    """The normal target is the deflection f_ref/k̂ that carries the force: the steady push
+    equals the 2.5 N reference to 0.005 N; the thesis-literal target (tip back to the undeformed
+    surface, normal_target = "surface") leaves the documented bias of 0.02-0.04 N."""
+    f = _steady(_run("push-and-slide", level).log)
+    assert f.size > 300
+    np.testing.assert_allclose(f, 2.5, atol=0.005)
+    thesis = run(RunSpec(task="push-and-slide", level=level, duration_s=7.0,
+                         controller={"normal_target": "surface"}))
+    f_th = _steady(thesis.log)
+    assert f_th.size > 150
+    assert 0.02 < 2.5 - float(f_th.mean()) < 0.04
+
+
+def test_saturation_flags_name_the_bound_that_was_hit() -> None:
+    """Jerk level, push-and-slide: a step is flagged rate-saturated exactly when a rotor's
+    commanded d(ω²)/dt (from the logged commands) sits on the hardware thrust-rate limit; the
+    counts reach the metrics."""
+    res = _run("push-and-slide", "jerk")
+    log, m = res.log, res.metrics
+    p = default_vehicle()
+    w2 = log.omega_cmd**2
+    rate = np.diff(w2, axis=0) / 1e-3
+    on_hi = np.abs(rate - p.omega2_rate_max) <= 1e-4 * p.omega2_rate_max
+    on_lo = np.abs(rate - p.omega2_rate_min) <= 1e-4 * abs(p.omega2_rate_min)
+    at_limit = (on_hi | on_lo).any(axis=1)
+    flagged = (log.saturation[1:] & 2) != 0
+    assert at_limit.sum() > 100
+    np.testing.assert_array_equal(flagged, at_limit)
+    assert m.saturated_rate_steps == int(np.count_nonzero(log.saturation & 2)) > 100
+    assert m.saturated_steps == int(np.count_nonzero(log.saturation))
+    assert np.array_equal(log.saturated, log.saturation != 0)
+    # the acceleration level has no rate bound
+    assert _run("push-and-slide", "acc").metrics.saturated_rate_steps == 0

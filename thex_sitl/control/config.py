@@ -18,6 +18,7 @@ from thex_sitl.model.so3 import Array
 
 LEVELS = ("acc", "jerk")
 HOLONOMIC_OPTIONS = ("a_con", "equality", "inequality", "task", "none")
+NORMAL_TARGETS = ("deflection", "surface")
 OMEGA2_SOURCES = ("command", "measured")
 WDOT_SOURCES = ("model", "measured", "differentiated")
 
@@ -57,7 +58,16 @@ class ControllerConfig:
     # vanishes as f → f_min, so a reference at f_min would ask for unbounded ξ̇), and |ξ̇| is boxed.
     jerk_force_margin_N: float = 0.5
     jerk_xi_dot_max: float = 50.0
-    # Holonomic constraint handling at the acceleration level (3.2.4).
+    # Normal motion in contact (a_con / j_con, eqs. 26, 43): "deflection" drives the tip to the
+    # wall deflection d_ref = f_ref / k̂ that carries the force reference on the controller's
+    # wall model (k̂ its stiffness_N_m), so the motion and force tasks agree in steady state;
+    # "surface" is the thesis' law (d_ref = 0: it pulls the tip back to the undeformed surface and
+    # leaves a steady force bias of about K_p f_ref / (k K_p + ...) — 0.03 N at 2.5 N, k = 1e4).
+    normal_target: str = "deflection"
+    # Holonomic constraint handling at the acceleration level (3.2.4). "a_con" enforces the
+    # normal row of J_con only (point/full contacts leave the tangential and rotational rows to
+    # the motion task); "equality"/"inequality"/"task" use every row of J_con. The jerk level
+    # always uses the normal j_con replacement (eq. 43) and ignores this option.
     holonomic: str = "a_con"
     holonomic_delta: float = 0.05  # m/s², half-width for "inequality"
     w_constraint: float = 100.0  # weight for "task"
@@ -75,6 +85,7 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         _choice("level", self.level, LEVELS)
         _choice("holonomic", self.holonomic, HOLONOMIC_OPTIONS)
+        _choice("normal_target", self.normal_target, NORMAL_TARGETS)
         _choice("omega2_source", self.omega2_source, OMEGA2_SOURCES)
         _choice("wdot_source", self.wdot_source, WDOT_SOURCES)
         if not self.dt_s > 0:

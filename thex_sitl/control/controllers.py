@@ -30,7 +30,7 @@ from thex_sitl.model.environment import ContactParams, Wall
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array, cross3, hat
 from thex_sitl.model.wrench import GRAVITY_M_S2, wrench_map
-from thex_sitl.types import Command, Measurement, SolveInfo
+from thex_sitl.types import SAT_SPEED, Command, Measurement, SolveInfo
 
 FORCE_SCALE_N = 10.0
 
@@ -110,6 +110,8 @@ class QpController(ABC):
         if mdl.wall is not None:
             k["R_WC"], k["R_CW"] = mdl.wall.R_WC, mdl.wall.R_WC.T
             k["wall_point"] = mdl.wall.point_W
+            if cfg.normal_target == "deflection":
+                k["wall_compliance"] = 1.0 / mdl.wall.stiffness_N_m
         k["contact_on_N"], k["contact_off_N"] = mdl.contact_on_N, mdl.contact_off_N
         cp, (fric, tors, cz, cy) = contact_terms.packed_contact(mdl.contact)
         k["cp"], k["fric"], k["tors"], k["cz"], k["cy"] = cp, fric, tors, cz, cy
@@ -200,7 +202,7 @@ class QpController(ABC):
         return np.clip(np.linalg.solve(Gv, rhs), self.omega2_min, self.omega2_max)
 
     def _finish(self, t_s: float, u: Array | None, info: SolveInfo, base: Array, dt: float,
-                rate_limited: bool) -> Command:
+                rate_limited: bool, faces: int = 0) -> Command:
         """Turn a solved QP (ω² = base + s₂ u[6:12] dt) into a bounded command, or apply the
         documented fallback: the previous command for ``hold_last_command_periods`` failed
         periods, then the hover allocation (rate-limited at the jerk level)."""
@@ -211,6 +213,7 @@ class QpController(ABC):
         if u is not None and info.ok:
             flag = kernels.bound_command(u, base, self.omega2_scale, dt, self._K, omega2, omega)
         if flag < 0:
+            faces = 0
             mem.failures += 1
             if mem.failures <= self.cfg.hold_last_command_periods:
                 status = f"hold_previous({info.status})"
@@ -231,7 +234,8 @@ class QpController(ABC):
             mem.failures = 0
         mem.omega2 = omega2
         mem.omega_cmd = omega
-        return Command(t_s, omega, self.level, info, mem.in_contact, flag == 1)
+        sat = (SAT_SPEED if flag == 1 else 0) | faces
+        return Command(t_s, omega, self.level, info, mem.in_contact, sat != 0, sat)
 
     def _solve(self, problem: QpProblem, build_us: float) -> tuple[Array | None, SolveInfo]:
         """Solve (u in the problem's scaled variables) and attach the build time."""
@@ -313,7 +317,12 @@ class AccelerationController(QpController):
                           self._H_base, self._n_stab, ws.A_eq, ws.b_eq, ws.c, ws.A_in, ws.lb_A,
                           ws.ub_A)
         u, info = self._solve(ws.problem, (time.perf_counter_ns() - t0) / 1e3)
-        return self._finish(meas.t_s, u, info, self._zeros6, 1.0, rate_limited=False)
+        faces = 0
+        if u is not None and info.ok:
+            faces = kernels.active_faces(u, ws.lb, ws.ub, ws.A_in, ws.lb_A, ws.ub_A,
+                                         self._n_stab if contact else 0, 0, False,
+                                         float(ref.wrench_C[0]), self._K)
+        return self._finish(meas.t_s, u, info, self._zeros6, 1.0, rate_limited=False, faces=faces)
 
 
 class JerkController(QpController):
@@ -362,7 +371,12 @@ class JerkController(QpController):
                            ws.A_eq, ws.b_eq, ws.lb, ws.ub, ws.c)
         mem.has_gyro_prev = self._differentiated
         u, info = self._solve(ws.problem, (time.perf_counter_ns() - t0) / 1e3)
-        return self._finish(meas.t_s, u, info, omega2, self.cfg.dt_s, rate_limited=True)
+        faces = 0
+        if u is not None and info.ok:
+            faces = kernels.active_faces(u, ws.lb, ws.ub, ws.A_in, ws.lb_A, ws.ub_A, 0,
+                                         self.n_c if contact else 0, True, 0.0, self._K)
+        return self._finish(meas.t_s, u, info, omega2, self.cfg.dt_s, rate_limited=True,
+                            faces=faces)
 
 
 def make_controller(model: ControllerModel, cfg: ControllerConfig,

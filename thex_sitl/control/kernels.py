@@ -59,6 +59,7 @@ MODEL_DTYPE = np.dtype(
         ("R_WC", _f8, (3, 3)),
         ("R_CW", _f8, (3, 3)),
         ("wall_point", _f8, 3),  # m
+        ("wall_compliance", _f8),  # 1/k̂, m/N: normal target d_ref = f_ref/k̂ (0: thesis' surface)
         ("contact_on_N", _f8),  # hysteresis of the constrained formulation, N
         ("contact_off_N", _f8),
         ("cp", _f8, 7),  # thex_sitl.model.contact.packed_contact
@@ -342,6 +343,33 @@ def desired_jerk_into(K: ModelRecord, R: Array, p: Array, v: Array, a_W: Array, 
 
 
 @njit(cache=True)
+def normal_jerk_bias(R: Array, w_B: Array, wdot: Array, K: ModelRecord) -> float:
+    """2 J̇_n a + J̈_n ν of the tip's normal row: its normal jerk is J_n j + 2 J̇_n a + J̈_n ν.
+
+    With b = Rᵀ n (n the wall normal in W) and the tip's normal speed n·v − b·(p_ee × ω):
+    ḃ = b × ω, b̈ = ḃ × ω + b × ω̇, so the terms are −2 ḃ·(p_ee × ω̇) − b̈·(p_ee × ω)
+    (translation contributes nothing: its row is constant)."""
+    k = K[0]
+    b = np.empty(3)
+    n = k.R_WC[:, 0].copy()
+    _mtv3(R, n, b)
+    bd = np.empty(3)
+    _cross(b, w_B, bd)
+    t1 = np.empty(3)
+    t2 = np.empty(3)
+    _cross(bd, w_B, t1)
+    _cross(b, wdot, t2)
+    pw = np.empty(3)
+    pwd = np.empty(3)
+    _cross(k.p_ee, w_B, pw)
+    _cross(k.p_ee, wdot, pwd)
+    out = 0.0
+    for i in range(3):
+        out -= 2.0 * bd[i] * pwd[i] + (t1[i] + t2[i]) * pw[i]
+    return out
+
+
+@njit(cache=True)
 def jerk_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
                p: Array, v: Array, w_B: Array, accel: Array, omega2: Array,
                wdot_meas: Array, has_wdot: bool, gyro_prev: Array, has_gyro_prev: bool,
@@ -417,7 +445,7 @@ def jerk_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
     desired_jerk_into(K, R, p, v, a_W, w_B, wdot, p_r, v_r, a_r, j_r, R_r, w_r, wd_r, wdd_r,
                       j_star)
 
-    # Equality rows: M j − G_v d(ω²)/dt [− J_conᵀ Φ ξ̇] = Ġ_v ω² + ẇ_c − J̇_conᵀ w_con (eq. 37).
+    # Equality rows: M j − G_v d(ω²)/dt [+ J_conᵀ Φ ξ̇] = Ġ_v ω² + ẇ_c − J̇_conᵀ w_con (eq. 37).
     f_B = np.empty(3)
     for i in range(3):
         s = 0.0
@@ -499,7 +527,11 @@ def jerk_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
             jdn += Jd[0, i] * nu[i]
         an = (J[0, 0] * a_W[0] + J[0, 1] * a_W[1] + J[0, 2] * a_W[2]
               + (J[0, 3] * wdot[0] + J[0, 4] * wdot[1] + J[0, 5] * wdot[2]) + jdn)
-        target = -k.ka[0] * an - k.kv[0] * vn - k.kp[0] * d
+        # Deflection that carries the (floored) force reference, and its rate.
+        d_ref = w_ref[0] * k.wall_compliance
+        vn_ref = w_ref_dot[0] * k.wall_compliance
+        target = (-k.ka[0] * an - k.kv[0] * (vn - vn_ref) - k.kp[0] * (d - d_ref)
+                  - normal_jerk_bias(R, w_B, wdot, K))
         _constrain_normal(j_star, k.R_WC[:, 0], J[0, 3:], target)
 
     for i in range(6):
@@ -567,7 +599,8 @@ def acc_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
             vn = 0.0
             for i in range(6):
                 vn += J[0, i] * nu[i]
-            target = -k.kv[0] * vn - k.kp[0] * d - bias[0]
+            d_ref = max(f_r[0], k.f_min) * k.wall_compliance  # deflection carrying f_ref
+            target = -k.kv[0] * vn - k.kp[0] * (d - d_ref) - bias[0]
             _constrain_normal(a_star, k.R_WC[:, 0], J[0, 3:], target)
         elif k.holonomic == 1 or k.holonomic == 2:  # equality / inequality rows
             delta = 0.0 if k.holonomic == 1 else k.holonomic_delta
@@ -629,3 +662,47 @@ def clip_command(w2: Array, K: ModelRecord, omega2_out: Array, omega_out: Array)
         omega2_out[i] = x
         omega_out[i] = math.sqrt(x)
     return saturated
+
+
+@njit(cache=True)
+def active_faces(u: Array, lb: Array, ub: Array, A_in: Array, lb_A: Array, ub_A: Array,
+                 n_stab: int, n_c: int, jerk: bool, f_ref_n: float, K: ModelRecord) -> int:
+    """Bits of the bounds a solved QP sits on (thex_sitl.types.SAT_RATE, SAT_CONTACT): at the
+    jerk level a rotor's d(ω²)/dt on a bound that is the hardware thrust-rate limit (not the
+    speed-range bound of eqs. 33-34, which :func:`clip_command` reports as a speed limit), or a
+    ξ̇ on its bound; at the acceleration level one of the ``n_stab`` rows of the linearised
+    stability set K on a face, except its first row f_x ≥ f_min while the normal-force
+    reference ``f_ref_n`` itself lies at or below f_min (the floor is then what the task asks).
+    Tolerance 1e-6 of the (scaled, O(1)) bound."""
+    k = K[0]
+    out = 0
+    if jerk:
+        for i in range(6):
+            x = u[6 + i]
+            hw_hi = k.rate_hi[i] / k.s2
+            hw_lo = k.rate_lo[i] / k.s2
+            tol_hi = 1e-6 * max(1.0, abs(hw_hi))
+            tol_lo = 1e-6 * max(1.0, abs(hw_lo))
+            if abs(ub[6 + i] - hw_hi) <= tol_hi and x >= ub[6 + i] - tol_hi:
+                out |= 2
+            if abs(lb[6 + i] - hw_lo) <= tol_lo and x <= lb[6 + i] + tol_lo:
+                out |= 2
+        for r in range(n_c):
+            x = u[12 + r]
+            if x >= ub[12 + r] - 1e-6 * max(1.0, abs(ub[12 + r])):
+                out |= 4
+            if x <= lb[12 + r] + 1e-6 * max(1.0, abs(lb[12 + r])):
+                out |= 4
+    else:
+        n = u.shape[0]
+        for r in range(n_stab):
+            if r == 0 and f_ref_n <= k.f_min:
+                continue
+            s = 0.0
+            for j in range(n):
+                s += A_in[r, j] * u[j]
+            if math.isfinite(ub_A[r]) and s >= ub_A[r] - 1e-6 * max(1.0, abs(ub_A[r])):
+                out |= 4
+            if math.isfinite(lb_A[r]) and s <= lb_A[r] + 1e-6 * max(1.0, abs(lb_A[r])):
+                out |= 4
+    return out

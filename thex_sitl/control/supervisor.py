@@ -95,7 +95,7 @@ from thex_sitl.control.controllers import QpController
 from thex_sitl.control.reference import Reference
 from thex_sitl.model.so3 import Array, quat_to_rot
 from thex_sitl.model.wrench import G_W
-from thex_sitl.types import Command, Measurement, SolveInfo
+from thex_sitl.types import SAT_SPEED, Command, Measurement, SolveInfo
 
 GROUPS = ("pose", "imu", "ft", "esc")
 TIERS = ("ok", "hold", "degraded", "safe")
@@ -870,7 +870,8 @@ class SafetySupervisor:
             x = (np.asarray(om, dtype=float) if isinstance(om, np.ndarray) and om.shape == (6,)
                  else np.full(6, math.nan))  # not a speed vector: keep the last command
             r = _guard_kernel(np.ascontiguousarray(x), buf)
-        sat = cmd.saturated or r & 4 != 0
+        saturation = cmd.saturation | (SAT_SPEED if r & 4 else 0)
+        sat = cmd.saturated or saturation != 0
         if r & 3:  # changed: send (and keep the controller's memory equal to) the guarded command
             if r & 1:
                 self._count(self.counters, "nonfinite_command")
@@ -878,12 +879,12 @@ class SafetySupervisor:
             self._sync_memory(om)
             flags |= _OUTPUT_CLAMPED
             self._count(self.counters, "output_clamped")
-            cmd = replace(cmd, omega_rad_s=om, saturated=sat)
+            cmd = replace(cmd, omega_rad_s=om, saturated=sat, saturation=saturation)
         else:
             if status == "safe_hover":
                 self._sync_memory(om)
-            if sat != cmd.saturated:
-                cmd = replace(cmd, saturated=sat)
+            if sat != cmd.saturated or saturation != cmd.saturation:
+                cmd = replace(cmd, saturated=sat, saturation=saturation)
         if sat:
             self._count(self.counters, "saturated")
             self._sat_clean = 0

@@ -17,8 +17,11 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from thex_sitl.model.so3 import Array
+from thex_sitl.types import SAT_CONTACT, SAT_RATE, SAT_SPEED
 
 CONTACT_WINDOW_S = 0.05
+#: A run with more saturated steps than this share says so in its summary.
+SATURATION_WARN_SHARE = 0.05
 
 
 @dataclass(frozen=True)
@@ -40,6 +43,9 @@ class RunMetrics:
     saturated_steps: int
     duration_s: float
     steps: int
+    saturated_speed_steps: int = 0  # a rotor at ω_min or ω_max
+    saturated_rate_steps: int = 0  # a rotor's d(ω²)/dt at the thrust-rate limit (jerk level)
+    saturated_contact_steps: int = 0  # a face of the contact-stability set (K rows / ξ̇ bound)
     vehicle: str = ""  # VehicleParams.name
     vehicle_file: str = ""  # the vehicle file as named by the user (thex_sitl.sim.runner.vehicle_label)
 
@@ -53,8 +59,10 @@ def _rms(x: Array) -> float:
 
 def compute_metrics(t_s: Array, p_err: Array, att_err: Array, wrench_err_norm: Array,
                     wants_contact: Array, omega_cmd: Array, true_contact: Array, qp_us: Array,
-                    solved: Array, saturated: Array) -> RunMetrics:
-    """All arrays are per control step (length N); p_err and att_err are (N, 3)."""
+                    solved: Array, saturated: Array, saturation: Array | None = None) -> RunMetrics:
+    """All arrays are per control step (length N); p_err and att_err are (N, 3); ``saturation``
+    holds the bits of thex_sitl.types.SAT_* per step."""
+    bits = np.zeros(len(t_s), dtype=np.int64) if saturation is None else saturation.astype(np.int64)
     steps = np.diff(t_s)
     dt = float(np.median(steps)) if steps.size and np.median(steps) > 0 else 1.0  # control period
     d_om = np.abs(np.diff(omega_cmd, axis=0)).max(axis=1) if len(t_s) > 1 else np.zeros(1)
@@ -79,6 +87,9 @@ def compute_metrics(t_s: Array, p_err: Array, att_err: Array, wrench_err_norm: A
         qp_time_p99_us=float(np.percentile(qp_us, 99)),
         solver_failures=int(np.count_nonzero(np.logical_not(solved))),
         saturated_steps=int(np.count_nonzero(saturated)),
+        saturated_speed_steps=int(np.count_nonzero(bits & SAT_SPEED)),
+        saturated_rate_steps=int(np.count_nonzero(bits & SAT_RATE)),
+        saturated_contact_steps=int(np.count_nonzero(bits & SAT_CONTACT)),
         duration_s=float(t_s[-1] - t_s[0] + dt),
         steps=len(t_s),
     )
@@ -100,6 +111,13 @@ def format_summary(m: RunMetrics, title: str) -> str:
         f"  around {m.contact_events} contact make/break events: max |Δω| per step "
         + ("-" if m.contact_max_domega_rad_s is None else f"{m.contact_max_domega_rad_s:.3f} rad/s"),
         f"  QP (build + solve): median {m.qp_time_median_us:.1f} µs, p99 {m.qp_time_p99_us:.1f} µs; "
-        f"solver failures {m.solver_failures}; saturated steps {m.saturated_steps}",
+        f"solver failures {m.solver_failures}",
+        f"  saturated steps {m.saturated_steps} (speed {m.saturated_speed_steps}, rate "
+        f"{m.saturated_rate_steps}, contact-stability set {m.saturated_contact_steps})",
     ]
+    share = m.saturated_steps / m.steps if m.steps else 0.0
+    if share > SATURATION_WARN_SHARE:
+        lines.append(f"  WARNING: {100 * share:.1f} % of the steps saturated (more than "
+                     f"{100 * SATURATION_WARN_SHARE:g} %): the task asks for more than the vehicle "
+                     "or the contact can give; the figures above are limited by the bounds")
     return "\n".join(lines)

@@ -40,7 +40,7 @@ def log_columns() -> list[tuple[str, str]]:
     ):
         cols += [(name, f"{attr}[{i}]") for i, name in enumerate(names)]
     for attr in ("wants_contact", "true_contact", "ctrl_contact", "qp_solved", "qp_iterations",
-                 "qp_eq_residual", "qp_build_us", "qp_solve_us", "saturated"):
+                 "qp_eq_residual", "qp_build_us", "qp_solve_us", "saturated", "saturation"):
         cols.append((attr, attr))
     return cols
 

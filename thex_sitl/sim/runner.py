@@ -97,6 +97,7 @@ class RunLog:
     qp_build_us: Array
     qp_solve_us: Array
     saturated: Array
+    saturation: Array  # int8 bits of thex_sitl.types.SAT_SPEED / SAT_RATE / SAT_CONTACT
 
     @staticmethod
     def allocate(n: int, block: Array | None = None, flags: Array | None = None) -> RunLog:
@@ -107,7 +108,8 @@ class RunLog:
         cols = {name: block[:, a:b] if b - a > 1 else block[:, a] for name, (a, b) in _FLOAT_COLS.items()}
         fl = np.zeros((n, len(_FLAG_NAMES)), dtype=bool) if flags is None else flags
         cols.update((name, fl[:, i]) for i, name in enumerate(_FLAG_NAMES))
-        return RunLog(**cols, qp_iterations=np.zeros(n, dtype=np.int32))
+        return RunLog(**cols, qp_iterations=np.zeros(n, dtype=np.int32),
+                      saturation=np.zeros(n, dtype=np.int8))
 
 
 # Float columns of RunLog in the row block: name -> (first, end) column; computed after the run:
@@ -344,6 +346,7 @@ class ControllerSide:
             b = tuple(bool(f) for f in flags)
             self._write(k, float(t), _f8_all(vecs), _f8(R), _f8(q), (b[0], b[1], b[2], b[3], b[4]),
                         cmd)
+        self.log.saturation[k] = cmd.saturation
         self.statuses[info.status] = self.statuses.get(info.status, 0) + 1
         if k >= self.rows:
             self.rows = k + 1
@@ -380,7 +383,7 @@ def metrics_of(log: RunLog, task: Task) -> RunMetrics:
     werr = np.linalg.norm(log.wrench_true_C[:, sel] - log.wrench_ref_C[:, sel], axis=1)
     return compute_metrics(log.t_s, log.p_ref_W - log.p_W, log.att_err_B, werr, log.wants_contact,
                            log.omega_cmd, log.true_contact, log.qp_build_us + log.qp_solve_us,
-                           log.qp_solved, log.saturated)
+                           log.qp_solved, log.saturated, log.saturation)
 
 
 def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = None) -> RunResult:
