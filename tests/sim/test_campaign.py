@@ -435,3 +435,23 @@ def test_shipped_campaigns_parse_to_the_thesis_grid() -> None:
     assert c.model_error_max == 0.07
     smoke = load_campaign(data_path("campaigns", "smoke.toml"))
     assert sum(r.runs for r in smoke.rows) == 12
+
+
+def test_campaign_vehicle_key_is_resolved_and_reaches_every_run(tmp_path: Path) -> None:
+    from sitl_models import data_path
+    from thex_sitl.sim.campaign import execute_run, payload_of
+
+    (tmp_path / "vehicles").mkdir()
+    text = data_path("fiber_thex", "vehicle.toml").read_text()
+    (tmp_path / "vehicles" / "mine.toml").write_text(text.replace('name = "fiber_thex"', 'name = "mine"'))
+    doc = {"campaign": {"seed": 1, "runs": 1, "duration_s": 0.05, "vehicle": "vehicles/mine.toml"},
+           "grid": [{"levels": "acc", "tasks": "constrained"}]}
+    c = parse_campaign(doc, source=str(tmp_path / "c.toml"))
+    (item,) = c.items()
+    assert item.spec.vehicle == str(tmp_path / "vehicles" / "mine.toml")
+    rec = execute_run(payload_of(item, c))
+    assert rec["status"] == "ok" and rec["metrics"]["vehicle"] == "mine"
+    assert rec["metrics"]["vehicle_file"] == item.spec.vehicle
+    doc["campaign"]["vehicle"] = "nope.toml"
+    with pytest.raises(CampaignError, match=r"c.toml \[campaign\].vehicle: no such file"):
+        parse_campaign(doc, source=str(tmp_path / "c.toml"))

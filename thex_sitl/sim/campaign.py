@@ -69,6 +69,7 @@ _CAMPAIGN_KEYS = {
     "plant",
     "duration_s",
     "runner",
+    "vehicle",
 }
 _GRID_KEYS = {"levels", "tasks", "noise", "model_error", "gains", "runs"}
 _TOP_KEYS = {"campaign", "noise_power", "gains", "grid", "report"}
@@ -126,6 +127,8 @@ class Campaign:
     duration_s: float | None
     runner: str
     trace_task: str | None
+    vehicle: str | None  # vehicle file (resolved against the campaign file), None: the tasks'
+
     hash: str  # SHA-256 of the canonical JSON of the parsed file
     source: str
     doc: dict[str, Any] = field(repr=False, default_factory=dict)
@@ -153,6 +156,7 @@ class Campaign:
                     plant=self.plant,
                     duration_s=self.duration_s,
                     controller=dict(self.gains[row.gains]),
+                    vehicle=self.vehicle,
                 )
                 out.append(RunItem(f"{row.key}/{i:03d}", row, i, spec, sim_s))
         return out
@@ -236,6 +240,14 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
     solver = _strs(c.get("solver", "daqp"), f"{source} [campaign].solver", ("daqp", "osqp", "quadprog"))[0]
     motors = _strs(c.get("motors", "ideal"), f"{source} [campaign].motors", ("ideal", "first_order"))[0]
     plant = _strs(c.get("plant", "native"), f"{source} [campaign].plant", PLANT_CHOICES)[0]
+    vehicle = c.get("vehicle")
+    if vehicle is not None:
+        if not isinstance(vehicle, str):
+            raise CampaignError(f"{source} [campaign].vehicle: expected a file name, got {vehicle!r}")
+        vehicle = str(Path(source).parent / vehicle)
+        if not Path(vehicle).is_file():
+            raise CampaignError(f"{source} [campaign].vehicle: no such file {vehicle} "
+                                "(relative paths start at the campaign file)")
     runner = c.get("runner", DEFAULT_RUNNER)
     if not isinstance(runner, str) or ":" not in runner:
         raise CampaignError(f"{source} [campaign].runner: expected 'module:function', got {runner!r}")
@@ -328,6 +340,7 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
         duration_s=None if dur is None else float(dur),
         runner=runner,
         trace_task=trace_task,
+        vehicle=vehicle,
         hash=campaign_hash(doc),
         source=source,
         doc=doc,

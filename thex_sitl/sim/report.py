@@ -205,6 +205,8 @@ class RowSummary:
     solver_failures: int
     saturated_steps: int
     errors: tuple[str, ...]
+    saturated_by: tuple[int, int, int] = (0, 0, 0)  # steps at a speed / rate / K-face bound
+    steps: int = 0
 
     @property
     def thesis_key(self) -> tuple[str, str, str, str]:
@@ -262,6 +264,10 @@ def aggregate(campaign: Campaign, records: dict[str, dict[str, Any]]) -> list[Ro
                 sum(int(m["solver_failures"]) for m in ok),
                 sum(int(m["saturated_steps"]) for m in ok),
                 errs,
+                (sum(int(m.get("saturated_speed_steps", 0)) for m in ok),
+                 sum(int(m.get("saturated_rate_steps", 0)) for m in ok),
+                 sum(int(m.get("saturated_contact_steps", 0)) for m in ok)),
+                sum(int(m["steps"]) for m in ok),
             )
         )
     return out
@@ -313,8 +319,8 @@ def markdown_tables(campaign: Campaign, summaries: list[RowSummary]) -> str:
                 "| Task | Noise | Model | | "
                 + " | ".join(RMS_HEAD)
                 + " | max \\|Δω\\| [rad/s] | at contact [rad/s] | QP median [µs] "
-                "| QP p99 [µs] | runs (failed) |",
-                "|---|---|---|---|" + "---:|" * (len(RMS_HEAD) + 5),
+                "| QP p99 [µs] | saturated: speed, rate, K [% steps] | runs (failed) |",
+                "|---|---|---|---|" + "---:|" * (len(RMS_HEAD) + 6),
             ]
             for s in rows:
                 r = s.row
@@ -324,11 +330,12 @@ def markdown_tables(campaign: Campaign, summaries: list[RowSummary]) -> str:
                     + " | ".join(_f(s.rms[c]) for c in RMS_COLS)
                     + f" | {_g(s.max_domega_rad_s)} | {_g(s.contact_max_domega_rad_s)} "
                     f"| {_g(s.qp_median_us, '.0f')} | {_g(s.qp_p99_us, '.0f')} "
-                    f"| {s.n_ok + s.n_failed} ({s.n_failed}) |"
+                    f"| {_sat(s)} | {s.n_ok + s.n_failed} ({s.n_failed}) |"
                 )
                 th = s.thesis
                 if th is not None:
-                    lines.append("| | | | thesis | " + " | ".join(_f(v) for v in th) + " | | | | | 25 |")
+                    lines.append("| | | | thesis | " + " | ".join(_f(v) for v in th)
+                                 + " | | | | | | 25 |")
             lines.append("")
     # Degradation relative to each task's baseline: what the thesis' conclusions are about.
     lines += [
@@ -358,6 +365,13 @@ def markdown_tables(campaign: Campaign, summaries: list[RowSummary]) -> str:
         )
     lines.append("")
     return "\n".join(lines)
+
+
+def _sat(s: RowSummary) -> str:
+    """Shares of the row's steps at a speed, rate and contact-stability bound, in %."""
+    if not s.steps:
+        return "–"
+    return ", ".join(f"{100 * n / s.steps:.2g}" for n in s.saturated_by)
 
 
 RATIO_FLOOR = 1e-9  # a baseline below this is numerically zero: no meaningful ratio
@@ -391,6 +405,9 @@ def write_csv(summaries: list[RowSummary], records: dict[str, dict[str, Any]], o
                 "qp_p99_us",
                 "solver_failures",
                 "saturated_steps",
+                "saturated_speed_steps",
+                "saturated_rate_steps",
+                "saturated_contact_steps",
                 *(f"thesis_{c}" for c in RMS_COLS),
             ]
         )
@@ -415,6 +432,7 @@ def write_csv(summaries: list[RowSummary], records: dict[str, dict[str, Any]], o
                     _c(s.qp_p99_us),
                     s.solver_failures,
                     s.saturated_steps,
+                    *s.saturated_by,
                     *(_c(v) for v in th),
                 ]
             )
