@@ -151,11 +151,25 @@ def generated_files(vehicle: Path = VEHICLE_TOML) -> dict[str, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    vehicle = Path(args[0]) if args else VEHICLE_TOML
-    out = Path(args[1]) if len(args) > 1 else OUT_DIR
+    """``python -m bridge.px4.airframe [--vehicle FILE] [--out DIR]`` (the older positional
+    ``[VEHICLE [OUT]]`` still works)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m bridge.px4.airframe",
+                                 description="PX4 airframe and Zenoh files from a vehicle.toml")
+    ap.add_argument("pos", nargs="*", help=argparse.SUPPRESS)
+    ap.add_argument("--vehicle", default=None, help="vehicle .toml (default: the shipped one)")
+    ap.add_argument("--out", default=None, help=f"output directory (default {OUT_DIR})")
+    ns = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    vehicle = Path(ns.vehicle or (ns.pos[0] if ns.pos else VEHICLE_TOML))
+    out = Path(ns.out or (ns.pos[1] if len(ns.pos) > 1 else OUT_DIR))
+    try:
+        files = generated_files(vehicle)
+    except ValueError as exc:  # ParameterError: names the file, the key and the number
+        print(f"airframe: error: {exc}", file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
-    for name, text in generated_files(vehicle).items():
+    for name, text in files.items():
         (out / name).write_text(text)
         print(f"wrote {out / name}")
     return 0

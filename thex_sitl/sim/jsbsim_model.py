@@ -185,13 +185,31 @@ def shipped_model_dir() -> Path:
     return data_path("jsbsim")
 
 
-def main() -> None:
-    """Regenerate ``sitl_models/jsbsim`` from ``sitl_models/fiber_thex/vehicle.toml``."""
-    from thex_sitl.model.params import default_vehicle
+def main(argv: list[str] | None = None) -> int:
+    """``python -m thex_sitl.sim.jsbsim_model [--vehicle FILE] [--out DIR]``: the JSBSim model of
+    a vehicle file (default: regenerate ``sitl_models/jsbsim`` from the shipped vehicle)."""
+    import argparse
+    import sys
 
-    files = write_model(default_vehicle(), shipped_model_dir())
+    from thex_sitl.model.params import default_vehicle, load_vehicle
+
+    ap = argparse.ArgumentParser(prog="python -m thex_sitl.sim.jsbsim_model",
+                                 description="JSBSim aircraft and planet files from a vehicle.toml")
+    ap.add_argument("--vehicle", default=None, help="vehicle .toml (default: the shipped one)")
+    ap.add_argument("--out", default=None, help="output directory (default sitl_models/jsbsim)")
+    ap.add_argument("--allow-ill-conditioned", action="store_true",
+                    help="accept a vehicle whose cond(G) exceeds 100")
+    ns = ap.parse_args(argv)
+    try:
+        p = (default_vehicle() if ns.vehicle is None
+             else load_vehicle(ns.vehicle, allow_ill_conditioned=ns.allow_ill_conditioned))
+    except ValueError as exc:  # ParameterError: names the file, the key and the number
+        print(f"jsbsim_model: error: {exc}", file=sys.stderr)
+        return 2
+    files = write_model(p, ns.out or shipped_model_dir())
     print(f"wrote {files.aircraft_xml} and {files.planet_xml}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
