@@ -207,9 +207,11 @@ def test_overweight_plant_bounded_and_saturation_flagged(factor: float, saturate
         assert sat.sum() > 500 and (fl[sat] & FaultFlag.MOTOR_SATURATED).all()
         assert res.log.omega_cmd.max() <= P.omega_max_rad_s
         assert _events(res, "motor_saturated")[0][2] == "set"
-    else:  # 1.6x: enough margin; tracks within 5 cm
+    else:  # 1.6x: enough margin; tracks within 5 cm; never at a speed limit (the spin-up from
+        # the nominal hover may ride the thrust-rate limit, which is flagged as such)
         assert abs(res.log.p_W[-1, 2] - 1.0) < 0.05
-        assert not sat.any()
+        assert not (res.log.saturation & 1).any()
+        assert np.array_equal(sat, res.log.saturation != 0)
 
 
 @pytest.mark.parametrize("kind,reason", [("timestamp_back", "sample:timestamp_back"),
