@@ -14,17 +14,17 @@ from typing import Any
 
 import numpy as np
 
-from thex_sitl.model.params import VehicleParams, default_vehicle
+from thex_sitl.model.params import VehicleParams
 from thex_sitl.sim.runner import (
     ControllerSide,
     RunResult,
     RunSpec,
     SimSide,
     Truth,
+    load_inputs,
     metrics_of,
     n_steps,
     spawn_rngs,
-    task_of,
 )
 from thex_sitl.sim.task import Task
 from thex_sitl.types import Measurement
@@ -40,8 +40,7 @@ def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = N
     from bridge import codec as C
     from bridge import dialect
 
-    params = params or default_vehicle()
-    task = task or task_of(spec)
+    params, task = load_inputs(spec, params, task)
     sim = SimSide(spec, params, task)
     ctl = ControllerSide(spec, params, task)
     d = dialect.load()

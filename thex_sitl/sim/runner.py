@@ -20,7 +20,7 @@ from thex_sitl.control.config import ControllerConfig
 from thex_sitl.control.controllers import ControllerModel, QpController, make_controller
 from thex_sitl.control.reference import Reference
 from thex_sitl.control.supervisor import SafetySupervisor, SupervisorConfig
-from thex_sitl.model.params import VehicleParams, default_vehicle
+from thex_sitl.model.params import VehicleParams, default_vehicle, load_vehicle
 from thex_sitl.model.so3 import Array, quat_to_rot
 from thex_sitl.sim.faults import FaultInjector, FaultSchedule
 from thex_sitl.sim.metrics import RunMetrics, compute_metrics
@@ -28,7 +28,7 @@ from thex_sitl.sim.model_error import perturb_model
 from thex_sitl.sim.motors import make_motors
 from thex_sitl.sim.plant import Plant
 from thex_sitl.sim.sensors import SensorSuite, thesis_noise
-from thex_sitl.sim.task import Task, load_task
+from thex_sitl.sim.task import Task, check_reachable, load_task
 from thex_sitl.types import Command, Measurement
 
 NOISE_CHOICES = ("none", "ft", "imu")
@@ -51,6 +51,10 @@ class RunSpec:
     plant: str = "native"
     duration_s: float | None = None  # default: the task's
     control_rate_hz: float | None = None  # default: the task's (e.g. 250 to follow a PX4's IMU)
+    # Vehicle file (default: the task file's 'vehicle' key, else the shipped fiber_thex), and
+    # whether a cond(G) above thex_sitl.model.allocation.COND_G_MAX is accepted.
+    vehicle: str | None = None
+    allow_ill_conditioned: bool = False
     controller: dict[str, Any] = field(default_factory=dict)  # ControllerConfig overrides
     # Fault injection (thex_sitl.sim.faults: Fault or (t_start, t_end, kind, params)) and the
     # safety supervisor (thex_sitl.control.supervisor) around the controller, on by default.
@@ -96,6 +100,7 @@ class RunLog:
     qp_build_us: Array
     qp_solve_us: Array
     saturated: Array
+    saturation: Array  # int8 bits of thex_sitl.types.SAT_SPEED / SAT_RATE / SAT_CONTACT
 
     @staticmethod
     def allocate(n: int, block: Array | None = None, flags: Array | None = None) -> RunLog:
@@ -106,7 +111,8 @@ class RunLog:
         cols = {name: block[:, a:b] if b - a > 1 else block[:, a] for name, (a, b) in _FLOAT_COLS.items()}
         fl = np.zeros((n, len(_FLAG_NAMES)), dtype=bool) if flags is None else flags
         cols.update((name, fl[:, i]) for i, name in enumerate(_FLAG_NAMES))
-        return RunLog(**cols, qp_iterations=np.zeros(n, dtype=np.int32))
+        return RunLog(**cols, qp_iterations=np.zeros(n, dtype=np.int32),
+                      saturation=np.zeros(n, dtype=np.int8))
 
 
 # Float columns of RunLog in the row block: name -> (first, end) column; computed after the run:
@@ -235,6 +241,26 @@ def spawn_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     return rng_model, rng_sensors
 
 
+def load_inputs(spec: RunSpec, params: VehicleParams | None = None,
+                task: Task | None = None) -> tuple[VehicleParams, Task]:
+    """(vehicle, task) of a run: those given, else loaded from the spec (vehicle: ``spec.vehicle``,
+    else the task file's ``vehicle`` key, else the shipped one), checked against each other
+    before anything flies (:func:`thex_sitl.sim.task.check_reachable`; the vehicle's own checks
+    run when it is loaded). Raises ParameterError / TaskError (ValueError) naming file and key."""
+    task = task or task_of(spec)
+    if params is None:
+        path = spec.vehicle or task.vehicle_path
+        params = (default_vehicle() if path is None
+                  else load_vehicle(path, allow_ill_conditioned=spec.allow_ill_conditioned))
+    check_reachable(task, params)
+    return params, task
+
+
+def vehicle_label(spec: RunSpec, task: Task) -> str:
+    """The vehicle file of a run as the user named it (no machine path for the shipped one)."""
+    return spec.vehicle or task.vehicle_path or "shipped sitl_models/fiber_thex/vehicle.toml"
+
+
 def n_steps(spec: RunSpec, task: Task) -> int:
     """Control periods of a run."""
     return round((spec.duration_s or task.duration_s) * task.control_rate_hz)
@@ -249,8 +275,7 @@ class SimSide:
     def __init__(self, spec: RunSpec, params: VehicleParams | None = None,
                  task: Task | None = None) -> None:
         self.spec = spec
-        self.params = params or default_vehicle()
-        self.task = task or task_of(spec)
+        self.params, self.task = load_inputs(spec, params, task)
         self.dt_s = 1.0 / self.task.control_rate_hz
         _, rng_sensors = spawn_rngs(spec.seed)
         plant_params = FaultSchedule.of(spec.faults).plant_params(self.params)  # overweight
@@ -281,8 +306,7 @@ class ControllerSide:
     def __init__(self, spec: RunSpec, params: VehicleParams | None = None,
                  task: Task | None = None) -> None:
         self.spec = spec
-        self.params = params or default_vehicle()
-        self.task = task or task_of(spec)
+        self.params, self.task = load_inputs(spec, params, task)
         self.dt_s = 1.0 / self.task.control_rate_hz
         rng_model, _ = spawn_rngs(spec.seed)
         self.ctrl: QpController | SafetySupervisor = build_controller(spec, self.params, self.task,
@@ -333,6 +357,7 @@ class ControllerSide:
             b = tuple(bool(f) for f in flags)
             self._write(k, float(t), _f8_all(vecs), _f8(R), _f8(q), (b[0], b[1], b[2], b[3], b[4]),
                         cmd)
+        self.log.saturation[k] = cmd.saturation
         self.statuses[info.status] = self.statuses.get(info.status, 0) + 1
         if k >= self.rows:
             self.rows = k + 1
@@ -358,7 +383,9 @@ class ControllerSide:
         log.rpy_ref[:] = rots_to_rpy(R_ref)
         log.rpy[:] = rots_to_rpy(R_true)
         sup = self.ctrl if isinstance(self.ctrl, SafetySupervisor) else None
-        return RunResult(self.spec, log, metrics_of(log, self.task), dict(self.statuses), sup)
+        m = replace(metrics_of(log, self.task), vehicle=self.params.name,
+                    vehicle_file=vehicle_label(self.spec, self.task))
+        return RunResult(self.spec, log, m, dict(self.statuses), sup)
 
 
 def metrics_of(log: RunLog, task: Task) -> RunMetrics:
@@ -367,13 +394,12 @@ def metrics_of(log: RunLog, task: Task) -> RunMetrics:
     werr = np.linalg.norm(log.wrench_true_C[:, sel] - log.wrench_ref_C[:, sel], axis=1)
     return compute_metrics(log.t_s, log.p_ref_W - log.p_W, log.att_err_B, werr, log.wants_contact,
                            log.omega_cmd, log.true_contact, log.qp_build_us + log.qp_solve_us,
-                           log.qp_solved, log.saturated)
+                           log.qp_solved, log.saturated, log.saturation)
 
 
 def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = None) -> RunResult:
     """Fly one task in-process and return the log and metrics."""
-    params = params or default_vehicle()
-    task = task or task_of(spec)
+    params, task = load_inputs(spec, params, task)
     sim = SimSide(spec, params, task)
     ctl = ControllerSide(spec, params, task)
     meas = sim.meas
