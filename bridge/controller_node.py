@@ -43,7 +43,7 @@ from bridge import codec as C
 from bridge import zenoh_rx
 from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
-from bridge.px4.zenoh_px4 import ATTITUDE_WAIT_S
+from bridge.px4.zenoh_px4 import ATTITUDE_WAIT_S, ODOM_MAX_AGE_US
 from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
 from thex_sitl.model.wrench import hover_omega2
@@ -138,6 +138,7 @@ class ControllerNode:
         self.imu_stamps: list[int] = []  # the first IMU timestamps: the autopilot's rate
         self.ended_by_autopilot: str | None = None
         self.logged: set[str] = set()
+        self.odom_period_us = 0  # the ODOMETRY stream's last period on the autopilot's clock
         self.target = (1, 1)
         self.stop_requested = False
         self.stats = LoopStats()
@@ -234,8 +235,11 @@ class ControllerNode:
         for msg in self.ep.poll(timeout_s, self.px4.wake_fds() if self.px4 is not None else ()):
             if self.px4 is not None and self.px4.ignores(msg):
                 continue
+            odom_before = self.tel.odom_usec
             t = self.tel.update(msg)
-            if t == "HIGHRES_IMU":
+            if t == "ODOMETRY" and odom_before >= 0 and self.tel.odom_usec > odom_before:
+                self.odom_period_us = self.tel.odom_usec - odom_before
+            elif t == "HIGHRES_IMU":
                 self.on_imu_sample()
             elif t == "ESC_STATUS":
                 self.esc_seen = True
@@ -375,8 +379,11 @@ class ControllerNode:
         # that stopped would otherwise hold every period back by 2 dt, and with a new IMU sample
         # each dt restarting the clock the loop would stall until the stream came back. A
         # stream that stopped is reported as missing by stale_groups instead.
+        # (A PX4's ODOMETRY comes every other IMU sample: never wait for one of each sample.)
         in_step = tel.imu_usec - round(1.5 * self.dt * 1e6)
-        if tel.odom_usec != tel.imu_usec and tel.odom_usec >= in_step and not late:
+        odom_full_rate = self.odom_period_us <= round(1.5 * self.dt * 1e6)
+        if (tel.odom_usec != tel.imu_usec and tel.odom_usec >= in_step and odom_full_rate
+                and not late):
             return False
         if (self.stats.truth and tel.truth_usec != tel.imu_usec and tel.truth_usec >= in_step
                 and not late):
@@ -401,7 +408,8 @@ class ControllerNode:
         tel = self.tel
         t_old = tel.imu_usec - round(1.5 * self.dt * 1e6)
         missing = []
-        if tel.odom_usec < t_old:
+        # a PX4's odometry follows EKF2, every other IMU sample: older than one of its periods
+        if tel.odom_usec < min(t_old, tel.imu_usec - ODOM_MAX_AGE_US):
             missing.append("pose")
         if tel.esc_usec < t_old:
             missing.append("esc")

@@ -7,9 +7,12 @@ order (each PASS or FAIL; the exit status is 0 when all pass, 1 otherwise):
   MAV_AUTOPILOT, custom mode) and its rate over the measurement window (≥ 0.5 Hz).
 - ``identity``: AUTOPILOT_VERSION answered to MAV_CMD_REQUEST_MESSAGE(148) (falls back to
   MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES), with the MAVLink 2 capability bit.
-- ``rate <MSG>``: for every stream the controller needs (HIGHRES_IMU, ODOMETRY, ESC_STATUS and
-  FT_SAMPLE unless FT comes over Zenoh) MAV_CMD_SET_MESSAGE_INTERVAL is ACCEPTED and the
-  achieved rate (arrivals / window) is ≥ 90 % of the requested one.
+- ``rate <MSG>``: for every stream the controller needs (HIGHRES_IMU, ODOMETRY, and FT_SAMPLE
+  unless FT comes over Zenoh) MAV_CMD_SET_MESSAGE_INTERVAL is ACCEPTED and the achieved rate —
+  on the autopilot's clock, from the messages' time stamps — is ≥ 90 % of the requested one
+  (ODOMETRY: ≥ 45 %, a PX4's EKF2 publishes it every other IMU sample). ESC_STATUS is reported
+  but passes when absent: a PX4 without ESC telemetry has none, and the controller needs it only
+  with ``omega2_source = measured``.
 - ``latency``: TIMESYNC round trips at 20 Hz; ≥ 90 % answered and p95 RTT ≤ 20 ms.
 - ``packet loss``: sequence gaps of the autopilot's frames ≤ 1 % and no undecodable bytes.
 - ``FT stream``: FT samples (MAVLink FT_SAMPLE or the Zenoh topic) arrive, are finite, flagged
@@ -46,6 +49,25 @@ RATE_FRACTION_MIN = 0.9
 LOSS_MAX = 0.01
 RTT_P95_MAX_MS = 20.0
 GCS_SYSID, GCS_COMPID = 255, 190  # a ground station's ids (PX4's GCS link client)
+
+
+# Share of the requested rate a stream can reach on a healthy PX4: its ODOMETRY follows EKF2's
+# filter updates, every other IMU sample (~124 Hz when 250 Hz is asked; REFERENCE §11).
+STREAM_RATE_SHARE = {"ODOMETRY": 0.5}
+
+
+def stream_rate(msgs: list[Any], window_s: float) -> tuple[float, float]:
+    """(rate in Hz on the autopilot's clock, that clock's speed against the wall clock).
+
+    Rates count the messages' own time stamps (``time_usec``), so that a simulated autopilot
+    running faster or slower than real time (lockstep SITL) is judged on its own clock."""
+    stamps = sorted(int(m.time_usec) for m in msgs if getattr(m, "time_usec", 0))
+    if len(stamps) < 2:
+        return len(msgs) / window_s, 1.0
+    span_s = (stamps[-1] - stamps[0]) * 1e-6
+    if span_s <= 0:
+        return len(msgs) / window_s, 1.0
+    return (len(stamps) - 1) / span_s, span_s / window_s
 
 
 @dataclass(frozen=True)
@@ -105,7 +127,9 @@ class Probe:
             msgs = self.pump(max(0.0, min(0.05, deadline - time.monotonic())))
             for i, m in enumerate(msgs):
                 if m.get_type() == typ and (pred is None or pred(m)):
-                    self._pending = msgs[i + 1:] + self._pending
+                    # keep the others for later waits: a PX4 sends AUTOPILOT_VERSION just before
+                    # the COMMAND_ACK of its request, and dropping it failed the identity check
+                    self._pending = msgs[:i] + msgs[i + 1:] + self._pending
                     return m
             if time.monotonic() >= deadline:
                 return None
@@ -239,16 +263,19 @@ def run_checks(opts: HilOptions) -> list[Check]:
         checks.insert(0, Check("heartbeat", hb_hz >= 0.5, f"{ident}; {hb_hz:.1f} Hz",
                                "comp 1 HEARTBEAT, ≥ 0.5 Hz"))
         for n in streams:
-            if n == "ESC_STATUS":  # two messages per sample on a hexarotor (index 0 and 4)
-                count = sum(1 for _, m in rec[n] if m.index == 0)
-            else:
-                count = len(rec[n])
-            hz = count / window
-            ok = acks[n] == 0 and hz >= opts.min_rate_fraction * opts.rate_hz
+            msgs = [m for _, m in rec[n] if n != "ESC_STATUS" or m.index == 0]  # ESC: 2 per sample
+            hz, clock = stream_rate(msgs, window)
+            need = opts.min_rate_fraction * STREAM_RATE_SHARE.get(n, 1.0)
+            if n == "ESC_STATUS" and not msgs:
+                checks.append(Check(f"rate {n}", True, "not streamed (no ESC telemetry)",
+                                    "only with omega2_source = measured"))
+                continue
+            ok = acks[n] == 0 and hz >= need * opts.rate_hz
+            clock_txt = f", autopilot clock {clock:.2f}x wall" if abs(clock - 1.0) > 0.05 else ""
             checks.append(Check(f"rate {n}", ok,
                                 f"requested {opts.rate_hz:.0f} Hz (ack {acks[n]}), achieved "
-                                f"{hz:.1f} Hz ({100 * hz / opts.rate_hz:.0f} %)",
-                                f"ACCEPTED, ≥ {100 * opts.min_rate_fraction:.0f} % of requested"))
+                                f"{hz:.1f} Hz ({100 * hz / opts.rate_hz:.0f} %){clock_txt}",
+                                f"ACCEPTED, ≥ {100 * need:.0f} % of requested"))
 
         n_pings = len(rtts_ms) + len(pings)
         if rtts_ms:

@@ -15,7 +15,8 @@ counted bad-data event, never a stall). Sequence gaps per (sysid, compid) are co
 Receive pipeline (``read``), every rejection counted in ``stats.rejected[reason]`` and passed to
 ``on_reject`` (the flight record): ``bad_prefix`` (a run of bytes that is not a frame start),
 ``bad_crc`` (complete frame, CRC with CRC_EXTRA wrong), ``bad_length`` (a datagram ends inside a
-frame: declared length longer than the bytes, or a payload longer than the message), ``bad_flags``
+frame: declared length longer than the bytes; a payload longer than the message is a newer
+version's extension fields and is accepted, as MAVLink 2 requires), ``bad_flags``
 (unknown incompat flags), ``bad_decode``, ``unknown_msg`` (id not in the dialect: its CRC cannot
 be checked), ``foreign_sender`` (sysid/compid not in ``peers``), and with signing
 ``mavlink1``, ``unsigned``, ``bad_signature``, ``replay``, ``stale_stream``
@@ -395,9 +396,9 @@ class Endpoint:
                 m._signed = True
         elif buf[0] == 0xFD and buf[2] & S.IFLAG_SIGNED:
             m._signed = True
-        unpacker = getattr(m, "unpacker", None)
-        if unpacker is not None and m._header.mlen > unpacker.size:
-            return "bad_length"  # longer than the message (the C library's max-length check)
+        # A payload longer than this dialect's message, with a good CRC, is the same message with
+        # extension fields our dialect does not know (MAVLink 2: ignore them). A real PX4 answers
+        # TIMESYNC so, with target fields that pymavlink 2.4.50's TIMESYNC lacks.
         return None
 
     def _reject(self, reason: str, data: Any, m: Any) -> None:

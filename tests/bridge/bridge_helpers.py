@@ -92,3 +92,19 @@ def wait_event(path: Path, ev: str, timeout_s: float, **match: Any) -> dict[str,
                     return e
         time.sleep(0.05)
     return None
+
+
+TIMING_METRICS = ("qp_time_median_us", "qp_time_p99_us")  # wall-clock, differ run to run
+
+
+def assert_same_flight(got: dict[str, Any], ref: dict[str, Any], rel: float = 1e-9) -> None:
+    """Every metric of ``got`` equals ``ref``'s (numbers to ``rel``; text exactly), timing aside."""
+    import pytest
+
+    for k, v in ref.items():
+        if k in TIMING_METRICS:
+            continue
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            assert got[k] == pytest.approx(v, rel=rel), k
+        else:
+            assert got[k] == v, k

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
-from bridge_helpers import Procs, cli, read_metrics
+from bridge_helpers import Procs, assert_same_flight, cli, read_metrics
 
 from bridge import codec as C
 from bridge import dialect
@@ -184,9 +184,7 @@ def test_fuzz_both_receivers_during_a_signed_flight(procs: Procs, tmp_path: Path
     # the flight is exactly the undisturbed one: no fuzzed frame reached either controller
     ref = run_wire(spec, codec=True).metrics.to_dict()
     got = read_metrics(tmp_path)
-    for k, v in ref.items():
-        if k not in ("qp_time_median_us", "qp_time_p99_us"):
-            assert got[k] == (v if v is None else pytest.approx(v, rel=1e-9)), k
+    assert_same_flight(got, ref)
 
     figures = {}
     for name, fz, drop, path in (("plant", fz_p, drops[0], pt), ("controller", fz_c, drops[1], ct)):

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from bridge_helpers import Procs, cli, read_metrics, wait_event
+from bridge_helpers import Procs, assert_same_flight, cli, read_metrics, wait_event
 
 from bridge import dialect
 from bridge.link import free_port
@@ -117,9 +117,7 @@ def test_lockstep_flight_through_lossy_link_is_unchanged(procs: Procs, tmp_path:
     got = read_metrics(tmp_path)
     steps = round(duration_s * 1000)
     assert got["steps"] == steps
-    for k, v in _reference(duration_s).items():  # exactly the lossless flight
-        if k not in ("qp_time_median_us", "qp_time_p99_us"):
-            assert got[k] == (v if v is None else pytest.approx(v, rel=1e-9)), k
+    assert_same_flight(got, _reference(duration_s))  # exactly the lossless flight
     st = fl.ctrl_stats()
     assert st["resends"] >= max(1, min_resends_per_step * steps), st["resends"]
     pev = read_events(events_path_for(fl.pt))

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from bridge_helpers import Procs, cli, read_metrics, wait_event
+from bridge_helpers import Procs, assert_same_flight, cli, read_metrics, wait_event
 
 from bridge import dialect
 from bridge import signing as S
@@ -183,9 +183,7 @@ def test_signed_flight_completes(procs: Procs, tmp_path: Path) -> None:
                    codec=True).metrics.to_dict()
     got = read_metrics(tmp_path)
     assert got["steps"] == 500
-    for k, v in ref.items():
-        if k not in ("qp_time_median_us", "qp_time_p99_us"):
-            assert got[k] == (v if v is None else pytest.approx(v, rel=1e-9)), k
+    assert_same_flight(got, ref)
     for path in (pt, ct):
         stats = read_events(path.with_name(path.stem + ".events.jsonl"))[-1]
         assert stats["ev"] == "stats"
@@ -356,6 +354,4 @@ def test_forged_telemetry_at_the_controller_rejected_flight_unchanged(procs: Pro
                    codec=True).metrics.to_dict()
     got = read_metrics(tmp_path)
     assert got["steps"] == 3000
-    for k, v in ref.items():
-        if k not in ("qp_time_median_us", "qp_time_p99_us"):
-            assert got[k] == (v if v is None else pytest.approx(v, rel=1e-9)), k
+    assert_same_flight(got, ref)

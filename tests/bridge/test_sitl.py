@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 
 import pytest
-from bridge_helpers import Procs, cli, pty_pair, read_metrics
+from bridge_helpers import Procs, assert_same_flight, cli, pty_pair, read_metrics
 
 from bridge.link import free_port
 from bridge.loop import run_wire
@@ -42,13 +42,13 @@ def test_lockstep_sitl_equals_in_process(procs: Procs, tmp_path: Path, level: st
     p1, p2 = free_port(), free_port()
     sitl = _fly(procs, tmp_path, f"udp:127.0.0.1:{p1}:{p2}", f"udp:127.0.0.1:{p2}",
                 ["--task", "push-and-slide", "--level", level, "--duration", dur, "--seed", "3"])
+    # SITL == the float32-codec loop in one process (reference time k·dt vs µs stamps differ by
+    # an ulp), i.e. the two processes add nothing but the float32 wire
+    assert_same_flight(sitl, wire)
     for k, v in ref.items():
         if k in TIMING:
             continue
-        # SITL == the float32-codec loop in one process (reference time k·dt vs µs stamps
-        # differ by an ulp), i.e. the two processes add nothing but the float32 wire
-        assert sitl[k] == (wire[k] if wire[k] is None else pytest.approx(wire[k], rel=1e-9)), k
-        if v is None or isinstance(v, int):
+        if v is None or isinstance(v, (int, str)):
             assert sitl[k] == v, k
         else:
             assert sitl[k] == pytest.approx(v, rel=RTOL, abs=ATOL), k

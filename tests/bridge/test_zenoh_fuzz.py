@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from bridge_helpers import Procs, cli, read_metrics, wait_event
+from bridge_helpers import Procs, assert_same_flight, cli, read_metrics, wait_event
 
 from bridge import zenoh_ft, zenoh_rx
 from bridge.link import free_port
@@ -536,9 +536,7 @@ def test_fuzz_ft_subscriber_during_a_flight(procs: Procs, tmp_path: Path) -> Non
     ref, ref_rec = _ft_flight(procs, tmp_path / "ref", fuzz=False)
     got, rec = _ft_flight(procs, tmp_path / "fuzz", fuzz=True)
     assert rec["sent"] >= 5000, rec["sent"]
-    for k, v in ref.items():  # the fuzzed flight is the undisturbed one
-        if k not in ("qp_time_median_us", "qp_time_p99_us"):
-            assert got[k] == (v if v is None else pytest.approx(v, rel=1e-9)), k
+    assert_same_flight(got, ref)  # the fuzzed flight is the undisturbed one
     assert ref["contact_events"] >= 1  # FT matters in this flight: it is in contact
     key = zenoh_ft.DEFAULT_KEY
     for r, n_fuzz in ((ref_rec, 0), (rec, rec["sent"])):
