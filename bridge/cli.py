@@ -172,8 +172,11 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--rate", type=float, default=250.0, help="requested stream rate, Hz")
     p.add_argument("--max-gap", type=float, default=0.1,
                    help="FT stream: longest gap between samples that still passes, s")
-    p.add_argument("--min-rate", type=float, default=0.9,
+    p.add_argument("--min-rate", type=float, default=0.8,
                    help="achieved/requested stream rate that still passes (fraction)")
+    p.add_argument("--esc", action="store_true",
+                   help="also require ESC_STATUS at the rate (the controller needs it only with "
+                        "omega2_source = measured; a PX4 without ESC telemetry has none)")
     p.set_defaults(func=cmd_hil_check)
 
     add_px4_commands(sub)

@@ -9,12 +9,13 @@ order (each PASS or FAIL; the exit status is 0 when all pass, 1 otherwise):
   MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES), with the MAVLink 2 capability bit.
 - ``rate <MSG>``: for every stream the controller needs (HIGHRES_IMU, ODOMETRY, and FT_SAMPLE
   unless FT comes over Zenoh) MAV_CMD_SET_MESSAGE_INTERVAL is ACCEPTED and the achieved rate —
-  on the autopilot's clock, from the messages' time stamps — is ≥ 90 % of the requested one
-  (ODOMETRY: ≥ 45 %, a PX4's EKF2 publishes it every other IMU sample). ESC_STATUS is reported
-  but passes when absent: a PX4 without ESC telemetry has none, and the controller needs it only
-  with ``omega2_source = measured``.
+  on the autopilot's clock, from the messages' time stamps — is ≥ 80 % of the requested one
+  (ODOMETRY: ≥ 45 %, a PX4's EKF2 publishes it every other IMU sample). ESC_STATUS only with
+  ``--esc``: the controller needs it only with ``omega2_source = measured``, and a PX4 without
+  ESC telemetry has none.
 - ``latency``: TIMESYNC round trips at 20 Hz; ≥ 90 % answered and p95 RTT ≤ 20 ms.
-- ``packet loss``: sequence gaps of the autopilot's frames ≤ 1 % and no undecodable bytes.
+- ``packet loss``: sequence gaps of the autopilot's frames ≤ 5 % (a healthy PX4 SITL showed ~2 % over
+  loopback UDP, gaps of its own sender) and no undecodable bytes.
 - ``FT stream``: FT samples (MAVLink FT_SAMPLE or the Zenoh topic) arrive, are finite, flagged
   valid and not saturated, with no gap longer than 10 nominal periods (at least 100 ms).
 - ``signing``: whether the autopilot's frames carry a MAVLink 2 signature (read from the frame
@@ -45,8 +46,8 @@ STREAM_IDS = {"HIGHRES_IMU": 105, "ODOMETRY": 331, "ESC_STATUS": 291, "FT_SAMPLE
 MAV_TYPES = {1: "FIXED_WING", 2: "QUADROTOR", 13: "HEXAROTOR", 14: "OCTOROTOR"}
 MAV_AUTOPILOTS = {3: "ARDUPILOTMEGA", 12: "PX4", 0: "GENERIC"}
 MAV_PROTOCOL_CAPABILITY_MAVLINK2 = 8192
-RATE_FRACTION_MIN = 0.9
-LOSS_MAX = 0.01
+RATE_FRACTION_MIN = 0.8  # a healthy PX4 at 921600 baud (-m minimal -r 92000): IMU 89 % of 250 Hz
+LOSS_MAX = 0.05  # a healthy real PX4 over loopback UDP: ~2 % sequence gaps (its own send drops)
 RTT_P95_MAX_MS = 20.0
 GCS_SYSID, GCS_COMPID = 255, 190  # a ground station's ids (PX4's GCS link client)
 
@@ -163,6 +164,7 @@ class HilOptions:
     max_gap_s: float = 0.1  # FT stream: longest silence that still counts as healthy
     min_rate_fraction: float = RATE_FRACTION_MIN  # achieved / requested stream rate that passes
     heartbeat_timeout_s: float = 5.0
+    esc: bool = False  # require ESC_STATUS (omega2_source = measured)
     results: dict[str, Any] = field(default_factory=dict)
 
 
@@ -211,7 +213,9 @@ def run_checks(opts: HilOptions) -> list[Check]:
                                 "AUTOPILOT_VERSION on request, MAVLink 2"))
 
         # stream rates
-        streams = ["HIGHRES_IMU", "ODOMETRY", "ESC_STATUS"]
+        # only what the controller needs: a 921600 baud link carries IMU at 250 Hz and EKF2's
+        # odometry, not ESC_STATUS on top (REFERENCE §6 link budget)
+        streams = ["HIGHRES_IMU", "ODOMETRY"] + (["ESC_STATUS"] if opts.esc else [])
         if opts.ft == "mavlink":
             streams.append("FT_SAMPLE")
         interval_us = 1e6 / opts.rate_hz
@@ -266,10 +270,6 @@ def run_checks(opts: HilOptions) -> list[Check]:
             msgs = [m for _, m in rec[n] if n != "ESC_STATUS" or m.index == 0]  # ESC: 2 per sample
             hz, clock = stream_rate(msgs, window)
             need = opts.min_rate_fraction * STREAM_RATE_SHARE.get(n, 1.0)
-            if n == "ESC_STATUS" and not msgs:
-                checks.append(Check(f"rate {n}", True, "not streamed (no ESC telemetry)",
-                                    "only with omega2_source = measured"))
-                continue
             ok = acks[n] == 0 and hz >= need * opts.rate_hz
             clock_txt = f", autopilot clock {clock:.2f}x wall" if abs(clock - 1.0) > 0.05 else ""
             checks.append(Check(f"rate {n}", ok,
@@ -419,7 +419,7 @@ def main(args: argparse.Namespace) -> int:
     opts = HilOptions(url=args.connect, task=args.task, vehicle=args.vehicle, ft=args.ft,
                       zenoh_config=args.zenoh_config, zenoh_key=args.zenoh_key,
                       duration_s=args.duration, rate_hz=args.rate,
-                      max_gap_s=args.max_gap, min_rate_fraction=args.min_rate)
+                      max_gap_s=args.max_gap, min_rate_fraction=args.min_rate, esc=args.esc)
     print(f"thex-sitl hil-check on {opts.url}: {opts.duration_s:.1f} s per measurement, "
           f"streams requested at {opts.rate_hz:.0f} Hz", flush=True)
     checks = run_checks(opts)

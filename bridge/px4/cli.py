@@ -56,6 +56,7 @@ def cmd_px4_sim(args: argparse.Namespace) -> int:
         sync_locator=args.sync_controller,
         sync_timeout_s=args.sync_timeout,
         xcdr1=args.px4_xcdr1,
+        real_time=args.real_time,
         exit_on_disconnect=not args.keep_listening,
         quiet=args.quiet,
     )
@@ -137,6 +138,8 @@ def add_px4_commands(sub: Any) -> None:
                    help="wall seconds before stepping on when PX4 skips a lockstep answer")
     p.add_argument("--px4-xcdr1", action="store_true",
                    help="8-byte CDR fields aligned to 8 (later upstream PX4) instead of 4")
+    p.add_argument("--real-time", action="store_true",
+                   help="pace the lockstep to the wall clock (never faster than real time)")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
     p.add_argument(
         "--keep-listening",

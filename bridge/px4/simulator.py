@@ -100,6 +100,9 @@ class Px4SimOptions:
     sync_locator: str | None = None  # follow the controller's actuator_motors (bridge.px4.sync)
     sync_timeout_s: float = 1.0
     xcdr1: bool = False
+    # Lockstep no faster than real time (a GCS, hil-check or a human sees real rates); the
+    # chain still waits for whoever is slower
+    real_time: bool = False
     boot_period_s: float | None = None  # wall period of HIL_SENSOR before lockstep; default dt
     ft: str = "zenoh"  # zenoh | none
     zenoh_config: str | None = None
@@ -167,6 +170,8 @@ class Px4Simulator:
         self.t_sensor_sent = 0.0  # wall time the latest sample went out
         self.t_disengaged = -math.inf
         self.cmd_prev: tuple[float, ...] | None = None  # the command the last sync step flew
+        self.send_due = False  # real-time pacing: the next sample waits for its wall time
+        self.t_wall0 = 0.0
         self.sync = (ControllerSync(opts.sync_locator, xcdr1=opts.xcdr1, timeout_s=opts.sync_timeout_s)
                      if opts.sync_locator else None)
         self.zpub: Any = None
@@ -352,8 +357,10 @@ class Px4Simulator:
         lockstep = bool(int(msg.flags) & LOCKSTEP_FLAG)
         if st.lockstep is None:
             st.lockstep = lockstep
-            self.log("lockstep with PX4" if lockstep else "PX4 without lockstep: wall clock")
+            self.log(("lockstep with PX4" + (", paced to real time" if self.opts.real_time else ""))
+                     if lockstep else "PX4 without lockstep: wall clock")
             self.t_next = time.monotonic() + self.dt
+            self.t_wall0 = time.monotonic() - self.k * self.dt
         if not st.lockstep:
             return  # wall-clock mode: the loop steps with the latest controls
         if int(msg.time_usec) >= self.last_sent_us:  # an answer to our latest sample
@@ -393,9 +400,16 @@ class Px4Simulator:
     def step_and_send(self, armed: bool, controls: Any) -> None:
         self.answer = None
         self.advance(armed, controls)
-        self.send_sensors()
+        if self.opts.real_time and time.monotonic() < self.wall_due():
+            self.send_due = True  # the run loop sends it on time (real-time pacing)
+        else:
+            self.send_sensors()
         if self.opts.max_steps is not None and self.k >= self.opts.max_steps:
             self.running = False
+
+    def wall_due(self) -> float:
+        """Real-time pacing: the wall time the current sample is due (lockstep, not faster)."""
+        return self.t_wall0 + self.k * self.dt
 
     def check_sync(self, now: float) -> None:
         """Engage the controller sync on a fresh command; give up on a silent controller."""
@@ -465,10 +479,15 @@ class Px4Simulator:
                 self.send_sensors()
                 self.t_next = max(self.t_next + self.dt, now - 0.2)
             elif st.lockstep:
+                if self.send_due and now >= self.wall_due():
+                    self.send_due = False
+                    self.send_sensors()
                 self.check_sync(now)
                 self.check_answer(now)
                 self.try_step()
             timeout = 0.05 if st.lockstep is not True else 0.005  # lockstep: the timeouts' tick
+            if self.send_due:
+                timeout = max(0.0, min(timeout, self.wall_due() - time.monotonic()))
             if self.started and st.lockstep is not True:
                 timeout = max(0.0, min(timeout, self.t_next - time.monotonic()))
             fds = self.ep.fds()

@@ -44,7 +44,7 @@ def _hil(procs: Procs, plant_extra: list[str], check_extra: list[str]) -> tuple[
 
 @pytest.mark.slow
 def test_hil_check_passes_on_the_plant_over_a_pty(procs: Procs) -> None:
-    rc, out = _hil(procs, [], [])
+    rc, out = _hil(procs, [], ["--esc"])
     rows = _rows(out)
     assert rc == 0, out
     assert all(r[0] == "PASS" for r in rows.values()), out
