@@ -52,25 +52,48 @@ def read_metrics(out: Path) -> dict[str, float]:
     return json.loads((out / "metrics.json").read_text())["metrics"]
 
 
-def pty_pair() -> tuple[str, str, threading.Event]:
+def pty_pair(baud: int | None = None, drop: float = 0.0,
+             seed: int = 0) -> tuple[str, str, threading.Event]:
     """Two linked serial devices (what ``socat pty,raw pty,raw`` makes): bytes written to one
-    come out of the other, relayed between the two pty masters by a thread."""
+    come out of the other, relayed between the two pty masters by a thread. A pty has no baud
+    rate: ``baud`` makes the relay carry at most baud/10 bytes/s each way (8N1), and ``drop``
+    loses that fraction of the relayed bytes (seeded) — a degraded serial link."""
+    import random
+
     m1, s1 = pty.openpty()
     m2, s2 = pty.openpty()
     for fd in (s1, s2):
         tty.setraw(fd)
     stop = threading.Event()
+    rng = random.Random(seed)
+    budget = {m1: 0.0, m2: 0.0}
+    t_last = time.monotonic()
 
     def relay() -> None:
+        nonlocal t_last
         try:
             while not stop.is_set():
                 r, _, _ = select.select([m1, m2], [], [], 0.05)
+                if baud is not None:
+                    now = time.monotonic()
+                    for k in budget:
+                        budget[k] = min(baud / 10 * 0.05, budget[k] + (now - t_last) * baud / 10)
+                    t_last = now
                 for fd in r:
+                    n = 65536 if baud is None else int(budget[fd])
+                    if n <= 0:
+                        continue
                     try:
-                        data = os.read(fd, 65536)
+                        data = os.read(fd, n)
                     except OSError:
                         continue
+                    if baud is not None:
+                        budget[fd] -= len(data)
+                    if drop > 0:
+                        data = bytes(b for b in data if rng.random() >= drop)
                     os.write(m2 if fd == m1 else m1, data)
+                if baud is not None:
+                    time.sleep(0.001)  # the budget refills; no spinning on unread bytes
         finally:
             for fd in (m1, m2, s1, s2):
                 os.close(fd)

@@ -1,0 +1,237 @@
+"""Against a real PX4 SITL binary (``THEX_PX4_BIN``, see ``real_px4.py``); skipped without one.
+
+What is judged (issue: a real PX4 in the loop): ``px4-sim`` + PX4 arm and take off with PX4's own
+controllers; the full chain (controller ⇄ PX4's Zenoh bridge ⇄ PX4 ⇄ px4-sim) flies every task at
+both levels with no lost sample and, on push-and-slide, within 2× of the in-process run at the
+same rate; PX4's offboard-loss failsafe after the controller is killed; ``--shadow`` and
+``hil-check`` pass over UDP and over a serial pty, and hil-check fails with a reason on a
+degraded link. PX4's default ports are used (4560, 14540, 14550), so these tests run one PX4 at a
+time and need those ports free.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import signal
+import socket
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from bridge_helpers import Procs, cli, pty_pair, read_metrics
+from real_px4 import PX4_ENV, Px4Instance, px4_binary
+
+from bridge.link import Endpoint
+from thex_sitl.sim.runner import RunSpec, run
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(px4_binary() is None,
+                       reason=f"no PX4 SITL binary: set {PX4_ENV} to build/px4_sitl_*/bin/px4 of a "
+                              "PX4 tree with the none_thex airframe (sitl_models/px4/README.md)"),
+]
+
+LOCATOR = "udp/127.0.0.1:7447"
+ARM_AT_S = 40.0  # after PX4 has booted, aligned and passed preflight in PX4-only lockstep
+MODE_POSITION = 3 << 16
+
+
+def _wait_port(port: int, proc: subprocess.Popen[str]) -> None:
+    deadline = time.monotonic() + 60
+    while True:  # px4-sim listens (the probe's disconnect is tolerated by --keep-listening)
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return
+        except OSError:
+            assert time.monotonic() < deadline and proc.poll() is None, "px4-sim did not listen"
+            time.sleep(0.1)
+
+
+@pytest.fixture
+def px4_run(procs: Procs, tmp_path: Path) -> Iterator[Any]:
+    started: list[Px4Instance] = []
+
+    def start(sim_args: list[str], zenoh: bool = False) -> tuple[Px4Instance, Any]:
+        sim = procs.start(cli("px4-sim", "--keep-listening", "--quiet", *sim_args))
+        _wait_port(4560, sim)
+        px4 = Px4Instance(tmp_path / f"px4_{len(started)}", zenoh_locator=LOCATOR if zenoh else None)
+        started.append(px4)
+        return px4, sim
+
+    yield start
+    for px4 in started:
+        px4.stop()
+
+
+def test_px4_arms_and_takes_off_on_px4_sim(px4_run: Any) -> None:
+    px4, _ = px4_run(["--task", "unconstrained", "--real-time"])
+    ep = Endpoint("udp:127.0.0.1:14540", 245, 190)
+    try:
+        armed = False
+        z_local = math.nan
+        deadline = time.monotonic() + 90
+        t_try = 0.0
+        while time.monotonic() < deadline:
+            for m in ep.poll(0.05):
+                t = m.get_type()
+                if t == "HEARTBEAT" and m.get_srcComponent() == 1 and m.base_mode & 128 and not armed:
+                    armed = True
+                    t_armed = time.monotonic()
+                    ep.send(ep.d.MAVLink_command_long_message(  # takeoff 1.5 m above the spawn
+                        1, 1, 22, 0, 0, 0, 0, math.nan, math.nan, math.nan, 488.0 + 1.0 + 1.5))
+                elif t == "LOCAL_POSITION_NED":
+                    z_local = m.z
+            now = time.monotonic()
+            if not armed and now - t_try > 2.0:  # PX4 refuses until its EKF has aligned
+                ep.send(ep.d.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+                t_try = now
+            if armed and now - t_armed > 20.0:
+                break
+        assert armed, px4.log_text()[-2000:]
+        # PX4's own controllers climbed to the takeoff altitude and hold it on our plant; its
+        # local frame starts where it booted (the spawn point): -1.5 m NED
+        assert z_local == pytest.approx(-1.5, abs=0.3), px4.log_text()[-2000:]
+    finally:
+        ep.close()
+
+
+def _fly_chain(px4_run: Any, procs: Procs, out: Path, task: str, level: str,
+               extra: tuple[str, ...] = ()) -> tuple[int, str]:
+    common = ["--task", task, "--level", level]
+    out.mkdir(parents=True, exist_ok=True)
+    ctl = procs.start(cli("controller", "--connect", "udp:127.0.0.1:14540", "--commands", "px4-zenoh",
+                          "--telemetry", "px4-zenoh", "--ft", "zenoh", "--arm-at", str(ARM_AT_S),
+                          "--out", str(out), "--no-plots", "--events", str(out / "events.jsonl"),
+                          *common, *extra))
+    px4_run(["--sync-controller", *common], zenoh=True)
+    text, _ = ctl.communicate(timeout=600)
+    (out / "controller.txt").write_text(text)
+    return ctl.returncode, text
+
+
+@pytest.mark.parametrize("task", ["unconstrained", "constrained", "push-and-slide"])
+@pytest.mark.parametrize("level", ["acc", "jerk"])
+def test_chain_flies_every_task(px4_run: Any, procs: Procs, tmp_path: Path, task: str,
+                                level: str) -> None:
+    code, text = _fly_chain(px4_run, procs, tmp_path, task, level)
+    assert code == 0, text
+    m = read_metrics(tmp_path)
+    ref = run(RunSpec(task=task, level=level, control_rate_hz=250.0)).metrics
+    assert m["steps"] == ref.steps  # every 250 Hz sample flown: none lost
+    assert "superseded" in text and "flight ended early" not in text
+    assert re.search(r"PX4 Zenoh telemetry: \d+ IMU samples superseded", text)
+    assert m["saturated_steps"] <= ref.saturated_steps + 0.01 * ref.steps
+    if task == "push-and-slide":  # within 2x of the in-process run where the task dominates
+        for k in ("rms_x", "rms_psi", "rms_wrench"):
+            assert m[k] <= 2.0 * getattr(ref, k), (k, m[k], getattr(ref, k))
+    # where the in-process run is near zero, PX4's estimates set the floor (EKF2 fuses noisy GPS
+    # and baro; the in-process controller sees the exact state): millimetres, not 2x
+    assert m["rms_y"] < 3e-3 and m["rms_z"] < 3e-3
+
+
+def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
+                                                     tmp_path: Path) -> None:
+    gcs = Endpoint("udp:127.0.0.1:14550", 255, 190)  # PX4's GCS link: its clock and modes
+    try:
+        ctl = procs.start(cli("controller", "--connect", "udp:127.0.0.1:14540", "--commands",
+                              "px4-zenoh", "--telemetry", "px4-zenoh", "--ft", "zenoh",
+                              "--arm-at", str(ARM_AT_S), "--task", "unconstrained", "--no-plots",
+                              "--out", str(tmp_path)))
+        px4_run(["--sync-controller", "--task", "unconstrained"], zenoh=True)
+        t_boot_ms = 0
+        offboard_seen = False
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not offboard_seen:
+            for m in gcs.poll(0.05):
+                if m.get_type() == "ATTITUDE":
+                    t_boot_ms = m.time_boot_ms
+                elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    offboard_seen = m.custom_mode == 6 << 16 and bool(m.base_mode & 128)
+        if not offboard_seen:
+            ctl.kill()
+            pytest.fail("never armed in offboard: " + ctl.communicate()[0][-3000:])
+        t_stop = time.monotonic() + 2.0
+        while time.monotonic() < t_stop:
+            for m in gcs.poll(0.05):
+                if m.get_type() == "ATTITUDE":
+                    t_boot_ms = m.time_boot_ms
+        ctl.send_signal(signal.SIGKILL)
+        t_kill_ms = t_boot_ms  # the last setpoint went out about now on PX4's clock
+        mode_ms: int | None = None
+        text_ms: int | None = None
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            for m in gcs.poll(0.05):
+                if m.get_type() == "ATTITUDE":
+                    t_boot_ms = m.time_boot_ms
+                elif (m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1
+                      and m.custom_mode == MODE_POSITION):
+                    mode_ms = t_boot_ms if mode_ms is None else mode_ms
+                elif m.get_type() == "STATUSTEXT" and "ailsafe" in str(m.text) and mode_ms is None:
+                    text_ms = t_boot_ms  # "Failsafe activated" comes at once; HEARTBEAT at 1 Hz
+            if text_ms is not None and mode_ms is not None:
+                break
+        if text_ms is not None:
+            mode_ms = text_ms
+        assert mode_ms is not None, "PX4 did not take its failsafe"
+        # COM_OF_LOSS_T = 1 s (airframe) + 0.5 s, on PX4's clock
+        print(f"failsafe {(mode_ms - t_kill_ms) * 1e-3:.3f} s after the kill on PX4's clock")
+        assert 0.5 <= (mode_ms - t_kill_ms) * 1e-3 <= 1.5, (t_kill_ms, mode_ms)
+    finally:
+        gcs.close()
+
+
+def _hil(procs: Procs, url: str, extra: tuple[str, ...] = ()) -> tuple[int, str]:
+    chk = procs.start(cli("hil-check", "--connect", url, "--ft", "zenoh", "--task",
+                          "unconstrained", *extra))
+    out, _ = chk.communicate(timeout=300)
+    return chk.returncode, out
+
+
+def test_shadow_and_hil_check_over_udp(px4_run: Any, procs: Procs, tmp_path: Path) -> None:
+    px4_run(["--task", "unconstrained", "--real-time"])
+    time.sleep(12)  # boot, EKF alignment
+    code, out = _hil(procs, "udp:127.0.0.1:14540")
+    assert code == 0, out
+    sh = procs.start(cli("controller", "--connect", "udp:127.0.0.1:14540", "--shadow", "--ft",
+                         "zenoh", "--task", "unconstrained", "--duration", "3", "--out",
+                         str(tmp_path), "--no-plots"))
+    text, _ = sh.communicate(timeout=120)
+    assert sh.returncode == 0, text
+    assert read_metrics(tmp_path)["steps"] >= 700  # 3 s at PX4's 250 Hz IMU
+
+
+def _serial_px4(px4_run: Any, baud: int | None = None, drop: float = 0.0) -> tuple[str, Any]:
+    px4, _ = px4_run(["--task", "unconstrained", "--real-time"])
+    a, b, stop = pty_pair(baud=baud, drop=drop)
+    time.sleep(12)
+    # a companion-computer link as documented: minimal stream set, the baud's data rate
+    px4.client("mavlink", "start", "-d", a, "-b", "921600", "-m", "minimal", "-r", "92000")
+    time.sleep(1)
+    return b, stop
+
+
+def test_hil_check_over_a_serial_pty(px4_run: Any, procs: Procs) -> None:
+    dev, stop = _serial_px4(px4_run)
+    try:
+        code, out = _hil(procs, f"serial:{dev}:921600")
+    finally:
+        stop.set()
+    assert code == 0, out
+
+
+@pytest.mark.parametrize(("baud", "drop", "failed"), [(57600, 0.0, "rate HIGHRES_IMU"),
+                                                       (None, 0.02, "packet loss")])
+def test_hil_check_fails_a_degraded_serial_link(px4_run: Any, procs: Procs, baud: int | None,
+                                                drop: float, failed: str) -> None:
+    dev, stop = _serial_px4(px4_run, baud=baud, drop=drop)
+    try:
+        code, out = _hil(procs, f"serial:{dev}:921600")
+    finally:
+        stop.set()
+    assert code == 1, out
+    assert re.search(rf"^{re.escape(failed)}\s+FAIL", out, re.M), out
