@@ -432,6 +432,7 @@ class ControllerNode:
     def _run(self) -> RunResult:
         self.wait_heartbeat()
         self.request_streams()
+        self.imu_stamps.clear()  # the rate to follow is the requested streams', not the default
         if not self.wait_sample(-1, 10.0):
             need = "ODOMETRY + HIGHRES_IMU" + (" + ESC_STATUS (omega2_source = measured)"
                                                if self.needs_esc else "")

@@ -58,17 +58,17 @@ STREAM_RATE_SHARE = {"ODOMETRY": 0.5}
 
 
 def stream_rate(msgs: list[Any], window_s: float) -> tuple[float, float]:
-    """(rate in Hz on the autopilot's clock, that clock's speed against the wall clock).
+    """(rate in Hz, the autopilot's clock speed against the wall clock over the window).
 
-    Rates count the messages' own time stamps (``time_usec``), so that a simulated autopilot
-    running faster or slower than real time (lockstep SITL) is judged on its own clock."""
+    A lockstep SITL running faster than real time is judged on its own clock (the messages'
+    ``time_usec`` span); a link that cannot carry the streams on the wall clock."""
     stamps = sorted(int(m.time_usec) for m in msgs if getattr(m, "time_usec", 0))
     if len(stamps) < 2:
         return len(msgs) / window_s, 1.0
     span_s = (stamps[-1] - stamps[0]) * 1e-6
-    if span_s <= 0:
-        return len(msgs) / window_s, 1.0
-    return (len(stamps) - 1) / span_s, span_s / window_s
+    # the longer of the two: a link that falls behind delivers old samples in bursts (its stamps
+    # span less than the window), a simulation faster than real time spans more
+    return (len(stamps) - 1) / max(span_s, window_s), span_s / window_s
 
 
 @dataclass(frozen=True)
@@ -197,8 +197,14 @@ def run_checks(opts: HilOptions) -> list[Check]:
                  f"{'armed' if hb.base_mode & 128 else 'disarmed'}")
 
         # identity
-        r = probe.command(512, 148, timeout_s=1.0)
-        av = probe.wait("AUTOPILOT_VERSION", 1.0)
+        # asked up to three times: on a busy serial link a PX4 acknowledges the request and
+        # then drops the message when its send buffer is full (seen at 921600 baud)
+        av, r = None, None
+        for _ in range(3):
+            r = probe.command(512, 148, timeout_s=1.0)
+            av = probe.wait("AUTOPILOT_VERSION", 1.0)
+            if av is not None:
+                break
         if av is None:
             probe.command(520, 1, timeout_s=1.0)
             av = probe.wait("AUTOPILOT_VERSION", 1.0)

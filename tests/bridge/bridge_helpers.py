@@ -131,3 +131,18 @@ def assert_same_flight(got: dict[str, Any], ref: dict[str, Any], rel: float = 1e
             assert got[k] == pytest.approx(v, rel=rel), k
         else:
             assert got[k] == v, k
+
+
+def wait_listening(port: int, proc: subprocess.Popen[str], timeout_s: float = 60.0) -> None:
+    """Until something accepts TCP connections on 127.0.0.1:``port`` (``proc`` must stay up;
+    a px4-sim under test needs ``--keep-listening`` to survive this probe)."""
+    import socket
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return
+        except OSError:
+            assert time.monotonic() < deadline and proc.poll() is None, f"nothing listens on {port}"
+            time.sleep(0.1)

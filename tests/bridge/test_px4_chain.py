@@ -6,14 +6,12 @@ from __future__ import annotations
 
 import os
 import socket
-import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import pytest
-from bridge_helpers import Procs, cli, read_metrics
+from bridge_helpers import Procs, cli, read_metrics, wait_listening
 
 from bridge.link import free_port
 
@@ -39,22 +37,11 @@ def start_chain(procs: Procs, out: Path, *, task: str = "constrained", duration:
     if sync:
         sim_args += ["--sync-controller", loc]
     sim = procs.start(cli(*sim_args))
-    _wait_listening(sim_port, sim)
+    wait_listening(sim_port, sim)
     px4 = procs.start([sys.executable, str(STANDIN), "--sim-port", str(sim_port), "--api-bind",
                        str(api_bind), "--api-port", str(api_port), "--zenoh", loc,
                        "--seconds", "120"])
     return {"controller": ctl, "sim": sim, "px4": px4, "locator": loc, "api_port": api_port}
-
-
-def _wait_listening(port: int, proc: subprocess.Popen[str]) -> None:
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-            return
-        except OSError:
-            assert time.monotonic() < deadline and proc.poll() is None, "px4-sim did not listen"
-            time.sleep(0.1)
 
 
 def fly(procs: Procs, out: Path, **kw: Any) -> tuple[int, str, dict[str, float]]:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import re
 import signal
-import socket
 import subprocess
 import time
 from collections.abc import Iterator
@@ -22,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from bridge_helpers import Procs, cli, pty_pair, read_metrics
+from bridge_helpers import Procs, cli, pty_pair, read_metrics, wait_listening
 from real_px4 import PX4_ENV, Px4Instance, px4_binary
 
 from bridge.link import Endpoint
@@ -40,24 +39,14 @@ ARM_AT_S = 40.0  # after PX4 has booted, aligned and passed preflight in PX4-onl
 MODE_POSITION = 3 << 16
 
 
-def _wait_port(port: int, proc: subprocess.Popen[str]) -> None:
-    deadline = time.monotonic() + 60
-    while True:  # px4-sim listens (the probe's disconnect is tolerated by --keep-listening)
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-            return
-        except OSError:
-            assert time.monotonic() < deadline and proc.poll() is None, "px4-sim did not listen"
-            time.sleep(0.1)
-
-
 @pytest.fixture
 def px4_run(procs: Procs, tmp_path: Path) -> Iterator[Any]:
     started: list[Px4Instance] = []
 
-    def start(sim_args: list[str], zenoh: bool = False) -> tuple[Px4Instance, Any]:
-        sim = procs.start(cli("px4-sim", "--keep-listening", "--quiet", *sim_args))
-        _wait_port(4560, sim)
+    def start(sim_args: list[str], zenoh: bool = False, quiet: bool = True) -> tuple[Px4Instance, Any]:
+        sim = procs.start(cli("px4-sim", "--keep-listening", *(["--quiet"] if quiet else []),
+                              *sim_args))
+        wait_listening(4560, sim)
         px4 = Px4Instance(tmp_path / f"px4_{len(started)}", zenoh_locator=LOCATOR if zenoh else None)
         started.append(px4)
         return px4, sim
@@ -99,6 +88,21 @@ def test_px4_arms_and_takes_off_on_px4_sim(px4_run: Any) -> None:
         ep.close()
 
 
+def _await_line(proc: subprocess.Popen[str], prefix: str, timeout_s: float = 60.0) -> str:
+    """Read ``proc``'s output until a line starts with ``prefix`` (the rest stays for
+    communicate()): the controller's Zenoh peer is up before PX4, whose zenoh-pico does not
+    reconnect."""
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout_s
+    seen = ""
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        seen += line
+        if line.startswith(prefix) or not line:
+            return seen
+    raise AssertionError(f"no {prefix!r} within {timeout_s} s: {seen}")
+
+
 def _fly_chain(px4_run: Any, procs: Procs, out: Path, task: str, level: str,
                extra: tuple[str, ...] = ()) -> tuple[int, str]:
     common = ["--task", task, "--level", level]
@@ -107,8 +111,9 @@ def _fly_chain(px4_run: Any, procs: Procs, out: Path, task: str, level: str,
                           "--telemetry", "px4-zenoh", "--ft", "zenoh", "--arm-at", str(ARM_AT_S),
                           "--out", str(out), "--no-plots", "--events", str(out / "events.jsonl"),
                           *common, *extra))
+    head = _await_line(ctl, "[controller] link")
     px4_run(["--sync-controller", *common], zenoh=True)
-    text, _ = ctl.communicate(timeout=600)
+    text = head + ctl.communicate(timeout=600)[0]
     (out / "controller.txt").write_text(text)
     return ctl.returncode, text
 
@@ -141,7 +146,8 @@ def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
                               "px4-zenoh", "--telemetry", "px4-zenoh", "--ft", "zenoh",
                               "--arm-at", str(ARM_AT_S), "--task", "unconstrained", "--no-plots",
                               "--out", str(tmp_path)))
-        px4_run(["--sync-controller", "--task", "unconstrained"], zenoh=True)
+        _await_line(ctl, "[controller] link")
+        _, sim = px4_run(["--sync-controller", "--task", "unconstrained"], zenoh=True, quiet=False)
         t_boot_ms = 0
         offboard_seen = False
         deadline = time.monotonic() + 120
@@ -160,7 +166,6 @@ def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
                 if m.get_type() == "ATTITUDE":
                     t_boot_ms = m.time_boot_ms
         ctl.send_signal(signal.SIGKILL)
-        t_kill_ms = t_boot_ms  # the last setpoint went out about now on PX4's clock
         mode_ms: int | None = None
         text_ms: int | None = None
         deadline = time.monotonic() + 60
@@ -179,8 +184,14 @@ def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
             mode_ms = text_ms
         assert mode_ms is not None, "PX4 did not take its failsafe"
         # COM_OF_LOSS_T = 1 s (airframe) + 0.5 s, on PX4's clock
-        print(f"failsafe {(mode_ms - t_kill_ms) * 1e-3:.3f} s after the kill on PX4's clock")
-        assert 0.5 <= (mode_ms - t_kill_ms) * 1e-3 <= 1.5, (t_kill_ms, mode_ms)
+        sim.terminate()
+        sim_out, _ = sim.communicate(timeout=20)
+        # the sample px4-sim held for the dead controller: its last command, on PX4's clock
+        held = re.search(r"sample t = ([\d.]+) s held [\d.]+ s: no controller command", sim_out)
+        assert held is not None, sim_out[-2000:]
+        dt_s = mode_ms * 1e-3 - float(held.group(1))
+        print(f"failsafe {dt_s:.3f} s after the controller's last command, on PX4's clock")
+        assert 0.5 <= dt_s <= 1.5, sim_out[-2000:]  # COM_OF_LOSS_T = 1 s, + 0.5 s
     finally:
         gcs.close()
 
