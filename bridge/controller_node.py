@@ -511,9 +511,10 @@ class ControllerNode:
             t_mode = max(t_mode, round(self.opts.arm_at_s * 1e6))
         self.log(f"offboard at t = {t_mode * 1e-6:.3f} s of the autopilot's clock, arming 0.1 s "
                  "and the flight 0.2 s later (over Zenoh, in step with the samples)")
-        sched = [(t_mode, 176, (1, 6, 0)), (t_mode + 100_000, 400, (1,))]
+        sched = [(t_mode, 176, (1.0, 6.0, 0.0)), (t_mode + 100_000, 400, (1.0,))]
         t_fly = t_mode + 200_000
         answered = -1
+        sent: dict[int, tuple[float, tuple[float, ...]]] = {}  # command → (wall time, params)
         wall_limit = time.monotonic() + 30.0
         while not self.stop_requested:
             t = self.tel.imu_usec
@@ -531,8 +532,18 @@ class ControllerNode:
                     _, cmd, params = sched.pop(0)
                     self.acks.pop(cmd, None)
                     self.px4.sink.send_command(t, cmd, params, (245, 190), self.target)
+                    sent[cmd] = (time.monotonic(), tuple(float(x) for x in params))
                 self.send_setpoint(None, hold, 0, t)  # after the command: PX4 has it first
                 answered = t
+            now = time.monotonic()
+            for cmd, (t_sent, params) in sent.items():
+                if cmd not in self.acks and now - t_sent > 2.0:  # unanswered over Zenoh
+                    self.log_once(f"fallback {cmd}", f"no COMMAND_ACK for vehicle_command {cmd} "
+                                  "over Zenoh: sending it over MAVLink (this run's start is not "
+                                  "reproducible)")
+                    p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+                    self.ep.send(self.d.MAVLink_command_long_message(*self.target, cmd, 0, *p))
+                    sent[cmd] = (now, params)
             if time.monotonic() > wall_limit:
                 raise ControllerError("no COMMAND_ACK for offboard and arming within 30 s "
                                       f"(acks {self.acks}, last messages {self.texts[-2:]})")

@@ -75,6 +75,10 @@ def session_config(locator: str = DEFAULT_LOCATOR, role: str = "listen") -> Any:
     cfg.insert_json5("listen/endpoints" if role == "listen" else "connect/endpoints", f'["{locator}"]')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
+    # PX4's zenoh-pico keeps its link alive on PX4's clock, which in a lockstep SITL can run far
+    # slower than the wall clock (the chain waits on its slowest party): a generous lease keeps
+    # the session from being dropped as dead (seen once: PX4 "Publisher error -100" from then on)
+    cfg.insert_json5("transport/link/tx/lease", "60000")
     return cfg
 
 
