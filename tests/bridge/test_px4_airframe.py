@@ -51,6 +51,6 @@ def test_zenoh_config_files_match_the_bridge_keys() -> None:
     sub = (SHIPPED / "sub.csv").read_text().split()
     pub = (SHIPPED / "pub.csv").read_text().split()
     assert sub == [f"rt/fmu/in/{t};{t}" for t in ("offboard_control_mode", "actuator_motors",
-                                                   "vehicle_thrust_setpoint")]
+                                                   "vehicle_thrust_setpoint", "vehicle_command")]
     assert sorted(pub) == sorted(f"{Z.KEY_OUT}{t};{t}" for t in Z.PUB_TOPICS)
     assert (SHIPPED / "net.txt").read_text().strip() == "client;udp/127.0.0.1:7447"
