@@ -148,6 +148,7 @@ class ControllerNode:
         self.last_imu_seen = -1
         self.imu_arrival = 0.0
         self.imu_fresh = False
+        self.t_period_wait = 0.0
         self.acks: dict[int, int] = {}
         self.texts: list[str] = []
         self.autopilot_hb: Any = None
@@ -288,6 +289,8 @@ class ControllerNode:
         take the last command's speeds as its measured speeds."""
         tel = self.tel
         self.imu_arrival = time.perf_counter()
+        if not self.imu_fresh:  # the first sample of this period: its wait starts now
+            self.t_period_wait = self.imu_arrival
         self.imu_fresh = True
         if self.t_first_imu < 0:
             self.t_first_imu = self.imu_arrival
@@ -374,7 +377,9 @@ class ControllerNode:
             return False
         if tel.odom_usec < 0 or tel.omega_rad_s is None:
             return False
-        late = time.perf_counter() - self.imu_arrival > 2.0 * self.dt
+        # bounded from the period's first IMU sample: a stream whose stamps are not the IMU's
+        # (a real-time autopilot's) never matches, and newer IMU samples must not extend the wait
+        late = time.perf_counter() - self.t_period_wait > 2.0 * self.dt
         # Wait for this sample's odometry (and truth) only while that stream is in step: one
         # that stopped would otherwise hold every period back by 2 dt, and with a new IMU sample
         # each dt restarting the clock the loop would stall until the stream came back. A

@@ -66,7 +66,7 @@ def test_hil_check_fails_the_missing_ft_stream_only(procs: Procs,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     # FT published on Zenoh only: the autopilot ACKs the FT_SAMPLE rate but never sends it
     monkeypatch.setenv("THEX_ZENOH_PORT", str(free_port(1)))
-    rc, out = _hil(procs, ["--ft", "zenoh"], [])
+    rc, out = _hil(procs, ["--ft", "zenoh"], ["--esc"])
     rows = _rows(out)
     assert rc == 1, out
     failed = {n for n, r in rows.items() if r[0] == "FAIL"}

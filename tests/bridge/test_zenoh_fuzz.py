@@ -433,8 +433,12 @@ def test_fuzz_px4_telemetry_source_burst() -> None:
                 p.put(_px4_genuine(t, 1_000_000 + 1000 * n0, n0))
             n0 += 1
             time.sleep(0.02)
-        assert _wait(lambda: all(g.received == n0 for g in gates.values()), 5.0)
-        n_ok0 = {t: g.accepted for t, g in gates.items()}  # the first few may precede a route
+        # the first few may precede a route (one wildcard subscriber now: it appears at once for
+        # all topics, so the count lost before it differs per run): settle, then count from here
+        assert _wait(lambda: all(g.received >= 1 for g in gates.values()), 5.0)
+        time.sleep(0.5)
+        n_rx0 = {t: g.received for t, g in gates.items()}
+        n_ok0 = {t: g.accepted for t, g in gates.items()}
         while not src.queue.empty():
             src.queue.get_nowait()
         figures = {}
@@ -444,7 +448,7 @@ def test_fuzz_px4_telemetry_source_burst() -> None:
                 p, p, fz, lambda k, t=t: (_px4_genuine(t, 1_000_000 + 1000 * k, k), 1_000_000 + 1000 * k),
                 n0, N_FUZZ, src.gates)
             g = gates[t]
-            assert _wait(lambda g=g, n=n0 + n_g + n_f: g.received == n, 60.0), g.counters()
+            assert _wait(lambda g=g, n=n_rx0[t] + n_g + n_f: g.received == n, 60.0), g.counters()
             _check_counts(g, n_ok0[t] + n_g, n_f, details + len(g.take_rejects()))
             figures[t] = (n_f, round((n_f + n_g) / dt), dict(sorted(g.counters()["rejected"].items())))
         # the genuine samples, decoded as the controller sees them, in order per topic
