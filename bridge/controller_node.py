@@ -28,7 +28,6 @@ as ``simulate`` builds it.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import signal
 import time
@@ -40,7 +39,9 @@ from typing import Any
 import numpy as np
 
 from bridge import codec as C
+from bridge import controller_arming as arming
 from bridge import zenoh_rx
+from bridge.controller_arming import ControllerError
 from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
 from bridge.px4.zenoh_px4 import ATTITUDE_WAIT_S, ODOM_MAX_AGE_US
@@ -58,10 +59,6 @@ ARMED_BIT = 128  # HEARTBEAT base_mode
 PX4_OFFBOARD_MODE = 6 << 16  # HEARTBEAT custom_mode of PX4's OFFBOARD main mode
 MSG_IDS = {"HIGHRES_IMU": 105, "ODOMETRY": 331, "ESC_STATUS": 291, "FT_SAMPLE": 54001,
            "SIM_GROUND_TRUTH": 54003}
-
-
-class ControllerError(RuntimeError):
-    pass
 
 
 @dataclass
@@ -442,7 +439,7 @@ class ControllerNode:
             need = "ODOMETRY + HIGHRES_IMU" + (" + ESC_STATUS (omega2_source = measured)"
                                                if self.needs_esc else "")
             raise ControllerError(f"no complete telemetry sample ({need}) within 10 s")
-        self.follow_autopilot_rate()
+        arming.follow_autopilot_rate(self)
         side = self.side
         meas = self.tel.measurement()
         side.reset(meas)
@@ -469,9 +466,9 @@ class ControllerNode:
             if ran_s >= HOLD_STREAM_S or (walled_s >= HOLD_STREAM_S and ran_s < 0.1) or walled_s > 10:
                 break
         if self.px4 is not None and self.px4.sink is not None:
-            meas = self.arm_in_step(hold)
+            meas = arming.arm_in_step(self, hold)
         else:
-            meas = self.arm_over_mavlink(stream_hold, meas)
+            meas = arming.arm_over_mavlink(self, stream_hold, meas)
         self.log("armed in offboard, flying")
         try:
             self.fly(meas)
@@ -479,114 +476,10 @@ class ControllerNode:
             self.safe_stop()
         return side.result()
 
-    def arm_over_mavlink(self, stream_hold: Any, meas: Any) -> Any:
-        r = self.command(176, 1, 6, 0, keep_streaming=stream_hold)
-        if r != 0:
-            raise ControllerError(f"offboard mode refused (MAV_RESULT {r})")
-        r = self.command(400, 1, keep_streaming=stream_hold)
-        if r != 0:
-            raise ControllerError(f"arming refused (MAV_RESULT {r}): {self.texts[-1:]}")
-        self.armed = True
-        # A real-time autopilot's clock ran while it was disarmed: start the flight (and the
-        # controller's timestamp checks) from a sample taken after arming. A lockstep simulator
-        # sends none (its clock waits for our first setpoint), so the wait is short.
-        t_wait = time.monotonic() + 0.3
-        while time.monotonic() < t_wait and not self.stop_requested:
-            stream_hold()
-            if self.ready(C.usec(meas.t_s)):
-                self.imu_fresh = False
-                meas = self.tel.measurement()
-                self.side.reset(meas)
-                break
-            self.pump(0.002)
-        return meas
-
-    def arm_in_step(self, hold: Any) -> Any:
-        """Offboard and arming as vehicle_command over PX4's Zenoh bridge, each sent with the
-        setpoint of a fixed sample, and the flight from a fixed sample: in a lockstep chain the
-        commander then acts at the same simulated times in every run (a MAVLink command lands at
-        whatever time it happens to arrive). With ``arm_at_s`` the schedule is absolute on the
-        autopilot's clock: offboard at arm_at_s, arming 0.1 s later, the flight 0.2 s later."""
-        assert self.px4 is not None and self.px4.sink is not None
-        t_mode = self.tel.imu_usec
-        if self.opts.arm_at_s is not None:
-            if t_mode > round(self.opts.arm_at_s * 1e6):
-                self.log(f"warning: the autopilot's clock is at {t_mode * 1e-6:.3f} s, past "
-                         f"--arm-at {self.opts.arm_at_s:g} s: this run's start is not reproducible")
-            t_mode = max(t_mode, round(self.opts.arm_at_s * 1e6))
-        self.log(f"offboard at t = {t_mode * 1e-6:.3f} s of the autopilot's clock, arming 0.1 s "
-                 "and the flight 0.2 s later (over Zenoh, in step with the samples)")
-        sched = [(t_mode, 176, (1.0, 6.0, 0.0)), (t_mode + 100_000, 400, (1.0,))]
-        t_fly = t_mode + 200_000
-        answered = -1
-        sent: dict[int, tuple[float, tuple[float, ...]]] = {}  # command → (wall time, params)
-        wall_limit = time.monotonic() + 30.0
-        while not self.stop_requested:
-            t = self.tel.imu_usec
-            if t != answered:  # a new sample: answer it (hold), with a command when one is due
-                if not sched and t >= t_fly:
-                    if self.acks.get(176) == 0 and self.acks.get(400) == 0:
-                        break  # this sample is the flight's first: its command is the flight's
-                    for cmd, what in ((176, "offboard mode"), (400, "arming")):
-                        if cmd in self.acks and self.acks[cmd] != 0:
-                            raise ControllerError(f"{what} refused (MAV_RESULT {self.acks[cmd]}): "
-                                                  f"{self.texts[-1:]}")
-                    self.log_once("acks late", "the autopilot's COMMAND_ACK came after the "
-                                  "flight's start sample: this run's start is not reproducible")
-                if sched and t >= sched[0][0]:
-                    _, cmd, params = sched.pop(0)
-                    self.acks.pop(cmd, None)
-                    self.px4.sink.send_command(t, cmd, params, (245, 190), self.target)
-                    sent[cmd] = (time.monotonic(), tuple(float(x) for x in params))
-                self.send_setpoint(None, hold, 0, t)  # after the command: PX4 has it first
-                answered = t
-            now = time.monotonic()
-            for cmd, (t_sent, params) in sent.items():
-                if cmd not in self.acks and now - t_sent > 2.0:  # unanswered over Zenoh
-                    self.log_once(f"fallback {cmd}", f"no COMMAND_ACK for vehicle_command {cmd} "
-                                  "over Zenoh: sending it over MAVLink (this run's start is not "
-                                  "reproducible)")
-                    p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
-                    self.ep.send(self.d.MAVLink_command_long_message(*self.target, cmd, 0, *p))
-                    sent[cmd] = (now, params)
-            if time.monotonic() > wall_limit:
-                raise ControllerError("no COMMAND_ACK for offboard and arming within 30 s "
-                                      f"(acks {self.acks}, last messages {self.texts[-2:]})")
-            self.pump(0.001)
-        self.armed = True
-        self.imu_fresh = False
-        meas = self.tel.measurement()
-        self.side.reset(meas)
-        return meas
-
     def log_once(self, key: str, text: str) -> None:
         if key not in self.logged:
             self.logged.add(key)
             self.log(text)
-
-    def follow_autopilot_rate(self) -> None:
-        """No ``--rate``: an IMU stream at another rate than the task's (a PX4 gives 250 Hz)
-        rebuilds the controller at the measured rate, before anything has been flown."""
-        if self.spec.control_rate_hz is not None:
-            return
-        stamps = self.imu_stamps if self.px4 is None or self.px4.source is None else self.px4.imu_stamps
-        deadline = time.monotonic() + 1.0
-        while len(stamps) < 9 and time.monotonic() < deadline and not self.stop_requested:
-            self.pump(0.002)
-        steps = np.diff(stamps)
-        if len(steps) < 4:
-            return
-        hz = round(1e6 / float(np.median(steps)))
-        task_hz = self.side.task.control_rate_hz
-        if abs(hz - task_hz) <= 0.05 * task_hz:
-            return
-        self.log(f"telemetry at {hz} Hz (task: {task_hz:g} Hz): the control rate follows the "
-                 "autopilot")
-        if self.events is not None:
-            self.events.write("rate", task_hz=task_hz, telemetry_hz=hz)
-        self.spec = dataclasses.replace(self.spec, control_rate_hz=float(hz))
-        self.side = ControllerSide(self.spec)
-        self.dt = self.side.dt_s
 
     def fly(self, meas: Any) -> None:
         side, st = self.side, self.stats
