@@ -56,6 +56,13 @@ def chain(task: str, level: str, duration: float, arm_at: float, real_time: bool
                                    "--arm-at", str(arm_at), "--no-plots", *common),
                                cwd=ROOT, text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         procs.append(ctl)
+        assert ctl.stdout is not None
+        head = ""
+        while not head.endswith("\n") or "[controller] link" not in head:  # its Zenoh peer is
+            line = ctl.stdout.readline()  # up before PX4, whose zenoh-pico does not reconnect
+            if not line:
+                break
+            head += line
         sim_args = ["px4-sim", "--keep-listening", "--quiet", "--sync-controller", *common]
         procs.append(subprocess.Popen(cli(*sim_args + (["--real-time"] if real_time else [])),
                                       cwd=ROOT, text=True, stdout=subprocess.DEVNULL))
@@ -68,7 +75,7 @@ def chain(task: str, level: str, duration: float, arm_at: float, real_time: bool
             procs.append(subprocess.Popen([sys.executable, str(ROOT / "tests" / "bridge" / "px4_standin.py"),
                                            "--zenoh", LOCATOR], cwd=ROOT, stdout=subprocess.DEVNULL))
         out, _ = ctl.communicate(timeout=900)
-        return out
+        return head + out
     finally:
         for p in procs:
             if p.poll() is None:
