@@ -65,10 +65,15 @@ def arm_in_step(node: ControllerNode, hold: Any) -> Any:
     t_fly = t_mode + 200_000
     answered = -1
     sent: dict[int, tuple[float, tuple[float, ...]]] = {}  # command → (wall time, params)
-    wall_limit = time.monotonic() + 30.0
+    # Time-outs on the wall clock count from progress, not from the start: reaching --arm-at can
+    # take long (a chain paced to real time, a loaded machine); a stalled clock or commands left
+    # unanswered for long end the wait.
+    t_progress = time.monotonic()
+    t_first_cmd: float | None = None
     while not node.stop_requested:
         t = node.tel.imu_usec
         if t != answered:  # a new sample: answer it (hold), with a command when one is due
+            t_progress = time.monotonic()
             if not sched and t >= t_fly:
                 if node.acks.get(176) == 0 and node.acks.get(400) == 0:
                     break  # this sample is the flight's first: its command is the flight's
@@ -83,6 +88,7 @@ def arm_in_step(node: ControllerNode, hold: Any) -> Any:
                 node.acks.pop(cmd, None)
                 node.px4.sink.send_command(t, cmd, params, (245, 190), node.target)
                 sent[cmd] = (time.monotonic(), tuple(float(x) for x in params))
+                t_first_cmd = t_first_cmd or sent[cmd][0]
             node.send_setpoint(None, hold, 0, t)  # after the command: PX4 has it first
             answered = t
         now = time.monotonic()
@@ -94,7 +100,12 @@ def arm_in_step(node: ControllerNode, hold: Any) -> Any:
                 p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
                 node.ep.send(node.d.MAVLink_command_long_message(*node.target, cmd, 0, *p))
                 sent[cmd] = (now, params)
-        if time.monotonic() > wall_limit:
+        now = time.monotonic()
+        if now - t_progress > 10.0:
+            raise ControllerError("the autopilot's telemetry stopped for 10 s before arming "
+                                  f"(acks {node.acks}, last messages {node.texts[-2:]})")
+        if t_first_cmd is not None and now - t_first_cmd > 30.0 and not (
+                node.acks.get(176) == 0 and node.acks.get(400) == 0):
             raise ControllerError("no COMMAND_ACK for offboard and arming within 30 s "
                                   f"(acks {node.acks}, last messages {node.texts[-2:]})")
         node.pump(0.001)
