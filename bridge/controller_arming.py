@@ -93,7 +93,7 @@ def arm_in_step(node: ControllerNode, hold: Any) -> Any:
             answered = t
         now = time.monotonic()
         for cmd, (t_sent, params) in sent.items():
-            if cmd not in node.acks and now - t_sent > 2.0:  # unanswered over Zenoh
+            if cmd not in node.acks and now - t_sent > 5.0:  # unanswered over Zenoh
                 node.log_once(f"fallback {cmd}", f"no COMMAND_ACK for vehicle_command {cmd} "
                               "over Zenoh: sending it over MAVLink (this run's start is not "
                               "reproducible)")

@@ -267,7 +267,8 @@ class ControllerNode:
                         if self.events is not None:
                             self.events.write("peer", peer=list(self.target))
             elif t == "COMMAND_ACK":
-                self.acks[msg.command] = msg.result
+                if self.acks.get(msg.command) != 0:  # an ACCEPTED stays until the next request:
+                    self.acks[msg.command] = msg.result  # a resent duplicate's refusal is not news
             elif t == "STATUSTEXT":
                 txt = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
                 self.texts.append(txt.rstrip("\x00"))
