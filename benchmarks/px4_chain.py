@@ -15,7 +15,6 @@ import argparse
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,17 +30,6 @@ LOCATOR = "udp/127.0.0.1:7447"
 
 def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "thex_sitl.cli", *args]
-
-
-def wait_port(port: int, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-            return
-        except OSError:
-            time.sleep(0.1)
-    raise RuntimeError(f"nothing listens on {port}")
 
 
 def chain(task: str, level: str, duration: float, arm_at: float, real_time: bool,
@@ -66,7 +54,9 @@ def chain(task: str, level: str, duration: float, arm_at: float, real_time: bool
         sim_args = ["px4-sim", "--keep-listening", "--quiet", "--sync-controller", *common]
         procs.append(subprocess.Popen(cli(*sim_args + (["--real-time"] if real_time else [])),
                                       cwd=ROOT, text=True, stdout=subprocess.DEVNULL))
-        wait_port(4560)
+        from bridge_helpers import wait_listening
+
+        wait_listening(4560, procs[-1])
         if os.environ.get("THEX_PX4_BIN"):
             from real_px4 import Px4Instance
 

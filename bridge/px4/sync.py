@@ -22,7 +22,6 @@ engages it again.
 from __future__ import annotations
 
 import math
-import os
 import threading
 import time
 from collections import deque
@@ -59,7 +58,7 @@ class ControllerSync:
 
     def __init__(self, locator: str, key: str = "rt/fmu/in/actuator_motors", xcdr1: bool = False,
                  timeout_s: float = 1.0) -> None:
-        from bridge.px4.zenoh_px4 import open_session
+        from bridge.px4.zenoh_px4 import WakePipe, open_session
 
         self.layout = cdr.ACTUATOR_MOTORS.with_rule(xcdr1)
         self.timeout_s = timeout_s
@@ -69,9 +68,8 @@ class ControllerSync:
         self.received = 0
         self.engaged = False
         self.disengagements = 0
-        self.rfd, self._wfd = os.pipe()
-        os.set_blocking(self.rfd, False)
-        os.set_blocking(self._wfd, False)
+        self.wake = WakePipe()
+        self.rfd = self.wake.rfd
         self.session = open_session(locator, "connect")
         self.sub = self.session.declare_subscriber(key, self._on_sample)
 
@@ -88,17 +86,10 @@ class ControllerSync:
         with self._lock:
             self._cmds.append((t, u, time.monotonic()))
             self.received += 1
-        try:
-            os.write(self._wfd, b"\x01")
-        except BlockingIOError:
-            pass  # the pipe is full of wake-ups already
+        self.wake.notify()
 
     def drain_wakeups(self) -> None:
-        try:
-            while os.read(self.rfd, 4096):
-                pass
-        except BlockingIOError:
-            pass
+        self.wake.drain()
 
     def command_for(self, t_usec: int, half_dt_usec: int) -> tuple[tuple[float, ...], float] | None:
         """(u, arrival time) of the newest command for the sample at ``t_usec``, else None."""
@@ -117,5 +108,4 @@ class ControllerSync:
             self.sub.undeclare()
             self.session.close()
         finally:
-            os.close(self.rfd)
-            os.close(self._wfd)
+            self.wake.close()

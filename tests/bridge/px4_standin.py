@@ -47,6 +47,7 @@ from bridge import codec as C
 from bridge.link import Endpoint
 from bridge.px4 import cdr
 from bridge.px4 import zenoh_px4 as Z
+from bridge.px4.sensor_models import EARTH_RADIUS_M
 
 STALE_COUNT = 100
 RATE_LOOP_MAX_HZ = 400.0
@@ -57,7 +58,6 @@ COM_DISARM_LAND_US = 2_000_000
 MPC_THR_HOVER = 0.54
 LOW_THROTTLE = 0.12 + (MPC_THR_HOVER - 0.12) * 0.3  # MPC_THR_MIN + 0.3 of the hover range
 MODE_HOLD, MODE_POSITION, MODE_OFFBOARD = 50593792, 196608, 393216
-EARTH_RADIUS_M = 6378137.0
 
 
 class StandInPx4:
