@@ -37,6 +37,7 @@ pytestmark = [
 LOCATOR = "udp/127.0.0.1:7447"
 ARM_AT_S = 40.0  # after PX4 has booted, aligned and passed preflight in PX4-only lockstep
 MODE_POSITION = 3 << 16
+NAV_STATE_POSCTL, NAV_STATE_OFFBOARD = 2, 14  # vehicle_status.nav_state
 
 
 @pytest.fixture
@@ -141,63 +142,58 @@ def test_chain_flies_every_task(px4_run: Any, procs: Procs, tmp_path: Path, task
     assert m["rms_y"] < 3e-3 and m["rms_z"] < 3e-3
 
 
+def _vehicle_status(px4: Px4Instance) -> dict[str, int]:
+    """PX4's vehicle_status through its shell's ``listener``: the integer fields by name."""
+    text = px4.client("listener", "vehicle_status")
+    return {k: int(v) for k, v in re.findall(r"^\s*(\w+): (-?\d+)\b", text, re.M)}
+
+
 def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
                                                      tmp_path: Path) -> None:
-    gcs = Endpoint("udp:127.0.0.1:14550", 255, 190)  # PX4's GCS link: its clock and modes
+    gcs = Endpoint("udp:127.0.0.1:14550", 255, 190)  # PX4's GCS link: its modes and messages
     try:
         ctl = procs.start(cli("controller", "--connect", "udp:127.0.0.1:14540", "--commands",
                               "px4-zenoh", "--telemetry", "px4-zenoh", "--ft", "zenoh",
                               "--arm-at", str(ARM_AT_S), "--task", "unconstrained", "--no-plots",
                               "--out", str(tmp_path)))
         _await_line(ctl, "[controller] link")
-        _, sim = px4_run(["--sync-controller", "--task", "unconstrained"], zenoh=True, quiet=False)
-        t_boot_ms = 0
+        px4, sim = px4_run(["--sync-controller", "--task", "unconstrained"], zenoh=True,
+                           quiet=False)
         offboard_seen = False
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not offboard_seen:
             for m in gcs.poll(0.05):
-                if m.get_type() == "ATTITUDE":
-                    t_boot_ms = m.time_boot_ms
-                elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
                     offboard_seen = m.custom_mode == 6 << 16 and bool(m.base_mode & 128)
         if not offboard_seen:
             ctl.kill()
             pytest.fail("never armed in offboard: " + ctl.communicate()[0][-3000:])
-        t_stop = time.monotonic() + 2.0
-        while time.monotonic() < t_stop:
-            for m in gcs.poll(0.05):
-                if m.get_type() == "ATTITUDE":
-                    t_boot_ms = m.time_boot_ms
+        t_fly = time.monotonic() + 2.0  # fly for a while
+        while time.monotonic() < t_fly:
+            gcs.poll(0.05)
         ctl.send_signal(signal.SIGKILL)
-        mode_ms: int | None = None
-        text_ms: int | None = None
+        failsafe_seen = False
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not failsafe_seen:
             for m in gcs.poll(0.05):
-                if m.get_type() == "ATTITUDE":
-                    t_boot_ms = m.time_boot_ms
-                elif (m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1
-                      and m.custom_mode == MODE_POSITION):
-                    mode_ms = t_boot_ms if mode_ms is None else mode_ms
-                elif m.get_type() == "STATUSTEXT" and "ailsafe" in str(m.text) and mode_ms is None:
-                    text_ms = t_boot_ms  # "Failsafe activated" comes at once; HEARTBEAT at 1 Hz
-            if text_ms is not None and mode_ms is not None:
-                break
-        if text_ms is not None:
-            mode_ms = text_ms
-        assert mode_ms is not None, "PX4 did not take its failsafe"
-        # COM_OF_LOSS_T = 1 s (airframe) + 0.5 s, on PX4's clock
+                failsafe_seen |= ((m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1
+                                   and m.custom_mode == MODE_POSITION)
+                                  or (m.get_type() == "STATUSTEXT" and "ailsafe" in str(m.text)))
+        assert failsafe_seen, "PX4 did not take its failsafe"
+        # The time of the mode change on PX4's own clock (commander's nav_state_timestamp), read
+        # at once: the GCS stream's clock lags while PX4 runs alone faster than real time
+        status = _vehicle_status(px4)
+        assert status.get("nav_state") == NAV_STATE_POSCTL, status
+        assert status.get("nav_state_user_intention") == NAV_STATE_OFFBOARD, status
         sim.terminate()
         sim_out, _ = sim.communicate(timeout=20)
         # the sample px4-sim held for the dead controller: its last command, on PX4's clock
         held = re.search(r"sample t = ([\d.]+) s held [\d.]+ s: no controller command", sim_out)
         assert held is not None, sim_out[-2000:]
-        dt_s = mode_ms * 1e-3 - float(held.group(1))
+        dt_s = status["nav_state_timestamp"] * 1e-6 - float(held.group(1))
         print(f"failsafe {dt_s:.3f} s after the controller's last command, on PX4's clock")
-        # COM_OF_LOSS_T = 1 s. Measured 1.4-1.9 s: the failsafe's time is read from PX4's GCS
-        # ATTITUDE stream around its STATUSTEXT, which lags while PX4 runs alone faster than
-        # real time (docs/px4.md); the issue's COM_OF_LOSS_T + 0.5 s is not shown by this probe
-        assert 0.9 <= dt_s <= 2.5, sim_out[-2000:]
+        # COM_OF_LOSS_T = 1 s (airframe); commander runs its checks at 10 Hz
+        assert 1.0 <= dt_s <= 1.0 + 0.5, sim_out[-2000:]
     finally:
         gcs.close()
 
