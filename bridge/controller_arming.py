@@ -46,12 +46,23 @@ def arm_over_mavlink(node: ControllerNode, stream_hold: Any, meas: Any) -> Any:
         node.pump(0.002)
     return meas
 
+_ARMING_COMMANDS = ((176, "offboard mode"), (400, "arming"))  # MAV_CMD_DO_SET_MODE, ..._ARM_DISARM
+ARM_ATTEMPTS = 5  # in-step sequences tried before a refusal ends the flight
+ARM_RETRY_US = 2_000_000  # autopilot time between their starts
+
+
+def _arming_schedule(t_mode_us: int) -> tuple[list[tuple[int, int, tuple[float, ...]]], int]:
+    """Offboard at t_mode, arming 0.1 s later, the flight's first sample 0.2 s later."""
+    return [(t_mode_us, 176, (1.0, 6.0, 0.0)), (t_mode_us + 100_000, 400, (1.0,))], t_mode_us + 200_000
+
+
 def arm_in_step(node: ControllerNode, hold: Any) -> Any:
     """Offboard and arming as vehicle_command over PX4's Zenoh bridge, each sent with the
     setpoint of a fixed sample, and the flight from a fixed sample: in a lockstep chain the
     commander then acts at the same simulated times in every run (a MAVLink command lands at
     whatever time it happens to arrive). With ``arm_at_s`` the schedule is absolute on the
-    autopilot's clock: offboard at arm_at_s, arming 0.1 s later, the flight 0.2 s later."""
+    autopilot's clock: offboard at arm_at_s, arming 0.1 s later, the flight 0.2 s later. A refusal
+    starts the sequence again ``ARM_RETRY_US`` later, ``ARM_ATTEMPTS`` times at most."""
     assert node.px4 is not None and node.px4.sink is not None
     t_mode = node.tel.imu_usec
     if node.opts.arm_at_s is not None:
@@ -61,8 +72,8 @@ def arm_in_step(node: ControllerNode, hold: Any) -> Any:
         t_mode = max(t_mode, round(node.opts.arm_at_s * 1e6))
     node.log(f"offboard at t = {t_mode * 1e-6:.3f} s of the autopilot's clock, arming 0.1 s "
              "and the flight 0.2 s later (over Zenoh, in step with the samples)")
-    sched = [(t_mode, 176, (1.0, 6.0, 0.0)), (t_mode + 100_000, 400, (1.0,))]
-    t_fly = t_mode + 200_000
+    sched, t_fly = _arming_schedule(t_mode)
+    attempts = 1
     answered = -1
     sent: dict[int, tuple[float, tuple[float, ...]]] = {}  # command → (wall time, params)
     # Time-outs on the wall clock count from progress, not from the start: reaching --arm-at can
@@ -74,13 +85,26 @@ def arm_in_step(node: ControllerNode, hold: Any) -> Any:
         t = node.tel.imu_usec
         if t != answered:  # a new sample: answer it (hold), with a command when one is due
             t_progress = time.monotonic()
+            refused = [(what, node.acks[cmd]) for cmd, what in _ARMING_COMMANDS
+                       if cmd in sent and node.acks.get(cmd, 0) != 0]
+            if refused:
+                what, result = refused[0]
+                if attempts >= ARM_ATTEMPTS:
+                    raise ControllerError(f"{what} refused (MAV_RESULT {result}) {attempts} "
+                                          f"times: {node.texts[-1:]}")
+                # PX4 refuses while a health check fails (an estimator not yet settled): the
+                # whole sequence again, at a fixed later sample so a lockstep run stays in step
+                sched, t_fly = _arming_schedule(t_mode + attempts * ARM_RETRY_US)
+                attempts += 1
+                node.log(f"{what} refused (MAV_RESULT {result}): {node.texts[-1:]}; again at "
+                         f"t = {sched[0][0] * 1e-6:.3f} s (attempt {attempts} of {ARM_ATTEMPTS})")
+                for cmd, _ in _ARMING_COMMANDS:
+                    node.acks.pop(cmd, None)
+                sent.clear()
+                t_first_cmd = None
             if not sched and t >= t_fly:
                 if node.acks.get(176) == 0 and node.acks.get(400) == 0:
                     break  # this sample is the flight's first: its command is the flight's
-                for cmd, what in ((176, "offboard mode"), (400, "arming")):
-                    if cmd in node.acks and node.acks[cmd] != 0:
-                        raise ControllerError(f"{what} refused (MAV_RESULT {node.acks[cmd]}): "
-                                              f"{node.texts[-1:]}")
                 node.log_once("acks late", "the autopilot's COMMAND_ACK came after the "
                               "flight's start sample: this run's start is not reproducible")
             if sched and t >= sched[0][0]:

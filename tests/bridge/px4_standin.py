@@ -62,7 +62,8 @@ MODE_HOLD, MODE_POSITION, MODE_OFFBOARD = 50593792, 196608, 393216
 
 class StandInPx4:
     def __init__(self, sim_port: int, api_bind: int, api_port: int, locator: str,
-                 xcdr1: bool = False) -> None:
+                 xcdr1: bool = False, deny_arming: int = 0) -> None:
+        self.deny_arming = deny_arming  # refuse this many arming requests (a health check failing)
         self.sim = Endpoint(f"tcp:127.0.0.1:{sim_port}", 1, 1)
         self.api = Endpoint(f"udp:127.0.0.1:{api_bind}:{api_port}", 1, 1)
         self.d = self.sim.d
@@ -231,7 +232,8 @@ class StandInPx4:
         result = 0
         if cmd == 400:
             if param1 == 1.0:
-                if self.stale:
+                if self.stale or self.deny_arming > 0:
+                    self.deny_arming -= 1
                     result = 1
                     self.text(3, "Arming denied: Resolve system health failures first")
                 elif self.mode == MODE_OFFBOARD and not self.offboard_signal():
@@ -298,8 +300,11 @@ def main() -> int:
     ap.add_argument("--api-port", type=int, default=14540)
     ap.add_argument("--zenoh", default=Z.DEFAULT_LOCATOR)
     ap.add_argument("--seconds", type=float, default=120.0)
+    ap.add_argument("--deny-arming", type=int, default=0, metavar="N",
+                    help="refuse the first N arming requests, as a real PX4 did once on a loaded "
+                         "machine: 'Arming denied: Resolve system health failures first'")
     a = ap.parse_args()
-    px4 = StandInPx4(a.sim_port, a.api_bind, a.api_port, a.zenoh)
+    px4 = StandInPx4(a.sim_port, a.api_bind, a.api_port, a.zenoh, deny_arming=a.deny_arming)
     try:
         px4.run(a.seconds)
     finally:

@@ -20,7 +20,7 @@ STANDIN = Path(__file__).with_name("px4_standin.py")
 
 def start_chain(procs: Procs, out: Path, *, task: str = "constrained", duration: float = 5.0,
                 level: str = "jerk", seed: int = 0, sync: bool = True,
-                extra: tuple[str, ...] = ()) -> dict[str, Any]:
+                extra: tuple[str, ...] = (), standin: tuple[str, ...] = ()) -> dict[str, Any]:
     sim_port = free_port(socket.SOCK_STREAM)
     api_port, api_bind = free_port(), free_port()
     zport = free_port()
@@ -40,7 +40,7 @@ def start_chain(procs: Procs, out: Path, *, task: str = "constrained", duration:
     wait_listening(sim_port, sim)
     px4 = procs.start([sys.executable, str(STANDIN), "--sim-port", str(sim_port), "--api-bind",
                        str(api_bind), "--api-port", str(api_port), "--zenoh", loc,
-                       "--seconds", "120"])
+                       "--seconds", "120", *standin])
     return {"controller": ctl, "sim": sim, "px4": px4, "locator": loc, "api_port": api_port}
 
 
@@ -91,3 +91,22 @@ def _log_without_timing(path: Path) -> list[list[str]]:
     rows = [line.split(",") for line in path.read_text().splitlines()]
     keep = [i for i, name in enumerate(rows[0]) if not name.startswith("qp_")]
     return [[r[i] for i in keep] for r in rows]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("denials", [1, 5])
+def test_arming_refused_is_tried_again_in_step(procs: Procs, tmp_path: Path, denials: int,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """PX4 refused arming once in a real run ("Resolve system health failures first"): the
+    controller starts the in-step sequence again 2 s later, 5 times at most, then says why."""
+    monkeypatch.setenv("THEX_ZENOH_PORT", "0")
+    code, text, m = fly(procs, tmp_path, duration=1.0, extra=("--arm-at", "30"),
+                        standin=("--deny-arming", str(denials)))
+    if denials < 5:
+        assert code == 0, text
+        assert "arming refused (MAV_RESULT 1)" in text and "again at t = 32.000 s" in text, text
+        assert m["steps"] == 250  # the whole flight, from the later start
+    else:
+        assert code != 0 and not m, text
+        assert "arming refused (MAV_RESULT 1) 5 times" in text, text
+        assert "Resolve system health failures" in text, text  # PX4's STATUSTEXT, quoted
