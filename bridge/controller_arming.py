@@ -108,6 +108,13 @@ def arm_in_step(node: ControllerNode, hold: Any) -> Any:
                 node.log_once("acks late", "the autopilot's COMMAND_ACK came after the "
                               "flight's start sample: this run's start is not reproducible")
             if sched and t >= sched[0][0]:
+                missing = node.px4.sink.unsubscribed()
+                if missing:
+                    raise ControllerError(
+                        f"PX4 has not subscribed to {', '.join(missing)} over Zenoh: its "
+                        "commands and offboard signal would go nowhere (PX4's zenoh-pico declares "
+                        "its subscriptions once, when it connects; lost, e.g. over UDP on a loaded "
+                        "machine, they never come back): restart PX4 with this side listening")
                 _, cmd, params = sched.pop(0)
                 node.acks.pop(cmd, None)
                 node.px4.sink.send_command(t, cmd, params, (245, 190), node.target)

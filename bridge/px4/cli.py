@@ -29,6 +29,15 @@ def _hil_noise(text: str) -> Any:
         raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
+def _mocap(text: str) -> Any:
+    from bridge.px4.sensor_models import MocapModel
+
+    try:
+        return MocapModel.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def _origin(text: str) -> Any:
     if text in ("task", "none"):
         return text
@@ -52,6 +61,7 @@ def cmd_px4_sim(args: argparse.Namespace) -> int:
         ft_link=args.ft_link,
         max_steps=args.max_steps,
         hil_noise=args.hil_noise,
+        mocap=args.mocap,
         answer_timeout_s=args.answer_timeout,
         sync_locator=args.sync_controller,
         sync_timeout_s=args.sync_timeout,
@@ -121,6 +131,15 @@ def add_px4_commands(sub: Any) -> None:
         metavar="px4|off|A,G,M,B",
         help="white noise on what PX4 reads, σ accel m/s², gyro rad/s, mag gauss, baro m "
         "(default px4 = 0.02,0.002,0.002,0.1; PX4 flags repeated values STALE and will not arm)",
+    )
+    p.add_argument(
+        "--mocap",
+        type=_mocap,
+        default=_mocap(_env("mocap", "off")),
+        metavar="off|vicon|HZ,POS,ATT[,DELAY]",
+        help="motion capture to PX4 as ODOMETRY (EKF2 external vision): rate Hz, σ position m, "
+        "σ attitude rad, delay s (vicon = 100,0.0005,0.002,0); PX4 needs the EKF2 parameters "
+        "px4-sim prints (docs/px4.md)",
     )
     p.add_argument(
         "--sync-controller",

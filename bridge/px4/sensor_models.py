@@ -85,3 +85,85 @@ def hil_noise_rng(seed: int) -> np.random.Generator:
     """The flight-stack noise stream: child 2 of the run's SeedSequence (children 0 and 1 are
     the model-error and sensor streams of :func:`thex_sitl.sim.runner.spawn_rngs`)."""
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2,)))
+
+
+@dataclass(frozen=True)
+class MocapModel:
+    """A motion-capture system (Vicon/OptiTrack class) streaming the body's pose to PX4.
+
+    Labs that fly aerial manipulators at a wall fly indoors on motion capture, fused by EKF2 as
+    external vision; GPS and a barometer set a centimetre floor under PX4's estimate that the
+    thesis' controllers (which see the exact state) never meet. ``px4-sim --mocap`` sends the
+    true pose of ``delay_s`` ago, with white noise (position σ ``pos_m`` per axis, attitude a
+    body-frame rotation of σ ``att_rad`` per axis), as ODOMETRY (331, estimator VISION, local
+    NED / body FRD, pose covariance σ²) every ``1/rate_hz`` s; simulator_mavlink publishes it as
+    ``vehicle_visual_odometry``. PX4 must be told to fuse it: :data:`MOCAP_EKF2_PARAMS`."""
+
+    rate_hz: float = 100.0
+    pos_m: float = 0.0005
+    att_rad: float = 0.002
+    delay_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.rate_hz > 0.0 and math.isfinite(self.rate_hz)):
+            raise ValueError(f"MocapModel.rate_hz must be > 0; got {self.rate_hz!r}")
+        for name in ("pos_m", "att_rad", "delay_s"):
+            v = getattr(self, name)
+            if not (v >= 0.0 and math.isfinite(v)):
+                raise ValueError(f"MocapModel.{name} must be finite and >= 0; got {v!r}")
+
+    @classmethod
+    def parse(cls, text: str) -> MocapModel | None:
+        """``off``, ``vicon`` (the defaults) or ``RATE,POS,ATT[,DELAY]`` (Hz, m, rad, s)."""
+        if text == "off":
+            return None
+        if text == "vicon":
+            return cls()
+        try:
+            vals = [float(x) for x in text.split(",")]
+        except ValueError:
+            vals = []
+        if len(vals) not in (3, 4):
+            raise ValueError(f"mocap: 'off', 'vicon' or 'RATE,POS,ATT[,DELAY]' (Hz, m, rad, s); "
+                             f"got {text!r}")
+        return cls(*vals)
+
+    def ekf2_params(self) -> dict[str, str]:
+        """PX4 parameters that make EKF2 fly on this motion capture (set them at boot, e.g. as
+        ``PX4_PARAM_<NAME>=<value>`` in PX4's environment; several need a reboot)."""
+        return {**MOCAP_EKF2_PARAMS, "EKF2_EV_DELAY": f"{self.delay_s * 1e3:g}"}
+
+
+# EKF2 on external vision alone: horizontal + vertical position and yaw from it (EV_CTRL bits 0,
+# 1, 3), height reference vision, GNSS, barometer and magnetometer not fused, the noise floors at
+# their minimum (EKF2 takes the larger of the message's variance and these).
+MOCAP_EKF2_PARAMS: dict[str, str] = {
+    "EKF2_EV_CTRL": "11",
+    "EKF2_HGT_REF": "3",
+    "EKF2_GPS_CTRL": "0",
+    "EKF2_BARO_CTRL": "0",
+    "EKF2_MAG_TYPE": "5",
+    "EKF2_EV_NOISE_MD": "0",
+    "EKF2_EVP_NOISE": "0.01",
+    "EKF2_EVA_NOISE": "0.05",
+}
+
+
+def mocap_rng(seed: int) -> np.random.Generator:
+    """The motion-capture noise stream: child 3 of the run's SeedSequence (see hil_noise_rng)."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(3,)))
+
+
+def perturb_quaternion(q_wxyz: Any, dtheta_rad: Any) -> tuple[float, float, float, float]:
+    """q ⊗ exp(δθ/2): ``q_wxyz`` rotated by the body-frame rotation vector ``dtheta_rad``."""
+    dth = np.asarray(dtheta_rad, dtype=float)
+    angle = float(np.linalg.norm(dth))
+    if angle == 0.0:
+        return tuple(float(x) for x in q_wxyz)  # type: ignore[return-value]
+    axis = dth / angle
+    dw, (dx, dy, dz) = math.cos(angle / 2), axis * math.sin(angle / 2)
+    w, x, y, z = (float(v) for v in q_wxyz)
+    return (w * dw - x * dx - y * dy - z * dz,
+            w * dx + x * dw + y * dz - z * dy,
+            w * dy - x * dz + y * dw + z * dx,
+            w * dz + x * dy - y * dx + z * dw)

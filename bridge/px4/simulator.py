@@ -45,6 +45,7 @@ import select
 import signal
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -56,11 +57,14 @@ from bridge.loop import SimSide
 from bridge.px4.sensor_models import (
     EARTH_RADIUS_M,
     HilNoise,
+    MocapModel,
     geodetic,
     hil_noise_rng,
     isa_pressure_hpa,
     isa_temperature_c,
     mag_body_frd,
+    mocap_rng,
+    perturb_quaternion,
 )
 from bridge.px4.sync import ControllerSync, controls_match, quantised_controls
 from thex_sitl.model.params import VehicleParams
@@ -94,6 +98,7 @@ class Px4SimOptions:
     gps_rate_hz: float = 10.0
     rate_hz: float | None = None  # simulation (HIL_SENSOR) rate; default: the spec's / task's
     hil_noise: HilNoise | None = field(default_factory=HilNoise)  # None: noise-free HIL_SENSOR
+    mocap: MocapModel | None = None  # motion capture as ODOMETRY (EKF2 external vision)
     # Lockstep: PX4 skipped its answer to a sample (it does above its rate-loop rate): step on
     # with its last outputs after this long instead of waiting forever.
     answer_timeout_s: float = 0.1
@@ -156,6 +161,7 @@ class Px4Simulator:
                 ("mag", opts.mag_rate_hz),
                 ("baro", opts.baro_rate_hz),
                 ("gps", opts.gps_rate_hz),
+                ("mocap", opts.mocap.rate_hz if opts.mocap else 1.0),
             )
         }
         self.state_period: int | None = None  # HIL_STATE_QUATERNION, steps (set by PX4)
@@ -166,6 +172,13 @@ class Px4Simulator:
         self.controls: list[float] = [0.0] * 16
         self.running = True
         self.hil_rng = hil_noise_rng(spec.seed) if opts.hil_noise is not None else None
+        self.mocap_rng = mocap_rng(spec.seed) if opts.mocap is not None else None
+        # true poses (t µs, p NED, q NED←FRD) of the last delay_s: the mocap sends the oldest
+        self.mocap_poses: deque[tuple[int, tuple[float, ...], tuple[float, ...]]] = deque(
+            maxlen=2 + round(opts.mocap.delay_s / self.dt) if opts.mocap else 1)
+        if opts.mocap is not None:
+            self.log(f"motion capture {opts.mocap}: PX4 must fuse it, e.g. with "
+                     + " ".join(f"PX4_PARAM_{k}={v}" for k, v in opts.mocap.ekf2_params().items()))
         self.answer: tuple[list[float], bool] | None = None  # PX4's answer to the latest sample
         self.t_sensor_sent = 0.0  # wall time the latest sample went out
         self.t_disengaged = -math.inf
@@ -266,7 +279,30 @@ class Px4Simulator:
             )
         if self.state_period is not None and k % self.state_period == 0:
             out.append(self.state_message(t))
+        if self.opts.mocap is not None:
+            self.mocap_poses.append((t, tuple(C.w_to_ned(st.p_W)), tuple(q_true)))
+            if k % self.periods["mocap"] == 0:
+                out.append(self.mocap_message(t))  # after HIL_SENSOR: PX4's clock is at t
         return out
+
+    def mocap_message(self, t: int) -> Any:
+        """ODOMETRY of the pose ``delay_s`` before ``t`` (the oldest held), with its noise."""
+        mocap, rng = self.opts.mocap, self.mocap_rng
+        assert mocap is not None and rng is not None
+        t_pose = t - round(mocap.delay_s * 1e6)
+        _, p, q = next((e for e in reversed(self.mocap_poses) if e[0] <= t_pose), self.mocap_poses[0])
+        p_noisy = np.asarray(p) + mocap.pos_m * rng.standard_normal(3)
+        q_noisy = perturb_quaternion(q, mocap.att_rad * rng.standard_normal(3))
+        cov = [0.0] * 21  # upper triangle of the 6×6 pose covariance, row-major: diagonal at
+        for i in (0, 6, 11):  # 0, 6, 11 (x, y, z) and 15, 18, 20 (roll, pitch, yaw)
+            cov[i] = mocap.pos_m**2
+        for i in (15, 18, 20):
+            cov[i] = mocap.att_rad**2
+        nan = math.nan
+        return self.d.MAVLink_odometry_message(
+            t, 1, 12,  # MAV_FRAME_LOCAL_NED, child MAV_FRAME_BODY_FRD
+            *(float(x) for x in p_noisy), list(q_noisy), nan, nan, nan, nan, nan, nan,
+            cov, [nan] * 21, 0, 2, 100)  # reset counter, MAV_ESTIMATOR_TYPE_VISION, quality %
 
     def state_message(self, t: int) -> Any:
         st = self.sim.plant.state

@@ -29,7 +29,9 @@ every other sample — odometry, and its Zenoh module forwards in pub.csv order)
 - ``sensor_combined`` at t_k opens the sample; it completes with ``vehicle_attitude`` of the
   same t_k (or after :data:`ATTITUDE_WAIT_S`, with the newest older attitude);
 - the odometry is the newest with ``timestamp_sample`` < t_k (EKF2 published it before
-  t_k's sensors existed, so it has arrived; one of t_k itself may or may not have);
+  t_k's sensors existed, so it has arrived; one of t_k itself may or may not have), its
+  position and velocity carried forward to t_k with the IMU's acceleration
+  (:func:`propagate_odometry`);
 - odometry older than :data:`ODOM_MAX_AGE_US` is reported as such (the supervisor's pose
   timeout), not held as fresh.
 
@@ -52,6 +54,8 @@ import numpy as np
 from bridge import codec as C
 from bridge.px4 import cdr
 from bridge.zenoh_rx import Check, DecodeError, SampleGate
+from thex_sitl.model.allocation import GRAVITY_M_S2
+from thex_sitl.model.so3 import quat_to_rot
 
 DEFAULT_LOCATOR = "udp/127.0.0.1:7447"
 KEY_IN = "rt/fmu/in/"  # Zenoh → PX4 (sub.csv)
@@ -264,6 +268,25 @@ class WakePipe:
 
 
 # ---------------------------------------------------------------- controller-side endpoints
+Vec3 = tuple[float, float, float]
+
+
+def propagate_odometry(odom: OdomSample, t_usec: int, accel_B: Any,
+                       q_WB: Any) -> tuple[Vec3, Vec3]:
+    """Position and velocity of ``odom`` carried forward to the IMU sample's time ``t_usec``.
+
+    EKF2 publishes odometry every other IMU sample and the sample rule takes the newest older
+    than t_k, 4–8 ms old at 250 Hz: at the task's sliding speed a lag of a millimetre, which
+    the in-process controller (exact state at t_k) does not have. Constant acceleration over
+    the gap, from the IMU's specific force at t_k: a_W = R_WB f_B + g_W."""
+    dt = (t_usec - odom.t_usec) * 1e-6
+    a_W = quat_to_rot(np.asarray(q_WB, dtype=float)) @ np.asarray(accel_B, dtype=float)
+    a_W[2] -= GRAVITY_M_S2
+    p, v = np.asarray(odom.p_W), np.asarray(odom.v_W)
+    p1, v1 = p + v * dt + 0.5 * a_W * dt * dt, v + a_W * dt
+    return (float(p1[0]), float(p1[1]), float(p1[2])), (float(v1[0]), float(v1[1]), float(v1[2]))
+
+
 class Px4MotorSink:
     """Publishes offboard_control_mode{direct_actuator} + actuator_motors per command."""
 
@@ -277,6 +300,13 @@ class Px4MotorSink:
         self.pub_thrust = session.declare_publisher(key_prefix + "vehicle_thrust_setpoint")
         self.pub_command = session.declare_publisher(key_prefix + "vehicle_command")
         self.sent = 0
+
+    def unsubscribed(self) -> list[str]:
+        """Our topics that only PX4 subscribes to and no subscriber has been declared for: PX4's
+        zenoh-pico declares its subscriptions once, at connect, and over UDP a lost declaration
+        is never repeated, so nothing published there will ever reach PX4."""
+        return [str(p.key_expr) for p in (self.pub_mode, self.pub_command)
+                if not p.matching_status.matching]
 
     def send_command(self, t_usec: int, command: int, params: Any, source: tuple[int, int],
                      target: tuple[int, int]) -> None:
@@ -461,7 +491,9 @@ class Px4Io:
         tel.imu_usec, tel.accel_B, tel.gyro_B = imu.t_usec, imu.accel_B, imu.gyro_B
         odom = next((o for o in reversed(self.odoms) if o.t_usec < imu.t_usec), None)
         if odom is not None:
-            tel.p_W, tel.v_W, tel.q_WB = odom.p_W, odom.v_W, odom.q_WB
+            tel.q_WB = odom.q_WB
+            tel.p_W, tel.v_W = propagate_odometry(odom, imu.t_usec, imu.accel_B,
+                                                  att[1] if att is not None else odom.q_WB)
             # held with this sample while recent; an odometry stream that stopped shows its age
             tel.odom_usec = tel.imu_usec if imu.t_usec - odom.t_usec <= ODOM_MAX_AGE_US else odom.t_usec
         if att is not None:

@@ -62,7 +62,8 @@ MODE_HOLD, MODE_POSITION, MODE_OFFBOARD = 50593792, 196608, 393216
 
 class StandInPx4:
     def __init__(self, sim_port: int, api_bind: int, api_port: int, locator: str,
-                 xcdr1: bool = False, deny_arming: int = 0) -> None:
+                 xcdr1: bool = False, deny_arming: int = 0,
+                 lost_subscriptions: bool = False) -> None:
         self.deny_arming = deny_arming  # refuse this many arming requests (a health check failing)
         self.sim = Endpoint(f"tcp:127.0.0.1:{sim_port}", 1, 1)
         self.api = Endpoint(f"udp:127.0.0.1:{api_bind}:{api_port}", 1, 1)
@@ -73,8 +74,10 @@ class StandInPx4:
         os.set_blocking(self.rfd, False)
         self.session = Z.open_session(locator, "connect")
         self.pubs = {t: self.session.declare_publisher(Z.KEY_OUT + t) for t in Z.PUB_TOPICS}
+        # lost_subscriptions: what a real PX4 did once over UDP, its zenoh-pico's declarations
+        # (sent once, at connect) lost: nothing the controller publishes reaches it
         self.subs = [self.session.declare_subscriber(Z.KEY_IN + t, self._zenoh_cb(t))
-                     for t in Z.SUB_TOPICS]
+                     for t in Z.SUB_TOPICS if not lost_subscriptions]
         self.t_us = 0
         self.last_sensor_us = -1
         self.last_answer_us = -(10**9)
@@ -303,8 +306,12 @@ def main() -> int:
     ap.add_argument("--deny-arming", type=int, default=0, metavar="N",
                     help="refuse the first N arming requests, as a real PX4 did once on a loaded "
                          "machine: 'Arming denied: Resolve system health failures first'")
+    ap.add_argument("--lost-subscriptions", action="store_true",
+                    help="declare no Zenoh subscriptions, as a real PX4 whose declarations were "
+                         "lost over UDP")
     a = ap.parse_args()
-    px4 = StandInPx4(a.sim_port, a.api_bind, a.api_port, a.zenoh, deny_arming=a.deny_arming)
+    px4 = StandInPx4(a.sim_port, a.api_bind, a.api_port, a.zenoh, deny_arming=a.deny_arming,
+                     lost_subscriptions=a.lost_subscriptions)
     try:
         px4.run(a.seconds)
     finally:

@@ -110,3 +110,16 @@ def test_arming_refused_is_tried_again_in_step(procs: Procs, tmp_path: Path, den
         assert code != 0 and not m, text
         assert "arming refused (MAV_RESULT 1) 5 times" in text, text
         assert "Resolve system health failures" in text, text  # PX4's STATUSTEXT, quoted
+
+
+@pytest.mark.slow
+def test_px4_without_its_zenoh_subscriptions_is_named_before_arming(
+        procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A real PX4 once lost its subscriptions' declarations (zenoh-pico over UDP sends them once):
+    offboard, arming and setpoints all went nowhere. The controller says so before arming."""
+    monkeypatch.setenv("THEX_ZENOH_PORT", "0")
+    code, text, m = fly(procs, tmp_path, duration=1.0, extra=("--arm-at", "5"),
+                        standin=("--lost-subscriptions",))
+    assert code != 0 and not m, text
+    assert "PX4 has not subscribed to rt/fmu/in/offboard_control_mode, rt/fmu/in/vehicle_command" in text
+    assert "restart PX4" in text

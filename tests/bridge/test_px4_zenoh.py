@@ -87,8 +87,10 @@ def test_controller_node_dispatch() -> None:
         pub_imu.put(Z.encode_sensor_combined(10_000, (0.0, 0.0, 9.81), (0.0, 0.1, 0.0)))
         assert node.wait_sample(-1, 5.0)
         meas = node.tel.measurement()
-        # PX4's local frame starts at the task's start position (0, 0, 1): W = local + origin
-        assert meas.t_s == pytest.approx(0.01) and meas.p_W == pytest.approx([1.0, 2.0, 4.0])
+        # PX4's local frame starts at the task's start position (0, 0, 1): W = local + origin;
+        # the odometry of 1 ms before the IMU sample is carried forward at v (hovering: a = 0)
+        assert meas.t_s == pytest.approx(0.01)
+        assert meas.p_W == pytest.approx([1.0 + 0.1 * 0.001, 2.0, 4.0], abs=1e-7)
         assert meas.v_W == pytest.approx([0.1, 0, 0], abs=1e-7)
         assert meas.gyro_B == pytest.approx([0, 0.1, 0]) and meas.accel_B[2] == pytest.approx(9.81)
         assert meas.omega_rad_s == pytest.approx([0.25 * wmax] * 6)
@@ -158,3 +160,26 @@ def test_closed_loop_through_a_standin_px4() -> None:
     assert res.log.p_W == pytest.approx(ref.log.p_W, abs=1e-4)
     assert res.log.omega_cmd == pytest.approx(ref.log.omega_cmd, rel=1e-3, abs=0.5)
     assert io.superseded == 0 and io.attitude_late == 0
+
+
+def test_odometry_is_carried_forward_to_the_imu_sample_exactly_under_constant_acceleration() -> None:
+    """EKF2's odometry is 4-8 ms older than the IMU sample it completes: position and velocity
+    are propagated with the IMU's specific force (exact for constant acceleration)."""
+    import numpy as np
+
+    from bridge.px4.zenoh_px4 import OdomSample, propagate_odometry
+    from thex_sitl.model.allocation import GRAVITY_M_S2
+    from thex_sitl.model.so3 import quat_to_rot, rot_to_quat, rpy_to_rot
+
+    q = rot_to_quat(rpy_to_rot(np.array([0.2, -0.1, 0.7])))
+    a_W = np.array([0.3, -0.5, 0.2])  # the body's acceleration, W
+    f_B = quat_to_rot(q).T @ (a_W - np.array([0.0, 0.0, -GRAVITY_M_S2]))  # what the IMU reads
+    p0, v0, dt = np.array([1.0, 2.0, 3.0]), np.array([0.1, -0.2, 0.05]), 0.008
+    odom = OdomSample(1_000_000, tuple(p0), tuple(v0), tuple(q), (0.0, 0.0, 0.0))  # type: ignore[arg-type]
+    p, v = propagate_odometry(odom, 1_008_000, f_B, q)
+    assert np.allclose(p, p0 + v0 * dt + 0.5 * a_W * dt**2, atol=1e-12)
+    assert np.allclose(v, v0 + a_W * dt, atol=1e-12)
+    # hovering (specific force = −g in W): the position moves with the velocity only
+    p, v = propagate_odometry(odom, 1_008_000, quat_to_rot(q).T @ np.array([0, 0, GRAVITY_M_S2]), q)
+    assert np.allclose(p, p0 + v0 * dt, atol=1e-12) and np.allclose(v, v0, atol=1e-12)
+    assert propagate_odometry(odom, 1_000_000, f_B, q) == (odom.p_W, odom.v_W)  # no gap, no change

@@ -25,6 +25,7 @@ from bridge_helpers import Procs, cli, pty_pair, read_metrics, wait_listening
 from real_px4 import PX4_ENV, Px4Instance, px4_binary
 
 from bridge.link import Endpoint
+from bridge.px4.sensor_models import MocapModel
 from thex_sitl.sim.runner import RunSpec, run
 
 pytestmark = [
@@ -44,11 +45,13 @@ NAV_STATE_POSCTL, NAV_STATE_OFFBOARD = 2, 14  # vehicle_status.nav_state
 def px4_run(procs: Procs, tmp_path: Path) -> Iterator[Any]:
     started: list[Px4Instance] = []
 
-    def start(sim_args: list[str], zenoh: bool = False, quiet: bool = True) -> tuple[Px4Instance, Any]:
+    def start(sim_args: list[str], zenoh: bool = False, quiet: bool = True,
+              params: dict[str, str] | None = None) -> tuple[Px4Instance, Any]:
         sim = procs.start(cli("px4-sim", "--keep-listening", *(["--quiet"] if quiet else []),
                               *sim_args))
         wait_listening(4560, sim)
-        px4 = Px4Instance(tmp_path / f"px4_{len(started)}", zenoh_locator=LOCATOR if zenoh else None)
+        px4 = Px4Instance(tmp_path / f"px4_{len(started)}", zenoh_locator=LOCATOR if zenoh else None,
+                          params=params)
         started.append(px4)
         return px4, sim
 
@@ -105,7 +108,8 @@ def _await_line(proc: subprocess.Popen[str], prefix: str, timeout_s: float = 60.
 
 
 def _fly_chain(px4_run: Any, procs: Procs, out: Path, task: str, level: str,
-               extra: tuple[str, ...] = ()) -> tuple[int, str]:
+               extra: tuple[str, ...] = (), sim_extra: tuple[str, ...] = (),
+               params: dict[str, str] | None = None) -> tuple[int, str]:
     common = ["--task", task, "--level", level]
     out.mkdir(parents=True, exist_ok=True)
     ctl = procs.start(cli("controller", "--connect", "udp:127.0.0.1:14540", "--commands", "px4-zenoh",
@@ -113,7 +117,7 @@ def _fly_chain(px4_run: Any, procs: Procs, out: Path, task: str, level: str,
                           "--out", str(out), "--no-plots", "--events", str(out / "events.jsonl"),
                           *common, *extra))
     head = _await_line(ctl, "[controller] link")
-    px4_run(["--sync-controller", *common], zenoh=True)
+    px4_run(["--sync-controller", *common, *sim_extra], zenoh=True, params=params)
     text = head + ctl.communicate(timeout=600)[0]
     (out / "controller.txt").write_text(text)
     return ctl.returncode, text
@@ -146,6 +150,31 @@ def _vehicle_status(px4: Px4Instance) -> dict[str, int]:
     """PX4's vehicle_status through its shell's ``listener``: the integer fields by name."""
     text = px4.client("listener", "vehicle_status")
     return {k: int(v) for k, v in re.findall(r"^\s*(\w+): (-?\d+)\b", text, re.M)}
+
+
+@pytest.mark.parametrize("level", ["jerk", "acc"])
+def test_chain_on_motion_capture_is_within_2x_of_in_process(px4_run: Any, procs: Procs,
+                                                            tmp_path: Path, level: str) -> None:
+    """Push-and-slide with EKF2 on motion capture (external vision), as labs fly at a wall."""
+    mocap = MocapModel()
+    code, text = _fly_chain(px4_run, procs, tmp_path, "push-and-slide", level,
+                            extra=("--origin", "none"), sim_extra=("--mocap", "vicon"),
+                            params=mocap.ekf2_params())
+    assert code == 0, text
+    m = read_metrics(tmp_path)
+    ref = run(RunSpec(task="push-and-slide", level=level, control_rate_hz=250.0)).metrics
+    assert m["steps"] == ref.steps
+    print({k: (m[k], getattr(ref, k)) for k in ("rms_x", "rms_y", "rms_z", "rms_phi",
+                                                  "rms_theta", "rms_psi", "rms_wrench",
+                                                  "saturated_steps")})
+    for k in ("rms_x", "rms_psi", "rms_wrench"):
+        assert m[k] <= 2.0 * getattr(ref, k), (k, m[k], getattr(ref, k))
+    # Where the in-process run (exact state) is near zero — φ 6e-8 rad, z 2e-7 m at the
+    # acceleration level — the floor is EKF2's estimate of the 0.5 mm mocap noise, on which
+    # these metrics are computed: measured y 0.53 mm, z 0.29 mm, φ/θ ~1e-4 rad (docs/px4.md)
+    assert m["rms_y"] < 1e-3 and m["rms_z"] < 1e-3
+    assert m["rms_phi"] < 5e-4 and m["rms_theta"] < 5e-4
+    assert m["saturated_steps"] <= ref.saturated_steps + 0.01 * ref.steps
 
 
 def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
