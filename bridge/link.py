@@ -371,6 +371,8 @@ class Endpoint:
                 continue
             why = self._check(m)
             if why is not None:
+                if why == "unknown_msg":  # a message of another dialect still uses a sequence
+                    self._track_unknown_seq(m.get_msgbuf())  # number: else counted as lost
                 self._reject(why, m.get_msgbuf(), m)
                 continue
             self._count(m)
@@ -412,8 +414,20 @@ class Endpoint:
         st.rx_msgs += 1
         if getattr(m, "_signed", False):
             st.signed += 1
-        key = (m.get_srcSystem(), m.get_srcComponent())
-        seq = m.get_seq()
+        self._track_seq(m)
+
+    def _track_unknown_seq(self, buf: bytes) -> None:
+        """pymavlink leaves an unknown message's header unset: read it from the frame."""
+        if len(buf) >= 7 and buf[0] == 0xFD:
+            self._track_seq_of((buf[5], buf[6]), buf[4])
+        elif len(buf) >= 5 and buf[0] == 0xFE:
+            self._track_seq_of((buf[3], buf[4]), buf[2])
+
+    def _track_seq(self, m: Any) -> None:
+        self._track_seq_of((m.get_srcSystem(), m.get_srcComponent()), m.get_seq())
+
+    def _track_seq_of(self, key: tuple[int, int], seq: int) -> None:
+        st = self.stats
         last = st.last_seq.get(key)
         if last is not None:
             st.lost += (seq - last - 1) % 256

@@ -217,3 +217,44 @@ def test_realtime_clock_lost_setpoints_hold_the_last_one_then_failsafe(
     assert (sim[-1] - sim[0]) * 1e-6 > 0.8
     print(f"\nrealtime hold: {len(hold)} ESC samples at the last setpoint over "
           f"{t_fs - t_last:.2f} s, {(sim[-1] - sim[0]) * 1e-6:.2f} s simulated, then failsafe")
+
+
+def test_messages_of_another_dialect_are_rejected_but_not_counted_as_lost() -> None:
+    """A real PX4 sends messages our dialect lacks (EVENT 410, ESC_INFO 290, ...) on the same
+    sequence: before this, each one showed as a lost message (1-3 thousand per flight)."""
+    import socket
+    import struct
+
+    from bridge.link import Endpoint
+
+    port = free_port()
+    ep = Endpoint(f"udpin:127.0.0.1:{port}", 255, 190)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        mav = dialect.load().MAVLink(None, srcSystem=1, srcComponent=1)  # type: ignore[attr-defined]
+
+        def unknown_frame(seq: int) -> bytes:  # a well-formed MAVLink 2 frame, msgid 60 000
+            payload = b"\x01\x02\x03"
+            header = struct.pack("<BBBBBBB", 0xFD, len(payload), 0, 0, seq, 1, 1)
+            return header + (60000).to_bytes(3, "little") + payload + b"\x00\x00"
+
+        for seq in range(250, 256 + 6):  # across the wrap of the 8-bit sequence
+            if seq % 2:
+                tx.sendto(unknown_frame(seq % 256), ("127.0.0.1", port))
+            else:
+                mav.seq = seq % 256
+                tx.sendto(mav.heartbeat_encode(13, 12, 0, 0, 0).pack(mav), ("127.0.0.1", port))
+        got: list[object] = []
+        deadline = time.monotonic() + 5.0
+        while len(got) < 6 and time.monotonic() < deadline:
+            got += ep.poll(0.1)
+        assert len(got) == 6
+        assert ep.stats.rejected == {"unknown_msg": 6}
+        assert ep.stats.lost == 0
+        tx.sendto(unknown_frame(10), ("127.0.0.1", port))  # 256+6 .. 265 missing: 4 lost
+        while ep.stats.rejected["unknown_msg"] < 7 and time.monotonic() < deadline:
+            ep.poll(0.1)
+        assert ep.stats.lost == 4
+    finally:
+        tx.close()
+        ep.close()
