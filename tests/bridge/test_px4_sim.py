@@ -342,3 +342,50 @@ def test_px4_sim_process_with_ft_over_zenoh(procs: Procs, monkeypatch: pytest.Mo
     assert len(got) >= 150  # one FT sample per HIL_SENSOR (Zenoh may drop the first few)
     assert all(t % 4000 == 0 for t, _ in got) and len(got[0][1]) == 6
     assert [t for t, _ in got] == sorted(t for t, _ in got)
+
+
+def test_mocap_sends_the_delayed_true_pose_as_vision_odometry(make_sim: Any) -> None:
+    """--mocap: ODOMETRY (estimator VISION, local NED / body FRD) at its rate, after the
+    HIL_SENSOR of the same time, carrying the true pose of ``delay_s`` before, σ² on the
+    covariance diagonal; what PX4's simulator_mavlink turns into vehicle_visual_odometry."""
+    from bridge.px4.sensor_models import MocapModel
+
+    sim = make_sim(mocap=MocapModel(rate_hz=100.0, pos_m=0.0, att_rad=0.0, delay_s=0.02))
+    px4 = StandIn(sim.opts.port, [1.05 * x for x in hover_u(sim)])  # climbing
+    px4.run(301)
+    odo, truth = px4.of("ODOMETRY"), {s.time_usec: s for s in px4.of("HIL_STATE_QUATERNION")}
+    assert [o.time_usec for o in odo] == list(range(0, 300_001, 10_000))  # 100 Hz
+    home_mm = round(sim.opts.home[2] * 1000)
+    for o in odo[3:]:
+        assert (o.frame_id, o.child_frame_id, o.estimator_type, o.quality) == (1, 12, 2, 100)
+        past = truth[o.time_usec - 20_000]  # 20 ms before: the delay
+        assert -o.z == pytest.approx((past.alt - home_mm) / 1000, abs=1.5e-3)  # NED down vs mm
+        assert list(o.q) == pytest.approx(list(past.attitude_quaternion), abs=1e-6)
+        assert math.isnan(o.vx) and math.isnan(o.rollspeed)  # not measured: PX4 ignores NaN
+        assert o.pose_covariance[0] == o.pose_covariance[20] == 0.0
+    assert -odo[-1].z > -odo[3].z + 0.01  # it climbed, and the mocap saw it
+
+
+def test_mocap_noise_is_seeded_and_of_its_sigma() -> None:
+    from bridge.px4.sensor_models import MocapModel
+
+    def xs(seed: int) -> list[float]:
+        port = free_port(socket.SOCK_STREAM)
+        sim = S.Px4Simulator(RunSpec(task="unconstrained", seed=seed),
+                             S.Px4SimOptions(port=port, ft="none", quiet=True, mocap=MocapModel()))
+        try:
+            out = []
+            for _ in range(2000):
+                out += [m.x for m in sim.sensor_messages() if m.get_type() == "ODOMETRY"]
+                sim.k += sim.periods["mocap"]
+            return out
+        finally:
+            sim.close()
+
+    a, b, c = xs(4), xs(4), xs(5)
+    assert a == b and a != c
+    assert np.std(a) == pytest.approx(MocapModel().pos_m, rel=0.1)
+    with pytest.raises(ValueError, match="RATE,POS,ATT"):
+        MocapModel.parse("100,0.001")
+    assert MocapModel.parse("50,0.001,0.01,0.005") == MocapModel(50.0, 0.001, 0.01, 0.005)
+    assert MocapModel(delay_s=0.012).ekf2_params()["EKF2_EV_DELAY"] == "12"
