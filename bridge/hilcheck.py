@@ -71,6 +71,9 @@ def stream_rate(msgs: list[Any], window_s: float) -> tuple[float, float]:
     return (len(stamps) - 1) / max(span_s, window_s), span_s / window_s
 
 
+PENDING_MAX = 2000  # messages a wait keeps for the next (IMU at 250 Hz: several seconds)
+
+
 @dataclass(frozen=True)
 class Check:
     name: str
@@ -124,15 +127,19 @@ class Probe:
     def wait(self, typ: str, timeout_s: float, pred: Any = None) -> Any:
         """The first ``typ`` message (satisfying ``pred``) within ``timeout_s``, else None."""
         deadline = time.monotonic() + timeout_s
+        # Everything else seen meanwhile is kept for later waits: a PX4 sends AUTOPILOT_VERSION
+        # just before the COMMAND_ACK of its request, often in an earlier datagram, and
+        # dropping it failed the identity check (the newest PENDING_MAX are kept)
+        skipped: list[Any] = []
         while True:
             msgs = self.pump(max(0.0, min(0.05, deadline - time.monotonic())))
             for i, m in enumerate(msgs):
                 if m.get_type() == typ and (pred is None or pred(m)):
-                    # keep the others for later waits: a PX4 sends AUTOPILOT_VERSION just before
-                    # the COMMAND_ACK of its request, and dropping it failed the identity check
-                    self._pending = msgs[:i] + msgs[i + 1:] + self._pending
+                    self._pending = (skipped + msgs[:i] + msgs[i + 1:])[-PENDING_MAX:]
                     return m
+            skipped = (skipped + msgs)[-PENDING_MAX:]
             if time.monotonic() >= deadline:
+                self._pending = skipped
                 return None
 
     def command(self, cmd: int, *params: float, timeout_s: float = 1.0,

@@ -4,6 +4,7 @@ serial port (a pty pair), and its signing detection on signed frames."""
 from __future__ import annotations
 
 import re
+import time
 
 import pytest
 from bridge_helpers import Procs, cli, pty_pair
@@ -93,3 +94,32 @@ def test_signing_state_reads_the_frame_header() -> None:
     assert signing_state(5, 0) == (True, "signed (5 frames)")
     assert signing_state(0, 5)[0] and signing_state(0, 5)[1].startswith("unsigned")
     assert signing_state(3, 2)[0] is False
+
+
+def test_a_message_that_precedes_the_ack_in_an_earlier_datagram_is_kept() -> None:
+    """A real PX4 over UDP sent AUTOPILOT_VERSION one datagram before the COMMAND_ACK of its
+    request: the wait for the ACK must keep it for the wait that follows."""
+    import socket
+
+    from bridge import dialect
+    from bridge.hilcheck import Probe
+    from bridge.link import free_port
+
+    port = free_port()
+    probe = Probe(f"udpin:127.0.0.1:{port}")
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        d = dialect.load()
+        mav = d.MAVLink(None, srcSystem=1, srcComponent=1)
+        av = d.MAVLink_autopilot_version_message(4, 0x011000FF, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                 0, 0, 0)
+        ack = d.MAVLink_command_ack_message(512, 0, 0, 0, 255, 190)
+        for m in (av, ack):
+            tx.sendto(m.pack(mav), ("127.0.0.1", port))
+            time.sleep(0.1)  # separate datagrams, separate pumps
+        assert probe.wait("COMMAND_ACK", 2.0) is not None
+        got = probe.wait("AUTOPILOT_VERSION", 0.5)
+        assert got is not None and got.flight_sw_version == 0x011000FF
+    finally:
+        tx.close()
+        probe.close()
