@@ -114,10 +114,13 @@ def test_a_message_that_precedes_the_ack_in_an_earlier_datagram_is_kept() -> Non
         av = d.MAVLink_autopilot_version_message(4, 0x011000FF, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
                                                  0, 0, 0)
         ack = d.MAVLink_command_ack_message(512, 0, 0, 0, 255, 190)
-        for m in (av, ack):
-            tx.sendto(m.pack(mav), ("127.0.0.1", port))
-            time.sleep(0.1)  # separate datagrams, separate pumps
+        import threading
+
+        tx.sendto(av.pack(mav), ("127.0.0.1", port))
+        late = threading.Timer(0.3, lambda: tx.sendto(ack.pack(mav), ("127.0.0.1", port)))
+        late.start()  # the ACK comes while the wait has already pumped AUTOPILOT_VERSION
         assert probe.wait("COMMAND_ACK", 2.0) is not None
+        late.join()
         got = probe.wait("AUTOPILOT_VERSION", 0.5)
         assert got is not None and got.flight_sw_version == 0x011000FF
     finally:
