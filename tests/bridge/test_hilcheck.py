@@ -4,7 +4,6 @@ serial port (a pty pair), and its signing detection on signed frames."""
 from __future__ import annotations
 
 import re
-import time
 
 import pytest
 from bridge_helpers import Procs, cli, pty_pair

@@ -123,6 +123,14 @@ def _fly_chain(px4_run: Any, procs: Procs, out: Path, task: str, level: str,
     return ctl.returncode, text
 
 
+def _print_beside(what: str, level: str, m: dict[str, float], ref: Any) -> None:
+    """The chain's metrics beside the in-process run's (the figures of docs/px4.md)."""
+    keys = ("rms_x", "rms_y", "rms_z", "rms_phi", "rms_theta", "rms_psi", "rms_wrench",
+            "saturated_steps")
+    print(f"\n{what} {level}: " + ", ".join(
+        f"{k} {m[k]:.3g} / {getattr(ref, k):.3g}" for k in keys if m.get(k) is not None))
+
+
 @pytest.mark.parametrize("task", ["unconstrained", "constrained", "push-and-slide"])
 @pytest.mark.parametrize("level", ["acc", "jerk"])
 def test_chain_flies_every_task(px4_run: Any, procs: Procs, tmp_path: Path, task: str,
@@ -131,6 +139,7 @@ def test_chain_flies_every_task(px4_run: Any, procs: Procs, tmp_path: Path, task
     assert code == 0, text
     m = read_metrics(tmp_path)
     ref = run(RunSpec(task=task, level=level, control_rate_hz=250.0)).metrics
+    _print_beside(task, level, m, ref)
     assert m["steps"] == ref.steps  # every 250 Hz sample flown: none lost
     assert "superseded" in text and "flight ended early" not in text
     assert re.search(r"PX4 Zenoh telemetry: \d+ IMU samples superseded", text)
@@ -163,10 +172,8 @@ def test_chain_on_motion_capture_is_within_2x_of_in_process(px4_run: Any, procs:
     assert code == 0, text
     m = read_metrics(tmp_path)
     ref = run(RunSpec(task="push-and-slide", level=level, control_rate_hz=250.0)).metrics
+    _print_beside("push-and-slide on mocap", level, m, ref)
     assert m["steps"] == ref.steps
-    print({k: (m[k], getattr(ref, k)) for k in ("rms_x", "rms_y", "rms_z", "rms_phi",
-                                                  "rms_theta", "rms_psi", "rms_wrench",
-                                                  "saturated_steps")})
     for k in ("rms_x", "rms_psi", "rms_wrench"):
         assert m[k] <= 2.0 * getattr(ref, k), (k, m[k], getattr(ref, k))
     # Where the in-process run (exact state) is near zero — φ 6e-8 rad, z 2e-7 m at the
