@@ -389,3 +389,14 @@ def test_mocap_noise_is_seeded_and_of_its_sigma() -> None:
         MocapModel.parse("100,0.001")
     assert MocapModel.parse("50,0.001,0.01,0.005") == MocapModel(50.0, 0.001, 0.01, 0.005)
     assert MocapModel(delay_s=0.012).ekf2_params()["EKF2_EV_DELAY"] == "12"
+
+
+def test_the_documented_mocap_parameters_are_the_ones_px4_sim_prints() -> None:
+    import re
+    from pathlib import Path
+
+    from bridge.px4.sensor_models import MocapModel
+
+    readme = (Path(__file__).parents[2] / "sitl_models" / "px4" / "README.md").read_text()
+    documented = dict(re.findall(r"PX4_PARAM_(EKF2_\w+)=([\d.]+)", readme))
+    assert documented == MocapModel().ekf2_params()
