@@ -20,22 +20,21 @@ def _floats(text: str, n: int) -> tuple[float, ...]:
     return vals
 
 
-def _hil_noise(text: str) -> Any:
-    from bridge.px4.sensor_models import HilNoise
+def _model_option(name: str) -> Any:
+    """An argparse type: ``bridge.px4.sensor_models.<name>.parse``, its ValueError as a usage error."""
 
-    try:
-        return HilNoise.parse(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from exc
+    def parse(text: str) -> Any:
+        from bridge.px4 import sensor_models
+
+        try:
+            return getattr(sensor_models, name).parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from exc
+
+    return parse
 
 
-def _mocap(text: str) -> Any:
-    from bridge.px4.sensor_models import MocapModel
-
-    try:
-        return MocapModel.parse(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from exc
+_hil_noise, _mocap = _model_option("HilNoise"), _model_option("MocapModel")
 
 
 def _origin(text: str) -> Any:
