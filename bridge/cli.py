@@ -49,7 +49,9 @@ def cmd_plant(args: argparse.Namespace) -> int:
     opts = PlantOptions(links=links, clock=args.clock, ft=args.ft, zenoh_config=args.zenoh_config,
                         zenoh_key=args.zenoh_key, exit_after_flight=args.exit_after_flight,
                         tlog=args.tlog, quiet=args.quiet, signing_key=args.signing_key,
-                        peers=args.peer, events=args.events)
+                        peers=args.peer, events=args.events, rdt_port=args.rdt_port,
+                        rdt_faults=tuple(args.rdt_fault), rdt_http_port=args.rdt_http_port,
+                        rdt_counts=(args.rdt_counts_per_force, args.rdt_counts_per_torque))
     return main(_spec(args), opts)
 
 
@@ -62,9 +64,16 @@ def cmd_controller(args: argparse.Namespace) -> int:
                              zenoh_key=args.zenoh_key, tlog=args.tlog,
                              heartbeat_timeout_s=args.heartbeat_timeout, quiet=args.quiet,
                              signing_key=args.signing_key, peer=args.peer, events=args.events,
-                             resend_timeout_s=args.resend_timeout,
+                             resend_timeout_s=args.resend_timeout, ft_wait_s=args.ft_wait,
+                             ft_sync=args.ft_sync,
                              **controller_px4_options(args))
     return main(_spec(args), opts)
+
+
+def cmd_ft_node(args: argparse.Namespace) -> int:
+    from bridge.ft.node import main
+
+    return main(args)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -117,9 +126,19 @@ def add_commands(sub: Any) -> None:
                         "tcp:HOST:PORT, serial:DEVICE[:BAUD] (default PX4's two UDP links "
                         + ", ".join(PX4_LINKS) + ")")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=_env("clock", "lockstep"))
-    p.add_argument("--ft", choices=("mavlink", "zenoh", "both"), default=_env("ft", "mavlink"),
-                   help="where the FT sensor is published")
+    p.add_argument("--ft", choices=("mavlink", "zenoh", "both", "netft"),
+                   default=_env("ft", "mavlink"),
+                   help="where the FT sensor is published (netft: as an emulated ATI Net F/T, "
+                        "RDT over UDP, for thex-sitl ft-node)")
     _zenoh_opts(p)
+    p.add_argument("--rdt-port", type=int, default=49152, help="--ft netft: RDT UDP port")
+    p.add_argument("--rdt-http-port", type=int, default=None,
+                   help="--ft netft: also serve /netftapi2.xml on this TCP port")
+    p.add_argument("--rdt-fault", action="append", default=[], metavar="KIND:T0:T1[:ARG]",
+                   help="--ft netft: stall, gap, saturate, status at simulation times "
+                        "(bridge/ft/rdt_emulator.py), repeatable")
+    p.add_argument("--rdt-counts-per-force", type=float, default=1_000_000.0)
+    p.add_argument("--rdt-counts-per-torque", type=float, default=1_000_000.0)
     p.add_argument("--exit-after-flight", action="store_true",
                    default=bool(int(_env("exit_after_flight", 0))),
                    help="exit when disarmed after having flown")
@@ -137,6 +156,12 @@ def add_commands(sub: Any) -> None:
                         "serial:DEVICE:BAUD")
     p.add_argument("--ft", choices=("mavlink", "zenoh"), default=_env("ft", "mavlink"))
     _zenoh_opts(p)
+    p.add_argument("--ft-sync", choices=("stamp", "arrival"), default=_env("ft_sync", "stamp"),
+                   help="zenoh FT: 'stamp' pairs each sample with the IMU sample of the same "
+                        "time (simulation, autopilot-clock stamps); 'arrival' takes the newest "
+                        "sample as it comes (a real sensor: ft-node --stamp host)")
+    p.add_argument("--ft-wait", type=float, default=0.2,
+                   help="--ft-sync stamp: wait at most this long (s) for a period's FT sample")
     p.add_argument("--shadow", action="store_true",
                    help="compute and log commands from live telemetry, send nothing, never arm")
     p.add_argument("--out", default=_env("out", None), help="directory for log, metrics, plots")
@@ -161,6 +186,15 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--duration", type=float, default=None)
     p.add_argument("--no-plots", action="store_true")
     p.set_defaults(func=cmd_demo)
+
+    from bridge.ft.node import add_arguments as ft_node_arguments
+
+    p = sub.add_parser("ft-node", help="a real FT sensor (ATI Net F/T / Axia, RDT over UDP) on "
+                                      "the Zenoh FT topic")
+    ft_node_arguments(p)
+    _vehicle_opt(p, override=False)
+    _zenoh_opts(p)
+    p.set_defaults(func=cmd_ft_node)
 
     p = sub.add_parser("hil-check", help="check a real autopilot link before flying")
     p.add_argument("--connect", required=True, help="DEVICE, serial:DEVICE:BAUD, udp:..., tcp:...")

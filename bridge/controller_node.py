@@ -92,6 +92,10 @@ class ControllerOptions:
     # PX4 over Zenoh: switch to offboard at this time of the autopilot's clock (s), arm 0.1 s and
     # fly 0.2 s later — a lockstep chain then repeats to the last digit (default: when ready)
     arm_at_s: float | None = None
+    # Zenoh FT: "stamp" (the sample of the IMU sample's time, waited for at most ft_wait_s) or
+    # "arrival" (the newest sample as it comes: a real sensor stamped on the host's clock)
+    ft_sync: str = "stamp"
+    ft_wait_s: float = 0.2
 
 
 @dataclass
@@ -153,6 +157,7 @@ class ControllerNode:
         self.left_offboard = False  # ... and a later one did not: stop flying
         self.stopping = False  # safe_stop leaves offboard itself: not a fault
         self.zsub: Any = None
+        self.ft_age_us: list[float] = []  # --ft-sync arrival: host-clock age of each FT sample
         if opts.ft == "zenoh":
             from bridge import zenoh_ft
 
@@ -278,6 +283,9 @@ class ControllerNode:
                     t_us, ft = self.zsub.queue.get_nowait()
                 except Empty:
                     break
+                if self.opts.ft_sync == "arrival":  # fresh as long as samples keep coming
+                    self.ft_age_us.append(time.time() * 1e6 - t_us)
+                    t_us = max(self.tel.imu_usec, 0)
                 self.tel.set_ft(t_us, ft)
         if self.px4 is not None and self.px4.pump(self.tel):
             self.on_imu_sample()
@@ -391,8 +399,8 @@ class ControllerNode:
         if (self.stats.truth and tel.truth_usec != tel.imu_usec and tel.truth_usec >= in_step
                 and not late):
             return False
-        if self.opts.ft == "zenoh" and tel.ft_usec != tel.imu_usec:
-            return time.perf_counter() - self.imu_arrival > 0.2
+        if self.opts.ft == "zenoh" and self.opts.ft_sync == "stamp" and tel.ft_usec != tel.imu_usec:
+            return time.perf_counter() - self.imu_arrival > self.opts.ft_wait_s
         return True
 
     def wait_sample(self, strict_after: int, timeout_s: float) -> bool:
@@ -616,6 +624,10 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
         print(f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "
               f"completed, {io.attitude_late} without their attitude (waited "
               f"{1e3 * ATTITUDE_WAIT_S:g} ms)", flush=True)
+    if node.ft_age_us:
+        age = np.array(node.ft_age_us)
+        print(f"  FT sample age at arrival (host clock): median {np.median(age):.0f} µs, p99 "
+              f"{np.percentile(age, 99):.0f} µs", flush=True)
     if zsum := zenoh_rx.summary(zenoh_rx.gates_of(node.zenoh_receivers())):
         print(zsum, flush=True)
     if opts.out is not None:

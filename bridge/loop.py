@@ -10,6 +10,7 @@ that is exactly what a lockstep SITL computes, bit for bit.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -34,9 +35,12 @@ __all__ = ["ControllerSide", "SimSide", "Truth", "metrics_of", "n_steps", "run_w
 
 
 def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = None,
-             task: Task | None = None) -> RunResult:
+             task: Task | None = None,
+             ft_wire: Callable[[Any], tuple[float, ...]] | None = None) -> RunResult:
     """Both halves in one process; with ``codec`` every value crosses the MAVLink codec (float32,
-    packed and parsed), which is what a lockstep SITL computes."""
+    packed and parsed), which is what a lockstep SITL computes. ``ft_wire``: the FT samples
+    take this path instead of FT_SAMPLE (float64 as on Zenoh; e.g. an RDT round trip, what
+    ``plant --ft netft`` → ``ft-node`` → ``controller --ft zenoh`` computes)."""
     from bridge import codec as C
     from bridge import dialect
 
@@ -64,6 +68,8 @@ def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = N
             m = msgs.get(name)
             for one in m if isinstance(m, list) else ([m] if m is not None else []):
                 tel.update(wire(one))
+        if ft_wire is not None and sim.meas.ft_S is not None:
+            tel.set_ft(t_us, ft_wire(sim.meas.ft_S))
         return tel.measurement(), truth_of(tel)
 
     meas, tr = sample()

@@ -100,7 +100,11 @@ def decode_param(value: float, ptype: int) -> float:
 class PlantOptions:
     links: list[str]
     clock: str = "lockstep"
-    ft: str = "mavlink"  # mavlink, zenoh, both
+    ft: str = "mavlink"  # mavlink, zenoh, both, netft (an RDT emulator: bridge.ft.rdt_emulator)
+    rdt_port: int = 49152  # --ft netft: the emulated sensor's RDT port, its faults, calibration
+    rdt_faults: tuple[str, ...] = ()
+    rdt_counts: tuple[float, float] = (1_000_000.0, 1_000_000.0)  # per N, per N·m
+    rdt_http_port: int | None = None
     zenoh_config: str | None = None
     zenoh_key: str | None = None
     sysid: int = 1
@@ -199,6 +203,10 @@ class PlantNode:
             from bridge import zenoh_ft
 
             self.zpub = zenoh_ft.FtPublisher(opts.zenoh_config, opts.zenoh_key)
+        elif opts.ft == "netft":  # FT goes out as RDT records, one per period (ft-node reads it)
+            from bridge.ft.rdt_emulator import plant_server
+
+            self.zpub = plant_server(opts, self.sim.params)
 
     # ------------------------------------------------------------------ helpers
     def log(self, text: str) -> None:
@@ -304,7 +312,7 @@ class PlantNode:
                 self.next_due[n] = nd if nd > t - iv else t + iv
         if self.zpub is not None and self.sim.meas.ft_S is not None:
             self.zpub.publish(self.t_usec() * 1e-6, self.sim.meas.ft_S)
-        if self.opts.ft == "zenoh" and "FT_SAMPLE" in due:
+        if self.opts.ft in ("zenoh", "netft") and "FT_SAMPLE" in due:
             due.remove("FT_SAMPLE")
         if due:
             self.send_all(self.stream_msgs(due))
@@ -321,7 +329,7 @@ class PlantNode:
                 due.append(n)
                 nd += 1.0 / hz  # fixed schedule: wake-up jitter must not lower the rate
                 self.t_next_idle[n] = nd if nd > now else now + 1.0 / hz
-        if self.opts.ft == "zenoh" and "FT_SAMPLE" in due:
+        if self.opts.ft in ("zenoh", "netft") and "FT_SAMPLE" in due:
             due.remove("FT_SAMPLE")
             if self.zpub is not None and self.sim.meas.ft_S is not None:
                 self.zpub.publish(self.t_usec() * 1e-6, self.sim.meas.ft_S)
