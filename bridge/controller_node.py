@@ -624,6 +624,8 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
         print(f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "
               f"completed, {io.attitude_late} without their attitude (waited "
               f"{1e3 * ATTITUDE_WAIT_S:g} ms)", flush=True)
+    for verdict in result.ft_tare:
+        print(f"  FT tare: {verdict}", flush=True)
     if node.ft_age_us:
         age = np.array(node.ft_age_us)
         print(f"  FT sample age at arrival (host clock): median {np.median(age):.0f} µs, p99 "

@@ -43,11 +43,24 @@ def _vehicle_arg(value: str) -> str:
     return value
 
 
+def _ft_vector_arg(text: str) -> tuple[float, ...]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) not in (3, 6) or not all(abs(x) < float("inf") for x in v):
+        raise argparse.ArgumentTypeError(f"3 or 6 comma-separated numbers (N[, N·m]), got {text!r}")
+    return v
+
+
 def run_spec_vehicle(args: argparse.Namespace) -> dict[str, Any]:
-    """The RunSpec fields of ``--vehicle`` / ``--allow-ill-conditioned`` (every command that
-    builds a model passes these through)."""
+    """The RunSpec fields of ``--vehicle`` / ``--allow-ill-conditioned`` and of the FT sensor's
+    bias, drift and compensation (every command that builds a model passes these through)."""
     return {"vehicle": getattr(args, "vehicle", None),
-            "allow_ill_conditioned": bool(getattr(args, "allow_ill_conditioned", False))}
+            "allow_ill_conditioned": bool(getattr(args, "allow_ill_conditioned", False)),
+            "ft_bias_S": tuple(getattr(args, "ft_bias", ()) or ()),
+            "ft_drift_S_per_s": tuple(getattr(args, "ft_drift", ()) or ()),
+            "ft_compensation": bool(getattr(args, "ft_compensation", False))}
 
 
 def describe_vehicle(params: object, label: str, allow_ill_conditioned: bool) -> str:
@@ -87,6 +100,13 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="control rate (default: the task's; 250 is a PX4's IMU rate)")
 
 
+    p.add_argument("--ft-bias", type=_ft_vector_arg, default=(), metavar="FX,FY,FZ[,TX,TY,TZ]",
+                   help="FT sensor bias in the plant (N, N·m; sensor frame)")
+    p.add_argument("--ft-drift", type=_ft_vector_arg, default=(), metavar="FX,FY,FZ[,TX,TY,TZ]",
+                   help="FT sensor drift in the plant (N/s, N·m/s)")
+    p.add_argument("--ft-compensation", action="store_true",
+                   help="controller: tare the FT bias in free flight, remove the tool's gravity "
+                        "and inertia (vehicle [ft_sensor] tool_mass_kg, tool_com_S_m)")
     p.add_argument("--vehicle", default=None, metavar="FILE", type=_vehicle_arg,
                    help="vehicle .toml (default: the task file's 'vehicle' key, else the shipped "
                         "sitl_models/fiber_thex/vehicle.toml)")
@@ -141,6 +161,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     m = result.metrics
     print(format_summary(m, f"  {m.steps} steps, {m.duration_s:.1f} s simulated in {wall:.2f} s "
                             f"({m.duration_s / wall:.1f}x real time)"))
+    for verdict in result.ft_tare:
+        print(f"  FT tare: {verdict}")
     if args.out is not None:
         paths = write_outputs(result, Path(args.out), plots=not args.no_plots)
         print(f"  wrote {len(paths)} files to {args.out}: " + ", ".join(p.name for p in paths))

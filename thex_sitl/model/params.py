@@ -58,7 +58,16 @@ class VehicleParams:
     R_B_ft: Array  # FT sensor frame -> body
     ft_force_range_N: float
     ft_torque_range_N_m: float
+    # A tool beyond the FT sensor (point mass; its mass is part of mass_kg and the inertia, so
+    # it changes only what the sensor reads): mass and centre of mass in the sensor frame S
+    tool_mass_kg: float = 0.0
+    p_tool_S_m: Array = field(default_factory=lambda: np.zeros(3))
     source: str = field(default="<memory>", compare=False)
+
+    @property
+    def p_tool_B_m(self) -> Array:
+        """The tool's centre of mass in the body frame (m)."""
+        return np.asarray(self.p_ft_B_m, dtype=float) + np.asarray(self.R_B_ft) @ self.p_tool_S_m
 
     @property
     def inertia_diag(self) -> Array:
@@ -184,6 +193,9 @@ def parse_vehicle(doc: dict[str, Any], source: str = "<memory>", *,
         R_B_ft=rpy_to_rot(np.radians(_vector(ft, "rpy_B_deg", wf, 3))),
         ft_force_range_N=_number(ft, "force_range_N", wf, positive=True),
         ft_torque_range_N_m=_number(ft, "torque_range_N_m", wf, positive=True),
+        tool_mass_kg=(_number(ft, "tool_mass_kg", wf, nonnegative=True)
+                      if "tool_mass_kg" in ft else 0.0),
+        p_tool_S_m=_vector(ft, "tool_com_S_m", wf, 3) if "tool_com_S_m" in ft else np.zeros(3),
         source=source,
     )
     check_vehicle(params, rot, allow_ill_conditioned=allow_ill_conditioned)

@@ -18,6 +18,7 @@ from numba.core.errors import NumbaError
 
 from thex_sitl.control.config import ControllerConfig
 from thex_sitl.control.controllers import ControllerModel, QpController, make_controller
+from thex_sitl.control.ft_compensation import FtCompensator, ToolModel
 from thex_sitl.control.reference import Reference
 from thex_sitl.control.supervisor import SafetySupervisor, SupervisorConfig
 from thex_sitl.model.params import VehicleParams, default_vehicle, load_vehicle
@@ -27,7 +28,7 @@ from thex_sitl.sim.metrics import RunMetrics, compute_metrics
 from thex_sitl.sim.model_error import perturb_model
 from thex_sitl.sim.motors import make_motors
 from thex_sitl.sim.plant import Plant
-from thex_sitl.sim.sensors import SensorSuite, thesis_noise
+from thex_sitl.sim.sensors import FtOffset, SensorSuite, thesis_noise
 from thex_sitl.sim.task import Task, check_reachable, load_task
 from thex_sitl.types import Command, Measurement
 
@@ -61,6 +62,11 @@ class RunSpec:
     faults: tuple[Any, ...] = ()
     supervised: bool = True
     supervisor: dict[str, Any] = field(default_factory=dict)  # SupervisorConfig overrides
+    # FT sensor bias and drift in the plant (N, N·m; 3 or 6 values; thex_sitl.sim.sensors.FtOffset)
+    # and the controller's tare + tool compensation (thex_sitl.control.ft_compensation)
+    ft_bias_S: tuple[float, ...] = ()
+    ft_drift_S_per_s: tuple[float, ...] = ()
+    ft_compensation: bool = False
 
     def __post_init__(self) -> None:
         if self.control_rate_hz is not None and not self.control_rate_hz > 0:
@@ -186,6 +192,7 @@ class RunResult:
     metrics: RunMetrics
     statuses: dict[str, int]
     supervisor: SafetySupervisor | None = None  # its counters, events and flag_log
+    ft_tare: tuple[str, ...] = ()  # the FT compensation's tare verdicts (spec.ft_compensation)
 
 
 def build_plant(spec: RunSpec, params: VehicleParams, task: Task) -> Plant:
@@ -283,7 +290,8 @@ class SimSide:
         self.plant.reset(self.task.initial_position_W, self.task.initial_q_WB,
                          omega_rad_s=np.sqrt(_hover(self.params, self.task)))
         self.sensors = SensorSuite(self.params, thesis_noise(spec.noise), rng_sensors, self.dt_s,
-                                   wall=self.task.wall)
+                                   wall=self.task.wall,
+                                   ft_offset=FtOffset(spec.ft_bias_S, spec.ft_drift_S_per_s))
         self.k = 0
         self.meas: Measurement = self.sensors.measure(self.plant)
 
@@ -313,6 +321,8 @@ class ControllerSide:
                                                                       rng_model)
         if spec.supervised:
             self.ctrl = SafetySupervisor(self.ctrl, SupervisorConfig(**spec.supervisor))
+        self.ft_comp = (FtCompensator(ToolModel.of(self.params), self.dt_s)
+                        if spec.ft_compensation else None)
         self.traj = self.task.reference()
         self.n = n_steps(spec, self.task)
         self._block = np.zeros((self.n, FLOAT_WIDTH))  # the float columns of the log view it
@@ -325,6 +335,8 @@ class ControllerSide:
         self._logged = np.zeros(self.n, dtype=bool)  # a real-time loop may skip periods
 
     def reset(self, meas: Measurement) -> None:
+        if self.ft_comp is not None:
+            meas = self.ft_comp.apply(meas, wants_contact=False)
         self.ctrl.reset(meas)
 
     def step(self, k: int, meas: Measurement, truth: Truth | None,
@@ -332,6 +344,8 @@ class ControllerSide:
         """Control period k: reference at k·dt (or at ``t_ref_s``), one controller step, log row k.
         ``missing``: channel groups that did not arrive (used by the supervisor)."""
         ref = self.traj.at(k * self.dt_s if t_ref_s is None else t_ref_s)
+        if self.ft_comp is not None:  # tare in free flight, tool wrench removed
+            meas = self.ft_comp.apply(meas, bool(ref.contact))
         if missing and isinstance(self.ctrl, SafetySupervisor):
             cmd = self.ctrl.step(meas, ref, missing)
         else:
@@ -385,7 +399,8 @@ class ControllerSide:
         sup = self.ctrl if isinstance(self.ctrl, SafetySupervisor) else None
         m = replace(metrics_of(log, self.task), vehicle=self.params.name,
                     vehicle_file=vehicle_label(self.spec, self.task))
-        return RunResult(self.spec, log, m, dict(self.statuses), sup)
+        tare = tuple(r.reason for r in self.ft_comp.results) if self.ft_comp is not None else ()
+        return RunResult(self.spec, log, m, dict(self.statuses), sup, tare)
 
 
 def metrics_of(log: RunLog, task: Task) -> RunMetrics:

@@ -30,6 +30,7 @@ from typing import Protocol
 
 import numpy as np
 
+from thex_sitl.model.allocation import GRAVITY_M_S2
 from thex_sitl.model.environment import Wall
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array, hat
@@ -157,6 +158,53 @@ def thesis_noise(name: str) -> SensorConfig:
     raise ValueError(f"unknown thesis noise case {name!r}; choose one of 'none', 'ft', 'imu'")
 
 
+@dataclass(frozen=True)
+class FtOffset:
+    """Bias and drift of the FT sensor: it reads ``+ bias_S + drift_S_per_s · t`` (N, N·m, per
+    axis fx fy fz tx ty tz; t the simulation time, s). Empty tuples: none."""
+
+    bias_S: tuple[float, ...] = ()
+    drift_S_per_s: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        for name in ("bias_S", "drift_S_per_s"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if len(v) not in (0, 3, 6) or not all(math.isfinite(x) for x in v):
+                raise ValueError(f"FtOffset.{name}: 3 (force) or 6 finite values, got {v!r}")
+            object.__setattr__(self, name, v + (0.0,) * (6 - len(v)) if v else ())
+
+    def __bool__(self) -> bool:
+        return any(self.bias_S) or any(self.drift_S_per_s)
+
+    def at(self, t_s: float) -> Array:
+        out = np.zeros(6)
+        if self.bias_S:
+            out += self.bias_S
+        if self.drift_S_per_s:
+            out += np.asarray(self.drift_S_per_s) * t_s
+        return out
+
+
+def tool_load_S(params: VehicleParams, R_WB: Array, w_B: Array, a_W: Array, wdot_B: Array) -> Array:
+    """What the FT sensor reads from the tool beyond it (6,) [N; N·m], sensor frame and origin.
+
+    World-frame Newton for the tool (point mass m_t at r = ``p_tool_B_m`` from the CoM): its
+    acceleration a_t = a_W + R (ω̇ × r + ω × (ω × r)); the sensor carries F_W = m_t (a_t − g_W)
+    (in the convention of ``ft_S``: the wrench passed on outward, so at hover it reads +m_t g up);
+    f_S = R_SB Rᵀ F_W, m_S = R_SB ((r − p_ft_B) × Rᵀ F_W).
+    """
+    m = float(params.tool_mass_kg)
+    if m == 0.0:
+        return np.zeros(6)
+    r = params.p_tool_B_m
+    w, wd = np.asarray(w_B, dtype=float), np.asarray(wdot_B, dtype=float)
+    a_t = np.asarray(a_W, dtype=float) + R_WB @ (np.cross(wd, r) + np.cross(w, np.cross(w, r)))
+    F_B = R_WB.T @ (m * (a_t - np.array([0.0, 0.0, -GRAVITY_M_S2])))
+    R_SB = np.asarray(params.R_B_ft, dtype=float).T
+    M_B = np.cross(r - np.asarray(params.p_ft_B_m, dtype=float), F_B)
+    return np.concatenate([R_SB @ F_B, R_SB @ M_B])
+
+
 def _rot(q: Array) -> Array:
     """R_WB of a unit quaternion."""
     R = np.empty((3, 3))
@@ -194,9 +242,15 @@ class SensorSuite:
         dt_s: float,
         sample_time_s: float | None = None,
         wall: Wall | None = None,
+        ft_offset: FtOffset | None = None,
     ) -> None:
         """``sample_time_s``: Ts of the noise (default ``dt_s``). ``wall``: whose contact frame
-        the plant's wrench is expressed in; default: the plant's own ``wall`` attribute."""
+        the plant's wrench is expressed in; default: the plant's own ``wall`` attribute.
+        ``ft_offset``: the FT sensor's bias and drift. A tool (``params.tool_mass_kg`` > 0) and an
+        offset are added to the FT sample after the kernel, then clipped to the range again;
+        without them the sample is the kernel's, bit for bit."""
+        self._ft_offset = ft_offset if ft_offset else None
+        self._ft_extra = params.tool_mass_kg > 0.0 or self._ft_offset is not None
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         self.params = params
@@ -276,6 +330,14 @@ class SensorSuite:
         if pk.sense(truth, self._consts, b) != 0:
             raise ValueError("SensorSuite: the plant reports a contact wrench but no wall is known")
         cfg = self.config
+        if self._ft_extra and cfg.ft_enabled:
+            ft = b[22:28]
+            R = _rot(truth[6:10])
+            ft += tool_load_S(self.params, R, truth[10:13], truth[pk.T_ACC : pk.T_ACC + 3],
+                              truth[pk.T_WDOT : pk.T_WDOT + 3])
+            if self._ft_offset is not None:
+                ft += self._ft_offset.at(t_s)
+            np.clip(ft, -self._ft_range, self._ft_range, out=ft)
         return Measurement(
             t_s=t_s,
             p_W=b[0:3],
