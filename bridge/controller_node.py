@@ -570,6 +570,7 @@ class ControllerNode:
             self.flush_record()
             self.events.write("stats", **self.ep.stats.counters(), resends=self.stats.resends,
                               setpoints_sent=self.stats.setpoints_sent,
+                              supervisor_rejected=dict(getattr(self.side.ctrl, "rejected", {})),
                               **zenoh_rx.counters_field(self.zenoh_receivers()))
             self.events.close()
         self.ep.close()
