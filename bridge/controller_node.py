@@ -444,7 +444,8 @@ class ControllerNode:
         self.wait_heartbeat()
         self.request_streams()
         self.imu_stamps.clear()  # the rate to follow is the requested streams', not the default
-        if not self.wait_sample(-1, 10.0):
+        ft_wait = self.opts.ft_wait_s if self.opts.ft == "zenoh" and self.opts.ft_sync == "stamp" else 0
+        if not self.wait_sample(-1, 10.0 + ft_wait):  # the FT node may come up later
             need = "ODOMETRY + HIGHRES_IMU" + (" + ESC_STATUS (omega2_source = measured)"
                                                if self.needs_esc else "")
             raise ControllerError(f"no complete telemetry sample ({need}) within 10 s")

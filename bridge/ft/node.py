@@ -19,7 +19,8 @@ Health, mapped onto the controller's supervisor (which sees only what arrives):
 Stamps: ``--stamp host`` (default) is the host's realtime clock at reception (the controller
 then takes samples as they arrive: ``controller --ft-sync arrival``); ``--stamp sequence`` is the
 sensor's sample counter / ``--sequence-rate`` (the emulator inside a lockstep plant, whose
-counter runs on the simulation clock; a repeated counter is not republished).
+counter runs on the simulation clock; a repeated counter, the frozen sample of a disarmed
+simulation, is published again and counted as ``repeats``).
 
 Statistics: a line every ``--report-every`` s and at exit (rate, latency reception → published,
 median / p99 µs, lost, errors, saturated, stalls), and ``--stats FILE`` (JSON) at exit.
@@ -116,10 +117,9 @@ class FtNode:
             st.status_error += 1
             return False
         if self.opts.stamp == "sequence":
-            if s.sequence == self.last_seq:
-                st.repeats += 1
-                return False
-            self.last_seq = s.sequence
+            if s.sequence == self.last_seq:  # a frozen simulation repeats its sample: published
+                st.repeats += 1  # again (a subscriber that joined late gets it; the receiver
+            self.last_seq = s.sequence  # drops byte-identical copies)
             t_s = s.sequence / self.opts.sequence_rate_hz
         else:
             t_s = s.t_host_s

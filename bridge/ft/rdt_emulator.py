@@ -50,7 +50,9 @@ class EmuFault:
     arg: int = 0
 
     def active(self, t_s: float) -> bool:
-        return self.t0_s <= t_s < self.t1_s
+        """T0 ≤ t < T1, decided half a microsecond early: sample times on a µs grid (k · dt
+        rounded) fall on the side their µs stamp says."""
+        return self.t0_s - 5e-7 <= t_s < self.t1_s - 5e-7
 
 
 def parse_fault(text: str) -> EmuFault:
