@@ -185,6 +185,9 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration", type=float, default=None)
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--ft", choices=("mavlink", "netft"), default="mavlink",
+                   help="FT path: MAVLink (default), or netft: the plant serves it as an ATI Net "
+                        "F/T (RDT emulator), thex-sitl ft-node publishes it on Zenoh")
     p.set_defaults(func=cmd_demo)
 
     from bridge.ft.node import add_arguments as ft_node_arguments

@@ -50,21 +50,42 @@ def demo(args: argparse.Namespace) -> int:
         print(f"thex-sitl demo: compiled the numba kernels in {warm_s:.0f} s (cached for later runs)",
               flush=True)
     t0 = time.perf_counter()
-    plant, ctrl_args = spawn_pair(common, common, env)
+    plant_args, ctrl_extra = list(common), []
+    node = None
+    if args.ft == "netft":  # plant → RDT (emulated ATI Net F/T) → ft-node → Zenoh → controller
+        import socket
+
+        rport = free_port()
+        env["THEX_ZENOH_PORT"] = str(free_port(socket.SOCK_STREAM))
+        plant_args += ["--ft", "netft", "--rdt-port", str(rport)]
+        ctrl_extra = ["--ft", "zenoh", "--ft-wait", "30"]
+        print(f"thex-sitl demo: FT as an emulated ATI Net F/T (RDT, udp {rport}) -> ft-node -> "
+              f"Zenoh (tcp {env['THEX_ZENOH_PORT']}) -> controller", flush=True)
+    plant, ctrl_args = spawn_pair(plant_args, common, env)
     ctrl = None
     try:
+        if args.ft == "netft":
+            node = subprocess.Popen(_cmd("ft-node", "--sensor", f"netft:127.0.0.1:{rport}",
+                                         "--counts-per-force", "1000000", "--counts-per-torque",
+                                         "1000000", "--stamp", "sequence", "--quiet"), env=env)
         out = ["--out", args.out] + (["--no-plots"] if args.no_plots else [])
-        ctrl = subprocess.Popen(_cmd("controller", *ctrl_args, *out), env=env)
+        ctrl = subprocess.Popen(_cmd("controller", *ctrl_args, *ctrl_extra, *out), env=env)
         rc = ctrl.wait()
         try:
             plant.wait(timeout=5)
         except subprocess.TimeoutExpired:
             pass
+        if node is not None:  # its closing stats line (rate, latency, health) before ours
+            node.terminate()
+            try:
+                node.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
         print(f"thex-sitl demo: done in {time.perf_counter() - t0:.1f} s (controller exit {rc})",
               flush=True)
         return rc
     finally:
-        for p in (ctrl, plant):
+        for p in (ctrl, plant, node):
             if p is not None and p.poll() is None:
                 p.terminate()
                 try:

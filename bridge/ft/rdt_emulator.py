@@ -297,9 +297,9 @@ def source_of(text: str) -> Source:
 
 
 def run_paced(server: RdtServer, source: Source, rate_hz: float, duration_s: float | None,
-              stop: threading.Event | None = None) -> int:
-    """Serve ``source`` at ``rate_hz`` on the monotonic clock (t from the first client's start);
-    returns the records sent."""
+              stop: Any = None, t_offset_s: float = 0.0) -> int:
+    """Serve ``source`` at ``rate_hz`` on the monotonic clock for ``duration_s`` (None: until
+    ``stop`` — an Event — is set); sample times t_offset_s + k / rate. Returns records sent."""
     period = 1.0 / rate_hz
     t0 = time.monotonic()
     k = 0
@@ -313,7 +313,7 @@ def run_paced(server: RdtServer, source: Source, rate_hz: float, duration_s: flo
             if left <= 0:
                 break
             time.sleep(left if left > 0.0015 else 0.0)
-        server.serve(t, source(t))
+        server.serve(t_offset_s + t, source(t_offset_s + t))
         k += 1
     return server.sent
 
