@@ -123,7 +123,7 @@ class FtNode:
             t_s = s.sequence / self.opts.sequence_rate_hz
         else:
             t_s = s.t_host_s
-        ft = s.ft_S
+        ft: tuple[float, ...] = s.ft_S
         if s.saturated:
             st.saturated += 1
             r = self.opts.range_SI

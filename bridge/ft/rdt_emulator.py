@@ -104,7 +104,7 @@ class RdtServer:
         self.sock.setblocking(False)
         self.port = int(self.sock.getsockname()[1])
         self.clients: set[tuple[str, int]] = set()
-        self.bias_counts = (0,) * 6
+        self.bias_counts: tuple[int, ...] = (0,) * 6
         self.last_raw: tuple[int, ...] = (0,) * 6
         self.rdt_sequence = 0
         self.requests = {name: 0 for name in rdt.COMMANDS.values()}
