@@ -15,6 +15,8 @@ from typing import Protocol
 
 from bridge.ft import rdt
 
+RESYNC_AFTER = 50  # consecutive records behind the last one: the sensor restarted its sequence
+
 
 @dataclass(frozen=True)
 class FtSample:
@@ -57,7 +59,8 @@ class NetFtDriver:
     reads as saturated, as does a record with a status bit of ``saturated_bits``. Any other set
     status bit makes the sample invalid (``error``). Malformed datagrams (not 36 bytes) are
     counted in ``malformed`` and skipped; records that go back or repeat on the RDT sequence are
-    counted in ``out_of_order`` and skipped.
+    counted in ``out_of_order`` and skipped, unless ``RESYNC_AFTER`` come in a row (the sensor
+    restarted its sequence: followed from there).
     """
 
     def __init__(self, host: str, calibration: rdt.Calibration, port: int = rdt.RDT_PORT,
@@ -75,7 +78,7 @@ class NetFtDriver:
         self.lost = 0
         self.malformed = 0
         self.out_of_order = 0
-        self.foreign = 0  # datagrams from another address than the sensor's
+        self._behind = 0  # consecutive records behind the last one
 
     def open(self) -> None:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -96,7 +99,9 @@ class NetFtDriver:
             self.sock.send(rdt.encode_request(rdt.CMD_SET_BIAS))
 
     def restart(self) -> None:
-        """Ask for the stream again (after a stall: a sensor that rebooted forgot us)."""
+        """Ask for the stream again (after a stall: a sensor that rebooted forgot us); the RDT
+        sequence of the new stream may start over, so the next record is taken as it comes."""
+        self.last_rdt = None
         if self.sock is not None:
             try:
                 self.sock.send(rdt.encode_request(rdt.CMD_START_REALTIME, 0))
@@ -137,7 +142,11 @@ class NetFtDriver:
             d = rdt.seq_delta(self.last_rdt, rec.rdt_sequence)
             if d == 0 or d > 0x8000_0000:
                 self.out_of_order += 1
-                return None
+                self._behind += 1
+                if self._behind < RESYNC_AFTER:
+                    return None
+                d = 1  # a stream that restarted its sequence (sensor reset): follow it
+            self._behind = 0
             lost = d - 1
         self.last_rdt = rec.rdt_sequence
         self.records += 1

@@ -172,6 +172,24 @@ def test_driver_skips_malformed_datagrams_and_counts_them() -> None:
         srv.close()
 
 
+def test_driver_refuses_records_that_go_back_then_follows_a_restarted_sequence() -> None:
+    from bridge.ft.driver import RESYNC_AFTER
+
+    drv = NetFtDriver("127.0.0.1", CAL)
+
+    def feed(seq: int) -> object:
+        return drv._sample(rdt.RdtRecord(seq, seq, 0, (0,) * 6), 0.0, 0)
+
+    assert feed(100) is not None and feed(103).lost_before == 2  # type: ignore[union-attr]
+    assert feed(102) is None and feed(103) is None  # back, repeat
+    got = [feed(s) for s in range(1, RESYNC_AFTER + 2)]  # the sensor started over at 1
+    assert all(g is None for g in got[:RESYNC_AFTER - 3])
+    assert got[RESYNC_AFTER - 3] is not None and got[-1].lost_before == 0  # type: ignore[union-attr]
+    assert drv.out_of_order == RESYNC_AFTER and drv.lost == 2
+    drv.restart()  # after a stall: the new stream is taken as it comes
+    assert feed(7) is not None
+
+
 def test_set_bias_zeroes_the_current_reading() -> None:
     srv = RdtServer(CAL)
     drv = NetFtDriver("127.0.0.1", CAL, srv.port, bias_on_open=False)
