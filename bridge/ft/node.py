@@ -218,7 +218,13 @@ def main(args: Any) -> int:
                        report_every_s=args.report_every, quiet=args.quiet)
     driver = NetFtDriver(host, cal, port, range_SI=rng, saturated_bits=args.saturated_bits,
                          bias_on_open=args.bias_on_start)
-    pub = FtPublisher(args.zenoh_config, args.zenoh_key)
+    try:
+        pub = FtPublisher(args.zenoh_config, args.zenoh_key)
+    except Exception as exc:  # zenoh's errors: a listener port in use, a bad config file
+        where = args.zenoh_config or "the loopback default (THEX_ZENOH_PORT)"
+        print(f"thex-sitl ft-node: error: cannot open the Zenoh session with {where}: {exc} "
+              "(another FT node or plant on the same port?)", file=sys.stderr)
+        return 2
     node = FtNode(driver, pub, opts)
     if not args.quiet:
         print(f"thex-sitl ft-node: {driver.name}, calibration {cal.counts_per_force:g} counts/"

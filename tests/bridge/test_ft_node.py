@@ -212,12 +212,33 @@ def test_set_bias_zeroes_the_current_reading() -> None:
     (["--sensor", "netft:127.0.0.1:1", "--counts-per-force", "1000"], "give both"),
     (["--sensor", "netft:127.0.0.1:1", "--counts-per-force", "1", "--counts-per-torque", "1",
       "--force-units", "stone"], "unknown force unit 'stone'"),
+    (["--sensor", "netft:127.0.0.1:x"], "PORT must be an integer"),
 ])
-def test_ft_node_command_line_errors_are_one_line(args: list[str], text: str) -> None:
-    r = subprocess.run(cli("ft-node", *args), env=env(), capture_output=True, text=True,
-                       timeout=60)
+def test_ft_node_input_errors_are_one_line(args: list[str], text: str,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    from bridge.ft.node import main
+    from thex_sitl.cli import build_parser
+
+    assert main(build_parser().parse_args(["ft-node", *args])) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("thex-sitl ft-node: error:") and text in err and err.count("\n") == 1
+
+
+def test_ft_node_process_refuses_a_zenoh_port_in_use() -> None:
+    """A listener already on the port (another FT node): exit 2, one line, no traceback."""
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    e = env()
+    e["THEX_ZENOH_PORT"] = str(taken.getsockname()[1])
+    try:
+        r = subprocess.run(cli("ft-node", "--sensor", "netft:127.0.0.1:1", "--counts-per-force",
+                               "1", "--counts-per-torque", "1"), env=e, capture_output=True,
+                           text=True, timeout=60)
+    finally:
+        taken.close()
     assert r.returncode == 2, r.stdout + r.stderr
-    assert text in r.stderr and "Traceback" not in r.stderr
+    assert "cannot open the Zenoh session" in r.stderr and "Traceback" not in r.stderr
 
 
 @pytest.mark.slow
