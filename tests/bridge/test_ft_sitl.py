@@ -130,3 +130,38 @@ def test_faults_at_the_rdt_emulator_give_the_supervisors_behaviour(
     assert not seen(4.05, 4.25, "retreat", "ft_lost")  # isolated losses are held over
     assert seen(4.25, 4.29, "retreat", "ft_lost")
     assert m["contact_events"] >= 1
+
+
+@pytest.mark.slow
+def test_real_sensor_mode_host_stamps_taken_as_they_arrive(
+        procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A sensor on its own clock (the emulator paced at 1 kHz, ft-node ``--stamp host``), a
+    real-time plant, the controller ``--ft-sync arrival``: the samples are used as they come
+    (the FT group stays fresh, no period waits for them), their age is reported."""
+    import subprocess
+    import sys
+
+    monkeypatch.setenv("THEX_ZENOH_PORT", str(free_port(socket.SOCK_STREAM)))
+    p1, p2, rport = free_port(), free_port(), free_port()
+    procs.start([sys.executable, "-m", "bridge.ft.rdt_emulator", "--port", str(rport),
+                 "--source", "constant:0.2,0,0"])
+    procs.start(cli("ft-node", "--sensor", f"netft:127.0.0.1:{rport}", "--counts-per-force",
+                    "1000000", "--counts-per-torque", "1000000", "--quiet"))
+    args = ["--task", "unconstrained", "--duration", "1.0"]
+    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--exit-after-flight",
+                            "--quiet", "--clock", "realtime", *args))
+    events = tmp_path / "ctrl.events.jsonl"
+    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--ft", "zenoh",
+                           "--ft-sync", "arrival", "--out", str(tmp_path), "--no-plots", "--quiet",
+                           "--events", str(events), *args))
+    out, _ = ctrl.communicate(timeout=120)
+    assert ctrl.returncode == 0, out
+    try:
+        plant.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        pass
+    assert "FT sample age at arrival (host clock): median" in out
+    stats = [e for e in read_events(events) if e["ev"] == "stats"][-1]
+    z = stats["zenoh"]["rt/thex/ft/wrench"]
+    assert z["accepted"] > 500 and not z["rejected"]
+    assert read_metrics(tmp_path)["steps"] > 500
