@@ -57,10 +57,11 @@ class NetFtDriver:
 
     ``range_SI``: the six axes' ranges (N, N·m); an axis at or beyond ``range · (1 − 1e-3)``
     reads as saturated, as does a record with a status bit of ``saturated_bits``. Any other set
-    status bit makes the sample invalid (``error``). Malformed datagrams (not 36 bytes) are
-    counted in ``malformed`` and skipped; records that go back or repeat on the RDT sequence are
-    counted in ``out_of_order`` and skipped, unless ``RESYNC_AFTER`` come in a row (the sensor
-    restarted its sequence: followed from there).
+    error bit makes the sample invalid (``error``); the informational bits
+    (:data:`bridge.ft.rdt.STATUS_INFO`: busy, monitor latched, simulated error) do not.
+    Malformed datagrams (not 36 bytes) are counted in ``malformed`` and skipped; records that go
+    back or repeat on the RDT sequence are counted in ``out_of_order`` and skipped, unless
+    ``RESYNC_AFTER`` come in a row (the sensor restarted its sequence: followed from there).
     """
 
     def __init__(self, host: str, calibration: rdt.Calibration, port: int = rdt.RDT_PORT,
@@ -157,8 +158,11 @@ class NetFtDriver:
             sat = [i for i in range(6) if abs(ft[i]) >= self.range_SI[i] * (1.0 - 1e-3)]
         if rec.status & self.saturated_bits and not sat:
             sat = list(range(6))  # the sensor says so without naming the axis
-        err_bits = rec.status & ~self.saturated_bits
-        error = f"status 0x{rec.status:08x}" if err_bits else None
+        # bit 31 alone (or with the informational bits) is an error the other bits do not name;
+        # with a saturation bit it only summarises that
+        err_bits = rec.status & ~(self.saturated_bits | rdt.STATUS_INFO | rdt.STATUS_ERROR)
+        unnamed = bool(rec.status & rdt.STATUS_ERROR) and not rec.status & self.saturated_bits
+        error = f"status 0x{rec.status:08x}" if err_bits or unnamed else None
         return FtSample(t_host, t_mono, rec.ft_sequence, ft, rec.status, error, tuple(sat), lost)
 
     def close(self) -> None:

@@ -31,8 +31,13 @@ REQUEST = struct.Struct(">HHI")
 RECORD = struct.Struct(">III6i")
 assert REQUEST.size == 8 and RECORD.size == 36
 
-STATUS_ERROR = 0x8000_0000  # summary error bit (ATI)
-STATUS_SATURATED = 0x0002_0000  # a gauge / ADC saturated (assumed bit: configurable in the node)
+# Status code bits (ATI Ethernet Axia manual, "Status Code" table; a Net F/T may differ: the
+# node's --saturated-bits). Bit 31 is set with any error bit; saturation is an error there too.
+STATUS_ERROR = 0x8000_0000  # bit 31: any error
+STATUS_FT_OUT_OF_RANGE = 0x4000_0000  # bit 30: force/torque out of range or saturated
+STATUS_GAGE_OUT_OF_RANGE = 0x0800_0000  # bit 27: a gage sample out of its range
+STATUS_SATURATED = STATUS_FT_OUT_OF_RANGE | STATUS_GAGE_OUT_OF_RANGE
+STATUS_INFO = 0x1001_0008  # bits 28 simulated error, 16 monitor latched, 3 busy: not errors
 INT32_MAX = 2**31 - 1
 
 # Units of netftapi2.xml's cfgfu / cfgtu (names as ATI writes them, case-insensitive) → SI factor

@@ -166,7 +166,7 @@ class RdtServer:
                 gap = f.arg
             elif f.kind == "saturate":
                 counts[f.arg] = self.cal.to_counts(self.range_SI)[f.arg]
-                status |= rdt.STATUS_SATURATED
+                status |= rdt.STATUS_FT_OUT_OF_RANGE | rdt.STATUS_ERROR  # as an Axia: 0xC0000000
             elif f.kind == "status":
                 status |= f.arg
         self.rdt_sequence = (self.rdt_sequence + 1) & 0xFFFF_FFFF

@@ -284,3 +284,25 @@ def test_ft_node_process_publishes_on_zenoh(tmp_path: Path) -> None:
     assert "calibration 1000 counts/N" in out and "published at" in out
     s = json.loads(stats.read_text())
     assert s["published"] >= 200 and s["rate_hz"] > 100 and s["latency_median_us"] > 0
+
+
+def test_status_bits_as_the_axia_manual_gives_them() -> None:
+    """Bit 31 comes with every error bit; 30/27 say saturated; 28, 16, 3 are informational."""
+    from bridge.ft.driver import NetFtDriver
+
+    drv = NetFtDriver("127.0.0.1", rdt.Calibration(1e6, 1e6))
+    seq = iter(range(1, 100))
+
+    def verdict(status: int) -> tuple[bool, bool]:
+        n = next(seq)
+        s = drv._sample(rdt.decode_record(rdt.encode_record(n, n, status, (0,) * 6)), 0.0, 0)
+        assert s is not None
+        return s.error is not None, bool(s.saturated)
+
+    assert verdict(0x0000_0000) == (False, False)
+    assert verdict(0xC000_0000) == (False, True)  # F/T out of range
+    assert verdict(0x8800_0000) == (False, True)  # gage out of range
+    assert verdict(0x8000_0001) == (True, False)  # temperature
+    assert verdict(0x8000_0000) == (True, False)  # an error no other bit names
+    assert verdict(0x0000_0008) == (False, False)  # busy
+    assert verdict(0x1001_0000) == (False, False)  # simulated error, monitor latched
