@@ -33,7 +33,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,16 +96,19 @@ class Probe:
         self.frames_signed = 0
         self.frames_unsigned = 0
         self.autopilot_hb: Any = None
-        self._pending: list[Any] = []  # received, not yet looked at by ``wait``
+        # (arrival time, message) of the newest PENDING_MAX, for ``wait`` to look back on
+        self._seen: deque[tuple[float, Any]] = deque(maxlen=PENDING_MAX)
 
     def pump(self, timeout_s: float = 0.0) -> list[Any]:
+        """The messages that arrived (within ``timeout_s``), each seen once by the caller."""
         now = time.monotonic()
         if now >= self.t_hb:
             self.ep.send(self.d.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))  # GCS, INVALID
             self.t_hb = now + 1.0
-        msgs = self.ep.poll(0.0 if self._pending else timeout_s)
+        msgs = self.ep.poll(timeout_s)
         t = time.monotonic()
         for m in msgs:
+            self._seen.append((t, m))
             typ = m.get_type()
             if typ == "HEARTBEAT" and m.autopilot != 8 and m.get_srcComponent() == 1:
                 if self.autopilot_hb is None:
@@ -121,26 +124,30 @@ class Probe:
                         self.frames_signed += 1
                     else:
                         self.frames_unsigned += 1
-        out, self._pending = self._pending + msgs, []
-        return out
+        return msgs
 
-    def wait(self, typ: str, timeout_s: float, pred: Any = None) -> Any:
-        """The first ``typ`` message (satisfying ``pred``) within ``timeout_s``, else None."""
+    def wait(self, typ: str, timeout_s: float, pred: Any = None, since: float | None = None) -> Any:
+        """The first ``typ`` message (satisfying ``pred``) within ``timeout_s``, else None: one
+        that has arrived already (at or after ``since``, monotonic s; default: any of the newest
+        PENDING_MAX) and no wait has returned, or the first to arrive. Looking back matters: a
+        PX4 sends AUTOPILOT_VERSION just before the COMMAND_ACK of its request, often in an
+        earlier datagram, so it arrives during the wait for that ACK (dropping it failed the
+        identity check)."""
+        t_from = -math.inf if since is None else since
         deadline = time.monotonic() + timeout_s
-        # Everything else seen meanwhile is kept for later waits: a PX4 sends AUTOPILOT_VERSION
-        # just before the COMMAND_ACK of its request, often in an earlier datagram, and
-        # dropping it failed the identity check (the newest PENDING_MAX are kept)
-        skipped: list[Any] = []
-        while True:
-            msgs = self.pump(max(0.0, min(0.05, deadline - time.monotonic())))
-            for i, m in enumerate(msgs):
-                if m.get_type() == typ and (pred is None or pred(m)):
-                    self._pending = (skipped + msgs[:i] + msgs[i + 1:])[-PENDING_MAX:]
+
+        def take() -> Any:
+            for i, (t, m) in enumerate(self._seen):
+                if t >= t_from and m.get_type() == typ and (pred is None or pred(m)):
+                    del self._seen[i]
                     return m
-            skipped = (skipped + msgs)[-PENDING_MAX:]
-            if time.monotonic() >= deadline:
-                self._pending = skipped
-                return None
+            return None
+
+        m = take()
+        while m is None and time.monotonic() < deadline:
+            if self.pump(max(0.0, min(0.05, deadline - time.monotonic()))):
+                m = take()
+        return m
 
     def command(self, cmd: int, *params: float, timeout_s: float = 1.0,
                 retries: int = 3) -> int | None:
@@ -148,8 +155,9 @@ class Probe:
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
         for attempt in range(retries):
             self.acks.pop(cmd, None)
+            t_sent = time.monotonic()  # an older ACK of this command answers an earlier request
             self.ep.send(self.d.MAVLink_command_long_message(*self.target, cmd, attempt, *p))
-            ack = self.wait("COMMAND_ACK", timeout_s, lambda m: m.command == cmd)
+            ack = self.wait("COMMAND_ACK", timeout_s, lambda m: m.command == cmd, since=t_sent)
             if ack is not None:
                 return int(ack.result)
         return None
@@ -208,13 +216,15 @@ def run_checks(opts: HilOptions) -> list[Check]:
         # then drops the message when its send buffer is full (seen at 921600 baud)
         av, r = None, None
         for _ in range(3):
+            t_ask = time.monotonic()
             r = probe.command(512, 148, timeout_s=1.0)
-            av = probe.wait("AUTOPILOT_VERSION", 1.0)
+            av = probe.wait("AUTOPILOT_VERSION", 1.0, since=t_ask)
             if av is not None:
                 break
         if av is None:
+            t_ask = time.monotonic()
             probe.command(520, 1, timeout_s=1.0)
-            av = probe.wait("AUTOPILOT_VERSION", 1.0)
+            av = probe.wait("AUTOPILOT_VERSION", 1.0, since=t_ask)
         if av is None:
             checks.append(Check("identity", False, f"no AUTOPILOT_VERSION (ack {r})",
                                 "AUTOPILOT_VERSION on request, MAVLink 2"))

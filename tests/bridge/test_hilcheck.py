@@ -4,6 +4,7 @@ serial port (a pty pair), and its signing detection on signed frames."""
 from __future__ import annotations
 
 import re
+import time
 
 import pytest
 from bridge_helpers import Procs, cli, pty_pair
@@ -115,13 +116,16 @@ def test_a_message_that_precedes_the_ack_in_an_earlier_datagram_is_kept() -> Non
         ack = d.MAVLink_command_ack_message(512, 0, 0, 0, 255, 190)
         import threading
 
+        t_ask = time.monotonic()
         tx.sendto(av.pack(mav), ("127.0.0.1", port))
         late = threading.Timer(0.3, lambda: tx.sendto(ack.pack(mav), ("127.0.0.1", port)))
         late.start()  # the ACK comes while the wait has already pumped AUTOPILOT_VERSION
         assert probe.wait("COMMAND_ACK", 2.0) is not None
         late.join()
-        got = probe.wait("AUTOPILOT_VERSION", 0.5)
+        got = probe.wait("AUTOPILOT_VERSION", 0.5, since=t_ask)
         assert got is not None and got.flight_sw_version == 0x011000FF
+        assert probe.wait("AUTOPILOT_VERSION", 0.2, since=t_ask) is None  # taken once
+        assert probe.wait("COMMAND_ACK", 0.2, since=time.monotonic()) is None  # only to ``since``
     finally:
         tx.close()
         probe.close()
