@@ -21,6 +21,7 @@ HOLONOMIC_OPTIONS = ("a_con", "equality", "inequality", "task", "none")
 NORMAL_TARGETS = ("deflection", "surface")
 OMEGA2_SOURCES = ("command", "measured")
 WDOT_SOURCES = ("model", "measured", "differentiated")
+CONTACT_ENTRIES = ("detect", "window")
 
 
 def _v(x: float) -> Array:
@@ -79,6 +80,12 @@ class ControllerConfig:
     # both levels alike; 0 passes them through unfiltered (the thesis describes no filter).
     imu_filter_hz: float = 0.0
     ft_filter_hz: float = 0.0
+    # When the constrained formulation starts: "detect" (the thesis': the measured normal force
+    # rises above the task's detect_on_N while the task wants contact, and stays above
+    # detect_off_N) or "window" (whenever the task wants contact, whatever the FT sensor says:
+    # the approach ends on the contact-consistent normal law, not on the free-flight reference
+    # behind the wall; see docs/results.md, difference 4).
+    contact_entry: str = "detect"
     # Fault handling: previous command for this many failed solves, then a hover allocation.
     hold_last_command_periods: int = 20
 
@@ -88,6 +95,7 @@ class ControllerConfig:
         _choice("normal_target", self.normal_target, NORMAL_TARGETS)
         _choice("omega2_source", self.omega2_source, OMEGA2_SOURCES)
         _choice("wdot_source", self.wdot_source, WDOT_SOURCES)
+        _choice("contact_entry", self.contact_entry, CONTACT_ENTRIES)
         if not self.dt_s > 0:
             raise ValueError(f"dt_s must be > 0, got {self.dt_s}")
         for f in fields(self):

@@ -113,6 +113,7 @@ class QpController(ABC):
             if cfg.normal_target == "deflection":
                 k["wall_compliance"] = 1.0 / mdl.wall.stiffness_N_m
         k["contact_on_N"], k["contact_off_N"] = mdl.contact_on_N, mdl.contact_off_N
+        k["contact_entry"] = kernels.CONTACT_ENTRY[cfg.contact_entry]
         cp, (fric, tors, cz, cy) = contact_terms.packed_contact(mdl.contact)
         k["cp"], k["fric"], k["tors"], k["cz"], k["cy"] = cp, fric, tors, cz, cy
         k["n_c"] = self.n_c

@@ -43,6 +43,7 @@ GRAVITY_Z = -GRAVITY_M_S2  # m/s², g_W = (0, 0, GRAVITY_Z)
 HOLONOMIC = {"a_con": 0, "equality": 1, "inequality": 2, "task": 3, "none": 4}
 OMEGA2_SOURCE = {"command": 0, "measured": 1}
 WDOT_SOURCE = {"model": 0, "measured": 1, "differentiated": 2}
+CONTACT_ENTRY = {"detect": 0, "window": 1}
 
 _f8 = np.float64
 MODEL_DTYPE = np.dtype(
@@ -62,6 +63,7 @@ MODEL_DTYPE = np.dtype(
         ("wall_compliance", _f8),  # 1/k̂, m/N: normal target d_ref = f_ref/k̂ (0: thesis' surface)
         ("contact_on_N", _f8),  # hysteresis of the constrained formulation, N
         ("contact_off_N", _f8),
+        ("contact_entry", np.int64),  # CONTACT_ENTRY: 0 measured force above contact_on_N, 1 window
         ("cp", _f8, 7),  # thex_sitl.model.contact.packed_contact
         ("fric", np.bool_),
         ("tors", np.bool_),
@@ -236,7 +238,8 @@ def measure_contact(q: Array, ft: Array, has_ft: bool, ref_contact: bool, in_con
     """R = R_WB(q); w_meas_C = measured wrench applied to the environment (C frame, moments about
     the tip; zero without a wall, without an FT sample or for an all-zero sample); returns the
     new contact mode (enter above contact_on_N, leave below contact_off_N, only while the
-    reference wants contact)."""
+    reference wants contact; with contact_entry "window" whenever the reference wants contact,
+    whatever the measured force)."""
     k = K[0]
     _quat_to_rot(q, R)
     for i in range(6):
@@ -261,6 +264,8 @@ def measure_contact(q: Array, ft: Array, has_ft: bool, ref_contact: bool, in_con
             w_meas_C[3 + i] = R_CB[i, 0] * wB[3] + R_CB[i, 1] * wB[4] + R_CB[i, 2] * wB[5]
     if not k.has_wall:
         return False
+    if k.contact_entry == 1:
+        return ref_contact
     if not in_contact:
         return ref_contact and w_meas_C[0] > k.contact_on_N
     return ref_contact and w_meas_C[0] > k.contact_off_N

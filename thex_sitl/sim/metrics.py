@@ -8,11 +8,21 @@ Definitions (documented in the README):
 - max_domega: max over the run of max_i |ω_i(k) − ω_i(k−1)| of the commands (rad/s per step);
   max_omega_dot = max_domega / dt (rad/s²); the same restricted to ±window around each instant at
   which true contact is made or broken (``contact_*``).
+- Contact diagnostics (issue 16, docs/results.md "Why our figures differ"), computed alongside and
+  never entering the thesis' columns: the wrench RMS split into the first ``TRANSIENT_S`` after
+  the first true contact (``rms_wrench_transient``) and the other wanted-contact samples
+  (``rms_wrench_rest``); the wrench RMS over the samples whose normal-force reference is at least
+  ``loaded_floor_N`` (``rms_wrench_loaded``) and the mean normal-force error there
+  (``force_bias_loaded_N``, true − reference); the CoM's speed along the wall normal at the first
+  true contact (``impact_speed_m_s``), the largest true normal force (``peak_normal_force_N``) and
+  the steps flown in the constrained formulation before the first true contact
+  (``early_contact_mode_steps``).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
@@ -20,6 +30,8 @@ from thex_sitl.model.so3 import Array
 from thex_sitl.types import SAT_CONTACT, SAT_RATE, SAT_SPEED
 
 CONTACT_WINDOW_S = 0.05
+#: The contact transient of the diagnostics: this long after the first true contact.
+TRANSIENT_S = 0.5
 #: A run with more saturated steps than this share says so in its summary.
 SATURATION_WARN_SHARE = 0.05
 
@@ -48,6 +60,14 @@ class RunMetrics:
     saturated_contact_steps: int = 0  # a face of the contact-stability set (K rows / ξ̇ bound)
     vehicle: str = ""  # VehicleParams.name
     vehicle_file: str = ""  # the vehicle file as named by the user (thex_sitl.sim.runner.vehicle_label)
+    # Contact diagnostics (module docstring); None without contact or without such samples.
+    rms_wrench_transient: float | None = None
+    rms_wrench_rest: float | None = None
+    rms_wrench_loaded: float | None = None
+    force_bias_loaded_N: float | None = None
+    impact_speed_m_s: float | None = None
+    peak_normal_force_N: float | None = None
+    early_contact_mode_steps: int = 0
 
     def to_dict(self) -> dict[str, float | int | None]:
         return asdict(self)
@@ -94,6 +114,44 @@ def compute_metrics(t_s: Array, p_err: Array, att_err: Array, wrench_err_norm: A
         # before its first step (SIGTERM right after arming) still gets its metrics
         steps=len(t_s),
     )
+
+
+@dataclass(frozen=True)
+class ContactSeries:
+    """Per-step series the contact diagnostics need (length N)."""
+
+    f_ref_n: Array  # normal-force reference, N
+    f_true_n: Array  # true normal force, N
+    v_n: Array  # CoM velocity along the wall normal, m/s
+    ctrl_contact: Array  # the controller used its constrained formulation
+    loaded_floor_N: float  # samples with f_ref_n at or above this are "loaded"
+
+
+def contact_diagnostics(t_s: Array, wrench_err_norm: Array, wants_contact: Array,
+                        true_contact: Array, cs: ContactSeries) -> dict[str, Any]:
+    """The contact-diagnostic fields of :class:`RunMetrics` (module docstring)."""
+    out: dict[str, Any] = {}
+    wants: Any = np.asarray(wants_contact, dtype=bool)
+    if not np.any(wants):
+        return out
+    touched = np.flatnonzero(true_contact)
+    if touched.size:
+        k0 = int(touched[0])
+        trans = wants & (t_s >= t_s[k0]) & (t_s < t_s[k0] + TRANSIENT_S)
+        rest = wants & ~trans
+        out["rms_wrench_transient"] = _rms(wrench_err_norm[trans]) if trans.any() else None
+        out["rms_wrench_rest"] = _rms(wrench_err_norm[rest]) if rest.any() else None
+        out["impact_speed_m_s"] = float(cs.v_n[k0])
+        out["early_contact_mode_steps"] = int(np.count_nonzero(cs.ctrl_contact[:k0]))
+    else:  # never touched: everything the task wanted is "rest"
+        out["rms_wrench_rest"] = _rms(wrench_err_norm[wants])
+        out["early_contact_mode_steps"] = int(np.count_nonzero(cs.ctrl_contact))
+    loaded = wants & (cs.f_ref_n >= cs.loaded_floor_N)
+    if loaded.any():
+        out["rms_wrench_loaded"] = _rms(wrench_err_norm[loaded])
+        out["force_bias_loaded_N"] = float(np.mean(cs.f_true_n[loaded] - cs.f_ref_n[loaded]))
+    out["peak_normal_force_N"] = float(np.max(cs.f_true_n))
+    return out
 
 
 def format_summary(m: RunMetrics, title: str) -> str:

@@ -21,9 +21,9 @@ from thex_sitl.control.controllers import ControllerModel, QpController, make_co
 from thex_sitl.control.reference import Reference
 from thex_sitl.control.supervisor import SafetySupervisor, SupervisorConfig
 from thex_sitl.model.params import VehicleParams, default_vehicle, load_vehicle
-from thex_sitl.model.so3 import Array, quat_to_rot
+from thex_sitl.model.so3 import Array, quat_mul, quat_to_rot, rot_to_quat, rpy_to_rot
 from thex_sitl.sim.faults import FaultInjector, FaultSchedule
-from thex_sitl.sim.metrics import RunMetrics, compute_metrics
+from thex_sitl.sim.metrics import ContactSeries, RunMetrics, compute_metrics, contact_diagnostics
 from thex_sitl.sim.model_error import perturb_model
 from thex_sitl.sim.motors import make_motors
 from thex_sitl.sim.plant import Plant
@@ -61,8 +61,18 @@ class RunSpec:
     faults: tuple[Any, ...] = ()
     supervised: bool = True
     supervisor: dict[str, Any] = field(default_factory=dict)  # SupervisorConfig overrides
+    # The vehicle starts displaced from the task's initial pose by these offsets (position in W,
+    # m; roll, pitch, yaw in deg, applied in the body frame), at rest, on the hover allocation of
+    # the task's attitude; the reference still starts at the task's pose (an initial error).
+    initial_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    initial_offset_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
+        for name in ("initial_offset_m", "initial_offset_rpy_deg"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if len(v) != 3 or not all(np.isfinite(v)):
+                raise ValueError(f"{name} must be three finite numbers; got {getattr(self, name)!r}")
+            object.__setattr__(self, name, v)
         if self.control_rate_hz is not None and not self.control_rate_hz > 0:
             raise ValueError(f"control_rate_hz must be > 0 Hz; got {self.control_rate_hz!r}")
         for name, value, valid in (("noise", self.noise, NOISE_CHOICES),
@@ -280,8 +290,12 @@ class SimSide:
         _, rng_sensors = spawn_rngs(spec.seed)
         plant_params = FaultSchedule.of(spec.faults).plant_params(self.params)  # overweight
         self.plant = build_plant(spec, plant_params, self.task)
-        self.plant.reset(self.task.initial_position_W, self.task.initial_q_WB,
-                         omega_rad_s=np.sqrt(_hover(self.params, self.task)))
+        p0, q0 = self.task.initial_position_W, self.task.initial_q_WB
+        if any(spec.initial_offset_m) or any(spec.initial_offset_rpy_deg):
+            p0 = p0 + np.asarray(spec.initial_offset_m)
+            dq = rot_to_quat(rpy_to_rot(np.radians(spec.initial_offset_rpy_deg)))
+            q0 = quat_mul(q0, dq)
+        self.plant.reset(p0, q0, omega_rad_s=np.sqrt(_hover(self.params, self.task)))
         self.sensors = SensorSuite(self.params, thesis_noise(spec.noise), rng_sensors, self.dt_s,
                                    wall=self.task.wall)
         self.k = 0
@@ -392,9 +406,17 @@ def metrics_of(log: RunLog, task: Task) -> RunMetrics:
     """The run's metrics from its log (thex_sitl.sim.metrics documents the definitions)."""
     sel = list(task.contact.contact_type.selected)
     werr = np.linalg.norm(log.wrench_true_C[:, sel] - log.wrench_ref_C[:, sel], axis=1)
-    return compute_metrics(log.t_s, log.p_ref_W - log.p_W, log.att_err_B, werr, log.wants_contact,
-                           log.omega_cmd, log.true_contact, log.qp_build_us + log.qp_solve_us,
-                           log.qp_solved, log.saturated, log.saturation)
+    m = compute_metrics(log.t_s, log.p_ref_W - log.p_W, log.att_err_B, werr, log.wants_contact,
+                        log.omega_cmd, log.true_contact, log.qp_build_us + log.qp_solve_us,
+                        log.qp_solved, log.saturated, log.saturation)
+    if task.wall is None:
+        return m
+    # Loaded: the normal-force reference at or above the jerk level's default floor (f_min + its
+    # margin), where neither level's floor shapes what it pushes.
+    floor = task.contact.f_min_N + ControllerConfig().jerk_force_margin_N
+    cs = ContactSeries(log.wrench_ref_C[:, 0], log.wrench_true_C[:, 0],
+                       log.v_W @ task.wall.R_WC[:, 0], log.ctrl_contact, floor)
+    return replace(m, **contact_diagnostics(log.t_s, werr, log.wants_contact, log.true_contact, cs))
 
 
 def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = None) -> RunResult:

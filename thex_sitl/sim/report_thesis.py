@@ -1,0 +1,166 @@
+"""The thesis' section 5 figures (Tables 1 and 2, verbatim) and the names the report prints."""
+
+from __future__ import annotations
+
+RMS_COLS = ("rms_x", "rms_y", "rms_z", "rms_phi", "rms_theta", "rms_psi", "rms_wrench")
+RMS_HEAD = ("RMS_x", "RMS_y", "RMS_z", "RMS_φ", "RMS_θ", "RMS_ψ", "RMS_wrench")
+LEVEL_TITLE = {"acc": "Table 1 — acceleration level", "jerk": "Table 2 — jerk level"}
+TASK_TITLE = {
+    "unconstrained": "Unconstrained",
+    "constrained": "Constrained",
+    "push-and-slide": "Push-and-slide",
+}
+NOISE_TITLE = {"none": "", "ft": "FT", "imu": "IMU"}
+MODEL_TITLE = {"none": "", "M": "M", "G": "G"}
+
+_: float | None = None
+# The thesis' section 5 (Tables 1 and 2), verbatim: (level, task, noise, model) -> RMS_x, RMS_y,
+# RMS_z (m), RMS_φ, RMS_θ, RMS_ψ (rad), RMS_wrench (N); None where the thesis has no entry.
+THESIS_TABLES: dict[tuple[str, str, str, str], tuple[float | None, ...]] = {
+    ("acc", "unconstrained", "none", "none"): (
+        7.6160e-05,
+        7.7074e-05,
+        7.9361e-05,
+        1.4281e-06,
+        1.4281e-06,
+        1.4281e-06,
+        _,
+    ),
+    ("acc", "unconstrained", "none", "M"): (
+        3.4465e-04,
+        3.5089e-04,
+        0.0390,
+        3.5083e-06,
+        2.9975e-06,
+        2.4185e-06,
+        _,
+    ),
+    ("acc", "unconstrained", "none", "G"): (0.0021, 0.0023, 0.0092, 0.0220, 0.0278, 0.0058, _),
+    ("acc", "constrained", "none", "none"): (
+        0.0721,
+        1.2981e-04,
+        6.9846e-05,
+        6.1939e-09,
+        1.1782e-07,
+        2.2882e-07,
+        0.4820,
+    ),
+    ("acc", "constrained", "ft", "none"): (
+        0.0721,
+        0.0721,
+        0.0721,
+        1.0186e-07,
+        4.8758e-06,
+        3.4030e-06,
+        0.9773,
+    ),
+    ("acc", "constrained", "none", "M"): (
+        0.0721,
+        9.0662e-05,
+        0.0383,
+        2.5929e-08,
+        3.6809e-05,
+        2.0635e-07,
+        0.5086,
+    ),
+    ("acc", "constrained", "none", "G"): (0.0721, 0.0048, 0.0089, 0.0234, 0.0301, 0.0058, 0.5153),
+    ("acc", "push-and-slide", "none", "none"): (
+        0.0822,
+        0.0015,
+        5.4404e-04,
+        1.4074e-07,
+        1.4100e-06,
+        3.7469e-04,
+        0.6484,
+    ),
+    ("acc", "push-and-slide", "ft", "none"): (
+        0.0822,
+        0.0019,
+        0.0025,
+        3.1741e-07,
+        7.7199e-06,
+        3.8939e-04,
+        1.2351,
+    ),
+    ("acc", "push-and-slide", "none", "M"): (
+        0.0822,
+        0.0014,
+        0.0378,
+        3.9899e-07,
+        4.6644e-05,
+        3.7784e-04,
+        0.7129,
+    ),
+    ("acc", "push-and-slide", "none", "G"): (0.0822, 0.0077, 0.0090, 0.0241, 0.0315, 0.0058, 0.7978),
+    ("jerk", "unconstrained", "none", "none"): (
+        0.0097,
+        0.0097,
+        0.0097,
+        3.5943e-04,
+        3.5943e-04,
+        3.5943e-04,
+        _,
+    ),
+    ("jerk", "unconstrained", "imu", "none"): (0.0102, 0.0115, 0.0117, 0.0017, 0.0016, 0.0016, _),
+    ("jerk", "unconstrained", "none", "M"): (0.0097, 0.0097, 0.0103, 3.5943e-04, 3.5943e-04, 3.5943e-04, _),
+    ("jerk", "unconstrained", "none", "G"): (0.0098, 0.0098, 0.0100, 0.0081, 0.0082, 0.0021, _),
+    ("jerk", "constrained", "none", "none"): (
+        0.0721,
+        2.3970e-15,
+        0.0027,
+        1.8334e-15,
+        3.5860e-10,
+        6.9624e-16,
+        0.4244,
+    ),
+    ("jerk", "constrained", "ft", "none"): (
+        0.0721,
+        6.2053e-04,
+        0.0027,
+        6.9051e-10,
+        2.0350e-06,
+        3.4139e-06,
+        0.5346,
+    ),
+    ("jerk", "constrained", "imu", "none"): (0.0721, 0.0048, 0.0059, 0.0016, 0.0013, 0.0016, 0.4974),
+    ("jerk", "constrained", "none", "M"): (
+        0.0721,
+        2.5201e-15,
+        0.0035,
+        1.6267e-15,
+        4.8870e-10,
+        7.1695e-16,
+        0.4315,
+    ),
+    ("jerk", "constrained", "none", "G"): (0.0721, 5.9002e-04, 0.0028, 0.0103, 0.0104, 0.0026, 0.4267),
+    ("jerk", "push-and-slide", "none", "none"): (
+        0.0822,
+        0.0048,
+        0.0033,
+        3.3051e-07,
+        1.1002e-05,
+        5.4574e-04,
+        0.7320,
+    ),
+    ("jerk", "push-and-slide", "ft", "none"): (
+        0.0822,
+        0.0050,
+        0.0033,
+        5.1955e-07,
+        1.3260e-05,
+        6.5297e-04,
+        0.7872,
+    ),
+    ("jerk", "push-and-slide", "imu", "none"): (0.0823, 0.0053, 0.0066, 0.0013, 0.0012, 0.0017, 0.8086),
+    ("jerk", "push-and-slide", "none", "M"): (
+        0.0822,
+        0.0046,
+        0.0043,
+        1.1999e-07,
+        1.0256e-05,
+        5.5056e-04,
+        0.7715,
+    ),
+    ("jerk", "push-and-slide", "none", "G"): (0.0822, 0.0051, 0.0035, 0.0119, 0.0120, 0.0031, 0.7315),
+}
+THESIS_ROW_ORDER = list(THESIS_TABLES)
