@@ -9,7 +9,7 @@ command skips every run already recorded. A run that raises is recorded with its
 
 The names of the campaign file and the store are re-exported here (``load_campaign``,
 ``Campaign``, ``ResultStore``, ...), so ``thex_sitl.sim.campaign`` stays the one import of the
-campaign machinery; nothing in the package imports this module (no cycle with the report).
+campaign machinery; no module of thex_sitl.sim imports it (no cycle with the report).
 """
 
 from __future__ import annotations
