@@ -146,7 +146,7 @@ def test_contact_diagnostics_split_the_wrench_error_on_synthetic_series() -> Non
     f_ref = np.where(t >= 2.0, 2.5, 0.0)
     f_true = np.where(touch, f_ref + 0.1, 0.0)
     v_n = np.where(t < 1.0, 0.07, 0.0)
-    ctrl = (t >= 0.9) & (t < 0.95) | touch
+    ctrl = ((t >= 0.9) & (t < 0.95)) | (touch & ~((t >= 2.5) & (t < 2.52)))
     d = contact_diagnostics(t, err, wants, touch, ContactSeries(f_ref, f_true, v_n, ctrl, 1.0))
     assert d["rms_wrench_transient"] == pytest.approx(2.0)
     assert d["rms_wrench_rest"] == pytest.approx(0.5)
@@ -154,6 +154,7 @@ def test_contact_diagnostics_split_the_wrench_error_on_synthetic_series() -> Non
     assert d["force_bias_loaded_N"] == pytest.approx(0.1)
     assert d["impact_speed_m_s"] == pytest.approx(0.0)  # first contact sample: v already 0
     assert d["early_contact_mode_steps"] == 50
+    assert d["dropped_contact_mode_steps"] == 20
     assert d["peak_normal_force_N"] == pytest.approx(2.6)
     none = contact_diagnostics(t, err, np.zeros_like(wants), touch,
                                ContactSeries(f_ref, f_true, v_n, ctrl, 1.0))

@@ -16,7 +16,9 @@ Definitions (documented in the README):
   (``force_bias_loaded_N``, true − reference); the CoM's speed along the wall normal at the first
   true contact (``impact_speed_m_s``), the largest true normal force (``peak_normal_force_N``) and
   the steps flown in the constrained formulation before the first true contact
-  (``early_contact_mode_steps``).
+  (``early_contact_mode_steps``) and the steps in true contact, while the task wants it, flown
+  in the free-flight formulation (``dropped_contact_mode_steps``: the measured force fell below
+  the detection hysteresis).
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ class RunMetrics:
     impact_speed_m_s: float | None = None
     peak_normal_force_N: float | None = None
     early_contact_mode_steps: int = 0
+    dropped_contact_mode_steps: int = 0
 
     def to_dict(self) -> dict[str, float | int | None]:
         return asdict(self)
@@ -143,6 +146,9 @@ def contact_diagnostics(t_s: Array, wrench_err_norm: Array, wants_contact: Array
         out["rms_wrench_rest"] = _rms(wrench_err_norm[rest]) if rest.any() else None
         out["impact_speed_m_s"] = float(cs.v_n[k0])
         out["early_contact_mode_steps"] = int(np.count_nonzero(cs.ctrl_contact[:k0]))
+        touching = np.logical_and(wants, np.asarray(true_contact, dtype=bool))
+        out["dropped_contact_mode_steps"] = int(np.count_nonzero(
+            np.logical_and(touching, np.logical_not(cs.ctrl_contact))))
     else:  # never touched: everything the task wanted is "rest"
         out["rms_wrench_rest"] = _rms(wrench_err_norm[wants])
         out["early_contact_mode_steps"] = int(np.count_nonzero(cs.ctrl_contact))
