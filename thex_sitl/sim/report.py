@@ -1,15 +1,7 @@
 """Campaign report: the thesis' Tables 1 and 2 with our figures beside the thesis' own, CSV, plots.
 
-Combining the runs of a row (e.g. 25): each run stores its RMS over its own samples; the row's
-figure is the RMS over all samples of all runs,
-
-    RMS_row = sqrt( Σ_i n_i RMS_i² / Σ_i n_i ) = sqrt( mean_i RMS_i² )
-
-(the runs of a row share task, duration and reference, so every n_i is the same). Continuity and
-timing columns: max |Δω| per step is the maximum over the row's runs (overall, and within
-±``CONTACT_WINDOW_S`` of every contact make/break event); the QP time is the median of the runs'
-medians and the median of their 99th percentiles (build + solve, µs, on the campaign's machine
-with all workers busy; a single run's p99 is at the mercy of the OS scheduler, hence the median).
+How a row's runs are combined: :mod:`thex_sitl.sim.report_tables`; the plots:
+:mod:`thex_sitl.sim.report_plots`; the thesis' own figures: :mod:`thex_sitl.sim.report_thesis`.
 """
 
 
