@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from bridge.hotpath import HotFrame, Layout
 from thex_sitl.model.so3 import Array
 from thex_sitl.types import Command, Measurement, SolveInfo
 
@@ -159,6 +160,148 @@ def _euler_frd(q: tuple[float, float, float, float]) -> tuple[float, float, floa
     return roll, pitch, yaw
 
 
+# ---------------------------------------------------------------- hot path: wire-order values
+# The per-period messages, (field, count) in MAVLink 2 wire order (fields sorted by type size,
+# extensions last). bridge.hotpath.Layout checks each against the generated dialect at start-up;
+# the encoders below and Telemetry's decoder index their flat tuples through HOT_INDEX.
+HOT_WIRE: dict[str, tuple[tuple[str, int], ...]] = {
+    "HIGHRES_IMU": (("time_usec", 1), ("xacc", 1), ("yacc", 1), ("zacc", 1), ("xgyro", 1),
+                    ("ygyro", 1), ("zgyro", 1), ("xmag", 1), ("ymag", 1), ("zmag", 1),
+                    ("abs_pressure", 1), ("diff_pressure", 1), ("pressure_alt", 1),
+                    ("temperature", 1), ("fields_updated", 1), ("id", 1)),
+    "ODOMETRY": (("time_usec", 1), ("x", 1), ("y", 1), ("z", 1), ("q", 4), ("vx", 1), ("vy", 1),
+                 ("vz", 1), ("rollspeed", 1), ("pitchspeed", 1), ("yawspeed", 1),
+                 ("pose_covariance", 21), ("velocity_covariance", 21), ("frame_id", 1),
+                 ("child_frame_id", 1), ("reset_counter", 1), ("estimator_type", 1),
+                 ("quality", 1)),
+    "ESC_STATUS": (("time_usec", 1), ("rpm", 4), ("voltage", 4), ("current", 4), ("index", 1)),
+    "FT_SAMPLE": (("time_usec", 1), ("force", 3), ("torque", 3), ("frame", 1), ("status", 1)),
+    "SIM_GROUND_TRUTH": (("time_usec", 1), ("position", 3), ("velocity", 3), ("q", 4),
+                         ("angular_velocity", 3), ("omega", 6), ("contact_wrench", 6),
+                         ("in_contact", 1)),
+    "ATTITUDE": (("time_boot_ms", 1), ("roll", 1), ("pitch", 1), ("yaw", 1), ("rollspeed", 1),
+                 ("pitchspeed", 1), ("yawspeed", 1)),
+    "ATTITUDE_QUATERNION": (("time_boot_ms", 1), ("q1", 1), ("q2", 1), ("q3", 1), ("q4", 1),
+                            ("rollspeed", 1), ("pitchspeed", 1), ("yawspeed", 1),
+                            ("repr_offset_q", 4)),
+    "LOCAL_POSITION_NED": (("time_boot_ms", 1), ("x", 1), ("y", 1), ("z", 1), ("vx", 1),
+                           ("vy", 1), ("vz", 1)),
+    "PROPELLER_SPEED_SETPOINT": (("time_usec", 1), ("seq", 1), ("omega", 6),
+                                 ("target_system", 1), ("target_component", 1), ("level", 1),
+                                 ("flags", 1)),
+    "CONTROLLER_STATUS": (("time_usec", 1), ("solve_time_us", 1), ("eq_residual", 1),
+                          ("fault_flags", 1), ("iterations", 1), ("qp_status", 1), ("level", 1)),
+}
+
+
+def _hot_index(fields: tuple[tuple[str, int], ...]) -> dict[str, int]:
+    """Field name → position of its first value in the flat wire-order tuple."""
+    out, i = {}, 0
+    for name, n in fields:
+        out[name] = i
+        i += n
+    return out
+
+
+HOT_INDEX = {name: _hot_index(f) for name, f in HOT_WIRE.items()}
+_Z4 = (0.0, 0.0, 0.0, 0.0)
+
+
+_LAYOUTS: dict[int, dict[str, Layout]] = {}
+
+
+def hot_layouts(d: ModuleType) -> dict[str, Layout]:
+    """The hot messages' layouts in dialect ``d`` (checked against HOT_WIRE; cached)."""
+    lays = _LAYOUTS.get(id(d))
+    if lays is None:
+        lays = {n: Layout(d.mavlink_map[getattr(d, f"MAVLINK_MSG_ID_{n}")], f)
+                for n, f in HOT_WIRE.items()}
+        _LAYOUTS[id(d)] = lays
+    return lays
+
+
+def telemetry_values(meas: Measurement, time_usec: int, names: Any = ALL_STREAMS,
+                     origin_W: Any = (0.0, 0.0, 0.0)) -> list[tuple[str, tuple[Any, ...]]]:
+    """:func:`telemetry_messages` for the hot path: ``(name, flat wire-order values)`` in the
+    order of ``names`` (ESC_STATUS as two items), the same numbers pymavlink would pack.
+    (Plain floats via ``tolist``: indexing numpy arrays element by element costs more than
+    the framing.)"""
+    px, py, pz = _floats(meas.p_W)
+    ox, oy, oz = origin_W
+    p_ned = (px - ox, -(py - oy), -(pz - oz))  # local, as PX4's
+    qw, qx, qy, qz = _floats(meas.q_WB)
+    q = (qw, qx, -qy, -qz)
+    gx, gy, gz = _floats(meas.gyro_B)
+    w = (gx, -gy, -gz)
+    boot_ms = (time_usec // 1000) & 0xFFFFFFFF
+    out: list[tuple[str, tuple[Any, ...]]] = []
+    for name in names:
+        if name == "HIGHRES_IMU":
+            ax, ay, az = _floats(meas.accel_B)
+            out.append((name, (time_usec, ax, -ay, -az, *w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 25.0,
+                               HIGHRES_IMU_FIELDS, 0)))
+        elif name == "ATTITUDE_QUATERNION":
+            out.append((name, (boot_ms, *q, *w, *_Z4)))
+        elif name == "ODOMETRY":
+            v_frd = _rotate_inv(q, w_to_ned(_floats(meas.v_W)))  # child frame body FRD, as PX4
+            out.append((name, (time_usec, *p_ned, *q, *v_frd, *w, *_NAN21, *_NAN21,
+                               MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, 0, 0, 100)))
+        elif name == "LOCAL_POSITION_NED":
+            out.append((name, (boot_ms, *p_ned, *w_to_ned(_floats(meas.v_W)))))
+        elif name == "ATTITUDE":
+            out.append((name, (boot_ms, *_euler_frd(q), *w)))
+        elif name == "ESC_STATUS":
+            rpm = [round(x * RAD_S_TO_RPM) for x in _floats(meas.omega_rad_s)] + [0, 0]
+            out.append((name, (time_usec, *rpm[0:4], *_Z4, *_Z4, 0)))
+            out.append((name, (time_usec, *rpm[4:8], *_Z4, *_Z4, 4)))
+        elif name == "FT_SAMPLE" and meas.ft_S is not None:
+            out.append((name, ft_values(meas.ft_S, time_usec)))
+    return out
+
+
+def _floats(a: Any) -> list[float]:
+    """A vector as plain Python floats (numpy's tolist; lists and tuples pass through float)."""
+    return a.tolist() if isinstance(a, np.ndarray) else [float(x) for x in a]
+
+
+def ft_values(ft_S: Any, time_usec: int, simulated: bool = True) -> tuple[Any, ...]:
+    status = FT_VALID | (FT_SIMULATED if simulated else 0)
+    return (time_usec, *_floats(ft_S)[:6], 0, status)
+
+
+def truth_values(time_usec: int, p_W: Any, v_W: Any, q_WB: Any, w_B: Any, omega_rad_s: Any,
+                 wrench_C: Any, in_contact: bool) -> tuple[str, tuple[Any, ...]]:
+    """:func:`truth_message` for the hot path."""
+    px, py, pz = _floats(p_W)
+    vx, vy, vz = _floats(v_W)
+    qw, qx, qy, qz = _floats(q_WB)
+    wx, wy, wz = _floats(w_B)
+    return ("SIM_GROUND_TRUTH", (time_usec, px, -py, -pz, vx, -vy, -vz, qw, qx, -qy, -qz, wx, -wy,
+                                 -wz, *_floats(omega_rad_s), *_floats(wrench_C),
+                                 int(bool(in_contact))))
+
+
+def setpoint_values(cmd: Command | None, omega_rad_s: Any, seq: int, time_usec: int,
+                    target_system: int = 1, target_component: int = 1) -> tuple[str, tuple[Any, ...]]:
+    """:func:`setpoint_message` for the hot path."""
+    level = LEVELS.get(cmd.level, 0) if cmd is not None else 0
+    flags = 0
+    if cmd is not None:
+        flags = (FLAG_CONTACT if cmd.in_contact else 0) | (FLAG_SATURATED if cmd.saturated else 0)
+    return ("PROPELLER_SPEED_SETPOINT", (time_usec, seq & 0xFFFFFFFF,
+                                         *_floats(omega_rad_s), target_system,
+                                         target_component, level, flags))
+
+
+def status_values(cmd: Command, time_usec: int, extra_faults: int = 0) -> tuple[str, tuple[Any, ...]]:
+    """:func:`status_message` for the hot path."""
+    info = cmd.info
+    faults = extra_faults | (0 if info.ok else 1) | (2 if cmd.saturated else 0)
+    return ("CONTROLLER_STATUS", (time_usec, float(info.build_time_us + info.solve_time_us),
+                                  float(info.eq_residual), faults, min(int(info.iterations), 65535),
+                                  qp_status_code(info.status), LEVELS.get(cmd.level, 0)))
+
+
 # ------------------------------------------------------------ controller side: wire → Measurement
 @dataclass
 class Telemetry:
@@ -183,6 +326,8 @@ class Telemetry:
 
     def update(self, msg: Any) -> str:
         """Fold one message in; return its type name."""
+        if type(msg) is HotFrame:
+            return self.update_values(msg._layout.name, msg._values)
         t = msg.get_type()
         if t == "HIGHRES_IMU":
             self.imu_usec = int(msg.time_usec)
@@ -205,6 +350,37 @@ class Telemetry:
             self.truth = decode_truth(msg)
         return t
 
+    def update_values(self, t: str, v: tuple[Any, ...]) -> str:
+        """:meth:`update` from a hot frame's flat wire-order values (the same numbers)."""
+        if t == "HIGHRES_IMU":
+            self.imu_usec = int(v[0])
+            self.accel_B = frd_to_flu(v[1:4])
+            self.gyro_B = frd_to_flu(v[4:7])
+        elif t == "ODOMETRY":
+            q_ned = v[4:8]
+            vel = v[8:11]
+            if v[_ODO_CHILD] == MAV_FRAME_BODY_FRD:
+                vel = _rotate(q_ned, vel)
+            self.odom_usec, self.p_W = int(v[0]), ned_to_w(v[1:4])
+            self.v_W, self.q_WB = ned_to_w(vel), q_ned_frd_to_wb(q_ned)
+        elif t == "ESC_STATUS":
+            if self.omega_rad_s is None:
+                self.omega_rad_s = [0.0] * 6
+            base = int(v[_ESC_INDEX])
+            for i in range(4):
+                if base + i < 6:
+                    self.omega_rad_s[base + i] = float(v[1 + i]) / RAD_S_TO_RPM
+            self.esc_usec = int(v[0])
+        elif t == "FT_SAMPLE":
+            self.ft_usec, self.ft_S = int(v[0]), tuple(v[1:7])
+        elif t == "SIM_GROUND_TRUTH":
+            self.truth_usec = int(v[0])
+            self.truth = {"p_W": ned_to_w(v[1:4]), "v_W": ned_to_w(v[4:7]),
+                          "q_WB": q_ned_frd_to_wb(v[7:11]), "w_B": frd_to_flu(v[11:14]),
+                          "omega_rad_s": tuple(v[14:20]), "wrench_C": tuple(v[20:26]),
+                          "in_contact": bool(v[26])}
+        return t
+
     def set_ft(self, time_usec: int, ft_S: tuple[float, ...]) -> None:
         self.ft_usec, self.ft_S = time_usec, ft_S
 
@@ -216,6 +392,11 @@ class Telemetry:
             q_WB=np.array(self.q_WB), gyro_B=np.array(self.gyro_B),
             accel_B=np.array(self.accel_B), omega_rad_s=np.array(om),
             ft_S=np.array(self.ft_S) if (use_ft and self.ft_S is not None) else None)
+
+
+_ODO_CHILD = HOT_INDEX["ODOMETRY"]["child_frame_id"]
+_ESC_INDEX = HOT_INDEX["ESC_STATUS"]["index"]
+assert HOT_INDEX["SIM_GROUND_TRUTH"]["in_contact"] == 26 and HOT_INDEX["ODOMETRY"]["vx"] == 8
 
 
 def decode_odometry(msg: Any) -> tuple[int, tuple[float, float, float], tuple[float, float, float],

@@ -102,6 +102,7 @@ class LoopStats:
     resends: int = 0
     truth: bool = False
     wall_s: float = 0.0
+    periods: int = 0  # flown by fly(), for the per-period time split
 
 
 class ControllerNode:
@@ -272,6 +273,7 @@ class ControllerNode:
             elif t == "STATUSTEXT":
                 txt = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
                 self.texts.append(txt.rstrip("\x00"))
+        self.ep.split.mark("codec")  # folding the messages into the telemetry
         if self.zsub is not None:
             while True:
                 try:
@@ -326,12 +328,16 @@ class ControllerNode:
                     return self.acks[cmd]
         return None
 
-    def send_setpoint(self, cmd: Any, omega: Any, seq: int, t_usec: int) -> None:
+    def send_setpoint(self, cmd: Any, omega: Any, seq: int, t_usec: int,
+                      also: tuple[Any, ...] = ()) -> None:
+        """The setpoint, and the messages ``also`` (hot-path values) in the same datagram."""
         self.omega_last = [float(w) for w in omega]
         if self.px4 is not None and self.px4.send(omega, t_usec):
             self.stats.setpoints_sent += 1
+            if also:
+                self.ep.send_many(list(also))
             return
-        self.ep.send(C.setpoint_message(self.d, cmd, omega, seq, t_usec, *self.target))
+        self.ep.send_many([C.setpoint_values(cmd, omega, seq, t_usec, *self.target), *also])
         self.stats.setpoints_sent += 1
 
     # ------------------------------------------------------------------ phases
@@ -487,21 +493,26 @@ class ControllerNode:
         t0_us = C.usec(meas.t_s)
         truth = self.truth()
         wall0 = time.perf_counter()
+        split = self.ep.split
+        split.start()
         k = 0
         last_us = t0_us
         while k < side.n and not self.stop_requested and not self.left_offboard:
             t_meas_us = C.usec(meas.t_s)
+            split.mark("other")
             cmd = side.step(k, meas, truth, t_ref_s=(t_meas_us - t0_us) * 1e-6,
                             missing=self.stale_groups())
-            self.send_setpoint(cmd, cmd.omega_rad_s, k + 1, t_meas_us)
+            split.mark("compute")
+            now = time.monotonic()
+            status = ()
+            if now >= self.t_status:  # 10 Hz, in the setpoint's datagram
+                status = (C.status_values(cmd, t_meas_us),)
+                self.t_status = now + 0.1
+            self.send_setpoint(cmd, cmd.omega_rad_s, k + 1, t_meas_us, status)
             self.record_step(k, cmd)
             if k > 0:
                 st.latency_us.append((time.perf_counter() - self.imu_arrival) * 1e6)
             st.imu_times_s.append(meas.t_s)
-            now = time.monotonic()
-            if now >= self.t_status:
-                self.ep.send(C.status_message(self.d, cmd, t_meas_us))
-                self.t_status = now + 0.1
             k += 1
             if k >= side.n:
                 break
@@ -519,9 +530,12 @@ class ControllerNode:
                 st.resends += 1
             meas = self.tel.measurement(use_ft=True)
             truth = self.truth()
+            split.mark("codec")
             if self.tel.imu_usec - t0_us > round(k * self.dt * 1e6) + 1:
                 k = round((self.tel.imu_usec - t0_us) * 1e-6 / self.dt)  # real time: skipped
         st.wall_s = time.perf_counter() - wall0
+        split.mark("other")
+        st.periods = k
 
     def shadow(self, meas: Any) -> RunResult:
         side = self.side
@@ -611,6 +625,8 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
     print(f"  link: {st.setpoints_sent} setpoints sent, {st.resends} resends, telemetry->setpoint "
           f"latency median {np.median(lat):.0f} µs, p99 {np.percentile(lat, 99):.0f} µs; "
           f"rx lost {node.ep.stats.lost}, bad {node.ep.stats.bad_data}", flush=True)
+    if st.periods:
+        print(f"  controller {node.ep.split.summary(st.periods)}", flush=True)
     if node.px4 is not None and node.px4.source is not None:
         io = node.px4
         print(f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "

@@ -38,8 +38,9 @@ from dataclasses import dataclass, field
 from types import ModuleType
 from typing import Any
 
-from bridge import dialect
+from bridge import codec, dialect, hotpath
 from bridge import signing as S
+from bridge.perf import PeriodSplit
 from bridge.record import Tlog
 
 _BAUDS = {b: getattr(termios, f"B{b}") for b in (9600, 19200, 38400, 57600, 115200, 230400,
@@ -125,11 +126,15 @@ class Endpoint:
 
     def __init__(self, url: str, src_system: int = 1, src_component: int = 1,
                  connect_timeout_s: float = 10.0, signing_key: bytes | None = None,
-                 peers: set[tuple[int, int]] | None = None, on_reject: Any = None) -> None:
+                 peers: set[tuple[int, int]] | None = None, on_reject: Any = None,
+                 hot: bool = True) -> None:
         """``signing_key``: sign every frame sent, verify every frame received
         (:class:`bridge.signing.Verifier`); ``peers``: accept only these (sysid, compid)
-        (None: anyone); ``on_reject(reason, frame_bytes, msg_or_None)``: called per rejection."""
+        (None: anyone); ``on_reject(reason, frame_bytes, msg_or_None)``: called per rejection;
+        ``hot``: parse the per-period messages with :mod:`bridge.hotpath` (False: pymavlink only)."""
         self.d: ModuleType = dialect.load()
+        self.layouts = codec.hot_layouts(self.d)
+        self._hot_rx = hotpath.Decoder(self.layouts.values()) if hot else None
         self.url = url
         self.src_system = src_system
         self.src_component = src_component
@@ -146,6 +151,8 @@ class Endpoint:
         self._tx = self._new_mav()  # one sequence counter per endpoint (PX4: per link)
         if signing_key is not None:
             S.setup_outgoing(self._tx, signing_key)
+        self._hot_tx = hotpath.Encoder(self._tx)  # shares _tx's sequence and signing state
+        self.split = PeriodSplit()  # where the time goes (bridge.perf); a node may share one
         self.tlog: Tlog | None = None
         if self.kind in ("udp", "udpin"):
             host, port = args[0] or "127.0.0.1", int(args[1])
@@ -240,25 +247,30 @@ class Endpoint:
             sg.timestamp = max(sg.timestamp, S.clock_timestamp())
 
     def send(self, msg: Any) -> None:
-        self._sync_sign_clock()
-        buf = msg.pack(self._tx)
-        self._tx.seq = (self._tx.seq + 1) % 256
-        self.send_bytes(buf)
-        self.stats.tx_msgs += 1
-        if self.tlog is not None:
-            self.tlog.write(buf)
+        self.send_many([msg])
 
     def send_many(self, msgs: list[Any]) -> None:
-        """Pack several messages into one write (one datagram on UDP)."""
+        """Pack several messages into one write (one datagram on UDP). Each item is a pymavlink
+        message or, for the hot path, ``(name, flat wire-order values)`` of a hot message
+        (:data:`bridge.codec.HOT_WIRE`, e.g. from :func:`bridge.codec.telemetry_values`)."""
+        split = self.split
+        split.mark("other")
         bufs = []
         self._sync_sign_clock()
+        lays, enc = self.layouts, self._hot_tx
         for msg in msgs:
-            bufs.append(msg.pack(self._tx))
-            self._tx.seq = (self._tx.seq + 1) % 256
+            if type(msg) is tuple:
+                bufs.append(enc.frame(lays[msg[0]], msg[1]))  # advances _tx.seq itself
+            else:
+                bufs.append(msg.pack(self._tx))
+                self._tx.seq = (self._tx.seq + 1) % 256
             if self.tlog is not None:
                 self.tlog.write(bufs[-1])
         self.stats.tx_msgs += len(bufs)
-        self.send_bytes(b"".join(bufs))
+        data = b"".join(bufs)
+        split.mark("codec")
+        self.send_bytes(data)
+        split.mark("syscalls")
 
     def send_bytes(self, buf: bytes) -> None:
         self.stats.tx_bytes += len(buf)
@@ -293,7 +305,9 @@ class Endpoint:
         if not fds and not wake_fds:
             time.sleep(timeout_s)
             return []
+        self.split.mark("other")
         r, _, _ = select.select([*fds, *wake_fds], [], [], max(0.0, timeout_s))
+        self.split.mark("waiting")
         out: list[Any] = []
         for fd in r:
             if fd not in wake_fds:
@@ -314,6 +328,8 @@ class Endpoint:
         if ch is None:
             return []
         out: list[Any] = []
+        split = self.split
+        split.mark("other")
         for _ in range(64):  # drain what is queued, bounded
             try:
                 if ch.kind == "udp":
@@ -333,6 +349,7 @@ class Endpoint:
                 if ch.kind != "udp":
                     self._drop(ch)
                 break
+            split.mark("syscalls")
             self.stats.rx_bytes += len(data)
             n0 = len(out)
             try:
@@ -346,8 +363,10 @@ class Endpoint:
                     and any(self.verifier is None or getattr(m, "_signed", False)
                             for m in out[n0:])):
                 self._peers.append(addr)
+            split.mark("codec")
             if ch.kind == "udp" and len(out) > 256:
                 break
+        split.mark("syscalls")  # the last recvfrom, which found nothing
         if self.tlog is not None:
             self.tlog.tick()
         return out
@@ -355,7 +374,17 @@ class Endpoint:
     def _ingest(self, ch: _Channel, data: bytes, out: list[Any]) -> None:
         mav = ch.mav
         pending: bytes = data
+        hot = self._hot_rx
         while True:
+            if hot is not None and pending and mav.buf_len() == 0:
+                # hot frames first (bridge.hotpath); the first byte it declines, and everything
+                # after it, goes to pymavlink's parser, which accepts or rejects it as it always did
+                frames, i = hot.take_all(pending)
+                if frames:
+                    self._accept_hot(frames, out)
+                    pending = pending[i:]
+                if not pending:
+                    break
             m = mav.parse_char(pending)
             pending = b""
             if m is None:
@@ -368,18 +397,54 @@ class Endpoint:
                     # rescan from the byte after the bad frame's start marker
                     pending = bytes(m.data[1:]) + bytes(mav.buf[mav.buf_index:])
                     _reset_parser(mav)
+                elif hot is not None and mav.buf_len() > 0:
+                    pending = bytes(mav.buf[mav.buf_index:])  # back to the hot path
+                    _reset_parser(mav)
                 continue
-            why = self._check(m)
-            if why is not None:
-                self._reject(why, m.get_msgbuf(), m)
-                continue
-            self._count(m)
-            out.append(m)
-            if self.tlog is not None:
-                self.tlog.write(m.get_msgbuf())
+            if hot is not None and mav.buf_len() > 0:
+                pending = bytes(mav.buf[mav.buf_index:])  # the frames after it: hot path first
+                _reset_parser(mav)
+            self._accept(m, out)
         if ch.kind == "udp" and mav.buf_len() > 0:
             self._reject("bad_length", bytes(mav.buf[mav.buf_index:]), None)  # truncated
             _reset_parser(mav)
+
+    def _accept(self, m: Any, out: list[Any]) -> None:
+        why = self._check(m)
+        if why is not None:
+            self._reject(why, m.get_msgbuf(), m)
+            return
+        self._count(m)
+        out.append(m)
+        if self.tlog is not None:
+            self.tlog.write(m.get_msgbuf())
+
+    def _accept_hot(self, frames: list[hotpath.HotFrame], out: list[Any]) -> None:
+        """:meth:`_accept` for hot frames, the same checks and counts inlined (per period)."""
+        peers, verifier, st, tlog = self.peers, self.verifier, self.stats, self.tlog
+        last_seq = st.last_seq
+        for f in frames:
+            src = (f._sys, f._comp)
+            buf = f._buf
+            if peers is not None and src not in peers:
+                self._reject("foreign_sender", buf, f)
+                continue
+            if verifier is not None:
+                why = verifier.check(buf, f._layout.msg_id, src[0], src[1])
+                if why is not None:
+                    self._reject(why, buf, f)
+                    continue
+            if buf[2] & S.IFLAG_SIGNED:
+                f._signed = True
+                st.signed += 1
+            st.rx_msgs += 1
+            last = last_seq.get(src)
+            if last is not None:
+                st.lost += (f._seq - last - 1) % 256
+            last_seq[src] = f._seq
+            out.append(f)
+            if tlog is not None:
+                tlog.write(buf)
 
     def _check(self, m: Any) -> str | None:
         if m.get_type().startswith("UNKNOWN"):

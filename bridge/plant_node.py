@@ -30,12 +30,12 @@ import numpy as np
 
 from bridge import codec as C
 from bridge import dialect
+from bridge.fallback import FallbackController
 from bridge.link import Endpoint
 from bridge.loop import SimSide
+from bridge.perf import PeriodSplit
 from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
-from thex_sitl.model.so3 import quat_to_rot
-from thex_sitl.model.wrench import wrench_map
 from thex_sitl.sim.runner import RunSpec, frozen_heap
 from thex_sitl.warmup import warm_up
 
@@ -117,42 +117,6 @@ def parse_peer(text: str) -> tuple[int, int]:
     return int(sysid), int(comp or 0)
 
 
-class FallbackController:
-    """PD position/attitude hold with exact allocation ω² = G⁻¹[Rᵀ f_W; τ_B] (fully actuated).
-
-    Gains: position ω_n = 2 rad/s, ζ = 1; attitude k_R = 36, k_ω = 12 (s⁻², s⁻¹)."""
-
-    def __init__(self, sim: SimSide) -> None:
-        p = sim.params
-        self.m = p.mass_kg
-        self.J = np.asarray(p.inertia_kg_m2, dtype=float)
-        self.Ginv = np.linalg.inv(wrench_map(p))
-        self.w2_min, self.w2_max = p.omega_min_rad_s**2, p.omega_max_rad_s**2
-        self.p_hold = np.zeros(3)
-        self.yaw = 0.0
-        self.descend_m_s = 0.0
-
-    def hold_here(self, p_W: Any, q_WB: Any, descend_m_s: float = 0.0) -> None:
-        self.p_hold = np.array(p_W, dtype=float)
-        R = quat_to_rot(np.asarray(q_WB, dtype=float))
-        self.yaw = math.atan2(R[1, 0], R[0, 0])
-        self.descend_m_s = descend_m_s
-
-    def omega(self, meas: Any, dt: float) -> np.ndarray:
-        self.p_hold[2] -= self.descend_m_s * dt
-        R = quat_to_rot(meas.q_WB)
-        a = 4.0 * (self.p_hold - meas.p_W) - 4.0 * meas.v_W
-        f_W = self.m * (a + np.array([0.0, 0.0, 9.81]))
-        cy, sy = math.cos(self.yaw), math.sin(self.yaw)
-        Rd = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-        E = Rd.T @ R - R.T @ Rd
-        e_R = 0.5 * np.array([E[2, 1], E[0, 2], E[1, 0]])
-        w = meas.gyro_B
-        tau = self.J @ (-36.0 * e_R - 12.0 * w) + np.cross(w, self.J @ w)
-        w2 = self.Ginv @ np.concatenate([R.T @ f_W, tau])
-        return np.sqrt(np.clip(w2, self.w2_min, self.w2_max))
-
-
 class PlantNode:
     def __init__(self, spec: RunSpec, opts: PlantOptions) -> None:
         self.spec = spec
@@ -169,6 +133,9 @@ class PlantNode:
                                              on_reject=self.on_reject) for u in opts.links]
         if opts.tlog:
             self.eps[0].open_tlog(opts.tlog)
+        self.split = PeriodSplit()  # one for the process, shared by its links
+        for ep in self.eps:
+            ep.split = self.split
         self.t_counters = 0.0
         self.rejected_setpoints = 0
         p = self.sim.params
@@ -188,7 +155,9 @@ class PlantNode:
         self.last_seq: int | None = None
         self.setpoints = 0
         self.steps = 0
+        self.steps_at_arm = 0
         self.fallback = FallbackController(self.sim)
+        self.omega_accept_max = 1.5 * float(self.sim.params.omega_max_rad_s)  # rad/s, setpoints
         self.t_next_step = 0.0
         self.t_next_hb = 0.0
         self.t_next_idle: dict[str, float] = {}
@@ -264,22 +233,19 @@ class PlantNode:
 
     # ------------------------------------------------------------------ telemetry
     def stream_msgs(self, names: list[str]) -> list[Any]:
-        meas = self.sim.meas
+        """The messages of ``names`` for :meth:`Endpoint.send_many`: the telemetry as hot-path
+        values (:func:`bridge.codec.telemetry_values`), in the order of ``names`` except that
+        SIM_GROUND_TRUTH and HOME_POSITION come first (as in BURST_ORDER)."""
         t = self.t_usec()
         out: list[Any] = []
-        tel = C.telemetry_messages(self.d, meas, t, [n for n in names if n in C.ALL_STREAMS],
-                                   self.origin_W)
         for n in names:
             if n == "SIM_GROUND_TRUTH":
                 tr = self.sim.truth()
-                out.append(C.truth_message(self.d, t, tr.p_W, tr.v_W, tr.q_WB,
-                                           self.sim.plant.state.w_B, tr.omega_rad_s, tr.wrench_C,
-                                           tr.in_contact))
+                out.append(C.truth_values(t, tr.p_W, tr.v_W, tr.q_WB, self.sim.plant.state.w_B,
+                                          tr.omega_rad_s, tr.wrench_C, tr.in_contact))
             elif n == "HOME_POSITION":
                 out.append(self.home_msg())
-            elif n in tel:
-                m = tel[n]
-                out += m if isinstance(m, list) else [m]
+        out += C.telemetry_values(self.sim.meas, t, names, self.origin_W)
         return out
 
     def home_msg(self) -> Any:
@@ -307,7 +273,9 @@ class PlantNode:
         if self.opts.ft == "zenoh" and "FT_SAMPLE" in due:
             due.remove("FT_SAMPLE")
         if due:
-            self.send_all(self.stream_msgs(due))
+            msgs = self.stream_msgs(due)
+            self.split.mark("codec")
+            self.send_all(msgs)
 
     def idle_streams(self, now: float) -> None:
         """Frozen simulation: repeat the current sample at the requested rates (≤ 1/dt)."""
@@ -330,7 +298,9 @@ class PlantNode:
 
     # ------------------------------------------------------------------ stepping
     def step(self, omega: Any) -> None:
+        self.split.mark("other")
         self.sim.step(np.asarray(omega, dtype=float))
+        self.split.mark("compute")
         self.steps += 1
         self.flown = True
         self.after_step()
@@ -347,13 +317,13 @@ class PlantNode:
             self.setpoints += 1
             new = msg.seq != self.last_seq
             self.last_seq = msg.seq
-            omega = C.omega_from_setpoint(msg)
-            p = self.sim.params
-            if not (np.all(np.isfinite(omega)) and np.all(omega >= 0.0)
-                    and np.all(omega <= 1.5 * p.omega_max_rad_s)):
+            omega_max = self.omega_accept_max
+            speeds = msg.omega  # plain floats: NaN fails both comparisons, so it is refused too
+            if not all(0.0 <= w <= omega_max for w in speeds):
                 self.rejected_setpoints += 1
                 self.event("reject", reason="setpoint_out_of_range", seq=int(msg.seq))
                 return  # a finite but absurd setpoint is refused, not clamped
+            omega = np.array(speeds, dtype=float)
             self.omega_hold = omega
             if self.sim_running_lockstep:
                 if new:
@@ -410,6 +380,8 @@ class PlantNode:
                 if not self.armed:
                     self.event("arm", armed=True)
                     self.armed = True
+                    self.split.start()
+                    self.steps_at_arm = self.steps
                     self.failsafe = False
                     self.t_next_step = now + self.dt
                     m = self.sim.meas
@@ -583,10 +555,13 @@ class PlantNode:
                 for fd in ep.fds():
                     fd_map[fd] = ep
             timeout = max(0.0, deadline - time.monotonic())
+            self.split.mark("other")
             try:
                 r, _, _ = select.select(list(fd_map), [], [], timeout)
             except InterruptedError:
                 continue
+            finally:
+                self.split.mark("waiting")
             for fd in r:
                 ep = fd_map[fd]
                 for msg in ep.read(fd):
@@ -603,6 +578,9 @@ class PlantNode:
         if self.zpub is not None:
             self.zpub.close()
         self.log(f"stopped after {self.steps} steps, {self.setpoints} setpoints")
+        if self.steps > self.steps_at_arm:
+            self.log(f"plant {self.split.summary(self.steps - self.steps_at_arm)} (since the "
+                     f"last arming)")
 
 
 def main(spec: RunSpec, opts: PlantOptions) -> int:
