@@ -1,14 +1,19 @@
 """SITL loop benchmark: plant and controller as two processes over MAVLink on UDP loopback.
 
-Prints
-- lockstep throughput as a multiple of real time at 500 Hz and 1 kHz control
-  (simulated seconds / wall seconds of the controller's flight loop);
-- real-time clock at 500 Hz: telemetry-received → setpoint-sent latency (median, p99) measured
-  in the controller, achieved telemetry and setpoint rates, and setpoints lost on the way
-  (sent by the controller − received by the plant) over ``--seconds`` (default 60).
+Prints, with the machine's load average at the start and the end:
+- lockstep at 500 Hz and 1 kHz control: the SITL's multiple of real time (simulated seconds /
+  wall seconds of the controller's flight loop), the in-process loop's (``thex_sitl.sim.runner.run``
+  in this process after ``warm_up``, measured just before and just after the SITL run, averaged)
+  and their ratio; the per-period time split of each process (compute / codec / syscalls /
+  waiting / other, mean µs per period, from ``bridge.perf`` counters);
+- real time at 500 Hz and 1 kHz over ``--seconds`` (default 60): telemetry-received →
+  setpoint-sent latency in the controller (median, p99, max), controller periods per second,
+  setpoints lost on the way (sent by the controller − received by the plant) and telemetry
+  frames lost (sequence gaps).
 
-Usage: ``python benchmarks/sitl_loop.py [--seconds 60] [--lockstep-seconds 5] [--task T]``.
-The 500 Hz runs use a copy of the task file with ``control_rate_hz = 500``.
+Usage: ``python benchmarks/sitl_loop.py [--seconds 60] [--lockstep-seconds 10] [--task T]``.
+The 500 Hz runs use a copy of the task file with ``control_rate_hz = 500``. Figures are noisy
+under load: compare the ratios of one run, taken minutes apart at most.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from bridge.link import free_port  # noqa: E402
 from sitl_models import data_path  # noqa: E402
 from thex_sitl.sim.runner import RunSpec, run  # noqa: E402
 from thex_sitl.sim.task import TASK_FILES  # noqa: E402
+from thex_sitl.warmup import warm_up  # noqa: E402
 
 
 def task_at_rate(task: str, rate_hz: float, tmp: Path) -> str:
@@ -70,41 +76,67 @@ def _num(pattern: str, text: str) -> float:
     return float(m.group(1))
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=60.0, help="real-time run length, s")
-    ap.add_argument("--lockstep-seconds", type=float, default=5.0,
-                    help="simulated seconds per lockstep run")
-    ap.add_argument("--task", default="push-and-slide", choices=sorted(TASK_FILES))
-    a = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        t500 = task_at_rate(a.task, 500.0, Path(tmp))
-        print(f"SITL loop benchmark, task {a.task}, UDP loopback, {os.cpu_count()} CPUs")
-        for label, task in (("500 Hz", t500), ("1 kHz", a.task)):
-            out, _ = fly(task, "lockstep", a.lockstep_seconds)
-            x = _num(r"\(([\d.]+)x real time\)", out)
-            lat50 = _num(r"latency median (\d+) µs", out)
-            t0 = time.perf_counter()
-            run(RunSpec(task=task, duration_s=a.lockstep_seconds))
-            x_in = a.lockstep_seconds / (time.perf_counter() - t0)
-            print(f"  lockstep {label:>6}: {x:5.1f}x real time over {a.lockstep_seconds:.0f} s "
-                  f"simulated (telemetry→setpoint median {lat50:.0f} µs; the in-process "
-                  f"`simulate` loop: {x_in:.1f}x)")
-        out, pout = fly(t500, "realtime", a.seconds)
+SPLIT = r"per-period split \(µs, mean of \d+\): (.*); total ([\d.]+)"
+
+
+def in_process_x(task: str, seconds: float) -> float:
+    t0 = time.perf_counter()
+    run(RunSpec(task=task, duration_s=seconds))
+    return seconds / (time.perf_counter() - t0)
+
+
+def lockstep(label: str, task: str, seconds: float) -> None:
+    x_before = in_process_x(task, seconds)
+    out, pout = fly(task, "lockstep", seconds)
+    x_after = in_process_x(task, seconds)
+    x = _num(r"\(([\d.]+)x real time\)", out)
+    x_in = 0.5 * (x_before + x_after)
+    lat50 = _num(r"latency median (\d+) µs", out)
+    print(f"  lockstep {label:>6}: SITL {x:5.1f}x real time, in-process loop {x_in:5.1f}x "
+          f"({x_before:.1f}x before, {x_after:.1f}x after): ratio {x / x_in:.2f} "
+          f"(telemetry→setpoint median {lat50:.0f} µs)")
+    for who, text in (("controller", out), ("plant", pout)):
+        m = re.search(SPLIT, text)
+        if m is not None:
+            print(f"    {who:>10} per period (µs): {m.group(1)}; total {m.group(2)}")
+
+
+def realtime(label: str, task: str, seconds: float) -> None:
+    out, pout = fly(task, "realtime", seconds)
     sent = int(_num(r"(\d+) setpoints sent", out))
     recv = int(_num(r"stopped after \d+ steps, (\d+) setpoints", pout))
-    steps = int(_num(r"stopped after (\d+) steps", pout))
     wall = _num(r"simulated in ([\d.]+) s", out)
     ctrl_steps = int(_num(r": (\d+) steps,", out))
     med = _num(r"latency median (\d+) µs", out)
     p99 = _num(r"p99 (\d+) µs", out)
+    mx = _num(r"max (\d+) µs", out)
     rx_lost = int(_num(r"rx lost (\d+)", out))
-    print(f"  real time 500 Hz, {a.seconds:.0f} s: telemetry→setpoint latency median {med:.0f} µs, "
-          f"p99 {p99:.0f} µs")
-    print(f"    plant steps {steps} ({steps / wall:.1f} Hz over the {wall:.1f} s flight), "
-          f"controller periods {ctrl_steps} ({ctrl_steps / wall:.1f} Hz)")
-    print(f"    setpoints sent {sent}, received by the plant {recv}, lost {sent - recv}; "
-          f"telemetry frames lost (sequence gaps) {rx_lost}")
+    print(f"  real time {label:>6}, {seconds:.0f} s: telemetry→setpoint median {med:.0f} µs, "
+          f"p99 {p99:.0f} µs, max {mx:.0f} µs; {ctrl_steps / wall:.1f} controller periods/s; "
+          f"setpoints sent {sent}, received {recv}, lost {sent - recv}; telemetry frames lost "
+          f"{rx_lost}")
+    m = re.search(SPLIT, out)
+    if m is not None:
+        print(f"    controller per period (µs): {m.group(1)}; total {m.group(2)}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="real-time run length, s")
+    ap.add_argument("--lockstep-seconds", type=float, default=10.0,
+                    help="simulated seconds per lockstep run")
+    ap.add_argument("--task", default="push-and-slide", choices=sorted(TASK_FILES))
+    a = ap.parse_args()
+    warm_up()  # the in-process loop is timed without loading the kernels, as the SITL's is
+    with tempfile.TemporaryDirectory() as tmp:
+        t500 = task_at_rate(a.task, 500.0, Path(tmp))
+        load = "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+        print(f"SITL loop benchmark, task {a.task}, UDP loopback, {os.cpu_count()} CPUs, {load}")
+        for label, task in (("500 Hz", t500), ("1 kHz", a.task)):
+            lockstep(label, task, a.lockstep_seconds)
+        for label, task in (("500 Hz", t500), ("1 kHz", a.task)):
+            realtime(label, task, a.seconds)
+    print("  at the end: load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
     return 0
 
 

@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import signal
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from queue import Empty
 from typing import Any
@@ -42,9 +42,10 @@ from bridge import codec as C
 from bridge import controller_arming as arming
 from bridge import zenoh_rx
 from bridge.controller_arming import ControllerError
+from bridge.controller_report import LoopStats, print_summary
 from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
-from bridge.px4.zenoh_px4 import ATTITUDE_WAIT_S, ODOM_MAX_AGE_US
+from bridge.px4.zenoh_px4 import ODOM_MAX_AGE_US
 from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
 from thex_sitl.model.wrench import hover_omega2
@@ -92,17 +93,6 @@ class ControllerOptions:
     # PX4 over Zenoh: switch to offboard at this time of the autopilot's clock (s), arm 0.1 s and
     # fly 0.2 s later — a lockstep chain then repeats to the last digit (default: when ready)
     arm_at_s: float | None = None
-
-
-@dataclass
-class LoopStats:
-    latency_us: list[float] = field(default_factory=list)
-    imu_times_s: list[float] = field(default_factory=list)
-    setpoints_sent: int = 0
-    resends: int = 0
-    truth: bool = False
-    wall_s: float = 0.0
-    periods: int = 0  # flown by fly(), for the per-period time split
 
 
 class ControllerNode:
@@ -593,7 +583,6 @@ def _rot(q: Any) -> Any:
 
 def main(spec: RunSpec, opts: ControllerOptions) -> int:
     warm_up()  # load/compile every kernel before a link opens and a clock runs
-    from thex_sitl.sim.metrics import format_summary
     from thex_sitl.sim.output import write_outputs
 
     node = ControllerNode(spec, opts)
@@ -615,25 +604,7 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
     # stack while the results are written) is not: writing goes on, the flight's verdict stands
     stopped_in_flight = node.stop_requested
     m = result.metrics
-    st = node.stats
-    wall = max(st.wall_s, 1e-9)
-    lat = np.array(st.latency_us) if st.latency_us else np.zeros(1)
-    mode = "shadow" if opts.shadow else "flight"
-    print(format_summary(m, f"  {mode} over {opts.url}: {m.steps} steps, {m.duration_s:.1f} s "
-                            f"simulated in {wall:.2f} s ({m.duration_s / wall:.1f}x real time)"),
-          flush=True)
-    print(f"  link: {st.setpoints_sent} setpoints sent, {st.resends} resends, telemetry->setpoint "
-          f"latency median {np.median(lat):.0f} µs, p99 {np.percentile(lat, 99):.0f} µs; "
-          f"rx lost {node.ep.stats.lost}, bad {node.ep.stats.bad_data}", flush=True)
-    if st.periods:
-        print(f"  controller {node.ep.split.summary(st.periods)}", flush=True)
-    if node.px4 is not None and node.px4.source is not None:
-        io = node.px4
-        print(f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "
-              f"completed, {io.attitude_late} without their attitude (waited "
-              f"{1e3 * ATTITUDE_WAIT_S:g} ms)", flush=True)
-    if zsum := zenoh_rx.summary(zenoh_rx.gates_of(node.zenoh_receivers())):
-        print(zsum, flush=True)
+    print_summary(node, result)
     if opts.out is not None:
         paths = write_outputs(result, Path(opts.out), plots=opts.plots)
         print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),

@@ -10,7 +10,9 @@ Connection strings (the same for ``thex-sitl plant --link`` and ``controller --c
 - ``serial:DEVICE[:BAUD]`` or a bare ``/dev/...`` path: a serial device (pty in tests), raw mode.
 
 Frames are parsed with the dialect's own ``MAVLink`` class with robust parsing (junk becomes a
-counted bad-data event, never a stall). Sequence gaps per (sysid, compid) are counted as lost.
+counted bad-data event, never a stall), except the per-period messages, which
+:mod:`bridge.hotpath` frames and parses (complete, CRC-valid frames only; whatever it declines
+goes to pymavlink's parser). Sequence gaps per (sysid, compid) are counted as lost.
 
 Receive pipeline (``read``), every rejection counted in ``stats.rejected[reason]`` and passed to
 ``on_reject`` (the flight record): ``bad_prefix`` (a run of bytes that is not a frame start),

@@ -298,6 +298,8 @@ class PlantNode:
 
     # ------------------------------------------------------------------ stepping
     def step(self, omega: Any) -> None:
+        if self.steps == self.steps_at_arm:  # the flight's first period: count from here
+            self.split.start()
         self.split.mark("other")
         self.sim.step(np.asarray(omega, dtype=float))
         self.split.mark("compute")
@@ -380,7 +382,6 @@ class PlantNode:
                 if not self.armed:
                     self.event("arm", armed=True)
                     self.armed = True
-                    self.split.start()
                     self.steps_at_arm = self.steps
                     self.failsafe = False
                     self.t_next_step = now + self.dt
@@ -579,8 +580,8 @@ class PlantNode:
             self.zpub.close()
         self.log(f"stopped after {self.steps} steps, {self.setpoints} setpoints")
         if self.steps > self.steps_at_arm:
-            self.log(f"plant {self.split.summary(self.steps - self.steps_at_arm)} (since the "
-                     f"last arming)")
+            self.log(f"plant {self.split.summary(self.steps - self.steps_at_arm)} (the last "
+                     f"flight)")
 
 
 def main(spec: RunSpec, opts: PlantOptions) -> int:

@@ -1,0 +1,52 @@
+"""The controller process's closing report: the flight's metrics, the link's latency and loss,
+where each period's time went (:mod:`bridge.perf`), and the Zenoh receivers' counts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bridge import zenoh_rx
+from bridge.px4.zenoh_px4 import ATTITUDE_WAIT_S
+
+
+@dataclass
+class LoopStats:
+    latency_us: list[float] = field(default_factory=list)
+    imu_times_s: list[float] = field(default_factory=list)
+    setpoints_sent: int = 0
+    resends: int = 0
+    truth: bool = False
+    wall_s: float = 0.0
+    periods: int = 0  # flown by fly(), for the per-period time split
+
+
+def print_summary(node: Any, result: Any) -> None:
+    """What a ControllerNode run did, for a person (and for benchmarks/sitl_loop.py's parser)."""
+    from thex_sitl.sim.metrics import format_summary
+
+    opts = node.opts
+    m = result.metrics
+    st = node.stats
+    wall = max(st.wall_s, 1e-9)
+    lat = np.array(st.latency_us) if st.latency_us else np.zeros(1)
+    mode = "shadow" if opts.shadow else "flight"
+    print(format_summary(m, f"  {mode} over {opts.url}: {m.steps} steps, {m.duration_s:.1f} s "
+                            f"simulated in {wall:.2f} s ({m.duration_s / wall:.1f}x real time)"),
+          flush=True)
+    print(f"  link: {st.setpoints_sent} setpoints sent, {st.resends} resends, telemetry->setpoint "
+          f"latency median {np.median(lat):.0f} µs, p99 {np.percentile(lat, 99):.0f} µs, "
+          f"max {np.max(lat):.0f} µs; "
+          f"rx lost {node.ep.stats.lost}, bad {node.ep.stats.bad_data}", flush=True)
+    if st.periods:
+        print(f"  controller {node.ep.split.summary(st.periods)}", flush=True)
+    if node.px4 is not None and node.px4.source is not None:
+        io = node.px4
+        print(f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "
+              f"completed, {io.attitude_late} without their attitude (waited "
+              f"{1e3 * ATTITUDE_WAIT_S:g} ms)", flush=True)
+    if zsum := zenoh_rx.summary(zenoh_rx.gates_of(node.zenoh_receivers())):
+        print(zsum, flush=True)
+
