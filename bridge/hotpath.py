@@ -201,14 +201,17 @@ class Decoder:
         frames: list[HotFrame] = []
         i = 0
         take = self.take
+        view = memoryview(data)
         while True:
-            f, i2 = take(data, i)
+            f, i2 = take(data, i, view)
             if f is None:
                 return frames, i
             frames.append(f)
             i = i2
 
-    def take(self, data: bytes, start: int = 0) -> tuple[HotFrame | None, int]:
+    def take(self, data: bytes, start: int = 0,
+             view: memoryview | None = None) -> tuple[HotFrame | None, int]:
+        """One frame at ``data[start:]`` (``view``: a memoryview of ``data``, to reuse)."""
         n = len(data)
         if n - start < HEADER_LEN + 2 or data[start] != MAGIC_V2:
             return None, start
@@ -224,7 +227,8 @@ class Decoder:
         end = p1 + 2 + (SIG_LEN if incompat else 0)
         if end > n:
             return None, start
-        view = memoryview(data)
+        if view is None:
+            view = memoryview(data)
         if crc16(lay.crc_extra_b, crc16(view[start + 1:p1])) != data[p1] | data[p1 + 1] << 8:
             return None, start
         if plen >= lay.size:  # longer: a newer dialect's extension fields, ignored

@@ -317,13 +317,14 @@ class PlantNode:
                 self.stream_start_wall = now
             self.last_sp_wall = now
             self.setpoints += 1
-            new = msg.seq != self.last_seq
-            self.last_seq = msg.seq
+            seq = msg.seq
+            new = seq != self.last_seq
+            self.last_seq = seq
             omega_max = self.omega_accept_max
             speeds = msg.omega  # plain floats: NaN fails both comparisons, so it is refused too
             if not all(0.0 <= w <= omega_max for w in speeds):
                 self.rejected_setpoints += 1
-                self.event("reject", reason="setpoint_out_of_range", seq=int(msg.seq))
+                self.event("reject", reason="setpoint_out_of_range", seq=int(seq))
                 return  # a finite but absurd setpoint is refused, not clamped
             omega = np.array(speeds, dtype=float)
             self.omega_hold = omega
