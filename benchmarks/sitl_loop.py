@@ -26,6 +26,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -120,6 +121,62 @@ def realtime(label: str, task: str, seconds: float) -> None:
         print(f"    controller per period (µs): {m.group(1)}; total {m.group(2)}")
 
 
+def codec_per_period(n: int = 2000) -> tuple[float, float]:
+    """µs of codec work per 1 kHz period, in this process (best of 5 batches of ``n``): the plant
+    builds and frames its telemetry datagram (truth + control streams, 7 frames), the controller
+    parses it into a Measurement, and the setpoint goes back; pymavlink's messages vs the hot path."""
+    from bridge import codec as C
+    from bridge import dialect, hotpath
+    from bridge.loop import SimSide
+
+    d = dialect.load()
+    sim = SimSide(RunSpec(task="push-and-slide", duration_s=1.0))
+    lays = C.hot_layouts(d)
+    tx, rx = d.MAVLink(None, 1, 1), d.MAVLink(None, 1, 1)
+    enc, dec = hotpath.Encoder(tx), hotpath.Decoder(lays.values())
+    omega = sim.meas.omega_rad_s
+
+    def period_pymavlink() -> None:
+        tr = sim.truth()
+        msgs = [C.truth_message(d, 1000, tr.p_W, tr.v_W, tr.q_WB, sim.plant.state.w_B,
+                                tr.omega_rad_s, tr.wrench_C, tr.in_contact)]
+        tel_msgs = C.telemetry_messages(d, sim.meas, 1000, C.CONTROL_STREAMS)
+        for name in C.CONTROL_STREAMS:
+            m = tel_msgs[name]
+            msgs += m if isinstance(m, list) else [m]
+        tel = C.Telemetry()
+        for m in rx.parse_buffer(b"".join(m.pack(tx) for m in msgs)):
+            tel.update(m)
+        tel.measurement()
+        sp = C.setpoint_message(d, None, omega, 1, 1000)
+        C.omega_from_setpoint(rx.parse_buffer(sp.pack(tx))[0])
+
+    def period_hot() -> None:
+        tr = sim.truth()
+        items = [C.truth_values(1000, tr.p_W, tr.v_W, tr.q_WB, sim.plant.state.w_B,
+                                tr.omega_rad_s, tr.wrench_C, tr.in_contact),
+                 *C.telemetry_values(sim.meas, 1000, C.CONTROL_STREAMS)]
+        tel = C.Telemetry()
+        frames, _ = dec.take_all(b"".join(enc.frame(lays[k], v) for k, v in items))
+        for f in frames:
+            tel.update(f)
+        tel.measurement()
+        name, v = C.setpoint_values(None, omega, 1, 1000)
+        C.omega_from_setpoint(dec.take(enc.frame(lays[name], v))[0])
+
+    def best(fn: Any) -> float:
+        fn()
+        out = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            out.append((time.perf_counter() - t0) / n * 1e6)
+        return min(out)
+
+    return best(period_pymavlink), best(period_hot)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="real-time run length, s")
@@ -132,6 +189,9 @@ def main() -> int:
         t500 = task_at_rate(a.task, 500.0, Path(tmp))
         load = "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
         print(f"SITL loop benchmark, task {a.task}, UDP loopback, {os.cpu_count()} CPUs, {load}")
+        pym, hot = codec_per_period()
+        print(f"  codec work per period, in-process (truth + control telemetry, setpoint): "
+              f"pymavlink {pym:.1f} µs, hot path {hot:.1f} µs ({pym / hot:.1f}x less)")
         for label, task in (("500 Hz", t500), ("1 kHz", a.task)):
             lockstep(label, task, a.lockstep_seconds)
         for label, task in (("500 Hz", t500), ("1 kHz", a.task)):

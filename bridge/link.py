@@ -95,6 +95,13 @@ def _reset_parser(mav: Any) -> None:
     mav.expected_length = 8  # HEADER_LEN_V1 + 2, pymavlink's idle state
 
 
+def _at_v2_magic(mav: Any) -> bool:
+    """pymavlink's buffer holds more bytes and the next is a MAVLink 2 start: worth handing back
+    to the hot path. (Junk stays with pymavlink, which reports it byte by byte; copying the rest
+    of the buffer out for every junk byte would make bad input quadratic.)"""
+    return mav.buf_len() > 0 and mav.buf[mav.buf_index] == hotpath.MAGIC_V2
+
+
 def is_loopback(host: str) -> bool:
     try:
         return socket.gethostbyname(host or "127.0.0.1").startswith("127.")
@@ -399,11 +406,11 @@ class Endpoint:
                     # rescan from the byte after the bad frame's start marker
                     pending = bytes(m.data[1:]) + bytes(mav.buf[mav.buf_index:])
                     _reset_parser(mav)
-                elif hot is not None and mav.buf_len() > 0:
+                elif hot is not None and _at_v2_magic(mav):
                     pending = bytes(mav.buf[mav.buf_index:])  # back to the hot path
                     _reset_parser(mav)
                 continue
-            if hot is not None and mav.buf_len() > 0:
+            if hot is not None and _at_v2_magic(mav):
                 pending = bytes(mav.buf[mav.buf_index:])  # the frames after it: hot path first
                 _reset_parser(mav)
             self._accept(m, out)
