@@ -494,7 +494,7 @@ class ControllerNode:
                             missing=self.stale_groups())
             split.mark("compute")
             now = time.monotonic()
-            status = ()
+            status: tuple[Any, ...] = ()
             if now >= self.t_status:  # 10 Hz, in the setpoint's datagram
                 status = (C.status_values(cmd, t_meas_us),)
                 self.t_status = now + 0.1
