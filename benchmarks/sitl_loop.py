@@ -1,14 +1,19 @@
 """SITL loop benchmark: plant and controller as two processes over MAVLink on UDP loopback.
 
-Prints
-- lockstep throughput as a multiple of real time at 500 Hz and 1 kHz control
-  (simulated seconds / wall seconds of the controller's flight loop);
-- real-time clock at 500 Hz: telemetry-received → setpoint-sent latency (median, p99) measured
-  in the controller, achieved telemetry and setpoint rates, and setpoints lost on the way
-  (sent by the controller − received by the plant) over ``--seconds`` (default 60).
+Prints, with the machine's load average at the start and the end:
+- lockstep at 500 Hz and 1 kHz control: the SITL's multiple of real time (simulated seconds /
+  wall seconds of the controller's flight loop), the in-process loop's (``thex_sitl.sim.runner.run``
+  in this process after ``warm_up``, measured just before and just after the SITL run, averaged)
+  and their ratio; the per-period time split of each process (compute / codec / syscalls /
+  waiting / other, mean µs per period, from ``bridge.perf`` counters);
+- real time at 500 Hz and 1 kHz over ``--seconds`` (default 60): telemetry-received →
+  setpoint-sent latency in the controller (median, p99, max), controller periods per second,
+  setpoints lost on the way (sent by the controller − received by the plant) and telemetry
+  frames lost (sequence gaps).
 
-Usage: ``python benchmarks/sitl_loop.py [--seconds 60] [--lockstep-seconds 5] [--task T]``.
-The 500 Hz runs use a copy of the task file with ``control_rate_hz = 500``.
+Usage: ``python benchmarks/sitl_loop.py [--seconds 60] [--lockstep-seconds 10] [--task T]``.
+The 500 Hz runs use a copy of the task file with ``control_rate_hz = 500``. Figures are noisy
+under load: compare the ratios of one run, taken minutes apart at most.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -29,6 +35,7 @@ from bridge.link import free_port  # noqa: E402
 from sitl_models import data_path  # noqa: E402
 from thex_sitl.sim.runner import RunSpec, run  # noqa: E402
 from thex_sitl.sim.task import TASK_FILES  # noqa: E402
+from thex_sitl.warmup import warm_up  # noqa: E402
 
 
 def task_at_rate(task: str, rate_hz: float, tmp: Path) -> str:
@@ -70,41 +77,126 @@ def _num(pattern: str, text: str) -> float:
     return float(m.group(1))
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=60.0, help="real-time run length, s")
-    ap.add_argument("--lockstep-seconds", type=float, default=5.0,
-                    help="simulated seconds per lockstep run")
-    ap.add_argument("--task", default="push-and-slide", choices=sorted(TASK_FILES))
-    a = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        t500 = task_at_rate(a.task, 500.0, Path(tmp))
-        print(f"SITL loop benchmark, task {a.task}, UDP loopback, {os.cpu_count()} CPUs")
-        for label, task in (("500 Hz", t500), ("1 kHz", a.task)):
-            out, _ = fly(task, "lockstep", a.lockstep_seconds)
-            x = _num(r"\(([\d.]+)x real time\)", out)
-            lat50 = _num(r"latency median (\d+) µs", out)
-            t0 = time.perf_counter()
-            run(RunSpec(task=task, duration_s=a.lockstep_seconds))
-            x_in = a.lockstep_seconds / (time.perf_counter() - t0)
-            print(f"  lockstep {label:>6}: {x:5.1f}x real time over {a.lockstep_seconds:.0f} s "
-                  f"simulated (telemetry→setpoint median {lat50:.0f} µs; the in-process "
-                  f"`simulate` loop: {x_in:.1f}x)")
-        out, pout = fly(t500, "realtime", a.seconds)
+SPLIT = r"per-period split \(µs, mean of \d+\): (.*); total ([\d.]+)"
+
+
+def in_process_x(task: str, seconds: float) -> float:
+    t0 = time.perf_counter()
+    run(RunSpec(task=task, duration_s=seconds))
+    return seconds / (time.perf_counter() - t0)
+
+
+def lockstep(label: str, task: str, seconds: float) -> None:
+    x_before = in_process_x(task, seconds)
+    out, pout = fly(task, "lockstep", seconds)
+    x_after = in_process_x(task, seconds)
+    x = _num(r"\(([\d.]+)x real time\)", out)
+    x_in = 0.5 * (x_before + x_after)
+    lat50 = _num(r"latency median (\d+) µs", out)
+    print(f"  lockstep {label:>6}: SITL {x:5.1f}x real time, in-process loop {x_in:5.1f}x "
+          f"({x_before:.1f}x before, {x_after:.1f}x after): ratio {x / x_in:.2f} "
+          f"(telemetry→setpoint median {lat50:.0f} µs)")
+    for who, text in (("controller", out), ("plant", pout)):
+        m = re.search(SPLIT, text)
+        if m is not None:
+            print(f"    {who:>10} per period (µs): {m.group(1)}; total {m.group(2)}")
+
+
+def realtime(label: str, task: str, seconds: float) -> None:
+    out, pout = fly(task, "realtime", seconds)
     sent = int(_num(r"(\d+) setpoints sent", out))
     recv = int(_num(r"stopped after \d+ steps, (\d+) setpoints", pout))
-    steps = int(_num(r"stopped after (\d+) steps", pout))
     wall = _num(r"simulated in ([\d.]+) s", out)
     ctrl_steps = int(_num(r": (\d+) steps,", out))
     med = _num(r"latency median (\d+) µs", out)
     p99 = _num(r"p99 (\d+) µs", out)
+    mx = _num(r"max (\d+) µs", out)
     rx_lost = int(_num(r"rx lost (\d+)", out))
-    print(f"  real time 500 Hz, {a.seconds:.0f} s: telemetry→setpoint latency median {med:.0f} µs, "
-          f"p99 {p99:.0f} µs")
-    print(f"    plant steps {steps} ({steps / wall:.1f} Hz over the {wall:.1f} s flight), "
-          f"controller periods {ctrl_steps} ({ctrl_steps / wall:.1f} Hz)")
-    print(f"    setpoints sent {sent}, received by the plant {recv}, lost {sent - recv}; "
-          f"telemetry frames lost (sequence gaps) {rx_lost}")
+    print(f"  real time {label:>6}, {seconds:.0f} s: telemetry→setpoint median {med:.0f} µs, "
+          f"p99 {p99:.0f} µs, max {mx:.0f} µs; {ctrl_steps / wall:.1f} controller periods/s; "
+          f"setpoints sent {sent}, received {recv}, lost {sent - recv}; telemetry frames lost "
+          f"{rx_lost}")
+    m = re.search(SPLIT, out)
+    if m is not None:
+        print(f"    controller per period (µs): {m.group(1)}; total {m.group(2)}")
+
+
+def codec_per_period(n: int = 2000) -> tuple[float, float]:
+    """µs of codec work per 1 kHz period, in this process (best of 5 batches of ``n``): the plant
+    builds and frames its telemetry datagram (truth + control streams, 7 frames), the controller
+    parses it into a Measurement, and the setpoint goes back; pymavlink's messages vs the hot path."""
+    from bridge import codec as C
+    from bridge import dialect, hotpath
+    from bridge.loop import SimSide
+
+    d = dialect.load()
+    sim = SimSide(RunSpec(task="push-and-slide", duration_s=1.0))
+    lays = C.hot_layouts(d)
+    tx, rx = d.MAVLink(None, 1, 1), d.MAVLink(None, 1, 1)
+    enc, dec = hotpath.Encoder(tx), hotpath.Decoder(lays.values())
+    omega = sim.meas.omega_rad_s
+
+    def period_pymavlink() -> None:
+        tr = sim.truth()
+        msgs = [C.truth_message(d, 1000, tr.p_W, tr.v_W, tr.q_WB, sim.plant.state.w_B,
+                                tr.omega_rad_s, tr.wrench_C, tr.in_contact)]
+        tel_msgs = C.telemetry_messages(d, sim.meas, 1000, C.CONTROL_STREAMS)
+        for name in C.CONTROL_STREAMS:
+            m = tel_msgs[name]
+            msgs += m if isinstance(m, list) else [m]
+        tel = C.Telemetry()
+        for m in rx.parse_buffer(b"".join(m.pack(tx) for m in msgs)):
+            tel.update(m)
+        tel.measurement()
+        sp = C.setpoint_message(d, None, omega, 1, 1000)
+        C.omega_from_setpoint(rx.parse_buffer(sp.pack(tx))[0])
+
+    def period_hot() -> None:
+        tr = sim.truth()
+        items = [C.truth_values(1000, tr.p_W, tr.v_W, tr.q_WB, sim.plant.state.w_B,
+                                tr.omega_rad_s, tr.wrench_C, tr.in_contact),
+                 *C.telemetry_values(sim.meas, 1000, C.CONTROL_STREAMS)]
+        tel = C.Telemetry()
+        frames, _ = dec.take_all(b"".join(enc.frame(lays[k], v) for k, v in items))
+        for f in frames:
+            tel.update(f)
+        tel.measurement()
+        name, v = C.setpoint_values(None, omega, 1, 1000)
+        C.omega_from_setpoint(dec.take(enc.frame(lays[name], v))[0])
+
+    def best(fn: Any) -> float:
+        fn()
+        out = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            out.append((time.perf_counter() - t0) / n * 1e6)
+        return min(out)
+
+    return best(period_pymavlink), best(period_hot)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="real-time run length, s")
+    ap.add_argument("--lockstep-seconds", type=float, default=10.0,
+                    help="simulated seconds per lockstep run")
+    ap.add_argument("--task", default="push-and-slide", choices=sorted(TASK_FILES))
+    a = ap.parse_args()
+    warm_up()  # the in-process loop is timed without loading the kernels, as the SITL's is
+    with tempfile.TemporaryDirectory() as tmp:
+        t500 = task_at_rate(a.task, 500.0, Path(tmp))
+        load = "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+        print(f"SITL loop benchmark, task {a.task}, UDP loopback, {os.cpu_count()} CPUs, {load}")
+        pym, hot = codec_per_period()
+        print(f"  codec work per period, in-process (truth + control telemetry, setpoint): "
+              f"pymavlink {pym:.1f} µs, hot path {hot:.1f} µs ({pym / hot:.1f}x less)")
+        for label, task in (("500 Hz", t500), ("1 kHz", a.task)):
+            lockstep(label, task, a.lockstep_seconds)
+        for label, task in (("500 Hz", t500), ("1 kHz", a.task)):
+            realtime(label, task, a.seconds)
+    print("  at the end: load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
     return 0
 
 

@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import signal
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from queue import Empty
 from typing import Any
@@ -42,9 +42,10 @@ from bridge import codec as C
 from bridge import controller_arming as arming
 from bridge import zenoh_rx
 from bridge.controller_arming import ControllerError
+from bridge.controller_report import LoopStats, print_summary
 from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
-from bridge.px4.zenoh_px4 import ATTITUDE_WAIT_S, ODOM_MAX_AGE_US
+from bridge.px4.zenoh_px4 import ODOM_MAX_AGE_US
 from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
 from thex_sitl.model.wrench import hover_omega2
@@ -96,16 +97,6 @@ class ControllerOptions:
     # "arrival" (the newest sample as it comes: a real sensor stamped on the host's clock)
     ft_sync: str = "stamp"
     ft_wait_s: float = 0.2
-
-
-@dataclass
-class LoopStats:
-    latency_us: list[float] = field(default_factory=list)
-    imu_times_s: list[float] = field(default_factory=list)
-    setpoints_sent: int = 0
-    resends: int = 0
-    truth: bool = False
-    wall_s: float = 0.0
 
 
 class ControllerNode:
@@ -277,6 +268,7 @@ class ControllerNode:
             elif t == "STATUSTEXT":
                 txt = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
                 self.texts.append(txt.rstrip("\x00"))
+        self.ep.split.mark("codec")  # folding the messages into the telemetry
         if self.zsub is not None:
             while True:
                 try:
@@ -334,12 +326,16 @@ class ControllerNode:
                     return self.acks[cmd]
         return None
 
-    def send_setpoint(self, cmd: Any, omega: Any, seq: int, t_usec: int) -> None:
+    def send_setpoint(self, cmd: Any, omega: Any, seq: int, t_usec: int,
+                      also: tuple[Any, ...] = ()) -> None:
+        """The setpoint, and the messages ``also`` (hot-path values) in the same datagram."""
         self.omega_last = [float(w) for w in omega]
         if self.px4 is not None and self.px4.send(omega, t_usec):
             self.stats.setpoints_sent += 1
+            if also:
+                self.ep.send_many(list(also))
             return
-        self.ep.send(C.setpoint_message(self.d, cmd, omega, seq, t_usec, *self.target))
+        self.ep.send_many([C.setpoint_values(cmd, omega, seq, t_usec, *self.target), *also])
         self.stats.setpoints_sent += 1
 
     # ------------------------------------------------------------------ phases
@@ -496,21 +492,26 @@ class ControllerNode:
         t0_us = C.usec(meas.t_s)
         truth = self.truth()
         wall0 = time.perf_counter()
+        split = self.ep.split
+        split.start()
         k = 0
         last_us = t0_us
         while k < side.n and not self.stop_requested and not self.left_offboard:
             t_meas_us = C.usec(meas.t_s)
+            split.mark("other")
             cmd = side.step(k, meas, truth, t_ref_s=(t_meas_us - t0_us) * 1e-6,
                             missing=self.stale_groups())
-            self.send_setpoint(cmd, cmd.omega_rad_s, k + 1, t_meas_us)
+            split.mark("compute")
+            now = time.monotonic()
+            status: tuple[Any, ...] = ()
+            if now >= self.t_status:  # 10 Hz, in the setpoint's datagram
+                status = (C.status_values(cmd, t_meas_us),)
+                self.t_status = now + 0.1
+            self.send_setpoint(cmd, cmd.omega_rad_s, k + 1, t_meas_us, status)
             self.record_step(k, cmd)
             if k > 0:
                 st.latency_us.append((time.perf_counter() - self.imu_arrival) * 1e6)
             st.imu_times_s.append(meas.t_s)
-            now = time.monotonic()
-            if now >= self.t_status:
-                self.ep.send(C.status_message(self.d, cmd, t_meas_us))
-                self.t_status = now + 0.1
             k += 1
             if k >= side.n:
                 break
@@ -528,9 +529,12 @@ class ControllerNode:
                 st.resends += 1
             meas = self.tel.measurement(use_ft=True)
             truth = self.truth()
+            split.mark("codec")
             if self.tel.imu_usec - t0_us > round(k * self.dt * 1e6) + 1:
                 k = round((self.tel.imu_usec - t0_us) * 1e-6 / self.dt)  # real time: skipped
         st.wall_s = time.perf_counter() - wall0
+        split.mark("other")
+        st.periods = k
 
     def shadow(self, meas: Any) -> RunResult:
         side = self.side
@@ -589,7 +593,6 @@ def _rot(q: Any) -> Any:
 
 def main(spec: RunSpec, opts: ControllerOptions) -> int:
     warm_up()  # load/compile every kernel before a link opens and a clock runs
-    from thex_sitl.sim.metrics import format_summary
     from thex_sitl.sim.output import write_outputs
 
     node = ControllerNode(spec, opts)
@@ -611,29 +614,7 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
     # stack while the results are written) is not: writing goes on, the flight's verdict stands
     stopped_in_flight = node.stop_requested
     m = result.metrics
-    st = node.stats
-    wall = max(st.wall_s, 1e-9)
-    lat = np.array(st.latency_us) if st.latency_us else np.zeros(1)
-    mode = "shadow" if opts.shadow else "flight"
-    print(format_summary(m, f"  {mode} over {opts.url}: {m.steps} steps, {m.duration_s:.1f} s "
-                            f"simulated in {wall:.2f} s ({m.duration_s / wall:.1f}x real time)"),
-          flush=True)
-    print(f"  link: {st.setpoints_sent} setpoints sent, {st.resends} resends, telemetry->setpoint "
-          f"latency median {np.median(lat):.0f} µs, p99 {np.percentile(lat, 99):.0f} µs; "
-          f"rx lost {node.ep.stats.lost}, bad {node.ep.stats.bad_data}", flush=True)
-    if node.px4 is not None and node.px4.source is not None:
-        io = node.px4
-        print(f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "
-              f"completed, {io.attitude_late} without their attitude (waited "
-              f"{1e3 * ATTITUDE_WAIT_S:g} ms)", flush=True)
-    for verdict in result.ft_tare:
-        print(f"  FT tare: {verdict}", flush=True)
-    if node.ft_age_us:
-        age = np.array(node.ft_age_us)
-        print(f"  FT sample age at arrival (host clock): median {np.median(age):.0f} µs, p99 "
-              f"{np.percentile(age, 99):.0f} µs", flush=True)
-    if zsum := zenoh_rx.summary(zenoh_rx.gates_of(node.zenoh_receivers())):
-        print(zsum, flush=True)
+    print_summary(node, result)
     if opts.out is not None:
         paths = write_outputs(result, Path(opts.out), plots=opts.plots)
         print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),
