@@ -163,5 +163,7 @@ def test_real_sensor_mode_host_stamps_taken_as_they_arrive(
     assert "FT sample age at arrival (host clock): median" in out
     stats = [e for e in read_events(events) if e["ev"] == "stats"][-1]
     z = stats["zenoh"]["rt/thex/ft/wrench"]
-    assert z["accepted"] > 500 and not z["rejected"]
-    assert read_metrics(tmp_path)["steps"] > 500
+    # 1 s of real time at 1 kHz: how many samples arrive depends on the machine's load (488 of
+    # 1000 on a loaded 2-core machine); the test is that they are taken, not how fast
+    assert z["accepted"] > 100 and not z["rejected"]
+    assert read_metrics(tmp_path)["steps"] > 100

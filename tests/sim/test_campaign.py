@@ -239,7 +239,9 @@ def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path, reference: dict[str, d
     env = {
         **os.environ,
         "THEX_CAMPAIGN_COUNTER": str(tmp_path / "n.txt"),
-        "THEX_CAMPAIGN_SLEEP": "0.15",
+        # long enough runs that the campaign cannot finish between the second record and the
+        # Ctrl-C on a loaded machine (it did with 0.15 s)
+        "THEX_CAMPAIGN_SLEEP": "1.0",
         "PYTHONPATH": os.pathsep.join([str(HERE), str(REPO)]),
     }
     proc = subprocess.Popen(
