@@ -239,9 +239,7 @@ def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path, reference: dict[str, d
     env = {
         **os.environ,
         "THEX_CAMPAIGN_COUNTER": str(tmp_path / "n.txt"),
-        # long enough runs that the campaign cannot finish between the second record and the
-        # Ctrl-C on a loaded machine (it did with 0.15 s)
-        "THEX_CAMPAIGN_SLEEP": "1.0",
+        "THEX_CAMPAIGN_SLEEP": "0.15",
         "PYTHONPATH": os.pathsep.join([str(HERE), str(REPO)]),
     }
     proc = subprocess.Popen(
@@ -263,6 +261,9 @@ def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path, reference: dict[str, d
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         start_new_session=True,
+        # a test run started in the background (SIGINT ignored, as a shell does for its
+        # background jobs) would pass that on, and Python then never raises KeyboardInterrupt
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         deadline = time.monotonic() + 60
