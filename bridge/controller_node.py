@@ -563,8 +563,10 @@ class ControllerNode:
             hover = np.sqrt(self.side.ctrl._hover_omega2(R, np.zeros(3)))
             for _ in range(3):
                 self.send_setpoint(None, hover, 0, C.usec(meas.t_s))
-            self.command(176, 1, 4, 3, retries=2, timeout_s=0.5)  # Hold
-            self.command(400, 0, retries=2, timeout_s=0.5)
+            # 4 tries each: on a link losing 20 % of its datagrams 2 tries left the disarm
+            # unheard in ~4 % of flights (the autopilot then waits for its offboard failsafe)
+            self.command(176, 1, 4, 3, retries=4, timeout_s=0.5)  # Hold
+            self.command(400, 0, retries=4, timeout_s=0.5)
             self.armed = False
             self.log("hover setpoint sent, Hold, disarmed")
         except OSError as exc:
