@@ -115,20 +115,20 @@ class Calibration:
         return tuple(out)
 
 
-def force_factor(units: str) -> float:
+def _unit_factor(kind: str, table: dict[str, float], units: str) -> float:
     try:
-        return FORCE_UNITS[units.strip().lower()]
+        return table[units.strip().lower()]
     except KeyError:
-        raise RdtError(f"calibration: unknown force unit {units!r}; known: "
-                       + ", ".join(sorted(FORCE_UNITS))) from None
+        raise RdtError(f"calibration: unknown {kind} unit {units!r}; known: "
+                       + ", ".join(sorted(table))) from None
+
+
+def force_factor(units: str) -> float:
+    return _unit_factor("force", FORCE_UNITS, units)
 
 
 def torque_factor(units: str) -> float:
-    try:
-        return TORQUE_UNITS[units.strip().lower()]
-    except KeyError:
-        raise RdtError(f"calibration: unknown torque unit {units!r}; known: "
-                       + ", ".join(sorted(TORQUE_UNITS))) from None
+    return _unit_factor("torque", TORQUE_UNITS, units)
 
 
 def encode_request(command: int, sample_count: int = 0) -> bytes:

@@ -46,6 +46,22 @@ def mag_body_frd(q_ned_frd: Any, b_ned_gauss: Any) -> tuple[float, float, float]
     return C._rotate_inv(q_ned_frd, b_ned_gauss)
 
 
+def _preset_or_numbers(text: str, preset: str, counts: tuple[int, ...], usage: str) -> Any:
+    """None for ``off``, () for ``preset`` (the class's defaults), else the comma-separated
+    numbers (as many as one of ``counts``); ValueError with ``usage`` otherwise."""
+    if text == "off":
+        return None
+    if text == preset:
+        return ()
+    try:
+        vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) not in counts:
+        raise ValueError(f"{usage}; got {text!r}")
+    return vals
+
+
 @dataclass(frozen=True)
 class HilNoise:
     """Standard deviations of the white noise on each HIL_SENSOR field group, per sample.
@@ -68,17 +84,9 @@ class HilNoise:
     @classmethod
     def parse(cls, text: str) -> HilNoise | None:
         """``off``, ``px4`` (the defaults) or ``ACCEL,GYRO,MAG,BARO`` (m/s², rad/s, gauss, m)."""
-        if text == "off":
-            return None
-        if text == "px4":
-            return cls()
-        try:
-            vals = [float(x) for x in text.split(",")]
-        except ValueError:
-            vals = []
-        if len(vals) != 4:
-            raise ValueError(f"HIL noise: 'off', 'px4' or four σ 'ACCEL,GYRO,MAG,BARO'; got {text!r}")
-        return cls(*vals)
+        vals = _preset_or_numbers(text, "px4", (4,),
+                                  "HIL noise: 'off', 'px4' or four σ 'ACCEL,GYRO,MAG,BARO'")
+        return vals if vals is None else cls(*vals)
 
 
 def hil_noise_rng(seed: int) -> np.random.Generator:
@@ -115,18 +123,9 @@ class MocapModel:
     @classmethod
     def parse(cls, text: str) -> MocapModel | None:
         """``off``, ``vicon`` (the defaults) or ``RATE,POS,ATT[,DELAY]`` (Hz, m, rad, s)."""
-        if text == "off":
-            return None
-        if text == "vicon":
-            return cls()
-        try:
-            vals = [float(x) for x in text.split(",")]
-        except ValueError:
-            vals = []
-        if len(vals) not in (3, 4):
-            raise ValueError(f"mocap: 'off', 'vicon' or 'RATE,POS,ATT[,DELAY]' (Hz, m, rad, s); "
-                             f"got {text!r}")
-        return cls(*vals)
+        vals = _preset_or_numbers(text, "vicon", (3, 4),
+                                  "mocap: 'off', 'vicon' or 'RATE,POS,ATT[,DELAY]' (Hz, m, rad, s)")
+        return vals if vals is None else cls(*vals)
 
     def ekf2_params(self) -> dict[str, str]:
         """PX4 parameters that make EKF2 fly on this motion capture (set them at boot, e.g. as
