@@ -97,6 +97,7 @@ class StandInPx4:
         self.t_hb_us = -(10**9)
         self.connected = False
         self.commands: list[dict[str, Any]] = []  # vehicle_command from Zenoh
+        self.ctrl_last_us = -1  # newest sample the controller's offboard signal was sent for
 
     # ------------------------------------------------------------------ Zenoh
     def _zenoh_cb(self, topic: str) -> Any:
@@ -111,6 +112,7 @@ class StandInPx4:
     def on_zenoh(self, topic: str, buf: bytes) -> None:
         m = cdr.LAYOUTS[topic].with_rule(self.xcdr1).decode(buf)
         if topic == "offboard_control_mode":
+            self.ctrl_last_us = max(self.ctrl_last_us, int(m["timestamp"]))
             if self.t_us - self.offboard_last_us > COM_OF_LOSS_T_US:
                 self.offboard_first_us = self.t_us  # a new stream
             self.offboard_last_us = self.t_us  # PX4 stamps it on reception
@@ -139,9 +141,29 @@ class StandInPx4:
             self.stale.add(name)
             self.text(3, f"{name} stale")
 
+    def drain_zenoh(self) -> None:
+        try:
+            os.read(self.rfd, 4096)
+        except BlockingIOError:
+            pass
+        while not self.zq.empty():
+            self.on_zenoh(*self.zq.get_nowait())
+
+    def await_controller(self, prev_us: int, timeout_s: float = 0.2) -> None:
+        """Before the sample after ``prev_us``: what the controller sent for ``prev_us``. A real
+        PX4 has the vehicle_command and setpoint of a sample in uORB before it answers the next
+        (it arrives over Zenoh first); here two sockets race, and a command taken a sample late
+        made two runs of the chain differ. Only while the controller streams (a dead one
+        times out)."""
+        deadline = time.monotonic() + timeout_s
+        while (0 <= self.ctrl_last_us < prev_us and time.monotonic() < deadline):
+            select.select([self.rfd], [], [], max(0.0, deadline - time.monotonic()))
+            self.drain_zenoh()
+
     def on_sim(self, m: Any) -> None:
         t = m.get_type()
         if t == "HIL_SENSOR":
+            self.await_controller(self.last_sensor_us)
             self.t_us = int(m.time_usec)
             self.last_sensor_us = self.t_us
             self.imu = m
@@ -273,12 +295,7 @@ class StandInPx4:
             r, _, _ = select.select(fds, [], [], 0.05)
             for fd in r:
                 if fd == self.rfd:
-                    try:
-                        os.read(self.rfd, 4096)
-                    except BlockingIOError:
-                        pass
-                    while not self.zq.empty():
-                        self.on_zenoh(*self.zq.get_nowait())
+                    self.drain_zenoh()
                 elif fd in self.sim.fds():
                     for m in self.sim.read(fd):
                         self.on_sim(m)
