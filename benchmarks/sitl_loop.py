@@ -5,13 +5,19 @@ Prints, with the machine's load average at the start and the end:
   wall seconds of the controller's flight loop), the in-process loop's (``thex_sitl.sim.runner.run``
   in this process after ``warm_up``, measured just before and just after the SITL run, averaged)
   and their ratio; the per-period time split of each process (compute / codec / syscalls /
-  waiting / other, mean µs per period, from ``bridge.perf`` counters);
+  waiting / other, mean µs per period, from ``bridge.perf`` counters). Flown with both processes
+  on one CPU (``--cpu``, as ``demo`` runs them) and, at 1 kHz, once more where the scheduler puts
+  them (unpinned);
+- the two-process floor: the same two halves (``SimSide``, ``ControllerSide``) in two processes
+  exchanging raw float64 arrays, one datagram each way per period, no MAVLink, no bookkeeping —
+  what any codec could reach on this machine — on one CPU and on two;
 - real time at 500 Hz and 1 kHz over ``--seconds`` (default 60): telemetry-received →
   setpoint-sent latency in the controller (median, p99, max), controller periods per second,
   setpoints lost on the way (sent by the controller − received by the plant) and telemetry
   frames lost (sequence gaps).
 
-Usage: ``python benchmarks/sitl_loop.py [--seconds 60] [--lockstep-seconds 10] [--task T]``.
+Usage: ``python benchmarks/sitl_loop.py [--seconds 60] [--lockstep-seconds 10] [--task T]
+[--cpu N|auto|none]``; real time is flown as ``--cpu`` says and, at 1 kHz, once unpinned.
 The 500 Hz runs use a copy of the task file with ``control_rate_hz = 500``. Figures are noisy
 under load: compare the ratios of one run, taken minutes apart at most.
 """
@@ -31,6 +37,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bridge.cpu import allowed, resolve  # noqa: E402
 from bridge.link import free_port  # noqa: E402
 from sitl_models import data_path  # noqa: E402
 from thex_sitl.sim.runner import RunSpec, run  # noqa: E402
@@ -47,12 +54,13 @@ def task_at_rate(task: str, rate_hz: float, tmp: Path) -> str:
     return str(out)
 
 
-def fly(task: str, clock: str, seconds: float) -> tuple[str, str]:
+def fly(task: str, clock: str, seconds: float, cpu: int | None) -> tuple[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in [str(ROOT), env.get("PYTHONPATH", "")] if p)
     p1, p2 = free_port(), free_port()
     cmd = [sys.executable, "-m", "thex_sitl.cli"]
-    common = ["--task", task, "--duration", str(seconds)]
+    common = ["--task", task, "--duration", str(seconds), "--cpu",
+              "none" if cpu is None else str(cpu)]
     plant = subprocess.Popen([*cmd, "plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--clock",
                               clock, "--exit-after-flight", *common], env=env, cwd=ROOT,
                              text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -86,24 +94,80 @@ def in_process_x(task: str, seconds: float) -> float:
     return seconds / (time.perf_counter() - t0)
 
 
-def lockstep(label: str, task: str, seconds: float) -> None:
+def lockstep(label: str, task: str, seconds: float, cpu: int | None) -> float:
     x_before = in_process_x(task, seconds)
-    out, pout = fly(task, "lockstep", seconds)
+    out, pout = fly(task, "lockstep", seconds, cpu)
     x_after = in_process_x(task, seconds)
     x = _num(r"\(([\d.]+)x real time\)", out)
     x_in = 0.5 * (x_before + x_after)
     lat50 = _num(r"latency median (\d+) µs", out)
-    print(f"  lockstep {label:>6}: SITL {x:5.1f}x real time, in-process loop {x_in:5.1f}x "
+    where = "one CPU" if cpu is not None else "unpinned"
+    print(f"  lockstep {label:>6}, {where:>8}: SITL {x:5.1f}x real time, in-process loop {x_in:5.1f}x "
           f"({x_before:.1f}x before, {x_after:.1f}x after): ratio {x / x_in:.2f} "
           f"(telemetry→setpoint median {lat50:.0f} µs)")
     for who, text in (("controller", out), ("plant", pout)):
         m = re.search(SPLIT, text)
         if m is not None:
             print(f"    {who:>10} per period (µs): {m.group(1)}; total {m.group(2)}")
+    return x_in
 
 
-def realtime(label: str, task: str, seconds: float) -> None:
-    out, pout = fly(task, "realtime", seconds)
+def floor_x(task: str, seconds: float, cpus: tuple[int, int]) -> float:
+    """The two-process floor's multiple of real time: ``SimSide`` in a forked child and
+    ``ControllerSide`` here, pinned to ``cpus`` (child, parent), one UDP datagram of raw float64
+    each way per period — the measurement vector up, the speeds down — and nothing else."""
+    import dataclasses
+    import gc
+    import socket
+
+    import numpy as np
+
+    from thex_sitl.sim.runner import ControllerSide, SimSide, load_inputs
+
+    spec = RunSpec(task=task, duration_s=seconds)
+    params, tk = load_inputs(spec, None, None)
+    up, down = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    up.bind(("127.0.0.1", 0))
+    down.bind(("127.0.0.1", 0))
+    sim = SimSide(spec, params, tk)
+    ctl = ControllerSide(spec, params, tk)
+    fields = ("p_W", "v_W", "q_WB", "gyro_B", "accel_B", "omega_rad_s", "ft_S")
+    cuts = np.cumsum([0] + [np.size(getattr(sim.meas, f)) for f in fields])
+    mask = os.sched_getaffinity(0)
+    pid = os.fork()
+    if pid == 0:  # the plant half
+        try:
+            os.sched_setaffinity(0, {cpus[0]})
+            gc.freeze()
+            for _ in range(ctl.n):
+                data = down.recv(4096)
+                m = sim.step(np.frombuffer(data, dtype=np.float64).copy())
+                up.sendto(np.concatenate([getattr(m, f) for f in fields]).tobytes(),
+                          up.getsockname())
+        finally:
+            os._exit(0)
+    os.sched_setaffinity(0, {cpus[1]})
+    meas = sim.meas
+    ctl.reset(meas)
+    gc.freeze()
+    t0 = time.perf_counter()
+    for k in range(ctl.n):
+        cmd = ctl.step(k, meas, None)
+        down.sendto(cmd.omega_rad_s.tobytes(), down.getsockname())
+        v = np.frombuffer(up.recv(4096), dtype=np.float64)
+        meas = dataclasses.replace(meas, t_s=meas.t_s + sim.dt_s, **{
+            f: v[cuts[i]:cuts[i + 1]].copy() for i, f in enumerate(fields)})
+    wall = time.perf_counter() - t0
+    os.waitpid(pid, 0)
+    gc.unfreeze()
+    os.sched_setaffinity(0, mask)
+    up.close()
+    down.close()
+    return seconds / wall
+
+
+def realtime(label: str, task: str, seconds: float, cpu: int | None) -> None:
+    out, pout = fly(task, "realtime", seconds, cpu)
     sent = int(_num(r"(\d+) setpoints sent", out))
     recv = int(_num(r"stopped after \d+ steps, (\d+) setpoints", pout))
     wall = _num(r"simulated in ([\d.]+) s", out)
@@ -112,7 +176,8 @@ def realtime(label: str, task: str, seconds: float) -> None:
     p99 = _num(r"p99 (\d+) µs", out)
     mx = _num(r"max (\d+) µs", out)
     rx_lost = int(_num(r"rx lost (\d+)", out))
-    print(f"  real time {label:>6}, {seconds:.0f} s: telemetry→setpoint median {med:.0f} µs, "
+    where = "one CPU" if cpu is not None else "unpinned"
+    print(f"  real time {label:>6}, {where}, {seconds:.0f} s: telemetry→setpoint median {med:.0f} µs, "
           f"p99 {p99:.0f} µs, max {mx:.0f} µs; {ctrl_steps / wall:.1f} controller periods/s; "
           f"setpoints sent {sent}, received {recv}, lost {sent - recv}; telemetry frames lost "
           f"{rx_lost}")
@@ -183,6 +248,8 @@ def main() -> int:
     ap.add_argument("--lockstep-seconds", type=float, default=10.0,
                     help="simulated seconds per lockstep run")
     ap.add_argument("--task", default="push-and-slide", choices=sorted(TASK_FILES))
+    ap.add_argument("--cpu", default="auto",
+                    help="the CPU both SITL processes run on (bridge/cpu.py; default auto)")
     a = ap.parse_args()
     warm_up()  # the in-process loop is timed without loading the kernels, as the SITL's is
     with tempfile.TemporaryDirectory() as tmp:
@@ -192,10 +259,20 @@ def main() -> int:
         pym, hot = codec_per_period()
         print(f"  codec work per period, in-process (truth + control telemetry, setpoint): "
               f"pymavlink {pym:.1f} µs, hot path {hot:.1f} µs ({pym / hot:.1f}x less)")
+        cpu = resolve(a.cpu)
+        last = allowed()[-1] if cpu is None else cpu  # the floor is always flown pinned
+        one, two = (last, last), (min(allowed()), last)
         for label, task in (("500 Hz", t500), ("1 kHz", a.task)):
-            lockstep(label, task, a.lockstep_seconds)
+            x_in = lockstep(label, task, a.lockstep_seconds, cpu)
+            f1 = floor_x(task, a.lockstep_seconds, one)
+            f2 = floor_x(task, a.lockstep_seconds, two) if two[0] != two[1] else float("nan")
+            print(f"    two-process floor (no MAVLink): one CPU {f1:5.1f}x real time, ratio "
+                  f"{f1 / x_in:.2f}; two CPUs {f2:5.1f}x, ratio {f2 / x_in:.2f}")
+        lockstep("1 kHz", a.task, a.lockstep_seconds, None)
         for label, task in (("500 Hz", t500), ("1 kHz", a.task)):
-            realtime(label, task, a.seconds)
+            realtime(label, task, a.seconds, cpu)
+        if cpu is not None:
+            realtime("1 kHz", a.task, a.seconds, None)
     print("  at the end: load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
     return 0
 

@@ -21,13 +21,14 @@ def _env(name: str, default: Any) -> Any:
 
 
 def _spec(args: argparse.Namespace) -> Any:
-    from thex_sitl.cli import run_spec_vehicle
+    from thex_sitl.cli import _controller_overrides, run_spec_vehicle
     from thex_sitl.sim.runner import RunSpec
 
     return RunSpec(task=args.task, level=args.level, noise=args.noise,
                    model_error=args.model_error, seed=args.seed, solver=args.solver,
                    motors=args.motors, plant=args.plant, duration_s=args.duration,
-                   control_rate_hz=args.rate, **run_spec_vehicle(args))
+                   control_rate_hz=args.rate, controller=_controller_overrides(args.config),
+                   **run_spec_vehicle(args))
 
 
 def _run_options(p: argparse.ArgumentParser) -> None:
@@ -42,9 +43,32 @@ def _run_options(p: argparse.ArgumentParser) -> None:
                    duration=float(dur) if dur else None)
 
 
+def _cpu_opt(p: argparse.ArgumentParser, default: str = "none") -> None:
+    from bridge.cpu import resolve
+
+    def cpu_arg(text: str) -> str:
+        try:
+            resolve(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        return text
+
+    p.add_argument("--cpu", default=_env("cpu", default), type=cpu_arg, metavar="N|auto|none",
+                   help="pin the process to this CPU; give a lockstep plant and controller the "
+                        f"same one: they take turns, and a wake-up across CPUs costs more than "
+                        f"sharing one (bridge/cpu.py; default {default})")
+
+
+def pin_cpu(args: argparse.Namespace) -> None:
+    from bridge.cpu import pin
+
+    pin(args.cpu)
+
+
 def cmd_plant(args: argparse.Namespace) -> int:
     from bridge.plant_node import PlantOptions, main
 
+    pin_cpu(args)
     links = args.link or _env("link", ",".join(PX4_LINKS)).split(",")
     opts = PlantOptions(links=links, clock=args.clock, ft=args.ft, zenoh_config=args.zenoh_config,
                         zenoh_key=args.zenoh_key, exit_after_flight=args.exit_after_flight,
@@ -59,6 +83,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
     from bridge.controller_node import ControllerOptions, main
     from bridge.px4.cli import controller_px4_options
 
+    pin_cpu(args)
     opts = ControllerOptions(url=args.connect, ft=args.ft, shadow=args.shadow, out=args.out,
                              plots=not args.no_plots, zenoh_config=args.zenoh_config,
                              zenoh_key=args.zenoh_key, tlog=args.tlog,
@@ -147,6 +172,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--peer", action="append", default=None, metavar="SYS:COMP",
                    help="accept MAVLink only from these ids, repeatable (default: anyone)")
     p.add_argument("--quiet", action="store_true")
+    _cpu_opt(p)
     p.set_defaults(func=cmd_plant)
 
     p = sub.add_parser("controller", help="fly a task over MAVLink with the core's controller")
@@ -174,6 +200,7 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--resend-timeout", type=float, default=0.5,
                    help="lockstep: resend the last setpoint after this many s without telemetry")
     p.add_argument("--quiet", action="store_true")
+    _cpu_opt(p)
     add_controller_px4_args(p)
     p.set_defaults(func=cmd_controller)
 
@@ -185,9 +212,12 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration", type=float, default=None)
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="TOML with a [controller] table of gain/option overrides (as simulate's)")
     p.add_argument("--ft", choices=("mavlink", "netft"), default="mavlink",
                    help="FT path: MAVLink (default), or netft: the plant serves it as an ATI Net "
                         "F/T (RDT emulator), thex-sitl ft-node publishes it on Zenoh")
+    _cpu_opt(p, default="auto")
     p.set_defaults(func=cmd_demo)
 
     from bridge.ft.node import add_arguments as ft_node_arguments

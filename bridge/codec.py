@@ -191,6 +191,19 @@ HOT_WIRE: dict[str, tuple[tuple[str, int], ...]] = {
                                  ("flags", 1)),
     "CONTROLLER_STATUS": (("time_usec", 1), ("solve_time_us", 1), ("eq_residual", 1),
                           ("fault_flags", 1), ("iterations", 1), ("qp_status", 1), ("level", 1)),
+    # px4-sim ⇄ PX4's simulator_mavlink, every simulation step (bridge/px4/simulator.py)
+    "HIL_SENSOR": (("time_usec", 1), ("xacc", 1), ("yacc", 1), ("zacc", 1), ("xgyro", 1),
+                   ("ygyro", 1), ("zgyro", 1), ("xmag", 1), ("ymag", 1), ("zmag", 1),
+                   ("abs_pressure", 1), ("diff_pressure", 1), ("pressure_alt", 1),
+                   ("temperature", 1), ("fields_updated", 1), ("id", 1)),
+    "HIL_GPS": (("time_usec", 1), ("lat", 1), ("lon", 1), ("alt", 1), ("eph", 1), ("epv", 1),
+                ("vel", 1), ("vn", 1), ("ve", 1), ("vd", 1), ("cog", 1), ("fix_type", 1),
+                ("satellites_visible", 1), ("id", 1), ("yaw", 1)),
+    "HIL_STATE_QUATERNION": (("time_usec", 1), ("attitude_quaternion", 4), ("rollspeed", 1),
+                             ("pitchspeed", 1), ("yawspeed", 1), ("lat", 1), ("lon", 1),
+                             ("alt", 1), ("vx", 1), ("vy", 1), ("vz", 1), ("ind_airspeed", 1),
+                             ("true_airspeed", 1), ("xacc", 1), ("yacc", 1), ("zacc", 1)),
+    "HIL_ACTUATOR_CONTROLS": (("time_usec", 1), ("flags", 1), ("controls", 16), ("mode", 1)),
 }
 
 

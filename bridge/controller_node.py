@@ -594,6 +594,11 @@ def _rot(q: Any) -> Any:
 
 
 def main(spec: RunSpec, opts: ControllerOptions) -> int:
+    if spec.controller.get("wdot_source") == "measured":
+        print('thex-sitl controller: wdot_source = "measured" needs an angular-acceleration '
+              "sample, which MAVLink and PX4 telemetry do not carry; use \"model\" or "
+              '"differentiated"', flush=True)
+        return 2
     warm_up()  # load/compile every kernel before a link opens and a clock runs
     from thex_sitl.sim.output import write_outputs
 

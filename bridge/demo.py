@@ -30,17 +30,28 @@ def spawn_pair(plant_args: list[str], ctrl_args: list[str], env: dict[str, str] 
 
 
 def demo(args: argparse.Namespace) -> int:
+    from bridge.cpu import resolve
+
     common = ["--task", args.task, "--level", args.level, "--seed", str(args.seed)]
+    cpu = resolve(args.cpu)  # both halves on one CPU: they take turns (bridge/cpu.py)
+    if cpu is not None:
+        common += ["--cpu", str(cpu)]
     if args.duration is not None:
         common += ["--duration", str(args.duration)]
     if args.vehicle is not None:
         common += ["--vehicle", os.path.abspath(args.vehicle)]
     if args.allow_ill_conditioned:
         common += ["--allow-ill-conditioned"]
+    if args.config is not None:
+        from thex_sitl.cli import _controller_overrides
+
+        _controller_overrides(args.config)  # a bad file stops here, once, naming the key
+        common += ["--config", os.path.abspath(args.config)]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in [os.getcwd(), env.get("PYTHONPATH", "")] if p)
     print(f"thex-sitl demo: {args.task} at the {args.level} level, plant and controller as two "
-          "processes over MAVLink (UDP loopback, lockstep)", flush=True)
+          "processes over MAVLink (UDP loopback, lockstep"
+          + (f", both on CPU {cpu})" if cpu is not None else ")"), flush=True)
     from thex_sitl.warmup import warm_up
 
     # Compile the kernels once here (about 15 s on a new machine), so the two processes load

@@ -126,3 +126,13 @@ def test_task_vehicle_key_is_resolved_against_the_task_file(tmp_path: Path, caps
     assert main(["simulate", "--task", str(task), "--duration", "0.2",
                  "--vehicle", str(data_path("fiber_thex", "vehicle.toml"))]) == 0
     assert "vehicle fiber_thex" in capsys.readouterr().out
+
+
+def test_controller_refuses_a_measured_angular_acceleration_it_cannot_receive(
+        tmp_path: Path, capsys) -> None:
+    cfg = tmp_path / "wdot.toml"
+    cfg.write_text('[controller]\nwdot_source = "measured"\n')
+    assert main(["controller", "--connect", "udp:127.0.0.1:9", "--config", str(cfg)]) == 2
+    out = capsys.readouterr().out
+    assert 'wdot_source = "measured" needs an angular-acceleration sample' in out
+    assert '"model" or "differentiated"' in out

@@ -44,9 +44,10 @@ def _origin(text: str) -> Any:
 
 
 def cmd_px4_sim(args: argparse.Namespace) -> int:
-    from bridge.cli import _spec
+    from bridge.cli import _spec, pin_cpu
     from bridge.px4.simulator import Px4SimOptions, main
 
+    pin_cpu(args)
     opts = Px4SimOptions(
         host=args.host,
         port=args.port,
@@ -73,7 +74,7 @@ def cmd_px4_sim(args: argparse.Namespace) -> int:
 
 
 def add_px4_commands(sub: Any) -> None:
-    from bridge.cli import _run_options, _zenoh_opts
+    from bridge.cli import _cpu_opt, _run_options, _zenoh_opts
 
     p = sub.add_parser(
         "px4-sim",
@@ -165,6 +166,7 @@ def add_px4_commands(sub: Any) -> None:
         help="accept a new PX4 connection after a disconnect instead of exiting",
     )
     p.add_argument("--quiet", action="store_true")
+    _cpu_opt(p)
     p.set_defaults(func=cmd_px4_sim)
 
 

@@ -212,7 +212,7 @@ class Px4Simulator:
     # ------------------------------------------------------------------ messages
     def sensor_messages(self) -> list[Any]:
         """HIL_SENSOR (+ HIL_GPS, HIL_STATE_QUATERNION when due) at the current time."""
-        d, meas, k, t = self.d, self.sim.meas, self.k, self.t_usec
+        meas, k, t = self.sim.meas, self.k, self.t_usec
         st = self.sim.plant.state
         noise, rng = self.opts.hil_noise, self.hil_rng
         a = C.flu_to_frd(meas.accel_B)
@@ -235,48 +235,16 @@ class Px4Simulator:
             fields |= BARO_BITS
             h = alt + (noise.baro_alt_m * rng.standard_normal() if noise and rng else 0.0)
             press, p_alt, temp = isa_pressure_hpa(h), h, isa_temperature_c(alt)
-        out = [
-            d.MAVLink_hil_sensor_message(
-                t,
-                a[0],
-                a[1],
-                a[2],
-                w[0],
-                w[1],
-                w[2],
-                mag[0],
-                mag[1],
-                mag[2],
-                press,
-                0.0,
-                p_alt,
-                temp,
-                fields,
-                0,
-            )
-        ]
+        # hot path (bridge/hotpath.py): (name, wire-order values), framed without pymavlink
+        out: list[Any] = [("HIL_SENSOR", (t, a[0], a[1], a[2], w[0], w[1], w[2], mag[0], mag[1],
+                                          mag[2], press, 0.0, p_alt, temp, fields, 0))]
         if k % self.periods["gps"] == 0:
             vn, ve, vd = C.w_to_ned(meas.v_W)
             cog = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100) % 36000
-            out.append(
-                d.MAVLink_hil_gps_message(
-                    t,
-                    3,
-                    round(lat * 1e7),
-                    round(lon * 1e7),
-                    round(alt * 1e3),
-                    30,
-                    40,
-                    round(math.hypot(vn, ve) * 100),
-                    round(vn * 100),
-                    round(ve * 100),
-                    round(vd * 100),
-                    cog,
-                    10,
-                    0,
-                    0,
-                )
-            )
+            out.append(("HIL_GPS", (  # fix 3 (3D), eph/epv 0.30/0.40 m, 10 satellites, id 0
+                t, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), 30, 40,
+                round(math.hypot(vn, ve) * 100), round(vn * 100), round(ve * 100),
+                round(vd * 100), cog, 3, 10, 0, 0)))
         if self.state_period is not None and k % self.state_period == 0:
             out.append(self.state_message(t))
         if self.opts.mocap is not None:
@@ -298,11 +266,11 @@ class Px4Simulator:
             cov[i] = mocap.pos_m**2
         for i in (15, 18, 20):
             cov[i] = mocap.att_rad**2
-        nan = math.nan
-        return self.d.MAVLink_odometry_message(
-            t, 1, 12,  # MAV_FRAME_LOCAL_NED, child MAV_FRAME_BODY_FRD
-            *(float(x) for x in p_noisy), list(q_noisy), nan, nan, nan, nan, nan, nan,
-            cov, [nan] * 21, 0, 2, 100)  # reset counter, MAV_ESTIMATOR_TYPE_VISION, quality %
+        nan = math.nan  # no velocity or rates from the mocap: unknown
+        return ("ODOMETRY", (
+            t, *(float(x) for x in p_noisy), *(float(x) for x in q_noisy), *(nan,) * 6, *cov,
+            *(nan,) * 21, 1, 12, 0, 2, 100))  # MAV_FRAME_LOCAL_NED, child MAV_FRAME_BODY_FRD,
+        # reset counter 0, MAV_ESTIMATOR_TYPE_VISION, quality 100 %
 
     def state_message(self, t: int) -> Any:
         st = self.sim.plant.state
@@ -314,24 +282,10 @@ class Px4Simulator:
         R = _rot(st.q_WB)
         f_B = C.flu_to_frd(R.T @ (np.asarray(a_W) - np.array([0.0, 0.0, -9.81])))
         i16 = lambda x: max(-32768, min(32767, round(x)))  # noqa: E731
-        return self.d.MAVLink_hil_state_quaternion_message(
-            t,
-            list(q),
-            w[0],
-            w[1],
-            w[2],
-            round(lat * 1e7),
-            round(lon * 1e7),
-            round(alt * 1e3),
-            i16(v[0] * 100),
-            i16(v[1] * 100),
-            i16(v[2] * 100),
-            0,
-            0,
-            i16(f_B[0] / G0 * 1000),
-            i16(f_B[1] / G0 * 1000),
-            i16(f_B[2] / G0 * 1000),
-        )
+        return ("HIL_STATE_QUATERNION", (
+            t, *q, w[0], w[1], w[2], round(lat * 1e7), round(lon * 1e7), round(alt * 1e3),
+            i16(v[0] * 100), i16(v[1] * 100), i16(v[2] * 100), 0, 0,
+            i16(f_B[0] / G0 * 1000), i16(f_B[1] / G0 * 1000), i16(f_B[2] / G0 * 1000)))
 
     def send_sensors(self) -> None:
         self.ep.send_many(self.sensor_messages())
@@ -343,21 +297,11 @@ class Px4Simulator:
             self.zpub.publish(self.t_usec * 1e-6, meas.ft_S)
         if self.ft_ep is not None:
             tr = self.sim.truth()
-            msgs = [
-                C.truth_message(
-                    self.d,
-                    self.t_usec,
-                    tr.p_W,
-                    tr.v_W,
-                    tr.q_WB,
-                    self.sim.plant.state.w_B,
-                    tr.omega_rad_s,
-                    tr.wrench_C,
-                    tr.in_contact,
-                )
-            ]
+            msgs: list[Any] = [C.truth_values(self.t_usec, tr.p_W, tr.v_W, tr.q_WB,
+                                              self.sim.plant.state.w_B, tr.omega_rad_s,
+                                              tr.wrench_C, tr.in_contact)]
             if meas.ft_S is not None:
-                msgs.append(C.ft_message(self.d, meas.ft_S, self.t_usec))
+                msgs.append(("FT_SAMPLE", C.ft_values(meas.ft_S, self.t_usec)))
             self.ft_ep.send_many(msgs)
 
     # ------------------------------------------------------------------ stepping

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from bridge_helpers import Procs, cli
 
+from bridge import codec as C
 from bridge import dialect
 from bridge.link import free_port
 from bridge.px4 import simulator as S
@@ -60,8 +61,10 @@ class StandIn:
         # PX4 connects, then its sender thread sends a HEARTBEAT: nothing may arrive before it
         r, _, _ = select.select([s], [], [], 0.3)
         self.before_hb = len(mav.parse_buffer(s.recv(65536)) or []) if r else 0
-        s.sendall(d.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3).pack(mav))
-        s.sendall(d.MAVLink_command_long_message(0, 0, 511, 0, 115, 5000, 0, 0, 0, 0, 0).pack(mav))
+        # one write: were the interval request a segment of its own, a loaded machine could let
+        # the simulator stream its first sample (without HIL_STATE_QUATERNION) in between
+        s.sendall(d.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3).pack(mav)
+                  + d.MAVLink_command_long_message(0, 0, 511, 0, 115, 5000, 0, 0, 0, 0, 0).pack(mav))
         end = time.monotonic() + timeout_s
         try:
             while len(self.sensors) < n and time.monotonic() < end:
@@ -259,7 +262,8 @@ def test_same_seed_same_hil_noise(make_sim: Any) -> None:
         sim = S.Px4Simulator(RunSpec(task="unconstrained", seed=seed),
                              S.Px4SimOptions(port=port, ft="none", quiet=True))
         try:
-            runs.append([m.xacc for m in sim.sensor_messages() if m.get_type() == "HIL_SENSOR"])
+            xacc = C.HOT_INDEX["HIL_SENSOR"]["xacc"]  # hot-path items: (name, wire values)
+            runs.append([v[xacc] for name, v in sim.sensor_messages() if name == "HIL_SENSOR"])
         finally:
             sim.close()
     assert runs[0] == runs[1] and runs[0] != runs[2]
@@ -376,7 +380,8 @@ def test_mocap_noise_is_seeded_and_of_its_sigma() -> None:
         try:
             out = []
             for _ in range(2000):
-                out += [m.x for m in sim.sensor_messages() if m.get_type() == "ODOMETRY"]
+                out += [v[C.HOT_INDEX["ODOMETRY"]["x"]] for name, v in sim.sensor_messages()
+                        if name == "ODOMETRY"]
                 sim.k += sim.periods["mocap"]
             return out
         finally:

@@ -33,15 +33,18 @@ def _fly(procs: Procs, tmp: Path, plant_link: str, connect: str, extra: list[str
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("level", ["acc", "jerk"])
-def test_lockstep_sitl_equals_in_process(procs: Procs, tmp_path: Path, level: str) -> None:
+# pinned to one CPU (bridge/cpu.py) or left to the scheduler: the flight is the same
+@pytest.mark.parametrize(("level", "cpu"), [("acc", "none"), ("jerk", "auto")])
+def test_lockstep_sitl_equals_in_process(procs: Procs, tmp_path: Path, level: str,
+                                         cpu: str) -> None:
     dur = "4.5"  # approach + touch: the contact switch is inside the window
     spec = RunSpec(task="push-and-slide", level=level, duration_s=float(dur), seed=3)
     ref = run(spec).metrics.to_dict()
     wire = run_wire(spec, codec=True).metrics.to_dict()
     p1, p2 = free_port(), free_port()
     sitl = _fly(procs, tmp_path, f"udp:127.0.0.1:{p1}:{p2}", f"udp:127.0.0.1:{p2}",
-                ["--task", "push-and-slide", "--level", level, "--duration", dur, "--seed", "3"])
+                ["--task", "push-and-slide", "--level", level, "--duration", dur, "--seed", "3",
+                 "--cpu", cpu])
     # SITL == the float32-codec loop in one process (reference time k·dt vs µs stamps differ by
     # an ulp), i.e. the two processes add nothing but the float32 wire
     assert_same_flight(sitl, wire)
@@ -53,6 +56,27 @@ def test_lockstep_sitl_equals_in_process(procs: Procs, tmp_path: Path, level: st
         else:
             assert sitl[k] == pytest.approx(v, rel=RTOL, abs=ATOL), k
     assert ref["contact_events"] >= 1
+
+
+@pytest.mark.slow
+def test_a_controller_config_file_reaches_the_sitl_flight(procs: Procs, tmp_path: Path) -> None:
+    """``--config`` on plant and controller flies the overridden controller (it used to be
+    accepted and ignored): the SITL run equals the in-process run with the same overrides and
+    differs from the default one."""
+    cfg = tmp_path / "gains.toml"
+    cfg.write_text('[controller]\nholonomic = "equality"\nacc_kp = [49.0, 49.0, 49.0]\n')
+    dur = "3.0"
+    spec = RunSpec(task="constrained", level="acc", duration_s=float(dur), seed=1,
+                   controller={"holonomic": "equality", "acc_kp": [49.0, 49.0, 49.0]})
+    wire = run_wire(spec, codec=True).metrics.to_dict()
+    default = run_wire(RunSpec(task="constrained", level="acc", duration_s=float(dur), seed=1),
+                       codec=True).metrics.to_dict()
+    p1, p2 = free_port(), free_port()
+    sitl = _fly(procs, tmp_path / "out", f"udp:127.0.0.1:{p1}:{p2}", f"udp:127.0.0.1:{p2}",
+                ["--task", "constrained", "--level", "acc", "--duration", dur, "--seed", "1",
+                 "--config", str(cfg)])
+    assert_same_flight(sitl, wire)
+    assert sitl["rms_x"] != pytest.approx(default["rms_x"], rel=1e-3)
 
 
 def test_wire_loop_without_codec_is_run_bit_for_bit() -> None:

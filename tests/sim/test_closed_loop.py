@@ -7,13 +7,15 @@ enough to catch a broken controller (a sign error diverges by metres).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from thex_sitl.model.params import default_vehicle
 from thex_sitl.model.so3 import expm_so3, rot_to_quat
 from thex_sitl.model.wrench import wrench_map
-from thex_sitl.sim.runner import RunResult, RunSpec, quats_to_rots, run
+from thex_sitl.sim.runner import RunResult, RunSpec, SimSide, quats_to_rots, run
 
 pytestmark = pytest.mark.slow
 
@@ -137,6 +139,20 @@ def test_jerk_level_feedback_sources_all_fly_the_contact_task(option: str, value
     assert res.metrics.solver_failures == 0 and hold.sum() > 500
     np.testing.assert_allclose(log.wrench_true_C[hold, 0], 2.5, atol=0.1)
     assert res.metrics.max_domega_rad_s < 5.0
+
+
+def test_measured_angular_acceleration_is_the_one_the_jerk_level_uses() -> None:
+    """``wdot_source = "measured"`` gives the simulated vehicle an angular-acceleration sensor
+    and the controller uses it: with a wrong allocation model (G error) the model's ω̇ (eq. 1
+    inverted with G̃) biases the attitude, the measured one does not (measured: φ RMS 1.8e-2 vs
+    5.8e-5 rad). Before, the sample did not exist and "measured" silently flew on the model."""
+    spec = RunSpec(task="unconstrained", level="jerk", duration_s=5.0, model_error="G", seed=2)
+    assert SimSide(spec).meas.wdot_B is None
+    measured = replace(spec, controller={"wdot_source": "measured"})
+    assert SimSide(measured).meas.wdot_B is not None
+    model = run(spec).metrics
+    meas = run(measured).metrics
+    assert meas.rms_phi < 0.05 * model.rms_phi and meas.rms_theta < 0.05 * model.rms_theta
 
 
 def test_ignoring_the_holonomic_constraint_mistracks_the_force() -> None:

@@ -33,6 +33,7 @@ from functools import lru_cache
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
 
 from thex_sitl.model.environment import ContactParams, ContactType
 from thex_sitl.model.so3 import Array, cross3, hat
@@ -48,7 +49,7 @@ EPS_F_N = 1e-3
 # Relative radial margin of the friction projection inside the image boundary.
 _FRICTION_RADIAL_MARGIN = 1e-9
 
-_SEL_INDEX: dict[ContactType, Array] = {
+_SEL_INDEX: dict[ContactType, NDArray[np.intp]] = {
     ct: np.array(ct.selected, dtype=np.intp) for ct in ContactType
 }
 # Which parts of the wrench a type carries: (friction f_y,f_z; torsion M_x; CoP M_y; CoP M_z).

@@ -97,7 +97,8 @@ def compute_metrics(t_s: Array, p_err: Array, att_err: Array, wrench_err_norm: A
         for e in events:
             mask[max(0, e - 1 - half): e - 1 + half] = True
         contact_max = float(d_om[mask].max())
-    rms_w = _rms(wrench_err_norm[wants_contact]) if np.any(wants_contact) else None
+    wants = np.asarray(wants_contact, dtype=bool)
+    rms_w = _rms(wrench_err_norm[wants]) if np.any(wants) else None
     return RunMetrics(
         rms_x=_rms(p_err[:, 0]), rms_y=_rms(p_err[:, 1]), rms_z=_rms(p_err[:, 2]),
         rms_phi=_rms(att_err[:, 0]), rms_theta=_rms(att_err[:, 1]), rms_psi=_rms(att_err[:, 2]),

@@ -303,7 +303,10 @@ class SimSide:
             dq = rot_to_quat(rpy_to_rot(np.radians(spec.initial_offset_rpy_deg)))
             q0 = quat_mul(q0, dq)
         self.plant.reset(p0, q0, omega_rad_s=np.sqrt(_hover(self.params, self.task)))
-        self.sensors = SensorSuite(self.params, thesis_noise(spec.noise), rng_sensors, self.dt_s,
+        sensing = thesis_noise(spec.noise)
+        if spec.controller.get("wdot_source") == "measured":  # the vehicle has that sensor
+            sensing = replace(sensing, wdot_enabled=True)
+        self.sensors = SensorSuite(self.params, sensing, rng_sensors, self.dt_s,
                                    wall=self.task.wall,
                                    ft_offset=FtOffset(spec.ft_bias_S, spec.ft_drift_S_per_s))
         self.k = 0
