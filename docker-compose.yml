@@ -14,7 +14,7 @@
 #   THEX_API_BIND, THEX_BIND (the plant's API and GCS link bind addresses), THEX_PLANT_HOST
 #   (the plant's address for the controller, default 127.0.0.1, and MAVProxy, default "plant"),
 #   THEX_API_PORT, THEX_GCS_PORT, THEX_GCS_OUT, THEX_GCS_TCP_PORT, THEX_OUT, THEX_UID, THEX_GID,
-#   THEX_EXIT_AFTER_FLIGHT
+#   THEX_EXIT_AFTER_FLIGHT, THEX_CPU (plant and controller: auto = one shared CPU, none, or N)
 name: thex-sitl
 
 x-thex: &thex
@@ -47,6 +47,9 @@ services:
       # the plant waits after the flight (as an autopilot would): the controller's exit, not
       # the plant's, ends the stack, so the controller is never stopped while it writes
       THEX_EXIT_AFTER_FLIGHT: "${THEX_EXIT_AFTER_FLIGHT:-0}"
+      # plant and controller on one CPU (the highest each may use: the same one unless
+      # THEX_CPU names another): the lockstep halves take turns (bridge/cpu.py)
+      THEX_CPU: "${THEX_CPU:-auto}"
     expose:
       - "14580/udp"
       - "18570/udp"
@@ -65,6 +68,7 @@ services:
       THEX_SEED: "${THEX_SEED:-0}"
       THEX_NOISE: "${THEX_NOISE:-none}"
       THEX_DURATION: "${THEX_DURATION:-}"
+      THEX_CPU: "${THEX_CPU:-auto}"
       THEX_OUT: "${THEX_OUT:-/out/compose}"
       THEX_UID: "${THEX_UID:-}"
       THEX_GID: "${THEX_GID:-}"

@@ -185,7 +185,14 @@ def test_compose_services_fly_together_on_loopback(procs: Procs, tmp_path: Path)
         assert hb is not None and hb.autopilot == 12
     finally:
         gcs.close()
+    one_cpu = {max(os.sched_getaffinity(0))}  # THEX_CPU=auto: plant and controller share it
+    assert os.sched_getaffinity(plant.pid) == one_cpu
+    assert os.sched_getaffinity(mavproxy.pid) == os.sched_getaffinity(0)  # not pinned
     ctrl = _service_proc(procs, svcs["controller"], host_env)
+    deadline = time.monotonic() + 60.0
+    while os.sched_getaffinity(ctrl.pid) != one_cpu:  # pinned once its CLI has started
+        assert time.monotonic() < deadline and ctrl.poll() is None, ctrl.communicate()[0]
+        time.sleep(0.02)
     out, _ = ctrl.communicate(timeout=90)
     assert ctrl.returncode == 0, out
     assert "flight over udpout:127.0.0.1:" in out and "RMS_x" in out
