@@ -40,8 +40,8 @@ import numpy as np
 
 from bridge import codec as C
 from bridge import controller_arming as arming
-from bridge import zenoh_rx
 from bridge.controller_arming import ControllerError
+from bridge.controller_record import FlightRecord
 from bridge.controller_report import LoopStats, print_summary
 from bridge.link import Endpoint
 from bridge.loop import ControllerSide, Truth, truth_of
@@ -113,14 +113,13 @@ class ControllerNode:
             sysid, _, comp = opts.peer.partition(":")
             peers = {(int(sysid), int(comp or 1))}
         # PX4's API-link client ids
+        self.record = FlightRecord(self.events, lambda: self.ep.stats.counters(),
+                                   lambda: getattr(self.side.ctrl, "events", None),
+                                   self.zenoh_receivers)
         self.ep = Endpoint(opts.url, 245, 190, signing_key=key, peers=peers,
-                           on_reject=self.on_reject)
+                           on_reject=self.record.on_reject)
         if opts.tlog:
             self.ep.open_tlog(opts.tlog)
-        self.qp_batch: list[tuple[int, int, int]] = []  # (step, status code, solve µs)
-        self.t_qp_flush = 0.0
-        self.t_counters = 0.0
-        self.sup_seen = 0
         self.d = self.ep.d
         self.tel = C.Telemetry(origin_W=self._origin_W(opts.origin))
         self.esc_seen = False
@@ -172,46 +171,6 @@ class ControllerNode:
         if not self.opts.quiet:
             print(f"[controller] {text}", flush=True)
 
-    # ------------------------------------------------------------------ record
-    def on_reject(self, reason: str, data: Any, msg: Any) -> None:
-        if self.events is None:
-            return
-        src = [msg.get_srcSystem(), msg.get_srcComponent()] if msg is not None else None
-        self.events.write("reject", reason=reason, src=src,
-                          msgid=msg.get_msgId() if msg is not None else None,
-                          len=len(data), head=bytes(data[:16]).hex())
-
-    def record_step(self, k: int, cmd: Any) -> None:
-        """QP status and solve time of every step, written in batches at most 0.1 s old."""
-        if self.events is None:
-            return
-        info = cmd.info
-        self.qp_batch.append((k, C.qp_status_code(info.status), round(info.solve_time_us)))
-        if len(self.qp_batch) >= 100 or time.monotonic() >= self.t_qp_flush:
-            self.flush_record()
-
-    def flush_record(self) -> None:
-        ev = self.events
-        if ev is None:
-            return
-        if self.qp_batch:
-            b = self.qp_batch
-            ev.write("qp", k0=b[0][0], status=[x[1] for x in b], solve_us=[x[2] for x in b])
-            self.qp_batch = []
-        sup = getattr(self.side.ctrl, "events", None)  # SafetySupervisor's (t, fault, state)
-        if isinstance(sup, list) and len(sup) > self.sup_seen:
-            for item in sup[self.sup_seen:]:
-                ev.write("supervisor", event=list(item) if isinstance(item, tuple) else item)
-            self.sup_seen = len(sup)
-        zenoh_rx.record_receivers(ev, self.zenoh_receivers())
-        now = time.monotonic()
-        self.t_qp_flush = now + 0.1
-        if now >= self.t_counters:
-            ev.write("counters", **self.ep.stats.counters(),
-                     **zenoh_rx.counters_field(self.zenoh_receivers()))
-            self.t_counters = now + 1.0
-        ev.tick()
-
     def zenoh_receivers(self) -> list[Any]:
         """The Zenoh receivers (FT, PX4 telemetry) whose rejections go into the record."""
         return [self.zsub, getattr(self.px4, "source", None)]
@@ -219,8 +178,8 @@ class ControllerNode:
     # ------------------------------------------------------------------ I/O
     def pump(self, timeout_s: float) -> None:
         now = time.monotonic()
-        if self.events is not None and now >= self.t_qp_flush:
-            self.flush_record()
+        if self.record.due(now):
+            self.record.flush()
         if now >= self.t_hb:  # companion-computer heartbeat, 1 Hz
             self.ep.send(self.d.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3))
             self.t_hb = now + 1.0
@@ -508,7 +467,7 @@ class ControllerNode:
                 status = (C.status_values(cmd, t_meas_us),)
                 self.t_status = now + 0.1
             self.send_setpoint(cmd, cmd.omega_rad_s, k + 1, t_meas_us, status)
-            self.record_step(k, cmd)
+            self.record.step(k, cmd)
             if k > 0:
                 st.latency_us.append((time.perf_counter() - self.imu_arrival) * 1e6)
             st.imu_times_s.append(meas.t_s)
@@ -573,13 +532,8 @@ class ControllerNode:
             self.log(f"safe stop incomplete: {exc}")
 
     def close(self) -> None:
-        if self.events is not None and not self.events.f.closed:
-            self.flush_record()
-            self.events.write("stats", **self.ep.stats.counters(), resends=self.stats.resends,
-                              setpoints_sent=self.stats.setpoints_sent,
-                              supervisor_rejected=dict(getattr(self.side.ctrl, "rejected", {})),
-                              **zenoh_rx.counters_field(self.zenoh_receivers()))
-            self.events.close()
+        self.record.close(resends=self.stats.resends, setpoints_sent=self.stats.setpoints_sent,
+                          supervisor_rejected=dict(getattr(self.side.ctrl, "rejected", {})))
         self.ep.close()
         if self.zsub is not None:
             self.zsub.close()
