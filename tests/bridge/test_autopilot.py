@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from bridge_helpers import Procs, cli
 
+from bridge.autopilot import MODE_HOLD, MODE_OFFBOARD, MODE_POSITION
 from bridge.hilcheck import Probe
 from bridge.link import free_port
-from bridge.plant_node import MODE_HOLD, MODE_OFFBOARD, MODE_POSITION
 
 INT32, REAL32 = 6, 9
 
