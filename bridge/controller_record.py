@@ -36,10 +36,7 @@ class FlightRecord:
         """``Endpoint``'s rejection callback."""
         if self.events is None:
             return
-        src = [msg.get_srcSystem(), msg.get_srcComponent()] if msg is not None else None
-        self.events.write("reject", reason=reason, src=src,
-                          msgid=msg.get_msgId() if msg is not None else None,
-                          len=len(data), head=bytes(data[:16]).hex())
+        self.events.reject(reason, data, msg)
 
     def step(self, k: int, cmd: Any) -> None:
         if self.events is None:

@@ -39,12 +39,17 @@ class PeriodSplit:
         self.ns[category] += now - self.t
         self.t = now
 
-    def per_period_us(self, periods: int) -> dict[str, float]:
-        n = max(periods, 1)
-        return {k: v / n / 1e3 for k, v in self.ns.items()}
+    def snapshot(self) -> dict[str, int]:
+        """The counts so far (e.g. at a period's start, to leave out what follows the last)."""
+        return dict(self.ns)
 
-    def summary(self, periods: int) -> str:
-        """One line: mean µs per period for each category and their total."""
-        us = self.per_period_us(periods)
+    def per_period_us(self, periods: int, ns: dict[str, int] | None = None) -> dict[str, float]:
+        n = max(periods, 1)
+        return {k: v / n / 1e3 for k, v in (self.ns if ns is None else ns).items()}
+
+    def summary(self, periods: int, ns: dict[str, int] | None = None) -> str:
+        """One line: mean µs per period for each category and their total (of ``ns``, a
+        :meth:`snapshot`, if given)."""
+        us = self.per_period_us(periods, ns)
         parts = ", ".join(f"{k} {v:.1f}" for k, v in us.items())
         return f"per-period split (µs, mean of {periods}): {parts}; total {sum(us.values()):.1f}"

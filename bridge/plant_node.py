@@ -108,6 +108,7 @@ class PlantNode:
         if opts.tlog:
             self.eps[0].open_tlog(opts.tlog)
         self.split = PeriodSplit()  # one for the process, shared by its links
+        self.split_done = self.split.snapshot()  # up to the start of the latest step
         for ep in self.eps:
             ep.split = self.split
         self.t_counters = 0.0
@@ -159,10 +160,7 @@ class PlantNode:
     def on_reject(self, reason: str, data: Any, msg: Any) -> None:
         if self.events is None:
             return
-        src = [msg.get_srcSystem(), msg.get_srcComponent()] if msg is not None else None
-        self.events.write("reject", reason=reason, src=src,
-                          msgid=msg.get_msgId() if msg is not None else None,
-                          len=len(data), head=bytes(data[:16]).hex())
+        self.events.reject(reason, data, msg)
 
     def counters(self) -> dict[str, Any]:
         return {"links": [ep.stats.counters() for ep in self.eps], "steps": self.steps,
@@ -279,6 +277,9 @@ class PlantNode:
         if self.steps == self.steps_at_arm:  # the flight's first period: count from here
             self.split.start()
         self.split.mark("other")
+        # the periods before this one, complete: what follows the flight's last step (waiting
+        # for a controller that is writing its results) is no period's
+        self.split_done = self.split.snapshot()
         self.sim.step(np.asarray(omega, dtype=float))
         self.split.mark("compute")
         self.steps += 1
@@ -558,9 +559,9 @@ class PlantNode:
         if self.zpub is not None:
             self.zpub.close()
         self.log(f"stopped after {self.steps} steps, {self.setpoints} setpoints")
-        if self.steps > self.steps_at_arm:
-            self.log(f"plant {self.split.summary(self.steps - self.steps_at_arm)} (the last "
-                     f"flight)")
+        if self.steps > self.steps_at_arm + 1:
+            self.log(f"plant {self.split.summary(self.steps - self.steps_at_arm - 1, self.split_done)}"
+                     " (the last flight)")
 
 
 def main(spec: RunSpec, opts: PlantOptions) -> int:

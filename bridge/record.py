@@ -142,6 +142,13 @@ class EventLog(_AppendOnlyFile):
         self.f.write(line + "\n")
         self.tick()
 
+    def reject(self, reason: str, data: Any, msg: Any) -> None:
+        """A ``reject`` event for an input the link refused (``Endpoint``'s ``on_reject``)."""
+        src = [msg.get_srcSystem(), msg.get_srcComponent()] if msg is not None else None
+        self.write("reject", reason=reason, src=src,
+                   msgid=msg.get_msgId() if msg is not None else None,
+                   len=len(data), head=bytes(data[:16]).hex())
+
 
 def event_log_for(events: str | None, tlog: str | None) -> EventLog | None:
     """The process's events log: ``--events FILE``, else next to ``--tlog``, else none."""

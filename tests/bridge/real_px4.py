@@ -69,8 +69,11 @@ class Px4Instance:
                              cwd=self.workdir, capture_output=True, text=True, timeout=timeout_s)
         return out.stdout + out.stderr
 
-    def start_zenoh(self) -> str:
-        """``zenoh start`` (PX4 2025-07's posix rcS does not start it for ZENOH_ENABLE=1)."""
+    def start_zenoh(self, timeout_s: float = 60.0) -> str:
+        """``zenoh start`` once PX4 has booted: PX4 2025-07's posix rcS does not start it for
+        ZENOH_ENABLE=1, and a tree whose rcS was edited to has it running already (then the
+        module says so and nothing changes)."""
+        assert self.wait_log("Startup script returned", timeout_s), self.log_text()[-2000:]
         return self.client("zenoh", "start")
 
     def log_text(self) -> str:

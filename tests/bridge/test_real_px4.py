@@ -53,6 +53,8 @@ def px4_run(procs: Procs, tmp_path: Path) -> Iterator[Any]:
         px4 = Px4Instance(tmp_path / f"px4_{len(started)}", zenoh_locator=LOCATOR if zenoh else None,
                           params=params)
         started.append(px4)
+        if zenoh:
+            px4.start_zenoh()
         return px4, sim
 
     yield start
