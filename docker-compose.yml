@@ -48,7 +48,8 @@ services:
       # the plant's, ends the stack, so the controller is never stopped while it writes
       THEX_EXIT_AFTER_FLIGHT: "${THEX_EXIT_AFTER_FLIGHT:-0}"
       # plant and controller on one CPU (the highest each may use: the same one unless
-      # THEX_CPU names another): the lockstep halves take turns (bridge/cpu.py)
+      # THEX_CPU names another): the lockstep halves take turns (bridge/cpu.py); with
+      # THEX_CLOCK=realtime set THEX_CPU=none
       THEX_CPU: "${THEX_CPU:-auto}"
     expose:
       - "14580/udp"

@@ -9,6 +9,11 @@ processes changes from run to run, so an unpinned lockstep run's speed varies by
 
 ``--cpu N`` pins the process to CPU N; ``--cpu auto`` (``demo``'s default) picks the highest CPU
 this process may use, the same for both halves; ``--cpu none`` leaves placement to the scheduler.
+
+In real time it is the other way round at 1 kHz: both processes wake from sleep with cold caches
+every period and their work no longer fits one CPU's millisecond (measured: 927 periods/s and a
+telemetry→setpoint p99 of 1.2 ms on one CPU, 968/s and 0.67 ms unpinned, same run). Leave a
+real-time pair unpinned.
 """
 
 from __future__ import annotations
