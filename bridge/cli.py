@@ -67,11 +67,16 @@ def pin_cpu(args: argparse.Namespace) -> None:
 
 def cmd_plant(args: argparse.Namespace) -> int:
     from bridge.plant_node import PlantOptions, main
+    from thex_sitl.errors import UserError
 
+    if args.real_time and args.clock != "lockstep":
+        raise UserError("--real-time paces the lockstep clock; --clock realtime runs in real time "
+                        "already")
     pin_cpu(args)
     links = args.link or _env("link", ",".join(PX4_LINKS)).split(",")
     opts = PlantOptions(links=links, clock=args.clock, ft=args.ft, zenoh_config=args.zenoh_config,
                         zenoh_key=args.zenoh_key, exit_after_flight=args.exit_after_flight,
+                        real_time=args.real_time,
                         tlog=args.tlog, quiet=args.quiet, signing_key=args.signing_key,
                         peers=args.peer, events=args.events, rdt_port=args.rdt_port,
                         rdt_faults=tuple(args.rdt_fault), rdt_http_port=args.rdt_http_port,
@@ -151,6 +156,9 @@ def add_commands(sub: Any) -> None:
                         "tcp:HOST:PORT, serial:DEVICE[:BAUD] (default PX4's two UDP links "
                         + ", ".join(PX4_LINKS) + ")")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=_env("clock", "lockstep"))
+    p.add_argument("--real-time", action="store_true",
+                   help="lockstep paced to the wall clock: no faster than real time, still "
+                        "deterministic (to watch a flight in a GCS, or run beside real time work)")
     p.add_argument("--ft", choices=("mavlink", "zenoh", "both", "netft"),
                    default=_env("ft", "mavlink"),
                    help="where the FT sensor is published (netft: as an emulated ATI Net F/T, "

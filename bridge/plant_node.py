@@ -8,11 +8,13 @@ setpoint stream, and the offboard-loss failsafe (COM_OF_LOSS_T, COM_OBL_RC_ACT).
 
 Clocks. ``lockstep``: while armed in offboard, simulation time advances one control period per
 *new* PROPELLER_SPEED_SETPOINT (a resend with the same ``seq`` only repeats the telemetry);
-deterministic and as fast as the loop allows. ``realtime``: while armed the simulation advances
-with the wall clock at the control rate, holding the last setpoint. In both clocks the vehicle
-is frozen while disarmed (it is spawned hovering, as the task defines), and when armed outside
-offboard (Hold, Position after a failsafe, Land) an internal PD fallback controller flies it in
-real time. Failsafe timing uses the wall clock in both clocks (a dead controller stops lockstep).
+deterministic and as fast as the loop allows (``--real-time``: no faster than the wall clock,
+each period's telemetry held until its time; still deterministic). ``realtime``: while armed the
+simulation advances with the wall clock at the control rate, holding the last setpoint. In both
+clocks the vehicle is frozen while disarmed (it is spawned hovering, as the task defines), and
+when armed outside offboard (Hold, Position after a failsafe, Land) an internal PD fallback
+controller flies it in real time. Failsafe timing uses the wall clock in both clocks (a dead
+controller stops lockstep).
 """
 
 from __future__ import annotations
@@ -79,6 +81,7 @@ class PlantOptions:
     zenoh_key: str | None = None
     sysid: int = 1
     exit_after_flight: bool = False
+    real_time: bool = False  # lockstep, paced: a period's telemetry no earlier than its wall time
     tlog: str | None = None
     quiet: bool = False
     signing_key: str | None = None  # key file (bridge.signing.load_key)
@@ -134,6 +137,8 @@ class PlantNode:
         self.fallback = FallbackController(self.sim)
         self.omega_accept_max = 1.5 * float(self.sim.params.omega_max_rad_s)  # rad/s, setpoints
         self.t_next_step = 0.0
+        self.t_flight0 = 0.0  # --real-time: wall time of the flight's first step
+        self.telemetry_due: float | None = None  # --real-time: the paced telemetry's send time
         self.t_next_hb = 0.0
         self.t_next_idle: dict[str, float] = {}
         self.home = np.array(self.sim.task.initial_position_W, dtype=float)
@@ -276,6 +281,7 @@ class PlantNode:
     def step(self, omega: Any) -> None:
         if self.steps == self.steps_at_arm:  # the flight's first period: count from here
             self.split.start()
+            self.t_flight0 = time.monotonic()
         self.split.mark("other")
         # the periods before this one, complete: what follows the flight's last step (waiting
         # for a controller that is writing its results) is no period's
@@ -284,6 +290,11 @@ class PlantNode:
         self.split.mark("compute")
         self.steps += 1
         self.flown = True
+        if self.opts.real_time and self.sim_running_lockstep:
+            due = self.t_flight0 + (self.steps - self.steps_at_arm) * self.dt
+            if time.monotonic() < due:  # the run loop sends it on time (the same values)
+                self.telemetry_due = due
+                return
         self.after_step()
 
     # ------------------------------------------------------------------ messages
@@ -517,6 +528,9 @@ class PlantNode:
             if now >= self.t_next_hb:
                 self.send_all([self.heartbeat()])
                 self.t_next_hb = now + 1.0
+            if self.telemetry_due is not None and now >= self.telemetry_due:
+                self.telemetry_due = None
+                self.after_step()
             self.track_frozen_clock(now)
             self.check_failsafe(now)
             self.free_run(now)
@@ -531,6 +545,8 @@ class PlantNode:
                 deadline = min(deadline, now + 0.02, *self.t_next_idle.values())
             else:
                 deadline = min(deadline, now + 0.05)
+            if self.telemetry_due is not None:
+                deadline = min(deadline, self.telemetry_due)
             fd_map.clear()
             for ep in self.eps:
                 for fd in ep.fds():

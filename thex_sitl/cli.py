@@ -9,11 +9,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from thex_sitl.errors import UserError
+
 TASK_CHOICES = ("unconstrained", "constrained", "push-and-slide")
-
-
-class UserError(Exception):
-    """A mistake the user can fix: printed as one line, exit status 2, no traceback."""
 
 
 def _task_arg(value: str) -> str:

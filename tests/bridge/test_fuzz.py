@@ -130,7 +130,9 @@ def test_fuzz_both_receivers_during_a_signed_flight(procs: Procs, tmp_path: Path
     plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
                             "--task", spec.task, "--seed", "2", "--exit-after-flight",
                             "--signing-key", str(key_file), "--peer", "245:190",
-                            "--tlog", str(pt)))
+                            # paced lockstep: the 30 s flight outlasts the 20 s of fuzz however
+                            # fast the machine (unpaced it once ended after 94 % of it)
+                            "--real-time", "--tlog", str(pt)))
     ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
                            "--task", spec.task, "--seed", "2", "--duration", "30",
                            "--no-plots", "--out", str(tmp_path), "--tlog", str(ct),

@@ -4,6 +4,7 @@ in-process run), TCP, a pty pair, Zenoh FT; the demo command."""
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -122,3 +123,36 @@ def test_ft_over_zenoh(procs: Procs, tmp_path: Path) -> None:
     assert m["contact_events"] >= 1 and ref.contact_events >= 1
     assert m["rms_wrench"] == pytest.approx(ref.rms_wrench, rel=0.2)
     assert m["rms_x"] == pytest.approx(ref.rms_x, rel=0.2, abs=1e-4)
+
+
+@pytest.mark.slow
+def test_lockstep_paced_to_real_time_is_the_same_flight_no_faster(procs: Procs,
+                                                                   tmp_path: Path) -> None:
+    """``plant --real-time``: each period's telemetry waits for its wall time, so 1.5 s of
+    flight take at least 1.5 s, and the flight is the unpaced lockstep one."""
+    dur = "1.5"
+    spec = RunSpec(task="unconstrained", level="jerk", duration_s=float(dur), seed=4)
+    wire = run_wire(spec, codec=True).metrics.to_dict()
+    p1, p2 = free_port(), free_port()
+    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--exit-after-flight",
+                            "--quiet", "--real-time", "--task", "unconstrained", "--seed", "4"))
+    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--out",
+                           str(tmp_path), "--no-plots", "--task", "unconstrained", "--level",
+                           "jerk", "--duration", dur, "--seed", "4"))
+    out, _ = ctrl.communicate(timeout=120)
+    assert ctrl.returncode == 0, out
+    plant.wait(timeout=10)
+    m = re.search(r"([\d.]+) s simulated in ([\d.]+) s", out)
+    assert m is not None, out
+    assert float(m.group(2)) >= 1.5 - 2e-3  # the controller's clock starts a period late
+    assert_same_flight(read_metrics(tmp_path), wire)
+
+
+def test_real_time_pacing_is_refused_with_the_real_time_clock() -> None:
+    import subprocess
+
+    from bridge_helpers import env
+
+    r = subprocess.run(cli("plant", "--clock", "realtime", "--real-time"), env=env(),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--real-time paces the lockstep clock" in r.stderr
