@@ -21,13 +21,13 @@ def _env(name: str, default: Any) -> Any:
 
 
 def _spec(args: argparse.Namespace) -> Any:
-    from thex_sitl.cli import _controller_overrides, run_spec_vehicle
+    from thex_sitl.cli import controller_overrides, run_spec_vehicle
     from thex_sitl.sim.runner import RunSpec
 
     return RunSpec(task=args.task, level=args.level, noise=args.noise,
                    model_error=args.model_error, seed=args.seed, solver=args.solver,
                    motors=args.motors, plant=args.plant, duration_s=args.duration,
-                   control_rate_hz=args.rate, controller=_controller_overrides(args.config),
+                   control_rate_hz=args.rate, controller=controller_overrides(args.config),
                    **run_spec_vehicle(args))
 
 

@@ -43,9 +43,9 @@ def demo(args: argparse.Namespace) -> int:
     if args.allow_ill_conditioned:
         common += ["--allow-ill-conditioned"]
     if args.config is not None:
-        from thex_sitl.cli import _controller_overrides
+        from thex_sitl.cli import controller_overrides
 
-        _controller_overrides(args.config)  # a bad file stops here, once, naming the key
+        controller_overrides(args.config)  # a bad file stops here, once, naming the key
         common += ["--config", os.path.abspath(args.config)]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in [os.getcwd(), env.get("PYTHONPATH", "")] if p)

@@ -136,3 +136,12 @@ def test_controller_refuses_a_measured_angular_acceleration_it_cannot_receive(
     out = capsys.readouterr().out
     assert 'wdot_source = "measured" needs an angular-acceleration sample' in out
     assert '"model" or "differentiated"' in out
+
+
+def test_demo_checks_its_controller_config_before_starting_anything(tmp_path: Path,
+                                                                     capsys) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[controller]\nacc_kq = 1.0\n")
+    assert main(["demo", "--config", str(bad), "--out", str(tmp_path / "out")]) == 2
+    assert "unknown controller key 'acc_kq'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -115,7 +115,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                         "keys as thex_sitl.control.config.ControllerConfig)")
 
 
-def _controller_overrides(path: str | None) -> dict[str, object]:
+def controller_overrides(path: str | None) -> dict[str, object]:
     """The [controller] table of a TOML file, validated against ControllerConfig."""
     if path is None:
         return {}
@@ -145,7 +145,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     spec = RunSpec(task=args.task, level=args.level, noise=args.noise,
                    model_error=args.model_error, seed=args.seed, solver=args.solver,
                    motors=args.motors, plant=args.plant, duration_s=args.duration,
-                   control_rate_hz=args.rate, controller=_controller_overrides(args.config),
+                   control_rate_hz=args.rate, controller=controller_overrides(args.config),
                    **run_spec_vehicle(args))
     params, task = load_inputs(spec)  # refuses, in one line, a vehicle or task that cannot fly
     print(f"thex-sitl simulate: task {spec.task}, {spec.level} level, noise {spec.noise}, "
