@@ -117,7 +117,7 @@ class ControllerNode:
                                    lambda: getattr(self.side.ctrl, "events", None),
                                    self.zenoh_receivers)
         self.ep = Endpoint(opts.url, 245, 190, signing_key=key, peers=peers,
-                           on_reject=self.record.on_reject)
+                           on_reject=self.events.reject if self.events is not None else None)
         if opts.tlog:
             self.ep.open_tlog(opts.tlog)
         self.d = self.ep.d

@@ -1,7 +1,7 @@
 """What the controller writes into its flight record (``bridge.record.EventLog``) while it flies:
-every rejected input frame, the QP status and solve time of every step (in batches at most
-0.1 s old, so a killed process loses ~0.1 s of them), the supervisor's events, the Zenoh
-receivers' rejections, and the link counters once a second."""
+the QP status and solve time of every step (in batches at most 0.1 s old, so a killed process
+loses ~0.1 s of them), the supervisor's events, the Zenoh receivers' rejections, and the link
+counters once a second. Rejected frames go in from the link itself (``EventLog.reject``)."""
 
 from __future__ import annotations
 
@@ -31,12 +31,6 @@ class FlightRecord:
         self.t_flush = 0.0
         self.t_counters = 0.0
         self.sup_seen = 0
-
-    def on_reject(self, reason: str, data: Any, msg: Any) -> None:
-        """``Endpoint``'s rejection callback."""
-        if self.events is None:
-            return
-        self.events.reject(reason, data, msg)
 
     def step(self, k: int, cmd: Any) -> None:
         if self.events is None:

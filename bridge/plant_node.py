@@ -106,8 +106,9 @@ class PlantNode:
         self.events: EventLog | None = event_log_for(opts.events, opts.tlog)
         key = load_key(opts.signing_key) if opts.signing_key else None
         peers = {parse_peer(x) for x in opts.peers} if opts.peers else None
+        reject = self.events.reject if self.events is not None else None  # into the record
         self.eps: list[Endpoint] = [Endpoint(u, opts.sysid, 1, signing_key=key, peers=peers,
-                                             on_reject=self.on_reject) for u in opts.links]
+                                             on_reject=reject) for u in opts.links]
         if opts.tlog:
             self.eps[0].open_tlog(opts.tlog)
         self.split = PeriodSplit()  # one for the process, shared by its links
@@ -161,11 +162,6 @@ class PlantNode:
     def event(self, ev: str, **fields: Any) -> None:
         if self.events is not None:
             self.events.write(ev, t_sim_s=round(self.sim.meas.t_s, 6), **fields)
-
-    def on_reject(self, reason: str, data: Any, msg: Any) -> None:
-        if self.events is None:
-            return
-        self.events.reject(reason, data, msg)
 
     def counters(self) -> dict[str, Any]:
         return {"links": [ep.stats.counters() for ep in self.eps], "steps": self.steps,
