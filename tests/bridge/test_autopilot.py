@@ -130,12 +130,17 @@ def _hover_omega(gcs: Probe) -> list[float]:
     return [r * 2.0 * np.pi / 60.0 for r in rpm]
 
 
-def _stream(gcs: Probe, omega: list[float], seconds: float, seq: int = 0) -> None:
+def _stream(gcs: Probe, omega: list[float], seconds: float, seq: int = 0) -> float:
+    """Setpoints at ~50 Hz for ``seconds``; returns the time of the last one sent (the pump
+    after it can take longer than its 20 ms on a loaded machine)."""
     t_end = time.monotonic() + seconds
+    t_sent = time.monotonic()
     while time.monotonic() < t_end:
         gcs.ep.send(gcs.d.MAVLink_propeller_speed_setpoint_message(
             0, seq, omega, 1, 1, 0, 0))
+        t_sent = time.monotonic()
         gcs.pump(0.02)
+    return t_sent
 
 
 def _hb(gcs: Probe, pred: object, timeout_s: float = 3.0) -> object:
@@ -161,14 +166,13 @@ def test_offboard_entry_and_setpoint_loss_failsafe(gcs: Probe) -> None:
     assert gcs.command(176, 1, 6) == 0
     hb = _hb(gcs, lambda m: m.custom_mode == MODE_OFFBOARD)
     assert hb is not None and hb.base_mode == 145 and hb.system_status == 4  # type: ignore[attr-defined]
-    _stream(gcs, omega, 0.3)
+    t_last = _stream(gcs, omega, 0.3)
     # setpoints stop: after COM_OF_LOSS_T (1 s) Position mode, CRITICAL, "Failsafe activated"
-    t_last = time.monotonic()
     gcs.records.clear()
     fs = gcs.wait("STATUSTEXT", 3.0, lambda m: "Failsafe activated" in m.text)
     t_fs = time.monotonic() - t_last
     assert fs is not None and fs.severity == 2
-    # COM_OF_LOSS_T is 1.0 s after the plant's last *received* setpoint; this clock starts after
+    # COM_OF_LOSS_T is 1.0 s after the plant's last *received* setpoint; this clock starts at
     # our last send, so a loaded machine can shift it by a scheduler slice either way
     assert 0.8 <= t_fs <= 1.6, t_fs
     hb = _hb(gcs, lambda m: m.custom_mode == MODE_POSITION)
