@@ -276,6 +276,18 @@ def _wait(cond: Callable[[], bool], timeout_s: float) -> bool:
     return cond()
 
 
+def _settled(count: Callable[[], int], quiet_s: float = 0.3, timeout_s: float = 5.0) -> int:
+    """``count()`` once it has not changed for ``quiet_s``."""
+    last, t_change = count(), time.monotonic()
+    deadline = t_change + timeout_s
+    while time.monotonic() - t_change < quiet_s and time.monotonic() < deadline:
+        time.sleep(0.01)
+        now = count()
+        if now != last:
+            last, t_change = now, time.monotonic()
+    return last
+
+
 def _until_delivered(pub: Any, sub_queue: queue.Queue[Any], payload: Callable[[int], bytes],
                      timeout_s: float = 10.0) -> int:
     """Publish genuine samples until one arrives (the subscription has propagated); how many."""
@@ -294,7 +306,10 @@ def test_issue_17_five_byte_payload_then_valid_samples_all_arrive(tmp_path: Path
     try:
         got: list[Any] = []
         n0 = _until_delivered(node.pub, sub.queue, lambda k: _ft(1.0 + k * 1e-3))
-        assert _wait(lambda: sub.gate.received == n0, 5.0)  # the stragglers of the warm-up
+        # the stragglers of the warm-up: those sent before the subscription had propagated may
+        # arrive or not (seen once: not all did); count from where the gate settles
+        _wait(lambda: sub.gate.received == n0, 5.0)
+        n0 = _settled(lambda: sub.gate.received)
         while not sub.queue.empty():
             got.append(sub.queue.get_nowait())
         node.pub.put(b"\x00\x01\x00\x00\xff")  # the payload of the issue
