@@ -80,6 +80,11 @@ class ControllerOptions:
     telemetry: str = "mavlink"  # or "px4-zenoh"
     px4_locator: str | None = None
     px4_xcdr1: bool = False
+    # PX4's Zenoh key scheme (bridge.px4.zenoh_keys): auto | plain (2025-07) | rmw (v1.17+) | humble
+    px4_keys: str = "auto"
+    px4_type_hashes: str | None = None  # a PX4 build's type descriptions (rmw without tokens)
+    px4_domain: int | None = None  # PX4's ZENOH_DOMAIN_ID (default: what PX4 declares, else 0)
+    px4_zenoh: str = "listen"  # listen: PX4 connects to us; router: both are a router's clients
     signing_key: str | None = None  # key file (bridge.signing.load_key)
     peer: str = "auto"  # "SYS:COMP", or lock onto the first autopilot HEARTBEAT
     events: str | None = None  # event log (default: next to the tlog)
@@ -363,6 +368,8 @@ class ControllerNode:
         while not self.ready(strict_after):
             if self.stop_requested or time.monotonic() > deadline:
                 return False
+            if self.px4 is not None and (problem := self.px4.key_problem()) is not None:
+                raise ControllerError(problem)
             self.pump(0.0005 if self.imu_fresh else 0.05)
         self.imu_fresh = False
         return True

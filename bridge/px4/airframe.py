@@ -123,7 +123,11 @@ def render_airframe(p: VehicleParams, source: str) -> str:
         "param set-default COM_RCL_EXCEPT 4",
         "param set-default NAV_DLL_ACT 0",
         "param set-default COM_OF_LOSS_T 1.0",
-        "param set-default COM_OBL_RC_ACT 0",
+        "# offboard loss: Hold (AUTO_LOITER) on both PX4 generations. Position (0) needs sticks:",
+        "# without RC, 2025-07 descends blind ('Matching flight task was not able to run') and",
+        "# v1.17+ redirects it to NAV_RCL_ACT (default Return) (docs/px4.md, failsafe)",
+        "param set-default COM_OBL_RC_ACT 5",
+        "param set-default NAV_RCL_ACT 1",
         "# the plant spawns at the task's start pose: do not auto-disarm before take-off",
         "param set-default COM_DISARM_PRFLT -1",
         "",
@@ -131,12 +135,21 @@ def render_airframe(p: VehicleParams, source: str) -> str:
     return "\n".join(L)
 
 
-def zenoh_files() -> dict[str, str]:
-    from bridge.px4.zenoh_px4 import DEFAULT_LOCATOR, KEY_IN, KEY_OUT, PUB_TOPICS, SUB_TOPICS
+# PX4's Zenoh CSVs per generation of its Zenoh module (bridge.px4.zenoh_keys): the 2025-07
+# module takes the CSV topic as the key; v1.17+ builds rmw_zenoh keys from it, so ROS 2's
+# "/fmu/..." form, and a line needs ";0" (a subscriber without it publishes on a new uORB
+# instance that PX4's allocator and commander do not read). The 2025-07 parser ignores a third
+# field, so its lines carry ";0" as well (one habit for both).
+ZENOH_GENERATIONS = {"2025-07": ("rt/fmu/in/", "rt/fmu/out/"), "v1.17": ("/fmu/in/", "/fmu/out/")}
 
+
+def zenoh_files(generation: str) -> dict[str, str]:
+    from bridge.px4.zenoh_px4 import DEFAULT_LOCATOR, PUB_TOPICS, SUB_TOPICS
+
+    key_in, key_out = ZENOH_GENERATIONS[generation]
     return {
-        "pub.csv": "".join(f"{KEY_OUT}{t};{t}\n" for t in PUB_TOPICS),
-        "sub.csv": "".join(f"{KEY_IN}{t};{t}\n" for t in SUB_TOPICS),
+        "pub.csv": "".join(f"{key_out}{t};{t};0\n" for t in PUB_TOPICS),
+        "sub.csv": "".join(f"{key_in}{t};{t};0\n" for t in SUB_TOPICS),
         "net.txt": f"client;{DEFAULT_LOCATOR}\n",
     }
 
@@ -147,7 +160,10 @@ def generated_files(vehicle: Path = VEHICLE_TOML) -> dict[str, str]:
         source = str(Path(vehicle).resolve().relative_to(ROOT))
     except ValueError:
         source = Path(vehicle).name
-    return {AIRFRAME_NAME: render_airframe(p, source), **zenoh_files()}
+    files = {AIRFRAME_NAME: render_airframe(p, source)}
+    for gen in ZENOH_GENERATIONS:
+        files.update({f"zenoh-{gen}/{name}": text for name, text in zenoh_files(gen).items()})
+    return files
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -168,8 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:  # ParameterError: names the file, the key and the number
         print(f"airframe: error: {exc}", file=sys.stderr)
         return 2
-    out.mkdir(parents=True, exist_ok=True)
     for name, text in files.items():
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
         (out / name).write_text(text)
         print(f"wrote {out / name}")
     return 0

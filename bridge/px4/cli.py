@@ -195,6 +195,37 @@ def add_controller_px4_args(p: argparse.ArgumentParser) -> None:
         help="8-byte fields aligned to 8 (later upstream PX4) instead of 4 (2025-07)",
     )
     p.add_argument(
+        "--px4-keys",
+        choices=("auto", "plain", "rmw", "humble"),
+        default=_env("px4_keys", "auto"),
+        help="PX4's Zenoh key scheme: plain = the CSV topic (PX4 main of 2025-07), rmw = "
+        "<domain><topic>/px4_msgs::msg::dds_::<Type>_/RIHS01_<hash> (PX4 v1.17+, hashes from its "
+        "liveliness tokens or --px4-type-hashes), humble = rmw without hash; auto (default) "
+        "takes what PX4 declares",
+    )
+    p.add_argument(
+        "--px4-type-hashes",
+        default=_env("px4_type_hashes", None),
+        metavar="DIR",
+        help="a PX4 build directory (or its uORB/idl/px4/msg): the type hashes of rmw keys, "
+        "for a PX4 that declares no liveliness tokens",
+    )
+    p.add_argument(
+        "--px4-domain",
+        type=int,
+        default=_env("px4_domain", None),
+        metavar="N",
+        help="PX4's ZENOH_DOMAIN_ID (default: the one PX4 declares, else 0)",
+    )
+    p.add_argument(
+        "--px4-zenoh",
+        choices=("listen", "router"),
+        default=_env("px4_zenoh", "listen"),
+        help="listen (default): PX4's zenoh-pico connects to this side on --px4-locator; router: "
+        "this side is a client of a Zenoh router there (zenohd or thex-sitl zenoh-router), "
+        "which PX4 connects to as well",
+    )
+    p.add_argument(
         "--arm-at",
         type=float,
         default=None,
@@ -220,4 +251,8 @@ def controller_px4_options(args: argparse.Namespace) -> dict[str, Any]:
         "telemetry": args.telemetry,
         "px4_locator": args.px4_locator,
         "px4_xcdr1": args.px4_xcdr1,
+        "px4_keys": args.px4_keys,
+        "px4_type_hashes": args.px4_type_hashes,
+        "px4_domain": None if args.px4_domain is None else int(args.px4_domain),
+        "px4_zenoh": args.px4_zenoh,
     }

@@ -4,7 +4,7 @@ PX4 and ``px4-sim`` alone are in lockstep already (HIL_SENSOR sets PX4's clock; 
 with HIL_ACTUATOR_CONTROLS). An external controller flying through PX4's Zenoh bridge is a third
 party on its own clock: without this, PX4 and the plant run as fast as they can beside it and
 the result depends on the CPU (REFERENCE §11). With it, ``px4-sim`` subscribes to the very topic
-the controller commands PX4 with (``rt/fmu/in/actuator_motors``) and, for each sample k, holds
+the controller commands PX4 with (``actuator_motors``, :data:`SYNC_SELECTOR`) and, for each sample k, holds
 the simulation clock until
 
 1. the controller's command for sample k has arrived (``timestamp_sample`` ≥ t_k − dt/2: the
@@ -29,6 +29,9 @@ from typing import Any
 
 from bridge.px4 import cdr
 
+# the controller's actuator_motors under either generation's key (bridge.px4.zenoh_keys):
+# rt/fmu/in/actuator_motors (2025-07), 0/fmu/in/actuator_motors/px4_msgs::…/RIHS01_… (v1.17+)
+SYNC_SELECTOR = "*/fmu/in/actuator_motors/**"
 MATCH_TOL = 1.5e-3  # PX4 PWM outputs: integer µs over 1000..2000 → u in steps of 1e-3
 N_MOTORS = 6
 
@@ -56,7 +59,7 @@ class ControllerSync:
     """Latest controller command seen on Zenoh (``actuator_motors``), with a wake-up pipe for
     the simulator's ``select`` loop."""
 
-    def __init__(self, locator: str, key: str = "rt/fmu/in/actuator_motors", xcdr1: bool = False,
+    def __init__(self, locator: str, key: str = SYNC_SELECTOR, xcdr1: bool = False,
                  timeout_s: float = 1.0) -> None:
         from bridge.px4.zenoh_px4 import WakePipe, open_session
 

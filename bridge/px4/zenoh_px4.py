@@ -53,12 +53,21 @@ import numpy as np
 
 from bridge import codec as C
 from bridge.px4 import cdr
+from bridge.px4.zenoh_keys import (
+    TELEMETRY_SELECTOR,
+    KeyDiscovery,
+    Px4Keys,
+    RmwAttachment,
+    hashes_from_build,
+    topic_of_key,
+)
+from bridge.px4.zenoh_keys import KeyError_ as ZenohKeyError
 from bridge.zenoh_rx import Check, DecodeError, SampleGate
 from thex_sitl.model.allocation import GRAVITY_M_S2
 from thex_sitl.model.so3 import quat_to_rot
 
 DEFAULT_LOCATOR = "udp/127.0.0.1:7447"
-KEY_IN = "rt/fmu/in/"  # Zenoh → PX4 (sub.csv)
+KEY_IN = "rt/fmu/in/"  # Zenoh → PX4 (sub.csv), 2025-07 CSVs; v1.17+: bridge.px4.zenoh_keys
 KEY_OUT = "rt/fmu/out/"  # PX4 → Zenoh (pub.csv)
 SUB_TOPICS = ("offboard_control_mode", "actuator_motors", "vehicle_thrust_setpoint", "vehicle_command")
 # Wall time a sample waits for EKF2's attitude of the same time stamp (it follows sensor_combined
@@ -71,11 +80,13 @@ N_MOTORS = 6
 
 # ---------------------------------------------------------------- sessions
 def session_config(locator: str = DEFAULT_LOCATOR, role: str = "listen") -> Any:
-    """A loopback-style peer config that listens on (or connects to) ``locator``, no scouting."""
+    """A loopback-style config, no scouting: ``listen`` a peer PX4's zenoh-pico connects to;
+    ``connect`` a peer that connects to one; ``client`` a client of a Zenoh router (zenohd or
+    ``thex-sitl zenoh-router``), the topology PX4's docs and ROS 2's rmw_zenoh use."""
     import zenoh
 
     cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("mode", '"client"' if role == "client" else '"peer"')
     cfg.insert_json5("listen/endpoints" if role == "listen" else "connect/endpoints", f'["{locator}"]')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
@@ -288,45 +299,74 @@ def propagate_odometry(odom: OdomSample, t_usec: int, accel_B: Any,
 
 
 class Px4MotorSink:
-    """Publishes offboard_control_mode{direct_actuator} + actuator_motors per command."""
+    """Publishes offboard_control_mode{direct_actuator} + actuator_motors per command, on the
+    keys PX4 subscribes to (:class:`bridge.px4.zenoh_keys.KeyDiscovery`: either generation's
+    scheme; rmw keys carry rmw_zenoh's attachment, as a ROS 2 node's samples do)."""
 
-    def __init__(
-        self, session: Any, omega_max_rad_s: float, key_prefix: str = KEY_IN, xcdr1: bool = False
-    ) -> None:
+    def __init__(self, session: Any, omega_max_rad_s: float,
+                 keys: KeyDiscovery | Px4Keys | None = None, xcdr1: bool = False) -> None:
+        keys = Px4Keys.plain(SUB_TOPICS) if keys is None else keys  # 2025-07's shipped keys
+        self.session = session
         self.omega_max = float(omega_max_rad_s)
         self.xcdr1 = xcdr1
-        self.pub_mode = session.declare_publisher(key_prefix + "offboard_control_mode")
-        self.pub_motors = session.declare_publisher(key_prefix + "actuator_motors")
-        self.pub_thrust = session.declare_publisher(key_prefix + "vehicle_thrust_setpoint")
-        self.pub_command = session.declare_publisher(key_prefix + "vehicle_command")
+        self.discovery = keys if isinstance(keys, KeyDiscovery) else None
+        self.keys: Px4Keys | None = keys if isinstance(keys, Px4Keys) else None
+        self.pubs: dict[str, Any] = {}
+        self.attach: dict[str, RmwAttachment] = {}
         self.sent = 0
+        if self.keys is not None:
+            self._declare(self.keys)
+
+    def _declare(self, keys: Px4Keys) -> None:
+        self.keys = keys
+        for topic in SUB_TOPICS:
+            self.pubs[topic] = self.session.declare_publisher(keys.inputs[topic])
+            if keys.scheme != "plain":
+                self.attach[topic] = RmwAttachment(os.urandom(16))
+
+    def ready(self) -> bool:
+        """The keys are known (for ``auto``: PX4 has shown its scheme) and declared."""
+        if self.keys is None and self.discovery is not None:
+            keys = self.discovery.resolve()
+            if keys is not None:
+                self._declare(keys)
+        return self.keys is not None
+
+    def _put(self, topic: str, payload: bytes) -> None:
+        if not self.pubs and not self.ready():
+            problem = self.discovery.problem(math.inf) if self.discovery is not None else None
+            raise ZenohKeyError(problem or "PX4's Zenoh keys are not known yet: nothing of PX4 "
+                                "seen on Zenoh (give --px4-keys plain or rmw to choose)")
+        att = self.attach.get(topic)
+        self.pubs[topic].put(payload, attachment=att.next() if att is not None else None)
 
     def unsubscribed(self) -> list[str]:
         """Our topics that only PX4 subscribes to and no subscriber has been declared for: PX4's
         zenoh-pico declares its subscriptions once, at connect, and over UDP a lost declaration
         is never repeated, so nothing published there will ever reach PX4."""
-        return [str(p.key_expr) for p in (self.pub_mode, self.pub_command)
-                if not p.matching_status.matching]
+        if not self.ready():
+            return ["offboard_control_mode", "vehicle_command"]
+        return [str(self.pubs[t].key_expr) for t in ("offboard_control_mode", "vehicle_command")
+                if not self.pubs[t].matching_status.matching]
 
     def send_command(self, t_usec: int, command: int, params: Any, source: tuple[int, int],
                      target: tuple[int, int]) -> None:
         """A vehicle_command, ahead of the setpoint of the same sample (one Zenoh session keeps
         the order): PX4 has it in uORB before it answers that sample."""
-        self.pub_command.put(encode_vehicle_command(t_usec, command, params, source, target, self.xcdr1))
+        self._put("vehicle_command",
+                  encode_vehicle_command(t_usec, command, params, source, target, self.xcdr1))
 
     def send(self, omega_rad_s: Any, t_usec: int) -> list[float]:
         u = motor_controls(omega_rad_s, self.omega_max)
-        self.pub_mode.put(encode_offboard_mode(t_usec, self.xcdr1))  # the offboard signal
-        self.pub_thrust.put(encode_thrust_setpoint(t_usec, u, self.xcdr1))  # the land detector's
-        self.pub_motors.put(encode_actuator_motors(t_usec, t_usec, u, self.xcdr1))  # last: the
+        self._put("offboard_control_mode", encode_offboard_mode(t_usec, self.xcdr1))  # the offboard signal
+        self._put("vehicle_thrust_setpoint", encode_thrust_setpoint(t_usec, u, self.xcdr1))  # land detector's
+        self._put("actuator_motors", encode_actuator_motors(t_usec, t_usec, u, self.xcdr1))  # last: the
         self.sent += 1  # sync of px4-sim keys on it
         return u
 
     def close(self) -> None:
-        self.pub_mode.undeclare()
-        self.pub_thrust.undeclare()
-        self.pub_command.undeclare()
-        self.pub_motors.undeclare()
+        for pub in self.pubs.values():
+            pub.undeclare()
 
 
 class Px4TelemetrySource:
@@ -336,15 +376,16 @@ class Px4TelemetrySource:
     :func:`px4_gates`) in zenoh's callback: refused samples are counted by reason and never
     queued; nothing a payload holds can raise out of the callback."""
 
-    def __init__(self, session: Any, key_prefix: str = KEY_OUT, xcdr1: bool = False) -> None:
+    def __init__(self, session: Any, xcdr1: bool = False) -> None:
         self.queue: queue.Queue[tuple[str, Any]] = queue.Queue()
         self.wake = WakePipe()  # the control loop's select wakes on each sample
-        self.gates = px4_gates(key_prefix, xcdr1, self.queue)
-        by_key = {g.key: g for g in self.gates}
+        self.gates = px4_gates(xcdr1, self.queue)
+        by_topic = {g.key.rsplit("/", 1)[-1]: g for g in self.gates}
         # One subscriber for all of PX4's topics: its callbacks run in arrival order, which is
         # PX4's publication order (one subscriber per topic would race on zenoh's threads, and
         # the sample rule of Px4Io — odometry older than t_k has arrived — would not hold).
-        self.subs = [session.declare_subscriber(key_prefix + "**", self._handler(by_key, self.wake))]
+        # Its selector matches both generations' keys (bridge.px4.zenoh_keys).
+        self.subs = [session.declare_subscriber(TELEMETRY_SELECTOR, self._handler(by_topic, self.wake))]
 
     @property
     def errors(self) -> int:
@@ -352,9 +393,10 @@ class Px4TelemetrySource:
         return sum(sum(g.counters()["rejected"].values()) for g in self.gates)
 
     @staticmethod
-    def _handler(by_key: dict[str, SampleGate], wake: WakePipe) -> Any:
+    def _handler(by_topic: dict[str, SampleGate], wake: WakePipe) -> Any:
         def on_sample(sample: Any) -> None:
-            gate = by_key.get(str(sample.key_expr))
+            topic = topic_of_key(str(sample.key_expr))
+            gate = by_topic.get(topic) if topic is not None else None
             if gate is not None:  # PX4 topics we do not decode (pub.csv may list more) pass by
                 gate.feed(sample.payload)  # never raises
                 wake.notify()
@@ -376,7 +418,7 @@ def _stamp_us(s: Any) -> int:
     return int(s.t_usec) if not isinstance(s, tuple) else int(s[0])
 
 
-def px4_gates(key_prefix: str = KEY_OUT, xcdr1: bool = False,
+def px4_gates(xcdr1: bool = False,
               out: queue.Queue[tuple[str, Any]] | None = None) -> list[SampleGate]:
     """One gate per PX4 topic: sensor_combined, vehicle_odometry, vehicle_attitude. Payloads
     may be longer than the layout (newer PX4 messages add fields) by up to 256 B."""
@@ -384,7 +426,7 @@ def px4_gates(key_prefix: str = KEY_OUT, xcdr1: bool = False,
 
     def gate(topic: str, dec: Any, check: Check) -> SampleGate:
         size = cdr.LAYOUTS[topic].size
-        return SampleGate(key_prefix + topic, lambda b: dec(b, xcdr1), check, 4 + size + 256,
+        return SampleGate(KEY_OUT + topic, lambda b: dec(b, xcdr1), check, 4 + size + 256,
                           q, wrap=lambda s: (topic, s))
 
     return [
@@ -418,10 +460,16 @@ class Px4Io:
         locator: str = DEFAULT_LOCATOR,
         xcdr1: bool = False,
         session: Any = None,
+        keys: str = "auto",
+        type_hashes: dict[str, str] | None = None,
+        domain: int | None = None,
+        role: str = "listen",
     ) -> None:
         self.own_session = session is None
-        self.session = open_session(locator, "listen") if session is None else session
-        self.sink = Px4MotorSink(self.session, omega_max_rad_s, xcdr1=xcdr1) if commands else None
+        self.session = open_session(locator, role) if session is None else session
+        self.discovery = KeyDiscovery(self.session, keys, SUB_TOPICS, type_hashes, domain)
+        self.sink = (Px4MotorSink(self.session, omega_max_rad_s, self.discovery, xcdr1=xcdr1)
+                     if commands else None)
         self.source = Px4TelemetrySource(self.session, xcdr1=xcdr1) if telemetry else None
         self.omega_last = [float(w) for w in omega_hover_rad_s]
         self.pending: ImuSample | None = None  # sensor_combined waiting for its attitude
@@ -436,6 +484,7 @@ class Px4Io:
     def for_controller(cls, params: Any, opts: Any) -> Px4Io:
         from thex_sitl.model.wrench import hover_omega2
 
+        hashes = hashes_from_build(opts.px4_type_hashes) if opts.px4_type_hashes else None
         return cls(
             float(params.omega_max_rad_s),
             np.sqrt(hover_omega2(params)),
@@ -443,7 +492,15 @@ class Px4Io:
             opts.telemetry == "px4-zenoh",
             opts.px4_locator or DEFAULT_LOCATOR,
             opts.px4_xcdr1,
+            keys=opts.px4_keys,
+            type_hashes=hashes,
+            domain=opts.px4_domain,
+            role="client" if opts.px4_zenoh == "router" else "listen",
         )
+
+    def key_problem(self) -> str | None:
+        """One line when PX4 is on Zenoh and its keys and ours do not meet (zenoh_keys)."""
+        return self.discovery.problem()
 
     def send(self, omega_rad_s: Any, t_usec: int) -> bool:
         self.omega_last = [float(w) for w in omega_rad_s]
@@ -507,5 +564,6 @@ class Px4Io:
             self.sink.close()
         if self.source is not None:
             self.source.close()
+        self.discovery.close()
         if self.own_session:
             self.session.close()

@@ -25,6 +25,17 @@ Each behaviour below was measured on the real PX4 and each one broke the chain o
 - MAVLink API link (binds one port, streams to the controller's): HEARTBEAT 1 Hz (sim time),
   COMMAND_ACK, STATUSTEXT; no ESC_STATUS (SITL has no ESC telemetry).
 
+- Zenoh keys, per generation of PX4's Zenoh module (``--generation``, REFERENCE of
+  docs/px4.md "Zenoh keys"): 2025-07 takes the CSV topic as the key; v1.17+ publishes and
+  subscribes ``<domain><topic>/px4_msgs::msg::dds_::<Type>_/RIHS01_<hash>`` with a 33-byte rmw
+  attachment on each sample, and declares a liveliness token per topic. The stand-in's hashes are
+  its own (not PX4's): the controller must learn them from the tokens. A v1.17 sub.csv line
+  without an instance publishes on a new uORB instance, which nothing of PX4 reads: what comes
+  on it is dropped (counted).
+- Failsafe on offboard loss: COM_OBL_RC_ACT of the airframe (5 = Hold); on v1.17 a Position,
+  Altitude or Stabilized action without RC is replaced by NAV_RCL_ACT (1 Hold, 2 Return, 3 Land);
+  on 2025-07 Position without RC cannot run ("Matching flight task was not able to run").
+
 Not modelled: PX4's own flight controllers (armed outside offboard it holds hover outputs),
 its EKF (estimates are the simulator's ground truth from HIL_STATE_QUATERNION), parameters.
 """
@@ -32,9 +43,11 @@ its EKF (estimates are the simulator's ground truth from HIL_STATE_QUATERNION), 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import math
 import os
 import queue
+import re
 import select
 import sys
 import time
@@ -46,8 +59,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from bridge import codec as C
 from bridge.link import Endpoint
 from bridge.px4 import cdr
+from bridge.px4 import zenoh_keys as K
 from bridge.px4 import zenoh_px4 as Z
 from bridge.px4.sensor_models import EARTH_RADIUS_M
+
+ROOT = Path(__file__).resolve().parents[2]
+AIRFRAME = ROOT / "sitl_models" / "px4" / "10090_none_thex"
 
 STALE_COUNT = 100
 RATE_LOOP_MAX_HZ = 400.0
@@ -58,12 +75,53 @@ COM_DISARM_LAND_US = 2_000_000
 MPC_THR_HOVER = 0.54
 LOW_THROTTLE = 0.12 + (MPC_THR_HOVER - 0.12) * 0.3  # MPC_THR_MIN + 0.3 of the hover range
 MODE_HOLD, MODE_POSITION, MODE_OFFBOARD = 50593792, 196608, 393216
+MODE_RETURN, MODE_LAND = 4 << 16 | 5 << 24, 4 << 16 | 6 << 24
+# COM_OBL_RC_ACT → mode (0 Position, 3 Return, 4 Land, 5 Hold); NAV_RCL_ACT → mode
+OBL_MODES = {0: MODE_POSITION, 1: MODE_POSITION, 2: MODE_POSITION, 3: MODE_RETURN, 4: MODE_LAND,
+             5: MODE_HOLD}
+RCL_MODES = {1: MODE_HOLD, 2: MODE_RETURN, 3: MODE_LAND}
+
+
+def airframe_param(name: str, default: float) -> float:
+    m = re.search(rf"^param set-default {name} (\S+)$", AIRFRAME.read_text(), re.M)
+    return float(m.group(1)) if m else default
+
+
+def read_csv(path: Path) -> list[tuple[str, str, int]]:
+    """PX4's zenoh CSV lines ``topic;type[;instance]`` (instance −1 when left out, as v1.17)."""
+    out = []
+    for line in path.read_text().splitlines():
+        f = line.strip().split(";")
+        if len(f) >= 2:
+            out.append((f[0], f[1], int(f[2]) if len(f) > 2 else -1))
+    return out
+
+
+class Keys:
+    """The keys a PX4 of ``generation`` makes of its CSV lines (module doc)."""
+
+    def __init__(self, generation: str, domain: int = 0) -> None:
+        self.generation, self.domain = generation, domain
+
+    def hash(self, topic: str) -> str:
+        return "RIHS01_" + hashlib.sha256(f"stand-in {K.type_name(topic)}".encode()).hexdigest()
+
+    def key(self, csv_topic: str, topic: str) -> str:
+        if self.generation == "2025-07":
+            return csv_topic
+        return K.rmw_key(self.domain, csv_topic, topic, self.hash(topic))
+
+    def token(self, zid: str, entity: str, csv_topic: str, topic: str) -> str:
+        return (f"@ros2_lv/{self.domain}/{zid}/0/11/{entity}/%/%/px4_{zid}/"
+                f"{csv_topic.replace('/', '%')}/{K.MSG_PREFIX}{K.type_name(topic)}_/"
+                f"{self.hash(topic)}/::,7:,:,:,,")
 
 
 class StandInPx4:
     def __init__(self, sim_port: int, api_bind: int, api_port: int, locator: str,
                  xcdr1: bool = False, deny_arming: int = 0,
-                 lost_subscriptions: bool = False) -> None:
+                 lost_subscriptions: bool = False, generation: str = "2025-07",
+                 csv_dir: Path | None = None) -> None:
         self.deny_arming = deny_arming  # refuse this many arming requests (a health check failing)
         self.sim = Endpoint(f"tcp:127.0.0.1:{sim_port}", 1, 1)
         self.api = Endpoint(f"udp:127.0.0.1:{api_bind}:{api_port}", 1, 1)
@@ -73,11 +131,36 @@ class StandInPx4:
         self.rfd, self.wfd = os.pipe()
         os.set_blocking(self.rfd, False)
         self.session = Z.open_session(locator, "connect")
-        self.pubs = {t: self.session.declare_publisher(Z.KEY_OUT + t) for t in Z.PUB_TOPICS}
+        self.generation = generation
+        self.keys = Keys(generation)
+        csv_dir = csv_dir or ROOT / "sitl_models" / "px4" / f"zenoh-{generation}"
+        zid = str(self.session.zid())[:32].rjust(32, "0")
+        self.tokens = []
+        self.pubs = {}
+        self.attach: dict[str, K.RmwAttachment] = {}
+        for csv_topic, topic, _ in read_csv(csv_dir / "pub.csv"):
+            self.pubs[topic] = self.session.declare_publisher(self.keys.key(csv_topic, topic))
+            if generation != "2025-07":
+                self.attach[topic] = K.RmwAttachment(os.urandom(16))
+                self.tokens.append(self.session.liveliness().declare_token(
+                    self.keys.token(zid, "MP", csv_topic, topic)))
         # lost_subscriptions: what a real PX4 did once over UDP, its zenoh-pico's declarations
         # (sent once, at connect) lost: nothing the controller publishes reaches it
-        self.subs = [self.session.declare_subscriber(Z.KEY_IN + t, self._zenoh_cb(t))
-                     for t in Z.SUB_TOPICS if not lost_subscriptions]
+        self.subs = []
+        self.new_instance: set[str] = set()  # v1.17 lines without ";0": a new uORB instance
+        self.dropped_new_instance = 0
+        for csv_topic, topic, instance in read_csv(csv_dir / "sub.csv"):
+            if lost_subscriptions:
+                continue
+            if generation != "2025-07" and instance < 0:
+                self.new_instance.add(topic)
+            self.subs.append(self.session.declare_subscriber(self.keys.key(csv_topic, topic),
+                                                             self._zenoh_cb(topic)))
+            if generation != "2025-07":
+                self.tokens.append(self.session.liveliness().declare_token(
+                    self.keys.token(zid, "MS", csv_topic, topic)))
+        self.obl_action = int(airframe_param("COM_OBL_RC_ACT", 0))
+        self.rcl_action = int(airframe_param("NAV_RCL_ACT", 2))
         self.t_us = 0
         self.last_sensor_us = -1
         self.last_answer_us = -(10**9)
@@ -110,6 +193,9 @@ class StandInPx4:
         return cb
 
     def on_zenoh(self, topic: str, buf: bytes) -> None:
+        if topic in self.new_instance:
+            self.dropped_new_instance += 1  # on uORB instance 1: nothing reads it
+            return
         m = cdr.LAYOUTS[topic].with_rule(self.xcdr1).decode(buf)
         if topic == "offboard_control_mode":
             self.ctrl_last_us = max(self.ctrl_last_us, int(m["timestamp"]))
@@ -196,16 +282,20 @@ class StandInPx4:
         imu, st, t, x = self.imu, self.state, self.t_us, self.xcdr1
         accel = C.frd_to_flu((imu.xacc, imu.yacc, imu.zacc))
         gyro = C.frd_to_flu((imu.xgyro, imu.ygyro, imu.zgyro))
-        self.pubs["sensor_combined"].put(Z.encode_sensor_combined(t, accel, gyro, 4000, x))
+        self.put("sensor_combined", Z.encode_sensor_combined(t, accel, gyro, 4000, x))
         q_wb = C.q_ned_frd_to_wb(tuple(st.attitude_quaternion))
-        self.pubs["vehicle_attitude"].put(cdr.VEHICLE_ATTITUDE.with_rule(x).encode(
+        self.put("vehicle_attitude", cdr.VEHICLE_ATTITUDE.with_rule(x).encode(
             {"timestamp": t, "timestamp_sample": t, "q": tuple(st.attitude_quaternion),
              "delta_q_reset": (0.0, 0.0, 0.0, 0.0)}))
         if (t // 4000) % 2 == 0:  # EKF2's filter updates every other 250 Hz sample (sim time)
             p_w = C.ned_to_w(self.local_ned(st))
             v_w = C.ned_to_w((st.vx * 0.01, st.vy * 0.01, st.vz * 0.01))
             w_b = C.frd_to_flu((st.rollspeed, st.pitchspeed, st.yawspeed))
-            self.pubs["vehicle_odometry"].put(Z.encode_odometry(t, p_w, v_w, q_wb, w_b, xcdr1=x))
+            self.put("vehicle_odometry", Z.encode_odometry(t, p_w, v_w, q_wb, w_b, xcdr1=x))
+
+    def put(self, topic: str, payload: bytes) -> None:
+        att = self.attach.get(topic)
+        self.pubs[topic].put(payload, attachment=att.next() if att is not None else None)
 
     # ------------------------------------------------------------------ commander
     def text(self, severity: int, s: str) -> None:
@@ -225,7 +315,7 @@ class StandInPx4:
         if not self.armed:
             return
         if self.mode == MODE_OFFBOARD and not self.offboard_signal():
-            self.mode = MODE_POSITION
+            self.mode = self.failsafe_mode()
             self.text(2, "Failsafe activated")
             self.heartbeat()
         low = self.t_us - self.thrust_us > 100_000
@@ -240,6 +330,16 @@ class StandInPx4:
                 self.armed = False
                 self.text(6, "Disarmed by landing")
                 self.heartbeat()
+
+    def failsafe_mode(self) -> int:
+        """Offboard loss without RC (module doc): COM_OBL_RC_ACT, on v1.17 with NAV_RCL_ACT in
+        place of a manual-mode action."""
+        mode = OBL_MODES.get(self.obl_action, MODE_POSITION)
+        if self.generation != "2025-07" and self.obl_action in (0, 1, 2):
+            mode = RCL_MODES.get(self.rcl_action, MODE_HOLD)
+        elif mode == MODE_POSITION:
+            self.text(3, "Matching flight task was not able to run, Nav state: 2, Task: 1")
+        return mode
 
     def heartbeat(self) -> None:
         base = 1 | 16 | (128 if self.armed else 0)
@@ -306,8 +406,13 @@ class StandInPx4:
                 break  # the simulator went away
 
     def close(self) -> None:
+        if self.dropped_new_instance:
+            print(f"stand-in: {self.dropped_new_instance} samples on a new uORB instance "
+                  "(sub.csv lines without ';0'): nothing read them", flush=True)
         for s in self.subs:
             s.undeclare()
+        for tok in self.tokens:
+            tok.undeclare()
         self.session.close()
         self.sim.close()
         self.api.close()
@@ -326,9 +431,14 @@ def main() -> int:
     ap.add_argument("--lost-subscriptions", action="store_true",
                     help="declare no Zenoh subscriptions, as a real PX4 whose declarations were "
                          "lost over UDP")
+    ap.add_argument("--generation", choices=("2025-07", "v1.17"), default="2025-07",
+                    help="the Zenoh module's generation: keys, tokens, attachments, instances")
+    ap.add_argument("--csv-dir", type=Path, default=None,
+                    help="pub.csv/sub.csv to use (default: sitl_models/px4/zenoh-<generation>)")
     a = ap.parse_args()
     px4 = StandInPx4(a.sim_port, a.api_bind, a.api_port, a.zenoh, deny_arming=a.deny_arming,
-                     lost_subscriptions=a.lost_subscriptions)
+                     lost_subscriptions=a.lost_subscriptions, generation=a.generation,
+                     csv_dir=a.csv_dir)
     try:
         px4.run(a.seconds)
     finally:

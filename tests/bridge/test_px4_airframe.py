@@ -47,10 +47,30 @@ def test_airframe_effectiveness_equals_core_wrench_map() -> None:
     assert prm["MPC_THR_HOVER"] == pytest.approx(np.sqrt(u2).mean(), abs=0.006)
 
 
-def test_zenoh_config_files_match_the_bridge_keys() -> None:
-    sub = (SHIPPED / "sub.csv").read_text().split()
-    pub = (SHIPPED / "pub.csv").read_text().split()
-    assert sub == [f"rt/fmu/in/{t};{t}" for t in ("offboard_control_mode", "actuator_motors",
+@pytest.mark.parametrize(("generation", "key_in", "key_out"),
+                         [("2025-07", "rt/fmu/in/", "rt/fmu/out/"), ("v1.17", "/fmu/in/", "/fmu/out/")])
+def test_zenoh_config_files_match_the_bridge_keys(generation: str, key_in: str,
+                                                  key_out: str) -> None:
+    """One CSV set per generation of PX4's Zenoh module; every line names uORB instance 0 (a
+    v1.17 subscriber line without it publishes on a new instance nothing reads)."""
+    d = SHIPPED / f"zenoh-{generation}"
+    sub = (d / "sub.csv").read_text().split()
+    pub = (d / "pub.csv").read_text().split()
+    assert sub == [f"{key_in}{t};{t};0" for t in ("offboard_control_mode", "actuator_motors",
                                                    "vehicle_thrust_setpoint", "vehicle_command")]
-    assert sorted(pub) == sorted(f"{Z.KEY_OUT}{t};{t}" for t in Z.PUB_TOPICS)
-    assert (SHIPPED / "net.txt").read_text().strip() == "client;udp/127.0.0.1:7447"
+    assert sorted(pub) == sorted(f"{key_out}{t};{t};0" for t in Z.PUB_TOPICS)
+    assert (d / "net.txt").read_text().strip() == "client;udp/127.0.0.1:7447"
+    # the keys PX4 makes of them are what the controller's telemetry selector receives
+    from bridge.px4 import zenoh_keys as K
+
+    for t in Z.PUB_TOPICS:
+        key = (key_out + t if generation == "2025-07"
+               else K.rmw_key(0, key_out + t, t, "RIHS01_" + "ab" * 32))
+        assert K.topic_of_key(key) == t
+
+
+def test_offboard_loss_failsafe_is_hold_on_both_generations() -> None:
+    """COM_OBL_RC_ACT 5 = Hold: Position (0) needs sticks, which a lab at a wall does not fly
+    (2025-07 descended blind; v1.17+ turns it into NAV_RCL_ACT, default Return)."""
+    prm = _params_of((SHIPPED / A.AIRFRAME_NAME).read_text())
+    assert prm["COM_OBL_RC_ACT"] == 5 and prm["NAV_RCL_ACT"] == 1

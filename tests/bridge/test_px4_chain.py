@@ -20,7 +20,8 @@ STANDIN = Path(__file__).with_name("px4_standin.py")
 
 def start_chain(procs: Procs, out: Path, *, task: str = "constrained", duration: float = 5.0,
                 level: str = "jerk", seed: int = 0, sync: bool = True,
-                extra: tuple[str, ...] = (), standin: tuple[str, ...] = ()) -> dict[str, Any]:
+                extra: tuple[str, ...] = (), standin: tuple[str, ...] = (),
+                generation: str = "2025-07") -> dict[str, Any]:
     sim_port = free_port(socket.SOCK_STREAM)
     api_port, api_bind = free_port(), free_port()
     zport = free_port()
@@ -40,7 +41,7 @@ def start_chain(procs: Procs, out: Path, *, task: str = "constrained", duration:
     wait_listening(sim_port, sim)
     px4 = procs.start([sys.executable, str(STANDIN), "--sim-port", str(sim_port), "--api-bind",
                        str(api_bind), "--api-port", str(api_port), "--zenoh", loc,
-                       "--seconds", "120", *standin])
+                       "--seconds", "120", "--generation", generation, *standin])
     return {"controller": ctl, "sim": sim, "px4": px4, "locator": loc, "api_port": api_port}
 
 
@@ -57,12 +58,16 @@ def fly(procs: Procs, out: Path, **kw: Any) -> tuple[int, str, dict[str, float]]
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("generation", ["2025-07", "v1.17"])
 def test_chain_is_deterministic_and_flies_on_px4s_terms(procs: Procs, tmp_path: Path,
-                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+                                                        monkeypatch: pytest.MonkeyPatch,
+                                                        generation: str) -> None:
+    """Both generations of PX4's Zenoh module (plain keys; rmw keys learnt from PX4's tokens)."""
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")  # start_chain sets it; restored afterwards
     runs = []
     for i in range(2):
-        code, text, m = fly(procs, tmp_path / f"run{i}", extra=("--arm-at", "30"))
+        code, text, m = fly(procs, tmp_path / f"run{i}", extra=("--arm-at", "30"),
+                            generation=generation)
         assert code == 0, text
         runs.append((text, m))
     text, m = runs[0]

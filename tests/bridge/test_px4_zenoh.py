@@ -65,6 +65,7 @@ def test_controller_node_dispatch() -> None:
         telemetry="px4-zenoh",
         px4_locator=loc,
         quiet=True,
+        px4_keys="plain",  # a setpoint goes out before PX4 has shown its scheme
     )
     node = ControllerNode(spec, opts)
     px4 = Z.open_session(loc, "connect")
