@@ -58,6 +58,16 @@ HOLD_STREAM_S = 1.2  # PX4: > 1 s of setpoints before it accepts offboard
 EXIT_AUTOPILOT_ENDED = 3  # the autopilot disarmed or left offboard before the task's end
 ARMED_BIT = 128  # HEARTBEAT base_mode
 PX4_OFFBOARD_MODE = 6 << 16  # HEARTBEAT custom_mode of PX4's OFFBOARD main mode
+PX4_MODE_NAMES = {6 << 16: "Offboard", 4 << 16 | 3 << 24: "Hold", 3 << 16: "Position",
+                  2 << 16: "Altitude", 4 << 16 | 5 << 24: "Return", 4 << 16 | 6 << 24: "Land",
+                  1 << 16: "Manual", 7 << 16: "Stabilized"}
+_MAV_RESULTS = {0: "accepted", 1: "temporarily rejected", 2: "DENIED", 3: "unsupported",
+                4: "FAILED", 5: "in progress", None: "unanswered"}
+
+
+def _result(r: int | None) -> str:
+    return _MAV_RESULTS.get(r, f"MAV_RESULT {r}")
+
 MSG_IDS = {"HIGHRES_IMU": 105, "ODOMETRY": 331, "ESC_STATUS": 291, "FT_SAMPLE": 54001,
            "SIM_GROUND_TRUTH": 54003}
 
@@ -85,6 +95,8 @@ class ControllerOptions:
     px4_type_hashes: str | None = None  # a PX4 build's type descriptions (rmw without tokens)
     px4_domain: int | None = None  # PX4's ZENOH_DOMAIN_ID (default: what PX4 declares, else 0)
     px4_zenoh: str = "listen"  # listen: PX4 connects to us; router: both are a router's clients
+    # the simulator's ground truth on a link of its own (px4-sim --ft-link): the chain's truth
+    truth_link: str | None = None
     signing_key: str | None = None  # key file (bridge.signing.load_key)
     peer: str = "auto"  # "SYS:COMP", or lock onto the first autopilot HEARTBEAT
     events: str | None = None  # event log (default: next to the tlog)
@@ -125,6 +137,8 @@ class ControllerNode:
                            on_reject=self.events.reject if self.events is not None else None)
         if opts.tlog:
             self.ep.open_tlog(opts.tlog)
+        # SIM_GROUND_TRUTH (and FT_SAMPLE) from a simulator beside the autopilot: a PX4 has none
+        self.truth_ep = Endpoint(opts.truth_link, 245, 191) if opts.truth_link else None
         self.d = self.ep.d
         self.tel = C.Telemetry(origin_W=self._origin_W(opts.origin))
         self.esc_seen = False
@@ -151,6 +165,7 @@ class ControllerNode:
         self.seen_offboard = False  # a HEARTBEAT has reported OFFBOARD
         self.left_offboard = False  # ... and a later one did not: stop flying
         self.stopping = False  # safe_stop leaves offboard itself: not a fault
+        self.final_state: str | None = None  # the autopilot's state after safe_stop
         self.zsub: Any = None
         self.ft_age_us: list[float] = []  # --ft-sync arrival: host-clock age of each FT sample
         if opts.ft == "zenoh":
@@ -190,7 +205,9 @@ class ControllerNode:
             self.t_hb = now + 1.0
         if self.px4 is not None and self.px4.pending is not None:  # waiting for its attitude
             timeout_s = min(timeout_s, 0.0005)
-        for msg in self.ep.poll(timeout_s, self.px4.wake_fds() if self.px4 is not None else ()):
+        wake = (*(self.px4.wake_fds() if self.px4 is not None else ()),
+                *(self.truth_ep.fds() if self.truth_ep is not None else ()))
+        for msg in self.ep.poll(timeout_s, wake):
             if self.px4 is not None and self.px4.ignores(msg):
                 continue
             odom_before = self.tel.odom_usec
@@ -232,6 +249,8 @@ class ControllerNode:
             elif t == "STATUSTEXT":
                 txt = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
                 self.texts.append(txt.rstrip("\x00"))
+        if self.truth_ep is not None:
+            self.pump_truth()
         self.ep.split.mark("codec")  # folding the messages into the telemetry
         if self.zsub is not None:
             while True:
@@ -245,6 +264,14 @@ class ControllerNode:
                 self.tel.set_ft(t_us, ft)
         if self.px4 is not None and self.px4.pump(self.tel):
             self.on_imu_sample()
+
+    def pump_truth(self) -> None:
+        """The simulator's ground truth (and FT, with --ft mavlink) from --truth-link."""
+        assert self.truth_ep is not None
+        for msg in self.truth_ep.poll(0.0):
+            t = msg.get_type()
+            if t == "SIM_GROUND_TRUTH" or (t == "FT_SAMPLE" and self.opts.ft == "mavlink"):
+                self.tel.update(msg)
 
     def on_imu_sample(self) -> None:
         """A new IMU sample (it completes a period): note its arrival and, without ESC telemetry,
@@ -331,6 +358,15 @@ class ControllerNode:
             r = self.command(511, MSG_IDS[name], interval)
             if r != 0 and (name != "ESC_STATUS" or self.needs_esc):
                 self.log(f"warning: rate request for {name} answered {r}")
+        if self.truth_ep is not None:  # the simulator streams it there unasked
+            deadline = time.monotonic() + 2.0
+            while self.tel.truth is None and time.monotonic() < deadline:
+                self.pump(0.05)
+            self.stats.truth = self.tel.truth is not None
+            self.log("ground truth: " + (f"simulator's SIM_GROUND_TRUTH on {self.opts.truth_link}"
+                                         if self.stats.truth else f"none on {self.opts.truth_link}"
+                                         " within 2 s (logging estimates)"))
+            return
         r = self.command(511, MSG_IDS["SIM_GROUND_TRUTH"], interval, retries=1, timeout_s=0.5)
         self.stats.truth = r == 0
         self.log("ground truth: " + ("simulator's SIM_GROUND_TRUTH" if self.stats.truth else
@@ -521,7 +557,10 @@ class ControllerNode:
         return side.result()
 
     def safe_stop(self) -> None:
-        """Hover setpoints, Hold mode, disarm (each step bounded in time)."""
+        """Hover setpoints, Hold mode, disarm (each step bounded in time), then what the
+        autopilot says it did: a PX4 in the air refuses to disarm ("Disarming denied: not
+        landed") and holds position in Hold, which is the safe state; ``final_state`` is taken
+        from its own HEARTBEAT, not from what was asked."""
         self.stopping = True
         try:
             meas = self.tel.measurement()
@@ -531,17 +570,38 @@ class ControllerNode:
                 self.send_setpoint(None, hover, 0, C.usec(meas.t_s))
             # 4 tries each: on a link losing 20 % of its datagrams 2 tries left the disarm
             # unheard in ~4 % of flights (the autopilot then waits for its offboard failsafe)
-            self.command(176, 1, 4, 3, retries=4, timeout_s=0.5)  # Hold
-            self.command(400, 0, retries=4, timeout_s=0.5)
-            self.armed = False
-            self.log("hover setpoint sent, Hold, disarmed")
+            n_texts = len(self.texts)
+            hold = self.command(176, 1, 4, 3, retries=4, timeout_s=0.5)  # Hold
+            disarm = self.command(400, 0, retries=4, timeout_s=0.5)
+            self.armed = disarm != 0
+            hb_before = self.autopilot_hb
+            deadline = time.monotonic() + 1.5  # the autopilot's next HEARTBEAT says what it did
+            while self.autopilot_hb is hb_before and time.monotonic() < deadline:
+                self.pump(0.05)
+            said = [t for t in self.texts[n_texts:] if "isarm" in t or "Hold" in t]
+            self.log(f"stop: hover setpoints sent; Hold {_result(hold)}, disarm {_result(disarm)}"
+                     + (f" ({said[-1]!r})" if said else ""))
         except OSError as exc:
             self.log(f"safe stop incomplete: {exc}")
+        self.final_state = self.autopilot_state()
+
+    def autopilot_state(self) -> str:
+        """The autopilot's own word on its state: its latest HEARTBEAT."""
+        hb = self.autopilot_hb
+        if hb is None:
+            return "unknown (no HEARTBEAT)"
+        armed = "ARMED" if hb.base_mode & ARMED_BIT else "disarmed"
+        mode = PX4_MODE_NAMES.get(int(hb.custom_mode), f"custom_mode {hb.custom_mode}")
+        hint = (": it holds position; land it from the ground station (or let it land)"
+                if armed == "ARMED" and mode == "Hold" else "")
+        return f"autopilot {armed}, {mode}{hint}"
 
     def close(self) -> None:
         self.record.close(resends=self.stats.resends, setpoints_sent=self.stats.setpoints_sent,
                           supervisor_rejected=dict(getattr(self.side.ctrl, "rejected", {})))
         self.ep.close()
+        if self.truth_ep is not None:
+            self.truth_ep.close()
         if self.zsub is not None:
             self.zsub.close()
         if self.px4 is not None:
@@ -588,8 +648,12 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
         print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),
               flush=True)
     if stopped_in_flight:
-        return 130
-    if node.ended_by_autopilot is not None:
+        rc = 130
+    elif node.ended_by_autopilot is not None:
         print(f"  flight ended early at step {m.steps}: {node.ended_by_autopilot}", flush=True)
-        return EXIT_AUTOPILOT_ENDED
-    return 0 if m.steps > 0 and math.isfinite(m.rms_x) else 1
+        rc = EXIT_AUTOPILOT_ENDED
+    else:
+        rc = 0 if m.steps > 0 and math.isfinite(m.rms_x) else 1
+    if node.final_state is not None:  # the last line: what the autopilot itself says it does
+        print(f"  after the stop: {node.final_state}", flush=True)
+    return rc

@@ -59,6 +59,7 @@ def cmd_px4_sim(args: argparse.Namespace) -> int:
         zenoh_config=args.zenoh_config,
         zenoh_key=args.zenoh_key,
         ft_link=args.ft_link,
+        out=args.out,
         max_steps=args.max_steps,
         hil_noise=args.hil_noise,
         mocap=args.mocap,
@@ -73,8 +74,30 @@ def cmd_px4_sim(args: argparse.Namespace) -> int:
     return main(_spec(args), opts)
 
 
+def cmd_px4_setup(args: argparse.Namespace) -> int:
+    from bridge.px4.setup import main
+
+    return main(args.build, args.rootfs, args.generation, args.locator)
+
+
 def add_px4_commands(sub: Any) -> None:
     from bridge.cli import _cpu_opt, _run_options, _zenoh_opts
+
+    s = sub.add_parser(
+        "px4-setup",
+        help="put our airframe into a PX4 SITL build and the Zenoh CSVs into its rootfs",
+        description="Copies sitl_models/px4/10090_none_thex into BUILD/etc/init.d-posix/airframes/ "
+        "(found at boot, no rebuild) and, with --rootfs, the Zenoh CSVs of the build's generation "
+        "into ROOTFS/zenoh/; prints PX4's start command with absolute paths.",
+    )
+    s.add_argument("build", help="build/px4_sitl_zenoh (or its bin/px4)")
+    s.add_argument("--rootfs", default=None, metavar="DIR",
+                   help="the PX4 instance's working directory (px4 -w DIR)")
+    s.add_argument("--generation", choices=("2025-07", "v1.17"), default=None,
+                   help="the Zenoh module's generation (default: told from the binary)")
+    s.add_argument("--locator", default=None,
+                   help="Zenoh locator PX4 connects to (net.txt; default udp/127.0.0.1:7447)")
+    s.set_defaults(func=cmd_px4_setup)
 
     p = sub.add_parser(
         "px4-sim",
@@ -121,8 +144,16 @@ def add_px4_commands(sub: Any) -> None:
     _zenoh_opts(p)
     p.add_argument(
         "--ft-link",
-        default=None,
-        help="optional MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH (e.g. udpout:...)",
+        default=_env("ft_link", None),
+        help="optional MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH, e.g. "
+        "udpout:127.0.0.1:14600 to the controller's --truth-link (the chain's true errors)",
+    )
+    p.add_argument(
+        "--out",
+        default=_env("out", None),
+        metavar="DIR",
+        help="write DIR/truth.csv: the plant's true state, contact wrench and FT sample each "
+        "step, on the simulation clock (= PX4's)",
     )
     p.add_argument(
         "--hil-noise",
@@ -195,6 +226,13 @@ def add_controller_px4_args(p: argparse.ArgumentParser) -> None:
         help="8-byte fields aligned to 8 (later upstream PX4) instead of 4 (2025-07)",
     )
     p.add_argument(
+        "--truth-link",
+        default=_env("truth_link", None),
+        metavar="URL",
+        help="a MAVLink link on which the simulator's SIM_GROUND_TRUTH arrives (px4-sim "
+        "--ft-link), e.g. udpin:127.0.0.1:14600: metrics on the truth, beside the estimates",
+    )
+    p.add_argument(
         "--px4-keys",
         choices=("auto", "plain", "rmw", "humble"),
         default=_env("px4_keys", "auto"),
@@ -252,6 +290,7 @@ def controller_px4_options(args: argparse.Namespace) -> dict[str, Any]:
         "px4_locator": args.px4_locator,
         "px4_xcdr1": args.px4_xcdr1,
         "px4_keys": args.px4_keys,
+        "truth_link": args.truth_link,
         "px4_type_hashes": args.px4_type_hashes,
         "px4_domain": None if args.px4_domain is None else int(args.px4_domain),
         "px4_zenoh": args.px4_zenoh,

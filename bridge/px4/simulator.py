@@ -47,6 +47,7 @@ import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -67,6 +68,7 @@ from bridge.px4.sensor_models import (
     perturb_quaternion,
 )
 from bridge.px4.sync import ControllerSync, controls_match, quantised_controls
+from bridge.truth_log import TruthLog
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.sim.runner import RunSpec, frozen_heap, task_of
 from thex_sitl.sim.task import Task
@@ -113,6 +115,7 @@ class Px4SimOptions:
     zenoh_config: str | None = None
     zenoh_key: str | None = None
     ft_link: str | None = None  # MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH
+    out: str | None = None  # directory for truth.csv (bridge.truth_log)
     max_steps: int | None = None
     exit_on_disconnect: bool = True
     quiet: bool = False
@@ -193,6 +196,7 @@ class Px4Simulator:
 
             self.zpub = zenoh_ft.FtPublisher(opts.zenoh_config, opts.zenoh_key)
         self.ft_ep = Endpoint(opts.ft_link, 1, 1) if opts.ft_link else None
+        self.truth_log = TruthLog(Path(opts.out) / "truth.csv") if opts.out else None
 
     # ------------------------------------------------------------------ helpers
     def log(self, text: str) -> None:
@@ -295,6 +299,9 @@ class Px4Simulator:
         meas = self.sim.meas
         if self.zpub is not None and meas.ft_S is not None:
             self.zpub.publish(self.t_usec * 1e-6, meas.ft_S)
+        if self.truth_log is not None:
+            self.truth_log.add(self.t_usec * 1e-6, self.sim.truth(), self.sim.plant.state.w_B,
+                               self.stats.armed, meas.ft_S)
         if self.ft_ep is not None:
             tr = self.sim.truth()
             msgs: list[Any] = [C.truth_values(self.t_usec, tr.p_W, tr.v_W, tr.q_WB,
@@ -509,6 +516,8 @@ class Px4Simulator:
                if self.sync is not None else "")
         )
         self.ep.close()
+        if self.truth_log is not None:
+            self.log(f"wrote {self.truth_log.write()} ({self.truth_log.n} steps of ground truth)")
         if self.sync is not None:
             self.sync.close()
         if self.ft_ep is not None:

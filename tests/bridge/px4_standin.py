@@ -21,7 +21,8 @@ Each behaviour below was measured on the real PX4 and each one broke the chain o
   an ``offboard_control_mode`` stream of > 1 s (sim time) when armed; offboard loss for
   COM_OF_LOSS_T = 1 s → Position mode ("Failsafe activated"); the land detector declares
   "landed" after 1.5 s without a ``vehicle_thrust_setpoint`` above 0.3 of hover and disarms
-  2 s later (COM_DISARM_LAND): "Disarmed by landing".
+  2 s later (COM_DISARM_LAND): "Disarmed by landing"; a disarm command while not landed is
+  refused (TEMPORARILY_REJECTED, "Disarming denied: not landed").
 - MAVLink API link (binds one port, streams to the controller's): HEARTBEAT 1 Hz (sim time),
   COMMAND_ACK, STATUSTEXT; no ESC_STATUS (SITL has no ESC telemetry).
 
@@ -367,6 +368,9 @@ class StandInPx4:
                     self.armed = True
                     self.low_since_us = None
                     self.text(6, "Armed by external command")
+            elif self.armed and self.landed_us is None:
+                result = 1  # PX4's commander: TRANSITION_DENIED → TEMPORARILY_REJECTED
+                self.text(2, "Disarming denied: not landed")
             else:
                 self.armed = False
         elif cmd == 176:

@@ -15,10 +15,11 @@ PX4 14580+N → 14540+N, GCS link 18570+N → 14550. The Zenoh bridge reads ``WO
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import time
 from pathlib import Path
+
+from bridge.px4.setup import install
 
 ROOT = Path(__file__).resolve().parents[2]
 PX4_ENV = "THEX_PX4_BIN"
@@ -42,6 +43,10 @@ class Px4Instance:
         self.api_port = 14540 + instance
         self.gcs_port = 14550
         workdir.mkdir(parents=True, exist_ok=True)
+        # what sitl_models/px4/README.md tells a user: thex-sitl px4-setup BUILD --rootfs WORKDIR
+        self.setup = install(self.build, workdir if zenoh_locator is not None else None,
+                             locator=zenoh_locator)
+        self.generation = self.setup.generation
         env = dict(os.environ)
         for k in ("PX4_SIMULATOR", "PX4_SIM_HOSTNAME", "PX4_SYS_AUTOSTART"):
             env.pop(k, None)
@@ -49,11 +54,6 @@ class Px4Instance:
         for k, v in (params or {}).items():
             env[f"PX4_PARAM_{k}"] = v
         if zenoh_locator is not None:
-            z = workdir / "zenoh"
-            z.mkdir(exist_ok=True)
-            for name in ("pub.csv", "sub.csv"):
-                shutil.copy(ROOT / "sitl_models" / "px4" / name, z / name)
-            (z / "net.txt").write_text(f"client;{zenoh_locator}\n")
             env["PX4_PARAM_ZENOH_ENABLE"] = "1"
         self.log_path = workdir / "px4.log"
         self.log = open(self.log_path, "w")  # closed in stop()
@@ -70,10 +70,11 @@ class Px4Instance:
         return out.stdout + out.stderr
 
     def start_zenoh(self, timeout_s: float = 60.0) -> str:
-        """``zenoh start`` once PX4 has booted: PX4 2025-07's posix rcS does not start it for
-        ZENOH_ENABLE=1, and a tree whose rcS was edited to has it running already (then the
-        module says so and nothing changes)."""
+        """``zenoh start`` once PX4 has booted, on 2025-07 (its posix rcS does not start it for
+        ZENOH_ENABLE=1; v1.17's does)."""
         assert self.wait_log("Startup script returned", timeout_s), self.log_text()[-2000:]
+        if self.generation != "2025-07":
+            return ""
         return self.client("zenoh", "start")
 
     def log_text(self) -> str:

@@ -36,9 +36,10 @@ pytestmark = [
 ]
 
 LOCATOR = "udp/127.0.0.1:7447"
+TRUTH_PORT = 14600  # px4-sim --ft-link → controller --truth-link: metrics on the ground truth
 ARM_AT_S = 40.0  # after PX4 has booted, aligned and passed preflight in PX4-only lockstep
-MODE_POSITION = 3 << 16
-NAV_STATE_POSCTL, NAV_STATE_OFFBOARD = 2, 14  # vehicle_status.nav_state
+MODE_HOLD = 4 << 16 | 3 << 24  # AUTO.LOITER: the airframe's offboard-loss action (COM_OBL_RC_ACT 5)
+NAV_STATE_AUTO_LOITER, NAV_STATE_OFFBOARD = 4, 14  # vehicle_status.nav_state
 
 
 @pytest.fixture
@@ -116,10 +117,12 @@ def _fly_chain(px4_run: Any, procs: Procs, out: Path, task: str, level: str,
     out.mkdir(parents=True, exist_ok=True)
     ctl = procs.start(cli("controller", "--connect", "udp:127.0.0.1:14540", "--commands", "px4-zenoh",
                           "--telemetry", "px4-zenoh", "--ft", "zenoh", "--arm-at", str(ARM_AT_S),
+                          "--truth-link", f"udpin:127.0.0.1:{TRUTH_PORT}",
                           "--out", str(out), "--no-plots", "--events", str(out / "events.jsonl"),
                           *common, *extra))
     head = _await_line(ctl, "[controller] link")
-    px4_run(["--sync-controller", *common, *sim_extra], zenoh=True, params=params)
+    px4_run(["--sync-controller", *common, "--ft-link", f"udpout:127.0.0.1:{TRUTH_PORT}",
+             "--out", str(out / "sim"), *sim_extra], zenoh=True, params=params)
     text = head + ctl.communicate(timeout=600)[0]
     (out / "controller.txt").write_text(text)
     return ctl.returncode, text
@@ -215,13 +218,13 @@ def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
         while time.monotonic() < deadline and not failsafe_seen:
             for m in gcs.poll(0.05):
                 failsafe_seen |= ((m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1
-                                   and m.custom_mode == MODE_POSITION)
+                                   and m.custom_mode == MODE_HOLD)
                                   or (m.get_type() == "STATUSTEXT" and "ailsafe" in str(m.text)))
         assert failsafe_seen, "PX4 did not take its failsafe"
         # The time of the mode change on PX4's own clock (commander's nav_state_timestamp), read
         # at once: the GCS stream's clock lags while PX4 runs alone faster than real time
         status = _vehicle_status(px4)
-        assert status.get("nav_state") == NAV_STATE_POSCTL, status
+        assert status.get("nav_state") == NAV_STATE_AUTO_LOITER, status
         assert status.get("nav_state_user_intention") == NAV_STATE_OFFBOARD, status
         sim.terminate()
         sim_out, _ = sim.communicate(timeout=20)
