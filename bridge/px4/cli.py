@@ -80,8 +80,25 @@ def cmd_px4_setup(args: argparse.Namespace) -> int:
     return main(args.build, args.rootfs, args.generation, args.locator)
 
 
+def cmd_zenoh_router(args: argparse.Namespace) -> int:
+    from bridge.px4.router import main
+
+    return main(args.listen or ["udp/127.0.0.1:7447"], args.quiet)
+
+
 def add_px4_commands(sub: Any) -> None:
     from bridge.cli import _cpu_opt, _run_options, _zenoh_opts
+
+    r = sub.add_parser(
+        "zenoh-router",
+        help="a Zenoh router that PX4 and the controller (--px4-zenoh router) both connect to",
+        description="The topology of PX4's docs and ROS 2's rmw_zenoh: the router outlives both "
+        "sides, so the controller can restart against a running PX4 (bridge/px4/router.py).",
+    )
+    r.add_argument("--listen", action="append", default=None, metavar="LOCATOR",
+                   help="endpoint to listen on (repeatable; default udp/127.0.0.1:7447)")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=cmd_zenoh_router)
 
     s = sub.add_parser(
         "px4-setup",

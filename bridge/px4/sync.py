@@ -102,6 +102,11 @@ class ControllerSync:
                     return u, arrived
         return None
 
+    def newest_stamp(self) -> int | None:
+        """``timestamp_sample`` (µs) of the newest command received, None before any."""
+        with self._lock:
+            return self._cmds[-1][0] if self._cmds else None
+
     def last_arrival(self) -> float:
         with self._lock:
             return self._cmds[-1][2] if self._cmds else -math.inf

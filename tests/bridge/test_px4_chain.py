@@ -4,6 +4,7 @@ place. ``tests/bridge/test_real_px4.py`` runs the same against a real PX4 SITL b
 
 from __future__ import annotations
 
+import math
 import os
 import socket
 import sys
@@ -21,7 +22,7 @@ STANDIN = Path(__file__).with_name("px4_standin.py")
 def start_chain(procs: Procs, out: Path, *, task: str = "constrained", duration: float = 5.0,
                 level: str = "jerk", seed: int = 0, sync: bool = True,
                 extra: tuple[str, ...] = (), standin: tuple[str, ...] = (),
-                generation: str = "2025-07") -> dict[str, Any]:
+                generation: str = "2025-07", router: bool = False) -> dict[str, Any]:
     sim_port = free_port(socket.SOCK_STREAM)
     api_port, api_bind = free_port(), free_port()
     zport = free_port()
@@ -30,6 +31,9 @@ def start_chain(procs: Procs, out: Path, *, task: str = "constrained", duration:
     common = ("--task", task, "--level", level, "--seed", str(seed), "--duration", str(duration))
     os.environ["THEX_ZENOH_PORT"] = str(ft_port)  # the FT topic's port (restored by the test)
     out.mkdir(parents=True, exist_ok=True)
+    if router:  # PX4's documented topology: PX4 and the controller both clients of a router
+        procs.start(cli("zenoh-router", "--listen", loc))
+        extra = (*extra, "--px4-zenoh", "router")
     ctl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{api_port}", "--commands",
                           "px4-zenoh", "--telemetry", "px4-zenoh", "--ft", "zenoh",
                           "--px4-locator", loc, "--out", str(out), "--no-plots",
@@ -92,6 +96,21 @@ def test_chain_is_deterministic_and_flies_on_px4s_terms(procs: Procs, tmp_path: 
     assert logs[0] == logs[1]
 
 
+@pytest.mark.slow
+def test_chain_through_a_zenoh_router(procs: Procs, tmp_path: Path,
+                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """PX4 (v1.17 stand-in) and the controller both connect to ``thex-sitl zenoh-router``; the
+    flight is the same as with PX4 connected to the controller's own listening peer."""
+    monkeypatch.setenv("THEX_ZENOH_PORT", "0")
+    code, text, m = fly(procs, tmp_path, duration=2.0, extra=("--arm-at", "30"),
+                        generation="v1.17", router=True)
+    assert code == 0, text
+    assert m["steps"] == 500 and m["rms_z"] < 5e-3, text
+    assert text.rstrip().splitlines()[-1].strip() == (
+        "after the stop: autopilot ARMED, Hold: it holds position; land it from the ground "
+        "station (or let it land)"), text  # PX4 refuses a disarm in the air: the honest last line
+
+
 def _log_without_timing(path: Path) -> list[list[str]]:
     rows = [line.split(",") for line in path.read_text().splitlines()]
     keep = [i for i, name in enumerate(rows[0]) if not name.startswith("qp_")]
@@ -128,3 +147,43 @@ def test_px4_without_its_zenoh_subscriptions_is_named_before_arming(
     assert code != 0 and not m, text
     assert "PX4 has not subscribed to rt/fmu/in/offboard_control_mode, rt/fmu/in/vehicle_command" in text
     assert "restart PX4" in text
+
+
+@pytest.mark.slow
+def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Path) -> None:
+    """A controller that keeps publishing but never answers the sample px4-sim holds for it
+    (the hang seen with a real PX4: one sample per 1 s time-out, for ever) ends the run: px4-sim
+    says what each side last did, writes its ground truth, and exits 4."""
+    import threading
+
+    from bridge.px4 import zenoh_px4 as Z
+
+    sim_port = free_port(socket.SOCK_STREAM)
+    api_port, api_bind, zport = free_port(), free_port(), free_port()
+    loc = f"udp/127.0.0.1:{zport}"
+    ctrl = Z.open_session(loc, "listen")  # where the controller would listen
+    stop = threading.Event()
+
+    def stale_commands() -> None:  # always for t = 1 ms: never the held sample's
+        pub = ctrl.declare_publisher("rt/fmu/in/actuator_motors")
+        while not stop.is_set():
+            pub.put(Z.encode_actuator_motors(1000, 1000, [0.5] * 6 + [math.nan] * 6))
+            stop.wait(0.2)
+
+    t = threading.Thread(target=stale_commands, daemon=True)
+    try:
+        sim = procs.start(cli("px4-sim", "--port", str(sim_port), "--keep-listening", "--task",
+                              "unconstrained", "--sync-controller", loc, "--sync-timeout", "0.5",
+                              "--out", str(tmp_path)))
+        wait_listening(sim_port, sim)
+        procs.start([sys.executable, str(STANDIN), "--sim-port", str(sim_port), "--api-bind",
+                     str(api_bind), "--api-port", str(api_port), "--zenoh", loc, "--seconds", "60"])
+        t.start()
+        out, _ = sim.communicate(timeout=60)
+    finally:
+        stop.set()
+        procs.kill_all()
+        ctrl.close()
+    assert sim.returncode == 4, out
+    assert "chain stuck: 5 holds in a row" in out and "newest command is for t = 0.001 s" in out, out
+    assert (tmp_path / "truth.csv").stat().st_size > 0

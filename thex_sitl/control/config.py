@@ -65,6 +65,12 @@ class ControllerConfig:
     # "surface" is the thesis' law (d_ref = 0: it pulls the tip back to the undeformed surface and
     # leaves a steady force bias of about K_p f_ref / (k K_p + ...) — 0.03 N at 2.5 N, k = 1e4).
     normal_target: str = "deflection"
+    # In contact, the tip's penetration from the position estimate is corrected by the FT's
+    # (f_n / k̂, the wall model's compliance): a slow complementary filter (time constant in s;
+    # 0 = off) takes out a bias of the estimate along the normal. Without it every millimetre
+    # of estimate error along the normal moves the steady force by ≈ 0.1 N at k̂ = 1e4 N/m
+    # (docs/px4.md, "The force through PX4": EKF2's position error made it −15 %).
+    normal_bias_tau_s: float = 0.1
     # Holonomic constraint handling at the acceleration level (3.2.4). "a_con" enforces the
     # normal row of J_con only (point/full contacts leave the tangential and rotational rows to
     # the motion task); "equality"/"inequality"/"task" use every row of J_con. The jerk level

@@ -64,6 +64,7 @@ class _Memory:
         self.has_gyro_prev = False
         self.wdot_filtered = np.zeros(3)
         self.filtered: dict[str, Array] = {}  # low-pass states of the pre-filter
+        self.normal_bias_m = 0.0  # position estimate − FT-implied position, along the normal
 
 
 class QpController(ABC):
@@ -172,6 +173,32 @@ class QpController(ABC):
     @property
     def in_contact(self) -> bool:
         return self.mem.in_contact
+
+    def _normal_corrected(self, meas: Measurement, contact: bool) -> tuple[Array, Array]:
+        """The position and velocity to fly on: in contact, the estimate less its error along
+        the wall normal, learnt from the FT (cfg.normal_bias_tau_s). The wall gives the tip's
+        normal position twice: geometrically from the estimate (d = n·(p + R p_ee − p_wall))
+        and elastically from the force (d = f_n / k̂, the FT being the accurate one); their
+        difference, low-passed, is the estimate's position error along n, and the filter's rate
+        its velocity error (an estimator's position error drifts: EKF2's by ~2 mm/s). Out of
+        contact the estimate is flown as it is."""
+        mem, cfg, wall = self.mem, self.cfg, self.model.wall
+        tau = cfg.normal_bias_tau_s
+        if not contact or tau <= 0.0 or wall is None or meas.ft_S is None \
+                or cfg.normal_target != "deflection":
+            mem.normal_bias_m = 0.0
+            return meas.p_W, meas.v_W
+        n = wall.R_WC[:, 0]
+        tip = meas.p_W + self._R @ self.model.params.p_ee_B_m
+        d_geom = float(n @ (tip - wall.point_W))
+        d_ft = float(self.last_contact_wrench_meas_C[0]) / wall.stiffness_N_m
+        err = d_geom - d_ft
+        rate = 0.0
+        if math.isfinite(err):
+            step = (1.0 - math.exp(-cfg.dt_s / tau)) * (err - mem.normal_bias_m)
+            mem.normal_bias_m += step
+            rate = step / cfg.dt_s
+        return meas.p_W - mem.normal_bias_m * n, meas.v_W - rate * n
 
     # -- helpers ---------------------------------------------------------------------------
     def _begin(self, meas: Measurement, ref: Reference) -> bool:
@@ -312,8 +339,9 @@ class AccelerationController(QpController):
         self._w_B = meas.gyro_B
         contact = self._begin(meas, ref) and self._contact is not None
         ws = self._contact if contact and self._contact is not None else self._free
-        kernels.acc_build(self._K, self._R, self.last_contact_wrench_meas_C, contact, meas.p_W,
-                          meas.v_W, meas.gyro_B, self.mem.omega2, ref.p_W, ref.v_W, ref.a_W,
+        p_W, v_W = self._normal_corrected(meas, contact)
+        kernels.acc_build(self._K, self._R, self.last_contact_wrench_meas_C, contact, p_W,
+                          v_W, meas.gyro_B, self.mem.omega2, ref.p_W, ref.v_W, ref.a_W,
                           ref.R_WB_ref, ref.w_B_ref, ref.wdot_B_ref, ref.wrench_C, ws.H,
                           self._H_base, self._n_stab, ws.A_eq, ws.b_eq, ws.c, ws.A_in, ws.lb_A,
                           ws.ub_A)
@@ -363,8 +391,9 @@ class JerkController(QpController):
         else:
             omega2 = mem.omega2
         wdot = meas.wdot_B
-        kernels.jerk_build(self._K, self._R, self.last_contact_wrench_meas_C, contact, meas.p_W,
-                           meas.v_W, meas.gyro_B, meas.accel_B, omega2,
+        p_W, v_W = self._normal_corrected(meas, contact)
+        kernels.jerk_build(self._K, self._R, self.last_contact_wrench_meas_C, contact, p_W,
+                           v_W, meas.gyro_B, meas.accel_B, omega2,
                            self._zeros6 if wdot is None else wdot, wdot is not None,
                            mem.gyro_prev, mem.has_gyro_prev, mem.wdot_filtered,
                            ref.p_W, ref.v_W, ref.a_W, ref.j_W, ref.R_WB_ref, ref.w_B_ref,
