@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from queue import Empty
 from typing import Any
@@ -482,7 +482,13 @@ class ControllerNode:
             self.fly(meas)
         finally:
             self.safe_stop()
-        return side.result()
+        return self._result()
+
+    def _result(self) -> RunResult:
+        """The flight's result, saying where its "true" columns come from."""
+        truth = ("simulator's SIM_GROUND_TRUTH" if self.stats.truth
+                 else "none: the log's true columns hold the autopilot's estimates")
+        return replace(self.side.result(), truth=truth)
 
     def log_once(self, key: str, text: str) -> None:
         if key not in self.logged:
@@ -554,7 +560,7 @@ class ControllerNode:
                 break
             meas = self.tel.measurement()
         self.stats.wall_s = time.perf_counter() - wall0
-        return side.result()
+        return self._result()
 
     def safe_stop(self) -> None:
         """Hover setpoints, Hold mode, disarm (each step bounded in time), then what the

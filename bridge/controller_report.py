@@ -36,6 +36,17 @@ def print_summary(node: Any, result: Any) -> None:
     print(format_summary(m, f"  {mode} over {opts.url}: {m.steps} steps, {m.duration_s:.1f} s "
                             f"simulated in {wall:.2f} s ({m.duration_s / wall:.1f}x real time)"),
           flush=True)
+    if st.truth:  # the RMS above are the truth; what the controller believed, beside them
+        from thex_sitl.sim.runner import estimate_metrics, task_of
+
+        e = estimate_metrics(result.log, task_of(result.spec))
+        wr = "-" if e["rms_wrench"] is None else f"{e['rms_wrench']:.4e}"
+        print(f"  RMS above on the simulator's ground truth; on the controller's estimates: "
+              f"x {e['rms_x']:.4e}, y {e['rms_y']:.4e}, z {e['rms_z']:.4e}, wrench {wr}",
+              flush=True)
+    else:
+        print("  RMS above on the autopilot's estimates (no ground truth on this link)",
+              flush=True)
     print(f"  link: {st.setpoints_sent} setpoints sent, {st.resends} resends, telemetry->setpoint "
           f"latency median {np.median(lat):.0f} µs, p99 {np.percentile(lat, 99):.0f} µs, "
           f"max {np.max(lat):.0f} µs; "

@@ -142,8 +142,10 @@ def add_px4_commands(sub: Any) -> None:
     )
     p.add_argument(
         "--mag-ned",
-        default="0.2144,0.0109,0.4305",
-        help="earth magnetic field N,E,D in gauss (match the home's WMM values)",
+        default="0.2174,0.0129,0.4304",
+        help="earth magnetic field N,E,D in gauss (default: PX4's world magnetic model at the "
+        "default home; with another --home give PX4's values there, or EKF2's heading is off by "
+        "the declination difference)",
     )
     p.add_argument(
         "--boot-period",

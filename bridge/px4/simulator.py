@@ -98,8 +98,12 @@ class Px4SimOptions:
     port: int = 4560  # + instance
     instance: int = 0
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)  # PX4's default home
-    # WMM-like field at the default home: |B| 0.481 G, inclination 63.5°, declination 2.9° E
-    mag_ned_gauss: tuple[float, float, float] = (0.2144, 0.0109, 0.4305)
+    # The field PX4 itself expects at the default home (its world magnetic model tables, the
+    # same in PX4 main of 2025-07 and 2026-03): |B| 0.4824 G, inclination 63.16°, declination
+    # 3.41° E. EKF2 turns the measured field into a heading with that declination, so a field
+    # of another declination is a heading error of the difference: 2.91° (the value used
+    # before) flew PX4 with a true yaw 4–8 mrad off (docs/px4.md)
+    mag_ned_gauss: tuple[float, float, float] = (0.2174, 0.0129, 0.4304)
     mag_rate_hz: float = 100.0
     baro_rate_hz: float = 50.0
     gps_rate_hz: float = 10.0

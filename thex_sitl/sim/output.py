@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from thex_sitl.sim.runner import RunResult
+from thex_sitl.sim.runner import RunResult, estimate_metrics, task_of
 
 _AX = ("x", "y", "z")
 _RPY = ("roll", "pitch", "yaw")
@@ -64,7 +64,10 @@ def write_metrics_json(result: RunResult, path: Path) -> None:
     spec = result.spec
     doc = {
         "spec": {k: getattr(spec, k) for k in spec.__dataclass_fields__},
+        # the "true" columns and metrics: simulator ground truth, or estimates on a real vehicle
+        "truth": result.truth,
         "metrics": result.metrics.to_dict(),
+        "metrics_estimate": estimate_metrics(result.log, task_of(spec)),
         "qp_statuses": result.statuses,
     }
     path.write_text(json.dumps(doc, indent=2, default=str) + "\n")

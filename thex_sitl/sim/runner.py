@@ -203,6 +203,22 @@ class RunResult:
     statuses: dict[str, int]
     supervisor: SafetySupervisor | None = None  # its counters, events and flag_log
     ft_tare: tuple[str, ...] = ()  # the FT compensation's tare verdicts (spec.ft_compensation)
+    # where the log's "true" columns (p_W, rpy, wrench_true_C, ...) come from: the simulator's
+    # ground truth, or, on a real vehicle, the controller's own estimates
+    truth: str = "simulator"
+
+
+def estimate_metrics(log: RunLog, task: Task) -> dict[str, float | None]:
+    """The RMS on what the controller flew on (its position estimate, its FT reading) beside
+    the true ones: the gap is the estimator's share of the error (attitude estimates are not
+    logged)."""
+    sel = list(task.contact.contact_type.selected)
+    werr = np.linalg.norm(log.wrench_meas_C[:, sel] - log.wrench_ref_C[:, sel], axis=1)
+    m = compute_metrics(log.t_s, log.p_ref_W - log.p_meas_W, log.att_err_B, werr,
+                        log.wants_contact, log.omega_cmd, log.true_contact,
+                        log.qp_build_us + log.qp_solve_us, log.qp_solved, log.saturated,
+                        log.saturation)
+    return {"rms_x": m.rms_x, "rms_y": m.rms_y, "rms_z": m.rms_z, "rms_wrench": m.rms_wrench}
 
 
 def build_plant(spec: RunSpec, params: VehicleParams, task: Task) -> Plant:
