@@ -1,4 +1,4 @@
-"""What the plant emulates of a PX4 autopilot's MAVLink conventions (REFERENCE §9): the
+"""What the plant emulates of a PX4 autopilot's MAVLink conventions (docs/facts.md §9): the
 custom_mode encoding of its modes, the base_mode bits that go with them, MAV_RESULT codes, a
 small real parameter set and PX4's byte-wise parameter encoding."""
 

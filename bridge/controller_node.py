@@ -8,7 +8,7 @@ for the first complete measurement and ``reset`` the controller; stream hold set
 measurement (a HIGHRES_IMU sample completes a period). At the end of the task, or on Ctrl-C /
 SIGTERM: hover setpoints, mode Hold, disarm, files closed, summary printed.
 
-What a real PX4 taught (REFERENCE §9–11), each handled here:
+What a real PX4 taught (docs/facts.md §9–11), each handled here:
 
 - No ESC_STATUS without ESC telemetry: measured speeds are only required with
   ``omega2_source = measured``; otherwise, when none arrive, the speeds are the last command's.

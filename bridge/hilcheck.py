@@ -20,7 +20,7 @@ order (each PASS or FAIL; the exit status is 0 when all pass, 1 otherwise):
   valid and not saturated, with no gap longer than 10 nominal periods (at least 100 ms).
 - ``signing``: whether the autopilot's frames carry a MAVLink 2 signature (read from the frame
   header; verifying it needs the key). PASS when consistent (all signed or none); a mix means
-  a downgrade window (REFERENCE §7).
+  a downgrade window (docs/facts.md §7).
 - ``shadow run``: the core's controller (``controller --shadow``) on live telemetry for the
   window: ≥ 90 % of the expected steps, every QP solved, commands finite and within the motor
   bounds, p99 solve time below one control period.
@@ -53,7 +53,7 @@ GCS_SYSID, GCS_COMPID = 255, 190  # a ground station's ids (PX4's GCS link clien
 
 
 # Share of the requested rate a stream can reach on a healthy PX4: its ODOMETRY follows EKF2's
-# filter updates, every other IMU sample (~124 Hz when 250 Hz is asked; REFERENCE §11).
+# filter updates, every other IMU sample (~124 Hz when 250 Hz is asked; docs/facts.md §11).
 STREAM_RATE_SHARE = {"ODOMETRY": 0.5}
 
 
@@ -237,7 +237,7 @@ def run_checks(opts: HilOptions) -> list[Check]:
 
         # stream rates
         # only what the controller needs: a 921600 baud link carries IMU at 250 Hz and EKF2's
-        # odometry, not ESC_STATUS on top (REFERENCE §6 link budget)
+        # odometry, not ESC_STATUS on top (docs/facts.md §6 link budget)
         streams = ["HIGHRES_IMU", "ODOMETRY"] + (["ESC_STATUS"] if opts.esc else [])
         if opts.ft == "mavlink":
             streams.append("FT_SAMPLE")

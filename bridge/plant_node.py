@@ -1,6 +1,6 @@
 """``thex-sitl plant``: a PX4-class autopilot emulator flying the core's simulated hexarotor.
 
-To anything speaking MAVLink it looks like PX4 (REFERENCE §6, §9): HEARTBEAT (type 13
+To anything speaking MAVLink it looks like PX4 (docs/facts.md §6, §9): HEARTBEAT (type 13
 HEXAROTOR, autopilot 12 PX4, PX4 custom-mode encoding), telemetry streams whose rates
 MAV_CMD_SET_MESSAGE_INTERVAL changes, COMMAND_ACK for every COMMAND_LONG/INT, AUTOPILOT_VERSION
 and HOME_POSITION on request, a small parameter set, arm/disarm, offboard entry only with a
@@ -64,7 +64,7 @@ DEFAULT_RATES_HZ = {"HIGHRES_IMU": 50.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE"
                     "ODOMETRY": 30.0, "LOCAL_POSITION_NED": 30.0, "ESC_STATUS": 10.0,
                     "FT_SAMPLE": 50.0, "SIM_GROUND_TRUTH": 0.0, "HOME_POSITION": 0.5}
 BURST_ORDER = ("SIM_GROUND_TRUTH", "HOME_POSITION", *C.ALL_STREAMS)
-IDLE_RATE_CAP_HZ = 1000.0  # disarmed, PX4 streams at the requested rates too (REFERENCE §9)
+IDLE_RATE_CAP_HZ = 1000.0  # disarmed, PX4 streams at the requested rates too (docs/facts.md §9)
 OFFBOARD_STREAM_MIN_S = 1.0  # PX4: a setpoint stream for > 1 s before offboard
 OFFBOARD_STREAM_GAP_S = 0.5  # and at >= 2 Hz
 
@@ -99,7 +99,7 @@ class PlantNode:
         self.spec = spec
         self.opts = opts
         self.sim = SimSide(spec)
-        # PX4's local frame starts where its EKF initialised: the spawn position (REFERENCE §11)
+        # PX4's local frame starts where its EKF initialised: the spawn position (docs/facts.md §11)
         self.origin_W = tuple(float(x) for x in self.sim.plant.state.p_W)
         self.d = dialect.load()
         self.dt = self.sim.dt_s

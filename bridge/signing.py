@@ -3,7 +3,7 @@
 Key file (``--signing-key FILE``): either exactly 32 raw bytes, or 64 hexadecimal characters
 (surrounding whitespace and a trailing newline allowed). Anything else is refused.
 
-Signature (MAVLink 2, REFERENCE §7): a 13-byte trailer ``link_id (u8) | timestamp (u48, units of
+Signature (MAVLink 2, docs/facts.md §7): a 13-byte trailer ``link_id (u8) | timestamp (u48, units of
 10 µs since 2015-01-01 00:00 UTC) | sig (6 B)`` with ``sig = SHA-256(key ‖ frame[:-6])[:6]``,
 where ``frame[:-6]`` is header, payload, CRC, link id and timestamp.
 

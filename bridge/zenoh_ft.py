@@ -9,7 +9,7 @@ frame S); the stamp is the autopilot/simulation time of the sample.
 Sessions default to a loopback-only peer configuration (``zenoh_loopback.json5``: no
 multicast or gossip scouting, listen and connect on 127.0.0.1). Receiving goes through Zenoh's
 FIFO channel drained by a thread into a ``queue.Queue`` (the control loop never spins on a
-callback holding the GIL; REFERENCE §8). Every payload is judged by :func:`ft_gate`
+callback holding the GIL; docs/facts.md §8). Every payload is judged by :func:`ft_gate`
 (:mod:`bridge.zenoh_rx`: malformed, oversized, non-finite, stale or far-future samples are
 refused and counted by reason; the drain thread survives any payload).
 """

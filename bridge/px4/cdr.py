@@ -3,7 +3,7 @@
 Payload = 4-byte encapsulation header ``00 01 00 00`` + the message fields in ``.msg`` order,
 little-endian, each field aligned to its own size counted from the first byte after the header,
 except that 8-byte fields are aligned to 4 (XCDR2 rule, what PX4 main of 2025-07 emits despite
-its XCDR1 header; REFERENCE §10). ``xcdr1=True`` aligns 8-byte fields to 8 (later upstream
+its XCDR1 header; docs/facts.md §10). ``xcdr1=True`` aligns 8-byte fields to 8 (later upstream
 code). No trailing padding. Arrays are fixed-size (no length prefix).
 
 The layouts below are transcribed from PX4's ``msg/*.msg`` (constants omitted). For the five
@@ -186,7 +186,7 @@ VEHICLE_ATTITUDE = _msg(
 )
 
 # The land detector's "low throttle" input (MulticopterLandDetector: -xyz[2] against a fraction
-# of MPC_THR_HOVER); nothing in PX4 publishes it in direct-actuator offboard (REFERENCE §11).
+# of MPC_THR_HOVER); nothing in PX4 publishes it in direct-actuator offboard (docs/facts.md §11).
 VEHICLE_THRUST_SETPOINT = _msg(
     "vehicle_thrust_setpoint",
     ("timestamp", "uint64"),
@@ -194,7 +194,7 @@ VEHICLE_THRUST_SETPOINT = _msg(
     ("xyz", "float32", 3),
 )
 
-# Commands into PX4's commander in step with the setpoints (REFERENCE §11: a MAVLink command is
+# Commands into PX4's commander in step with the setpoints (docs/facts.md §11: a MAVLink command is
 # handled at whatever simulated time it happens to arrive; a Zenoh one with its sample).
 VEHICLE_COMMAND = _msg(
     "vehicle_command",

@@ -6,7 +6,7 @@ import argparse
 import os
 from typing import Any
 
-PX4_IMU_RATE_HZ = 250.0  # a PX4's IMU / rate-loop rate (IMU_INTEG_RATE, REFERENCE §9, §11)
+PX4_IMU_RATE_HZ = 250.0  # a PX4's IMU / rate-loop rate (IMU_INTEG_RATE, docs/facts.md §9, §11)
 
 
 def _env(name: str, default: Any) -> Any:

@@ -5,7 +5,7 @@ Why noise a flight stack needs. PX4's ``DataValidator`` (``src/modules/sensors/d
 marks a sensor STALE when its value repeats exactly ``VALUE_EQUAL_COUNT_DEFAULT`` = 100 times in a
 row. The core's sensors are noise-free by default and the plant is frozen while disarmed, so a
 real PX4 sees gyro, accel, magnetometer and barometer STALE, EKF2 never aligns yaw, and arming
-is denied (REFERENCE §11). :class:`HilNoise` adds small white noise to what PX4 reads, from a
+is denied (docs/facts.md §11). :class:`HilNoise` adds small white noise to what PX4 reads, from a
 stream of its own (the run's ``SeedSequence``, third child), so the thesis' noise conditions —
 drawn from the sensors' stream — and the FT samples are exactly those of ``simulate``.
 """
@@ -67,7 +67,7 @@ class HilNoise:
     """Standard deviations of the white noise on each HIL_SENSOR field group, per sample.
 
     The defaults are the smallest round values a real PX4 (main of 2025-07) accepted: every
-    sensor healthy, EKF2 aligned, arming and takeoff on our plant (REFERENCE §11). They are
+    sensor healthy, EKF2 aligned, arming and takeoff on our plant (docs/facts.md §11). They are
     well below PX4's own SIH/Gazebo noise and below the thesis' IMU condition."""
 
     accel_m_s2: float = 0.02

@@ -1,6 +1,6 @@
 """``thex-sitl px4-sim``: the core plant speaking PX4's simulator protocol (simulator_mavlink).
 
-Protocol (PX4 ``src/modules/simulation/simulator_mavlink``; REFERENCE §6). This process listens
+Protocol (PX4 ``src/modules/simulation/simulator_mavlink``; docs/facts.md §6). This process listens
 on TCP 4560 + instance; PX4 connects, sends HEARTBEAT and MAV_CMD_SET_MESSAGE_INTERVAL(115,
 5000 µs) (HIL_STATE_QUATERNION every 5 ms). After PX4's first message the simulator streams:
 

@@ -3,7 +3,7 @@
 PX4 and ``px4-sim`` alone are in lockstep already (HIL_SENSOR sets PX4's clock; PX4 answers
 with HIL_ACTUATOR_CONTROLS). An external controller flying through PX4's Zenoh bridge is a third
 party on its own clock: without this, PX4 and the plant run as fast as they can beside it and
-the result depends on the CPU (REFERENCE §11). With it, ``px4-sim`` subscribes to the very topic
+the result depends on the CPU (docs/facts.md §11). With it, ``px4-sim`` subscribes to the very topic
 the controller commands PX4 with (``actuator_motors``, :data:`SYNC_SELECTOR`) and, for each sample k, holds
 the simulation clock until
 

@@ -1,6 +1,6 @@
 """The controller's commands into a real PX4, and its telemetry out of it, over PX4's Zenoh bridge.
 
-PX4 side (REFERENCE §10; shipped in ``sitl_models/px4/``): ``zenoh/sub.csv`` maps
+PX4 side (docs/facts.md §10; shipped in ``sitl_models/px4/``): ``zenoh/sub.csv`` maps
 ``rt/fmu/in/offboard_control_mode`` and ``rt/fmu/in/actuator_motors`` into uORB,
 ``zenoh/pub.csv`` maps ``vehicle_odometry``, ``sensor_combined``, ``vehicle_attitude`` to
 ``rt/fmu/out/<topic>``, ``zenoh/net.txt`` is ``client;udp/127.0.0.1:7447``. PX4's zenoh-pico
@@ -16,7 +16,7 @@ airframe keeps ``THR_MDL_FAC = 0`` so PX4's output stage passes u unchanged).
 Each command also goes out as ``vehicle_thrust_setpoint`` (xyz = (0, 0, −mean u), PX4's
 normalised collective thrust with THR_MDL_FAC 0; hover ≈ MPC_THR_HOVER): PX4's land detector
 reads "low throttle" from that topic, which nothing in PX4 publishes in direct-actuator offboard,
-and without it PX4 declares the flying vehicle landed and disarms it (REFERENCE §11).
+and without it PX4 declares the flying vehicle landed and disarms it (docs/facts.md §11).
 
 Telemetry (frames via :mod:`bridge.codec`: NED→W and FRD→FLU are (x, −y, −z), q_NED_FRD ↔ q_WB
 flips the y and z components): ``sensor_combined`` → accel_B (specific force), gyro_B;
@@ -409,7 +409,7 @@ class Px4TelemetrySource:
         self.wake.close()
 
 
-# absolute gates on PX4's samples (REFERENCE §10 units): far beyond any flight, short of absurd
+# absolute gates on PX4's samples (docs/facts.md §10 units): far beyond any flight, short of absurd
 IMU_LIMIT = 2000.0  # m/s² and rad/s (≈ 200 g, 115 000 °/s)
 ODOM_LIMIT = 1e5  # m, m/s, rad/s
 

@@ -1,4 +1,4 @@
-"""A stand-in PX4 for CI: what a real PX4 SITL (main of 2025-07, REFERENCE §9–11) does to the
+"""A stand-in PX4 for CI: what a real PX4 SITL (main of 2025-07, docs/facts.md §9–11) does to the
 chain ``px4-sim`` ⇄ PX4 ⇄ controller, without PX4. Run as a process::
 
     python tests/bridge/px4_standin.py --sim-port 4560 --api-port 14540 --zenoh udp/127.0.0.1:7447
@@ -26,8 +26,8 @@ Each behaviour below was measured on the real PX4 and each one broke the chain o
 - MAVLink API link (binds one port, streams to the controller's): HEARTBEAT 1 Hz (sim time),
   COMMAND_ACK, STATUSTEXT; no ESC_STATUS (SITL has no ESC telemetry).
 
-- Zenoh keys, per generation of PX4's Zenoh module (``--generation``, REFERENCE of
-  docs/px4.md "Zenoh keys"): 2025-07 takes the CSV topic as the key; v1.17+ publishes and
+- Zenoh keys, per generation of PX4's Zenoh module (``--generation``, docs/facts.md §10,
+  §12): 2025-07 takes the CSV topic as the key; v1.17+ publishes and
   subscribes ``<domain><topic>/px4_msgs::msg::dds_::<Type>_/RIHS01_<hash>`` with a 33-byte rmw
   attachment on each sample, and declares a liveliness token per topic. The stand-in's hashes are
   its own (not PX4's): the controller must learn them from the tokens. A v1.17 sub.csv line

@@ -1,4 +1,4 @@
-"""The plant as a PX4-class autopilot, probed over UDP by a ground-station client (REFERENCE §9):
+"""The plant as a PX4-class autopilot, probed over UDP by a ground-station client (docs/facts.md §9):
 parameter protocol, COMMAND_ACK, SET_MESSAGE_INTERVAL, offboard entry and loss, real-time clock."""
 
 from __future__ import annotations

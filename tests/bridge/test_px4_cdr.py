@@ -1,5 +1,5 @@
 """uORB CDR encodings against byte layouts built independently from PX4's .msg definitions
-(offsets of REFERENCE §10), and the NED/FRD → core-frame decoding of PX4 telemetry."""
+(offsets of docs/facts.md §10), and the NED/FRD → core-frame decoding of PX4 telemetry."""
 
 from __future__ import annotations
 

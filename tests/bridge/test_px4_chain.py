@@ -1,5 +1,5 @@
 """The full chain ``px4-sim`` ⇄ PX4 ⇄ controller, three real processes on loopback, with the
-stand-in PX4 of ``px4_standin.py`` (what a real PX4 did to this chain, REFERENCE §11) in PX4's
+stand-in PX4 of ``px4_standin.py`` (what a real PX4 did to this chain, docs/facts.md §11) in PX4's
 place. ``tests/bridge/test_real_px4.py`` runs the same against a real PX4 SITL binary."""
 
 from __future__ import annotations

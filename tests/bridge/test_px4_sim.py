@@ -2,7 +2,7 @@
 sends HEARTBEAT and SET_MESSAGE_INTERVAL(115, 5000 µs), then answers HIL_SENSOR with
 HIL_ACTUATOR_CONTROLS (time_usec = PX4's clock = the sensor's time, lockstep flag) — every
 sample, or, like a real PX4 whose rate loop is capped (IMU_GYRO_RATEMAX 400 Hz), only the samples
-its rate loop runs on (REFERENCE §11)."""
+its rate loop runs on (docs/facts.md §11)."""
 
 from __future__ import annotations
 

@@ -123,7 +123,7 @@ def test_sign_frame_matches_pymavlink_signer() -> None:
 
 
 def test_pymavlink_check_signature_is_locked_out_by_one_poisoned_timestamp() -> None:
-    """The bug we guard against (REFERENCE §7), present in the installed pymavlink."""
+    """The bug we guard against (docs/facts.md §7), present in the installed pymavlink."""
     key = bytes(range(32))
     forged, genuine = _forged_and_genuine(key)
     d = dialect.load()

@@ -19,7 +19,7 @@ P = default_vehicle()
 def test_wrench_map_full_rank_and_condition_as_reference():
     G = wrench_map(P)
     assert np.linalg.matrix_rank(G) == 6
-    assert 6.0 < np.linalg.cond(G) < 10.0  # REFERENCE §3: about 8
+    assert 6.0 < np.linalg.cond(G) < 10.0  # docs/facts.md §3: about 8
 
 
 def test_rotor_geometry_tilts_alternate_and_arms_have_length():

@@ -7,7 +7,7 @@ plant, MAVLink, a real autopilot) — that is the point of the design.
 Sign convention (``thex_sitl.types``): w_con is applied by the end-effector to the environment,
 so the robot's equation of motion is  M a = w_g + w_c + G_v ω² − J_conᵀ w_con.
 The QP variables are scaled (ω² and d(ω²)/dt by the nominal hover ω², forces by 10 N) so the
-KKT system is well conditioned (REFERENCE §5); problems are built already scaled.
+KKT system is well conditioned (docs/facts.md §5); problems are built already scaled.
 """
 
 from __future__ import annotations

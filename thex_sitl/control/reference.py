@@ -3,7 +3,7 @@
 The thesis (4.2) defines a mission as position, orientation and force waypoints joined by quintic
 polynomials. Between waypoints k and k+1 (times t_k < t_{k+1}, duration T, τ = (t − t_k)/T):
 
-* **Position** (W frame). Each axis is the general quintic of REFERENCE §4 from
+* **Position** (W frame). Each axis is the general quintic of docs/facts.md §4 from
   (p_k, v_k, a_k = 0) to (p_{k+1}, v_{k+1}, a_{k+1} = 0); with no waypoint velocities given
   (v = 0) it is the rest-to-rest profile p = p_k + s(τ) Δp.
 * **Orientation** (SO(3)). R(t) = R_k exp(s(τ) φ^) with φ = log(R_kᵀ R_{k+1}), the shortest
@@ -82,11 +82,12 @@ def quintic_coeffs(
 ) -> Array:
     """Coefficients c_0..c_5 (rows) of p(t) = Σ c_i t^i, t ∈ [0, T], matching p, ṗ, p̈ at both ends.
 
-    REFERENCE §4: c₀ = p₀, c₁ = v₀, c₂ = a₀/2,
+    docs/facts.md §4: c₀ = p₀, c₁ = v₀, c₂ = a₀/2,
     c₃ = [20Δp − (8v_f + 12v₀)T − (3a₀ − a_f)T²] / (2T³),
     c₄ = [−30Δp + (14v_f + 16v₀)T + (3a₀ − 2a_f)T²] / (2T⁴),
     c₅ = [12Δp − 6(v₀ + v_f)T + (a_f − a₀)T²] / (2T⁵).
-    (REFERENCE §4 prints ``− (a_f − a₀)T²`` in c₅: a sign typo, caught by the boundary test.)
+    (A ``− (a_f − a₀)T²`` in c₅, as our reference notes once had it, is a sign typo the boundary
+    test catches.)
     Inputs are arrays of one shape (d,) (any unit u, u/s, u/s²); the output has shape (6, d).
     """
     p0, v0, a0, pf, vf, af = (np.asarray(x, dtype=float) for x in (p0, v0, a0, pf, vf, af))
