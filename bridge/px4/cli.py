@@ -60,6 +60,8 @@ def cmd_px4_sim(args: argparse.Namespace) -> int:
         zenoh_key=args.zenoh_key,
         ft_link=args.ft_link,
         out=args.out,
+        ground_z_m=None if args.ground == "none" else float(args.ground),
+        spawn=args.spawn,
         max_steps=args.max_steps,
         hil_noise=args.hil_noise,
         mocap=args.mocap,
@@ -166,6 +168,21 @@ def add_px4_commands(sub: Any) -> None:
         default=_env("ft_link", None),
         help="optional MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH, e.g. "
         "udpout:127.0.0.1:14600 to the controller's --truth-link (the chain's true errors)",
+    )
+    p.add_argument(
+        "--ground",
+        default=_env("ground", "0"),
+        metavar="Z|none",
+        help="the floor under the landing gear at z_W = Z m (default 0: the tasks start 1 m "
+        "above it), or none",
+    )
+    p.add_argument(
+        "--spawn",
+        choices=("task", "ground"),
+        default=_env("spawn", "task"),
+        help="task (default): at the task's start pose, held there until PX4 arms (a test "
+        "stand; the chain arms in offboard at hover); ground: standing on the floor below it, "
+        "for PX4's own take-off",
     )
     p.add_argument(
         "--out",

@@ -69,6 +69,7 @@ from bridge.px4.sensor_models import (
 )
 from bridge.px4.sync import ControllerSync, controls_match, quantised_controls
 from bridge.truth_log import TruthLog
+from thex_sitl.model.environment import Ground
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.sim.runner import RunSpec, frozen_heap, task_of
 from thex_sitl.sim.task import Task
@@ -125,6 +126,11 @@ class Px4SimOptions:
     zenoh_key: str | None = None
     ft_link: str | None = None  # MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH
     out: str | None = None  # directory for truth.csv (bridge.truth_log)
+    # the floor under the landing gear, z_W in m (None: no floor); and where the vehicle starts:
+    # "task" = the task's start pose, held there (a test stand) until PX4 arms; "ground" =
+    # standing on the floor below it, under physics from boot (PX4's own take-off)
+    ground_z_m: float | None = 0.0
+    spawn: str = "task"
     max_steps: int | None = None
     exit_on_disconnect: bool = True
     quiet: bool = False
@@ -160,6 +166,22 @@ class Px4Simulator:
                  + (f", HIL sensor noise σ {opts.hil_noise}" if opts.hil_noise else
                     ", noise-free HIL_SENSOR (PX4 will flag its sensors STALE)"))
         self.sim = SimSide(spec, params, task)
+        if opts.spawn not in ("task", "ground"):
+            raise ValueError(f"spawn: 'task' or 'ground', got {opts.spawn!r}")
+        if opts.ground_z_m is not None:
+            self.sim.plant.set_ground(Ground(z_m=float(opts.ground_z_m)))
+            if opts.spawn == "ground":
+                p0 = self.sim.task.initial_position_W
+                self.sim.plant.reset(np.array([p0[0], p0[1], self.sim.plant.resting_height_m()]),
+                                     self.sim.task.initial_q_WB,
+                                     omega_rad_s=np.full(6, self.sim.params.omega_min_rad_s))
+                self.sim.meas = self.sim.sensors.measure(self.sim.plant)
+            elif opts.ground_z_m > self.sim.task.initial_position_W[2]:
+                raise ValueError(f"--ground {opts.ground_z_m:g} m is above the task's start "
+                                 f"(z = {self.sim.task.initial_position_W[2]:g} m)")
+        elif opts.spawn == "ground":
+            raise ValueError("--spawn ground needs a ground (--ground Z)")
+        self.free_when_disarmed = opts.spawn == "ground"
         p = self.sim.params
         self.omega_min, self.omega_max = float(p.omega_min_rad_s), float(p.omega_max_rad_s)
         self.dt = self.sim.dt_s
@@ -325,9 +347,14 @@ class Px4Simulator:
 
     # ------------------------------------------------------------------ stepping
     def advance(self, armed: bool, controls: Any) -> None:
-        """One period: the plant steps with ω(u) when armed, is frozen (re-sampled) otherwise."""
+        """One period: the plant steps with ω(u) when armed; disarmed it is frozen (re-sampled)
+        on its stand, or, spawned on the ground, steps with the rotors at their lowest speed
+        (their thrust, 1.5 N in all, is far below the weight: the vehicle rests on the floor)."""
         if armed:
             self.sim.step(self.omega_of(controls))
+            self.stats.steps += 1
+        elif self.free_when_disarmed:
+            self.sim.step(np.full(6, self.omega_min))
             self.stats.steps += 1
         else:
             self.sim.meas = self.sim.sensors.measure(self.sim.plant)

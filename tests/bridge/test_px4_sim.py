@@ -405,3 +405,35 @@ def test_the_documented_mocap_parameters_are_the_ones_px4_sim_prints() -> None:
     readme = (Path(__file__).parents[2] / "sitl_models" / "px4" / "README.md").read_text()
     documented = dict(re.findall(r"PX4_PARAM_(EKF2_\w+)=([\d.]+)", readme))
     assert documented == MocapModel().ekf2_params()
+
+
+def test_spawned_on_the_ground_it_rests_there_until_px4_lifts_it(make_sim: Any) -> None:
+    """``--spawn ground``: the vehicle stands on the floor under the task's start, under physics
+    from boot: disarmed it stays there (accelerometer: 1 g up, as PX4's land detector expects),
+    armed with PX4's idle it does not fall through, and with full thrust it leaves the floor."""
+    sim = make_sim(spawn="ground", exit_on_disconnect=False)
+    z_rest = sim.sim.plant.resting_height_m()
+    assert sim.sim.plant.state.p_W[2] == pytest.approx(z_rest)
+    px4 = StandIn(sim.opts.port, [0.0] * 6, mode=1)  # disarmed: motors off
+    px4.run(200)
+    st = sim.sim.plant.state
+    assert sim.stats.steps > 150  # the disarmed plant steps (no stand)
+    assert st.p_W[2] == pytest.approx(z_rest, abs=2e-4) and np.abs(st.v_W).max() < 1e-3
+    a = px4.sensors[-1]
+    assert (a.xacc, a.yacc, a.zacc) == pytest.approx((0.0, 0.0, -9.81), abs=0.02)  # FRD, 1 g up
+    idle = StandIn(sim.opts.port, [0.05] * 6, mode=129)  # armed, PX4's idle outputs
+    idle.run(200)
+    assert sim.sim.plant.state.p_W[2] > z_rest - 1e-3  # on the floor, not through it
+    full = StandIn(sim.opts.port, [0.9] * 6, mode=129)
+    full.run(100)
+    assert sim.sim.plant.state.p_W[2] > z_rest + 0.05  # lifted off
+
+
+def test_the_ground_must_be_below_the_task_start() -> None:
+    with pytest.raises(ValueError, match="above the task's start"):
+        S.Px4Simulator(RunSpec(task="unconstrained"),
+                       S.Px4SimOptions(port=free_port(socket.SOCK_STREAM), ground_z_m=1.5))
+    with pytest.raises(ValueError, match="needs a ground"):
+        S.Px4Simulator(RunSpec(task="unconstrained"),
+                       S.Px4SimOptions(port=free_port(socket.SOCK_STREAM), ground_z_m=None,
+                                       spawn="ground"))

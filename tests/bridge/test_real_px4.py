@@ -64,8 +64,11 @@ def px4_run(procs: Procs, tmp_path: Path) -> Iterator[Any]:
         px4.stop()
 
 
-def test_px4_arms_and_takes_off_on_px4_sim(px4_run: Any) -> None:
-    px4, _ = px4_run(["--task", "unconstrained", "--real-time"])
+def test_px4_arms_and_takes_off_on_px4_sim(px4_run: Any, tmp_path: Path) -> None:
+    """PX4's own controllers: the vehicle stands on the floor (px4-sim --spawn ground), PX4
+    arms it there, takes off 1.5 m and holds; the truth never goes below the floor."""
+    px4, sim = px4_run(["--task", "unconstrained", "--real-time", "--spawn", "ground",
+                        "--out", str(tmp_path / "sim")])
     ep = Endpoint("udp:127.0.0.1:14540", 245, 190)
     try:
         armed = False
@@ -94,6 +97,15 @@ def test_px4_arms_and_takes_off_on_px4_sim(px4_run: Any) -> None:
         assert z_local == pytest.approx(-1.5, abs=0.3), px4.log_text()[-2000:]
     finally:
         ep.close()
+    sim.terminate()
+    sim.communicate(timeout=20)
+    from bridge.truth_log import read_truth
+
+    tr = read_truth(tmp_path / "sim" / "truth.csv")
+    z0 = tr["p_W_z_m"][0]  # standing on the floor (z_W = 0) on its feet
+    assert z0 == pytest.approx(0.15, abs=0.01)
+    assert tr["p_W_z_m"].min() > z0 - 0.01, "below the floor"  # no fall at arming
+    assert tr["p_W_z_m"].max() > z0 + 1.2  # and it took off
 
 
 def _await_line(proc: subprocess.Popen[str], prefix: str, timeout_s: float = 60.0) -> str:

@@ -511,3 +511,42 @@ def test_shared_or_subclassed_motor_models_still_step_through_their_own_step(
         np.testing.assert_array_equal(slow.step(cmd).omega_rad_s, slow_ref.step(cmd, 0.5e-3))
     b.reset(np.zeros(3), Q_LEVEL, omega_rad_s=w_h)  # b steps the shared model via its step()
     np.testing.assert_array_equal(b.step(w_h).omega_rad_s, shared.omega_rad_s)
+
+
+def test_on_the_ground_the_feet_carry_the_weight(params: VehicleParams) -> None:
+    """Dropped from 0.3 m with the rotors at idle, the vehicle lands level, comes to rest at the
+    resting height (the feet's static sink included) and the floor's force equals the weight
+    minus the idle thrust; it never sinks below the floor by more than the impact's few mm."""
+    from thex_sitl.model.environment import Ground
+
+    plant = Plant(params, dt_s=0.004)
+    plant.set_ground(Ground())
+    plant.reset(np.array([0.0, 0.0, 0.3 + plant.resting_height_m()]), np.array([1.0, 0, 0, 0]))
+    idle = np.full(6, params.omega_min_rad_s)
+    zs = [plant.step(idle).p_W[2] for _ in range(750)]
+    st = plant.state
+    thrust = float((wrench_map(params) @ (idle * idle))[2])
+    z_rest = plant.resting_height_m() + thrust / (Ground().stiffness_N_m * 4)  # idle lifts a bit
+    assert st.p_W[2] == pytest.approx(z_rest, abs=2e-5)
+    assert np.abs(st.v_W).max() < 1e-4 and np.abs(st.w_B).max() < 1e-3
+    assert np.abs(st.p_W[:2]).max() < 1e-3  # no sliding off
+    assert min(zs) > plant.resting_height_m() - 0.01
+    a_W, _ = plant.accelerations()
+    assert a_W == pytest.approx(np.zeros(3), abs=1e-3)  # at rest: floor + thrust = weight
+
+
+def test_landing_gear_in_the_vehicle_file_is_checked(tmp_path: Any) -> None:
+    from sitl_models import data_path
+    from thex_sitl.model.params import DEFAULT_FEET_B_M, ParameterError, load_vehicle
+
+    text = open(data_path("fiber_thex", "vehicle.toml")).read()
+    assert np.array_equal(load_vehicle(data_path("fiber_thex", "vehicle.toml")).feet_B_m,
+                          DEFAULT_FEET_B_M)
+    ok = tmp_path / "ok.toml"
+    ok.write_text(text + "\n[landing_gear]\nfeet_B_m = [[0.1, 0.0, -0.2], [-0.1, 0.1, -0.2], "
+                         "[-0.1, -0.1, -0.2]]\n")
+    assert load_vehicle(ok).feet_B_m.shape == (3, 3)
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text + "\n[landing_gear]\nfeet_B_m = [[0.1, 0.0, 0.2]]\n")
+    with pytest.raises(ParameterError, match=r"\[landing_gear\]: every foot must be below"):
+        load_vehicle(bad)

@@ -70,6 +70,19 @@ class ContactParams:
 
 
 @dataclass(frozen=True)
+class Ground:
+    """The floor z_W = ``z_m`` (W z up) under the vehicle's landing-gear feet: each foot below
+    it gets a normal force k·d + c·ḋ (≥ 0) and tangential viscous + Coulomb friction, so the
+    vehicle rests on it disarmed, idles on it armed and lands on it (issue 27; docs/px4.md)."""
+
+    z_m: float = 0.0
+    stiffness_N_m: float = 2.0e4  # per foot: 2 kg on 4 feet sink 0.25 mm
+    damping_N_s_m: float = 150.0  # per foot, while penetrating (ζ ≈ 0.75 on 4 feet)
+    viscous_friction_N_s_m: float = 20.0  # per foot, tangential
+    coulomb_mu: float = 0.8  # rubber feet on a floor
+
+
+@dataclass(frozen=True)
 class Wall:
     """A rigid planar wall and the plant's compliant contact model of it (thesis 4.2)."""
 

@@ -31,6 +31,12 @@ class ParameterError(ValueError):
     """A parameter file is missing a key, or holds a value of the wrong type or range."""
 
 
+# Four feet of a skid gear 0.40 m square, 0.15 m below the CoM (below the rotor plane and the
+# stick): the default when a vehicle file has no [landing_gear]
+DEFAULT_FEET_B_M = np.array([[0.2, 0.2, -0.15], [0.2, -0.2, -0.15], [-0.2, 0.2, -0.15],
+                             [-0.2, -0.2, -0.15]])
+
+
 @dataclass(frozen=True)
 class VehicleParams:
     """Physical parameters of the hexarotor, SI units, propeller speeds in rad/s.
@@ -62,6 +68,8 @@ class VehicleParams:
     # it changes only what the sensor reads): mass and centre of mass in the sensor frame S
     tool_mass_kg: float = 0.0
     p_tool_S_m: Array = field(default_factory=lambda: np.zeros(3))
+    # landing-gear feet in B (m), (n, 3): what touches a floor (thex_sitl.model.environment.Ground)
+    feet_B_m: Array = field(default_factory=lambda: DEFAULT_FEET_B_M.copy())
     source: str = field(default="<memory>", compare=False)
 
     @property
@@ -196,10 +204,29 @@ def parse_vehicle(doc: dict[str, Any], source: str = "<memory>", *,
         tool_mass_kg=(_number(ft, "tool_mass_kg", wf, nonnegative=True)
                       if "tool_mass_kg" in ft else 0.0),
         p_tool_S_m=_vector(ft, "tool_com_S_m", wf, 3) if "tool_com_S_m" in ft else np.zeros(3),
+        feet_B_m=_feet(doc, source),
         source=source,
     )
     check_vehicle(params, rot, allow_ill_conditioned=allow_ill_conditioned)
     return params
+
+
+def _feet(doc: dict[str, Any], source: str) -> Array:
+    """``[landing_gear] feet_B_m = [[x, y, z], ...]`` (1 to 8 feet, below the CoM), else the
+    default skid gear."""
+    if "landing_gear" not in doc:
+        return DEFAULT_FEET_B_M.copy()
+    where = f"{source} [landing_gear]"
+    raw = _get(_section(doc, "landing_gear", source), "feet_B_m", where)
+    try:
+        feet = np.array(raw, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{where}: 'feet_B_m' must be a list of [x, y, z] in m, got {raw!r}") from None
+    if feet.ndim != 2 or feet.shape[1] != 3 or not 1 <= len(feet) <= 8 or not np.isfinite(feet).all():
+        raise ParameterError(f"{where}: 'feet_B_m' must be 1 to 8 finite [x, y, z] (m), got {raw!r}")
+    if (feet[:, 2] >= 0.0).any():
+        raise ParameterError(f"{where}: every foot must be below the CoM (z < 0 in B), got {raw!r}")
+    return feet
 
 
 def check_vehicle(p: VehicleParams, rotors: dict[str, Any] | None = None, *,

@@ -38,7 +38,7 @@ from typing import cast
 
 import numpy as np
 
-from thex_sitl.model.environment import Wall
+from thex_sitl.model.environment import Ground, Wall
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array
 from thex_sitl.model.wrench import GRAVITY_M_S2, hover_omega2, wrench_map
@@ -51,11 +51,13 @@ COULOMB_SMOOTHING_M_S = pk.COULOMB_SMOOTHING_M_S  # v_ε of the tanh regularisat
 ContactForce = Callable[[float, float, float, float], tuple[float, float, float]]
 
 
-def dynamics_constants(params: VehicleParams, wall: Wall | None, h_s: float = 0.0) -> Array:
+def dynamics_constants(params: VehicleParams, wall: Wall | None, h_s: float = 0.0,
+                       ground: Ground | None = None) -> Array:
     """The constants array of the compiled dynamics (:mod:`thex_sitl.sim.plant_kernels`) for a
-    vehicle, a wall (or None) and the RK4 step ``h_s``."""
+    vehicle, a wall and a ground (or None) and the RK4 step ``h_s``."""
     return pk.plant_constants(params.inertia_kg_m2, params.mass_kg, GRAVITY_M_S2,
-                              params.p_ee_B_m, wrench_map(params), h_s, wall)
+                              params.p_ee_B_m, wrench_map(params), h_s, wall, ground,
+                              params.feet_B_m)
 
 
 def contact_law(params: VehicleParams, wall: Wall) -> ContactForce:
@@ -130,6 +132,7 @@ class Plant:
         ):
             self._fused = mot
         self._wall: Wall | None = None
+        self._ground: Ground | None = None
         self._consts[:] = dynamics_constants(params, None, self._h)
         # truth vector of the current state (pk.T_* layout): a fresh buffer per state, never
         # written after it is published, so the arrays handed out can be views of it
@@ -160,8 +163,28 @@ class Plant:
     def set_wall(self, wall: Wall | None) -> None:
         """Replace (or remove, with None) the wall; takes effect from the next evaluation."""
         self._wall = wall
-        self._consts[:] = dynamics_constants(self.params, wall, self._h)
+        self._consts[:] = dynamics_constants(self.params, wall, self._h, self._ground)
         self._update(self._work, pk.U_KEEP, 0)
+
+    @property
+    def ground(self) -> Ground | None:
+        return self._ground
+
+    def set_ground(self, ground: Ground | None) -> None:
+        """Put a floor under the landing gear (or remove it, with None)."""
+        self._ground = ground
+        self._consts[:] = dynamics_constants(self.params, self._wall, self._h, ground)
+        self._update(self._work, pk.U_KEEP, 0)
+
+    def resting_height_m(self) -> float:
+        """CoM height at which the level vehicle's lowest foot stands on the ground (its static
+        sink under the weight included)."""
+        g = self._ground
+        assert g is not None, "no ground"
+        feet = self.params.feet_B_m
+        low = feet[:, 2] <= feet[:, 2].min() + 1e-9
+        sink = self.params.mass_kg * GRAVITY_M_S2 / (g.stiffness_N_m * int(low.sum()))
+        return float(g.z_m - feet[:, 2].min() - sink)
 
     def reset(
         self,

@@ -18,11 +18,14 @@ import math
 import numpy as np
 from numba import njit
 
-from thex_sitl.model.environment import Wall
+from thex_sitl.model.environment import Ground, Wall
 from thex_sitl.model.so3 import Array
 from thex_sitl.model.wrench import GRAVITY_M_S2
 
 COULOMB_SMOOTHING_M_S = 1.0e-3  # v_ε of the tanh regularisation of Coulomb friction
+# the floor's v_ε: stiff enough to hold a landed vehicle, soft enough for RK4 at a PX4's 250 Hz
+# (4 feet × μ f_n / v_ε over 2 kg, times h = 2 ms, stays well inside RK4's stability)
+GROUND_SMOOTHING_M_S = 5.0e-2
 GZ_W = -GRAVITY_M_S2  # g_W = (0, 0, GZ_W)
 
 # ---- plant constants (float64 array), offsets
@@ -42,7 +45,16 @@ C_HAS_WALL = 32  # 1.0 with a wall, else 0.0
 C_H = 33  # RK4 step (s)
 C_G = 34  # wrench map G, 36 entries row-major
 C_R_CW = 70  # R_CW = R_WCᵀ, 9 entries row-major
-N_CONSTS = 79
+C_HAS_GROUND = 79  # 1.0 with a floor, else 0.0
+C_ZG = 80  # floor height z_W (m)
+C_GK = 81  # per-foot stiffness (N/m)
+C_GC = 82  # per-foot normal damping (N s/m)
+C_GCV = 83  # per-foot tangential viscous friction (N s/m)
+C_GMU = 84  # per-foot Coulomb coefficient
+C_NFEET = 85  # number of feet
+C_FEET = 86  # feet in B, up to MAX_FEET × 3
+MAX_FEET = 8
+N_CONSTS = C_FEET + 3 * MAX_FEET
 
 # ---- the plant's work array: state x (13: p, v, q, w), held body wrench u = G ω² (6), ω (6)
 W_U = 13
@@ -74,8 +86,10 @@ U_KEEP = 2  # keep u and ω (e.g. after a wall change)
 
 
 def plant_constants(inertia: Array, mass_kg: float, gravity_m_s2: float, p_ee_B: Array,
-                    G: Array, h_s: float, wall: Wall | None) -> Array:
-    """The constants array of :func:`advance` (``wall``: a Wall or None)."""
+                    G: Array, h_s: float, wall: Wall | None, ground: Ground | None = None,
+                    feet_B: Array | None = None) -> Array:
+    """The constants array of :func:`advance` (``wall``, ``ground``: or None; ``feet_B`` the
+    landing gear's feet, (n, 3) m in B, with a ground)."""
     c = np.zeros(N_CONSTS)
     inertia = np.asarray(inertia, dtype=float)
     c[C_MINV] = 1.0 / float(mass_kg)
@@ -97,6 +111,15 @@ def plant_constants(inertia: Array, mass_kg: float, gravity_m_s2: float, p_ee_B:
         c[C_INV_EPS] = 1.0 / COULOMB_SMOOTHING_M_S
         c[C_HAS_WALL] = 1.0
         c[C_R_CW : C_R_CW + 9] = np.asarray(wall.R_WC, dtype=float).T.ravel()
+    if ground is not None:
+        feet = np.asarray(feet_B, dtype=float).reshape(-1, 3)
+        if not 1 <= len(feet) <= MAX_FEET:
+            raise ValueError(f"a ground needs 1 to {MAX_FEET} feet, got {len(feet)}")
+        c[C_HAS_GROUND] = 1.0
+        c[C_ZG], c[C_GK], c[C_GC] = ground.z_m, ground.stiffness_N_m, ground.damping_N_s_m
+        c[C_GCV], c[C_GMU] = ground.viscous_friction_N_s_m, ground.coulomb_mu
+        c[C_NFEET] = len(feet)
+        c[C_FEET : C_FEET + feet.size] = feet.ravel()
     return c
 
 
@@ -131,6 +154,52 @@ def contact_force(d_: float, vex_: float, vey_: float, vez_: float,
         Fy_ -= g_t * tvy_
         Fz_ -= g_t * tvz_
     return Fx_, Fy_, Fz_
+
+
+@njit(cache=True, error_model="numpy")
+def _ground_wrench(pz: float, vx: float, vy: float, vz: float, wx: float, wy: float, wz: float,
+                   R00: float, R01: float, R02: float, R10: float, R11: float, R12: float,
+                   R20: float, R21: float, R22: float, c: Array) -> tuple[float, ...]:
+    """The floor's force on the robot (W, N) and its moment about the CoM (B, N m), summed over
+    the feet below z_ground: normal k d + c ḋ (≥ 0, d the foot's depth), tangential viscous and
+    tanh-smoothed Coulomb friction on the foot's horizontal velocity."""
+    Fx = Fy = Fz = 0.0
+    tx = ty = tz = 0.0
+    for i in range(int(c[C_NFEET])):
+        rx, ry, rz = c[C_FEET + 3 * i], c[C_FEET + 3 * i + 1], c[C_FEET + 3 * i + 2]
+        d_ = c[C_ZG] - (pz + R20 * rx + R21 * ry + R22 * rz)
+        if d_ <= 0.0:
+            continue
+        cx_ = wy * rz - wz * ry
+        cy_ = wz * rx - wx * rz
+        cz_ = wx * ry - wy * rx
+        vfx = vx + R00 * cx_ + R01 * cy_ + R02 * cz_
+        vfy = vy + R10 * cx_ + R11 * cy_ + R12 * cz_
+        vfz = vz + R20 * cx_ + R21 * cy_ + R22 * cz_
+        fn_ = c[C_GK] * d_ - c[C_GC] * vfz
+        if fn_ < 0.0:
+            fn_ = 0.0
+        fx_ = -c[C_GCV] * vfx
+        fy_ = -c[C_GCV] * vfy
+        mu_ = c[C_GMU]
+        if mu_ > 0.0:
+            s_t = math.sqrt(vfx * vfx + vfy * vfy)
+            if s_t > 1e-12:
+                g_t = mu_ * fn_ * math.tanh(s_t / GROUND_SMOOTHING_M_S) / s_t
+            else:
+                g_t = mu_ * fn_ / GROUND_SMOOTHING_M_S
+            fx_ -= g_t * vfx
+            fy_ -= g_t * vfy
+        Fx += fx_
+        Fy += fy_
+        Fz += fn_
+        bx_ = R00 * fx_ + R10 * fy_ + R20 * fn_
+        by_ = R01 * fx_ + R11 * fy_ + R21 * fn_
+        bz_ = R02 * fx_ + R12 * fy_ + R22 * fn_
+        tx += ry * bz_ - rz * by_
+        ty += rz * bx_ - rx * bz_
+        tz += rx * by_ - ry * bx_
+    return Fx, Fy, Fz, tx, ty, tz
 
 
 @njit(cache=True, error_model="numpy")
@@ -179,6 +248,15 @@ def _rhs(px: float, py: float, pz: float, vx: float, vy: float, vz: float, qw: f
             tx_ += pey * bz_ - pez * by_
             ty_ += pez * bx_ - pex * bz_
             tz_ += pex * by_ - pey * bx_
+    if c[C_HAS_GROUND] != 0.0:
+        Gx_, Gy_, Gz_, gx_, gy_, gz_ = _ground_wrench(pz, vx, vy, vz, wx, wy, wz, R00, R01, R02,
+                                                     R10, R11, R12, R20, R21, R22, c)
+        dvx += Gx_ * minv
+        dvy += Gy_ * minv
+        dvz += Gz_ * minv
+        tx_ += gx_
+        ty_ += gy_
+        tz_ += gz_
     I = C_I
     Lx_ = c[I] * wx + c[I + 1] * wy + c[I + 2] * wz
     Ly_ = c[I + 3] * wx + c[I + 4] * wy + c[I + 5] * wz
