@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -535,7 +536,7 @@ def test_on_the_ground_the_feet_carry_the_weight(params: VehicleParams) -> None:
     assert a_W == pytest.approx(np.zeros(3), abs=1e-3)  # at rest: floor + thrust = weight
 
 
-def test_landing_gear_in_the_vehicle_file_is_checked(tmp_path: Any) -> None:
+def test_landing_gear_in_the_vehicle_file_is_checked(tmp_path: Path) -> None:
     from sitl_models import data_path
     from thex_sitl.model.params import DEFAULT_FEET_B_M, ParameterError, load_vehicle
 
