@@ -95,7 +95,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
                              heartbeat_timeout_s=args.heartbeat_timeout, quiet=args.quiet,
                              signing_key=args.signing_key, peer=args.peer, events=args.events,
                              resend_timeout_s=args.resend_timeout, ft_wait_s=args.ft_wait,
-                             ft_sync=args.ft_sync,
+                             ft_sync=args.ft_sync, ros2_state=args.ros2_state, ros2_router=args.ros2_router,
                              **controller_px4_options(args))
     return main(_spec(args), opts)
 
@@ -198,6 +198,13 @@ def add_commands(sub: Any) -> None:
                    help="--ft-sync stamp: wait at most this long (s) for a period's FT sample")
     p.add_argument("--shadow", action="store_true",
                    help="compute and log commands from live telemetry, send nothing, never arm")
+    p.add_argument("--ros2-state", default=_env("ros2_state", None), metavar="NAMESPACE",
+                   help="publish NAMESPACE/contact_wrench and NAMESPACE/contact_wrench_ref as ROS 2 "
+                        "topics (geometry_msgs/msg/WrenchStamped over rmw_zenoh, domain 0; "
+                        "bridge/ros2.py) each period")
+    p.add_argument("--ros2-router", default=_env("ros2_router", "tcp/127.0.0.1:7447"),
+                   metavar="LOCATOR", help="the Zenoh router of the ROS 2 nodes (rmw_zenoh's default "
+                                           "tcp/127.0.0.1:7447)")
     p.add_argument("--out", default=_env("out", None), help="directory for log, metrics, plots")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--tlog", default=None, help="record the link to this .tlog")

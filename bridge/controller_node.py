@@ -97,6 +97,8 @@ class ControllerOptions:
     px4_zenoh: str = "listen"  # listen: PX4 connects to us; router: both are a router's clients
     # the simulator's ground truth on a link of its own (px4-sim --ft-link): the chain's truth
     truth_link: str | None = None
+    ros2_state: str | None = None  # ROS 2 namespace of the state topics (bridge.ros2)
+    ros2_router: str = "tcp/127.0.0.1:7447"
     signing_key: str | None = None  # key file (bridge.signing.load_key)
     peer: str = "auto"  # "SYS:COMP", or lock onto the first autopilot HEARTBEAT
     events: str | None = None  # event log (default: next to the tlog)
@@ -172,6 +174,11 @@ class ControllerNode:
             from bridge import zenoh_ft
 
             self.zsub = zenoh_ft.FtSubscriber(opts.zenoh_config, opts.zenoh_key)
+        self.ros2: Any = None
+        if opts.ros2_state:
+            from bridge.ros2 import StatePublisher
+
+            self.ros2 = StatePublisher(opts.ros2_state, opts.ros2_router)
         self.px4: Any = None
         if opts.commands != "mavlink" or opts.telemetry != "mavlink":
             from bridge.px4.zenoh_px4 import Px4Io
@@ -517,6 +524,9 @@ class ControllerNode:
                 self.t_status = now + 0.1
             self.send_setpoint(cmd, cmd.omega_rad_s, k + 1, t_meas_us, status)
             self.record.step(k, cmd)
+            if self.ros2 is not None:  # this period's logged row: measured and reference wrench
+                self.ros2.publish("contact_wrench", meas.t_s, side.log.wrench_meas_C[k])
+                self.ros2.publish("contact_wrench_ref", meas.t_s, side.log.wrench_ref_C[k])
             if k > 0:
                 st.latency_us.append((time.perf_counter() - self.imu_arrival) * 1e6)
             st.imu_times_s.append(meas.t_s)
@@ -610,6 +620,8 @@ class ControllerNode:
             self.truth_ep.close()
         if self.zsub is not None:
             self.zsub.close()
+        if self.ros2 is not None:
+            self.ros2.close()
         if self.px4 is not None:
             self.px4.close()
 

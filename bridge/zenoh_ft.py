@@ -36,6 +36,23 @@ MAX_FRAME_ID = 256  # bytes incl. NUL: a longer frame_id is malformed, not a fra
 MAX_PAYLOAD = 4 + 16 + MAX_FRAME_ID + 8 + 48  # the largest well-formed sample
 FT_LIMIT = 1e4  # N, N·m: an absolute gate (the supervisor judges saturation)
 PUBLISHER_TOKEN = "publisher"  # liveliness token KEY/publisher/<zid> of each FtPublisher
+ROS2_PREFIX = "ros2:"  # a key "ros2:/TOPIC[@DOMAIN]" is that ROS 2 topic over rmw_zenoh
+WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
+
+
+def ros2_topic(key: str | None) -> tuple[int, str] | None:
+    """``ros2:/thex/ft/wrench`` (domain 0) or ``ros2:/thex/ft/wrench@3`` → (domain, topic);
+    None for a plain Zenoh key."""
+    if key is None or not key.startswith(ROS2_PREFIX):
+        return None
+    topic, _, dom = key[len(ROS2_PREFIX):].partition("@")
+    try:
+        domain = int(dom) if dom else 0
+    except ValueError:
+        raise ValueError(f"--zenoh-key {key!r}: the ROS 2 domain after '@' must be an integer") from None
+    if not 0 <= domain <= 232:
+        raise ValueError(f"--zenoh-key {key!r}: ROS 2 domain ids are 0..232")
+    return domain, topic
 
 
 def encode_wrench_stamped(t_s: float, ft: Any, frame_id: str = FRAME_ID) -> bytes:
@@ -101,9 +118,22 @@ class FtPublisher:
     def __init__(self, config: str | None = None, key: str | None = None) -> None:
         import zenoh
 
+        from bridge import ros2
+        from bridge.px4.zenoh_keys import RmwAttachment
+
         self._zenoh = zenoh
+        ros = ros2_topic(key)
         self.key = key or DEFAULT_KEY
         self.session = zenoh.open(make_config(config, "listen"))
+        self.graph_token: Any = None
+        self.attachment: RmwAttachment | None = None
+        if ros is not None:  # a ROS 2 publisher: rmw_zenoh's key, attachment and graph token
+            domain, topic = ros
+            h = ros2.WRENCH_STAMPED_HASH
+            self.key = ros2.topic_key(domain, topic, WRENCH_STAMPED, h)
+            self.attachment = RmwAttachment(os.urandom(16))
+            self.graph_token = self.session.liveliness().declare_token(ros2.liveliness_token(
+                domain, str(self.session.zid()), "MP", "thex_ft", topic, WRENCH_STAMPED, h))
         self.pub = self.session.declare_publisher(self.key)
         self.token = self.session.liveliness().declare_token(
             f"{self.key}/{PUBLISHER_TOKEN}/{self.session.zid()}")
@@ -112,11 +142,14 @@ class FtPublisher:
 
     def publish(self, t_s: float, ft: Any) -> None:
         self.sn += 1
+        att = self.attachment.next() if self.attachment is not None else None
         self.pub.put(encode_wrench_stamped(t_s, ft),
-                     source_info=self._zenoh.SourceInfo(self._id, self.sn))
+                     source_info=self._zenoh.SourceInfo(self._id, self.sn), attachment=att)
 
     def close(self) -> None:
         self.token.undeclare()
+        if self.graph_token is not None:
+            self.graph_token.undeclare()
         self.pub.undeclare()
         self.session.close()
 
@@ -150,7 +183,13 @@ class FtSubscriber:
                  frame_id: str | None = FRAME_ID, warn: Any = None) -> None:
         import zenoh
 
+        from bridge import ros2
+
+        ros = ros2_topic(key)
         self.key = key or DEFAULT_KEY
+        if ros is not None:  # any ROS 2 node's WrenchStamped: Jazzy's hash or Humble's, any frame
+            self.key = ros2.topic_key(ros[0], ros[1], WRENCH_STAMPED, None)
+            frame_id = None
         self.gate = ft_gate(self.key, frame_id)
         self.queue: queue.Queue[tuple[int, tuple[float, ...]]] = self.gate.out
         self.announced: set[str] = set()
@@ -165,6 +204,11 @@ class FtSubscriber:
         self._put_kind = zenoh.SampleKind.PUT
         self.tokens = self.session.liveliness().declare_subscriber(
             f"{self.key}/{PUBLISHER_TOKEN}/*", self._on_token, history=True)
+        self.graph_token: Any = None
+        if ros is not None:  # the ROS 2 graph sees our subscription
+            self.graph_token = self.session.liveliness().declare_token(ros2.liveliness_token(
+                ros[0], str(self.session.zid()), "MS", "thex_controller", ros[1], WRENCH_STAMPED,
+                ros2.WRENCH_STAMPED_HASH))
         self._stop = False
         self.thread = threading.Thread(target=self._drain, daemon=True)
         self.thread.start()

@@ -187,3 +187,50 @@ def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Pa
     assert sim.returncode == 4, out
     assert "chain stuck: 5 holds in a row" in out and "newest command is for t = 0.001 s" in out, out
     assert (tmp_path / "truth.csv").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_controller_state_as_ros2_topics(procs: Procs, tmp_path: Path,
+                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--ros2-state /thex``: each period's measured contact wrench and its reference as
+    geometry_msgs/msg/WrenchStamped on rmw_zenoh keys, what a ROS 2 node subscribing to
+    /thex/contact_wrench_ref would take (rosbags decodes it), with the graph's tokens."""
+    rosbags = pytest.importorskip("rosbags", reason="the test extra's rosbags is not installed")
+    del rosbags
+    import zenoh
+    from rosbags.typesys import Stores, get_typestore
+
+    from bridge import ros2
+    from bridge.px4 import zenoh_px4 as Z
+
+    monkeypatch.setenv("THEX_ZENOH_PORT", "0")
+    port = free_port(socket.SOCK_STREAM)
+    router = f"tcp/127.0.0.1:{port}"  # the ROS 2 nodes' zenohd
+    wait_listening(port, procs.start(cli("zenoh-router", "--listen", router)))
+    node = zenoh.open(Z.session_config(router, "client"))  # a ROS 2 node, a client of it
+    chain = start_chain(procs, tmp_path, task="push-and-slide", duration=5.0,
+                        extra=("--arm-at", "30", "--ros2-state", "/thex", "--ros2-router",
+                               router), generation="v1.17")
+    got: list[bytes] = []
+    key = ros2.topic_key(0, "/thex/contact_wrench_ref", "geometry_msgs/msg/WrenchStamped",
+                         ros2.WRENCH_STAMPED_HASH)
+    sub = node.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes()))
+    try:
+        text, _ = chain["controller"].communicate(timeout=240)
+        graph = [str(r.ok.key_expr) for r in node.liveliness().get("@ros2_lv/**", timeout=2)
+                 if r.ok is not None]
+    finally:
+        sub.undeclare()
+        node.close()
+        procs.kill_all()
+    assert chain["controller"].returncode == 0, text
+    assert len(got) >= 1000, len(got)  # 5 s at PX4's 250 Hz (late joiners miss the first)
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    refs = [ts.deserialize_cdr(b, "geometry_msgs/msg/WrenchStamped") for b in got]
+    assert refs[-1].header.frame_id == "thex_contact"
+    rows = (tmp_path / "log.csv").read_text().splitlines()
+    col = rows[0].split(",").index("wrench_ref_C_fx_N")
+    logged = max(float(r.split(",")[col]) for r in rows[1:])
+    assert logged > 0.3  # the push has begun within these 5 s
+    assert max(m.wrench.force.x for m in refs) == pytest.approx(logged, rel=1e-6)
+    del graph  # the publisher's tokens are gone once the controller exited

@@ -1,0 +1,164 @@
+"""ROS 2 on the same wire: rmw_zenoh key expressions, type hashes and liveliness tokens.
+
+With rmw_zenoh (ROS 2 Jazzy and later; docs/facts.md §12) a topic ``/ns/name`` of type
+``pkg/msg/T`` travels on the Zenoh key ``<domain>/ns/name/pkg::msg::dds_::T_/RIHS01_<hash>``
+as CDR, each sample with a 33-byte attachment (:class:`bridge.px4.zenoh_keys.RmwAttachment`),
+and every publisher and subscriber declares a liveliness token under ``@ros2_lv/`` that the ROS 2
+graph (``ros2 topic list``) is built from. Humble's rmw_zenoh writes ``TypeHashNotSupported``
+in place of the hash.
+
+The type hash is REP 2011's RIHS01: the SHA-256 of the type description (the type and every
+type it refers to, fields without default values) as compact JSON. :func:`rihs01` computes it;
+it reproduces every hash of a PX4 v1.17 build's type descriptions (242 of 242) and those of
+ROS 2's standard messages (tests). The descriptions of the few standard types used here are
+written out below from their .msg definitions.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from typing import Any
+
+from bridge.px4.zenoh_keys import HUMBLE_HASH
+
+ROUTER_DEFAULT = "tcp/127.0.0.1:7447"  # where rmw_zenoh's nodes find their router
+# type_description_interfaces/msg/FieldType ids (REP 2011)
+NESTED, INT32, UINT32, DOUBLE, STRING = 1, 6, 7, 11, 17
+
+
+def _field(name: str, type_id: int, nested: str = "") -> dict[str, Any]:
+    return {"name": name, "type": {"type_id": type_id, "capacity": 0, "string_capacity": 0,
+                                   "nested_type_name": nested}, "default_value": ""}
+
+
+def _type(name: str, fields: list[dict[str, Any]]) -> dict[str, Any]:
+    return {"type_name": name, "fields": fields}
+
+
+TIME = _type("builtin_interfaces/msg/Time", [_field("sec", INT32), _field("nanosec", UINT32)])
+HEADER = _type("std_msgs/msg/Header", [_field("stamp", NESTED, "builtin_interfaces/msg/Time"),
+                                       _field("frame_id", STRING)])
+VECTOR3 = _type("geometry_msgs/msg/Vector3", [_field(a, DOUBLE) for a in "xyz"])
+WRENCH = _type("geometry_msgs/msg/Wrench", [_field("force", NESTED, "geometry_msgs/msg/Vector3"),
+                                            _field("torque", NESTED, "geometry_msgs/msg/Vector3")])
+WRENCH_STAMPED = _type("geometry_msgs/msg/WrenchStamped", [
+    _field("header", NESTED, "std_msgs/msg/Header"),
+    _field("wrench", NESTED, "geometry_msgs/msg/Wrench")])
+_ALL = {t["type_name"]: t for t in (TIME, HEADER, VECTOR3, WRENCH, WRENCH_STAMPED)}
+
+
+def description(type_name: str) -> dict[str, Any]:
+    """The type description message of ``type_name`` with its referenced types (sorted by
+    name, each once), as rosidl generates it."""
+    main = _ALL[type_name]
+    seen: dict[str, dict[str, Any]] = {}
+    todo = [f["type"]["nested_type_name"] for f in main["fields"]]
+    while todo:
+        n = todo.pop()
+        if n and n not in seen:
+            seen[n] = _ALL[n]
+            todo += [f["type"]["nested_type_name"] for f in _ALL[n]["fields"]]
+    return {"type_description": main,
+            "referenced_type_descriptions": [seen[n] for n in sorted(seen)]}
+
+
+def rihs01(type_description_msg: dict[str, Any]) -> str:
+    """REP 2011 type hash of a type description (``{"type_description": …,
+    "referenced_type_descriptions": […]}``): ``RIHS01_`` + SHA-256 of its JSON without the
+    fields' default values, with rosidl's separators and key order."""
+    d = copy.deepcopy(type_description_msg)
+    for t in [d["type_description"], *d["referenced_type_descriptions"]]:
+        for f in t["fields"]:
+            f.pop("default_value", None)
+    text = json.dumps(d, ensure_ascii=True, allow_nan=False, indent=None, separators=(", ", ": "),
+                      sort_keys=False)
+    return "RIHS01_" + hashlib.sha256(text.encode()).hexdigest()
+
+
+def dds_type(type_name: str) -> str:
+    """``geometry_msgs/msg/WrenchStamped`` → ``geometry_msgs::msg::dds_::WrenchStamped_``."""
+    pkg, kind, name = type_name.split("/")
+    return f"{pkg}::{kind}::dds_::{name}_"
+
+
+def topic_key(domain: int, topic: str, type_name: str, type_hash: str | None) -> str:
+    """rmw_zenoh's data key of a topic (``type_hash`` None: any hash, a subscription's
+    wildcard that takes Jazzy's RIHS01 and Humble's ``TypeHashNotSupported`` alike)."""
+    name = topic.strip("/")
+    if not name or "//" in name:
+        raise ValueError(f"ROS 2 topic: a name like /thex/ft/wrench, got {topic!r}")
+    return f"{domain}/{name}/{dds_type(type_name)}/{type_hash or '*'}"
+
+
+def liveliness_token(domain: int, zid: str, entity: str, node: str, topic: str,
+                     type_name: str, type_hash: str, qos: str = "::,10:,:,:,,") -> str:
+    """The ``@ros2_lv`` token of a publisher (``MP``) or subscriber (``MS``) of ``node`` (no
+    namespace) on ``topic``: the ROS 2 graph sees it (rmw_zenoh's design, entity id 0)."""
+    if entity not in ("MP", "MS"):
+        raise ValueError(f"entity: MP or MS, got {entity!r}")
+    mangled = "%" + topic.strip("/").replace("/", "%")
+    return (f"@ros2_lv/{domain}/{zid}/0/1/{entity}/%/%/{node}/{mangled}/{dds_type(type_name)}/"
+            f"{type_hash}/{qos}")
+
+
+WRENCH_STAMPED_HASH = rihs01(description("geometry_msgs/msg/WrenchStamped"))
+__all__ = [
+    "HUMBLE_HASH",
+    "WRENCH_STAMPED_HASH",
+    "StatePublisher",
+    "dds_type",
+    "description",
+    "liveliness_token",
+    "rihs01",
+    "topic_key",
+]
+
+
+class StatePublisher:
+    """The controller's state as ROS 2 topics over rmw_zenoh, on a session of its own, a client
+    of the Zenoh router the ROS 2 nodes use (rmw_zenoh's default: ``tcp/127.0.0.1:7447``; in a
+    SITL the FT topic's listener takes that port, so give the router another, or move the FT
+    topic with ``THEX_ZENOH_PORT``): ``<ns>/contact_wrench`` (the wrench the tip
+    applies to the wall, measured, frame ``thex_contact`` = C) and ``<ns>/contact_wrench_ref``
+    (its reference), both ``geometry_msgs/msg/WrenchStamped`` stamped on the autopilot's clock,
+    each sample with rmw_zenoh's attachment; the ROS 2 graph sees them (liveliness tokens of
+    node ``thex_controller``)."""
+
+    TOPICS = ("contact_wrench", "contact_wrench_ref")
+    FRAME = "thex_contact"
+
+    def __init__(self, namespace: str, router: str = ROUTER_DEFAULT, domain: int = 0) -> None:
+        import os
+
+        import zenoh
+
+        from bridge.px4.zenoh_keys import RmwAttachment
+        from bridge.px4.zenoh_px4 import session_config
+
+        ns = "/" + namespace.strip("/")
+        try:
+            self.session = zenoh.open(session_config(router, "client"))
+        except zenoh.ZError as exc:
+            raise ValueError(f"--ros2-router {router}: no Zenoh router there (start zenohd, or "
+                             f"thex-sitl zenoh-router --listen {router}): {exc}") from None
+        zid = str(self.session.zid())
+        t = "geometry_msgs/msg/WrenchStamped"
+        self.pubs: dict[str, tuple[Any, RmwAttachment]] = {}
+        self.tokens = []
+        for name in self.TOPICS:
+            topic = f"{ns}/{name}".replace("//", "/")
+            self.pubs[name] = (self.session.declare_publisher(
+                topic_key(domain, topic, t, WRENCH_STAMPED_HASH)), RmwAttachment(os.urandom(16)))
+            self.tokens.append(self.session.liveliness().declare_token(liveliness_token(
+                domain, zid, "MP", "thex_controller", topic, t, WRENCH_STAMPED_HASH)))
+
+    def publish(self, name: str, t_s: float, wrench: Any) -> None:
+        from bridge.zenoh_ft import encode_wrench_stamped
+
+        pub, att = self.pubs[name]
+        pub.put(encode_wrench_stamped(t_s, wrench, self.FRAME), attachment=att.next())
+
+    def close(self) -> None:
+        self.session.close()  # undeclares the publishers and tokens
