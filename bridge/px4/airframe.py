@@ -144,12 +144,12 @@ ZENOH_GENERATIONS = {"2025-07": ("rt/fmu/in/", "rt/fmu/out/"), "v1.17": ("/fmu/i
 
 
 def zenoh_files(generation: str) -> dict[str, str]:
-    from bridge.px4.zenoh_px4 import DEFAULT_LOCATOR, PUB_TOPICS, SUB_TOPICS
+    from bridge.px4.zenoh_px4 import DEFAULT_LOCATOR, HANDOVER_TOPICS, PUB_TOPICS, SUB_TOPICS
 
     key_in, key_out = ZENOH_GENERATIONS[generation]
     return {
         "pub.csv": "".join(f"{key_out}{t};{t};0\n" for t in PUB_TOPICS),
-        "sub.csv": "".join(f"{key_in}{t};{t};0\n" for t in SUB_TOPICS),
+        "sub.csv": "".join(f"{key_in}{t};{t};0\n" for t in (*SUB_TOPICS, *HANDOVER_TOPICS)),
         "net.txt": f"client;{DEFAULT_LOCATOR}\n",
     }
 

@@ -215,10 +215,32 @@ VEHICLE_COMMAND = _msg(
     ("from_external", "bool"),
 )
 
+# What PX4's own attitude and rate controllers start from when a failsafe hands them the
+# vehicle: published by us in direct-actuator offboard (nothing of PX4 does then), they hold the
+# current attitude and the collective thrust, so PX4 does not take over at zero thrust
+# (docs/px4.md, failsafe: PX4 v1.17 dropped 2 m without them). Same layout in both generations.
+VEHICLE_ATTITUDE_SETPOINT = _msg(
+    "vehicle_attitude_setpoint",
+    ("timestamp", "uint64"),
+    ("yaw_sp_move_rate", "float32"),
+    ("q_d", "float32", 4),
+    ("thrust_body", "float32", 3),
+)
+VEHICLE_RATES_SETPOINT = _msg(
+    "vehicle_rates_setpoint",
+    ("timestamp", "uint64"),
+    ("roll", "float32"),
+    ("pitch", "float32"),
+    ("yaw", "float32"),
+    ("thrust_body", "float32", 3),
+    ("reset_integral", "bool"),
+)
+
 LAYOUTS = {
     m.topic: m
     for m in (OFFBOARD_CONTROL_MODE, ACTUATOR_MOTORS, VEHICLE_ODOMETRY, SENSOR_COMBINED, VEHICLE_ATTITUDE,
-              VEHICLE_THRUST_SETPOINT, VEHICLE_COMMAND)
+              VEHICLE_THRUST_SETPOINT, VEHICLE_COMMAND, VEHICLE_ATTITUDE_SETPOINT,
+              VEHICLE_RATES_SETPOINT)
 }
 
 # vehicle_odometry frame enums (msg/versioned/VehicleOdometry.msg)

@@ -137,21 +137,25 @@ class Px4Keys:
     inputs: dict[str, str]
 
     @classmethod
-    def plain(cls, topics: tuple[str, ...], prefix: str = PLAIN_IN) -> Px4Keys:
-        return cls("plain", {t: prefix + t for t in topics})
+    def plain(cls, topics: tuple[str, ...], prefix: str = PLAIN_IN,
+              optional: tuple[str, ...] = ()) -> Px4Keys:
+        """2025-07 keys; ``optional`` topics too (a key nobody subscribes to costs nothing)."""
+        return cls("plain", {t: prefix + t for t in (*topics, *optional)})
 
     @classmethod
     def from_hashes(cls, topics: tuple[str, ...], hashes: dict[str, str] | None, domain: int = 0,
-                    prefix: str = RMW_IN) -> Px4Keys:
-        """rmw keys from type hashes (``None``: the Humble form, no hash)."""
+                    prefix: str = RMW_IN, optional: tuple[str, ...] = ()) -> Px4Keys:
+        """rmw keys from type hashes (``None``: the Humble form, no hash); ``optional`` topics
+        where a hash is known."""
         missing = [type_name(t) for t in topics if hashes is not None and type_name(t) not in hashes]
         if missing:
             raise KeyError_(f"no type hash for {', '.join(missing)} in the PX4 build's type "
                             "descriptions (--px4-type-hashes)")
         scheme = "humble" if hashes is None else "rmw"
+        known = [t for t in optional if hashes is None or type_name(t) in hashes]
         return cls(scheme, {t: rmw_key(domain, prefix + t, t,
                                        HUMBLE_HASH if hashes is None else hashes[type_name(t)])
-                            for t in topics})
+                            for t in (*topics, *known)})
 
 
 class RmwAttachment:
@@ -181,13 +185,15 @@ class KeyDiscovery:
     scheme that does not fit is reported naming PX4's keys (:meth:`problem`)."""
 
     def __init__(self, session: Any, scheme: str, topics: tuple[str, ...],
-                 hashes: dict[str, str] | None = None, domain: int | None = None) -> None:
+                 hashes: dict[str, str] | None = None, domain: int | None = None,
+                 optional: tuple[str, ...] = ()) -> None:
         if scheme not in SCHEMES:
             raise KeyError_(f"--px4-keys: one of {', '.join(SCHEMES)}; got {scheme!r}")
         import zenoh
 
         self.scheme = scheme
         self.topics = topics
+        self.optional = optional  # published where PX4 subscribes, not needed to resolve
         self.hashes = hashes
         self.domain = domain
         self._lock = threading.Lock()
@@ -255,24 +261,27 @@ class KeyDiscovery:
             return self._keys
         domain = self.domain if self.domain is not None else 0
         keys: Px4Keys | None = None
+        opt = self.optional
         if self.scheme == "plain":
-            keys = Px4Keys.plain(self.topics)
+            keys = Px4Keys.plain(self.topics, optional=opt)
         elif self.scheme == "humble":
-            keys = Px4Keys.from_hashes(self.topics, None, domain)
+            keys = Px4Keys.from_hashes(self.topics, None, domain, optional=opt)
         elif self.scheme == "rmw" and self.hashes is not None:
-            keys = Px4Keys.from_hashes(self.topics, self.hashes, domain)
+            keys = Px4Keys.from_hashes(self.topics, self.hashes, domain, optional=opt)
         else:  # auto, or rmw learning its hashes from PX4's tokens
             subs, schemes, domains = self._evidence()
             if subs and all(t in subs for t in self.topics):
                 kinds = {"humble" if subs[t].type_hash == HUMBLE_HASH else "rmw" for t in self.topics}
                 keys = Px4Keys(kinds.pop() if len(kinds) == 1 else "rmw",
-                               {t: subs[t].data_key for t in self.topics})
+                               {t: subs[t].data_key for t in (*self.topics, *opt) if t in subs})
             elif self.scheme == "auto" and schemes == {"plain"} and not subs:
-                keys = Px4Keys.plain(self.topics)
+                keys = Px4Keys.plain(self.topics, optional=opt)
             elif schemes == {"humble"} and not subs:
-                keys = Px4Keys.from_hashes(self.topics, None, min(domains, default=domain))
+                keys = Px4Keys.from_hashes(self.topics, None, min(domains, default=domain),
+                                           optional=opt)
             elif schemes == {"rmw"} and not subs and self.hashes is not None:
-                keys = Px4Keys.from_hashes(self.topics, self.hashes, min(domains, default=domain))
+                keys = Px4Keys.from_hashes(self.topics, self.hashes, min(domains, default=domain),
+                                           optional=opt)
         if keys is not None:
             self._keys = keys
         return keys

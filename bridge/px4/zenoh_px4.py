@@ -70,6 +70,10 @@ DEFAULT_LOCATOR = "udp/127.0.0.1:7447"
 KEY_IN = "rt/fmu/in/"  # Zenoh → PX4 (sub.csv), 2025-07 CSVs; v1.17+: bridge.px4.zenoh_keys
 KEY_OUT = "rt/fmu/out/"  # PX4 → Zenoh (pub.csv)
 SUB_TOPICS = ("offboard_control_mode", "actuator_motors", "vehicle_thrust_setpoint", "vehicle_command")
+# Published where PX4 subscribes to them (sub.csv ships them): what PX4's attitude and rate
+# controllers start from when a failsafe hands them the vehicle (bridge.px4.cdr)
+HANDOVER_TOPICS = ("vehicle_attitude_setpoint", "vehicle_rates_setpoint")
+HANDOVER_EVERY = 25  # commands: 10 Hz at PX4's 250 Hz
 # Wall time a sample waits for EKF2's attitude of the same time stamp (it follows sensor_combined
 # within a millisecond; a lockstep chain waits on the controller anyway, a loaded machine is slow)
 ATTITUDE_WAIT_S = 0.05
@@ -132,6 +136,22 @@ def encode_thrust_setpoint(t_usec: int, control: list[float], xcdr1: bool = Fals
     return cdr.VEHICLE_THRUST_SETPOINT.with_rule(xcdr1).encode(
         {"timestamp": t_usec, "timestamp_sample": t_usec, "xyz": (0.0, 0.0, -collective)}
     )
+
+
+def encode_handover(t_usec: int, control: list[float], q_WB: Any,
+                    xcdr1: bool = False) -> tuple[bytes, bytes]:
+    """vehicle_attitude_setpoint (q_d = the current attitude, NED/FRD) and vehicle_rates_setpoint
+    (zero rates), both with the collective −mean(u) along body z: where PX4's attitude and
+    rate controllers start when a failsafe hands them the vehicle (bridge.px4.cdr)."""
+    u = [c for c in control[:N_MOTORS] if not math.isnan(c)]
+    thrust = (0.0, 0.0, -(sum(u) / N_MOTORS if u else 0.0))
+    att = cdr.VEHICLE_ATTITUDE_SETPOINT.with_rule(xcdr1).encode(
+        {"timestamp": t_usec, "yaw_sp_move_rate": 0.0, "q_d": C.q_wb_to_ned_frd(q_WB),
+         "thrust_body": thrust})
+    rates = cdr.VEHICLE_RATES_SETPOINT.with_rule(xcdr1).encode(
+        {"timestamp": t_usec, "roll": 0.0, "pitch": 0.0, "yaw": 0.0, "thrust_body": thrust,
+         "reset_integral": False})
+    return att, rates
 
 
 def encode_vehicle_command(t_usec: int, command: int, params: Any, source: tuple[int, int],
@@ -319,7 +339,9 @@ class Px4MotorSink:
 
     def _declare(self, keys: Px4Keys) -> None:
         self.keys = keys
-        for topic in SUB_TOPICS:
+        for topic in (*SUB_TOPICS, *HANDOVER_TOPICS):
+            if topic not in keys.inputs:
+                continue  # a handover topic PX4 does not subscribe to
             self.pubs[topic] = self.session.declare_publisher(keys.inputs[topic])
             if keys.scheme != "plain":
                 self.attach[topic] = RmwAttachment(os.urandom(16))
@@ -356,10 +378,17 @@ class Px4MotorSink:
         self._put("vehicle_command",
                   encode_vehicle_command(t_usec, command, params, source, target, self.xcdr1))
 
-    def send(self, omega_rad_s: Any, t_usec: int) -> list[float]:
+    def send(self, omega_rad_s: Any, t_usec: int, q_WB: Any = None) -> list[float]:
         u = motor_controls(omega_rad_s, self.omega_max)
         self._put("offboard_control_mode", encode_offboard_mode(t_usec, self.xcdr1))  # the offboard signal
         self._put("vehicle_thrust_setpoint", encode_thrust_setpoint(t_usec, u, self.xcdr1))  # land detector's
+        # a failsafe's start: the latest is all PX4 reads, so 10 Hz (zenoh-pico over UDP lost
+        # its session's samples with two more topics at the full rate: Publisher error -73)
+        if (q_WB is not None and "vehicle_rates_setpoint" in self.pubs
+                and self.sent % HANDOVER_EVERY == 0):
+            att, rates = encode_handover(t_usec, u, q_WB, self.xcdr1)
+            self._put("vehicle_attitude_setpoint", att)
+            self._put("vehicle_rates_setpoint", rates)
         self._put("actuator_motors", encode_actuator_motors(t_usec, t_usec, u, self.xcdr1))  # last: the
         self.sent += 1  # sync of px4-sim keys on it
         return u
@@ -467,7 +496,8 @@ class Px4Io:
     ) -> None:
         self.own_session = session is None
         self.session = open_session(locator, role) if session is None else session
-        self.discovery = KeyDiscovery(self.session, keys, SUB_TOPICS, type_hashes, domain)
+        self.discovery = KeyDiscovery(self.session, keys, SUB_TOPICS, type_hashes, domain,
+                                      optional=HANDOVER_TOPICS)
         self.sink = (Px4MotorSink(self.session, omega_max_rad_s, self.discovery, xcdr1=xcdr1)
                      if commands else None)
         self.source = Px4TelemetrySource(self.session, xcdr1=xcdr1) if telemetry else None
@@ -479,6 +509,7 @@ class Px4Io:
         self.superseded = 0
         self.attitude_late = 0
         self.imu_stamps: list[int] = []
+        self.q_last: Any = None  # the latest attitude PX4 reported (the handover's q_d)
 
     @classmethod
     def for_controller(cls, params: Any, opts: Any) -> Px4Io:
@@ -506,7 +537,7 @@ class Px4Io:
         self.omega_last = [float(w) for w in omega_rad_s]
         if self.sink is None:
             return False
-        self.sink.send(omega_rad_s, t_usec)
+        self.sink.send(omega_rad_s, t_usec, self.q_last)
         return True
 
     def ignores(self, msg: Any) -> bool:
@@ -555,6 +586,7 @@ class Px4Io:
             tel.odom_usec = tel.imu_usec if imu.t_usec - odom.t_usec <= ODOM_MAX_AGE_US else odom.t_usec
         if att is not None:
             tel.q_WB = att[1]  # type: ignore[assignment]
+        self.q_last = tel.q_WB
         tel.omega_rad_s = list(self.omega_last)
         tel.esc_usec = tel.imu_usec
         return True  # the FT sample keeps its own time: the controller waits for t_k's

@@ -57,7 +57,9 @@ def test_zenoh_config_files_match_the_bridge_keys(generation: str, key_in: str,
     sub = (d / "sub.csv").read_text().split()
     pub = (d / "pub.csv").read_text().split()
     assert sub == [f"{key_in}{t};{t};0" for t in ("offboard_control_mode", "actuator_motors",
-                                                   "vehicle_thrust_setpoint", "vehicle_command")]
+                                                   "vehicle_thrust_setpoint", "vehicle_command",
+                                                   "vehicle_attitude_setpoint",
+                                                   "vehicle_rates_setpoint")]
     assert sorted(pub) == sorted(f"{key_out}{t};{t};0" for t in Z.PUB_TOPICS)
     assert (d / "net.txt").read_text().strip() == "client;udp/127.0.0.1:7447"
     # the keys PX4 makes of them are what the controller's telemetry selector receives

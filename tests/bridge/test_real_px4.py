@@ -212,9 +212,11 @@ def test_chain_on_motion_capture_is_within_2x_of_in_process(px4_run: Any, procs:
     for k in ("rms_x", "rms_psi", "rms_wrench"):
         assert m[k] <= 2.0 * getattr(ref, k), (k, m[k], getattr(ref, k))
     # Where the in-process run (exact state) is near zero — φ 6e-8 rad, z 2e-7 m at the
-    # acceleration level — the floor is EKF2's estimate of the 0.5 mm mocap noise, on which
-    # these metrics are computed: measured y 0.53 mm, z 0.29 mm, φ/θ ~1e-4 rad (docs/px4.md)
-    assert m["rms_y"] < 1e-3 and m["rms_z"] < 1e-3
+    # acceleration level — the floor is EKF2's estimate of the 0.5 mm mocap noise: on the truth
+    # y 0.8-1.5 mm, z 0.4 mm (both PX4 generations, docs/px4.md), on the estimate below 1 mm
+    assert m["rms_y"] < 2e-3 and m["rms_z"] < 1e-3
+    est = read_metrics_estimate(tmp_path)
+    assert est["rms_y"] < 1e-3 and est["rms_z"] < 1e-3, est
     assert m["rms_phi"] < 5e-4 and m["rms_theta"] < 5e-4
     assert m["saturated_steps"] <= ref.saturated_steps + 0.01 * ref.steps
 
