@@ -82,7 +82,7 @@ def test_px4_arms_and_takes_off_on_px4_sim(px4_run: Any, tmp_path: Path) -> None
                     armed = True
                     t_armed = time.monotonic()
                     ep.send(ep.d.MAVLink_command_long_message(  # takeoff 1.5 m above the spawn
-                        1, 1, 22, 0, 0, 0, 0, math.nan, math.nan, math.nan, 488.0 + 1.0 + 1.5))
+                        1, 1, 22, 0, 0, 0, 0, math.nan, math.nan, math.nan, 488.0 + 0.15 + 1.5))
                 elif t == "LOCAL_POSITION_NED":
                     z_local = m.z
             now = time.monotonic()
@@ -241,9 +241,15 @@ def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
         if not offboard_seen:
             ctl.kill()
             pytest.fail("never armed in offboard: " + ctl.communicate()[0][-3000:])
-        t_fly = time.monotonic() + 2.0  # fly for a while
-        while time.monotonic() < t_fly:
-            gcs.poll(0.05)
+        # Kill it in the task's first hover (flight from ARM_AT_S + 0.2 s, hover 1 s): PX4's Hold
+        # is judged on holding a vehicle, not on braking one (mid-motion at 0.4 m/s it drifted
+        # 0.37 m on v1.17, 0.57 m on 2025-07: docs/px4.md)
+        t_boot_ms = 0
+        deadline = time.monotonic() + 60
+        while t_boot_ms < (ARM_AT_S + 0.8) * 1e3 and time.monotonic() < deadline:
+            for m in gcs.poll(0.01):
+                if m.get_type() in ("LOCAL_POSITION_NED", "ATTITUDE") and m.get_srcComponent() == 1:
+                    t_boot_ms = max(t_boot_ms, int(m.time_boot_ms))
         ctl.send_signal(signal.SIGKILL)
         failsafe_seen = False
         deadline = time.monotonic() + 60
