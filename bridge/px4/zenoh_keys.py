@@ -111,22 +111,19 @@ def hashes_from_build(path: str | Path) -> dict[str, str]:
     """``{Type: "RIHS01_…"}`` from a PX4 build's type descriptions: ``path`` is the build
     directory (``build/px4_sitl_zenoh``) or the folder of the ``<Type>.json`` files."""
     p = Path(path)
-    for cand in (p, p / "msg", p / "uORB" / "idl" / "px4" / "msg"):
-        files = sorted(cand.glob("*.json")) if cand.is_dir() else []
-        if files:
-            break
-    else:
-        raise KeyError_(f"--px4-type-hashes {path}: no <Type>.json type descriptions there "
-                        "(a PX4 v1.17+ build has them in uORB/idl/px4/msg/)")
-    out: dict[str, str] = {}
-    for f in files:
-        try:
-            h = json.loads(f.read_text())["type_hashes"][0]["hash_string"]
-        except (OSError, ValueError, KeyError, IndexError, TypeError):
-            continue
-        if isinstance(h, str) and h.startswith("RIHS01_"):
-            out[f.stem] = h
-    return out
+    for cand in (p / "uORB" / "idl" / "px4" / "msg", p / "msg", p):  # a build has other .json
+        out: dict[str, str] = {}
+        for f in sorted(cand.glob("*.json")) if cand.is_dir() else []:
+            try:
+                h = json.loads(f.read_text())["type_hashes"][0]["hash_string"]
+            except (OSError, ValueError, KeyError, IndexError, TypeError):
+                continue
+            if isinstance(h, str) and h.startswith("RIHS01_"):
+                out[f.stem] = h
+        if out:
+            return out
+    raise KeyError_(f"--px4-type-hashes {path}: no <Type>.json type descriptions there "
+                    "(a PX4 v1.17+ build has them in uORB/idl/px4/msg/)")
 
 
 @dataclass(frozen=True)
