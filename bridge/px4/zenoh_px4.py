@@ -107,6 +107,12 @@ def open_session(locator: str = DEFAULT_LOCATOR, role: str = "listen") -> Any:
     return zenoh.open(session_config(locator, role))
 
 
+def _zenoh_remote() -> Any:
+    import zenoh
+
+    return zenoh.Locality.REMOTE
+
+
 # ---------------------------------------------------------------- pure encode / decode
 def motor_controls(omega_rad_s: Any, omega_max_rad_s: float) -> list[float]:
     """actuator_motors.control[12]: u_i = clip(ω_i/ω_max, 0, 1) for 6 motors, NaN for 6..11."""
@@ -342,7 +348,10 @@ class Px4MotorSink:
         for topic in (*SUB_TOPICS, *HANDOVER_TOPICS):
             if topic not in keys.inputs:
                 continue  # a handover topic PX4 does not subscribe to
-            self.pubs[topic] = self.session.declare_publisher(keys.inputs[topic])
+            # remote only: PX4 is the audience, and "matching" (unsubscribed) must not count this
+            # session's own wildcard subscribers (the key discovery's)
+            self.pubs[topic] = self.session.declare_publisher(
+                keys.inputs[topic], allowed_destination=_zenoh_remote())
             if keys.scheme != "plain":
                 self.attach[topic] = RmwAttachment(os.urandom(16))
 

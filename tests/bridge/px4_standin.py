@@ -150,16 +150,22 @@ class StandInPx4:
         self.subs = []
         self.new_instance: set[str] = set()  # v1.17 lines without ";0": a new uORB instance
         self.dropped_new_instance = 0
+        by_key: dict[str, str] = {}
         for csv_topic, topic, instance in read_csv(csv_dir / "sub.csv"):
             if lost_subscriptions:
                 continue
             if generation != "2025-07" and instance < 0:
                 self.new_instance.add(topic)
-            self.subs.append(self.session.declare_subscriber(self.keys.key(csv_topic, topic),
-                                                             self._zenoh_cb(topic)))
+            key = self.keys.key(csv_topic, topic)
+            by_key[key] = topic
+            # zenoh-pico declares each subscription; the samples come through one session in
+            # the order they were published (one subscriber here keeps that order)
+            self.subs.append(self.session.declare_subscriber(key, lambda _s: None))
             if generation != "2025-07":
                 self.tokens.append(self.session.liveliness().declare_token(
                     self.keys.token(zid, "MS", csv_topic, topic)))
+        if by_key:
+            self.subs.append(self.session.declare_subscriber("**", self._zenoh_cb(by_key)))
         self.obl_action = int(airframe_param("COM_OBL_RC_ACT", 0))
         self.rcl_action = int(airframe_param("NAV_RCL_ACT", 2))
         self.t_us = 0
@@ -184,8 +190,11 @@ class StandInPx4:
         self.ctrl_last_us = -1  # newest sample the controller's offboard signal was sent for
 
     # ------------------------------------------------------------------ Zenoh
-    def _zenoh_cb(self, topic: str) -> Any:
+    def _zenoh_cb(self, by_key: dict[str, str]) -> Any:
         def cb(sample: Any) -> None:
+            topic = by_key.get(str(sample.key_expr))
+            if topic is None:
+                return  # not a subscribed input (our own outputs, other parties)
             self.zq.put((topic, bytes(sample.payload.to_bytes())))
             try:
                 os.write(self.wfd, b"\x01")
