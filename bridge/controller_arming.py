@@ -107,6 +107,8 @@ def arm_in_step(node: ControllerNode, hold: Any) -> Any:
                     break  # this sample is the flight's first: its command is the flight's
                 node.log_once("acks late", "the autopilot's COMMAND_ACK came after the "
                               "flight's start sample: this run's start is not reproducible")
+            if (problem := node.px4.key_problem()) is not None:
+                raise ControllerError(problem)  # PX4's keys are not ours (zenoh_keys)
             if sched and t >= sched[0][0]:
                 missing = node.px4.sink.unsubscribed()
                 if missing:

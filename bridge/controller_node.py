@@ -477,6 +477,8 @@ class ControllerNode:
         while not self.stop_requested:
             stream_hold()
             self.pump(0.001)
+            if self.px4 is not None and (problem := self.px4.key_problem()) is not None:
+                raise ControllerError(problem)  # PX4's keys are not ours: say so, not later
             ran_s, walled_s = (self.tel.imu_usec - t0_us) * 1e-6, time.monotonic() - wall0
             if ran_s >= HOLD_STREAM_S or (walled_s >= HOLD_STREAM_S and ran_s < 0.1) or walled_s > 10:
                 break

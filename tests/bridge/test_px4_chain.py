@@ -234,3 +234,22 @@ def test_controller_state_as_ros2_topics(procs: Procs, tmp_path: Path,
     assert logged > 0.3  # the push has begun within these 5 s
     assert max(m.wrench.force.x for m in refs) == pytest.approx(logged, rel=1e-6)
     del graph  # the publisher's tokens are gone once the controller exited
+
+
+@pytest.mark.slow
+def test_a_wrong_key_scheme_is_named_in_one_line(procs: Procs, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--px4-keys plain`` against a v1.17 PX4: the controller stops within seconds of PX4's
+    arrival with one line naming the keys PX4 declared (as it did against the real v1.17)."""
+    import time
+
+    monkeypatch.setenv("THEX_ZENOH_PORT", "0")
+    t0 = time.monotonic()
+    code, text, _ = fly(procs, tmp_path, duration=1.0, extra=("--arm-at", "30", "--px4-keys",
+                                                             "plain"), generation="v1.17")
+    assert code == 1, text
+    line = text.rstrip().splitlines()[-1]
+    assert line.startswith("thex-sitl controller: PX4 is on Zenoh but its keys do not match "
+                           "--px4-keys plain"), text
+    assert "PX4 declared 0/fmu/in/actuator_motors/px4_msgs::msg::dds_::ActuatorMotors_/RIHS01_" in line
+    assert time.monotonic() - t0 < 60  # not the 10 s telemetry or 30 s arming time-outs later
