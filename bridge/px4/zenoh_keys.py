@@ -43,7 +43,7 @@ RMW_IN, RMW_OUT = "/fmu/in/", "/fmu/out/"
 MISMATCH_AFTER_S = 3.0
 
 
-class KeyError_(ValueError):
+class ZenohKeyError(ValueError):
     """PX4's Zenoh keys and ours cannot meet; the message names what PX4 declared."""
 
 
@@ -122,7 +122,7 @@ def hashes_from_build(path: str | Path) -> dict[str, str]:
                 out[f.stem] = h
         if out:
             return out
-    raise KeyError_(f"--px4-type-hashes {path}: no <Type>.json type descriptions there "
+    raise ZenohKeyError(f"--px4-type-hashes {path}: no <Type>.json type descriptions there "
                     "(a PX4 v1.17+ build has them in uORB/idl/px4/msg/)")
 
 
@@ -146,7 +146,7 @@ class Px4Keys:
         where a hash is known."""
         missing = [type_name(t) for t in topics if hashes is not None and type_name(t) not in hashes]
         if missing:
-            raise KeyError_(f"no type hash for {', '.join(missing)} in the PX4 build's type "
+            raise ZenohKeyError(f"no type hash for {', '.join(missing)} in the PX4 build's type "
                             "descriptions (--px4-type-hashes)")
         scheme = "humble" if hashes is None else "rmw"
         known = [t for t in optional if hashes is None or type_name(t) in hashes]
@@ -185,7 +185,7 @@ class KeyDiscovery:
                  hashes: dict[str, str] | None = None, domain: int | None = None,
                  optional: tuple[str, ...] = ()) -> None:
         if scheme not in SCHEMES:
-            raise KeyError_(f"--px4-keys: one of {', '.join(SCHEMES)}; got {scheme!r}")
+            raise ZenohKeyError(f"--px4-keys: one of {', '.join(SCHEMES)}; got {scheme!r}")
         import zenoh
 
         self.scheme = scheme

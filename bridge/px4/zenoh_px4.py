@@ -58,10 +58,10 @@ from bridge.px4.zenoh_keys import (
     KeyDiscovery,
     Px4Keys,
     RmwAttachment,
+    ZenohKeyError,
     hashes_from_build,
     topic_of_key,
 )
-from bridge.px4.zenoh_keys import KeyError_ as ZenohKeyError
 from bridge.zenoh_rx import Check, DecodeError, SampleGate
 from thex_sitl.model.allocation import GRAVITY_M_S2
 from thex_sitl.model.so3 import quat_to_rot

@@ -65,12 +65,12 @@ def test_hashes_from_a_build_s_type_descriptions(tmp_path: Path) -> None:
     (msg / "Broken.json").write_text("{")
     assert K.hashes_from_build(tmp_path / "build") == {"ActuatorMotors": HASH}
     assert K.hashes_from_build(msg) == {"ActuatorMotors": HASH}
-    with pytest.raises(K.KeyError_, match=r"no <Type>\.json"):
+    with pytest.raises(K.ZenohKeyError, match=r"no <Type>\.json"):
         K.hashes_from_build(tmp_path)
     keys = K.Px4Keys.from_hashes(("actuator_motors",), {"ActuatorMotors": HASH})
     assert keys.inputs["actuator_motors"] == K.rmw_key(0, "/fmu/in/actuator_motors",
                                                        "actuator_motors", HASH)
-    with pytest.raises(K.KeyError_, match="VehicleCommand"):
+    with pytest.raises(K.ZenohKeyError, match="VehicleCommand"):
         K.Px4Keys.from_hashes(("vehicle_command",), {"ActuatorMotors": HASH})
 
 
@@ -140,7 +140,7 @@ def test_a_wrong_scheme_is_named_with_px4_s_keys(generation: str, forced: str, n
 
 
 def test_bad_scheme_is_refused() -> None:
-    with pytest.raises(K.KeyError_, match="--px4-keys"):
+    with pytest.raises(K.ZenohKeyError, match="--px4-keys"):
         K.KeyDiscovery(None, "ros3", Z.SUB_TOPICS)
 
 
