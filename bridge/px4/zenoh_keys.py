@@ -218,6 +218,8 @@ class KeyDiscovery:
                 self.tokens[tok.data_key] = tok
 
     def _on_any(self, sample: Any) -> None:
+        if self.settled:
+            return
         key = str(sample.key_expr)
         with self._lock:
             self._seen()
@@ -323,12 +325,9 @@ class KeyDiscovery:
                 f"PX4 declared {what}{tail}")
 
     def settle(self) -> None:
-        """Stop watching every remote key (resolved: the per-sample cost of that subscriber)."""
+        """Stop recording remote keys (resolved); the subscriber stays declared and its callback
+        returns at once (no declaration traffic towards PX4 mid-flight)."""
         self.settled = True
-        try:
-            self._any.undeclare()
-        except Exception:
-            pass
 
     def close(self) -> None:
         for s in (self._lv, self._any):

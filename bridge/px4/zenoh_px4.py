@@ -349,7 +349,7 @@ class Px4MotorSink:
             if topic not in keys.inputs:
                 continue  # a handover topic PX4 does not subscribe to
             # remote only: PX4 is the audience, and "matching" (unsubscribed) must not count this
-            # session's own wildcard subscribers (the key discovery's)
+            # session's own wildcard subscriber (the key discovery's)
             self.pubs[topic] = self.session.declare_publisher(
                 keys.inputs[topic], allowed_destination=_zenoh_remote())
             if keys.scheme != "plain":
@@ -519,6 +519,7 @@ class Px4Io:
         self.attitude_late = 0
         self.imu_stamps: list[int] = []
         self.q_last: Any = None  # the latest attitude PX4 reported (the handover's q_d)
+        self._t_key_check = 0.0
 
     @classmethod
     def for_controller(cls, params: Any, opts: Any) -> Px4Io:
@@ -539,8 +540,14 @@ class Px4Io:
         )
 
     def key_problem(self) -> str | None:
-        """One line when PX4 is on Zenoh and its keys and ours do not meet (zenoh_keys)."""
-        return self.discovery.problem()
+        """One line when PX4 is on Zenoh and its keys and ours do not meet (zenoh_keys); looked
+        at 5 times a second at most (called from the control loop's waits: asked at 1 kHz, its
+        lock beside zenoh's callbacks kept our samples from PX4 in a chain test)."""
+        now = time.monotonic()
+        if now < self._t_key_check:
+            return None
+        self._t_key_check = now + 0.2
+        return self.discovery.problem(now)
 
     def send(self, omega_rad_s: Any, t_usec: int) -> bool:
         self.omega_last = [float(w) for w in omega_rad_s]
