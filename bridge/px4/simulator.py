@@ -333,11 +333,13 @@ class Px4Simulator:
         meas = self.sim.meas
         if self.zpub is not None and meas.ft_S is not None:
             self.zpub.publish(self.t_usec * 1e-6, meas.ft_S)
+        if self.truth_log is None and self.ft_ep is None:
+            return
+        tr = self.sim.truth()  # once per step, for the record and the truth link alike
         if self.truth_log is not None:
-            self.truth_log.add(self.t_usec * 1e-6, self.sim.truth(), self.sim.plant.state.w_B,
+            self.truth_log.add(self.t_usec * 1e-6, tr, self.sim.plant.state.w_B,
                                self.stats.armed, meas.ft_S)
         if self.ft_ep is not None:
-            tr = self.sim.truth()
             msgs: list[Any] = [C.truth_values(self.t_usec, tr.p_W, tr.v_W, tr.q_WB,
                                               self.sim.plant.state.w_B, tr.omega_rad_s,
                                               tr.wrench_C, tr.in_contact)]
