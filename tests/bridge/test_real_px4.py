@@ -144,7 +144,7 @@ def _fly_chain(px4_run: Any, procs: Procs, out: Path, task: str, level: str,
 def _print_beside(what: str, level: str, m: dict[str, float], ref: Any) -> None:
     """The chain's metrics beside the in-process run's (the figures of docs/px4.md)."""
     keys = ("rms_x", "rms_y", "rms_z", "rms_phi", "rms_theta", "rms_psi", "rms_wrench",
-            "saturated_steps")
+            "force_bias_steady_N", "saturated_steps")
     print(f"\n{what} {level}: " + ", ".join(
         f"{k} {m[k]:.3g} / {getattr(ref, k):.3g}" for k in keys if m.get(k) is not None))
 
@@ -171,15 +171,34 @@ def test_chain_flies_every_task(px4_run: Any, procs: Procs, tmp_path: Path, task
             # acceleration level, whose in-process ψ is 1.35 mrad (docs/px4.md)
             bound = 2.5 if (k, level) == ("rms_psi", "acc") else 2.0
             assert m[k] <= bound * getattr(ref, k), (k, m[k], getattr(ref, k))
-        # the steady true force near the reference: issue 27 asks 2 %; measured +2.0 % (jerk)
-        # and +2.9 % (acc) on PX4 v1.17, EKF2 drifting ~2 mm/s along the wall normal
-        assert abs(m["force_bias_loaded_N"]) <= 0.03 * 2.5, m["force_bias_loaded_N"]
+    if task != "unconstrained":  # the true force where the reference is steady, within 2 %
+        # (EKF2's errors along the wall normal learnt from the FT in contact, docs/px4.md)
+        assert abs(m["force_bias_steady_N"]) <= 0.02 * 2.5, m["force_bias_steady_N"]
     # where the in-process run is near zero, EKF2's error sets the floor (these metrics are on
     # the ground truth; the controller flies on EKF2's GPS + baro estimate, 3-4 mm off in y)
     assert m["rms_y"] < 6e-3 and m["rms_z"] < 4e-3
     # ... while on what the controller flew on it is millimetres below that
     est = read_metrics_estimate(tmp_path)
     assert est["rms_y"] < 3e-3 and est["rms_z"] < 3e-3, est
+
+
+OWN_TASK = Path(__file__).parent / "data" / "wall_2N.toml"  # not shipped: a test's own task
+
+
+@pytest.mark.parametrize("level", ["acc", "jerk"])
+def test_chain_pushes_with_the_chosen_force_on_a_task_not_shipped(
+        px4_run: Any, procs: Procs, tmp_path: Path, level: str) -> None:
+    """A wall, force and slide of the test's own (2.0 N on a 2e4 N/m wall at x = 1.55 m): the
+    true steady force within 2 % of the reference, as in-process, and the slide tracked."""
+    code, text = _fly_chain(px4_run, procs, tmp_path, str(OWN_TASK), level)
+    assert code == 0, text
+    m = read_metrics(tmp_path)
+    ref = run(RunSpec(task=str(OWN_TASK), level=level, control_rate_hz=250.0)).metrics
+    _print_beside("wall-2N", level, m, ref)
+    assert m["steps"] == ref.steps
+    assert abs(m["force_bias_steady_N"]) <= 0.02 * 2.0, m["force_bias_steady_N"]
+    for k in ("rms_x", "rms_wrench"):
+        assert m[k] <= 2.0 * getattr(ref, k), (k, m[k], getattr(ref, k))
 
 
 def read_metrics_estimate(out: Path) -> dict[str, float]:

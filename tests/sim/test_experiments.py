@@ -152,6 +152,7 @@ def test_contact_diagnostics_split_the_wrench_error_on_synthetic_series() -> Non
     assert d["rms_wrench_rest"] == pytest.approx(0.5)
     assert d["rms_wrench_loaded"] == pytest.approx(0.5)
     assert d["force_bias_loaded_N"] == pytest.approx(0.1)
+    assert d["force_bias_steady_N"] == pytest.approx(0.1)  # the step itself left out
     assert d["impact_speed_m_s"] == pytest.approx(0.0)  # first contact sample: v already 0
     assert d["early_contact_mode_steps"] == 50
     assert d["dropped_contact_mode_steps"] == 20

@@ -65,6 +65,9 @@ class _Memory:
         self.wdot_filtered = np.zeros(3)
         self.filtered: dict[str, Array] = {}  # low-pass states of the pre-filter
         self.normal_bias_m = 0.0  # position estimate − FT-implied position, along the normal
+        self.normal_bias_rate_m_s = 0.0  # the drift rate of normal_bias_m (alpha-beta filter)
+        self.normal_vbias_m_s = 0.0  # velocity estimate − FT-implied velocity, along the normal
+        self.normal_d_ft_m = math.nan  # last FT-implied deflection (nan: none yet in this contact)
 
 
 class QpController(ABC):
@@ -175,30 +178,48 @@ class QpController(ABC):
         return self.mem.in_contact
 
     def _normal_corrected(self, meas: Measurement, contact: bool) -> tuple[Array, Array]:
-        """The position and velocity to fly on: in contact, the estimate less its error along
+        """The position and velocity to fly on: in contact, the estimate less its errors along
         the wall normal, learnt from the FT (cfg.normal_bias_tau_s). The wall gives the tip's
         normal position twice: geometrically from the estimate (d = n·(p + R p_ee − p_wall))
         and elastically from the force (d = f_n / k̂, the FT being the accurate one); their
-        difference, low-passed, is the estimate's position error along n, and the filter's rate
-        its velocity error (an estimator's position error drifts: EKF2's by ~2 mm/s). Out of
-        contact the estimate is flown as it is."""
+        difference, filtered, is the estimate's position error along n (a fading-memory
+        alpha-beta filter, which follows a drifting error without lag: a first-order one lagged
+        EKF2's drift of ~2 mm/s by 0.2 mm, +1.2 % of force). The tip's normal
+        velocity likewise: n·(v + R(ω × p_ee)) from the estimate, ḋ from the FT; their
+        difference, low-passed, is the velocity error. The two are learnt apart because an
+        estimator's velocity error is not the rate of its position error (EKF2 through PX4:
+        position drifting at −2 mm/s while the velocity was −3 to −7 mm/s off, each mm/s worth
+        m·k_v ≈ 0.06 N of steady force at the acceleration level; docs/px4.md). Out of contact
+        the estimate is flown as it is."""
         mem, cfg, wall = self.mem, self.cfg, self.model.wall
         tau = cfg.normal_bias_tau_s
         if not contact or tau <= 0.0 or wall is None or meas.ft_S is None \
                 or cfg.normal_target != "deflection":
-            mem.normal_bias_m = 0.0
+            mem.normal_bias_m = mem.normal_bias_rate_m_s = mem.normal_vbias_m_s = 0.0
+            mem.normal_d_ft_m = math.nan
             return meas.p_W, meas.v_W
         n = wall.R_WC[:, 0]
-        tip = meas.p_W + self._R @ self.model.params.p_ee_B_m
+        p_ee = self.model.params.p_ee_B_m
+        tip = meas.p_W + self._R @ p_ee
         d_geom = float(n @ (tip - wall.point_W))
         d_ft = float(self.last_contact_wrench_meas_C[0]) / wall.stiffness_N_m
-        err = d_geom - d_ft
-        rate = 0.0
-        if math.isfinite(err):
-            step = (1.0 - math.exp(-cfg.dt_s / tau)) * (err - mem.normal_bias_m)
-            mem.normal_bias_m += step
-            rate = step / cfg.dt_s
-        return meas.p_W - mem.normal_bias_m * n, meas.v_W - rate * n
+        if not (math.isfinite(d_geom) and math.isfinite(d_ft)):
+            return meas.p_W - mem.normal_bias_m * n, meas.v_W - mem.normal_vbias_m_s * n
+        theta = math.exp(-cfg.dt_s / tau)
+        alpha = 1.0 - theta
+        if math.isfinite(mem.normal_d_ft_m):
+            mem.normal_bias_m += mem.normal_bias_rate_m_s * cfg.dt_s
+            r = (d_geom - d_ft) - mem.normal_bias_m
+            mem.normal_bias_m += (1.0 - theta * theta) * r
+            mem.normal_bias_rate_m_s += (1.0 - theta) ** 2 / cfg.dt_s * r
+        else:  # the first sample of a contact
+            mem.normal_bias_m += alpha * ((d_geom - d_ft) - mem.normal_bias_m)
+        if math.isfinite(mem.normal_d_ft_m):  # a velocity needs two samples of this contact
+            v_tip_geom = float(n @ (meas.v_W + self._R @ np.cross(self._w_B, p_ee)))
+            v_tip_ft = (d_ft - mem.normal_d_ft_m) / cfg.dt_s
+            mem.normal_vbias_m_s += alpha * ((v_tip_geom - v_tip_ft) - mem.normal_vbias_m_s)
+        mem.normal_d_ft_m = d_ft
+        return meas.p_W - mem.normal_bias_m * n, meas.v_W - mem.normal_vbias_m_s * n
 
     # -- helpers ---------------------------------------------------------------------------
     def _begin(self, meas: Measurement, ref: Reference) -> bool:

@@ -13,7 +13,9 @@ Definitions (documented in the README):
   the first true contact (``rms_wrench_transient``) and the other wanted-contact samples
   (``rms_wrench_rest``); the wrench RMS over the samples whose normal-force reference is at least
   ``loaded_floor_N`` (``rms_wrench_loaded``) and the mean normal-force error there
-  (``force_bias_loaded_N``, true − reference); the CoM's speed along the wall normal at the first
+  (``force_bias_loaded_N``, true − reference), and the same over the loaded samples where the
+  reference is steady (``force_bias_steady_N``: no change from the previous sample; what "pushes
+  with the chosen force" means, ramps left out); the CoM's speed along the wall normal at the first
   true contact (``impact_speed_m_s``), the largest true normal force (``peak_normal_force_N``) and
   the steps flown in the constrained formulation before the first true contact
   (``early_contact_mode_steps``) and the steps in true contact, while the task wants it, flown
@@ -67,6 +69,7 @@ class RunMetrics:
     rms_wrench_rest: float | None = None
     rms_wrench_loaded: float | None = None
     force_bias_loaded_N: float | None = None
+    force_bias_steady_N: float | None = None
     impact_speed_m_s: float | None = None
     peak_normal_force_N: float | None = None
     early_contact_mode_steps: int = 0
@@ -157,6 +160,9 @@ def contact_diagnostics(t_s: Array, wrench_err_norm: Array, wants_contact: Array
     if loaded.any():
         out["rms_wrench_loaded"] = _rms(wrench_err_norm[loaded])
         out["force_bias_loaded_N"] = float(np.mean(cs.f_true_n[loaded] - cs.f_ref_n[loaded]))
+        steady = loaded & (np.abs(np.diff(cs.f_ref_n, prepend=np.nan)) <= 1e-9)
+        if steady.any():
+            out["force_bias_steady_N"] = float(np.mean(cs.f_true_n[steady] - cs.f_ref_n[steady]))
     out["peak_normal_force_N"] = float(np.max(cs.f_true_n))
     return out
 
