@@ -8,61 +8,12 @@ come from the environment (``THEX_<OPTION>``, e.g. ``THEX_CONNECT``, ``THEX_LINK
 from __future__ import annotations
 
 import argparse
-import os
 from typing import Any
 
 import bridge  # noqa: F401  (sets MAVLINK20=1 before pymavlink is imported)
+from bridge.cli_options import _cpu_opt, _env, _run_options, _spec, _zenoh_opts, pin_cpu
 
 PX4_LINKS = ("udp:127.0.0.1:14580:14540", "udp:127.0.0.1:18570:14550")
-
-
-def _env(name: str, default: Any) -> Any:
-    return os.environ.get(f"THEX_{name.upper()}", default)
-
-
-def _spec(args: argparse.Namespace) -> Any:
-    from thex_sitl.cli import controller_overrides, run_spec_vehicle
-    from thex_sitl.sim.runner import RunSpec
-
-    return RunSpec(task=args.task, level=args.level, noise=args.noise,
-                   model_error=args.model_error, seed=args.seed, solver=args.solver,
-                   motors=args.motors, plant=args.plant, duration_s=args.duration,
-                   control_rate_hz=args.rate, controller=controller_overrides(args.config),
-                   **run_spec_vehicle(args))
-
-
-def _run_options(p: argparse.ArgumentParser) -> None:
-    from thex_sitl.cli import _add_run_options
-
-    _add_run_options(p)
-    # environment defaults for the compose file
-    dur = _env("duration", "")
-    p.set_defaults(task=_env("task", "push-and-slide"), level=_env("level", "jerk"),
-                   vehicle=_env("vehicle", None),
-                   seed=int(_env("seed", 0)), noise=_env("noise", "none"),
-                   duration=float(dur) if dur else None)
-
-
-def _cpu_opt(p: argparse.ArgumentParser, default: str = "none") -> None:
-    from bridge.cpu import resolve
-
-    def cpu_arg(text: str) -> str:
-        try:
-            resolve(text)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-        return text
-
-    p.add_argument("--cpu", default=_env("cpu", default), type=cpu_arg, metavar="N|auto|none",
-                   help="pin the process to this CPU; give a lockstep plant and controller the "
-                        f"same one: they take turns, and a wake-up across CPUs costs more than "
-                        f"sharing one (bridge/cpu.py; default {default})")
-
-
-def pin_cpu(args: argparse.Namespace) -> None:
-    from bridge.cpu import pin
-
-    pin(args.cpu)
 
 
 def cmd_plant(args: argparse.Namespace) -> int:
@@ -96,6 +47,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
                              signing_key=args.signing_key, peer=args.peer, events=args.events,
                              resend_timeout_s=args.resend_timeout, ft_wait_s=args.ft_wait,
                              ft_sync=args.ft_sync, ros2_state=args.ros2_state, ros2_router=args.ros2_router,
+                             vehicle_check=args.vehicle_check,
                              **controller_px4_options(args))
     return main(_spec(args), opts)
 
@@ -127,14 +79,6 @@ def _vehicle_opt(p: argparse.ArgumentParser, override: bool = True) -> None:
     if override:
         p.add_argument("--allow-ill-conditioned", action="store_true",
                        help="fly a vehicle whose cond(G) exceeds 100")
-
-
-def _zenoh_opts(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--zenoh-config", default=_env("zenoh_config", None),
-                   help="Zenoh JSON5 config "
-                        "(default: loopback-only peer, bridge/zenoh_loopback.json5)")
-    p.add_argument("--zenoh-key", default=_env("zenoh_key", None),
-                   help="key expression of the FT topic (default rt/thex/ft/wrench)")
 
 
 def _record_opts(p: argparse.ArgumentParser) -> None:
@@ -198,6 +142,11 @@ def add_commands(sub: Any) -> None:
                    help="--ft-sync stamp: wait at most this long (s) for a period's FT sample")
     p.add_argument("--shadow", action="store_true",
                    help="compute and log commands from live telemetry, send nothing, never arm")
+    p.add_argument("--vehicle-check", choices=("warn", "refuse", "off"),
+                   default=_env("vehicle_check", "warn"),
+                   help="compare the autopilot's vehicle (PX4: its CA_ROTOR* geometry) with the "
+                        "run's vehicle.toml before flying: warn in one line (default), refuse "
+                        "to fly, or off")
     p.add_argument("--ros2-state", default=_env("ros2_state", None), metavar="NAMESPACE",
                    help="publish NAMESPACE/contact_wrench and NAMESPACE/contact_wrench_ref as ROS 2 "
                         "topics (geometry_msgs/msg/WrenchStamped over rmw_zenoh, domain 0; "

@@ -9,7 +9,6 @@ from typing import Any
 import numpy as np
 
 from bridge import zenoh_rx
-from bridge.px4.zenoh_px4 import ATTITUDE_WAIT_S
 
 
 @dataclass
@@ -23,13 +22,15 @@ class LoopStats:
     periods: int = 0  # flown by fly(), for the per-period time split
 
 
-def print_summary(node: Any, result: Any) -> None:
-    """What a ControllerNode run did, for a person (and for benchmarks/sitl_loop.py's parser)."""
+def print_summary(opts: Any, plant: Any, result: Any) -> None:
+    """What a controller run did, for a person (and for benchmarks/sitl_loop.py's parser):
+    ``opts`` its ControllerOptions, ``plant`` the :class:`bridge.controller_plant.MavlinkPlant`
+    it flew (its stats, link, autopilot, FT ages and Zenoh receivers)."""
     from thex_sitl.sim.metrics import format_summary
 
-    opts = node.opts
     m = result.metrics
-    st = node.stats
+    st: LoopStats = plant.stats
+    ep = plant.ep
     wall = max(st.wall_s, 1e-9)
     lat = np.array(st.latency_us) if st.latency_us else np.zeros(1)
     mode = "shadow" if opts.shadow else "flight"
@@ -50,20 +51,16 @@ def print_summary(node: Any, result: Any) -> None:
     print(f"  link: {st.setpoints_sent} setpoints sent, {st.resends} resends, telemetry->setpoint "
           f"latency median {np.median(lat):.0f} µs, p99 {np.percentile(lat, 99):.0f} µs, "
           f"max {np.max(lat):.0f} µs; "
-          f"rx lost {node.ep.stats.lost}, bad {node.ep.stats.bad_data}", flush=True)
+          f"rx lost {ep.stats.lost}, bad {ep.stats.bad_data}", flush=True)
     if st.periods:
-        print(f"  controller {node.ep.split.summary(st.periods)}", flush=True)
-    if node.px4 is not None and node.px4.source is not None:
-        io = node.px4
-        print(f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "
-              f"completed, {io.attitude_late} without their attitude (waited "
-              f"{1e3 * ATTITUDE_WAIT_S:g} ms)", flush=True)
+        print(f"  controller {ep.split.summary(st.periods)}", flush=True)
+    for line in plant.autopilot.summary():
+        print(line, flush=True)
     for verdict in result.ft_tare:
         print(f"  FT tare: {verdict}", flush=True)
-    if node.ft_age_us:
-        age = np.array(node.ft_age_us)
+    if plant.ft_age_us:
+        age = np.array(plant.ft_age_us)
         print(f"  FT sample age at arrival (host clock): median {np.median(age):.0f} µs, p99 "
               f"{np.percentile(age, 99):.0f} µs", flush=True)
-    if zsum := zenoh_rx.summary(zenoh_rx.gates_of(node.zenoh_receivers())):
+    if zsum := zenoh_rx.summary(zenoh_rx.gates_of(plant.zenoh_receivers())):
         print(zsum, flush=True)
-

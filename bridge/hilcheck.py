@@ -23,7 +23,10 @@ order (each PASS or FAIL; the exit status is 0 when all pass, 1 otherwise):
   a downgrade window (docs/facts.md §7).
 - ``shadow run``: the core's controller (``controller --shadow``) on live telemetry for the
   window: ≥ 90 % of the expected steps, every QP solved, commands finite and within the motor
-  bounds, p99 solve time below one control period.
+  bounds, p99 solve time below one control period; and the autopilot's vehicle is not another
+  than the run's vehicle.toml (PX4: its CA_ROTOR* parameters; "not checked" when it has none).
+  PX4 and ArduPilot are told apart by HEARTBEAT: ArduPilot's pose streams are
+  LOCAL_POSITION_NED and ATTITUDE_QUATERNION (it has no ODOMETRY output).
 
 Requested rates are set back to the autopilot's defaults (interval 0) at the end.
 """
@@ -42,7 +45,11 @@ import numpy as np
 import bridge  # noqa: F401  (MAVLINK20=1)
 from bridge.link import Endpoint
 
-STREAM_IDS = {"HIGHRES_IMU": 105, "ODOMETRY": 331, "ESC_STATUS": 291, "FT_SAMPLE": 54001}
+STREAM_IDS = {"HIGHRES_IMU": 105, "ODOMETRY": 331, "ESC_STATUS": 291, "FT_SAMPLE": 54001,
+              "LOCAL_POSITION_NED": 32, "ATTITUDE_QUATERNION": 31}
+# the pose streams the controller reads from each stack: PX4's ODOMETRY; ArduPilot has none and
+# sends position and attitude apart (bridge/ardupilot/autopilot.py)
+POSE_STREAMS = {"PX4": ["ODOMETRY"], "ArduPilot": ["LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"]}
 MAV_TYPES = {1: "FIXED_WING", 2: "QUADROTOR", 13: "HEXAROTOR", 14: "OCTOROTOR"}
 MAV_AUTOPILOTS = {3: "ARDUPILOTMEGA", 12: "PX4", 0: "GENERIC"}
 MAV_PROTOCOL_CAPABILITY_MAVLINK2 = 8192
@@ -62,13 +69,40 @@ def stream_rate(msgs: list[Any], window_s: float) -> tuple[float, float]:
 
     A lockstep SITL running faster than real time is judged on its own clock (the messages'
     ``time_usec`` span); a link that cannot carry the streams on the wall clock."""
-    stamps = sorted(int(m.time_usec) for m in msgs if getattr(m, "time_usec", 0))
+    stamps = sorted(_stamp_us(m) for m in msgs if _stamp_us(m))
     if len(stamps) < 2:
         return len(msgs) / window_s, 1.0
     span_s = (stamps[-1] - stamps[0]) * 1e-6
     # the longer of the two: a link that falls behind delivers old samples in bursts (its stamps
     # span less than the window), a simulation faster than real time spans more
     return (len(stamps) - 1) / max(span_s, window_s), span_s / window_s
+
+
+def _stamp_us(m: Any) -> int:
+    """A message's time on the autopilot's clock, µs (``time_usec``, else ``time_boot_ms``)."""
+    t = getattr(m, "time_usec", None)
+    if t is None:
+        t = getattr(m, "time_boot_ms", 0) * 1000
+    return int(t)
+
+
+def stack_of(hb: Any) -> str:
+    """The flight stack a HEARTBEAT names: "ArduPilot" (MAV_AUTOPILOT_ARDUPILOTMEGA), else "PX4"
+    (PX4, and the plant and stand-ins that follow its conventions)."""
+    return "ArduPilot" if int(hb.autopilot) == 3 else "PX4"
+
+
+def mode_text(hb: Any) -> str:
+    """The HEARTBEAT's custom mode by its stack's name for it."""
+    if stack_of(hb) == "ArduPilot":
+        from bridge.ardupilot.autopilot import MODE_NAMES as AP_MODES
+
+        name = AP_MODES.get(int(hb.custom_mode))
+    else:
+        from bridge.px4.autopilot import MODE_NAMES as PX4_MODES
+
+        name = PX4_MODES.get(int(hb.custom_mode))
+    return f"mode {hb.custom_mode}" + (f" ({name})" if name else "")
 
 
 PENDING_MAX = 2000  # messages a wait keeps for the next (IMU at 250 Hz: several seconds)
@@ -208,7 +242,7 @@ def run_checks(opts: HilOptions) -> list[Check]:
             return checks
         sysid, compid = probe.target
         ident = (f"sys {sysid} comp {compid}, {MAV_TYPES.get(hb.type, hb.type)}, "
-                 f"{MAV_AUTOPILOTS.get(hb.autopilot, hb.autopilot)}, mode {hb.custom_mode}, "
+                 f"{MAV_AUTOPILOTS.get(hb.autopilot, hb.autopilot)}, {mode_text(hb)}, "
                  f"{'armed' if hb.base_mode & 128 else 'disarmed'}")
 
         # identity
@@ -238,7 +272,8 @@ def run_checks(opts: HilOptions) -> list[Check]:
         # stream rates
         # only what the controller needs: a 921600 baud link carries IMU at 250 Hz and EKF2's
         # odometry, not ESC_STATUS on top (docs/facts.md §6 link budget)
-        streams = ["HIGHRES_IMU", "ODOMETRY"] + (["ESC_STATUS"] if opts.esc else [])
+        streams = ["HIGHRES_IMU", *POSE_STREAMS[stack_of(hb)]] + (["ESC_STATUS"] if opts.esc
+                                                                  else [])
         if opts.ft == "mavlink":
             streams.append("FT_SAMPLE")
         interval_us = 1e6 / opts.rate_hz
@@ -374,7 +409,7 @@ def _shadow_check(opts: HilOptions) -> Check:
     from thex_sitl.sim.runner import RunSpec
 
     spec = RunSpec(task=opts.task, vehicle=opts.vehicle)
-    req = "≥ 90 % steps, all QP solved, ω finite in bounds, p99 solve < dt"
+    req = "≥ 90 % steps, all QP solved, ω finite in bounds, p99 solve < dt, not another vehicle"
     try:
         node = ControllerNode(spec, ControllerOptions(
             url=opts.url, ft=opts.ft, shadow=True, plots=False, zenoh_config=opts.zenoh_config,
@@ -399,13 +434,16 @@ def _shadow_check(opts: HilOptions) -> Check:
     t_us = log.qp_build_us + log.qp_solve_us
     p99 = float(np.percentile(t_us, 99)) if steps else math.inf
     lat = np.array(node.stats.latency_us) if node.stats.latency_us else np.zeros(1)
-    ok = steps >= 0.9 * expected and solved and in_bounds and p99 < node.dt * 1e6
+    # the vehicle the autopilot flies (PX4: its CA_ROTOR* geometry) against the run's
+    same, vehicle_txt = node.plant.vehicle_check or (None, "vehicle not checked")
+    ok = (steps >= 0.9 * expected and solved and in_bounds and p99 < node.dt * 1e6
+          and same is not False)
     others = {k: v for k, v in result.statuses.items() if k != "solved"}
     other_txt = f" ({', '.join(f'{v} {k}' for k, v in sorted(others.items()))})" if others else ""
     return Check("shadow run", ok,
                  f"{steps}/{expected} steps, solved {int(np.sum(log.qp_solved))}{other_txt}, ω "
                  f"{'in bounds' if in_bounds else 'OUT OF BOUNDS'}, QP p99 {p99:.0f} µs, "
-                 f"telemetry→command median {np.median(lat):.0f} µs", req)
+                 f"telemetry→command median {np.median(lat):.0f} µs; {vehicle_txt}", req)
 
 
 def _restore_rates(url: str, streams: list[str]) -> None:

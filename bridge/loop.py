@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from thex_sitl.model.params import VehicleParams
+from thex_sitl.sim.loop import fly
 from thex_sitl.sim.runner import (
     ControllerSide,
     RunResult,
@@ -28,9 +29,9 @@ from thex_sitl.sim.runner import (
     spawn_rngs,
 )
 from thex_sitl.sim.task import Task
-from thex_sitl.types import Measurement
+from thex_sitl.types import Command, Measurement
 
-__all__ = ["ControllerSide", "SimSide", "Truth", "metrics_of", "n_steps", "run_wire",
+__all__ = ["ControllerSide", "SimSide", "Truth", "fly", "metrics_of", "n_steps", "run_wire",
            "spawn_rngs", "truth_of"]
 
 
@@ -72,16 +73,34 @@ def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = N
             tel.set_ft(t_us, ft_wire(sim.meas.ft_S))
         return tel.measurement(), truth_of(tel)
 
-    meas, tr = sample()
-    ctl.reset(meas)
-    for k in range(ctl.n):
-        cmd = ctl.step(k, meas, tr)
-        omega = cmd.omega_rad_s
-        if codec:
-            omega = C.omega_from_setpoint(wire(C.setpoint_message(d, cmd, omega, k + 1,
-                                                                   C.usec(meas.t_s))))
-        sim.step(omega)
-        meas, tr = sample()
+    class WirePlant:
+        """The simulated half behind the codec, as :func:`fly` sees a plant."""
+
+        ended: str | None = None
+        truth: Truth | None = None
+        seq = 0  # the setpoint's: k + 1 of the period stepped
+        t_usec = 0  # ... and the time of the measurement it was computed from
+
+        def reset(self) -> Measurement:
+            meas, self.truth = sample()
+            return meas
+
+        def period(self, k: int, meas: Measurement
+                   ) -> tuple[int, Measurement, Truth | None, float | None, frozenset[str]]:
+            self.seq, self.t_usec = k + 1, C.usec(meas.t_s)
+            return k, meas, self.truth, None, frozenset()
+
+        def step(self, command: Command, last: bool = False) -> Measurement | None:
+            omega = command.omega_rad_s
+            if codec:
+                omega = C.omega_from_setpoint(wire(C.setpoint_message(d, command, omega,
+                                                                       self.seq, self.t_usec)))
+            sim.step(omega)
+            meas, self.truth = sample()
+            return meas
+
+    plant = WirePlant()
+    fly(ctl, plant)
     return ctl.result()
 
 

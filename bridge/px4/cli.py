@@ -44,7 +44,7 @@ def _origin(text: str) -> Any:
 
 
 def cmd_px4_sim(args: argparse.Namespace) -> int:
-    from bridge.cli import _spec, pin_cpu
+    from bridge.cli_options import _spec, pin_cpu
     from bridge.px4.simulator import Px4SimOptions, main
 
     pin_cpu(args)
@@ -89,7 +89,7 @@ def cmd_zenoh_router(args: argparse.Namespace) -> int:
 
 
 def add_px4_commands(sub: Any) -> None:
-    from bridge.cli import _cpu_opt, _run_options, _zenoh_opts
+    from bridge.cli_options import _cpu_opt, _run_options, _zenoh_opts
 
     r = sub.add_parser(
         "zenoh-router",

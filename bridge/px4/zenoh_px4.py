@@ -478,6 +478,34 @@ def px4_gates(xcdr1: bool = False,
     ]
 
 
+@dataclass(frozen=True, slots=True)
+class Px4Period:
+    """One control period from PX4's topics: its ``sensor_combined`` sample, the odometry before
+    it carried forward to its time (``(odom_usec, p_W, v_W, q_WB)`` or None), the attitude of its
+    time (or the latest before it) and the speeds taken as measured (the last command's)."""
+
+    imu: ImuSample
+    pose: tuple[int, Any, Any, Any] | None
+    q_att_WB: Any
+    omega_rad_s: list[float]
+
+    def q_WB(self) -> Any:
+        if self.q_att_WB is not None:
+            return self.q_att_WB
+        return self.pose[3] if self.pose is not None else None
+
+    def fold_into(self, tel: C.Telemetry) -> None:
+        """Write this period into ``tel`` (called by the telemetry's one writer, the link)."""
+        imu = self.imu
+        tel.imu_usec, tel.accel_B, tel.gyro_B = imu.t_usec, imu.accel_B, imu.gyro_B
+        if self.pose is not None:
+            tel.odom_usec, tel.p_W, tel.v_W, tel.q_WB = self.pose
+        if self.q_att_WB is not None:
+            tel.q_WB = self.q_att_WB
+        tel.omega_rad_s = list(self.omega_rad_s)
+        tel.esc_usec = tel.imu_usec
+
+
 class Px4Io:
     """What ``controller --commands px4-zenoh`` / ``--telemetry px4-zenoh`` plugs in.
 
@@ -564,8 +592,17 @@ class Px4Io:
 
     def pump(self, tel: C.Telemetry) -> bool:
         """Fold queued samples in; True when the sample at some t_k completed (module doc)."""
-        if self.source is None:
+        period = self.take()
+        if period is None:
             return False
+        period.fold_into(tel)
+        return True
+
+    def take(self) -> Px4Period | None:
+        """The period whose ``sensor_combined`` sample completed, if one did (module doc): the
+        controller's link folds it into the telemetry it assembles (``Px4Period.fold_into``)."""
+        if self.source is None:
+            return None
         self.source.wake.drain()
         while True:
             try:
@@ -584,28 +621,29 @@ class Px4Io:
                 self.attitudes.append(s)
         imu = self.pending
         if imu is None:
-            return False
+            return None
         att = next((a for a in reversed(self.attitudes) if a[0] == imu.t_usec), None)
         if att is None and time.perf_counter() - self.t_pending < ATTITUDE_WAIT_S:
-            return False
+            return None
         self.pending = None
         if att is None:
             self.attitude_late += 1
             att = next((a for a in reversed(self.attitudes) if a[0] < imu.t_usec), None)
-        tel.imu_usec, tel.accel_B, tel.gyro_B = imu.t_usec, imu.accel_B, imu.gyro_B
         odom = next((o for o in reversed(self.odoms) if o.t_usec < imu.t_usec), None)
+        pose = None
         if odom is not None:
-            tel.q_WB = odom.q_WB
-            tel.p_W, tel.v_W = propagate_odometry(odom, imu.t_usec, imu.accel_B,
-                                                  att[1] if att is not None else odom.q_WB)
+            p_W, v_W = propagate_odometry(odom, imu.t_usec, imu.accel_B,
+                                          att[1] if att is not None else odom.q_WB)
             # held with this sample while recent; an odometry stream that stopped shows its age
-            tel.odom_usec = tel.imu_usec if imu.t_usec - odom.t_usec <= ODOM_MAX_AGE_US else odom.t_usec
-        if att is not None:
-            tel.q_WB = att[1]  # type: ignore[assignment]
-        self.q_last = tel.q_WB
-        tel.omega_rad_s = list(self.omega_last)
-        tel.esc_usec = tel.imu_usec
-        return True  # the FT sample keeps its own time: the controller waits for t_k's
+            odom_usec = imu.t_usec if imu.t_usec - odom.t_usec <= ODOM_MAX_AGE_US else odom.t_usec
+            pose = (odom_usec, p_W, v_W, odom.q_WB)
+        period = Px4Period(imu, pose, att[1] if att is not None else None, list(self.omega_last))
+        # the attitude the telemetry holds after this period (a period without one keeps the
+        # previous, initially Telemetry's identity)
+        q = period.q_WB()
+        self.q_last = q if q is not None else (
+            self.q_last if self.q_last is not None else C.Telemetry().q_WB)
+        return period  # the FT sample keeps its own time: the controller waits for t_k's
 
     def close(self) -> None:
         if self.sink is not None:

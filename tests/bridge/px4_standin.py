@@ -38,7 +38,8 @@ Each behaviour below was measured on the real PX4 and each one broke the chain o
   on 2025-07 Position without RC cannot run ("Matching flight task was not able to run").
 
 Not modelled: PX4's own flight controllers (armed outside offboard it holds hover outputs),
-its EKF (estimates are the simulator's ground truth from HIL_STATE_QUATERNION), parameters.
+its EKF (estimates are the simulator's ground truth from HIL_STATE_QUATERNION). Parameters:
+PARAM_REQUEST_READ is answered from the airframe's ``param set-default`` lines (``--airframe``).
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from bridge import codec as C
+from bridge.autopilot import INT32, REAL32, encode_param
 from bridge.link import Endpoint
 from bridge.px4 import cdr
 from bridge.px4 import zenoh_keys as K
@@ -86,6 +88,16 @@ RCL_MODES = {1: MODE_HOLD, 2: MODE_RETURN, 3: MODE_LAND}
 def airframe_param(name: str, default: float) -> float:
     m = re.search(rf"^param set-default {name} (\S+)$", AIRFRAME.read_text(), re.M)
     return float(m.group(1)) if m else default
+
+
+def airframe_params(text: str) -> dict[str, tuple[float, int]]:
+    """name → (value, MAV_PARAM_TYPE) of an airframe's ``param set-default`` lines (INT32 when
+    the value is written as an integer)."""
+    out = {}
+    for name, value in re.findall(r"^param set-default (\S+) (\S+)$", text, re.M):
+        is_int = re.fullmatch(r"-?\d+", value) is not None
+        out[name] = (float(value), INT32 if is_int else REAL32)
+    return out
 
 
 def read_csv(path: Path) -> list[tuple[str, str, int]]:
@@ -122,7 +134,8 @@ class StandInPx4:
     def __init__(self, sim_port: int, api_bind: int, api_port: int, locator: str,
                  xcdr1: bool = False, deny_arming: int = 0,
                  lost_subscriptions: bool = False, generation: str = "2025-07",
-                 csv_dir: Path | None = None) -> None:
+                 csv_dir: Path | None = None, airframe: Path = AIRFRAME) -> None:
+        self.params = airframe_params(airframe.read_text())  # what PARAM_REQUEST_READ answers
         self.deny_arming = deny_arming  # refuse this many arming requests (a health check failing)
         self.sim = Endpoint(f"tcp:127.0.0.1:{sim_port}", 1, 1)
         self.api = Endpoint(f"udp:127.0.0.1:{api_bind}:{api_port}", 1, 1)
@@ -361,6 +374,20 @@ class StandInPx4:
         if m.get_type() == "COMMAND_LONG":
             self.on_command(int(m.command), m.param1, m.param2, m.param3, m.get_srcSystem(),
                             m.get_srcComponent())
+        elif m.get_type() == "PARAM_REQUEST_READ":
+            self.on_param_read(m)
+
+    def on_param_read(self, m: Any) -> None:
+        """The airframe's ``param set-default`` values (the parameters PX4 boots with), integers
+        byte-wise in the float field as PX4 sends them; unknown names go unanswered."""
+        pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+        pid = pid.rstrip("\x00")
+        names = list(self.params)
+        if pid not in self.params:
+            return
+        value, ptype = self.params[pid]
+        self.api.send(self.d.MAVLink_param_value_message(
+            pid.encode(), encode_param(value, ptype), ptype, len(names), names.index(pid)))
 
     def on_command(self, cmd: int, param1: float, param2: float, param3: float, src_sys: int,
                    src_comp: int) -> None:
@@ -448,10 +475,13 @@ def main() -> int:
                     help="the Zenoh module's generation: keys, tokens, attachments, instances")
     ap.add_argument("--csv-dir", type=Path, default=None,
                     help="pub.csv/sub.csv to use (default: sitl_models/px4/zenoh-<generation>)")
+    ap.add_argument("--airframe", type=Path, default=AIRFRAME,
+                    help="the airframe whose parameters PARAM_REQUEST_READ answers (default: "
+                         "sitl_models/px4's, generated from the shipped vehicle.toml)")
     a = ap.parse_args()
     px4 = StandInPx4(a.sim_port, a.api_bind, a.api_port, a.zenoh, deny_arming=a.deny_arming,
                      lost_subscriptions=a.lost_subscriptions, generation=a.generation,
-                     csv_dir=a.csv_dir)
+                     csv_dir=a.csv_dir, airframe=a.airframe)
     try:
         px4.run(a.seconds)
     finally:

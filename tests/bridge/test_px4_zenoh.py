@@ -76,9 +76,9 @@ def test_controller_node_dispatch() -> None:
         pub_odo = px4.declare_publisher("rt/fmu/out/vehicle_odometry")
         time.sleep(0.5)
         wmax = node.side.params.omega_max_rad_s
-        node.send_setpoint(None, np.full(6, 0.25 * wmax), 1, 42)
+        node.plant.send_setpoint(None, np.full(6, 0.25 * wmax), 1, 42)
         got = cdr.ACTUATOR_MOTORS.decode(qm.get(timeout=5))
-        assert got["control"][:6] == pytest.approx([0.25] * 6) and node.ep.stats.tx_msgs == 0
+        assert got["control"][:6] == pytest.approx([0.25] * 6) and node.plant.ep.stats.tx_msgs == 0
         # the land detector's input: collective −mean(u) along body z (no landing in flight)
         assert cdr.VEHICLE_THRUST_SETPOINT.decode(qt.get(timeout=5))["xyz"] == pytest.approx(
             (0.0, 0.0, -0.25))
@@ -86,8 +86,8 @@ def test_controller_node_dispatch() -> None:
         pub_odo.put(Z.encode_odometry(9000, (1.0, 2.0, 3.0), (0.1, 0.0, 0.0), (1, 0, 0, 0), (0, 0, 0)))
         time.sleep(0.05)
         pub_imu.put(Z.encode_sensor_combined(10_000, (0.0, 0.0, 9.81), (0.0, 0.1, 0.0)))
-        assert node.wait_sample(-1, 5.0)
-        meas = node.tel.measurement()
+        assert node.plant.wait_sample(-1, 5.0)
+        meas = node.plant.tel.measurement()
         # PX4's local frame starts at the task's start position (0, 0, 1): W = local + origin;
         # the odometry of 1 ms before the IMU sample is carried forward at v (hovering: a = 0)
         assert meas.t_s == pytest.approx(0.01)
@@ -96,7 +96,7 @@ def test_controller_node_dispatch() -> None:
         assert meas.gyro_B == pytest.approx([0, 0.1, 0]) and meas.accel_B[2] == pytest.approx(9.81)
         assert meas.omega_rad_s == pytest.approx([0.25 * wmax] * 6)
     finally:
-        node.close()
+        node.plant.close()
         px4.close()
 
 

@@ -24,6 +24,7 @@ from thex_sitl.control.supervisor import SafetySupervisor, SupervisorConfig
 from thex_sitl.model.params import VehicleParams, default_vehicle, load_vehicle
 from thex_sitl.model.so3 import Array, quat_mul, quat_to_rot, rot_to_quat, rpy_to_rot
 from thex_sitl.sim.faults import FaultInjector, FaultSchedule
+from thex_sitl.sim.loop import fly
 from thex_sitl.sim.metrics import ContactSeries, RunMetrics, compute_metrics, contact_diagnostics
 from thex_sitl.sim.model_error import perturb_model
 from thex_sitl.sim.motors import make_motors
@@ -453,24 +454,41 @@ def metrics_of(log: RunLog, task: Task) -> RunMetrics:
     return replace(m, **contact_diagnostics(log.t_s, werr, log.wants_contact, log.true_contact, cs))
 
 
+class SimPlant:
+    """:class:`SimSide` as :func:`thex_sitl.sim.loop.fly` sees a plant, with the spec's faults
+    injected into the measurements (``FaultInjector``) and the ground truth of every period."""
+
+    ended: str | None = None
+
+    def __init__(self, sim: SimSide, injector: FaultInjector | None = None) -> None:
+        self.sim = sim
+        self.inj = injector
+
+    def reset(self) -> Measurement:
+        return self.sim.meas
+
+    def period(self, k: int, meas: Measurement
+               ) -> tuple[int, Measurement, Truth, float | None, frozenset[str]]:
+        missing: frozenset[str] = frozenset()
+        if self.inj is not None:
+            meas, missing = self.inj.apply(k * self.sim.dt_s, meas)
+        return k, meas, self.sim.truth(), None, missing
+
+    def step(self, command: Command, last: bool = False) -> Measurement | None:
+        return self.sim.step(command.omega_rad_s)
+
+
 def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = None) -> RunResult:
     """Fly one task in-process and return the log and metrics."""
     params, task = load_inputs(spec, params, task)
     sim = SimSide(spec, params, task)
     ctl = ControllerSide(spec, params, task)
-    meas = sim.meas
-    ctl.reset(meas)
     schedule = FaultSchedule.of(spec.faults)
     inner = ctl.ctrl.controller if isinstance(ctl.ctrl, SafetySupervisor) else ctl.ctrl
     inj = FaultInjector(schedule, sim.plant, inner, (params.ft_force_range_N,
                                                      params.ft_torque_range_N_m)) if schedule else None
-    missing: frozenset[str] = frozenset()
     with frozen_heap():
-        for k in range(ctl.n):
-            if inj is not None:
-                meas, missing = inj.apply(k * sim.dt_s, meas)
-            cmd = ctl.step(k, meas, sim.truth(), missing=missing)
-            meas = sim.step(cmd.omega_rad_s)
+        fly(ctl, SimPlant(sim, inj))
     return ctl.result()
 
 
