@@ -9,6 +9,7 @@ do, and records what it got."""
 from __future__ import annotations
 
 import math
+import re
 import threading
 import time
 from typing import Any
@@ -102,6 +103,8 @@ class FakeArduPilot:
                     self.ep.send(self.ep.d.MAVLink_statustext_message(
                         2, b"thex: commands lost, BRAKE"))
                     self.heartbeat()
+        elif t == "TIMESYNC" and m.tc1 == 0:
+            self.ep.send(self.ep.d.MAVLink_timesync_message(time.monotonic_ns(), m.ts1))
         elif t == "COMMAND_LONG":
             cmd = int(m.command)
             if cmd == 511:
@@ -122,6 +125,11 @@ class FakeArduPilot:
                     self.armed = True
                     self.ack(cmd, 0)
                     self.heartbeat()
+            elif cmd == 512 and int(m.param1) == 148:  # REQUEST_MESSAGE(AUTOPILOT_VERSION)
+                self.ack(cmd, 0)
+                self.ep.send(self.ep.d.MAVLink_autopilot_version_message(
+                    0xFFFF | 8192, 4 << 24 | 7 << 16, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8,
+                    0, 0, 0))
             elif cmd == 400:
                 self.disarm_asked += 1
                 self.ep.send(self.ep.d.MAVLink_statustext_message(3, b"Disarm: not landed"))
@@ -178,3 +186,34 @@ def test_a_flight_through_ardupilot_ends_cleanly_when_its_failsafe_takes_over(
     assert ap.disarm_asked >= 1
     assert node.final_state is not None and node.final_state.startswith("autopilot ARMED, BRAKE")
     assert "holds position" in node.final_state
+
+
+@pytest.mark.slow
+def test_hil_check_and_shadow_know_ardupilot() -> None:
+    """hil-check on an ArduPilot: its identity and mode by name, its pose streams (it has no
+    ODOMETRY) asked for and accepted, and the shadow run through the ArduPilot autopilot (no
+    command, no mode change, nothing armed)."""
+    from bridge.hilcheck import HilOptions, format_table, run_checks
+
+    ctl_port, ap_port = free_port(), free_port()
+    ap = FakeArduPilot(ap_port, ctl_port, hz=100.0)
+    try:
+        checks = run_checks(HilOptions(url=f"udp:127.0.0.1:{ctl_port}", task="unconstrained",
+                                       duration_s=1.0, rate_hz=100.0,
+                                       min_rate_fraction=0.3))
+    finally:
+        ap.close()
+    table = format_table(checks)
+    rows = {c.name: c for c in checks}
+    assert "ARDUPILOTMEGA, mode 5 (LOITER)" in rows["heartbeat"].measured, table
+    assert rows["identity"].ok and rows["identity"].measured.startswith("sw 4.7.0"), table
+    for n in ("HIGHRES_IMU", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"):
+        assert "(ack 0)" in rows[f"rate {n}"].measured, table
+    assert "rate ODOMETRY" not in rows, table
+    shadow = rows["shadow run"]
+    steps = re.search(r"(\d+)/(\d+) steps", shadow.measured)
+    assert steps is not None and int(steps.group(2)) == 100 and int(steps.group(1)) >= 90, table
+    assert "vehicle not checked" in shadow.measured, table
+    # read-only: no mode asked, nothing armed, no motor command
+    assert ap.modes_asked == [] and not ap.armed and ap.disarm_asked == 0, table
+    assert not any(c[0] > 0 for c in ap.commands), table
