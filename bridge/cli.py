@@ -147,6 +147,7 @@ def _record_opts(p: argparse.ArgumentParser) -> None:
 
 
 def add_commands(sub: Any) -> None:
+    from bridge.ardupilot.cli import add_ardupilot_commands
     from bridge.px4.cli import add_controller_px4_args, add_px4_commands
 
     p = sub.add_parser("plant", help="PX4-like autopilot emulator around the simulated hexarotor")
@@ -262,3 +263,4 @@ def add_commands(sub: Any) -> None:
     p.set_defaults(func=cmd_hil_check)
 
     add_px4_commands(sub)
+    add_ardupilot_commands(sub)
