@@ -18,7 +18,8 @@ waits for the state before it simulates on (strict lockstep: its clock only adva
   ``MOT_SPIN_ARM`` above it armed): ``--spawn task`` holds the vehicle at the task's start pose
   (a test stand, time running) until the first armed packet, ``--spawn ground`` stands it on the
   floor under physics from boot (ArduPilot's own take-off);
-- ``--out DIR`` writes ``truth.csv`` (every step, on the simulation clock = ArduPilot's);
+- ``--out DIR`` writes ``truth.csv`` (every step, on the simulation clock = ArduPilot's) and
+  ``servo.csv`` (the PWMs of every frame: what ArduPilot output, e.g. through the Lua script);
   ``--ft-link`` sends SIM_GROUND_TRUTH + FT_SAMPLE per step (the controller's truth link), FT on
   Zenoh as px4-sim;
 - stops after ``--max-steps``, on SIGINT/SIGTERM, or ``--idle-timeout`` wall seconds without a
@@ -83,6 +84,32 @@ class SimStats:
     last_error: str = ""
 
 
+SERVO_COLUMNS = ["t_s", "frame", *[f"pwm_{i}_us" for i in range(6)]]
+
+
+class ServoLog:
+    """servo.csv: per new frame, the simulation time it arrived at, ArduPilot's frame count and
+    the six motor PWMs (what ArduPilot, or the Lua command path, output), written at the end."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.rows = np.empty((1 << 14, len(SERVO_COLUMNS)))
+        self.n = 0
+
+    def add(self, t_s: float, frame: int, pwm: Any) -> None:
+        if self.n == len(self.rows):
+            self.rows = np.concatenate([self.rows, np.empty_like(self.rows)])
+        r = self.rows[self.n]
+        r[0], r[1], r[2:8] = t_s, frame, pwm
+        self.n += 1
+
+    def write(self) -> Path:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        np.savetxt(self.path, self.rows[: self.n], delimiter=",", header=",".join(SERVO_COLUMNS),
+                   comments="", fmt="%.9g")
+        return self.path
+
+
 class ArduPilotSim:
     def __init__(self, spec: RunSpec, opts: ArduPilotSimOptions, params: VehicleParams | None = None,
                  task: Task | None = None) -> None:
@@ -130,6 +157,7 @@ class ArduPilotSim:
             self.zpub = zenoh_ft.FtPublisher(opts.zenoh_config, opts.zenoh_key)
         self.ft_ep = Endpoint(opts.ft_link, 1, 1) if opts.ft_link else None
         self.truth_log = TruthLog(Path(opts.out) / "truth.csv") if opts.out else None
+        self.servo_log = ServoLog(Path(opts.out) / "servo.csv") if opts.out else None
         self.log(f"physics {1.0 / self.dt:g} Hz (dt {self.dt * 1e3:g} ms), spawn {opts.spawn}"
                  + (f", IMU noise σ accel {opts.hil_noise.accel_m_s2:g} m/s², gyro "
                     f"{opts.hil_noise.gyro_rad_s:g} rad/s" if opts.hil_noise else ", noise-free IMU"))
@@ -192,6 +220,8 @@ class ArduPilotSim:
             return self.reply
         self.last_frame = pkt.frame_count
         pwm = np.asarray(pkt.pwm_us[:6])
+        if self.servo_log is not None:
+            self.servo_log.add(self.t_s, pkt.frame_count, pwm)
         armed = bool(np.any(pwm > PWM_MIN_US))
         if armed != st.armed:
             self.log(f"t = {self.t_s:.3f} s: {'armed' if armed else 'disarmed'} (PWM {pwm.tolist()})")
@@ -253,6 +283,8 @@ class ArduPilotSim:
         self.sock.close()
         if self.truth_log is not None:
             self.log(f"wrote {self.truth_log.write()} ({self.truth_log.n} steps of ground truth)")
+        if self.servo_log is not None:
+            self.log(f"wrote {self.servo_log.write()} (the motor PWMs of {self.servo_log.n} frames)")
         if self.ft_ep is not None:
             self.ft_ep.close()
         if self.zpub is not None:

@@ -173,6 +173,10 @@ def test_ardupilot_sim_answers_in_lockstep_on_a_stand_then_flies(tmp_path: Path)
     assert len(tr["t_s"]) == 1000
     assert tr["armed"][:200].max() == 0 and tr["armed"][200:700].min() == 1
     assert tr["p_W_z_m"][:200] == pytest.approx(np.full(200, 1.0))
+    sv = read_truth(tmp_path / "servo.csv")  # same CSV shape: columns by name
+    assert sv["frame"].tolist() == list(range(1000))
+    assert sv["pwm_0_us"][200:700] == pytest.approx(np.full(500, hover[0]))
+    assert sv["t_s"][1] == pytest.approx(0.001)
 
 
 def test_ardupilot_sim_refuses_a_port_in_use(tmp_path: Path) -> None:
