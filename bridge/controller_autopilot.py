@@ -77,6 +77,7 @@ class Autopilot(Protocol):
     external_mode: str  # what its mode that flies our setpoints is called ("offboard")
     hold_stream_s: float  # hold setpoints streamed before that mode is asked for
     odom_max_age_us: int  # a pose sample older than this (behind the IMU's) is stale
+    answers_every_sample: bool  # hold setpoints to every IMU sample from the first, not shadow
 
     def mode_name(self, custom_mode: int) -> str: ...
 
@@ -97,6 +98,8 @@ class Autopilot(Protocol):
     def safe_stop(self, link: Link, hover: Any, t_usec: int) -> str: ...  # the stop's log line
 
     def state_hint(self, armed: bool, mode: str) -> str: ...
+
+    def explains(self, text: str) -> bool: ...  # a STATUSTEXT that says why it ended a flight
 
     def problem(self) -> str | None: ...  # a reason the flight cannot go on (checked in waits)
 
@@ -138,6 +141,9 @@ class MavlinkOnly:
 
     def problem(self) -> str | None:
         return None
+
+    def explains(self, text: str) -> bool:
+        return False
 
     def configure_streams(self, link: Link, interval_us: int) -> None:
         return None

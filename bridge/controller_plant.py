@@ -56,7 +56,8 @@ def identify(hb: Any, given: Autopilot | None, params: Any) -> Autopilot:
     from bridge.ardupilot.autopilot import ArduPilotAutopilot
 
     if ArduPilotAutopilot.accepts(hb):
-        return ArduPilotAutopilot(params.omega_min_rad_s, params.omega_max_rad_s)
+        return ArduPilotAutopilot(params.omega_min_rad_s, params.omega_max_rad_s,
+                                  np.sqrt(hover_omega2(params)))
     from bridge.px4.autopilot import Px4Autopilot
 
     return Px4Autopilot()
@@ -110,6 +111,7 @@ class MavlinkPlant:
         self.t_first_imu = -1.0
         self.imu_stamps: list[int] = []  # the first IMU timestamps: the autopilot's rate
         self.ended: str | None = None  # why the autopilot ended the flight (None: it did not)
+        self._end: tuple[str, int] | None = None  # (that text, STATUSTEXTs before it)
         self.logged: set[str] = set()
         self.odom_period_us = 0  # the ODOMETRY stream's last period on the autopilot's clock
         self.target = (1, 1)
@@ -130,6 +132,7 @@ class MavlinkPlant:
         self.stopping = False  # safe_stop leaves that mode itself: not a fault
         self.final_state: str | None = None  # the autopilot's state after safe_stop
         self.flying = False  # armed in the external-control mode: a stop must be safe
+        self.answering = True  # until reset's hold stream: Autopilot.answers_every_sample
         self.vehicle_check: tuple[bool | None, str] | None = None  # (same vehicle?, text)
         self.ft_age_us: list[float] = []  # --ft-sync arrival: host-clock age of each FT sample
         self.zsub: Any = None
@@ -236,6 +239,9 @@ class MavlinkPlant:
         if period is not None:
             period.fold_into(self.tel)
             self.on_imu_sample()
+            if self.answering and ap.answers_every_sample and not self.opts.shadow:
+                self.send_setpoint(None, np.sqrt(hover_omega2(self.side.params)), 0,
+                                   self.tel.imu_usec)  # before the hold stream (reset)
 
     def on_heartbeat(self, msg: Any) -> None:
         # With signing on, an unsigned HEARTBEAT (accepted by PX4's policy) is no
@@ -299,6 +305,7 @@ class MavlinkPlant:
     def end_by_autopilot(self, fault: str, text: str, **fields: Any) -> None:
         last = f" (last message: {self.texts[-1]!r})" if self.texts else ""
         self.ended = text + last
+        self._end = (text, len(self.texts))
         self.log(f"{text}{last}: stopping")
         if self.events is not None:
             self.events.write("fault", fault=fault, state="stop", text=self.texts[-1:], **fields)
@@ -526,6 +533,7 @@ class MavlinkPlant:
             self.wall0 = time.perf_counter()
             return meas
         ap = self.autopilot
+        self.answering = False  # the hold stream answers from here on
         hold = hold_speeds(self.side, meas)
         t_hold = [0.0, -1.0]  # next wall time, last sample answered
 
@@ -645,6 +653,11 @@ class MavlinkPlant:
         except OSError as exc:
             self.log(f"safe stop incomplete: {exc}")
         self.final_state = self.autopilot_state()
+        if self._end is not None:  # the autopilot's own word on why, when it came after the mode
+            text, n = self._end
+            said = [t for t in self.texts[n:] if self.autopilot.explains(t)]
+            if said:
+                self.ended = f"{text} ({said[0]!r})"
 
     def autopilot_state(self) -> str:
         """The autopilot's own word on its state: its latest HEARTBEAT."""

@@ -111,11 +111,17 @@ class ArduPilotAutopilot(MavlinkOnly):
     name = "ArduPilot"
     external_mode = "THEX Offboard (mode 30)"
     hold_stream_s = 0.0  # no setpoint stream is asked for before the mode (PX4 wants 1 s)
+    # every IMU sample answered from the first (hold setpoints, dropped by the script outside
+    # mode 30): a lockstep ArduPilot chain then advances only as we answer, from its start
+    answers_every_sample = True
     odom_max_age_us = POSE_MAX_AGE_US
 
-    def __init__(self, omega_min_rad_s: float, omega_max_rad_s: float) -> None:
+    def __init__(self, omega_min_rad_s: float, omega_max_rad_s: float,
+                 omega_hover_rad_s: Any = None) -> None:
         self.omega_min, self.omega_max = float(omega_min_rad_s), float(omega_max_rad_s)
-        self.omega_last: list[float] = [omega_min_rad_s] * 6
+        # the speeds taken as measured until a command is sent: hover (as PX4's Zenoh path)
+        self.omega_last: list[float] = ([float(w) for w in omega_hover_rad_s]
+                                        if omega_hover_rad_s is not None else [self.omega_min] * 6)
         self.pending: tuple[int, Any, Any, float] | None = None  # HIGHRES_IMU waiting for pose
         self.poses: deque[tuple[int, Any, Any]] = deque(maxlen=8)
         self.atts: deque[tuple[int, Any]] = deque(maxlen=8)
@@ -294,6 +300,9 @@ class ArduPilotAutopilot(MavlinkOnly):
         said = [t for t in link.texts[n_texts:] if "isarm" in t or "BRAKE" in t.upper()]
         return (f"stop: hover setpoints sent; BRAKE {result_name(brake)}, disarm "
                 f"{result_name(disarm)}" + (f" ({said[-1]!r})" if said else ""))
+
+    def explains(self, text: str) -> bool:
+        return text.startswith("thex: commands lost")  # the script's failsafe, after its mode
 
     def state_hint(self, armed: bool, mode: str) -> str:
         return (": it holds position; land it from the ground station (LAND) or let it land"

@@ -13,7 +13,7 @@ ARDUPILOT_PHYSICS_RATE_HZ = 1000.0
 
 def cmd_ardupilot_sim(args: argparse.Namespace) -> int:
     from bridge.ardupilot.json_sim import ArduPilotSimOptions, main
-    from bridge.cli import _spec, pin_cpu
+    from bridge.cli_options import _spec, pin_cpu
 
     pin_cpu(args)
     opts = ArduPilotSimOptions(
@@ -26,7 +26,7 @@ def cmd_ardupilot_sim(args: argparse.Namespace) -> int:
 
 
 def add_ardupilot_commands(sub: Any) -> None:
-    from bridge.cli import _cpu_opt, _env, _run_options, _zenoh_opts
+    from bridge.cli_options import _cpu_opt, _env, _run_options, _zenoh_opts
     from bridge.px4.cli import _hil_noise
 
     p = sub.add_parser(

@@ -48,6 +48,7 @@ class Px4Autopilot:
     external_mode = "offboard"
     hold_stream_s = HOLD_STREAM_S
     odom_max_age_us = ODOM_MAX_AGE_US  # PX4's odometry follows EKF2, every other IMU sample
+    answers_every_sample = False  # hold setpoints only from the hold stream on (reset)
 
     def __init__(self, io: Px4Io | None = None) -> None:
         self.io = io
@@ -228,6 +229,9 @@ class Px4Autopilot:
     def state_hint(self, armed: bool, mode: str) -> str:
         return (": it holds position; land it from the ground station (or let it land)"
                 if armed and mode == "Hold" else "")
+
+    def explains(self, text: str) -> bool:
+        return False  # PX4 says why before its mode changes: the text at the end is its word
 
     def problem(self) -> str | None:
         """PX4's Zenoh keys and ours do not meet (checked at most 5 times a second)."""
