@@ -9,6 +9,7 @@ Against a real ArduPilot SITL (THEX_ARDUPILOT_BIN) see test_ardupilot_real.py.""
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
 import sys
@@ -135,3 +136,36 @@ def test_ardupilots_failsafe_ends_the_flight_with_the_results_written(procs: Pro
     m = read_metrics(out)
     assert 0 < m["steps"] < 20 * 400, m  # the rows flown before the failsafe, written
     assert "after the stop: autopilot ARMED, BRAKE" in text, text
+
+
+@pytest.mark.skipif(not os.environ.get("THEX_ARDUPILOT_BIN"),
+                    reason="needs a real ArduPilot SITL: set THEX_ARDUPILOT_BIN to its arducopter "
+                           "binary (docs/ardupilot.md)")
+def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> None:
+    """controller ⇄ real ArduCopter (thex.parm, the THEX scripts) ⇄ ardupilot-sim: the
+    controller arms ArduPilot in mode 30 once its pre-arm checks pass and flies the task on
+    ArduPilot's clock (ArduPilot's ports are fixed: run in a private network namespace)."""
+    from real_ardupilot import ArduPilotInstance
+
+    truth_port = free_port()
+    sim = procs.start(cli("ardupilot-sim", "--task", "push-and-slide", "--ft", "none",
+                          "--ft-link", f"udpout:127.0.0.1:{truth_port}", "--idle-timeout", "5",
+                          "--out", str(tmp_path / "sim")))
+    _wait_line(sim, "listening on udp")
+    ap = ArduPilotInstance(tmp_path / "ardupilot", speedup=1.0)
+    try:
+        ctl = procs.start(cli("controller", "--connect", "tcp:127.0.0.1:5760", "--truth-link",
+                              f"udpin:127.0.0.1:{truth_port}", "--arm-at", "30",
+                              "--heartbeat-timeout", "60", "--task", "push-and-slide",
+                              "--level", "jerk", "--duration", "10", "--out", str(tmp_path),
+                              "--no-plots"))
+        text, _ = ctl.communicate(timeout=600)
+    finally:
+        ap.stop()
+        procs.kill_all()
+    (tmp_path / "controller.txt").write_text(text)
+    assert ctl.returncode == 0, text + ap.log_text()[-3000:]
+    assert "armed in THEX Offboard (mode 30), flying" in text, text
+    m = read_metrics(tmp_path)
+    assert m["steps"] >= 0.95 * 10 * 400, m
+    print(text)
