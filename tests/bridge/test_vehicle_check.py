@@ -150,3 +150,26 @@ def test_off_asks_nothing(capsys: Any) -> None:
     finally:
         node.plant.close()
         px4.close()
+
+
+@pytest.mark.slow
+def test_the_stand_in_px4_with_another_airframe_is_refused_before_arming(
+        procs: Any, tmp_path: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The chain px4-sim ⇄ stand-in PX4 ⇄ controller, the stand-in booted with the airframe of
+    another vehicle: ``--vehicle-check refuse`` ends the run before anything is armed, naming
+    the parameter (the shipped airframe passes: the chain tests of test_px4_chain.py fly it)."""
+    from test_px4_chain import start_chain
+
+    monkeypatch.setenv("THEX_ZENOH_PORT", "0")
+    airframe = tmp_path / "other_airframe"
+    airframe.write_text(render_airframe(other_vehicle(), "x"))
+    chain = start_chain(procs, tmp_path / "other", task="unconstrained", duration=0.5,
+                        extra=("--vehicle-check", "refuse", "--arm-at", "30"),
+                        standin=("--airframe", str(airframe)))
+    try:
+        text, _ = chain["controller"].communicate(timeout=120)
+    finally:
+        procs.kill_all()
+    assert chain["controller"].returncode == 1, text
+    assert "the autopilot's vehicle is not" in text and "CA_ROTOR0_PX" in text, text
+    assert "armed in offboard" not in text, text
