@@ -43,8 +43,8 @@ class FakeArduPilot:
     failsafe does."""
 
     def __init__(self, port: int, ctl_port: int, hz: float = 200.0, deny: int = 1,
-                 brake_after: int = 60) -> None:
-        self.ep = Endpoint(f"udp:127.0.0.1:{port}:{ctl_port}", 1, 1)
+                 brake_after: int = 60, url: str | None = None) -> None:
+        self.ep = Endpoint(url or f"udp:127.0.0.1:{port}:{ctl_port}", 1, 1)
         self.hz = hz
         self.deny = deny
         self.brake_after = brake_after
@@ -189,20 +189,31 @@ def test_a_flight_through_ardupilot_ends_cleanly_when_its_failsafe_takes_over(
 
 
 @pytest.mark.slow
-def test_hil_check_and_shadow_know_ardupilot() -> None:
-    """hil-check on an ArduPilot: its identity and mode by name, its pose streams (it has no
-    ODOMETRY) asked for and accepted, and the shadow run through the ArduPilot autopilot (no
-    command, no mode change, nothing armed)."""
+@pytest.mark.parametrize("link", ["udp", "pty"])
+def test_hil_check_and_shadow_know_ardupilot(link: str) -> None:
+    """hil-check on an ArduPilot, over UDP and over a serial pty: its identity and mode by name,
+    its pose streams (it has no ODOMETRY) asked for and accepted, and the shadow run through the
+    ArduPilot autopilot (no command, no mode change, nothing armed)."""
+    from bridge_helpers import pty_pair
+
     from bridge.hilcheck import HilOptions, format_table, run_checks
 
     ctl_port, ap_port = free_port(), free_port()
-    ap = FakeArduPilot(ap_port, ctl_port, hz=100.0)
+    stop = None
+    if link == "pty":
+        dev_ap, dev_check, stop = pty_pair()
+        ap = FakeArduPilot(0, 0, hz=100.0, url=f"serial:{dev_ap}:921600")
+        url = f"serial:{dev_check}:921600"
+    else:
+        ap = FakeArduPilot(ap_port, ctl_port, hz=100.0)
+        url = f"udp:127.0.0.1:{ctl_port}"
     try:
-        checks = run_checks(HilOptions(url=f"udp:127.0.0.1:{ctl_port}", task="unconstrained",
-                                       duration_s=1.0, rate_hz=100.0,
-                                       min_rate_fraction=0.3))
+        checks = run_checks(HilOptions(url=url, task="unconstrained", duration_s=1.0,
+                                       rate_hz=100.0, min_rate_fraction=0.3))
     finally:
         ap.close()
+        if stop is not None:
+            stop.set()
     table = format_table(checks)
     rows = {c.name: c for c in checks}
     assert "ARDUPILOTMEGA, mode 5 (LOITER)" in rows["heartbeat"].measured, table
