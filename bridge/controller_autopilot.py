@@ -69,6 +69,9 @@ class Link(Protocol):
 
     def next_heartbeat(self, timeout_s: float) -> None: ...
 
+    def read_params(self, names: list[str], timeout_s: float = 0.5,
+                    retries: int = 2) -> dict[str, tuple[float, int]]: ...  # → (value, type)
+
 
 class Autopilot(Protocol):
     """One flight stack as the controller process sees it (module docstring)."""
@@ -98,6 +101,9 @@ class Autopilot(Protocol):
     def safe_stop(self, link: Link, hover: Any, t_usec: int) -> str: ...  # the stop's log line
 
     def state_hint(self, armed: bool, mode: str) -> str: ...
+
+    # (same vehicle?, one line; None: cannot tell) against the run's vehicle (``label``)
+    def check_vehicle(self, link: Link, p: Any, label: str) -> tuple[bool | None, str]: ...
 
     def explains(self, text: str) -> bool: ...  # a STATUSTEXT that says why it ended a flight
 
@@ -144,6 +150,9 @@ class MavlinkOnly:
 
     def explains(self, text: str) -> bool:
         return False
+
+    def check_vehicle(self, link: Link, p: Any, label: str) -> tuple[bool | None, str]:
+        return None, "vehicle not checked: this autopilot has no check"
 
     def configure_streams(self, link: Link, interval_us: int) -> None:
         return None

@@ -362,13 +362,12 @@ class MavlinkPlant:
         """Is the autopilot flying the vehicle we control (``opts.vehicle_check``: warn,
         refuse, off)? One line either way; with ``refuse`` a different vehicle ends the run."""
         mode = getattr(self.opts, "vehicle_check", "warn")
-        check = getattr(self.autopilot, "check_vehicle", None)
-        if mode == "off" or check is None:
+        if mode == "off":
             return
         from thex_sitl.sim.runner import vehicle_label
 
         label = vehicle_label(self.side.spec, self.side.task)
-        same, text = check(self, self.side.params, label)
+        same, text = self.autopilot.check_vehicle(self, self.side.params, label)
         self.vehicle_check = (same, text)
         if self.events is not None:
             self.events.write("vehicle", same=same, text=text)

@@ -51,6 +51,10 @@ MODE_NAMES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 
               25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL", 28: "TURTLE",
               MODE_THEX: "THEX Offboard"}
 STREAMS = {"HIGHRES_IMU": 105, "LOCAL_POSITION_NED": 32, "ATTITUDE_QUATERNION": 31}
+# the parameters that say which vehicle ArduPilot flies (docs/ardupilot.md), and their tolerance
+VEHICLE_PARAMS = ("FRAME_CLASS", "MOT_PWM_MIN", "MOT_PWM_MAX", "MOT_THST_EXPO",
+                  *(f"SERVO{i}_FUNCTION" for i in range(1, 7)))
+VEHICLE_PARAM_TOL = {"MOT_THST_EXPO": 0.002}  # written with 3 decimals
 POSE_WAIT_S = 0.05  # an IMU sample waits this long (wall) for its millisecond's pose
 POSE_MAX_AGE_US = 25_000  # a pose older than this behind the IMU sample is stale
 ARM_ATTEMPTS = 30  # mode-and-arming sequences tried (pre-arm fails until the EKF has aligned)
@@ -300,6 +304,28 @@ class ArduPilotAutopilot(MavlinkOnly):
         said = [t for t in link.texts[n_texts:] if "isarm" in t or "BRAKE" in t.upper()]
         return (f"stop: hover setpoints sent; BRAKE {result_name(brake)}, disarm "
                 f"{result_name(disarm)}" + (f" ({said[-1]!r})" if said else ""))
+
+    def check_vehicle(self, link: Link, p: Any, label: str) -> tuple[bool | None, str]:
+        """(same vehicle?, one line) from ArduPilot's frame and motor parameters against those
+        ``bridge/ardupilot/params.py`` generates for vehicle ``p`` (the 6DoF mixer itself lives
+        in the frame script, which MAVLink does not show). One short round: a lockstep chain
+        runs on while we ask."""
+        from bridge.ardupilot.params import parameters
+
+        want = {n: float(v) for n, v, _ in parameters(p) if n in VEHICLE_PARAMS}
+        got = link.read_params(list(want), timeout_s=0.3, retries=1)
+        if not got:
+            return None, "vehicle not checked: ArduPilot did not answer " + ", ".join(want)
+        diffs = [f"{n} {v:g} (ours {want[n]:g})" for n, (v, _) in got.items()
+                 if abs(v - want[n]) > VEHICLE_PARAM_TOL.get(n, 0.0) + 1e-6]
+        if diffs:
+            more = f" and {len(diffs) - 2} more" if len(diffs) > 2 else ""
+            return False, (f"the autopilot's vehicle is not {label}: {'; '.join(diffs[:2])}{more} "
+                           "(ArduPilot's frame and motor parameters, bridge/ardupilot/params.py)")
+        missing = [n for n in want if n not in got]
+        tail = f" ({len(missing)} of them unanswered)" if missing else ""
+        return True, (f"vehicle: ArduPilot's frame and motor parameters are {label}'s{tail} "
+                      "(its 6DoF mixer is the frame script's)")
 
     def explains(self, text: str) -> bool:
         return text.startswith("thex: commands lost")  # the script's failsafe, after its mode

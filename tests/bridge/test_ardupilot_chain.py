@@ -40,7 +40,7 @@ def _wait_line(proc: subprocess.Popen[str], text: str, timeout_s: float = 90) ->
 
 
 def fly(procs: Procs, out: Path, *, task: str = "unconstrained", duration: float = 1.0,
-        arm_at: float = 4.0, extra: tuple[str, ...] = (),
+        arm_at: float = 6.0, extra: tuple[str, ...] = (),
         standin: tuple[str, ...] = ()) -> tuple[int, str, dict[str, Any]]:
     sim_port, link_port = free_port(), free_port(socket.SOCK_STREAM)
     truth_port = free_port()

@@ -58,8 +58,10 @@ class FakePx4:
     """A MAVLink autopilot on loopback (HEARTBEAT as PX4, PARAM_REQUEST_READ answered from
     ``params``); ``asked`` counts the requests."""
 
-    def __init__(self, port: int, ctl_port: int, params: dict[str, tuple[float, int]]) -> None:
+    def __init__(self, port: int, ctl_port: int, params: dict[str, tuple[float, int]],
+                 autopilot: int = 12) -> None:
         self.ep = Endpoint(f"udp:127.0.0.1:{port}:{ctl_port}", 1, 1)
+        self.autopilot = autopilot
         self.params = params
         self.asked = 0
         self.stop = False
@@ -73,7 +75,8 @@ class FakePx4:
         while not self.stop:
             now = time.monotonic()
             if now >= t_hb:
-                self.ep.send(d.MAVLink_heartbeat_message(13, 12, 1 | 16, 50593792, 3, 3))
+                self.ep.send(d.MAVLink_heartbeat_message(13, self.autopilot, 1 | 16, 50593792, 3,
+                                                         3))
                 t_hb = now + 0.2
             for m in self.ep.poll(0.02):
                 if m.get_type() != "PARAM_REQUEST_READ":
@@ -92,9 +95,10 @@ class FakePx4:
         self.ep.close()
 
 
-def _check(params: dict[str, tuple[float, int]], mode: str, capsys: Any) -> tuple[Any, str]:
+def _check(params: dict[str, tuple[float, int]], mode: str, capsys: Any,
+           autopilot: int = 12) -> tuple[Any, str]:
     ctl_port, ap_port = free_port(), free_port()
-    px4 = FakePx4(ap_port, ctl_port, params)
+    px4 = FakePx4(ap_port, ctl_port, params, autopilot)
     node = ControllerNode(RunSpec(task="unconstrained", vehicle=str(VEHICLE)), ControllerOptions(
         url=f"udp:127.0.0.1:{ctl_port}", shadow=True, quiet=False, vehicle_check=mode,
         heartbeat_timeout_s=5.0))
@@ -173,3 +177,19 @@ def test_the_stand_in_px4_with_another_airframe_is_refused_before_arming(
     assert chain["controller"].returncode == 1, text
     assert "the autopilot's vehicle is not" in text and "CA_ROTOR0_PX" in text, text
     assert "armed in offboard" not in text, text
+
+
+def test_ardupilots_frame_and_motor_parameters_are_compared(capsys: Any) -> None:
+    """ArduPilot (HEARTBEAT autopilot 3; parameters as floats): FRAME_CLASS, MOT_PWM_MIN/MAX,
+    MOT_THST_EXPO and SERVOn_FUNCTION against bridge/ardupilot/params.py's for the vehicle."""
+    from bridge.ardupilot.params import parameters
+
+    ours = {n: (float(v), 9) for n, v, _ in parameters(load_vehicle(VEHICLE))}
+    same, _ = _check(ours, "refuse", capsys, autopilot=3)
+    assert same[0] is True and "frame and motor parameters are" in same[1], same
+    other = {**ours, "MOT_THST_EXPO": (0.5, 9), "FRAME_CLASS": (2.0, 9)}
+    same, out = _check(other, "warn", capsys, autopilot=3)
+    assert same[0] is False and "FRAME_CLASS 2 (ours 16)" in same[1], same
+    assert "MOT_THST_EXPO 0.5" in same[1] and "warning: the autopilot's vehicle is not" in out
+    same, _ = _check({}, "refuse", capsys, autopilot=3)
+    assert same[0] is None and "did not answer" in same[1]
