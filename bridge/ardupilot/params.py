@@ -58,6 +58,12 @@ RPY_MAX_FACTOR = 0.5
 S_FLU_TO_AP = np.zeros((6, 6))
 S_FLU_TO_AP[0, 3], S_FLU_TO_AP[1, 4], S_FLU_TO_AP[2, 5] = 1.0, -1.0, -1.0
 S_FLU_TO_AP[3, 2], S_FLU_TO_AP[4, 0], S_FLU_TO_AP[5, 1] = 1.0, 1.0, -1.0
+# Rate loops: ArduPilot's rate PID output is the mixer input (roll, pitch, yaw), so the loop gain
+# is P·K with K = D/I the angular acceleration per unit input (rad/s² per 1): P = ω_c/K for a
+# crossover ω_c (ArduPilot's default roll P 0.135 is ω_c ≈ 17 rad/s on our roll axis). I and D
+# keep ArduPilot's default ratios to P (roll/pitch I = P, D = P·0.0036/0.135; yaw I = P/10).
+RATE_CROSSOVER_RAD_S = {"RLL": 20.0, "PIT": 20.0, "YAW": 5.0}
+ACCEL_MAX_DEFAULT_CDSS = {"R": 110000.0, "P": 110000.0, "Y": 27000.0}  # ArduPilot's defaults
 # rand_float() in ArduPilot's SITL is uniform on [−1, 1]: amplitude = √3 σ
 UNIFORM_AMPLITUDE_PER_SIGMA = math.sqrt(3.0)
 
@@ -129,6 +135,29 @@ def hover_throttle(p: VehicleParams) -> float:
     return p.mass_kg * 9.81 / up_per_throttle
 
 
+def rate_gains(p: VehicleParams) -> list[tuple[str, float, str]]:
+    """ATC_RAT_*_P/I/D and ATC_ACCEL_*_MAX from the axes' authority (constants above): the
+    acceleration limits at most half of what the mixer gives at hover before a rotor idles."""
+    D = mixer_gains(p)
+    inertia = np.diag(p.inertia_kg_m2)  # FRD axes have the same principal moments
+    thr = hover_throttle(p)
+    out: list[tuple[str, float, str]] = []
+    for j, (axis, acc) in enumerate((("RLL", "R"), ("PIT", "P"), ("YAW", "Y"))):
+        k = float(D[j] / inertia[j])  # rad/s² per unit input
+        P = RATE_CROSSOVER_RAD_S[axis] / k
+        I = P if axis != "YAW" else P / 10.0
+        Dg = P * 0.0036 / 0.135 if axis != "YAW" else 0.0
+        why = f"{k:.1f} rad/s^2 per unit input: crossover {RATE_CROSSOVER_RAD_S[axis]:g} rad/s"
+        out += [(f"ATC_RAT_{axis}_P", round(P, 4), why),
+                (f"ATC_RAT_{axis}_I", round(I, 4), "ArduPilot's I/P"),
+                (f"ATC_RAT_{axis}_D", round(Dg, 5), "ArduPilot's D/P")]
+        # the input at which a rotor reaches idle (or full) from hover
+        room = min(thr, 1.0 - thr) / float(np.max(np.abs(mixer_factors(p)[:, j])))
+        acc_max = min(ACCEL_MAX_DEFAULT_CDSS[acc], round(math.degrees(0.5 * room * k) * 100, -2))
+        out.append((f"ATC_ACCEL_{acc}_MAX", acc_max, "cdeg/s^2: half the authority at hover"))
+    return out
+
+
 # ---------------------------------------------------------------------- files
 def parameters(p: VehicleParams, noise: HilNoise | None = None) -> list[tuple[str, float, str]]:
     """(name, value, why) in the order written."""
@@ -150,6 +179,7 @@ def parameters(p: VehicleParams, noise: HilNoise | None = None) -> list[tuple[st
         ("MOT_THST_HOVER", round(hover_throttle(p), 3), "level hover on the throttle column"),
         ("MOT_BAT_VOLT_MAX", 0, "no voltage compensation (the plant has no battery)"),
         ("ANGLE_MAX", 1500, "cdeg: the lean ArduPilot asks for becomes lateral thrust (6DoF)"),
+        *rate_gains(p),
         ("SIM_ACC1_RND", 0, "ardupilot-sim adds its own accel noise (same as px4-sim)"),
         ("SIM_GYR1_RND", 0, "ardupilot-sim adds its own gyro noise"),
         ("SIM_BARO_RND", round(noise.baro_alt_m * u, 4),

@@ -103,3 +103,19 @@ def test_params_cli_writes_both_files(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("name = 'x'\n")
     assert P.main(["--vehicle", str(bad), "--out", str(tmp_path)]) == 2
+
+
+def test_rate_gains_give_the_chosen_crossover_on_the_plant() -> None:
+    """P·K = ω_c with K the plant's angular acceleration per unit of ArduPilot's roll/pitch/yaw
+    input, pushed through the shipped frame script and the core's wrench map."""
+    p = VEHICLE
+    prm = _parm((P.OUT_DIR / P.PARM_NAME).read_text())
+    F = P.parse_frame_script((P.OUT_DIR / P.FRAME_SCRIPT_NAME).read_text())
+    inertia = np.diag(p.inertia_kg_m2)
+    for j, axis in enumerate(("RLL", "PIT", "YAW")):
+        inputs = np.zeros(6)
+        inputs[j] = 1.0
+        tau = _ardupilot_wrench_flu(F, inputs)[3:]
+        k = float(np.linalg.norm(tau) / inertia[j])
+        assert prm[f"ATC_RAT_{axis}_P"] * k == pytest.approx(P.RATE_CROSSOVER_RAD_S[axis], rel=1e-3)
+    assert prm["ATC_ACCEL_P_MAX"] < P.ACCEL_MAX_DEFAULT_CDSS["P"]  # the long stick's pitch
