@@ -42,7 +42,7 @@ import numpy as np
 
 from bridge import codec as C
 from bridge.ardupilot import json_wire as J
-from bridge.ardupilot.params import PWM_MIN_US, omega_of_pwm
+from bridge.ardupilot.params import PWM_MAX_US, PWM_MIN_US
 from bridge.link import Endpoint
 from bridge.px4.sensor_models import HilNoise, hil_noise_rng
 from bridge.truth_log import TruthLog
@@ -133,6 +133,9 @@ class ArduPilotSim:
                                  f"(z = {self.sim.task.initial_position_W[2]:g} m)")
         elif opts.spawn == "ground":
             raise ValueError("--spawn ground needs a ground (--ground Z)")
+        p = self.sim.params
+        self.omega_lo = float(p.omega_min_rad_s)
+        self.omega_span = float(p.omega_max_rad_s) - self.omega_lo
         self.dt = self.sim.dt_s
         self.dt_us = C.usec(self.dt)
         self.k = 0
@@ -169,6 +172,11 @@ class ArduPilotSim:
     @property
     def t_s(self) -> float:
         return self.k * self.dt_us * 1e-6
+
+    def omega_of(self, pwm: Any) -> np.ndarray:
+        """:func:`bridge.ardupilot.params.omega_of_pwm` for six PWMs, without numpy's overhead."""
+        lo, span, width = self.omega_lo, self.omega_span, float(PWM_MAX_US - PWM_MIN_US)
+        return np.array([lo + span * min(1.0, max(0.0, (x - PWM_MIN_US) / width)) for x in pwm])
 
     # ------------------------------------------------------------------ state out
     def state_bytes(self) -> bytes:
@@ -219,12 +227,12 @@ class ArduPilotSim:
             st.resends += 1  # ArduPilot lost our answer: the same state again
             return self.reply
         self.last_frame = pkt.frame_count
-        pwm = np.asarray(pkt.pwm_us[:6])
+        pwm = pkt.pwm_us[:6]
         if self.servo_log is not None:
             self.servo_log.add(self.t_s, pkt.frame_count, pwm)
-        armed = bool(np.any(pwm > PWM_MIN_US))
+        armed = max(pwm) > PWM_MIN_US
         if armed != st.armed:
-            self.log(f"t = {self.t_s:.3f} s: {'armed' if armed else 'disarmed'} (PWM {pwm.tolist()})")
+            self.log(f"t = {self.t_s:.3f} s: {'armed' if armed else 'disarmed'} (PWM {list(pwm)})")
         st.armed = armed
         if armed and not st.released:
             st.released = True
@@ -240,7 +248,7 @@ class ArduPilotSim:
         """One period: physics with ω(PWM) once released; on the stand the plant is re-sampled
         in place while time runs."""
         if self.stats.released:
-            self.sim.step(omega_of_pwm(pwm, self.sim.params))
+            self.sim.step(self.omega_of(pwm))
             self.stats.steps += 1
         else:
             self.sim.meas = self.sim.sensors.measure(self.sim.plant)

@@ -82,6 +82,18 @@ class JsonState:
     velocity_ned_m_s: tuple[float, float, float]
 
     def encode(self) -> bytes:
+        """json.dumps(..., separators=(",", ":")) of the state, formatted directly (floats by
+        repr, as json does; 4x faster, it runs every physics frame)."""
+        g, a, p, q, v = (self.gyro_frd_rad_s, self.accel_frd_m_s2, self.position_ned_m,
+                         self.q_ned_frd, self.velocity_ned_m_s)
+        r = float.__repr__
+        return (f'\n{{"timestamp":{r(self.timestamp_s)},"imu":{{"gyro":[{r(g[0])},{r(g[1])},{r(g[2])}],'
+                f'"accel_body":[{r(a[0])},{r(a[1])},{r(a[2])}]}},"position":[{r(p[0])},{r(p[1])},'
+                f'{r(p[2])}],"quaternion":[{r(q[0])},{r(q[1])},{r(q[2])},{r(q[3])}],'
+                f'"velocity":[{r(v[0])},{r(v[1])},{r(v[2])}]}}\n').encode()
+
+    def encode_json(self) -> bytes:
+        """The same through :mod:`json` (the reference the fast form is tested against)."""
         d = {"timestamp": self.timestamp_s,
              "imu": {"gyro": list(self.gyro_frd_rad_s), "accel_body": list(self.accel_frd_m_s2)},
              "position": list(self.position_ned_m), "quaternion": list(self.q_ned_frd),

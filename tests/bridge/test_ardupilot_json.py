@@ -73,6 +73,12 @@ def test_state_is_compact_json_that_ardupilots_parser_reads_exactly() -> None:
     assert got["position"] == list(s.position_ned_m) and got["quaternion"] == list(s.q_ned_frd)
     assert got["velocity"] == list(s.velocity_ned_m_s)
     assert J.decode_state(data) == s
+    rng = np.random.default_rng(1)
+    for _ in range(50):  # the fast formatting is json's, byte for byte
+        v = rng.standard_normal(17) * 10.0 ** rng.integers(-12, 6, 17)
+        st = J.JsonState(float(abs(v[0])), tuple(v[1:4]), tuple(v[4:7]), tuple(v[7:10]),
+                         tuple(v[10:14]), tuple(v[14:17]))  # type: ignore[arg-type]
+        assert st.encode() == st.encode_json()
     with pytest.raises(J.JsonWireError, match="'position' must be a list of 3"):
         J.decode_state(b'\n{"timestamp":1,"imu":{"gyro":[0,0,0],"accel_body":[0,0,0]},'
                        b'"position":[1,2],"quaternion":[1,0,0,0],"velocity":[0,0,0]}\n')
@@ -177,6 +183,18 @@ def test_ardupilot_sim_answers_in_lockstep_on_a_stand_then_flies(tmp_path: Path)
     assert sv["frame"].tolist() == list(range(1000))
     assert sv["pwm_0_us"][200:700] == pytest.approx(np.full(500, hover[0]))
     assert sv["t_s"][1] == pytest.approx(0.001)
+
+
+def test_the_simulators_pwm_map_is_the_parameter_files() -> None:
+    from bridge.ardupilot.json_sim import ArduPilotSim
+    from bridge.ardupilot.params import omega_of_pwm
+    from thex_sitl.model.params import default_vehicle
+
+    p = default_vehicle()
+    sim = ArduPilotSim.__new__(ArduPilotSim)  # only the map's constants
+    sim.omega_lo, sim.omega_span = p.omega_min_rad_s, p.omega_max_rad_s - p.omega_min_rad_s
+    pwm = [0, 999, 1000, 1001, 1500, 1999, 2000, 2400]
+    assert sim.omega_of(pwm) == pytest.approx(omega_of_pwm(pwm, p), rel=1e-15)
 
 
 def test_ardupilot_sim_refuses_a_port_in_use(tmp_path: Path) -> None:
