@@ -4,6 +4,7 @@ small real parameter set and PX4's byte-wise parameter encoding."""
 
 from __future__ import annotations
 
+import math
 import struct
 
 # PX4 modes: custom_mode = main << 16 | sub << 24
@@ -36,6 +37,32 @@ def default_params(omega_max: float, c_f: float) -> dict[str, tuple[float, int]]
     for i in range(6):  # PX4 actuator model: thrust = CT u², u = ω/ω_max  ⇒  CT = c_f ω_max²
         p[f"CA_ROTOR{i}_CT"] = (c_f * omega_max**2, REAL32)
     return p
+
+
+# What a PARAM_SET may write: PX4's min/max or enum values where PX4 has them (COM_OF_LOSS_T
+# 0-60 s, COM_OBL_RC_ACT 0-7, IMU_INTEG_RATE's four rates, ids 1-250, ...), sanity bounds for the
+# rest; anything else (NaN, inf, out of range) is refused, the current value echoed
+# (docs/facts.md §9). (low, high) inclusive, or the set of allowed values.
+PARAM_LIMITS: dict[str, tuple[float, float] | frozenset[int]] = {
+    "COM_OF_LOSS_T": (0.0, 60.0), "COM_OBL_RC_ACT": frozenset(range(8)),
+    "COM_RC_IN_MODE": frozenset(range(5)), "IMU_INTEG_RATE": frozenset((100, 200, 250, 400)),
+    "MAV_SYS_ID": (1, 250), "MAV_COMP_ID": (1, 250), "MAV_TYPE": (0, 46), "CA_AIRFRAME": (0, 20),
+    "CA_ROTOR_COUNT": (0, 12), "MPC_XY_P": (0.0, 2.0), "MPC_Z_P": (0.0, 1.5),
+    "MPC_LAND_SPEED": (0.1, 5.0), "SYS_HITL": (-1, 2), "THEX_OMEGA_MAX": (1.0, 1e4),
+    **{f"CA_ROTOR{i}_CT": (0.0, 100.0) for i in range(6)},
+}
+
+
+def param_allowed(name: str, value: float) -> bool:
+    """Whether ``value`` (decoded) is finite and inside ``PARAM_LIMITS[name]``."""
+    if not math.isfinite(value):
+        return False
+    lim = PARAM_LIMITS.get(name)
+    if lim is None:
+        return True
+    if isinstance(lim, frozenset):
+        return value in lim
+    return lim[0] <= value <= lim[1]
 
 
 def encode_param(value: float, ptype: int) -> float:

@@ -46,6 +46,7 @@ from bridge.autopilot import (
     decode_param,
     default_params,
     encode_param,
+    param_allowed,
 )
 from bridge.fallback import FallbackController
 from bridge.link import Endpoint
@@ -67,6 +68,23 @@ BURST_ORDER = ("SIM_GROUND_TRUTH", "HOME_POSITION", *C.ALL_STREAMS)
 IDLE_RATE_CAP_HZ = 1000.0  # disarmed, PX4 streams at the requested rates too (docs/facts.md §9)
 OFFBOARD_STREAM_MIN_S = 1.0  # PX4: a setpoint stream for > 1 s before offboard
 OFFBOARD_STREAM_GAP_S = 0.5  # and at >= 2 Hz
+REFUSAL_TEXTS_PER_S = 10  # STATUSTEXTs about refused inputs, at most (the record has them all)
+
+
+def px4_round(x: float) -> int | None:
+    """PX4's ``lroundf`` of an integer-valued command parameter (half away from zero); None for
+    NaN, inf, or beyond int32 (C leaves those undefined: here they are refused)."""
+    if not math.isfinite(x) or abs(x) >= 2**31:
+        return None
+    return int(math.copysign(math.floor(abs(x) + 0.5), x))
+
+
+def px4_uint8(x: float) -> int | None:
+    """PX4's ``(uint8_t)`` cast of a mode parameter (truncation); None for NaN, inf or a value
+    outside [0, 256) (undefined in C: refused here)."""
+    if not math.isfinite(x) or not -1.0 < x < 256.0:
+        return None
+    return int(x)
 
 @dataclass
 class PlantOptions:
@@ -117,6 +135,8 @@ class PlantNode:
             ep.split = self.split
         self.t_counters = 0.0
         self.rejected_setpoints = 0
+        self.refusals = 0  # well-formed inputs refused for their values (commands, parameters)
+        self.refusal_texts, self.t_refusal_texts, self.refusal_texts_dropped = 0, -math.inf, 0
         p = self.sim.params
         self.params = default_params(float(p.omega_max_rad_s), float(getattr(p, "c_f", 0.0) or 0.0))
         self.rates_hz = dict(DEFAULT_RATES_HZ)
@@ -165,7 +185,8 @@ class PlantNode:
 
     def counters(self) -> dict[str, Any]:
         return {"links": [ep.stats.counters() for ep in self.eps], "steps": self.steps,
-                "setpoints": self.setpoints, "rejected_setpoints": self.rejected_setpoints}
+                "setpoints": self.setpoints, "rejected_setpoints": self.rejected_setpoints,
+                "refusals": self.refusals, "refusal_texts_dropped": self.refusal_texts_dropped}
 
     def t_usec(self) -> int:
         """Telemetry time. ``realtime``: simulation time plus the wall time spent disarmed
@@ -299,19 +320,21 @@ class PlantNode:
         if t == "PROPELLER_SPEED_SETPOINT":
             if msg.target_system not in (0, self.opts.sysid):
                 return
+            seq = msg.seq
+            omega_max = self.omega_accept_max
+            speeds = msg.omega  # plain floats: NaN fails both comparisons, so it is refused too
+            if not all(0.0 <= w <= omega_max for w in speeds):
+                # refused before it counts: it is no offboard signal and no sequence number
+                self.rejected_setpoints += 1
+                self.event("reject", reason="setpoint_out_of_range", seq=int(seq),
+                           src=[msg.get_srcSystem(), msg.get_srcComponent()])
+                return  # a finite but absurd setpoint is refused, not clamped
             if now - self.last_sp_wall > OFFBOARD_STREAM_GAP_S:
                 self.stream_start_wall = now
             self.last_sp_wall = now
             self.setpoints += 1
-            seq = msg.seq
             new = seq != self.last_seq
             self.last_seq = seq
-            omega_max = self.omega_accept_max
-            speeds = msg.omega  # plain floats: NaN fails both comparisons, so it is refused too
-            if not all(0.0 <= w <= omega_max for w in speeds):
-                self.rejected_setpoints += 1
-                self.event("reject", reason="setpoint_out_of_range", seq=int(seq))
-                return  # a finite but absurd setpoint is refused, not clamped
             omega = np.array(speeds, dtype=float)
             self.omega_hold = omega
             if self.sim_running_lockstep:
@@ -336,11 +359,29 @@ class PlantNode:
         elif t == "PARAM_SET":
             pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
             pid = pid.rstrip("\x00")
+            if msg.target_system not in (0, self.opts.sysid):
+                return
             if pid in self.params:
                 ptype = self.params[pid][1]
-                self.params[pid] = (decode_param(msg.param_value, ptype), ptype)
+                value = decode_param(msg.param_value, ptype)
                 names = list(self.params)
+                if param_allowed(pid, value):
+                    self.params[pid] = (value, ptype)
+                else:  # refused: the current value goes back (the GCS sees it did not change)
+                    self.refused(msg, "param_out_of_range", f"{pid}: {value!r} out of range",
+                                 param=pid, value=value)
+                    ep.send(self.param_value(pid, names.index(pid), len(names)))
+                    return
                 self.send_all([self.param_value(pid, names.index(pid), len(names))])
+            else:
+                self.event("reject", reason="param_unknown", param=pid[:16],
+                           src=[msg.get_srcSystem(), msg.get_srcComponent()])
+        elif t == "SET_MODE":  # PX4 turns it into DO_SET_MODE (base mode, main, sub) and acks 176
+            if msg.target_system not in (0, self.opts.sysid):
+                return
+            cm = int(msg.custom_mode)
+            self.set_mode_command(msg, ep, now, float(msg.base_mode), float((cm >> 16) & 0xFF),
+                                  float((cm >> 24) & 0xFF))
         elif t == "TIMESYNC":
             if msg.tc1 == 0:
                 ep.send(self.d.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1))
@@ -350,18 +391,51 @@ class PlantNode:
         return self.d.MAVLink_param_value_message(name.encode(), encode_param(v, ptype), ptype,
                                                   count, index)
 
-    def ack(self, msg: Any, ep: Endpoint, result: int) -> None:
-        ep.send(self.d.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
+    def ack(self, msg: Any, ep: Endpoint, result: int, command: int | None = None) -> None:
+        ep.send(self.d.MAVLink_command_ack_message(msg.command if command is None else command,
+                                                   result, 0, 0, msg.get_srcSystem(),
                                                    msg.get_srcComponent()))
 
+    def refused(self, msg: Any, reason: str, text: str, **fields: Any) -> None:
+        """A well-formed input refused for its values: into the record (a ``reject`` event),
+        and as a STATUSTEXT (WARNING) at most ``REFUSAL_TEXTS_PER_S`` a second, as PX4's log
+        queue drops what a flood would add (the rest are counted, ``refusal_texts_dropped``)."""
+        self.refusals += 1
+        self.event("reject", reason=reason, src=[msg.get_srcSystem(), msg.get_srcComponent()],
+                   msgid=msg.get_msgId(), **fields)
+        now = time.monotonic()
+        if now - self.t_refusal_texts >= 1.0:
+            self.t_refusal_texts, self.refusal_texts = now, 0
+        if self.refusal_texts < REFUSAL_TEXTS_PER_S:
+            self.refusal_texts += 1
+            self.statustext(4, text[:50])
+        else:
+            self.refusal_texts_dropped += 1
+
     def command(self, msg: Any, ep: Endpoint, now: float) -> None:
+        """COMMAND_LONG / COMMAND_INT, answered as PX4 answers them (docs/facts.md §9): every
+        parameter is checked for finiteness and range before it is used; a refusal is acked
+        (DENIED for a supported command with invalid parameters, UNSUPPORTED where PX4 says so,
+        FAILED for an interval request PX4 cannot serve), noted in the record and said in a
+        STATUSTEXT; nothing a ground station sends ends the process."""
         if msg.target_system not in (0, self.opts.sysid):
             return
         c = msg.command
         p1, p2 = float(msg.param1), float(msg.param2)
+        params = [float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4)]
+
+        def refuse(result: int, text: str) -> None:
+            self.ack(msg, ep, result)
+            self.refused(msg, "command_refused", text, command=int(c), result=result,
+                         params=params)
+
         d = self.d
-        if c == 400:  # MAV_CMD_COMPONENT_ARM_DISARM
-            if p1 >= 0.5:
+        if c == 400:  # MAV_CMD_COMPONENT_ARM_DISARM: PX4 rounds param1 (lroundf): 1 arm, 0 disarm
+            action = px4_round(p1)
+            if action not in (0, 1):
+                refuse(MAV_RESULT_UNSUPPORTED, f"Unsupported ARM_DISARM param: {p1:.3f}")
+                return
+            if action == 1:
                 if self.mode == MODE_OFFBOARD and not self.offboard_signal(now):
                     self.ack(msg, ep, MAV_RESULT_DENIED)
                     self.statustext(4, "Arming denied: no offboard signal")
@@ -387,23 +461,16 @@ class PlantNode:
                     if self.opts.exit_after_flight and self.flown:
                         self.running = False
             self.send_all([self.heartbeat()])
-        elif c == 176:  # MAV_CMD_DO_SET_MODE: param2 main mode, param3 sub mode
-            main, sub = int(p2), int(msg.param3)
-            mode = {(6, 0): MODE_OFFBOARD, (3, 0): MODE_POSITION, (4, 3): MODE_HOLD,
-                    (4, 6): MODE_LAND}.get((main, sub if main == 4 else 0))
-            if mode is None:
-                self.ack(msg, ep, MAV_RESULT_UNSUPPORTED)
-                return
-            if mode == MODE_OFFBOARD and self.armed and not self.offboard_signal(now):
-                self.ack(msg, ep, MAV_RESULT_TEMP_REJECTED)
-                self.statustext(4, "Switching to Offboard is currently not available")
-                return
-            self.set_mode(mode)
-            self.ack(msg, ep, MAV_RESULT_ACCEPTED)
+        elif c == 176:  # MAV_CMD_DO_SET_MODE: param1 base mode, param2 main mode, param3 sub mode
+            self.set_mode_command(msg, ep, now, p1, p2, float(msg.param3))
         elif c == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL: param1 id, param2 µs (-1 off, 0 default)
-            name = STREAM_IDS.get(int(p1))
-            if name is None:
-                self.ack(msg, ep, MAV_RESULT_FAILED)
+            mid = px4_round(p1)
+            name = STREAM_IDS.get(mid) if mid is not None else None
+            if name is None:  # PX4: FAILED for an id it cannot stream (HEARTBEAT, unknown, NaN)
+                refuse(MAV_RESULT_FAILED, f"Message interval: no stream {p1:g}")
+                return
+            if not math.isfinite(p2) or (p2 < 0 and p2 != -1.0):
+                refuse(MAV_RESULT_DENIED, f"Message interval: bad interval {p2:g} us")
                 return
             if p2 < 0:
                 self.rates_hz[name] = 0.0
@@ -415,26 +482,59 @@ class PlantNode:
             self.t_next_idle.pop(name, None)
             self.ack(msg, ep, MAV_RESULT_ACCEPTED)
         elif c == 510:  # MAV_CMD_GET_MESSAGE_INTERVAL
-            name = STREAM_IDS.get(int(p1))
-            if name is None:
-                self.ack(msg, ep, MAV_RESULT_FAILED)
+            mid = px4_round(p1)
+            name = STREAM_IDS.get(mid) if mid is not None else None
+            if mid is None or name is None:
+                refuse(MAV_RESULT_FAILED, f"Message interval: no stream {p1:g}")
                 return
             hz = self.rates_hz[name]
             self.ack(msg, ep, MAV_RESULT_ACCEPTED)
-            ep.send(d.MAVLink_message_interval_message(int(p1), int(1e6 / hz) if hz > 0 else -1))
+            ep.send(d.MAVLink_message_interval_message(mid, round(1e6 / hz) if hz > 0 else -1))
         elif c in (512, 520, 410):  # REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME
-            mid = int(p1) if c == 512 else (148 if c == 520 else 242)
+            mid = px4_round(p1) if c == 512 else (148 if c == 520 else 242)
             if mid == 148:
                 self.ack(msg, ep, MAV_RESULT_ACCEPTED)
                 ep.send(self.autopilot_version())
-            elif mid in STREAM_IDS or mid == 0:
+            elif mid is not None and (mid in STREAM_IDS or mid == 0):
                 self.ack(msg, ep, MAV_RESULT_ACCEPTED)
                 ep.send_many([self.heartbeat()] if mid == 0 else
                              self.stream_msgs([STREAM_IDS[mid]]))
             else:
-                self.ack(msg, ep, MAV_RESULT_FAILED)
+                refuse(MAV_RESULT_FAILED, f"Request message: no message {p1:g}")
         else:
             self.ack(msg, ep, MAV_RESULT_UNSUPPORTED)
+            self.event("reject", reason="command_unsupported", command=int(c),
+                       src=[msg.get_srcSystem(), msg.get_srcComponent()])
+
+    def set_mode_command(self, msg: Any, ep: Endpoint, now: float, base: float, main_f: float,
+                         sub_f: float) -> None:
+        """DO_SET_MODE (or a SET_MODE message) with the custom-mode bit, PX4's main/sub modes."""
+        params = [base, main_f, sub_f]
+
+        def refuse(result: int, text: str) -> None:
+            self.ack(msg, ep, result, 176)
+            self.refused(msg, "mode_refused", text, command=176, result=result, params=params)
+
+        fields = [px4_uint8(x) for x in params]
+        if any(f is None for f in fields):
+            refuse(MAV_RESULT_DENIED, f"Set mode: invalid {base:g} {main_f:g} {sub_f:g}")
+            return
+        b, main, sub = fields
+        assert b is not None and main is not None and sub is not None
+        if not b & 1:  # no custom mode: PX4's base-mode switching is not emulated
+            refuse(MAV_RESULT_UNSUPPORTED, f"Set mode: base mode {b} unsupported")
+            return
+        mode = {(6, 0): MODE_OFFBOARD, (3, 0): MODE_POSITION, (4, 3): MODE_HOLD,
+                (4, 6): MODE_LAND}.get((main, sub if main == 4 else 0))
+        if mode is None:
+            refuse(MAV_RESULT_UNSUPPORTED, f"Set mode: mode {main}.{sub} unsupported")
+            return
+        if mode == MODE_OFFBOARD and self.armed and not self.offboard_signal(now):
+            self.ack(msg, ep, MAV_RESULT_TEMP_REJECTED, 176)
+            self.statustext(4, "Switching to Offboard is currently not available")
+            return
+        self.set_mode(mode)
+        self.ack(msg, ep, MAV_RESULT_ACCEPTED, 176)
 
     def autopilot_version(self) -> Any:
         d = self.d
