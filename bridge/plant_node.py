@@ -59,12 +59,27 @@ from thex_sitl.warmup import warm_up
 
 STREAM_IDS = {105: "HIGHRES_IMU", 31: "ATTITUDE_QUATERNION", 30: "ATTITUDE", 331: "ODOMETRY",
               32: "LOCAL_POSITION_NED", 291: "ESC_STATUS", 54001: "FT_SAMPLE",
-              54003: "SIM_GROUND_TRUTH", 242: "HOME_POSITION"}
+              54003: "SIM_GROUND_TRUTH", 242: "HOME_POSITION", 1: "SYS_STATUS",
+              24: "GPS_RAW_INT", 33: "GLOBAL_POSITION_INT", 147: "BATTERY_STATUS",
+              245: "EXTENDED_SYS_STATE", 74: "VFR_HUD", 2: "SYSTEM_TIME"}
 STREAM_NUMS = {v: k for k, v in STREAM_IDS.items()}
+# PX4's default rates on its onboard link (docs/facts.md §9), Hz
 DEFAULT_RATES_HZ = {"HIGHRES_IMU": 50.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE": 50.0,
                     "ODOMETRY": 30.0, "LOCAL_POSITION_NED": 30.0, "ESC_STATUS": 10.0,
-                    "FT_SAMPLE": 50.0, "SIM_GROUND_TRUTH": 0.0, "HOME_POSITION": 0.5}
-BURST_ORDER = ("SIM_GROUND_TRUTH", "HOME_POSITION", *C.ALL_STREAMS)
+                    "FT_SAMPLE": 50.0, "SIM_GROUND_TRUTH": 0.0, "HOME_POSITION": 0.5,
+                    "SYS_STATUS": 5.0, "GPS_RAW_INT": 8.0, "GLOBAL_POSITION_INT": 50.0,
+                    "BATTERY_STATUS": 0.5, "EXTENDED_SYS_STATE": 5.0, "VFR_HUD": 10.0,
+                    "SYSTEM_TIME": 1.0}
+# the streams a ground station waits for, built here (not on the controller's hot path)
+STATUS_STREAMS = ("SYS_STATUS", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "BATTERY_STATUS",
+                  "EXTENDED_SYS_STATE", "VFR_HUD", "SYSTEM_TIME")
+BURST_ORDER = ("SIM_GROUND_TRUTH", "HOME_POSITION", *C.ALL_STREAMS, *STATUS_STREAMS)
+# The local origin's geodetic position: PX4 SITL's default home (Zurich), so that global
+# positions and GPS fixes are plausible to a ground station (docs/facts.md §9)
+HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0
+EARTH_RADIUS_M = 6_371_000.0
+# The battery is not modelled: a full 6S pack at its nominal voltage, reported as such
+BATTERY_CELLS, BATTERY_CELL_V = 6, 4.2
 IDLE_RATE_CAP_HZ = 1000.0  # disarmed, PX4 streams at the requested rates too (docs/facts.md §9)
 OFFBOARD_STREAM_MIN_S = 1.0  # PX4: a setpoint stream for > 1 s before offboard
 OFFBOARD_STREAM_GAP_S = 0.5  # and at >= 2 Hz
@@ -244,11 +259,66 @@ class PlantNode:
             elif n == "HOME_POSITION":
                 out.append(self.home_msg())
         out += C.telemetry_values(self.sim.meas, t, names, self.origin_W)
+        out += [self.status_msg(n, t) for n in names if n in STATUS_STREAMS]
         return out
+
+    def geodetic(self) -> tuple[int, int, int, int]:
+        """(lat degE7, lon degE7, alt mm AMSL, relative alt mm) of the vehicle: its local NED
+        position about the origin, placed at HOME_LAT/LON/ALT (flat earth, fine at metres)."""
+        n, e, dn = C.w_to_ned(np.subtract(self.sim.meas.p_W, self.origin_W))
+        lat = HOME_LAT_DEG + math.degrees(n / EARTH_RADIUS_M)
+        lon = HOME_LON_DEG + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+        return round(lat * 1e7), round(lon * 1e7), round((HOME_ALT_M - dn) * 1e3), round(-dn * 1e3)
+
+    def status_msg(self, name: str, t_usec: int) -> Any:
+        """One of STATUS_STREAMS (what PX4 streams and ground stations wait for) from the
+        current sample; the battery is a constant full pack (not modelled)."""
+        d = self.d
+        m = self.sim.meas
+        boot_ms = (t_usec // 1000) & 0xFFFFFFFF
+        v_ned = C.w_to_ned(m.v_W)
+        qw, qx, qy, qz = C.q_wb_to_ned_frd(m.q_WB)
+        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        hdg_cdeg = round(math.degrees(yaw) % 360.0 * 100) % 36000
+        volt_mv = round(BATTERY_CELLS * BATTERY_CELL_V * 1000)
+        if name == "SYS_STATUS":
+            # MAV_SYS_STATUS_SENSOR: gyro, accel, mag, baro, GPS, rate control, attitude
+            # control, motor outputs, AHRS, battery, pre-arm check: present, enabled, healthy
+            sensors = (0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x8000 | 0x200000
+                       | 0x2000000 | 0x10000000)
+            return d.MAVLink_sys_status_message(sensors, sensors, sensors, 0, volt_mv, -1, 100,
+                                                0, 0, 0, 0, 0, 0, 0, 0, 0)
+        if name == "GPS_RAW_INT":
+            lat, lon, alt, _ = self.geodetic()
+            vel = round(math.hypot(v_ned[0], v_ned[1]) * 100)
+            cog = round(math.degrees(math.atan2(v_ned[1], v_ned[0])) % 360.0 * 100) % 36000
+            return d.MAVLink_gps_raw_int_message(t_usec, 3, lat, lon, alt, 80, 120, vel, cog, 12,
+                                                 alt + 47_000, 500, 800, 200, 0, 0)
+        if name == "GLOBAL_POSITION_INT":
+            lat, lon, alt, rel = self.geodetic()
+            vx, vy, vz = (max(-32768, min(32767, round(v * 100))) for v in v_ned)
+            return d.MAVLink_global_position_int_message(boot_ms, lat, lon, alt, rel, vx, vy, vz,
+                                                         hdg_cdeg)
+        if name == "BATTERY_STATUS":
+            cells = [round(BATTERY_CELL_V * 1000)] * BATTERY_CELLS + [65535] * (10 - BATTERY_CELLS)
+            return d.MAVLink_battery_status_message(0, 1, 3, 32767, cells, -1, -1, -1, 100, 0, 1,
+                                                    [0, 0, 0, 0], 0, 0)
+        if name == "EXTENDED_SYS_STATE":  # MAV_LANDED_STATE: on the ground until armed
+            return d.MAVLink_extended_sys_state_message(0, 2 if self.armed else 1)
+        if name == "VFR_HUD":
+            gs = math.hypot(v_ned[0], v_ned[1])
+            thr = round(100 * float(np.mean(m.omega_rad_s)) / float(self.sim.params.omega_max_rad_s))
+            return d.MAVLink_vfr_hud_message(gs, gs, round(hdg_cdeg / 100) % 360,
+                                             max(0, min(100, thr)),
+                                             HOME_ALT_M - C.w_to_ned(np.subtract(
+                                                 m.p_W, self.origin_W))[2], -v_ned[2])
+        return d.MAVLink_system_time_message(time.time_ns() // 1000, boot_ms)
 
     def home_msg(self) -> Any:
         x, y, z = C.w_to_ned(np.subtract(self.home, self.origin_W))  # local, as PX4's
-        return self.d.MAVLink_home_position_message(473977420, 85455940, 488000, x, y, z,
+        return self.d.MAVLink_home_position_message(round(HOME_LAT_DEG * 1e7),
+                                                    round(HOME_LON_DEG * 1e7),
+                                                    round(HOME_ALT_M * 1e3), x, y, z,
                                                     [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
                                                     self.t_usec())
 

@@ -232,3 +232,32 @@ def test_lockstep_clock_advances_only_on_new_setpoints(gcs: Probe) -> None:
         m = gcs.wait("HIGHRES_IMU", 1.0, lambda m, s=seq: m.time_usec == t0 + 1000 * s)
         assert m is not None, seq
     gcs.command(400, 0)
+
+
+@pytest.mark.slow
+def test_the_streams_a_ground_station_waits_for_at_px4_rates_and_on_request(gcs: Probe) -> None:
+    # PX4's onboard-link defaults (docs/facts.md §9), as GET_MESSAGE_INTERVAL reports them
+    want_us = {1: 200_000, 24: 125_000, 33: 20_000, 147: 2_000_000, 242: 2_000_000,
+               245: 200_000, 74: 100_000, 2: 1_000_000}
+    for mid, us in want_us.items():
+        assert gcs.command(510, mid) == 0, mid
+        mi = gcs.wait("MESSAGE_INTERVAL", 2.0, lambda m, mid=mid: m.message_id == mid)
+        assert mi is not None and mi.interval_us == us, mid
+    for typ in ("SYS_STATUS", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "EXTENDED_SYS_STATE",
+                "VFR_HUD"):
+        assert gcs.wait(typ, 3.0) is not None, typ
+    gps = gcs.wait("GPS_RAW_INT", 2.0)
+    assert gps.fix_type == 3 and gps.lat == 473977420 and gps.lon == 85455940
+    assert gcs.wait("EXTENDED_SYS_STATE", 2.0).landed_state == 1  # disarmed: on the ground
+    # interval requests are honoured for them: set, read back, off, default again
+    assert gcs.command(511, 24, 50_000) == 0
+    assert gcs.command(510, 24) == 0
+    assert gcs.wait("MESSAGE_INTERVAL", 2.0, lambda m: m.message_id == 24).interval_us == 50_000
+    assert gcs.command(511, 147, -1) == 0
+    assert gcs.command(510, 147) == 0
+    assert gcs.wait("MESSAGE_INTERVAL", 2.0, lambda m: m.message_id == 147).interval_us == -1
+    assert gcs.command(512, 147) == 0 and gcs.wait("BATTERY_STATUS", 2.0) is not None  # on request
+    assert gcs.command(511, 147, 0) == 0
+    assert gcs.command(510, 147) == 0
+    assert gcs.wait("MESSAGE_INTERVAL", 2.0,
+                    lambda m: m.message_id == 147).interval_us == 2_000_000

@@ -150,3 +150,71 @@ def test_pymavlink_reads_the_tlogs_our_processes_write(procs: Procs, tmp_path: P
                 assert m.level == 2 and all(300.0 < w < 1500.0 for w in m.omega), name
         monkeypatch.undo()
         assert sorted(seqs) == list(range(1, 301)), name
+
+
+@pytest.mark.slow
+def test_dronekit2_connects_with_wait_ready_and_reads_position_heading_battery(
+        procs: Procs) -> None:
+    """dronekit2 (PyPI) ``connect(wait_ready=True)`` waits for the parameters, GPS_RAW_INT,
+    HEARTBEAT and ATTITUDE; then its global position, heading and battery come from
+    GLOBAL_POSITION_INT, VFR_HUD and SYS_STATUS, as from a PX4 (docs/facts.md §9)."""
+    import dronekit
+
+    p1, p2 = free_port(), free_port()
+    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
+                    "--task", "unconstrained"))
+    t0 = time.monotonic()
+    v = dronekit.connect(f"udpin:127.0.0.1:{p2}", wait_ready=True, heartbeat_timeout=30,
+                         timeout=60)
+    try:
+        waited = time.monotonic() - t0
+        assert v.gps_0.fix_type == 3 and v.gps_0.satellites_visible >= 6
+        assert v.mode.name is not None and v.armed is False
+        assert v.parameters["COM_OF_LOSS_T"] == pytest.approx(1.0)
+        loc = _poll(lambda: v.location.global_frame, lambda g: g.lat is not None)
+        # the spawn point is the local origin, placed at PX4 SITL's home (47.397742, 8.545594)
+        assert loc.lat == pytest.approx(47.397742, abs=1e-6)
+        assert loc.lon == pytest.approx(8.545594, abs=1e-6)
+        rel = _poll(lambda: v.location.global_relative_frame, lambda g: g.alt is not None)
+        assert rel.alt == pytest.approx(0.0, abs=0.01)
+        task = load_task("unconstrained")
+        qw, qx, qy, qz = C.q_wb_to_ned_frd(task.initial_q_WB)
+        yaw_deg = math.degrees(math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz)))
+        assert _poll(lambda: v.heading, lambda h: h is not None) == round(yaw_deg) % 360
+        bat = _poll(lambda: v.battery, lambda b: b is not None and b.voltage is not None)
+        assert bat.voltage == pytest.approx(25.2) and bat.level == 100
+        print(f"\ndronekit2 wait_ready took {waited:.1f} s")
+    finally:
+        v.close()
+
+
+@pytest.mark.slow
+def test_mavsdk_telemetry_position_and_battery(procs: Procs) -> None:
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.telemetry import Telemetry
+
+    p1, p2 = free_port(), free_port()
+    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
+                    "--task", "unconstrained"))
+    sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        sdk.add_any_connection(f"udpin://127.0.0.1:{p2}")
+        system = sdk.first_autopilot(timeout_s=60.0)
+        assert system is not None
+        tel = Telemetry(system)
+        tel.set_rate_position(10.0)  # GLOBAL_POSITION_INT: the plant acks the interval
+        tel.set_rate_battery(2.0)  # BATTERY_STATUS
+        pos = _poll(tel.position, lambda p: p.latitude_deg != 0 and not math.isnan(p.latitude_deg))
+        assert pos.latitude_deg == pytest.approx(47.397742, abs=1e-6)
+        assert pos.longitude_deg == pytest.approx(8.545594, abs=1e-6)
+        assert pos.relative_altitude_m == pytest.approx(0.0, abs=0.01)
+        assert pos.absolute_altitude_m == pytest.approx(488.0, abs=0.01)
+        bat = _poll(tel.battery, lambda b: b.voltage_v > 0)
+        assert bat.voltage_v == pytest.approx(25.2, abs=1e-3)
+        assert bat.remaining_percent == pytest.approx(100.0)
+        gps = _poll(tel.gps_info, lambda g: g.num_satellites > 0)
+        assert gps.num_satellites == 12 and gps.fix_type.name == "FIX_3D"
+        health = _poll(tel.health, lambda h: h.is_global_position_ok and h.is_home_position_ok)
+        assert health.is_global_position_ok and health.is_home_position_ok
+    finally:
+        sdk.destroy()
