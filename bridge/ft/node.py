@@ -166,6 +166,8 @@ class FtNode:
                 self.handle(s)
                 if now >= next_report and not o.quiet:
                     next_report = now + o.report_every_s
+                    self.stats.wall_s = now - wall0  # the line's CPU share: so far
+                    self.stats.cpu_s = time.process_time() - cpu0
                     self.log(self.stats.line())
         finally:
             self.stats.wall_s = time.monotonic() - wall0

@@ -1,8 +1,10 @@
 """ATI Net F/T / Axia "Raw Data Transfer" (RDT) over UDP, and the sensor's calibration.
 
 Request (8 bytes, big-endian): ``uint16 header 0x1234, uint16 command, uint32 sample_count``;
-commands ``0x0002`` start real-time streaming (count 0: until stopped), ``0x0000`` stop,
-``0x0042`` set the software bias (tare in the sensor). Default port 49152.
+commands ``0x0002`` start real-time streaming and ``0x0003`` start buffered streaming (records
+in batches of the RDT buffer size, one datagram per batch), both for ``sample_count`` records
+(0: until stopped), ``0x0000`` stop, ``0x0041`` reset the threshold latch, ``0x0042`` set the
+software bias (tare in the sensor). Default port 49152.
 
 Record (36 bytes, big-endian): ``uint32 rdt_sequence`` (one per record sent), ``uint32
 ft_sequence`` (the sensor's internal sample counter), ``uint32 status``, ``int32 Fx, Fy, Fz, Tx,
@@ -20,13 +22,17 @@ from __future__ import annotations
 import struct
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
+from xml.sax.saxutils import escape
 
 RDT_PORT = 49152
 HEADER = 0x1234
 CMD_STOP = 0x0000
 CMD_START_REALTIME = 0x0002
+CMD_START_BUFFERED = 0x0003  # records in batches of the RDT buffer size, one datagram each
+CMD_RESET_LATCH = 0x0041  # reset the threshold latch
 CMD_SET_BIAS = 0x0042
-COMMANDS = {CMD_STOP: "stop", CMD_START_REALTIME: "start", CMD_SET_BIAS: "set_bias"}
+COMMANDS = {CMD_STOP: "stop", CMD_START_REALTIME: "start", CMD_START_BUFFERED: "start_buffered",
+            CMD_RESET_LATCH: "reset_latch", CMD_SET_BIAS: "set_bias"}
 REQUEST = struct.Struct(">HHI")
 RECORD = struct.Struct(">III6i")
 assert REQUEST.size == 8 and RECORD.size == 36
@@ -190,19 +196,53 @@ def parse_calibration_xml(text: str | bytes, source: str = "netftapi2.xml") -> C
 
     fu, tu = field("cfgfu"), field("cfgtu")
     # ATI's numeric codes (Net F/T manual, "Force units" / "Torque units")
-    fu = {"1": "lbf", "2": "N", "3": "klbf", "4": "kN", "5": "kgf", "6": "gf"}.get(fu, fu)
-    tu = {"1": "lbf-in", "2": "lbf-ft", "3": "N-m", "4": "N-mm", "5": "kgf-cm", "6": "kN-m"}.get(tu, tu)
+    fu = FORCE_UNIT_CODES.get(fu, fu)
+    tu = TORQUE_UNIT_CODES.get(tu, tu)
     try:
         return Calibration(number("cfgcpf"), number("cfgcpt"), fu, tu)
     except RdtError as exc:
         raise RdtError(f"{source}: {exc}") from None
 
 
-def calibration_xml(cal: Calibration) -> str:
-    """A minimal ``netftapi2.xml`` carrying ``cal`` (what the emulator serves)."""
-    return ("<?xml version=\"1.0\" encoding=\"utf-8\"?>\n<netft>\n"
-            f"<cfgcpf>{cal.counts_per_force:g}</cfgcpf>\n<cfgcpt>{cal.counts_per_torque:g}</cfgcpt>\n"
-            f"<cfgfu>{cal.force_units}</cfgfu>\n<cfgtu>{cal.torque_units}</cfgtu>\n</netft>\n")
+# ATI's unit codes of netftapi2.xml's cfgfu / cfgtu (Net F/T manual, "Force units" / "Torque
+# units"); the names go in scfgfu / scfgtu
+FORCE_UNIT_CODES = {"1": "lbf", "2": "N", "3": "klbf", "4": "kN", "5": "kgf", "6": "gf"}
+TORQUE_UNIT_CODES = {"1": "lbf-in", "2": "lbf-ft", "3": "N-m", "4": "N-mm", "5": "kgf-cm",
+                     "6": "kN-m"}
+
+
+def _unit_code(codes: dict[str, str], units: str) -> tuple[str, str]:
+    """(code, ATI's name) of ``units`` (case-insensitive; N·m aliases map to N-m)."""
+    key = {"nm": "n-m", "nmm": "n-mm"}.get(units.strip().lower(), units.strip().lower())
+    for code, name in codes.items():
+        if name.lower() == key:
+            return code, name
+    raise RdtError(f"calibration: units {units!r} have no ATI unit code "
+                   f"({', '.join(codes.values())})")
+
+
+def exact_number(v: float) -> str:
+    """``v`` as text that reads back to the same float (integers without a fraction)."""
+    return str(int(v)) if float(v).is_integer() and abs(v) < 2**53 else repr(float(v))
+
+
+def calibration_xml(cal: Calibration, product: str = "Net F/T (thex-sitl RDT emulator)",
+                    rdt_rate_hz: float | None = None, rdt_buffer: int = 1) -> str:
+    """``netftapi2.xml`` in ATI's layout carrying ``cal``: ``cfgfu``/``cfgtu`` the unit codes,
+    ``scfgfu``/``scfgtu`` their names, ``cfgcpf``/``cfgcpt`` the counts written exactly,
+    ``prodname``, the RDT rate (``comrdtrate``) and buffer size (``comrdtbsiz``)."""
+    fcode, fname = _unit_code(FORCE_UNIT_CODES, cal.force_units)
+    tcode, tname = _unit_code(TORQUE_UNIT_CODES, cal.torque_units)
+    rows = [("prodname", escape(product)), ("setserial", "EMU00001"), ("cfgcalsel", "0"),
+            ("cfgfu", fcode), ("cfgtu", tcode),
+            ("cfgcpf", exact_number(cal.counts_per_force)),
+            ("cfgcpt", exact_number(cal.counts_per_torque)),
+            ("scfgfu", fname), ("scfgtu", tname), ("comrdte", "1"),
+            ("comrdtbsiz", str(rdt_buffer))]
+    if rdt_rate_hz is not None:
+        rows.append(("comrdtrate", exact_number(rdt_rate_hz)))
+    body = "".join(f"<{k}>{v}</{k}>\n" for k, v in rows)
+    return f"<?xml version=\"1.0\" encoding=\"utf-8\"?>\n<netft>\n{body}</netft>\n"
 
 
 def fetch_calibration(host: str, port: int = 80, timeout_s: float = 2.0) -> Calibration:

@@ -1,12 +1,17 @@
 """An ATI Net F/T / Axia RDT server on loopback: ``python -m bridge.ft.rdt_emulator``.
 
-It answers the RDT requests of :mod:`bridge.ft.rdt` (start streaming to the requesting address,
-stop, set bias) and sends one 36-byte record per sample: from a CSV file (columns ``t_s, fx_N,
-fy_N, fz_N, tx_N_m, ty_N_m, tz_N_m``, held until the next row), a simulated wrench
-(``constant:FX,FY,FZ[,TX,TY,TZ]`` or ``sine:AMPLITUDE_N:FREQUENCY_HZ`` along x), or — inside
+It answers the RDT requests of :mod:`bridge.ft.rdt` as a Net F/T does: start real-time (0x0002)
+or buffered (0x0003, ``--rdt-buffer`` records per datagram) streaming to the requesting
+address for the request's sample count (0: until stopped), stop (0x0000), reset latch (0x0041),
+set bias (0x0042); a request with a bad header, a wrong length or an unknown command is not
+answered (counted in ``bad_requests`` by reason, and said once per reason). It sends one 36-byte
+record per sample: from a CSV file (columns ``t_s, fx_N, fy_N, fz_N, tx_N_m, ty_N_m, tz_N_m``,
+held until the next row), a simulated wrench (``constant:FX,FY,FZ[,TX,TY,TZ]`` or
+``sine:AMPLITUDE_N,FREQUENCY_HZ`` along x), or — inside
 ``thex-sitl plant --ft netft`` — the plant's own FT sample of each control period
 (:meth:`RdtServer.serve`, lockstep: exactly one record per period, ``ft_sequence`` =
-round(t · internal rate)). It also serves ``/netftapi2.xml`` (its calibration) over HTTP.
+round(t · internal rate)). It also serves ``/netftapi2.xml`` over HTTP in ATI's layout
+(``cfgfu``/``cfgtu`` unit codes, ``scfgfu``/``scfgtu`` names, ``prodname``, counts exact).
 
 Faults on demand (``--fault KIND:T0:T1[:ARG]``, repeatable; t in the sample's time, s):
 
@@ -28,6 +33,7 @@ import argparse
 import csv
 import http.server
 import math
+import signal
 import socket
 import sys
 import threading
@@ -40,6 +46,12 @@ from bridge.ft import rdt
 
 FAULT_KINDS = ("stall", "gap", "saturate", "status")
 INTERNAL_RATE_HZ = 7000.0  # the Net F/T's internal sample rate (ft_sequence counts these)
+
+
+@dataclass
+class _Client:
+    left: int | None  # records still to send; None: until stopped
+    batch: list[bytes] | None  # buffered streaming's records not yet sent; None: real time
 
 
 @dataclass(frozen=True)
@@ -89,11 +101,18 @@ class RdtServer:
 
     def __init__(self, calibration: rdt.Calibration, host: str = "127.0.0.1", port: int = 0,
                  faults: tuple[EmuFault, ...] = (), range_SI: tuple[float, ...] = (100.0,) * 3 + (10.0,) * 3,
-                 internal_rate_hz: float = INTERNAL_RATE_HZ, http_port: int | None = None) -> None:
+                 internal_rate_hz: float = INTERNAL_RATE_HZ, http_port: int | None = None,
+                 rdt_buffer: int = 8, rdt_rate_hz: float | None = None,
+                 warn: Callable[[str], None] | None = None) -> None:
+        if rdt_buffer < 1:
+            raise ValueError(f"RDT buffer size {rdt_buffer}: must be >= 1")
         self.cal = calibration
         self.faults = faults
         self.range_SI = tuple(range_SI)
         self.internal_rate_hz = internal_rate_hz
+        self.rdt_buffer = rdt_buffer
+        self.rdt_rate_hz = rdt_rate_hz
+        self.warn = warn
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
         try:
@@ -103,12 +122,15 @@ class RdtServer:
             raise OSError(f"RDT emulator: cannot bind udp {host}:{port} ({exc})") from None
         self.sock.setblocking(False)
         self.port = int(self.sock.getsockname()[1])
-        self.clients: set[tuple[str, int]] = set()
+        # per client: records still to send (None: until stopped), and its buffered batch
+        # (None: real-time streaming)
+        self.clients: dict[tuple[str, int], _Client] = {}
         self.bias_counts: tuple[int, ...] = (0,) * 6
         self.last_raw: tuple[int, ...] = (0,) * 6
         self.rdt_sequence = 0
         self.requests = {name: 0 for name in rdt.COMMANDS.values()}
         self.bad_requests = 0
+        self.bad_by_reason: dict[str, int] = {}
         self.sent = 0
         self.dropped = 0
         self.stalled = 0
@@ -127,15 +149,21 @@ class RdtServer:
             except OSError:  # ICMP errors of a client that went away
                 continue
             try:
-                cmd, _count = rdt.decode_request(buf)
-            except rdt.RdtError:
+                cmd, count = rdt.decode_request(buf)
+            except rdt.RdtError as exc:  # not answered, as a Net F/T: counted, said once
+                reason = ("length" if len(buf) != rdt.REQUEST.size else
+                          "header" if "header" in str(exc) else "command")
                 self.bad_requests += 1
+                self.bad_by_reason[reason] = self.bad_by_reason.get(reason, 0) + 1
+                if self.bad_by_reason[reason] == 1 and self.warn is not None:
+                    self.warn(f"ignored an RDT request from {addr[0]}:{addr[1]}: {exc}")
                 continue
             self.requests[rdt.COMMANDS[cmd]] += 1
-            if cmd == rdt.CMD_START_REALTIME:
-                self.clients.add(addr)
+            if cmd in (rdt.CMD_START_REALTIME, rdt.CMD_START_BUFFERED):
+                self.clients[addr] = _Client(count or None, [] if cmd == rdt.CMD_START_BUFFERED
+                                             else None)
             elif cmd == rdt.CMD_STOP:
-                self.clients.discard(addr)
+                self.clients.pop(addr, None)
             elif cmd == rdt.CMD_SET_BIAS:
                 self.bias_counts = self.last_raw  # the current reading becomes zero
 
@@ -176,23 +204,44 @@ class RdtServer:
         ft_seq = round(t_s * self.internal_rate_hz)
         rec = rdt.encode_record(self.rdt_sequence, ft_seq, status, tuple(counts))
         sent = False
-        for addr in list(self.clients):
+        for addr, c in list(self.clients.items()):
+            if c.batch is not None:  # buffered: a datagram per full batch (or the last records)
+                c.batch.append(rec)
+                last = c.left is not None and c.left <= 1
+                if len(c.batch) < self.rdt_buffer and not last:
+                    sent = True
+                    self._count_down(addr, c)
+                    continue
+                data = b"".join(c.batch)
+                c.batch.clear()
+            else:
+                data = rec
             try:
-                self.sock.sendto(rec, addr)
+                self.sock.sendto(data, addr)
                 sent = True
             except BlockingIOError:
                 self.dropped += 1
             except OSError:
-                self.clients.discard(addr)
+                self.clients.pop(addr, None)
+                continue
+            self._count_down(addr, c)
         if sent:
             self.sent += 1
             if self.on_send is not None:
                 self.on_send(self.rdt_sequence, time.monotonic_ns())
         return sent
 
+    def _count_down(self, addr: tuple[str, int], c: _Client) -> None:
+        """One record more for ``addr``: a client that asked for N stops after its N-th."""
+        if c.left is not None:
+            c.left -= 1
+            if c.left <= 0:
+                self.clients.pop(addr, None)
+
     # ------------------------------------------------------------------ HTTP
     def _start_http(self, host: str, port: int) -> None:
-        body = rdt.calibration_xml(self.cal).encode()
+        body = rdt.calibration_xml(self.cal, rdt_rate_hz=self.rdt_rate_hz,
+                                   rdt_buffer=self.rdt_buffer).encode()
 
         class Handler(http.server.BaseHTTPRequestHandler):
             def do_GET(self) -> None:
@@ -232,7 +281,8 @@ def plant_server(opts: Any, params: Any) -> RdtServer:
     rng = (float(params.ft_force_range_N),) * 3 + (float(params.ft_torque_range_N_m),) * 3
     server = RdtServer(rdt.Calibration(*opts.rdt_counts), port=opts.rdt_port,
                        faults=tuple(parse_fault(f) for f in opts.rdt_faults), range_SI=rng,
-                       http_port=opts.rdt_http_port)
+                       http_port=opts.rdt_http_port,
+                       warn=lambda t: print(f"[plant] RDT: {t}", file=sys.stderr, flush=True))
     if not opts.quiet:
         print(f"[plant] FT as an ATI Net F/T on udp 127.0.0.1:{server.port} (RDT)", flush=True)
     return server
@@ -285,9 +335,10 @@ def simulated_source(text: str) -> Source:
         try:
             amp, hz = (float(x) for x in rest.split(","))
         except ValueError:
-            raise ValueError(f"source {text!r}: sine:AMPLITUDE_N,FREQUENCY_HZ") from None
+            raise ValueError(f"source {text!r}: sine:AMPLITUDE_N,FREQUENCY_HZ (two numbers)") from None
         return lambda t: (amp * math.sin(2 * math.pi * hz * t), 0.0, 0.0, 0.0, 0.0, 0.0)
-    raise ValueError(f"unknown source {text!r}: csv:FILE, constant:FX,FY,FZ[,TX,TY,TZ], sine:A,HZ")
+    raise ValueError(f"unknown source {text!r}: csv:FILE, constant:FX,FY,FZ[,TX,TY,TZ], "
+                     "sine:AMPLITUDE_N,FREQUENCY_HZ")
 
 
 def source_of(text: str) -> Source:
@@ -326,13 +377,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--http-port", type=int, default=None,
                    help="also serve /netftapi2.xml on this TCP port (0: any free port)")
     p.add_argument("--source", default="constant:0,0,0",
-                   help="csv:FILE, constant:FX,FY,FZ[,TX,TY,TZ] (N, N·m) or sine:AMPLITUDE_N,HZ")
+                   help="csv:FILE, constant:FX,FY,FZ[,TX,TY,TZ] (N, N·m) or "
+                   "sine:AMPLITUDE_N,FREQUENCY_HZ (along x)")
     p.add_argument("--rate", type=float, default=1000.0, help="records per second (default 1000)")
     p.add_argument("--duration", type=float, default=None, help="seconds, after the first client")
     p.add_argument("--counts-per-force", type=float, default=1_000_000.0)
     p.add_argument("--counts-per-torque", type=float, default=1_000_000.0)
     p.add_argument("--range", default="100,100,100,10,10,10",
                    help="full range of the six axes (N, N·m), what 'saturate' reads")
+    p.add_argument("--rdt-buffer", type=int, default=8,
+                   help="records per datagram in buffered streaming (0x0003; default 8)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:T0:T1[:ARG]",
                    help="stall, gap (ARG: every N-th lost), saturate (ARG: axis), status (ARG: bits)")
     a = p.parse_args(argv)
@@ -343,10 +397,16 @@ def main(argv: list[str] | None = None) -> int:
         if len(rng) != 6:
             raise ValueError(f"--range: six values, got {a.range!r}")
         server = RdtServer(rdt.Calibration(a.counts_per_force, a.counts_per_torque), a.host,
-                           a.port, faults, rng, http_port=a.http_port)
+                           a.port, faults, rng, http_port=a.http_port, rdt_buffer=a.rdt_buffer,
+                           rdt_rate_hz=a.rate,
+                           warn=lambda t: print(f"rdt_emulator: {t}", file=sys.stderr, flush=True))
     except (ValueError, OSError) as exc:
         print(f"rdt_emulator: error: {exc}", file=sys.stderr)
         return 2
+    def interrupted(*_: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM ends it as Ctrl-C does: with the summary line
+
+    signal.signal(signal.SIGTERM, interrupted)
     http = f", http {server.http_port}" if server.http is not None else ""
     print(f"rdt_emulator: RDT on udp {a.host}:{server.port}{http}, source {a.source}, "
           f"{a.rate:g} records/s; waiting for a client", flush=True)
@@ -357,8 +417,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        bad = ", ".join(f"{k} {v}" for k, v in sorted(server.bad_by_reason.items())) or "none"
         print(f"rdt_emulator: {server.sent} records sent, {server.dropped} dropped (gap), "
-              f"{server.stalled} stalled", flush=True)
+              f"{server.stalled} stalled; requests {server.requests}, ignored: {bad}", flush=True)
         server.close()
     return 0
 
