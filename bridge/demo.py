@@ -47,6 +47,13 @@ def demo(args: argparse.Namespace) -> int:
 
         controller_overrides(args.config)  # a bad file stops here, once, naming the key
         common += ["--config", os.path.abspath(args.config)]
+    # Vehicle and task checked here, once, before any process starts (each process would
+    # refuse them again, both printing the same error after the other had started)
+    from thex_sitl.sim.runner import RunSpec, load_inputs
+
+    load_inputs(RunSpec(task=args.task, level=args.level, seed=args.seed,
+                        vehicle=os.path.abspath(args.vehicle) if args.vehicle else None,
+                        allow_ill_conditioned=bool(args.allow_ill_conditioned)))
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in [os.getcwd(), env.get("PYTHONPATH", "")] if p)
     print(f"thex-sitl demo: {args.task} at the {args.level} level, plant and controller as two "

@@ -145,3 +145,20 @@ def test_demo_checks_its_controller_config_before_starting_anything(tmp_path: Pa
     assert main(["demo", "--config", str(bad), "--out", str(tmp_path / "out")]) == 2
     assert "unknown controller key 'acc_kq'" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_demo_checks_its_vehicle_before_starting_anything(tmp_path: Path, capsys,
+                                                          monkeypatch) -> None:
+    import subprocess
+
+    from sitl_models import data_path
+
+    started: list[object] = []
+    monkeypatch.setattr(subprocess, "Popen", lambda *a, **k: started.append(a))
+    bad = tmp_path / "v.toml"
+    bad.write_text(data_path("fiber_thex", "vehicle.toml").read_text()
+                   .replace("torque_range_N_m = 10.0", "torque_range_N_m = 10.0\ntool_mas_kg = 0.2"))
+    assert main(["demo", "--vehicle", str(bad), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("unknown key(s) 'tool_mas_kg'") == 1 and "\n" not in err
+    assert started == [] and not (tmp_path / "out").exists()

@@ -458,3 +458,31 @@ def test_campaign_vehicle_key_is_resolved_and_reaches_every_run(tmp_path: Path) 
     doc["campaign"]["vehicle"] = "nope.toml"
     with pytest.raises(CampaignError, match=r"c.toml \[campaign\].vehicle: no such file"):
         parse_campaign(doc, source=str(tmp_path / "c.toml"))
+
+
+def test_every_vehicle_task_and_setup_is_checked_before_the_first_run(tmp_path: Path) -> None:
+    from sitl_models import data_path
+
+    text = data_path("fiber_thex", "vehicle.toml").read_text()
+    (tmp_path / "bad.toml").write_text(text.replace("mass_kg = 2.0", "mass_kg = 2.0\nmas_kg = 2"))
+    (tmp_path / "ok.toml").write_text(text)
+    src = str(tmp_path / "c.toml")
+    base = {"campaign": {"seed": 1, "runs": 1}, "grid": [{"levels": "acc", "tasks": "constrained"}]}
+    doc = {**base, "campaign": {**base["campaign"], "vehicle": "bad.toml"}}
+    with pytest.raises(CampaignError, match=r"c.toml \[campaign\].vehicle: .*bad.toml \[body\]: "
+                       r"unknown key\(s\) 'mas_kg'"):
+        parse_campaign(doc, source=src)
+    doc = {**base, "setup": {"heavy": {"vehicle": "bad.toml"}},
+           "grid": [{"levels": "acc", "tasks": "constrained", "setups": ["default", "heavy"]}]}
+    with pytest.raises(CampaignError, match=r"\[setup.heavy\].vehicle: .*unknown key\(s\) 'mas_kg'"):
+        parse_campaign(doc, source=src)
+    # a setup no grid row uses (its vehicle would silently never fly)
+    doc = {**base, "setup": {"spare": {"vehicle": "ok.toml"}}}
+    with pytest.raises(CampaignError, match=r"\[setup.spare\] \(vehicle .*ok.toml\) is defined "
+                       r"but no \[\[grid\]\] lists it"):
+        parse_campaign(doc, source=src)
+    # a task file in the list is named as written (it was 't-push3p8.toml')
+    doc = {**base, "grid": [{"levels": "acc", "tasks": "t_push3p8.toml"}]}
+    with pytest.raises(CampaignError, match=r"unknown task 't_push3p8.toml' \(task files are not "
+                       r"taken"):
+        parse_campaign(doc, source=src)

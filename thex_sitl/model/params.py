@@ -6,6 +6,7 @@ this module converts to SI with propeller speeds in rad/s, once.
 
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -147,10 +148,46 @@ def _section(doc: dict[str, Any], name: str, where: str) -> dict[str, Any]:
     return sec
 
 
+# Every key a vehicle file may hold, by section ("" the top level): anything else is refused
+# (a misspelt optional key, e.g. ``tool_mas_kg``, would otherwise be silently not modelled)
+VEHICLE_KEYS: dict[str, set[str]] = {
+    "": {"name", "body", "rotors", "end_effector", "ft_sensor", "landing_gear"},
+    "body": {"mass_kg", "inertia_diag_kg_m2"},
+    "rotors": {"count", "arm_length_m", "tilt_deg", "first_arm_azimuth_deg",
+               "thrust_coeff_N_per_rps2", "drag_to_thrust_m", "spin", "speed_min_rps",
+               "speed_max_rps", "thrust_rate_min_N_s", "thrust_rate_max_N_s",
+               "motor_time_constant_s"},
+    "end_effector": {"position_B_m"},
+    "ft_sensor": {"position_B_m", "rpy_B_deg", "force_range_N", "torque_range_N_m",
+                  "tool_mass_kg", "tool_com_S_m"},
+    "landing_gear": {"feet_B_m"},
+}
+
+
+def _check_keys(table: dict[str, Any], section: str, source: str) -> None:
+    allowed = VEHICLE_KEYS[section]
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        what = "section(s)" if not section and all(isinstance(table[k], dict) for k in unknown) \
+            else "key(s)"
+        where = f"{source} [{section}]" if section else source
+        near = [difflib.get_close_matches(k, allowed, n=1) for k in unknown]
+        hint = "; ".join((f"did you mean {m[0]!r}?" if len(unknown) == 1 else
+                          f"{k!r}: did you mean {m[0]!r}?")
+                         for k, m in zip(unknown, near, strict=True) if m)
+        raise ParameterError(f"{where}: unknown {what} {', '.join(repr(k) for k in unknown)}"
+                             f"{' (' + hint + ')' if hint else ''}; valid: "
+                             f"{', '.join(sorted(allowed))}")
+
+
 def parse_vehicle(doc: dict[str, Any], source: str = "<memory>", *,
                   allow_ill_conditioned: bool = False) -> VehicleParams:
-    """Validate a parsed vehicle TOML document (fields, then :func:`check_vehicle`); errors name
-    ``source`` and the key."""
+    """Validate a parsed vehicle TOML document (keys, fields, then :func:`check_vehicle`);
+    errors name ``source`` and the key. Unknown sections and keys are errors."""
+    _check_keys(doc, "", source)
+    for sec in VEHICLE_KEYS:
+        if sec and isinstance(doc.get(sec), dict):
+            _check_keys(doc[sec], sec, source)
     body = _section(doc, "body", source)
     rot = _section(doc, "rotors", source)
     ee = _section(doc, "end_effector", source)

@@ -275,6 +275,30 @@ def parse_setups(doc: Any, source: str) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _check_inputs(vehicle: str | None, setups: dict[str, dict[str, Any]],
+                  rows: dict[str, tuple[Row, int]], source: str) -> None:
+    """Every vehicle file the runs would fly and every task, validated before the first run
+    (a bad file fails here in one line, not in every run)."""
+    from thex_sitl.model.params import ParameterError, load_vehicle
+    from thex_sitl.sim.task import TaskError, load_task
+
+    for name, st in [("campaign", {"vehicle": vehicle}), *setups.items()]:
+        path = st.get("vehicle")
+        if path is None:
+            continue
+        where = f"{source} [campaign].vehicle" if name == "campaign" else \
+            f"{source} [setup.{name}].vehicle"
+        try:
+            load_vehicle(path)
+        except ParameterError as exc:
+            raise CampaignError(f"{where}: {exc}") from None
+    for task in sorted({r.task for r, _ in rows.values()}):
+        try:
+            load_task(task)
+        except TaskError as exc:
+            raise CampaignError(f"{source}: task {task!r}: {exc}") from None
+
+
 def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
     """Validate a parsed campaign file; every problem names the file and the key."""
     from thex_sitl.control.config import config_from_dict
@@ -348,10 +372,14 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
             if k not in g:
                 raise CampaignError(f"{where}: missing '{k}'")
         levels = _strs(g["levels"], f"{where}.levels", LEVEL_CHOICES)
-        tasks = [t.replace("_", "-") for t in _strs(g["tasks"], f"{where}.tasks")]
-        for t in tasks:
+        written = _strs(g["tasks"], f"{where}.tasks")
+        tasks = [t.replace("_", "-") for t in written]  # push_and_slide: push-and-slide
+        for t, t_written in zip(tasks, written, strict=True):
             if t not in TASK_CHOICES:
-                raise CampaignError(f"{where}.tasks: unknown task {t!r} (valid: {', '.join(TASK_CHOICES)})")
+                kind = ("task files are not taken in a campaign, only the shipped tasks: "
+                        if t_written.endswith(".toml") else "")
+                raise CampaignError(f"{where}.tasks: unknown task {t_written!r} ({kind}valid: "
+                                    f"{', '.join(TASK_CHOICES)})")
         noises = _strs(g.get("noise", "none"), f"{where}.noise", NOISE_CHOICES)
         models = _strs(g.get("model_error", "none"), f"{where}.model_error", MODEL_ERROR_CHOICES)
         gsets = _strs(g.get("gains", "default"), f"{where}.gains", gains)
@@ -369,6 +397,14 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
                     f"with a different number of runs ({rows[row.key][0].runs} vs {n})"
                 )
             rows.setdefault(row.key, (row, gi))
+
+    used = {r.setup for r, _ in rows.values()}
+    unused = sorted(set(setups) - used - {"default"})
+    if unused:
+        what = ", ".join(f"[setup.{n}]" + (f" (vehicle {setups[n]['vehicle']})"
+                                            if "vehicle" in setups[n] else "") for n in unused)
+        raise CampaignError(f"{source}: {what} is defined but no [[grid]] lists it in 'setups'")
+    _check_inputs(vehicle, setups, rows, source)
 
     report = doc.get("report", {})
     if not isinstance(report, dict):
