@@ -46,7 +46,11 @@ RUN PYTHONDONTWRITEBYTECODE= python3 -c "import bridge.dialect as d, thex_sitl.w
 d.load(); print(f'thex-sitl: numba kernels compiled in {w.warm_up():.0f} s')" \
     && find /opt/thex-sitl/numba-cache /opt/thex-sitl/cache -type d -exec chmod 1777 {} + \
     && find /opt/thex-sitl/numba-cache /opt/thex-sitl/cache -type f -exec chmod a+r {} + \
-    && useradd --uid 1000 --no-create-home --home-dir /tmp thex
+    && useradd --uid 1000 --no-create-home --home-dir /tmp thex \
+    && mkdir -m 1777 /work
+# a working directory any uid can write (`docker run --rm thex-sitl:latest thex-sitl demo`
+# writes out/demo there; compose services write to the /out mount)
+WORKDIR /work
 
 # PX4's conventional UDP ports: API link 14580 -> 14540, GCS link 18570 -> 14550; MAVProxy TCP
 EXPOSE 14540/udp 14550/udp 14580/udp 18570/udp 5760/tcp

@@ -1,12 +1,17 @@
-# `docker compose up --exit-code-from controller`: the SITL for users with Docker.
+# `docker compose up`: the SITL for users with Docker; it ends after the flight. The flight's
+# verdict is the controller's exit code: `docker compose ps -a controller --format
+# '{{.ExitCode}}'` (or, without the gcs profile, `docker compose up --exit-code-from controller`,
+# which also stops the stack when any service ends: not with MAVProxy).
 #   plant       PX4-like autopilot emulator flying the simulated hexarotor (lockstep clock); it
-#               builds the image the other services reuse (one build per `up`, no pull)
+#               builds the image the other services reuse (one build per `up`, no pull); it
+#               exits after the flight (the controller's disarm)
 #   controller  the core's QP controller over MAVLink (in the plant's network namespace: the
-#               link is loopback); writes log, metrics, plots to ./out/compose; its exit (0
-#               after a good flight) ends the stack
-#   mavproxy    (profile "gcs": `docker compose --profile gcs up ...`) routes the plant's GCS
-#               link to a ground station: TCP 127.0.0.1:5760 and UDP to THEX_GCS_OUT; records
-#               ./out/compose/mavproxy.tlog; restarted if it fails, it cannot end the flight
+#               link is loopback); writes log, metrics, plots to ./out/compose; exits 0 after a
+#               good flight
+#   mavproxy    (profile "gcs": `docker compose --profile gcs up`) routes the plant's GCS link
+#               to a ground station: TCP 127.0.0.1:5760 and UDP to THEX_GCS_OUT; records
+#               ./out/compose/mavproxy.tlog; restarted if it fails, ends when the plant has
+#               (bridge/entrypoint.py, THEX_FOLLOW): its own end cannot end the flight
 # Files in ./out belong to the owner of this file's checkout (bridge/entrypoint.py), or to
 # THEX_UID:THEX_GID when set.
 # Configuration through the environment (or an .env file next to this one):
@@ -44,9 +49,9 @@ services:
       THEX_LEVEL: "${THEX_LEVEL:-jerk}"
       THEX_SEED: "${THEX_SEED:-0}"
       THEX_NOISE: "${THEX_NOISE:-none}"
-      # the plant waits after the flight (as an autopilot would): the controller's exit, not
-      # the plant's, ends the stack, so the controller is never stopped while it writes
-      THEX_EXIT_AFTER_FLIGHT: "${THEX_EXIT_AFTER_FLIGHT:-0}"
+      # the plant exits after the flight (the controller's disarm), so a plain `up` ends; the
+      # controller writes its results after that, on its own (no service stops it)
+      THEX_EXIT_AFTER_FLIGHT: "${THEX_EXIT_AFTER_FLIGHT:-1}"
       # plant and controller on one CPU (the highest each may use: the same one unless
       # THEX_CPU names another): the lockstep halves take turns (bridge/cpu.py); with
       # THEX_CLOCK=realtime set THEX_CPU=none
@@ -100,7 +105,9 @@ services:
       THEX_UID: "${THEX_UID:-}"
       THEX_GID: "${THEX_GID:-}"
       THEX_OWNER_REF: "/etc/thex-sitl/owner-ref"
+      # ends (exit 0) once the plant's service name has stopped resolving: after the flight
+      THEX_FOLLOW: "${THEX_PLANT_HOST:-plant}"
     volumes: *out
-    restart: on-failure  # a restarting router does not end the stack (the flight goes on)
+    restart: on-failure  # a crashed or killed router comes back; the flight goes on
     depends_on:
       - plant

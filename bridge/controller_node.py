@@ -540,6 +540,7 @@ class ControllerNode:
             wait_s = self.opts.resend_timeout_s
             while not self.wait_sample(last_us, wait_s):
                 if self.stop_requested:
+                    st.wall_s, st.periods = time.perf_counter() - wall0, k  # interrupted
                     return
                 waited += wait_s
                 if waited >= self.opts.stall_timeout_s:
@@ -664,7 +665,11 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
     m = result.metrics
     print_summary(node, result)
     if opts.out is not None:
-        paths = write_outputs(result, Path(opts.out), plots=opts.plots)
+        ended = ("interrupted" if stopped_in_flight else "autopilot" if
+                 node.ended_by_autopilot is not None else "completed")
+        paths = write_outputs(result, Path(opts.out), plots=opts.plots,
+                              flight={"ended": ended, "interrupted": stopped_in_flight,
+                                      "reason": node.ended_by_autopilot})
         print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),
               flush=True)
     if stopped_in_flight:

@@ -15,6 +15,13 @@ read-only, at ``$THEX_OWNER_REF``. Started as root (the image's default user), t
 
 Started as any other user (``docker run --user``, compose ``user:``, an engine that picks the
 uid), it executes the command unchanged.
+
+Before that, a ``thex-sitl plant|controller`` whose ``THEX_LEVEL`` or ``THEX_TASK`` is not one
+it can fly stops with one line naming the variable (not the parser's usage text, once per
+service). With ``THEX_FOLLOW=HOST`` (MAVProxy's service) the command runs as a child that ends,
+exit 0, once HOST (the plant's service name) has stopped resolving on the compose network for
+``THEX_FOLLOW_GRACE_S`` (3 s): the plant's end ends it, so a plain ``docker compose up`` ends
+after the flight, and its own end never ends the others.
 """
 
 from __future__ import annotations
@@ -67,10 +74,74 @@ def hand_over(out_root: Path, out_dir: Path | None, uid: int, gid: int) -> list[
     return changed
 
 
+LEVELS = ("acc", "jerk")
+
+
+def check_run_env(args: list[str], env: dict[str, str] | None = None) -> str | None:
+    """The one-line error for a bad THEX_LEVEL / THEX_TASK of ``thex-sitl plant|controller``
+    (None: fine, or another command)."""
+    env = dict(os.environ) if env is None else env
+    if len(args) < 2 or Path(args[0]).name != "thex-sitl" or args[1] not in ("plant", "controller"):
+        return None
+    level = env.get("THEX_LEVEL", "")
+    if level and level not in LEVELS and "--level" not in args:
+        return f"THEX_LEVEL={level!r}: the control level must be one of {', '.join(LEVELS)}"
+    task = env.get("THEX_TASK", "")
+    if task and "--task" not in args:
+        from thex_sitl.sim.task import TaskError, load_task
+
+        try:
+            load_task(task)
+        except TaskError as exc:
+            return f"THEX_TASK={task!r}: {exc}"
+    return None
+
+
+def follow(args: list[str], host: str, grace_s: float) -> int:
+    """Run ``args`` until it exits or ``host`` stops resolving for ``grace_s`` (after it did
+    resolve once, or never within 30 s): then end it and return 0."""
+    import signal
+    import socket
+    import subprocess
+    import time
+
+    child = subprocess.Popen(args)
+
+    def forward(signum: int, _: object) -> None:
+        child.send_signal(signum)
+
+    signal.signal(signal.SIGTERM, forward)
+    signal.signal(signal.SIGINT, forward)
+    t0 = time.monotonic()
+    seen, t_gone = False, None
+    while child.poll() is None:
+        try:
+            socket.getaddrinfo(host, None)
+            seen, t_gone = True, None
+        except OSError:
+            now = time.monotonic()
+            t_gone = t_gone or now
+            if (seen and now - t_gone >= grace_s) or (not seen and now - t0 > 30.0):
+                print(f"thex-sitl entrypoint: {host} has gone: stopping {args[0]}", flush=True)
+                child.terminate()
+                try:
+                    child.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    child.kill()
+                    child.wait()
+                return 0
+        time.sleep(0.5)
+    return child.returncode
+
+
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if not args:
         args = ["thex-sitl", "--help"]
+    problem = check_run_env(args)
+    if problem is not None:
+        print(f"thex-sitl: error: {problem}", file=sys.stderr, flush=True)
+        return 2
     if os.geteuid() == 0:
         uid, gid = target_ids()
         out = os.environ.get("THEX_OUT", "")
@@ -84,6 +155,9 @@ def main(argv: list[str] | None = None) -> int:
             os.setuid(uid)
             if not os.access(os.environ.get("HOME", "/"), os.W_OK):
                 os.environ["HOME"] = "/tmp"  # root's home is not theirs; matplotlib, MAVProxy
+    host = os.environ.get("THEX_FOLLOW", "")
+    if host:
+        return follow(args, host, float(os.environ.get("THEX_FOLLOW_GRACE_S", "3")))
     try:
         os.execvp(args[0], args)
     except OSError as exc:

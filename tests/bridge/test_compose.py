@@ -7,6 +7,7 @@ The same on a real engine: tests/bridge/test_compose_engine.py."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -96,11 +97,13 @@ def test_results_go_to_out_and_belong_to_the_checkouts_owner() -> None:
 
 def test_shut_down_order_lets_the_controller_finish_and_gcs_cannot_end_the_flight() -> None:
     svcs = _services()
-    # with --exit-code-from, the first container to exit stops the others: the plant must not
-    # exit after the flight before the controller has written its results
+    # plain `up` (no abort on a container's exit): the plant exits after the flight, the
+    # controller after writing, MAVProxy when the plant's name has gone (THEX_FOLLOW); a
+    # MAVProxy that dies is restarted and ends nothing
     plant_env = interpolate(svcs["plant"]["environment"], {})
-    assert plant_env["THEX_EXIT_AFTER_FLIGHT"] == "0"
-    assert svcs["mavproxy"]["restart"] == "on-failure"  # a restarting container aborts nothing
+    assert plant_env["THEX_EXIT_AFTER_FLIGHT"] == "1"
+    assert svcs["mavproxy"]["restart"] == "on-failure"
+    assert interpolate(svcs["mavproxy"]["environment"], {})["THEX_FOLLOW"] == "plant"
     assert svcs["controller"]["depends_on"] == ["plant"]
     # the lockstep link over loopback in the plant's network namespace (3x the bridge's speed)
     assert svcs["controller"]["network_mode"] == "service:plant"
@@ -199,9 +202,7 @@ def test_compose_services_fly_together_on_loopback(procs: Procs, tmp_path: Path)
     m = read_metrics(tmp_path)
     assert m["steps"] == 1000 and m["rms_x"] < 0.05  # 1 s at 1 kHz, hovering on its reference
     assert (tmp_path / "log.csv").exists() or any(tmp_path.glob("*.csv"))
-    assert plant.poll() is None  # THEX_EXIT_AFTER_FLIGHT=0: the plant waits after the flight
-    plant.terminate()  # as compose stops it once the controller has exited
-    plant.wait(timeout=15)
+    plant.wait(timeout=30)  # THEX_EXIT_AFTER_FLIGHT=1: the plant ends after the flight
     assert plant.returncode == 0
     mavproxy.terminate()
     mavproxy.wait(timeout=10)
@@ -241,11 +242,20 @@ def test_sigterm_after_the_flight_is_not_an_error_and_during_it_is_130(procs: Pr
         ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--out",
                                str(out), "--task", "unconstrained", "--duration", "2.0"))
         seen = _read_until(ctrl, marker)
+        if case == "during":
+            time.sleep(0.3)  # some steps flown (the 2 s flight takes longer than that)
         ctrl.send_signal(signal.SIGTERM)
         rest, _ = ctrl.communicate(timeout=60)
         assert ctrl.returncode == want, seen + rest
         assert "wrote " in rest and (out / "metrics.json").exists() and any(out.glob("*.png"))
         steps = read_metrics(out)["steps"]
         assert steps == 2000 if case == "after" else steps < 2000
+        doc = json.loads((out / "metrics.json").read_text())
+        assert doc["flight"]["interrupted"] is (case == "during")
+        assert doc["flight"]["ended"] == ("completed" if case == "after" else "interrupted")
+        # the summary's wall time is the flight's (it was 0.00 s, 6e9x real time, when stopped)
+        m = re.search(r"simulated in ([0-9.]+) s \(([0-9.]+)x real time\)", seen + rest)
+        assert m is not None and float(m.group(2)) < 1000, seen + rest
+        assert steps == 0 or float(m.group(1)) > 0.01, seen + rest
         plant.terminate()
         plant.wait(timeout=15)

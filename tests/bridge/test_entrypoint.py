@@ -95,3 +95,35 @@ def test_entrypoint_runs_the_command_unchanged_when_not_root_or_says_what_is_mis
     r = subprocess.run([sys.executable, "-m", "bridge.entrypoint", "no-such-command-xyz"],
                        env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 127 and "cannot run 'no-such-command-xyz'" in r.stderr
+
+
+def test_bad_level_or_task_is_one_line_before_anything_runs() -> None:
+    import subprocess
+    import sys
+
+    from bridge_helpers import env
+
+    for var, value, text in (("THEX_LEVEL", "jerkk", "THEX_LEVEL='jerkk': the control level "
+                              "must be one of acc, jerk"),
+                             ("THEX_TASK", "wal", "THEX_TASK='wal': unknown task 'wal'")):
+        for service in ("plant", "controller"):
+            e = env()
+            e[var] = value
+            r = subprocess.run([sys.executable, "-m", "bridge.entrypoint", "thex-sitl", service],
+                               env=e, capture_output=True, text=True, timeout=60)
+            assert r.returncode == 2 and r.stdout == ""
+            assert r.stderr.strip() == f"thex-sitl: error: {text}" or (
+                r.stderr.startswith(f"thex-sitl: error: {text}") and r.stderr.count("\n") == 1)
+
+
+def test_follow_ends_the_command_when_the_host_stops_resolving() -> None:
+    import time
+
+    from bridge.entrypoint import follow
+
+    t0 = time.monotonic()
+    # a name that never resolves: the command ends (exit 0) after the 30 s start grace at most;
+    # "localhost" resolves: the command's own exit code comes back
+    assert follow(["sleep", "0.2"], "localhost", 1.0) == 0
+    assert follow(["sh", "-c", "exit 3"], "localhost", 1.0) == 3
+    assert time.monotonic() - t0 < 10

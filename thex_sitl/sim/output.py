@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -60,9 +61,12 @@ def write_log_csv(result: RunResult, path: Path) -> None:
     np.savetxt(path, data, delimiter=",", header=",".join(header), comments="", fmt="%.9g")
 
 
-def write_metrics_json(result: RunResult, path: Path) -> None:
+def write_metrics_json(result: RunResult, path: Path,
+                       flight: dict[str, Any] | None = None) -> None:
+    """``flight``: how a process-level flight ended (``ended``: completed / interrupted /
+    autopilot, ``interrupted``, ``reason``), when the caller knows."""
     spec = result.spec
-    doc = {
+    doc: dict[str, Any] = {
         "spec": {k: getattr(spec, k) for k in spec.__dataclass_fields__},
         # the "true" columns and metrics: simulator ground truth, or estimates on a real vehicle
         "truth": result.truth,
@@ -70,15 +74,18 @@ def write_metrics_json(result: RunResult, path: Path) -> None:
         "metrics_estimate": estimate_metrics(result.log, task_of(spec)),
         "qp_statuses": result.statuses,
     }
+    if flight is not None:
+        doc["flight"] = flight
     path.write_text(json.dumps(doc, indent=2, default=str) + "\n")
 
 
-def write_outputs(result: RunResult, out_dir: Path, plots: bool = True) -> list[Path]:
+def write_outputs(result: RunResult, out_dir: Path, plots: bool = True,
+                  flight: dict[str, Any] | None = None) -> list[Path]:
     """Write log, metrics and (optionally) plots to ``out_dir``; return the paths written."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / "log.csv", out_dir / "metrics.json"]
     write_log_csv(result, paths[0])
-    write_metrics_json(result, paths[1])
+    write_metrics_json(result, paths[1], flight)
     if plots:
         from thex_sitl.sim.plots import plot_run
 
