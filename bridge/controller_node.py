@@ -206,7 +206,11 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
     m = result.metrics
     print_summary(node.opts, node.plant, result)
     if opts.out is not None:
-        paths = write_outputs(result, Path(opts.out), plots=opts.plots)
+        ended = ("interrupted" if stopped_in_flight else "autopilot" if
+                 node.ended_by_autopilot is not None else "completed")
+        paths = write_outputs(result, Path(opts.out), plots=opts.plots,
+                              flight={"ended": ended, "interrupted": stopped_in_flight,
+                                      "reason": node.ended_by_autopilot})
         print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),
               flush=True)
     if stopped_in_flight:
