@@ -19,13 +19,13 @@ contact frame C defined by the vehicle and task files (both processes load the s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
 import numpy as np
 
-from bridge.hotpath import HotFrame, Layout
+from bridge import fastcodec as F
+from bridge.hotpath import Batch, HotFrame, Layout
 from thex_sitl.model.so3 import Array
 from thex_sitl.types import Command, Measurement, SolveInfo
 
@@ -315,32 +315,231 @@ def status_values(cmd: Command, time_usec: int, extra_faults: int = 0) -> tuple[
                                   qp_status_code(info.status), LEVELS.get(cmd.level, 0)))
 
 
-# ------------------------------------------------------------ controller side: wire → Measurement
-@dataclass
-class Telemetry:
-    """Latest decoded telemetry, core frames and units (mutable accumulator, no I/O)."""
+# ------------------------------------------------------------ plant side: compiled batches
+_STREAM_KIND = {"SIM_GROUND_TRUTH": F.S_TRUTH, "HIGHRES_IMU": F.S_IMU, "ODOMETRY": F.S_ODOM,
+                "ESC_STATUS": F.S_ESC, "FT_SAMPLE": F.S_FT, "LOCAL_POSITION_NED": F.S_LPOS,
+                "ATTITUDE": F.S_ATT, "ATTITUDE_QUATERNION": F.S_ATTQ}
 
-    imu_usec: int = -1
-    accel_B: tuple[float, float, float] = (0.0, 0.0, 9.81)
-    gyro_B: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    odom_usec: int = -1
-    p_W: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    v_W: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    q_WB: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
-    esc_usec: int = -1
-    omega_rad_s: list[float] | None = None
-    ft_usec: int = -1
-    ft_S: tuple[float, ...] | None = None
-    truth_usec: int = -1
-    truth: dict[str, Any] | None = None
-    # The autopilot's local origin in W (positions above are local, as the autopilot sends them):
-    # a PX4 starts its local frame where its estimator initialised, not at W's origin.
-    origin_W: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+class _BatchTables:
+    """The hot layouts of the thex dialect as the compiled batch kernel reads them."""
+
+    _one: _BatchTables | None = None
+
+    def __init__(self) -> None:
+        from bridge import dialect
+
+        self.layouts = hot_layouts(dialect.load())
+        t = F.Tables(self.layouts.values())
+        self.ids, self.crcx, self.sizes = t.ids, t.crc_extra, t.sizes
+        self.slots = np.zeros(len(_STREAM_KIND), np.int64)
+        for name, kind in _STREAM_KIND.items():
+            self.slots[kind] = t.slot[name]
+        self.streams: dict[tuple[str, ...], np.ndarray] = {}
+
+    @classmethod
+    def get(cls) -> _BatchTables:
+        if cls._one is None:
+            cls._one = _BatchTables()
+        return cls._one
+
+
+_NO_FT = np.zeros(6)
+_NO_TRUTH = np.zeros(27)
+
+
+class TelemetryBatch(Batch):
+    """One period's telemetry datagram, framed by one compiled call (:func:`bridge.fastcodec.
+    pack_telemetry`): SIM_GROUND_TRUTH first when ``truth`` is given, then the streams of
+    ``names`` (:data:`ALL_STREAMS` members, in that order). The same frames as
+    :func:`truth_values` + :func:`telemetry_values` through :class:`bridge.hotpath.Encoder`
+    (:meth:`items`, the path a signing link takes). ``truth``: ``(Truth, w_B)``, the plant's
+    ground truth and body rates."""
+
+    __slots__ = ("has_truth", "meas", "names", "origin_W", "t_us", "truth")
+
+    def __init__(self, meas: Measurement, time_usec: int, names: Any = ALL_STREAMS,
+                 origin_W: Any = (0.0, 0.0, 0.0), truth: tuple[Any, Any] | None = None) -> None:
+        self.meas, self.t_us, self.origin_W, self.truth = meas, time_usec, origin_W, truth
+        self.names = tuple(names)
+
+    def items(self) -> list[tuple[Layout, tuple[Any, ...]]]:
+        lays = _BatchTables.get().layouts
+        out: list[tuple[str, tuple[Any, ...]]] = []
+        if self.truth is not None:
+            tr, w_B = self.truth
+            out.append(truth_values(self.t_us, tr.p_W, tr.v_W, tr.q_WB, w_B, tr.omega_rad_s,
+                                    tr.wrench_C, tr.in_contact))
+        out += telemetry_values(self.meas, self.t_us, self.names, self.origin_W)
+        return [(lays[n], v) for n, v in out]
+
+    def pack(self, out: np.ndarray, seq: int, sysid: int, compid: int, ends: np.ndarray) -> int:
+        tb = _BatchTables.get()
+        key = (self.truth is not None, *self.names)
+        streams = tb.streams.get(key)  # type: ignore[call-overload]
+        if streams is None:
+            kinds = ([F.S_TRUTH] if self.truth is not None else []) + [
+                _STREAM_KIND[n] for n in self.names if n in _STREAM_KIND]
+            streams = tb.streams[key] = np.array(kinds, np.int64)  # type: ignore[index]
+        m = self.meas
+        if self.truth is not None:
+            tr, w_B = self.truth
+            truth = np.concatenate(((0.0,), tr.p_W, tr.v_W, tr.q_WB, w_B, tr.omega_rad_s,
+                                    tr.wrench_C, (1.0 if tr.in_contact else 0.0,)))
+        else:
+            truth = _NO_TRUTH
+        has_ft = m.ft_S is not None
+        return int(F.pack_telemetry(
+            out, streams, tb.ids, tb.crcx, tb.sizes, tb.slots, self.t_us, _f8(m.p_W),
+            _f8(self.origin_W), _f8(m.v_W), _f8(m.q_WB), _f8(m.gyro_B), _f8(m.accel_B),
+            _f8(m.omega_rad_s), _f8(m.ft_S) if has_ft else _NO_FT, has_ft, truth, seq, sysid,
+            compid, ends))
+
+
+def _f8(a: Any) -> np.ndarray:
+    """A float64 array as the kernels take it (numpy float64 arrays pass through)."""
+    if type(a) is np.ndarray and a.dtype == np.float64:
+        return a
+    return np.asarray(a, dtype=np.float64)
+
+
+def telemetry_batch(meas: Measurement, time_usec: int, names: Any = ALL_STREAMS,
+                    origin_W: Any = (0.0, 0.0, 0.0),
+                    truth: tuple[Any, Any] | None = None) -> TelemetryBatch:
+    """The compiled form of ``[truth_values(...)] + telemetry_values(...)`` for
+    :meth:`bridge.link.Endpoint.send_many` (one item, one compiled call, one datagram)."""
+    return TelemetryBatch(meas, time_usec, names, origin_W, truth)
+
+
+# ------------------------------------------------------------ controller side: wire → Measurement
+_FOLD = {"HIGHRES_IMU": F.K_IMU, "ODOMETRY": F.K_ODOM, "ESC_STATUS": F.K_ESC,
+         "FT_SAMPLE": F.K_FT, "SIM_GROUND_TRUTH": F.K_TRUTH}
+
+
+class Telemetry:
+    """Latest decoded telemetry, core frames and units (mutable accumulator, no I/O).
+
+    The values live in two arrays (``_f`` float64, ``_i`` int64 times and flags; layout in
+    :mod:`bridge.fastcodec`) that hot frames are folded into by a compiled kernel, straight from
+    the received datagram; the attributes (``imu_usec``, ``p_W``, ``omega_rad_s``, ``truth``, ...)
+    read and write the same arrays. ``omega_rad_s``, ``ft_S`` and ``truth`` are None until a
+    sample of theirs arrived (or was set)."""
+
+    def __init__(self, origin_W: Any = (0.0, 0.0, 0.0)) -> None:
+        self._f = np.zeros(F.NF)
+        self._i = np.zeros(F.NI, np.int64)
+        self._i[[F.I_IMU, F.I_ODOM, F.I_ESC, F.I_FT, F.I_TRUTH]] = -1
+        self._f[F.F_ACCEL + 2] = 9.81
+        self._f[F.F_Q] = 1.0
+        self._truth: dict[str, Any] | None = None  # the dict of the current truth (cached)
+        # The autopilot's local origin in W (positions are local, as the autopilot sends them):
+        # a PX4 starts its local frame where its estimator initialised, not at W's origin.
+        self.origin_W = origin_W
+
+    # --- attributes over the arrays
+    def _vec(self, at: int, n: int) -> Any:
+        return tuple(self._f[at:at + n].tolist())
+
+    origin_W = property(lambda self: self._origin_t)
+
+    @origin_W.setter
+    def origin_W(self, v: Any) -> None:
+        self._origin_t = (float(v[0]), float(v[1]), float(v[2]))
+        self._origin = np.array(self._origin_t)
+
+    def _time(at: int) -> Any:  # type: ignore[misc]  # noqa: N805 - a property factory
+        def get(self: Telemetry) -> int:
+            return int(self._i[at])
+
+        def put(self: Telemetry, v: int) -> None:
+            self._i[at] = v
+        return property(get, put)
+
+    def _vector(at: int, n: int) -> Any:  # type: ignore[misc]  # noqa: N805
+        def get(self: Telemetry) -> tuple[float, ...]:
+            return tuple(self._f[at:at + n].tolist())
+
+        def put(self: Telemetry, v: Any) -> None:
+            self._f[at:at + n] = v
+        return property(get, put)
+
+    imu_usec = _time(F.I_IMU)
+    odom_usec = _time(F.I_ODOM)
+    esc_usec = _time(F.I_ESC)
+    ft_usec = _time(F.I_FT)
+    truth_usec = _time(F.I_TRUTH)
+    accel_B = _vector(F.F_ACCEL, 3)
+    gyro_B = _vector(F.F_GYRO, 3)
+    p_W = _vector(F.F_P, 3)
+    v_W = _vector(F.F_V, 3)
+    q_WB = _vector(F.F_Q, 4)
+    del _time, _vector
+
+    @property
+    def omega_rad_s(self) -> list[float] | None:
+        return self._f[F.F_OMEGA:F.F_OMEGA + 6].tolist() if self._i[F.I_HAS_ESC] else None
+
+    @omega_rad_s.setter
+    def omega_rad_s(self, v: Any) -> None:
+        self._i[F.I_HAS_ESC] = v is not None
+        if v is not None:
+            self._f[F.F_OMEGA:F.F_OMEGA + 6] = v
+
+    @property
+    def ft_S(self) -> tuple[float, ...] | None:
+        return tuple(self._f[F.F_FT:F.F_FT + 6].tolist()) if self._i[F.I_HAS_FT] else None
+
+    @ft_S.setter
+    def ft_S(self, v: Any) -> None:
+        self._i[F.I_HAS_FT] = v is not None
+        if v is not None:
+            self._f[F.F_FT:F.F_FT + 6] = v
+
+    @property
+    def truth(self) -> dict[str, Any] | None:
+        if not self._i[F.I_HAS_TRUTH]:
+            return None
+        if self._truth is None:
+            v = self._f.tolist()
+            self._truth = {"p_W": tuple(v[F.F_TP:F.F_TP + 3]), "v_W": tuple(v[F.F_TV:F.F_TV + 3]),
+                           "q_WB": tuple(v[F.F_TQ:F.F_TQ + 4]), "w_B": tuple(v[F.F_TW:F.F_TW + 3]),
+                           "omega_rad_s": tuple(v[F.F_TOMEGA:F.F_TOMEGA + 6]),
+                           "wrench_C": tuple(v[F.F_TWRENCH:F.F_TWRENCH + 6]),
+                           "in_contact": bool(v[F.F_TCONTACT])}
+        return self._truth
+
+    @truth.setter
+    def truth(self, t: dict[str, Any] | None) -> None:
+        self._truth = None
+        self._i[F.I_HAS_TRUTH] = t is not None
+        if t is not None:
+            f = self._f
+            f[F.F_TP:F.F_TP + 3] = t["p_W"]
+            f[F.F_TV:F.F_TV + 3] = t["v_W"]
+            f[F.F_TQ:F.F_TQ + 4] = t["q_WB"]
+            f[F.F_TW:F.F_TW + 3] = t["w_B"]
+            f[F.F_TOMEGA:F.F_TOMEGA + 6] = t["omega_rad_s"]
+            f[F.F_TWRENCH:F.F_TWRENCH + 6] = t["wrench_C"]
+            f[F.F_TCONTACT] = 1.0 if t["in_contact"] else 0.0
+
+    def truth_arrays(self) -> tuple[Array, Array, Array, Array, Array, bool]:
+        """The latest ground truth as fresh arrays: p_W, v_W, q_WB, ω (rad/s), contact wrench,
+        in contact (a sample of it must have arrived)."""
+        f = self._f
+        return (f[F.F_TP:F.F_TP + 3].copy(), f[F.F_TV:F.F_TV + 3].copy(),
+                f[F.F_TQ:F.F_TQ + 4].copy(), f[F.F_TOMEGA:F.F_TOMEGA + 6].copy(),
+                f[F.F_TWRENCH:F.F_TWRENCH + 6].copy(), bool(f[F.F_TCONTACT]))
 
     def update(self, msg: Any) -> str:
         """Fold one message in; return its type name."""
         if type(msg) is HotFrame:
-            return self.update_values(msg._layout.name, msg._values)
+            name = msg._layout.name
+            kind = _FOLD.get(name)
+            if kind is not None:
+                F.fold(self._f, self._i, msg._data, msg._off, kind)
+                if kind == F.K_TRUTH:
+                    self._truth = None
+            return name
         t = msg.get_type()
         if t == "HIGHRES_IMU":
             self.imu_usec = int(msg.time_usec)
@@ -349,19 +548,23 @@ class Telemetry:
         elif t == "ODOMETRY":
             self.odom_usec, self.p_W, self.v_W, self.q_WB = decode_odometry(msg)
         elif t == "ESC_STATUS":
-            if self.omega_rad_s is None:
-                self.omega_rad_s = [0.0] * 6
-            base = int(msg.index)
-            for i, r in enumerate(msg.rpm):
-                if base + i < 6:
-                    self.omega_rad_s[base + i] = float(r) / RAD_S_TO_RPM
-            self.esc_usec = int(msg.time_usec)
+            self._esc(int(msg.index), msg.rpm, int(msg.time_usec))
         elif t == "FT_SAMPLE":
             self.ft_usec, self.ft_S = decode_ft(msg)
         elif t == "SIM_GROUND_TRUTH":
             self.truth_usec = int(msg.time_usec)
             self.truth = decode_truth(msg)
         return t
+
+    def _esc(self, base: int, rpm: Any, time_usec: int) -> None:
+        om = self.omega_rad_s
+        if om is None:
+            om = [0.0] * 6
+        for i, r in enumerate(rpm):
+            if base + i < 6:
+                om[base + i] = float(r) / RAD_S_TO_RPM
+        self.omega_rad_s = om
+        self.esc_usec = time_usec
 
     def update_values(self, t: str, v: tuple[Any, ...]) -> str:
         """:meth:`update` from a hot frame's flat wire-order values (the same numbers)."""
@@ -377,13 +580,7 @@ class Telemetry:
             self.odom_usec, self.p_W = int(v[0]), ned_to_w(v[1:4])
             self.v_W, self.q_WB = ned_to_w(vel), q_ned_frd_to_wb(q_ned)
         elif t == "ESC_STATUS":
-            if self.omega_rad_s is None:
-                self.omega_rad_s = [0.0] * 6
-            base = int(v[_ESC_INDEX])
-            for i in range(4):
-                if base + i < 6:
-                    self.omega_rad_s[base + i] = float(v[1 + i]) / RAD_S_TO_RPM
-            self.esc_usec = int(v[0])
+            self._esc(int(v[_ESC_INDEX]), v[1:5], int(v[0]))
         elif t == "FT_SAMPLE":
             self.ft_usec, self.ft_S = int(v[0]), tuple(v[1:7])
         elif t == "SIM_GROUND_TRUTH":
@@ -399,12 +596,13 @@ class Telemetry:
 
     def measurement(self, use_ft: bool = True) -> Measurement:
         """The Measurement at the IMU time (the IMU sample completes a control period)."""
-        om = self.omega_rad_s if self.omega_rad_s is not None else [0.0] * 6
+        f, i = self._f, self._i
         return Measurement(
-            t_s=self.imu_usec * 1e-6, p_W=np.add(self.p_W, self.origin_W), v_W=np.array(self.v_W),
-            q_WB=np.array(self.q_WB), gyro_B=np.array(self.gyro_B),
-            accel_B=np.array(self.accel_B), omega_rad_s=np.array(om),
-            ft_S=np.array(self.ft_S) if (use_ft and self.ft_S is not None) else None)
+            t_s=int(i[F.I_IMU]) * 1e-6, p_W=f[F.F_P:F.F_P + 3] + self._origin,
+            v_W=f[F.F_V:F.F_V + 3].copy(), q_WB=f[F.F_Q:F.F_Q + 4].copy(),
+            gyro_B=f[F.F_GYRO:F.F_GYRO + 3].copy(), accel_B=f[F.F_ACCEL:F.F_ACCEL + 3].copy(),
+            omega_rad_s=(f[F.F_OMEGA:F.F_OMEGA + 6].copy() if i[F.I_HAS_ESC] else np.zeros(6)),
+            ft_S=f[F.F_FT:F.F_FT + 6].copy() if (use_ft and i[F.I_HAS_FT]) else None)
 
 
 _ODO_CHILD = HOT_INDEX["ODOMETRY"]["child_frame_id"]

@@ -38,6 +38,10 @@ import struct
 from collections.abc import Callable, Iterable
 from typing import Any
 
+import numpy as np
+
+from bridge import fastcodec
+
 MAGIC_V2 = 0xFD
 IFLAG_SIGNED = 0x01
 HEADER_LEN = 10
@@ -94,15 +98,58 @@ class Layout:
         return list(values[ix]) if isinstance(ix, slice) else values[ix]
 
 
+class Batch:
+    """Several hot frames built by one compiled call (:mod:`bridge.fastcodec`), e.g. the
+    plant's telemetry of a period (:class:`bridge.codec.TelemetryBatch`). ``pack`` writes the
+    unsigned frames back to back into ``out`` from offset 0 with sequence numbers from ``seq``,
+    frame j ending at ``ends[j]``, and returns their number; ``items`` gives the same frames as
+    ``(Layout, wire-order values)`` for :meth:`Encoder.frame` (the signed path)."""
+
+    def pack(self, out: np.ndarray, seq: int, sysid: int, compid: int, ends: np.ndarray) -> int:
+        raise NotImplementedError
+
+    def items(self) -> list[tuple[Layout, tuple[Any, ...]]]:
+        raise NotImplementedError
+
+
 class Encoder:
     """Frames for one sender. Shares the sequence counter and the signing state (key, link id,
     timestamp) with the endpoint's pymavlink ``MAVLink`` object, so hot frames and pymavlink
     frames interleave on one link as one stream."""
 
     def __init__(self, mav: Any) -> None:
+        fastcodec.warm_up()
         self.mav = mav
         self._key: bytes | None = None
         self._h0: Any = None
+        self.out = np.zeros(8192, np.uint8)  # compiled batches are framed here
+        self.ends = np.zeros(64, np.int64)
+
+    def batch(self, b: Batch) -> list[bytes]:
+        """The frames of a :class:`Batch`: compiled in one call when the link does not sign,
+        else through :meth:`frame`, which signs (the same bytes either way)."""
+        mav = self.mav
+        if mav.signing.sign_outgoing:
+            return [self.frame(lay, v) for lay, v in b.items()]
+        n = b.pack(self.out, mav.seq, mav.srcSystem, mav.srcComponent, self.ends)
+        mav.seq = (mav.seq + n) & 0xFF
+        if n == 0:
+            return []
+        data = self.out[:self.ends[n - 1]].tobytes()
+        if n == 1:
+            return [data]
+        cuts = [0, *self.ends[:n].tolist()]
+        return [data[a:z] for a, z in zip(cuts, cuts[1:], strict=False)]
+
+    def batch_bytes(self, b: Batch) -> tuple[bytes, int]:
+        """:meth:`batch` as one ``bytes`` (the datagram) and its number of frames."""
+        mav = self.mav
+        if mav.signing.sign_outgoing:
+            frames = self.batch(b)
+            return b"".join(frames), len(frames)
+        n = b.pack(self.out, mav.seq, mav.srcSystem, mav.srcComponent, self.ends)
+        mav.seq = (mav.seq + n) & 0xFF
+        return (self.out[:self.ends[n - 1]].tobytes() if n else b""), n
 
     def frame(self, lay: Layout, values: Iterable[Any]) -> bytes:
         """One frame of ``lay`` from its flattened wire-order field values."""
@@ -133,22 +180,42 @@ class Encoder:
 
 class HotFrame:
     """A parsed hot frame: header fields, the raw frame (for signature checks and tlogs) and the
-    payload unpacked in wire order (``_values``). Quacks like a pymavlink message for the link's
-    bookkeeping (``get_type``, ``get_srcSystem``, ...) and for field access by name. Its own
-    attributes start with ``_``, as pymavlink's do: no MAVLink field name does (a message may
-    have a field ``seq``, as PROPELLER_SPEED_SETPOINT has)."""
+    payload unpacked in wire order (``_values``, unpacked on first use: the telemetry the
+    controller folds in is read straight from the datagram by :func:`bridge.fastcodec.fold`,
+    through ``_data``/``_off``, the received datagram and the frame's start in it). Quacks like a
+    pymavlink message for the link's bookkeeping (``get_type``, ``get_srcSystem``, ...) and for
+    field access by name. Its own attributes start with ``_``, as pymavlink's do: no MAVLink
+    field name does (a message may have a field ``seq``, as PROPELLER_SPEED_SETPOINT has)."""
 
-    __slots__ = ("_buf", "_comp", "_layout", "_seq", "_signed", "_sys", "_values")
+    __slots__ = ("_buf", "_comp", "_data", "_layout", "_off", "_seq", "_signed", "_sys", "_vals")
 
     def __init__(self, layout: Layout, seq: int, src_system: int, src_component: int,
-                 buf: bytes, values: tuple[Any, ...]) -> None:
+                 buf: bytes, values: tuple[Any, ...] | None = None, data: Any = None,
+                 off: int = 0) -> None:
         self._layout = layout
         self._seq = seq
         self._sys = src_system
         self._comp = src_component
         self._buf = buf
-        self._values = values
+        self._vals = values
         self._signed = False
+        if data is None:
+            data, off = np.frombuffer(buf, np.uint8), 0
+        self._data = data
+        self._off = off
+
+    @property
+    def _values(self) -> tuple[Any, ...]:
+        v = self._vals
+        if v is None:
+            lay, buf = self._layout, self._buf
+            plen = buf[1]
+            if plen >= lay.size:  # longer: a newer dialect's extension fields, ignored
+                v = lay.struct.unpack_from(buf, HEADER_LEN)
+            else:  # MAVLink 2 truncation: zero-extend
+                v = lay.struct.unpack(buf[HEADER_LEN:HEADER_LEN + plen] + bytes(lay.size - plen))
+            self._vals = v
+        return v
 
     def get_type(self) -> str:
         return self._layout.name
@@ -190,50 +257,40 @@ class Decoder:
     truncated or corrupted frame — is left to pymavlink's robust parser, which counts and
     rejects it exactly as before. Signatures are checked by the caller
     (:class:`bridge.signing.Verifier`), as for pymavlink's messages. Never raises on any input.
+    The checks run compiled, a whole datagram per call (:func:`bridge.fastcodec.scan`).
     """
 
     def __init__(self, layouts: Iterable[Layout]) -> None:
+        fastcodec.warm_up()
         self.layouts = {lay.msg_id: lay for lay in layouts}
-        self._zeros = bytes(max((lay.size for lay in self.layouts.values()), default=0))
+        self._tables = fastcodec.Tables(self.layouts.values())
+        self._meta = np.zeros((64, 3), np.int64)
 
     def take_all(self, data: bytes) -> tuple[list[HotFrame], int]:
         """The hot frames at the start of ``data``, back to back, and where they end."""
         frames: list[HotFrame] = []
+        arr = np.frombuffer(data, np.uint8)
+        tabs, meta = self._tables, self._meta
+        lays, ids, crcx, scan = tabs.layouts, tabs.ids, tabs.crc_extra, fastcodec.scan
         i = 0
-        take = self.take
-        view = memoryview(data)
         while True:
-            f, i2 = take(data, i, view)
-            if f is None:
+            k = scan(arr, i, ids, crcx, meta)
+            for slot, s, e in meta[:k].tolist():
+                frames.append(HotFrame(lays[slot], data[s + 4], data[s + 5], data[s + 6],
+                                       data[s:e], None, arr, s))
+            if k:
+                i = int(meta[k - 1, 2])
+            if k < len(meta):
                 return frames, i
-            frames.append(f)
-            i = i2
 
     def take(self, data: bytes, start: int = 0,
              view: memoryview | None = None) -> tuple[HotFrame | None, int]:
-        """One frame at ``data[start:]`` (``view``: a memoryview of ``data``, to reuse)."""
-        n = len(data)
-        if n - start < HEADER_LEN + 2 or data[start] != MAGIC_V2:
+        """One frame at ``data[start:]`` (``view``: unused, kept for callers that pass one)."""
+        arr = np.frombuffer(data, np.uint8)
+        meta = self._meta[:1]
+        if fastcodec.scan(arr, start, self._tables.ids, self._tables.crc_extra, meta) == 0:
             return None, start
-        plen = data[start + 1]
-        incompat = data[start + 2]
-        if incompat & ~IFLAG_SIGNED:
-            return None, start
-        lay = self.layouts.get(data[start + 7] | data[start + 8] << 8 | data[start + 9] << 16)
-        if lay is None:
-            return None, start
-        p0 = start + HEADER_LEN
-        p1 = p0 + plen
-        end = p1 + 2 + (SIG_LEN if incompat else 0)
-        if end > n:
-            return None, start
-        if view is None:
-            view = memoryview(data)
-        if crc16(lay.crc_extra_b, crc16(view[start + 1:p1])) != data[p1] | data[p1 + 1] << 8:
-            return None, start
-        if plen >= lay.size:  # longer: a newer dialect's extension fields, ignored
-            values = lay.struct.unpack_from(data, p0)
-        else:  # MAVLink 2 truncation: zero-extend
-            values = lay.struct.unpack(bytes(view[p0:p1]) + self._zeros[:lay.size - plen])
-        return HotFrame(lay, data[start + 4], data[start + 5], data[start + 6],
-                        bytes(view[start:end]), values), end
+        slot, s, e = meta[0].tolist()
+        lay = self._tables.layouts[slot]
+        return HotFrame(lay, data[s + 4], data[s + 5], data[s + 6], bytes(data[s:e]), None,
+                        arr, s), e

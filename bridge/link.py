@@ -261,20 +261,34 @@ class Endpoint:
     def send_many(self, msgs: list[Any]) -> None:
         """Pack several messages into one write (one datagram on UDP). Each item is a pymavlink
         message or, for the hot path, ``(name, flat wire-order values)`` of a hot message
-        (:data:`bridge.codec.HOT_WIRE`, e.g. from :func:`bridge.codec.telemetry_values`)."""
+        (:data:`bridge.codec.HOT_WIRE`, e.g. from :func:`bridge.codec.telemetry_values`), or a
+        :class:`bridge.hotpath.Batch` of them framed by one compiled call (e.g.
+        :func:`bridge.codec.telemetry_batch`)."""
         split = self.split
         split.mark("other")
-        bufs = []
         self._sync_sign_clock()
+        tlog = self.tlog
+        if tlog is None and len(msgs) == 1 and isinstance(msgs[0], hotpath.Batch):
+            data, n = self._hot_tx.batch_bytes(msgs[0])  # the plant's period: one call
+            self.stats.tx_msgs += n
+            split.mark("codec")
+            self.send_bytes(data)
+            split.mark("syscalls")
+            return
+        bufs: list[bytes] = []
         lays, enc = self.layouts, self._hot_tx
         for msg in msgs:
+            n0 = len(bufs)
             if type(msg) is tuple:
                 bufs.append(enc.frame(lays[msg[0]], msg[1]))  # advances _tx.seq itself
+            elif isinstance(msg, hotpath.Batch):
+                bufs += enc.batch(msg)
             else:
                 bufs.append(msg.pack(self._tx))
                 self._tx.seq = (self._tx.seq + 1) % 256
-            if self.tlog is not None:
-                self.tlog.write(bufs[-1])
+            if tlog is not None:
+                for b in bufs[n0:]:
+                    tlog.write(b)
         self.stats.tx_msgs += len(bufs)
         data = b"".join(bufs)
         split.mark("codec")

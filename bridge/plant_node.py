@@ -210,19 +210,15 @@ class PlantNode:
 
     # ------------------------------------------------------------------ telemetry
     def stream_msgs(self, names: list[str]) -> list[Any]:
-        """The messages of ``names`` for :meth:`Endpoint.send_many`: the telemetry as hot-path
-        values (:func:`bridge.codec.telemetry_values`), in the order of ``names`` except that
-        SIM_GROUND_TRUTH and HOME_POSITION come first (as in BURST_ORDER)."""
+        """The messages of ``names`` for :meth:`Endpoint.send_many`: HOME_POSITION (if named),
+        then SIM_GROUND_TRUTH and the telemetry in the order of ``names`` as one compiled batch
+        (:func:`bridge.codec.telemetry_batch`: the same frames as the hot-path values)."""
         t = self.t_usec()
-        out: list[Any] = []
-        for n in names:
-            if n == "SIM_GROUND_TRUTH":
-                tr = self.sim.truth()
-                out.append(C.truth_values(t, tr.p_W, tr.v_W, tr.q_WB, self.sim.plant.state.w_B,
-                                          tr.omega_rad_s, tr.wrench_C, tr.in_contact))
-            elif n == "HOME_POSITION":
-                out.append(self.home_msg())
-        out += C.telemetry_values(self.sim.meas, t, names, self.origin_W)
+        out: list[Any] = [self.home_msg()] if "HOME_POSITION" in names else []
+        truth = None
+        if "SIM_GROUND_TRUTH" in names:
+            truth = (self.sim.truth(), self.sim.plant.state.w_B)
+        out.append(C.telemetry_batch(self.sim.meas, t, names, self.origin_W, truth))
         return out
 
     def home_msg(self) -> Any:
