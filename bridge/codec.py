@@ -330,12 +330,11 @@ class _BatchTables:
         from bridge import dialect
 
         self.layouts = hot_layouts(dialect.load())
-        t = F.Tables(self.layouts.values())
-        self.ids, self.crcx, self.sizes = t.ids, t.crc_extra, t.sizes
-        self.slots = np.zeros(len(_STREAM_KIND), np.int64)
+        self.tab = np.zeros((3, len(_STREAM_KIND)), np.int64)  # id, CRC_EXTRA, size per kind
         for name, kind in _STREAM_KIND.items():
-            self.slots[kind] = t.slot[name]
-        self.streams: dict[tuple[str, ...], np.ndarray] = {}
+            lay = self.layouts[name]
+            self.tab[:, kind] = (lay.msg_id, lay.crc_extra, lay.size)
+        self.streams: dict[tuple[Any, ...], np.ndarray] = {}
 
     @classmethod
     def get(cls) -> _BatchTables:
@@ -344,24 +343,23 @@ class _BatchTables:
         return cls._one
 
 
-_NO_FT = np.zeros(6)
-_NO_TRUTH = np.zeros(27)
+_Z6 = np.zeros(6)
 
 
 class TelemetryBatch(Batch):
     """One period's telemetry datagram, framed by one compiled call (:func:`bridge.fastcodec.
     pack_telemetry`): SIM_GROUND_TRUTH first when ``truth`` is given, then the streams of
-    ``names`` (:data:`ALL_STREAMS` members, in that order). The same frames as
-    :func:`truth_values` + :func:`telemetry_values` through :class:`bridge.hotpath.Encoder`
-    (:meth:`items`, the path a signing link takes). ``truth``: ``(Truth, w_B)``, the plant's
-    ground truth and body rates."""
+    ``names`` (:data:`ALL_STREAMS` members, in that order; other names are left out). The same
+    frames as :func:`truth_values` + :func:`telemetry_values` through
+    :class:`bridge.hotpath.Encoder` (:meth:`items`, the path a signing link takes).
+    ``truth``: ``(Truth, w_B)``, the plant's ground truth and body rates."""
 
-    __slots__ = ("has_truth", "meas", "names", "origin_W", "t_us", "truth")
+    __slots__ = ("meas", "names", "origin_W", "t_us", "truth")
 
     def __init__(self, meas: Measurement, time_usec: int, names: Any = ALL_STREAMS,
                  origin_W: Any = (0.0, 0.0, 0.0), truth: tuple[Any, Any] | None = None) -> None:
         self.meas, self.t_us, self.origin_W, self.truth = meas, time_usec, origin_W, truth
-        self.names = tuple(names)
+        self.names = names
 
     def items(self) -> list[tuple[Layout, tuple[Any, ...]]]:
         lays = _BatchTables.get().layouts
@@ -375,32 +373,37 @@ class TelemetryBatch(Batch):
 
     def pack(self, out: np.ndarray, seq: int, sysid: int, compid: int, ends: np.ndarray) -> int:
         tb = _BatchTables.get()
-        key = (self.truth is not None, *self.names)
-        streams = tb.streams.get(key)  # type: ignore[call-overload]
+        truth = self.truth
+        key = (truth is not None, *self.names)
+        streams = tb.streams.get(key)
         if streams is None:
-            kinds = ([F.S_TRUTH] if self.truth is not None else []) + [
-                _STREAM_KIND[n] for n in self.names if n in _STREAM_KIND]
-            streams = tb.streams[key] = np.array(kinds, np.int64)  # type: ignore[index]
+            kinds = ([F.S_TRUTH] if truth is not None else []) + [
+                _STREAM_KIND[n] for n in self.names if n in ALL_STREAMS]
+            streams = tb.streams[key] = np.array(kinds, np.int64)
         m = self.meas
-        if self.truth is not None:
-            tr, w_B = self.truth
-            truth = np.concatenate(((0.0,), tr.p_W, tr.v_W, tr.q_WB, w_B, tr.omega_rad_s,
-                                    tr.wrench_C, (1.0 if tr.in_contact else 0.0,)))
+        flags = 0 if m.ft_S is None else 1
+        if truth is not None:
+            tr, w_B = truth
+            flags |= 2 if tr.in_contact else 0
+            targs = (tr.p_W, tr.v_W, tr.q_WB, w_B, tr.omega_rad_s, tr.wrench_C)
         else:
-            truth = _NO_TRUTH
-        has_ft = m.ft_S is not None
-        return int(F.pack_telemetry(
-            out, streams, tb.ids, tb.crcx, tb.sizes, tb.slots, self.t_us, _f8(m.p_W),
-            _f8(self.origin_W), _f8(m.v_W), _f8(m.q_WB), _f8(m.gyro_B), _f8(m.accel_B),
-            _f8(m.omega_rad_s), _f8(m.ft_S) if has_ft else _NO_FT, has_ft, truth, seq, sysid,
-            compid, ends))
+            targs = (m.p_W, m.v_W, m.q_WB, m.gyro_B, _Z6, _Z6)  # unused
+        org = self.origin_W
+        if type(org) is not np.ndarray:
+            org = self.origin_W = _f8(org)
+        args = (out, streams, tb.tab, self.t_us, m.p_W, org, m.v_W, m.q_WB, m.gyro_B,
+                m.accel_B, m.omega_rad_s, _Z6 if m.ft_S is None else m.ft_S, *targs, flags, seq,
+                sysid, compid, ends)
+        try:
+            return int(F.pack_telemetry(*args))
+        except TypeError:  # not all float64 arrays (lists, tuples, other dtypes): convert
+            return int(F.pack_telemetry(*[_f8(a) if isinstance(a, list | tuple | np.ndarray)
+                                          and i not in (0, 1, 2, 22) else a
+                                          for i, a in enumerate(args)]))
 
 
 def _f8(a: Any) -> np.ndarray:
-    """A float64 array as the kernels take it (numpy float64 arrays pass through)."""
-    if type(a) is np.ndarray and a.dtype == np.float64:
-        return a
-    return np.asarray(a, dtype=np.float64)
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 def telemetry_batch(meas: Measurement, time_usec: int, names: Any = ALL_STREAMS,

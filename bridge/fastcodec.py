@@ -18,7 +18,8 @@ buffers:
   control streams) from the measurement's arrays: values, wire layout, trailing-zero trimming,
   header, sequence numbers and CRC, the same bytes as :func:`bridge.codec.telemetry_values`
   framed by :class:`bridge.hotpath.Encoder`;
-- :func:`pack_frame` frames one payload of already packed fields (the setpoint, HIL messages).
+- :func:`finish` frames a payload packed in place (``struct.pack_into``: the setpoint, the
+  HIL messages), :func:`pack_frame` one given as an array.
 
 Signed frames are left to :class:`bridge.hotpath.Encoder` (SHA-256 stays with hashlib): the
 callers take that path whenever the link signs. Integers travel as int64 here; the float64
@@ -133,7 +134,7 @@ def _get_i64(buf: np.ndarray, p0: int, plen: int, o: int, n: int, signed: bool) 
 
 
 @njit(cache=True)
-def _finish(out: np.ndarray, pos: int, size: int, msg_id: int, crc_extra: int, seq: int,
+def finish(out: np.ndarray, pos: int, size: int, msg_id: int, crc_extra: int, seq: int,
             sysid: int, compid: int) -> int:
     """Header and CRC around the payload already written at out[pos+10 : pos+10+size]; trailing
     zero bytes trimmed (one stays). Returns the frame's end."""
@@ -167,7 +168,7 @@ def pack_frame(out: np.ndarray, pos: int, payload: np.ndarray, msg_id: int, crc_
     n = payload.shape[0]
     for i in range(n):
         out[pos + HEADER_LEN + i] = payload[i]
-    return _finish(out, pos, n, msg_id, crc_extra, seq, sysid, compid)
+    return finish(out, pos, n, msg_id, crc_extra, seq, sysid, compid)
 
 
 # ---------------------------------------------------------------- receiving
@@ -309,16 +310,18 @@ def _payload_zero(out: np.ndarray, pos: int, size: int) -> int:
 
 
 @njit(cache=True)
-def pack_telemetry(out: np.ndarray, streams: np.ndarray, ids: np.ndarray, crcx: np.ndarray,
-                   sizes: np.ndarray, slots: np.ndarray, t_us: int, p_W: np.ndarray,
-                   origin_W: np.ndarray, v_W: np.ndarray, q_WB: np.ndarray, gyro_B: np.ndarray,
-                   accel_B: np.ndarray, omega: np.ndarray, ft_S: np.ndarray, has_ft: bool,
-                   truth: np.ndarray, seq: int, sysid: int, compid: int,
-                   meta: np.ndarray) -> int:
-    """The frames of ``streams`` (S_* kinds) back to back from out[0]; frame j's end in meta[j].
-    Returns the number of frames. ``slots[kind]``: the kind's index into ids/crcx/sizes.
-    ``truth``: SIM_GROUND_TRUTH's 27 values in core frames (t unused; p, v, q, w, ω, wrench,
-    in contact) — the same numbers as bridge.codec.telemetry_values / truth_values."""
+def pack_telemetry(out: np.ndarray, streams: np.ndarray, tab: np.ndarray, t_us: int,
+                   p_W: np.ndarray, origin_W: np.ndarray, v_W: np.ndarray, q_WB: np.ndarray,
+                   gyro_B: np.ndarray, accel_B: np.ndarray, omega: np.ndarray, ft_S: np.ndarray,
+                   tp_W: np.ndarray, tv_W: np.ndarray, tq_WB: np.ndarray, tw_B: np.ndarray,
+                   tomega: np.ndarray, twrench_C: np.ndarray, flags: int, seq: int, sysid: int,
+                   compid: int, ends: np.ndarray) -> int:
+    """The frames of ``streams`` (S_* kinds) back to back from out[0]; frame j ends at ends[j].
+    Returns the number of frames. ``tab`` rows: message id, CRC_EXTRA, payload size of each
+    stream kind (columns S_*). ``flags``: bit 0 an FT sample is given, bit 1 in contact. The
+    ``t*`` arrays: SIM_GROUND_TRUTH's fields in core frames (p, v, q, w, ω, contact wrench).
+    The same numbers as bridge.codec.telemetry_values / truth_values."""
+    has_ft = flags & 1 != 0
     pos = 0
     k = 0
     px = p_W[0] - origin_W[0]
@@ -332,19 +335,21 @@ def pack_telemetry(out: np.ndarray, streams: np.ndarray, ids: np.ndarray, crcx: 
             continue
         nesc = 2 if s == S_ESC else 1
         for e in range(nesc):
-            slot = slots[s]
-            size = sizes[slot]
+            size = tab[2, s]
             p0 = _payload_zero(out, pos, size)
             if s == S_TRUTH:
                 _put_int(out, p0, 8, t_us)
-                o = p0 + 8
-                for i in range(26):
-                    x = truth[1 + i]
-                    if i == 1 or i == 2 or i == 4 or i == 5 or i == 8 or i == 9 or i == 11 or i == 12:
-                        x = -x  # (x, −y, −z) of p, v, w; q's y and z
-                    if i < 25:
-                        _put_f32(out, o + 4 * i, x)
-                out[p0 + 108] = 1 if truth[26] != 0.0 else 0
+                for i in range(3):
+                    sg = 1.0 if i == 0 else -1.0  # (x, −y, −z): W → NED, FLU → FRD
+                    _put_f32(out, p0 + 8 + 4 * i, sg * tp_W[i])
+                    _put_f32(out, p0 + 20 + 4 * i, sg * tv_W[i])
+                    _put_f32(out, p0 + 48 + 4 * i, sg * tw_B[i])
+                for i in range(4):
+                    _put_f32(out, p0 + 32 + 4 * i, -tq_WB[i] if i >= 2 else tq_WB[i])
+                for i in range(6):
+                    _put_f32(out, p0 + 60 + 4 * i, tomega[i])
+                    _put_f32(out, p0 + 84 + 4 * i, twrench_C[i])
+                out[p0 + 108] = 1 if flags & 2 else 0
             elif s == S_IMU:
                 _put_int(out, p0, 8, t_us)
                 _put_f32(out, p0 + 8, accel_B[0])
@@ -421,8 +426,8 @@ def pack_telemetry(out: np.ndarray, streams: np.ndarray, ids: np.ndarray, crcx: 
                 _put_f32(out, p0 + 20, wx)
                 _put_f32(out, p0 + 24, wy)
                 _put_f32(out, p0 + 28, wz)
-            pos = _finish(out, pos, size, ids[slot], crcx[slot], seq + k, sysid, compid)
-            meta[k] = pos
+            pos = finish(out, pos, size, tab[0, s], tab[1, s], seq + k, sysid, compid)
+            ends[k] = pos
             k += 1
     return k
 
@@ -443,13 +448,18 @@ def warm_up() -> None:
     ids = np.array([105], np.int64)
     crcx = np.array([93], np.int64)
     meta = np.zeros((4, 3), np.int64)
-    crc_x25(buf, 0, 4, 0xFFFF)
-    pack_frame(buf, 0, buf[:4], 105, 93, 0, 1, 1)
-    scan(buf, 0, ids, crcx, meta)
+    ro = np.frombuffer(bytes(512), np.uint8)  # received datagrams are read-only arrays
     ti = np.zeros(NI, np.int64)
-    for kind in (K_IMU, K_ODOM, K_ESC, K_FT, K_TRUTH):
-        fold(f8, ti, buf, 0, kind)
-    z3, z4, z6, z27 = np.zeros(3), np.zeros(4), np.zeros(6), np.zeros(27)
-    pack_telemetry(buf, np.zeros(0, np.int64), ids, crcx, i8, np.zeros(8, np.int64), 0, z3, z3,
-                   z3, z4, z3, z3, z6, z6, False, z27, 0, 1, 1, i8)
+    for b in (buf, ro):
+        crc_x25(b, 0, 4, 0xFFFF)
+        pack_frame(buf, 0, b[:4], 105, 93, 0, 1, 1)
+        scan(b, 0, ids, crcx, meta)
+        for kind in (K_IMU, K_ODOM, K_ESC, K_FT, K_TRUTH):
+            fold(f8, ti, b, 0, kind)
+    z3, z4, z6 = np.zeros(3), np.zeros(4), np.zeros(6)
+    pack_telemetry(buf, np.zeros(0, np.int64), np.zeros((3, 8), np.int64), 0, z3, z3, z3, z4, z3,
+                   z3, z6, z6, z3, z3, z4, z3, z6, z6, 0, 0, 1, 1, i8)
+    finish(buf, 0, 4, 105, 93, 0, 1, 1)
+    for k in (crc_x25, finish, pack_frame, scan, fold, pack_telemetry):
+        k.disable_compile()  # a call with other types raises TypeError, never compiles
     _warm = True

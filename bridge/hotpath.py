@@ -152,7 +152,9 @@ class Encoder:
         return (self.out[:self.ends[n - 1]].tobytes() if n else b""), n
 
     def frame(self, lay: Layout, values: Iterable[Any]) -> bytes:
-        """One frame of ``lay`` from its flattened wire-order field values."""
+        """One frame of ``lay`` from its flattened wire-order field values. (One frame costs
+        about the same framed by a compiled call — numba's dispatch of 8 arguments against two
+        fastcrc calls — so single frames stay here; whole datagrams go through :meth:`batch`.)"""
         return self.frame_payload(lay, lay.struct.pack(*values))
 
     def frame_payload(self, lay: Layout, payload: bytes) -> bytes:
