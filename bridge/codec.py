@@ -394,12 +394,12 @@ class TelemetryBatch(Batch):
         args = (out, streams, tb.tab, self.t_us, m.p_W, org, m.v_W, m.q_WB, m.gyro_B,
                 m.accel_B, m.omega_rad_s, _Z6 if m.ft_S is None else m.ft_S, *targs, flags, seq,
                 sysid, compid, ends)
+        kernel: Any = F.pack_telemetry
         try:
-            return int(F.pack_telemetry(*args))
+            return int(kernel(*args))
         except TypeError:  # not all float64 arrays (lists, tuples, other dtypes): convert
-            return int(F.pack_telemetry(*[_f8(a) if isinstance(a, list | tuple | np.ndarray)
-                                          and i not in (0, 1, 2, 22) else a
-                                          for i, a in enumerate(args)]))
+            return int(kernel(*[_f8(a) if isinstance(a, list | tuple | np.ndarray)
+                                and i not in (0, 1, 2, 22) else a for i, a in enumerate(args)]))
 
 
 def _f8(a: Any) -> np.ndarray:
@@ -439,44 +439,95 @@ class Telemetry:
         # a PX4 starts its local frame where its estimator initialised, not at W's origin.
         self.origin_W = origin_W
 
-    # --- attributes over the arrays
-    def _vec(self, at: int, n: int) -> Any:
-        return tuple(self._f[at:at + n].tolist())
-
-    origin_W = property(lambda self: self._origin_t)
+    # --- attributes over the arrays (the types the dataclass fields had)
+    @property
+    def origin_W(self) -> tuple[float, float, float]:
+        return self._origin_t
 
     @origin_W.setter
     def origin_W(self, v: Any) -> None:
         self._origin_t = (float(v[0]), float(v[1]), float(v[2]))
         self._origin = np.array(self._origin_t)
 
-    def _time(at: int) -> Any:  # type: ignore[misc]  # noqa: N805 - a property factory
-        def get(self: Telemetry) -> int:
-            return int(self._i[at])
+    @property
+    def imu_usec(self) -> int:
+        return int(self._i[F.I_IMU])
 
-        def put(self: Telemetry, v: int) -> None:
-            self._i[at] = v
-        return property(get, put)
+    @imu_usec.setter
+    def imu_usec(self, v: int) -> None:
+        self._i[F.I_IMU] = v
 
-    def _vector(at: int, n: int) -> Any:  # type: ignore[misc]  # noqa: N805
-        def get(self: Telemetry) -> tuple[float, ...]:
-            return tuple(self._f[at:at + n].tolist())
+    @property
+    def odom_usec(self) -> int:
+        return int(self._i[F.I_ODOM])
 
-        def put(self: Telemetry, v: Any) -> None:
-            self._f[at:at + n] = v
-        return property(get, put)
+    @odom_usec.setter
+    def odom_usec(self, v: int) -> None:
+        self._i[F.I_ODOM] = v
 
-    imu_usec = _time(F.I_IMU)
-    odom_usec = _time(F.I_ODOM)
-    esc_usec = _time(F.I_ESC)
-    ft_usec = _time(F.I_FT)
-    truth_usec = _time(F.I_TRUTH)
-    accel_B = _vector(F.F_ACCEL, 3)
-    gyro_B = _vector(F.F_GYRO, 3)
-    p_W = _vector(F.F_P, 3)
-    v_W = _vector(F.F_V, 3)
-    q_WB = _vector(F.F_Q, 4)
-    del _time, _vector
+    @property
+    def esc_usec(self) -> int:
+        return int(self._i[F.I_ESC])
+
+    @esc_usec.setter
+    def esc_usec(self, v: int) -> None:
+        self._i[F.I_ESC] = v
+
+    @property
+    def ft_usec(self) -> int:
+        return int(self._i[F.I_FT])
+
+    @ft_usec.setter
+    def ft_usec(self, v: int) -> None:
+        self._i[F.I_FT] = v
+
+    @property
+    def truth_usec(self) -> int:
+        return int(self._i[F.I_TRUTH])
+
+    @truth_usec.setter
+    def truth_usec(self, v: int) -> None:
+        self._i[F.I_TRUTH] = v
+
+    @property
+    def accel_B(self) -> tuple[float, float, float]:
+        return tuple(self._f[F.F_ACCEL:F.F_ACCEL + 3].tolist())
+
+    @accel_B.setter
+    def accel_B(self, v: tuple[float, float, float]) -> None:
+        self._f[F.F_ACCEL:F.F_ACCEL + 3] = v
+
+    @property
+    def gyro_B(self) -> tuple[float, float, float]:
+        return tuple(self._f[F.F_GYRO:F.F_GYRO + 3].tolist())
+
+    @gyro_B.setter
+    def gyro_B(self, v: tuple[float, float, float]) -> None:
+        self._f[F.F_GYRO:F.F_GYRO + 3] = v
+
+    @property
+    def p_W(self) -> tuple[float, float, float]:
+        return tuple(self._f[F.F_P:F.F_P + 3].tolist())
+
+    @p_W.setter
+    def p_W(self, v: tuple[float, float, float]) -> None:
+        self._f[F.F_P:F.F_P + 3] = v
+
+    @property
+    def v_W(self) -> tuple[float, float, float]:
+        return tuple(self._f[F.F_V:F.F_V + 3].tolist())
+
+    @v_W.setter
+    def v_W(self, v: tuple[float, float, float]) -> None:
+        self._f[F.F_V:F.F_V + 3] = v
+
+    @property
+    def q_WB(self) -> tuple[float, float, float, float]:
+        return tuple(self._f[F.F_Q:F.F_Q + 4].tolist())
+
+    @q_WB.setter
+    def q_WB(self, v: tuple[float, float, float, float]) -> None:
+        self._f[F.F_Q:F.F_Q + 4] = v
 
     @property
     def omega_rad_s(self) -> list[float] | None:

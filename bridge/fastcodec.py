@@ -88,7 +88,7 @@ class Tables:
 
 # ---------------------------------------------------------------- primitives
 @njit(cache=True)
-def crc_x25(buf: np.ndarray, start: int, end: int, crc: int) -> int:
+def crc_x25(buf: np.ndarray, start: Any, end: Any, crc: int) -> Any:
     """CRC-16/MCRF4XX (MAVLink's "X.25": poly 0x1021 reflected, no final xor) of buf[start:end]
     continued from ``crc`` (0xFFFF to start), as the MAVLink C library's crc_accumulate."""
     for i in range(start, end):
@@ -99,7 +99,7 @@ def crc_x25(buf: np.ndarray, start: int, end: int, crc: int) -> int:
 
 
 @njit(cache=True)
-def _put_int(buf: np.ndarray, o: int, n: int, v: int) -> None:
+def _put_int(buf: np.ndarray, o: Any, n: int, v: Any) -> None:
     u = np.uint64(np.int64(v))
     for i in range(n):
         buf[o + i] = np.uint8((u >> np.uint64(8 * i)) & np.uint64(0xFF))
@@ -111,7 +111,7 @@ def _put_f32(buf: np.ndarray, o: int, x: float) -> None:
 
 
 @njit(cache=True)
-def _get_uint(buf: np.ndarray, p0: int, plen: int, o: int, n: int) -> np.uint64:
+def _get_uint(buf: np.ndarray, p0: Any, plen: Any, o: int, n: int) -> Any:
     """Unsigned little-endian integer of n bytes at payload offset o (zero past plen)."""
     u = np.uint64(0)
     for i in range(n):
@@ -121,12 +121,12 @@ def _get_uint(buf: np.ndarray, p0: int, plen: int, o: int, n: int) -> np.uint64:
 
 
 @njit(cache=True)
-def _get_f32(buf: np.ndarray, p0: int, plen: int, o: int) -> float:
+def _get_f32(buf: np.ndarray, p0: Any, plen: Any, o: int) -> Any:
     return np.float64(np.uint32(_get_uint(buf, p0, plen, o, 4)).view(np.float32))
 
 
 @njit(cache=True)
-def _get_i64(buf: np.ndarray, p0: int, plen: int, o: int, n: int, signed: bool) -> int:
+def _get_i64(buf: np.ndarray, p0: Any, plen: Any, o: int, n: int, signed: bool) -> Any:
     u = _get_uint(buf, p0, plen, o, n)
     if signed and n < 8 and u >> np.uint64(8 * n - 1):
         return np.int64(u) - (np.int64(1) << np.int64(8 * n))
@@ -134,8 +134,8 @@ def _get_i64(buf: np.ndarray, p0: int, plen: int, o: int, n: int, signed: bool) 
 
 
 @njit(cache=True)
-def finish(out: np.ndarray, pos: int, size: int, msg_id: int, crc_extra: int, seq: int,
-            sysid: int, compid: int) -> int:
+def finish(out: np.ndarray, pos: Any, size: Any, msg_id: Any, crc_extra: Any, seq: Any,
+           sysid: Any, compid: Any) -> Any:
     """Header and CRC around the payload already written at out[pos+10 : pos+10+size]; trailing
     zero bytes trimmed (one stays). Returns the frame's end."""
     plen = size
@@ -173,7 +173,7 @@ def pack_frame(out: np.ndarray, pos: int, payload: np.ndarray, msg_id: int, crc_
 
 # ---------------------------------------------------------------- receiving
 @njit(cache=True)
-def scan(data: np.ndarray, start: int, ids: np.ndarray, crc_extra: np.ndarray,
+def scan(data: np.ndarray, start: Any, ids: np.ndarray, crc_extra: np.ndarray,
          meta: np.ndarray) -> int:
     """The hot frames back to back at data[start:]: for frame j, meta[j] = (slot, start, end);
     returns how many (at most len(meta)). Stops at the first byte that does not start a
@@ -228,7 +228,7 @@ RAD_S_TO_RPM = 60.0 / (2.0 * np.pi)
 
 
 @njit(cache=True)
-def _f32s(buf: np.ndarray, p0: int, plen: int, o: int, dst: np.ndarray, at: int, n: int,
+def _f32s(buf: np.ndarray, p0: Any, plen: Any, o: int, dst: np.ndarray, at: int, n: int,
           flip: bool) -> None:
     """n float32 at payload offset o → dst[at:at+n]; ``flip``: (x, −y, −z) (NED/FRD ↔ W/FLU)."""
     for i in range(n):
@@ -387,9 +387,9 @@ def pack_telemetry(out: np.ndarray, streams: np.ndarray, tab: np.ndarray, t_us: 
             elif s == S_ESC:
                 _put_int(out, p0, 8, t_us)
                 for i in range(4):
-                    r = 0
+                    r: Any = 0
                     if 4 * e + i < 6:
-                        r = np.int64(np.rint(omega[4 * e + i] * RAD_S_TO_RPM))
+                        r = int(np.rint(omega[4 * e + i] * RAD_S_TO_RPM))
                     _put_int(out, p0 + 8 + 4 * i, 4, r)
                 out[p0 + 56] = 4 * e  # index
             elif s == S_FT:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import binascii
 import hashlib
+import itertools
 import struct
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -139,7 +140,7 @@ class Encoder:
         if n == 1:
             return [data]
         cuts = [0, *self.ends[:n].tolist()]
-        return [data[a:z] for a, z in zip(cuts, cuts[1:], strict=False)]
+        return [data[a:z] for a, z in itertools.pairwise(cuts)]
 
     def batch_bytes(self, b: Batch) -> tuple[bytes, int]:
         """:meth:`batch` as one ``bytes`` (the datagram) and its number of frames."""
