@@ -16,8 +16,12 @@ Prints, with the machine's load average at the start and the end:
   setpoints lost on the way (sent by the controller − received by the plant) and telemetry
   frames lost (sequence gaps).
 
+- at the end, each ratio against its floor and the target of issue 26: SITL lockstep / two-process
+  floor (the floor flown right after its SITL run, on the same CPUs) ≥ 0.8 at 500 Hz and 1 kHz;
+  real time at 1 kHz p99 ≤ 0.5 ms with nothing lost. Targets are printed, never asserted.
+
 Usage: ``python benchmarks/sitl_loop.py [--seconds 60] [--lockstep-seconds 10] [--task T]
-[--cpu N|auto|none]``; real time is flown as ``--cpu`` says and, at 1 kHz, once unpinned.
+[--cpu N|auto|none] [--no-unpinned]``; real time is flown as ``--cpu`` says and, at 1 kHz, once unpinned.
 The 500 Hz runs use a copy of the task file with ``control_rate_hz = 500``. Figures are noisy
 under load: compare the ratios of one run, taken minutes apart at most.
 """
@@ -94,7 +98,7 @@ def in_process_x(task: str, seconds: float) -> float:
     return seconds / (time.perf_counter() - t0)
 
 
-def lockstep(label: str, task: str, seconds: float, cpu: int | None) -> float:
+def lockstep(label: str, task: str, seconds: float, cpu: int | None) -> tuple[float, float]:
     x_before = in_process_x(task, seconds)
     out, pout = fly(task, "lockstep", seconds, cpu)
     x_after = in_process_x(task, seconds)
@@ -109,7 +113,7 @@ def lockstep(label: str, task: str, seconds: float, cpu: int | None) -> float:
         m = re.search(SPLIT, text)
         if m is not None:
             print(f"    {who:>10} per period (µs): {m.group(1)}; total {m.group(2)}")
-    return x_in
+    return x_in, x
 
 
 def floor_x(task: str, seconds: float, cpus: tuple[int, int]) -> float:
@@ -166,7 +170,7 @@ def floor_x(task: str, seconds: float, cpus: tuple[int, int]) -> float:
     return seconds / wall
 
 
-def realtime(label: str, task: str, seconds: float, cpu: int | None) -> None:
+def realtime(label: str, task: str, seconds: float, cpu: int | None) -> tuple[float, int]:
     out, pout = fly(task, "realtime", seconds, cpu)
     sent = int(_num(r"(\d+) setpoints sent", out))
     recv = int(_num(r"stopped after \d+ steps, (\d+) setpoints", pout))
@@ -184,15 +188,19 @@ def realtime(label: str, task: str, seconds: float, cpu: int | None) -> None:
     m = re.search(SPLIT, out)
     if m is not None:
         print(f"    controller per period (µs): {m.group(1)}; total {m.group(2)}")
+    return p99, (sent - recv) + rx_lost
 
 
-def codec_per_period(n: int = 2000) -> tuple[float, float]:
+def codec_per_period(n: int = 2000) -> tuple[float, float, float]:
     """µs of codec work per 1 kHz period, in this process (best of 5 batches of ``n``): the plant
     builds and frames its telemetry datagram (truth + control streams, 7 frames), the controller
-    parses it into a Measurement, and the setpoint goes back; pymavlink's messages vs the hot path."""
+    parses it into its telemetry and a Measurement, and the setpoint goes back; pymavlink's
+    messages, the Python hot path (values tuples, ``struct``, one object per frame) and the
+    compiled one (bridge/fastcodec.py: one call frames the datagram, one scans it, one folds
+    each frame into the telemetry arrays)."""
     from bridge import codec as C
     from bridge import dialect, hotpath
-    from bridge.loop import SimSide
+    from bridge.loop import SimSide, truth_of
 
     d = dialect.load()
     sim = SimSide(RunSpec(task="push-and-slide", duration_s=1.0))
@@ -200,6 +208,7 @@ def codec_per_period(n: int = 2000) -> tuple[float, float]:
     tx, rx = d.MAVLink(None, 1, 1), d.MAVLink(None, 1, 1)
     enc, dec = hotpath.Encoder(tx), hotpath.Decoder(lays.values())
     omega = sim.meas.omega_rad_s
+    names = ("SIM_GROUND_TRUTH", *C.CONTROL_STREAMS)
 
     def period_pymavlink() -> None:
         tr = sim.truth()
@@ -213,19 +222,33 @@ def codec_per_period(n: int = 2000) -> tuple[float, float]:
         for m in rx.parse_buffer(b"".join(m.pack(tx) for m in msgs)):
             tel.update(m)
         tel.measurement()
+        truth_of(tel)
         sp = C.setpoint_message(d, None, omega, 1, 1000)
         C.omega_from_setpoint(rx.parse_buffer(sp.pack(tx))[0])
 
-    def period_hot() -> None:
+    def period_python() -> None:  # the hot path before the compiled codec
         tr = sim.truth()
         items = [C.truth_values(1000, tr.p_W, tr.v_W, tr.q_WB, sim.plant.state.w_B,
                                 tr.omega_rad_s, tr.wrench_C, tr.in_contact),
                  *C.telemetry_values(sim.meas, 1000, C.CONTROL_STREAMS)]
+        data = b"".join(enc.frame_payload(lays[k], lays[k].struct.pack(*v)) for k, v in items)
         tel = C.Telemetry()
-        frames, _ = dec.take_all(b"".join(enc.frame(lays[k], v) for k, v in items))
-        for f in frames:
+        for f in dec.take_all(data)[0]:
+            tel.update_values(f.get_type(), f._values)
+        tel.measurement()
+        truth_of(tel)
+        name, v = C.setpoint_values(None, omega, 1, 1000)
+        C.omega_from_setpoint(dec.take(enc.frame(lays[name], v))[0])
+
+    def period_compiled() -> None:
+        batch = C.telemetry_batch(sim.meas, 1000, names, (0.0, 0.0, 0.0),
+                                  (sim.truth(), sim.plant.state.w_B))
+        data, _ = enc.batch_bytes(batch)
+        tel = C.Telemetry()
+        for f in dec.take_all(data)[0]:
             tel.update(f)
         tel.measurement()
+        truth_of(tel)
         name, v = C.setpoint_values(None, omega, 1, 1000)
         C.omega_from_setpoint(dec.take(enc.frame(lays[name], v))[0])
 
@@ -239,7 +262,11 @@ def codec_per_period(n: int = 2000) -> tuple[float, float]:
             out.append((time.perf_counter() - t0) / n * 1e6)
         return min(out)
 
-    return best(period_pymavlink), best(period_hot)
+    return best(period_pymavlink), best(period_python), best(period_compiled)
+
+
+SITL_TARGET = 0.8  # issue 26: the SITL in lockstep at >= 0.8 of the two-process floor
+RT_P99_TARGET_US = 500.0
 
 
 def main() -> int:
@@ -248,6 +275,8 @@ def main() -> int:
     ap.add_argument("--lockstep-seconds", type=float, default=10.0,
                     help="simulated seconds per lockstep run")
     ap.add_argument("--task", default="push-and-slide", choices=sorted(TASK_FILES))
+    ap.add_argument("--no-unpinned", action="store_true",
+                    help="skip the unpinned lockstep and real-time runs")
     ap.add_argument("--cpu", default="auto",
                     help="the CPU both SITL processes run on (bridge/cpu.py; default auto)")
     a = ap.parse_args()
@@ -256,23 +285,37 @@ def main() -> int:
         t500 = task_at_rate(a.task, 500.0, Path(tmp))
         load = "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
         print(f"SITL loop benchmark, task {a.task}, UDP loopback, {os.cpu_count()} CPUs, {load}")
-        pym, hot = codec_per_period()
+        pym, hot, fast = codec_per_period()
         print(f"  codec work per period, in-process (truth + control telemetry, setpoint): "
-              f"pymavlink {pym:.1f} µs, hot path {hot:.1f} µs ({pym / hot:.1f}x less)")
+              f"pymavlink {pym:.1f} µs, Python hot path {hot:.1f} µs, compiled {fast:.1f} µs")
         cpu = resolve(a.cpu)
         last = allowed()[-1] if cpu is None else cpu  # the floor is always flown pinned
         one, two = (last, last), (min(allowed()), last)
+        ratios = []
         for label, task in (("500 Hz", t500), ("1 kHz", a.task)):
-            x_in = lockstep(label, task, a.lockstep_seconds, cpu)
+            x_in, x = lockstep(label, task, a.lockstep_seconds, cpu)
             f1 = floor_x(task, a.lockstep_seconds, one)
             f2 = floor_x(task, a.lockstep_seconds, two) if two[0] != two[1] else float("nan")
             print(f"    two-process floor (no MAVLink): one CPU {f1:5.1f}x real time, ratio "
-                  f"{f1 / x_in:.2f}; two CPUs {f2:5.1f}x, ratio {f2 / x_in:.2f}")
-        lockstep("1 kHz", a.task, a.lockstep_seconds, None)
+                  f"{f1 / x_in:.2f} of in-process; two CPUs {f2:5.1f}x, ratio {f2 / x_in:.2f}")
+            ratios.append((label, x, f1 if cpu is not None else f2))
+        if not a.no_unpinned:
+            lockstep("1 kHz", a.task, a.lockstep_seconds, None)
+        rt = []
         for label, task in (("500 Hz", t500), ("1 kHz", a.task)):
-            realtime(label, task, a.seconds, cpu)
-        if cpu is not None:
+            rt.append((label, *realtime(label, task, a.seconds, cpu)))
+        if cpu is not None and not a.no_unpinned:
             realtime("1 kHz", a.task, a.seconds, None)
+        print("  against the floors (targets of issue 26; each SITL run and its floor flown "
+              "back to back):")
+        for label, x, f in ratios:
+            r = x / f
+            print(f"    lockstep {label:>6}: SITL {x:5.1f}x / two-process floor {f:5.1f}x = {r:.2f} "
+                  f"(target >= {SITL_TARGET}: {'met' if r >= SITL_TARGET else 'NOT met'})")
+        for label, p99, lost in rt:
+            ok = p99 <= RT_P99_TARGET_US and lost == 0
+            print(f"    real time {label:>6}: p99 {p99:.0f} µs, {lost} lost (target p99 <= "
+                  f"{RT_P99_TARGET_US:.0f} µs, none lost: {'met' if ok else 'NOT met'})")
     print("  at the end: load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
     return 0
 

@@ -649,14 +649,15 @@ class Telemetry:
         self.ft_usec, self.ft_S = time_usec, ft_S
 
     def measurement(self, use_ft: bool = True) -> Measurement:
-        """The Measurement at the IMU time (the IMU sample completes a control period)."""
-        f, i = self._f, self._i
+        """The Measurement at the IMU time (the IMU sample completes a control period). Its
+        arrays are disjoint views of one copy of the telemetry (one allocation, not eight)."""
+        f, i = self._f[:F.F_TP].copy(), self._i
         return Measurement(
             t_s=int(i[F.I_IMU]) * 1e-6, p_W=f[F.F_P:F.F_P + 3] + self._origin,
-            v_W=f[F.F_V:F.F_V + 3].copy(), q_WB=f[F.F_Q:F.F_Q + 4].copy(),
-            gyro_B=f[F.F_GYRO:F.F_GYRO + 3].copy(), accel_B=f[F.F_ACCEL:F.F_ACCEL + 3].copy(),
-            omega_rad_s=(f[F.F_OMEGA:F.F_OMEGA + 6].copy() if i[F.I_HAS_ESC] else np.zeros(6)),
-            ft_S=f[F.F_FT:F.F_FT + 6].copy() if (use_ft and i[F.I_HAS_FT]) else None)
+            v_W=f[F.F_V:F.F_V + 3], q_WB=f[F.F_Q:F.F_Q + 4], gyro_B=f[F.F_GYRO:F.F_GYRO + 3],
+            accel_B=f[F.F_ACCEL:F.F_ACCEL + 3],
+            omega_rad_s=f[F.F_OMEGA:F.F_OMEGA + 6] if i[F.I_HAS_ESC] else np.zeros(6),
+            ft_S=f[F.F_FT:F.F_FT + 6] if (use_ft and i[F.I_HAS_FT]) else None)
 
 
 _ODO_CHILD = HOT_INDEX["ODOMETRY"]["child_frame_id"]

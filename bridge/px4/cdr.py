@@ -57,6 +57,8 @@ class MsgLayout:
     offsets: tuple[int, ...] = field(init=False)
     size: int = field(init=False)
     _struct: struct.Struct = field(init=False, repr=False, compare=False)
+    # (name, index or slice into the flat tuple, count) per field: decode and encode in one pass
+    _plan: tuple[tuple[str, Any, int], ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         fmt = "<"
@@ -75,6 +77,11 @@ class MsgLayout:
         object.__setattr__(self, "size", off)
         object.__setattr__(self, "_struct", struct.Struct(fmt))
         assert self._struct.size == off
+        plan, i = [], 0
+        for f in self.fields:
+            plan.append((f.name, slice(i, i + f.count) if f.count > 1 else i, f.count))
+            i += f.count
+        object.__setattr__(self, "_plan", tuple(plan))
 
     def with_rule(self, xcdr1: bool) -> MsgLayout:
         return self if xcdr1 == self.xcdr1 else MsgLayout(self.topic, self.fields, xcdr1)
@@ -88,13 +95,17 @@ class MsgLayout:
     def encode(self, values: dict[str, Any]) -> bytes:
         """Header + body. Missing fields are zero; arrays are sequences of ``count`` items."""
         flat: list[Any] = []
-        for f in self.fields:
-            v = values.get(f.name, 0)
-            if f.count > 1:
-                seq = [0] * f.count if isinstance(v, int) else list(v)
-                if len(seq) != f.count:
-                    raise ValueError(f"{self.topic}.{f.name}: expected {f.count} values")
-                flat += seq
+        get = values.get
+        for name, _, count in self._plan:
+            v = get(name, 0)
+            if count > 1:
+                if isinstance(v, int):
+                    flat += [0] * count
+                    continue
+                n0 = len(flat)
+                flat += v
+                if len(flat) - n0 != count:
+                    raise ValueError(f"{self.topic}.{name}: expected {count} values")
             else:
                 flat.append(v)
         return HEADER + self._struct.pack(*flat)
@@ -109,16 +120,7 @@ class MsgLayout:
             raise DecodeError("bad_encapsulation", f"{self.topic}: not CDR little-endian "
                                                    f"(header {buf[:4].hex()})")
         flat = self._struct.unpack_from(buf, 4)
-        out: dict[str, Any] = {}
-        i = 0
-        for f in self.fields:
-            if f.count > 1:
-                out[f.name] = flat[i : i + f.count]
-                i += f.count
-            else:
-                out[f.name] = flat[i]
-                i += 1
-        return out
+        return {name: flat[ix] for name, ix, _ in self._plan}
 
 
 def _msg(topic: str, *spec: tuple[str, str] | tuple[str, str, int]) -> MsgLayout:

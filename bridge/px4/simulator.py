@@ -385,7 +385,8 @@ class Px4Simulator:
         lockstep = bool(int(msg.flags) & LOCKSTEP_FLAG)
         if st.lockstep is None:
             st.lockstep = lockstep
-            self.log(("lockstep with PX4" + (", paced to real time" if self.opts.real_time else ""))
+            self.log((f"lockstep with PX4 from t = {self.t_usec * 1e-6:.3f} s"
+                      + (", paced to real time" if self.opts.real_time else ""))
                      if lockstep else "PX4 without lockstep: wall clock")
             self.t_next = time.monotonic() + self.dt
             self.t_wall0 = time.monotonic() - self.k * self.dt
