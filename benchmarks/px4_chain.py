@@ -153,7 +153,7 @@ def alone(task: str, level: str, seconds: float, workdir: Path) -> tuple[float, 
     procs: list[subprocess.Popen[str]] = []
     px4 = None
     try:
-        sim = subprocess.Popen(cli("px4-sim", "--task", task, "--level", level, "--duration",
+        sim = subprocess.Popen(cli("px4-sim", "--keep-listening", "--task", task, "--level", level, "--duration",
                                    "100000"), cwd=ROOT, text=True, stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT)
         procs.append(sim)
