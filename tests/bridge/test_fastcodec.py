@@ -296,3 +296,21 @@ def test_batch_over_real_udp_to_pymavlink_with_a_tlog(tmp_path: Any) -> None:
     finally:
         tx.close()
         rx.close()
+
+
+def test_truth_arrays_equal_truth_of() -> None:
+    """Telemetry.truth_arrays gives loop.truth_of's arrays without the dict of tuples."""
+    from bridge.loop import truth_of
+
+    tel = C.Telemetry()
+    tx = D.MAVLink(None, 1, 1)
+    frame = bytes(C.truth_message(D, 2500, (1.0, -2.0, 3.0), (0.1, 0.2, -0.3), (0.5, 0.5, -0.5, 0.5),
+                                  (0.01, 0.02, 0.03), [600.0 + i for i in range(6)],
+                                  [1.0, 0.0, -2.0, 0.1, 0.2, 0.3], True).pack(tx))
+    f, _ = hotpath.Decoder(LAYOUTS.values()).take(frame)
+    tel.update(f)
+    tr = truth_of(tel)
+    p, v, q, om, wr, contact = tel.truth_arrays()
+    for a, b in ((p, tr.p_W), (v, tr.v_W), (q, tr.q_WB), (om, tr.omega_rad_s), (wr, tr.wrench_C)):
+        np.testing.assert_array_equal(a, b)
+    assert contact is tr.in_contact is True and tel.truth_usec == 2500
