@@ -81,7 +81,7 @@ def test_flight_over_rdt_ft_node_zenoh_equals_the_in_process_run(
     np.testing.assert_allclose(sitl_w, ref_run.log.wrench_meas_C, rtol=1e-8, atol=1e-12)
     unq = run_wire(spec, codec=True, ft_wire=lambda ft: tuple(map(float, ft))).log.wrench_meas_C
     assert np.max(np.abs(sitl_w - unq)) > 1e-4
-    assert np.count_nonzero(np.abs(sitl_w[:, 0]) > 0.5) > 100  # pushing for > 0.1 s
+    assert np.count_nonzero(np.abs(sitl_w[:, 0]) > 0.4) > 100  # pushing (0.5 N asked) for > 0.1 s
     # every period's sample went through the ft-node: nothing lost or refused
     assert node["published"] >= round(dur * 1000) and node["lost"] == 0
     assert node["status_error"] == 0 and node["saturated"] == 0

@@ -121,7 +121,7 @@ def test_lockstep_flight_through_lossy_link_is_unchanged(procs: Procs, tmp_path:
     st = fl.ctrl_stats()
     assert st["resends"] >= max(1, min_resends_per_step * steps), st["resends"]
     pev = read_events(events_path_for(fl.pt))
-    assert not any(e["ev"] == "fault" for e in pev)  # no failsafe at these loss levels
+    assert not [e for e in pev if e["ev"] == "fault"]  # no failsafe at these loss levels
     # every setpoint seq 1..N reached the plant, in order (resends repeat a seq)
     d = dialect.load()
     rx = d.MAVLink(None, 0, 0)
