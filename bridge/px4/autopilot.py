@@ -35,6 +35,20 @@ ARM_ATTEMPTS = 5  # in-step sequences tried before a refusal ends the flight
 ARM_RETRY_US = 2_000_000  # autopilot time between their starts
 
 
+def _refusal_reason(link: Link, fell_back: bool) -> str:
+    """What explains a refused offboard/arming: PX4's last STATUSTEXT, and when our Zenoh
+    commands went unanswered, that PX4 gets nothing we publish on Zenoh — neither the commands
+    nor the offboard signal it arms on (measured on v1.17 under load: "Arming denied: Resolve
+    system health failures first", failsafe_flags.offboard_control_signal_lost)."""
+    said = repr(link.texts[-1]) if link.texts else "no STATUSTEXT from PX4"
+    if not fell_back:
+        return said
+    return (f"{said}; PX4 answered none of our commands over Zenoh, so it gets none of our "
+            "Zenoh samples either (its offboard signal is lost): PX4's zenoh-pico declared its "
+            "subscriptions to this session once and they did not take; restart PX4 with this "
+            "side listening")
+
+
 def _arming_schedule(t_mode_us: int) -> tuple[list[tuple[int, int, tuple[float, ...]]], int]:
     """Offboard at t_mode, arming 0.1 s later, the flight's first sample 0.2 s later."""
     return [(t_mode_us, 176, (1.0, 6.0, 0.0)), (t_mode_us + 100_000, 400, (1.0,))], t_mode_us + 200_000
@@ -140,6 +154,7 @@ class Px4Autopilot:
         # commands left unanswered for long end the wait.
         t_progress = time.monotonic()
         t_first_cmd: float | None = None
+        fell_back = False  # a command went over MAVLink: PX4 did not answer it over Zenoh
         while not link.stop_requested:
             t = link.clock_us()
             if t != answered:  # a new sample: answer it (hold), with a command when one is due
@@ -150,12 +165,13 @@ class Px4Autopilot:
                     what, result = refused[0]
                     if attempts >= ARM_ATTEMPTS:
                         raise ControllerError(f"{what} refused (MAV_RESULT {result}) {attempts} "
-                                              f"times: {link.texts[-1:]}")
+                                              f"times: {_refusal_reason(link, fell_back)}")
                     # PX4 refuses while a health check fails (an estimator not yet settled): the
                     # whole sequence again, at a fixed later sample so a lockstep run stays in step
                     sched, t_fly = _arming_schedule(t_mode + attempts * ARM_RETRY_US)
                     attempts += 1
-                    link.log(f"{what} refused (MAV_RESULT {result}): {link.texts[-1:]}; again at "
+                    link.log(f"{what} refused (MAV_RESULT {result}): "
+                             f"{_refusal_reason(link, fell_back)}; again at "
                              f"t = {sched[0][0] * 1e-6:.3f} s (attempt {attempts} of "
                              f"{ARM_ATTEMPTS})")
                     for cmd, _ in _ARMING_COMMANDS:
@@ -193,6 +209,7 @@ class Px4Autopilot:
                                   "reproducible)")
                     link.send_command_long(cmd, params)
                     sent[cmd] = (now, params)
+                    fell_back = True
             now = time.monotonic()
             if now - t_progress > 10.0:
                 raise ControllerError("the autopilot's telemetry stopped for 10 s before arming "

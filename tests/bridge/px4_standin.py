@@ -134,9 +134,13 @@ class StandInPx4:
     def __init__(self, sim_port: int, api_bind: int, api_port: int, locator: str,
                  xcdr1: bool = False, deny_arming: int = 0,
                  lost_subscriptions: bool = False, generation: str = "2025-07",
-                 csv_dir: Path | None = None, airframe: Path = AIRFRAME) -> None:
+                 csv_dir: Path | None = None, airframe: Path = AIRFRAME,
+                 deaf: bool = False) -> None:
         self.params = airframe_params(airframe.read_text())  # what PARAM_REQUEST_READ answers
         self.deny_arming = deny_arming  # refuse this many arming requests (a health check failing)
+        # deaf: subscriptions and tokens declared, yet none of our samples arrive (a real PX4 v1.17
+        # under load: no vehicle_command over Zenoh, offboard_control_signal_lost, arming denied)
+        self.deaf = deaf
         self.sim = Endpoint(f"tcp:127.0.0.1:{sim_port}", 1, 1)
         self.api = Endpoint(f"udp:127.0.0.1:{api_bind}:{api_port}", 1, 1)
         self.d = self.sim.d
@@ -206,8 +210,8 @@ class StandInPx4:
     def _zenoh_cb(self, by_key: dict[str, str]) -> Any:
         def cb(sample: Any) -> None:
             topic = by_key.get(str(sample.key_expr))
-            if topic is None:
-                return  # not a subscribed input (our own outputs, other parties)
+            if topic is None or self.deaf:
+                return  # not a subscribed input (our own outputs, other parties), or deaf
             self.zq.put((topic, bytes(sample.payload.to_bytes())))
             try:
                 os.write(self.wfd, b"\x01")
@@ -399,7 +403,8 @@ class StandInPx4:
                     result = 1
                     self.text(3, "Arming denied: Resolve system health failures first")
                 elif self.mode == MODE_OFFBOARD and not self.offboard_signal():
-                    result = 1
+                    result = 1  # failsafe_flags.offboard_control_signal_lost: a health failure
+                    self.text(3, "Arming denied: Resolve system health failures first")
                 else:
                     self.armed = True
                     self.low_since_us = None
@@ -471,6 +476,9 @@ def main() -> int:
     ap.add_argument("--lost-subscriptions", action="store_true",
                     help="declare no Zenoh subscriptions, as a real PX4 whose declarations were "
                          "lost over UDP")
+    ap.add_argument("--deaf", action="store_true",
+                    help="declare the Zenoh subscriptions but take none of the samples, as a "
+                         "real PX4 v1.17 did under load (arming denied: no offboard signal)")
     ap.add_argument("--generation", choices=("2025-07", "v1.17"), default="2025-07",
                     help="the Zenoh module's generation: keys, tokens, attachments, instances")
     ap.add_argument("--csv-dir", type=Path, default=None,
@@ -481,7 +489,7 @@ def main() -> int:
     a = ap.parse_args()
     px4 = StandInPx4(a.sim_port, a.api_bind, a.api_port, a.zenoh, deny_arming=a.deny_arming,
                      lost_subscriptions=a.lost_subscriptions, generation=a.generation,
-                     csv_dir=a.csv_dir, airframe=a.airframe)
+                     csv_dir=a.csv_dir, airframe=a.airframe, deaf=a.deaf)
     try:
         px4.run(a.seconds)
     finally:

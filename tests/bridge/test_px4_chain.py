@@ -150,6 +150,23 @@ def test_px4_without_its_zenoh_subscriptions_is_named_before_arming(
 
 
 @pytest.mark.slow
+def test_px4_deaf_to_our_zenoh_samples_is_named_when_arming_is_refused(
+        procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A real PX4 v1.17 on a loaded machine declared its subscriptions but took none of our
+    samples: no COMMAND_ACK over Zenoh, the commands sent again over MAVLink, arming denied for
+    the lost offboard signal, five times. The controller's last line says what is wrong."""
+    monkeypatch.setenv("THEX_ZENOH_PORT", "0")
+    code, text, m = fly(procs, tmp_path, duration=1.0, extra=("--arm-at", "5"),
+                        standin=("--deaf",))
+    assert code != 0 and not m, text
+    assert "no COMMAND_ACK for vehicle_command 176 over Zenoh: sending it over MAVLink" in text
+    last = text.rstrip().splitlines()[-1]
+    assert "arming refused (MAV_RESULT 1) 5 times" in last, text
+    assert "Resolve system health failures" in last, text  # PX4's STATUSTEXT, quoted
+    assert "PX4 answered none of our commands over Zenoh" in last and "restart PX4" in last
+
+
+@pytest.mark.slow
 def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Path) -> None:
     """A controller that keeps publishing but never answers the sample px4-sim holds for it
     (the hang seen with a real PX4: one sample per 1 s time-out, for ever) ends the run: px4-sim
