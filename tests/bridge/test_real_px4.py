@@ -134,10 +134,18 @@ def _fly_chain(px4_run: Any, procs: Procs, out: Path, task: str, level: str,
                           "--out", str(out), "--no-plots", "--events", str(out / "events.jsonl"),
                           *common, *extra))
     head = _await_line(ctl, "[controller] link")
-    px4_run(["--sync-controller", *common, "--ft-link", f"udpout:127.0.0.1:{TRUTH_PORT}",
-             "--out", str(out / "sim"), *sim_extra], zenoh=True, params=params)
+    # px4-sim not quiet (a few lines a run: its holds, PX4's skipped answers), kept beside the
+    # controller's account: what each side saw when a chain fails on a loaded machine
+    _, sim = px4_run(["--sync-controller", *common, "--ft-link", f"udpout:127.0.0.1:{TRUTH_PORT}",
+                      "--out", str(out / "sim"), *sim_extra], zenoh=True, params=params,
+                     quiet=False)
     text = head + ctl.communicate(timeout=600)[0]
+    sim.terminate()
+    sim_text = sim.communicate(timeout=30)[0]
     (out / "controller.txt").write_text(text)
+    (out / "px4-sim.txt").write_text(sim_text)
+    if ctl.returncode != 0:
+        text += "\n[px4-sim, last lines]\n" + "\n".join(sim_text.splitlines()[-12:])
     return ctl.returncode, text
 
 
