@@ -46,7 +46,6 @@ from bridge.ardupilot.params import PWM_MAX_US, PWM_MIN_US
 from bridge.link import Endpoint
 from bridge.px4.sensor_models import HilNoise, hil_noise_rng
 from bridge.truth_log import TruthLog
-from thex_sitl.model.environment import Ground
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.sim.runner import RunSpec, SimSide, frozen_heap, task_of
 from thex_sitl.sim.task import Task
@@ -118,21 +117,7 @@ class ArduPilotSim:
         if opts.rate_hz is not None:
             task = dataclasses.replace(task, control_rate_hz=float(opts.rate_hz))
         self.sim = SimSide(spec, params, task)
-        if opts.spawn not in ("task", "ground"):
-            raise ValueError(f"spawn: 'task' or 'ground', got {opts.spawn!r}")
-        if opts.ground_z_m is not None:
-            self.sim.plant.set_ground(Ground(z_m=float(opts.ground_z_m)))
-            if opts.spawn == "ground":
-                p0 = self.sim.task.initial_position_W
-                self.sim.plant.reset(np.array([p0[0], p0[1], self.sim.plant.resting_height_m()]),
-                                     self.sim.task.initial_q_WB,
-                                     omega_rad_s=np.full(6, self.sim.params.omega_min_rad_s))
-                self.sim.meas = self.sim.sensors.measure(self.sim.plant)
-            elif opts.ground_z_m > self.sim.task.initial_position_W[2]:
-                raise ValueError(f"--ground {opts.ground_z_m:g} m is above the task's start "
-                                 f"(z = {self.sim.task.initial_position_W[2]:g} m)")
-        elif opts.spawn == "ground":
-            raise ValueError("--spawn ground needs a ground (--ground Z)")
+        self.sim.place(opts.spawn, opts.ground_z_m)
         p = self.sim.params
         self.omega_lo = float(p.omega_min_rad_s)
         self.omega_span = float(p.omega_max_rad_s) - self.omega_lo

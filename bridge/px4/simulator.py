@@ -69,7 +69,6 @@ from bridge.px4.sensor_models import (
 )
 from bridge.px4.sync import ControllerSync, controls_match, quantised_controls
 from bridge.truth_log import TruthLog
-from thex_sitl.model.environment import Ground
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.sim.runner import RunSpec, frozen_heap, task_of
 from thex_sitl.sim.task import Task
@@ -166,21 +165,7 @@ class Px4Simulator:
                  + (f", HIL sensor noise σ {opts.hil_noise}" if opts.hil_noise else
                     ", noise-free HIL_SENSOR (PX4 will flag its sensors STALE)"))
         self.sim = SimSide(spec, params, task)
-        if opts.spawn not in ("task", "ground"):
-            raise ValueError(f"spawn: 'task' or 'ground', got {opts.spawn!r}")
-        if opts.ground_z_m is not None:
-            self.sim.plant.set_ground(Ground(z_m=float(opts.ground_z_m)))
-            if opts.spawn == "ground":
-                p0 = self.sim.task.initial_position_W
-                self.sim.plant.reset(np.array([p0[0], p0[1], self.sim.plant.resting_height_m()]),
-                                     self.sim.task.initial_q_WB,
-                                     omega_rad_s=np.full(6, self.sim.params.omega_min_rad_s))
-                self.sim.meas = self.sim.sensors.measure(self.sim.plant)
-            elif opts.ground_z_m > self.sim.task.initial_position_W[2]:
-                raise ValueError(f"--ground {opts.ground_z_m:g} m is above the task's start "
-                                 f"(z = {self.sim.task.initial_position_W[2]:g} m)")
-        elif opts.spawn == "ground":
-            raise ValueError("--spawn ground needs a ground (--ground Z)")
+        self.sim.place(opts.spawn, opts.ground_z_m)
         self.free_when_disarmed = opts.spawn == "ground"
         p = self.sim.params
         self.omega_min, self.omega_max = float(p.omega_min_rad_s), float(p.omega_max_rad_s)

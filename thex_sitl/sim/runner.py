@@ -21,6 +21,7 @@ from thex_sitl.control.controllers import ControllerModel, QpController, make_co
 from thex_sitl.control.ft_compensation import FtCompensator, ToolModel
 from thex_sitl.control.reference import Reference
 from thex_sitl.control.supervisor import SafetySupervisor, SupervisorConfig
+from thex_sitl.model.environment import Ground
 from thex_sitl.model.params import VehicleParams, default_vehicle, load_vehicle
 from thex_sitl.model.so3 import Array, quat_mul, quat_to_rot, rot_to_quat, rpy_to_rot
 from thex_sitl.sim.faults import FaultInjector, FaultSchedule
@@ -328,6 +329,28 @@ class SimSide:
                                    ft_offset=FtOffset(spec.ft_bias_S, spec.ft_drift_S_per_s))
         self.k = 0
         self.meas: Measurement = self.sensors.measure(self.plant)
+
+    def place(self, spawn: str, ground_z_m: float | None) -> None:
+        """Where a simulator process starts the vehicle: ``"task"`` = the task's start pose
+        (hovering), ``"ground"`` = standing on the floor at ``ground_z_m`` below that start, on
+        its feet at idle speed. A floor is set whenever ``ground_z_m`` is given; one above the
+        task's start, or ``"ground"`` without a floor, is refused (ValueError, one line)."""
+        if spawn not in ("task", "ground"):
+            raise ValueError(f"spawn: 'task' or 'ground', got {spawn!r}")
+        if ground_z_m is None:
+            if spawn == "ground":
+                raise ValueError("--spawn ground needs a ground (--ground Z)")
+            return
+        self.plant.set_ground(Ground(z_m=float(ground_z_m)))
+        p0 = self.task.initial_position_W
+        if spawn == "ground":
+            self.plant.reset(np.array([p0[0], p0[1], self.plant.resting_height_m()]),
+                             self.task.initial_q_WB,
+                             omega_rad_s=np.full(6, self.params.omega_min_rad_s))
+            self.meas = self.sensors.measure(self.plant)
+        elif ground_z_m > p0[2]:
+            raise ValueError(f"--ground {ground_z_m:g} m is above the task's start "
+                             f"(z = {p0[2]:g} m)")
 
     def step(self, omega_rad_s: Array) -> Measurement:
         self.plant.step(omega_rad_s)
