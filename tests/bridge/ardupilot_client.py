@@ -72,6 +72,43 @@ class Client:
         self.target = msg.get_srcSystem()
         return msg
 
+    def wait_initialised(self, timeout_s: float = 120.0) -> Any:
+        """Until ArduPilot's vehicle code has booted: its HEARTBEAT says MAV_STATE_BOOT (1) while
+        it initialises, and the end of its boot sets the initial mode (STABILIZE), undoing a
+        mode asked for before (acknowledged ACCEPTED all the same)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            hb = self.recv(deadline - time.monotonic(), ("HEARTBEAT",))
+            if hb is not None and hb.get_srcComponent() == 1 and int(hb.system_status) > 1:
+                return hb
+        raise AssertionError("ArduPilot did not finish booting (HEARTBEAT system_status BOOT)")
+
+    def in_mode(self, mode: int, timeout_s: float = 5.0) -> bool:
+        """A HEARTBEAT with ``mode`` within timeout_s (an accepted mode is not always the mode)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.seen.heartbeat is not None and int(self.seen.heartbeat.custom_mode) == mode:
+                return True
+            self.recv(0.2, ())
+        return False
+
+    def enter_mode(self, mode: int, settle_s: float = 3.0, timeout_s: float = 60.0) -> int:
+        """``mode`` asked for until ArduPilot's HEARTBEATs have shown it for ``settle_s`` (wall);
+        returns how often it was asked. Just after its boot ArduPilot acknowledges a mode
+        (ACCEPTED, the HEARTBEAT shows it) and then drops back to its initial mode, STABILIZE."""
+        deadline = time.monotonic() + timeout_s
+        asked = 0
+        while time.monotonic() < deadline:
+            asked += 1
+            if self.set_mode(mode) == 0 and self.in_mode(mode):
+                t_end = time.monotonic() + settle_s
+                while time.monotonic() < t_end and int(self.seen.heartbeat.custom_mode) == mode:
+                    self.recv(0.2, ())
+                if int(self.seen.heartbeat.custom_mode) == mode:
+                    return asked
+            self.pump(0.5)
+        raise AssertionError(f"mode {mode} not kept: {self.seen.modes[-5:]} {self.seen.texts[-5:]}")
+
     def command(self, cmd: int, *params: float, wait_s: float = 10.0) -> int | None:
         p = list(params) + [0.0] * (7 - len(params))
         self.m.mav.command_long_send(self.target, 1, cmd, 0, *p)

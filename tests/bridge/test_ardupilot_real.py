@@ -71,13 +71,15 @@ def test_ardupilot_takes_off_holds_and_takes_our_setpoints(tmp_path: Path) -> No
         assert hb.autopilot == 3  # MAV_AUTOPILOT_ARDUPILOTMEGA
         for msgid, iv in ((30, 100_000), (32, 100_000), (2, 1_000_000)):
             assert c.set_interval(msgid, iv) == 0
-        # GUIDED needs a position estimate: asked for until the EKF has one
-        deadline = time.monotonic() + 180
-        while c.set_mode(MODE_GUIDED) != 0:
-            assert time.monotonic() < deadline, c.seen.texts[-10:]
-            c.pump(1.0)
+        # Disarmed, ArduPilot takes any mode (GUIDED without a position estimate too: arming is
+        # what waits for the EKF); just after its boot it acknowledges one and drops back to
+        # its initial mode (STABILIZE), where a take-off is refused (FAILED): asked for until
+        # its HEARTBEATs keep it
+        c.wait_initialised(120)
+        report["guided_asked"] = c.enter_mode(MODE_GUIDED)
         report["guided_at_ms"] = c.seen.t_ms
         assert c.arm(180), c.seen.texts[-10:]
+        assert c.in_mode(MODE_GUIDED), c.seen.heartbeat
         report["armed_at_ms"] = c.seen.t_ms
         assert c.command(22, 0, 0, 0, 0, 0, 0, TAKEOFF_M) == 0  # NAV_TAKEOFF
         t_takeoff_ms = c.seen.t_ms
@@ -154,7 +156,8 @@ def test_ardupilot_takes_off_holds_and_takes_our_setpoints(tmp_path: Path) -> No
     report["failsafe"] = {"last_command_ms": last_cmd_us / 1000, "switch_ms": t_lost_ms,
                           "delay_ms": t_lost_ms - last_cmd_us / 1000,
                           "pwm_not_ours_from_s": t_not_ours,
-                          "modes": [m for _, m in seen.modes]}
+                          "modes": [m for _, m in seen.modes],
+                          "mode_changes_ms": seen.modes}
     assert MODE_BRAKE in [m for _, m in seen.modes]
     assert 500 < t_lost_ms - last_cmd_us / 1000 <= 1000  # ArduPilot's timeout + 0.5 s
     late = t > t_lost_ms * 1e-3 + 1.0
