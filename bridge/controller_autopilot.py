@@ -81,6 +81,8 @@ class Autopilot(Protocol):
     hold_stream_s: float  # hold setpoints streamed before that mode is asked for
     odom_max_age_us: int  # a pose sample older than this (behind the IMU's) is stale
     answers_every_sample: bool  # hold setpoints to every IMU sample from the first, not shadow
+    first_sample_s: float  # wall s to wait for the first complete sample
+    sample_parts: str  # what a complete sample is made of (for the message when none came)
 
     def mode_name(self, custom_mode: int) -> str: ...
 

@@ -25,7 +25,9 @@ What a real PX4 taught (docs/facts.md §9–11), each handled here:
 from __future__ import annotations
 
 import time
+from collections import deque
 from queue import Empty
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -152,6 +154,10 @@ class MavlinkPlant:
         self.t0_s = 0.0
         self.meas_t_s = 0.0
         self.truth_now: Truth | None = None
+        # the truth link's recent samples: a simulator that runs on ahead of our telemetry (a
+        # real-time autopilot's: ArduPilot's physics runs on while its telemetry comes) has
+        # sent newer ones by the time an IMU sample arrives; the sample's own is taken from here
+        self.truth_hist: deque[tuple[int, Any]] = deque(maxlen=256)
         self.wall0 = 0.0
 
     def bind(self, side: Any) -> None:
@@ -279,6 +285,8 @@ class MavlinkPlant:
             t = msg.get_type()
             if t == "SIM_GROUND_TRUTH" or (t == "FT_SAMPLE" and self.opts.ft == "mavlink"):
                 self.tel.update(msg)
+                if t == "SIM_GROUND_TRUTH":
+                    self.truth_hist.append((self.tel.truth_usec, self.tel.truth))
 
     def on_imu_sample(self) -> None:
         """A new IMU sample (it completes a period): note its arrival and, without ESC telemetry,
@@ -435,10 +443,11 @@ class MavlinkPlant:
         self.imu_stamps.clear()  # the rate to follow is the requested streams', not the default
         opts = self.opts
         ft_wait = opts.ft_wait_s if opts.ft == "zenoh" and opts.ft_sync == "stamp" else 0
-        if not self.wait_sample(-1, 10.0 + ft_wait):  # the FT node may come up later
-            need = "ODOMETRY + HIGHRES_IMU" + (" + ESC_STATUS (omega2_source = measured)"
-                                               if self.needs_esc else "")
-            raise ControllerError(f"no complete telemetry sample ({need}) within 10 s")
+        wait_s = self.autopilot.first_sample_s
+        if not self.wait_sample(-1, wait_s + ft_wait):  # the FT node may come up later
+            need = self.autopilot.sample_parts + (" + ESC_STATUS (omega2_source = measured)"
+                                                  if self.needs_esc else "")
+            raise ControllerError(f"no complete telemetry sample ({need}) within {wait_s:g} s")
 
     def telemetry_rate_hz(self) -> int | None:
         """The autopilot's IMU rate from its first samples (None: too few within 1 s)."""
@@ -473,9 +482,9 @@ class MavlinkPlant:
         if (tel.odom_usec != tel.imu_usec and tel.odom_usec >= in_step and odom_full_rate
                 and not late):
             return False
-        if (self.stats.truth and tel.truth_usec != tel.imu_usec and tel.truth_usec >= in_step
+        if (self.stats.truth and tel.truth_usec < tel.imu_usec and tel.truth_usec >= in_step
                 and not late):
-            return False
+            return False  # (a newer truth than the sample: its own is in truth_hist or lost)
         if self.opts.ft == "zenoh" and self.opts.ft_sync == "stamp" and tel.ft_usec != tel.imu_usec:
             return time.perf_counter() - self.imu_arrival > self.opts.ft_wait_s
         return True
@@ -518,8 +527,13 @@ class MavlinkPlant:
         return frozenset(missing)
 
     def truth(self) -> Truth | None:
-        if self.stats.truth and self.tel.truth is not None:
-            return truth_of(self.tel)
+        tel = self.tel
+        if self.stats.truth and tel.truth is not None:
+            if tel.truth_usec != tel.imu_usec:  # the sample's own, if the link ran on past it
+                own = next((tr for t, tr in reversed(self.truth_hist) if t == tel.imu_usec), None)
+                if own is not None:
+                    return truth_of(SimpleNamespace(truth=own, truth_usec=tel.imu_usec))
+            return truth_of(tel)
         return None
 
     # ------------------------------------------------------------------ the loop's plant

@@ -14,11 +14,20 @@ failsafe, a pilot, a GCS) or disarms, and the safe stop BRAKE (hold position) th
 the air ArduPilot refuses: it stays in BRAKE, which is the safe state).
 
 Telemetry: ArduPilot has no ODOMETRY output; a period is its HIGHRES_IMU sample (``time_usec``,
-ArduPilot's boot-time µs) with the LOCAL_POSITION_NED and ATTITUDE_QUATERNION of that time
-(``time_boot_ms``: the same millisecond), all asked for at the control rate with
-``SET_MESSAGE_INTERVAL`` (ArduPilot's SRn_* stream-group parameters are left alone: a PARAM_SET
-is stored on the vehicle, and ``hil-check`` promises to change nothing). The propeller speeds it
-does not report (no ESC telemetry in SITL) are the last command's.
+ArduPilot's boot-time µs: in lockstep the physics frame's time, which ``ardupilot-sim``'s truth
+carries too) with the LOCAL_POSITION_NED and ATTITUDE_QUATERNION of that time
+(``time_boot_ms``: the same millisecond), all asked for with ``SET_MESSAGE_INTERVAL``
+(ArduPilot's SRn_* stream-group parameters are left alone: a PARAM_SET is stored on the
+vehicle, and ``hil-check`` promises to change nothing). ArduPilot sends them from its main loop
+(``SCHED_LOOP_RATE``, 400 Hz) in whole milliseconds (GCS_Common.cpp ``set_message_interval``):
+an interval below 0.8 of its loop period rounded up (3 ms at 400 Hz) is DENIED ("Requested rate
+... too fast. Increase SCHED_LOOP_RATE"), and one that is not a whole number of loop periods
+comes irregularly (measured at 400 Hz: 3 ms asked gives 2/3/5 ms steps, 4 ms 2–6 ms; 5 ms a
+steady 200 Hz). So the control period asked for is rounded up to the shortest interval that is
+both whole ms and whole loop periods (5 ms at 400 Hz), and the control rate follows it.
+LOCAL_POSITION_NED only comes once its EKF has a position (EKF3 fusing GPS: about 20–40 s
+after boot), so the first complete sample is waited for :data:`FIRST_SAMPLE_S`. The propeller
+speeds it does not report (no ESC telemetry in SITL) are the last command's.
 """
 
 from __future__ import annotations
@@ -55,6 +64,8 @@ STREAMS = {"HIGHRES_IMU": 105, "LOCAL_POSITION_NED": 32, "ATTITUDE_QUATERNION": 
 VEHICLE_PARAMS = ("FRAME_CLASS", "MOT_PWM_MIN", "MOT_PWM_MAX", "MOT_THST_EXPO",
                   *(f"SERVO{i}_FUNCTION" for i in range(1, 7)))
 VEHICLE_PARAM_TOL = {"MOT_THST_EXPO": 0.002}  # written with 3 decimals
+LOOP_RATE_HZ = 400  # ArduCopter's SCHED_LOOP_RATE default (thex.parm leaves it)
+FIRST_SAMPLE_S = 120.0  # wall s for the first complete sample: LOCAL_POSITION_NED needs the EKF
 POSE_WAIT_S = 0.05  # an IMU sample waits this long (wall) for its millisecond's pose
 POSE_MAX_AGE_US = 25_000  # a pose older than this behind the IMU sample is stale
 ARM_ATTEMPTS = 30  # mode-and-arming sequences tried (pre-arm fails until the EKF has aligned)
@@ -68,6 +79,15 @@ def _arming_schedule(t_mode_us: int) -> tuple[list[tuple[int, int, tuple[float, 
     """Mode 30 at t_mode, arming 0.1 s later, the flight's first sample 0.2 s later."""
     return ([(t_mode_us, MAV_CMD_DO_SET_MODE, (1.0, float(MODE_THEX))),
              (t_mode_us + 100_000, MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))], t_mode_us + 200_000)
+
+
+def stream_interval_us(interval_us: int, loop_hz: int = LOOP_RATE_HZ) -> int:
+    """The shortest interval ArduPilot streams steadily that is not shorter than
+    ``interval_us``: whole ms (it keeps ms) and whole periods of its ``loop_hz`` main loop (it
+    sends from that loop), so a multiple of their least common multiple (5 ms at 400 Hz)."""
+    period_us = round(1e6 / loop_hz)
+    step = period_us * 1000 // math.gcd(period_us, 1000)
+    return max(1, -(-int(interval_us) // step)) * step
 
 
 def motor_outputs(omega_rad_s: Any, omega_min_rad_s: float, omega_max_rad_s: float) -> list[float]:
@@ -119,6 +139,8 @@ class ArduPilotAutopilot(MavlinkOnly):
     # mode 30): a lockstep ArduPilot chain then advances only as we answer, from its start
     answers_every_sample = True
     odom_max_age_us = POSE_MAX_AGE_US
+    first_sample_s = FIRST_SAMPLE_S
+    sample_parts = "HIGHRES_IMU + LOCAL_POSITION_NED + ATTITUDE_QUATERNION"
 
     def __init__(self, omega_min_rad_s: float, omega_max_rad_s: float,
                  omega_hover_rad_s: Any = None) -> None:
@@ -151,10 +173,19 @@ class ArduPilotAutopilot(MavlinkOnly):
         return []  # ours (ODOMETRY, ESC_STATUS, FT_SAMPLE) it has not: configure_streams asks
 
     def configure_streams(self, link: Link, interval_us: int) -> None:
+        got = link.read_params(["SCHED_LOOP_RATE"], timeout_s=0.3, retries=1)
+        loop_hz = int(got["SCHED_LOOP_RATE"][0]) if got else LOOP_RATE_HZ
+        asked = stream_interval_us(interval_us, loop_hz)
+        if asked != interval_us:
+            link.log(f"ArduPilot streams in whole ms of its {loop_hz} Hz loop: HIGHRES_IMU, "
+                     f"LOCAL_POSITION_NED, ATTITUDE_QUATERNION asked every {asked * 1e-3:g} ms "
+                     f"({1e6 / asked:g} Hz; the control period is {interval_us * 1e-3:g} ms)")
         for name, msg_id in STREAMS.items():
-            r = link.command(511, msg_id, interval_us)
+            r = link.command(511, msg_id, asked)
             if r != 0:
-                link.log(f"warning: rate request for {name} answered {result_name(r)}")
+                link.log(f"warning: rate request for {name} answered {result_name(r)}"
+                         + (f" ({link.texts[-1]!r})" if link.texts else ""))
+        self.stamps.clear()  # the rate to follow is the requested streams'
 
     # ------------------------------------------------------------------ telemetry
     def ignores(self, msg: Any) -> bool:

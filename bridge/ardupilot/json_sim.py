@@ -173,6 +173,16 @@ class ArduPilotSim:
     def t_s(self) -> float:
         return self.k * self.dt_us * 1e-6
 
+    @property
+    def wire_timestamp_s(self) -> float:
+        """The JSON ``timestamp``: k·dt plus k ps. ArduPilot advances its clock by
+        ``time_now_us += deltat * 1e6`` (SIM_JSON.cpp, a uint64 += double: truncated), and the
+        difference of two k·dt doubles is as often just below dt as above: without the bias
+        its clock lost 1 µs every 14 frames or so at 1 kHz (measured: 1.6 ms behind ours at
+        8 s, 8.4 ms at 50 s), so its stamps never met our truth's. 1 ps a frame puts each
+        increment just above dt_us: its clock is k·dt_us, ours, exactly."""
+        return (self.k * self.dt_us + self.k * 1e-6) * 1e-6
+
     def omega_of(self, pwm: Any) -> np.ndarray:
         """:func:`bridge.ardupilot.params.omega_of_pwm` for six PWMs, without numpy's overhead."""
         lo, span, width = self.omega_lo, self.omega_span, float(PWM_MAX_US - PWM_MIN_US)
@@ -188,7 +198,7 @@ class ArduPilotSim:
         if noise is not None and rng is not None:  # FRD noise = FLU noise mirrored: same law
             a = a + noise.accel_m_s2 * rng.standard_normal(3)
             w = w + noise.gyro_rad_s * rng.standard_normal(3)
-        return J.state_of(self.t_s, w, a, meas.p_W, st.q_WB, meas.v_W).encode()
+        return J.state_of(self.wire_timestamp_s, w, a, meas.p_W, st.q_WB, meas.v_W).encode()
 
     def record(self) -> None:
         meas = self.sim.meas

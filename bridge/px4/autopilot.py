@@ -63,6 +63,8 @@ class Px4Autopilot:
     hold_stream_s = HOLD_STREAM_S
     odom_max_age_us = ODOM_MAX_AGE_US  # PX4's odometry follows EKF2, every other IMU sample
     answers_every_sample = False  # hold setpoints only from the hold stream on (reset)
+    first_sample_s = 10.0
+    sample_parts = "ODOMETRY + HIGHRES_IMU"
 
     def __init__(self, io: Px4Io | None = None) -> None:
         self.io = io

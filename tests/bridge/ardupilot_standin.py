@@ -10,15 +10,22 @@ What it encodes, each measured on the real ArduPilot (docs/ardupilot.md, "Measur
   count, PWM), its clock taken from the answers' ``timestamp`` (strict lockstep: no answer
   within 1 s → the same frame again). Disarmed and armed at ground idle the 6DoF frame outputs
   ``MOT_PWM_MIN`` on every motor.
-- HEARTBEAT at 1 Hz (its clock): type :data:`MAV_TYPE`, autopilot 3 (ARDUPILOTMEGA), base mode
+- HEARTBEAT at 1 Hz (its clock): type :data:`MAV_TYPE` (2, QUADROTOR, until the frame script has
+  run: a controller that connects at boot sees 2), autopilot 3 (ARDUPILOTMEGA), base mode
   CUSTOM_MODE_ENABLED | STABILIZE | GUIDED (| SAFETY_ARMED), custom_mode the mode number
   (0 STABILIZE at boot, 4 GUIDED, 17 BRAKE, 30 THEX Offboard), system status STANDBY/ACTIVE.
 - Streams: ArduPilot's SRn_* groups send by default at their SITL rates; each message by
   ``MAV_CMD_SET_MESSAGE_INTERVAL`` (511; −1 off, 0 default) or ``SRn_*`` PARAM_SET (0 = off),
-  sent from its main loop (SCHED_LOOP_RATE 400 Hz, so no faster than that). The stand-in
-  sends HEARTBEAT, HIGHRES_IMU (105), LOCAL_POSITION_NED (32), ATTITUDE_QUATERNION (31),
-  ATTITUDE (30), SYS_STATUS (1) and SYSTEM_TIME (2) on request; one loop's messages carry that
-  loop's time.
+  sent from its main loop (SCHED_LOOP_RATE 400 Hz). The interval is kept in whole ms (µs
+  truncated); one below 0.8 loop periods rounded up (< 3 ms at 400 Hz: 2500 µs, a 400 Hz
+  stream) is DENIED with STATUSTEXT "Requested rate for message ID N too fast. Increase
+  SCHED_LOOP_RATE"; a message id it has no ap_message for is DENIED ("No ap_message for
+  mavlink id (N)": ODOMETRY 331, ESC_STATUS 291, FT_SAMPLE, SIM_GROUND_TRUTH). The stand-in sends HEARTBEAT,
+  HIGHRES_IMU (105), LOCAL_POSITION_NED (32), ATTITUDE_QUATERNION (31), ATTITUDE (30),
+  SYS_STATUS (1) and SYSTEM_TIME (2) on request; one loop's messages carry that loop's time;
+  LOCAL_POSITION_NED only once the EKF has a position (:data:`EKF_READY_US`, as pre-arm).
+- Modes: disarmed, any mode it has is taken (GUIDED and 30 without a position estimate too);
+  armed, those that need a position only with one.
 - Pre-arm: arming is refused (COMMAND_ACK FAILED, STATUSTEXT "PreArm: ...") until the EKF has
   aligned and uses GPS, :data:`EKF_READY_US` after boot; modes that arm from a GCS: GUIDED, 30,
   STABILIZE (with zero throttle).
@@ -61,6 +68,7 @@ PARM = ROOT / "sitl_models" / "ardupilot" / "thex.parm"
 LUA = ROOT / "sitl_models" / "ardupilot" / "scripts" / "thex_offboard.lua"
 
 MAV_TYPE = 13  # HEXAROTOR; see docs/ardupilot.md (FRAME_CLASS 16 with 6 motors)
+MAV_TYPE_BEFORE_SCRIPT = 2  # QUADROTOR: before the frame script has added its motors
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 LOOP_RATE_HZ = 400  # SCHED_LOOP_RATE
 EKF_READY_US = 20_000_000  # pre-arm passes (EKF3 aligned on GPS)
@@ -68,6 +76,9 @@ SCRIPT_START_US = 3_000_000  # the Lua scripts have run (mode 30 registered)
 MODE_STABILIZE, MODE_GUIDED, MODE_LAND, MODE_BRAKE = 0, 4, 9, 17
 ARMABLE_MODES = {MODE_STABILIZE, MODE_GUIDED}
 RESEND_S = 1.0
+# message ids the controller may ask for that the real ArduPilot has no ap_message for
+# (GCS_Common.cpp's map): ODOMETRY, ESC_STATUS, FT_SAMPLE, SIM_GROUND_TRUTH
+NO_AP_MESSAGE = {331, 291, 54001, 54003}
 STREAMS = {"HIGHRES_IMU": 105, "LOCAL_POSITION_NED": 32, "ATTITUDE_QUATERNION": 31,
            "ATTITUDE": 30, "SYS_STATUS": 1, "SYSTEM_TIME": 2}
 
@@ -159,7 +170,10 @@ class StandInArduPilot:
     def heartbeat(self) -> None:
         base = 1 | 16 | 8 | (128 if self.armed else 0)
         status = 4 if self.armed else 3
-        self.api.send(self.d.MAVLink_heartbeat_message(MAV_TYPE, MAV_AUTOPILOT_ARDUPILOTMEGA,
+        # the 6DoF frame has no motors until its script has run: MAV_TYPE_GENERIC, sent as
+        # ArduCopter's default QUADROTOR (GCS_MAVLINK_Copter::frame_type)
+        mav_type = MAV_TYPE if self.t_us >= SCRIPT_START_US else MAV_TYPE_BEFORE_SCRIPT
+        self.api.send(self.d.MAVLink_heartbeat_message(mav_type, MAV_AUTOPILOT_ARDUPILOTMEGA,
                                                        base, self.mode, status, 3))
         self.t_hb_us = self.t_us
 
@@ -176,6 +190,8 @@ class StandInArduPilot:
             return d.MAVLink_highres_imu_message(t, *a, *w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                                                  0.0, 0x3F, 0)
         if msgid == 32:
+            if self.t_us < self.ekf_ready_us:
+                return None  # no position estimate yet: ArduPilot skips the message
             p = self.local_ned()
             return d.MAVLink_local_position_ned_message(ms, *p, *s.velocity_ned_m_s)
         if msgid == 31:
@@ -229,8 +245,21 @@ class StandInArduPilot:
         if cmd == 511:  # SET_MESSAGE_INTERVAL(msg id, interval µs: −1 off, 0 default)
             msgid, iv = int(m.param1), int(m.param2)
             if msgid not in STREAMS.values():
-                self.ack(cmd, 4)  # MAV_RESULT_FAILED: the stand-in does not have it
+                if msgid in NO_AP_MESSAGE:
+                    self.text(6, f"No ap_message for mavlink id ({msgid})")
+                    self.ack(cmd, 2)  # MAV_RESULT_DENIED, as ArduPilot
+                else:
+                    self.ack(cmd, 4)  # MAV_RESULT_FAILED: ArduPilot may have it, we do not
                 return
+            if iv > 0:
+                iv_ms = max(1, min(iv // 1000, 60_000))  # ArduPilot keeps whole ms
+                period_us = 1_000_000 // LOOP_RATE_HZ
+                if iv_ms * 800 < period_us and int(period_us / 800) > iv_ms:
+                    self.text(6, f"Requested rate for message ID {msgid} too fast. Increase "
+                                 "SCHED_LOOP_RATE")
+                    self.ack(cmd, 2)  # MAV_RESULT_DENIED
+                    return
+                iv = iv_ms * 1000
             iv = -1 if iv < 0 else (250_000 if iv == 0 else iv)
             self.intervals_us[msgid] = iv
             # due on multiples of the interval of its clock (two runs stream the same samples)
@@ -266,7 +295,8 @@ class StandInArduPilot:
         if self.t_us >= SCRIPT_START_US:
             known.add(THEX_MODE)
         needs_position = mode in (MODE_GUIDED, MODE_BRAKE, THEX_MODE, MODE_LAND)
-        if mode not in known or (needs_position and self.t_us < self.ekf_ready_us):
+        # disarmed, ArduPilot takes any mode it has (arming checks the mode's needs)
+        if mode not in known or (needs_position and self.armed and self.t_us < self.ekf_ready_us):
             self.text(3, f"Mode change to {mode} failed")
             return False
         if mode != self.mode:

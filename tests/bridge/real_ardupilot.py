@@ -66,7 +66,8 @@ class ArduPilotInstance:
             cwd=workdir, stdout=self.log, stderr=subprocess.STDOUT)
 
     def log_text(self) -> str:
-        self.log.flush()
+        if not self.log.closed:
+            self.log.flush()
         return self.log_path.read_text(errors="replace")
 
     def wait_log(self, text: str, timeout_s: float) -> bool:

@@ -10,6 +10,7 @@ Against a real ArduPilot SITL (THEX_ARDUPILOT_BIN) see test_ardupilot_real.py.""
 from __future__ import annotations
 
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -84,11 +85,15 @@ def test_the_chain_through_ardupilot_flies_and_repeats_bit_for_bit(procs: Procs,
         assert code == 0, text
         runs.append((text, m))
     text, m = runs[0]
-    assert "autopilot 1/1: type 13, autopilot 3" in text, text
-    assert "telemetry at 400 Hz" in text, text  # the control rate followed ArduPilot's loop
+    # QUADROTOR: ArduCopter's type until the 6DoF frame script has added its six motors
+    assert "autopilot 1/1: type 2, autopilot 3" in text, text
+    # the control rate followed ArduPilot's steady stream: whole ms and whole 400 Hz loops (5 ms;
+    # the task's 1 ms would be DENIED, "too fast")
+    assert "asked every 5 ms (200 Hz" in text, text
+    assert "telemetry at 200 Hz" in text, text
     assert "armed in THEX Offboard (mode 30), flying" in text, text
     assert "simulator's SIM_GROUND_TRUTH on" in text, text  # the truth link carries the truth
-    assert m["steps"] == 400, m  # 1 s at 400 Hz: every sample answered, none lost
+    assert m["steps"] == 200, m  # 1 s at 200 Hz: every sample answered, none lost
     assert m["rms_x"] < 0.05, m
     assert "after the stop: autopilot ARMED, BRAKE" in text, text
     # the same seed gives the same flight: every metric and every logged value to the last bit
@@ -134,7 +139,7 @@ def test_ardupilots_failsafe_ends_the_flight_with_the_results_written(procs: Pro
     assert "thex: commands lost" in text, text
     assert "flight ended early at step" in text, text
     m = read_metrics(out)
-    assert 0 < m["steps"] < 20 * 400, m  # the rows flown before the failsafe, written
+    assert 0 < m["steps"] < 20 * 200, m  # the rows flown before the failsafe, written
     assert "after the stop: autopilot ARMED, BRAKE" in text, text
 
 
@@ -144,7 +149,8 @@ def test_ardupilots_failsafe_ends_the_flight_with_the_results_written(procs: Pro
 def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> None:
     """controller ⇄ real ArduCopter (thex.parm, the THEX scripts) ⇄ ardupilot-sim: the
     controller arms ArduPilot in mode 30 once its pre-arm checks pass and flies the task on
-    ArduPilot's clock (ArduPilot's ports are fixed: run in a private network namespace)."""
+    ArduPilot's clock (ArduPilot's ports are fixed: run in a private network namespace).
+    --arm-at 50: its LOCAL_POSITION_NED, and so the controller's first sample, came at 40 s."""
     from real_ardupilot import ArduPilotInstance
 
     truth_port = free_port()
@@ -155,7 +161,7 @@ def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> Non
     ap = ArduPilotInstance(tmp_path / "ardupilot", speedup=1.0)
     try:
         ctl = procs.start(cli("controller", "--connect", "tcp:127.0.0.1:5760", "--truth-link",
-                              f"udpin:127.0.0.1:{truth_port}", "--arm-at", "30",
+                              f"udpin:127.0.0.1:{truth_port}", "--arm-at", "50",
                               "--heartbeat-timeout", "60", "--task", "push-and-slide",
                               "--level", "jerk", "--duration", "10", "--out", str(tmp_path),
                               "--no-plots"))
@@ -167,5 +173,7 @@ def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> Non
     assert ctl.returncode == 0, text + ap.log_text()[-3000:]
     assert "armed in THEX Offboard (mode 30), flying" in text, text
     m = read_metrics(tmp_path)
-    assert m["steps"] >= 0.95 * 10 * 400, m
+    hz = re.search(r"telemetry at (\d+) Hz", text)
+    rate_hz = int(hz.group(1)) if hz else 1000  # push-and-slide's own rate when not followed
+    assert m["steps"] >= 0.95 * 10 * rate_hz, m
     print(text)

@@ -98,7 +98,8 @@ def fly(out: Path, engage_ms: int = 3500, stop_ms: int = 5000) -> dict[str, Any]
 
 def test_lua_path_takes_setpoints_and_brakes_when_they_stop(tmp_path: Path) -> None:
     r = fly(tmp_path)
-    assert r["heartbeat"] == (13, 3, 0)  # HEXAROTOR, ARDUPILOTMEGA, STABILIZE at boot
+    # QUADROTOR (before the frame script's motors), ARDUPILOTMEGA, STABILIZE at boot
+    assert r["heartbeat"] == (2, 3, 0)
     assert r["intervals"] == [0, 0, 0]
     seen = r["seen"]
     assert [m for _, m in seen.modes] == [0, MODE_THEX, MODE_BRAKE]

@@ -13,6 +13,7 @@ local THEX_OVERRIDE_MS = THEX_LOSS_MS + 100  -- each override's life (backstop i
 local THEX_FS_MODE = 17         -- BRAKE: stop and hold position and altitude, no pilot input
 local PERIOD_MS = 1             -- run every ms: commands at up to 1 kHz
 local TARGET_PERIOD_MS = 20     -- ArduPilot's own position target follows the vehicle at 50 Hz
+local LIFT_ALT_M = 1.0          -- GUIDED take-off asked of ArduPilot when it believes it is landed
 local N_MOTORS = 6
 local MSG_ID = 139              -- SET_ACTUATOR_CONTROL_TARGET
 -- payload after the 12-byte mavlink_message_t header: time_usec, controls[8], group, sys, comp
@@ -43,7 +44,26 @@ local function pwm_of(u)
   return math.floor(pwm_min + (pwm_max - pwm_min) * u + 0.5)
 end
 
-local function follow_vehicle()
+local lifted_ms = nil     -- ArduPilot time at which ArduPilot left its landed state in THEX_MODE
+local takeoff_asked = false
+
+local function follow_vehicle(now)
+  -- Armed on the ground in THEX_MODE, ArduPilot believes it is landed whatever our commands do:
+  -- underneath the overrides it keeps its motors at ground idle, it auto-disarms after
+  -- DISARM_DELAY, and after a loss its BRAKE would idle the motors in the air. Its GUIDED
+  -- take-off (the only way out of that state in a guided mode; its angle control panics on the
+  -- 6DoF attitude controller) spools up and clears it; its outputs stay overridden by ours.
+  if not vehicle:get_likely_flying() then
+    lifted_ms = nil
+    if not takeoff_asked then
+      takeoff_asked = vehicle:start_takeoff(LIFT_ALT_M)
+    end
+    return
+  end
+  if lifted_ms == nil then
+    lifted_ms = now
+    gcs:send_text(6, string.format("thex: ArduPilot flying at %d ms", now))
+  end
   -- keep ArduPilot's own position controller at the vehicle (so it takes over from there)
   local pos = ahrs:get_relative_position_NED_origin()
   local vel = ahrs:get_velocity_NED()
@@ -60,7 +80,7 @@ local function update()
     engaged_ms, failed, newest_usec = now, false, -1
     gcs:send_text(6, string.format("thex: offboard engaged at %d ms", now))
   elseif not active then
-    engaged_ms = nil
+    engaged_ms, takeoff_asked = nil, false
   end
 
   local newest = nil
@@ -102,7 +122,7 @@ local function update()
     end
     if now - last_target_ms >= TARGET_PERIOD_MS then
       last_target_ms = now
-      follow_vehicle()
+      follow_vehicle(now)
     end
     if now - last_report_ms >= 1000 then
       last_report_ms = now
