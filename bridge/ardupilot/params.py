@@ -182,6 +182,8 @@ def parameters(p: VehicleParams, noise: HilNoise | None = None) -> list[tuple[st
         *rate_gains(p),
         ("SIM_ACC1_RND", 0, "ardupilot-sim adds its own accel noise (same as px4-sim)"),
         ("SIM_GYR1_RND", 0, "ardupilot-sim adds its own gyro noise"),
+        ("SIM_DRIFT_SPEED", 0, "no SITL gyro drift on top of ours (default 0.05 deg/s per minute "
+         "on p, q, r: 0.86 deg of EKF yaw error at 55 s)"),
         ("SIM_BARO_RND", round(noise.baro_alt_m * u, 4),
          f"m, uniform: sigma {noise.baro_alt_m:g} m as px4-sim"),
         ("SIM_MAG_RND", round(noise.mag_gauss * 1e3 * u, 4),

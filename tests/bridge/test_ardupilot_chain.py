@@ -177,3 +177,12 @@ def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> Non
     rate_hz = int(hz.group(1)) if hz else 1000  # push-and-slide's own rate when not followed
     assert m["steps"] >= 0.95 * 10 * rate_hz, m
     print(text)
+    # the bar: RMS x, psi and wrench within 2x of the in-process run at the same rate
+    ref_out = tmp_path / "in_process"
+    subprocess.run(cli("simulate", "--task", "push-and-slide", "--level", "jerk", "--seed", "0",
+                       "--rate", str(rate_hz), "--duration", "10", "--no-plots", "--out",
+                       str(ref_out)), check=True, capture_output=True, timeout=300)
+    ref = read_metrics(ref_out)
+    ratios = {k: m[k] / ref[k] for k in ("rms_x", "rms_psi", "rms_wrench")}
+    print("chain / in-process at", rate_hz, "Hz:", ratios)
+    assert all(r <= 2.0 for r in ratios.values()), (ratios, m, ref)
