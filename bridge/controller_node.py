@@ -106,6 +106,7 @@ class ControllerNode:
 
             autopilot = Px4Autopilot(Px4Io.for_controller(self.side.params, opts))
         self.plant = MavlinkPlant(self.side, opts, autopilot)
+        self.stopped_in_flight = False  # a stop asked for before the flight's last period
 
     @property
     def dt(self) -> float:
@@ -143,10 +144,14 @@ class ControllerNode:
         if self.opts.shadow:
             k = fly(self.side, plant, self.opts.max_steps or self.side.n)
             plant.flown(k)
+            self.stopped_in_flight = plant.stop_requested
             return self._result()
         try:
             k = fly(self.side, plant)
             plant.flown(k)
+            # a stop asked for from here on (compose stopping the stack as the plant exits on
+            # our disarm) is not an interrupted flight: the flight is over
+            self.stopped_in_flight = plant.stop_requested
         finally:
             if plant.flying:  # armed (or asked to stop while arming): stop it safely
                 plant.safe_stop()
@@ -200,9 +205,10 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
         return 1
     finally:
         signal.signal(signal.SIGINT, old)
-    # a stop during the flight is an interrupted flight (130); one after it (compose stopping the
-    # stack while the results are written) is not: writing goes on, the flight's verdict stands
-    stopped_in_flight = node.stop_requested
+    # a stop during the flight is an interrupted flight (130); one after its last period
+    # (compose stopping the stack as the plant exits on our disarm, or while the results are
+    # written) is not: the safe stop and the writing go on, the flight's verdict stands
+    stopped_in_flight = node.stopped_in_flight
     m = result.metrics
     print_summary(node.opts, node.plant, result)
     if opts.out is not None:

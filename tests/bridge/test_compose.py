@@ -259,3 +259,29 @@ def test_sigterm_after_the_flight_is_not_an_error_and_during_it_is_130(procs: Pr
         assert steps == 0 or float(m.group(1)) > 0.01, seen + rest
         plant.terminate()
         plant.wait(timeout=15)
+
+
+@pytest.mark.slow
+def test_sigterm_as_the_plant_exits_on_the_disarm_is_not_an_interrupted_flight(
+        procs: Procs, tmp_path: Path) -> None:
+    """`docker compose up --exit-code-from controller`: the plant exits on our disarm
+    (THEX_EXIT_AFTER_FLIGHT), compose then stops every container, and the controller gets SIGTERM
+    while it waits for the plant's HEARTBEAT after the disarm (on a real engine this was exit
+    130 with the whole flight flown). The flight is over: exit 0, not interrupted."""
+    import signal
+
+    from bridge_helpers import cli
+
+    p1, p2 = free_port(), free_port()
+    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
+                            "--exit-after-flight", "--task", "unconstrained", "--duration", "2.0"))
+    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--out",
+                           str(tmp_path), "--no-plots", "--task", "unconstrained",
+                           "--duration", "2.0"))
+    seen = _read_until(ctrl, "flying")
+    plant.wait(timeout=120)
+    ctrl.send_signal(signal.SIGTERM)  # what compose's abort-on-exit does, at once
+    rest, _ = ctrl.communicate(timeout=60)
+    assert ctrl.returncode == 0, seen + rest
+    doc = json.loads((tmp_path / "metrics.json").read_text())
+    assert doc["metrics"]["steps"] == 2000 and doc["flight"]["ended"] == "completed", seen + rest
