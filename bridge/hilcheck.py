@@ -10,7 +10,10 @@ order (each PASS or FAIL; the exit status is 0 when all pass, 1 otherwise):
 - ``rate <MSG>``: for every stream the controller needs (HIGHRES_IMU, ODOMETRY, and FT_SAMPLE
   unless FT comes over Zenoh) MAV_CMD_SET_MESSAGE_INTERVAL is ACCEPTED and the achieved rate —
   on the autopilot's clock, from the messages' time stamps — is ≥ 80 % of the requested one
-  (ODOMETRY: ≥ 45 %, a PX4's EKF2 publishes it every other IMU sample). ESC_STATUS only with
+  (ODOMETRY: ≥ 45 %, a PX4's EKF2 publishes it every other IMU sample). ArduPilot keeps
+  intervals in whole ms of its ``SCHED_LOOP_RATE`` loop (DENIED under 3 ms at 400 Hz): asked,
+  as the controller asks it, for the shortest interval it streams steadily (5 ms at 400 Hz,
+  ``bridge/ardupilot/autopilot.py``) and judged against that rate. ESC_STATUS only with
   ``--esc``: the controller needs it only with ``omega2_source = measured``, and a PX4 without
   ESC telemetry has none.
 - ``latency``: TIMESYNC round trips at 20 Hz; ≥ 90 % answered and p95 RTT ≤ 20 ms.
@@ -127,6 +130,7 @@ class Probe:
         self.recording = False
         self.records: dict[str, list[tuple[float, Any]]] = defaultdict(list)
         self.acks: dict[int, int] = {}
+        self.params: dict[str, tuple[float, int]] = {}  # PARAM_VALUE: name → (value, type)
         self.frames_signed = 0
         self.frames_unsigned = 0
         self.autopilot_hb: Any = None
@@ -150,6 +154,9 @@ class Probe:
                 self.autopilot_hb = m
             elif typ == "COMMAND_ACK":
                 self.acks[m.command] = m.result
+            elif typ == "PARAM_VALUE":
+                pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+                self.params[pid.rstrip("\x00")] = (float(m.param_value), int(m.param_type))
             if self.recording:
                 self.records[typ].append((t, m))
                 if (m.get_srcSystem(), m.get_srcComponent()) == self.target:
@@ -195,6 +202,24 @@ class Probe:
             if ack is not None:
                 return int(ack.result)
         return None
+
+    def read_params(self, names: list[str], timeout_s: float = 0.5,
+                    retries: int = 2) -> dict[str, tuple[float, int]]:
+        """The autopilot's parameters ``names`` (PARAM_REQUEST_READ, read-only; asked again up to
+        ``retries`` times): name → (value, MAV_PARAM_TYPE); the unanswered left out."""
+        for n in names:
+            self.params.pop(n, None)
+        for _ in range(retries):
+            missing = [n for n in names if n not in self.params]
+            if not missing:
+                break
+            for n in missing:
+                self.ep.send(self.d.MAVLink_param_request_read_message(*self.target, n.encode(),
+                                                                       -1))
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline and any(n not in self.params for n in missing):
+                self.pump(0.02)
+        return {n: self.params[n] for n in names if n in self.params}
 
     def close(self) -> None:
         self.ep.close()
@@ -276,7 +301,7 @@ def run_checks(opts: HilOptions) -> list[Check]:
                                                                   else [])
         if opts.ft == "mavlink":
             streams.append("FT_SAMPLE")
-        interval_us = 1e6 / opts.rate_hz
+        interval_us, rate_hz, interval_txt = stream_request(probe, hb, opts.rate_hz)
         acks = {n: probe.command(511, STREAM_IDS[n], interval_us) for n in streams}
         zsub: Any = None
         if opts.ft == "zenoh":
@@ -328,11 +353,11 @@ def run_checks(opts: HilOptions) -> list[Check]:
             msgs = [m for _, m in rec[n] if n != "ESC_STATUS" or m.index == 0]  # ESC: 2 per sample
             hz, clock = stream_rate(msgs, window)
             need = opts.min_rate_fraction * STREAM_RATE_SHARE.get(n, 1.0)
-            ok = acks[n] == 0 and hz >= need * opts.rate_hz
+            ok = acks[n] == 0 and hz >= need * rate_hz
             clock_txt = f", autopilot clock {clock:.2f}x wall" if abs(clock - 1.0) > 0.05 else ""
             checks.append(Check(f"rate {n}", ok,
-                                f"requested {opts.rate_hz:.0f} Hz (ack {acks[n]}), achieved "
-                                f"{hz:.1f} Hz ({100 * hz / opts.rate_hz:.0f} %){clock_txt}",
+                                f"requested {rate_hz:.0f} Hz{interval_txt} (ack {acks[n]}), "
+                                f"achieved {hz:.1f} Hz ({100 * hz / rate_hz:.0f} %){clock_txt}",
                                 f"ACCEPTED, ≥ {100 * need:.0f} % of requested"))
 
         n_pings = len(rtts_ms) + len(pings)
@@ -362,9 +387,28 @@ def run_checks(opts: HilOptions) -> list[Check]:
     finally:
         probe.close()
 
-    checks.append(_shadow_check(opts))
+    checks.append(_shadow_check(opts, rate_hz))
     _restore_rates(opts.url, streams)
     return checks
+
+
+def stream_request(probe: Probe, hb: Any, rate_hz: float) -> tuple[int, float, str]:
+    """(interval to ask for, µs; the rate that gives, Hz; how it was chosen, for the table) for
+    streams wanted at ``rate_hz``. A PX4 takes the interval as asked. ArduPilot keeps whole ms
+    and sends from its SCHED_LOOP_RATE loop (DENIED under 0.8 loop periods, irregular when not a
+    whole number of them): asked as the controller asks it
+    (:func:`bridge.ardupilot.autopilot.streamable_interval_us`, 5 ms at 400 Hz) and judged
+    against what that interval gives."""
+    interval_us = round(1e6 / rate_hz)
+    if stack_of(hb) != "ArduPilot":
+        return interval_us, rate_hz, ""
+    from bridge.ardupilot.autopilot import streamable_interval_us
+
+    asked, loop_hz = streamable_interval_us(probe.read_params, interval_us)
+    if asked == interval_us:
+        return asked, rate_hz, ""
+    return asked, 1e6 / asked, (f" (every {asked * 1e-3:g} ms: ArduPilot streams whole ms of its "
+                                f"{loop_hz} Hz loop; {rate_hz:.0f} Hz wanted)")
 
 
 def _ft_check(opts: HilOptions, samples: list[tuple[float, Any]], zsub: Any,
@@ -404,7 +448,9 @@ def _ft_check(opts: HilOptions, samples: list[tuple[float, Any]], zsub: Any,
                  req)
 
 
-def _shadow_check(opts: HilOptions) -> Check:
+def _shadow_check(opts: HilOptions, stream_hz: float) -> Check:
+    """The shadow run for ``opts.duration_s`` at ``stream_hz`` (the rate the streams were asked
+    at, at most the control rate)."""
     from bridge.controller_node import ControllerError, ControllerNode, ControllerOptions
     from thex_sitl.sim.runner import RunSpec
 
@@ -415,7 +461,7 @@ def _shadow_check(opts: HilOptions) -> Check:
             url=opts.url, ft=opts.ft, shadow=True, plots=False, zenoh_config=opts.zenoh_config,
             zenoh_key=opts.zenoh_key, heartbeat_timeout_s=opts.heartbeat_timeout_s,
             stall_timeout_s=2.0, quiet=True, max_steps=1))
-        rate = min(opts.rate_hz, 1.0 / node.dt)
+        rate = min(stream_hz, 1.0 / node.dt)
         expected = int(opts.duration_s * rate)
         node.opts.max_steps = expected
         node.opts.stream_rate_hz = rate  # what the rate checks showed the link carries

@@ -90,6 +90,17 @@ def stream_interval_us(interval_us: int, loop_hz: int = LOOP_RATE_HZ) -> int:
     return max(1, -(-int(interval_us) // step)) * step
 
 
+def streamable_interval_us(read_params: Callable[..., dict[str, tuple[float, int]]],
+                           interval_us: int) -> tuple[int, int]:
+    """(the interval to ask ArduPilot for instead of ``interval_us``, its loop rate in Hz): its
+    ``SCHED_LOOP_RATE`` read with ``read_params(names, timeout_s=, retries=)`` (a link's
+    PARAM_REQUEST_READ; :data:`LOOP_RATE_HZ` when unanswered), then :func:`stream_interval_us`.
+    The controller and ``hil-check`` both ask this way."""
+    got = read_params(["SCHED_LOOP_RATE"], timeout_s=0.3, retries=1)
+    loop_hz = int(got["SCHED_LOOP_RATE"][0]) if got.get("SCHED_LOOP_RATE") else LOOP_RATE_HZ
+    return stream_interval_us(interval_us, loop_hz), loop_hz
+
+
 def motor_outputs(omega_rad_s: Any, omega_min_rad_s: float, omega_max_rad_s: float) -> list[float]:
     """The contract's u_i = (ω_i − ω_min)/(ω_max − ω_min), NaN and below 0 → 0, above 1 → 1,
     padded with zeros to the message's 8 controls."""
@@ -173,9 +184,7 @@ class ArduPilotAutopilot(MavlinkOnly):
         return []  # ours (ODOMETRY, ESC_STATUS, FT_SAMPLE) it has not: configure_streams asks
 
     def configure_streams(self, link: Link, interval_us: int) -> None:
-        got = link.read_params(["SCHED_LOOP_RATE"], timeout_s=0.3, retries=1)
-        loop_hz = int(got["SCHED_LOOP_RATE"][0]) if got else LOOP_RATE_HZ
-        asked = stream_interval_us(interval_us, loop_hz)
+        asked, loop_hz = streamable_interval_us(link.read_params, interval_us)
         if asked != interval_us:
             link.log(f"ArduPilot streams in whole ms of its {loop_hz} Hz loop: HIGHRES_IMU, "
                      f"LOCAL_POSITION_NED, ATTITUDE_QUATERNION asked every {asked * 1e-3:g} ms "

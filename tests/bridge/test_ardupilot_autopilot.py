@@ -39,6 +39,7 @@ class FakeArduPilot:
     HEARTBEAT (autopilot 3, custom_mode), HIGHRES_IMU (boot µs) with LOCAL_POSITION_NED and
     ATTITUDE_QUATERNION of the same millisecond once their intervals are set, DO_SET_MODE and
     arming (``deny`` refusals first, with a PreArm STATUSTEXT), disarm refused while flying;
+    a stream interval under 3 ms DENIED (its 400 Hz loop; it does not answer SCHED_LOOP_RATE);
     after ``brake_after`` commands in mode 30 it switches to BRAKE, as the script's loss
     failsafe does."""
 
@@ -51,6 +52,8 @@ class FakeArduPilot:
         self.mode = 5  # LOITER
         self.armed = False
         self.intervals: dict[int, float] = {}
+        self.intervals_denied: list[float] = []
+        self.intervals_asked: list[float] = []
         self.commands: list[tuple[int, list[float], tuple[int, int]]] = []
         self.modes_asked: list[int] = []
         self.disarm_asked = 0
@@ -108,6 +111,14 @@ class FakeArduPilot:
         elif t == "COMMAND_LONG":
             cmd = int(m.command)
             if cmd == 511:
+                self.intervals_asked.append(float(m.param2))
+                if 0 < m.param2 < 3000:  # under 0.8 of its 400 Hz loop, in whole ms: DENIED
+                    self.intervals_denied.append(float(m.param2))
+                    self.ep.send(self.ep.d.MAVLink_statustext_message(
+                        6, f"Requested rate for message ID {int(m.param1)} too fast. Increase "
+                        "SCHED_LOOP_RATE".encode()))
+                    self.ack(cmd, 2)
+                    return
                 self.intervals[int(m.param1)] = float(m.param2)
                 self.ack(cmd, 0 if int(m.param1) in (105, 32, 31) else 3)
             elif cmd == 176:
@@ -189,11 +200,12 @@ def test_a_flight_through_ardupilot_ends_cleanly_when_its_failsafe_takes_over(
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("link", ["udp", "pty"])
-def test_hil_check_and_shadow_know_ardupilot(link: str) -> None:
+@pytest.mark.parametrize(("link", "rate_hz"), [("udp", 100.0), ("pty", 100.0), ("udp", 1000.0)])
+def test_hil_check_and_shadow_know_ardupilot(link: str, rate_hz: float) -> None:
     """hil-check on an ArduPilot, over UDP and over a serial pty: its identity and mode by name,
     its pose streams (it has no ODOMETRY) asked for and accepted, and the shadow run through the
-    ArduPilot autopilot (no command, no mode change, nothing armed)."""
+    ArduPilot autopilot (no command, no mode change, nothing armed). 1 kHz wanted: asked every
+    5 ms (ArduPilot DENIES 1 ms) and judged against 200 Hz."""
     from bridge_helpers import pty_pair
 
     from bridge.hilcheck import HilOptions, format_table, run_checks
@@ -205,11 +217,11 @@ def test_hil_check_and_shadow_know_ardupilot(link: str) -> None:
         ap = FakeArduPilot(0, 0, hz=100.0, url=f"serial:{dev_ap}:921600")
         url = f"serial:{dev_check}:921600"
     else:
-        ap = FakeArduPilot(ap_port, ctl_port, hz=100.0)
+        ap = FakeArduPilot(ap_port, ctl_port, hz=min(rate_hz, 200.0))
         url = f"udp:127.0.0.1:{ctl_port}"
     try:
         checks = run_checks(HilOptions(url=url, task="unconstrained", duration_s=1.0,
-                                       rate_hz=100.0, min_rate_fraction=0.3))
+                                       rate_hz=rate_hz, min_rate_fraction=0.3))
     finally:
         ap.close()
         if stop is not None:
@@ -223,7 +235,13 @@ def test_hil_check_and_shadow_know_ardupilot(link: str) -> None:
     assert "rate ODOMETRY" not in rows, table
     shadow = rows["shadow run"]
     steps = re.search(r"(\d+)/(\d+) steps", shadow.measured)
-    assert steps is not None and int(steps.group(2)) == 100 and int(steps.group(1)) >= 90, table
+    assert steps is not None and int(steps.group(2)) == min(rate_hz, 200), table
+    assert int(steps.group(1)) >= 0.9 * int(steps.group(2)), table
+    assert ap.intervals_denied == [], table
+    if rate_hz > 200:
+        assert set(ap.intervals_asked) == {5000.0, 0.0}, ap.intervals_asked  # 0: restored
+        assert "every 5 ms: ArduPilot streams whole ms of its 400 Hz loop" in \
+            rows["rate HIGHRES_IMU"].measured, table
     assert "vehicle not checked" in shadow.measured, table
     # read-only: no mode asked, nothing armed, no motor command
     assert ap.modes_asked == [] and not ap.armed and ap.disarm_asked == 0, table
