@@ -12,6 +12,9 @@ as a user would::
 with ``sitl_models/ardupilot/thex.parm`` and ``scripts/thex_6dof.lua`` + ``thex_offboard.lua``
 copied in. ArduPilot's MAVLink is SERIAL0 on TCP 5760 (it waits there for a client before it
 boots its vehicle code); its physics goes to UDP 9002 (``thex-sitl ardupilot-sim``).
+``serials`` sets its ports as ``--serialN`` does (``{0: "udpclient:127.0.0.1:PORT"}``: SERIAL0
+sends to that UDP port and it boots without waiting; ``{2: "uart:/dev/pts/N:921600"}``: SERIAL2
+on a serial device, as a companion computer's link).
 """
 
 from __future__ import annotations
@@ -44,7 +47,8 @@ def copter_defaults(binary: Path) -> Path | None:
 
 class ArduPilotInstance:
     def __init__(self, workdir: Path, speedup: float = 1.0, offboard: bool = True,
-                 extra_params: dict[str, float] | None = None) -> None:
+                 extra_params: dict[str, float] | None = None,
+                 serials: dict[int, str] | None = None) -> None:
         binary = ardupilot_binary()
         assert binary is not None, f"{ARDUPILOT_ENV} is not set"
         self.workdir = workdir
@@ -62,7 +66,8 @@ class ArduPilotInstance:
         self.log = open(self.log_path, "w")  # closed in stop()
         self.proc = subprocess.Popen(
             [str(binary), "--model", "JSON", "--speedup", f"{speedup:g}", "--defaults",
-             ",".join(defaults), "--home", HOME, "-I", "0"],
+             ",".join(defaults), "--home", HOME, "-I", "0",
+             *(a for n, dev in sorted((serials or {}).items()) for a in (f"--serial{n}", dev))],
             cwd=workdir, stdout=self.log, stderr=subprocess.STDOUT)
 
     def log_text(self) -> str:

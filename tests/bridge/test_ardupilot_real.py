@@ -19,6 +19,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -169,3 +170,66 @@ def test_ardupilot_takes_off_holds_and_takes_our_setpoints(tmp_path: Path) -> No
     assert isinstance(a, dict)
     assert a["height_drop_m"] < 0.5 and a["xy_drift_m"] < 1.0
     assert math.isfinite(float(a["xy_drift_m"]))
+
+
+def test_hil_check_and_shadow_over_udp_and_a_serial_pty(procs: Any, tmp_path: Path) -> None:
+    """``hil-check`` over UDP (SERIAL0 as a UDP client) and over a serial pty (SERIAL2 on a pty,
+    921600 baud), then ``controller --shadow`` over UDP: all pass against a real ArduPilot.
+    ArduPilot streams in whole ms of its 400 Hz loop (1 ms DENIED): both ask every 5 ms and are
+    judged at 200 Hz. Read-only: ArduPilot stays disarmed in its initial mode."""
+    from bridge_helpers import cli, pty_pair, read_metrics
+
+    from bridge.link import free_port
+
+    udp = free_port()
+    sim = procs.start(cli("ardupilot-sim", "--task", "unconstrained", "--spawn", "ground",
+                          "--idle-timeout", "5", "--out", str(tmp_path / "sim")))
+    assert sim.stdout is not None
+    for line in sim.stdout:
+        if "listening on udp" in line:
+            break
+    dev_ap, dev_check, stop = pty_pair()
+    ap = ArduPilotInstance(tmp_path / "ardupilot", speedup=1.0,
+                           extra_params={"SERIAL2_PROTOCOL": 2, "SERIAL2_BAUD": 921},
+                           serials={0: f"udpclient:127.0.0.1:{udp}", 2: f"uart:{dev_ap}:921600"})
+    url = f"udp:127.0.0.1:{udp}"
+    report: dict[str, Any] = {}
+    try:
+        # the pose stream comes once ArduPilot's EKF has a position (about 40 s after boot)
+        c = Client(url, timeout_s=60)
+        try:
+            c.wait_heartbeat(120)
+            t0 = time.monotonic()
+            assert c.set_interval(32, 200_000) == 0
+            assert c.recv(150, ("LOCAL_POSITION_NED",)) is not None, ap.log_text()[-2000:]
+            report["position_after_s"] = time.monotonic() - t0
+        finally:
+            c.close()
+        for name, connect, extra in (("udp", url, ()),
+                                     ("pty", f"serial:{dev_check}:921600", ("--rate", "1000"))):
+            chk = procs.start(cli("hil-check", "--connect", connect, "--ft", "zenoh", "--task",
+                                  "unconstrained", *extra))
+            out, _ = chk.communicate(timeout=300)
+            print(out)
+            report[name] = out
+            assert chk.returncode == 0, out + ap.log_text()[-2000:]
+            assert "ARDUPILOTMEGA" in out and "rate ODOMETRY" not in out, out
+            for n in ("HIGHRES_IMU", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"):
+                row = re.search(rf"^rate {n}\s+PASS\s+requested 200 Hz \(every 5 ms.*\(ack 0\)",
+                                out, re.M)
+                assert row is not None, out
+            assert re.search(r"^shadow run\s+PASS.*vehicle: ArduPilot's frame", out, re.M), out
+        sh = procs.start(cli("controller", "--connect", url, "--shadow", "--ft", "zenoh", "--task",
+                             "unconstrained", "--duration", "3", "--out", str(tmp_path / "shadow"),
+                             "--no-plots"))
+        text, _ = sh.communicate(timeout=300)
+        print(text)
+        assert sh.returncode == 0, text
+        assert "telemetry at 200 Hz" in text, text
+        steps = read_metrics(tmp_path / "shadow")["steps"]
+        report["shadow_steps"] = steps
+        assert steps >= 0.95 * 3 * 200, text
+    finally:
+        ap.stop()
+        stop.set()
+    (tmp_path / "report.json").write_text(json.dumps(report, indent=1))
