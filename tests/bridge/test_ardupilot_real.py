@@ -211,25 +211,30 @@ def test_hil_check_and_shadow_over_udp_and_a_serial_pty(procs: Any, tmp_path: Pa
                                   "unconstrained", *extra))
             out, _ = chk.communicate(timeout=300)
             print(out)
-            report[name] = out
-            assert chk.returncode == 0, out + ap.log_text()[-2000:]
-            assert "ARDUPILOTMEGA" in out and "rate ODOMETRY" not in out, out
-            for n in ("HIGHRES_IMU", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"):
-                row = re.search(rf"^rate {n}\s+PASS\s+requested 200 Hz \(every 5 ms.*\(ack 0\)",
-                                out, re.M)
-                assert row is not None, out
-            assert re.search(r"^shadow run\s+PASS.*vehicle: ArduPilot's frame", out, re.M), out
+            report[name] = (chk.returncode, out)
         sh = procs.start(cli("controller", "--connect", url, "--shadow", "--ft", "zenoh", "--task",
                              "unconstrained", "--duration", "3", "--out", str(tmp_path / "shadow"),
                              "--no-plots"))
         text, _ = sh.communicate(timeout=300)
         print(text)
-        assert sh.returncode == 0, text
-        assert "telemetry at 200 Hz" in text, text
-        steps = read_metrics(tmp_path / "shadow")["steps"]
-        report["shadow_steps"] = steps
-        assert steps >= 0.95 * 3 * 200, text
     finally:
         ap.stop()
         stop.set()
     (tmp_path / "report.json").write_text(json.dumps(report, indent=1))
+    # every hil-check row is judged (all of them, then the shadow run) before one fails the test
+    for name in ("udp", "pty"):
+        code, out = report[name]
+        assert "ARDUPILOTMEGA" in out and "rate ODOMETRY" not in out, out
+        for n in ("HIGHRES_IMU", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"):
+            row = re.search(rf"^rate {n}\s+PASS\s+requested 200 Hz \(every 5 ms.*\(ack 0\)",
+                            out, re.M)
+            assert row is not None, out
+        for check in ("latency", "packet loss", "FT stream", "signing", "identity", "heartbeat"):
+            assert re.search(rf"^{check}\s+PASS", out, re.M), out
+    assert sh.returncode == 0, text
+    assert "telemetry at 200 Hz" in text, text
+    assert read_metrics(tmp_path / "shadow")["steps"] >= 0.95 * 3 * 200, text
+    for name in ("udp", "pty"):
+        code, out = report[name]
+        assert re.search(r"^shadow run\s+PASS.*vehicle: ArduPilot's frame", out, re.M), out
+        assert code == 0, out
