@@ -73,6 +73,20 @@ class Link(Protocol):
                     retries: int = 2) -> dict[str, tuple[float, int]]: ...  # → (value, type)
 
 
+def arming_start_us(link: Link, clock: str) -> int:
+    """When an in-step arming sequence starts on the autopilot's clock: ``--arm-at`` if given
+    (said, when that time has already passed: the run's start is then not reproducible), else
+    the current sample. ``clock`` names that clock in the warning."""
+    t_us = link.clock_us()
+    arm_at_s = link.opts.arm_at_s
+    if arm_at_s is None:
+        return t_us
+    if t_us > round(arm_at_s * 1e6):
+        link.log(f"warning: {clock} is at {t_us * 1e-6:.3f} s, past --arm-at {arm_at_s:g} s: "
+                 "this run's start is not reproducible")
+    return max(t_us, round(arm_at_s * 1e6))
+
+
 class Autopilot(Protocol):
     """One flight stack as the controller process sees it (module docstring)."""
 

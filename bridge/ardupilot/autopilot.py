@@ -47,6 +47,7 @@ from bridge.controller_autopilot import (
     ControllerError,
     Link,
     MavlinkOnly,
+    arming_start_us,
     result_name,
 )
 from thex_sitl.types import Command, Measurement
@@ -269,13 +270,7 @@ class ArduPilotAutopilot(MavlinkOnly):
         schedule starts at that time of ArduPilot's clock, else at the current sample. A refusal
         (mode 30 before the script registered it, arming before the pre-arm checks pass) starts
         the sequence again ``ARM_RETRY_US`` later, ``ARM_ATTEMPTS`` times at most."""
-        opts = link.opts
-        t_mode = link.clock_us()
-        if opts.arm_at_s is not None:
-            if t_mode > round(opts.arm_at_s * 1e6):
-                link.log(f"warning: ArduPilot's clock is at {t_mode * 1e-6:.3f} s, past --arm-at "
-                         f"{opts.arm_at_s:g} s: this run's start is not reproducible")
-            t_mode = max(t_mode, round(opts.arm_at_s * 1e6))
+        t_mode = arming_start_us(link, "ArduPilot's clock")
         link.log(f"mode 30 at t = {t_mode * 1e-6:.3f} s of ArduPilot's clock, arming 0.1 s and "
                  "the flight 0.2 s later (in step with its samples)")
         sched, t_fly = _arming_schedule(t_mode)

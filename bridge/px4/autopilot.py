@@ -20,6 +20,7 @@ from bridge.controller_autopilot import (
     MAV_CMD_DO_SET_MODE,
     ControllerError,
     Link,
+    arming_start_us,
     result_name,
 )
 from bridge.px4.zenoh_px4 import ATTITUDE_WAIT_S, ODOM_MAX_AGE_US, Px4Io
@@ -137,13 +138,7 @@ class Px4Autopilot:
         most."""
         io = self.io
         assert io is not None and io.sink is not None
-        opts = link.opts
-        t_mode = link.clock_us()
-        if opts.arm_at_s is not None:
-            if t_mode > round(opts.arm_at_s * 1e6):
-                link.log(f"warning: the autopilot's clock is at {t_mode * 1e-6:.3f} s, past "
-                         f"--arm-at {opts.arm_at_s:g} s: this run's start is not reproducible")
-            t_mode = max(t_mode, round(opts.arm_at_s * 1e6))
+        t_mode = arming_start_us(link, "the autopilot's clock")
         link.log(f"offboard at t = {t_mode * 1e-6:.3f} s of the autopilot's clock, arming 0.1 s "
                  "and the flight 0.2 s later (over Zenoh, in step with the samples)")
         sched, t_fly = _arming_schedule(t_mode)
