@@ -110,8 +110,10 @@ def main() -> None:
             res = time_steps(level, solver, ms, refs, ctx)
             for phase, x in res.items():
                 if x.size:
-                    print(f"{level:6} {solver:9} {phase:8} {x.size:6d} {np.median(x):10.1f} "
-                          f"{np.percentile(x, 99):9.1f}")
+                    print(
+                        f"{level:6} {solver:9} {phase:8} {x.size:6d} {np.median(x):10.1f} "
+                        f"{np.percentile(x, 99):9.1f}"
+                    )
 
     print("\nWhere one closed-loop period goes (push-and-slide, jerk, daqp, in contact at t = 6 s):")
     for name, us in breakdown().items():
@@ -128,8 +130,7 @@ def main() -> None:
                 r = run(RunSpec(task=task, level=level))
                 walls.append(time.perf_counter() - t0)
             sim, wall = r.metrics.duration_s, float(np.median(walls))
-            print(f"{task:15} {level:6} {sim:6.1f} {wall:7.2f} {sim / wall:12.1f} "
-                  f"({sim / min(walls):.1f})")
+            print(f"{task:15} {level:6} {sim:6.1f} {wall:7.2f} {sim / wall:12.1f} ({sim / min(walls):.1f})")
 
 
 if __name__ == "__main__":

@@ -62,8 +62,11 @@ def bench(rate_hz: float, seconds: float) -> dict[str, float]:
     from bridge.zenoh_ft import decode_wrench_stamped, make_config
 
     zport = free_port(socket.SOCK_STREAM)
-    env = dict(os.environ, THEX_ZENOH_PORT=str(zport),
-               PYTHONPATH=os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p))
+    env = dict(
+        os.environ,
+        THEX_ZENOH_PORT=str(zport),
+        PYTHONPATH=os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p),
+    )
     os.environ["THEX_ZENOH_PORT"] = str(zport)
     ctx = mp.get_context("spawn")
     port_q, out_q = ctx.Queue(), ctx.Queue()
@@ -71,11 +74,29 @@ def bench(rate_hz: float, seconds: float) -> dict[str, float]:
     snd = ctx.Process(target=sender, args=(port_q, rate_hz, seconds, out_q, go))
     snd.start()
     rport = port_q.get(timeout=60)
-    node = subprocess.Popen([sys.executable, "-m", "thex_sitl.cli", "ft-node", "--sensor",
-                             f"netft:127.0.0.1:{rport}", "--counts-per-force", "1000000",
-                             "--counts-per-torque", "1000000", "--stamp", "sequence",
-                             "--sequence-rate", str(rate_hz), "--quiet"], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "thex_sitl.cli",
+            "ft-node",
+            "--sensor",
+            f"netft:127.0.0.1:{rport}",
+            "--counts-per-force",
+            "1000000",
+            "--counts-per-torque",
+            "1000000",
+            "--stamp",
+            "sequence",
+            "--sequence-rate",
+            str(rate_hz),
+            "--quiet",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     arrivals: dict[int, int] = {}
 
     def on_sample(s: object) -> None:
@@ -100,9 +121,16 @@ def bench(rate_hz: float, seconds: float) -> dict[str, float]:
     snd.join(timeout=10)
     # record with rdt_sequence s carries ft_sequence s - 1 (stamp (s - 1) / rate)
     lat = np.array([(arrivals[s - 1] - t) * 1e-3 for s, t in sent.items() if s - 1 in arrivals])
-    return {"rate_hz": rate_hz, "sent": len(sent), "received": len(lat),
-            "median_us": float(np.median(lat)), "p99_us": float(np.percentile(lat, 99)),
-            "max_us": float(lat.max()), "node_cpu": (c1 - c0) / (w1 - w0), "node_line": out.strip()}
+    return {
+        "rate_hz": rate_hz,
+        "sent": len(sent),
+        "received": len(lat),
+        "median_us": float(np.median(lat)),
+        "p99_us": float(np.percentile(lat, 99)),
+        "max_us": float(lat.max()),
+        "node_cpu": (c1 - c0) / (w1 - w0),
+        "node_line": out.strip(),
+    }
 
 
 def main() -> None:
@@ -110,13 +138,17 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--rates", default="1000,7000")
     a = ap.parse_args()
-    print(f"ft-node: RDT record sent -> Zenoh sample received, {a.seconds:g} s per rate, "
-          f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}")
+    print(
+        f"ft-node: RDT record sent -> Zenoh sample received, {a.seconds:g} s per rate, "
+        f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}"
+    )
     for r in (float(x) for x in a.rates.split(",")):
         b = bench(r, a.seconds)
-        print(f"  {b['rate_hz']:6.0f} Hz: {b['received']}/{b['sent']} samples, latency median "
-              f"{b['median_us']:.0f} µs, p99 {b['p99_us']:.0f} µs, max {b['max_us']:.0f} µs; "
-              f"node CPU {100 * b['node_cpu']:.1f} % of one core")
+        print(
+            f"  {b['rate_hz']:6.0f} Hz: {b['received']}/{b['sent']} samples, latency median "
+            f"{b['median_us']:.0f} µs, p99 {b['p99_us']:.0f} µs, max {b['max_us']:.0f} µs; "
+            f"node CPU {100 * b['node_cpu']:.1f} % of one core"
+        )
         print(f"          {b['node_line'].splitlines()[-1] if b['node_line'] else ''}")
 
 

@@ -32,18 +32,21 @@ def main() -> None:
         veh = str(Path(d) / "tool_vehicle.toml")
         Path(veh).write_text(text)
         off = {"ft_bias_S": (a.bias,) * 3, "ft_drift_S_per_s": (a.drift,) * 3}
-        print(f"push-and-slide to 7 s; tool {a.mass:g} kg at 0.2 m beyond the sensor, bias "
-              f"{a.bias:g} N and drift {a.drift:g} N/s on each force axis")
+        print(
+            f"push-and-slide to 7 s; tool {a.mass:g} kg at 0.2 m beyond the sensor, bias "
+            f"{a.bias:g} N and drift {a.drift:g} N/s on each force axis"
+        )
         print("  level  sensor                 steady push [N]  error [N]   RMS wrench [N]")
         for level in ("acc", "jerk"):
-            for name, kw in (("ideal", {}),
-                             ("tool+bias compensated", {"vehicle": veh, "ft_compensation": True, **off}),
-                             ("tool+bias raw", {"vehicle": veh, **off})):
+            for name, kw in (
+                ("ideal", {}),
+                ("tool+bias compensated", {"vehicle": veh, "ft_compensation": True, **off}),
+                ("tool+bias raw", {"vehicle": veh, **off}),
+            ):
                 r = run(RunSpec(task="push-and-slide", level=level, duration_s=7.0, **kw))
                 sel = (r.log.t_s > 6.5) & (r.log.t_s < 7.0)
                 f = float(r.log.wrench_true_C[sel, 0].mean())
-                print(f"  {level:5}  {name:22} {f:15.4f}  {abs(f - 2.5):9.4f}  "
-                      f"{r.metrics.rms_wrench:14.4f}")
+                print(f"  {level:5}  {name:22} {f:15.4f}  {abs(f - 2.5):9.4f}  {r.metrics.rms_wrench:14.4f}")
 
 
 if __name__ == "__main__":

@@ -61,7 +61,7 @@ def threads_cpu_s(pid: int) -> dict[str, float]:
             stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
         except OSError:
             continue
-        f = stat[stat.rindex(")") + 2:].split()
+        f = stat[stat.rindex(")") + 2 :].split()
         cpu = (int(f[11]) + int(f[12])) * TICK_S
         out["main" if int(tid) == pid else "threads"] += cpu
     return out
@@ -110,12 +110,16 @@ def split_line(cpu: dict[str, dict[str, float]], wall_s: float, samples: int) ->
     busy = 0.0
     for name, c in cpu.items():
         busy += c["main"] + c["threads"]
-        parts.append(f"{name} {1e6 * (c['main'] + c['threads']) / samples:.0f} "
-                     f"({1e6 * c['main'] / samples:.0f} main + {1e6 * c['threads'] / samples:.0f}"
-                     " other threads)")
+        parts.append(
+            f"{name} {1e6 * (c['main'] + c['threads']) / samples:.0f} "
+            f"({1e6 * c['main'] / samples:.0f} main + {1e6 * c['threads'] / samples:.0f}"
+            " other threads)"
+        )
     rest = 1e6 * (wall_s - busy) / samples
-    return (f"per sample (µs of CPU): {', '.join(parts)}; wall {1e6 * wall_s / samples:.0f}, of "
-            f"which no chain process running {rest:.0f}")
+    return (
+        f"per sample (µs of CPU): {', '.join(parts)}; wall {1e6 * wall_s / samples:.0f}, of "
+        f"which no chain process running {rest:.0f}"
+    )
 
 
 def start_px4(workdir: Path, procs: list[subprocess.Popen[Any]], sampler: CpuSampler) -> Any:
@@ -126,8 +130,11 @@ def start_px4(workdir: Path, procs: list[subprocess.Popen[Any]], sampler: CpuSam
         px4 = Px4Instance(workdir, zenoh_locator=LOCATOR)
         sampler.add("PX4", px4.proc.pid)
         return px4
-    p = subprocess.Popen([sys.executable, str(ROOT / "tests" / "bridge" / "px4_standin.py"),
-                          "--zenoh", LOCATOR], cwd=ROOT, stdout=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [sys.executable, str(ROOT / "tests" / "bridge" / "px4_standin.py"), "--zenoh", LOCATOR],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+    )
     procs.append(p)
     sampler.add("PX4 stand-in", p.pid)
     return None
@@ -153,9 +160,13 @@ def alone(task: str, level: str, seconds: float, workdir: Path) -> tuple[float, 
     procs: list[subprocess.Popen[str]] = []
     px4 = None
     try:
-        sim = subprocess.Popen(cli("px4-sim", "--keep-listening", "--task", task, "--level", level,
-                                   "--duration", "100000"), cwd=ROOT, text=True, stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT)
+        sim = subprocess.Popen(
+            cli("px4-sim", "--keep-listening", "--task", task, "--level", level, "--duration", "100000"),
+            cwd=ROOT,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
         procs.append(sim)
         sampler.add("px4-sim", sim.pid)
         from bridge_helpers import wait_listening
@@ -185,18 +196,36 @@ def alone(task: str, level: str, seconds: float, workdir: Path) -> tuple[float, 
         stop_all(procs, px4)
 
 
-def chain(task: str, level: str, duration: float, arm_at: float, real_time: bool,
-          workdir: Path) -> tuple[str, str]:
+def chain(
+    task: str, level: str, duration: float, arm_at: float, real_time: bool, workdir: Path
+) -> tuple[str, str]:
     """One chain flight: the controller's summary text and the per-sample split line."""
     common = ["--task", task, "--level", level, "--duration", str(duration)]
     procs: list[subprocess.Popen[str]] = []
     px4 = None
     sampler = CpuSampler()
     try:
-        ctl = subprocess.Popen(cli("controller", "--connect", "udp:127.0.0.1:14540", "--commands",
-                                   "px4-zenoh", "--telemetry", "px4-zenoh", "--ft", "zenoh",
-                                   "--arm-at", str(arm_at), "--no-plots", *common),
-                               cwd=ROOT, text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        ctl = subprocess.Popen(
+            cli(
+                "controller",
+                "--connect",
+                "udp:127.0.0.1:14540",
+                "--commands",
+                "px4-zenoh",
+                "--telemetry",
+                "px4-zenoh",
+                "--ft",
+                "zenoh",
+                "--arm-at",
+                str(arm_at),
+                "--no-plots",
+                *common,
+            ),
+            cwd=ROOT,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
         procs.append(ctl)
         sampler.add("controller", ctl.pid)
         assert ctl.stdout is not None
@@ -207,8 +236,14 @@ def chain(task: str, level: str, duration: float, arm_at: float, real_time: bool
                 break
             head += line
         sim_args = ["px4-sim", "--keep-listening", "--quiet", "--sync-controller", *common]
-        procs.append(subprocess.Popen(cli(*sim_args + (["--real-time"] if real_time else [])),
-                                      cwd=ROOT, text=True, stdout=subprocess.DEVNULL))
+        procs.append(
+            subprocess.Popen(
+                cli(*sim_args + (["--real-time"] if real_time else [])),
+                cwd=ROOT,
+                text=True,
+                stdout=subprocess.DEVNULL,
+            )
+        )
         sampler.add("px4-sim", procs[-1].pid)
         from bridge_helpers import wait_listening
 
@@ -239,8 +274,9 @@ def main() -> int:
     ap.add_argument("--level", default="jerk")
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--arm-at", type=float, default=40.0)
-    ap.add_argument("--alone-seconds", type=float, default=8.0,
-                    help="wall seconds of px4-sim + PX4 alone in lockstep")
+    ap.add_argument(
+        "--alone-seconds", type=float, default=8.0, help="wall seconds of px4-sim + PX4 alone in lockstep"
+    )
     ap.add_argument("--no-real-time", action="store_true", help="skip the paced chain")
     a = ap.parse_args()
     from thex_sitl.sim.runner import RunSpec, run
@@ -253,8 +289,10 @@ def main() -> int:
     inproc = a.duration / (time.perf_counter() - t0)
     who = "real PX4 (THEX_PX4_BIN)" if os.environ.get("THEX_PX4_BIN") else "stand-in PX4"
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    print(f"{a.task}, {a.level} level, {a.duration:g} s at 250 Hz, {who}, {os.cpu_count()} CPUs, "
-          f"load average {load}")
+    print(
+        f"{a.task}, {a.level} level, {a.duration:g} s at 250 Hz, {who}, {os.cpu_count()} CPUs, "
+        f"load average {load}"
+    )
     print(f"  in-process loop          {inproc:7.1f}x real time")
     tmp = Path(tempfile.mkdtemp(prefix="px4_chain_"))
     try:
@@ -265,8 +303,7 @@ def main() -> int:
         for real_time in (False, True):
             if real_time and a.no_real_time:
                 continue
-            text, split = chain(a.task, a.level, a.duration, a.arm_at, real_time,
-                                tmp / str(real_time))
+            text, split = chain(a.task, a.level, a.duration, a.arm_at, real_time, tmp / str(real_time))
             speed = re.search(r"simulated in [\d.]+ s \(([\d.]+)x real time\)", text)
             lat = re.search(r"latency median (\d+) µs, p99 (\d+) µs", text)
             if speed is None or lat is None:
@@ -275,19 +312,25 @@ def main() -> int:
             x = float(speed.group(1))
             if not real_time:
                 x_chain = x
-                print(f"  chain, lockstep          {x:7.1f}x real time ({x / x_alone:.2f} of "
-                      f"px4-sim + PX4 alone, {x / inproc:.2f} of in-process); telemetry->command "
-                      f"median {lat.group(1)} µs, p99 {lat.group(2)} µs")
+                print(
+                    f"  chain, lockstep          {x:7.1f}x real time ({x / x_alone:.2f} of "
+                    f"px4-sim + PX4 alone, {x / inproc:.2f} of in-process); telemetry->command "
+                    f"median {lat.group(1)} µs, p99 {lat.group(2)} µs"
+                )
             else:
-                print(f"  chain, paced to real time{x:7.1f}x real time; telemetry->command median "
-                      f"{lat.group(1)} µs, p99 {lat.group(2)} µs")
+                print(
+                    f"  chain, paced to real time{x:7.1f}x real time; telemetry->command median "
+                    f"{lat.group(1)} µs, p99 {lat.group(2)} µs"
+                )
             if split:
                 print(f"    {split}")
         if x_chain is not None:
             r = x_chain / x_alone
-            print(f"  against the floor (target of issue 26): chain {x_chain:.1f}x / px4-sim + PX4 "
-                  f"alone {x_alone:.1f}x = {r:.2f} (target >= {CHAIN_TARGET}: "
-                  f"{'met' if r >= CHAIN_TARGET else 'NOT met'})")
+            print(
+                f"  against the floor (target of issue 26): chain {x_chain:.1f}x / px4-sim + PX4 "
+                f"alone {x_alone:.1f}x = {r:.2f} (target >= {CHAIN_TARGET}: "
+                f"{'met' if r >= CHAIN_TARGET else 'NOT met'})"
+            )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print("  at the end: load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()))

@@ -23,8 +23,10 @@ from bridge.record import EventLog, Tlog
 
 def run(d: Path, steps: int, fsync_s: float, paced: bool) -> dict[str, float]:
     d.mkdir(parents=True, exist_ok=True)
-    tl, ev = Tlog(d / "f.tlog", fsync_interval_s=fsync_s), EventLog(d / "f.events.jsonl",
-                                                                 fsync_interval_s=fsync_s)
+    tl, ev = (
+        Tlog(d / "f.tlog", fsync_interval_s=fsync_s),
+        EventLog(d / "f.events.jsonl", fsync_interval_s=fsync_s),
+    )
     frame = b"\xfd" + bytes(59)
     batch = {"k0": 0, "status": [0] * 100, "solve_us": [15] * 100}
     cost = np.empty(steps)
@@ -44,10 +46,14 @@ def run(d: Path, steps: int, fsync_s: float, paced: bool) -> dict[str, float]:
     tl.close()
     ev.close()
     us = cost * 1e6
-    return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
-            "max_us": float(us.max()), "mean_us": float(us.mean()),
-            "fsyncs": tl.fsyncs + ev.fsyncs,
-            "fsync_ms_each": 1e3 * (tl.fsync_s + ev.fsync_s) / max(1, tl.fsyncs + ev.fsyncs - 2)}
+    return {
+        "median_us": float(np.median(us)),
+        "p99_us": float(np.percentile(us, 99)),
+        "max_us": float(us.max()),
+        "mean_us": float(us.mean()),
+        "fsyncs": tl.fsyncs + ev.fsyncs,
+        "fsync_ms_each": 1e3 * (tl.fsync_s + ev.fsync_s) / max(1, tl.fsyncs + ev.fsyncs - 2),
+    }
 
 
 def main() -> None:
@@ -61,14 +67,18 @@ def main() -> None:
     for name, fs in (("off", 0.0), ("1.0s", 1.0), ("0.1s", 0.1)):
         res[name] = run(root / name, a.steps, fs, not a.unpaced)
         r = res[name]
-        print(f"fsync {name:>4}: per step median {r['median_us']:.1f} µs, p99 {r['p99_us']:.1f}, "
-              f"max {r['max_us']:.0f}, mean {r['mean_us']:.2f}; {r['fsyncs']} fsyncs, "
-              f"{r['fsync_ms_each']:.2f} ms each")
+        print(
+            f"fsync {name:>4}: per step median {r['median_us']:.1f} µs, p99 {r['p99_us']:.1f}, "
+            f"max {r['max_us']:.0f}, mean {r['mean_us']:.2f}; {r['fsyncs']} fsyncs, "
+            f"{r['fsync_ms_each']:.2f} ms each"
+        )
     base = res["off"]["mean_us"]
     for name in ("1.0s", "0.1s"):
         r, o = res[name], res["off"]
-        print(f"cost ratio fsync {name} / off: median {r['median_us'] / o['median_us']:.3f}, "
-              f"mean {r['mean_us'] / base:.3f}, p99 {r['p99_us'] / o['p99_us']:.3f}")
+        print(
+            f"cost ratio fsync {name} / off: median {r['median_us'] / o['median_us']:.3f}, "
+            f"mean {r['mean_us'] / base:.3f}, p99 {r['p99_us'] / o['p99_us']:.3f}"
+        )
     print(json.dumps(res))
     shutil.rmtree(root, ignore_errors=True)
 

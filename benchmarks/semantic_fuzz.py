@@ -43,22 +43,50 @@ def main() -> int:
     spec = RunSpec(task=a.task, level="jerk", duration_s=a.duration, seed=2)
     tmp = Path(tempfile.mkdtemp(prefix="semantic_fuzz_"))
     p1, p2, p3, p4 = (free_port() for _ in range(4))
-    kw = {"env": env(), "cwd": ROOT, "text": True, "stdout": subprocess.PIPE,
-          "stderr": subprocess.STDOUT}
-    plant = subprocess.Popen(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--link",
-                                 f"udp:127.0.0.1:{p3}:{p4}", "--quiet", "--task", a.task,
-                                 "--seed", "2", "--exit-after-flight", "--real-time",
-                                 "--events", str(tmp / "plant.events.jsonl")), **kw)
-    ctrl = subprocess.Popen(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
-                                "--task", a.task, "--seed", "2", "--duration", str(a.duration),
-                                "--no-plots", "--out", str(tmp)), **kw)
+    kw = {"env": env(), "cwd": ROOT, "text": True, "stdout": subprocess.PIPE, "stderr": subprocess.STDOUT}
+    plant = subprocess.Popen(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--link",
+            f"udp:127.0.0.1:{p3}:{p4}",
+            "--quiet",
+            "--task",
+            a.task,
+            "--seed",
+            "2",
+            "--exit-after-flight",
+            "--real-time",
+            "--events",
+            str(tmp / "plant.events.jsonl"),
+        ),
+        **kw,
+    )
+    ctrl = subprocess.Popen(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{p2}",
+            "--quiet",
+            "--task",
+            a.task,
+            "--seed",
+            "2",
+            "--duration",
+            str(a.duration),
+            "--no-plots",
+            "--out",
+            str(tmp),
+        ),
+        **kw,
+    )
     ev_path = tmp / "plant.events.jsonl"
     if wait_event(ev_path, "arm", 120.0, armed=True) is None:
         print("the flight did not start")
         return 1
     d = dialect.load()
-    mav = {"gcs": d.MAVLink(None, *GCS), "plant": d.MAVLink(None, *PLANT),
-           "foreign": d.MAVLink(None, *GCS)}
+    mav = {"gcs": d.MAVLink(None, *GCS), "plant": d.MAVLink(None, *PLANT), "foreign": d.MAVLink(None, *GCS)}
     to_plant = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     to_plant.bind(("127.0.0.1", p4))
     to_ctrl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -84,8 +112,13 @@ def main() -> int:
         drain()
         time.sleep(0.0005)
 
-    common = settings(max_examples=a.frames, deadline=None, database=None,
-                      phases=[Phase.generate], suppress_health_check=list(HealthCheck))
+    common = settings(
+        max_examples=a.frames,
+        deadline=None,
+        database=None,
+        phases=[Phase.generate],
+        suppress_health_check=list(HealthCheck),
+    )
 
     @common
     @given(frame=plant_frame(d))
@@ -123,21 +156,32 @@ def main() -> int:
     print("plant refusals by reason:", json.dumps(dict(Counter(e["reason"] for e in from_gcs))))
     if stats:
         gcs_rx = stats["links"][1]["rx_msgs"]
-        print(f"plant GCS link: {gcs_rx} frames received, {len(from_gcs)} refused "
-              f"({'every one' if gcs_rx == len(from_gcs) else 'NOT every one'}); "
-              f"STATUSTEXTs dropped by the rate limit {stats.get('refusal_texts_dropped')}")
-    print(f"exit codes: controller {ctrl.returncode}, plant {plant.returncode}; "
-          f"tracebacks: {('Traceback' in c_out + p_out)}")
+        print(
+            f"plant GCS link: {gcs_rx} frames received, {len(from_gcs)} refused "
+            f"({'every one' if gcs_rx == len(from_gcs) else 'NOT every one'}); "
+            f"STATUSTEXTs dropped by the rate limit {stats.get('refusal_texts_dropped')}"
+        )
+    print(
+        f"exit codes: controller {ctrl.returncode}, plant {plant.returncode}; "
+        f"tracebacks: {('Traceback' in c_out + p_out)}"
+    )
     if ended_early:
         print(f"the flight ended before the fuzz ({ended_early[0]}): raise --duration")
-    got = json.loads((tmp / "metrics.json").read_text())["metrics"] if (
-        tmp / "metrics.json").exists() else {}
+    got = json.loads((tmp / "metrics.json").read_text())["metrics"] if (tmp / "metrics.json").exists() else {}
     ref = run_wire(spec, codec=True).metrics.to_dict()
-    diff = [k for k, v in ref.items() if k not in TIMING_METRICS and (
-        k not in got or (got[k] != v and not (isinstance(v, float) and abs(got[k] - v)
-                                                <= 1e-9 * max(abs(v), 1e-300))))]
-    print("flight metrics equal to the undisturbed run:", "yes" if got and not diff
-          else f"NO ({diff or 'no metrics'})")
+    diff = [
+        k
+        for k, v in ref.items()
+        if k not in TIMING_METRICS
+        and (
+            k not in got
+            or (got[k] != v and not (isinstance(v, float) and abs(got[k] - v) <= 1e-9 * max(abs(v), 1e-300)))
+        )
+    ]
+    print(
+        "flight metrics equal to the undisturbed run:",
+        "yes" if got and not diff else f"NO ({diff or 'no metrics'})",
+    )
     print(f"records in {tmp}")
     return 0
 

@@ -63,15 +63,33 @@ def fly(task: str, clock: str, seconds: float, cpu: int | None) -> tuple[str, st
     env["PYTHONPATH"] = os.pathsep.join(p for p in [str(ROOT), env.get("PYTHONPATH", "")] if p)
     p1, p2 = free_port(), free_port()
     cmd = [sys.executable, "-m", "thex_sitl.cli"]
-    common = ["--task", task, "--duration", str(seconds), "--cpu",
-              "none" if cpu is None else str(cpu)]
-    plant = subprocess.Popen([*cmd, "plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--clock",
-                              clock, "--exit-after-flight", *common], env=env, cwd=ROOT,
-                             text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    common = ["--task", task, "--duration", str(seconds), "--cpu", "none" if cpu is None else str(cpu)]
+    plant = subprocess.Popen(
+        [
+            *cmd,
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--clock",
+            clock,
+            "--exit-after-flight",
+            *common,
+        ],
+        env=env,
+        cwd=ROOT,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     try:
-        ctrl = subprocess.run([*cmd, "controller", "--connect", f"udp:127.0.0.1:{p2}",
-                               "--no-plots", *common], env=env, cwd=ROOT, text=True,
-                              capture_output=True, timeout=seconds * 20 + 120)
+        ctrl = subprocess.run(
+            [*cmd, "controller", "--connect", f"udp:127.0.0.1:{p2}", "--no-plots", *common],
+            env=env,
+            cwd=ROOT,
+            text=True,
+            capture_output=True,
+            timeout=seconds * 20 + 120,
+        )
         pout, _ = plant.communicate(timeout=20)
     finally:
         if plant.poll() is None:
@@ -106,9 +124,11 @@ def lockstep(label: str, task: str, seconds: float, cpu: int | None) -> tuple[fl
     x_in = 0.5 * (x_before + x_after)
     lat50 = _num(r"latency median (\d+) µs", out)
     where = "one CPU" if cpu is not None else "unpinned"
-    print(f"  lockstep {label:>6}, {where:>8}: SITL {x:5.1f}x real time, in-process loop {x_in:5.1f}x "
-          f"({x_before:.1f}x before, {x_after:.1f}x after): ratio {x / x_in:.2f} "
-          f"(telemetry→setpoint median {lat50:.0f} µs)")
+    print(
+        f"  lockstep {label:>6}, {where:>8}: SITL {x:5.1f}x real time, in-process loop {x_in:5.1f}x "
+        f"({x_before:.1f}x before, {x_after:.1f}x after): ratio {x / x_in:.2f} "
+        f"(telemetry→setpoint median {lat50:.0f} µs)"
+    )
     for who, text in (("controller", out), ("plant", pout)):
         m = re.search(SPLIT, text)
         if m is not None:
@@ -146,8 +166,7 @@ def floor_x(task: str, seconds: float, cpus: tuple[int, int]) -> float:
             for _ in range(ctl.n):
                 data = down.recv(4096)
                 m = sim.step(np.frombuffer(data, dtype=np.float64).copy())
-                up.sendto(np.concatenate([getattr(m, f) for f in fields]).tobytes(),
-                          up.getsockname())
+                up.sendto(np.concatenate([getattr(m, f) for f in fields]).tobytes(), up.getsockname())
         finally:
             os._exit(0)
     os.sched_setaffinity(0, {cpus[1]})
@@ -159,8 +178,11 @@ def floor_x(task: str, seconds: float, cpus: tuple[int, int]) -> float:
         cmd = ctl.step(k, meas, None)
         down.sendto(cmd.omega_rad_s.tobytes(), down.getsockname())
         v = np.frombuffer(up.recv(4096), dtype=np.float64)
-        meas = dataclasses.replace(meas, t_s=meas.t_s + sim.dt_s, **{
-            f: v[cuts[i]:cuts[i + 1]].copy() for i, f in enumerate(fields)})
+        meas = dataclasses.replace(
+            meas,
+            t_s=meas.t_s + sim.dt_s,
+            **{f: v[cuts[i] : cuts[i + 1]].copy() for i, f in enumerate(fields)},
+        )
     wall = time.perf_counter() - t0
     os.waitpid(pid, 0)
     gc.unfreeze()
@@ -181,10 +203,12 @@ def realtime(label: str, task: str, seconds: float, cpu: int | None) -> tuple[fl
     mx = _num(r"max (\d+) µs", out)
     rx_lost = int(_num(r"rx lost (\d+)", out))
     where = "one CPU" if cpu is not None else "unpinned"
-    print(f"  real time {label:>6}, {where}, {seconds:.0f} s: telemetry→setpoint median {med:.0f} µs, "
-          f"p99 {p99:.0f} µs, max {mx:.0f} µs; {ctrl_steps / wall:.1f} controller periods/s; "
-          f"setpoints sent {sent}, received {recv}, lost {sent - recv}; telemetry frames lost "
-          f"{rx_lost}")
+    print(
+        f"  real time {label:>6}, {where}, {seconds:.0f} s: telemetry→setpoint median {med:.0f} µs, "
+        f"p99 {p99:.0f} µs, max {mx:.0f} µs; {ctrl_steps / wall:.1f} controller periods/s; "
+        f"setpoints sent {sent}, received {recv}, lost {sent - recv}; telemetry frames lost "
+        f"{rx_lost}"
+    )
     m = re.search(SPLIT, out)
     if m is not None:
         print(f"    controller per period (µs): {m.group(1)}; total {m.group(2)}")
@@ -212,8 +236,19 @@ def codec_per_period(n: int = 2000) -> tuple[float, float, float]:
 
     def period_pymavlink() -> None:
         tr = sim.truth()
-        msgs = [C.truth_message(d, 1000, tr.p_W, tr.v_W, tr.q_WB, sim.plant.state.w_B,
-                                tr.omega_rad_s, tr.wrench_C, tr.in_contact)]
+        msgs = [
+            C.truth_message(
+                d,
+                1000,
+                tr.p_W,
+                tr.v_W,
+                tr.q_WB,
+                sim.plant.state.w_B,
+                tr.omega_rad_s,
+                tr.wrench_C,
+                tr.in_contact,
+            )
+        ]
         tel_msgs = C.telemetry_messages(d, sim.meas, 1000, C.CONTROL_STREAMS)
         for name in C.CONTROL_STREAMS:
             m = tel_msgs[name]
@@ -228,9 +263,12 @@ def codec_per_period(n: int = 2000) -> tuple[float, float, float]:
 
     def period_python() -> None:  # the hot path before the compiled codec
         tr = sim.truth()
-        items = [C.truth_values(1000, tr.p_W, tr.v_W, tr.q_WB, sim.plant.state.w_B,
-                                tr.omega_rad_s, tr.wrench_C, tr.in_contact),
-                 *C.telemetry_values(sim.meas, 1000, C.CONTROL_STREAMS)]
+        items = [
+            C.truth_values(
+                1000, tr.p_W, tr.v_W, tr.q_WB, sim.plant.state.w_B, tr.omega_rad_s, tr.wrench_C, tr.in_contact
+            ),
+            *C.telemetry_values(sim.meas, 1000, C.CONTROL_STREAMS),
+        ]
         data = b"".join(enc.frame_payload(lays[k], lays[k].struct.pack(*v)) for k, v in items)
         tel = C.Telemetry()
         for f in dec.take_all(data)[0]:
@@ -241,8 +279,7 @@ def codec_per_period(n: int = 2000) -> tuple[float, float, float]:
         C.omega_from_setpoint(dec.take(enc.frame(lays[name], v))[0])
 
     def period_compiled() -> None:
-        batch = C.telemetry_batch(sim.meas, 1000, names, (0.0, 0.0, 0.0),
-                                  (sim.truth(), sim.plant.state.w_B))
+        batch = C.telemetry_batch(sim.meas, 1000, names, (0.0, 0.0, 0.0), (sim.truth(), sim.plant.state.w_B))
         data, _ = enc.batch_bytes(batch)
         tel = C.Telemetry()
         for f in dec.take_all(data)[0]:
@@ -272,13 +309,14 @@ RT_P99_TARGET_US = 500.0
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="real-time run length, s")
-    ap.add_argument("--lockstep-seconds", type=float, default=10.0,
-                    help="simulated seconds per lockstep run")
+    ap.add_argument("--lockstep-seconds", type=float, default=10.0, help="simulated seconds per lockstep run")
     ap.add_argument("--task", default="push-and-slide", choices=sorted(TASK_FILES))
-    ap.add_argument("--no-unpinned", action="store_true",
-                    help="skip the unpinned lockstep and real-time runs")
-    ap.add_argument("--cpu", default="auto",
-                    help="the CPU both SITL processes run on (bridge/cpu.py; default auto)")
+    ap.add_argument(
+        "--no-unpinned", action="store_true", help="skip the unpinned lockstep and real-time runs"
+    )
+    ap.add_argument(
+        "--cpu", default="auto", help="the CPU both SITL processes run on (bridge/cpu.py; default auto)"
+    )
     a = ap.parse_args()
     warm_up()  # the in-process loop is timed without loading the kernels, as the SITL's is
     with tempfile.TemporaryDirectory() as tmp:
@@ -286,8 +324,10 @@ def main() -> int:
         load = "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
         print(f"SITL loop benchmark, task {a.task}, UDP loopback, {os.cpu_count()} CPUs, {load}")
         pym, hot, fast = codec_per_period()
-        print(f"  codec work per period, in-process (truth + control telemetry, setpoint): "
-              f"pymavlink {pym:.1f} µs, Python hot path {hot:.1f} µs, compiled {fast:.1f} µs")
+        print(
+            f"  codec work per period, in-process (truth + control telemetry, setpoint): "
+            f"pymavlink {pym:.1f} µs, Python hot path {hot:.1f} µs, compiled {fast:.1f} µs"
+        )
         cpu = resolve(a.cpu)
         last = allowed()[-1] if cpu is None else cpu  # the floor is always flown pinned
         one, two = (last, last), (min(allowed()), last)
@@ -296,8 +336,10 @@ def main() -> int:
             x_in, x = lockstep(label, task, a.lockstep_seconds, cpu)
             f1 = floor_x(task, a.lockstep_seconds, one)
             f2 = floor_x(task, a.lockstep_seconds, two) if two[0] != two[1] else float("nan")
-            print(f"    two-process floor (no MAVLink): one CPU {f1:5.1f}x real time, ratio "
-                  f"{f1 / x_in:.2f} of in-process; two CPUs {f2:5.1f}x, ratio {f2 / x_in:.2f}")
+            print(
+                f"    two-process floor (no MAVLink): one CPU {f1:5.1f}x real time, ratio "
+                f"{f1 / x_in:.2f} of in-process; two CPUs {f2:5.1f}x, ratio {f2 / x_in:.2f}"
+            )
             ratios.append((label, x, f1 if cpu is not None else f2))
         if not a.no_unpinned:
             lockstep("1 kHz", a.task, a.lockstep_seconds, None)
@@ -306,16 +348,19 @@ def main() -> int:
             rt.append((label, *realtime(label, task, a.seconds, cpu)))
         if cpu is not None and not a.no_unpinned:
             realtime("1 kHz", a.task, a.seconds, None)
-        print("  against the floors (targets of issue 26; each SITL run and its floor flown "
-              "back to back):")
+        print("  against the floors (targets of issue 26; each SITL run and its floor flown back to back):")
         for label, x, f in ratios:
             r = x / f
-            print(f"    lockstep {label:>6}: SITL {x:5.1f}x / two-process floor {f:5.1f}x = {r:.2f} "
-                  f"(target >= {SITL_TARGET}: {'met' if r >= SITL_TARGET else 'NOT met'})")
+            print(
+                f"    lockstep {label:>6}: SITL {x:5.1f}x / two-process floor {f:5.1f}x = {r:.2f} "
+                f"(target >= {SITL_TARGET}: {'met' if r >= SITL_TARGET else 'NOT met'})"
+            )
         for label, p99, lost in rt:
             ok = p99 <= RT_P99_TARGET_US and lost == 0
-            print(f"    real time {label:>6}: p99 {p99:.0f} µs, {lost} lost (target p99 <= "
-                  f"{RT_P99_TARGET_US:.0f} µs, none lost: {'met' if ok else 'NOT met'})")
+            print(
+                f"    real time {label:>6}: p99 {p99:.0f} µs, {lost} lost (target p99 <= "
+                f"{RT_P99_TARGET_US:.0f} µs, none lost: {'met' if ok else 'NOT met'})"
+            )
     print("  at the end: load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
     return 0
 

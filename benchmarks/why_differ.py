@@ -68,8 +68,10 @@ def g_prediction(campaign: Campaign, out_dir: str) -> None:
     G = wrench_map(params)
     w2 = hover_omega2(params)
     inertia_inv = np.linalg.inv(params.inertia_kg_m2)
-    print("| level | task | gains | runs | predicted RMS φ, θ, ψ [rad] | measured RMS φ, θ, ψ [rad] "
-          "| measured / predicted (φ) |")
+    print(
+        "| level | task | gains | runs | predicted RMS φ, θ, ψ [rad] | measured RMS φ, θ, ψ [rad] "
+        "| measured / predicted (φ) |"
+    )
     print("|---|---|---|---:|---|---|---:|")
     items = campaign.items()
     for row in campaign.rows:
@@ -98,9 +100,13 @@ def g_prediction(campaign: Campaign, out_dir: str) -> None:
         p = [_rms([float(e[i]) for e in pred]) for i in range(3)]
         q = [_rms([float(e[i]) for e in meas]) for i in range(3)]
         ratio = f"{q[0] / p[0]:.2f}" if p[0] > 0 else "– (no bias predicted)"
-        print(f"| {row.level} | {row.task} | {row.gains} | {len(meas)} | "
-              + ", ".join(f"{v:.2e}" for v in p) + " | " + ", ".join(f"{v:.2e}" for v in q)
-              + f" | {ratio} |")
+        print(
+            f"| {row.level} | {row.task} | {row.gains} | {len(meas)} | "
+            + ", ".join(f"{v:.2e}" for v in p)
+            + " | "
+            + ", ".join(f"{v:.2e}" for v in q)
+            + f" | {ratio} |"
+        )
 
 
 def _decay_integral(order: int) -> float:
@@ -115,8 +121,10 @@ def offset_prediction(campaign: Campaign, out_dir: str) -> None:
     recs = _records(out_dir)
     c_acc, c_jerk = _decay_integral(2), _decay_integral(3)
     print(f"(c = {c_acc:.4f} for (s+p)², {c_jerk:.4f} for (s+p)³)")
-    print("| level | setup | offset [m] | predicted RMS per axis [m] | measured RMS x, y, z [m] "
-          "| spread of x, y, z |")
+    print(
+        "| level | setup | offset [m] | predicted RMS per axis [m] | measured RMS x, y, z [m] "
+        "| spread of x, y, z |"
+    )
     print("|---|---|---:|---:|---|---:|")
     for row in campaign.rows:
         st = campaign.setups[row.setup]
@@ -136,8 +144,11 @@ def offset_prediction(campaign: Campaign, out_dir: str) -> None:
         m = rec["metrics"]
         xyz = [m["rms_x"], m["rms_y"], m["rms_z"]]
         spread = (max(xyz) - min(xyz)) / max(xyz)
-        print(f"| {row.level} | {row.setup} | {delta:g} | {pred:.3e} | "
-              + ", ".join(f"{v:.3e}" for v in xyz) + f" | {100 * spread:.1f} % |")
+        print(
+            f"| {row.level} | {row.setup} | {delta:g} | {pred:.3e} | "
+            + ", ".join(f"{v:.3e}" for v in xyz)
+            + f" | {100 * spread:.1f} % |"
+        )
 
 
 def main() -> None:

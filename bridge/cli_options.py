@@ -18,11 +18,20 @@ def _spec(args: argparse.Namespace) -> Any:
     from thex_sitl.cli import controller_overrides, run_spec_vehicle
     from thex_sitl.sim.runner import RunSpec
 
-    return RunSpec(task=args.task, level=args.level, noise=args.noise,
-                   model_error=args.model_error, seed=args.seed, solver=args.solver,
-                   motors=args.motors, plant=args.plant, duration_s=args.duration,
-                   control_rate_hz=args.rate, controller=controller_overrides(args.config),
-                   **run_spec_vehicle(args))
+    return RunSpec(
+        task=args.task,
+        level=args.level,
+        noise=args.noise,
+        model_error=args.model_error,
+        seed=args.seed,
+        solver=args.solver,
+        motors=args.motors,
+        plant=args.plant,
+        duration_s=args.duration,
+        control_rate_hz=args.rate,
+        controller=controller_overrides(args.config),
+        **run_spec_vehicle(args),
+    )
 
 
 def _run_options(p: argparse.ArgumentParser) -> None:
@@ -31,10 +40,14 @@ def _run_options(p: argparse.ArgumentParser) -> None:
     _add_run_options(p)
     # environment defaults for the compose file
     dur = _env("duration", "")
-    p.set_defaults(task=_env("task", "push-and-slide"), level=_env("level", "jerk"),
-                   vehicle=_env("vehicle", None),
-                   seed=int(_env("seed", 0)), noise=_env("noise", "none"),
-                   duration=float(dur) if dur else None)
+    p.set_defaults(
+        task=_env("task", "push-and-slide"),
+        level=_env("level", "jerk"),
+        vehicle=_env("vehicle", None),
+        seed=int(_env("seed", 0)),
+        noise=_env("noise", "none"),
+        duration=float(dur) if dur else None,
+    )
 
 
 def _cpu_opt(p: argparse.ArgumentParser, default: str = "none") -> None:
@@ -47,10 +60,15 @@ def _cpu_opt(p: argparse.ArgumentParser, default: str = "none") -> None:
             raise argparse.ArgumentTypeError(str(exc)) from None
         return text
 
-    p.add_argument("--cpu", default=_env("cpu", default), type=cpu_arg, metavar="N|auto|none",
-                   help="pin the process to this CPU; give a lockstep plant and controller the "
-                        f"same one: they take turns, and a wake-up across CPUs costs more than "
-                        f"sharing one (bridge/cpu.py; default {default})")
+    p.add_argument(
+        "--cpu",
+        default=_env("cpu", default),
+        type=cpu_arg,
+        metavar="N|auto|none",
+        help="pin the process to this CPU; give a lockstep plant and controller the "
+        f"same one: they take turns, and a wake-up across CPUs costs more than "
+        f"sharing one (bridge/cpu.py; default {default})",
+    )
 
 
 def pin_cpu(args: argparse.Namespace) -> None:
@@ -60,8 +78,13 @@ def pin_cpu(args: argparse.Namespace) -> None:
 
 
 def _zenoh_opts(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--zenoh-config", default=_env("zenoh_config", None),
-                   help="Zenoh JSON5 config "
-                        "(default: loopback-only peer, bridge/zenoh_loopback.json5)")
-    p.add_argument("--zenoh-key", default=_env("zenoh_key", None),
-                   help="key expression of the FT topic (default rt/thex/ft/wrench)")
+    p.add_argument(
+        "--zenoh-config",
+        default=_env("zenoh_config", None),
+        help="Zenoh JSON5 config (default: loopback-only peer, bridge/zenoh_loopback.json5)",
+    )
+    p.add_argument(
+        "--zenoh-key",
+        default=_env("zenoh_key", None),
+        help="key expression of the FT topic (default rt/thex/ft/wrench)",
+    )

@@ -66,8 +66,7 @@ def _rotate(q: Any, v: Any) -> tuple[float, float, float]:
     vx, vy, vz = (float(a) for a in v)
     # t = 2 q_v × v ; v' = v + w t + q_v × t
     tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
-            vz + w * tz + (x * ty - y * tx))
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
 
 
 def _rotate_inv(q: Any, v: Any) -> tuple[float, float, float]:
@@ -80,14 +79,26 @@ def usec(t_s: float) -> int:
 
 
 # ---------------------------------------------------------------- plant side: Measurement → wire
-ALL_STREAMS = ("ESC_STATUS", "FT_SAMPLE", "LOCAL_POSITION_NED", "ATTITUDE", "ATTITUDE_QUATERNION",
-               "ODOMETRY", "HIGHRES_IMU")
+ALL_STREAMS = (
+    "ESC_STATUS",
+    "FT_SAMPLE",
+    "LOCAL_POSITION_NED",
+    "ATTITUDE",
+    "ATTITUDE_QUATERNION",
+    "ODOMETRY",
+    "HIGHRES_IMU",
+)
 # What the controller needs each period; HIGHRES_IMU last: it completes a period's measurement.
 CONTROL_STREAMS = ("ESC_STATUS", "FT_SAMPLE", "ODOMETRY", "HIGHRES_IMU")
 
 
-def telemetry_messages(d: ModuleType, meas: Measurement, time_usec: int,
-                       names: Any = ALL_STREAMS, origin_W: Any = (0.0, 0.0, 0.0)) -> dict[str, Any]:
+def telemetry_messages(
+    d: ModuleType,
+    meas: Measurement,
+    time_usec: int,
+    names: Any = ALL_STREAMS,
+    origin_W: Any = (0.0, 0.0, 0.0),
+) -> dict[str, Any]:
     """The telemetry messages of one measurement, keyed by MAVLink message name (only ``names``).
 
     Positions are local, as PX4's: relative to ``origin_W``, where the estimator initialised (a
@@ -103,22 +114,54 @@ def telemetry_messages(d: ModuleType, meas: Measurement, time_usec: int,
         if name == "HIGHRES_IMU":
             a = flu_to_frd(meas.accel_B)
             out[name] = d.MAVLink_highres_imu_message(
-                time_usec, a[0], a[1], a[2], w[0], w[1], w[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 25.0,
-                HIGHRES_IMU_FIELDS, 0)
+                time_usec,
+                a[0],
+                a[1],
+                a[2],
+                w[0],
+                w[1],
+                w[2],
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                25.0,
+                HIGHRES_IMU_FIELDS,
+                0,
+            )
         elif name == "ATTITUDE_QUATERNION":
             out[name] = d.MAVLink_attitude_quaternion_message(
-                boot_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0] * 4)
+                boot_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0] * 4
+            )
         elif name == "ODOMETRY":
             p = w_to_ned(p_local_W)
             v_frd = _rotate_inv(q, w_to_ned(meas.v_W))  # child frame body FRD, as PX4
             out[name] = d.MAVLink_odometry_message(
-                time_usec, MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, p[0], p[1], p[2], list(q),
-                v_frd[0], v_frd[1], v_frd[2], w[0], w[1], w[2], _NAN21, _NAN21, 0, 0, 100)
+                time_usec,
+                MAV_FRAME_LOCAL_NED,
+                MAV_FRAME_BODY_FRD,
+                p[0],
+                p[1],
+                p[2],
+                list(q),
+                v_frd[0],
+                v_frd[1],
+                v_frd[2],
+                w[0],
+                w[1],
+                w[2],
+                _NAN21,
+                _NAN21,
+                0,
+                0,
+                100,
+            )
         elif name == "LOCAL_POSITION_NED":
             p = w_to_ned(p_local_W)
             v = w_to_ned(meas.v_W)
-            out[name] = d.MAVLink_local_position_ned_message(boot_ms, p[0], p[1], p[2], v[0], v[1],
-                                                             v[2])
+            out[name] = d.MAVLink_local_position_ned_message(boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
         elif name == "ATTITUDE":
             out[name] = d.MAVLink_attitude_message(boot_ms, *_euler_frd(q), w[0], w[1], w[2])
         elif name == "ESC_STATUS":
@@ -134,22 +177,40 @@ _NAN21 = [math.nan] * 21
 def esc_messages(d: ModuleType, omega_rad_s: Any, time_usec: int) -> list[Any]:
     rpm = [round(float(o) * RAD_S_TO_RPM) for o in omega_rad_s] + [0, 0]
     z = [0.0] * 4
-    return [d.MAVLink_esc_status_message(0, time_usec, rpm[0:4], z, z),
-            d.MAVLink_esc_status_message(4, time_usec, rpm[4:8], z, z)]
+    return [
+        d.MAVLink_esc_status_message(0, time_usec, rpm[0:4], z, z),
+        d.MAVLink_esc_status_message(4, time_usec, rpm[4:8], z, z),
+    ]
 
 
 def ft_message(d: ModuleType, ft_S: Any, time_usec: int, simulated: bool = True) -> Any:
     status = FT_VALID | (FT_SIMULATED if simulated else 0)
-    return d.MAVLink_ft_sample_message(time_usec, [float(x) for x in ft_S[:3]],
-                                       [float(x) for x in ft_S[3:6]], 0, status)
+    return d.MAVLink_ft_sample_message(
+        time_usec, [float(x) for x in ft_S[:3]], [float(x) for x in ft_S[3:6]], 0, status
+    )
 
 
-def truth_message(d: ModuleType, time_usec: int, p_W: Any, v_W: Any, q_WB: Any, w_B: Any,
-                  omega_rad_s: Any, wrench_C: Any, in_contact: bool) -> Any:
+def truth_message(
+    d: ModuleType,
+    time_usec: int,
+    p_W: Any,
+    v_W: Any,
+    q_WB: Any,
+    w_B: Any,
+    omega_rad_s: Any,
+    wrench_C: Any,
+    in_contact: bool,
+) -> Any:
     return d.MAVLink_sim_ground_truth_message(
-        time_usec, list(w_to_ned(p_W)), list(w_to_ned(v_W)), list(q_wb_to_ned_frd(q_WB)),
-        list(flu_to_frd(w_B)), [float(x) for x in omega_rad_s], [float(x) for x in wrench_C],
-        int(bool(in_contact)))
+        time_usec,
+        list(w_to_ned(p_W)),
+        list(w_to_ned(v_W)),
+        list(q_wb_to_ned_frd(q_WB)),
+        list(flu_to_frd(w_B)),
+        [float(x) for x in omega_rad_s],
+        [float(x) for x in wrench_C],
+        int(bool(in_contact)),
+    )
 
 
 def _euler_frd(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
@@ -165,44 +226,157 @@ def _euler_frd(q: tuple[float, float, float, float]) -> tuple[float, float, floa
 # extensions last). bridge.hotpath.Layout checks each against the generated dialect at start-up;
 # the encoders below and Telemetry's decoder index their flat tuples through HOT_INDEX.
 HOT_WIRE: dict[str, tuple[tuple[str, int], ...]] = {
-    "HIGHRES_IMU": (("time_usec", 1), ("xacc", 1), ("yacc", 1), ("zacc", 1), ("xgyro", 1),
-                    ("ygyro", 1), ("zgyro", 1), ("xmag", 1), ("ymag", 1), ("zmag", 1),
-                    ("abs_pressure", 1), ("diff_pressure", 1), ("pressure_alt", 1),
-                    ("temperature", 1), ("fields_updated", 1), ("id", 1)),
-    "ODOMETRY": (("time_usec", 1), ("x", 1), ("y", 1), ("z", 1), ("q", 4), ("vx", 1), ("vy", 1),
-                 ("vz", 1), ("rollspeed", 1), ("pitchspeed", 1), ("yawspeed", 1),
-                 ("pose_covariance", 21), ("velocity_covariance", 21), ("frame_id", 1),
-                 ("child_frame_id", 1), ("reset_counter", 1), ("estimator_type", 1),
-                 ("quality", 1)),
+    "HIGHRES_IMU": (
+        ("time_usec", 1),
+        ("xacc", 1),
+        ("yacc", 1),
+        ("zacc", 1),
+        ("xgyro", 1),
+        ("ygyro", 1),
+        ("zgyro", 1),
+        ("xmag", 1),
+        ("ymag", 1),
+        ("zmag", 1),
+        ("abs_pressure", 1),
+        ("diff_pressure", 1),
+        ("pressure_alt", 1),
+        ("temperature", 1),
+        ("fields_updated", 1),
+        ("id", 1),
+    ),
+    "ODOMETRY": (
+        ("time_usec", 1),
+        ("x", 1),
+        ("y", 1),
+        ("z", 1),
+        ("q", 4),
+        ("vx", 1),
+        ("vy", 1),
+        ("vz", 1),
+        ("rollspeed", 1),
+        ("pitchspeed", 1),
+        ("yawspeed", 1),
+        ("pose_covariance", 21),
+        ("velocity_covariance", 21),
+        ("frame_id", 1),
+        ("child_frame_id", 1),
+        ("reset_counter", 1),
+        ("estimator_type", 1),
+        ("quality", 1),
+    ),
     "ESC_STATUS": (("time_usec", 1), ("rpm", 4), ("voltage", 4), ("current", 4), ("index", 1)),
     "FT_SAMPLE": (("time_usec", 1), ("force", 3), ("torque", 3), ("frame", 1), ("status", 1)),
-    "SIM_GROUND_TRUTH": (("time_usec", 1), ("position", 3), ("velocity", 3), ("q", 4),
-                         ("angular_velocity", 3), ("omega", 6), ("contact_wrench", 6),
-                         ("in_contact", 1)),
-    "ATTITUDE": (("time_boot_ms", 1), ("roll", 1), ("pitch", 1), ("yaw", 1), ("rollspeed", 1),
-                 ("pitchspeed", 1), ("yawspeed", 1)),
-    "ATTITUDE_QUATERNION": (("time_boot_ms", 1), ("q1", 1), ("q2", 1), ("q3", 1), ("q4", 1),
-                            ("rollspeed", 1), ("pitchspeed", 1), ("yawspeed", 1),
-                            ("repr_offset_q", 4)),
-    "LOCAL_POSITION_NED": (("time_boot_ms", 1), ("x", 1), ("y", 1), ("z", 1), ("vx", 1),
-                           ("vy", 1), ("vz", 1)),
-    "PROPELLER_SPEED_SETPOINT": (("time_usec", 1), ("seq", 1), ("omega", 6),
-                                 ("target_system", 1), ("target_component", 1), ("level", 1),
-                                 ("flags", 1)),
-    "CONTROLLER_STATUS": (("time_usec", 1), ("solve_time_us", 1), ("eq_residual", 1),
-                          ("fault_flags", 1), ("iterations", 1), ("qp_status", 1), ("level", 1)),
+    "SIM_GROUND_TRUTH": (
+        ("time_usec", 1),
+        ("position", 3),
+        ("velocity", 3),
+        ("q", 4),
+        ("angular_velocity", 3),
+        ("omega", 6),
+        ("contact_wrench", 6),
+        ("in_contact", 1),
+    ),
+    "ATTITUDE": (
+        ("time_boot_ms", 1),
+        ("roll", 1),
+        ("pitch", 1),
+        ("yaw", 1),
+        ("rollspeed", 1),
+        ("pitchspeed", 1),
+        ("yawspeed", 1),
+    ),
+    "ATTITUDE_QUATERNION": (
+        ("time_boot_ms", 1),
+        ("q1", 1),
+        ("q2", 1),
+        ("q3", 1),
+        ("q4", 1),
+        ("rollspeed", 1),
+        ("pitchspeed", 1),
+        ("yawspeed", 1),
+        ("repr_offset_q", 4),
+    ),
+    "LOCAL_POSITION_NED": (
+        ("time_boot_ms", 1),
+        ("x", 1),
+        ("y", 1),
+        ("z", 1),
+        ("vx", 1),
+        ("vy", 1),
+        ("vz", 1),
+    ),
+    "PROPELLER_SPEED_SETPOINT": (
+        ("time_usec", 1),
+        ("seq", 1),
+        ("omega", 6),
+        ("target_system", 1),
+        ("target_component", 1),
+        ("level", 1),
+        ("flags", 1),
+    ),
+    "CONTROLLER_STATUS": (
+        ("time_usec", 1),
+        ("solve_time_us", 1),
+        ("eq_residual", 1),
+        ("fault_flags", 1),
+        ("iterations", 1),
+        ("qp_status", 1),
+        ("level", 1),
+    ),
     # px4-sim ⇄ PX4's simulator_mavlink, every simulation step (bridge/px4/simulator.py)
-    "HIL_SENSOR": (("time_usec", 1), ("xacc", 1), ("yacc", 1), ("zacc", 1), ("xgyro", 1),
-                   ("ygyro", 1), ("zgyro", 1), ("xmag", 1), ("ymag", 1), ("zmag", 1),
-                   ("abs_pressure", 1), ("diff_pressure", 1), ("pressure_alt", 1),
-                   ("temperature", 1), ("fields_updated", 1), ("id", 1)),
-    "HIL_GPS": (("time_usec", 1), ("lat", 1), ("lon", 1), ("alt", 1), ("eph", 1), ("epv", 1),
-                ("vel", 1), ("vn", 1), ("ve", 1), ("vd", 1), ("cog", 1), ("fix_type", 1),
-                ("satellites_visible", 1), ("id", 1), ("yaw", 1)),
-    "HIL_STATE_QUATERNION": (("time_usec", 1), ("attitude_quaternion", 4), ("rollspeed", 1),
-                             ("pitchspeed", 1), ("yawspeed", 1), ("lat", 1), ("lon", 1),
-                             ("alt", 1), ("vx", 1), ("vy", 1), ("vz", 1), ("ind_airspeed", 1),
-                             ("true_airspeed", 1), ("xacc", 1), ("yacc", 1), ("zacc", 1)),
+    "HIL_SENSOR": (
+        ("time_usec", 1),
+        ("xacc", 1),
+        ("yacc", 1),
+        ("zacc", 1),
+        ("xgyro", 1),
+        ("ygyro", 1),
+        ("zgyro", 1),
+        ("xmag", 1),
+        ("ymag", 1),
+        ("zmag", 1),
+        ("abs_pressure", 1),
+        ("diff_pressure", 1),
+        ("pressure_alt", 1),
+        ("temperature", 1),
+        ("fields_updated", 1),
+        ("id", 1),
+    ),
+    "HIL_GPS": (
+        ("time_usec", 1),
+        ("lat", 1),
+        ("lon", 1),
+        ("alt", 1),
+        ("eph", 1),
+        ("epv", 1),
+        ("vel", 1),
+        ("vn", 1),
+        ("ve", 1),
+        ("vd", 1),
+        ("cog", 1),
+        ("fix_type", 1),
+        ("satellites_visible", 1),
+        ("id", 1),
+        ("yaw", 1),
+    ),
+    "HIL_STATE_QUATERNION": (
+        ("time_usec", 1),
+        ("attitude_quaternion", 4),
+        ("rollspeed", 1),
+        ("pitchspeed", 1),
+        ("yawspeed", 1),
+        ("lat", 1),
+        ("lon", 1),
+        ("alt", 1),
+        ("vx", 1),
+        ("vy", 1),
+        ("vz", 1),
+        ("ind_airspeed", 1),
+        ("true_airspeed", 1),
+        ("xacc", 1),
+        ("yacc", 1),
+        ("zacc", 1),
+    ),
     "HIL_ACTUATOR_CONTROLS": (("time_usec", 1), ("flags", 1), ("controls", 16), ("mode", 1)),
 }
 
@@ -227,14 +401,14 @@ def hot_layouts(d: ModuleType) -> dict[str, Layout]:
     """The hot messages' layouts in dialect ``d`` (checked against HOT_WIRE; cached)."""
     lays = _LAYOUTS.get(id(d))
     if lays is None:
-        lays = {n: Layout(d.mavlink_map[getattr(d, f"MAVLINK_MSG_ID_{n}")], f)
-                for n, f in HOT_WIRE.items()}
+        lays = {n: Layout(d.mavlink_map[getattr(d, f"MAVLINK_MSG_ID_{n}")], f) for n, f in HOT_WIRE.items()}
         _LAYOUTS[id(d)] = lays
     return lays
 
 
-def telemetry_values(meas: Measurement, time_usec: int, names: Any = ALL_STREAMS,
-                     origin_W: Any = (0.0, 0.0, 0.0)) -> list[tuple[str, tuple[Any, ...]]]:
+def telemetry_values(
+    meas: Measurement, time_usec: int, names: Any = ALL_STREAMS, origin_W: Any = (0.0, 0.0, 0.0)
+) -> list[tuple[str, tuple[Any, ...]]]:
     """:func:`telemetry_messages` for the hot path: ``(name, flat wire-order values)`` in the
     order of ``names`` (ESC_STATUS as two items), the same numbers pymavlink would pack.
     (Plain floats via ``tolist``: indexing numpy arrays element by element costs more than
@@ -251,14 +425,35 @@ def telemetry_values(meas: Measurement, time_usec: int, names: Any = ALL_STREAMS
     for name in names:
         if name == "HIGHRES_IMU":
             ax, ay, az = _floats(meas.accel_B)
-            out.append((name, (time_usec, ax, -ay, -az, *w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 25.0,
-                               HIGHRES_IMU_FIELDS, 0)))
+            out.append(
+                (
+                    name,
+                    (time_usec, ax, -ay, -az, *w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 25.0, HIGHRES_IMU_FIELDS, 0),
+                )
+            )
         elif name == "ATTITUDE_QUATERNION":
             out.append((name, (boot_ms, *q, *w, *_Z4)))
         elif name == "ODOMETRY":
             v_frd = _rotate_inv(q, w_to_ned(_floats(meas.v_W)))  # child frame body FRD, as PX4
-            out.append((name, (time_usec, *p_ned, *q, *v_frd, *w, *_NAN21, *_NAN21,
-                               MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, 0, 0, 100)))
+            out.append(
+                (
+                    name,
+                    (
+                        time_usec,
+                        *p_ned,
+                        *q,
+                        *v_frd,
+                        *w,
+                        *_NAN21,
+                        *_NAN21,
+                        MAV_FRAME_LOCAL_NED,
+                        MAV_FRAME_BODY_FRD,
+                        0,
+                        0,
+                        100,
+                    ),
+                )
+            )
         elif name == "LOCAL_POSITION_NED":
             out.append((name, (boot_ms, *p_ned, *w_to_ned(_floats(meas.v_W)))))
         elif name == "ATTITUDE":
@@ -282,43 +477,86 @@ def ft_values(ft_S: Any, time_usec: int, simulated: bool = True) -> tuple[Any, .
     return (time_usec, *_floats(ft_S)[:6], 0, status)
 
 
-def truth_values(time_usec: int, p_W: Any, v_W: Any, q_WB: Any, w_B: Any, omega_rad_s: Any,
-                 wrench_C: Any, in_contact: bool) -> tuple[str, tuple[Any, ...]]:
+def truth_values(
+    time_usec: int, p_W: Any, v_W: Any, q_WB: Any, w_B: Any, omega_rad_s: Any, wrench_C: Any, in_contact: bool
+) -> tuple[str, tuple[Any, ...]]:
     """:func:`truth_message` for the hot path."""
     px, py, pz = _floats(p_W)
     vx, vy, vz = _floats(v_W)
     qw, qx, qy, qz = _floats(q_WB)
     wx, wy, wz = _floats(w_B)
-    return ("SIM_GROUND_TRUTH", (time_usec, px, -py, -pz, vx, -vy, -vz, qw, qx, -qy, -qz, wx, -wy,
-                                 -wz, *_floats(omega_rad_s), *_floats(wrench_C),
-                                 int(bool(in_contact))))
+    return (
+        "SIM_GROUND_TRUTH",
+        (
+            time_usec,
+            px,
+            -py,
+            -pz,
+            vx,
+            -vy,
+            -vz,
+            qw,
+            qx,
+            -qy,
+            -qz,
+            wx,
+            -wy,
+            -wz,
+            *_floats(omega_rad_s),
+            *_floats(wrench_C),
+            int(bool(in_contact)),
+        ),
+    )
 
 
-def setpoint_values(cmd: Command | None, omega_rad_s: Any, seq: int, time_usec: int,
-                    target_system: int = 1, target_component: int = 1) -> tuple[str, tuple[Any, ...]]:
+def setpoint_values(
+    cmd: Command | None,
+    omega_rad_s: Any,
+    seq: int,
+    time_usec: int,
+    target_system: int = 1,
+    target_component: int = 1,
+) -> tuple[str, tuple[Any, ...]]:
     """:func:`setpoint_message` for the hot path."""
     level = LEVELS.get(cmd.level, 0) if cmd is not None else 0
     flags = 0
     if cmd is not None:
         flags = (FLAG_CONTACT if cmd.in_contact else 0) | (FLAG_SATURATED if cmd.saturated else 0)
-    return ("PROPELLER_SPEED_SETPOINT", (time_usec, seq & 0xFFFFFFFF,
-                                         *_floats(omega_rad_s), target_system,
-                                         target_component, level, flags))
+    return (
+        "PROPELLER_SPEED_SETPOINT",
+        (time_usec, seq & 0xFFFFFFFF, *_floats(omega_rad_s), target_system, target_component, level, flags),
+    )
 
 
 def status_values(cmd: Command, time_usec: int, extra_faults: int = 0) -> tuple[str, tuple[Any, ...]]:
     """:func:`status_message` for the hot path."""
     info = cmd.info
     faults = extra_faults | (0 if info.ok else 1) | (2 if cmd.saturated else 0)
-    return ("CONTROLLER_STATUS", (time_usec, float(info.build_time_us + info.solve_time_us),
-                                  float(info.eq_residual), faults, min(int(info.iterations), 65535),
-                                  qp_status_code(info.status), LEVELS.get(cmd.level, 0)))
+    return (
+        "CONTROLLER_STATUS",
+        (
+            time_usec,
+            float(info.build_time_us + info.solve_time_us),
+            float(info.eq_residual),
+            faults,
+            min(int(info.iterations), 65535),
+            qp_status_code(info.status),
+            LEVELS.get(cmd.level, 0),
+        ),
+    )
 
 
 # ------------------------------------------------------------ plant side: compiled batches
-_STREAM_KIND = {"SIM_GROUND_TRUTH": F.S_TRUTH, "HIGHRES_IMU": F.S_IMU, "ODOMETRY": F.S_ODOM,
-                "ESC_STATUS": F.S_ESC, "FT_SAMPLE": F.S_FT, "LOCAL_POSITION_NED": F.S_LPOS,
-                "ATTITUDE": F.S_ATT, "ATTITUDE_QUATERNION": F.S_ATTQ}
+_STREAM_KIND = {
+    "SIM_GROUND_TRUTH": F.S_TRUTH,
+    "HIGHRES_IMU": F.S_IMU,
+    "ODOMETRY": F.S_ODOM,
+    "ESC_STATUS": F.S_ESC,
+    "FT_SAMPLE": F.S_FT,
+    "LOCAL_POSITION_NED": F.S_LPOS,
+    "ATTITUDE": F.S_ATT,
+    "ATTITUDE_QUATERNION": F.S_ATTQ,
+}
 
 
 class _BatchTables:
@@ -356,8 +594,14 @@ class TelemetryBatch(Batch):
 
     __slots__ = ("meas", "names", "origin_W", "t_us", "truth")
 
-    def __init__(self, meas: Measurement, time_usec: int, names: Any = ALL_STREAMS,
-                 origin_W: Any = (0.0, 0.0, 0.0), truth: tuple[Any, Any] | None = None) -> None:
+    def __init__(
+        self,
+        meas: Measurement,
+        time_usec: int,
+        names: Any = ALL_STREAMS,
+        origin_W: Any = (0.0, 0.0, 0.0),
+        truth: tuple[Any, Any] | None = None,
+    ) -> None:
         self.meas, self.t_us, self.origin_W, self.truth = meas, time_usec, origin_W, truth
         self.names = names
 
@@ -366,8 +610,11 @@ class TelemetryBatch(Batch):
         out: list[tuple[str, tuple[Any, ...]]] = []
         if self.truth is not None:
             tr, w_B = self.truth
-            out.append(truth_values(self.t_us, tr.p_W, tr.v_W, tr.q_WB, w_B, tr.omega_rad_s,
-                                    tr.wrench_C, tr.in_contact))
+            out.append(
+                truth_values(
+                    self.t_us, tr.p_W, tr.v_W, tr.q_WB, w_B, tr.omega_rad_s, tr.wrench_C, tr.in_contact
+                )
+            )
         out += telemetry_values(self.meas, self.t_us, self.names, self.origin_W)
         return [(lays[n], v) for n, v in out]
 
@@ -378,7 +625,8 @@ class TelemetryBatch(Batch):
         streams = tb.streams.get(key)
         if streams is None:
             kinds = ([F.S_TRUTH] if truth is not None else []) + [
-                _STREAM_KIND[n] for n in self.names if n in ALL_STREAMS]
+                _STREAM_KIND[n] for n in self.names if n in ALL_STREAMS
+            ]
             streams = tb.streams[key] = np.array(kinds, np.int64)
         m = self.meas
         flags = 0 if m.ft_S is None else 1
@@ -391,32 +639,64 @@ class TelemetryBatch(Batch):
         org = self.origin_W
         if type(org) is not np.ndarray:
             org = self.origin_W = _f8(org)
-        args = (out, streams, tb.tab, self.t_us, m.p_W, org, m.v_W, m.q_WB, m.gyro_B,
-                m.accel_B, m.omega_rad_s, _Z6 if m.ft_S is None else m.ft_S, *targs, flags, seq,
-                sysid, compid, ends)
+        args = (
+            out,
+            streams,
+            tb.tab,
+            self.t_us,
+            m.p_W,
+            org,
+            m.v_W,
+            m.q_WB,
+            m.gyro_B,
+            m.accel_B,
+            m.omega_rad_s,
+            _Z6 if m.ft_S is None else m.ft_S,
+            *targs,
+            flags,
+            seq,
+            sysid,
+            compid,
+            ends,
+        )
         kernel: Any = F.pack_telemetry
         try:
             return int(kernel(*args))
         except TypeError:  # not all float64 arrays (lists, tuples, other dtypes): convert
-            return int(kernel(*[_f8(a) if isinstance(a, list | tuple | np.ndarray)
-                                and i not in (0, 1, 2, 22) else a for i, a in enumerate(args)]))
+            return int(
+                kernel(
+                    *[
+                        _f8(a) if isinstance(a, list | tuple | np.ndarray) and i not in (0, 1, 2, 22) else a
+                        for i, a in enumerate(args)
+                    ]
+                )
+            )
 
 
 def _f8(a: Any) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
-def telemetry_batch(meas: Measurement, time_usec: int, names: Any = ALL_STREAMS,
-                    origin_W: Any = (0.0, 0.0, 0.0),
-                    truth: tuple[Any, Any] | None = None) -> TelemetryBatch:
+def telemetry_batch(
+    meas: Measurement,
+    time_usec: int,
+    names: Any = ALL_STREAMS,
+    origin_W: Any = (0.0, 0.0, 0.0),
+    truth: tuple[Any, Any] | None = None,
+) -> TelemetryBatch:
     """The compiled form of ``[truth_values(...)] + telemetry_values(...)`` for
     :meth:`bridge.link.Endpoint.send_many` (one item, one compiled call, one datagram)."""
     return TelemetryBatch(meas, time_usec, names, origin_W, truth)
 
 
 # ------------------------------------------------------------ controller side: wire → Measurement
-_FOLD = {"HIGHRES_IMU": F.K_IMU, "ODOMETRY": F.K_ODOM, "ESC_STATUS": F.K_ESC,
-         "FT_SAMPLE": F.K_FT, "SIM_GROUND_TRUTH": F.K_TRUTH}
+_FOLD = {
+    "HIGHRES_IMU": F.K_IMU,
+    "ODOMETRY": F.K_ODOM,
+    "ESC_STATUS": F.K_ESC,
+    "FT_SAMPLE": F.K_FT,
+    "SIM_GROUND_TRUTH": F.K_TRUTH,
+}
 
 
 class Telemetry:
@@ -491,63 +771,63 @@ class Telemetry:
 
     @property
     def accel_B(self) -> tuple[float, float, float]:
-        return tuple(self._f[F.F_ACCEL:F.F_ACCEL + 3].tolist())
+        return tuple(self._f[F.F_ACCEL : F.F_ACCEL + 3].tolist())
 
     @accel_B.setter
     def accel_B(self, v: tuple[float, float, float]) -> None:
-        self._f[F.F_ACCEL:F.F_ACCEL + 3] = v
+        self._f[F.F_ACCEL : F.F_ACCEL + 3] = v
 
     @property
     def gyro_B(self) -> tuple[float, float, float]:
-        return tuple(self._f[F.F_GYRO:F.F_GYRO + 3].tolist())
+        return tuple(self._f[F.F_GYRO : F.F_GYRO + 3].tolist())
 
     @gyro_B.setter
     def gyro_B(self, v: tuple[float, float, float]) -> None:
-        self._f[F.F_GYRO:F.F_GYRO + 3] = v
+        self._f[F.F_GYRO : F.F_GYRO + 3] = v
 
     @property
     def p_W(self) -> tuple[float, float, float]:
-        return tuple(self._f[F.F_P:F.F_P + 3].tolist())
+        return tuple(self._f[F.F_P : F.F_P + 3].tolist())
 
     @p_W.setter
     def p_W(self, v: tuple[float, float, float]) -> None:
-        self._f[F.F_P:F.F_P + 3] = v
+        self._f[F.F_P : F.F_P + 3] = v
 
     @property
     def v_W(self) -> tuple[float, float, float]:
-        return tuple(self._f[F.F_V:F.F_V + 3].tolist())
+        return tuple(self._f[F.F_V : F.F_V + 3].tolist())
 
     @v_W.setter
     def v_W(self, v: tuple[float, float, float]) -> None:
-        self._f[F.F_V:F.F_V + 3] = v
+        self._f[F.F_V : F.F_V + 3] = v
 
     @property
     def q_WB(self) -> tuple[float, float, float, float]:
-        return tuple(self._f[F.F_Q:F.F_Q + 4].tolist())
+        return tuple(self._f[F.F_Q : F.F_Q + 4].tolist())
 
     @q_WB.setter
     def q_WB(self, v: tuple[float, float, float, float]) -> None:
-        self._f[F.F_Q:F.F_Q + 4] = v
+        self._f[F.F_Q : F.F_Q + 4] = v
 
     @property
     def omega_rad_s(self) -> list[float] | None:
-        return self._f[F.F_OMEGA:F.F_OMEGA + 6].tolist() if self._i[F.I_HAS_ESC] else None
+        return self._f[F.F_OMEGA : F.F_OMEGA + 6].tolist() if self._i[F.I_HAS_ESC] else None
 
     @omega_rad_s.setter
     def omega_rad_s(self, v: Any) -> None:
         self._i[F.I_HAS_ESC] = v is not None
         if v is not None:
-            self._f[F.F_OMEGA:F.F_OMEGA + 6] = v
+            self._f[F.F_OMEGA : F.F_OMEGA + 6] = v
 
     @property
     def ft_S(self) -> tuple[float, ...] | None:
-        return tuple(self._f[F.F_FT:F.F_FT + 6].tolist()) if self._i[F.I_HAS_FT] else None
+        return tuple(self._f[F.F_FT : F.F_FT + 6].tolist()) if self._i[F.I_HAS_FT] else None
 
     @ft_S.setter
     def ft_S(self, v: Any) -> None:
         self._i[F.I_HAS_FT] = v is not None
         if v is not None:
-            self._f[F.F_FT:F.F_FT + 6] = v
+            self._f[F.F_FT : F.F_FT + 6] = v
 
     @property
     def truth(self) -> dict[str, Any] | None:
@@ -555,11 +835,15 @@ class Telemetry:
             return None
         if self._truth is None:
             v = self._f.tolist()
-            self._truth = {"p_W": tuple(v[F.F_TP:F.F_TP + 3]), "v_W": tuple(v[F.F_TV:F.F_TV + 3]),
-                           "q_WB": tuple(v[F.F_TQ:F.F_TQ + 4]), "w_B": tuple(v[F.F_TW:F.F_TW + 3]),
-                           "omega_rad_s": tuple(v[F.F_TOMEGA:F.F_TOMEGA + 6]),
-                           "wrench_C": tuple(v[F.F_TWRENCH:F.F_TWRENCH + 6]),
-                           "in_contact": bool(v[F.F_TCONTACT])}
+            self._truth = {
+                "p_W": tuple(v[F.F_TP : F.F_TP + 3]),
+                "v_W": tuple(v[F.F_TV : F.F_TV + 3]),
+                "q_WB": tuple(v[F.F_TQ : F.F_TQ + 4]),
+                "w_B": tuple(v[F.F_TW : F.F_TW + 3]),
+                "omega_rad_s": tuple(v[F.F_TOMEGA : F.F_TOMEGA + 6]),
+                "wrench_C": tuple(v[F.F_TWRENCH : F.F_TWRENCH + 6]),
+                "in_contact": bool(v[F.F_TCONTACT]),
+            }
         return self._truth
 
     @truth.setter
@@ -568,21 +852,26 @@ class Telemetry:
         self._i[F.I_HAS_TRUTH] = t is not None
         if t is not None:
             f = self._f
-            f[F.F_TP:F.F_TP + 3] = t["p_W"]
-            f[F.F_TV:F.F_TV + 3] = t["v_W"]
-            f[F.F_TQ:F.F_TQ + 4] = t["q_WB"]
-            f[F.F_TW:F.F_TW + 3] = t["w_B"]
-            f[F.F_TOMEGA:F.F_TOMEGA + 6] = t["omega_rad_s"]
-            f[F.F_TWRENCH:F.F_TWRENCH + 6] = t["wrench_C"]
+            f[F.F_TP : F.F_TP + 3] = t["p_W"]
+            f[F.F_TV : F.F_TV + 3] = t["v_W"]
+            f[F.F_TQ : F.F_TQ + 4] = t["q_WB"]
+            f[F.F_TW : F.F_TW + 3] = t["w_B"]
+            f[F.F_TOMEGA : F.F_TOMEGA + 6] = t["omega_rad_s"]
+            f[F.F_TWRENCH : F.F_TWRENCH + 6] = t["wrench_C"]
             f[F.F_TCONTACT] = 1.0 if t["in_contact"] else 0.0
 
     def truth_arrays(self) -> tuple[Array, Array, Array, Array, Array, bool]:
         """The latest ground truth as fresh arrays: p_W, v_W, q_WB, ω (rad/s), contact wrench,
         in contact (a sample of it must have arrived)."""
         f = self._f
-        return (f[F.F_TP:F.F_TP + 3].copy(), f[F.F_TV:F.F_TV + 3].copy(),
-                f[F.F_TQ:F.F_TQ + 4].copy(), f[F.F_TOMEGA:F.F_TOMEGA + 6].copy(),
-                f[F.F_TWRENCH:F.F_TWRENCH + 6].copy(), bool(f[F.F_TCONTACT]))
+        return (
+            f[F.F_TP : F.F_TP + 3].copy(),
+            f[F.F_TV : F.F_TV + 3].copy(),
+            f[F.F_TQ : F.F_TQ + 4].copy(),
+            f[F.F_TOMEGA : F.F_TOMEGA + 6].copy(),
+            f[F.F_TWRENCH : F.F_TWRENCH + 6].copy(),
+            bool(f[F.F_TCONTACT]),
+        )
 
     def update(self, msg: Any) -> str:
         """Fold one message in; return its type name."""
@@ -639,10 +928,15 @@ class Telemetry:
             self.ft_usec, self.ft_S = int(v[0]), tuple(v[1:7])
         elif t == "SIM_GROUND_TRUTH":
             self.truth_usec = int(v[0])
-            self.truth = {"p_W": ned_to_w(v[1:4]), "v_W": ned_to_w(v[4:7]),
-                          "q_WB": q_ned_frd_to_wb(v[7:11]), "w_B": frd_to_flu(v[11:14]),
-                          "omega_rad_s": tuple(v[14:20]), "wrench_C": tuple(v[20:26]),
-                          "in_contact": bool(v[26])}
+            self.truth = {
+                "p_W": ned_to_w(v[1:4]),
+                "v_W": ned_to_w(v[4:7]),
+                "q_WB": q_ned_frd_to_wb(v[7:11]),
+                "w_B": frd_to_flu(v[11:14]),
+                "omega_rad_s": tuple(v[14:20]),
+                "wrench_C": tuple(v[20:26]),
+                "in_contact": bool(v[26]),
+            }
         return t
 
     def set_ft(self, time_usec: int, ft_S: tuple[float, ...]) -> None:
@@ -651,13 +945,17 @@ class Telemetry:
     def measurement(self, use_ft: bool = True) -> Measurement:
         """The Measurement at the IMU time (the IMU sample completes a control period). Its
         arrays are disjoint views of one copy of the telemetry (one allocation, not eight)."""
-        f, i = self._f[:F.F_TP].copy(), self._i
+        f, i = self._f[: F.F_TP].copy(), self._i
         return Measurement(
-            t_s=int(i[F.I_IMU]) * 1e-6, p_W=f[F.F_P:F.F_P + 3] + self._origin,
-            v_W=f[F.F_V:F.F_V + 3], q_WB=f[F.F_Q:F.F_Q + 4], gyro_B=f[F.F_GYRO:F.F_GYRO + 3],
-            accel_B=f[F.F_ACCEL:F.F_ACCEL + 3],
-            omega_rad_s=f[F.F_OMEGA:F.F_OMEGA + 6] if i[F.I_HAS_ESC] else np.zeros(6),
-            ft_S=f[F.F_FT:F.F_FT + 6] if (use_ft and i[F.I_HAS_FT]) else None)
+            t_s=int(i[F.I_IMU]) * 1e-6,
+            p_W=f[F.F_P : F.F_P + 3] + self._origin,
+            v_W=f[F.F_V : F.F_V + 3],
+            q_WB=f[F.F_Q : F.F_Q + 4],
+            gyro_B=f[F.F_GYRO : F.F_GYRO + 3],
+            accel_B=f[F.F_ACCEL : F.F_ACCEL + 3],
+            omega_rad_s=f[F.F_OMEGA : F.F_OMEGA + 6] if i[F.I_HAS_ESC] else np.zeros(6),
+            ft_S=f[F.F_FT : F.F_FT + 6] if (use_ft and i[F.I_HAS_FT]) else None,
+        )
 
 
 _ODO_CHILD = HOT_INDEX["ODOMETRY"]["child_frame_id"]
@@ -665,14 +963,14 @@ _ESC_INDEX = HOT_INDEX["ESC_STATUS"]["index"]
 assert HOT_INDEX["SIM_GROUND_TRUTH"]["in_contact"] == 26 and HOT_INDEX["ODOMETRY"]["vx"] == 8
 
 
-def decode_odometry(msg: Any) -> tuple[int, tuple[float, float, float], tuple[float, float, float],
-                                       tuple[float, float, float, float]]:
+def decode_odometry(
+    msg: Any,
+) -> tuple[int, tuple[float, float, float], tuple[float, float, float], tuple[float, float, float, float]]:
     """ODOMETRY (frame LOCAL_NED; velocity in BODY_FRD or LOCAL_NED) → (µs, p_W, v_W, q_WB)."""
     q_ned = (msg.q[0], msg.q[1], msg.q[2], msg.q[3])
     v = (msg.vx, msg.vy, msg.vz)
     v_ned = _rotate(q_ned, v) if msg.child_frame_id == MAV_FRAME_BODY_FRD else v
-    return (int(msg.time_usec), ned_to_w((msg.x, msg.y, msg.z)), ned_to_w(v_ned),
-            q_ned_frd_to_wb(q_ned))
+    return (int(msg.time_usec), ned_to_w((msg.x, msg.y, msg.z)), ned_to_w(v_ned), q_ned_frd_to_wb(q_ned))
 
 
 def decode_ft(msg: Any) -> tuple[int, tuple[float, ...]]:
@@ -680,23 +978,41 @@ def decode_ft(msg: Any) -> tuple[int, tuple[float, ...]]:
 
 
 def decode_truth(msg: Any) -> dict[str, Any]:
-    return {"p_W": ned_to_w(msg.position), "v_W": ned_to_w(msg.velocity),
-            "q_WB": q_ned_frd_to_wb(msg.q), "w_B": frd_to_flu(msg.angular_velocity),
-            "omega_rad_s": tuple(msg.omega), "wrench_C": tuple(msg.contact_wrench),
-            "in_contact": bool(msg.in_contact)}
+    return {
+        "p_W": ned_to_w(msg.position),
+        "v_W": ned_to_w(msg.velocity),
+        "q_WB": q_ned_frd_to_wb(msg.q),
+        "w_B": frd_to_flu(msg.angular_velocity),
+        "omega_rad_s": tuple(msg.omega),
+        "wrench_C": tuple(msg.contact_wrench),
+        "in_contact": bool(msg.in_contact),
+    }
 
 
 # ---------------------------------------------------------------- commands
-def setpoint_message(d: ModuleType, cmd: Command | None, omega_rad_s: Any, seq: int,
-                     time_usec: int, target_system: int = 1, target_component: int = 1) -> Any:
+def setpoint_message(
+    d: ModuleType,
+    cmd: Command | None,
+    omega_rad_s: Any,
+    seq: int,
+    time_usec: int,
+    target_system: int = 1,
+    target_component: int = 1,
+) -> Any:
     """PROPELLER_SPEED_SETPOINT from a Command (or from bare speeds with level NONE)."""
     level = LEVELS.get(cmd.level, 0) if cmd is not None else 0
     flags = 0
     if cmd is not None:
         flags = (FLAG_CONTACT if cmd.in_contact else 0) | (FLAG_SATURATED if cmd.saturated else 0)
     return d.MAVLink_propeller_speed_setpoint_message(
-        time_usec, seq & 0xFFFFFFFF, [float(x) for x in omega_rad_s], target_system,
-        target_component, level, flags)
+        time_usec,
+        seq & 0xFFFFFFFF,
+        [float(x) for x in omega_rad_s],
+        target_system,
+        target_component,
+        level,
+        flags,
+    )
 
 
 def omega_from_setpoint(msg: Any) -> Array:
@@ -705,10 +1021,14 @@ def omega_from_setpoint(msg: Any) -> Array:
 
 def command_from_setpoint(msg: Any) -> Command:
     """The Command a setpoint carries (solver report unknown on this side: status "remote")."""
-    return Command(msg.time_usec * 1e-6, omega_from_setpoint(msg),
-                   LEVEL_NAMES.get(msg.level, "none"),
-                   SolveInfo("remote", 0, 0.0, 0.0), bool(msg.flags & FLAG_CONTACT),
-                   bool(msg.flags & FLAG_SATURATED))
+    return Command(
+        msg.time_usec * 1e-6,
+        omega_from_setpoint(msg),
+        LEVEL_NAMES.get(msg.level, "none"),
+        SolveInfo("remote", 0, 0.0, 0.0),
+        bool(msg.flags & FLAG_CONTACT),
+        bool(msg.flags & FLAG_SATURATED),
+    )
 
 
 def qp_status_code(status: str) -> int:
@@ -721,6 +1041,11 @@ def status_message(d: ModuleType, cmd: Command, time_usec: int, extra_faults: in
     info = cmd.info
     faults = extra_faults | (0 if info.ok else 1) | (2 if cmd.saturated else 0)
     return d.MAVLink_controller_status_message(
-        time_usec, float(info.build_time_us + info.solve_time_us), float(info.eq_residual),
-        faults, min(int(info.iterations), 65535), qp_status_code(info.status),
-        LEVELS.get(cmd.level, 0))
+        time_usec,
+        float(info.build_time_us + info.solve_time_us),
+        float(info.eq_residual),
+        faults,
+        min(int(info.iterations), 65535),
+        qp_status_code(info.status),
+        LEVELS.get(cmd.level, 0),
+    )

@@ -21,8 +21,15 @@ MAV_AUTOPILOT_GENERIC, MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_INVALID = 0, 3
 MAV_AUTOPILOT_PX4 = 12
 MAV_CMD_DO_SET_MODE, MAV_CMD_COMPONENT_ARM_DISARM = 176, 400
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
-_MAV_RESULTS = {0: "accepted", 1: "temporarily rejected", 2: "DENIED", 3: "unsupported",
-                4: "FAILED", 5: "in progress", None: "unanswered"}
+_MAV_RESULTS = {
+    0: "accepted",
+    1: "temporarily rejected",
+    2: "DENIED",
+    3: "unsupported",
+    4: "FAILED",
+    5: "in progress",
+    None: "unanswered",
+}
 
 
 class ControllerError(RuntimeError):
@@ -53,13 +60,20 @@ class Link(Protocol):
 
     def clock_us(self) -> int: ...  # the latest IMU sample's time, the autopilot's clock
 
-    def command(self, cmd: int, *params: float, retries: int = 3, timeout_s: float = 1.0,
-                keep_streaming: Callable[[], None] | None = None) -> int | None: ...
+    def command(
+        self,
+        cmd: int,
+        *params: float,
+        retries: int = 3,
+        timeout_s: float = 1.0,
+        keep_streaming: Callable[[], None] | None = None,
+    ) -> int | None: ...
 
     def send_command_long(self, cmd: int, params: tuple[float, ...]) -> None: ...
 
-    def send_setpoint(self, cmd: Command | None, omega: Any, seq: int, t_usec: int,
-                      also: tuple[Any, ...] = ()) -> None: ...
+    def send_setpoint(
+        self, cmd: Command | None, omega: Any, seq: int, t_usec: int, also: tuple[Any, ...] = ()
+    ) -> None: ...
 
     def send_mavlink(self, values: list[Any]) -> None: ...  # hot-path values, one datagram
 
@@ -69,8 +83,9 @@ class Link(Protocol):
 
     def next_heartbeat(self, timeout_s: float) -> None: ...
 
-    def read_params(self, names: list[str], timeout_s: float = 0.5,
-                    retries: int = 2) -> dict[str, tuple[float, int]]: ...  # → (value, type)
+    def read_params(
+        self, names: list[str], timeout_s: float = 0.5, retries: int = 2
+    ) -> dict[str, tuple[float, int]]: ...  # → (value, type)
 
 
 def arming_start_us(link: Link, clock: str) -> int:
@@ -82,8 +97,10 @@ def arming_start_us(link: Link, clock: str) -> int:
     if arm_at_s is None:
         return t_us
     if t_us > round(arm_at_s * 1e6):
-        link.log(f"warning: {clock} is at {t_us * 1e-6:.3f} s, past --arm-at {arm_at_s:g} s: "
-                 "this run's start is not reproducible")
+        link.log(
+            f"warning: {clock} is at {t_us * 1e-6:.3f} s, past --arm-at {arm_at_s:g} s: "
+            "this run's start is not reproducible"
+        )
     return max(t_us, round(arm_at_s * 1e6))
 
 
@@ -108,11 +125,13 @@ class Autopilot(Protocol):
 
     def configure_streams(self, link: Link, interval_us: int) -> None: ...  # stack-specific extras
 
-    def send(self, link: Link, cmd: Command | None, omega: Any, seq: int, t_usec: int,
-             also: tuple[Any, ...]) -> None: ...
+    def send(
+        self, link: Link, cmd: Command | None, omega: Any, seq: int, t_usec: int, also: tuple[Any, ...]
+    ) -> None: ...
 
-    def arm(self, link: Link, hold: Any, stream_hold: Callable[[], None],
-            meas: Measurement) -> Measurement: ...
+    def arm(
+        self, link: Link, hold: Any, stream_hold: Callable[[], None], meas: Measurement
+    ) -> Measurement: ...
 
     def safe_stop(self, link: Link, hover: Any, t_usec: int) -> str: ...  # the stop's log line
 

@@ -166,8 +166,7 @@ class ControllerNode:
         task_hz = self.side.task.control_rate_hz
         if hz is None or abs(hz - task_hz) <= 0.05 * task_hz:
             return
-        self.plant.log(f"telemetry at {hz} Hz (task: {task_hz:g} Hz): the control rate follows "
-                       "the autopilot")
+        self.plant.log(f"telemetry at {hz} Hz (task: {task_hz:g} Hz): the control rate follows the autopilot")
         if self.plant.events is not None:
             self.plant.events.write("rate", task_hz=task_hz, telemetry_hz=hz)
         self.spec = dataclasses.replace(self.spec, control_rate_hz=float(hz))
@@ -176,16 +175,22 @@ class ControllerNode:
 
     def _result(self) -> RunResult:
         """The flight's result, saying where its "true" columns come from."""
-        truth = ("simulator's SIM_GROUND_TRUTH" if self.plant.stats.truth
-                 else "none: the log's true columns hold the autopilot's estimates")
+        truth = (
+            "simulator's SIM_GROUND_TRUTH"
+            if self.plant.stats.truth
+            else "none: the log's true columns hold the autopilot's estimates"
+        )
         return replace(self.side.result(), truth=truth)
 
 
 def main(spec: RunSpec, opts: ControllerOptions) -> int:
     if spec.controller.get("wdot_source") == "measured":
-        print('thex-sitl controller: wdot_source = "measured" needs an angular-acceleration '
-              "sample, which MAVLink and PX4 telemetry do not carry; use \"model\" or "
-              '"differentiated"', flush=True)
+        print(
+            'thex-sitl controller: wdot_source = "measured" needs an angular-acceleration '
+            'sample, which MAVLink and PX4 telemetry do not carry; use "model" or '
+            '"differentiated"',
+            flush=True,
+        )
         return 2
     warm_up()  # load/compile every kernel before a link opens and a clock runs
     from thex_sitl.sim.output import write_outputs
@@ -212,13 +217,20 @@ def main(spec: RunSpec, opts: ControllerOptions) -> int:
     m = result.metrics
     print_summary(node.opts, node.plant, result)
     if opts.out is not None:
-        ended = ("interrupted" if stopped_in_flight else "autopilot" if
-                 node.ended_by_autopilot is not None else "completed")
-        paths = write_outputs(result, Path(opts.out), plots=opts.plots,
-                              flight={"ended": ended, "interrupted": stopped_in_flight,
-                                      "reason": node.ended_by_autopilot})
-        print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths),
-              flush=True)
+        ended = (
+            "interrupted"
+            if stopped_in_flight
+            else "autopilot"
+            if node.ended_by_autopilot is not None
+            else "completed"
+        )
+        paths = write_outputs(
+            result,
+            Path(opts.out),
+            plots=opts.plots,
+            flight={"ended": ended, "interrupted": stopped_in_flight, "reason": node.ended_by_autopilot},
+        )
+        print(f"  wrote {len(paths)} files to {opts.out}: " + ", ".join(p.name for p in paths), flush=True)
     if stopped_in_flight:
         rc = 130
     elif node.ended_by_autopilot is not None:

@@ -45,8 +45,13 @@ from thex_sitl.types import Command, Measurement
 
 NEEDED = ("ODOMETRY", "HIGHRES_IMU", "ESC_STATUS")  # ESC_STATUS: requested, required only if used
 ESC_GRACE_S = 0.5  # wait this long for a first ESC_STATUS before using commanded speeds
-MSG_IDS = {"HIGHRES_IMU": 105, "ODOMETRY": 331, "ESC_STATUS": 291, "FT_SAMPLE": 54001,
-           "SIM_GROUND_TRUTH": 54003}
+MSG_IDS = {
+    "HIGHRES_IMU": 105,
+    "ODOMETRY": 331,
+    "ESC_STATUS": 291,
+    "FT_SAMPLE": 54001,
+    "SIM_GROUND_TRUTH": 54003,
+}
 
 
 def identify(hb: Any, given: Autopilot | None, params: Any) -> Autopilot:
@@ -58,8 +63,9 @@ def identify(hb: Any, given: Autopilot | None, params: Any) -> Autopilot:
     from bridge.ardupilot.autopilot import ArduPilotAutopilot
 
     if ArduPilotAutopilot.accepts(hb):
-        return ArduPilotAutopilot(params.omega_min_rad_s, params.omega_max_rad_s,
-                                  np.sqrt(hover_omega2(params)))
+        return ArduPilotAutopilot(
+            params.omega_min_rad_s, params.omega_max_rad_s, np.sqrt(hover_omega2(params))
+        )
     from bridge.px4.autopilot import Px4Autopilot
 
     return Px4Autopilot()
@@ -95,12 +101,21 @@ class MavlinkPlant:
             autopilot = Px4Autopilot()  # until a HEARTBEAT says which (identify)
         self.autopilot: Autopilot = autopilot
         self.identified = self.given is not None
-        self.record = FlightRecord(self.events, lambda: self.ep.stats.counters(),
-                                   lambda: getattr(self.side.ctrl, "events", None),
-                                   self.zenoh_receivers)
+        self.record = FlightRecord(
+            self.events,
+            lambda: self.ep.stats.counters(),
+            lambda: getattr(self.side.ctrl, "events", None),
+            self.zenoh_receivers,
+        )
         # PX4's API-link client ids
-        self.ep = Endpoint(opts.url, 245, 190, signing_key=key, peers=peers,
-                           on_reject=self.events.reject if self.events is not None else None)
+        self.ep = Endpoint(
+            opts.url,
+            245,
+            190,
+            signing_key=key,
+            peers=peers,
+            on_reject=self.events.reject if self.events is not None else None,
+        )
         if opts.tlog:
             self.ep.open_tlog(opts.tlog)
         # SIM_GROUND_TRUTH (and FT_SAMPLE) from a simulator beside the autopilot: a PX4 has none
@@ -221,10 +236,8 @@ class MavlinkPlant:
                 if self.acks.get(msg.command) != 0:  # an ACCEPTED stays until the next request:
                     self.acks[msg.command] = msg.result  # a resent duplicate's refusal is not news
             elif t == "PARAM_VALUE":
-                pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(
-                    errors="replace")
-                self.param_values[pid.rstrip("\x00")] = (float(msg.param_value),
-                                                          int(msg.param_type))
+                pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+                self.param_values[pid.rstrip("\x00")] = (float(msg.param_value), int(msg.param_type))
             elif t == "STATUSTEXT":
                 txt = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
                 self.texts.append(txt.rstrip("\x00"))
@@ -246,14 +259,18 @@ class MavlinkPlant:
             period.fold_into(self.tel)
             self.on_imu_sample()
             if self.answering and ap.answers_every_sample and not self.opts.shadow:
-                self.send_setpoint(None, np.sqrt(hover_omega2(self.side.params)), 0,
-                                   self.tel.imu_usec)  # before the hold stream (reset)
+                self.send_setpoint(
+                    None, np.sqrt(hover_omega2(self.side.params)), 0, self.tel.imu_usec
+                )  # before the hold stream (reset)
 
     def on_heartbeat(self, msg: Any) -> None:
         # With signing on, an unsigned HEARTBEAT (accepted by PX4's policy) is no
         # autopilot's word: it must neither pick the peer nor report a mode change
-        if not (msg.autopilot != 8 and msg.get_srcComponent() == 1
-                and (self.ep.verifier is None or getattr(msg, "_signed", False))):
+        if not (
+            msg.autopilot != 8
+            and msg.get_srcComponent() == 1
+            and (self.ep.verifier is None or getattr(msg, "_signed", False))
+        ):
             return
         if not self.identified:
             self.autopilot = identify(msg, self.given, self.side.params)
@@ -266,10 +283,10 @@ class MavlinkPlant:
             # the autopilot left the mode (failsafe, pilot, GCS): it no longer takes our
             # setpoints, so the flight is over
             self.left_external = True
-            self.end_by_autopilot("left_offboard", ap.left_external_text(msg),
-                                  custom_mode=int(msg.custom_mode))
-        if (self.armed and not self.stopping and not msg.base_mode & ARMED_BIT
-                and not self.left_external):
+            self.end_by_autopilot(
+                "left_offboard", ap.left_external_text(msg), custom_mode=int(msg.custom_mode)
+            )
+        if self.armed and not self.stopping and not msg.base_mode & ARMED_BIT and not self.left_external:
             self.left_external = True  # disarmed: no setpoint of ours is flown now
             self.end_by_autopilot("disarmed", "autopilot disarmed")
         self.target = (msg.get_srcSystem(), msg.get_srcComponent())
@@ -300,14 +317,21 @@ class MavlinkPlant:
             self.t_first_imu = self.imu_arrival
         if len(self.imu_stamps) < 9 and (not self.imu_stamps or tel.imu_usec > self.imu_stamps[-1]):
             self.imu_stamps.append(tel.imu_usec)
-        if (not self.esc_seen and not self.needs_esc and tel.omega_rad_s is None
-                and self.imu_arrival - self.t_first_imu > ESC_GRACE_S):
+        if (
+            not self.esc_seen
+            and not self.needs_esc
+            and tel.omega_rad_s is None
+            and self.imu_arrival - self.t_first_imu > ESC_GRACE_S
+        ):
             self.esc_from_command = True
-            self.log("no ESC_STATUS from the autopilot: measured speeds are the commanded ones "
-                     "(omega2_source = measured would need ESC telemetry)")
+            self.log(
+                "no ESC_STATUS from the autopilot: measured speeds are the commanded ones "
+                "(omega2_source = measured would need ESC telemetry)"
+            )
         if self.esc_from_command:
-            tel.omega_rad_s = list(self.omega_last if self.omega_last is not None else
-                                   np.sqrt(hover_omega2(self.side.params)))
+            tel.omega_rad_s = list(
+                self.omega_last if self.omega_last is not None else np.sqrt(hover_omega2(self.side.params))
+            )
             tel.esc_usec = tel.imu_usec
 
     def end_by_autopilot(self, fault: str, text: str, **fields: Any) -> None:
@@ -318,8 +342,9 @@ class MavlinkPlant:
         if self.events is not None:
             self.events.write("fault", fault=fault, state="stop", text=self.texts[-1:], **fields)
 
-    def command(self, cmd: int, *params: float, retries: int = 3, timeout_s: float = 1.0,
-                keep_streaming: Any = None) -> int | None:
+    def command(
+        self, cmd: int, *params: float, retries: int = 3, timeout_s: float = 1.0, keep_streaming: Any = None
+    ) -> int | None:
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
         for attempt in range(retries):
             self.acks.pop(cmd, None)
@@ -340,15 +365,15 @@ class MavlinkPlant:
     def send_mavlink(self, values: list[Any]) -> None:
         self.ep.send_many(values)
 
-    def send_setpoint(self, cmd: Any, omega: Any, seq: int, t_usec: int,
-                      also: tuple[Any, ...] = ()) -> None:
+    def send_setpoint(self, cmd: Any, omega: Any, seq: int, t_usec: int, also: tuple[Any, ...] = ()) -> None:
         """The setpoint, and the messages ``also`` (hot-path values) in the same datagram."""
         self.omega_last = [float(w) for w in omega]
         self.autopilot.send(self, cmd, omega, seq, t_usec, also)
         self.stats.setpoints_sent += 1
 
-    def read_params(self, names: list[str], timeout_s: float = 0.5,
-                    retries: int = 2) -> dict[str, tuple[float, int]]:
+    def read_params(
+        self, names: list[str], timeout_s: float = 0.5, retries: int = 2
+    ) -> dict[str, tuple[float, int]]:
         """The autopilot's parameters ``names`` (PARAM_REQUEST_READ, the unanswered asked again
         up to ``retries`` times, each round waiting at most ``timeout_s``): name → (value as
         sent, MAV_PARAM_TYPE); those never answered are left out."""
@@ -358,11 +383,15 @@ class MavlinkPlant:
             missing = [n for n in names if n not in self.param_values]
             if not missing:
                 break
-            self.ep.send_many([self.d.MAVLink_param_request_read_message(
-                *self.target, n.encode(), -1) for n in missing])
+            self.ep.send_many(
+                [self.d.MAVLink_param_request_read_message(*self.target, n.encode(), -1) for n in missing]
+            )
             deadline = time.monotonic() + timeout_s
-            while (time.monotonic() < deadline and not self.stop_requested
-                   and any(n not in self.param_values for n in missing)):
+            while (
+                time.monotonic() < deadline
+                and not self.stop_requested
+                and any(n not in self.param_values for n in missing)
+            ):
                 self.pump(0.02)
         return {n: self.param_values[n] for n in names if n in self.param_values}
 
@@ -400,17 +429,25 @@ class MavlinkPlant:
             print(f"[controller] warning: {text}", flush=True)
         self.log(text)
         if self.events is not None:
-            self.events.write("start", process="controller", link=self.ep.describe(),
-                              peer=self.opts.peer, signing=self.opts.signing_key is not None)
+            self.events.write(
+                "start",
+                process="controller",
+                link=self.ep.describe(),
+                peer=self.opts.peer,
+                signing=self.opts.signing_key is not None,
+            )
         deadline = time.monotonic() + self.opts.heartbeat_timeout_s
         while self.autopilot_hb is None:
             if time.monotonic() > deadline or self.stop_requested:
-                raise ControllerError(f"no autopilot heartbeat on {self.opts.url} within "
-                                      f"{self.opts.heartbeat_timeout_s:.0f} s")
+                raise ControllerError(
+                    f"no autopilot heartbeat on {self.opts.url} within {self.opts.heartbeat_timeout_s:.0f} s"
+                )
             self.pump(0.1)
         hb = self.autopilot_hb
-        self.log(f"autopilot {self.target[0]}/{self.target[1]}: type {hb.type}, autopilot "
-                 f"{hb.autopilot}, custom_mode {hb.custom_mode}")
+        self.log(
+            f"autopilot {self.target[0]}/{self.target[1]}: type {hb.type}, autopilot "
+            f"{hb.autopilot}, custom_mode {hb.custom_mode}"
+        )
 
     def request_streams(self) -> None:
         rate = self.opts.stream_rate_hz
@@ -426,14 +463,21 @@ class MavlinkPlant:
             while self.tel.truth is None and time.monotonic() < deadline:
                 self.pump(0.05)
             self.stats.truth = self.tel.truth is not None
-            self.log("ground truth: " + (f"simulator's SIM_GROUND_TRUTH on {self.opts.truth_link}"
-                                         if self.stats.truth else f"none on {self.opts.truth_link}"
-                                         " within 2 s (logging estimates)"))
+            self.log(
+                "ground truth: "
+                + (
+                    f"simulator's SIM_GROUND_TRUTH on {self.opts.truth_link}"
+                    if self.stats.truth
+                    else f"none on {self.opts.truth_link} within 2 s (logging estimates)"
+                )
+            )
             return
         r = self.command(511, MSG_IDS["SIM_GROUND_TRUTH"], interval, retries=1, timeout_s=0.5)
         self.stats.truth = r == 0
-        self.log("ground truth: " + ("simulator's SIM_GROUND_TRUTH" if self.stats.truth else
-                                     "not available (logging estimates)"))
+        self.log(
+            "ground truth: "
+            + ("simulator's SIM_GROUND_TRUTH" if self.stats.truth else "not available (logging estimates)")
+        )
 
     def connect(self) -> None:
         """The autopilot's HEARTBEAT, its streams, and a first complete sample."""
@@ -445,8 +489,9 @@ class MavlinkPlant:
         ft_wait = opts.ft_wait_s if opts.ft == "zenoh" and opts.ft_sync == "stamp" else 0
         wait_s = self.autopilot.first_sample_s
         if not self.wait_sample(-1, wait_s + ft_wait):  # the FT node may come up later
-            need = self.autopilot.sample_parts + (" + ESC_STATUS (omega2_source = measured)"
-                                                  if self.needs_esc else "")
+            need = self.autopilot.sample_parts + (
+                " + ESC_STATUS (omega2_source = measured)" if self.needs_esc else ""
+            )
             raise ControllerError(f"no complete telemetry sample ({need}) within {wait_s:g} s")
 
     def telemetry_rate_hz(self) -> int | None:
@@ -479,11 +524,9 @@ class MavlinkPlant:
         # (A PX4's ODOMETRY comes every other IMU sample: never wait for one of each sample.)
         in_step = tel.imu_usec - round(1.5 * self.dt * 1e6)
         odom_full_rate = self.odom_period_us <= round(1.5 * self.dt * 1e6)
-        if (tel.odom_usec != tel.imu_usec and tel.odom_usec >= in_step and odom_full_rate
-                and not late):
+        if tel.odom_usec != tel.imu_usec and tel.odom_usec >= in_step and odom_full_rate and not late:
             return False
-        if (self.stats.truth and tel.truth_usec < tel.imu_usec and tel.truth_usec >= in_step
-                and not late):
+        if self.stats.truth and tel.truth_usec < tel.imu_usec and tel.truth_usec >= in_step and not late:
             return False  # (a newer truth than the sample: its own is in truth_hist or lost)
         if self.opts.ft == "zenoh" and self.opts.ft_sync == "stamp" and tel.ft_usec != tel.imu_usec:
             return time.perf_counter() - self.imu_arrival > self.opts.ft_wait_s
@@ -567,8 +610,7 @@ class MavlinkPlant:
             if (problem := ap.problem()) is not None:
                 raise ControllerError(problem)  # e.g. PX4's keys are not ours: say so, not later
             ran_s, walled_s = (self.tel.imu_usec - t0_us) * 1e-6, time.monotonic() - wall0
-            if (ran_s >= ap.hold_stream_s or (walled_s >= ap.hold_stream_s and ran_s < 0.1)
-                    or walled_s > 10):
+            if ran_s >= ap.hold_stream_s or (walled_s >= ap.hold_stream_s and ran_s < 0.1) or walled_s > 10:
                 break
         meas = ap.arm(self, hold, stream_hold, meas)
         self.flying = True
@@ -579,8 +621,9 @@ class MavlinkPlant:
         self.ep.split.start()
         return meas
 
-    def period(self, k: int, meas: Measurement
-               ) -> tuple[int, Measurement, Truth | None, float | None, frozenset[str]] | None:
+    def period(
+        self, k: int, meas: Measurement
+    ) -> tuple[int, Measurement, Truth | None, float | None, frozenset[str]] | None:
         if self.stop_requested or self.left_external:
             return None
         self.meas_t_s = meas.t_s
@@ -595,8 +638,7 @@ class MavlinkPlant:
                 return None
         self.k = k
         self.ep.split.mark("other")
-        return (k, meas, self.truth_now, (self.t_meas_us - self.t0_us) * 1e-6,
-                self.stale_groups())
+        return (k, meas, self.truth_now, (self.t_meas_us - self.t0_us) * 1e-6, self.stale_groups())
 
     def step(self, command: Command, last: bool = False) -> Measurement | None:
         if self.opts.shadow:
@@ -683,8 +725,11 @@ class MavlinkPlant:
         return f"autopilot {'ARMED' if armed else 'disarmed'}, {mode}{hint}"
 
     def close(self) -> None:
-        self.record.close(resends=self.stats.resends, setpoints_sent=self.stats.setpoints_sent,
-                          supervisor_rejected=dict(getattr(self.side.ctrl, "rejected", {})))
+        self.record.close(
+            resends=self.stats.resends,
+            setpoints_sent=self.stats.setpoints_sent,
+            supervisor_rejected=dict(getattr(self.side.ctrl, "rejected", {})),
+        )
         self.ep.close()
         if self.truth_ep is not None:
             self.truth_ep.close()

@@ -23,8 +23,13 @@ class FlightRecord:
     link's counters, ``supervisor`` the controller's supervisor events so far (a growing list,
     or None), ``receivers`` the Zenoh receivers whose rejections go in too."""
 
-    def __init__(self, events: EventLog | None, counters: Callable[[], dict[str, Any]],
-                 supervisor: Callable[[], Any], receivers: Callable[[], list[Any]]) -> None:
+    def __init__(
+        self,
+        events: EventLog | None,
+        counters: Callable[[], dict[str, Any]],
+        supervisor: Callable[[], Any],
+        receivers: Callable[[], list[Any]],
+    ) -> None:
         self.events = events
         self._counters, self._supervisor, self._receivers = counters, supervisor, receivers
         self.qp_batch: list[tuple[int, int, int]] = []  # (step, status code, solve µs)
@@ -53,15 +58,14 @@ class FlightRecord:
             self.qp_batch = []
         sup = self._supervisor()  # SafetySupervisor's (t, fault, state)
         if isinstance(sup, list) and len(sup) > self.sup_seen:
-            for item in sup[self.sup_seen:]:
+            for item in sup[self.sup_seen :]:
                 ev.write("supervisor", event=list(item) if isinstance(item, tuple) else item)
             self.sup_seen = len(sup)
         zenoh_rx.record_receivers(ev, self._receivers())
         now = time.monotonic()
         self.t_flush = now + QP_BATCH_AGE_S
         if now >= self.t_counters:
-            ev.write("counters", **self._counters(),
-                     **zenoh_rx.counters_field(self._receivers()))
+            ev.write("counters", **self._counters(), **zenoh_rx.counters_field(self._receivers()))
             self.t_counters = now + COUNTERS_PERIOD_S
         ev.tick()
 
@@ -71,6 +75,5 @@ class FlightRecord:
         if ev is None or ev.f.closed:
             return
         self.flush()
-        ev.write("stats", **self._counters(), **stats,
-                 **zenoh_rx.counters_field(self._receivers()))
+        ev.write("stats", **self._counters(), **stats, **zenoh_rx.counters_field(self._receivers()))
         ev.close()

@@ -35,18 +35,25 @@ class StatePublisher:
         try:
             self.session = zenoh.open(session_config(router, "client"))
         except zenoh.ZError as exc:
-            raise ValueError(f"--ros2-router {router}: no Zenoh router there (start zenohd, or "
-                             f"thex-sitl zenoh-router --listen {router}): {exc}") from None
+            raise ValueError(
+                f"--ros2-router {router}: no Zenoh router there (start zenohd, or "
+                f"thex-sitl zenoh-router --listen {router}): {exc}"
+            ) from None
         zid = str(self.session.zid())
         t = "geometry_msgs/msg/WrenchStamped"
         self.pubs: dict[str, tuple[Any, RmwAttachment]] = {}
         self.tokens = []
         for name in self.TOPICS:
             topic = f"{ns}/{name}".replace("//", "/")
-            self.pubs[name] = (self.session.declare_publisher(
-                topic_key(domain, topic, t, WRENCH_STAMPED_HASH)), RmwAttachment(os.urandom(16)))
-            self.tokens.append(self.session.liveliness().declare_token(liveliness_token(
-                domain, zid, "MP", "thex_controller", topic, t, WRENCH_STAMPED_HASH)))
+            self.pubs[name] = (
+                self.session.declare_publisher(topic_key(domain, topic, t, WRENCH_STAMPED_HASH)),
+                RmwAttachment(os.urandom(16)),
+            )
+            self.tokens.append(
+                self.session.liveliness().declare_token(
+                    liveliness_token(domain, zid, "MP", "thex_controller", topic, t, WRENCH_STAMPED_HASH)
+                )
+            )
 
     def publish(self, name: str, t_s: float, wrench: Any) -> None:
         pub, att = self.pubs[name]

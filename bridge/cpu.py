@@ -41,8 +41,7 @@ def resolve(text: str | None) -> int | None:
     except ValueError:
         raise ValueError(f"{text!r} is not a CPU number, 'auto' or 'none'") from None
     if cpu not in cpus:
-        raise ValueError(f"CPU {cpu} is not one of this process's CPUs "
-                         f"({', '.join(map(str, cpus))})")
+        raise ValueError(f"CPU {cpu} is not one of this process's CPUs ({', '.join(map(str, cpus))})")
     return cpu
 
 

@@ -20,12 +20,22 @@ def _cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "thex_sitl.cli", *args]
 
 
-def spawn_pair(plant_args: list[str], ctrl_args: list[str], env: dict[str, str] | None = None
-               ) -> tuple[subprocess.Popen[bytes], list[str]]:
+def spawn_pair(
+    plant_args: list[str], ctrl_args: list[str], env: dict[str, str] | None = None
+) -> tuple[subprocess.Popen[bytes], list[str]]:
     """Start a lockstep plant on free UDP ports; return it and the controller's --connect args."""
     p_plant, p_ctrl = free_port(), free_port()
-    plant = subprocess.Popen(_cmd("plant", "--link", f"udp:127.0.0.1:{p_plant}:{p_ctrl}",
-                                  "--exit-after-flight", "--quiet", *plant_args), env=env)
+    plant = subprocess.Popen(
+        _cmd(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p_plant}:{p_ctrl}",
+            "--exit-after-flight",
+            "--quiet",
+            *plant_args,
+        ),
+        env=env,
+    )
     return plant, [*ctrl_args, "--connect", f"udp:127.0.0.1:{p_ctrl}"]
 
 
@@ -51,22 +61,33 @@ def demo(args: argparse.Namespace) -> int:
     # refuse them again, both printing the same error after the other had started)
     from thex_sitl.sim.runner import RunSpec, load_inputs
 
-    load_inputs(RunSpec(task=args.task, level=args.level, seed=args.seed,
-                        vehicle=os.path.abspath(args.vehicle) if args.vehicle else None,
-                        allow_ill_conditioned=bool(args.allow_ill_conditioned)))
+    load_inputs(
+        RunSpec(
+            task=args.task,
+            level=args.level,
+            seed=args.seed,
+            vehicle=os.path.abspath(args.vehicle) if args.vehicle else None,
+            allow_ill_conditioned=bool(args.allow_ill_conditioned),
+        )
+    )
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in [os.getcwd(), env.get("PYTHONPATH", "")] if p)
-    print(f"thex-sitl demo: {args.task} at the {args.level} level, plant and controller as two "
-          "processes over MAVLink (UDP loopback, lockstep"
-          + (f", both on CPU {cpu})" if cpu is not None else ")"), flush=True)
+    print(
+        f"thex-sitl demo: {args.task} at the {args.level} level, plant and controller as two "
+        "processes over MAVLink (UDP loopback, lockstep"
+        + (f", both on CPU {cpu})" if cpu is not None else ")"),
+        flush=True,
+    )
     from thex_sitl.warmup import warm_up
 
     # Compile the kernels once here (about 15 s on a new machine), so the two processes load
     # them from the cache instead of both compiling at start-up.
     warm_s = warm_up()
     if warm_s > 5.0:
-        print(f"thex-sitl demo: compiled the numba kernels in {warm_s:.0f} s (cached for later runs)",
-              flush=True)
+        print(
+            f"thex-sitl demo: compiled the numba kernels in {warm_s:.0f} s (cached for later runs)",
+            flush=True,
+        )
     t0 = time.perf_counter()
     plant_args, ctrl_extra = list(common), []
     node = None
@@ -77,15 +98,30 @@ def demo(args: argparse.Namespace) -> int:
         env["THEX_ZENOH_PORT"] = str(free_port(socket.SOCK_STREAM))
         plant_args += ["--ft", "netft", "--rdt-port", str(rport)]
         ctrl_extra = ["--ft", "zenoh", "--ft-wait", "30"]
-        print(f"thex-sitl demo: FT as an emulated ATI Net F/T (RDT, udp {rport}) -> ft-node -> "
-              f"Zenoh (tcp {env['THEX_ZENOH_PORT']}) -> controller", flush=True)
+        print(
+            f"thex-sitl demo: FT as an emulated ATI Net F/T (RDT, udp {rport}) -> ft-node -> "
+            f"Zenoh (tcp {env['THEX_ZENOH_PORT']}) -> controller",
+            flush=True,
+        )
     plant, ctrl_args = spawn_pair(plant_args, common, env)
     ctrl = None
     try:
         if args.ft == "netft":
-            node = subprocess.Popen(_cmd("ft-node", "--sensor", f"netft:127.0.0.1:{rport}",
-                                         "--counts-per-force", "1000000", "--counts-per-torque",
-                                         "1000000", "--stamp", "sequence", "--quiet"), env=env)
+            node = subprocess.Popen(
+                _cmd(
+                    "ft-node",
+                    "--sensor",
+                    f"netft:127.0.0.1:{rport}",
+                    "--counts-per-force",
+                    "1000000",
+                    "--counts-per-torque",
+                    "1000000",
+                    "--stamp",
+                    "sequence",
+                    "--quiet",
+                ),
+                env=env,
+            )
         out = ["--out", args.out] + (["--no-plots"] if args.no_plots else [])
         ctrl = subprocess.Popen(_cmd("controller", *ctrl_args, *ctrl_extra, *out), env=env)
         rc = ctrl.wait()
@@ -99,8 +135,7 @@ def demo(args: argparse.Namespace) -> int:
                 node.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 pass
-        print(f"thex-sitl demo: done in {time.perf_counter() - t0:.1f} s (controller exit {rc})",
-              flush=True)
+        print(f"thex-sitl demo: done in {time.perf_counter() - t0:.1f} s (controller exit {rc})", flush=True)
         return rc
     finally:
         for p in (ctrl, plant, node):

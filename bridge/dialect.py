@@ -72,8 +72,7 @@ def generate(out_py: Path) -> Path:
             (t / "esc_status.xml").write_text(_EMPTY_XML)
         else:
             shutil.copy(ESC_XML_PATH, t / "esc_status.xml")
-        opts = mavgen.Opts(str(t / "thex_gen.py"), wire_protocol="2.0", language="Python3",
-                           validate=False)
+        opts = mavgen.Opts(str(t / "thex_gen.py"), wire_protocol="2.0", language="Python3", validate=False)
         with contextlib.redirect_stdout(io.StringIO()):  # mavgen chats on stdout
             ok = mavgen.mavgen(opts, [str(t / "thex.xml")])
         if not ok:

@@ -145,8 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     if os.geteuid() == 0:
         uid, gid = target_ids()
         out = os.environ.get("THEX_OUT", "")
-        hand_over(Path(os.environ.get("THEX_OUT_ROOT", "/out")), Path(out) if out else None,
-                  uid, gid)
+        hand_over(Path(os.environ.get("THEX_OUT_ROOT", "/out")), Path(out) if out else None, uid, gid)
         if uid != 0:
             # root's own group goes; groups the engine added (`group_add: [dialout]`, `docker
             # run --group-add`, for a serial device) stay

@@ -45,8 +45,18 @@ HEADER_LEN = 10
 SIG_LEN = 13
 
 # struct codes of the wire fields → (kernel type code, size)
-_CODES = {"B": (0, 1), "b": (1, 1), "H": (2, 2), "h": (3, 2), "I": (4, 4), "i": (5, 4),
-          "Q": (6, 8), "q": (7, 8), "f": (8, 4), "d": (9, 8)}
+_CODES = {
+    "B": (0, 1),
+    "b": (1, 1),
+    "H": (2, 2),
+    "h": (3, 2),
+    "I": (4, 4),
+    "i": (5, 4),
+    "Q": (6, 8),
+    "q": (7, 8),
+    "f": (8, 4),
+    "d": (9, 8),
+}
 T_U8, T_I8, T_U16, T_I16, T_U32, T_I32, T_U64, T_I64, T_F32, T_F64 = range(10)
 
 
@@ -134,8 +144,9 @@ def _get_i64(buf: np.ndarray, p0: Any, plen: Any, o: int, n: int, signed: bool) 
 
 
 @njit(cache=True)
-def finish(out: np.ndarray, pos: Any, size: Any, msg_id: Any, crc_extra: Any, seq: Any,
-           sysid: Any, compid: Any) -> Any:
+def finish(
+    out: np.ndarray, pos: Any, size: Any, msg_id: Any, crc_extra: Any, seq: Any, sysid: Any, compid: Any
+) -> Any:
     """Header and CRC around the payload already written at out[pos+10 : pos+10+size]; trailing
     zero bytes trimmed (one stays). Returns the frame's end."""
     plen = size
@@ -162,8 +173,16 @@ def finish(out: np.ndarray, pos: Any, size: Any, msg_id: Any, crc_extra: Any, se
 
 
 @njit(cache=True)
-def pack_frame(out: np.ndarray, pos: int, payload: np.ndarray, msg_id: int, crc_extra: int,
-               seq: int, sysid: int, compid: int) -> int:
+def pack_frame(
+    out: np.ndarray,
+    pos: int,
+    payload: np.ndarray,
+    msg_id: int,
+    crc_extra: int,
+    seq: int,
+    sysid: int,
+    compid: int,
+) -> int:
     """One unsigned frame of an already packed payload at out[pos:]; returns its end."""
     n = payload.shape[0]
     for i in range(n):
@@ -173,8 +192,7 @@ def pack_frame(out: np.ndarray, pos: int, payload: np.ndarray, msg_id: int, crc_
 
 # ---------------------------------------------------------------- receiving
 @njit(cache=True)
-def scan(data: np.ndarray, start: Any, ids: np.ndarray, crc_extra: np.ndarray,
-         meta: np.ndarray) -> int:
+def scan(data: np.ndarray, start: Any, ids: np.ndarray, crc_extra: np.ndarray, meta: np.ndarray) -> int:
     """The hot frames back to back at data[start:]: for frame j, meta[j] = (slot, start, end);
     returns how many (at most len(meta)). Stops at the first byte that does not start a
     complete, CRC-valid MAVLink 2 frame of a hot id with known incompat flags — the frames
@@ -228,8 +246,7 @@ RAD_S_TO_RPM = 60.0 / (2.0 * np.pi)
 
 
 @njit(cache=True)
-def _f32s(buf: np.ndarray, p0: Any, plen: Any, o: int, dst: np.ndarray, at: int, n: int,
-          flip: bool) -> None:
+def _f32s(buf: np.ndarray, p0: Any, plen: Any, o: int, dst: np.ndarray, at: int, n: int, flip: bool) -> None:
     """n float32 at payload offset o → dst[at:at+n]; ``flip``: (x, −y, −z) (NED/FRD ↔ W/FLU)."""
     for i in range(n):
         x = _get_f32(buf, p0, plen, o + 4 * i)
@@ -259,8 +276,11 @@ def fold(tf: np.ndarray, ti: np.ndarray, buf: np.ndarray, s: int, kind: int) -> 
         if _get_uint(buf, p0, plen, 229, 1) == MAV_FRAME_BODY_FRD:  # child_frame_id
             # bridge.codec._rotate, the same operations in the same order
             tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-            vx, vy, vz = (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
-                          vz + w * tz + (x * ty - y * tx))
+            vx, vy, vz = (
+                vx + w * tx + (y * tz - z * ty),
+                vy + w * ty + (z * tx - x * tz),
+                vz + w * tz + (x * ty - y * tx),
+            )
         tf[F_V] = vx
         tf[F_V + 1] = -vy
         tf[F_V + 2] = -vz
@@ -310,12 +330,31 @@ def _payload_zero(out: np.ndarray, pos: int, size: int) -> int:
 
 
 @njit(cache=True)
-def pack_telemetry(out: np.ndarray, streams: np.ndarray, tab: np.ndarray, t_us: int,
-                   p_W: np.ndarray, origin_W: np.ndarray, v_W: np.ndarray, q_WB: np.ndarray,
-                   gyro_B: np.ndarray, accel_B: np.ndarray, omega: np.ndarray, ft_S: np.ndarray,
-                   tp_W: np.ndarray, tv_W: np.ndarray, tq_WB: np.ndarray, tw_B: np.ndarray,
-                   tomega: np.ndarray, twrench_C: np.ndarray, flags: int, seq: int, sysid: int,
-                   compid: int, ends: np.ndarray) -> int:
+def pack_telemetry(
+    out: np.ndarray,
+    streams: np.ndarray,
+    tab: np.ndarray,
+    t_us: int,
+    p_W: np.ndarray,
+    origin_W: np.ndarray,
+    v_W: np.ndarray,
+    q_WB: np.ndarray,
+    gyro_B: np.ndarray,
+    accel_B: np.ndarray,
+    omega: np.ndarray,
+    ft_S: np.ndarray,
+    tp_W: np.ndarray,
+    tv_W: np.ndarray,
+    tq_WB: np.ndarray,
+    tw_B: np.ndarray,
+    tomega: np.ndarray,
+    twrench_C: np.ndarray,
+    flags: int,
+    seq: int,
+    sysid: int,
+    compid: int,
+    ends: np.ndarray,
+) -> int:
     """The frames of ``streams`` (S_* kinds) back to back from out[0]; frame j ends at ends[j].
     Returns the number of frames. ``tab`` rows: message id, CRC_EXTRA, payload size of each
     stream kind (columns S_*). ``flags``: bit 0 an FT sample is given, bit 1 in contact. The
@@ -457,8 +496,31 @@ def warm_up() -> None:
         for kind in (K_IMU, K_ODOM, K_ESC, K_FT, K_TRUTH):
             fold(f8, ti, b, 0, kind)
     z3, z4, z6 = np.zeros(3), np.zeros(4), np.zeros(6)
-    pack_telemetry(buf, np.zeros(0, np.int64), np.zeros((3, 8), np.int64), 0, z3, z3, z3, z4, z3,
-                   z3, z6, z6, z3, z3, z4, z3, z6, z6, 0, 0, 1, 1, i8)
+    pack_telemetry(
+        buf,
+        np.zeros(0, np.int64),
+        np.zeros((3, 8), np.int64),
+        0,
+        z3,
+        z3,
+        z3,
+        z4,
+        z3,
+        z3,
+        z6,
+        z6,
+        z3,
+        z3,
+        z4,
+        z3,
+        z6,
+        z6,
+        0,
+        0,
+        1,
+        1,
+        i8,
+    )
     finish(buf, 0, 4, 105, 93, 0, 1, 1)
     for k in (crc_x25, finish, pack_frame, scan, fold, pack_telemetry):
         k.disable_compile()  # a call with other types raises TypeError, never compiles

@@ -48,8 +48,14 @@ import numpy as np
 import bridge  # noqa: F401  (MAVLINK20=1)
 from bridge.link import Endpoint
 
-STREAM_IDS = {"HIGHRES_IMU": 105, "ODOMETRY": 331, "ESC_STATUS": 291, "FT_SAMPLE": 54001,
-              "LOCAL_POSITION_NED": 32, "ATTITUDE_QUATERNION": 31}
+STREAM_IDS = {
+    "HIGHRES_IMU": 105,
+    "ODOMETRY": 331,
+    "ESC_STATUS": 291,
+    "FT_SAMPLE": 54001,
+    "LOCAL_POSITION_NED": 32,
+    "ATTITUDE_QUATERNION": 31,
+}
 # the pose streams the controller reads from each stack: PX4's ODOMETRY; ArduPilot has none and
 # sends position and attitude apart (bridge/ardupilot/autopilot.py)
 POSE_STREAMS = {"PX4": ["ODOMETRY"], "ArduPilot": ["LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"]}
@@ -190,8 +196,7 @@ class Probe:
                 m = take()
         return m
 
-    def command(self, cmd: int, *params: float, timeout_s: float = 1.0,
-                retries: int = 3) -> int | None:
+    def command(self, cmd: int, *params: float, timeout_s: float = 1.0, retries: int = 3) -> int | None:
         """COMMAND_LONG with retries (confirmation counts up); the MAV_RESULT or None."""
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
         for attempt in range(retries):
@@ -203,8 +208,9 @@ class Probe:
                 return int(ack.result)
         return None
 
-    def read_params(self, names: list[str], timeout_s: float = 0.5,
-                    retries: int = 2) -> dict[str, tuple[float, int]]:
+    def read_params(
+        self, names: list[str], timeout_s: float = 0.5, retries: int = 2
+    ) -> dict[str, tuple[float, int]]:
         """The autopilot's parameters ``names`` (PARAM_REQUEST_READ, read-only; asked again up to
         ``retries`` times): name → (value, MAV_PARAM_TYPE); the unanswered left out."""
         for n in names:
@@ -214,8 +220,7 @@ class Probe:
             if not missing:
                 break
             for n in missing:
-                self.ep.send(self.d.MAVLink_param_request_read_message(*self.target, n.encode(),
-                                                                       -1))
+                self.ep.send(self.d.MAVLink_param_request_read_message(*self.target, n.encode(), -1))
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline and any(n not in self.params for n in missing):
                 self.pump(0.02)
@@ -259,16 +264,25 @@ def run_checks(opts: HilOptions) -> list[Check]:
     checks: list[Check] = []
     probe = Probe(opts.url)
     try:
-        hb = probe.wait("HEARTBEAT", opts.heartbeat_timeout_s,
-                        lambda m: m.autopilot != 8 and m.get_srcComponent() == 1)
+        hb = probe.wait(
+            "HEARTBEAT", opts.heartbeat_timeout_s, lambda m: m.autopilot != 8 and m.get_srcComponent() == 1
+        )
         if hb is None:
-            checks.append(Check("heartbeat", False, f"none on {opts.url}",
-                                f"HEARTBEAT of comp 1 within {opts.heartbeat_timeout_s:.0f} s"))
+            checks.append(
+                Check(
+                    "heartbeat",
+                    False,
+                    f"none on {opts.url}",
+                    f"HEARTBEAT of comp 1 within {opts.heartbeat_timeout_s:.0f} s",
+                )
+            )
             return checks
         sysid, compid = probe.target
-        ident = (f"sys {sysid} comp {compid}, {MAV_TYPES.get(hb.type, hb.type)}, "
-                 f"{MAV_AUTOPILOTS.get(hb.autopilot, hb.autopilot)}, {mode_text(hb)}, "
-                 f"{'armed' if hb.base_mode & 128 else 'disarmed'}")
+        ident = (
+            f"sys {sysid} comp {compid}, {MAV_TYPES.get(hb.type, hb.type)}, "
+            f"{MAV_AUTOPILOTS.get(hb.autopilot, hb.autopilot)}, {mode_text(hb)}, "
+            f"{'armed' if hb.base_mode & 128 else 'disarmed'}"
+        )
 
         # identity
         # asked up to three times: on a busy serial link a PX4 acknowledges the request and
@@ -285,20 +299,30 @@ def run_checks(opts: HilOptions) -> list[Check]:
             probe.command(520, 1, timeout_s=1.0)
             av = probe.wait("AUTOPILOT_VERSION", 1.0, since=t_ask)
         if av is None:
-            checks.append(Check("identity", False, f"no AUTOPILOT_VERSION (ack {r})",
-                                "AUTOPILOT_VERSION on request, MAVLink 2"))
+            checks.append(
+                Check(
+                    "identity",
+                    False,
+                    f"no AUTOPILOT_VERSION (ack {r})",
+                    "AUTOPILOT_VERSION on request, MAVLink 2",
+                )
+            )
         else:
             mav2 = bool(av.capabilities & MAV_PROTOCOL_CAPABILITY_MAVLINK2)
-            checks.append(Check("identity", mav2,
-                                f"sw {_fmt_version(av.flight_sw_version)}, caps "
-                                f"0x{av.capabilities:x}{'' if mav2 else ' (no MAVLINK2)'}",
-                                "AUTOPILOT_VERSION on request, MAVLink 2"))
+            checks.append(
+                Check(
+                    "identity",
+                    mav2,
+                    f"sw {_fmt_version(av.flight_sw_version)}, caps "
+                    f"0x{av.capabilities:x}{'' if mav2 else ' (no MAVLINK2)'}",
+                    "AUTOPILOT_VERSION on request, MAVLink 2",
+                )
+            )
 
         # stream rates
         # only what the controller needs: a 921600 baud link carries IMU at 250 Hz and EKF2's
         # odometry, not ESC_STATUS on top (docs/facts.md §6 link budget)
-        streams = ["HIGHRES_IMU", *POSE_STREAMS[stack_of(hb)]] + (["ESC_STATUS"] if opts.esc
-                                                                  else [])
+        streams = ["HIGHRES_IMU", *POSE_STREAMS[stack_of(hb)]] + (["ESC_STATUS"] if opts.esc else [])
         if opts.ft == "mavlink":
             streams.append("FT_SAMPLE")
         interval_us, rate_hz, interval_txt = stream_request(probe, hb, opts.rate_hz)
@@ -347,36 +371,51 @@ def run_checks(opts: HilOptions) -> list[Check]:
         rec = probe.records
         n_hb = sum(1 for _, m in rec["HEARTBEAT"] if m.get_srcComponent() == compid)
         hb_hz = n_hb / window
-        checks.insert(0, Check("heartbeat", hb_hz >= 0.5, f"{ident}; {hb_hz:.1f} Hz",
-                               "comp 1 HEARTBEAT, ≥ 0.5 Hz"))
+        checks.insert(
+            0, Check("heartbeat", hb_hz >= 0.5, f"{ident}; {hb_hz:.1f} Hz", "comp 1 HEARTBEAT, ≥ 0.5 Hz")
+        )
         for n in streams:
             msgs = [m for _, m in rec[n] if n != "ESC_STATUS" or m.index == 0]  # ESC: 2 per sample
             hz, clock = stream_rate(msgs, window)
             need = opts.min_rate_fraction * STREAM_RATE_SHARE.get(n, 1.0)
             ok = acks[n] == 0 and hz >= need * rate_hz
             clock_txt = f", autopilot clock {clock:.2f}x wall" if abs(clock - 1.0) > 0.05 else ""
-            checks.append(Check(f"rate {n}", ok,
-                                f"requested {rate_hz:.0f} Hz{interval_txt} (ack {acks[n]}), "
-                                f"achieved {hz:.1f} Hz ({100 * hz / rate_hz:.0f} %){clock_txt}",
-                                f"ACCEPTED, ≥ {100 * need:.0f} % of requested"))
+            checks.append(
+                Check(
+                    f"rate {n}",
+                    ok,
+                    f"requested {rate_hz:.0f} Hz{interval_txt} (ack {acks[n]}), "
+                    f"achieved {hz:.1f} Hz ({100 * hz / rate_hz:.0f} %){clock_txt}",
+                    f"ACCEPTED, ≥ {100 * need:.0f} % of requested",
+                )
+            )
 
         n_pings = len(rtts_ms) + len(pings)
         if rtts_ms:
             a = np.array(rtts_ms)
             p50, p95 = float(np.median(a)), float(np.percentile(a, 95))
             ok = len(rtts_ms) >= 0.9 * n_pings and p95 <= RTT_P95_MAX_MS
-            checks.append(Check("latency", ok, f"TIMESYNC RTT median {p50:.2f} ms, p95 "
-                                f"{p95:.2f} ms, {len(rtts_ms)}/{n_pings} answered",
-                                f"≥ 90 % answered, p95 ≤ {RTT_P95_MAX_MS:.0f} ms"))
+            checks.append(
+                Check(
+                    "latency",
+                    ok,
+                    f"TIMESYNC RTT median {p50:.2f} ms, p95 {p95:.2f} ms, {len(rtts_ms)}/{n_pings} answered",
+                    f"≥ 90 % answered, p95 ≤ {RTT_P95_MAX_MS:.0f} ms",
+                )
+            )
         else:
-            checks.append(Check("latency", False, f"0/{n_pings} TIMESYNC answered",
-                                "TIMESYNC answered"))
+            checks.append(Check("latency", False, f"0/{n_pings} TIMESYNC answered", "TIMESYNC answered"))
 
         rx, lost, bad = st.rx_msgs - rx0, st.lost - lost0, st.bad_data - bad0
         frac = lost / max(1, rx + lost)
-        checks.append(Check("packet loss", frac <= LOSS_MAX and bad == 0,
-                            f"{lost} lost of {rx + lost} ({100 * frac:.2f} %), {bad} bad",
-                            f"≤ {100 * LOSS_MAX:.0f} % sequence gaps, no bad data"))
+        checks.append(
+            Check(
+                "packet loss",
+                frac <= LOSS_MAX and bad == 0,
+                f"{lost} lost of {rx + lost} ({100 * frac:.2f} %), {bad} bad",
+                f"≤ {100 * LOSS_MAX:.0f} % sequence gaps, no bad data",
+            )
+        )
 
         checks.append(_ft_check(opts, rec["FT_SAMPLE"], zsub, window))
         if zsub is not None:
@@ -407,12 +446,17 @@ def stream_request(probe: Probe, hb: Any, rate_hz: float) -> tuple[int, float, s
     asked, loop_hz = streamable_interval_us(probe.read_params, interval_us)
     if asked == interval_us:
         return asked, rate_hz, ""
-    return asked, 1e6 / asked, (f" (every {asked * 1e-3:g} ms: ArduPilot streams whole ms of its "
-                                f"{loop_hz} Hz loop; {rate_hz:.0f} Hz wanted)")
+    return (
+        asked,
+        1e6 / asked,
+        (
+            f" (every {asked * 1e-3:g} ms: ArduPilot streams whole ms of its "
+            f"{loop_hz} Hz loop; {rate_hz:.0f} Hz wanted)"
+        ),
+    )
 
 
-def _ft_check(opts: HilOptions, samples: list[tuple[float, Any]], zsub: Any,
-              window: float) -> Check:
+def _ft_check(opts: HilOptions, samples: list[tuple[float, Any]], zsub: Any, window: float) -> Check:
     req = f"finite, valid, unsaturated, no stale gap, ≥ {100 * opts.min_rate_fraction:.0f} % rate"
     times: list[float] = []
     vals: list[tuple[float, ...]] = []
@@ -441,11 +485,14 @@ def _ft_check(opts: HilOptions, samples: list[tuple[float, Any]], zsub: Any,
     hz = len(vals) / window
     gap = max(np.diff(times)) if len(times) > 1 else 0.0
     gap_max = max(10.0 / opts.rate_hz, opts.max_gap_s)  # stale: longer than a scheduler hiccup
-    ok = finite and valid and gap <= gap_max and (hz_req is None
-                                                  or hz >= opts.min_rate_fraction * hz_req)
-    return Check("FT stream", ok, f"{src} {hz:.1f} Hz, max gap {1e3 * gap:.1f} ms, "
-                 f"{'finite' if finite else 'NON-FINITE'}, {'valid' if valid else 'INVALID'}",
-                 req)
+    ok = finite and valid and gap <= gap_max and (hz_req is None or hz >= opts.min_rate_fraction * hz_req)
+    return Check(
+        "FT stream",
+        ok,
+        f"{src} {hz:.1f} Hz, max gap {1e3 * gap:.1f} ms, "
+        f"{'finite' if finite else 'NON-FINITE'}, {'valid' if valid else 'INVALID'}",
+        req,
+    )
 
 
 def _shadow_check(opts: HilOptions, stream_hz: float) -> Check:
@@ -457,10 +504,21 @@ def _shadow_check(opts: HilOptions, stream_hz: float) -> Check:
     spec = RunSpec(task=opts.task, vehicle=opts.vehicle)
     req = "≥ 90 % steps, all QP solved, ω finite in bounds, p99 solve < dt, not another vehicle"
     try:
-        node = ControllerNode(spec, ControllerOptions(
-            url=opts.url, ft=opts.ft, shadow=True, plots=False, zenoh_config=opts.zenoh_config,
-            zenoh_key=opts.zenoh_key, heartbeat_timeout_s=opts.heartbeat_timeout_s,
-            stall_timeout_s=2.0, quiet=True, max_steps=1))
+        node = ControllerNode(
+            spec,
+            ControllerOptions(
+                url=opts.url,
+                ft=opts.ft,
+                shadow=True,
+                plots=False,
+                zenoh_config=opts.zenoh_config,
+                zenoh_key=opts.zenoh_key,
+                heartbeat_timeout_s=opts.heartbeat_timeout_s,
+                stall_timeout_s=2.0,
+                quiet=True,
+                max_steps=1,
+            ),
+        )
         rate = min(stream_hz, 1.0 / node.dt)
         expected = int(opts.duration_s * rate)
         node.opts.max_steps = expected
@@ -474,22 +532,24 @@ def _shadow_check(opts: HilOptions, stream_hz: float) -> Check:
     p = node.side.params
     om = log.omega_cmd
     finite = bool(np.all(np.isfinite(om)))
-    in_bounds = finite and bool(np.all((om >= p.omega_min_rad_s - 1e-6)
-                                       & (om <= p.omega_max_rad_s + 1e-6)))
+    in_bounds = finite and bool(np.all((om >= p.omega_min_rad_s - 1e-6) & (om <= p.omega_max_rad_s + 1e-6)))
     solved = bool(np.all(log.qp_solved))
     t_us = log.qp_build_us + log.qp_solve_us
     p99 = float(np.percentile(t_us, 99)) if steps else math.inf
     lat = np.array(node.stats.latency_us) if node.stats.latency_us else np.zeros(1)
     # the vehicle the autopilot flies (PX4: its CA_ROTOR* geometry) against the run's
     same, vehicle_txt = node.plant.vehicle_check or (None, "vehicle not checked")
-    ok = (steps >= 0.9 * expected and solved and in_bounds and p99 < node.dt * 1e6
-          and same is not False)
+    ok = steps >= 0.9 * expected and solved and in_bounds and p99 < node.dt * 1e6 and same is not False
     others = {k: v for k, v in result.statuses.items() if k != "solved"}
     other_txt = f" ({', '.join(f'{v} {k}' for k, v in sorted(others.items()))})" if others else ""
-    return Check("shadow run", ok,
-                 f"{steps}/{expected} steps, solved {int(np.sum(log.qp_solved))}{other_txt}, ω "
-                 f"{'in bounds' if in_bounds else 'OUT OF BOUNDS'}, QP p99 {p99:.0f} µs, "
-                 f"telemetry→command median {np.median(lat):.0f} µs; {vehicle_txt}", req)
+    return Check(
+        "shadow run",
+        ok,
+        f"{steps}/{expected} steps, solved {int(np.sum(log.qp_solved))}{other_txt}, ω "
+        f"{'in bounds' if in_bounds else 'OUT OF BOUNDS'}, QP p99 {p99:.0f} µs, "
+        f"telemetry→command median {np.median(lat):.0f} µs; {vehicle_txt}",
+        req,
+    )
 
 
 def _restore_rates(url: str, streams: list[str]) -> None:
@@ -508,14 +568,17 @@ def _restore_rates(url: str, streams: list[str]) -> None:
 def format_table(checks: list[Check]) -> str:
     w = max(len(c.name) for c in checks)
     wm = max(len(c.measured) for c in checks)
-    lines = [f"{'check':<{w}}  result  {'measured':<{wm}}  requirement",
-             f"{'-' * w}  ------  {'-' * wm}  -----------"]
+    lines = [
+        f"{'check':<{w}}  result  {'measured':<{wm}}  requirement",
+        f"{'-' * w}  ------  {'-' * wm}  -----------",
+    ]
     for c in checks:
-        lines.append(f"{c.name:<{w}}  {'PASS' if c.ok else 'FAIL':<6}  {c.measured:<{wm}}  "
-                     f"{c.required}")
+        lines.append(f"{c.name:<{w}}  {'PASS' if c.ok else 'FAIL':<6}  {c.measured:<{wm}}  {c.required}")
     failed = [c.name for c in checks if not c.ok]
-    lines.append(f"hil-check: {'PASS' if not failed else 'FAIL'} ({len(checks) - len(failed)}/"
-                 f"{len(checks)} passed{'; failed: ' + ', '.join(failed) if failed else ''})")
+    lines.append(
+        f"hil-check: {'PASS' if not failed else 'FAIL'} ({len(checks) - len(failed)}/"
+        f"{len(checks)} passed{'; failed: ' + ', '.join(failed) if failed else ''})"
+    )
     return "\n".join(lines)
 
 
@@ -523,12 +586,24 @@ def main(args: argparse.Namespace) -> int:
     from thex_sitl.warmup import warm_up
 
     warm_up()  # load/compile every kernel before a link opens and a clock runs
-    opts = HilOptions(url=args.connect, task=args.task, vehicle=args.vehicle, ft=args.ft,
-                      zenoh_config=args.zenoh_config, zenoh_key=args.zenoh_key,
-                      duration_s=args.duration, rate_hz=args.rate,
-                      max_gap_s=args.max_gap, min_rate_fraction=args.min_rate, esc=args.esc)
-    print(f"thex-sitl hil-check on {opts.url}: {opts.duration_s:.1f} s per measurement, "
-          f"streams requested at {opts.rate_hz:.0f} Hz", flush=True)
+    opts = HilOptions(
+        url=args.connect,
+        task=args.task,
+        vehicle=args.vehicle,
+        ft=args.ft,
+        zenoh_config=args.zenoh_config,
+        zenoh_key=args.zenoh_key,
+        duration_s=args.duration,
+        rate_hz=args.rate,
+        max_gap_s=args.max_gap,
+        min_rate_fraction=args.min_rate,
+        esc=args.esc,
+    )
+    print(
+        f"thex-sitl hil-check on {opts.url}: {opts.duration_s:.1f} s per measurement, "
+        f"streams requested at {opts.rate_hz:.0f} Hz",
+        flush=True,
+    )
     checks = run_checks(opts)
     print(format_table(checks), flush=True)
     return 0 if checks and all(c.ok for c in checks) else 1

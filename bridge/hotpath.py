@@ -56,6 +56,7 @@ _REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
 
 def _crc_binascii(data: Any, initial: int = 0xFFFF) -> int:
     """CRC-16/MCRF4XX from binascii's unreflected CRC-CCITT on bit-reversed bytes."""
+
     def rev16(x: int) -> int:
         return _REV8[x & 0xFF] << 8 | _REV8[x >> 8]
 
@@ -84,8 +85,10 @@ class Layout:
         self.size = self.struct.size
         have = tuple(zip(msg_class.ordered_fieldnames, msg_class.lengths, strict=True))
         if have != wire_fields:
-            raise RuntimeError(f"dialect's {self.name} wire layout {have} differs from the hot "
-                               f"path's {wire_fields} (bridge/codec.py HOT_WIRE)")
+            raise RuntimeError(
+                f"dialect's {self.name} wire layout {have} differs from the hot "
+                f"path's {wire_fields} (bridge/codec.py HOT_WIRE)"
+            )
         self.index: dict[str, int | slice] = {}
         i = 0
         for name, n in wire_fields:
@@ -136,7 +139,7 @@ class Encoder:
         mav.seq = (mav.seq + n) & 0xFF
         if n == 0:
             return []
-        data = self.out[:self.ends[n - 1]].tobytes()
+        data = self.out[: self.ends[n - 1]].tobytes()
         if n == 1:
             return [data]
         cuts = [0, *self.ends[:n].tolist()]
@@ -150,7 +153,7 @@ class Encoder:
             return b"".join(frames), len(frames)
         n = b.pack(self.out, mav.seq, mav.srcSystem, mav.srcComponent, self.ends)
         mav.seq = (mav.seq + n) & 0xFF
-        return (self.out[:self.ends[n - 1]].tobytes() if n else b""), n
+        return (self.out[: self.ends[n - 1]].tobytes() if n else b""), n
 
     def frame(self, lay: Layout, values: Iterable[Any]) -> bytes:
         """One frame of ``lay`` from its flattened wire-order field values. (One frame costs
@@ -165,8 +168,20 @@ class Encoder:
         seq = mav.seq
         mav.seq = (seq + 1) & 0xFF
         signed = bool(sg.sign_outgoing)
-        buf = _HEADER.pack(MAGIC_V2, len(payload), IFLAG_SIGNED if signed else 0, 0, seq,
-                           mav.srcSystem, mav.srcComponent, lay._id_lo, lay._id_hi) + payload
+        buf = (
+            _HEADER.pack(
+                MAGIC_V2,
+                len(payload),
+                IFLAG_SIGNED if signed else 0,
+                0,
+                seq,
+                mav.srcSystem,
+                mav.srcComponent,
+                lay._id_lo,
+                lay._id_hi,
+            )
+            + payload
+        )
         buf += _CRC.pack(crc16(lay.crc_extra_b, crc16(memoryview(buf)[1:])))
         if not signed:
             return buf
@@ -192,9 +207,17 @@ class HotFrame:
 
     __slots__ = ("_buf", "_comp", "_data", "_layout", "_off", "_seq", "_signed", "_sys", "_vals")
 
-    def __init__(self, layout: Layout, seq: int, src_system: int, src_component: int,
-                 buf: bytes, values: tuple[Any, ...] | None = None, data: Any = None,
-                 off: int = 0) -> None:
+    def __init__(
+        self,
+        layout: Layout,
+        seq: int,
+        src_system: int,
+        src_component: int,
+        buf: bytes,
+        values: tuple[Any, ...] | None = None,
+        data: Any = None,
+        off: int = 0,
+    ) -> None:
         self._layout = layout
         self._seq = seq
         self._sys = src_system
@@ -216,7 +239,7 @@ class HotFrame:
             if plen >= lay.size:  # longer: a newer dialect's extension fields, ignored
                 v = lay.struct.unpack_from(buf, HEADER_LEN)
             else:  # MAVLink 2 truncation: zero-extend
-                v = lay.struct.unpack(buf[HEADER_LEN:HEADER_LEN + plen] + bytes(lay.size - plen))
+                v = lay.struct.unpack(buf[HEADER_LEN : HEADER_LEN + plen] + bytes(lay.size - plen))
             self._vals = v
         return v
 
@@ -279,15 +302,17 @@ class Decoder:
         while True:
             k = scan(arr, i, ids, crcx, meta)
             for slot, s, e in meta[:k].tolist():
-                frames.append(HotFrame(lays[slot], data[s + 4], data[s + 5], data[s + 6],
-                                       data[s:e], None, arr, s))
+                frames.append(
+                    HotFrame(lays[slot], data[s + 4], data[s + 5], data[s + 6], data[s:e], None, arr, s)
+                )
             if k:
                 i = int(meta[k - 1, 2])
             if k < len(meta):
                 return frames, i
 
-    def take(self, data: bytes, start: int = 0,
-             view: memoryview | None = None) -> tuple[HotFrame | None, int]:
+    def take(
+        self, data: bytes, start: int = 0, view: memoryview | None = None
+    ) -> tuple[HotFrame | None, int]:
         """One frame at ``data[start:]`` (``view``: unused, kept for callers that pass one)."""
         arr = np.frombuffer(data, np.uint8)
         meta = self._meta[:1]
@@ -295,5 +320,4 @@ class Decoder:
             return None, start
         slot, s, e = meta[0].tolist()
         lay = self._tables.layouts[slot]
-        return HotFrame(lay, data[s + 4], data[s + 5], data[s + 6], bytes(data[s:e]), None,
-                        arr, s), e
+        return HotFrame(lay, data[s + 4], data[s + 5], data[s + 6], bytes(data[s:e]), None, arr, s), e

@@ -45,9 +45,25 @@ from bridge import signing as S
 from bridge.perf import PeriodSplit
 from bridge.record import Tlog
 
-_BAUDS = {b: getattr(termios, f"B{b}") for b in (9600, 19200, 38400, 57600, 115200, 230400,
-                                                 460800, 500000, 921600, 1000000, 1500000,
-                                                 2000000, 3000000) if hasattr(termios, f"B{b}")}
+_BAUDS = {
+    b: getattr(termios, f"B{b}")
+    for b in (
+        9600,
+        19200,
+        38400,
+        57600,
+        115200,
+        230400,
+        460800,
+        500000,
+        921600,
+        1000000,
+        1500000,
+        2000000,
+        3000000,
+    )
+    if hasattr(termios, f"B{b}")
+}
 
 
 @dataclass
@@ -63,14 +79,31 @@ class LinkStats:
     rejected: dict[str, int] = field(default_factory=dict)  # reason -> count
 
     def counters(self) -> dict[str, Any]:
-        return {"rx_msgs": self.rx_msgs, "tx_msgs": self.tx_msgs, "rx_bytes": self.rx_bytes,
-                "tx_bytes": self.tx_bytes, "bad_data": self.bad_data, "lost": self.lost,
-                "signed": self.signed, "rejected": dict(self.rejected)}
+        return {
+            "rx_msgs": self.rx_msgs,
+            "tx_msgs": self.tx_msgs,
+            "rx_bytes": self.rx_bytes,
+            "tx_bytes": self.tx_bytes,
+            "bad_data": self.bad_data,
+            "lost": self.lost,
+            "signed": self.signed,
+            "rejected": dict(self.rejected),
+        }
 
 
-FRAME_REASONS = ("bad_crc", "bad_length", "bad_flags", "bad_decode", "unknown_msg",
-                 "foreign_sender", "mavlink1", "unsigned", "bad_signature", "replay",
-                 "stale_stream")
+FRAME_REASONS = (
+    "bad_crc",
+    "bad_length",
+    "bad_flags",
+    "bad_decode",
+    "unknown_msg",
+    "foreign_sender",
+    "mavlink1",
+    "unsigned",
+    "bad_signature",
+    "replay",
+    "stale_stream",
+)
 
 
 def classify(reason: str) -> str:
@@ -121,8 +154,9 @@ def parse_url(url: str) -> tuple[str, list[str]]:
 class _Channel:
     """One byte stream or datagram socket with its own parser state."""
 
-    def __init__(self, mav: Any, fd: int, kind: str, sock: socket.socket | None = None,
-                 addr: Any = None) -> None:
+    def __init__(
+        self, mav: Any, fd: int, kind: str, sock: socket.socket | None = None, addr: Any = None
+    ) -> None:
         self.mav = mav
         self.fd = fd
         self.kind = kind
@@ -133,10 +167,17 @@ class _Channel:
 class Endpoint:
     """A MAVLink endpoint: ``send(msg)``, ``poll(timeout) -> [msg]``, ``fds()``, ``close()``."""
 
-    def __init__(self, url: str, src_system: int = 1, src_component: int = 1,
-                 connect_timeout_s: float = 10.0, signing_key: bytes | None = None,
-                 peers: set[tuple[int, int]] | None = None, on_reject: Any = None,
-                 hot: bool = True) -> None:
+    def __init__(
+        self,
+        url: str,
+        src_system: int = 1,
+        src_component: int = 1,
+        connect_timeout_s: float = 10.0,
+        signing_key: bytes | None = None,
+        peers: set[tuple[int, int]] | None = None,
+        on_reject: Any = None,
+        hot: bool = True,
+    ) -> None:
         """``signing_key``: sign every frame sent, verify every frame received
         (:class:`bridge.signing.Verifier`); ``peers``: accept only these (sysid, compid)
         (None: anyone); ``on_reject(reason, frame_bytes, msg_or_None)``: called per rejection;
@@ -382,9 +423,11 @@ class Endpoint:
                 _reset_parser(ch.mav)
             # Learn a UDP peer only from a datagram with an accepted frame, and with signing on
             # only from an authenticated one (HEARTBEAT may pass unsigned, PX4-like).
-            if (ch.kind == "udp" and addr not in self._peers
-                    and any(self.verifier is None or getattr(m, "_signed", False)
-                            for m in out[n0:])):
+            if (
+                ch.kind == "udp"
+                and addr not in self._peers
+                and any(self.verifier is None or getattr(m, "_signed", False) for m in out[n0:])
+            ):
                 self._peers.append(addr)
             split.mark("codec")
             if ch.kind == "udp" and len(out) > 256:
@@ -418,18 +461,18 @@ class Endpoint:
                 self._reject(reason, m.data, None)
                 if reason != "bad_prefix" and len(m.data) > 1:
                     # rescan from the byte after the bad frame's start marker
-                    pending = bytes(m.data[1:]) + bytes(mav.buf[mav.buf_index:])
+                    pending = bytes(m.data[1:]) + bytes(mav.buf[mav.buf_index :])
                     _reset_parser(mav)
                 elif hot is not None and _at_v2_magic(mav):
-                    pending = bytes(mav.buf[mav.buf_index:])  # back to the hot path
+                    pending = bytes(mav.buf[mav.buf_index :])  # back to the hot path
                     _reset_parser(mav)
                 continue
             if hot is not None and _at_v2_magic(mav):
-                pending = bytes(mav.buf[mav.buf_index:])  # the frames after it: hot path first
+                pending = bytes(mav.buf[mav.buf_index :])  # the frames after it: hot path first
                 _reset_parser(mav)
             self._accept(m, out)
         if ch.kind == "udp" and mav.buf_len() > 0:
-            self._reject("bad_length", bytes(mav.buf[mav.buf_index:]), None)  # truncated
+            self._reject("bad_length", bytes(mav.buf[mav.buf_index :]), None)  # truncated
             _reset_parser(mav)
 
     def _accept(self, m: Any, out: list[Any]) -> None:

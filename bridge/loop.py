@@ -31,13 +31,26 @@ from thex_sitl.sim.runner import (
 from thex_sitl.sim.task import Task
 from thex_sitl.types import Command, Measurement
 
-__all__ = ["ControllerSide", "SimSide", "Truth", "fly", "metrics_of", "n_steps", "run_wire",
-           "spawn_rngs", "truth_of"]
+__all__ = [
+    "ControllerSide",
+    "SimSide",
+    "Truth",
+    "fly",
+    "metrics_of",
+    "n_steps",
+    "run_wire",
+    "spawn_rngs",
+    "truth_of",
+]
 
 
-def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = None,
-             task: Task | None = None,
-             ft_wire: Callable[[Any], tuple[float, ...]] | None = None) -> RunResult:
+def run_wire(
+    spec: RunSpec,
+    codec: bool = True,
+    params: VehicleParams | None = None,
+    task: Task | None = None,
+    ft_wire: Callable[[Any], tuple[float, ...]] | None = None,
+) -> RunResult:
     """Both halves in one process; with ``codec`` every value crosses the MAVLink codec (float32,
     packed and parsed), which is what a lockstep SITL computes. ``ft_wire``: the FT samples
     take this path instead of FT_SAMPLE (float64 as on Zenoh; e.g. an RDT round trip, what
@@ -62,8 +75,21 @@ def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = N
         if not codec:
             return sim.meas, tr
         t_us = C.usec(sim.meas.t_s)
-        tel.update(wire(C.truth_message(d, t_us, tr.p_W, tr.v_W, tr.q_WB, sim.plant.state.w_B,
-                                        tr.omega_rad_s, tr.wrench_C, tr.in_contact)))
+        tel.update(
+            wire(
+                C.truth_message(
+                    d,
+                    t_us,
+                    tr.p_W,
+                    tr.v_W,
+                    tr.q_WB,
+                    sim.plant.state.w_B,
+                    tr.omega_rad_s,
+                    tr.wrench_C,
+                    tr.in_contact,
+                )
+            )
+        )
         msgs = C.telemetry_messages(d, sim.meas, t_us, C.CONTROL_STREAMS, tel.origin_W)
         for name in C.CONTROL_STREAMS:
             m = msgs.get(name)
@@ -85,16 +111,18 @@ def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = N
             meas, self.truth = sample()
             return meas
 
-        def period(self, k: int, meas: Measurement
-                   ) -> tuple[int, Measurement, Truth | None, float | None, frozenset[str]]:
+        def period(
+            self, k: int, meas: Measurement
+        ) -> tuple[int, Measurement, Truth | None, float | None, frozenset[str]]:
             self.seq, self.t_usec = k + 1, C.usec(meas.t_s)
             return k, meas, self.truth, None, frozenset()
 
         def step(self, command: Command, last: bool = False) -> Measurement | None:
             omega = command.omega_rad_s
             if codec:
-                omega = C.omega_from_setpoint(wire(C.setpoint_message(d, command, omega,
-                                                                       self.seq, self.t_usec)))
+                omega = C.omega_from_setpoint(
+                    wire(C.setpoint_message(d, command, omega, self.seq, self.t_usec))
+                )
             sim.step(omega)
             meas, self.truth = sample()
             return meas
@@ -106,5 +134,12 @@ def run_wire(spec: RunSpec, codec: bool = True, params: VehicleParams | None = N
 
 def truth_of(tel: Any) -> Truth:
     t = tel.truth
-    return Truth(tel.truth_usec * 1e-6, np.array(t["p_W"]), np.array(t["v_W"]), np.array(t["q_WB"]),
-                 np.array(t["omega_rad_s"]), np.array(t["wrench_C"]), bool(t["in_contact"]))
+    return Truth(
+        tel.truth_usec * 1e-6,
+        np.array(t["p_W"]),
+        np.array(t["v_W"]),
+        np.array(t["q_WB"]),
+        np.array(t["omega_rad_s"]),
+        np.array(t["wrench_C"]),
+        bool(t["in_contact"]),
+    )

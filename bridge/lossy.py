@@ -38,9 +38,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     b.bind(("127.0.0.1", 0))
     fwd = _addr(args.forward)
     plant: Any = None
-    st: dict[str, Any] = {"up_fwd": 0, "up_drop": 0, "down_fwd": 0, "down_drop": 0,
-                          "bursts": [], "loss": args.loss, "burst_ms": args.burst_ms,
-                          "activated": not args.wait_signal}
+    st: dict[str, Any] = {
+        "up_fwd": 0,
+        "up_drop": 0,
+        "down_fwd": 0,
+        "down_drop": 0,
+        "bursts": [],
+        "loss": args.loss,
+        "burst_ms": args.burst_ms,
+        "activated": not args.wait_signal,
+    }
     stop = [False]
     go = [not args.wait_signal, False]  # drop model active, activation pending
 
@@ -107,8 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--burst-start-s", type=float, default=0.0, help="first burst after this")
     p.add_argument("--bursts", type=int, default=1_000_000, help="at most this many bursts")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--wait-signal", action="store_true",
-                   help="drop nothing until SIGUSR1 (the drop model starts then)")
+    p.add_argument(
+        "--wait-signal", action="store_true", help="drop nothing until SIGUSR1 (the drop model starts then)"
+    )
     p.add_argument("--stats", default=None, help="write counts here (JSON) at exit")
     args = p.parse_args(argv)
     st = run(args)

@@ -57,22 +57,54 @@ from bridge.signing import load_key
 from thex_sitl.sim.runner import RunSpec, frozen_heap
 from thex_sitl.warmup import warm_up
 
-STREAM_IDS = {105: "HIGHRES_IMU", 31: "ATTITUDE_QUATERNION", 30: "ATTITUDE", 331: "ODOMETRY",
-              32: "LOCAL_POSITION_NED", 291: "ESC_STATUS", 54001: "FT_SAMPLE",
-              54003: "SIM_GROUND_TRUTH", 242: "HOME_POSITION", 1: "SYS_STATUS",
-              24: "GPS_RAW_INT", 33: "GLOBAL_POSITION_INT", 147: "BATTERY_STATUS",
-              245: "EXTENDED_SYS_STATE", 74: "VFR_HUD", 2: "SYSTEM_TIME"}
+STREAM_IDS = {
+    105: "HIGHRES_IMU",
+    31: "ATTITUDE_QUATERNION",
+    30: "ATTITUDE",
+    331: "ODOMETRY",
+    32: "LOCAL_POSITION_NED",
+    291: "ESC_STATUS",
+    54001: "FT_SAMPLE",
+    54003: "SIM_GROUND_TRUTH",
+    242: "HOME_POSITION",
+    1: "SYS_STATUS",
+    24: "GPS_RAW_INT",
+    33: "GLOBAL_POSITION_INT",
+    147: "BATTERY_STATUS",
+    245: "EXTENDED_SYS_STATE",
+    74: "VFR_HUD",
+    2: "SYSTEM_TIME",
+}
 STREAM_NUMS = {v: k for k, v in STREAM_IDS.items()}
 # PX4's default rates on its onboard link (docs/facts.md §9), Hz
-DEFAULT_RATES_HZ = {"HIGHRES_IMU": 50.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE": 50.0,
-                    "ODOMETRY": 30.0, "LOCAL_POSITION_NED": 30.0, "ESC_STATUS": 10.0,
-                    "FT_SAMPLE": 50.0, "SIM_GROUND_TRUTH": 0.0, "HOME_POSITION": 0.5,
-                    "SYS_STATUS": 5.0, "GPS_RAW_INT": 8.0, "GLOBAL_POSITION_INT": 50.0,
-                    "BATTERY_STATUS": 0.5, "EXTENDED_SYS_STATE": 5.0, "VFR_HUD": 10.0,
-                    "SYSTEM_TIME": 1.0}
+DEFAULT_RATES_HZ = {
+    "HIGHRES_IMU": 50.0,
+    "ATTITUDE_QUATERNION": 50.0,
+    "ATTITUDE": 50.0,
+    "ODOMETRY": 30.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "ESC_STATUS": 10.0,
+    "FT_SAMPLE": 50.0,
+    "SIM_GROUND_TRUTH": 0.0,
+    "HOME_POSITION": 0.5,
+    "SYS_STATUS": 5.0,
+    "GPS_RAW_INT": 8.0,
+    "GLOBAL_POSITION_INT": 50.0,
+    "BATTERY_STATUS": 0.5,
+    "EXTENDED_SYS_STATE": 5.0,
+    "VFR_HUD": 10.0,
+    "SYSTEM_TIME": 1.0,
+}
 # the streams a ground station waits for, built here (not on the controller's hot path)
-STATUS_STREAMS = ("SYS_STATUS", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "BATTERY_STATUS",
-                  "EXTENDED_SYS_STATE", "VFR_HUD", "SYSTEM_TIME")
+STATUS_STREAMS = (
+    "SYS_STATUS",
+    "GPS_RAW_INT",
+    "GLOBAL_POSITION_INT",
+    "BATTERY_STATUS",
+    "EXTENDED_SYS_STATE",
+    "VFR_HUD",
+    "SYSTEM_TIME",
+)
 BURST_ORDER = ("SIM_GROUND_TRUTH", "HOME_POSITION", *C.ALL_STREAMS, *STATUS_STREAMS)
 # The local origin's geodetic position: PX4 SITL's default home (Zurich), so that global
 # positions and GPS fixes are plausible to a ground station (docs/facts.md §9)
@@ -100,6 +132,7 @@ def px4_uint8(x: float) -> int | None:
     if not math.isfinite(x) or not -1.0 < x < 256.0:
         return None
     return int(x)
+
 
 @dataclass
 class PlantOptions:
@@ -140,8 +173,9 @@ class PlantNode:
         key = load_key(opts.signing_key) if opts.signing_key else None
         peers = {parse_peer(x) for x in opts.peers} if opts.peers else None
         reject = self.events.reject if self.events is not None else None  # into the record
-        self.eps: list[Endpoint] = [Endpoint(u, opts.sysid, 1, signing_key=key, peers=peers,
-                                             on_reject=reject) for u in opts.links]
+        self.eps: list[Endpoint] = [
+            Endpoint(u, opts.sysid, 1, signing_key=key, peers=peers, on_reject=reject) for u in opts.links
+        ]
         if opts.tlog:
             self.eps[0].open_tlog(opts.tlog)
         self.split = PeriodSplit()  # one for the process, shared by its links
@@ -199,9 +233,14 @@ class PlantNode:
             self.events.write(ev, t_sim_s=round(self.sim.meas.t_s, 6), **fields)
 
     def counters(self) -> dict[str, Any]:
-        return {"links": [ep.stats.counters() for ep in self.eps], "steps": self.steps,
-                "setpoints": self.setpoints, "rejected_setpoints": self.rejected_setpoints,
-                "refusals": self.refusals, "refusal_texts_dropped": self.refusal_texts_dropped}
+        return {
+            "links": [ep.stats.counters() for ep in self.eps],
+            "steps": self.steps,
+            "setpoints": self.setpoints,
+            "rejected_setpoints": self.rejected_setpoints,
+            "refusals": self.refusals,
+            "refusal_texts_dropped": self.refusal_texts_dropped,
+        }
 
     def t_usec(self) -> int:
         """Telemetry time. ``realtime``: simulation time plus the wall time spent disarmed
@@ -238,8 +277,10 @@ class PlantNode:
         return self.opts.clock == "lockstep" and self.armed and self.mode == MODE_OFFBOARD
 
     def offboard_signal(self, now: float) -> bool:
-        return (now - self.last_sp_wall < self.param("COM_OF_LOSS_T")
-                and now - self.stream_start_wall >= OFFBOARD_STREAM_MIN_S)
+        return (
+            now - self.last_sp_wall < self.param("COM_OF_LOSS_T")
+            and now - self.stream_start_wall >= OFFBOARD_STREAM_MIN_S
+        )
 
     def param(self, name: str) -> float:
         return float(self.params[name][0])
@@ -281,43 +322,58 @@ class PlantNode:
         if name == "SYS_STATUS":
             # MAV_SYS_STATUS_SENSOR: gyro, accel, mag, baro, GPS, rate control, attitude
             # control, motor outputs, AHRS, battery, pre-arm check: present, enabled, healthy
-            sensors = (0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x8000 | 0x200000
-                       | 0x2000000 | 0x10000000)
-            return d.MAVLink_sys_status_message(sensors, sensors, sensors, 0, volt_mv, -1, 100,
-                                                0, 0, 0, 0, 0, 0, 0, 0, 0)
+            sensors = (
+                0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x8000 | 0x200000 | 0x2000000 | 0x10000000
+            )
+            return d.MAVLink_sys_status_message(
+                sensors, sensors, sensors, 0, volt_mv, -1, 100, 0, 0, 0, 0, 0, 0, 0, 0, 0
+            )
         if name == "GPS_RAW_INT":
             lat, lon, alt, _ = self.geodetic()
             vel = round(math.hypot(v_ned[0], v_ned[1]) * 100)
             cog = round(math.degrees(math.atan2(v_ned[1], v_ned[0])) % 360.0 * 100) % 36000
-            return d.MAVLink_gps_raw_int_message(t_usec, 3, lat, lon, alt, 80, 120, vel, cog, 12,
-                                                 alt + 47_000, 500, 800, 200, 0, 0)
+            return d.MAVLink_gps_raw_int_message(
+                t_usec, 3, lat, lon, alt, 80, 120, vel, cog, 12, alt + 47_000, 500, 800, 200, 0, 0
+            )
         if name == "GLOBAL_POSITION_INT":
             lat, lon, alt, rel = self.geodetic()
             vx, vy, vz = (max(-32768, min(32767, round(v * 100))) for v in v_ned)
-            return d.MAVLink_global_position_int_message(boot_ms, lat, lon, alt, rel, vx, vy, vz,
-                                                         hdg_cdeg)
+            return d.MAVLink_global_position_int_message(boot_ms, lat, lon, alt, rel, vx, vy, vz, hdg_cdeg)
         if name == "BATTERY_STATUS":
             cells = [round(BATTERY_CELL_V * 1000)] * BATTERY_CELLS + [65535] * (10 - BATTERY_CELLS)
-            return d.MAVLink_battery_status_message(0, 1, 3, 32767, cells, -1, -1, -1, 100, 0, 1,
-                                                    [0, 0, 0, 0], 0, 0)
+            return d.MAVLink_battery_status_message(
+                0, 1, 3, 32767, cells, -1, -1, -1, 100, 0, 1, [0, 0, 0, 0], 0, 0
+            )
         if name == "EXTENDED_SYS_STATE":  # MAV_LANDED_STATE: on the ground until armed
             return d.MAVLink_extended_sys_state_message(0, 2 if self.armed else 1)
         if name == "VFR_HUD":
             gs = math.hypot(v_ned[0], v_ned[1])
             thr = round(100 * float(np.mean(m.omega_rad_s)) / float(self.sim.params.omega_max_rad_s))
-            return d.MAVLink_vfr_hud_message(gs, gs, round(hdg_cdeg / 100) % 360,
-                                             max(0, min(100, thr)),
-                                             HOME_ALT_M - C.w_to_ned(np.subtract(
-                                                 m.p_W, self.origin_W))[2], -v_ned[2])
+            return d.MAVLink_vfr_hud_message(
+                gs,
+                gs,
+                round(hdg_cdeg / 100) % 360,
+                max(0, min(100, thr)),
+                HOME_ALT_M - C.w_to_ned(np.subtract(m.p_W, self.origin_W))[2],
+                -v_ned[2],
+            )
         return d.MAVLink_system_time_message(time.time_ns() // 1000, boot_ms)
 
     def home_msg(self) -> Any:
         x, y, z = C.w_to_ned(np.subtract(self.home, self.origin_W))  # local, as PX4's
-        return self.d.MAVLink_home_position_message(round(HOME_LAT_DEG * 1e7),
-                                                    round(HOME_LON_DEG * 1e7),
-                                                    round(HOME_ALT_M * 1e3), x, y, z,
-                                                    [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
-                                                    self.t_usec())
+        return self.d.MAVLink_home_position_message(
+            round(HOME_LAT_DEG * 1e7),
+            round(HOME_LON_DEG * 1e7),
+            round(HOME_ALT_M * 1e3),
+            x,
+            y,
+            z,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+            self.t_usec(),
+        )
 
     def after_step(self) -> None:
         """Send the streams due at the new simulation time; publish FT on Zenoh."""
@@ -393,8 +449,12 @@ class PlantNode:
             if not all(0.0 <= w <= omega_max for w in speeds):
                 # refused before it counts: it is no offboard signal and no sequence number
                 self.rejected_setpoints += 1
-                self.event("reject", reason="setpoint_out_of_range", seq=int(seq),
-                           src=[msg.get_srcSystem(), msg.get_srcComponent()])
+                self.event(
+                    "reject",
+                    reason="setpoint_out_of_range",
+                    seq=int(seq),
+                    src=[msg.get_srcSystem(), msg.get_srcComponent()],
+                )
                 return  # a finite but absurd setpoint is refused, not clamped
             if now - self.last_sp_wall > OFFBOARD_STREAM_GAP_S:
                 self.stream_start_wall = now
@@ -408,8 +468,9 @@ class PlantNode:
                 if new:
                     self.step(omega)
                 else:  # a resend: the telemetry may have been lost, repeat it
-                    self.send_all(self.stream_msgs([n for n in BURST_ORDER
-                                                    if self.rates_hz.get(n, 0) > 0]), ep)
+                    self.send_all(
+                        self.stream_msgs([n for n in BURST_ORDER if self.rates_hz.get(n, 0) > 0]), ep
+                    )
         elif t in ("COMMAND_LONG", "COMMAND_INT"):
             self.command(msg, ep, now)
         elif t == "PARAM_REQUEST_LIST":
@@ -435,41 +496,58 @@ class PlantNode:
                 if param_allowed(pid, value):
                     self.params[pid] = (value, ptype)
                 else:  # refused: the current value goes back (the GCS sees it did not change)
-                    self.refused(msg, "param_out_of_range", f"{pid}: {value!r} out of range",
-                                 param=pid, value=value)
+                    self.refused(
+                        msg, "param_out_of_range", f"{pid}: {value!r} out of range", param=pid, value=value
+                    )
                     ep.send(self.param_value(pid, names.index(pid), len(names)))
                     return
                 self.send_all([self.param_value(pid, names.index(pid), len(names))])
             else:
-                self.event("reject", reason="param_unknown", param=pid[:16],
-                           src=[msg.get_srcSystem(), msg.get_srcComponent()])
+                self.event(
+                    "reject",
+                    reason="param_unknown",
+                    param=pid[:16],
+                    src=[msg.get_srcSystem(), msg.get_srcComponent()],
+                )
         elif t == "SET_MODE":  # PX4 turns it into DO_SET_MODE (base mode, main, sub) and acks 176
             if msg.target_system not in (0, self.opts.sysid):
                 return
             cm = int(msg.custom_mode)
-            self.set_mode_command(msg, ep, now, float(msg.base_mode), float((cm >> 16) & 0xFF),
-                                  float((cm >> 24) & 0xFF))
+            self.set_mode_command(
+                msg, ep, now, float(msg.base_mode), float((cm >> 16) & 0xFF), float((cm >> 24) & 0xFF)
+            )
         elif t == "TIMESYNC":
             if msg.tc1 == 0:
                 ep.send(self.d.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1))
 
     def param_value(self, name: str, index: int, count: int) -> Any:
         v, ptype = self.params[name]
-        return self.d.MAVLink_param_value_message(name.encode(), encode_param(v, ptype), ptype,
-                                                  count, index)
+        return self.d.MAVLink_param_value_message(name.encode(), encode_param(v, ptype), ptype, count, index)
 
     def ack(self, msg: Any, ep: Endpoint, result: int, command: int | None = None) -> None:
-        ep.send(self.d.MAVLink_command_ack_message(msg.command if command is None else command,
-                                                   result, 0, 0, msg.get_srcSystem(),
-                                                   msg.get_srcComponent()))
+        ep.send(
+            self.d.MAVLink_command_ack_message(
+                msg.command if command is None else command,
+                result,
+                0,
+                0,
+                msg.get_srcSystem(),
+                msg.get_srcComponent(),
+            )
+        )
 
     def refused(self, msg: Any, reason: str, text: str, **fields: Any) -> None:
         """A well-formed input refused for its values: into the record (a ``reject`` event),
         and as a STATUSTEXT (WARNING) at most ``REFUSAL_TEXTS_PER_S`` a second, as PX4's log
         queue drops what a flood would add (the rest are counted, ``refusal_texts_dropped``)."""
         self.refusals += 1
-        self.event("reject", reason=reason, src=[msg.get_srcSystem(), msg.get_srcComponent()],
-                   msgid=msg.get_msgId(), **fields)
+        self.event(
+            "reject",
+            reason=reason,
+            src=[msg.get_srcSystem(), msg.get_srcComponent()],
+            msgid=msg.get_msgId(),
+            **fields,
+        )
         now = time.monotonic()
         if now - self.t_refusal_texts >= 1.0:
             self.t_refusal_texts, self.refusal_texts = now, 0
@@ -493,8 +571,7 @@ class PlantNode:
 
         def refuse(result: int, text: str) -> None:
             self.ack(msg, ep, result)
-            self.refused(msg, "command_refused", text, command=int(c), result=result,
-                         params=params)
+            self.refused(msg, "command_refused", text, command=int(c), result=result, params=params)
 
         d = self.d
         if c == 400:  # MAV_CMD_COMPONENT_ARM_DISARM: PX4 rounds param1 (lroundf): 1 arm, 0 disarm
@@ -564,17 +641,21 @@ class PlantNode:
                 ep.send(self.autopilot_version())
             elif mid is not None and (mid in STREAM_IDS or mid == 0):
                 self.ack(msg, ep, MAV_RESULT_ACCEPTED)
-                ep.send_many([self.heartbeat()] if mid == 0 else
-                             self.stream_msgs([STREAM_IDS[mid]]))
+                ep.send_many([self.heartbeat()] if mid == 0 else self.stream_msgs([STREAM_IDS[mid]]))
             else:
                 refuse(MAV_RESULT_FAILED, f"Request message: no message {p1:g}")
         else:
             self.ack(msg, ep, MAV_RESULT_UNSUPPORTED)
-            self.event("reject", reason="command_unsupported", command=int(c),
-                       src=[msg.get_srcSystem(), msg.get_srcComponent()])
+            self.event(
+                "reject",
+                reason="command_unsupported",
+                command=int(c),
+                src=[msg.get_srcSystem(), msg.get_srcComponent()],
+            )
 
-    def set_mode_command(self, msg: Any, ep: Endpoint, now: float, base: float, main_f: float,
-                         sub_f: float) -> None:
+    def set_mode_command(
+        self, msg: Any, ep: Endpoint, now: float, base: float, main_f: float, sub_f: float
+    ) -> None:
         """DO_SET_MODE (or a SET_MODE message) with the custom-mode bit, PX4's main/sub modes."""
         params = [base, main_f, sub_f]
 
@@ -591,8 +672,9 @@ class PlantNode:
         if not b & 1:  # no custom mode: PX4's base-mode switching is not emulated
             refuse(MAV_RESULT_UNSUPPORTED, f"Set mode: base mode {b} unsupported")
             return
-        mode = {(6, 0): MODE_OFFBOARD, (3, 0): MODE_POSITION, (4, 3): MODE_HOLD,
-                (4, 6): MODE_LAND}.get((main, sub if main == 4 else 0))
+        mode = {(6, 0): MODE_OFFBOARD, (3, 0): MODE_POSITION, (4, 3): MODE_HOLD, (4, 6): MODE_LAND}.get(
+            (main, sub if main == 4 else 0)
+        )
         if mode is None:
             refuse(MAV_RESULT_UNSUPPORTED, f"Set mode: mode {main}.{sub} unsupported")
             return
@@ -605,20 +687,23 @@ class PlantNode:
 
     def autopilot_version(self) -> Any:
         d = self.d
-        caps = (d.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | d.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                | d.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | d.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
+        caps = (
+            d.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            | d.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            | d.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | d.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+        )
         ver = (1 << 24) | (16 << 16) | (0 << 8) | 255  # 1.16.0 release
-        return d.MAVLink_autopilot_version_message(caps, ver, ver, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                                                   0, 0, 0x7E5C, [0] * 18)
+        return d.MAVLink_autopilot_version_message(
+            caps, ver, ver, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x7E5C, [0] * 18
+        )
 
     def set_mode(self, mode: int) -> None:
         if mode == self.mode:
             return
         self.mode = mode
         m = self.sim.meas
-        self.fallback.hold_here(m.p_W, m.q_WB, self.param("MPC_LAND_SPEED") if mode == MODE_LAND
-                                else 0.0)
+        self.fallback.hold_here(m.p_W, m.q_WB, self.param("MPC_LAND_SPEED") if mode == MODE_LAND else 0.0)
         self.t_next_step = time.monotonic() + self.dt
         self.send_all([self.heartbeat()])
         self.log(f"mode {MODE_NAMES.get(mode, mode)}")
@@ -631,8 +716,13 @@ class PlantNode:
         if now - self.last_sp_wall <= self.param("COM_OF_LOSS_T"):
             return
         action = int(self.param("COM_OBL_RC_ACT"))
-        self.event("fault", fault="offboard_loss", state="failsafe",
-                   since_last_setpoint_s=round(now - self.last_sp_wall, 4), action=action)
+        self.event(
+            "fault",
+            fault="offboard_loss",
+            state="failsafe",
+            since_last_setpoint_s=round(now - self.last_sp_wall, 4),
+            action=action,
+        )
         self.failsafe = True
         self.statustext(2, "Failsafe activated")
         if action == 7:
@@ -667,16 +757,23 @@ class PlantNode:
             n += 1
 
     def run(self) -> int:
-        self.log(f"task {self.spec.task}, {self.opts.clock} clock, seed {self.spec.seed}, "
-                 f"noise {self.spec.noise}, links {', '.join(self.opts.links)}")
+        self.log(
+            f"task {self.spec.task}, {self.opts.clock} clock, seed {self.spec.seed}, "
+            f"noise {self.spec.noise}, links {', '.join(self.opts.links)}"
+        )
         for ep in self.eps:
             text = "link " + ep.describe()
             if "NOT loopback" in text:
                 print(f"[plant] warning: {text}", file=sys.stderr, flush=True)
             self.log(text)
-        self.event("start", process="plant", links=[ep.describe() for ep in self.eps],
-                   clock=self.opts.clock, peers=self.opts.peers,
-                   signing=self.opts.signing_key is not None)
+        self.event(
+            "start",
+            process="plant",
+            links=[ep.describe() for ep in self.eps],
+            clock=self.opts.clock,
+            peers=self.opts.peers,
+            signing=self.opts.signing_key is not None,
+        )
         fd_map: dict[int, Endpoint] = {}
         while self.running:
             now = time.monotonic()
@@ -697,8 +794,9 @@ class PlantNode:
             self.track_frozen_clock(now)
             self.check_failsafe(now)
             self.free_run(now)
-            if not self.armed or (self.opts.clock == "lockstep" and self.mode == MODE_OFFBOARD
-                                  and now - self.last_sp_wall > 0.1):
+            if not self.armed or (
+                self.opts.clock == "lockstep" and self.mode == MODE_OFFBOARD and now - self.last_sp_wall > 0.1
+            ):
                 self.idle_streams(now)
             # wait for input until the next deadline
             deadline = self.t_next_hb
@@ -739,8 +837,10 @@ class PlantNode:
             self.zpub.close()
         self.log(f"stopped after {self.steps} steps, {self.setpoints} setpoints")
         if self.steps > self.steps_at_arm + 1:
-            self.log(f"plant {self.split.summary(self.steps - self.steps_at_arm - 1, self.split_done)}"
-                     " (the last flight)")
+            self.log(
+                f"plant {self.split.summary(self.steps - self.steps_at_arm - 1, self.split_done)}"
+                " (the last flight)"
+            )
 
 
 def main(spec: RunSpec, opts: PlantOptions) -> int:

@@ -45,8 +45,13 @@ class _AppendOnlyFile:
     ``fsync_interval_s`` by its own daemon thread when something was flushed since the last
     fsync (``fsyncs`` counts them, ``fsync_s`` sums their time)."""
 
-    def __init__(self, path: str | Path, mode: str, flush_interval_s: float = FLUSH_INTERVAL_S,
-                 fsync_interval_s: float = FSYNC_INTERVAL_S) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        mode: str,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        fsync_interval_s: float = FSYNC_INTERVAL_S,
+    ) -> None:
         self.path = Path(path)
         self.f: Any = open(self.path, mode, encoding=None if "b" in mode else "utf-8")
         self.flush_interval_s = flush_interval_s
@@ -59,8 +64,9 @@ class _AppendOnlyFile:
         self._stop = threading.Event()
         self._syncer: threading.Thread | None = None
         if fsync_interval_s > 0:
-            self._syncer = threading.Thread(target=self._sync_loop, daemon=True,
-                                            name=f"fsync {self.path.name}")
+            self._syncer = threading.Thread(
+                target=self._sync_loop, daemon=True, name=f"fsync {self.path.name}"
+            )
             self._syncer.start()
 
     def tick(self) -> None:
@@ -105,8 +111,12 @@ class _AppendOnlyFile:
 
 
 class Tlog(_AppendOnlyFile):
-    def __init__(self, path: str | Path, flush_interval_s: float = FLUSH_INTERVAL_S,
-                 fsync_interval_s: float = FSYNC_INTERVAL_S) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        fsync_interval_s: float = FSYNC_INTERVAL_S,
+    ) -> None:
         super().__init__(path, "ab", flush_interval_s, fsync_interval_s)
         self.frames = 0
 
@@ -129,8 +139,12 @@ def _clean(v: Any) -> Any:
 
 
 class EventLog(_AppendOnlyFile):
-    def __init__(self, path: str | Path, flush_interval_s: float = FLUSH_INTERVAL_S,
-                 fsync_interval_s: float = FSYNC_INTERVAL_S) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        fsync_interval_s: float = FSYNC_INTERVAL_S,
+    ) -> None:
         super().__init__(path, "a", flush_interval_s, fsync_interval_s)
 
     def write(self, ev: str, **fields: Any) -> None:
@@ -145,9 +159,14 @@ class EventLog(_AppendOnlyFile):
     def reject(self, reason: str, data: Any, msg: Any) -> None:
         """A ``reject`` event for an input the link refused (``Endpoint``'s ``on_reject``)."""
         src = [msg.get_srcSystem(), msg.get_srcComponent()] if msg is not None else None
-        self.write("reject", reason=reason, src=src,
-                   msgid=msg.get_msgId() if msg is not None else None,
-                   len=len(data), head=bytes(data[:16]).hex())
+        self.write(
+            "reject",
+            reason=reason,
+            src=src,
+            msgid=msg.get_msgId() if msg is not None else None,
+            len=len(data),
+            head=bytes(data[:16]).hex(),
+        )
 
 
 def event_log_for(events: str | None, tlog: str | None) -> EventLog | None:
@@ -173,7 +192,7 @@ def read_tlog(path: str | Path) -> list[tuple[int, bytes]]:
     out = []
     i = 0
     while i + 8 + 3 <= len(data):
-        stamp = int.from_bytes(data[i:i + 8], "big")
+        stamp = int.from_bytes(data[i : i + 8], "big")
         j = i + 8
         magic = data[j]
         if magic == 0xFD:
@@ -184,6 +203,6 @@ def read_tlog(path: str | Path) -> list[tuple[int, bytes]]:
             break
         if j + n > len(data):
             break  # torn last frame of a killed process
-        out.append((stamp, data[j:j + n]))
+        out.append((stamp, data[j : j + n]))
         i = j + n
     return out

@@ -29,8 +29,11 @@ NESTED, INT32, UINT32, DOUBLE, STRING = 1, 6, 7, 11, 17
 
 
 def _field(name: str, type_id: int, nested: str = "") -> dict[str, Any]:
-    return {"name": name, "type": {"type_id": type_id, "capacity": 0, "string_capacity": 0,
-                                   "nested_type_name": nested}, "default_value": ""}
+    return {
+        "name": name,
+        "type": {"type_id": type_id, "capacity": 0, "string_capacity": 0, "nested_type_name": nested},
+        "default_value": "",
+    }
 
 
 def _type(name: str, fields: list[dict[str, Any]]) -> dict[str, Any]:
@@ -38,14 +41,22 @@ def _type(name: str, fields: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 TIME = _type("builtin_interfaces/msg/Time", [_field("sec", INT32), _field("nanosec", UINT32)])
-HEADER = _type("std_msgs/msg/Header", [_field("stamp", NESTED, "builtin_interfaces/msg/Time"),
-                                       _field("frame_id", STRING)])
+HEADER = _type(
+    "std_msgs/msg/Header",
+    [_field("stamp", NESTED, "builtin_interfaces/msg/Time"), _field("frame_id", STRING)],
+)
 VECTOR3 = _type("geometry_msgs/msg/Vector3", [_field(a, DOUBLE) for a in "xyz"])
-WRENCH = _type("geometry_msgs/msg/Wrench", [_field("force", NESTED, "geometry_msgs/msg/Vector3"),
-                                            _field("torque", NESTED, "geometry_msgs/msg/Vector3")])
-WRENCH_STAMPED = _type("geometry_msgs/msg/WrenchStamped", [
-    _field("header", NESTED, "std_msgs/msg/Header"),
-    _field("wrench", NESTED, "geometry_msgs/msg/Wrench")])
+WRENCH = _type(
+    "geometry_msgs/msg/Wrench",
+    [
+        _field("force", NESTED, "geometry_msgs/msg/Vector3"),
+        _field("torque", NESTED, "geometry_msgs/msg/Vector3"),
+    ],
+)
+WRENCH_STAMPED = _type(
+    "geometry_msgs/msg/WrenchStamped",
+    [_field("header", NESTED, "std_msgs/msg/Header"), _field("wrench", NESTED, "geometry_msgs/msg/Wrench")],
+)
 _ALL = {t["type_name"]: t for t in (TIME, HEADER, VECTOR3, WRENCH, WRENCH_STAMPED)}
 
 
@@ -60,8 +71,7 @@ def description(type_name: str) -> dict[str, Any]:
         if n and n not in seen:
             seen[n] = _ALL[n]
             todo += [f["type"]["nested_type_name"] for f in _ALL[n]["fields"]]
-    return {"type_description": main,
-            "referenced_type_descriptions": [seen[n] for n in sorted(seen)]}
+    return {"type_description": main, "referenced_type_descriptions": [seen[n] for n in sorted(seen)]}
 
 
 def rihs01(type_description_msg: dict[str, Any]) -> str:
@@ -72,8 +82,9 @@ def rihs01(type_description_msg: dict[str, Any]) -> str:
     for t in [d["type_description"], *d["referenced_type_descriptions"]]:
         for f in t["fields"]:
             f.pop("default_value", None)
-    text = json.dumps(d, ensure_ascii=True, allow_nan=False, indent=None, separators=(", ", ": "),
-                      sort_keys=False)
+    text = json.dumps(
+        d, ensure_ascii=True, allow_nan=False, indent=None, separators=(", ", ": "), sort_keys=False
+    )
     return "RIHS01_" + hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -92,15 +103,24 @@ def topic_key(domain: int, topic: str, type_name: str, type_hash: str | None) ->
     return f"{domain}/{name}/{dds_type(type_name)}/{type_hash or '*'}"
 
 
-def liveliness_token(domain: int, zid: str, entity: str, node: str, topic: str,
-                     type_name: str, type_hash: str, qos: str = "::,10:,:,:,,") -> str:
+def liveliness_token(
+    domain: int,
+    zid: str,
+    entity: str,
+    node: str,
+    topic: str,
+    type_name: str,
+    type_hash: str,
+    qos: str = "::,10:,:,:,,",
+) -> str:
     """The ``@ros2_lv`` token of a publisher (``MP``) or subscriber (``MS``) of ``node`` (no
     namespace) on ``topic``: the ROS 2 graph sees it (rmw_zenoh's design, entity id 0)."""
     if entity not in ("MP", "MS"):
         raise ValueError(f"entity: MP or MS, got {entity!r}")
     mangled = "%" + topic.strip("/").replace("/", "%")
-    return (f"@ros2_lv/{domain}/{zid}/0/1/{entity}/%/%/{node}/{mangled}/{dds_type(type_name)}/"
-            f"{type_hash}/{qos}")
+    return (
+        f"@ros2_lv/{domain}/{zid}/0/1/{entity}/%/%/{node}/{mangled}/{dds_type(type_name)}/{type_hash}/{qos}"
+    )
 
 
 WRENCH_STAMPED_HASH = rihs01(description("geometry_msgs/msg/WrenchStamped"))

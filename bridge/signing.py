@@ -46,8 +46,7 @@ def load_key(path: str | Path) -> bytes:
             return bytes.fromhex(text.decode("ascii"))
         except (UnicodeDecodeError, ValueError):
             pass
-    raise ValueError(f"{path}: a signing key is 32 raw bytes or 64 hex characters "
-                     f"(got {len(data)} bytes)")
+    raise ValueError(f"{path}: a signing key is 32 raw bytes or 64 hex characters (got {len(data)} bytes)")
 
 
 def clock_timestamp(now_s: float | None = None) -> int:
@@ -68,8 +67,9 @@ def signature_of(key: bytes, frame_without_sig: bytes | bytearray) -> bytes:
     return hashlib.sha256(bytes(key) + bytes(frame_without_sig)).digest()[:6]
 
 
-def sign_frame(key: bytes, frame: bytes | bytearray, timestamp: int, link_id: int = 0,
-               crc_extra: int | None = None) -> bytes:
+def sign_frame(
+    key: bytes, frame: bytes | bytearray, timestamp: int, link_id: int = 0, crc_extra: int | None = None
+) -> bytes:
     """Sign an unsigned MAVLink 2 frame (for tests and tools: craft a frame with any stamp).
 
     Sets the signed incompat flag and recomputes the CRC, which covers the header including
@@ -104,8 +104,7 @@ class Verifier:
         self.unsigned_ok = unsigned_ok
         self.stream_ts: dict[tuple[int, int, int], int] = {}
 
-    def check(self, frame: bytes | bytearray, msg_id: int, src_system: int,
-              src_component: int) -> str | None:
+    def check(self, frame: bytes | bytearray, msg_id: int, src_system: int, src_component: int) -> str | None:
         if not frame or frame[0] != 0xFD:
             return "mavlink1"  # cannot be signed: accepting it would be a downgrade hole
         if not frame[2] & IFLAG_SIGNED:

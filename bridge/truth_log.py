@@ -52,8 +52,9 @@ class TruthLog:
 
     def write(self) -> Path:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        np.savetxt(self.path, self.rows[: self.n], delimiter=",", header=",".join(COLUMNS),
-                   comments="", fmt="%.9g")
+        np.savetxt(
+            self.path, self.rows[: self.n], delimiter=",", header=",".join(COLUMNS), comments="", fmt="%.9g"
+        )
         return self.path
 
 

@@ -45,7 +45,7 @@ def ros2_topic(key: str | None) -> tuple[int, str] | None:
     None for a plain Zenoh key."""
     if key is None or not key.startswith(ROS2_PREFIX):
         return None
-    topic, _, dom = key[len(ROS2_PREFIX):].partition("@")
+    topic, _, dom = key[len(ROS2_PREFIX) :].partition("@")
     try:
         domain = int(dom) if dom else 0
     except ValueError:
@@ -79,7 +79,7 @@ def decode_wrench_stamped(buf: bytes) -> tuple[float, str, tuple[float, ...]]:
         raise DecodeError("bad_frame_id", f"frame_id length {n} (1..{MAX_FRAME_ID})")
     if len(buf) < 16 + n:
         raise DecodeError("truncated", f"frame_id of {n} B beyond the {len(buf)} B payload")
-    raw = buf[16:16 + n]
+    raw = buf[16 : 16 + n]
     if raw[-1] != 0:
         raise DecodeError("bad_frame_id", "frame_id not NUL-terminated")
     try:
@@ -90,8 +90,10 @@ def decode_wrench_stamped(buf: bytes) -> tuple[float, str, tuple[float, ...]]:
     off += (-off) % 8
     need = 4 + off + 48
     if len(buf) != need:
-        raise DecodeError("truncated" if len(buf) < need else "bad_length",
-                          f"WrenchStamped with a {n} B frame_id is {need} B, got {len(buf)}")
+        raise DecodeError(
+            "truncated" if len(buf) < need else "bad_length",
+            f"WrenchStamped with a {n} B frame_id is {need} B, got {len(buf)}",
+        )
     if nsec >= 1_000_000_000:
         raise DecodeError("bad_timestamp", f"stamp.nanosec {nsec}")
     return sec + nsec * 1e-9, fid, struct.unpack_from("<6d", buf, 4 + off)
@@ -132,19 +134,26 @@ class FtPublisher:
             h = ros2.WRENCH_STAMPED_HASH
             self.key = ros2.topic_key(domain, topic, WRENCH_STAMPED, h)
             self.attachment = RmwAttachment(os.urandom(16))
-            self.graph_token = self.session.liveliness().declare_token(ros2.liveliness_token(
-                domain, str(self.session.zid()), "MP", "thex_ft", topic, WRENCH_STAMPED, h))
+            self.graph_token = self.session.liveliness().declare_token(
+                ros2.liveliness_token(
+                    domain, str(self.session.zid()), "MP", "thex_ft", topic, WRENCH_STAMPED, h
+                )
+            )
         self.pub = self.session.declare_publisher(self.key)
         self.token = self.session.liveliness().declare_token(
-            f"{self.key}/{PUBLISHER_TOKEN}/{self.session.zid()}")
+            f"{self.key}/{PUBLISHER_TOKEN}/{self.session.zid()}"
+        )
         self._id = self.pub.id
         self.sn = 0
 
     def publish(self, t_s: float, ft: Any) -> None:
         self.sn += 1
         att = self.attachment.next() if self.attachment is not None else None
-        self.pub.put(encode_wrench_stamped(t_s, ft),
-                     source_info=self._zenoh.SourceInfo(self._id, self.sn), attachment=att)
+        self.pub.put(
+            encode_wrench_stamped(t_s, ft),
+            source_info=self._zenoh.SourceInfo(self._id, self.sn),
+            attachment=att,
+        )
 
     def close(self) -> None:
         self.token.undeclare()
@@ -179,8 +188,13 @@ class FtSubscriber:
     not an attacker; the deployment ACL (``zenoh_deployment.json5``) keeps other users off.
     """
 
-    def __init__(self, config: str | None = None, key: str | None = None,
-                 frame_id: str | None = FRAME_ID, warn: Any = None) -> None:
+    def __init__(
+        self,
+        config: str | None = None,
+        key: str | None = None,
+        frame_id: str | None = FRAME_ID,
+        warn: Any = None,
+    ) -> None:
         import zenoh
 
         from bridge import ros2
@@ -203,12 +217,21 @@ class FtSubscriber:
         self.sub = self.session.declare_subscriber(self.key, zenoh.handlers.FifoChannel(4096))
         self._put_kind = zenoh.SampleKind.PUT
         self.tokens = self.session.liveliness().declare_subscriber(
-            f"{self.key}/{PUBLISHER_TOKEN}/*", self._on_token, history=True)
+            f"{self.key}/{PUBLISHER_TOKEN}/*", self._on_token, history=True
+        )
         self.graph_token: Any = None
         if ros is not None:  # the ROS 2 graph sees our subscription
-            self.graph_token = self.session.liveliness().declare_token(ros2.liveliness_token(
-                ros[0], str(self.session.zid()), "MS", "thex_controller", ros[1], WRENCH_STAMPED,
-                ros2.WRENCH_STAMPED_HASH))
+            self.graph_token = self.session.liveliness().declare_token(
+                ros2.liveliness_token(
+                    ros[0],
+                    str(self.session.zid()),
+                    "MS",
+                    "thex_controller",
+                    ros[1],
+                    WRENCH_STAMPED,
+                    ros2.WRENCH_STAMPED_HASH,
+                )
+            )
         self._stop = False
         self.thread = threading.Thread(target=self._drain, daemon=True)
         self.thread.start()
@@ -249,9 +272,11 @@ class FtSubscriber:
             if not new:
                 return
             self.warned |= pubs
-            text = (f"{len(pubs)} publishers on {self.key}: {', '.join(sorted(pubs))}; only one "
-                    "FT node should publish (close the key with the deployment ACL, "
-                    "bridge/zenoh_deployment.json5)")
+            text = (
+                f"{len(pubs)} publishers on {self.key}: {', '.join(sorted(pubs))}; only one "
+                "FT node should publish (close the key with the deployment ACL, "
+                "bridge/zenoh_deployment.json5)"
+            )
             self._warnings.append(text)
         self._warn(text)
 

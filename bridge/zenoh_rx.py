@@ -81,9 +81,13 @@ class Check:
 class TimeGate:
     """Strictly increasing sample times, at most ``max_jump_us`` ahead, with resync (above)."""
 
-    def __init__(self, max_jump_us: int = MAX_JUMP_US, resync_after: int = RESYNC_AFTER,
-                 resync_min_s: float = RESYNC_MIN_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        max_jump_us: int = MAX_JUMP_US,
+        resync_after: int = RESYNC_AFTER,
+        resync_min_s: float = RESYNC_MIN_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.max_jump_us = max_jump_us
         self.resync_after = resync_after
         self.resync_min_s = resync_min_s
@@ -103,16 +107,14 @@ class TimeGate:
             self.last_us = t_us
             self._cand_us, self._cand_n = None, 0
             return None
-        reason = ("timestamp_repeat" if t_us == last else
-                  "timestamp_back" if t_us < last else "timestamp_jump")
+        reason = "timestamp_repeat" if t_us == last else "timestamp_back" if t_us < last else "timestamp_jump"
         c = self._cand_us
         if c is not None and c < t_us <= c + self.max_jump_us:
             self._cand_n += 1
         else:
             self._cand_n, self._cand_t0 = 1, self.clock()
         self._cand_us = t_us
-        if (self._cand_n >= self.resync_after
-                and self.clock() - self._cand_t0 >= self.resync_min_s):
+        if self._cand_n >= self.resync_after and self.clock() - self._cand_t0 >= self.resync_min_s:
             self.last_us = t_us
             self._cand_us, self._cand_n = None, 0
             self.resyncs += 1
@@ -126,9 +128,17 @@ class SampleGate:
     ``decode(payload) -> sample``; accepted samples go to ``out`` as ``wrap(sample)``.
     """
 
-    def __init__(self, key: str, decode: Callable[[bytes], Any], check: Check, max_bytes: int,
-                 out: queue.Queue[Any] | None = None, wrap: Callable[[Any], Any] = lambda s: s,
-                 flood_hz: float = FLOOD_HZ, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        key: str,
+        decode: Callable[[bytes], Any],
+        check: Check,
+        max_bytes: int,
+        out: queue.Queue[Any] | None = None,
+        wrap: Callable[[Any], Any] = lambda s: s,
+        flood_hz: float = FLOOD_HZ,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.key = key
         self.decode = decode
         self.check = check
@@ -237,9 +247,15 @@ class SampleGate:
     def counters(self) -> dict[str, Any]:
         with self._lock:
             rej = dict(self.rejected)
-        return {"received": self.received, "accepted": self.accepted,
-                "duplicates": self.duplicates, "rejected": rej, "resyncs": self.time.resyncs,
-                "floods": self.floods, "details_dropped": self.details_dropped}
+        return {
+            "received": self.received,
+            "accepted": self.accepted,
+            "duplicates": self.duplicates,
+            "rejected": rej,
+            "resyncs": self.time.resyncs,
+            "floods": self.floods,
+            "details_dropped": self.details_dropped,
+        }
 
 
 def record(events: Any, gates: Iterable[SampleGate]) -> None:
@@ -258,10 +274,12 @@ def summary(gates: Iterable[SampleGate]) -> str:
     for g in gates:
         c = g.counters()
         rej = ", ".join(f"{k} {v}" for k, v in sorted(c["rejected"].items())) or "none"
-        lines.append(f"  zenoh {g.key}: {c['received']} received, {c['accepted']} accepted, "
-                     f"{c['duplicates']} duplicates, rejected: {rej}"
-                     + (f"; {c['floods']} flooded seconds" if c["floods"] else "")
-                     + (f"; {c['resyncs']} resyncs" if c["resyncs"] else ""))
+        lines.append(
+            f"  zenoh {g.key}: {c['received']} received, {c['accepted']} accepted, "
+            f"{c['duplicates']} duplicates, rejected: {rej}"
+            + (f"; {c['floods']} flooded seconds" if c["floods"] else "")
+            + (f"; {c['resyncs']} resyncs" if c["resyncs"] else "")
+        )
     return "\n".join(lines)
 
 

@@ -67,7 +67,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
         stack.append(u)
         for v in sorted(graph.get(u, ())):
             if colour.get(v) == GREY:
-                return [*stack[stack.index(v):], v]
+                return [*stack[stack.index(v) :], v]
             if colour.get(v) == WHITE and (c := visit(v)) is not None:
                 return c
         stack.pop()
@@ -86,8 +86,10 @@ def test_the_cycle_finder_finds_a_cycle_through_a_function_import(tmp_path: Path
     graph = {"p.a": {"p.b"}, "p.b": {"p.c"}, "p.c": {"p.a"}, "p.d": {"p.a"}}
     assert find_cycle(graph) == ["p.a", "p.b", "p.c", "p.a"]
     assert find_cycle({"p.a": {"p.b"}, "p.b": set()}) is None
-    src = ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from p import b\n"
-           "def f():\n    from .c import x\n")
+    src = (
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from p import b\n"
+        "def f():\n    from .c import x\n"
+    )
     (tmp_path / "a.py").write_text(src)
     assert _imports(tmp_path / "a.py", "p.a", {"p.a", "p.b", "p.c"}) == {"p.b", "p.c"}
 
@@ -105,7 +107,12 @@ COMMAND = "thex_sitl.cli"
 
 def test_the_core_imports_nothing_of_the_bridge() -> None:
     graph = import_graph("thex_sitl", "bridge")
-    upward = sorted(f"{a} -> {b}" for a, deps in graph.items() if a.startswith("thex_sitl")
-                    and a != COMMAND for b in deps if b.startswith("bridge"))
+    upward = sorted(
+        f"{a} -> {b}"
+        for a, deps in graph.items()
+        if a.startswith("thex_sitl") and a != COMMAND
+        for b in deps
+        if b.startswith("bridge")
+    )
     assert upward == []
     assert graph[COMMAND] & {b for b in graph if b.startswith("bridge")} == {"bridge.cli"}

@@ -13,9 +13,14 @@ from thex_sitl.sim.faults import FAULT_KINDS, Fault
 from thex_sitl.sim.runner import RunSpec, run
 
 # One fault of each kind (the parameters each needs), active for 5 ms.
-_PARAMS = {"drop": {"group": "imu"}, "nan": {"field": "accel_B"}, "inf": {"field": "ft_S"},
-           "out_of_range": {"field": "p_W", "value": 1.0e3}, "overweight": {"factor": 1.1},
-           "solver_slow": {"solve_time_us": 5000.0}}
+_PARAMS = {
+    "drop": {"group": "imu"},
+    "nan": {"field": "accel_B"},
+    "inf": {"field": "ft_S"},
+    "out_of_range": {"field": "p_W", "value": 1.0e3},
+    "overweight": {"factor": 1.1},
+    "solver_slow": {"solve_time_us": 5000.0},
+}
 
 
 def test_kernel_modules_are_all_listed() -> None:
@@ -36,8 +41,7 @@ def test_no_kernel_compiles_in_flight_after_warm_up() -> None:
     for kind in FAULT_KINDS:
         faults = (Fault(0.004, 0.009, kind, _PARAMS.get(kind, {})),)
         for level in ("acc", "jerk"):
-            run(RunSpec(task="constrained", level=level, noise="ft", duration_s=0.012,
-                        faults=faults))
+            run(RunSpec(task="constrained", level=level, noise="ft", duration_s=0.012, faults=faults))
     for level in ("acc", "jerk"):  # through contact making (t ≈ 4 s) and on the wall
         r = run(RunSpec(task="push-and-slide", level=level, noise="imu", duration_s=4.5))
         assert r.log.ctrl_contact.any()

@@ -44,15 +44,24 @@ def warm_up() -> float:
     # Nominal paths of both levels, in and out of contact, with noise (the sensors' noisy path)
     # and first-order motors; then the supervisor's fault paths (rejected samples, held and
     # predicted measurements, the output guard) and the controllers' fallbacks.
-    faults = (Fault(0.002, 0.004, "nan", {"field": "gyro_B"}),
-              Fault(0.004, 0.006, "out_of_range", {"field": "omega_rad_s", "value": 1.0e4}),
-              Fault(0.006, 0.008, "drop", {"group": "pose"}),
-              Fault(0.008, 0.010, "solver_failure"))
+    faults = (
+        Fault(0.002, 0.004, "nan", {"field": "gyro_B"}),
+        Fault(0.004, 0.006, "out_of_range", {"field": "omega_rad_s", "value": 1.0e4}),
+        Fault(0.006, 0.008, "drop", {"group": "pose"}),
+        Fault(0.008, 0.010, "solver_failure"),
+    )
     for level in ("acc", "jerk"):
-        run(RunSpec(task="constrained", level=level, noise="imu", motors="first_order",
-                    duration_s=0.012, faults=faults))
-        run(RunSpec(task="push-and-slide", level=level, noise="ft", duration_s=0.003,
-                    supervised=False))
+        run(
+            RunSpec(
+                task="constrained",
+                level=level,
+                noise="imu",
+                motors="first_order",
+                duration_s=0.012,
+                faults=faults,
+            )
+        )
+        run(RunSpec(task="push-and-slide", level=level, noise="ft", duration_s=0.003, supervised=False))
     _warm_leftovers()
     _done = True
     return time.perf_counter() - t0

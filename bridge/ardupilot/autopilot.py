@@ -54,16 +54,44 @@ from thex_sitl.types import Command, Measurement
 
 MODE_THEX = 30  # the Lua script's custom mode "THEX Offboard" (docs/ardupilot.md)
 MODE_BRAKE = 17
-MODE_NAMES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER",
-              6: "RTL", 7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 14: "FLIP",
-              15: "AUTOTUNE", 16: "POSHOLD", 17: "BRAKE", 18: "THROW", 19: "AVOID_ADSB",
-              20: "GUIDED_NOGPS", 21: "SMART_RTL", 22: "FLOWHOLD", 23: "FOLLOW", 24: "ZIGZAG",
-              25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL", 28: "TURTLE",
-              MODE_THEX: "THEX Offboard"}
+MODE_NAMES = {
+    0: "STABILIZE",
+    1: "ACRO",
+    2: "ALT_HOLD",
+    3: "AUTO",
+    4: "GUIDED",
+    5: "LOITER",
+    6: "RTL",
+    7: "CIRCLE",
+    9: "LAND",
+    11: "DRIFT",
+    13: "SPORT",
+    14: "FLIP",
+    15: "AUTOTUNE",
+    16: "POSHOLD",
+    17: "BRAKE",
+    18: "THROW",
+    19: "AVOID_ADSB",
+    20: "GUIDED_NOGPS",
+    21: "SMART_RTL",
+    22: "FLOWHOLD",
+    23: "FOLLOW",
+    24: "ZIGZAG",
+    25: "SYSTEMID",
+    26: "AUTOROTATE",
+    27: "AUTO_RTL",
+    28: "TURTLE",
+    MODE_THEX: "THEX Offboard",
+}
 STREAMS = {"HIGHRES_IMU": 105, "LOCAL_POSITION_NED": 32, "ATTITUDE_QUATERNION": 31}
 # the parameters that say which vehicle ArduPilot flies (docs/ardupilot.md), and their tolerance
-VEHICLE_PARAMS = ("FRAME_CLASS", "MOT_PWM_MIN", "MOT_PWM_MAX", "MOT_THST_EXPO",
-                  *(f"SERVO{i}_FUNCTION" for i in range(1, 7)))
+VEHICLE_PARAMS = (
+    "FRAME_CLASS",
+    "MOT_PWM_MIN",
+    "MOT_PWM_MAX",
+    "MOT_THST_EXPO",
+    *(f"SERVO{i}_FUNCTION" for i in range(1, 7)),
+)
 VEHICLE_PARAM_TOL = {"MOT_THST_EXPO": 0.002}  # written with 3 decimals
 LOOP_RATE_HZ = 400  # ArduCopter's SCHED_LOOP_RATE default (thex.parm leaves it)
 FIRST_SAMPLE_S = 120.0  # wall s for the first complete sample: LOCAL_POSITION_NED needs the EKF
@@ -72,14 +100,21 @@ POSE_MAX_AGE_US = 25_000  # a pose older than this behind the IMU sample is stal
 ARM_ATTEMPTS = 30  # mode-and-arming sequences tried (pre-arm fails until the EKF has aligned)
 ARM_RETRY_US = 2_000_000  # ArduPilot time between their starts
 COMMAND_RESEND_S = 3.0  # a command unanswered this long (wall) is sent again
-_ARMING_COMMANDS = ((MAV_CMD_DO_SET_MODE, "mode 30 (THEX Offboard)"),
-                    (MAV_CMD_COMPONENT_ARM_DISARM, "arming"))
+_ARMING_COMMANDS = (
+    (MAV_CMD_DO_SET_MODE, "mode 30 (THEX Offboard)"),
+    (MAV_CMD_COMPONENT_ARM_DISARM, "arming"),
+)
 
 
 def _arming_schedule(t_mode_us: int) -> tuple[list[tuple[int, int, tuple[float, ...]]], int]:
     """Mode 30 at t_mode, arming 0.1 s later, the flight's first sample 0.2 s later."""
-    return ([(t_mode_us, MAV_CMD_DO_SET_MODE, (1.0, float(MODE_THEX))),
-             (t_mode_us + 100_000, MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))], t_mode_us + 200_000)
+    return (
+        [
+            (t_mode_us, MAV_CMD_DO_SET_MODE, (1.0, float(MODE_THEX))),
+            (t_mode_us + 100_000, MAV_CMD_COMPONENT_ARM_DISARM, (1.0,)),
+        ],
+        t_mode_us + 200_000,
+    )
 
 
 def stream_interval_us(interval_us: int, loop_hz: int = LOOP_RATE_HZ) -> int:
@@ -91,8 +126,9 @@ def stream_interval_us(interval_us: int, loop_hz: int = LOOP_RATE_HZ) -> int:
     return max(1, -(-int(interval_us) // step)) * step
 
 
-def streamable_interval_us(read_params: Callable[..., dict[str, tuple[float, int]]],
-                           interval_us: int) -> tuple[int, int]:
+def streamable_interval_us(
+    read_params: Callable[..., dict[str, tuple[float, int]]], interval_us: int
+) -> tuple[int, int]:
     """(the interval to ask ArduPilot for instead of ``interval_us``, its loop rate in Hz): its
     ``SCHED_LOOP_RATE`` read with ``read_params(names, timeout_s=, retries=)`` (a link's
     PARAM_REQUEST_READ; :data:`LOOP_RATE_HZ` when unanswered), then :func:`stream_interval_us`.
@@ -154,12 +190,12 @@ class ArduPilotAutopilot(MavlinkOnly):
     first_sample_s = FIRST_SAMPLE_S
     sample_parts = "HIGHRES_IMU + LOCAL_POSITION_NED + ATTITUDE_QUATERNION"
 
-    def __init__(self, omega_min_rad_s: float, omega_max_rad_s: float,
-                 omega_hover_rad_s: Any = None) -> None:
+    def __init__(self, omega_min_rad_s: float, omega_max_rad_s: float, omega_hover_rad_s: Any = None) -> None:
         self.omega_min, self.omega_max = float(omega_min_rad_s), float(omega_max_rad_s)
         # the speeds taken as measured until a command is sent: hover (as PX4's Zenoh path)
-        self.omega_last: list[float] = ([float(w) for w in omega_hover_rad_s]
-                                        if omega_hover_rad_s is not None else [self.omega_min] * 6)
+        self.omega_last: list[float] = (
+            [float(w) for w in omega_hover_rad_s] if omega_hover_rad_s is not None else [self.omega_min] * 6
+        )
         self.pending: tuple[int, Any, Any, float] | None = None  # HIGHRES_IMU waiting for pose
         self.poses: deque[tuple[int, Any, Any]] = deque(maxlen=8)
         self.atts: deque[tuple[int, Any]] = deque(maxlen=8)
@@ -178,8 +214,7 @@ class ArduPilotAutopilot(MavlinkOnly):
         return int(hb.custom_mode) == MODE_THEX
 
     def left_external_text(self, hb: Any) -> str:
-        return (f"autopilot left THEX Offboard (mode {hb.custom_mode}, "
-                f"{self.mode_name(int(hb.custom_mode))})")
+        return f"autopilot left THEX Offboard (mode {hb.custom_mode}, {self.mode_name(int(hb.custom_mode))})"
 
     def streams(self, names: list[str]) -> list[str]:
         return []  # ours (ODOMETRY, ESC_STATUS, FT_SAMPLE) it has not: configure_streams asks
@@ -187,14 +222,18 @@ class ArduPilotAutopilot(MavlinkOnly):
     def configure_streams(self, link: Link, interval_us: int) -> None:
         asked, loop_hz = streamable_interval_us(link.read_params, interval_us)
         if asked != interval_us:
-            link.log(f"ArduPilot streams in whole ms of its {loop_hz} Hz loop: HIGHRES_IMU, "
-                     f"LOCAL_POSITION_NED, ATTITUDE_QUATERNION asked every {asked * 1e-3:g} ms "
-                     f"({1e6 / asked:g} Hz; the control period is {interval_us * 1e-3:g} ms)")
+            link.log(
+                f"ArduPilot streams in whole ms of its {loop_hz} Hz loop: HIGHRES_IMU, "
+                f"LOCAL_POSITION_NED, ATTITUDE_QUATERNION asked every {asked * 1e-3:g} ms "
+                f"({1e6 / asked:g} Hz; the control period is {interval_us * 1e-3:g} ms)"
+            )
         for name, msg_id in STREAMS.items():
             r = link.command(511, msg_id, asked)
             if r != 0:
-                link.log(f"warning: rate request for {name} answered {result_name(r)}"
-                         + (f" ({link.texts[-1]!r})" if link.texts else ""))
+                link.log(
+                    f"warning: rate request for {name} answered {result_name(r)}"
+                    + (f" ({link.texts[-1]!r})" if link.texts else "")
+                )
         self.stamps.clear()  # the rate to follow is the requested streams'
 
     # ------------------------------------------------------------------ telemetry
@@ -204,12 +243,15 @@ class ArduPilotAutopilot(MavlinkOnly):
         if t == "HIGHRES_IMU":
             if len(self.stamps) < 9:
                 self.stamps.append(int(msg.time_usec))
-            self.pending = (int(msg.time_usec), (msg.xacc, msg.yacc, msg.zacc),
-                            (msg.xgyro, msg.ygyro, msg.zgyro), time.perf_counter())
+            self.pending = (
+                int(msg.time_usec),
+                (msg.xacc, msg.yacc, msg.zacc),
+                (msg.xgyro, msg.ygyro, msg.zgyro),
+                time.perf_counter(),
+            )
             return True
         if t == "LOCAL_POSITION_NED":
-            self.poses.append((int(msg.time_boot_ms) * 1000, (msg.x, msg.y, msg.z),
-                               (msg.vx, msg.vy, msg.vz)))
+            self.poses.append((int(msg.time_boot_ms) * 1000, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)))
             return True
         if t == "ATTITUDE_QUATERNION":
             self.atts.append((int(msg.time_boot_ms) * 1000, (msg.q1, msg.q2, msg.q3, msg.q4)))
@@ -248,22 +290,23 @@ class ArduPilotAutopilot(MavlinkOnly):
         return self.stamps
 
     def summary(self) -> list[str]:
-        taken = ("" if self.commands_taken is None
-                 else f"; the script took {self.commands_taken:.0f} commands")
-        return [f"  ArduPilot telemetry: {self.pose_late} IMU samples without their "
-                f"millisecond's pose (waited {1e3 * POSE_WAIT_S:g} ms){taken}"]
+        taken = "" if self.commands_taken is None else f"; the script took {self.commands_taken:.0f} commands"
+        return [
+            f"  ArduPilot telemetry: {self.pose_late} IMU samples without their "
+            f"millisecond's pose (waited {1e3 * POSE_WAIT_S:g} ms){taken}"
+        ]
 
     # ------------------------------------------------------------------ setpoints
-    def send(self, link: Link, cmd: Command | None, omega: Any, seq: int, t_usec: int,
-             also: tuple[Any, ...]) -> None:
+    def send(
+        self, link: Link, cmd: Command | None, omega: Any, seq: int, t_usec: int, also: tuple[Any, ...]
+    ) -> None:
         self.omega_last = [float(w) for w in omega]
         u = motor_outputs(omega, self.omega_min, self.omega_max)
         msg = link.d.MAVLink_set_actuator_control_target_message(t_usec, 0, *link.target, u)
         link.send_mavlink([msg, *also])
 
     # ------------------------------------------------------------------ arming
-    def arm(self, link: Link, hold: Any, stream_hold: Callable[[], None],
-            meas: Measurement) -> Measurement:
+    def arm(self, link: Link, hold: Any, stream_hold: Callable[[], None], meas: Measurement) -> Measurement:
         """Mode 30, then arming 0.1 s later, then the flight from 0.2 s later, each at a fixed
         sample of ArduPilot's clock and sent before that sample's hold setpoint: a lockstep
         chain then takes them at the same simulated time in every run. With ``--arm-at`` the
@@ -271,8 +314,10 @@ class ArduPilotAutopilot(MavlinkOnly):
         (mode 30 before the script registered it, arming before the pre-arm checks pass) starts
         the sequence again ``ARM_RETRY_US`` later, ``ARM_ATTEMPTS`` times at most."""
         t_mode = arming_start_us(link, "ArduPilot's clock")
-        link.log(f"mode 30 at t = {t_mode * 1e-6:.3f} s of ArduPilot's clock, arming 0.1 s and "
-                 "the flight 0.2 s later (in step with its samples)")
+        link.log(
+            f"mode 30 at t = {t_mode * 1e-6:.3f} s of ArduPilot's clock, arming 0.1 s and "
+            "the flight 0.2 s later (in step with its samples)"
+        )
         sched, t_fly = _arming_schedule(t_mode)
         acks = link.acks
         attempts, answered = 1, -1
@@ -282,28 +327,37 @@ class ArduPilotAutopilot(MavlinkOnly):
             t = link.clock_us()
             if t != answered:  # a new sample: answer it (hold), with a command when one is due
                 t_progress = time.monotonic()
-                refused = [(what, acks[cmd]) for cmd, what in _ARMING_COMMANDS
-                           if cmd in sent and acks.get(cmd, 0) != 0]
+                refused = [
+                    (what, acks[cmd])
+                    for cmd, what in _ARMING_COMMANDS
+                    if cmd in sent and acks.get(cmd, 0) != 0
+                ]
                 if refused:
                     what, result = refused[0]
                     said = [x for x in link.texts if "PreArm" in x or "rm" in x or "ode" in x]
                     if attempts >= ARM_ATTEMPTS:
-                        raise ControllerError(f"{what} refused ({result_name(result)}) {attempts} "
-                                              f"times: {(said or link.texts)[-1:]}")
+                        raise ControllerError(
+                            f"{what} refused ({result_name(result)}) {attempts} "
+                            f"times: {(said or link.texts)[-1:]}"
+                        )
                     sched, t_fly = _arming_schedule(t_mode + attempts * ARM_RETRY_US)
                     attempts += 1
-                    link.log(f"{what} refused ({result_name(result)}): {said[-1:]}; again at "
-                             f"t = {sched[0][0] * 1e-6:.3f} s (attempt {attempts} of "
-                             f"{ARM_ATTEMPTS})")
+                    link.log(
+                        f"{what} refused ({result_name(result)}): {said[-1:]}; again at "
+                        f"t = {sched[0][0] * 1e-6:.3f} s (attempt {attempts} of "
+                        f"{ARM_ATTEMPTS})"
+                    )
                     for cmd, _ in _ARMING_COMMANDS:
                         acks.pop(cmd, None)
                     sent.clear()
                 if not sched and t >= t_fly:
-                    if acks.get(MAV_CMD_DO_SET_MODE) == 0 and acks.get(
-                            MAV_CMD_COMPONENT_ARM_DISARM) == 0:
+                    if acks.get(MAV_CMD_DO_SET_MODE) == 0 and acks.get(MAV_CMD_COMPONENT_ARM_DISARM) == 0:
                         break  # this sample is the flight's first
-                    link.log_once("acks late", "ArduPilot's COMMAND_ACK came after the flight's "
-                                  "start sample: this run's start is not reproducible")
+                    link.log_once(
+                        "acks late",
+                        "ArduPilot's COMMAND_ACK came after the flight's "
+                        "start sample: this run's start is not reproducible",
+                    )
                 if sched and t >= sched[0][0]:
                     _, cmd, params = sched.pop(0)
                     acks.pop(cmd, None)
@@ -314,13 +368,18 @@ class ArduPilotAutopilot(MavlinkOnly):
             now = time.monotonic()
             for cmd, (t_sent, params) in sent.items():
                 if cmd not in acks and now - t_sent > COMMAND_RESEND_S:  # lost on the link
-                    link.log_once(f"resend {cmd}", f"no COMMAND_ACK for command {cmd}: sent again "
-                                  "(this run's start is not reproducible)")
+                    link.log_once(
+                        f"resend {cmd}",
+                        f"no COMMAND_ACK for command {cmd}: sent again "
+                        "(this run's start is not reproducible)",
+                    )
                     link.send_command_long(cmd, params)
                     sent[cmd] = (now, params)
             if now - t_progress > 10.0:
-                raise ControllerError("ArduPilot's telemetry stopped for 10 s before arming "
-                                      f"(acks {acks}, last messages {link.texts[-2:]})")
+                raise ControllerError(
+                    "ArduPilot's telemetry stopped for 10 s before arming "
+                    f"(acks {acks}, last messages {link.texts[-2:]})"
+                )
             link.pump(0.001)
         link.armed = True
         return link.take_sample()
@@ -337,8 +396,9 @@ class ArduPilotAutopilot(MavlinkOnly):
         link.armed = disarm != 0
         link.next_heartbeat(1.5)
         said = [t for t in link.texts[n_texts:] if "isarm" in t or "BRAKE" in t.upper()]
-        return (f"stop: hover setpoints sent; BRAKE {result_name(brake)}, disarm "
-                f"{result_name(disarm)}" + (f" ({said[-1]!r})" if said else ""))
+        return f"stop: hover setpoints sent; BRAKE {result_name(brake)}, disarm {result_name(disarm)}" + (
+            f" ({said[-1]!r})" if said else ""
+        )
 
     def check_vehicle(self, link: Link, p: Any, label: str) -> tuple[bool | None, str]:
         """(same vehicle?, one line) from ArduPilot's frame and motor parameters against those
@@ -351,20 +411,30 @@ class ArduPilotAutopilot(MavlinkOnly):
         got = link.read_params(list(want), timeout_s=0.3, retries=1)
         if not got:
             return None, "vehicle not checked: ArduPilot did not answer " + ", ".join(want)
-        diffs = [f"{n} {v:g} (ours {want[n]:g})" for n, (v, _) in got.items()
-                 if abs(v - want[n]) > VEHICLE_PARAM_TOL.get(n, 0.0) + 1e-6]
+        diffs = [
+            f"{n} {v:g} (ours {want[n]:g})"
+            for n, (v, _) in got.items()
+            if abs(v - want[n]) > VEHICLE_PARAM_TOL.get(n, 0.0) + 1e-6
+        ]
         if diffs:
             more = f" and {len(diffs) - 2} more" if len(diffs) > 2 else ""
-            return False, (f"the autopilot's vehicle is not {label}: {'; '.join(diffs[:2])}{more} "
-                           "(ArduPilot's frame and motor parameters, bridge/ardupilot/params.py)")
+            return False, (
+                f"the autopilot's vehicle is not {label}: {'; '.join(diffs[:2])}{more} "
+                "(ArduPilot's frame and motor parameters, bridge/ardupilot/params.py)"
+            )
         missing = [n for n in want if n not in got]
         tail = f" ({len(missing)} of them unanswered)" if missing else ""
-        return True, (f"vehicle: ArduPilot's frame and motor parameters are {label}'s{tail} "
-                      "(its 6DoF mixer is the frame script's)")
+        return True, (
+            f"vehicle: ArduPilot's frame and motor parameters are {label}'s{tail} "
+            "(its 6DoF mixer is the frame script's)"
+        )
 
     def explains(self, text: str) -> bool:
         return text.startswith("thex: commands lost")  # the script's failsafe, after its mode
 
     def state_hint(self, armed: bool, mode: str) -> str:
-        return (": it holds position; land it from the ground station (LAND) or let it land"
-                if armed and mode == "BRAKE" else "")
+        return (
+            ": it holds position; land it from the ground station (LAND) or let it land"
+            if armed and mode == "BRAKE"
+            else ""
+        )

@@ -104,14 +104,25 @@ class ServoLog:
 
     def write(self) -> Path:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        np.savetxt(self.path, self.rows[: self.n], delimiter=",", header=",".join(SERVO_COLUMNS),
-                   comments="", fmt="%.9g")
+        np.savetxt(
+            self.path,
+            self.rows[: self.n],
+            delimiter=",",
+            header=",".join(SERVO_COLUMNS),
+            comments="",
+            fmt="%.9g",
+        )
         return self.path
 
 
 class ArduPilotSim:
-    def __init__(self, spec: RunSpec, opts: ArduPilotSimOptions, params: VehicleParams | None = None,
-                 task: Task | None = None) -> None:
+    def __init__(
+        self,
+        spec: RunSpec,
+        opts: ArduPilotSimOptions,
+        params: VehicleParams | None = None,
+        task: Task | None = None,
+    ) -> None:
         self.opts = opts
         task = task or task_of(spec)
         if opts.rate_hz is not None:
@@ -135,9 +146,11 @@ class ArduPilotSim:
             self.sock.bind((opts.host, opts.port))
         except OSError as exc:
             self.sock.close()
-            raise OSError(f"ardupilot-sim: cannot bind UDP {opts.host}:{opts.port} ({exc.strerror}); "
-                          "is another simulator running? pick another --port and give ArduPilot "
-                          "--sim-port-out (or --model JSON:HOST) to match") from exc
+            raise OSError(
+                f"ardupilot-sim: cannot bind UDP {opts.host}:{opts.port} ({exc.strerror}); "
+                "is another simulator running? pick another --port and give ArduPilot "
+                "--sim-port-out (or --model JSON:HOST) to match"
+            ) from exc
         self.zpub: Any = None
         if opts.ft == "zenoh":
             from bridge import zenoh_ft
@@ -146,9 +159,15 @@ class ArduPilotSim:
         self.ft_ep = Endpoint(opts.ft_link, 1, 1) if opts.ft_link else None
         self.truth_log = TruthLog(Path(opts.out) / "truth.csv") if opts.out else None
         self.servo_log = ServoLog(Path(opts.out) / "servo.csv") if opts.out else None
-        self.log(f"physics {1.0 / self.dt:g} Hz (dt {self.dt * 1e3:g} ms), spawn {opts.spawn}"
-                 + (f", IMU noise σ accel {opts.hil_noise.accel_m_s2:g} m/s², gyro "
-                    f"{opts.hil_noise.gyro_rad_s:g} rad/s" if opts.hil_noise else ", noise-free IMU"))
+        self.log(
+            f"physics {1.0 / self.dt:g} Hz (dt {self.dt * 1e3:g} ms), spawn {opts.spawn}"
+            + (
+                f", IMU noise σ accel {opts.hil_noise.accel_m_s2:g} m/s², gyro "
+                f"{opts.hil_noise.gyro_rad_s:g} rad/s"
+                if opts.hil_noise
+                else ", noise-free IMU"
+            )
+        )
 
     def log(self, text: str) -> None:
         if not self.opts.quiet:
@@ -196,8 +215,18 @@ class ArduPilotSim:
         if self.truth_log is not None:
             self.truth_log.add(self.t_s, tr, self.sim.plant.state.w_B, self.stats.armed, meas.ft_S)
         if self.ft_ep is not None:
-            msgs: list[Any] = [C.truth_values(t_us, tr.p_W, tr.v_W, tr.q_WB, self.sim.plant.state.w_B,
-                                              tr.omega_rad_s, tr.wrench_C, tr.in_contact)]
+            msgs: list[Any] = [
+                C.truth_values(
+                    t_us,
+                    tr.p_W,
+                    tr.v_W,
+                    tr.q_WB,
+                    self.sim.plant.state.w_B,
+                    tr.omega_rad_s,
+                    tr.wrench_C,
+                    tr.in_contact,
+                )
+            ]
             if meas.ft_S is not None:
                 msgs.append(("FT_SAMPLE", C.ft_values(meas.ft_S, t_us)))
             self.ft_ep.send_many(msgs)
@@ -215,8 +244,7 @@ class ArduPilotSim:
             return None
         st.packets += 1
         if st.packets == 1:
-            self.log(f"ArduPilot connected: frame rate {pkt.frame_rate_hz} Hz, "
-                     f"{len(pkt.pwm_us)} channels")
+            self.log(f"ArduPilot connected: frame rate {pkt.frame_rate_hz} Hz, {len(pkt.pwm_us)} channels")
         st.frame_rate_hz = pkt.frame_rate_hz
         if pkt.frame_count == self.last_frame:
             st.resends += 1  # ArduPilot lost our answer: the same state again
@@ -281,8 +309,10 @@ class ArduPilotSim:
 
     def close(self) -> None:
         st = self.stats
-        self.log(f"stopped at t = {self.t_s:.3f} s: {st.packets} servo packets ({st.resends} "
-                 f"resent by ArduPilot, {st.bad_packets} not servo packets), {st.steps} plant steps")
+        self.log(
+            f"stopped at t = {self.t_s:.3f} s: {st.packets} servo packets ({st.resends} "
+            f"resent by ArduPilot, {st.bad_packets} not servo packets), {st.steps} plant steps"
+        )
         self.sock.close()
         if self.truth_log is not None:
             self.log(f"wrote {self.truth_log.write()} ({self.truth_log.n} steps of ground truth)")

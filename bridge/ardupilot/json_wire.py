@@ -62,8 +62,9 @@ def parse_servo(data: bytes) -> ServoPacket:
     magic = _HEAD.unpack_from(data)[0]
     fmt = {MAGIC_16: SERVO_16, MAGIC_32: SERVO_32}.get(magic)
     if fmt is None:
-        raise JsonWireError(f"servo packet magic {magic} (want {MAGIC_16} for 16 or {MAGIC_32} "
-                            "for 32 channels)")
+        raise JsonWireError(
+            f"servo packet magic {magic} (want {MAGIC_16} for 16 or {MAGIC_32} for 32 channels)"
+        )
     if len(data) != fmt.size:
         raise JsonWireError(f"servo packet with magic {magic} of {len(data)} bytes (want {fmt.size})")
     vals = fmt.unpack(data)
@@ -84,20 +85,30 @@ class JsonState:
     def encode(self) -> bytes:
         """json.dumps(..., separators=(",", ":")) of the state, formatted directly (floats by
         repr, as json does; 4x faster, it runs every physics frame)."""
-        g, a, p, q, v = (self.gyro_frd_rad_s, self.accel_frd_m_s2, self.position_ned_m,
-                         self.q_ned_frd, self.velocity_ned_m_s)
+        g, a, p, q, v = (
+            self.gyro_frd_rad_s,
+            self.accel_frd_m_s2,
+            self.position_ned_m,
+            self.q_ned_frd,
+            self.velocity_ned_m_s,
+        )
         r = float.__repr__
-        return (f'\n{{"timestamp":{r(self.timestamp_s)},"imu":{{"gyro":[{r(g[0])},{r(g[1])},{r(g[2])}],'
-                f'"accel_body":[{r(a[0])},{r(a[1])},{r(a[2])}]}},"position":[{r(p[0])},{r(p[1])},'
-                f'{r(p[2])}],"quaternion":[{r(q[0])},{r(q[1])},{r(q[2])},{r(q[3])}],'
-                f'"velocity":[{r(v[0])},{r(v[1])},{r(v[2])}]}}\n').encode()
+        return (
+            f'\n{{"timestamp":{r(self.timestamp_s)},"imu":{{"gyro":[{r(g[0])},{r(g[1])},{r(g[2])}],'
+            f'"accel_body":[{r(a[0])},{r(a[1])},{r(a[2])}]}},"position":[{r(p[0])},{r(p[1])},'
+            f'{r(p[2])}],"quaternion":[{r(q[0])},{r(q[1])},{r(q[2])},{r(q[3])}],'
+            f'"velocity":[{r(v[0])},{r(v[1])},{r(v[2])}]}}\n'
+        ).encode()
 
     def encode_json(self) -> bytes:
         """The same through :mod:`json` (the reference the fast form is tested against)."""
-        d = {"timestamp": self.timestamp_s,
-             "imu": {"gyro": list(self.gyro_frd_rad_s), "accel_body": list(self.accel_frd_m_s2)},
-             "position": list(self.position_ned_m), "quaternion": list(self.q_ned_frd),
-             "velocity": list(self.velocity_ned_m_s)}
+        d = {
+            "timestamp": self.timestamp_s,
+            "imu": {"gyro": list(self.gyro_frd_rad_s), "accel_body": list(self.accel_frd_m_s2)},
+            "position": list(self.position_ned_m),
+            "quaternion": list(self.q_ned_frd),
+            "velocity": list(self.velocity_ned_m_s),
+        }
         return b"\n" + json.dumps(d, separators=(",", ":")).encode() + b"\n"
 
 
@@ -120,24 +131,39 @@ def decode_state(data: bytes) -> JsonState:
     if not isinstance(d, dict) or not isinstance(d.get("timestamp"), (int, float)):
         raise JsonWireError("JSON state: no numeric 'timestamp'")
     imu = d.get("imu")
-    return JsonState(float(d["timestamp"]), _vec(imu, "gyro", 3), _vec(imu, "accel_body", 3),  # type: ignore[arg-type]
-                     _vec(d, "position", 3), _vec(d, "quaternion", 4), _vec(d, "velocity", 3))  # type: ignore[arg-type]
+    # _vec checked each length, which mypy cannot see through tuple[float, ...].
+    vecs: list[Any] = [
+        _vec(imu, "gyro", 3),
+        _vec(imu, "accel_body", 3),
+        _vec(d, "position", 3),
+        _vec(d, "quaternion", 4),
+        _vec(d, "velocity", 3),
+    ]
+    return JsonState(float(d["timestamp"]), *vecs)
 
 
 # ---------------------------------------------------------------------- our frames ↔ ArduPilot's
 def state_of(t_s: float, gyro_B: Any, accel_B: Any, p_W: Any, q_WB: Any, v_W: Any) -> JsonState:
     """Our body-FLU rates and specific force, W position/velocity and q_WB → ArduPilot's frames."""
-    return JsonState(float(t_s), C.flu_to_frd(gyro_B), C.flu_to_frd(accel_B), C.w_to_ned(p_W),
-                     C.q_wb_to_ned_frd(q_WB), C.w_to_ned(v_W))
+    return JsonState(
+        float(t_s),
+        C.flu_to_frd(gyro_B),
+        C.flu_to_frd(accel_B),
+        C.w_to_ned(p_W),
+        C.q_wb_to_ned_frd(q_WB),
+        C.w_to_ned(v_W),
+    )
 
 
 def ours_of(s: JsonState) -> dict[str, np.ndarray]:
     """The inverse of :func:`state_of`: gyro_B, accel_B (FLU), p_W, v_W, q_WB."""
-    return {"gyro_B": np.array(C.frd_to_flu(s.gyro_frd_rad_s)),
-            "accel_B": np.array(C.frd_to_flu(s.accel_frd_m_s2)),
-            "p_W": np.array(C.ned_to_w(s.position_ned_m)),
-            "v_W": np.array(C.ned_to_w(s.velocity_ned_m_s)),
-            "q_WB": np.array(C.q_ned_frd_to_wb(s.q_ned_frd))}
+    return {
+        "gyro_B": np.array(C.frd_to_flu(s.gyro_frd_rad_s)),
+        "accel_B": np.array(C.frd_to_flu(s.accel_frd_m_s2)),
+        "p_W": np.array(C.ned_to_w(s.position_ned_m)),
+        "v_W": np.array(C.ned_to_w(s.velocity_ned_m_s)),
+        "q_WB": np.array(C.q_ned_frd_to_wb(s.q_ned_frd)),
+    }
 
 
 def euler_321_of(q_ned_frd: Any) -> tuple[float, float, float]:

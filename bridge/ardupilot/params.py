@@ -148,9 +148,11 @@ def rate_gains(p: VehicleParams) -> list[tuple[str, float, str]]:
         I = P if axis != "YAW" else P / 10.0
         Dg = P * 0.0036 / 0.135 if axis != "YAW" else 0.0
         why = f"{k:.1f} rad/s^2 per unit input: crossover {RATE_CROSSOVER_RAD_S[axis]:g} rad/s"
-        out += [(f"ATC_RAT_{axis}_P", round(P, 4), why),
-                (f"ATC_RAT_{axis}_I", round(I, 4), "ArduPilot's I/P"),
-                (f"ATC_RAT_{axis}_D", round(Dg, 5), "ArduPilot's D/P")]
+        out += [
+            (f"ATC_RAT_{axis}_P", round(P, 4), why),
+            (f"ATC_RAT_{axis}_I", round(I, 4), "ArduPilot's I/P"),
+            (f"ATC_RAT_{axis}_D", round(Dg, 5), "ArduPilot's D/P"),
+        ]
         # the input at which a rotor reaches idle (or full) from hover
         room = min(thr, 1.0 - thr) / float(np.max(np.abs(mixer_factors(p)[:, j])))
         acc_max = min(ACCEL_MAX_DEFAULT_CDSS[acc], round(math.degrees(0.5 * room * k) * 100, -2))
@@ -182,12 +184,22 @@ def parameters(p: VehicleParams, noise: HilNoise | None = None) -> list[tuple[st
         *rate_gains(p),
         ("SIM_ACC1_RND", 0, "ardupilot-sim adds its own accel noise (same as px4-sim)"),
         ("SIM_GYR1_RND", 0, "ardupilot-sim adds its own gyro noise"),
-        ("SIM_DRIFT_SPEED", 0, "no SITL gyro drift on top of ours (default 0.05 deg/s per minute "
-         "on p, q, r: 0.86 deg of EKF yaw error at 55 s)"),
-        ("SIM_BARO_RND", round(noise.baro_alt_m * u, 4),
-         f"m, uniform: sigma {noise.baro_alt_m:g} m as px4-sim"),
-        ("SIM_MAG_RND", round(noise.mag_gauss * 1e3 * u, 4),
-         f"mGauss, uniform: sigma {noise.mag_gauss:g} G as px4-sim"),
+        (
+            "SIM_DRIFT_SPEED",
+            0,
+            "no SITL gyro drift on top of ours (default 0.05 deg/s per minute "
+            "on p, q, r: 0.86 deg of EKF yaw error at 55 s)",
+        ),
+        (
+            "SIM_BARO_RND",
+            round(noise.baro_alt_m * u, 4),
+            f"m, uniform: sigma {noise.baro_alt_m:g} m as px4-sim",
+        ),
+        (
+            "SIM_MAG_RND",
+            round(noise.mag_gauss * 1e3 * u, 4),
+            f"mGauss, uniform: sigma {noise.mag_gauss:g} G as px4-sim",
+        ),
     ]
 
 
@@ -258,7 +270,8 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(
         prog="python -m bridge.ardupilot.params",
-        description="ArduPilot parameter file and 6DoF frame script from a vehicle.toml")
+        description="ArduPilot parameter file and 6DoF frame script from a vehicle.toml",
+    )
     ap.add_argument("--vehicle", default=None, help="vehicle .toml (default: the shipped one)")
     ap.add_argument("--out", default=None, help=f"output directory (default {OUT_DIR.relative_to(ROOT)})")
     ns = ap.parse_args(sys.argv[1:] if argv is None else argv)

@@ -64,9 +64,15 @@ class NetFtDriver:
     ``RESYNC_AFTER`` come in a row (the sensor restarted its sequence: followed from there).
     """
 
-    def __init__(self, host: str, calibration: rdt.Calibration, port: int = rdt.RDT_PORT,
-                 range_SI: tuple[float, ...] | None = None,
-                 saturated_bits: int = rdt.STATUS_SATURATED, bias_on_open: bool = False) -> None:
+    def __init__(
+        self,
+        host: str,
+        calibration: rdt.Calibration,
+        port: int = rdt.RDT_PORT,
+        range_SI: tuple[float, ...] | None = None,
+        saturated_bits: int = rdt.STATUS_SATURATED,
+        bias_on_open: bool = False,
+    ) -> None:
         self.name = f"netft:{host}:{port}"
         self.addr = (host, port)
         self.cal = calibration

@@ -58,19 +58,28 @@ class NodeStats:
     def summary(self) -> dict[str, Any]:
         lat = sorted(self.latency_us)
         span = (self.t_last_ns - self.t_first_ns) * 1e-9
-        return {"published": self.published, "records": self.records,
-                "status_error": self.status_error, "saturated": self.saturated,
-                "lost": self.lost, "repeats": self.repeats, "stalls": self.stalls,
-                "rate_hz": (self.published - 1) / span if span > 0 else 0.0,
-                "latency_median_us": _pct(lat, 50), "latency_p99_us": _pct(lat, 99),
-                "cpu_fraction": self.cpu_s / self.wall_s if self.wall_s > 0 else 0.0}
+        return {
+            "published": self.published,
+            "records": self.records,
+            "status_error": self.status_error,
+            "saturated": self.saturated,
+            "lost": self.lost,
+            "repeats": self.repeats,
+            "stalls": self.stalls,
+            "rate_hz": (self.published - 1) / span if span > 0 else 0.0,
+            "latency_median_us": _pct(lat, 50),
+            "latency_p99_us": _pct(lat, 99),
+            "cpu_fraction": self.cpu_s / self.wall_s if self.wall_s > 0 else 0.0,
+        }
 
     def line(self) -> str:
         s = self.summary()
-        return (f"{s['published']} published at {s['rate_hz']:.1f} Hz, latency median "
-                f"{s['latency_median_us']:.0f} µs p99 {s['latency_p99_us']:.0f} µs; lost "
-                f"{s['lost']}, status errors {s['status_error']}, saturated {s['saturated']}, "
-                f"stalls {s['stalls']}, CPU {100 * s['cpu_fraction']:.1f} %")
+        return (
+            f"{s['published']} published at {s['rate_hz']:.1f} Hz, latency median "
+            f"{s['latency_median_us']:.0f} µs p99 {s['latency_p99_us']:.0f} µs; lost "
+            f"{s['lost']}, status errors {s['status_error']}, saturated {s['saturated']}, "
+            f"stalls {s['stalls']}, CPU {100 * s['cpu_fraction']:.1f} %"
+        )
 
 
 def _pct(sorted_vals: list[float], q: float) -> float:
@@ -154,8 +163,10 @@ class FtNode:
                     if not self.stalled:
                         self.stalled = True
                         self.stats.stalls += 1
-                        self.log(f"no sample for {o.stall_timeout_s:g} s (stall {self.stats.stalls});"
-                                 " asking for the stream again")
+                        self.log(
+                            f"no sample for {o.stall_timeout_s:g} s (stall {self.stats.stalls});"
+                            " asking for the stream again"
+                        )
                     restart = getattr(self.driver, "restart", None)
                     if restart is not None:
                         restart()
@@ -191,8 +202,10 @@ def parse_sensor(text: str) -> tuple[str, str, int]:
 def calibration_of(args: Any, host: str) -> rdt.Calibration:
     cpf, cpt = args.counts_per_force, args.counts_per_torque
     if (cpf is None) != (cpt is None):
-        raise ValueError("give both --counts-per-force and --counts-per-torque, or neither (read "
-                         "from the sensor's netftapi2.xml)")
+        raise ValueError(
+            "give both --counts-per-force and --counts-per-torque, or neither (read "
+            "from the sensor's netftapi2.xml)"
+        )
     if cpf is not None:
         return rdt.Calibration(cpf, cpt, args.force_units, args.torque_units)
     return rdt.fetch_calibration(host, args.calibration_port)
@@ -215,23 +228,36 @@ def main(args: Any) -> int:
     except (ValueError, OSError) as exc:
         print(f"thex-sitl ft-node: error: {exc}", file=sys.stderr)
         return 2
-    opts = NodeOptions(stamp=args.stamp, sequence_rate_hz=args.sequence_rate, range_SI=rng,
-                       stall_timeout_s=args.stall_timeout, duration_s=args.duration,
-                       report_every_s=args.report_every, quiet=args.quiet)
-    driver = NetFtDriver(host, cal, port, range_SI=rng, saturated_bits=args.saturated_bits,
-                         bias_on_open=args.bias_on_start)
+    opts = NodeOptions(
+        stamp=args.stamp,
+        sequence_rate_hz=args.sequence_rate,
+        range_SI=rng,
+        stall_timeout_s=args.stall_timeout,
+        duration_s=args.duration,
+        report_every_s=args.report_every,
+        quiet=args.quiet,
+    )
+    driver = NetFtDriver(
+        host, cal, port, range_SI=rng, saturated_bits=args.saturated_bits, bias_on_open=args.bias_on_start
+    )
     try:
         pub = FtPublisher(args.zenoh_config, args.zenoh_key)
     except Exception as exc:  # zenoh's errors: a listener port in use, a bad config file
         where = args.zenoh_config or "the loopback default (THEX_ZENOH_PORT)"
-        print(f"thex-sitl ft-node: error: cannot open the Zenoh session with {where}: {exc} "
-              "(another FT node or plant on the same port?)", file=sys.stderr)
+        print(
+            f"thex-sitl ft-node: error: cannot open the Zenoh session with {where}: {exc} "
+            "(another FT node or plant on the same port?)",
+            file=sys.stderr,
+        )
         return 2
     node = FtNode(driver, pub, opts)
     if not args.quiet:
-        print(f"thex-sitl ft-node: {driver.name}, calibration {cal.counts_per_force:g} counts/"
-              f"{cal.force_units}, {cal.counts_per_torque:g} counts/{cal.torque_units}; publishing "
-              f"on {pub.key}", flush=True)
+        print(
+            f"thex-sitl ft-node: {driver.name}, calibration {cal.counts_per_force:g} counts/"
+            f"{cal.force_units}, {cal.counts_per_torque:g} counts/{cal.torque_units}; publishing "
+            f"on {pub.key}",
+            flush=True,
+        )
 
     def stop(*_: Any) -> None:
         node.stop = True
@@ -255,28 +281,56 @@ def main(args: Any) -> int:
 
 
 def add_arguments(p: Any) -> None:
-    p.add_argument("--sensor", required=True, metavar="netft:HOST[:PORT]",
-                   help="ATI Net F/T / Axia at HOST, RDT UDP port (default 49152)")
-    p.add_argument("--counts-per-force", type=float, default=None,
-                   help="calibration counts per force unit (default: read netftapi2.xml)")
-    p.add_argument("--counts-per-torque", type=float, default=None,
-                   help="calibration counts per torque unit (default: read netftapi2.xml)")
+    p.add_argument(
+        "--sensor",
+        required=True,
+        metavar="netft:HOST[:PORT]",
+        help="ATI Net F/T / Axia at HOST, RDT UDP port (default 49152)",
+    )
+    p.add_argument(
+        "--counts-per-force",
+        type=float,
+        default=None,
+        help="calibration counts per force unit (default: read netftapi2.xml)",
+    )
+    p.add_argument(
+        "--counts-per-torque",
+        type=float,
+        default=None,
+        help="calibration counts per torque unit (default: read netftapi2.xml)",
+    )
     p.add_argument("--force-units", default="N", help="with --counts-per-*: N, lbf, kgf, ...")
     p.add_argument("--torque-units", default="N-m", help="with --counts-per-*: N-m, N-mm, lbf-in, ...")
-    p.add_argument("--calibration-port", type=int, default=80,
-                   help="HTTP port of the sensor's netftapi2.xml (default 80)")
-    p.add_argument("--stamp", choices=("host", "sequence"), default="host",
-                   help="host: realtime clock at reception; sequence: sensor counter / rate "
-                        "(lockstep simulation)")
-    p.add_argument("--sequence-rate", type=float, default=7000.0,
-                   help="Hz of the sensor's sample counter (--stamp sequence; Net F/T 7000)")
-    p.add_argument("--saturated-bits", type=lambda s: int(s, 0), default=rdt.STATUS_SATURATED,
-                   help="status bits that mean 'saturated' (others are errors); default "
-                        f"0x{rdt.STATUS_SATURATED:x}")
-    p.add_argument("--bias-on-start", action="store_true",
-                   help="send the sensor's set-bias command before streaming")
-    p.add_argument("--stall-timeout", type=float, default=0.1,
-                   help="no sample this long (s) counts as a stall")
+    p.add_argument(
+        "--calibration-port",
+        type=int,
+        default=80,
+        help="HTTP port of the sensor's netftapi2.xml (default 80)",
+    )
+    p.add_argument(
+        "--stamp",
+        choices=("host", "sequence"),
+        default="host",
+        help="host: realtime clock at reception; sequence: sensor counter / rate (lockstep simulation)",
+    )
+    p.add_argument(
+        "--sequence-rate",
+        type=float,
+        default=7000.0,
+        help="Hz of the sensor's sample counter (--stamp sequence; Net F/T 7000)",
+    )
+    p.add_argument(
+        "--saturated-bits",
+        type=lambda s: int(s, 0),
+        default=rdt.STATUS_SATURATED,
+        help=f"status bits that mean 'saturated' (others are errors); default 0x{rdt.STATUS_SATURATED:x}",
+    )
+    p.add_argument(
+        "--bias-on-start", action="store_true", help="send the sensor's set-bias command before streaming"
+    )
+    p.add_argument(
+        "--stall-timeout", type=float, default=0.1, help="no sample this long (s) counts as a stall"
+    )
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--report-every", type=float, default=5.0, help="seconds between stats lines")
     p.add_argument("--stats", default=None, metavar="FILE", help="write the final stats as JSON")

@@ -31,8 +31,13 @@ CMD_START_REALTIME = 0x0002
 CMD_START_BUFFERED = 0x0003  # records in batches of the RDT buffer size, one datagram each
 CMD_RESET_LATCH = 0x0041  # reset the threshold latch
 CMD_SET_BIAS = 0x0042
-COMMANDS = {CMD_STOP: "stop", CMD_START_REALTIME: "start", CMD_START_BUFFERED: "start_buffered",
-            CMD_RESET_LATCH: "reset_latch", CMD_SET_BIAS: "set_bias"}
+COMMANDS = {
+    CMD_STOP: "stop",
+    CMD_START_REALTIME: "start",
+    CMD_START_BUFFERED: "start_buffered",
+    CMD_RESET_LATCH: "reset_latch",
+    CMD_SET_BIAS: "set_bias",
+}
 REQUEST = struct.Struct(">HHI")
 RECORD = struct.Struct(">III6i")
 assert REQUEST.size == 8 and RECORD.size == 36
@@ -47,11 +52,25 @@ STATUS_INFO = 0x1001_0008  # bits 28 simulated error, 16 monitor latched, 3 busy
 INT32_MAX = 2**31 - 1
 
 # Units of netftapi2.xml's cfgfu / cfgtu (names as ATI writes them, case-insensitive) → SI factor
-FORCE_UNITS = {"n": 1.0, "kn": 1e3, "lbf": 4.4482216152605, "klbf": 4448.2216152605,
-               "kgf": 9.80665, "gf": 9.80665e-3}
-TORQUE_UNITS = {"n-m": 1.0, "nm": 1.0, "n-mm": 1e-3, "nmm": 1e-3, "kn-m": 1e3,
-                "lbf-in": 0.1129848290276167, "lbf-ft": 1.3558179483314004,
-                "kgf-cm": 0.0980665, "gf-cm": 9.80665e-5}
+FORCE_UNITS = {
+    "n": 1.0,
+    "kn": 1e3,
+    "lbf": 4.4482216152605,
+    "klbf": 4448.2216152605,
+    "kgf": 9.80665,
+    "gf": 9.80665e-3,
+}
+TORQUE_UNITS = {
+    "n-m": 1.0,
+    "nm": 1.0,
+    "n-mm": 1e-3,
+    "nmm": 1e-3,
+    "kn-m": 1e3,
+    "lbf-in": 0.1129848290276167,
+    "lbf-ft": 1.3558179483314004,
+    "kgf-cm": 0.0980665,
+    "gf-cm": 9.80665e-5,
+}
 
 
 class RdtError(ValueError):
@@ -114,8 +133,7 @@ class Calibration:
         kf, kt = self.force_factor, self.torque_factor
         out = []
         for i, x in enumerate(ft_SI):
-            v = float(x) / kf * self.counts_per_force if i < 3 else (
-                float(x) / kt * self.counts_per_torque)
+            v = float(x) / kf * self.counts_per_force if i < 3 else (float(x) / kt * self.counts_per_torque)
             v = round(v) if v == v else 0
             out.append(max(-INT32_MAX, min(INT32_MAX, int(v))))
         return tuple(out)
@@ -125,8 +143,9 @@ def _unit_factor(kind: str, table: dict[str, float], units: str) -> float:
     try:
         return table[units.strip().lower()]
     except KeyError:
-        raise RdtError(f"calibration: unknown {kind} unit {units!r}; known: "
-                       + ", ".join(sorted(table))) from None
+        raise RdtError(
+            f"calibration: unknown {kind} unit {units!r}; known: " + ", ".join(sorted(table))
+        ) from None
 
 
 def force_factor(units: str) -> float:
@@ -156,8 +175,7 @@ def decode_request(buf: bytes) -> tuple[int, int]:
 
 
 def encode_record(rdt_sequence: int, ft_sequence: int, status: int, counts: tuple[int, ...]) -> bytes:
-    return RECORD.pack(rdt_sequence & 0xFFFF_FFFF, ft_sequence & 0xFFFF_FFFF,
-                       status & 0xFFFF_FFFF, *counts)
+    return RECORD.pack(rdt_sequence & 0xFFFF_FFFF, ft_sequence & 0xFFFF_FFFF, status & 0xFFFF_FFFF, *counts)
 
 
 def decode_record(buf: bytes) -> RdtRecord:
@@ -207,8 +225,7 @@ def parse_calibration_xml(text: str | bytes, source: str = "netftapi2.xml") -> C
 # ATI's unit codes of netftapi2.xml's cfgfu / cfgtu (Net F/T manual, "Force units" / "Torque
 # units"); the names go in scfgfu / scfgtu
 FORCE_UNIT_CODES = {"1": "lbf", "2": "N", "3": "klbf", "4": "kN", "5": "kgf", "6": "gf"}
-TORQUE_UNIT_CODES = {"1": "lbf-in", "2": "lbf-ft", "3": "N-m", "4": "N-mm", "5": "kgf-cm",
-                     "6": "kN-m"}
+TORQUE_UNIT_CODES = {"1": "lbf-in", "2": "lbf-ft", "3": "N-m", "4": "N-mm", "5": "kgf-cm", "6": "kN-m"}
 
 
 def _unit_code(codes: dict[str, str], units: str) -> tuple[str, str]:
@@ -217,8 +234,7 @@ def _unit_code(codes: dict[str, str], units: str) -> tuple[str, str]:
     for code, name in codes.items():
         if name.lower() == key:
             return code, name
-    raise RdtError(f"calibration: units {units!r} have no ATI unit code "
-                   f"({', '.join(codes.values())})")
+    raise RdtError(f"calibration: units {units!r} have no ATI unit code ({', '.join(codes.values())})")
 
 
 def exact_number(v: float) -> str:
@@ -226,23 +242,34 @@ def exact_number(v: float) -> str:
     return str(int(v)) if float(v).is_integer() and abs(v) < 2**53 else repr(float(v))
 
 
-def calibration_xml(cal: Calibration, product: str = "Net F/T (thex-sitl RDT emulator)",
-                    rdt_rate_hz: float | None = None, rdt_buffer: int = 1) -> str:
+def calibration_xml(
+    cal: Calibration,
+    product: str = "Net F/T (thex-sitl RDT emulator)",
+    rdt_rate_hz: float | None = None,
+    rdt_buffer: int = 1,
+) -> str:
     """``netftapi2.xml`` in ATI's layout carrying ``cal``: ``cfgfu``/``cfgtu`` the unit codes,
     ``scfgfu``/``scfgtu`` their names, ``cfgcpf``/``cfgcpt`` the counts written exactly,
     ``prodname``, the RDT rate (``comrdtrate``) and buffer size (``comrdtbsiz``)."""
     fcode, fname = _unit_code(FORCE_UNIT_CODES, cal.force_units)
     tcode, tname = _unit_code(TORQUE_UNIT_CODES, cal.torque_units)
-    rows = [("prodname", escape(product)), ("setserial", "EMU00001"), ("cfgcalsel", "0"),
-            ("cfgfu", fcode), ("cfgtu", tcode),
-            ("cfgcpf", exact_number(cal.counts_per_force)),
-            ("cfgcpt", exact_number(cal.counts_per_torque)),
-            ("scfgfu", fname), ("scfgtu", tname), ("comrdte", "1"),
-            ("comrdtbsiz", str(rdt_buffer))]
+    rows = [
+        ("prodname", escape(product)),
+        ("setserial", "EMU00001"),
+        ("cfgcalsel", "0"),
+        ("cfgfu", fcode),
+        ("cfgtu", tcode),
+        ("cfgcpf", exact_number(cal.counts_per_force)),
+        ("cfgcpt", exact_number(cal.counts_per_torque)),
+        ("scfgfu", fname),
+        ("scfgtu", tname),
+        ("comrdte", "1"),
+        ("comrdtbsiz", str(rdt_buffer)),
+    ]
     if rdt_rate_hz is not None:
         rows.append(("comrdtrate", exact_number(rdt_rate_hz)))
     body = "".join(f"<{k}>{v}</{k}>\n" for k, v in rows)
-    return f"<?xml version=\"1.0\" encoding=\"utf-8\"?>\n<netft>\n{body}</netft>\n"
+    return f'<?xml version="1.0" encoding="utf-8"?>\n<netft>\n{body}</netft>\n'
 
 
 def fetch_calibration(host: str, port: int = 80, timeout_s: float = 2.0) -> Calibration:
@@ -255,6 +282,8 @@ def fetch_calibration(host: str, port: int = 80, timeout_s: float = 2.0) -> Cali
         with urllib.request.urlopen(url, timeout=timeout_s) as r:
             body = r.read(1 << 20)
     except (urllib.error.URLError, OSError) as exc:
-        raise RdtError(f"{url}: cannot read the calibration ({exc}); give --counts-per-force "
-                       "and --counts-per-torque instead") from None
+        raise RdtError(
+            f"{url}: cannot read the calibration ({exc}); give --counts-per-force "
+            "and --counts-per-torque instead"
+        ) from None
     return parse_calibration_xml(body, url)

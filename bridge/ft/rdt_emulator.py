@@ -71,8 +71,7 @@ def parse_fault(text: str) -> EmuFault:
     """``KIND:T0:T1[:ARG]`` (module docstring); ValueError naming what is wrong."""
     parts = text.split(":")
     if len(parts) not in (3, 4) or parts[0] not in FAULT_KINDS:
-        raise ValueError(f"RDT fault {text!r}: KIND:T0:T1[:ARG] with KIND one of "
-                         + ", ".join(FAULT_KINDS))
+        raise ValueError(f"RDT fault {text!r}: KIND:T0:T1[:ARG] with KIND one of " + ", ".join(FAULT_KINDS))
     try:
         t0, t1 = float(parts[1]), float(parts[2])
     except ValueError:
@@ -99,11 +98,19 @@ class RdtServer:
     ``requests`` by command, ``bad_requests``, ``sent``, ``dropped`` (gap), ``stalled``.
     """
 
-    def __init__(self, calibration: rdt.Calibration, host: str = "127.0.0.1", port: int = 0,
-                 faults: tuple[EmuFault, ...] = (), range_SI: tuple[float, ...] = (100.0,) * 3 + (10.0,) * 3,
-                 internal_rate_hz: float = INTERNAL_RATE_HZ, http_port: int | None = None,
-                 rdt_buffer: int = 8, rdt_rate_hz: float | None = None,
-                 warn: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self,
+        calibration: rdt.Calibration,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        faults: tuple[EmuFault, ...] = (),
+        range_SI: tuple[float, ...] = (100.0,) * 3 + (10.0,) * 3,
+        internal_rate_hz: float = INTERNAL_RATE_HZ,
+        http_port: int | None = None,
+        rdt_buffer: int = 8,
+        rdt_rate_hz: float | None = None,
+        warn: Callable[[str], None] | None = None,
+    ) -> None:
         if rdt_buffer < 1:
             raise ValueError(f"RDT buffer size {rdt_buffer}: must be >= 1")
         self.cal = calibration
@@ -151,8 +158,13 @@ class RdtServer:
             try:
                 cmd, count = rdt.decode_request(buf)
             except rdt.RdtError as exc:  # not answered, as a Net F/T: counted, said once
-                reason = ("length" if len(buf) != rdt.REQUEST.size else
-                          "header" if "header" in str(exc) else "command")
+                reason = (
+                    "length"
+                    if len(buf) != rdt.REQUEST.size
+                    else "header"
+                    if "header" in str(exc)
+                    else "command"
+                )
                 self.bad_requests += 1
                 self.bad_by_reason[reason] = self.bad_by_reason.get(reason, 0) + 1
                 if self.bad_by_reason[reason] == 1 and self.warn is not None:
@@ -160,8 +172,7 @@ class RdtServer:
                 continue
             self.requests[rdt.COMMANDS[cmd]] += 1
             if cmd in (rdt.CMD_START_REALTIME, rdt.CMD_START_BUFFERED):
-                self.clients[addr] = _Client(count or None, [] if cmd == rdt.CMD_START_BUFFERED
-                                             else None)
+                self.clients[addr] = _Client(count or None, [] if cmd == rdt.CMD_START_BUFFERED else None)
             elif cmd == rdt.CMD_STOP:
                 self.clients.pop(addr, None)
             elif cmd == rdt.CMD_SET_BIAS:
@@ -240,8 +251,9 @@ class RdtServer:
 
     # ------------------------------------------------------------------ HTTP
     def _start_http(self, host: str, port: int) -> None:
-        body = rdt.calibration_xml(self.cal, rdt_rate_hz=self.rdt_rate_hz,
-                                   rdt_buffer=self.rdt_buffer).encode()
+        body = rdt.calibration_xml(
+            self.cal, rdt_rate_hz=self.rdt_rate_hz, rdt_buffer=self.rdt_buffer
+        ).encode()
 
         class Handler(http.server.BaseHTTPRequestHandler):
             def do_GET(self) -> None:
@@ -279,10 +291,14 @@ def plant_server(opts: Any, params: Any) -> RdtServer:
     """The emulator inside ``thex-sitl plant --ft netft`` (``opts``: its PlantOptions; the
     ranges are the vehicle's ``[ft_sensor]`` ones)."""
     rng = (float(params.ft_force_range_N),) * 3 + (float(params.ft_torque_range_N_m),) * 3
-    server = RdtServer(rdt.Calibration(*opts.rdt_counts), port=opts.rdt_port,
-                       faults=tuple(parse_fault(f) for f in opts.rdt_faults), range_SI=rng,
-                       http_port=opts.rdt_http_port,
-                       warn=lambda t: print(f"[plant] RDT: {t}", file=sys.stderr, flush=True))
+    server = RdtServer(
+        rdt.Calibration(*opts.rdt_counts),
+        port=opts.rdt_port,
+        faults=tuple(parse_fault(f) for f in opts.rdt_faults),
+        range_SI=rng,
+        http_port=opts.rdt_http_port,
+        warn=lambda t: print(f"[plant] RDT: {t}", file=sys.stderr, flush=True),
+    )
     if not opts.quiet:
         print(f"[plant] FT as an ATI Net F/T on udp 127.0.0.1:{server.port} (RDT)", flush=True)
     return server
@@ -337,8 +353,9 @@ def simulated_source(text: str) -> Source:
         except ValueError:
             raise ValueError(f"source {text!r}: sine:AMPLITUDE_N,FREQUENCY_HZ (two numbers)") from None
         return lambda t: (amp * math.sin(2 * math.pi * hz * t), 0.0, 0.0, 0.0, 0.0, 0.0)
-    raise ValueError(f"unknown source {text!r}: csv:FILE, constant:FX,FY,FZ[,TX,TY,TZ], "
-                     "sine:AMPLITUDE_N,FREQUENCY_HZ")
+    raise ValueError(
+        f"unknown source {text!r}: csv:FILE, constant:FX,FY,FZ[,TX,TY,TZ], sine:AMPLITUDE_N,FREQUENCY_HZ"
+    )
 
 
 def source_of(text: str) -> Source:
@@ -347,8 +364,14 @@ def source_of(text: str) -> Source:
     return simulated_source(text)
 
 
-def run_paced(server: RdtServer, source: Source, rate_hz: float, duration_s: float | None,
-              stop: Any = None, t_offset_s: float = 0.0) -> int:
+def run_paced(
+    server: RdtServer,
+    source: Source,
+    rate_hz: float,
+    duration_s: float | None,
+    stop: Any = None,
+    t_offset_s: float = 0.0,
+) -> int:
     """Serve ``source`` at ``rate_hz`` on the monotonic clock for ``duration_s`` (None: until
     ``stop`` — an Event — is set); sample times t_offset_s + k / rate. Returns records sent."""
     period = 1.0 / rate_hz
@@ -370,25 +393,46 @@ def run_paced(server: RdtServer, source: Source, rate_hz: float, duration_s: flo
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bridge.ft.rdt_emulator", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bridge.ft.rdt_emulator",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback)")
     p.add_argument("--port", type=int, default=rdt.RDT_PORT, help="RDT UDP port (default 49152)")
-    p.add_argument("--http-port", type=int, default=None,
-                   help="also serve /netftapi2.xml on this TCP port (0: any free port)")
-    p.add_argument("--source", default="constant:0,0,0",
-                   help="csv:FILE, constant:FX,FY,FZ[,TX,TY,TZ] (N, N·m) or "
-                   "sine:AMPLITUDE_N,FREQUENCY_HZ (along x)")
+    p.add_argument(
+        "--http-port",
+        type=int,
+        default=None,
+        help="also serve /netftapi2.xml on this TCP port (0: any free port)",
+    )
+    p.add_argument(
+        "--source",
+        default="constant:0,0,0",
+        help="csv:FILE, constant:FX,FY,FZ[,TX,TY,TZ] (N, N·m) or sine:AMPLITUDE_N,FREQUENCY_HZ (along x)",
+    )
     p.add_argument("--rate", type=float, default=1000.0, help="records per second (default 1000)")
     p.add_argument("--duration", type=float, default=None, help="seconds, after the first client")
     p.add_argument("--counts-per-force", type=float, default=1_000_000.0)
     p.add_argument("--counts-per-torque", type=float, default=1_000_000.0)
-    p.add_argument("--range", default="100,100,100,10,10,10",
-                   help="full range of the six axes (N, N·m), what 'saturate' reads")
-    p.add_argument("--rdt-buffer", type=int, default=8,
-                   help="records per datagram in buffered streaming (0x0003; default 8)")
-    p.add_argument("--fault", action="append", default=[], metavar="KIND:T0:T1[:ARG]",
-                   help="stall, gap (ARG: every N-th lost), saturate (ARG: axis), status (ARG: bits)")
+    p.add_argument(
+        "--range",
+        default="100,100,100,10,10,10",
+        help="full range of the six axes (N, N·m), what 'saturate' reads",
+    )
+    p.add_argument(
+        "--rdt-buffer",
+        type=int,
+        default=8,
+        help="records per datagram in buffered streaming (0x0003; default 8)",
+    )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND:T0:T1[:ARG]",
+        help="stall, gap (ARG: every N-th lost), saturate (ARG: axis), status (ARG: bits)",
+    )
     a = p.parse_args(argv)
     try:
         faults = tuple(parse_fault(f) for f in a.fault)
@@ -396,20 +440,31 @@ def main(argv: list[str] | None = None) -> int:
         rng = tuple(float(x) for x in a.range.split(","))
         if len(rng) != 6:
             raise ValueError(f"--range: six values, got {a.range!r}")
-        server = RdtServer(rdt.Calibration(a.counts_per_force, a.counts_per_torque), a.host,
-                           a.port, faults, rng, http_port=a.http_port, rdt_buffer=a.rdt_buffer,
-                           rdt_rate_hz=a.rate,
-                           warn=lambda t: print(f"rdt_emulator: {t}", file=sys.stderr, flush=True))
+        server = RdtServer(
+            rdt.Calibration(a.counts_per_force, a.counts_per_torque),
+            a.host,
+            a.port,
+            faults,
+            rng,
+            http_port=a.http_port,
+            rdt_buffer=a.rdt_buffer,
+            rdt_rate_hz=a.rate,
+            warn=lambda t: print(f"rdt_emulator: {t}", file=sys.stderr, flush=True),
+        )
     except (ValueError, OSError) as exc:
         print(f"rdt_emulator: error: {exc}", file=sys.stderr)
         return 2
+
     def interrupted(*_: object) -> None:
         raise KeyboardInterrupt  # SIGTERM ends it as Ctrl-C does: with the summary line
 
     signal.signal(signal.SIGTERM, interrupted)
     http = f", http {server.http_port}" if server.http is not None else ""
-    print(f"rdt_emulator: RDT on udp {a.host}:{server.port}{http}, source {a.source}, "
-          f"{a.rate:g} records/s; waiting for a client", flush=True)
+    print(
+        f"rdt_emulator: RDT on udp {a.host}:{server.port}{http}, source {a.source}, "
+        f"{a.rate:g} records/s; waiting for a client",
+        flush=True,
+    )
     try:
         while not server.wait_client(1.0):
             pass
@@ -418,8 +473,11 @@ def main(argv: list[str] | None = None) -> int:
         pass
     finally:
         bad = ", ".join(f"{k} {v}" for k, v in sorted(server.bad_by_reason.items())) or "none"
-        print(f"rdt_emulator: {server.sent} records sent, {server.dropped} dropped (gap), "
-              f"{server.stalled} stalled; requests {server.requests}, ignored: {bad}", flush=True)
+        print(
+            f"rdt_emulator: {server.sent} records sent, {server.dropped} dropped (gap), "
+            f"{server.stalled} stalled; requests {server.requests}, ignored: {bad}",
+            flush=True,
+        )
         server.close()
     return 0
 

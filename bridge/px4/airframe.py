@@ -171,8 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     ``[VEHICLE [OUT]]`` still works)."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m bridge.px4.airframe",
-                                 description="PX4 airframe and Zenoh files from a vehicle.toml")
+    ap = argparse.ArgumentParser(
+        prog="python -m bridge.px4.airframe", description="PX4 airframe and Zenoh files from a vehicle.toml"
+    )
     ap.add_argument("pos", nargs="*", help=argparse.SUPPRESS)
     ap.add_argument("--vehicle", default=None, help="vehicle .toml (default: the shipped one)")
     ap.add_argument("--out", default=None, help=f"output directory (default {OUT_DIR})")

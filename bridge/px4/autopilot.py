@@ -28,9 +28,16 @@ from thex_sitl.types import Command, Measurement
 
 HOLD_STREAM_S = 1.2  # PX4: > 1 s of setpoints before it accepts offboard
 OFFBOARD_MODE = 6 << 16  # HEARTBEAT custom_mode of PX4's OFFBOARD main mode
-MODE_NAMES = {6 << 16: "Offboard", 4 << 16 | 3 << 24: "Hold", 3 << 16: "Position",
-              2 << 16: "Altitude", 4 << 16 | 5 << 24: "Return", 4 << 16 | 6 << 24: "Land",
-              1 << 16: "Manual", 7 << 16: "Stabilized"}
+MODE_NAMES = {
+    6 << 16: "Offboard",
+    4 << 16 | 3 << 24: "Hold",
+    3 << 16: "Position",
+    2 << 16: "Altitude",
+    4 << 16 | 5 << 24: "Return",
+    4 << 16 | 6 << 24: "Land",
+    1 << 16: "Manual",
+    7 << 16: "Stabilized",
+}
 _ARMING_COMMANDS = ((176, "offboard mode"), (400, "arming"))  # MAV_CMD_DO_SET_MODE, ..._ARM_DISARM
 ARM_ATTEMPTS = 5  # in-step sequences tried before a refusal ends the flight
 ARM_RETRY_US = 2_000_000  # autopilot time between their starts
@@ -44,10 +51,12 @@ def _refusal_reason(link: Link, fell_back: bool) -> str:
     said = repr(link.texts[-1]) if link.texts else "no STATUSTEXT from PX4"
     if not fell_back:
         return said
-    return (f"{said}; PX4 answered none of our commands over Zenoh, so it gets none of our "
-            "Zenoh samples either (its offboard signal is lost): PX4's zenoh-pico declared its "
-            "subscriptions to this session once and they did not take; restart PX4 with this "
-            "side listening")
+    return (
+        f"{said}; PX4 answered none of our commands over Zenoh, so it gets none of our "
+        "Zenoh samples either (its offboard signal is lost): PX4's zenoh-pico declared its "
+        "subscriptions to this session once and they did not take; restart PX4 with this "
+        "side listening"
+    )
 
 
 def _arming_schedule(t_mode_us: int) -> tuple[list[tuple[int, int, tuple[float, ...]]], int]:
@@ -92,8 +101,9 @@ class Px4Autopilot:
         return None
 
     # ------------------------------------------------------------------ setpoints
-    def send(self, link: Link, cmd: Command | None, omega: Any, seq: int, t_usec: int,
-             also: tuple[Any, ...]) -> None:
+    def send(
+        self, link: Link, cmd: Command | None, omega: Any, seq: int, t_usec: int, also: tuple[Any, ...]
+    ) -> None:
         if self.io is not None and self.io.send(omega, t_usec):
             if also:
                 link.send_mavlink(list(also))
@@ -101,14 +111,14 @@ class Px4Autopilot:
         link.send_mavlink([C.setpoint_values(cmd, omega, seq, t_usec, *link.target), *also])
 
     # ------------------------------------------------------------------ arming
-    def arm(self, link: Link, hold: Any, stream_hold: Callable[[], None],
-            meas: Measurement) -> Measurement:
+    def arm(self, link: Link, hold: Any, stream_hold: Callable[[], None], meas: Measurement) -> Measurement:
         if self.io is not None and self.io.sink is not None:
             return self._arm_in_step(link, hold)
         return self._arm_over_mavlink(link, stream_hold, meas)
 
-    def _arm_over_mavlink(self, link: Link, stream_hold: Callable[[], None],
-                          meas: Measurement) -> Measurement:
+    def _arm_over_mavlink(
+        self, link: Link, stream_hold: Callable[[], None], meas: Measurement
+    ) -> Measurement:
         r = link.command(176, 1, 6, 0, keep_streaming=stream_hold)
         if r != 0:
             raise ControllerError(f"offboard mode refused (MAV_RESULT {r})")
@@ -139,8 +149,10 @@ class Px4Autopilot:
         io = self.io
         assert io is not None and io.sink is not None
         t_mode = arming_start_us(link, "the autopilot's clock")
-        link.log(f"offboard at t = {t_mode * 1e-6:.3f} s of the autopilot's clock, arming 0.1 s "
-                 "and the flight 0.2 s later (over Zenoh, in step with the samples)")
+        link.log(
+            f"offboard at t = {t_mode * 1e-6:.3f} s of the autopilot's clock, arming 0.1 s "
+            "and the flight 0.2 s later (over Zenoh, in step with the samples)"
+        )
         sched, t_fly = _arming_schedule(t_mode)
         attempts = 1
         answered = -1
@@ -156,21 +168,28 @@ class Px4Autopilot:
             t = link.clock_us()
             if t != answered:  # a new sample: answer it (hold), with a command when one is due
                 t_progress = time.monotonic()
-                refused = [(what, acks[cmd]) for cmd, what in _ARMING_COMMANDS
-                           if cmd in sent and acks.get(cmd, 0) != 0]
+                refused = [
+                    (what, acks[cmd])
+                    for cmd, what in _ARMING_COMMANDS
+                    if cmd in sent and acks.get(cmd, 0) != 0
+                ]
                 if refused:
                     what, result = refused[0]
                     if attempts >= ARM_ATTEMPTS:
-                        raise ControllerError(f"{what} refused (MAV_RESULT {result}) {attempts} "
-                                              f"times: {_refusal_reason(link, fell_back)}")
+                        raise ControllerError(
+                            f"{what} refused (MAV_RESULT {result}) {attempts} "
+                            f"times: {_refusal_reason(link, fell_back)}"
+                        )
                     # PX4 refuses while a health check fails (an estimator not yet settled): the
                     # whole sequence again, at a fixed later sample so a lockstep run stays in step
                     sched, t_fly = _arming_schedule(t_mode + attempts * ARM_RETRY_US)
                     attempts += 1
-                    link.log(f"{what} refused (MAV_RESULT {result}): "
-                             f"{_refusal_reason(link, fell_back)}; again at "
-                             f"t = {sched[0][0] * 1e-6:.3f} s (attempt {attempts} of "
-                             f"{ARM_ATTEMPTS})")
+                    link.log(
+                        f"{what} refused (MAV_RESULT {result}): "
+                        f"{_refusal_reason(link, fell_back)}; again at "
+                        f"t = {sched[0][0] * 1e-6:.3f} s (attempt {attempts} of "
+                        f"{ARM_ATTEMPTS})"
+                    )
                     for cmd, _ in _ARMING_COMMANDS:
                         acks.pop(cmd, None)
                     sent.clear()
@@ -178,8 +197,11 @@ class Px4Autopilot:
                 if not sched and t >= t_fly:
                     if acks.get(176) == 0 and acks.get(400) == 0:
                         break  # this sample is the flight's first: its command is the flight's
-                    link.log_once("acks late", "the autopilot's COMMAND_ACK came after the "
-                                  "flight's start sample: this run's start is not reproducible")
+                    link.log_once(
+                        "acks late",
+                        "the autopilot's COMMAND_ACK came after the "
+                        "flight's start sample: this run's start is not reproducible",
+                    )
                 if (problem := io.key_problem()) is not None:
                     raise ControllerError(problem)  # PX4's keys are not ours (zenoh_keys)
                 if sched and t >= sched[0][0]:
@@ -190,7 +212,8 @@ class Px4Autopilot:
                             "commands and offboard signal would go nowhere (PX4's zenoh-pico "
                             "declares its subscriptions once, when it connects; lost, e.g. over "
                             "UDP on a loaded machine, they never come back): restart PX4 with "
-                            "this side listening")
+                            "this side listening"
+                        )
                     _, cmd, params = sched.pop(0)
                     acks.pop(cmd, None)
                     io.sink.send_command(t, cmd, params, (245, 190), link.target)
@@ -201,20 +224,30 @@ class Px4Autopilot:
             now = time.monotonic()
             for cmd, (t_sent, params) in sent.items():
                 if cmd not in acks and now - t_sent > 5.0:  # unanswered over Zenoh
-                    link.log_once(f"fallback {cmd}", f"no COMMAND_ACK for vehicle_command {cmd} "
-                                  "over Zenoh: sending it over MAVLink (this run's start is not "
-                                  "reproducible)")
+                    link.log_once(
+                        f"fallback {cmd}",
+                        f"no COMMAND_ACK for vehicle_command {cmd} "
+                        "over Zenoh: sending it over MAVLink (this run's start is not "
+                        "reproducible)",
+                    )
                     link.send_command_long(cmd, params)
                     sent[cmd] = (now, params)
                     fell_back = True
             now = time.monotonic()
             if now - t_progress > 10.0:
-                raise ControllerError("the autopilot's telemetry stopped for 10 s before arming "
-                                      f"(acks {acks}, last messages {link.texts[-2:]})")
-            if t_first_cmd is not None and now - t_first_cmd > 30.0 and not (
-                    acks.get(176) == 0 and acks.get(400) == 0):
-                raise ControllerError("no COMMAND_ACK for offboard and arming within 30 s "
-                                      f"(acks {acks}, last messages {link.texts[-2:]})")
+                raise ControllerError(
+                    "the autopilot's telemetry stopped for 10 s before arming "
+                    f"(acks {acks}, last messages {link.texts[-2:]})"
+                )
+            if (
+                t_first_cmd is not None
+                and now - t_first_cmd > 30.0
+                and not (acks.get(176) == 0 and acks.get(400) == 0)
+            ):
+                raise ControllerError(
+                    "no COMMAND_ACK for offboard and arming within 30 s "
+                    f"(acks {acks}, last messages {link.texts[-2:]})"
+                )
             link.pump(0.001)
         link.armed = True
         return link.take_sample()
@@ -234,15 +267,19 @@ class Px4Autopilot:
         link.armed = disarm != 0
         link.next_heartbeat(1.5)  # the autopilot's next HEARTBEAT says what it did
         said = [t for t in link.texts[n_texts:] if "isarm" in t or "Hold" in t]
-        return (f"stop: hover setpoints sent; Hold {result_name(hold)}, disarm "
-                f"{result_name(disarm)}" + (f" ({said[-1]!r})" if said else ""))
+        return f"stop: hover setpoints sent; Hold {result_name(hold)}, disarm {result_name(disarm)}" + (
+            f" ({said[-1]!r})" if said else ""
+        )
 
     def check_vehicle(self, link: Link, p: Any, label: str) -> tuple[bool | None, str]:
         return check_px4_vehicle(link, p, label)
 
     def state_hint(self, armed: bool, mode: str) -> str:
-        return (": it holds position; land it from the ground station (or let it land)"
-                if armed and mode == "Hold" else "")
+        return (
+            ": it holds position; land it from the ground station (or let it land)"
+            if armed and mode == "Hold"
+            else ""
+        )
 
     def explains(self, text: str) -> bool:
         return False  # PX4 says why before its mode changes: the text at the end is its word
@@ -274,14 +311,15 @@ class Px4Autopilot:
         io = self.io
         if io is None or io.source is None:
             return []
-        return [f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "
-                f"completed, {io.attitude_late} without their attitude (waited "
-                f"{1e3 * ATTITUDE_WAIT_S:g} ms)"]
+        return [
+            f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "
+            f"completed, {io.attitude_late} without their attitude (waited "
+            f"{1e3 * ATTITUDE_WAIT_S:g} ms)"
+        ]
 
     def close(self) -> None:
         if self.io is not None:
             self.io.close()
-
 
 
 # ---------------------------------------------------------------------- the vehicle it flies
@@ -345,10 +383,14 @@ def check_px4_vehicle(link: Any, p: Any, label: str) -> tuple[bool | None, str]:
     diffs = geometry_differences(values, p)
     if diffs:
         more = f" and {len(diffs) - 2} more" if len(diffs) > 2 else ""
-        return False, (f"the autopilot's vehicle is not {label}: {'; '.join(diffs[:2])}{more} "
-                       "(PX4's CA_ROTOR* parameters)")
+        return False, (
+            f"the autopilot's vehicle is not {label}: {'; '.join(diffs[:2])}{more} "
+            "(PX4's CA_ROTOR* parameters)"
+        )
     if len(missing) == len(names) - 1:
-        return None, ("vehicle not checked: the autopilot has no CA_ROTORn_PX..KM parameters "
-                      f"(CA_ROTOR_COUNT {int(values['CA_ROTOR_COUNT'])})")
+        return None, (
+            "vehicle not checked: the autopilot has no CA_ROTORn_PX..KM parameters "
+            f"(CA_ROTOR_COUNT {int(values['CA_ROTOR_COUNT'])})"
+        )
     tail = f" ({len(missing)} of them unanswered)" if missing else ""
     return True, f"vehicle: PX4's control allocation is {label}'s{tail}"

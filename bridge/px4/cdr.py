@@ -114,11 +114,11 @@ class MsgLayout:
         """Fields of a payload (header checked; trailing bytes beyond ``size`` are ignored).
         :class:`bridge.zenoh_rx.DecodeError` (a ``ValueError``) names what is wrong."""
         if len(buf) < 4 + self.size:
-            raise DecodeError("truncated", f"{self.topic}: payload of {len(buf)} B, "
-                                           f"need {4 + self.size}")
+            raise DecodeError("truncated", f"{self.topic}: payload of {len(buf)} B, need {4 + self.size}")
         if buf[:2] != HEADER[:2]:
-            raise DecodeError("bad_encapsulation", f"{self.topic}: not CDR little-endian "
-                                                   f"(header {buf[:4].hex()})")
+            raise DecodeError(
+                "bad_encapsulation", f"{self.topic}: not CDR little-endian (header {buf[:4].hex()})"
+            )
         flat = self._struct.unpack_from(buf, 4)
         return {name: flat[ix] for name, ix, _ in self._plan}
 
@@ -240,9 +240,17 @@ VEHICLE_RATES_SETPOINT = _msg(
 
 LAYOUTS = {
     m.topic: m
-    for m in (OFFBOARD_CONTROL_MODE, ACTUATOR_MOTORS, VEHICLE_ODOMETRY, SENSOR_COMBINED, VEHICLE_ATTITUDE,
-              VEHICLE_THRUST_SETPOINT, VEHICLE_COMMAND, VEHICLE_ATTITUDE_SETPOINT,
-              VEHICLE_RATES_SETPOINT)
+    for m in (
+        OFFBOARD_CONTROL_MODE,
+        ACTUATOR_MOTORS,
+        VEHICLE_ODOMETRY,
+        SENSOR_COMBINED,
+        VEHICLE_ATTITUDE,
+        VEHICLE_THRUST_SETPOINT,
+        VEHICLE_COMMAND,
+        VEHICLE_ATTITUDE_SETPOINT,
+        VEHICLE_RATES_SETPOINT,
+    )
 }
 
 # vehicle_odometry frame enums (msg/versioned/VehicleOdometry.msg)

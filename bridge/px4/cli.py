@@ -97,8 +97,13 @@ def add_px4_commands(sub: Any) -> None:
         description="The topology of PX4's docs and ROS 2's rmw_zenoh: the router outlives both "
         "sides, so the controller can restart against a running PX4 (bridge/px4/router.py).",
     )
-    r.add_argument("--listen", action="append", default=None, metavar="LOCATOR",
-                   help="endpoint to listen on (repeatable; default udp/127.0.0.1:7447)")
+    r.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="LOCATOR",
+        help="endpoint to listen on (repeatable; default udp/127.0.0.1:7447)",
+    )
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=cmd_zenoh_router)
 
@@ -110,12 +115,18 @@ def add_px4_commands(sub: Any) -> None:
         "into ROOTFS/zenoh/; prints PX4's start command with absolute paths.",
     )
     s.add_argument("build", help="build/px4_sitl_zenoh (or its bin/px4)")
-    s.add_argument("--rootfs", default=None, metavar="DIR",
-                   help="the PX4 instance's working directory (px4 -w DIR)")
-    s.add_argument("--generation", choices=("2025-07", "v1.17"), default=None,
-                   help="the Zenoh module's generation (default: told from the binary)")
-    s.add_argument("--locator", default=None,
-                   help="Zenoh locator PX4 connects to (net.txt; default udp/127.0.0.1:7447)")
+    s.add_argument(
+        "--rootfs", default=None, metavar="DIR", help="the PX4 instance's working directory (px4 -w DIR)"
+    )
+    s.add_argument(
+        "--generation",
+        choices=("2025-07", "v1.17"),
+        default=None,
+        help="the Zenoh module's generation (default: told from the binary)",
+    )
+    s.add_argument(
+        "--locator", default=None, help="Zenoh locator PX4 connects to (net.txt; default udp/127.0.0.1:7447)"
+    )
     s.set_defaults(func=cmd_px4_setup)
 
     p = sub.add_parser(
@@ -218,14 +229,28 @@ def add_px4_commands(sub: Any) -> None:
         "each sample has gone through PX4 (Zenoh locator of the controller's PX4 peer, "
         "default udp/127.0.0.1:7447)",
     )
-    p.add_argument("--sync-timeout", type=float, default=1.0,
-                   help="wall seconds without the controller's command before PX4 flies alone")
-    p.add_argument("--answer-timeout", type=float, default=0.1,
-                   help="wall seconds before stepping on when PX4 skips a lockstep answer")
-    p.add_argument("--px4-xcdr1", action="store_true",
-                   help="8-byte CDR fields aligned to 8 (later upstream PX4) instead of 4")
-    p.add_argument("--real-time", action="store_true",
-                   help="pace the lockstep to the wall clock (never faster than real time)")
+    p.add_argument(
+        "--sync-timeout",
+        type=float,
+        default=1.0,
+        help="wall seconds without the controller's command before PX4 flies alone",
+    )
+    p.add_argument(
+        "--answer-timeout",
+        type=float,
+        default=0.1,
+        help="wall seconds before stepping on when PX4 skips a lockstep answer",
+    )
+    p.add_argument(
+        "--px4-xcdr1",
+        action="store_true",
+        help="8-byte CDR fields aligned to 8 (later upstream PX4) instead of 4",
+    )
+    p.add_argument(
+        "--real-time",
+        action="store_true",
+        help="pace the lockstep to the wall clock (never faster than real time)",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
     p.add_argument(
         "--keep-listening",

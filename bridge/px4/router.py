@@ -40,8 +40,7 @@ def main(listen: list[str], quiet: bool = False) -> int:
     try:
         session = zenoh.open(router_config(listen))
     except zenoh.ZError as exc:
-        print(f"thex-sitl zenoh-router: error: cannot listen on {', '.join(listen)}: {exc}",
-              flush=True)
+        print(f"thex-sitl zenoh-router: error: cannot listen on {', '.join(listen)}: {exc}", flush=True)
         return 2
     if not quiet:
         print(f"[zenoh-router] {session.zid()} listening on {', '.join(listen)}", flush=True)

@@ -84,8 +84,9 @@ class HilNoise:
     @classmethod
     def parse(cls, text: str) -> HilNoise | None:
         """``off``, ``px4`` (the defaults) or ``ACCEL,GYRO,MAG,BARO`` (m/s², rad/s, gauss, m)."""
-        vals = _preset_or_numbers(text, "px4", (4,),
-                                  "HIL noise: 'off', 'px4' or four σ 'ACCEL,GYRO,MAG,BARO'")
+        vals = _preset_or_numbers(
+            text, "px4", (4,), "HIL noise: 'off', 'px4' or four σ 'ACCEL,GYRO,MAG,BARO'"
+        )
         return vals if vals is None else cls(*vals)
 
 
@@ -123,8 +124,9 @@ class MocapModel:
     @classmethod
     def parse(cls, text: str) -> MocapModel | None:
         """``off``, ``vicon`` (the defaults) or ``RATE,POS,ATT[,DELAY]`` (Hz, m, rad, s)."""
-        vals = _preset_or_numbers(text, "vicon", (3, 4),
-                                  "mocap: 'off', 'vicon' or 'RATE,POS,ATT[,DELAY]' (Hz, m, rad, s)")
+        vals = _preset_or_numbers(
+            text, "vicon", (3, 4), "mocap: 'off', 'vicon' or 'RATE,POS,ATT[,DELAY]' (Hz, m, rad, s)"
+        )
         return vals if vals is None else cls(*vals)
 
     def ekf2_params(self) -> dict[str, str]:
@@ -162,7 +164,9 @@ def perturb_quaternion(q_wxyz: Any, dtheta_rad: Any) -> tuple[float, float, floa
     axis = dth / angle
     dw, (dx, dy, dz) = math.cos(angle / 2), axis * math.sin(angle / 2)
     w, x, y, z = (float(v) for v in q_wxyz)
-    return (w * dw - x * dx - y * dy - z * dz,
-            w * dx + x * dw + y * dz - z * dy,
-            w * dy - x * dz + y * dw + z * dx,
-            w * dz + x * dy - y * dx + z * dw)
+    return (
+        w * dw - x * dx - y * dy - z * dz,
+        w * dx + x * dw + y * dz - z * dy,
+        w * dy - x * dz + y * dw + z * dx,
+        w * dz + x * dy - y * dx + z * dw,
+    )

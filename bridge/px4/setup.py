@@ -30,8 +30,10 @@ def build_of(path: str | Path) -> Path:
     p = Path(path).resolve()
     build = p.parent.parent if p.is_file() else p
     if not (build / "bin" / "px4").is_file() or not (build / "etc" / "init.d-posix").is_dir():
-        raise SetupError(f"{path}: not a PX4 SITL build (no bin/px4 and etc/init.d-posix there; "
-                         "give build/px4_sitl_zenoh or its bin/px4)")
+        raise SetupError(
+            f"{path}: not a PX4 SITL build (no bin/px4 and etc/init.d-posix there; "
+            "give build/px4_sitl_zenoh or its bin/px4)"
+        )
     return build
 
 
@@ -58,13 +60,19 @@ class Setup:
         env = "PX4_SIM_MODEL=none_thex PX4_SIM_HOST_ADDR=127.0.0.1"
         if zenoh:
             env += " PX4_PARAM_ZENOH_ENABLE=1"
-        return (f"{env} {shlex.quote(str(self.build / 'bin' / 'px4'))} -d -i {instance} -w "
-                f"{shlex.quote(str(rootfs))} -s etc/init.d-posix/rcS "
-                f"{shlex.quote(str(self.build / 'etc'))}")
+        return (
+            f"{env} {shlex.quote(str(self.build / 'bin' / 'px4'))} -d -i {instance} -w "
+            f"{shlex.quote(str(rootfs))} -s etc/init.d-posix/rcS "
+            f"{shlex.quote(str(self.build / 'etc'))}"
+        )
 
 
-def install(build_path: str | Path, rootfs: str | Path | None = None,
-            generation: str | None = None, locator: str | None = None) -> Setup:
+def install(
+    build_path: str | Path,
+    rootfs: str | Path | None = None,
+    generation: str | None = None,
+    locator: str | None = None,
+) -> Setup:
     """Copy the airframe into the build, and the generation's CSVs (+ net.txt with
     ``locator``) into ``rootfs/zenoh/``."""
     build = build_of(build_path)
@@ -95,8 +103,10 @@ def main(build: str, rootfs: str | None, generation: str | None, locator: str | 
     print(f"PX4 build {s.build}: Zenoh module {'generation ' + s.generation if zenoh else 'absent'}")
     print(f"airframe  {s.airframe}")
     if s.rootfs is not None:
-        print(f"zenoh     {s.rootfs / 'zenoh'}/{{pub.csv,sub.csv,net.txt}} "
-              f"(sitl_models/px4/zenoh-{s.generation})")
+        print(
+            f"zenoh     {s.rootfs / 'zenoh'}/{{pub.csv,sub.csv,net.txt}} "
+            f"(sitl_models/px4/zenoh-{s.generation})"
+        )
     print("start PX4 (after px4-sim, and the controller first for the Zenoh chain):")
     print(f"  {s.px4_command(zenoh=zenoh)}")
     if zenoh and s.generation == "2025-07":

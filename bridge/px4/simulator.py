@@ -74,8 +74,16 @@ from thex_sitl.sim.runner import RunSpec, frozen_heap, task_of
 from thex_sitl.sim.task import Task
 from thex_sitl.warmup import warm_up
 
-__all__ = ["EARTH_RADIUS_M", "HilNoise", "Px4SimOptions", "Px4Simulator", "geodetic",
-           "isa_pressure_hpa", "isa_temperature_c", "mag_body_frd"]
+__all__ = [
+    "EARTH_RADIUS_M",
+    "HilNoise",
+    "Px4SimOptions",
+    "Px4Simulator",
+    "geodetic",
+    "isa_pressure_hpa",
+    "isa_temperature_c",
+    "mag_body_frd",
+]
 
 ACCEL_BITS, GYRO_BITS, MAG_BITS, BARO_BITS = 0x7, 0x38, 0x1C0, 0x1A00
 MSG_HIL_STATE_QUATERNION = 115
@@ -161,9 +169,14 @@ class Px4Simulator:
         task = task or task_of(spec)
         if opts.rate_hz is not None:
             task = dataclasses.replace(task, control_rate_hz=float(opts.rate_hz))
-        self.log(f"simulation rate {task.control_rate_hz:g} Hz"
-                 + (f", HIL sensor noise σ {opts.hil_noise}" if opts.hil_noise else
-                    ", noise-free HIL_SENSOR (PX4 will flag its sensors STALE)"))
+        self.log(
+            f"simulation rate {task.control_rate_hz:g} Hz"
+            + (
+                f", HIL sensor noise σ {opts.hil_noise}"
+                if opts.hil_noise
+                else ", noise-free HIL_SENSOR (PX4 will flag its sensors STALE)"
+            )
+        )
         self.sim = SimSide(spec, params, task)
         self.sim.place(opts.spawn, opts.ground_z_m)
         self.free_when_disarmed = opts.spawn == "ground"
@@ -194,10 +207,13 @@ class Px4Simulator:
         self.mocap_rng = mocap_rng(spec.seed) if opts.mocap is not None else None
         # true poses (t µs, p NED, q NED←FRD) of the last delay_s: the mocap sends the oldest
         self.mocap_poses: deque[tuple[int, tuple[float, ...], tuple[float, ...]]] = deque(
-            maxlen=2 + round(opts.mocap.delay_s / self.dt) if opts.mocap else 1)
+            maxlen=2 + round(opts.mocap.delay_s / self.dt) if opts.mocap else 1
+        )
         if opts.mocap is not None:
-            self.log(f"motion capture {opts.mocap}: PX4 must fuse it, e.g. with "
-                     + " ".join(f"PX4_PARAM_{k}={v}" for k, v in opts.mocap.ekf2_params().items()))
+            self.log(
+                f"motion capture {opts.mocap}: PX4 must fuse it, e.g. with "
+                + " ".join(f"PX4_PARAM_{k}={v}" for k, v in opts.mocap.ekf2_params().items())
+            )
         self.answer: tuple[list[float], bool] | None = None  # PX4's answer to the latest sample
         self.t_sensor_sent = 0.0  # wall time the latest sample went out
         self.t_disengaged = -math.inf
@@ -207,8 +223,11 @@ class Px4Simulator:
         self.stuck_holds = 0
         self.stuck = False
         self.t_wall0 = 0.0
-        self.sync = (ControllerSync(opts.sync_locator, xcdr1=opts.xcdr1, timeout_s=opts.sync_timeout_s)
-                     if opts.sync_locator else None)
+        self.sync = (
+            ControllerSync(opts.sync_locator, xcdr1=opts.xcdr1, timeout_s=opts.sync_timeout_s)
+            if opts.sync_locator
+            else None
+        )
         self.zpub: Any = None
         if opts.ft == "zenoh":
             from bridge import zenoh_ft
@@ -259,15 +278,54 @@ class Px4Simulator:
             h = alt + (noise.baro_alt_m * rng.standard_normal() if noise and rng else 0.0)
             press, p_alt, temp = isa_pressure_hpa(h), h, isa_temperature_c(alt)
         # hot path (bridge/hotpath.py): (name, wire-order values), framed without pymavlink
-        out: list[Any] = [("HIL_SENSOR", (t, a[0], a[1], a[2], w[0], w[1], w[2], mag[0], mag[1],
-                                          mag[2], press, 0.0, p_alt, temp, fields, 0))]
+        out: list[Any] = [
+            (
+                "HIL_SENSOR",
+                (
+                    t,
+                    a[0],
+                    a[1],
+                    a[2],
+                    w[0],
+                    w[1],
+                    w[2],
+                    mag[0],
+                    mag[1],
+                    mag[2],
+                    press,
+                    0.0,
+                    p_alt,
+                    temp,
+                    fields,
+                    0,
+                ),
+            )
+        ]
         if k % self.periods["gps"] == 0:
             vn, ve, vd = C.w_to_ned(meas.v_W)
             cog = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100) % 36000
-            out.append(("HIL_GPS", (  # fix 3 (3D), eph/epv 0.30/0.40 m, 10 satellites, id 0
-                t, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), 30, 40,
-                round(math.hypot(vn, ve) * 100), round(vn * 100), round(ve * 100),
-                round(vd * 100), cog, 3, 10, 0, 0)))
+            out.append(
+                (
+                    "HIL_GPS",
+                    (  # fix 3 (3D), eph/epv 0.30/0.40 m, 10 satellites, id 0
+                        t,
+                        round(lat * 1e7),
+                        round(lon * 1e7),
+                        round(alt * 1e3),
+                        30,
+                        40,
+                        round(math.hypot(vn, ve) * 100),
+                        round(vn * 100),
+                        round(ve * 100),
+                        round(vd * 100),
+                        cog,
+                        3,
+                        10,
+                        0,
+                        0,
+                    ),
+                )
+            )
         if self.state_period is not None and k % self.state_period == 0:
             out.append(self.state_message(t))
         if self.opts.mocap is not None:
@@ -290,9 +348,22 @@ class Px4Simulator:
         for i in (15, 18, 20):
             cov[i] = mocap.att_rad**2
         nan = math.nan  # no velocity or rates from the mocap: unknown
-        return ("ODOMETRY", (
-            t, *(float(x) for x in p_noisy), *(float(x) for x in q_noisy), *(nan,) * 6, *cov,
-            *(nan,) * 21, 1, 12, 0, 2, 100))  # MAV_FRAME_LOCAL_NED, child MAV_FRAME_BODY_FRD,
+        return (
+            "ODOMETRY",
+            (
+                t,
+                *(float(x) for x in p_noisy),
+                *(float(x) for x in q_noisy),
+                *(nan,) * 6,
+                *cov,
+                *(nan,) * 21,
+                1,
+                12,
+                0,
+                2,
+                100,
+            ),
+        )  # MAV_FRAME_LOCAL_NED, child MAV_FRAME_BODY_FRD,
         # reset counter 0, MAV_ESTIMATOR_TYPE_VISION, quality 100 %
 
     def state_message(self, t: int) -> Any:
@@ -305,10 +376,27 @@ class Px4Simulator:
         R = _rot(st.q_WB)
         f_B = C.flu_to_frd(R.T @ (np.asarray(a_W) - np.array([0.0, 0.0, -9.81])))
         i16 = lambda x: max(-32768, min(32767, round(x)))  # noqa: E731
-        return ("HIL_STATE_QUATERNION", (
-            t, *q, w[0], w[1], w[2], round(lat * 1e7), round(lon * 1e7), round(alt * 1e3),
-            i16(v[0] * 100), i16(v[1] * 100), i16(v[2] * 100), 0, 0,
-            i16(f_B[0] / G0 * 1000), i16(f_B[1] / G0 * 1000), i16(f_B[2] / G0 * 1000)))
+        return (
+            "HIL_STATE_QUATERNION",
+            (
+                t,
+                *q,
+                w[0],
+                w[1],
+                w[2],
+                round(lat * 1e7),
+                round(lon * 1e7),
+                round(alt * 1e3),
+                i16(v[0] * 100),
+                i16(v[1] * 100),
+                i16(v[2] * 100),
+                0,
+                0,
+                i16(f_B[0] / G0 * 1000),
+                i16(f_B[1] / G0 * 1000),
+                i16(f_B[2] / G0 * 1000),
+            ),
+        )
 
     def send_sensors(self) -> None:
         self.ep.send_many(self.sensor_messages())
@@ -322,12 +410,20 @@ class Px4Simulator:
             return
         tr = self.sim.truth()  # once per step, for the record and the truth link alike
         if self.truth_log is not None:
-            self.truth_log.add(self.t_usec * 1e-6, tr, self.sim.plant.state.w_B,
-                               self.stats.armed, meas.ft_S)
+            self.truth_log.add(self.t_usec * 1e-6, tr, self.sim.plant.state.w_B, self.stats.armed, meas.ft_S)
         if self.ft_ep is not None:
-            msgs: list[Any] = [C.truth_values(self.t_usec, tr.p_W, tr.v_W, tr.q_WB,
-                                              self.sim.plant.state.w_B, tr.omega_rad_s,
-                                              tr.wrench_C, tr.in_contact)]
+            msgs: list[Any] = [
+                C.truth_values(
+                    self.t_usec,
+                    tr.p_W,
+                    tr.v_W,
+                    tr.q_WB,
+                    self.sim.plant.state.w_B,
+                    tr.omega_rad_s,
+                    tr.wrench_C,
+                    tr.in_contact,
+                )
+            ]
             if meas.ft_S is not None:
                 msgs.append(("FT_SAMPLE", C.ft_values(meas.ft_S, self.t_usec)))
             self.ft_ep.send_many(msgs)
@@ -370,9 +466,14 @@ class Px4Simulator:
         lockstep = bool(int(msg.flags) & LOCKSTEP_FLAG)
         if st.lockstep is None:
             st.lockstep = lockstep
-            self.log((f"lockstep with PX4 from t = {self.t_usec * 1e-6:.3f} s"
-                      + (", paced to real time" if self.opts.real_time else ""))
-                     if lockstep else "PX4 without lockstep: wall clock")
+            self.log(
+                (
+                    f"lockstep with PX4 from t = {self.t_usec * 1e-6:.3f} s"
+                    + (", paced to real time" if self.opts.real_time else "")
+                )
+                if lockstep
+                else "PX4 without lockstep: wall clock"
+            )
             self.t_next = time.monotonic() + self.dt
             self.t_wall0 = time.monotonic() - self.k * self.dt
         if not st.lockstep:
@@ -446,10 +547,13 @@ class Px4Simulator:
                 why = "PX4 did not answer it"
             else:
                 du = max(abs(float(a) - float(b)) for a, b in zip(self.answer[0][:6], cmd[0], strict=True))
-                why = (f"PX4's outputs {[round(float(x), 3) for x in self.answer[0][:6]]} are not the "
-                       f"command (max |Δu| {du:.3f}, armed {self.answer[1]})")
-            self.log(f"sample t = {self.t_usec * 1e-6:.3f} s held {sync.timeout_s:g} s: {why}; "
-                     "PX4 lockstep alone")
+                why = (
+                    f"PX4's outputs {[round(float(x), 3) for x in self.answer[0][:6]]} are not the "
+                    f"command (max |Δu| {du:.3f}, armed {self.answer[1]})"
+                )
+            self.log(
+                f"sample t = {self.t_usec * 1e-6:.3f} s held {sync.timeout_s:g} s: {why}; PX4 lockstep alone"
+            )
             # A controller that is there (its commands re-engage the sync) but never answers
             # the sample it is held for: the chain no longer advances. Stop with what each
             # side last did, rather than creep one sample per time-out for ever.
@@ -457,11 +561,13 @@ class Px4Simulator:
             self.sync_steps_at_hold = self.stats.sync_steps
             self.stuck_holds = self.stuck_holds + 1 if progress < STUCK_PROGRESS_STEPS else 0
             if self.stuck_holds >= STUCK_HOLDS:
-                self.log(f"chain stuck: {self.stuck_holds} holds in a row with fewer than "
-                         f"{STUCK_PROGRESS_STEPS} steps between them; the controller's newest "
-                         f"command is for t = {(sync.newest_stamp() or 0) * 1e-6:.3f} s, PX4's "
-                         f"last answer {'armed' if self.stats.armed else 'disarmed'}, "
-                         f"{sync.received} commands received; stopping")
+                self.log(
+                    f"chain stuck: {self.stuck_holds} holds in a row with fewer than "
+                    f"{STUCK_PROGRESS_STEPS} steps between them; the controller's newest "
+                    f"command is for t = {(sync.newest_stamp() or 0) * 1e-6:.3f} s, PX4's "
+                    f"last answer {'armed' if self.stats.armed else 'disarmed'}, "
+                    f"{sync.received} commands received; stopping"
+                )
                 self.stuck = True
                 self.running = False
 
@@ -480,9 +586,11 @@ class Px4Simulator:
             st = self.stats
             st.skipped_answers += 1
             if st.skipped_answers in (1, 10, 100, 1000):
-                self.log(f"PX4 did not answer sample t = {self.t_usec * 1e-6:.3f} s within "
-                         f"{self.opts.answer_timeout_s:g} s ({st.skipped_answers} so far): "
-                         "stepping on with its last outputs")
+                self.log(
+                    f"PX4 did not answer sample t = {self.t_usec * 1e-6:.3f} s within "
+                    f"{self.opts.answer_timeout_s:g} s ({st.skipped_answers} so far): "
+                    "stepping on with its last outputs"
+                )
             self.step_and_send(st.armed, self.controls)
 
     # ------------------------------------------------------------------ main loop
@@ -551,10 +659,13 @@ class Px4Simulator:
             f"stopped at t = {self.t_usec * 1e-6:.3f} s: {st.sensors_sent} HIL_SENSOR, "
             f"{st.actuators_received} HIL_ACTUATOR_CONTROLS, {st.steps} plant steps, "
             f"{st.skipped_answers} samples PX4 did not answer"
-            + (f", {st.sync_steps} steps on the controller's command ({st.lagging_answers} with "
-               f"PX4's answer a step late, {st.outputs_not_command} with PX4's outputs other than "
-               f"the command), {self.sync.disengagements} controller time-outs"
-               if self.sync is not None else "")
+            + (
+                f", {st.sync_steps} steps on the controller's command ({st.lagging_answers} with "
+                f"PX4's answer a step late, {st.outputs_not_command} with PX4's outputs other than "
+                f"the command), {self.sync.disengagements} controller time-outs"
+                if self.sync is not None
+                else ""
+            )
         )
         self.ep.close()
         if self.truth_log is not None:

@@ -59,8 +59,9 @@ class ControllerSync:
     """Latest controller command seen on Zenoh (``actuator_motors``), with a wake-up pipe for
     the simulator's ``select`` loop."""
 
-    def __init__(self, locator: str, key: str = SYNC_SELECTOR, xcdr1: bool = False,
-                 timeout_s: float = 1.0) -> None:
+    def __init__(
+        self, locator: str, key: str = SYNC_SELECTOR, xcdr1: bool = False, timeout_s: float = 1.0
+    ) -> None:
         from bridge.px4.zenoh_px4 import WakePipe, open_session
 
         self.layout = cdr.ACTUATOR_MOTORS.with_rule(xcdr1)

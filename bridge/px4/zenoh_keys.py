@@ -122,8 +122,10 @@ def hashes_from_build(path: str | Path) -> dict[str, str]:
                 out[f.stem] = h
         if out:
             return out
-    raise ZenohKeyError(f"--px4-type-hashes {path}: no <Type>.json type descriptions there "
-                    "(a PX4 v1.17+ build has them in uORB/idl/px4/msg/)")
+    raise ZenohKeyError(
+        f"--px4-type-hashes {path}: no <Type>.json type descriptions there "
+        "(a PX4 v1.17+ build has them in uORB/idl/px4/msg/)"
+    )
 
 
 @dataclass(frozen=True)
@@ -134,25 +136,38 @@ class Px4Keys:
     inputs: dict[str, str]
 
     @classmethod
-    def plain(cls, topics: tuple[str, ...], prefix: str = PLAIN_IN,
-              optional: tuple[str, ...] = ()) -> Px4Keys:
+    def plain(
+        cls, topics: tuple[str, ...], prefix: str = PLAIN_IN, optional: tuple[str, ...] = ()
+    ) -> Px4Keys:
         """2025-07 keys; ``optional`` topics too (a key nobody subscribes to costs nothing)."""
         return cls("plain", {t: prefix + t for t in (*topics, *optional)})
 
     @classmethod
-    def from_hashes(cls, topics: tuple[str, ...], hashes: dict[str, str] | None, domain: int = 0,
-                    prefix: str = RMW_IN, optional: tuple[str, ...] = ()) -> Px4Keys:
+    def from_hashes(
+        cls,
+        topics: tuple[str, ...],
+        hashes: dict[str, str] | None,
+        domain: int = 0,
+        prefix: str = RMW_IN,
+        optional: tuple[str, ...] = (),
+    ) -> Px4Keys:
         """rmw keys from type hashes (``None``: the Humble form, no hash); ``optional`` topics
         where a hash is known."""
         missing = [type_name(t) for t in topics if hashes is not None and type_name(t) not in hashes]
         if missing:
-            raise ZenohKeyError(f"no type hash for {', '.join(missing)} in the PX4 build's type "
-                            "descriptions (--px4-type-hashes)")
+            raise ZenohKeyError(
+                f"no type hash for {', '.join(missing)} in the PX4 build's type "
+                "descriptions (--px4-type-hashes)"
+            )
         scheme = "humble" if hashes is None else "rmw"
         known = [t for t in optional if hashes is None or type_name(t) in hashes]
-        return cls(scheme, {t: rmw_key(domain, prefix + t, t,
-                                       HUMBLE_HASH if hashes is None else hashes[type_name(t)])
-                            for t in (*topics, *known)})
+        return cls(
+            scheme,
+            {
+                t: rmw_key(domain, prefix + t, t, HUMBLE_HASH if hashes is None else hashes[type_name(t)])
+                for t in (*topics, *known)
+            },
+        )
 
 
 class RmwAttachment:
@@ -181,9 +196,15 @@ class KeyDiscovery:
     samples, from which the keys to publish its inputs on are resolved (:meth:`resolve`), and a
     scheme that does not fit is reported naming PX4's keys (:meth:`problem`)."""
 
-    def __init__(self, session: Any, scheme: str, topics: tuple[str, ...],
-                 hashes: dict[str, str] | None = None, domain: int | None = None,
-                 optional: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self,
+        session: Any,
+        scheme: str,
+        topics: tuple[str, ...],
+        hashes: dict[str, str] | None = None,
+        domain: int | None = None,
+        optional: tuple[str, ...] = (),
+    ) -> None:
         if scheme not in SCHEMES:
             raise ZenohKeyError(f"--px4-keys: one of {', '.join(SCHEMES)}; got {scheme!r}")
         import zenoh
@@ -200,11 +221,9 @@ class KeyDiscovery:
         self.first_seen: float | None = None
         self._keys: Px4Keys | None = None
         self.settled = False
-        self._lv = session.liveliness().declare_subscriber(LIVELINESS_SELECTOR, self._on_token,
-                                                           history=True)
+        self._lv = session.liveliness().declare_subscriber(LIVELINESS_SELECTOR, self._on_token, history=True)
         # every remote key, until resolved: what PX4 publishes when nothing matches
-        self._any = session.declare_subscriber("**", self._on_any,
-                                               allowed_origin=zenoh.Locality.REMOTE)
+        self._any = session.declare_subscriber("**", self._on_any, allowed_origin=zenoh.Locality.REMOTE)
 
     def _seen(self) -> None:
         if self.first_seen is None:
@@ -240,16 +259,20 @@ class KeyDiscovery:
 
     # ------------------------------------------------------------------ resolution
     def _subscribed(self) -> dict[str, Token]:
-        return {t.topic: t for t in self.tokens.values()
-                if t.entity == "MS" and (self.domain is None or t.domain == self.domain)}
+        return {
+            t.topic: t
+            for t in self.tokens.values()
+            if t.entity == "MS" and (self.domain is None or t.domain == self.domain)
+        }
 
     def _evidence(self) -> tuple[dict[str, Token], set[str], set[int]]:
         with self._lock:
             subs = self._subscribed()
             keys = list(self.telemetry_keys.values())
         schemes = {scheme_of_key(k) for k in keys}
-        domains = {int(k.split("/")[0]) for k in keys
-                   if scheme_of_key(k) != "plain" and k.split("/")[0].isdigit()}
+        domains = {
+            int(k.split("/")[0]) for k in keys if scheme_of_key(k) != "plain" and k.split("/")[0].isdigit()
+        }
         return subs, schemes, domains
 
     def resolve(self) -> Px4Keys | None:
@@ -271,16 +294,18 @@ class KeyDiscovery:
             subs, schemes, domains = self._evidence()
             if subs and all(t in subs for t in self.topics):
                 kinds = {"humble" if subs[t].type_hash == HUMBLE_HASH else "rmw" for t in self.topics}
-                keys = Px4Keys(kinds.pop() if len(kinds) == 1 else "rmw",
-                               {t: subs[t].data_key for t in (*self.topics, *opt) if t in subs})
+                keys = Px4Keys(
+                    kinds.pop() if len(kinds) == 1 else "rmw",
+                    {t: subs[t].data_key for t in (*self.topics, *opt) if t in subs},
+                )
             elif self.scheme == "auto" and schemes == {"plain"} and not subs:
                 keys = Px4Keys.plain(self.topics, optional=opt)
             elif schemes == {"humble"} and not subs:
-                keys = Px4Keys.from_hashes(self.topics, None, min(domains, default=domain),
-                                           optional=opt)
+                keys = Px4Keys.from_hashes(self.topics, None, min(domains, default=domain), optional=opt)
             elif schemes == {"rmw"} and not subs and self.hashes is not None:
-                keys = Px4Keys.from_hashes(self.topics, self.hashes, min(domains, default=domain),
-                                           optional=opt)
+                keys = Px4Keys.from_hashes(
+                    self.topics, self.hashes, min(domains, default=domain), optional=opt
+                )
         if keys is not None:
             self._keys = keys
         return keys
@@ -312,17 +337,22 @@ class KeyDiscovery:
             published = sorted(set(self.telemetry_keys.values()) | set(self.foreign))
             subs = self._subscribed()
         missing = [t for t in self.topics if t not in subs]
-        hint = {"plain": "PX4 main of 2025-07 keys, rt/fmu/in/<topic>",
-                "rmw": "PX4 v1.17+ rmw_zenoh keys", "humble": "rmw_zenoh keys without type hash",
-                "auto": "either generation's keys"}[self.scheme]
+        hint = {
+            "plain": "PX4 main of 2025-07 keys, rt/fmu/in/<topic>",
+            "rmw": "PX4 v1.17+ rmw_zenoh keys",
+            "humble": "rmw_zenoh keys without type hash",
+            "auto": "either generation's keys",
+        }[self.scheme]
         what = "; ".join(_short(k) for k in (declared or published)[:8]) or "nothing we can read"
         tail = ""
         if declared and missing and keys is None:
             tail = f" (no subscription to {', '.join(missing)}: add them to PX4's zenoh/sub.csv)"
         elif not declared and keys is None and any(scheme_of_key(k) != "plain" for k in published):
             tail = " (rmw keys, no liveliness tokens: give --px4-type-hashes <PX4 build dir>)"
-        return (f"PX4 is on Zenoh but its keys do not match --px4-keys {self.scheme} ({hint}): "
-                f"PX4 declared {what}{tail}")
+        return (
+            f"PX4 is on Zenoh but its keys do not match --px4-keys {self.scheme} ({hint}): "
+            f"PX4 declared {what}{tail}"
+        )
 
     def settle(self) -> None:
         """Stop recording remote keys (resolved); the subscriber stays declared and its callback

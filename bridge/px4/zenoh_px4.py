@@ -144,32 +144,57 @@ def encode_thrust_setpoint(t_usec: int, control: list[float], xcdr1: bool = Fals
     )
 
 
-def encode_handover(t_usec: int, control: list[float], q_WB: Any,
-                    xcdr1: bool = False) -> tuple[bytes, bytes]:
+def encode_handover(t_usec: int, control: list[float], q_WB: Any, xcdr1: bool = False) -> tuple[bytes, bytes]:
     """vehicle_attitude_setpoint (q_d = the current attitude, NED/FRD) and vehicle_rates_setpoint
     (zero rates), both with the collective −mean(u) along body z: where PX4's attitude and
     rate controllers start when a failsafe hands them the vehicle (bridge.px4.cdr)."""
     u = [c for c in control[:N_MOTORS] if not math.isnan(c)]
     thrust = (0.0, 0.0, -(sum(u) / N_MOTORS if u else 0.0))
     att = cdr.VEHICLE_ATTITUDE_SETPOINT.with_rule(xcdr1).encode(
-        {"timestamp": t_usec, "yaw_sp_move_rate": 0.0, "q_d": C.q_wb_to_ned_frd(q_WB),
-         "thrust_body": thrust})
+        {"timestamp": t_usec, "yaw_sp_move_rate": 0.0, "q_d": C.q_wb_to_ned_frd(q_WB), "thrust_body": thrust}
+    )
     rates = cdr.VEHICLE_RATES_SETPOINT.with_rule(xcdr1).encode(
-        {"timestamp": t_usec, "roll": 0.0, "pitch": 0.0, "yaw": 0.0, "thrust_body": thrust,
-         "reset_integral": False})
+        {
+            "timestamp": t_usec,
+            "roll": 0.0,
+            "pitch": 0.0,
+            "yaw": 0.0,
+            "thrust_body": thrust,
+            "reset_integral": False,
+        }
+    )
     return att, rates
 
 
-def encode_vehicle_command(t_usec: int, command: int, params: Any, source: tuple[int, int],
-                           target: tuple[int, int] = (1, 1), xcdr1: bool = False) -> bytes:
+def encode_vehicle_command(
+    t_usec: int,
+    command: int,
+    params: Any,
+    source: tuple[int, int],
+    target: tuple[int, int] = (1, 1),
+    xcdr1: bool = False,
+) -> bytes:
     """vehicle_command as the commander takes it from any source; its ACK goes out as MAVLink
     COMMAND_ACK to ``source`` (PX4 forwards acks to a component it has seen on a link)."""
     p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
     return cdr.VEHICLE_COMMAND.with_rule(xcdr1).encode(
-        {"timestamp": t_usec, "param1": p[0], "param2": p[1], "param3": p[2], "param4": p[3],
-         "param5": p[4], "param6": p[5], "param7": p[6], "command": command,
-         "target_system": target[0], "target_component": target[1], "source_system": source[0],
-         "source_component": source[1], "confirmation": 0, "from_external": True}
+        {
+            "timestamp": t_usec,
+            "param1": p[0],
+            "param2": p[1],
+            "param3": p[2],
+            "param4": p[3],
+            "param5": p[4],
+            "param6": p[5],
+            "param7": p[6],
+            "command": command,
+            "target_system": target[0],
+            "target_component": target[1],
+            "source_system": source[0],
+            "source_component": source[1],
+            "confirmation": 0,
+            "from_external": True,
+        }
     )
 
 
@@ -308,8 +333,7 @@ class WakePipe:
 Vec3 = tuple[float, float, float]
 
 
-def propagate_odometry(odom: OdomSample, t_usec: int, accel_B: Any,
-                       q_WB: Any) -> tuple[Vec3, Vec3]:
+def propagate_odometry(odom: OdomSample, t_usec: int, accel_B: Any, q_WB: Any) -> tuple[Vec3, Vec3]:
     """Position and velocity of ``odom`` carried forward to the IMU sample's time ``t_usec``.
 
     EKF2 publishes odometry every other IMU sample and the sample rule takes the newest older
@@ -329,8 +353,13 @@ class Px4MotorSink:
     keys PX4 subscribes to (:class:`bridge.px4.zenoh_keys.KeyDiscovery`: either generation's
     scheme; rmw keys carry rmw_zenoh's attachment, as a ROS 2 node's samples do)."""
 
-    def __init__(self, session: Any, omega_max_rad_s: float,
-                 keys: KeyDiscovery | Px4Keys | None = None, xcdr1: bool = False) -> None:
+    def __init__(
+        self,
+        session: Any,
+        omega_max_rad_s: float,
+        keys: KeyDiscovery | Px4Keys | None = None,
+        xcdr1: bool = False,
+    ) -> None:
         keys = Px4Keys.plain(SUB_TOPICS) if keys is None else keys  # 2025-07's shipped keys
         self.session = session
         self.omega_max = float(omega_max_rad_s)
@@ -351,7 +380,8 @@ class Px4MotorSink:
             # remote only: PX4 is the audience, and "matching" (unsubscribed) must not count this
             # session's own wildcard subscriber (the key discovery's)
             self.pubs[topic] = self.session.declare_publisher(
-                keys.inputs[topic], allowed_destination=_zenoh_remote())
+                keys.inputs[topic], allowed_destination=_zenoh_remote()
+            )
             if keys.scheme != "plain":
                 self.attach[topic] = RmwAttachment(os.urandom(16))
 
@@ -366,8 +396,11 @@ class Px4MotorSink:
     def _put(self, topic: str, payload: bytes) -> None:
         if not self.pubs and not self.ready():
             problem = self.discovery.problem(math.inf) if self.discovery is not None else None
-            raise ZenohKeyError(problem or "PX4's Zenoh keys are not known yet: nothing of PX4 "
-                                "seen on Zenoh (give --px4-keys plain or rmw to choose)")
+            raise ZenohKeyError(
+                problem
+                or "PX4's Zenoh keys are not known yet: nothing of PX4 "
+                "seen on Zenoh (give --px4-keys plain or rmw to choose)"
+            )
         att = self.attach.get(topic)
         self.pubs[topic].put(payload, attachment=att.next() if att is not None else None)
 
@@ -377,15 +410,20 @@ class Px4MotorSink:
         is never repeated, so nothing published there will ever reach PX4."""
         if not self.ready():
             return ["offboard_control_mode", "vehicle_command"]
-        return [str(self.pubs[t].key_expr) for t in ("offboard_control_mode", "vehicle_command")
-                if not self.pubs[t].matching_status.matching]
+        return [
+            str(self.pubs[t].key_expr)
+            for t in ("offboard_control_mode", "vehicle_command")
+            if not self.pubs[t].matching_status.matching
+        ]
 
-    def send_command(self, t_usec: int, command: int, params: Any, source: tuple[int, int],
-                     target: tuple[int, int]) -> None:
+    def send_command(
+        self, t_usec: int, command: int, params: Any, source: tuple[int, int], target: tuple[int, int]
+    ) -> None:
         """A vehicle_command, ahead of the setpoint of the same sample (one Zenoh session keeps
         the order): PX4 has it in uORB before it answers that sample."""
-        self._put("vehicle_command",
-                  encode_vehicle_command(t_usec, command, params, source, target, self.xcdr1))
+        self._put(
+            "vehicle_command", encode_vehicle_command(t_usec, command, params, source, target, self.xcdr1)
+        )
 
     def send(self, omega_rad_s: Any, t_usec: int, q_WB: Any = None) -> list[float]:
         u = motor_controls(omega_rad_s, self.omega_max)
@@ -393,8 +431,7 @@ class Px4MotorSink:
         self._put("vehicle_thrust_setpoint", encode_thrust_setpoint(t_usec, u, self.xcdr1))  # land detector's
         # a failsafe's start: the latest is all PX4 reads, so 10 Hz (zenoh-pico over UDP lost
         # its session's samples with two more topics at the full rate: Publisher error -73)
-        if (q_WB is not None and "vehicle_rates_setpoint" in self.pubs
-                and self.sent % HANDOVER_EVERY == 0):
+        if q_WB is not None and "vehicle_rates_setpoint" in self.pubs and self.sent % HANDOVER_EVERY == 0:
             att, rates = encode_handover(t_usec, u, q_WB, self.xcdr1)
             self._put("vehicle_attitude_setpoint", att)
             self._put("vehicle_rates_setpoint", rates)
@@ -456,25 +493,29 @@ def _stamp_us(s: Any) -> int:
     return int(s.t_usec) if not isinstance(s, tuple) else int(s[0])
 
 
-def px4_gates(xcdr1: bool = False,
-              out: queue.Queue[tuple[str, Any]] | None = None) -> list[SampleGate]:
+def px4_gates(xcdr1: bool = False, out: queue.Queue[tuple[str, Any]] | None = None) -> list[SampleGate]:
     """One gate per PX4 topic: sensor_combined, vehicle_odometry, vehicle_attitude. Payloads
     may be longer than the layout (newer PX4 messages add fields) by up to 256 B."""
     q: queue.Queue[tuple[str, Any]] = out if out is not None else queue.Queue()
 
     def gate(topic: str, dec: Any, check: Check) -> SampleGate:
         size = cdr.LAYOUTS[topic].size
-        return SampleGate(KEY_OUT + topic, lambda b: dec(b, xcdr1), check, 4 + size + 256,
-                          q, wrap=lambda s: (topic, s))
+        return SampleGate(
+            KEY_OUT + topic, lambda b: dec(b, xcdr1), check, 4 + size + 256, q, wrap=lambda s: (topic, s)
+        )
 
     return [
-        gate("sensor_combined", decode_sensor_combined,
-             Check(_stamp_us, lambda s: (*s.accel_B, *s.gyro_B), IMU_LIMIT)),
-        gate("vehicle_odometry", decode_odometry,
-             Check(_stamp_us, lambda s: (*s.p_W, *s.v_W, *s.q_WB, *s.w_B), ODOM_LIMIT,
-                   lambda s: (s.q_WB,))),
-        gate("vehicle_attitude", decode_attitude,
-             Check(_stamp_us, lambda s: s[1], 2.0, lambda s: (s[1],))),
+        gate(
+            "sensor_combined",
+            decode_sensor_combined,
+            Check(_stamp_us, lambda s: (*s.accel_B, *s.gyro_B), IMU_LIMIT),
+        ),
+        gate(
+            "vehicle_odometry",
+            decode_odometry,
+            Check(_stamp_us, lambda s: (*s.p_W, *s.v_W, *s.q_WB, *s.w_B), ODOM_LIMIT, lambda s: (s.q_WB,)),
+        ),
+        gate("vehicle_attitude", decode_attitude, Check(_stamp_us, lambda s: s[1], 2.0, lambda s: (s[1],))),
     ]
 
 
@@ -533,10 +574,12 @@ class Px4Io:
     ) -> None:
         self.own_session = session is None
         self.session = open_session(locator, role) if session is None else session
-        self.discovery = KeyDiscovery(self.session, keys, SUB_TOPICS, type_hashes, domain,
-                                      optional=HANDOVER_TOPICS)
-        self.sink = (Px4MotorSink(self.session, omega_max_rad_s, self.discovery, xcdr1=xcdr1)
-                     if commands else None)
+        self.discovery = KeyDiscovery(
+            self.session, keys, SUB_TOPICS, type_hashes, domain, optional=HANDOVER_TOPICS
+        )
+        self.sink = (
+            Px4MotorSink(self.session, omega_max_rad_s, self.discovery, xcdr1=xcdr1) if commands else None
+        )
         self.source = Px4TelemetrySource(self.session, xcdr1=xcdr1) if telemetry else None
         self.omega_last = [float(w) for w in omega_hover_rad_s]
         self.pending: ImuSample | None = None  # sensor_combined waiting for its attitude
@@ -632,8 +675,9 @@ class Px4Io:
         odom = next((o for o in reversed(self.odoms) if o.t_usec < imu.t_usec), None)
         pose = None
         if odom is not None:
-            p_W, v_W = propagate_odometry(odom, imu.t_usec, imu.accel_B,
-                                          att[1] if att is not None else odom.q_WB)
+            p_W, v_W = propagate_odometry(
+                odom, imu.t_usec, imu.accel_B, att[1] if att is not None else odom.q_WB
+            )
             # held with this sample while recent; an odometry stream that stopped shows its age
             odom_usec = imu.t_usec if imu.t_usec - odom.t_usec <= ODOM_MAX_AGE_US else odom.t_usec
             pose = (odom_usec, p_W, v_W, odom.q_WB)
@@ -641,8 +685,7 @@ class Px4Io:
         # the attitude the telemetry holds after this period (a period without one keeps the
         # previous, initially Telemetry's identity)
         q = period.q_WB()
-        self.q_last = q if q is not None else (
-            self.q_last if self.q_last is not None else C.Telemetry().q_WB)
+        self.q_last = q if q is not None else (self.q_last if self.q_last is not None else C.Telemetry().q_WB)
         return period  # the FT sample keeps its own time: the controller waits for t_k's
 
     def close(self) -> None:

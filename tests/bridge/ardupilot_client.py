@@ -28,8 +28,9 @@ class Client:
         deadline = time.monotonic() + timeout_s
         while True:
             try:
-                self.m = mavutil.mavlink_connection(url, source_system=245, source_component=190,
-                                                    dialect="ardupilotmega")
+                self.m = mavutil.mavlink_connection(
+                    url, source_system=245, source_component=190, dialect="ardupilotmega"
+                )
                 break
             except OSError:
                 if time.monotonic() > deadline:

@@ -79,8 +79,14 @@ RESEND_S = 1.0
 # message ids the controller may ask for that the real ArduPilot has no ap_message for
 # (GCS_Common.cpp's map): ODOMETRY, ESC_STATUS, FT_SAMPLE, SIM_GROUND_TRUTH
 NO_AP_MESSAGE = {331, 291, 54001, 54003}
-STREAMS = {"HIGHRES_IMU": 105, "LOCAL_POSITION_NED": 32, "ATTITUDE_QUATERNION": 31,
-           "ATTITUDE": 30, "SYS_STATUS": 1, "SYSTEM_TIME": 2}
+STREAMS = {
+    "HIGHRES_IMU": 105,
+    "LOCAL_POSITION_NED": 32,
+    "ATTITUDE_QUATERNION": 31,
+    "ATTITUDE": 30,
+    "SYS_STATUS": 1,
+    "SYSTEM_TIME": 2,
+}
 
 
 def lua_constant(name: str) -> int:
@@ -106,8 +112,15 @@ def parm(name: str) -> float:
 
 
 class StandInArduPilot:
-    def __init__(self, sim_port: int, link: str, sysid: int = 1, frame_rate_hz: int = 1000,
-                 sync: bool = True, ekf_ready_us: int = EKF_READY_US) -> None:
+    def __init__(
+        self,
+        sim_port: int,
+        link: str,
+        sysid: int = 1,
+        frame_rate_hz: int = 1000,
+        sync: bool = True,
+        ekf_ready_us: int = EKF_READY_US,
+    ) -> None:
         self.sim_addr = ("127.0.0.1", sim_port)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
@@ -127,7 +140,7 @@ class StandInArduPilot:
         self.mode = MODE_STABILIZE
         self.intervals_us: dict[int, int] = {}  # message id → interval (SET_MESSAGE_INTERVAL)
         self.next_due_us: dict[int, int] = {}
-        self.t_hb_us = -10**9
+        self.t_hb_us = -(10**9)
         self.pwm = [P.PWM_MIN_US] * 16
         self.hover_pwm = self.hover_outputs()
         self.override_pwm: list[int] | None = None
@@ -173,30 +186,30 @@ class StandInArduPilot:
         # the 6DoF frame has no motors until its script has run: MAV_TYPE_GENERIC, sent as
         # ArduCopter's default QUADROTOR (GCS_MAVLINK_Copter::frame_type)
         mav_type = MAV_TYPE if self.t_us >= SCRIPT_START_US else MAV_TYPE_BEFORE_SCRIPT
-        self.api.send(self.d.MAVLink_heartbeat_message(mav_type, MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                                       base, self.mode, status, 3))
+        self.api.send(
+            self.d.MAVLink_heartbeat_message(
+                mav_type, MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, status, 3
+            )
+        )
         self.t_hb_us = self.t_us
 
     def local_ned(self) -> tuple[float, float, float]:
         assert self.state is not None and self.origin_ned is not None
-        return tuple(float(a - b) for a, b in zip(self.state.position_ned_m, self.origin_ned,
-                                                  strict=True))  # type: ignore[return-value]
+        return tuple(float(a - b) for a, b in zip(self.state.position_ned_m, self.origin_ned, strict=True))  # type: ignore[return-value]
 
     def message(self, msgid: int) -> Any:
         s, t, ms, d = self.state, self.t_us, self.ms, self.d
         assert s is not None
         if msgid == 105:
             a, w = s.accel_frd_m_s2, s.gyro_frd_rad_s
-            return d.MAVLink_highres_imu_message(t, *a, *w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                                                 0.0, 0x3F, 0)
+            return d.MAVLink_highres_imu_message(t, *a, *w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0x3F, 0)
         if msgid == 32:
             if self.t_us < self.ekf_ready_us:
                 return None  # no position estimate yet: ArduPilot skips the message
             p = self.local_ned()
             return d.MAVLink_local_position_ned_message(ms, *p, *s.velocity_ned_m_s)
         if msgid == 31:
-            return d.MAVLink_attitude_quaternion_message(ms, *s.q_ned_frd, *s.gyro_frd_rad_s,
-                                                         [0.0] * 4)
+            return d.MAVLink_attitude_quaternion_message(ms, *s.q_ned_frd, *s.gyro_frd_rad_s, [0.0] * 4)
         if msgid == 30:
             return d.MAVLink_attitude_message(ms, *J.euler_321_of(s.q_ned_frd), *s.gyro_frd_rad_s)
         if msgid == 1:
@@ -236,8 +249,9 @@ class StandInArduPilot:
             name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else m.param_id
             if re.match(r"SR\d_", name) and float(m.param_value) == 0.0:
                 pass  # a stream group off: the stand-in sends nothing by group anyway
-            self.api.send(self.d.MAVLink_param_value_message(name.encode(), m.param_value,
-                                                             m.param_type, 1, 0))
+            self.api.send(
+                self.d.MAVLink_param_value_message(name.encode(), m.param_value, m.param_type, 1, 0)
+            )
         elif t == "SET_MODE" and int(m.target_system) in (0, self.sysid):
             self.set_mode(int(m.custom_mode))
 
@@ -255,8 +269,7 @@ class StandInArduPilot:
                 iv_ms = max(1, min(iv // 1000, 60_000))  # ArduPilot keeps whole ms
                 period_us = 1_000_000 // LOOP_RATE_HZ
                 if iv_ms * 800 < period_us and int(period_us / 800) > iv_ms:
-                    self.text(6, f"Requested rate for message ID {msgid} too fast. Increase "
-                                 "SCHED_LOOP_RATE")
+                    self.text(6, f"Requested rate for message ID {msgid} too fast. Increase SCHED_LOOP_RATE")
                     self.ack(cmd, 2)  # MAV_RESULT_DENIED
                     return
                 iv = iv_ms * 1000
@@ -327,8 +340,11 @@ class StandInArduPilot:
             self.engaged_ms = None
         newest = None
         for m in self.cmd_queue:
-            if (int(m.group_mlx) == 0 and int(m.target_system) in (0, self.sysid)
-                    and int(m.time_usec) >= self.newest_usec):
+            if (
+                int(m.group_mlx) == 0
+                and int(m.target_system) in (0, self.sysid)
+                and int(m.time_usec) >= self.newest_usec
+            ):
                 if newest is not None:
                     self.dropped += 1
                 self.newest_usec = int(m.time_usec)
@@ -418,9 +434,12 @@ class StandInArduPilot:
             if not self.api.connected:
                 print("[ardupilot stand-in] client gone", flush=True)
                 break
-        print(f"[ardupilot stand-in] stopped at t = {self.t_us * 1e-6:.3f} s: {self.frame} frames, "
-              f"{self.taken} commands taken, {self.dropped} dropped, {self.sync_timeouts} sync "
-              "time-outs", flush=True)
+        print(
+            f"[ardupilot stand-in] stopped at t = {self.t_us * 1e-6:.3f} s: {self.frame} frames, "
+            f"{self.taken} commands taken, {self.dropped} dropped, {self.sync_timeouts} sync "
+            "time-outs",
+            flush=True,
+        )
         self.api.close()
         self.sock.close()
         return 0
@@ -433,12 +452,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sysid", type=int, default=1)
     ap.add_argument("--frame-rate", type=int, default=1000, help="the frame rate field (Hz)")
     ap.add_argument("--no-sync", action="store_true", help="never wait for the controller")
-    ap.add_argument("--ekf-ready", type=float, default=EKF_READY_US * 1e-6,
-                    help="sim seconds after boot before arming is allowed")
+    ap.add_argument(
+        "--ekf-ready",
+        type=float,
+        default=EKF_READY_US * 1e-6,
+        help="sim seconds after boot before arming is allowed",
+    )
     ap.add_argument("--max-frames", type=int, default=None)
     ns = ap.parse_args(argv)
-    node = StandInArduPilot(ns.sim_port, ns.link, ns.sysid, ns.frame_rate, not ns.no_sync,
-                            round(ns.ekf_ready * 1e6))
+    node = StandInArduPilot(
+        ns.sim_port, ns.link, ns.sysid, ns.frame_rate, not ns.no_sync, round(ns.ekf_ready * 1e6)
+    )
     import signal
 
     def stop(*_: Any) -> None:

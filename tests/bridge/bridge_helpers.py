@@ -32,8 +32,9 @@ class Procs:
         self.procs: list[subprocess.Popen[str]] = []
 
     def start(self, args: list[str], **kw: object) -> subprocess.Popen[str]:
-        p = subprocess.Popen(args, env=env(), cwd=ROOT, text=True, stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT, **kw)  # type: ignore[call-overload]
+        p = subprocess.Popen(
+            args, env=env(), cwd=ROOT, text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kw
+        )  # type: ignore[call-overload]
         self.procs.append(p)
         return p
 
@@ -52,8 +53,7 @@ def read_metrics(out: Path) -> dict[str, float]:
     return json.loads((out / "metrics.json").read_text())["metrics"]
 
 
-def pty_pair(baud: int | None = None, drop: float = 0.0,
-             seed: int = 0) -> tuple[str, str, threading.Event]:
+def pty_pair(baud: int | None = None, drop: float = 0.0, seed: int = 0) -> tuple[str, str, threading.Event]:
     """Two linked serial devices (what ``socat pty,raw pty,raw`` makes): bytes written to one
     come out of the other, relayed between the two pty masters by a thread. A pty has no baud
     rate: ``baud`` makes the relay carry at most baud/10 bytes/s each way (8N1), and ``drop``

@@ -46,8 +46,9 @@ bad_arm = st.one_of(special, _floats(min_value=1.5), _floats(max_value=-0.5))
 # a mode field PX4 casts to uint8: not finite or outside (-1, 256)
 bad_u8 = st.one_of(special, _floats(min_value=256.0), _floats(max_value=-1.0))
 streams = set(STREAM_IDS) | {0, 148}
-bad_msg_id = st.one_of(special, _floats(max_value=-0.75),
-                       st.integers(1, 2**24).filter(lambda i: i not in streams).map(float))
+bad_msg_id = st.one_of(
+    special, _floats(max_value=-0.75), st.integers(1, 2**24).filter(lambda i: i not in streams).map(float)
+)
 # an interval: not finite, or negative other than -1
 bad_interval = st.one_of(st.sampled_from([NAN, INF, -INF, -F32_MAX]), _floats(max_value=-1.5))
 unknown_main = st.sampled_from([0, 1, 2, 5, *range(7, 256)])
@@ -97,13 +98,19 @@ def bad_param_set(draw: Any, d: Any) -> Any:
         if isinstance(lim, frozenset):
             i = draw(st.integers(-(2**31), 2**31 - 1).filter(lambda v: v not in lim))
         else:
-            i = draw(st.one_of(st.integers(-(2**31), int(lim[0]) - 1),
-                               st.integers(int(lim[1]) + 1, 2**31 - 1)))
+            i = draw(
+                st.one_of(st.integers(-(2**31), int(lim[0]) - 1), st.integers(int(lim[1]) + 1, 2**31 - 1))
+            )
         return d.MAVLink_param_set_message(*PLANT, name.encode(), _int_bits(i), ptype)
     assert not isinstance(lim, frozenset)
     lo, hi = lim
-    v = draw(st.one_of(st.sampled_from([NAN, INF, -INF]), _floats(max_value=f32(lo)).filter(
-        lambda x: f32(x) < lo), _floats(min_value=f32(hi)).filter(lambda x: f32(x) > hi)))
+    v = draw(
+        st.one_of(
+            st.sampled_from([NAN, INF, -INF]),
+            _floats(max_value=f32(lo)).filter(lambda x: f32(x) < lo),
+            _floats(min_value=f32(hi)).filter(lambda x: f32(x) > hi),
+        )
+    )
     return d.MAVLink_param_set_message(*PLANT, name.encode(), v, ptype)
 
 
@@ -112,11 +119,23 @@ def plant_frame(draw: Any, d: Any) -> tuple[str, Any]:
     """(kind, message) that the plant must refuse; each kind is one handled message id (or
     command) with hostile fields."""
     as_int = draw(st.booleans())
-    kind = draw(st.sampled_from(["arm", "mode", "set_interval", "get_interval", "request",
-                                 "unknown_command", "param_set", "set_mode_msg", "setpoint"]))
+    kind = draw(
+        st.sampled_from(
+            [
+                "arm",
+                "mode",
+                "set_interval",
+                "get_interval",
+                "request",
+                "unknown_command",
+                "param_set",
+                "set_mode_msg",
+                "setpoint",
+            ]
+        )
+    )
     if kind == "arm":
-        return kind, _cmd(d, as_int, 400, [draw(bad_arm), *draw(st.lists(any_float, min_size=6,
-                                                                          max_size=6))])
+        return kind, _cmd(d, as_int, 400, [draw(bad_arm), *draw(st.lists(any_float, min_size=6, max_size=6))])
     if kind == "mode":
         return kind, _cmd(d, as_int, 176, list(draw(bad_mode())))
     if kind == "set_interval":
@@ -127,8 +146,7 @@ def plant_frame(draw: Any, d: Any) -> tuple[str, Any]:
     if kind == "get_interval":
         return kind, _cmd(d, as_int, 510, [draw(bad_msg_id)])
     if kind == "request":
-        return kind, _cmd(d, as_int, 512, [draw(bad_msg_id), *draw(st.lists(any_float,
-                                                                             max_size=6))])
+        return kind, _cmd(d, as_int, 512, [draw(bad_msg_id), *draw(st.lists(any_float, max_size=6))])
     if kind == "unknown_command":
         c = draw(st.integers(0, 65535).filter(lambda c: c not in HANDLED_COMMANDS))
         return kind, _cmd(d, as_int, c, draw(st.lists(any_float, min_size=7, max_size=7)))
@@ -141,28 +159,49 @@ def plant_frame(draw: Any, d: Any) -> tuple[str, Any]:
             main = sub = float(draw(st.integers(0, 255)))
         cm = int(main) << 16 | int(sub) << 24 | draw(st.integers(0, 0xFFFF))
         return kind, d.MAVLink_set_mode_message(1, int(base), cm)
-    omega = draw(st.lists(st.one_of(special, _floats(min_value=0.0, max_value=2000.0)),
-                          min_size=6, max_size=6))
+    omega = draw(
+        st.lists(st.one_of(special, _floats(min_value=0.0, max_value=2000.0)), min_size=6, max_size=6)
+    )
     if all(math.isfinite(w) and 0.0 <= w <= 2000.0 for w in omega):
         omega[draw(st.integers(0, 5))] = draw(st.sampled_from([NAN, INF, -INF, -1.0, 1e9]))
     return kind, d.MAVLink_propeller_speed_setpoint_message(
-        draw(st.integers(0, 2**64 - 1)), draw(st.integers(0, 2**32 - 1)), omega,
-        draw(st.sampled_from([0, 1])), draw(st.integers(0, 255)), draw(st.integers(0, 255)),
-        draw(st.integers(0, 255)))
+        draw(st.integers(0, 2**64 - 1)),
+        draw(st.integers(0, 2**32 - 1)),
+        omega,
+        draw(st.sampled_from([0, 1])),
+        draw(st.integers(0, 255)),
+        draw(st.integers(0, 255)),
+        draw(st.integers(0, 255)),
+    )
 
 
 @st.composite
 def controller_frame(draw: Any, d: Any) -> tuple[tuple[int, int], str, Any]:
     """(sender ids, kind, message) for the controller's autopilot link."""
-    kind = draw(st.sampled_from(["ack", "statustext", "heartbeat_invalid", "attitude",
-                                 "local_position", "foreign_imu", "foreign_odometry",
-                                 "foreign_heartbeat", "foreign_ft"]))
+    kind = draw(
+        st.sampled_from(
+            [
+                "ack",
+                "statustext",
+                "heartbeat_invalid",
+                "attitude",
+                "local_position",
+                "foreign_imu",
+                "foreign_odometry",
+                "foreign_heartbeat",
+                "foreign_ft",
+            ]
+        )
+    )
     f = lambda n: draw(st.lists(any_float, min_size=n, max_size=n))  # noqa: E731
     u = lambda bits: draw(st.integers(0, 2**bits - 1))  # noqa: E731
     if kind == "ack":  # of a command the controller is not waiting for
         c = draw(st.integers(0, 65535).filter(lambda c: c not in (176, 400)))
-        return PLANT, kind, d.MAVLink_command_ack_message(c, u(8), u(8), draw(
-            st.integers(-(2**31), 2**31 - 1)), u(8), u(8))
+        return (
+            PLANT,
+            kind,
+            d.MAVLink_command_ack_message(c, u(8), u(8), draw(st.integers(-(2**31), 2**31 - 1)), u(8), u(8)),
+        )
     if kind == "statustext":
         return PLANT, kind, d.MAVLink_statustext_message(u(8), draw(st.binary(max_size=50)))
     if kind == "heartbeat_invalid":  # MAV_AUTOPILOT_INVALID: not an autopilot's word
@@ -174,9 +213,13 @@ def controller_frame(draw: Any, d: Any) -> tuple[tuple[int, int], str, Any]:
     if kind == "foreign_imu":
         return GCS, kind, d.MAVLink_highres_imu_message(u(64), *f(13), u(16), u(8))
     if kind == "foreign_odometry":
-        return GCS, kind, d.MAVLink_odometry_message(u(64), u(8), u(8), *f(3), f(4), *f(6),
-                                                     f(21), f(21), u(8), u(8),
-                                                     draw(st.integers(-128, 127)))
+        return (
+            GCS,
+            kind,
+            d.MAVLink_odometry_message(
+                u(64), u(8), u(8), *f(3), f(4), *f(6), f(21), f(21), u(8), u(8), draw(st.integers(-128, 127))
+            ),
+        )
     if kind == "foreign_heartbeat":
         return GCS, kind, d.MAVLink_heartbeat_message(13, 12, u(8), u(32), u(8), 3)
     return GCS, kind, d.MAVLink_ft_sample_message(u(64), f(3), f(3), u(8), u(8))

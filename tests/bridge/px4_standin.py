@@ -80,8 +80,7 @@ LOW_THROTTLE = 0.12 + (MPC_THR_HOVER - 0.12) * 0.3  # MPC_THR_MIN + 0.3 of the h
 MODE_HOLD, MODE_POSITION, MODE_OFFBOARD = 50593792, 196608, 393216
 MODE_RETURN, MODE_LAND = 4 << 16 | 5 << 24, 4 << 16 | 6 << 24
 # COM_OBL_RC_ACT → mode (0 Position, 3 Return, 4 Land, 5 Hold); NAV_RCL_ACT → mode
-OBL_MODES = {0: MODE_POSITION, 1: MODE_POSITION, 2: MODE_POSITION, 3: MODE_RETURN, 4: MODE_LAND,
-             5: MODE_HOLD}
+OBL_MODES = {0: MODE_POSITION, 1: MODE_POSITION, 2: MODE_POSITION, 3: MODE_RETURN, 4: MODE_LAND, 5: MODE_HOLD}
 RCL_MODES = {1: MODE_HOLD, 2: MODE_RETURN, 3: MODE_LAND}
 
 
@@ -125,17 +124,28 @@ class Keys:
         return K.rmw_key(self.domain, csv_topic, topic, self.hash(topic))
 
     def token(self, zid: str, entity: str, csv_topic: str, topic: str) -> str:
-        return (f"@ros2_lv/{self.domain}/{zid}/0/11/{entity}/%/%/px4_{zid}/"
-                f"{csv_topic.replace('/', '%')}/{K.MSG_PREFIX}{K.type_name(topic)}_/"
-                f"{self.hash(topic)}/::,7:,:,:,,")
+        return (
+            f"@ros2_lv/{self.domain}/{zid}/0/11/{entity}/%/%/px4_{zid}/"
+            f"{csv_topic.replace('/', '%')}/{K.MSG_PREFIX}{K.type_name(topic)}_/"
+            f"{self.hash(topic)}/::,7:,:,:,,"
+        )
 
 
 class StandInPx4:
-    def __init__(self, sim_port: int, api_bind: int, api_port: int, locator: str,
-                 xcdr1: bool = False, deny_arming: int = 0,
-                 lost_subscriptions: bool = False, generation: str = "2025-07",
-                 csv_dir: Path | None = None, airframe: Path = AIRFRAME,
-                 deaf: bool = False) -> None:
+    def __init__(
+        self,
+        sim_port: int,
+        api_bind: int,
+        api_port: int,
+        locator: str,
+        xcdr1: bool = False,
+        deny_arming: int = 0,
+        lost_subscriptions: bool = False,
+        generation: str = "2025-07",
+        csv_dir: Path | None = None,
+        airframe: Path = AIRFRAME,
+        deaf: bool = False,
+    ) -> None:
         self.params = airframe_params(airframe.read_text())  # what PARAM_REQUEST_READ answers
         self.deny_arming = deny_arming  # refuse this many arming requests (a health check failing)
         # deaf: subscriptions and tokens declared, yet none of our samples arrive (a real PX4 v1.17
@@ -160,8 +170,9 @@ class StandInPx4:
             self.pubs[topic] = self.session.declare_publisher(self.keys.key(csv_topic, topic))
             if generation != "2025-07":
                 self.attach[topic] = K.RmwAttachment(os.urandom(16))
-                self.tokens.append(self.session.liveliness().declare_token(
-                    self.keys.token(zid, "MP", csv_topic, topic)))
+                self.tokens.append(
+                    self.session.liveliness().declare_token(self.keys.token(zid, "MP", csv_topic, topic))
+                )
         # lost_subscriptions: what a real PX4 did once over UDP, its zenoh-pico's declarations
         # (sent once, at connect) lost: nothing the controller publishes reaches it
         self.subs = []
@@ -179,8 +190,9 @@ class StandInPx4:
             # the order they were published (one subscriber here keeps that order)
             self.subs.append(self.session.declare_subscriber(key, lambda _s: None))
             if generation != "2025-07":
-                self.tokens.append(self.session.liveliness().declare_token(
-                    self.keys.token(zid, "MS", csv_topic, topic)))
+                self.tokens.append(
+                    self.session.liveliness().declare_token(self.keys.token(zid, "MS", csv_topic, topic))
+                )
         if by_key:
             self.subs.append(self.session.declare_subscriber("**", self._zenoh_cb(by_key)))
         self.obl_action = int(airframe_param("COM_OBL_RC_ACT", 0))
@@ -217,6 +229,7 @@ class StandInPx4:
                 os.write(self.wfd, b"\x01")
             except BlockingIOError:
                 pass
+
         return cb
 
     def on_zenoh(self, topic: str, buf: bytes) -> None:
@@ -242,8 +255,11 @@ class StandInPx4:
     # ------------------------------------------------------------------ simulator link
     def answer(self) -> None:
         controls = self.motors if self.armed else [0.0] * 16
-        self.sim.send(self.d.MAVLink_hil_actuator_controls_message(
-            self.t_us, controls, 1 | (128 if self.armed else 0), 1))
+        self.sim.send(
+            self.d.MAVLink_hil_actuator_controls_message(
+                self.t_us, controls, 1 | (128 if self.armed else 0), 1
+            )
+        )
         self.last_answer_us = self.t_us
 
     def check_stale(self, name: str, value: Any) -> None:
@@ -269,7 +285,7 @@ class StandInPx4:
         made two runs of the chain differ. Only while the controller streams (a dead one
         times out)."""
         deadline = time.monotonic() + timeout_s
-        while (0 <= self.ctrl_last_us < prev_us and time.monotonic() < deadline):
+        while 0 <= self.ctrl_last_us < prev_us and time.monotonic() < deadline:
             select.select([self.rfd], [], [], max(0.0, deadline - time.monotonic()))
             self.drain_zenoh()
 
@@ -311,9 +327,17 @@ class StandInPx4:
         gyro = C.frd_to_flu((imu.xgyro, imu.ygyro, imu.zgyro))
         self.put("sensor_combined", Z.encode_sensor_combined(t, accel, gyro, 4000, x))
         q_wb = C.q_ned_frd_to_wb(tuple(st.attitude_quaternion))
-        self.put("vehicle_attitude", cdr.VEHICLE_ATTITUDE.with_rule(x).encode(
-            {"timestamp": t, "timestamp_sample": t, "q": tuple(st.attitude_quaternion),
-             "delta_q_reset": (0.0, 0.0, 0.0, 0.0)}))
+        self.put(
+            "vehicle_attitude",
+            cdr.VEHICLE_ATTITUDE.with_rule(x).encode(
+                {
+                    "timestamp": t,
+                    "timestamp_sample": t,
+                    "q": tuple(st.attitude_quaternion),
+                    "delta_q_reset": (0.0, 0.0, 0.0, 0.0),
+                }
+            ),
+        )
         if (t // 4000) % 2 == 0:  # EKF2's filter updates every other 250 Hz sample (sim time)
             p_w = C.ned_to_w(self.local_ned(st))
             v_w = C.ned_to_w((st.vx * 0.01, st.vy * 0.01, st.vz * 0.01))
@@ -329,13 +353,21 @@ class StandInPx4:
         self.api.send(self.d.MAVLink_statustext_message(severity, s.encode()[:50]))
 
     def offboard_signal(self) -> bool:
-        return (self.t_us - self.offboard_last_us <= COM_OF_LOSS_T_US
-                and self.offboard_last_us - self.offboard_first_us >= OFFBOARD_STREAM_MIN_US)
+        return (
+            self.t_us - self.offboard_last_us <= COM_OF_LOSS_T_US
+            and self.offboard_last_us - self.offboard_first_us >= OFFBOARD_STREAM_MIN_US
+        )
 
     def commander(self) -> None:
         for c in self.commands:
-            self.on_command(int(c["command"]), c["param1"], c["param2"], c["param3"],
-                            int(c["source_system"]), int(c["source_component"]))
+            self.on_command(
+                int(c["command"]),
+                c["param1"],
+                c["param2"],
+                c["param3"],
+                int(c["source_system"]),
+                int(c["source_component"]),
+            )
         self.commands.clear()
         if self.t_us - self.t_hb_us >= 1_000_000:
             self.heartbeat()
@@ -376,8 +408,9 @@ class StandInPx4:
 
     def on_api(self, m: Any) -> None:
         if m.get_type() == "COMMAND_LONG":
-            self.on_command(int(m.command), m.param1, m.param2, m.param3, m.get_srcSystem(),
-                            m.get_srcComponent())
+            self.on_command(
+                int(m.command), m.param1, m.param2, m.param3, m.get_srcSystem(), m.get_srcComponent()
+            )
         elif m.get_type() == "PARAM_REQUEST_READ":
             self.on_param_read(m)
 
@@ -390,11 +423,15 @@ class StandInPx4:
         if pid not in self.params:
             return
         value, ptype = self.params[pid]
-        self.api.send(self.d.MAVLink_param_value_message(
-            pid.encode(), encode_param(value, ptype), ptype, len(names), names.index(pid)))
+        self.api.send(
+            self.d.MAVLink_param_value_message(
+                pid.encode(), encode_param(value, ptype), ptype, len(names), names.index(pid)
+            )
+        )
 
-    def on_command(self, cmd: int, param1: float, param2: float, param3: float, src_sys: int,
-                   src_comp: int) -> None:
+    def on_command(
+        self, cmd: int, param1: float, param2: float, param3: float, src_sys: int, src_comp: int
+    ) -> None:
         result = 0
         if cmd == 400:
             if param1 == 1.0:
@@ -434,8 +471,7 @@ class StandInPx4:
             if not self.connected and self.sim.connected:
                 self.connected = True
                 self.sim.send(self.d.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3))
-                self.sim.send(self.d.MAVLink_command_long_message(0, 0, 511, 0, 115, 4000, 0, 0,
-                                                                  0, 0, 0))
+                self.sim.send(self.d.MAVLink_command_long_message(0, 0, 511, 0, 115, 4000, 0, 0, 0, 0, 0))
             fds = [*self.sim.fds(), *self.api.fds(), self.rfd]
             r, _, _ = select.select(fds, [], [], 0.05)
             for fd in r:
@@ -452,8 +488,11 @@ class StandInPx4:
 
     def close(self) -> None:
         if self.dropped_new_instance:
-            print(f"stand-in: {self.dropped_new_instance} samples on a new uORB instance "
-                  "(sub.csv lines without ';0'): nothing read them", flush=True)
+            print(
+                f"stand-in: {self.dropped_new_instance} samples on a new uORB instance "
+                "(sub.csv lines without ';0'): nothing read them",
+                flush=True,
+            )
         for s in self.subs:
             s.undeclare()
         for tok in self.tokens:
@@ -470,26 +509,57 @@ def main() -> int:
     ap.add_argument("--api-port", type=int, default=14540)
     ap.add_argument("--zenoh", default=Z.DEFAULT_LOCATOR)
     ap.add_argument("--seconds", type=float, default=120.0)
-    ap.add_argument("--deny-arming", type=int, default=0, metavar="N",
-                    help="refuse the first N arming requests, as a real PX4 did once on a loaded "
-                         "machine: 'Arming denied: Resolve system health failures first'")
-    ap.add_argument("--lost-subscriptions", action="store_true",
-                    help="declare no Zenoh subscriptions, as a real PX4 whose declarations were "
-                         "lost over UDP")
-    ap.add_argument("--deaf", action="store_true",
-                    help="declare the Zenoh subscriptions but take none of the samples, as a "
-                         "real PX4 v1.17 did under load (arming denied: no offboard signal)")
-    ap.add_argument("--generation", choices=("2025-07", "v1.17"), default="2025-07",
-                    help="the Zenoh module's generation: keys, tokens, attachments, instances")
-    ap.add_argument("--csv-dir", type=Path, default=None,
-                    help="pub.csv/sub.csv to use (default: sitl_models/px4/zenoh-<generation>)")
-    ap.add_argument("--airframe", type=Path, default=AIRFRAME,
-                    help="the airframe whose parameters PARAM_REQUEST_READ answers (default: "
-                         "sitl_models/px4's, generated from the shipped vehicle.toml)")
+    ap.add_argument(
+        "--deny-arming",
+        type=int,
+        default=0,
+        metavar="N",
+        help="refuse the first N arming requests, as a real PX4 did once on a loaded "
+        "machine: 'Arming denied: Resolve system health failures first'",
+    )
+    ap.add_argument(
+        "--lost-subscriptions",
+        action="store_true",
+        help="declare no Zenoh subscriptions, as a real PX4 whose declarations were lost over UDP",
+    )
+    ap.add_argument(
+        "--deaf",
+        action="store_true",
+        help="declare the Zenoh subscriptions but take none of the samples, as a "
+        "real PX4 v1.17 did under load (arming denied: no offboard signal)",
+    )
+    ap.add_argument(
+        "--generation",
+        choices=("2025-07", "v1.17"),
+        default="2025-07",
+        help="the Zenoh module's generation: keys, tokens, attachments, instances",
+    )
+    ap.add_argument(
+        "--csv-dir",
+        type=Path,
+        default=None,
+        help="pub.csv/sub.csv to use (default: sitl_models/px4/zenoh-<generation>)",
+    )
+    ap.add_argument(
+        "--airframe",
+        type=Path,
+        default=AIRFRAME,
+        help="the airframe whose parameters PARAM_REQUEST_READ answers (default: "
+        "sitl_models/px4's, generated from the shipped vehicle.toml)",
+    )
     a = ap.parse_args()
-    px4 = StandInPx4(a.sim_port, a.api_bind, a.api_port, a.zenoh, deny_arming=a.deny_arming,
-                     lost_subscriptions=a.lost_subscriptions, generation=a.generation,
-                     csv_dir=a.csv_dir, airframe=a.airframe, deaf=a.deaf)
+    px4 = StandInPx4(
+        a.sim_port,
+        a.api_bind,
+        a.api_port,
+        a.zenoh,
+        deny_arming=a.deny_arming,
+        lost_subscriptions=a.lost_subscriptions,
+        generation=a.generation,
+        csv_dir=a.csv_dir,
+        airframe=a.airframe,
+        deaf=a.deaf,
+    )
     try:
         px4.run(a.seconds)
     finally:

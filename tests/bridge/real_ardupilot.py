@@ -46,9 +46,14 @@ def copter_defaults(binary: Path) -> Path | None:
 
 
 class ArduPilotInstance:
-    def __init__(self, workdir: Path, speedup: float = 1.0, offboard: bool = True,
-                 extra_params: dict[str, float] | None = None,
-                 serials: dict[int, str] | None = None) -> None:
+    def __init__(
+        self,
+        workdir: Path,
+        speedup: float = 1.0,
+        offboard: bool = True,
+        extra_params: dict[str, float] | None = None,
+        serials: dict[int, str] | None = None,
+    ) -> None:
         binary = ardupilot_binary()
         assert binary is not None, f"{ARDUPILOT_ENV} is not set"
         self.workdir = workdir
@@ -65,10 +70,24 @@ class ArduPilotInstance:
         self.log_path = workdir / "ardupilot.log"
         self.log = open(self.log_path, "w")  # closed in stop()
         self.proc = subprocess.Popen(
-            [str(binary), "--model", "JSON", "--speedup", f"{speedup:g}", "--defaults",
-             ",".join(defaults), "--home", HOME, "-I", "0",
-             *(a for n, dev in sorted((serials or {}).items()) for a in (f"--serial{n}", dev))],
-            cwd=workdir, stdout=self.log, stderr=subprocess.STDOUT)
+            [
+                str(binary),
+                "--model",
+                "JSON",
+                "--speedup",
+                f"{speedup:g}",
+                "--defaults",
+                ",".join(defaults),
+                "--home",
+                HOME,
+                "-I",
+                "0",
+                *(a for n, dev in sorted((serials or {}).items()) for a in (f"--serial{n}", dev)),
+            ],
+            cwd=workdir,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+        )
 
     def log_text(self) -> str:
         if not self.log.closed:

@@ -31,8 +31,13 @@ def px4_binary() -> Path | None:
 
 
 class Px4Instance:
-    def __init__(self, workdir: Path, instance: int = 0, zenoh_locator: str | None = None,
-                 params: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        workdir: Path,
+        instance: int = 0,
+        zenoh_locator: str | None = None,
+        params: dict[str, str] | None = None,
+    ) -> None:
         binary = px4_binary()
         assert binary is not None, f"{PX4_ENV} is not set"
         self.binary = binary
@@ -44,8 +49,9 @@ class Px4Instance:
         self.gcs_port = 14550
         workdir.mkdir(parents=True, exist_ok=True)
         # what sitl_models/px4/README.md tells a user: thex-sitl px4-setup BUILD --rootfs WORKDIR
-        self.setup = install(self.build, workdir if zenoh_locator is not None else None,
-                             locator=zenoh_locator)
+        self.setup = install(
+            self.build, workdir if zenoh_locator is not None else None, locator=zenoh_locator
+        )
         self.generation = self.setup.generation
         env = dict(os.environ)
         for k in ("PX4_SIMULATOR", "PX4_SIM_HOSTNAME", "PX4_SYS_AUTOSTART"):
@@ -58,15 +64,33 @@ class Px4Instance:
         self.log_path = workdir / "px4.log"
         self.log = open(self.log_path, "w")  # closed in stop()
         self.proc = subprocess.Popen(
-            [str(binary), "-d", "-i", str(instance), "-w", str(workdir), "-s",
-             "etc/init.d-posix/rcS", str(self.build / "etc")],
-            cwd=workdir, env=env, stdout=self.log, stderr=subprocess.STDOUT)
+            [
+                str(binary),
+                "-d",
+                "-i",
+                str(instance),
+                "-w",
+                str(workdir),
+                "-s",
+                "etc/init.d-posix/rcS",
+                str(self.build / "etc"),
+            ],
+            cwd=workdir,
+            env=env,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+        )
 
     def client(self, *args: str, timeout_s: float = 10.0) -> str:
         """A PX4 shell command through the module client (``px4-<module> --instance N``)."""
         exe = self.binary.parent / f"px4-{args[0]}"
-        out = subprocess.run([str(exe), "--instance", str(self.instance), *args[1:]],
-                             cwd=self.workdir, capture_output=True, text=True, timeout=timeout_s)
+        out = subprocess.run(
+            [str(exe), "--instance", str(self.instance), *args[1:]],
+            cwd=self.workdir,
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+        )
         return out.stdout + out.stderr
 
     def start_zenoh(self, timeout_s: float = 60.0) -> str:

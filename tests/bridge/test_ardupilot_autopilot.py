@@ -43,8 +43,15 @@ class FakeArduPilot:
     after ``brake_after`` commands in mode 30 it switches to BRAKE, as the script's loss
     failsafe does."""
 
-    def __init__(self, port: int, ctl_port: int, hz: float = 200.0, deny: int = 1,
-                 brake_after: int = 60, url: str | None = None) -> None:
+    def __init__(
+        self,
+        port: int,
+        ctl_port: int,
+        hz: float = 200.0,
+        deny: int = 1,
+        brake_after: int = 60,
+        url: str | None = None,
+    ) -> None:
         self.ep = Endpoint(url or f"udp:127.0.0.1:{port}:{ctl_port}", 1, 1)
         self.hz = hz
         self.deny = deny
@@ -81,14 +88,15 @@ class FakeArduPilot:
                 self.k += 1  # its clock: 1/hz per sample, whatever the wall clock does
                 t_us = 1_000_000 + round(self.k * 1e6 / self.hz)
                 ms = t_us // 1000
-                out = [d.MAVLink_highres_imu_message(t_us, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, 0.0,
-                                                     0.0, 0.0, 0.0, 0.0, 0.0, 20.0, 0x3F)]
+                out = [
+                    d.MAVLink_highres_imu_message(
+                        t_us, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 20.0, 0x3F
+                    )
+                ]
                 if 32 in self.intervals:
-                    out.append(d.MAVLink_local_position_ned_message(ms, 0.0, 0.0, 0.0, 0.0,
-                                                                    0.0, 0.0))
+                    out.append(d.MAVLink_local_position_ned_message(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
                 if 31 in self.intervals:
-                    out.append(d.MAVLink_attitude_quaternion_message(ms, 1.0, 0.0, 0.0, 0.0,
-                                                                     0.0, 0.0, 0.0))
+                    out.append(d.MAVLink_attitude_quaternion_message(ms, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
                 self.ep.send_many(out)
                 t_imu = now + 1.0 / self.hz
             for m in self.ep.poll(0.001):
@@ -97,14 +105,18 @@ class FakeArduPilot:
     def on_message(self, m: Any) -> None:
         t = m.get_type()
         if t == "SET_ACTUATOR_CONTROL_TARGET":
-            self.commands.append((int(m.time_usec), [float(x) for x in m.controls],
-                                  (int(m.target_system), int(m.target_component))))
+            self.commands.append(
+                (
+                    int(m.time_usec),
+                    [float(x) for x in m.controls],
+                    (int(m.target_system), int(m.target_component)),
+                )
+            )
             if self.armed and self.mode == MODE_THEX:
                 self.brake_after -= 1
                 if self.brake_after == 0:
                     self.mode = MODE_BRAKE
-                    self.ep.send(self.ep.d.MAVLink_statustext_message(
-                        2, b"thex: commands lost, BRAKE"))
+                    self.ep.send(self.ep.d.MAVLink_statustext_message(2, b"thex: commands lost, BRAKE"))
                     self.heartbeat()
         elif t == "TIMESYNC" and m.tc1 == 0:
             self.ep.send(self.ep.d.MAVLink_timesync_message(time.monotonic_ns(), m.ts1))
@@ -114,9 +126,13 @@ class FakeArduPilot:
                 self.intervals_asked.append(float(m.param2))
                 if 0 < m.param2 < 3000:  # under 0.8 of its 400 Hz loop, in whole ms: DENIED
                     self.intervals_denied.append(float(m.param2))
-                    self.ep.send(self.ep.d.MAVLink_statustext_message(
-                        6, f"Requested rate for message ID {int(m.param1)} too fast. Increase "
-                        "SCHED_LOOP_RATE".encode()))
+                    self.ep.send(
+                        self.ep.d.MAVLink_statustext_message(
+                            6,
+                            f"Requested rate for message ID {int(m.param1)} too fast. Increase "
+                            "SCHED_LOOP_RATE".encode(),
+                        )
+                    )
                     self.ack(cmd, 2)
                     return
                 self.intervals[int(m.param1)] = float(m.param2)
@@ -129,8 +145,7 @@ class FakeArduPilot:
             elif cmd == 400 and m.param1 == 1.0:
                 if self.deny > 0:
                     self.deny -= 1
-                    self.ep.send(self.ep.d.MAVLink_statustext_message(
-                        3, b"PreArm: EKF attitude is bad"))
+                    self.ep.send(self.ep.d.MAVLink_statustext_message(3, b"PreArm: EKF attitude is bad"))
                     self.ack(cmd, 4)
                 else:
                     self.armed = True
@@ -138,9 +153,11 @@ class FakeArduPilot:
                     self.heartbeat()
             elif cmd == 512 and int(m.param1) == 148:  # REQUEST_MESSAGE(AUTOPILOT_VERSION)
                 self.ack(cmd, 0)
-                self.ep.send(self.ep.d.MAVLink_autopilot_version_message(
-                    0xFFFF | 8192, 4 << 24 | 7 << 16, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8,
-                    0, 0, 0))
+                self.ep.send(
+                    self.ep.d.MAVLink_autopilot_version_message(
+                        0xFFFF | 8192, 4 << 24 | 7 << 16, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8, 0, 0, 0
+                    )
+                )
             elif cmd == 400:
                 self.disarm_asked += 1
                 self.ep.send(self.ep.d.MAVLink_statustext_message(3, b"Disarm: not landed"))
@@ -157,15 +174,17 @@ class FakeArduPilot:
 
 @pytest.mark.slow
 def test_a_flight_through_ardupilot_ends_cleanly_when_its_failsafe_takes_over(
-        monkeypatch: pytest.MonkeyPatch, capsys: Any) -> None:
+    monkeypatch: pytest.MonkeyPatch, capsys: Any
+) -> None:
     import bridge.ardupilot.autopilot as AP
 
     monkeypatch.setattr(AP, "ARM_RETRY_US", 200_000)
     ctl_port, ap_port = free_port(), free_port()
     ap = FakeArduPilot(ap_port, ctl_port, hz=200.0, deny=1, brake_after=60)
     spec = RunSpec(task="unconstrained", duration_s=1.0, seed=1)
-    node = ControllerNode(spec, ControllerOptions(url=f"udp:127.0.0.1:{ctl_port}", quiet=False,
-                                                  heartbeat_timeout_s=5.0))
+    node = ControllerNode(
+        spec, ControllerOptions(url=f"udp:127.0.0.1:{ctl_port}", quiet=False, heartbeat_timeout_s=5.0)
+    )
     try:
         result = node.run()
     finally:
@@ -220,8 +239,9 @@ def test_hil_check_and_shadow_know_ardupilot(link: str, rate_hz: float) -> None:
         ap = FakeArduPilot(ap_port, ctl_port, hz=min(rate_hz, 200.0))
         url = f"udp:127.0.0.1:{ctl_port}"
     try:
-        checks = run_checks(HilOptions(url=url, task="unconstrained", duration_s=1.0,
-                                       rate_hz=rate_hz, min_rate_fraction=0.3))
+        checks = run_checks(
+            HilOptions(url=url, task="unconstrained", duration_s=1.0, rate_hz=rate_hz, min_rate_fraction=0.3)
+        )
     finally:
         ap.close()
         if stop is not None:
@@ -240,8 +260,9 @@ def test_hil_check_and_shadow_know_ardupilot(link: str, rate_hz: float) -> None:
     assert ap.intervals_denied == [], table
     if rate_hz > 200:
         assert set(ap.intervals_asked) == {5000.0, 0.0}, ap.intervals_asked  # 0: restored
-        assert "every 5 ms: ArduPilot streams whole ms of its 400 Hz loop" in \
-            rows["rate HIGHRES_IMU"].measured, table
+        assert (
+            "every 5 ms: ArduPilot streams whole ms of its 400 Hz loop" in rows["rate HIGHRES_IMU"].measured
+        ), table
     assert "vehicle not checked" in shadow.measured, table
     # read-only: no mode asked, nothing armed, no motor command
     assert ap.modes_asked == [] and not ap.armed and ap.disarm_asked == 0, table

@@ -40,24 +40,70 @@ def _wait_line(proc: subprocess.Popen[str], text: str, timeout_s: float = 90) ->
     raise AssertionError(f"process ended before {text!r}: {''.join(seen)}")
 
 
-def fly(procs: Procs, out: Path, *, task: str = "unconstrained", duration: float = 1.0,
-        arm_at: float = 6.0, extra: tuple[str, ...] = (),
-        standin: tuple[str, ...] = ()) -> tuple[int, str, dict[str, Any]]:
+def fly(
+    procs: Procs,
+    out: Path,
+    *,
+    task: str = "unconstrained",
+    duration: float = 1.0,
+    arm_at: float = 6.0,
+    extra: tuple[str, ...] = (),
+    standin: tuple[str, ...] = (),
+) -> tuple[int, str, dict[str, Any]]:
     sim_port, link_port = free_port(), free_port(socket.SOCK_STREAM)
     truth_port = free_port()
     out.mkdir(parents=True, exist_ok=True)
     common = ("--task", task, "--level", "jerk", "--seed", "0", "--duration", str(duration))
-    sim = procs.start(cli("ardupilot-sim", "--task", task, "--port", str(sim_port), "--ft", "none",
-                          "--ft-link", f"udpout:127.0.0.1:{truth_port}", "--idle-timeout", "2",
-                          "--out", str(out / "sim")))
+    sim = procs.start(
+        cli(
+            "ardupilot-sim",
+            "--task",
+            task,
+            "--port",
+            str(sim_port),
+            "--ft",
+            "none",
+            "--ft-link",
+            f"udpout:127.0.0.1:{truth_port}",
+            "--idle-timeout",
+            "2",
+            "--out",
+            str(out / "sim"),
+        )
+    )
     _wait_line(sim, "listening on udp")
-    ap = procs.start([sys.executable, str(STANDIN), "--sim-port", str(sim_port),
-                      "--link", f"tcpin:127.0.0.1:{link_port}", "--ekf-ready", "3", *standin])
+    ap = procs.start(
+        [
+            sys.executable,
+            str(STANDIN),
+            "--sim-port",
+            str(sim_port),
+            "--link",
+            f"tcpin:127.0.0.1:{link_port}",
+            "--ekf-ready",
+            "3",
+            *standin,
+        ]
+    )
     _wait_line(ap, "waiting for a MAVLink client")
-    ctl = procs.start(cli("controller", "--connect", f"tcp:127.0.0.1:{link_port}",
-                          "--truth-link", f"udpin:127.0.0.1:{truth_port}", "--arm-at",
-                          str(arm_at), "--out", str(out), "--no-plots",
-                          "--events", str(out / "events.jsonl"), *common, *extra))
+    ctl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"tcp:127.0.0.1:{link_port}",
+            "--truth-link",
+            f"udpin:127.0.0.1:{truth_port}",
+            "--arm-at",
+            str(arm_at),
+            "--out",
+            str(out),
+            "--no-plots",
+            "--events",
+            str(out / "events.jsonl"),
+            *common,
+            *extra,
+        )
+    )
     try:
         text, _ = ctl.communicate(timeout=300)
     finally:
@@ -77,8 +123,7 @@ def _physics(metrics: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in metrics.items() if not k.startswith("qp_time")}
 
 
-def test_the_chain_through_ardupilot_flies_and_repeats_bit_for_bit(procs: Procs,
-                                                                  tmp_path: Path) -> None:
+def test_the_chain_through_ardupilot_flies_and_repeats_bit_for_bit(procs: Procs, tmp_path: Path) -> None:
     runs = []
     for i in range(2):
         code, text, m = fly(procs, tmp_path / f"run{i}")
@@ -103,8 +148,7 @@ def test_the_chain_through_ardupilot_flies_and_repeats_bit_for_bit(procs: Procs,
     assert logs[0] == logs[1]
 
 
-def test_ardupilots_failsafe_ends_the_flight_with_the_results_written(procs: Procs,
-                                                                     tmp_path: Path) -> None:
+def test_ardupilots_failsafe_ends_the_flight_with_the_results_written(procs: Procs, tmp_path: Path) -> None:
     """The controller stops answering (SIGSTOP) in flight: the stand-in's script switches to
     BRAKE after THEX_LOSS_MS of ArduPilot's clock without a command; when the controller runs
     again it sees ArduPilot left mode 30, stops, writes its results and exits 3."""
@@ -114,16 +158,50 @@ def test_ardupilots_failsafe_ends_the_flight_with_the_results_written(procs: Pro
     sim_port, link_port, truth_port = free_port(), free_port(socket.SOCK_STREAM), free_port()
     out = tmp_path
     common = ("--task", "unconstrained", "--level", "jerk", "--seed", "0", "--duration", "20")
-    sim = procs.start(cli("ardupilot-sim", "--task", "unconstrained", "--port", str(sim_port),
-                          "--ft", "none", "--ft-link", f"udpout:127.0.0.1:{truth_port}",
-                          "--idle-timeout", "5"))
+    sim = procs.start(
+        cli(
+            "ardupilot-sim",
+            "--task",
+            "unconstrained",
+            "--port",
+            str(sim_port),
+            "--ft",
+            "none",
+            "--ft-link",
+            f"udpout:127.0.0.1:{truth_port}",
+            "--idle-timeout",
+            "5",
+        )
+    )
     _wait_line(sim, "listening on udp")
-    ap = procs.start([sys.executable, str(STANDIN), "--sim-port", str(sim_port),
-                      "--link", f"tcpin:127.0.0.1:{link_port}", "--ekf-ready", "3"])
+    ap = procs.start(
+        [
+            sys.executable,
+            str(STANDIN),
+            "--sim-port",
+            str(sim_port),
+            "--link",
+            f"tcpin:127.0.0.1:{link_port}",
+            "--ekf-ready",
+            "3",
+        ]
+    )
     _wait_line(ap, "waiting for a MAVLink client")
-    ctl = procs.start(cli("controller", "--connect", f"tcp:127.0.0.1:{link_port}",
-                          "--truth-link", f"udpin:127.0.0.1:{truth_port}", "--arm-at", "4",
-                          "--out", str(out), "--no-plots", *common))
+    ctl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"tcp:127.0.0.1:{link_port}",
+            "--truth-link",
+            f"udpin:127.0.0.1:{truth_port}",
+            "--arm-at",
+            "4",
+            "--out",
+            str(out),
+            "--no-plots",
+            *common,
+        )
+    )
     try:
         before = _wait_line(ctl, "armed in THEX Offboard (mode 30), flying", timeout_s=120)
         time.sleep(0.5)
@@ -143,9 +221,10 @@ def test_ardupilots_failsafe_ends_the_flight_with_the_results_written(procs: Pro
     assert "after the stop: autopilot ARMED, BRAKE" in text, text
 
 
-@pytest.mark.skipif(not os.environ.get("THEX_ARDUPILOT_BIN"),
-                    reason="needs a real ArduPilot SITL: set THEX_ARDUPILOT_BIN to its arducopter "
-                           "binary (docs/ardupilot.md)")
+@pytest.mark.skipif(
+    not os.environ.get("THEX_ARDUPILOT_BIN"),
+    reason="needs a real ArduPilot SITL: set THEX_ARDUPILOT_BIN to its arducopter binary (docs/ardupilot.md)",
+)
 def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> None:
     """controller ⇄ real ArduCopter (thex.parm, the THEX scripts) ⇄ ardupilot-sim: the
     controller arms ArduPilot in mode 30 once its pre-arm checks pass and flies the task on
@@ -154,17 +233,46 @@ def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> Non
     from real_ardupilot import ArduPilotInstance
 
     truth_port = free_port()
-    sim = procs.start(cli("ardupilot-sim", "--task", "push-and-slide", "--ft", "none",
-                          "--ft-link", f"udpout:127.0.0.1:{truth_port}", "--idle-timeout", "5",
-                          "--out", str(tmp_path / "sim")))
+    sim = procs.start(
+        cli(
+            "ardupilot-sim",
+            "--task",
+            "push-and-slide",
+            "--ft",
+            "none",
+            "--ft-link",
+            f"udpout:127.0.0.1:{truth_port}",
+            "--idle-timeout",
+            "5",
+            "--out",
+            str(tmp_path / "sim"),
+        )
+    )
     _wait_line(sim, "listening on udp")
     ap = ArduPilotInstance(tmp_path / "ardupilot", speedup=1.0)
     try:
-        ctl = procs.start(cli("controller", "--connect", "tcp:127.0.0.1:5760", "--truth-link",
-                              f"udpin:127.0.0.1:{truth_port}", "--arm-at", "50",
-                              "--heartbeat-timeout", "60", "--task", "push-and-slide",
-                              "--level", "jerk", "--duration", "10", "--out", str(tmp_path),
-                              "--no-plots"))
+        ctl = procs.start(
+            cli(
+                "controller",
+                "--connect",
+                "tcp:127.0.0.1:5760",
+                "--truth-link",
+                f"udpin:127.0.0.1:{truth_port}",
+                "--arm-at",
+                "50",
+                "--heartbeat-timeout",
+                "60",
+                "--task",
+                "push-and-slide",
+                "--level",
+                "jerk",
+                "--duration",
+                "10",
+                "--out",
+                str(tmp_path),
+                "--no-plots",
+            )
+        )
         text, _ = ctl.communicate(timeout=600)
     finally:
         ap.stop()
@@ -179,9 +287,27 @@ def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> Non
     print(text)
     # the issue's bar: RMS x, psi and wrench within 2x of the in-process run at the same rate
     ref_out = tmp_path / "in_process"
-    subprocess.run(cli("simulate", "--task", "push-and-slide", "--level", "jerk", "--seed", "0",
-                       "--rate", str(rate_hz), "--duration", "10", "--no-plots", "--out",
-                       str(ref_out)), check=True, capture_output=True, timeout=300)
+    subprocess.run(
+        cli(
+            "simulate",
+            "--task",
+            "push-and-slide",
+            "--level",
+            "jerk",
+            "--seed",
+            "0",
+            "--rate",
+            str(rate_hz),
+            "--duration",
+            "10",
+            "--no-plots",
+            "--out",
+            str(ref_out),
+        ),
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     ref = read_metrics(ref_out)
     ratios = {k: m[k] / ref[k] for k in ("rms_x", "rms_psi", "rms_wrench")}
     print("chain / in-process at", rate_hz, "Hz:", ratios)

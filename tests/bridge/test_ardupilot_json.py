@@ -21,8 +21,14 @@ def ardupilot_parse(json_text: str) -> dict[str, list[float]]:
     """SIM_JSON.cpp's parser, transcribed: strstr for the section, then for the key, skip
     len(key)+2 characters, sscanf "[%f, %f, %f]" (a blank in a scanf format matches any, also
     no, white space) or strtod."""
-    table = [("", "timestamp", 1), ("imu", "gyro", 3), ("imu", "accel_body", 3),
-             ("", "position", 3), ("", "quaternion", 4), ("", "velocity", 3)]
+    table = [
+        ("", "timestamp", 1),
+        ("imu", "gyro", 3),
+        ("imu", "accel_body", 3),
+        ("", "position", 3),
+        ("", "quaternion", 4),
+        ("", "velocity", 3),
+    ]
     out: dict[str, list[float]] = {}
     for section, key, n in table:
         i = json_text.find(section)
@@ -30,7 +36,7 @@ def ardupilot_parse(json_text: str) -> dict[str, list[float]]:
         i += len(section) + 1
         j = json_text.find(key, i)
         assert j >= 0, key
-        rest = json_text[j + len(key) + 2:]
+        rest = json_text[j + len(key) + 2 :]
         if n == 1:
             num = ""
             for ch in rest:
@@ -40,7 +46,7 @@ def ardupilot_parse(json_text: str) -> dict[str, list[float]]:
             out[key] = [float(num)]
         else:
             assert rest[0] == "["
-            vals = rest[1:rest.index("]")].split(",")
+            vals = rest[1 : rest.index("]")].split(",")
             assert len(vals) == n
             out[key] = [float(v) for v in vals]
     return out
@@ -62,8 +68,14 @@ def test_servo_packets_round_trip_and_bad_ones_are_named() -> None:
 
 
 def test_state_is_compact_json_that_ardupilots_parser_reads_exactly() -> None:
-    s = J.JsonState(1.25, (0.1, -0.2, 0.3), (0.01, 0.02, -9.81), (1.5, -2.25, -1.0),
-                    (0.9, 0.1, -0.3, 0.2), (0.5, 0.0, -0.125))
+    s = J.JsonState(
+        1.25,
+        (0.1, -0.2, 0.3),
+        (0.01, 0.02, -9.81),
+        (1.5, -2.25, -1.0),
+        (0.9, 0.1, -0.3, 0.2),
+        (0.5, 0.0, -0.125),
+    )
     data = s.encode()
     assert data.startswith(b"\n{") and data.endswith(b"}\n")
     assert b": " not in data and b", " not in data
@@ -76,12 +88,15 @@ def test_state_is_compact_json_that_ardupilots_parser_reads_exactly() -> None:
     rng = np.random.default_rng(1)
     for _ in range(50):  # the fast formatting is json's, byte for byte
         v = rng.standard_normal(17) * 10.0 ** rng.integers(-12, 6, 17)
-        st = J.JsonState(float(abs(v[0])), tuple(v[1:4]), tuple(v[4:7]), tuple(v[7:10]),
-                         tuple(v[10:14]), tuple(v[14:17]))  # type: ignore[arg-type]
+        st = J.JsonState(
+            float(abs(v[0])), tuple(v[1:4]), tuple(v[4:7]), tuple(v[7:10]), tuple(v[10:14]), tuple(v[14:17])
+        )  # type: ignore[arg-type]
         assert st.encode() == st.encode_json()
     with pytest.raises(J.JsonWireError, match="'position' must be a list of 3"):
-        J.decode_state(b'\n{"timestamp":1,"imu":{"gyro":[0,0,0],"accel_body":[0,0,0]},'
-                       b'"position":[1,2],"quaternion":[1,0,0,0],"velocity":[0,0,0]}\n')
+        J.decode_state(
+            b'\n{"timestamp":1,"imu":{"gyro":[0,0,0],"accel_body":[0,0,0]},'
+            b'"position":[1,2],"quaternion":[1,0,0,0],"velocity":[0,0,0]}\n'
+        )
 
 
 def test_frames_round_trip_and_mean_what_ardupilot_expects() -> None:
@@ -121,9 +136,27 @@ def _free_udp_port() -> int:
 def _start_sim(tmp_path: Path, *extra: str) -> tuple[subprocess.Popen[str], int]:
     port = _free_udp_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "thex_sitl.cli", "ardupilot-sim", "--task", "unconstrained",
-         "--port", str(port), "--ft", "none", "--out", str(tmp_path), "--idle-timeout", "2", *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [
+            sys.executable,
+            "-m",
+            "thex_sitl.cli",
+            "ardupilot-sim",
+            "--task",
+            "unconstrained",
+            "--port",
+            str(port),
+            "--ft",
+            "none",
+            "--out",
+            str(tmp_path),
+            "--idle-timeout",
+            "2",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     deadline = time.monotonic() + 60
     assert proc.stdout is not None
     for line in proc.stdout:
@@ -134,8 +167,7 @@ def _start_sim(tmp_path: Path, *extra: str) -> tuple[subprocess.Popen[str], int]
 
 
 def _exchange(sock: socket.socket, port: int, frame: int, pwm: list[int]) -> J.JsonState:
-    sock.sendto(J.ServoPacket(1000, frame, tuple(pwm) + (0,) * (16 - len(pwm))).encode(),
-                ("127.0.0.1", port))
+    sock.sendto(J.ServoPacket(1000, frame, tuple(pwm) + (0,) * (16 - len(pwm))).encode(), ("127.0.0.1", port))
     data, _ = sock.recvfrom(4096)
     return J.decode_state(data)
 
@@ -202,9 +234,23 @@ def test_ardupilot_sim_refuses_a_port_in_use(tmp_path: Path) -> None:
     blocker.bind(("127.0.0.1", 0))
     port = blocker.getsockname()[1]
     try:
-        r = subprocess.run([sys.executable, "-m", "thex_sitl.cli", "ardupilot-sim", "--task",
-                            "unconstrained", "--port", str(port), "--ft", "none"],
-                           capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "thex_sitl.cli",
+                "ardupilot-sim",
+                "--task",
+                "unconstrained",
+                "--port",
+                str(port),
+                "--ft",
+                "none",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     finally:
         blocker.close()
     assert r.returncode == 2

@@ -81,7 +81,8 @@ def test_pwm_map_round_trips_to_one_pwm_step() -> None:
     step = (p.omega_max_rad_s - p.omega_min_rad_s) / (P.PWM_MAX_US - P.PWM_MIN_US)
     assert np.max(np.abs(back - omega)) <= 0.5 * step + 1e-9
     assert P.omega_of_pwm([1000, 2000, 0, 2500], p) == pytest.approx(
-        [p.omega_min_rad_s, p.omega_max_rad_s, p.omega_min_rad_s, p.omega_max_rad_s])
+        [p.omega_min_rad_s, p.omega_max_rad_s, p.omega_min_rad_s, p.omega_max_rad_s]
+    )
     assert P.pwm_of_motor_output([math.nan, -0.2, 0.5, 1.7]).tolist() == [1000, 1000, 1500, 2000]
 
 

@@ -34,9 +34,11 @@ from bridge.truth_log import read_truth
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(ardupilot_binary() is None,
-                       reason=f"needs a real ArduPilot SITL: set {ARDUPILOT_ENV} to its arducopter "
-                              "binary (docs/ardupilot.md)"),
+    pytest.mark.skipif(
+        ardupilot_binary() is None,
+        reason=f"needs a real ArduPilot SITL: set {ARDUPILOT_ENV} to its arducopter "
+        "binary (docs/ardupilot.md)",
+    ),
 ]
 
 TAKEOFF_M = 1.5
@@ -54,9 +56,26 @@ def _tilt_deg(q: np.ndarray) -> np.ndarray:
 
 def test_ardupilot_takes_off_holds_and_takes_our_setpoints(tmp_path: Path) -> None:
     sim = subprocess.Popen(
-        [sys.executable, "-m", "thex_sitl.cli", "ardupilot-sim", "--task", "unconstrained",
-         "--spawn", "ground", "--ft", "none", "--out", str(tmp_path), "--idle-timeout", "3"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [
+            sys.executable,
+            "-m",
+            "thex_sitl.cli",
+            "ardupilot-sim",
+            "--task",
+            "unconstrained",
+            "--spawn",
+            "ground",
+            "--ft",
+            "none",
+            "--out",
+            str(tmp_path),
+            "--idle-timeout",
+            "3",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     assert sim.stdout is not None
     for line in sim.stdout:
         if "listening on udp" in line:
@@ -67,8 +86,12 @@ def test_ardupilot_takes_off_holds_and_takes_our_setpoints(tmp_path: Path) -> No
     try:
         c = Client("tcp:127.0.0.1:5760", timeout_s=60)
         hb = c.wait_heartbeat(60)
-        report["heartbeat"] = {"type": hb.type, "autopilot": hb.autopilot, "base_mode": hb.base_mode,
-                               "custom_mode": hb.custom_mode}
+        report["heartbeat"] = {
+            "type": hb.type,
+            "autopilot": hb.autopilot,
+            "base_mode": hb.base_mode,
+            "custom_mode": hb.custom_mode,
+        }
         assert hb.autopilot == 3  # MAV_AUTOPILOT_ARDUPILOTMEGA
         for msgid, iv in ((30, 100_000), (32, 100_000), (2, 1_000_000)):
             assert c.set_interval(msgid, iv) == 0
@@ -126,7 +149,8 @@ def test_ardupilot_takes_off_holds_and_takes_our_setpoints(tmp_path: Path) -> No
     height = z[hold] - z0
     report["hold"] = {
         "window_s": [float(t[hold][0]), float(t[hold][-1])],
-        "height_mean_m": float(height.mean()), "height_rms_dev_m": float(height.std()),
+        "height_mean_m": float(height.mean()),
+        "height_rms_dev_m": float(height.std()),
         "xy_rms_dev_m": float(np.sqrt(((xy[hold] - xy[hold].mean(0)) ** 2).sum(1).mean())),
         "xy_from_start_m": float(np.linalg.norm(xy[hold].mean(0) - xy[0])),
         "tilt_rms_deg": float(np.sqrt((_tilt_deg(q[hold]) ** 2).mean())),
@@ -143,9 +167,12 @@ def test_ardupilot_takes_off_holds_and_takes_our_setpoints(tmp_path: Path) -> No
     want = pwm_of_motor_output(u)
     ours = np.all(np.stack([sv[f"pwm_{i}_us"] for i in range(6)], axis=1) == want, axis=1)
     window = (sv["t_s"] > t_first_cmd_us * 1e-6 + 0.05) & (sv["t_s"] < last_cmd_us * 1e-6)
-    report["offboard"] = {"frames": int(window.sum()), "frames_with_our_pwm": int(ours[window].sum()),
-                          "first_frame_with_our_pwm_s": float(sv["t_s"][ours][0]),
-                          "first_command_s": t_first_cmd_us * 1e-6}
+    report["offboard"] = {
+        "frames": int(window.sum()),
+        "frames_with_our_pwm": int(ours[window].sum()),
+        "first_frame_with_our_pwm_s": float(sv["t_s"][ours][0]),
+        "first_command_s": t_first_cmd_us * 1e-6,
+    }
     assert ours[window].mean() > 0.95
 
     # ---- the failsafe, on ArduPilot's clock
@@ -154,16 +181,21 @@ def test_ardupilot_takes_off_holds_and_takes_our_setpoints(tmp_path: Path) -> No
     t_lost_ms = int(re.search(r"at (\d+) ms", lost[1]).group(1))  # type: ignore[union-attr]
     after = sv["t_s"] > t_lost_ms * 1e-3
     t_not_ours = float(sv["t_s"][after & ~ours][0])  # the overrides lapsed: ArduPilot's outputs
-    report["failsafe"] = {"last_command_ms": last_cmd_us / 1000, "switch_ms": t_lost_ms,
-                          "delay_ms": t_lost_ms - last_cmd_us / 1000,
-                          "pwm_not_ours_from_s": t_not_ours,
-                          "modes": [m for _, m in seen.modes],
-                          "mode_changes_ms": seen.modes}
+    report["failsafe"] = {
+        "last_command_ms": last_cmd_us / 1000,
+        "switch_ms": t_lost_ms,
+        "delay_ms": t_lost_ms - last_cmd_us / 1000,
+        "pwm_not_ours_from_s": t_not_ours,
+        "modes": [m for _, m in seen.modes],
+        "mode_changes_ms": seen.modes,
+    }
     assert MODE_BRAKE in [m for _, m in seen.modes]
     assert 500 < t_lost_ms - last_cmd_us / 1000 <= 1000  # ArduPilot's timeout + 0.5 s
     late = t > t_lost_ms * 1e-3 + 1.0
-    report["after_loss"] = {"height_drop_m": float(z[t > t_lost_ms * 1e-3][0] - z[late].min()),
-                            "xy_drift_m": float(np.linalg.norm(xy[late] - xy[late][0], axis=1).max())}
+    report["after_loss"] = {
+        "height_drop_m": float(z[t > t_lost_ms * 1e-3][0] - z[late].min()),
+        "xy_drift_m": float(np.linalg.norm(xy[late] - xy[late][0], axis=1).max()),
+    }
     print(json.dumps(report, indent=1))
     (tmp_path / "report.json").write_text(json.dumps(report, indent=1))
     a = report["after_loss"]
@@ -182,16 +214,30 @@ def test_hil_check_and_shadow_over_udp_and_a_serial_pty(procs: Any, tmp_path: Pa
     from bridge.link import free_port
 
     udp = free_port()
-    sim = procs.start(cli("ardupilot-sim", "--task", "unconstrained", "--spawn", "ground",
-                          "--idle-timeout", "5", "--out", str(tmp_path / "sim")))
+    sim = procs.start(
+        cli(
+            "ardupilot-sim",
+            "--task",
+            "unconstrained",
+            "--spawn",
+            "ground",
+            "--idle-timeout",
+            "5",
+            "--out",
+            str(tmp_path / "sim"),
+        )
+    )
     assert sim.stdout is not None
     for line in sim.stdout:
         if "listening on udp" in line:
             break
     dev_ap, dev_check, stop = pty_pair()
-    ap = ArduPilotInstance(tmp_path / "ardupilot", speedup=1.0,
-                           extra_params={"SERIAL2_PROTOCOL": 2, "SERIAL2_BAUD": 921},
-                           serials={0: f"udpclient:127.0.0.1:{udp}", 2: f"uart:{dev_ap}:921600"})
+    ap = ArduPilotInstance(
+        tmp_path / "ardupilot",
+        speedup=1.0,
+        extra_params={"SERIAL2_PROTOCOL": 2, "SERIAL2_BAUD": 921},
+        serials={0: f"udpclient:127.0.0.1:{udp}", 2: f"uart:{dev_ap}:921600"},
+    )
     url = f"udp:127.0.0.1:{udp}"
     report: dict[str, Any] = {}
     try:
@@ -205,16 +251,33 @@ def test_hil_check_and_shadow_over_udp_and_a_serial_pty(procs: Any, tmp_path: Pa
             report["position_after_s"] = time.monotonic() - t0
         finally:
             c.close()
-        for name, connect, extra in (("udp", url, ()),
-                                     ("pty", f"serial:{dev_check}:921600", ("--rate", "1000"))):
-            chk = procs.start(cli("hil-check", "--connect", connect, "--ft", "zenoh", "--task",
-                                  "unconstrained", *extra))
+        for name, connect, extra in (
+            ("udp", url, ()),
+            ("pty", f"serial:{dev_check}:921600", ("--rate", "1000")),
+        ):
+            chk = procs.start(
+                cli("hil-check", "--connect", connect, "--ft", "zenoh", "--task", "unconstrained", *extra)
+            )
             out, _ = chk.communicate(timeout=300)
             print(out)
             report[name] = (chk.returncode, out)
-        sh = procs.start(cli("controller", "--connect", url, "--shadow", "--ft", "zenoh", "--task",
-                             "unconstrained", "--duration", "3", "--out", str(tmp_path / "shadow"),
-                             "--no-plots"))
+        sh = procs.start(
+            cli(
+                "controller",
+                "--connect",
+                url,
+                "--shadow",
+                "--ft",
+                "zenoh",
+                "--task",
+                "unconstrained",
+                "--duration",
+                "3",
+                "--out",
+                str(tmp_path / "shadow"),
+                "--no-plots",
+            )
+        )
         text, _ = sh.communicate(timeout=300)
         print(text)
     finally:
@@ -226,8 +289,7 @@ def test_hil_check_and_shadow_over_udp_and_a_serial_pty(procs: Any, tmp_path: Pa
         code, out = report[name]
         assert "ARDUPILOTMEGA" in out and "rate ODOMETRY" not in out, out
         for n in ("HIGHRES_IMU", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"):
-            row = re.search(rf"^rate {n}\s+PASS\s+requested 200 Hz \(every 5 ms.*\(ack 0\)",
-                            out, re.M)
+            row = re.search(rf"^rate {n}\s+PASS\s+requested 200 Hz \(every 5 ms.*\(ack 0\)", out, re.M)
             assert row is not None, out
         for check in ("latency", "packet loss", "FT stream", "signing", "identity", "heartbeat"):
             assert re.search(rf"^{check}\s+PASS", out, re.M), out

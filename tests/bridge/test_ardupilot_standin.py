@@ -50,14 +50,42 @@ def fly(out: Path, engage_ms: int = 3500, stop_ms: int = 5000) -> dict[str, Any]
     ``stop_ms`` (the loss), read until the failsafe."""
     sim_port, link_port = _port(socket.SOCK_DGRAM), _port(socket.SOCK_STREAM)
     sim = subprocess.Popen(
-        [sys.executable, "-m", "thex_sitl.cli", "ardupilot-sim", "--task", "unconstrained",
-         "--port", str(sim_port), "--ft", "none", "--out", str(out), "--idle-timeout", "1"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [
+            sys.executable,
+            "-m",
+            "thex_sitl.cli",
+            "ardupilot-sim",
+            "--task",
+            "unconstrained",
+            "--port",
+            str(sim_port),
+            "--ft",
+            "none",
+            "--out",
+            str(out),
+            "--idle-timeout",
+            "1",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     _wait_line(sim, "listening on udp")
     ap = subprocess.Popen(
-        [sys.executable, str(HERE / "ardupilot_standin.py"), "--sim-port", str(sim_port),
-         "--link", f"tcpin:127.0.0.1:{link_port}", "--ekf-ready", "2"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [
+            sys.executable,
+            str(HERE / "ardupilot_standin.py"),
+            "--sim-port",
+            str(sim_port),
+            "--link",
+            f"tcpin:127.0.0.1:{link_port}",
+            "--ekf-ready",
+            "2",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     _wait_line(ap, "waiting for a MAVLink client")
     c = Client(f"tcp:127.0.0.1:{link_port}")
     res: dict[str, Any] = {}

@@ -22,8 +22,9 @@ INT32, REAL32 = 6, 9
 def gcs(procs: Procs, request: pytest.FixtureRequest) -> Iterator[Probe]:
     extra = getattr(request, "param", [])
     p1, p2 = free_port(), free_port()
-    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                    "--task", "unconstrained", *extra))
+    procs.start(
+        cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet", "--task", "unconstrained", *extra)
+    )
     probe = Probe(f"udp:127.0.0.1:{p2}")
     try:
         assert probe.wait("HEARTBEAT", 20.0) is not None
@@ -136,16 +137,14 @@ def _stream(gcs: Probe, omega: list[float], seconds: float, seq: int = 0) -> flo
     t_end = time.monotonic() + seconds
     t_sent = time.monotonic()
     while time.monotonic() < t_end:
-        gcs.ep.send(gcs.d.MAVLink_propeller_speed_setpoint_message(
-            0, seq, omega, 1, 1, 0, 0))
+        gcs.ep.send(gcs.d.MAVLink_propeller_speed_setpoint_message(0, seq, omega, 1, 1, 0, 0))
         t_sent = time.monotonic()
         gcs.pump(0.02)
     return t_sent
 
 
 def _hb(gcs: Probe, pred: object, timeout_s: float = 3.0) -> object:
-    return gcs.wait("HEARTBEAT", timeout_s,
-                    lambda m: m.get_srcComponent() == 1 and pred(m))  # type: ignore[operator]
+    return gcs.wait("HEARTBEAT", timeout_s, lambda m: m.get_srcComponent() == 1 and pred(m))  # type: ignore[operator]
 
 
 @pytest.mark.slow
@@ -237,14 +236,21 @@ def test_lockstep_clock_advances_only_on_new_setpoints(gcs: Probe) -> None:
 @pytest.mark.slow
 def test_the_streams_a_ground_station_waits_for_at_px4_rates_and_on_request(gcs: Probe) -> None:
     # PX4's onboard-link defaults (docs/facts.md §9), as GET_MESSAGE_INTERVAL reports them
-    want_us = {1: 200_000, 24: 125_000, 33: 20_000, 147: 2_000_000, 242: 2_000_000,
-               245: 200_000, 74: 100_000, 2: 1_000_000}
+    want_us = {
+        1: 200_000,
+        24: 125_000,
+        33: 20_000,
+        147: 2_000_000,
+        242: 2_000_000,
+        245: 200_000,
+        74: 100_000,
+        2: 1_000_000,
+    }
     for mid, us in want_us.items():
         assert gcs.command(510, mid) == 0, mid
         mi = gcs.wait("MESSAGE_INTERVAL", 2.0, lambda m, mid=mid: m.message_id == mid)
         assert mi is not None and mi.interval_us == us, mid
-    for typ in ("SYS_STATUS", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "EXTENDED_SYS_STATE",
-                "VFR_HUD"):
+    for typ in ("SYS_STATUS", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "EXTENDED_SYS_STATE", "VFR_HUD"):
         assert gcs.wait(typ, 3.0) is not None, typ
     gps = gcs.wait("GPS_RAW_INT", 2.0)
     assert gps.fix_type == 3 and gps.lat == 473977420 and gps.lon == 85455940
@@ -259,5 +265,4 @@ def test_the_streams_a_ground_station_waits_for_at_px4_rates_and_on_request(gcs:
     assert gcs.command(512, 147) == 0 and gcs.wait("BATTERY_STATUS", 2.0) is not None  # on request
     assert gcs.command(511, 147, 0) == 0
     assert gcs.command(510, 147) == 0
-    assert gcs.wait("MESSAGE_INTERVAL", 2.0,
-                    lambda m: m.message_id == 147).interval_us == 2_000_000
+    assert gcs.wait("MESSAGE_INTERVAL", 2.0, lambda m: m.message_id == 147).interval_us == 2_000_000

@@ -29,8 +29,11 @@ def test_private_ids_and_standard_esc_status() -> None:
     assert D.MAVLINK_MSG_ID_ESC_STATUS == 291
 
 
-quats = st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(
-    lambda q: np.linalg.norm(q) > 0.1).map(lambda q: np.array(q) / np.linalg.norm(q))
+quats = (
+    st.lists(st.floats(-1, 1), min_size=4, max_size=4)
+    .filter(lambda q: np.linalg.norm(q) > 0.1)
+    .map(lambda q: np.array(q) / np.linalg.norm(q))
+)
 
 
 @given(quats)
@@ -50,10 +53,16 @@ def test_up_is_minus_down_and_gravity_specific_force() -> None:
 
 def _meas(rng: np.random.Generator) -> Measurement:
     q = rng.normal(size=4)
-    return Measurement(t_s=1.234, p_W=rng.normal(size=3), v_W=rng.normal(size=3),
-                       q_WB=q / np.linalg.norm(q), gyro_B=rng.normal(size=3),
-                       accel_B=rng.normal(size=3) + np.array([0.0, 0.0, 9.81]),
-                       omega_rad_s=rng.uniform(300, 900, 6), ft_S=rng.normal(size=6) * 5)
+    return Measurement(
+        t_s=1.234,
+        p_W=rng.normal(size=3),
+        v_W=rng.normal(size=3),
+        q_WB=q / np.linalg.norm(q),
+        gyro_B=rng.normal(size=3),
+        accel_B=rng.normal(size=3) + np.array([0.0, 0.0, 9.81]),
+        omega_rad_s=rng.uniform(300, 900, 6),
+        ft_S=rng.normal(size=6) * 5,
+    )
 
 
 def test_measurement_round_trip_within_float32() -> None:
@@ -68,8 +77,7 @@ def test_measurement_round_trip_within_float32() -> None:
         r = tel.measurement()
         assert r.t_s == m.t_s
         for f in ("p_W", "v_W", "q_WB", "gyro_B", "accel_B", "ft_S"):
-            np.testing.assert_allclose(getattr(r, f), getattr(m, f), rtol=3e-7, atol=3e-6,
-                                       err_msg=f)
+            np.testing.assert_allclose(getattr(r, f), getattr(m, f), rtol=3e-7, atol=3e-6, err_msg=f)
         # ESC_STATUS is integer rpm: 1 rpm = 0.105 rad/s
         np.testing.assert_allclose(r.omega_rad_s, m.omega_rad_s, atol=0.5 / C.RAD_S_TO_RPM + 1e-9)
 

@@ -43,8 +43,12 @@ def interpolate(value: Any, env: dict[str, str]) -> Any:
 def test_compose_file_validates_against_the_compose_spec() -> None:
     exe = shutil.which("check-jsonschema", path=str(BIN)) or shutil.which("check-jsonschema")
     assert exe is not None, "pip install check-jsonschema (test extra)"
-    r = subprocess.run([exe, "--builtin-schema", "vendor.compose-spec", str(COMPOSE)],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [exe, "--builtin-schema", "vendor.compose-spec", str(COMPOSE)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     doc = yaml.safe_load(COMPOSE.read_text())
     assert {"plant", "controller", "mavproxy"} <= set(doc["services"])
@@ -56,8 +60,9 @@ def test_schema_check_rejects_a_broken_compose_file(tmp_path: Path) -> None:
     assert exe is not None
     bad = tmp_path / "docker-compose.yml"
     bad.write_text(COMPOSE.read_text().replace("    command:", "    komand:", 1))
-    r = subprocess.run([exe, "--builtin-schema", "vendor.compose-spec", str(bad)],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [exe, "--builtin-schema", "vendor.compose-spec", str(bad)], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode != 0
 
 
@@ -80,8 +85,10 @@ def test_results_go_to_out_and_belong_to_the_checkouts_owner() -> None:
     env = {"THEX_UID": "", "THEX_GID": ""}
     for name in ("controller", "mavproxy"):
         svc = interpolate(svcs[name], {})
-        vols = dict(v.rsplit(":", 1)[0].split(":", 1) if v.endswith(":ro") else v.split(":", 1)
-                    for v in svc["volumes"])
+        vols = dict(
+            v.rsplit(":", 1)[0].split(":", 1) if v.endswith(":ro") else v.split(":", 1)
+            for v in svc["volumes"]
+        )
         # ./out (not ./out/compose) is mounted, so the entry point can hand a root-created
         # ./out to the user; the owner reference is this compose file, present in any checkout
         assert vols["./out"] == "/out", name
@@ -107,8 +114,7 @@ def test_shut_down_order_lets_the_controller_finish_and_gcs_cannot_end_the_fligh
     assert svcs["controller"]["depends_on"] == ["plant"]
     # the lockstep link over loopback in the plant's network namespace (3x the bridge's speed)
     assert svcs["controller"]["network_mode"] == "service:plant"
-    assert interpolate(svcs["controller"]["environment"], {})["THEX_CONNECT"] == \
-        "udpout:127.0.0.1:14580"
+    assert interpolate(svcs["controller"]["environment"], {})["THEX_CONNECT"] == "udpout:127.0.0.1:14580"
     grace = svcs["controller"]["stop_grace_period"]
     assert grace.endswith("s") and int(grace[:-1]) >= 20  # stopped early: writes what it has
 
@@ -140,11 +146,19 @@ def test_dockerfile_runtime_stage_is_slim_compiled_and_leftover_free() -> None:
     build_body = "\n".join(build)
     assert re.search(r'pip install --no-deps "MAVProxy', build_body)
     assert not re.search(r"pip install (?!--no-deps)[^&]*MAVProxy", build_body)
-    ignore = [ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()
-              if ln.strip() and not ln.startswith("#")]
+    ignore = [
+        ln.strip()
+        for ln in (ROOT / ".dockerignore").read_text().splitlines()
+        if ln.strip() and not ln.startswith("#")
+    ]
     assert ignore[0] == "*"  # an allow-list: .venv, out/, .git never enter the build context
-    assert {ln[1:] for ln in ignore if ln.startswith("!")} == \
-        {"pyproject.toml", "README.md", "thex_sitl", "bridge", "sitl_models"}
+    assert {ln[1:] for ln in ignore if ln.startswith("!")} == {
+        "pyproject.toml",
+        "README.md",
+        "thex_sitl",
+        "bridge",
+        "sitl_models",
+    }
 
 
 def _service_proc(procs: Procs, svc: dict[str, Any], env: dict[str, str]) -> Any:
@@ -152,9 +166,15 @@ def _service_proc(procs: Procs, svc: dict[str, Any], env: dict[str, str]) -> Any
     exe = BIN / cmd[0]  # the console scripts the image installs, from this environment
     assert exe.exists(), exe
     penv = {**env, **{k: str(v) for k, v in svc.get("environment", {}).items()}}
-    p = subprocess.Popen([str(exe), *cmd[1:]], env=penv, cwd=ROOT, text=True,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                         stdin=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [str(exe), *cmd[1:]],
+        env=penv,
+        cwd=ROOT,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+    )
     procs.procs.append(p)
     return p
 
@@ -162,15 +182,24 @@ def _service_proc(procs: Procs, svc: dict[str, Any], env: dict[str, str]) -> Any
 @pytest.mark.slow
 def test_compose_services_fly_together_on_loopback(procs: Procs, tmp_path: Path) -> None:
     gcs_udp, gcs_tcp = free_port(), free_port(1)
-    host_env = {**os.environ,
-                "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
-                "MPLBACKEND": "Agg"}
+    host_env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+        "MPLBACKEND": "Agg",
+    }
     # what a user would put in .env to run the services on one host instead of a compose network
-    compose_env = {"THEX_BIND": "127.0.0.1", "THEX_PLANT_HOST": "127.0.0.1",
-                   "THEX_API_PORT": str(free_port()), "THEX_GCS_PORT": str(free_port()),
-                   "THEX_GCS_OUT": f"udpout:127.0.0.1:{gcs_udp}",
-                   "THEX_GCS_TCP_PORT": str(gcs_tcp), "THEX_TASK": "unconstrained",
-                   "THEX_DURATION": "1.0", "THEX_SEED": "2", "THEX_OUT": str(tmp_path)}
+    compose_env = {
+        "THEX_BIND": "127.0.0.1",
+        "THEX_PLANT_HOST": "127.0.0.1",
+        "THEX_API_PORT": str(free_port()),
+        "THEX_GCS_PORT": str(free_port()),
+        "THEX_GCS_OUT": f"udpout:127.0.0.1:{gcs_udp}",
+        "THEX_GCS_TCP_PORT": str(gcs_tcp),
+        "THEX_TASK": "unconstrained",
+        "THEX_DURATION": "1.0",
+        "THEX_SEED": "2",
+        "THEX_OUT": str(tmp_path),
+    }
     doc = interpolate(yaml.safe_load(COMPOSE.read_text()), compose_env)
     svcs = doc["services"]
     plant = _service_proc(procs, svcs["plant"], host_env)
@@ -225,8 +254,7 @@ def _read_until(p: Any, marker: str) -> str:
 
 
 @pytest.mark.slow
-def test_sigterm_after_the_flight_is_not_an_error_and_during_it_is_130(procs: Procs,
-                                                                         tmp_path: Path) -> None:
+def test_sigterm_after_the_flight_is_not_an_error_and_during_it_is_130(procs: Procs, tmp_path: Path) -> None:
     """What compose does to the controller when another container ends first: SIGTERM. While it
     writes its results after the flight: they are written, exit 0. During the flight: what was
     flown is written, exit 130."""
@@ -237,10 +265,31 @@ def test_sigterm_after_the_flight_is_not_an_error_and_during_it_is_130(procs: Pr
     for case, marker, want in (("after", "flight over", 0), ("during", "flying", 130)):
         p1, p2 = free_port(), free_port()
         out = tmp_path / case
-        plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                                "--task", "unconstrained", "--duration", "2.0"))
-        ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--out",
-                               str(out), "--task", "unconstrained", "--duration", "2.0"))
+        plant = procs.start(
+            cli(
+                "plant",
+                "--link",
+                f"udp:127.0.0.1:{p1}:{p2}",
+                "--quiet",
+                "--task",
+                "unconstrained",
+                "--duration",
+                "2.0",
+            )
+        )
+        ctrl = procs.start(
+            cli(
+                "controller",
+                "--connect",
+                f"udp:127.0.0.1:{p2}",
+                "--out",
+                str(out),
+                "--task",
+                "unconstrained",
+                "--duration",
+                "2.0",
+            )
+        )
         seen = _read_until(ctrl, marker)
         if case == "during":
             time.sleep(0.3)  # some steps flown (the 2 s flight takes longer than that)
@@ -263,7 +312,8 @@ def test_sigterm_after_the_flight_is_not_an_error_and_during_it_is_130(procs: Pr
 
 @pytest.mark.slow
 def test_sigterm_as_the_plant_exits_on_the_disarm_is_not_an_interrupted_flight(
-        procs: Procs, tmp_path: Path) -> None:
+    procs: Procs, tmp_path: Path
+) -> None:
     """`docker compose up --exit-code-from controller`: the plant exits on our disarm
     (THEX_EXIT_AFTER_FLIGHT), compose then stops every container, and the controller gets SIGTERM
     while it waits for the plant's HEARTBEAT after the disarm (on a real engine this was exit
@@ -273,11 +323,33 @@ def test_sigterm_as_the_plant_exits_on_the_disarm_is_not_an_interrupted_flight(
     from bridge_helpers import cli
 
     p1, p2 = free_port(), free_port()
-    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                            "--exit-after-flight", "--task", "unconstrained", "--duration", "2.0"))
-    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--out",
-                           str(tmp_path), "--no-plots", "--task", "unconstrained",
-                           "--duration", "2.0"))
+    plant = procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--quiet",
+            "--exit-after-flight",
+            "--task",
+            "unconstrained",
+            "--duration",
+            "2.0",
+        )
+    )
+    ctrl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{p2}",
+            "--out",
+            str(tmp_path),
+            "--no-plots",
+            "--task",
+            "unconstrained",
+            "--duration",
+            "2.0",
+        )
+    )
     seen = _read_until(ctrl, "flying")
     plant.wait(timeout=120)
     ctrl.send_signal(signal.SIGTERM)  # what compose's abort-on-exit does, at once

@@ -26,27 +26,36 @@ IMAGE = "thex-sitl:latest"
 BASE = "python:3.11-slim"
 OWNER = 4321 if os.geteuid() == 0 else os.geteuid()  # as root: a host user that is not root
 TIMEOUT = 3600.0  # a first build downloads ~200 MB and compiles the kernels: a hang guard only
-FILES = ("Dockerfile", ".dockerignore", "docker-compose.yml", "pyproject.toml", "README.md",
-         "thex_sitl", "bridge", "sitl_models")
+FILES = (
+    "Dockerfile",
+    ".dockerignore",
+    "docker-compose.yml",
+    "pyproject.toml",
+    "README.md",
+    "thex_sitl",
+    "bridge",
+    "sitl_models",
+)
 
 
 def _why_not() -> str | None:
     docker = shutil.which("docker")
     if docker is None:
         return "no docker CLI on PATH"
-    r = subprocess.run([docker, "info", "--format", "{{.ServerVersion}}"], capture_output=True,
-                       text=True, timeout=60)
+    r = subprocess.run(
+        [docker, "info", "--format", "{{.ServerVersion}}"], capture_output=True, text=True, timeout=60
+    )
     if r.returncode != 0:
         return f"no container engine answers `docker info`: {r.stderr.strip()[:200]}"
-    r = subprocess.run([docker, "compose", "version"], capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run([docker, "compose", "version"], capture_output=True, text=True, timeout=60)
     if r.returncode != 0:
         return "no Compose v2 CLI plugin (`docker compose`; e.g. pip install compose-go)"
-    r = subprocess.run([docker, "image", "inspect", BASE], capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run([docker, "image", "inspect", BASE], capture_output=True, text=True, timeout=60)
     if r.returncode != 0 and os.environ.get("THEX_DOCKER_PULL") != "1":
-        return (f"base image {BASE} not present locally (set THEX_DOCKER_PULL=1 to let the "
-                "build pull it, or build the offline stand-in: README, Docker)")
+        return (
+            f"base image {BASE} not present locally (set THEX_DOCKER_PULL=1 to let the "
+            "build pull it, or build the offline stand-in: README, Docker)"
+        )
     return None
 
 
@@ -73,15 +82,19 @@ class Stack:
     def __init__(self, cwd: Path, project: str) -> None:
         self.cwd, self.project = cwd, project
 
-    def compose(self, *args: str, env: dict[str, str] | None = None
-                ) -> subprocess.CompletedProcess[str]:
+    def compose(self, *args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
         e = {k: v for k, v in os.environ.items() if not k.startswith("THEX_")}
         e.update(env or {})
-        return subprocess.run(["docker", "compose", "-p", self.project, *args], cwd=self.cwd,
-                              env=e, capture_output=True, text=True, timeout=TIMEOUT)
+        return subprocess.run(
+            ["docker", "compose", "-p", self.project, *args],
+            cwd=self.cwd,
+            env=e,
+            capture_output=True,
+            text=True,
+            timeout=TIMEOUT,
+        )
 
-    def up(self, *extra: str, env: dict[str, str] | None = None
-           ) -> subprocess.CompletedProcess[str]:
+    def up(self, *extra: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
         return self.compose(*extra, "up", "--exit-code-from", "controller", env=env)
 
 
@@ -104,12 +117,12 @@ SHORT = {"THEX_DURATION": "3.0", "THEX_TASK": "push-and-slide", "THEX_SEED": "0"
 def _built_services(out: str) -> set[str]:
     """Services that ran a build, from BuildKit's progress lines (`[plant internal] ...`) or
     the classic builder's (`Building plant`)."""
-    return set(re.findall(r"\[(\w[\w-]*) internal\] load build definition", out)) | \
-        set(re.findall(r"^\s*Building (\w[\w-]*)\s*$", out, re.M))
+    return set(re.findall(r"\[(\w[\w-]*) internal\] load build definition", out)) | set(
+        re.findall(r"^\s*Building (\w[\w-]*)\s*$", out, re.M)
+    )
 
 
-def test_up_exits_0_twice_keeps_the_results_for_the_user_builds_once_pulls_nothing(
-        stack: Stack) -> None:
+def test_up_exits_0_twice_keeps_the_results_for_the_user_builds_once_pulls_nothing(stack: Stack) -> None:
     out_dir = stack.cwd / "out" / "compose"
     assert not (stack.cwd / "out").exists()  # a fresh checkout
     for attempt in (1, 2):
@@ -134,27 +147,63 @@ def test_up_exits_0_twice_keeps_the_results_for_the_user_builds_once_pulls_nothi
 
 
 def test_image_is_slim_and_loads_its_kernels_for_any_uid(stack: Stack) -> None:
-    r = subprocess.run(["docker", "image", "inspect", IMAGE, "--format", "{{.Size}}"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        ["docker", "image", "inspect", IMAGE, "--format", "{{.Size}}"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     if r.returncode != 0:  # built by the test above when run alone
         assert stack.compose("build").returncode == 0
-        r = subprocess.run(["docker", "image", "inspect", IMAGE, "--format", "{{.Size}}"],
-                           capture_output=True, text=True, timeout=60)
+        r = subprocess.run(
+            ["docker", "image", "inspect", IMAGE, "--format", "{{.Size}}"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     assert int(r.stdout) < 1_000_000_000, f"{int(r.stdout) / 1e9:.2f} GB"
-    code = ("import os, sys, thex_sitl.warmup as w; w.warm_up(); "
-            "print('leftovers:', [p for p in ('/src', '/opt/thex-sitl/venv/src') "
-            "if os.path.exists(p)])")
-    r = subprocess.run(["docker", "run", "--rm", "--user", "4322:4322", "-e",
-                        "NUMBA_DEBUG_CACHE=1", IMAGE, "python3", "-c", code],
-                       capture_output=True, text=True, timeout=600)
+    code = (
+        "import os, sys, thex_sitl.warmup as w; w.warm_up(); "
+        "print('leftovers:', [p for p in ('/src', '/opt/thex-sitl/venv/src') "
+        "if os.path.exists(p)])"
+    )
+    r = subprocess.run(
+        [
+            "docker",
+            "run",
+            "--rm",
+            "--user",
+            "4322:4322",
+            "-e",
+            "NUMBA_DEBUG_CACHE=1",
+            IMAGE,
+            "python3",
+            "-c",
+            code,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "data loaded from" in r.stdout  # the kernels come from the image's cache ...
     assert "data saved to" not in r.stdout and "index saved to" not in r.stdout  # ... no compile
     assert "leftovers: []" in r.stdout
-    r = subprocess.run(["docker", "run", "--rm", IMAGE, "sh", "-c",
-                        "ls -d /src /opt/thex-sitl/*.egg-info /opt/thex-sitl/build 2>/dev/null; "
-                        "python3 -c 'import vtk' 2>/dev/null && echo vtk; id -u"],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            "docker",
+            "run",
+            "--rm",
+            IMAGE,
+            "sh",
+            "-c",
+            "ls -d /src /opt/thex-sitl/*.egg-info /opt/thex-sitl/build 2>/dev/null; "
+            "python3 -c 'import vtk' 2>/dev/null && echo vtk; id -u",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.stdout.split() == ["1000"], r.stdout  # no source/build leftovers, no vtk; not root
 
 

@@ -23,16 +23,19 @@ def test_resolve_accepts_numbers_auto_none_and_names_what_is_wrong() -> None:
     with pytest.raises(ValueError, match=r"'two' is not a CPU number, 'auto' or 'none'"):
         resolve("two")
     missing = max(cpus) + 1
-    with pytest.raises(ValueError, match=rf"CPU {missing} is not one of this process's CPUs "
-                                         rf"\({', '.join(map(str, cpus))}\)"):
+    with pytest.raises(
+        ValueError,
+        match=rf"CPU {missing} is not one of this process's CPUs "
+        rf"\({', '.join(map(str, cpus))}\)",
+    ):
         resolve(str(missing))
 
 
 def test_pin_sets_the_affinity_of_this_process_only() -> None:
-    code = ("import os; from bridge.cpu import pin; c = pin('auto'); "
-            "print(c, sorted(os.sched_getaffinity(0)))")
-    out = subprocess.run([*cli()[:1], "-c", code], env=env(), capture_output=True, text=True,
-                         check=True).stdout.split(" ", 1)
+    code = "import os; from bridge.cpu import pin; c = pin('auto'); print(c, sorted(os.sched_getaffinity(0)))"
+    out = subprocess.run(
+        [*cli()[:1], "-c", code], env=env(), capture_output=True, text=True, check=True
+    ).stdout.split(" ", 1)
     cpu = allowed()[-1]
     assert int(out[0]) == cpu and out[1].strip() == f"[{cpu}]"
     before = os.sched_getaffinity(0)
@@ -42,8 +45,7 @@ def test_pin_sets_the_affinity_of_this_process_only() -> None:
 @pytest.mark.parametrize("command", ["plant", "controller", "px4-sim", "demo"])
 def test_a_bad_cpu_is_refused_before_anything_starts(command: str) -> None:
     bad = str(max(allowed()) + 1)
-    r = subprocess.run(cli(command, "--cpu", bad), env=env(), capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run(cli(command, "--cpu", bad), env=env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2, r.stdout + r.stderr
     assert f"--cpu: CPU {bad} is not one of this process's CPUs" in r.stderr
     assert "Traceback" not in r.stderr
@@ -52,8 +54,7 @@ def test_a_bad_cpu_is_refused_before_anything_starts(command: str) -> None:
 def test_a_plant_started_with_cpu_runs_on_that_cpu(procs: Procs) -> None:
     cpu = allowed()[0]
     p1, p2 = free_port(), free_port()
-    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                            "--cpu", str(cpu)))
+    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet", "--cpu", str(cpu)))
     deadline = time.monotonic() + 60
     while os.sched_getaffinity(plant.pid) != {cpu}:
         assert plant.poll() is None, plant.communicate()[0]

@@ -32,9 +32,16 @@ from thex_sitl.types import Measurement
 D = dialect.load()
 LAYOUTS = C.hot_layouts(D)
 KEY = bytes(range(7, 39))
-INT_RANGES = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 65535),
-              "int16_t": (-32768, 32767), "uint32_t": (0, 2**32 - 1), "int32_t": (-2**31, 2**31 - 1),
-              "uint64_t": (0, 2**63 - 1), "int64_t": (-2**63, 2**63 - 1)}
+INT_RANGES = {
+    "uint8_t": (0, 255),
+    "int8_t": (-128, 127),
+    "uint16_t": (0, 65535),
+    "int16_t": (-32768, 32767),
+    "uint32_t": (0, 2**32 - 1),
+    "int32_t": (-(2**31), 2**31 - 1),
+    "uint64_t": (0, 2**63 - 1),
+    "int64_t": (-(2**63), 2**63 - 1),
+}
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -84,15 +91,20 @@ def _with_flags(frame: bytes, incompat: int, compat: int, crc_extra: int) -> byt
     sig = S.SIG_LEN if b[2] & 0x01 else 0
     p1 = 10 + b[1]
     crc = hotpath.crc16(bytes([crc_extra]), hotpath.crc16(bytes(b[1:p1])))
-    b[p1:p1 + 2] = crc.to_bytes(2, "little")
-    return bytes(b[:p1 + 2 + sig])
+    b[p1 : p1 + 2] = crc.to_bytes(2, "little")
+    return bytes(b[: p1 + 2 + sig])
 
 
 # ---------------------------------------------------------------------- scan
 def _scan_case(name: str) -> Any:
     @SETTINGS
-    @given(msg=messages(name), signed=st.booleans(), compat=st.integers(0, 255),
-           incompat=st.sampled_from([0, 0, 0, 2, 4, 0x80, 0xFE]), seq=st.integers(0, 255))
+    @given(
+        msg=messages(name),
+        signed=st.booleans(),
+        compat=st.integers(0, 255),
+        incompat=st.sampled_from([0, 0, 0, 2, 4, 0x80, 0xFE]),
+        seq=st.integers(0, 255),
+    )
     def case(msg: Any, signed: bool, compat: int, incompat: int, seq: int) -> None:
         tx = D.MAVLink(None, 17, 42)
         if signed:
@@ -107,11 +119,16 @@ def _scan_case(name: str) -> Any:
             assert f is None and end == 0
             return
         assert f is not None and end == len(frame)
-        assert frame[1] <= lay.size and (frame[1] < lay.size or frame[10 + frame[1] - 1] != 0
-                                         or lay.size == 1)
+        assert frame[1] <= lay.size and (
+            frame[1] < lay.size or frame[10 + frame[1] - 1] != 0 or lay.size == 1
+        )
         (back,) = D.MAVLink(None, 1, 1).parse_buffer(frame)
-        assert (f.get_type(), f.get_seq(), f.get_srcSystem(), f.get_srcComponent()) == \
-            (back.get_type(), back.get_seq(), back.get_srcSystem(), back.get_srcComponent())
+        assert (f.get_type(), f.get_seq(), f.get_srcSystem(), f.get_srcComponent()) == (
+            back.get_type(),
+            back.get_seq(),
+            back.get_srcSystem(),
+            back.get_srcComponent(),
+        )
         assert f.get_msgbuf() == frame
         for fname in _cls(name).fieldnames:
             assert _same(getattr(f, fname), getattr(back, fname)), (name, fname)
@@ -130,8 +147,28 @@ def test_scan_declines_every_corruption_of_a_frame() -> None:
     (the CRC-16 catches every single-bit error)."""
     tx = D.MAVLink(None, 1, 1)
     dec = hotpath.Decoder(LAYOUTS.values())
-    frame = bytes(_cls("ODOMETRY")(5, 1, 12, 1.0, 2.0, 3.0, [1, 0, 0, 0], 0.5, 0.25, 0.125, 0.0,
-                                   0.0, 0.0, [0.0] * 21, [0.0] * 21, 0, 0, 100).pack(tx))
+    frame = bytes(
+        _cls("ODOMETRY")(
+            5,
+            1,
+            12,
+            1.0,
+            2.0,
+            3.0,
+            [1, 0, 0, 0],
+            0.5,
+            0.25,
+            0.125,
+            0.0,
+            0.0,
+            0.0,
+            [0.0] * 21,
+            [0.0] * 21,
+            0,
+            0,
+            100,
+        ).pack(tx)
+    )
     for i in range(1, len(frame)):
         for bit in range(8):
             bad = bytearray(frame)
@@ -144,9 +181,21 @@ def test_scan_declines_every_corruption_of_a_frame() -> None:
 
 # ---------------------------------------------------------------------- fold
 def _tel_state(t: C.Telemetry) -> tuple[Any, ...]:
-    return (t.imu_usec, t.accel_B, t.gyro_B, t.odom_usec, t.p_W, t.v_W, t.q_WB, t.esc_usec,
-            t.omega_rad_s, t.ft_usec, t.ft_S, t.truth_usec,
-            None if t.truth is None else sorted(t.truth.items()))
+    return (
+        t.imu_usec,
+        t.accel_B,
+        t.gyro_B,
+        t.odom_usec,
+        t.p_W,
+        t.v_W,
+        t.q_WB,
+        t.esc_usec,
+        t.omega_rad_s,
+        t.ft_usec,
+        t.ft_S,
+        t.truth_usec,
+        None if t.truth is None else sorted(t.truth.items()),
+    )
 
 
 def _fold_case(name: str) -> Any:
@@ -189,24 +238,43 @@ def periods(draw: Any) -> tuple[Measurement, int, Any, tuple[Any, ...], Truth | 
     q = q / np.linalg.norm(q) if np.linalg.norm(q) > 1e-3 else np.array([1.0, 0.0, 0.0, 0.0])
     omega = draw(st.one_of(st.just(np.zeros(6)), _vec(6).map(np.abs)))  # 0: trimmed ESC frames
     ft = draw(st.one_of(st.none(), st.just(np.zeros(6)), _vec(6)))
-    m = Measurement(t_s=0.0, p_W=draw(_vec(3)), v_W=draw(_vec(3)), q_WB=q, gyro_B=draw(_vec(3)),
-                    accel_B=draw(_vec(3)), omega_rad_s=omega, ft_S=ft)
+    m = Measurement(
+        t_s=0.0,
+        p_W=draw(_vec(3)),
+        v_W=draw(_vec(3)),
+        q_WB=q,
+        gyro_B=draw(_vec(3)),
+        accel_B=draw(_vec(3)),
+        omega_rad_s=omega,
+        ft_S=ft,
+    )
     t_us = draw(st.integers(0, 2**52))
     origin = tuple(draw(_vec(3)).tolist())
     names = tuple(n for n in C.ALL_STREAMS if draw(st.booleans()))
     truth = None
     if draw(st.booleans()):
-        truth = Truth(0.0, draw(_vec(3)), draw(_vec(3)), q, draw(_vec(6)), draw(_vec(6)),
-                      draw(st.booleans()))
+        truth = Truth(0.0, draw(_vec(3)), draw(_vec(3)), q, draw(_vec(6)), draw(_vec(6)), draw(st.booleans()))
     return m, t_us, origin, names, truth, draw(_vec(3))
 
 
-def _pymavlink_frames(tx: Any, m: Measurement, t_us: int, origin: Any, names: Any,
-                      truth: Truth | None, w_B: Any) -> bytes:
+def _pymavlink_frames(
+    tx: Any, m: Measurement, t_us: int, origin: Any, names: Any, truth: Truth | None, w_B: Any
+) -> bytes:
     msgs = []
     if truth is not None:
-        msgs.append(C.truth_message(D, t_us, truth.p_W, truth.v_W, truth.q_WB, w_B,
-                                    truth.omega_rad_s, truth.wrench_C, truth.in_contact))
+        msgs.append(
+            C.truth_message(
+                D,
+                t_us,
+                truth.p_W,
+                truth.v_W,
+                truth.q_WB,
+                w_B,
+                truth.omega_rad_s,
+                truth.wrench_C,
+                truth.in_contact,
+            )
+        )
     tel = C.telemetry_messages(D, m, t_us, names, origin)
     for n in names:
         one = tel.get(n)
@@ -253,12 +321,18 @@ def test_batch_takes_lists_and_tuples_without_compiling() -> None:
     the same bytes, and no kernel compiles a new signature after warm-up."""
     fastcodec.warm_up()
     sigs = {k: len(getattr(fastcodec, k).signatures) for k in ("pack_telemetry", "scan", "fold")}
-    m = Measurement(t_s=0.0, p_W=[1.0, 2.0, 3.0], v_W=(0.5, 0.0, -0.5),
-                    q_WB=np.array([1, 0, 0, 0], np.float32), gyro_B=np.zeros(3),
-                    accel_B=np.array([0.0, 0.0, 9.81]), omega_rad_s=[600.0] * 6, ft_S=None)
+    m = Measurement(
+        t_s=0.0,
+        p_W=[1.0, 2.0, 3.0],
+        v_W=(0.5, 0.0, -0.5),
+        q_WB=np.array([1, 0, 0, 0], np.float32),
+        gyro_B=np.zeros(3),
+        accel_B=np.array([0.0, 0.0, 9.81]),
+        omega_rad_s=[600.0] * 6,
+        ft_S=None,
+    )
     a = hotpath.Encoder(D.MAVLink(None, 1, 1)).batch(C.telemetry_batch(m, 123, C.ALL_STREAMS))
-    want = _pymavlink_frames(D.MAVLink(None, 1, 1), m, 123, (0.0, 0.0, 0.0), C.ALL_STREAMS,
-                             None, None)
+    want = _pymavlink_frames(D.MAVLink(None, 1, 1), m, 123, (0.0, 0.0, 0.0), C.ALL_STREAMS, None, None)
     assert b"".join(a) == want
     assert sigs == {k: len(getattr(fastcodec, k).signatures) for k in sigs}
 
@@ -270,18 +344,29 @@ def test_batch_over_real_udp_to_pymavlink_with_a_tlog(tmp_path: Any) -> None:
     rx = Endpoint(f"udp:127.0.0.1:{port}", 1, 1, hot=False)
     tx = Endpoint(f"udpout:127.0.0.1:{port}", 1, 1)
     try:
-        m = Measurement(t_s=0.0, p_W=np.array([0.1, 0.2, 1.5]), v_W=np.zeros(3),
-                        q_WB=np.array([1.0, 0.0, 0.0, 0.0]), gyro_B=np.zeros(3),
-                        accel_B=np.array([0.0, 0.0, 9.81]), omega_rad_s=np.full(6, 650.0),
-                        ft_S=np.arange(6.0))
+        m = Measurement(
+            t_s=0.0,
+            p_W=np.array([0.1, 0.2, 1.5]),
+            v_W=np.zeros(3),
+            q_WB=np.array([1.0, 0.0, 0.0, 0.0]),
+            gyro_B=np.zeros(3),
+            accel_B=np.array([0.0, 0.0, 9.81]),
+            omega_rad_s=np.full(6, 650.0),
+            ft_S=np.arange(6.0),
+        )
         for tlog in (False, True):
             if tlog:
                 tx.open_tlog(str(tmp_path / "tx.tlog"))
             tx.send_many([C.telemetry_batch(m, 1000, C.CONTROL_STREAMS)])
             select.select(rx.fds(), [], [], 2.0)
             got = rx.read(rx.fds()[0])
-            assert [g.get_type() for g in got] == ["ESC_STATUS", "ESC_STATUS", "FT_SAMPLE",
-                                                   "ODOMETRY", "HIGHRES_IMU"]
+            assert [g.get_type() for g in got] == [
+                "ESC_STATUS",
+                "ESC_STATUS",
+                "FT_SAMPLE",
+                "ODOMETRY",
+                "HIGHRES_IMU",
+            ]
             assert got[2].force == [0.0, 1.0, 2.0] and got[4].time_usec == 1000
         assert tx.stats.tx_msgs == 10 and rx.stats.lost == 0
         tx.close()
@@ -289,10 +374,15 @@ def test_batch_over_real_udp_to_pymavlink_with_a_tlog(tmp_path: Any) -> None:
         frames, i = [], 0
         while i < len(data):
             n = 10 + data[i + 9] + 2
-            frames.append(data[i + 8:i + 8 + n])
+            frames.append(data[i + 8 : i + 8 + n])
             i += 8 + n
-        assert [_name_of(f) for f in frames] == ["ESC_STATUS", "ESC_STATUS", "FT_SAMPLE",
-                                                  "ODOMETRY", "HIGHRES_IMU"]
+        assert [_name_of(f) for f in frames] == [
+            "ESC_STATUS",
+            "ESC_STATUS",
+            "FT_SAMPLE",
+            "ODOMETRY",
+            "HIGHRES_IMU",
+        ]
     finally:
         tx.close()
         rx.close()
@@ -304,9 +394,19 @@ def test_truth_arrays_equal_truth_of() -> None:
 
     tel = C.Telemetry()
     tx = D.MAVLink(None, 1, 1)
-    frame = bytes(C.truth_message(D, 2500, (1.0, -2.0, 3.0), (0.1, 0.2, -0.3), (0.5, 0.5, -0.5, 0.5),
-                                  (0.01, 0.02, 0.03), [600.0 + i for i in range(6)],
-                                  [1.0, 0.0, -2.0, 0.1, 0.2, 0.3], True).pack(tx))
+    frame = bytes(
+        C.truth_message(
+            D,
+            2500,
+            (1.0, -2.0, 3.0),
+            (0.1, 0.2, -0.3),
+            (0.5, 0.5, -0.5, 0.5),
+            (0.01, 0.02, 0.03),
+            [600.0 + i for i in range(6)],
+            [1.0, 0.0, -2.0, 0.1, 0.2, 0.3],
+            True,
+        ).pack(tx)
+    )
     f, _ = hotpath.Decoder(LAYOUTS.values()).take(frame)
     tel.update(f)
     tr = truth_of(tel)

@@ -36,11 +36,14 @@ def test_request_and_record_round_trip_big_endian() -> None:
     assert rdt.seq_delta(0xFFFF_FFFF, 1) == 2  # wraps
 
 
-@pytest.mark.parametrize(("buf", "text"), [
-    (b"\x12\x34\x00\x02\x00\x00\x00", "7 bytes, expected 8"),
-    (bytes.fromhex("4321000200000000"), "header 0x4321"),
-    (bytes.fromhex("1234007700000000"), "unknown command 0x0077"),
-])
+@pytest.mark.parametrize(
+    ("buf", "text"),
+    [
+        (b"\x12\x34\x00\x02\x00\x00\x00", "7 bytes, expected 8"),
+        (bytes.fromhex("4321000200000000"), "header 0x4321"),
+        (bytes.fromhex("1234007700000000"), "unknown command 0x0077"),
+    ],
+)
 def test_bad_requests_are_named(buf: bytes, text: str) -> None:
     with pytest.raises(rdt.RdtError, match=text):
         rdt.decode_request(buf)
@@ -62,8 +65,7 @@ def test_counts_convert_with_the_calibration_units() -> None:
 
 
 def test_calibration_from_xml_and_its_errors() -> None:
-    xml = ("<netft><cfgcpf>1000000</cfgcpf><cfgcpt>1000</cfgcpt><cfgfu>2</cfgfu>"
-           "<cfgtu>N-m</cfgtu></netft>")
+    xml = "<netft><cfgcpf>1000000</cfgcpf><cfgcpt>1000</cfgcpt><cfgfu>2</cfgfu><cfgtu>N-m</cfgtu></netft>"
     cal = rdt.parse_calibration_xml(xml)
     assert (cal.counts_per_force, cal.counts_per_torque, cal.force_units) == (1e6, 1e3, "N")
     assert rdt.parse_calibration_xml(rdt.calibration_xml(cal)) == cal
@@ -93,8 +95,12 @@ def test_calibration_read_over_http_from_the_emulator() -> None:
 def test_emulator_faults_and_sources_parse_or_say_why(tmp_path: Path) -> None:
     assert parse_fault("gap:1:2:3") == parse_fault("gap:1.0:2.0:3")
     assert parse_fault("status:0:1").arg == rdt.STATUS_ERROR
-    for bad, text in (("melt:0:1", "KIND one of"), ("stall:1:0", "T1 must be > T0"),
-                      ("saturate:0:1:9", "axis must be 0..5"), ("gap:0:1:x", "ARG")):
+    for bad, text in (
+        ("melt:0:1", "KIND one of"),
+        ("stall:1:0", "T1 must be > T0"),
+        ("saturate:0:1:9", "axis must be 0..5"),
+        ("gap:0:1:x", "ARG"),
+    ):
         with pytest.raises(ValueError, match=text):
             parse_fault(bad)
     assert simulated_source("constant:1,2,3")(0.5) == (1.0, 2.0, 3.0, 0.0, 0.0, 0.0)
@@ -124,13 +130,13 @@ def _serve(srv: RdtServer, n: int, dt: float = 1e-3, wrench=(2.5, 0, 0, 0, 0, 0.
 
 
 def test_node_maps_gaps_status_errors_and_saturation() -> None:
-    faults = tuple(parse_fault(f) for f in ("gap:0.010:0.020:2", "status:0.030:0.035",
-                                            "saturate:0.040:0.045:1"))
+    faults = tuple(
+        parse_fault(f) for f in ("gap:0.010:0.020:2", "status:0.030:0.035", "saturate:0.040:0.045:1")
+    )
     srv = RdtServer(CAL, faults=faults, range_SI=RANGE)
     drv = NetFtDriver("127.0.0.1", CAL, srv.port, range_SI=RANGE)
     pub = ListPublisher()
-    node = FtNode(drv, pub, NodeOptions(stamp="sequence", range_SI=RANGE, quiet=True,
-                                        stall_timeout_s=0.3))
+    node = FtNode(drv, pub, NodeOptions(stamp="sequence", range_SI=RANGE, quiet=True, stall_timeout_s=0.3))
     drv.open()
     t = threading.Thread(target=_serve, args=(srv, 60))
     t.start()
@@ -183,7 +189,7 @@ def test_driver_refuses_records_that_go_back_then_follows_a_restarted_sequence()
     assert feed(100) is not None and feed(103).lost_before == 2  # type: ignore[union-attr]
     assert feed(102) is None and feed(103) is None  # back, repeat
     got = [feed(s) for s in range(1, RESYNC_AFTER + 2)]  # the sensor started over at 1
-    assert all(g is None for g in got[:RESYNC_AFTER - 3])
+    assert all(g is None for g in got[: RESYNC_AFTER - 3])
     assert got[RESYNC_AFTER - 3] is not None and got[-1].lost_before == 0  # type: ignore[union-attr]
     assert drv.out_of_order == RESYNC_AFTER and drv.lost == 2
     drv.restart()  # after a stall: the new stream is taken as it comes
@@ -207,15 +213,30 @@ def test_set_bias_zeroes_the_current_reading() -> None:
         srv.close()
 
 
-@pytest.mark.parametrize(("args", "text"), [
-    (["--sensor", "serial:/dev/ttyUSB0"], "netft:HOST[:PORT]"),
-    (["--sensor", "netft:127.0.0.1:1", "--counts-per-force", "1000"], "give both"),
-    (["--sensor", "netft:127.0.0.1:1", "--counts-per-force", "1", "--counts-per-torque", "1",
-      "--force-units", "stone"], "unknown force unit 'stone'"),
-    (["--sensor", "netft:127.0.0.1:x"], "PORT must be an integer"),
-])
-def test_ft_node_input_errors_are_one_line(args: list[str], text: str,
-                                           capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(
+    ("args", "text"),
+    [
+        (["--sensor", "serial:/dev/ttyUSB0"], "netft:HOST[:PORT]"),
+        (["--sensor", "netft:127.0.0.1:1", "--counts-per-force", "1000"], "give both"),
+        (
+            [
+                "--sensor",
+                "netft:127.0.0.1:1",
+                "--counts-per-force",
+                "1",
+                "--counts-per-torque",
+                "1",
+                "--force-units",
+                "stone",
+            ],
+            "unknown force unit 'stone'",
+        ),
+        (["--sensor", "netft:127.0.0.1:x"], "PORT must be an integer"),
+    ],
+)
+def test_ft_node_input_errors_are_one_line(
+    args: list[str], text: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     from bridge.ft.node import main
     from thex_sitl.cli import build_parser
 
@@ -232,9 +253,21 @@ def test_ft_node_process_refuses_a_zenoh_port_in_use() -> None:
     e = env()
     e["THEX_ZENOH_PORT"] = str(taken.getsockname()[1])
     try:
-        r = subprocess.run(cli("ft-node", "--sensor", "netft:127.0.0.1:1", "--counts-per-force",
-                               "1", "--counts-per-torque", "1"), env=e, capture_output=True,
-                           text=True, timeout=60)
+        r = subprocess.run(
+            cli(
+                "ft-node",
+                "--sensor",
+                "netft:127.0.0.1:1",
+                "--counts-per-force",
+                "1",
+                "--counts-per-torque",
+                "1",
+            ),
+            env=e,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     finally:
         taken.close()
     assert r.returncode == 2, r.stdout + r.stderr
@@ -252,14 +285,43 @@ def test_ft_node_process_publishes_on_zenoh(tmp_path: Path) -> None:
     rport, hport, zport = free_port(), free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
     e = env()
     e["THEX_ZENOH_PORT"] = str(zport)
-    emu = subprocess.Popen([sys.executable, "-m", "bridge.ft.rdt_emulator", "--port", str(rport),
-                            "--http-port", str(hport), "--source", "constant:1.25,0,-2",
-                            "--counts-per-force", "1000", "--counts-per-torque", "1000"],
-                           env=e, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    emu = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "bridge.ft.rdt_emulator",
+            "--port",
+            str(rport),
+            "--http-port",
+            str(hport),
+            "--source",
+            "constant:1.25,0,-2",
+            "--counts-per-force",
+            "1000",
+            "--counts-per-torque",
+            "1000",
+        ],
+        env=e,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     stats = tmp_path / "stats.json"
-    node = subprocess.Popen(cli("ft-node", "--sensor", f"netft:127.0.0.1:{rport}",
-                                "--calibration-port", str(hport), "--stats", str(stats)),
-                            env=e, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node = subprocess.Popen(
+        cli(
+            "ft-node",
+            "--sensor",
+            f"netft:127.0.0.1:{rport}",
+            "--calibration-port",
+            str(hport),
+            "--stats",
+            str(stats),
+        ),
+        env=e,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     os.environ["THEX_ZENOH_PORT"] = str(zport)
     sub = None
     try:

@@ -30,23 +30,69 @@ from thex_sitl.sim.runner import RunSpec
 CPF = 1000.0  # counts per N and per N·m: 1 mN resolution
 
 
-def fly_netft(procs: Procs, tmp: Path, monkeypatch: pytest.MonkeyPatch, args: list[str],
-              plant_extra: list[str] = (), ctrl_extra: list[str] = ()) -> tuple[dict, dict, list]:
+def fly_netft(
+    procs: Procs,
+    tmp: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    args: list[str],
+    plant_extra: list[str] = (),
+    ctrl_extra: list[str] = (),
+) -> tuple[dict, dict, list]:
     """(metrics, ft-node stats, controller events) of one flight."""
     monkeypatch.setenv("THEX_ZENOH_PORT", str(free_port(socket.SOCK_STREAM)))
     p1, p2, rport = free_port(), free_port(), free_port()
     cal = ["--rdt-counts-per-force", str(CPF), "--rdt-counts-per-torque", str(CPF)]
-    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--exit-after-flight",
-                            "--quiet", "--ft", "netft", "--rdt-port", str(rport), *cal, *args,
-                            *plant_extra))
+    plant = procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--exit-after-flight",
+            "--quiet",
+            "--ft",
+            "netft",
+            "--rdt-port",
+            str(rport),
+            *cal,
+            *args,
+            *plant_extra,
+        )
+    )
     stats = tmp / "ft_node.json"
-    node = procs.start(cli("ft-node", "--sensor", f"netft:127.0.0.1:{rport}", "--counts-per-force",
-                           str(CPF), "--counts-per-torque", str(CPF), "--stamp", "sequence",
-                           "--stats", str(stats), "--quiet"))
+    node = procs.start(
+        cli(
+            "ft-node",
+            "--sensor",
+            f"netft:127.0.0.1:{rport}",
+            "--counts-per-force",
+            str(CPF),
+            "--counts-per-torque",
+            str(CPF),
+            "--stamp",
+            "sequence",
+            "--stats",
+            str(stats),
+            "--quiet",
+        )
+    )
     events = tmp / "ctrl.events.jsonl"
-    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--ft", "zenoh",
-                           "--out", str(tmp), "--no-plots", "--quiet", "--events", str(events),
-                           *args, *ctrl_extra))
+    ctrl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{p2}",
+            "--ft",
+            "zenoh",
+            "--out",
+            str(tmp),
+            "--no-plots",
+            "--quiet",
+            "--events",
+            str(events),
+            *args,
+            *ctrl_extra,
+        )
+    )
     out, _ = ctrl.communicate(timeout=300)
     assert ctrl.returncode == 0, out
     plant.wait(timeout=20)
@@ -64,7 +110,8 @@ def rdt_round_trip(ft: object) -> tuple[float, ...]:
 @pytest.mark.slow
 @pytest.mark.parametrize(("task", "level"), [("constrained", "acc"), ("push-and-slide", "jerk")])
 def test_flight_over_rdt_ft_node_zenoh_equals_the_in_process_run(
-        procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, task: str, level: str) -> None:
+    procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, task: str, level: str
+) -> None:
     dur = 4.5  # approach and contact (made at ~4.0 s)
     args = ["--task", task, "--level", level, "--duration", str(dur), "--seed", "3"]
     got, node, _ = fly_netft(procs, tmp_path, monkeypatch, args, ctrl_extra=["--ft-wait", "60"])
@@ -93,7 +140,8 @@ def _tier_events(events: list[dict]) -> list[tuple[float, str, str]]:
 
 @pytest.mark.slow
 def test_faults_at_the_rdt_emulator_give_the_supervisors_behaviour(
-        procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """One push-and-slide flight with faults injected at the sensor (simulation times):
 
     - status error bits, 1.00–1.03 s (free flight): the node drops those records; FT ages to
@@ -105,13 +153,17 @@ def test_faults_at_the_rdt_emulator_give_the_supervisors_behaviour(
       one (one period old is still fresh: no tier change, no retreat);
     - in contact, stall 4.25–4.29 s: FT ``degraded`` → retreat ``ft_lost``.
     """
-    faults = ["status:1.0:1.03", "saturate:1.5:1.53:0", "stall:2.0:2.04", "gap:4.05:4.11:2",
-              "stall:4.25:4.29"]
+    faults = [
+        "status:1.0:1.03",
+        "saturate:1.5:1.53:0",
+        "stall:2.0:2.04",
+        "gap:4.05:4.11:2",
+        "stall:4.25:4.29",
+    ]
     args = ["--task", "push-and-slide", "--level", "jerk", "--duration", "4.32"]
     plant_extra = [x for f in faults for x in ("--rdt-fault", f)]
     # a missing sample costs the controller --ft-wait of wall time per period
-    m, node, events = fly_netft(procs, tmp_path, monkeypatch, args, plant_extra,
-                                ["--ft-wait", "0.03"])
+    m, node, events = fly_netft(procs, tmp_path, monkeypatch, args, plant_extra, ["--ft-wait", "0.03"])
     tiers = _tier_events(events)
 
     def seen(t0: float, t1: float, fault: str, state: str) -> list[float]:
@@ -134,7 +186,8 @@ def test_faults_at_the_rdt_emulator_give_the_supervisors_behaviour(
 
 @pytest.mark.slow
 def test_real_sensor_mode_host_stamps_taken_as_they_arrive(
-        procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A sensor on its own clock (the emulator paced at 1 kHz, ft-node ``--stamp host``), a
     real-time plant, the controller ``--ft-sync arrival``: the samples are used as they come
     (the FT group stays fresh, no period waits for them), their age is reported."""
@@ -143,17 +196,53 @@ def test_real_sensor_mode_host_stamps_taken_as_they_arrive(
 
     monkeypatch.setenv("THEX_ZENOH_PORT", str(free_port(socket.SOCK_STREAM)))
     p1, p2, rport = free_port(), free_port(), free_port()
-    procs.start([sys.executable, "-m", "bridge.ft.rdt_emulator", "--port", str(rport),
-                 "--source", "constant:0.2,0,0"])
-    procs.start(cli("ft-node", "--sensor", f"netft:127.0.0.1:{rport}", "--counts-per-force",
-                    "1000000", "--counts-per-torque", "1000000", "--quiet"))
+    procs.start(
+        [sys.executable, "-m", "bridge.ft.rdt_emulator", "--port", str(rport), "--source", "constant:0.2,0,0"]
+    )
+    procs.start(
+        cli(
+            "ft-node",
+            "--sensor",
+            f"netft:127.0.0.1:{rport}",
+            "--counts-per-force",
+            "1000000",
+            "--counts-per-torque",
+            "1000000",
+            "--quiet",
+        )
+    )
     args = ["--task", "unconstrained", "--duration", "1.0"]
-    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--exit-after-flight",
-                            "--quiet", "--clock", "realtime", *args))
+    plant = procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--exit-after-flight",
+            "--quiet",
+            "--clock",
+            "realtime",
+            *args,
+        )
+    )
     events = tmp_path / "ctrl.events.jsonl"
-    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--ft", "zenoh",
-                           "--ft-sync", "arrival", "--out", str(tmp_path), "--no-plots", "--quiet",
-                           "--events", str(events), *args))
+    ctrl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{p2}",
+            "--ft",
+            "zenoh",
+            "--ft-sync",
+            "arrival",
+            "--out",
+            str(tmp_path),
+            "--no-plots",
+            "--quiet",
+            "--events",
+            str(events),
+            *args,
+        )
+    )
     out, _ = ctrl.communicate(timeout=120)
     assert ctrl.returncode == 0, out
     try:

@@ -76,7 +76,7 @@ class Fuzzer:
                     for _ in range(r.randint(1, 3)):
                         f[r.randrange(len(f))] ^= r.randint(1, 255)
             elif how == 1:
-                f = f[:r.randrange(1, len(f))]
+                f = f[: r.randrange(1, len(f))]
             elif how == 2:
                 f[1] = (f[1] + r.randint(1, 255)) % 256
             else:
@@ -104,19 +104,23 @@ class Fuzzer:
 
 
 def _plant_msgs(d):  # type: ignore[no-untyped-def]
-    return [d.MAVLink_propeller_speed_setpoint_message(123, 7, [500.0] * 6, 1, 1, 2, 0),
-            d.MAVLink_command_long_message(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0),
-            d.MAVLink_command_long_message(1, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0),
-            d.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3),
-            d.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 100.0, 9)]
+    return [
+        d.MAVLink_propeller_speed_setpoint_message(123, 7, [500.0] * 6, 1, 1, 2, 0),
+        d.MAVLink_command_long_message(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0),
+        d.MAVLink_command_long_message(1, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0),
+        d.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3),
+        d.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 100.0, 9),
+    ]
 
 
 def _ctrl_msgs(d):  # type: ignore[no-untyped-def]
-    return [d.MAVLink_highres_imu_message(10**6, 0, 0, -9.81, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x3F),
-            d.MAVLink_heartbeat_message(13, 12, 29, 50593792, 3, 3),
-            d.MAVLink_command_ack_message(400, 0, 0, 0, 245, 190),
-            d.MAVLink_statustext_message(2, b"Failsafe activated"),
-            d.MAVLink_ft_sample_message(10**6, [1.0, 2.0, 3.0], [0.1, 0.2, 0.3], 0, 1)]
+    return [
+        d.MAVLink_highres_imu_message(10**6, 0, 0, -9.81, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x3F),
+        d.MAVLink_heartbeat_message(13, 12, 29, 50593792, 3, 3),
+        d.MAVLink_command_ack_message(400, 0, 0, 0, 245, 190),
+        d.MAVLink_statustext_message(2, b"Failsafe activated"),
+        d.MAVLink_ft_sample_message(10**6, [1.0, 2.0, 3.0], [0.1, 0.2, 0.3], 0, 1),
+    ]
 
 
 @pytest.mark.slow
@@ -127,23 +131,56 @@ def test_fuzz_both_receivers_during_a_signed_flight(procs: Procs, tmp_path: Path
     spec = RunSpec(task="unconstrained", level="jerk", duration_s=30.0, seed=2)
     p1, p2 = free_port(), free_port()
     pt, ct = tmp_path / "plant.tlog", tmp_path / "ctrl.tlog"
-    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                            "--task", spec.task, "--seed", "2", "--exit-after-flight",
-                            "--signing-key", str(key_file), "--peer", "245:190",
-                            # paced lockstep: the 30 s flight outlasts the 20 s of fuzz however
-                            # fast the machine (unpaced it once ended after 94 % of it)
-                            "--real-time", "--tlog", str(pt)))
-    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
-                           "--task", spec.task, "--seed", "2", "--duration", "30",
-                           "--no-plots", "--out", str(tmp_path), "--tlog", str(ct),
-                           "--signing-key", str(key_file),
-                           # the kernel may drop a genuine datagram when the fuzz fills the socket
-                           # buffer: resend quickly (lockstep) so the stream never pauses long
-                           "--resend-timeout", "0.05"))
+    plant = procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--quiet",
+            "--task",
+            spec.task,
+            "--seed",
+            "2",
+            "--exit-after-flight",
+            "--signing-key",
+            str(key_file),
+            "--peer",
+            "245:190",
+            # paced lockstep: the 30 s flight outlasts the 20 s of fuzz however
+            # fast the machine (unpaced it once ended after 94 % of it)
+            "--real-time",
+            "--tlog",
+            str(pt),
+        )
+    )
+    ctrl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{p2}",
+            "--quiet",
+            "--task",
+            spec.task,
+            "--seed",
+            "2",
+            "--duration",
+            "30",
+            "--no-plots",
+            "--out",
+            str(tmp_path),
+            "--tlog",
+            str(ct),
+            "--signing-key",
+            str(key_file),
+            # the kernel may drop a genuine datagram when the fuzz fills the socket
+            # buffer: resend quickly (lockstep) so the stream never pauses long
+            "--resend-timeout",
+            "0.05",
+        )
+    )
     deadline = time.monotonic() + 30.0
     while time.monotonic() < deadline:
-        if events_path_for(pt).exists() and any(
-                e["ev"] == "arm" for e in read_events(events_path_for(pt))):
+        if events_path_for(pt).exists() and any(e["ev"] == "arm" for e in read_events(events_path_for(pt))):
             break
         time.sleep(0.05)
     d = dialect.load()

@@ -13,8 +13,19 @@ from bridge import dialect
 from bridge.hilcheck import signing_state
 from bridge.link import free_port
 
-CHECKS = ("heartbeat", "identity", "rate HIGHRES_IMU", "rate ODOMETRY", "rate ESC_STATUS",
-          "rate FT_SAMPLE", "latency", "packet loss", "FT stream", "signing", "shadow run")
+CHECKS = (
+    "heartbeat",
+    "identity",
+    "rate HIGHRES_IMU",
+    "rate ODOMETRY",
+    "rate ESC_STATUS",
+    "rate FT_SAMPLE",
+    "latency",
+    "packet loss",
+    "FT stream",
+    "signing",
+    "shadow run",
+)
 
 
 def _rows(out: str) -> dict[str, tuple[str, str]]:
@@ -30,13 +41,35 @@ def _hil(procs: Procs, plant_extra: list[str], check_extra: list[str]) -> tuple[
     dev_plant, dev_check, stop = pty_pair()
     try:
         # real time: the plant stands in for a real autopilot, whose clock runs while disarmed
-        procs.start(cli("plant", "--link", f"serial:{dev_plant}:921600", "--quiet",
-                        "--clock", "realtime", *plant_extra))
-        chk = procs.start(cli("hil-check", "--connect", f"serial:{dev_check}:921600",
-                              "--duration", "1.5", "--rate", "200",
-                              # a loaded CI machine can stall a process for 0.1 s: the test
-                              # checks the FT logic, not this machine's scheduler
-                              "--max-gap", "1.0", "--min-rate", "0.5", *check_extra))
+        procs.start(
+            cli(
+                "plant",
+                "--link",
+                f"serial:{dev_plant}:921600",
+                "--quiet",
+                "--clock",
+                "realtime",
+                *plant_extra,
+            )
+        )
+        chk = procs.start(
+            cli(
+                "hil-check",
+                "--connect",
+                f"serial:{dev_check}:921600",
+                "--duration",
+                "1.5",
+                "--rate",
+                "200",
+                # a loaded CI machine can stall a process for 0.1 s: the test
+                # checks the FT logic, not this machine's scheduler
+                "--max-gap",
+                "1.0",
+                "--min-rate",
+                "0.5",
+                *check_extra,
+            )
+        )
         out, _ = chk.communicate(timeout=60)
     finally:
         stop.set()
@@ -63,8 +96,7 @@ def test_hil_check_passes_on_the_plant_over_a_pty(procs: Procs) -> None:
 
 
 @pytest.mark.slow
-def test_hil_check_fails_the_missing_ft_stream_only(procs: Procs,
-                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+def test_hil_check_fails_the_missing_ft_stream_only(procs: Procs, monkeypatch: pytest.MonkeyPatch) -> None:
     # FT published on Zenoh only: the autopilot ACKs the FT_SAMPLE rate but never sends it
     monkeypatch.setenv("THEX_ZENOH_PORT", str(free_port(1)))
     rc, out = _hil(procs, ["--ft", "zenoh"], ["--esc"])
@@ -111,8 +143,7 @@ def test_a_message_that_precedes_the_ack_in_an_earlier_datagram_is_kept() -> Non
     try:
         d = dialect.load()
         mav = d.MAVLink(None, srcSystem=1, srcComponent=1)
-        av = d.MAVLink_autopilot_version_message(4, 0x011000FF, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                                                 0, 0, 0)
+        av = d.MAVLink_autopilot_version_message(4, 0x011000FF, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
         ack = d.MAVLink_command_ack_message(512, 0, 0, 0, 255, 190)
         import threading
 

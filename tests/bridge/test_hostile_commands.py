@@ -35,8 +35,18 @@ NAN, INF = math.nan, math.inf
 def gcs(procs: Procs, tmp_path: Path) -> Iterator[tuple[Probe, Path]]:
     p1, p2 = free_port(), free_port()
     events = tmp_path / "plant.events.jsonl"
-    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                    "--task", "unconstrained", "--events", str(events)))
+    procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--quiet",
+            "--task",
+            "unconstrained",
+            "--events",
+            str(events),
+        )
+    )
     probe = Probe(f"udp:127.0.0.1:{p2}")
     try:
         assert probe.wait("HEARTBEAT", 30.0) is not None
@@ -54,17 +64,30 @@ def _param(g: Probe, name: bytes, value: float, ptype: int = 9) -> float:
 
 @pytest.mark.slow
 def test_hostile_commands_are_answered_as_px4_and_never_end_the_plant(
-        procs: Procs, gcs: tuple[Probe, Path]) -> None:
+    procs: Procs, gcs: tuple[Probe, Path]
+) -> None:
     g, events = gcs
     plant = procs.procs[0]
     g.records.clear()
     g.recording = True
     cases = [  # (command, params, MAV_RESULT): the packets and their neighbours
-        ((400, NAN), 3), ((400, INF), 3), ((400, 2), 3), ((400, -1), 3),
-        ((176, 1, NAN, 0), 2), ((176, 1, 6, NAN), 2), ((176, INF, 6, 0), 2),
-        ((176, 1, 300, 0), 2), ((176, 1, 1, 0), 3), ((176, 0, 6, 0), 3),  # manual; no custom bit
-        ((511, NAN, 1000), 4), ((511, 105, NAN), 2), ((511, 105, -7), 2), ((511, 1e30, 0), 4),
-        ((510, INF), 4), ((510, -INF), 4), ((512, NAN), 4),
+        ((400, NAN), 3),
+        ((400, INF), 3),
+        ((400, 2), 3),
+        ((400, -1), 3),
+        ((176, 1, NAN, 0), 2),
+        ((176, 1, 6, NAN), 2),
+        ((176, INF, 6, 0), 2),
+        ((176, 1, 300, 0), 2),
+        ((176, 1, 1, 0), 3),
+        ((176, 0, 6, 0), 3),  # manual; no custom bit
+        ((511, NAN, 1000), 4),
+        ((511, 105, NAN), 2),
+        ((511, 105, -7), 2),
+        ((511, 1e30, 0), 4),
+        ((510, INF), 4),
+        ((510, -INF), 4),
+        ((512, NAN), 4),
     ]
     for (cmd, *params), want in cases:
         assert g.command(cmd, *params) == want, (cmd, params)
@@ -109,13 +132,41 @@ def test_semantic_fuzz_of_both_receivers_during_a_flight(procs: Procs, tmp_path:
     spec = RunSpec(task="unconstrained", level="jerk", duration_s=15.0, seed=2)
     p1, p2, p3, p4 = (free_port() for _ in range(4))
     pt = tmp_path / "plant.tlog"
-    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--link",
-                            f"udp:127.0.0.1:{p3}:{p4}", "--quiet", "--task", spec.task,
-                            "--seed", "2", "--exit-after-flight", "--real-time",
-                            "--tlog", str(pt)))
-    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
-                           "--task", spec.task, "--seed", "2", "--duration", "15",
-                           "--no-plots", "--out", str(tmp_path)))
+    plant = procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--link",
+            f"udp:127.0.0.1:{p3}:{p4}",
+            "--quiet",
+            "--task",
+            spec.task,
+            "--seed",
+            "2",
+            "--exit-after-flight",
+            "--real-time",
+            "--tlog",
+            str(pt),
+        )
+    )
+    ctrl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{p2}",
+            "--quiet",
+            "--task",
+            spec.task,
+            "--seed",
+            "2",
+            "--duration",
+            "15",
+            "--no-plots",
+            "--out",
+            str(tmp_path),
+        )
+    )
     ev_path = tmp_path / "plant.events.jsonl"
     assert wait_event(ev_path, "arm", 90.0, armed=True) is not None
     d = dialect.load()
@@ -138,8 +189,13 @@ def test_semantic_fuzz_of_both_receivers_during_a_flight(procs: Procs, tmp_path:
             except BlockingIOError:
                 pass
 
-    common = settings(max_examples=N_EXAMPLES, deadline=None, database=None,
-                      phases=[Phase.generate], suppress_health_check=list(HealthCheck))
+    common = settings(
+        max_examples=N_EXAMPLES,
+        deadline=None,
+        database=None,
+        phases=[Phase.generate],
+        suppress_health_check=list(HealthCheck),
+    )
 
     @common
     @given(frame=plant_frame(d))
@@ -181,5 +237,7 @@ def test_semantic_fuzz_of_both_receivers_during_a_flight(procs: Procs, tmp_path:
     assert n_plant == N_EXAMPLES
     assert len(from_gcs) == gcs_link["rx_msgs"] and gcs_link["rx_msgs"] >= 0.9 * n_plant
     assert not any(e["ev"] == "fault" for e in ev)
-    print(f"\nsent {dict(sorted(sent.items()))}; plant refusals "
-          f"{dict(Counter(e['reason'] for e in from_gcs))}; links {stats['links']}")
+    print(
+        f"\nsent {dict(sorted(sent.items()))}; plant refusals "
+        f"{dict(Counter(e['reason'] for e in from_gcs))}; links {stats['links']}"
+    )

@@ -30,9 +30,16 @@ from thex_sitl.types import Measurement
 D = dialect.load()
 LAYOUTS = C.hot_layouts(D)
 KEY = bytes(range(1, 33))
-INT_RANGES = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 65535),
-              "int16_t": (-32768, 32767), "uint32_t": (0, 2**32 - 1), "int32_t": (-2**31, 2**31 - 1),
-              "uint64_t": (0, 2**64 - 1), "int64_t": (-2**63, 2**63 - 1)}
+INT_RANGES = {
+    "uint8_t": (0, 255),
+    "int8_t": (-128, 127),
+    "uint16_t": (0, 65535),
+    "int16_t": (-32768, 32767),
+    "uint32_t": (0, 2**32 - 1),
+    "int32_t": (-(2**31), 2**31 - 1),
+    "uint64_t": (0, 2**64 - 1),
+    "int64_t": (-(2**63), 2**63 - 1),
+}
 
 
 def _cls(name: str) -> Any:
@@ -142,21 +149,38 @@ def test_hot_values_equal_the_pymavlink_builders() -> None:
         args = (t_us, m.p_W, m.v_W, m.q_WB, m.gyro_B, m.omega_rad_s, rng.normal(size=6), True)
         check(C.truth_message(D, *args), C.truth_values(*args))
         from thex_sitl.types import Command, SolveInfo
-        cmd = Command(m.t_s, m.omega_rad_s, "jerk", SolveInfo("max_iter", 7, 1e-9, 12.5, 3.25),
-                      in_contact=True, saturated=True)
-        check(C.setpoint_message(D, cmd, m.omega_rad_s, 77, t_us, 1, 1),
-              C.setpoint_values(cmd, m.omega_rad_s, 77, t_us, 1, 1))
-        check(C.setpoint_message(D, None, m.omega_rad_s, 0, t_us),
-              C.setpoint_values(None, m.omega_rad_s, 0, t_us))
+
+        cmd = Command(
+            m.t_s,
+            m.omega_rad_s,
+            "jerk",
+            SolveInfo("max_iter", 7, 1e-9, 12.5, 3.25),
+            in_contact=True,
+            saturated=True,
+        )
+        check(
+            C.setpoint_message(D, cmd, m.omega_rad_s, 77, t_us, 1, 1),
+            C.setpoint_values(cmd, m.omega_rad_s, 77, t_us, 1, 1),
+        )
+        check(
+            C.setpoint_message(D, None, m.omega_rad_s, 0, t_us),
+            C.setpoint_values(None, m.omega_rad_s, 0, t_us),
+        )
         check(C.status_message(D, cmd, t_us, 16), C.status_values(cmd, t_us, 16))
 
 
 def _meas(rng: np.random.Generator) -> Measurement:
     q = rng.normal(size=4)
-    return Measurement(t_s=float(rng.uniform(0, 100)), p_W=rng.normal(size=3), v_W=rng.normal(size=3),
-                       q_WB=q / np.linalg.norm(q), gyro_B=rng.normal(size=3),
-                       accel_B=rng.normal(size=3), omega_rad_s=rng.uniform(300, 900, 6),
-                       ft_S=rng.normal(size=6) * 5)
+    return Measurement(
+        t_s=float(rng.uniform(0, 100)),
+        p_W=rng.normal(size=3),
+        v_W=rng.normal(size=3),
+        q_WB=q / np.linalg.norm(q),
+        gyro_B=rng.normal(size=3),
+        accel_B=rng.normal(size=3),
+        omega_rad_s=rng.uniform(300, 900, 6),
+        ft_S=rng.normal(size=6) * 5,
+    )
 
 
 def test_layout_refuses_a_dialect_that_differs() -> None:
@@ -190,9 +214,13 @@ def test_decoder_reads_pymavlink_frames(name: str, signed: bool) -> None:
         f, end = dec.take(frame + b"\xfd\x01", 0)  # a following partial frame is not consumed
         assert f is not None and end == len(frame)
         (back,) = rx.parse_buffer(frame)
-        assert (f.get_type(), f.get_msgId(), f.get_seq(), f.get_srcSystem(), f.get_srcComponent()) \
-            == (back.get_type(), back.get_msgId(), back.get_seq(), back.get_srcSystem(),
-                back.get_srcComponent())
+        assert (f.get_type(), f.get_msgId(), f.get_seq(), f.get_srcSystem(), f.get_srcComponent()) == (
+            back.get_type(),
+            back.get_msgId(),
+            back.get_seq(),
+            back.get_srcSystem(),
+            back.get_srcComponent(),
+        )
         assert f.get_msgbuf() == frame
         for fname in cls.fieldnames:
             assert _same(getattr(f, fname), getattr(back, fname)), (name, fname)
@@ -229,8 +257,13 @@ def test_telemetry_from_hot_frames_equals_pymavlink_path() -> None:
                 a.update(rx.parse_buffer(one.pack(tx))[0])
         data = b"".join(enc.frame(LAYOUTS[n], v) for n, v in C.telemetry_values(m, t_us))
         truth = C.truth_values(t_us, m.p_W, m.v_W, m.q_WB, m.gyro_B, m.omega_rad_s, m.ft_S, False)
-        a.update(rx.parse_buffer(C.truth_message(D, t_us, m.p_W, m.v_W, m.q_WB, m.gyro_B,
-                                                 m.omega_rad_s, m.ft_S, False).pack(tx))[0])
+        a.update(
+            rx.parse_buffer(
+                C.truth_message(D, t_us, m.p_W, m.v_W, m.q_WB, m.gyro_B, m.omega_rad_s, m.ft_S, False).pack(
+                    tx
+                )
+            )[0]
+        )
         frames, end = dec.take_all(data + enc.frame(LAYOUTS[truth[0]], truth[1]))
         assert len(frames) == 9 and end == len(data) + len(frames[-1].get_msgbuf())
         for f in frames:
@@ -238,8 +271,12 @@ def test_telemetry_from_hot_frames_equals_pymavlink_path() -> None:
         ma, mb = a.measurement(), b.measurement()
         for field in ("t_s", "p_W", "v_W", "q_WB", "gyro_B", "accel_B", "omega_rad_s", "ft_S"):
             np.testing.assert_array_equal(getattr(mb, field), getattr(ma, field), err_msg=field)
-        assert b.truth == a.truth and (b.imu_usec, b.odom_usec, b.esc_usec, b.ft_usec) == \
-            (a.imu_usec, a.odom_usec, a.esc_usec, a.ft_usec)
+        assert b.truth == a.truth and (b.imu_usec, b.odom_usec, b.esc_usec, b.ft_usec) == (
+            a.imu_usec,
+            a.odom_usec,
+            a.esc_usec,
+            a.ft_usec,
+        )
 
 
 # ---------------------------------------------------------------------- fuzz
@@ -281,7 +318,7 @@ def _fuzz_datagrams(rng: random.Random, n: int) -> list[tuple[str, bytes]]:
                     frame[rng.randrange(len(frame))] ^= rng.randint(1, 255)
             kind, data = "flip", bytes(frame)
         elif x < 0.45:
-            kind, data = "truncate", bytes(frame[:rng.randrange(1, len(frame))])
+            kind, data = "truncate", bytes(frame[: rng.randrange(1, len(frame))])
         elif x < 0.55:
             frame[-8] ^= 0x10  # inside the signature: CRC fine, signature wrong
             kind, data = "bad_signature", bytes(frame)
@@ -335,11 +372,27 @@ def test_fuzz_hot_and_pymavlink_receivers_agree_and_count_every_bad_datagram() -
         assert hot.got == ref.got  # the same frames accepted, in the same order
         assert hot.ep.stats.rejected == ref.ep.stats.rejected  # the same reasons, the same counts
         assert not any(k.startswith("parser_error") for k in hot.ep.stats.rejected)
-        assert (hot.ep.stats.rx_msgs, hot.ep.stats.signed, hot.ep.stats.lost) == \
-            (ref.ep.stats.rx_msgs, ref.ep.stats.signed, ref.ep.stats.lost)
+        assert (hot.ep.stats.rx_msgs, hot.ep.stats.signed, hot.ep.stats.lost) == (
+            ref.ep.stats.rx_msgs,
+            ref.ep.stats.signed,
+            ref.ep.stats.lost,
+        )
         kinds = {k for k, _ in grams}
-        assert bad > 4000 and {"flip", "truncate", "bad_signature", "bad_crc", "wrong_key",
-                               "unsigned", "replay", "random", "mixed"} <= kinds
+        assert (
+            bad > 4000
+            and {
+                "flip",
+                "truncate",
+                "bad_signature",
+                "bad_crc",
+                "wrong_key",
+                "unsigned",
+                "replay",
+                "random",
+                "mixed",
+            }
+            <= kinds
+        )
         rej = hot.ep.stats.rejected
         for reason in ("bad_crc", "bad_length", "bad_signature", "unsigned", "replay", "bad_prefix"):
             assert rej.get(reason, 0) > 0, (reason, rej)

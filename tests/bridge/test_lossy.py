@@ -42,26 +42,72 @@ def _reference(duration_s: float) -> dict[str, Any]:
 
 
 class Flight:
-    def __init__(self, procs: Procs, tmp_path: Path, relay_args: list[str],
-                 duration_s: float, plant_extra: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self,
+        procs: Procs,
+        tmp_path: Path,
+        relay_args: list[str],
+        duration_s: float,
+        plant_extra: tuple[str, ...] = (),
+    ) -> None:
         p1, p2, r = free_port(), free_port(), free_port()
         self.tmp = tmp_path
         self.relay_stats = tmp_path / "relay.json"
         self.pt, self.ct = tmp_path / "plant.tlog", tmp_path / "ctrl.tlog"
-        self.relay = procs.start([sys.executable,
-                                  "-m", "bridge.lossy", "--listen", f"127.0.0.1:{r}",
-                                  "--forward", f"127.0.0.1:{p2}", "--seed", "5",
-                                  "--wait-signal", "--stats", str(self.relay_stats),
-                                  *relay_args])
-        self.plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{r}", "--quiet",
-                                     "--task", "unconstrained", "--seed", "2",
-                                     "--exit-after-flight", "--tlog", str(self.pt),
-                                     *plant_extra))
-        self.ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
-                                    "--task", "unconstrained", "--seed", "2",
-                                    "--duration", str(duration_s), "--no-plots",
-                                    "--out", str(tmp_path), "--tlog", str(self.ct),
-                                    "--resend-timeout", RESEND_S))
+        self.relay = procs.start(
+            [
+                sys.executable,
+                "-m",
+                "bridge.lossy",
+                "--listen",
+                f"127.0.0.1:{r}",
+                "--forward",
+                f"127.0.0.1:{p2}",
+                "--seed",
+                "5",
+                "--wait-signal",
+                "--stats",
+                str(self.relay_stats),
+                *relay_args,
+            ]
+        )
+        self.plant = procs.start(
+            cli(
+                "plant",
+                "--link",
+                f"udp:127.0.0.1:{p1}:{r}",
+                "--quiet",
+                "--task",
+                "unconstrained",
+                "--seed",
+                "2",
+                "--exit-after-flight",
+                "--tlog",
+                str(self.pt),
+                *plant_extra,
+            )
+        )
+        self.ctrl = procs.start(
+            cli(
+                "controller",
+                "--connect",
+                f"udp:127.0.0.1:{p2}",
+                "--quiet",
+                "--task",
+                "unconstrained",
+                "--seed",
+                "2",
+                "--duration",
+                str(duration_s),
+                "--no-plots",
+                "--out",
+                str(tmp_path),
+                "--tlog",
+                str(self.ct),
+                "--resend-timeout",
+                RESEND_S,
+            )
+        )
         self.armed = wait_event(events_path_for(self.pt), "arm", 40.0, armed=True)
         assert self.armed is not None, "the plant never armed"
         self.relay.send_signal(signal.SIGUSR1)  # the faults start now
@@ -94,8 +140,7 @@ CASES = {
 
 @pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
-def test_lockstep_flight_through_lossy_link_is_unchanged(procs: Procs, tmp_path: Path,
-                                                         case: str) -> None:
+def test_lockstep_flight_through_lossy_link_is_unchanged(procs: Procs, tmp_path: Path, case: str) -> None:
     relay_args, duration_s, min_resends_per_step = CASES[case]
     fl = Flight(procs, tmp_path, relay_args, duration_s)
     out, relay = fl.finish()
@@ -134,16 +179,18 @@ def test_lockstep_flight_through_lossy_link_is_unchanged(procs: Procs, tmp_path:
     # every setpoint arrives in order; the very last may be lost for good at high loss (the
     # flight is over: nothing waits for its telemetry, so it is never resent)
     assert seqs[: steps - 1] == list(range(1, steps))
-    print(f"\n{case}: relay {relay['up_drop']}+{relay['down_drop']} dropped of {total}, "
-          f"bursts {len(relay['bursts'])}, controller resends {st['resends']}")
+    print(
+        f"\n{case}: relay {relay['up_drop']}+{relay['down_drop']} dropped of {total}, "
+        f"bursts {len(relay['bursts'])}, controller resends {st['resends']}"
+    )
 
 
 @pytest.mark.slow
 def test_total_outage_longer_than_com_of_loss_t_triggers_offboard_failsafe(
-        procs: Procs, tmp_path: Path) -> None:
+    procs: Procs, tmp_path: Path
+) -> None:
     # one 1.5 s total outage (both directions), starting 0.4 s after the plant armed
-    fl = Flight(procs, tmp_path, ["--burst-ms", "1500", "--bursts", "1",
-                                  "--burst-start-s", "0.4"], 2.0)
+    fl = Flight(procs, tmp_path, ["--burst-ms", "1500", "--bursts", "1", "--burst-start-s", "0.4"], 2.0)
     ppath = events_path_for(fl.pt)
     fs = wait_event(ppath, "fault", 10.0)
     assert fs is not None and fs["fault"] == "offboard_loss" and fs["state"] == "failsafe"
@@ -174,18 +221,24 @@ def test_total_outage_longer_than_com_of_loss_t_triggers_offboard_failsafe(
     assert left and left[0]["custom_mode"] == MODE_POSITION
     assert fl.ctrl.returncode == 3  # results written; the autopilot ended the flight: exit 3
     assert "flight ended early" in out and "left offboard" in out
-    print(f"\noutage: failsafe {fs['since_last_setpoint_s']} s after the last setpoint; "
-          f"controller rc {fl.ctrl.returncode}: {out.strip().splitlines()[-2:]}")
+    print(
+        f"\noutage: failsafe {fs['since_last_setpoint_s']} s after the last setpoint; "
+        f"controller rc {fl.ctrl.returncode}: {out.strip().splitlines()[-2:]}"
+    )
 
 
 @pytest.mark.slow
-def test_realtime_clock_lost_setpoints_hold_the_last_one_then_failsafe(
-        procs: Procs, tmp_path: Path) -> None:
+def test_realtime_clock_lost_setpoints_hold_the_last_one_then_failsafe(procs: Procs, tmp_path: Path) -> None:
     """Real-time plant clock: a 1.5 s total outage 0.4 s after arming. While no setpoint
     arrives the plant keeps flying (its clock runs) on the last setpoint it received, for
     COM_OF_LOSS_T (1 s), then takes the offboard-loss failsafe (Position)."""
-    fl = Flight(procs, tmp_path, ["--burst-ms", "1500", "--bursts", "1", "--burst-start-s", "0.4"],
-                3.0, plant_extra=("--clock", "realtime"))
+    fl = Flight(
+        procs,
+        tmp_path,
+        ["--burst-ms", "1500", "--bursts", "1", "--burst-start-s", "0.4"],
+        3.0,
+        plant_extra=("--clock", "realtime"),
+    )
     ppath = events_path_for(fl.pt)
     fs = wait_event(ppath, "fault", 15.0)
     assert fs is not None and fs["fault"] == "offboard_loss" and fs["state"] == "failsafe"
@@ -215,8 +268,10 @@ def test_realtime_clock_lost_setpoints_hold_the_last_one_then_failsafe(
     # ... with its clock running: about 1 s of simulated time passed during the hold
     sim = [u for t, u in imu if t_last <= t <= t_fs]
     assert (sim[-1] - sim[0]) * 1e-6 > 0.8
-    print(f"\nrealtime hold: {len(hold)} ESC samples at the last setpoint over "
-          f"{t_fs - t_last:.2f} s, {(sim[-1] - sim[0]) * 1e-6:.2f} s simulated, then failsafe")
+    print(
+        f"\nrealtime hold: {len(hold)} ESC samples at the last setpoint over "
+        f"{t_fs - t_last:.2f} s, {(sim[-1] - sim[0]) * 1e-6:.2f} s simulated, then failsafe"
+    )
 
 
 def test_messages_of_another_dialect_are_rejected_but_not_counted_as_lost() -> None:

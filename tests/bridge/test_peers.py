@@ -37,8 +37,7 @@ def test_mavsdk_discovers_reads_and_arms_the_plant(procs: Procs) -> None:
     from mavsdk.plugins.telemetry import Telemetry
 
     p1, p2 = free_port(), free_port()
-    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                    "--task", "unconstrained"))
+    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet", "--task", "unconstrained"))
     task = load_task("unconstrained")
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
@@ -64,8 +63,7 @@ def test_mavsdk_discovers_reads_and_arms_the_plant(procs: Procs) -> None:
         # hovering level: specific force (0, 0, -g) in FRD
         R = np.asarray(task.initial_q_WB)
         assert abs(R[1]) < 1e-9 and abs(R[2]) < 1e-9  # the spawn attitude is level (yaw only)
-        assert [acc.forward_m_s2, acc.right_m_s2, acc.down_m_s2] == pytest.approx(
-            [0.0, 0.0, -9.81], abs=0.05)
+        assert [acc.forward_m_s2, acc.right_m_s2, acc.down_m_s2] == pytest.approx([0.0, 0.0, -9.81], abs=0.05)
         assert imu.angular_velocity_frd.down_rad_s == pytest.approx(0.0, abs=1e-6)
         action = Action(system)
         action.arm()  # raises ActionError unless COMMAND_ACK ACCEPTED
@@ -81,13 +79,20 @@ def test_mavproxy_downloads_parameters_and_records_a_tlog(procs: Procs, tmp_path
     from pymavlink import mavutil
 
     p1, p2 = free_port(), free_port()
-    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                    "--task", "unconstrained"))
+    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet", "--task", "unconstrained"))
     tlog = tmp_path / "mavproxy.tlog"
-    mp = procs.start([str(BIN / "mavproxy.py"), f"--master=udpin:127.0.0.1:{p2}",
-                      "--non-interactive", "--daemon", f"--state-basedir={tmp_path}",
-                      f"--logfile={tlog}", "--default-modules=param"],
-                     stdin=subprocess.DEVNULL)
+    mp = procs.start(
+        [
+            str(BIN / "mavproxy.py"),
+            f"--master=udpin:127.0.0.1:{p2}",
+            "--non-interactive",
+            "--daemon",
+            f"--state-basedir={tmp_path}",
+            f"--logfile={tlog}",
+            "--default-modules=param",
+        ],
+        stdin=subprocess.DEVNULL,
+    )
     # wait until the tlog holds the whole parameter set (MAVProxy asks PARAM_REQUEST_LIST)
     deadline = time.monotonic() + 30.0
     params: dict[str, float] = {}
@@ -114,17 +119,42 @@ def test_mavproxy_downloads_parameters_and_records_a_tlog(procs: Procs, tmp_path
 
 
 @pytest.mark.slow
-def test_pymavlink_reads_the_tlogs_our_processes_write(procs: Procs, tmp_path: Path,
-                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+def test_pymavlink_reads_the_tlogs_our_processes_write(
+    procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from pymavlink import mavutil
 
     p1, p2 = free_port(), free_port()
-    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                            "--exit-after-flight", "--task", "unconstrained",
-                            "--tlog", str(tmp_path / "plant.tlog")))
-    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
-                           "--task", "unconstrained", "--duration", "0.3", "--no-plots",
-                           "--out", str(tmp_path), "--tlog", str(tmp_path / "ctrl.tlog")))
+    plant = procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--quiet",
+            "--exit-after-flight",
+            "--task",
+            "unconstrained",
+            "--tlog",
+            str(tmp_path / "plant.tlog"),
+        )
+    )
+    ctrl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{p2}",
+            "--quiet",
+            "--task",
+            "unconstrained",
+            "--duration",
+            "0.3",
+            "--no-plots",
+            "--out",
+            str(tmp_path),
+            "--tlog",
+            str(tmp_path / "ctrl.tlog"),
+        )
+    )
     out, _ = ctrl.communicate(timeout=60)
     assert ctrl.returncode == 0, out
     plant.wait(timeout=10)
@@ -153,19 +183,16 @@ def test_pymavlink_reads_the_tlogs_our_processes_write(procs: Procs, tmp_path: P
 
 
 @pytest.mark.slow
-def test_dronekit2_connects_with_wait_ready_and_reads_position_heading_battery(
-        procs: Procs) -> None:
+def test_dronekit2_connects_with_wait_ready_and_reads_position_heading_battery(procs: Procs) -> None:
     """dronekit2 (PyPI) ``connect(wait_ready=True)`` waits for the parameters, GPS_RAW_INT,
     HEARTBEAT and ATTITUDE; then its global position, heading and battery come from
     GLOBAL_POSITION_INT, VFR_HUD and SYS_STATUS, as from a PX4 (docs/facts.md §9)."""
     import dronekit
 
     p1, p2 = free_port(), free_port()
-    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                    "--task", "unconstrained"))
+    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet", "--task", "unconstrained"))
     t0 = time.monotonic()
-    v = dronekit.connect(f"udpin:127.0.0.1:{p2}", wait_ready=True, heartbeat_timeout=30,
-                         timeout=60)
+    v = dronekit.connect(f"udpin:127.0.0.1:{p2}", wait_ready=True, heartbeat_timeout=30, timeout=60)
     try:
         waited = time.monotonic() - t0
         assert v.gps_0.fix_type == 3 and v.gps_0.satellites_visible >= 6
@@ -194,8 +221,7 @@ def test_mavsdk_telemetry_position_and_battery(procs: Procs) -> None:
     from mavsdk.plugins.telemetry import Telemetry
 
     p1, p2 = free_port(), free_port()
-    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                    "--task", "unconstrained"))
+    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet", "--task", "unconstrained"))
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
         sdk.add_any_connection(f"udpin://127.0.0.1:{p2}")

@@ -47,27 +47,34 @@ def test_airframe_effectiveness_equals_core_wrench_map() -> None:
     assert prm["MPC_THR_HOVER"] == pytest.approx(np.sqrt(u2).mean(), abs=0.006)
 
 
-@pytest.mark.parametrize(("generation", "key_in", "key_out"),
-                         [("2025-07", "rt/fmu/in/", "rt/fmu/out/"), ("v1.17", "/fmu/in/", "/fmu/out/")])
-def test_zenoh_config_files_match_the_bridge_keys(generation: str, key_in: str,
-                                                  key_out: str) -> None:
+@pytest.mark.parametrize(
+    ("generation", "key_in", "key_out"),
+    [("2025-07", "rt/fmu/in/", "rt/fmu/out/"), ("v1.17", "/fmu/in/", "/fmu/out/")],
+)
+def test_zenoh_config_files_match_the_bridge_keys(generation: str, key_in: str, key_out: str) -> None:
     """One CSV set per generation of PX4's Zenoh module; every line names uORB instance 0 (a
     v1.17 subscriber line without it publishes on a new instance nothing reads)."""
     d = SHIPPED / f"zenoh-{generation}"
     sub = (d / "sub.csv").read_text().split()
     pub = (d / "pub.csv").read_text().split()
-    assert sub == [f"{key_in}{t};{t};0" for t in ("offboard_control_mode", "actuator_motors",
-                                                   "vehicle_thrust_setpoint", "vehicle_command",
-                                                   "vehicle_attitude_setpoint",
-                                                   "vehicle_rates_setpoint")]
+    assert sub == [
+        f"{key_in}{t};{t};0"
+        for t in (
+            "offboard_control_mode",
+            "actuator_motors",
+            "vehicle_thrust_setpoint",
+            "vehicle_command",
+            "vehicle_attitude_setpoint",
+            "vehicle_rates_setpoint",
+        )
+    ]
     assert sorted(pub) == sorted(f"{key_out}{t};{t};0" for t in Z.PUB_TOPICS)
     assert (d / "net.txt").read_text().strip() == "client;udp/127.0.0.1:7447"
     # the keys PX4 makes of them are what the controller's telemetry selector receives
     from bridge.px4 import zenoh_keys as K
 
     for t in Z.PUB_TOPICS:
-        key = (key_out + t if generation == "2025-07"
-               else K.rmw_key(0, key_out + t, t, "RIHS01_" + "ab" * 32))
+        key = key_out + t if generation == "2025-07" else K.rmw_key(0, key_out + t, t, "RIHS01_" + "ab" * 32)
         assert K.topic_of_key(key) == t
 
 

@@ -19,10 +19,20 @@ from bridge.link import free_port
 STANDIN = Path(__file__).with_name("px4_standin.py")
 
 
-def start_chain(procs: Procs, out: Path, *, task: str = "constrained", duration: float = 5.0,
-                level: str = "jerk", seed: int = 0, sync: bool = True,
-                extra: tuple[str, ...] = (), standin: tuple[str, ...] = (),
-                generation: str = "2025-07", router: bool = False) -> dict[str, Any]:
+def start_chain(
+    procs: Procs,
+    out: Path,
+    *,
+    task: str = "constrained",
+    duration: float = 5.0,
+    level: str = "jerk",
+    seed: int = 0,
+    sync: bool = True,
+    extra: tuple[str, ...] = (),
+    standin: tuple[str, ...] = (),
+    generation: str = "2025-07",
+    router: bool = False,
+) -> dict[str, Any]:
     sim_port = free_port(socket.SOCK_STREAM)
     api_port, api_bind = free_port(), free_port()
     zport = free_port()
@@ -34,18 +44,52 @@ def start_chain(procs: Procs, out: Path, *, task: str = "constrained", duration:
     if router:  # PX4's documented topology: PX4 and the controller both clients of a router
         procs.start(cli("zenoh-router", "--listen", loc))
         extra = (*extra, "--px4-zenoh", "router")
-    ctl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{api_port}", "--commands",
-                          "px4-zenoh", "--telemetry", "px4-zenoh", "--ft", "zenoh",
-                          "--px4-locator", loc, "--out", str(out), "--no-plots",
-                          "--events", str(out / "events.jsonl"), *common, *extra))
+    ctl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{api_port}",
+            "--commands",
+            "px4-zenoh",
+            "--telemetry",
+            "px4-zenoh",
+            "--ft",
+            "zenoh",
+            "--px4-locator",
+            loc,
+            "--out",
+            str(out),
+            "--no-plots",
+            "--events",
+            str(out / "events.jsonl"),
+            *common,
+            *extra,
+        )
+    )
     sim_args = ["px4-sim", "--port", str(sim_port), "--quiet", "--keep-listening", *common]
     if sync:
         sim_args += ["--sync-controller", loc]
     sim = procs.start(cli(*sim_args))
     wait_listening(sim_port, sim)
-    px4 = procs.start([sys.executable, str(STANDIN), "--sim-port", str(sim_port), "--api-bind",
-                       str(api_bind), "--api-port", str(api_port), "--zenoh", loc,
-                       "--seconds", "120", "--generation", generation, *standin])
+    px4 = procs.start(
+        [
+            sys.executable,
+            str(STANDIN),
+            "--sim-port",
+            str(sim_port),
+            "--api-bind",
+            str(api_bind),
+            "--api-port",
+            str(api_port),
+            "--zenoh",
+            loc,
+            "--seconds",
+            "120",
+            "--generation",
+            generation,
+            *standin,
+        ]
+    )
     return {"controller": ctl, "sim": sim, "px4": px4, "locator": loc, "api_port": api_port}
 
 
@@ -63,15 +107,14 @@ def fly(procs: Procs, out: Path, **kw: Any) -> tuple[int, str, dict[str, float]]
 
 @pytest.mark.slow
 @pytest.mark.parametrize("generation", ["2025-07", "v1.17"])
-def test_chain_is_deterministic_and_flies_on_px4s_terms(procs: Procs, tmp_path: Path,
-                                                        monkeypatch: pytest.MonkeyPatch,
-                                                        generation: str) -> None:
+def test_chain_is_deterministic_and_flies_on_px4s_terms(
+    procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, generation: str
+) -> None:
     """Both generations of PX4's Zenoh module (plain keys; rmw keys learnt from PX4's tokens)."""
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")  # start_chain sets it; restored afterwards
     runs = []
     for i in range(2):
-        code, text, m = fly(procs, tmp_path / f"run{i}", extra=("--arm-at", "30"),
-                            generation=generation)
+        code, text, m = fly(procs, tmp_path / f"run{i}", extra=("--arm-at", "30"), generation=generation)
         assert code == 0, text
         runs.append((text, m))
     text, m = runs[0]
@@ -86,6 +129,7 @@ def test_chain_is_deterministic_and_flies_on_px4s_terms(procs: Procs, tmp_path: 
 
     ref = run(RunSpec(task="constrained", level="jerk", duration_s=5.0, control_rate_hz=250.0))
     assert m["saturated_steps"] <= ref.metrics.saturated_steps + 5, (m, ref.metrics.saturated_steps)
+
     # the same seed gives the same flight: every metric and every logged value to the last bit
     # (the QP's wall-clock solve times aside)
     def physics(metrics: dict[str, float]) -> dict[str, float]:
@@ -97,18 +141,19 @@ def test_chain_is_deterministic_and_flies_on_px4s_terms(procs: Procs, tmp_path: 
 
 
 @pytest.mark.slow
-def test_chain_through_a_zenoh_router(procs: Procs, tmp_path: Path,
-                                      monkeypatch: pytest.MonkeyPatch) -> None:
+def test_chain_through_a_zenoh_router(procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """PX4 (v1.17 stand-in) and the controller both connect to ``thex-sitl zenoh-router``; the
     flight is the same as with PX4 connected to the controller's own listening peer."""
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")
-    code, text, m = fly(procs, tmp_path, duration=2.0, extra=("--arm-at", "30"),
-                        generation="v1.17", router=True)
+    code, text, m = fly(
+        procs, tmp_path, duration=2.0, extra=("--arm-at", "30"), generation="v1.17", router=True
+    )
     assert code == 0, text
     assert m["steps"] == 500 and m["rms_z"] < 5e-3, text
     assert text.rstrip().splitlines()[-1].strip() == (
         "after the stop: autopilot ARMED, Hold: it holds position; land it from the ground "
-        "station (or let it land)"), text  # PX4 refuses a disarm in the air: the honest last line
+        "station (or let it land)"
+    ), text  # PX4 refuses a disarm in the air: the honest last line
 
 
 def _log_without_timing(path: Path) -> list[list[str]]:
@@ -119,13 +164,15 @@ def _log_without_timing(path: Path) -> list[list[str]]:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("denials", [1, 5])
-def test_arming_refused_is_tried_again_in_step(procs: Procs, tmp_path: Path, denials: int,
-                                               monkeypatch: pytest.MonkeyPatch) -> None:
+def test_arming_refused_is_tried_again_in_step(
+    procs: Procs, tmp_path: Path, denials: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """PX4 refused arming once in a real run ("Resolve system health failures first"): the
     controller starts the in-step sequence again 2 s later, 5 times at most, then says why."""
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")
-    code, text, m = fly(procs, tmp_path, duration=1.0, extra=("--arm-at", "30"),
-                        standin=("--deny-arming", str(denials)))
+    code, text, m = fly(
+        procs, tmp_path, duration=1.0, extra=("--arm-at", "30"), standin=("--deny-arming", str(denials))
+    )
     if denials < 5:
         assert code == 0, text
         assert "arming refused (MAV_RESULT 1)" in text and "again at t = 32.000 s" in text, text
@@ -138,12 +185,14 @@ def test_arming_refused_is_tried_again_in_step(procs: Procs, tmp_path: Path, den
 
 @pytest.mark.slow
 def test_px4_without_its_zenoh_subscriptions_is_named_before_arming(
-        procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A real PX4 once lost its subscriptions' declarations (zenoh-pico over UDP sends them once):
     offboard, arming and setpoints all went nowhere. The controller says so before arming."""
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")
-    code, text, m = fly(procs, tmp_path, duration=1.0, extra=("--arm-at", "5"),
-                        standin=("--lost-subscriptions",))
+    code, text, m = fly(
+        procs, tmp_path, duration=1.0, extra=("--arm-at", "5"), standin=("--lost-subscriptions",)
+    )
     assert code != 0 and not m, text
     assert "PX4 has not subscribed to rt/fmu/in/offboard_control_mode, rt/fmu/in/vehicle_command" in text
     assert "restart PX4" in text
@@ -151,13 +200,13 @@ def test_px4_without_its_zenoh_subscriptions_is_named_before_arming(
 
 @pytest.mark.slow
 def test_px4_deaf_to_our_zenoh_samples_is_named_when_arming_is_refused(
-        procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A real PX4 v1.17 on a loaded machine declared its subscriptions but took none of our
     samples: no COMMAND_ACK over Zenoh, the commands sent again over MAVLink, arming denied for
     the lost offboard signal, five times. The controller's last line says what is wrong."""
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")
-    code, text, m = fly(procs, tmp_path, duration=1.0, extra=("--arm-at", "5"),
-                        standin=("--deaf",))
+    code, text, m = fly(procs, tmp_path, duration=1.0, extra=("--arm-at", "5"), standin=("--deaf",))
     assert code != 0 and not m, text
     assert "no COMMAND_ACK for vehicle_command 176 over Zenoh: sending it over MAVLink" in text
     last = text.rstrip().splitlines()[-1]
@@ -189,12 +238,39 @@ def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Pa
 
     t = threading.Thread(target=stale_commands, daemon=True)
     try:
-        sim = procs.start(cli("px4-sim", "--port", str(sim_port), "--keep-listening", "--task",
-                              "unconstrained", "--sync-controller", loc, "--sync-timeout", "0.5",
-                              "--out", str(tmp_path)))
+        sim = procs.start(
+            cli(
+                "px4-sim",
+                "--port",
+                str(sim_port),
+                "--keep-listening",
+                "--task",
+                "unconstrained",
+                "--sync-controller",
+                loc,
+                "--sync-timeout",
+                "0.5",
+                "--out",
+                str(tmp_path),
+            )
+        )
         wait_listening(sim_port, sim)
-        procs.start([sys.executable, str(STANDIN), "--sim-port", str(sim_port), "--api-bind",
-                     str(api_bind), "--api-port", str(api_port), "--zenoh", loc, "--seconds", "60"])
+        procs.start(
+            [
+                sys.executable,
+                str(STANDIN),
+                "--sim-port",
+                str(sim_port),
+                "--api-bind",
+                str(api_bind),
+                "--api-port",
+                str(api_port),
+                "--zenoh",
+                loc,
+                "--seconds",
+                "60",
+            ]
+        )
         t.start()
         out, _ = sim.communicate(timeout=60)
     finally:
@@ -207,8 +283,9 @@ def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Pa
 
 
 @pytest.mark.slow
-def test_controller_state_as_ros2_topics(procs: Procs, tmp_path: Path,
-                                         monkeypatch: pytest.MonkeyPatch) -> None:
+def test_controller_state_as_ros2_topics(
+    procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """``--ros2-state /thex``: each period's measured contact wrench and its reference as
     geometry_msgs/msg/WrenchStamped on rmw_zenoh keys, what a ROS 2 node subscribing to
     /thex/contact_wrench_ref would take (rosbags decodes it), with the graph's tokens."""
@@ -225,17 +302,24 @@ def test_controller_state_as_ros2_topics(procs: Procs, tmp_path: Path,
     router = f"tcp/127.0.0.1:{port}"  # the ROS 2 nodes' zenohd
     wait_listening(port, procs.start(cli("zenoh-router", "--listen", router)))
     node = zenoh.open(Z.session_config(router, "client"))  # a ROS 2 node, a client of it
-    chain = start_chain(procs, tmp_path, task="push-and-slide", duration=5.0,
-                        extra=("--arm-at", "30", "--ros2-state", "/thex", "--ros2-router",
-                               router), generation="v1.17")
+    chain = start_chain(
+        procs,
+        tmp_path,
+        task="push-and-slide",
+        duration=5.0,
+        extra=("--arm-at", "30", "--ros2-state", "/thex", "--ros2-router", router),
+        generation="v1.17",
+    )
     got: list[bytes] = []
-    key = ros2.topic_key(0, "/thex/contact_wrench_ref", "geometry_msgs/msg/WrenchStamped",
-                         ros2.WRENCH_STAMPED_HASH)
+    key = ros2.topic_key(
+        0, "/thex/contact_wrench_ref", "geometry_msgs/msg/WrenchStamped", ros2.WRENCH_STAMPED_HASH
+    )
     sub = node.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes()))
     try:
         text, _ = chain["controller"].communicate(timeout=240)
-        graph = [str(r.ok.key_expr) for r in node.liveliness().get("@ros2_lv/**", timeout=2)
-                 if r.ok is not None]
+        graph = [
+            str(r.ok.key_expr) for r in node.liveliness().get("@ros2_lv/**", timeout=2) if r.ok is not None
+        ]
     finally:
         sub.undeclare()
         node.close()
@@ -254,19 +338,22 @@ def test_controller_state_as_ros2_topics(procs: Procs, tmp_path: Path,
 
 
 @pytest.mark.slow
-def test_a_wrong_key_scheme_is_named_in_one_line(procs: Procs, tmp_path: Path,
-                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_wrong_key_scheme_is_named_in_one_line(
+    procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """``--px4-keys plain`` against a v1.17 PX4: the controller stops within seconds of PX4's
     arrival with one line naming the keys PX4 declared (as it did against the real v1.17)."""
     import time
 
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")
     t0 = time.monotonic()
-    code, text, _ = fly(procs, tmp_path, duration=1.0, extra=("--arm-at", "30", "--px4-keys",
-                                                             "plain"), generation="v1.17")
+    code, text, _ = fly(
+        procs, tmp_path, duration=1.0, extra=("--arm-at", "30", "--px4-keys", "plain"), generation="v1.17"
+    )
     assert code == 1, text
     line = text.rstrip().splitlines()[-1]
-    assert line.startswith("thex-sitl controller: PX4 is on Zenoh but its keys do not match "
-                           "--px4-keys plain"), text
+    assert line.startswith(
+        "thex-sitl controller: PX4 is on Zenoh but its keys do not match --px4-keys plain"
+    ), text
     assert "PX4 declared 0/fmu/in/actuator_motors/px4_msgs::msg::dds_::ActuatorMotors_/RIHS01_" in line
     assert time.monotonic() - t0 < 60  # not the 10 s telemetry or 30 s arming time-outs later

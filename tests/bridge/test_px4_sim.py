@@ -63,8 +63,10 @@ class StandIn:
         self.before_hb = len(mav.parse_buffer(s.recv(65536)) or []) if r else 0
         # one write: were the interval request a segment of its own, a loaded machine could let
         # the simulator stream its first sample (without HIL_STATE_QUATERNION) in between
-        s.sendall(d.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3).pack(mav)
-                  + d.MAVLink_command_long_message(0, 0, 511, 0, 115, 5000, 0, 0, 0, 0, 0).pack(mav))
+        s.sendall(
+            d.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3).pack(mav)
+            + d.MAVLink_command_long_message(0, 0, 511, 0, 115, 5000, 0, 0, 0, 0, 0).pack(mav)
+        )
         end = time.monotonic() + timeout_s
         try:
             while len(self.sensors) < n and time.monotonic() < end:
@@ -248,8 +250,12 @@ def test_default_hil_noise_keeps_px4_sensors_alive(make_sim: Any) -> None:
     acc = np.array(groups["accel"]) - np.array([0.0, 0.0, -9.81])
     gyro, mag = np.array(groups["gyro"]), np.array(groups["mag"]) - np.array(sim.opts.mag_ned_gauss)
     alt = np.array([m.pressure_alt for m in px4.sensors if m.fields_updated & 0x1A00])
-    for got, sigma in ((acc, noise.accel_m_s2), (gyro, noise.gyro_rad_s), (mag, noise.mag_gauss),
-                       (alt - alt.mean(), noise.baro_alt_m)):
+    for got, sigma in (
+        (acc, noise.accel_m_s2),
+        (gyro, noise.gyro_rad_s),
+        (mag, noise.mag_gauss),
+        (alt - alt.mean(), noise.baro_alt_m),
+    ):
         assert np.std(got) == pytest.approx(sigma, rel=0.2)  # float32 fields, ≥ 100 samples
     # what the controller sees (the core's measurement, thesis noise conditions) is untouched
     assert np.array_equal(sim.sim.meas.accel_B, meas0.accel_B)
@@ -259,8 +265,9 @@ def test_same_seed_same_hil_noise(make_sim: Any) -> None:
     runs = []
     for seed in (5, 5, 6):
         port = free_port(socket.SOCK_STREAM)
-        sim = S.Px4Simulator(RunSpec(task="unconstrained", seed=seed),
-                             S.Px4SimOptions(port=port, ft="none", quiet=True))
+        sim = S.Px4Simulator(
+            RunSpec(task="unconstrained", seed=seed), S.Px4SimOptions(port=port, ft="none", quiet=True)
+        )
         try:
             xacc = C.HOT_INDEX["HIL_SENSOR"]["xacc"]  # hot-path items: (name, wire values)
             runs.append([v[xacc] for name, v in sim.sensor_messages() if name == "HIL_SENSOR"])
@@ -375,13 +382,16 @@ def test_mocap_noise_is_seeded_and_of_its_sigma() -> None:
 
     def xs(seed: int) -> list[float]:
         port = free_port(socket.SOCK_STREAM)
-        sim = S.Px4Simulator(RunSpec(task="unconstrained", seed=seed),
-                             S.Px4SimOptions(port=port, ft="none", quiet=True, mocap=MocapModel()))
+        sim = S.Px4Simulator(
+            RunSpec(task="unconstrained", seed=seed),
+            S.Px4SimOptions(port=port, ft="none", quiet=True, mocap=MocapModel()),
+        )
         try:
             out = []
             for _ in range(2000):
-                out += [v[C.HOT_INDEX["ODOMETRY"]["x"]] for name, v in sim.sensor_messages()
-                        if name == "ODOMETRY"]
+                out += [
+                    v[C.HOT_INDEX["ODOMETRY"]["x"]] for name, v in sim.sensor_messages() if name == "ODOMETRY"
+                ]
                 sim.k += sim.periods["mocap"]
             return out
         finally:
@@ -431,9 +441,11 @@ def test_spawned_on_the_ground_it_rests_there_until_px4_lifts_it(make_sim: Any) 
 
 def test_the_ground_must_be_below_the_task_start() -> None:
     with pytest.raises(ValueError, match="above the task's start"):
-        S.Px4Simulator(RunSpec(task="unconstrained"),
-                       S.Px4SimOptions(port=free_port(socket.SOCK_STREAM), ground_z_m=1.5))
+        S.Px4Simulator(
+            RunSpec(task="unconstrained"), S.Px4SimOptions(port=free_port(socket.SOCK_STREAM), ground_z_m=1.5)
+        )
     with pytest.raises(ValueError, match="needs a ground"):
-        S.Px4Simulator(RunSpec(task="unconstrained"),
-                       S.Px4SimOptions(port=free_port(socket.SOCK_STREAM), ground_z_m=None,
-                                       spawn="ground"))
+        S.Px4Simulator(
+            RunSpec(task="unconstrained"),
+            S.Px4SimOptions(port=free_port(socket.SOCK_STREAM), ground_z_m=None, spawn="ground"),
+        )

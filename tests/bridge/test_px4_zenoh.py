@@ -81,7 +81,8 @@ def test_controller_node_dispatch() -> None:
         assert got["control"][:6] == pytest.approx([0.25] * 6) and node.plant.ep.stats.tx_msgs == 0
         # the land detector's input: collective −mean(u) along body z (no landing in flight)
         assert cdr.VEHICLE_THRUST_SETPOINT.decode(qt.get(timeout=5))["xyz"] == pytest.approx(
-            (0.0, 0.0, -0.25))
+            (0.0, 0.0, -0.25)
+        )
         # PX4 telemetry → the node's measurement (core frames), commanded ω as speeds
         pub_odo.put(Z.encode_odometry(9000, (1.0, 2.0, 3.0), (0.1, 0.0, 0.0), (1, 0, 0, 0), (0, 0, 0)))
         time.sleep(0.05)
@@ -123,8 +124,11 @@ def test_closed_loop_through_a_standin_px4() -> None:
             m, st = sim.meas, sim.plant.state
             t = C.usec(m.t_s)
             pub_imu.put(Z.encode_sensor_combined(t, m.accel_B, m.gyro_B, 1000))
-            pub_att.put(cdr.VEHICLE_ATTITUDE.encode({"timestamp": t, "timestamp_sample": t,
-                                                     "q": C.q_wb_to_ned_frd(m.q_WB)}))
+            pub_att.put(
+                cdr.VEHICLE_ATTITUDE.encode(
+                    {"timestamp": t, "timestamp_sample": t, "q": C.q_wb_to_ned_frd(m.q_WB)}
+                )
+            )
             pub_odo.put(Z.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B))
 
         tel = C.Telemetry()
@@ -138,8 +142,9 @@ def test_closed_loop_through_a_standin_px4() -> None:
 
         # EKF2 had an estimate before the first IMU sample of the flight (the node waits for one)
         m0 = sim.meas
-        io.odoms.append(Z.OdomSample(-1, tuple(m0.p_W), tuple(m0.v_W), tuple(m0.q_WB),
-                                     tuple(sim.plant.state.w_B)))
+        io.odoms.append(
+            Z.OdomSample(-1, tuple(m0.p_W), tuple(m0.v_W), tuple(m0.q_WB), tuple(sim.plant.state.w_B))
+        )
         publish()
         meas = sample(-1)
         side.reset(meas)

@@ -20,9 +20,10 @@ from bridge.px4 import zenoh_px4 as Z
 # As a stock PX4 main of 2026-03 (02e73e3b) declared them (docs/px4.md): hash cut for the test,
 # the format is what matters
 HASH = "RIHS01_78573ab1" + "0" * 56
-TOKEN = ("@ros2_lv/0/1f2e3d4c5b6a79880000000000000000/0/11/MS/%/%/px4_000102030405060708090a0b"
-         "0c0d0e0f/%fmu%in%actuator_motors/px4_msgs::msg::dds_::ActuatorMotors_/" + HASH +
-         "/::,7:,:,:,,")
+TOKEN = (
+    "@ros2_lv/0/1f2e3d4c5b6a79880000000000000000/0/11/MS/%/%/px4_000102030405060708090a0b"
+    "0c0d0e0f/%fmu%in%actuator_motors/px4_msgs::msg::dds_::ActuatorMotors_/" + HASH + "/::,7:,:,:,,"
+)
 
 
 def test_rmw_key_and_token_formats() -> None:
@@ -43,8 +44,10 @@ def test_telemetry_keys_of_both_generations() -> None:
     assert K.topic_of_key(rmw) == "sensor_combined" and K.scheme_of_key(rmw) == "rmw"
     humble = K.rmw_key(3, "/fmu/out/vehicle_odometry", "vehicle_odometry", K.HUMBLE_HASH)
     assert K.topic_of_key(humble) == "vehicle_odometry" and K.scheme_of_key(humble) == "humble"
-    assert K.topic_of_key("0rt/fmu/out/vehicle_attitude/px4_msgs::msg::dds_::VehicleAttitude_/"
-                          + HASH) == "vehicle_attitude"
+    assert (
+        K.topic_of_key("0rt/fmu/out/vehicle_attitude/px4_msgs::msg::dds_::VehicleAttitude_/" + HASH)
+        == "vehicle_attitude"
+    )
     assert K.topic_of_key("rt/fmu/in/actuator_motors") is None
     assert K.topic_of_key("px4/sensor_combined") is None
 
@@ -60,16 +63,16 @@ def test_rmw_attachment_round_trip() -> None:
 def test_hashes_from_a_build_s_type_descriptions(tmp_path: Path) -> None:
     msg = tmp_path / "build" / "uORB" / "idl" / "px4" / "msg"
     msg.mkdir(parents=True)
-    (msg / "ActuatorMotors.json").write_text(json.dumps(
-        {"type_hashes": [{"type_name": "px4_msgs/msg/ActuatorMotors", "hash_string": HASH}]}))
+    (msg / "ActuatorMotors.json").write_text(
+        json.dumps({"type_hashes": [{"type_name": "px4_msgs/msg/ActuatorMotors", "hash_string": HASH}]})
+    )
     (msg / "Broken.json").write_text("{")
     assert K.hashes_from_build(tmp_path / "build") == {"ActuatorMotors": HASH}
     assert K.hashes_from_build(msg) == {"ActuatorMotors": HASH}
     with pytest.raises(K.ZenohKeyError, match=r"no <Type>\.json"):
         K.hashes_from_build(tmp_path)
     keys = K.Px4Keys.from_hashes(("actuator_motors",), {"ActuatorMotors": HASH})
-    assert keys.inputs["actuator_motors"] == K.rmw_key(0, "/fmu/in/actuator_motors",
-                                                       "actuator_motors", HASH)
+    assert keys.inputs["actuator_motors"] == K.rmw_key(0, "/fmu/in/actuator_motors", "actuator_motors", HASH)
     with pytest.raises(K.ZenohKeyError, match="VehicleCommand"):
         K.Px4Keys.from_hashes(("vehicle_command",), {"ActuatorMotors": HASH})
 
@@ -86,8 +89,10 @@ def _fake_px4(px4: object, generation: str) -> list[object]:
         for t in Z.SUB_TOPICS:
             key = K.rmw_key(0, "/fmu/in/" + t, t, HASH)
             held.append(px4.declare_subscriber(key, lambda s: None))  # type: ignore[attr-defined]
-            tok = (f"@ros2_lv/0/{'ab' * 16}/0/11/MS/%/%/px4_{'cd' * 16}/%fmu%in%{t}/"
-                   f"{K.MSG_PREFIX}{K.type_name(t)}_/{HASH}/::,7:,:,:,,")
+            tok = (
+                f"@ros2_lv/0/{'ab' * 16}/0/11/MS/%/%/px4_{'cd' * 16}/%fmu%in%{t}/"
+                f"{K.MSG_PREFIX}{K.type_name(t)}_/{HASH}/::,7:,:,:,,"
+            )
             held.append(px4.liveliness().declare_token(tok))  # type: ignore[attr-defined]
         out = K.rmw_key(0, "/fmu/out/sensor_combined", "sensor_combined", HASH)
     else:
@@ -108,8 +113,11 @@ def test_auto_learns_either_generation(generation: str, scheme: str) -> None:
             time.sleep(0.05)
         keys = disc.resolve()
         assert keys is not None and keys.scheme == scheme
-        want = (K.rmw_key(0, "/fmu/in/actuator_motors", "actuator_motors", HASH)
-                if scheme == "rmw" else "rt/fmu/in/actuator_motors")
+        want = (
+            K.rmw_key(0, "/fmu/in/actuator_motors", "actuator_motors", HASH)
+            if scheme == "rmw"
+            else "rt/fmu/in/actuator_motors"
+        )
         assert keys.inputs["actuator_motors"] == want
         assert disc.problem(time.monotonic() + 10) is None and disc.settled
         del held
@@ -119,9 +127,13 @@ def test_auto_learns_either_generation(generation: str, scheme: str) -> None:
         px4.close()  # type: ignore[attr-defined]
 
 
-@pytest.mark.parametrize(("generation", "forced", "named"),
-                         [("v1.17", "plain", "0/fmu/in/actuator_motors/px4_msgs::msg::dds_::"),
-                          ("2025-07", "rmw", "rt/fmu/out/sensor_combined")])
+@pytest.mark.parametrize(
+    ("generation", "forced", "named"),
+    [
+        ("v1.17", "plain", "0/fmu/in/actuator_motors/px4_msgs::msg::dds_::"),
+        ("2025-07", "rmw", "rt/fmu/out/sensor_combined"),
+    ],
+)
 def test_a_wrong_scheme_is_named_with_px4_s_keys(generation: str, forced: str, named: str) -> None:
     ctrl, px4 = _sessions()
     try:
@@ -150,8 +162,11 @@ def test_sink_puts_rmw_attachments_on_rmw_keys() -> None:
         keys = K.Px4Keys.from_hashes(Z.SUB_TOPICS, {K.type_name(t): HASH for t in Z.SUB_TOPICS})
         got: list[tuple[str, bytes | None]] = []
         sub = px4.declare_subscriber(  # type: ignore[attr-defined]
-            "0/fmu/in/**", lambda s: got.append(
-                (str(s.key_expr), None if s.attachment is None else s.attachment.to_bytes())))
+            "0/fmu/in/**",
+            lambda s: got.append(
+                (str(s.key_expr), None if s.attachment is None else s.attachment.to_bytes())
+            ),
+        )
         time.sleep(0.3)
         sink = Z.Px4MotorSink(ctrl, 700.0, keys)
         time.sleep(0.3)
@@ -159,9 +174,9 @@ def test_sink_puts_rmw_attachments_on_rmw_keys() -> None:
         deadline = time.monotonic() + 5
         while len(got) < 3 and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert {k for k, _ in got} == {keys.inputs[t] for t in
-                                       ("offboard_control_mode", "vehicle_thrust_setpoint",
-                                        "actuator_motors")}
+        assert {k for k, _ in got} == {
+            keys.inputs[t] for t in ("offboard_control_mode", "vehicle_thrust_setpoint", "actuator_motors")
+        }
         for _, att in got:
             assert att is not None and K.decode_attachment(att)[0] == 1
         sink.close()

@@ -27,11 +27,31 @@ WRENCH = (1.5, -2.25, 10.0, 0.125, -0.3, 0.07)
 def emulator() -> Iterator[tuple[int, int, subprocess.Popen[str]]]:
     rport, hport = free_port(), free_port(socket.SOCK_STREAM)
     src = "constant:" + ",".join(repr(x) for x in WRENCH)
-    p = subprocess.Popen([sys.executable, "-m", "bridge.ft.rdt_emulator", "--port", str(rport),
-                          "--http-port", str(hport), "--source", src, "--rate", "500",
-                          "--counts-per-force", repr(CPF), "--counts-per-torque", repr(CPT),
-                          "--rdt-buffer", "8"],
-                         env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "bridge.ft.rdt_emulator",
+            "--port",
+            str(rport),
+            "--http-port",
+            str(hport),
+            "--source",
+            src,
+            "--rate",
+            "500",
+            "--counts-per-force",
+            repr(CPF),
+            "--counts-per-torque",
+            repr(CPT),
+            "--rdt-buffer",
+            "8",
+        ],
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     assert p.stdout is not None
     line = p.stdout.readline()
     assert "waiting for a client" in line, line
@@ -49,13 +69,21 @@ def _counts() -> tuple[int, ...]:
 
 @pytest.mark.slow
 def test_pynetft_reads_the_calibration_and_values_exactly(
-        emulator: tuple[int, int, subprocess.Popen[str]]) -> None:
+    emulator: tuple[int, int, subprocess.Popen[str]],
+) -> None:
     from pynetft import Client, Config, ForceUnit, TorqueUnit
 
     rport, hport, _ = emulator
-    with Client(Config(sensor_host="127.0.0.1", rdt_port=rport, http_port=hport,
-                       configuration_timeout=5.0, configuration_connect_timeout=5.0,
-                       receive_timeout=1.0)) as c:
+    with Client(
+        Config(
+            sensor_host="127.0.0.1",
+            rdt_port=rport,
+            http_port=hport,
+            configuration_timeout=5.0,
+            configuration_connect_timeout=5.0,
+            receive_timeout=1.0,
+        )
+    ) as c:
         assert c.wait_for_first_sample(20.0), c.health().last_error
         s = c.latest_sample()
         h = c.health()
@@ -93,7 +121,8 @@ def _silent(sock: socket.socket, seconds: float = 0.3) -> bool:
 
 @pytest.mark.slow
 def test_netft_one_sample_and_n_samples_honour_the_sample_count(
-        emulator: tuple[int, int, subprocess.Popen[str]]) -> None:
+    emulator: tuple[int, int, subprocess.Popen[str]],
+) -> None:
     rport, _, _ = emulator
     s = _netft(rport)
     assert s.getMeasurement() == list(_counts())  # NetFT gives raw counts
@@ -117,7 +146,8 @@ def test_netft_one_sample_and_n_samples_honour_the_sample_count(
 
 @pytest.mark.slow
 def test_buffered_streaming_bad_requests_and_the_summary(
-        emulator: tuple[int, int, subprocess.Popen[str]]) -> None:
+    emulator: tuple[int, int, subprocess.Popen[str]],
+) -> None:
     rport, _, p = emulator
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.connect(("127.0.0.1", rport))
@@ -130,11 +160,14 @@ def test_buffered_streaming_bad_requests_and_the_summary(
     sock.send(struct.pack(">HHI", 0x1234, 0x0003, 16))
     for _ in range(2):
         buf = sock.recv(4096)
-        seqs += [rdt.decode_record(buf[i:i + 36]).rdt_sequence for i in range(0, len(buf), 36)]
+        seqs += [rdt.decode_record(buf[i : i + 36]).rdt_sequence for i in range(0, len(buf), 36)]
     assert [b - a for a, b in itertools.pairwise(seqs)] == [1] * 15
     # a bad header, an unknown command, a short request: not answered, said once each
-    for bad in (struct.pack(">HHI", 0x4321, 0x0002, 0), struct.pack(">HHI", 0x1234, 0x0077, 0),
-                b"\x12\x34\x00"):
+    for bad in (
+        struct.pack(">HHI", 0x4321, 0x0002, 0),
+        struct.pack(">HHI", 0x1234, 0x0077, 0),
+        b"\x12\x34\x00",
+    ):
         sock.send(bad)
         assert _silent(sock)
     sock.close()
@@ -146,8 +179,13 @@ def test_buffered_streaming_bad_requests_and_the_summary(
 
 
 def test_help_describes_the_sources_the_parser_takes() -> None:
-    out = subprocess.run([sys.executable, "-m", "bridge.ft.rdt_emulator", "--help"], env=env(),
-                         capture_output=True, text=True, timeout=60).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "bridge.ft.rdt_emulator", "--help"],
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    ).stdout
     assert "sine:AMPLITUDE_N,FREQUENCY_HZ" in out and "sine:AMPLITUDE_N:FREQUENCY_HZ" not in out
     assert simulated_source("sine:2,5")(0.05)[0] == pytest.approx(2.0, abs=1e-9)
 

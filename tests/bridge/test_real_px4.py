@@ -31,9 +31,11 @@ from thex_sitl.sim.runner import RunSpec, run
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(px4_binary() is None,
-                       reason=f"no PX4 SITL binary: set {PX4_ENV} to build/px4_sitl_*/bin/px4 of a "
-                              "PX4 tree with the none_thex airframe (sitl_models/px4/README.md)"),
+    pytest.mark.skipif(
+        px4_binary() is None,
+        reason=f"no PX4 SITL binary: set {PX4_ENV} to build/px4_sitl_*/bin/px4 of a "
+        "PX4 tree with the none_thex airframe (sitl_models/px4/README.md)",
+    ),
 ]
 
 LOCATOR = "udp/127.0.0.1:7447"
@@ -47,13 +49,14 @@ NAV_STATE_AUTO_LOITER, NAV_STATE_OFFBOARD = 4, 14  # vehicle_status.nav_state
 def px4_run(procs: Procs, tmp_path: Path) -> Iterator[Any]:
     started: list[Px4Instance] = []
 
-    def start(sim_args: list[str], zenoh: bool = False, quiet: bool = True,
-              params: dict[str, str] | None = None) -> tuple[Px4Instance, Any]:
-        sim = procs.start(cli("px4-sim", "--keep-listening", *(["--quiet"] if quiet else []),
-                              *sim_args))
+    def start(
+        sim_args: list[str], zenoh: bool = False, quiet: bool = True, params: dict[str, str] | None = None
+    ) -> tuple[Px4Instance, Any]:
+        sim = procs.start(cli("px4-sim", "--keep-listening", *(["--quiet"] if quiet else []), *sim_args))
         wait_listening(4560, sim)
-        px4 = Px4Instance(tmp_path / f"px4_{len(started)}", zenoh_locator=LOCATOR if zenoh else None,
-                          params=params)
+        px4 = Px4Instance(
+            tmp_path / f"px4_{len(started)}", zenoh_locator=LOCATOR if zenoh else None, params=params
+        )
         started.append(px4)
         if zenoh:
             px4.start_zenoh()
@@ -67,8 +70,9 @@ def px4_run(procs: Procs, tmp_path: Path) -> Iterator[Any]:
 def test_px4_arms_and_takes_off_on_px4_sim(px4_run: Any, tmp_path: Path) -> None:
     """PX4's own controllers: the vehicle stands on the floor (px4-sim --spawn ground), PX4
     arms it there, takes off 1.5 m and holds; the truth never goes below the floor."""
-    px4, sim = px4_run(["--task", "unconstrained", "--real-time", "--spawn", "ground",
-                        "--out", str(tmp_path / "sim")])
+    px4, sim = px4_run(
+        ["--task", "unconstrained", "--real-time", "--spawn", "ground", "--out", str(tmp_path / "sim")]
+    )
     ep = Endpoint("udp:127.0.0.1:14540", 245, 190)
     try:
         armed = False
@@ -81,8 +85,11 @@ def test_px4_arms_and_takes_off_on_px4_sim(px4_run: Any, tmp_path: Path) -> None
                 if t == "HEARTBEAT" and m.get_srcComponent() == 1 and m.base_mode & 128 and not armed:
                     armed = True
                     t_armed = time.monotonic()
-                    ep.send(ep.d.MAVLink_command_long_message(  # takeoff 1.5 m above the spawn
-                        1, 1, 22, 0, 0, 0, 0, math.nan, math.nan, math.nan, 488.0 + 0.15 + 1.5))
+                    ep.send(
+                        ep.d.MAVLink_command_long_message(  # takeoff 1.5 m above the spawn
+                            1, 1, 22, 0, 0, 0, 0, math.nan, math.nan, math.nan, 488.0 + 0.15 + 1.5
+                        )
+                    )
                 elif t == "LOCAL_POSITION_NED":
                     z_local = m.z
             now = time.monotonic()
@@ -123,22 +130,59 @@ def _await_line(proc: subprocess.Popen[str], prefix: str, timeout_s: float = 60.
     raise AssertionError(f"no {prefix!r} within {timeout_s} s: {seen}")
 
 
-def _fly_chain(px4_run: Any, procs: Procs, out: Path, task: str, level: str,
-               extra: tuple[str, ...] = (), sim_extra: tuple[str, ...] = (),
-               params: dict[str, str] | None = None) -> tuple[int, str]:
+def _fly_chain(
+    px4_run: Any,
+    procs: Procs,
+    out: Path,
+    task: str,
+    level: str,
+    extra: tuple[str, ...] = (),
+    sim_extra: tuple[str, ...] = (),
+    params: dict[str, str] | None = None,
+) -> tuple[int, str]:
     common = ["--task", task, "--level", level]
     out.mkdir(parents=True, exist_ok=True)
-    ctl = procs.start(cli("controller", "--connect", "udp:127.0.0.1:14540", "--commands", "px4-zenoh",
-                          "--telemetry", "px4-zenoh", "--ft", "zenoh", "--arm-at", str(ARM_AT_S),
-                          "--truth-link", f"udpin:127.0.0.1:{TRUTH_PORT}",
-                          "--out", str(out), "--no-plots", "--events", str(out / "events.jsonl"),
-                          *common, *extra))
+    ctl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            "udp:127.0.0.1:14540",
+            "--commands",
+            "px4-zenoh",
+            "--telemetry",
+            "px4-zenoh",
+            "--ft",
+            "zenoh",
+            "--arm-at",
+            str(ARM_AT_S),
+            "--truth-link",
+            f"udpin:127.0.0.1:{TRUTH_PORT}",
+            "--out",
+            str(out),
+            "--no-plots",
+            "--events",
+            str(out / "events.jsonl"),
+            *common,
+            *extra,
+        )
+    )
     head = _await_line(ctl, "[controller] link")
     # px4-sim not quiet (a few lines a run: its holds, PX4's skipped answers), kept beside the
     # controller's account: what each side saw when a chain fails on a loaded machine
-    _, sim = px4_run(["--sync-controller", *common, "--ft-link", f"udpout:127.0.0.1:{TRUTH_PORT}",
-                      "--out", str(out / "sim"), *sim_extra], zenoh=True, params=params,
-                     quiet=False)
+    _, sim = px4_run(
+        [
+            "--sync-controller",
+            *common,
+            "--ft-link",
+            f"udpout:127.0.0.1:{TRUTH_PORT}",
+            "--out",
+            str(out / "sim"),
+            *sim_extra,
+        ],
+        zenoh=True,
+        params=params,
+        quiet=False,
+    )
     text = head + ctl.communicate(timeout=600)[0]
     sim.terminate()
     sim_text = sim.communicate(timeout=30)[0]
@@ -151,16 +195,26 @@ def _fly_chain(px4_run: Any, procs: Procs, out: Path, task: str, level: str,
 
 def _print_beside(what: str, level: str, m: dict[str, float], ref: Any) -> None:
     """The chain's metrics beside the in-process run's (the figures of docs/px4.md)."""
-    keys = ("rms_x", "rms_y", "rms_z", "rms_phi", "rms_theta", "rms_psi", "rms_wrench",
-            "force_bias_steady_N", "saturated_steps")
-    print(f"\n{what} {level}: " + ", ".join(
-        f"{k} {m[k]:.3g} / {getattr(ref, k):.3g}" for k in keys if m.get(k) is not None))
+    keys = (
+        "rms_x",
+        "rms_y",
+        "rms_z",
+        "rms_phi",
+        "rms_theta",
+        "rms_psi",
+        "rms_wrench",
+        "force_bias_steady_N",
+        "saturated_steps",
+    )
+    print(
+        f"\n{what} {level}: "
+        + ", ".join(f"{k} {m[k]:.3g} / {getattr(ref, k):.3g}" for k in keys if m.get(k) is not None)
+    )
 
 
 @pytest.mark.parametrize("task", ["unconstrained", "constrained", "push-and-slide"])
 @pytest.mark.parametrize("level", ["acc", "jerk"])
-def test_chain_flies_every_task(px4_run: Any, procs: Procs, tmp_path: Path, task: str,
-                                level: str) -> None:
+def test_chain_flies_every_task(px4_run: Any, procs: Procs, tmp_path: Path, task: str, level: str) -> None:
     code, text = _fly_chain(px4_run, procs, tmp_path, task, level)
     assert code == 0, text
     m = read_metrics(tmp_path)
@@ -195,7 +249,8 @@ OWN_TASK = Path(__file__).parent / "data" / "wall_2N.toml"  # not shipped: a tes
 
 @pytest.mark.parametrize("level", ["acc", "jerk"])
 def test_chain_pushes_with_the_chosen_force_on_a_task_not_shipped(
-        px4_run: Any, procs: Procs, tmp_path: Path, level: str) -> None:
+    px4_run: Any, procs: Procs, tmp_path: Path, level: str
+) -> None:
     """A wall, force and slide of the test's own (2.0 N on a 2e4 N/m wall at x = 1.55 m): the
     true steady force within 2 % of the reference, as in-process, and the slide tracked."""
     code, text = _fly_chain(px4_run, procs, tmp_path, str(OWN_TASK), level)
@@ -224,13 +279,21 @@ def _vehicle_status(px4: Px4Instance) -> dict[str, int]:
 
 
 @pytest.mark.parametrize("level", ["jerk", "acc"])
-def test_chain_on_motion_capture_is_within_2x_of_in_process(px4_run: Any, procs: Procs,
-                                                            tmp_path: Path, level: str) -> None:
+def test_chain_on_motion_capture_is_within_2x_of_in_process(
+    px4_run: Any, procs: Procs, tmp_path: Path, level: str
+) -> None:
     """Push-and-slide with EKF2 on motion capture (external vision), as labs fly at a wall."""
     mocap = MocapModel()
-    code, text = _fly_chain(px4_run, procs, tmp_path, "push-and-slide", level,
-                            extra=("--origin", "none"), sim_extra=("--mocap", "vicon"),
-                            params=mocap.ekf2_params())
+    code, text = _fly_chain(
+        px4_run,
+        procs,
+        tmp_path,
+        "push-and-slide",
+        level,
+        extra=("--origin", "none"),
+        sim_extra=("--mocap", "vicon"),
+        params=mocap.ekf2_params(),
+    )
     assert code == 0, text
     m = read_metrics(tmp_path)
     ref = run(RunSpec(task="push-and-slide", level=level, control_rate_hz=250.0)).metrics
@@ -248,17 +311,35 @@ def test_chain_on_motion_capture_is_within_2x_of_in_process(px4_run: Any, procs:
     assert m["saturated_steps"] <= ref.saturated_steps + 0.01 * ref.steps
 
 
-def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
-                                                     tmp_path: Path) -> None:
+def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs, tmp_path: Path) -> None:
     gcs = Endpoint("udp:127.0.0.1:14550", 255, 190)  # PX4's GCS link: its modes and messages
     try:
-        ctl = procs.start(cli("controller", "--connect", "udp:127.0.0.1:14540", "--commands",
-                              "px4-zenoh", "--telemetry", "px4-zenoh", "--ft", "zenoh",
-                              "--arm-at", str(ARM_AT_S), "--task", "unconstrained", "--no-plots",
-                              "--out", str(tmp_path)))
+        ctl = procs.start(
+            cli(
+                "controller",
+                "--connect",
+                "udp:127.0.0.1:14540",
+                "--commands",
+                "px4-zenoh",
+                "--telemetry",
+                "px4-zenoh",
+                "--ft",
+                "zenoh",
+                "--arm-at",
+                str(ARM_AT_S),
+                "--task",
+                "unconstrained",
+                "--no-plots",
+                "--out",
+                str(tmp_path),
+            )
+        )
         _await_line(ctl, "[controller] link")
-        px4, sim = px4_run(["--sync-controller", "--task", "unconstrained", "--out",
-                            str(tmp_path / "sim")], zenoh=True, quiet=False)
+        px4, sim = px4_run(
+            ["--sync-controller", "--task", "unconstrained", "--out", str(tmp_path / "sim")],
+            zenoh=True,
+            quiet=False,
+        )
         offboard_seen = False
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not offboard_seen:
@@ -282,9 +363,9 @@ def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not failsafe_seen:
             for m in gcs.poll(0.05):
-                failsafe_seen |= ((m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1
-                                   and m.custom_mode == MODE_HOLD)
-                                  or (m.get_type() == "STATUSTEXT" and "ailsafe" in str(m.text)))
+                failsafe_seen |= (
+                    m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and m.custom_mode == MODE_HOLD
+                ) or (m.get_type() == "STATUSTEXT" and "ailsafe" in str(m.text))
         assert failsafe_seen, "PX4 did not take its failsafe"
         # The time of the mode change on PX4's own clock (commander's nav_state_timestamp), read
         # at once: the GCS stream's clock lags while PX4 runs alone faster than real time
@@ -311,16 +392,17 @@ def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
         assert tr["t_s"][after].max() - t_loss >= 19.9, "px4-sim stopped before 20 s after"
         p0 = np.array([tr[f"p_W_{a}_m"][after][0] for a in "xyz"])
         drift = np.sqrt(sum((tr[f"p_W_{a}_m"][after] - p0[i]) ** 2 for i, a in enumerate("xyz")))
-        print(f"after the loss: true drift max {drift.max():.3f} m, z min "
-              f"{tr['p_W_z_m'][after].min():.3f} m (at the loss {p0[2]:.3f} m)")
+        print(
+            f"after the loss: true drift max {drift.max():.3f} m, z min "
+            f"{tr['p_W_z_m'][after].min():.3f} m (at the loss {p0[2]:.3f} m)"
+        )
         assert drift.max() < 0.5, drift.max()
     finally:
         gcs.close()
 
 
 def _hil(procs: Procs, url: str, extra: tuple[str, ...] = ()) -> tuple[int, str]:
-    chk = procs.start(cli("hil-check", "--connect", url, "--ft", "zenoh", "--task",
-                          "unconstrained", *extra))
+    chk = procs.start(cli("hil-check", "--connect", url, "--ft", "zenoh", "--task", "unconstrained", *extra))
     out, _ = chk.communicate(timeout=300)
     return chk.returncode, out
 
@@ -330,9 +412,23 @@ def test_shadow_and_hil_check_over_udp(px4_run: Any, procs: Procs, tmp_path: Pat
     time.sleep(12)  # boot, EKF alignment
     code, out = _hil(procs, "udp:127.0.0.1:14540")
     assert code == 0, out
-    sh = procs.start(cli("controller", "--connect", "udp:127.0.0.1:14540", "--shadow", "--ft",
-                         "zenoh", "--task", "unconstrained", "--duration", "3", "--out",
-                         str(tmp_path), "--no-plots"))
+    sh = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            "udp:127.0.0.1:14540",
+            "--shadow",
+            "--ft",
+            "zenoh",
+            "--task",
+            "unconstrained",
+            "--duration",
+            "3",
+            "--out",
+            str(tmp_path),
+            "--no-plots",
+        )
+    )
     text, _ = sh.communicate(timeout=120)
     assert sh.returncode == 0, text
     assert read_metrics(tmp_path)["steps"] >= 700  # 3 s at PX4's 250 Hz IMU
@@ -357,10 +453,12 @@ def test_hil_check_over_a_serial_pty(px4_run: Any, procs: Procs) -> None:
     assert code == 0, out
 
 
-@pytest.mark.parametrize(("baud", "drop", "failed"), [(57600, 0.0, "rate HIGHRES_IMU"),
-                                                       (None, 0.02, "packet loss")])
-def test_hil_check_fails_a_degraded_serial_link(px4_run: Any, procs: Procs, baud: int | None,
-                                                drop: float, failed: str) -> None:
+@pytest.mark.parametrize(
+    ("baud", "drop", "failed"), [(57600, 0.0, "rate HIGHRES_IMU"), (None, 0.02, "packet loss")]
+)
+def test_hil_check_fails_a_degraded_serial_link(
+    px4_run: Any, procs: Procs, baud: int | None, drop: float, failed: str
+) -> None:
     dev, stop = _serial_px4(px4_run, baud=baud, drop=drop)
     try:
         code, out = _hil(procs, f"serial:{dev}:921600")

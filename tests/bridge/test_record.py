@@ -35,16 +35,39 @@ def test_records_are_flushed_on_a_bounded_interval(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_sigkill_leaves_readable_records_and_controller_loss_triggers_failsafe(
-        procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from pymavlink import mavutil
 
     p1, p2 = free_port(), free_port()
     pt, ct = tmp_path / "plant.tlog", tmp_path / "ctrl.tlog"
-    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                            "--task", "unconstrained", "--tlog", str(pt)))
-    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
-                           "--task", "unconstrained", "--duration", "60", "--no-plots",
-                           "--tlog", str(ct)))
+    plant = procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--quiet",
+            "--task",
+            "unconstrained",
+            "--tlog",
+            str(pt),
+        )
+    )
+    ctrl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{p2}",
+            "--quiet",
+            "--task",
+            "unconstrained",
+            "--duration",
+            "60",
+            "--no-plots",
+            "--tlog",
+            str(ct),
+        )
+    )
     assert wait_event(events_path_for(pt), "arm", 30.0) is not None
     time.sleep(1.5)  # flying
     ctrl.send_signal(signal.SIGKILL)
@@ -89,8 +112,7 @@ def test_sigkill_leaves_readable_records_and_controller_loss_triggers_failsafe(
     assert json.dumps(cev)  # valid JSON throughout
 
 
-def test_records_are_fsynced_at_the_stated_interval_and_at_close(tmp_path: Path,
-                                                                  monkeypatch: Any) -> None:
+def test_records_are_fsynced_at_the_stated_interval_and_at_close(tmp_path: Path, monkeypatch: Any) -> None:
     """Each record file has a syncer thread: what was flushed is fsync'd within
     ``fsync_interval_s``; nothing flushed, no fsync; ``close`` flushes and fsyncs."""
     import os

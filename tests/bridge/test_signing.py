@@ -118,8 +118,9 @@ def test_sign_frame_matches_pymavlink_signer() -> None:
     assert S.sign_frame(key, plain, ts) == bytes(msg.pack(signer))
     rx = d.MAVLink(None, 1, 1)
     rx.robust_parsing = True
-    assert [m.get_type() for m in rx.parse_buffer(S.sign_frame(bytes(32), plain, S.TS_MAX))] \
-        == ["COMMAND_LONG"]  # a forged frame is well-formed: only the signature is wrong
+    assert [m.get_type() for m in rx.parse_buffer(S.sign_frame(bytes(32), plain, S.TS_MAX))] == [
+        "COMMAND_LONG"
+    ]  # a forged frame is well-formed: only the signature is wrong
 
 
 def test_pymavlink_check_signature_is_locked_out_by_one_poisoned_timestamp() -> None:
@@ -152,11 +153,11 @@ def test_verifier_keeps_stream_timestamp_after_a_bad_signature() -> None:
     assert v.stream_ts == {(0, *CTRL_IDS): ts}
     assert v.check(genuine, 76, *CTRL_IDS) == "replay"  # the same genuine frame again
     _, later = _forged_and_genuine(key)
-    later = S.sign_frame(key, later[:-S.SIG_LEN], ts + 1)
+    later = S.sign_frame(key, later[: -S.SIG_LEN], ts + 1)
     assert v.check(later, 76, *CTRL_IDS) is None
     # MAVLink 1 is refused whatever it carries; unsigned only HEARTBEAT / RADIO_STATUS
     assert v.check(b"\xfe\x09" + bytes(15), 0, *CTRL_IDS) == "mavlink1"
-    unsigned = bytearray(genuine[:-S.SIG_LEN])
+    unsigned = bytearray(genuine[: -S.SIG_LEN])
     unsigned[2] &= ~S.IFLAG_SIGNED
     assert v.check(bytes(unsigned), 76, *CTRL_IDS) == "unsigned"
     assert v.check(bytes(unsigned), 0, *CTRL_IDS) is None
@@ -168,19 +169,52 @@ def test_signed_flight_completes(procs: Procs, tmp_path: Path) -> None:
     _, key_file = _key(tmp_path)
     p1, p2 = free_port(), free_port()
     pt, ct = tmp_path / "plant.tlog", tmp_path / "ctrl.tlog"
-    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                            "--task", "unconstrained", "--seed", "2", "--exit-after-flight",
-                            "--signing-key", str(key_file), "--peer", "245:190",
-                            "--tlog", str(pt)))
-    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
-                           "--task", "unconstrained", "--seed", "2", "--duration", "0.5",
-                           "--no-plots", "--out", str(tmp_path), "--tlog", str(ct),
-                           "--signing-key", str(key_file)))
+    plant = procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--quiet",
+            "--task",
+            "unconstrained",
+            "--seed",
+            "2",
+            "--exit-after-flight",
+            "--signing-key",
+            str(key_file),
+            "--peer",
+            "245:190",
+            "--tlog",
+            str(pt),
+        )
+    )
+    ctrl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{p2}",
+            "--quiet",
+            "--task",
+            "unconstrained",
+            "--seed",
+            "2",
+            "--duration",
+            "0.5",
+            "--no-plots",
+            "--out",
+            str(tmp_path),
+            "--tlog",
+            str(ct),
+            "--signing-key",
+            str(key_file),
+        )
+    )
     out, _ = ctrl.communicate(timeout=90)
     assert ctrl.returncode == 0, out
     plant.wait(timeout=15)
-    ref = run_wire(RunSpec(task="unconstrained", level="jerk", duration_s=0.5, seed=2),
-                   codec=True).metrics.to_dict()
+    ref = run_wire(
+        RunSpec(task="unconstrained", level="jerk", duration_s=0.5, seed=2), codec=True
+    ).metrics.to_dict()
     got = read_metrics(tmp_path)
     assert got["steps"] == 500
     assert_same_flight(got, ref)
@@ -195,24 +229,40 @@ def test_signed_flight_completes(procs: Procs, tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_forged_unsigned_replayed_and_poisoning_frames_rejected_genuine_peer_keeps_control(
-        procs: Procs, tmp_path: Path) -> None:
+    procs: Procs, tmp_path: Path
+) -> None:
     key, key_file = _key(tmp_path)
     port = free_port()
     ev_path = tmp_path / "plant.events.jsonl"
     # no remote port: the plant streams only to peers it learned from authenticated frames
-    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{port}", "--quiet",
-                            "--task", "unconstrained", "--signing-key", str(key_file),
-                            "--peer", "245:190", "--events", str(ev_path)))
+    plant = procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{port}",
+            "--quiet",
+            "--task",
+            "unconstrained",
+            "--signing-key",
+            str(key_file),
+            "--peer",
+            "245:190",
+            "--events",
+            str(ev_path),
+        )
+    )
     assert wait_event(ev_path, "start", 30.0) is not None
     d = dialect.load()
     rogue = Client(port, None)  # the controller's ids, no key
     wrong = Client(port, bytes(32))  # the controller's ids, a wrong key
     genuine = Client(port, key)
     try:
-        attacks = [_cmd(d, 400, 1),  # ARM
-                   _cmd(d, 511, 105, 1000),  # SET_MESSAGE_INTERVAL HIGHRES_IMU 1 kHz
-                   _cmd(d, 176, 1, 6),  # DO_SET_MODE offboard
-                   d.MAVLink_propeller_speed_setpoint_message(10**6, 1, [600.0] * 6, 1, 1, 2, 0)]
+        attacks = [
+            _cmd(d, 400, 1),  # ARM
+            _cmd(d, 511, 105, 1000),  # SET_MESSAGE_INTERVAL HIGHRES_IMU 1 kHz
+            _cmd(d, 176, 1, 6),  # DO_SET_MODE offboard
+            d.MAVLink_propeller_speed_setpoint_message(10**6, 1, [600.0] * 6, 1, 1, 2, 0),
+        ]
         # 1. the timestamp-poisoning frame first: genuine ids, stamp 2⁴⁸−1, wrong signature
         arm_plain = bytes(_cmd(d, 400, 1).pack(d.MAVLink(None, *CTRL_IDS)))
         rogue.send(S.sign_frame(bytes(32), arm_plain, S.TS_MAX))
@@ -247,8 +297,9 @@ def test_forged_unsigned_replayed_and_poisoning_frames_rejected_genuine_peer_kee
         genuine.send(genuine.pack(_cmd(d, 400, 0)))
         got = genuine.recv(5.0, until=_ack(400))
         assert got and _ack(400)(got[-1]) and got[-1].result == 0
-        hb = genuine.recv(3.0, until=lambda m: m.get_type() == "HEARTBEAT"
-                          and not m.base_mode & ARMED_BIT)[-1]
+        hb = genuine.recv(3.0, until=lambda m: m.get_type() == "HEARTBEAT" and not m.base_mode & ARMED_BIT)[
+            -1
+        ]
         assert hb.get_type() == "HEARTBEAT" and not hb.base_mode & ARMED_BIT
 
         # 4. replay: the captured genuine ARM frame, re-sent (from the genuine peer's address)
@@ -284,8 +335,7 @@ def test_forged_unsigned_replayed_and_poisoning_frames_rejected_genuine_peer_kee
 
 
 @pytest.mark.slow
-def test_forged_telemetry_at_the_controller_rejected_flight_unchanged(procs: Procs,
-                                                                     tmp_path: Path) -> None:
+def test_forged_telemetry_at_the_controller_rejected_flight_unchanged(procs: Procs, tmp_path: Path) -> None:
     """The controller's receiver, signing on, during a signed lockstep flight: a third party
     with the plant's ids (1:1) sends telemetry (HIGHRES_IMU, ODOMETRY, FT_SAMPLE, COMMAND_ACK)
     unsigned, signed with a wrong key and as MAVLink 1, a timestamp-poisoning ODOMETRY first, a
@@ -295,33 +345,90 @@ def test_forged_telemetry_at_the_controller_rejected_flight_unchanged(procs: Pro
     _, key_file = _key(tmp_path)
     p1, p2 = free_port(), free_port()
     pt, ct = tmp_path / "plant.tlog", tmp_path / "ctrl.tlog"
-    plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                            "--task", "unconstrained", "--seed", "2", "--exit-after-flight",
-                            "--signing-key", str(key_file), "--peer", "245:190",
-                            "--tlog", str(pt)))
-    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
-                           "--task", "unconstrained", "--seed", "2", "--duration", "3.0",
-                           "--no-plots", "--out", str(tmp_path), "--tlog", str(ct),
-                           "--signing-key", str(key_file)))
+    plant = procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--quiet",
+            "--task",
+            "unconstrained",
+            "--seed",
+            "2",
+            "--exit-after-flight",
+            "--signing-key",
+            str(key_file),
+            "--peer",
+            "245:190",
+            "--tlog",
+            str(pt),
+        )
+    )
+    ctrl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{p2}",
+            "--quiet",
+            "--task",
+            "unconstrained",
+            "--seed",
+            "2",
+            "--duration",
+            "3.0",
+            "--no-plots",
+            "--out",
+            str(tmp_path),
+            "--tlog",
+            str(ct),
+            "--signing-key",
+            str(key_file),
+        )
+    )
     assert wait_event(pt.with_name("plant.events.jsonl"), "arm", 60.0, armed=True) is not None
     time.sleep(0.2)  # the plant's tlog holds signed telemetry by now (flushed every 0.1 s)
     d = dialect.load()
     from bridge.record import read_tlog
 
-    genuine = next(f for _, f in read_tlog(pt)
-                   if f[0] == 0xFD and f[5] == 1 and f[6] == 1 and f[2] & S.IFLAG_SIGNED
-                   and int.from_bytes(f[7:10], "little") == 105)  # a signed HIGHRES_IMU
+    genuine = next(
+        f
+        for _, f in read_tlog(pt)
+        if f[0] == 0xFD
+        and f[5] == 1
+        and f[6] == 1
+        and f[2] & S.IFLAG_SIGNED
+        and int.from_bytes(f[7:10], "little") == 105
+    )  # a signed HIGHRES_IMU
     rogue = Client(p2, None, ids=(1, 1))
     wrong = Client(p2, bytes(32), ids=(1, 1))
     other = Client(p2, None, ids=(7, 1))
     try:
-        odo = d.MAVLink_odometry_message(10**9, 1, 8, 5.0, 5.0, -50.0, [1.0, 0, 0, 0], 9.0, 0, 0,
-                                         0, 0, 0, [math.nan] * 21, [math.nan] * 21, 0, 0, 0)
-        forged = [d.MAVLink_highres_imu_message(10**9, 50.0, 0, 0, 3.0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
-                                                0x3F),
-                  odo,
-                  d.MAVLink_ft_sample_message(10**9, [80.0, 0, 0], [0, 0, 0], 0, 1),
-                  d.MAVLink_command_ack_message(400, 0, 0, 0, 245, 190)]
+        odo = d.MAVLink_odometry_message(
+            10**9,
+            1,
+            8,
+            5.0,
+            5.0,
+            -50.0,
+            [1.0, 0, 0, 0],
+            9.0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            [math.nan] * 21,
+            [math.nan] * 21,
+            0,
+            0,
+            0,
+        )
+        forged = [
+            d.MAVLink_highres_imu_message(10**9, 50.0, 0, 0, 3.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x3F),
+            odo,
+            d.MAVLink_ft_sample_message(10**9, [80.0, 0, 0], [0, 0, 0], 0, 1),
+            d.MAVLink_command_ack_message(400, 0, 0, 0, 245, 190),
+        ]
         plain = bytes(odo.pack(d.MAVLink(None, 1, 1)))
         rogue.send(S.sign_frame(bytes(32), plain, S.TS_MAX))  # poisoning: 2⁴⁸−1, wrong key
         for m in forged:
@@ -345,13 +452,19 @@ def test_forged_telemetry_at_the_controller_rejected_flight_unchanged(procs: Pro
     ev = read_events(ct.with_name("ctrl.events.jsonl"))
     stats = ev[-1]
     assert stats["ev"] == "stats"
-    assert stats["rejected"] == {"unsigned": 4, "bad_signature": 5, "mavlink1": 2, "replay": 1,
-                                 # the HEARTBEAT from 7:1 after the controller locked onto 1:1
-                                 "foreign_sender": 1}, stats["rejected"]
+    assert stats["rejected"] == {
+        "unsigned": 4,
+        "bad_signature": 5,
+        "mavlink1": 2,
+        "replay": 1,
+        # the HEARTBEAT from 7:1 after the controller locked onto 1:1
+        "foreign_sender": 1,
+    }, stats["rejected"]
     assert not any(e["ev"] == "fault" for e in ev)  # no "left_offboard"
     assert [e["peer"] for e in ev if e["ev"] == "peer"] == [[1, 1]]
-    ref = run_wire(RunSpec(task="unconstrained", level="jerk", duration_s=3.0, seed=2),
-                   codec=True).metrics.to_dict()
+    ref = run_wire(
+        RunSpec(task="unconstrained", level="jerk", duration_s=3.0, seed=2), codec=True
+    ).metrics.to_dict()
     got = read_metrics(tmp_path)
     assert got["steps"] == 3000
     assert_same_flight(got, ref)

@@ -26,23 +26,51 @@ def _supervisor_events(path: Path) -> list[tuple[float, str, str]]:
 
 
 @pytest.mark.slow
-def test_pose_stream_lost_in_flight_walks_the_tiers_and_recovers(procs: Procs,
-                                                                  tmp_path: Path) -> None:
+def test_pose_stream_lost_in_flight_walks_the_tiers_and_recovers(procs: Procs, tmp_path: Path) -> None:
     p1, p2, p3, p4 = (free_port() for _ in range(4))
     pt, ct = tmp_path / "plant.tlog", tmp_path / "ctrl.tlog"
-    procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--link",
-                    f"udp:127.0.0.1:{p3}:{p4}", "--clock", "realtime", "--quiet",
-                    "--task", "unconstrained", "--exit-after-flight", "--tlog", str(pt)))
-    ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
-                           "--task", "unconstrained", "--duration", "5.0", "--no-plots",
-                           "--out", str(tmp_path), "--tlog", str(ct)))
+    procs.start(
+        cli(
+            "plant",
+            "--link",
+            f"udp:127.0.0.1:{p1}:{p2}",
+            "--link",
+            f"udp:127.0.0.1:{p3}:{p4}",
+            "--clock",
+            "realtime",
+            "--quiet",
+            "--task",
+            "unconstrained",
+            "--exit-after-flight",
+            "--tlog",
+            str(pt),
+        )
+    )
+    ctrl = procs.start(
+        cli(
+            "controller",
+            "--connect",
+            f"udp:127.0.0.1:{p2}",
+            "--quiet",
+            "--task",
+            "unconstrained",
+            "--duration",
+            "5.0",
+            "--no-plots",
+            "--out",
+            str(tmp_path),
+            "--tlog",
+            str(ct),
+        )
+    )
     gcs = Probe(f"udp:127.0.0.1:{p4}")
     try:
         deadline = time.monotonic() + 40.0
         while time.monotonic() < deadline:
             gcs.pump(0.05)
             if events_path_for(pt).exists() and any(
-                    e["ev"] == "arm" and e.get("armed") for e in read_events(events_path_for(pt))):
+                e["ev"] == "arm" and e.get("armed") for e in read_events(events_path_for(pt))
+            ):
                 break
         else:
             pytest.fail("the plant was never armed")

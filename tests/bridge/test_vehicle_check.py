@@ -58,8 +58,9 @@ class FakePx4:
     """A MAVLink autopilot on loopback (HEARTBEAT as PX4, PARAM_REQUEST_READ answered from
     ``params``); ``asked`` counts the requests."""
 
-    def __init__(self, port: int, ctl_port: int, params: dict[str, tuple[float, int]],
-                 autopilot: int = 12) -> None:
+    def __init__(
+        self, port: int, ctl_port: int, params: dict[str, tuple[float, int]], autopilot: int = 12
+    ) -> None:
         self.ep = Endpoint(f"udp:127.0.0.1:{port}:{ctl_port}", 1, 1)
         self.autopilot = autopilot
         self.params = params
@@ -75,8 +76,7 @@ class FakePx4:
         while not self.stop:
             now = time.monotonic()
             if now >= t_hb:
-                self.ep.send(d.MAVLink_heartbeat_message(13, self.autopilot, 1 | 16, 50593792, 3,
-                                                         3))
+                self.ep.send(d.MAVLink_heartbeat_message(13, self.autopilot, 1 | 16, 50593792, 3, 3))
                 t_hb = now + 0.2
             for m in self.ep.poll(0.02):
                 if m.get_type() != "PARAM_REQUEST_READ":
@@ -86,8 +86,11 @@ class FakePx4:
                 pid = pid.rstrip("\x00")
                 if pid in self.params:
                     v, t = self.params[pid]
-                    self.ep.send(d.MAVLink_param_value_message(
-                        pid.encode(), encode_param(v, t), t, len(names), names.index(pid)))
+                    self.ep.send(
+                        d.MAVLink_param_value_message(
+                            pid.encode(), encode_param(v, t), t, len(names), names.index(pid)
+                        )
+                    )
 
     def close(self) -> None:
         self.stop = True
@@ -95,13 +98,21 @@ class FakePx4:
         self.ep.close()
 
 
-def _check(params: dict[str, tuple[float, int]], mode: str, capsys: Any,
-           autopilot: int = 12) -> tuple[Any, str]:
+def _check(
+    params: dict[str, tuple[float, int]], mode: str, capsys: Any, autopilot: int = 12
+) -> tuple[Any, str]:
     ctl_port, ap_port = free_port(), free_port()
     px4 = FakePx4(ap_port, ctl_port, params, autopilot)
-    node = ControllerNode(RunSpec(task="unconstrained", vehicle=str(VEHICLE)), ControllerOptions(
-        url=f"udp:127.0.0.1:{ctl_port}", shadow=True, quiet=False, vehicle_check=mode,
-        heartbeat_timeout_s=5.0))
+    node = ControllerNode(
+        RunSpec(task="unconstrained", vehicle=str(VEHICLE)),
+        ControllerOptions(
+            url=f"udp:127.0.0.1:{ctl_port}",
+            shadow=True,
+            quiet=False,
+            vehicle_check=mode,
+            heartbeat_timeout_s=5.0,
+        ),
+    )
     try:
         node.plant.wait_heartbeat()
         try:
@@ -128,8 +139,7 @@ def test_a_px4_flying_another_vehicle_is_named_in_one_line(capsys: Any) -> None:
     assert isinstance(err, ControllerError) and "is not" in str(err) and "CA_ROTOR0_PX" in str(err)
 
 
-def test_the_same_vehicle_passes_and_an_autopilot_without_the_parameters_is_said(
-        capsys: Any) -> None:
+def test_the_same_vehicle_passes_and_an_autopilot_without_the_parameters_is_said(capsys: Any) -> None:
     shipped = airframe_params((ROOT / "sitl_models" / "px4" / "10090_none_thex").read_text())
     same, out = _check(shipped, "refuse", capsys)
     assert same == (True, same[1]) and "control allocation is" in same[1]
@@ -144,8 +154,10 @@ def test_the_same_vehicle_passes_and_an_autopilot_without_the_parameters_is_said
 def test_off_asks_nothing(capsys: Any) -> None:
     ctl_port, ap_port = free_port(), free_port()
     px4 = FakePx4(ap_port, ctl_port, {})
-    node = ControllerNode(RunSpec(task="unconstrained"), ControllerOptions(
-        url=f"udp:127.0.0.1:{ctl_port}", shadow=True, quiet=True, vehicle_check="off"))
+    node = ControllerNode(
+        RunSpec(task="unconstrained"),
+        ControllerOptions(url=f"udp:127.0.0.1:{ctl_port}", shadow=True, quiet=True, vehicle_check="off"),
+    )
     try:
         node.plant.wait_heartbeat()
         node.plant.check_vehicle()
@@ -158,7 +170,8 @@ def test_off_asks_nothing(capsys: Any) -> None:
 
 @pytest.mark.slow
 def test_the_stand_in_px4_with_another_airframe_is_refused_before_arming(
-        procs: Any, tmp_path: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    procs: Any, tmp_path: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The chain px4-sim ⇄ stand-in PX4 ⇄ controller, the stand-in booted with the airframe of
     another vehicle: ``--vehicle-check refuse`` ends the run before anything is armed, naming
     the parameter (the shipped airframe passes: the chain tests of test_px4_chain.py fly it)."""
@@ -167,9 +180,14 @@ def test_the_stand_in_px4_with_another_airframe_is_refused_before_arming(
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")
     airframe = tmp_path / "other_airframe"
     airframe.write_text(render_airframe(other_vehicle(), "x"))
-    chain = start_chain(procs, tmp_path / "other", task="unconstrained", duration=0.5,
-                        extra=("--vehicle-check", "refuse", "--arm-at", "30"),
-                        standin=("--airframe", str(airframe)))
+    chain = start_chain(
+        procs,
+        tmp_path / "other",
+        task="unconstrained",
+        duration=0.5,
+        extra=("--vehicle-check", "refuse", "--arm-at", "30"),
+        standin=("--airframe", str(airframe)),
+    )
     try:
         text, _ = chain["controller"].communicate(timeout=120)
     finally:

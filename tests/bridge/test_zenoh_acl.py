@@ -41,8 +41,7 @@ def _controller_config(tmp_path: Path, port: int, acl: bool) -> str:
     return str(path)
 
 
-def _publisher_config(tmp_path: Path, port: int, name: str,
-                      cred: tuple[str, str] | None) -> str:
+def _publisher_config(tmp_path: Path, port: int, name: str, cred: tuple[str, str] | None) -> str:
     import zenoh
 
     # no credentials: the plain loopback peer config (no transport/auth block at all)
@@ -50,8 +49,7 @@ def _publisher_config(tmp_path: Path, port: int, name: str,
     cfg = zenoh.Config.from_file(str(BRIDGE / base))
     cfg.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
     if cred is not None:
-        cfg.insert_json5("transport/auth/usrpwd", f'{{"user": "{cred[0]}", '
-                                                  f'"password": "{cred[1]}"}}')
+        cfg.insert_json5("transport/auth/usrpwd", f'{{"user": "{cred[0]}", "password": "{cred[1]}"}}')
     path = tmp_path / f"pub_{name}.json"
     path.write_text(str(cfg))
     return str(path)
@@ -67,8 +65,13 @@ def _drain(sub: zenoh_ft.FtSubscriber) -> list[tuple[float, ...]]:
 _CLOCK = [100.0]  # sample times keep increasing across calls (the subscriber refuses stale ones)
 
 
-def _deliver(sub: zenoh_ft.FtSubscriber, pub: zenoh_ft.FtPublisher, ft: tuple[float, ...],
-             n: int = 40, settle_s: float = 0.3) -> int:
+def _deliver(
+    sub: zenoh_ft.FtSubscriber,
+    pub: zenoh_ft.FtPublisher,
+    ft: tuple[float, ...],
+    n: int = 40,
+    settle_s: float = 0.3,
+) -> int:
     """Publish ``n`` samples of value ``ft`` over ~0.4 s; how many of them the subscriber got."""
     for _ in range(n):
         _CLOCK[0] += 1e-3
@@ -108,14 +111,12 @@ ROGUES: dict[str, tuple[str, str] | None] = {
 
 
 @pytest.mark.slow
-def test_peer_outside_acl_cannot_publish_ft_samples_the_controller_accepts(
-        tmp_path: Path) -> None:
+def test_peer_outside_acl_cannot_publish_ft_samples_the_controller_accepts(tmp_path: Path) -> None:
     port = free_port(socket.SOCK_STREAM)
     sub = zenoh_ft.FtSubscriber(_controller_config(tmp_path, port, acl=True))
     pubs: list[Any] = []
     try:
-        legit = zenoh_ft.FtPublisher(_publisher_config(tmp_path, port, "ft_node",
-                                                        ("ft_node", "ft-secret")))
+        legit = zenoh_ft.FtPublisher(_publisher_config(tmp_path, port, "ft_node", ("ft_node", "ft-secret")))
         pubs.append(legit)
         assert _wait_peer(legit)
         # the legitimate FT node authenticates and its samples arrive (after the subscriber's
@@ -158,8 +159,7 @@ def test_control_without_acl_the_guest_would_get_through(tmp_path: Path) -> None
     sub = zenoh_ft.FtSubscriber(_controller_config(tmp_path, port, acl=False))
     pubs: list[Any] = []
     try:
-        guest = zenoh_ft.FtPublisher(_publisher_config(tmp_path, port, "guest",
-                                                        ("guest", "guest-secret")))
+        guest = zenoh_ft.FtPublisher(_publisher_config(tmp_path, port, "guest", ("guest", "guest-secret")))
         pubs.append(guest)
         assert _wait_peer(guest)
         deadline = time.monotonic() + 5.0

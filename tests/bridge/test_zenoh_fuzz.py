@@ -89,8 +89,22 @@ PX4_LAYOUTS = {
 class Fuzzer:
     """Payloads a receiver that has seen the genuine samples given to ``genuine`` must refuse."""
 
-    KINDS = ("flip", "truncate", "extend", "header", "nonfinite", "past", "future", "negative",
-             "replay", "random", "random_header", "oversized", "frame_id_len", "frame_id_name")
+    KINDS = (
+        "flip",
+        "truncate",
+        "extend",
+        "header",
+        "nonfinite",
+        "past",
+        "future",
+        "negative",
+        "replay",
+        "random",
+        "random_header",
+        "oversized",
+        "frame_id_len",
+        "frame_id_name",
+    )
 
     def __init__(self, layout: Layout, seed: int) -> None:
         self.lay = layout
@@ -122,7 +136,7 @@ class Fuzzer:
                 for _ in range(r.randint(1, 3)):
                     b[r.choice(keep)] ^= r.randint(1, 255)
         elif kind == "truncate":
-            b = b[:r.randrange(len(b))]
+            b = b[: r.randrange(len(b))]
         elif kind == "extend":
             b += bytes(r.getrandbits(8) for _ in range(r.randint(1, 300)))
         elif kind == "header":
@@ -193,8 +207,7 @@ BAD_FT = {
     "empty": (b"", "truncated"),
     "big_endian": (b"\x00\x00" + _ft(1.0)[2:], "bad_encapsulation"),
     "options_set": (b"\x00\x01\x00\x01" + _ft(1.0)[4:], "bad_encapsulation"),
-    "absurd_frame_id_len": (_ft(1.0)[:12] + struct.pack("<I", 2**31) + _ft(1.0)[16:],
-                            "bad_frame_id"),
+    "absurd_frame_id_len": (_ft(1.0)[:12] + struct.pack("<I", 2**31) + _ft(1.0)[16:], "bad_frame_id"),
     "frame_id_len_past_end": (_ft(1.0)[:12] + struct.pack("<I", 200) + _ft(1.0)[16:], "truncated"),
     "frame_id_not_nul": (_ft(1.0).replace(b"thex_ft\x00", b"thex_ftX"), "bad_frame_id"),
     "frame_id_not_utf8": (_ft(1.0).replace(b"thex_ft", b"thex_\xff\xfe"), "bad_frame_id"),
@@ -204,8 +217,7 @@ BAD_FT = {
     "nan": (_ft(1.0, (math.nan, 0, 0, 0, 0, 0)), "non_finite"),
     "inf": (_ft(1.0, (0, 0, 0, 0, 0, -math.inf)), "non_finite"),
     "huge": (_ft(1.0, (1e9, 0, 0, 0, 0, 0)), "out_of_range"),
-    "nanosec_overflow": (_ft(1.0)[:8] + struct.pack("<I", 2_000_000_000) + _ft(1.0)[12:],
-                         "bad_timestamp"),
+    "nanosec_overflow": (_ft(1.0)[:8] + struct.pack("<I", 2_000_000_000) + _ft(1.0)[12:], "bad_timestamp"),
 }
 
 
@@ -226,8 +238,12 @@ def test_ft_gate_stale_future_and_duplicate() -> None:
     assert g.feed(_ft(10.0)) is None and g.duplicates == 1  # the same bytes: a lockstep repeat
     for p in (_ft(10.0, (9, 9, 9, 9, 9, 9)), _ft(9.0), _ft(1e6), _ft(-3.0)):
         assert g.feed(p) is None
-    assert g.counters()["rejected"] == {"timestamp_repeat": 1, "timestamp_back": 1,
-                                        "timestamp_jump": 1, "bad_timestamp": 1}
+    assert g.counters()["rejected"] == {
+        "timestamp_repeat": 1,
+        "timestamp_back": 1,
+        "timestamp_jump": 1,
+        "bad_timestamp": 1,
+    }
 
 
 def test_px4_gates_refuse_nan_bad_quaternion_and_frames() -> None:
@@ -245,8 +261,7 @@ def test_px4_gates_refuse_nan_bad_quaternion_and_frames() -> None:
     q = cdr.VEHICLE_ATTITUDE.encode({"timestamp": 5, "timestamp_sample": 5, "q": (2, 0, 0, 0)})
     assert att.feed(q) is None
     assert imu.counters()["rejected"] == {"non_finite": 1, "out_of_range": 1}
-    assert odo.counters()["rejected"] == {"bad_quaternion": 1, "bad_frame": 1, "truncated": 1,
-                                          "oversized": 1}
+    assert odo.counters()["rejected"] == {"bad_quaternion": 1, "bad_frame": 1, "truncated": 1, "oversized": 1}
     assert att.counters()["rejected"] == {"bad_quaternion": 1}
 
 
@@ -288,8 +303,9 @@ def _settled(count: Callable[[], int], quiet_s: float = 0.3, timeout_s: float = 
     return last
 
 
-def _until_delivered(pub: Any, sub_queue: queue.Queue[Any], payload: Callable[[int], bytes],
-                     timeout_s: float = 10.0) -> int:
+def _until_delivered(
+    pub: Any, sub_queue: queue.Queue[Any], payload: Callable[[int], bytes], timeout_s: float = 10.0
+) -> int:
     """Publish genuine samples until one arrives (the subscription has propagated); how many."""
     k = 0
     deadline = time.monotonic() + timeout_s
@@ -327,8 +343,15 @@ def test_issue_17_five_byte_payload_then_valid_samples_all_arrive(tmp_path: Path
         sub.close()
 
 
-def _burst(pub_genuine: Any, pub_fuzz: Any, fuzzer: Fuzzer, genuine: Callable[[int], tuple[bytes, int]],
-           k0: int, n_fuzz: int, gates: list[zenoh_rx.SampleGate]) -> tuple[int, int, int, float]:
+def _burst(
+    pub_genuine: Any,
+    pub_fuzz: Any,
+    fuzzer: Fuzzer,
+    genuine: Callable[[int], tuple[bytes, int]],
+    k0: int,
+    n_fuzz: int,
+    gates: list[zenoh_rx.SampleGate],
+) -> tuple[int, int, int, float]:
     """Genuine sample k, then PER_GENUINE fuzzed payloads, until n_fuzz; (genuine, fuzz,
     rejection details taken from the gates meanwhile, s)."""
     sent_g = sent_f = 0
@@ -367,8 +390,9 @@ def test_fuzz_ft_subscriber_burst(tmp_path: Path) -> None:
 
     node, sub, _ = _ft_pair(tmp_path)
     try:
-        fast = node.session.declare_publisher(zenoh_ft.DEFAULT_KEY,
-                                              congestion_control=zenoh.CongestionControl.BLOCK)
+        fast = node.session.declare_publisher(
+            zenoh_ft.DEFAULT_KEY, congestion_control=zenoh.CongestionControl.BLOCK
+        )
         n0 = _until_delivered(fast, sub.queue, lambda k: _ft((1_000_000 + 1000 * k) * 1e-6))
         assert _wait(lambda: sub.gate.received == n0, 5.0)
         base = sub.gate.counters()
@@ -391,18 +415,30 @@ def test_fuzz_ft_subscriber_burst(tmp_path: Path) -> None:
         assert got == [(1_000_000 + 1000 * k, values[k % 1000]) for k in range(n0, n0 + n_g)]
         _check_counts(sub.gate, n0 + n_g, n_f, details + len(sub.gate.take_rejects()))
         c = sub.gate.counters()
-        assert set(c["rejected"]) >= {"truncated", "bad_length", "bad_encapsulation",
-                                      "bad_frame_id", "wrong_frame_id", "oversized",
-                                      "non_finite", "out_of_range", "timestamp_back",
-                                      "timestamp_repeat", "timestamp_jump", "bad_timestamp"}, c
+        assert set(c["rejected"]) >= {
+            "truncated",
+            "bad_length",
+            "bad_encapsulation",
+            "bad_frame_id",
+            "wrong_frame_id",
+            "oversized",
+            "non_finite",
+            "out_of_range",
+            "timestamp_back",
+            "timestamp_repeat",
+            "timestamp_jump",
+            "bad_timestamp",
+        }, c
         assert sub.thread.is_alive()
         t_next = 1_000_000 + 1000 * (n0 + n_g)
         node.publish(t_next * 1e-6, (1.0,) * 6)  # and the receiver still works
         assert sub.queue.get(timeout=5.0) == (t_next, (1.0,) * 6)
         # the fuzzer's samples carry no source info: a second publisher, warned once
         assert "unidentified" in sub.publishers() and len(sub.take_warnings()) == 1
-        print(f"\nFT burst: {n_f} fuzzed + {n_g} genuine in {dt:.1f} s "
-              f"({(n_f + n_g) / dt:.0f}/s); rejected {dict(sorted(c['rejected'].items()))}")
+        print(
+            f"\nFT burst: {n_f} fuzzed + {n_g} genuine in {dt:.1f} s "
+            f"({(n_f + n_g) / dt:.0f}/s); rejected {dict(sorted(c['rejected'].items()))}"
+        )
     finally:
         node.close()
         sub.close()
@@ -415,8 +451,7 @@ def _px4_genuine(topic: str, t_us: int, k: int) -> bytes:
     q = (math.cos(a / 2), 0.0, 0.0, math.sin(a / 2))
     if topic == "vehicle_odometry":
         return Z.encode_odometry(t_us, (1.0, 2.0 + a, 3.0), (a, 0.0, -a), q, (0.0, a, 0.0))
-    return cdr.VEHICLE_ATTITUDE.encode({"timestamp": t_us, "timestamp_sample": t_us,
-                                        "q": C_q_ned(q)})
+    return cdr.VEHICLE_ATTITUDE.encode({"timestamp": t_us, "timestamp_sample": t_us, "q": C_q_ned(q)})
 
 
 def C_q_ned(q_WB: Any) -> Any:
@@ -437,8 +472,10 @@ def test_fuzz_px4_telemetry_source_burst() -> None:
 
     ctrl, px4, src = _px4_source(_tcp())
     try:
-        pubs = {t: px4.declare_publisher(Z.KEY_OUT + t, congestion_control=zenoh.CongestionControl.BLOCK)
-                for t in Z.PUB_TOPICS}
+        pubs = {
+            t: px4.declare_publisher(Z.KEY_OUT + t, congestion_control=zenoh.CongestionControl.BLOCK)
+            for t in Z.PUB_TOPICS
+        }
         gates = {g.key.rsplit("/", 1)[-1]: g for g in src.gates}
         n0 = 0
         deadline = time.monotonic() + 10.0
@@ -460,8 +497,14 @@ def test_fuzz_px4_telemetry_source_burst() -> None:
         for t, p in pubs.items():
             fz = Fuzzer(PX4_LAYOUTS[t], seed=Z.PUB_TOPICS.index(t) + 30)
             n_g, n_f, details, dt = _burst(
-                p, p, fz, lambda k, t=t: (_px4_genuine(t, 1_000_000 + 1000 * k, k), 1_000_000 + 1000 * k),
-                n0, N_FUZZ, src.gates)
+                p,
+                p,
+                fz,
+                lambda k, t=t: (_px4_genuine(t, 1_000_000 + 1000 * k, k), 1_000_000 + 1000 * k),
+                n0,
+                N_FUZZ,
+                src.gates,
+            )
             g = gates[t]
             assert _wait(lambda g=g, n=n_rx0[t] + n_g + n_f: g.received == n, 60.0), g.counters()
             _check_counts(g, n_ok0[t] + n_g, n_f, details + len(g.take_rejects()))
@@ -472,13 +515,23 @@ def test_fuzz_px4_telemetry_source_burst() -> None:
             kind, s = src.queue.get_nowait()
             got[kind].append(s)
         for t in Z.PUB_TOPICS:
-            dec = {"sensor_combined": Z.decode_sensor_combined, "vehicle_odometry": Z.decode_odometry,
-                   "vehicle_attitude": Z.decode_attitude}[t]
+            dec = {
+                "sensor_combined": Z.decode_sensor_combined,
+                "vehicle_odometry": Z.decode_odometry,
+                "vehicle_attitude": Z.decode_attitude,
+            }[t]
             want = [dec(_px4_genuine(t, 1_000_000 + 1000 * k, k)) for k in range(n0, n0 + len(got[t]))]
             assert len(got[t]) == N_FUZZ // PER_GENUINE and got[t] == want, t
-        assert set(figures["vehicle_odometry"][2]) >= {"truncated", "bad_encapsulation", "oversized",
-                                                       "non_finite", "bad_frame", "timestamp_back",
-                                                       "timestamp_jump", "bad_quaternion"}
+        assert set(figures["vehicle_odometry"][2]) >= {
+            "truncated",
+            "bad_encapsulation",
+            "oversized",
+            "non_finite",
+            "bad_frame",
+            "timestamp_back",
+            "timestamp_jump",
+            "bad_quaternion",
+        }
         print(f"\nPX4 bursts (fuzzed, payloads/s, rejected): {figures}")
     finally:
         src.close()
@@ -487,8 +540,7 @@ def test_fuzz_px4_telemetry_source_burst() -> None:
 
 
 # ---------------------------------------------------------------------- during a flight
-FLIGHT = ["--task", "push-and-slide", "--level", "jerk", "--duration", "4.5", "--seed", "3",
-          "--ft", "zenoh"]
+FLIGHT = ["--task", "push-and-slide", "--level", "jerk", "--duration", "4.5", "--seed", "3", "--ft", "zenoh"]
 FUZZ_RATE_HZ = 4000.0  # 4 payloads per simulated 1 kHz FT sample, above the flood threshold
 
 
@@ -505,10 +557,32 @@ def _ft_flight(procs: Procs, tmp: Path, fuzz: bool) -> tuple[dict[str, Any], dic
     try:
         p1, p2 = free_port(), free_port()
         pt, ct = tmp / "plant.tlog", tmp / "ctrl.tlog"
-        plant = procs.start(cli("plant", "--link", f"udp:127.0.0.1:{p1}:{p2}", "--quiet",
-                                "--exit-after-flight", "--tlog", str(pt), *FLIGHT))
-        ctrl = procs.start(cli("controller", "--connect", f"udp:127.0.0.1:{p2}", "--quiet",
-                               "--out", str(tmp), "--no-plots", "--tlog", str(ct), *FLIGHT))
+        plant = procs.start(
+            cli(
+                "plant",
+                "--link",
+                f"udp:127.0.0.1:{p1}:{p2}",
+                "--quiet",
+                "--exit-after-flight",
+                "--tlog",
+                str(pt),
+                *FLIGHT,
+            )
+        )
+        ctrl = procs.start(
+            cli(
+                "controller",
+                "--connect",
+                f"udp:127.0.0.1:{p2}",
+                "--quiet",
+                "--out",
+                str(tmp),
+                "--no-plots",
+                "--tlog",
+                str(ct),
+                *FLIGHT,
+            )
+        )
     finally:
         del os.environ["THEX_ZENOH_PORT"]
     info: dict[str, Any] = {"sent": 0}
@@ -519,9 +593,11 @@ def _ft_flight(procs: Procs, tmp: Path, fuzz: bool) -> tuple[dict[str, Any], dic
         cfg.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{zport}"]')
         s = zenoh.open(cfg)
         seen: queue.Queue[bytes] = queue.Queue()
-        sub = s.declare_subscriber(zenoh_ft.DEFAULT_KEY,  # the genuine samples, not its own
-                                   lambda x: seen.put(bytes(x.payload.to_bytes())),
-                                   allowed_origin=zenoh.Locality.REMOTE)
+        sub = s.declare_subscriber(
+            zenoh_ft.DEFAULT_KEY,  # the genuine samples, not its own
+            lambda x: seen.put(bytes(x.payload.to_bytes())),
+            allowed_origin=zenoh.Locality.REMOTE,
+        )
         pub = s.declare_publisher(zenoh_ft.DEFAULT_KEY, congestion_control=zenoh.CongestionControl.BLOCK)
         fz = Fuzzer(FT, seed=5)
         t0 = time.monotonic()
@@ -575,8 +651,10 @@ def test_fuzz_ft_subscriber_during_a_flight(procs: Procs, tmp_path: Path) -> Non
     for r in (ref_rec, rec):
         assert r["events"][-1]["zenoh"][key]["accepted"] >= 4500
     assert "zenoh rt/thex/ft/wrench:" in rec["out"]  # the run summary's line
-    print(f"\nFT in flight: {rec['sent']} fuzzed; controller "
-          f"{dict(sorted(rec['events'][-1]['zenoh'][key]['rejected'].items()))}")
+    print(
+        f"\nFT in flight: {rec['sent']} fuzzed; controller "
+        f"{dict(sorted(rec['events'][-1]['zenoh'][key]['rejected'].items()))}"
+    )
 
 
 def _standin_flight(fuzz_per_sample: int) -> tuple[Any, dict[str, Any]]:
@@ -611,10 +689,13 @@ def _standin_flight(fuzz_per_sample: int) -> tuple[Any, dict[str, Any]]:
             nonlocal sent
             m, st = sim.meas, sim.plant.state
             t = C.usec(m.t_s)
-            genuine = {"vehicle_odometry": Z.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B),
-                       "vehicle_attitude": cdr.VEHICLE_ATTITUDE.encode(
-                           {"timestamp": t, "timestamp_sample": t, "q": C.q_wb_to_ned_frd(m.q_WB)}),
-                       "sensor_combined": Z.encode_sensor_combined(t, m.accel_B, m.gyro_B, 1000)}
+            genuine = {
+                "vehicle_odometry": Z.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B),
+                "vehicle_attitude": cdr.VEHICLE_ATTITUDE.encode(
+                    {"timestamp": t, "timestamp_sample": t, "q": C.q_wb_to_ned_frd(m.q_WB)}
+                ),
+                "sensor_combined": Z.encode_sensor_combined(t, m.accel_B, m.gyro_B, 1000),
+            }
             for topic in ("vehicle_odometry", "vehicle_attitude"):
                 pubs[topic].put(genuine[topic])
                 fz[topic].genuine(genuine[topic], t)

@@ -20,10 +20,12 @@ def test_measured_contact_wrench_equals_the_contact_models_ft_transform() -> Non
     for _ in range(20):
         R = expm_so3(0.3 * rng.normal(size=3))
         ft = rng.normal(size=6) * 5
-        meas = Measurement(0.0, np.zeros(3), np.zeros(3), rot_to_quat(R), np.zeros(3),
-                           np.zeros(3), np.zeros(6), ft)
-        expected = contact.ft_to_contact(ft, R, task.wall.R_WC, params.p_ft_B_m, params.R_B_ft,
-                                         params.p_ee_B_m)
+        meas = Measurement(
+            0.0, np.zeros(3), np.zeros(3), rot_to_quat(R), np.zeros(3), np.zeros(3), np.zeros(6), ft
+        )
+        expected = contact.ft_to_contact(
+            ft, R, task.wall.R_WC, params.p_ft_B_m, params.R_B_ft, params.p_ee_B_m
+        )
         np.testing.assert_allclose(ctrl.measured_contact_wrench(meas), expected, atol=1e-12)
 
 
@@ -47,10 +49,11 @@ def test_kernel_contact_jacobians_equal_the_contact_model_for_every_type() -> No
             J, Jd = np.empty((n_c, 6)), np.empty((n_c, 6))
             kernels.contact_jacobians(R, w, ctrl._K, J, Jd)
             np.testing.assert_allclose(
-                J, contact.contact_jacobian(R, task.wall.R_WC, params.p_ee_B_m, ct), atol=1e-14)
+                J, contact.contact_jacobian(R, task.wall.R_WC, params.p_ee_B_m, ct), atol=1e-14
+            )
             np.testing.assert_allclose(
-                Jd, contact.contact_jacobian_dot(R, w, task.wall.R_WC, params.p_ee_B_m, ct),
-                atol=1e-14)
+                Jd, contact.contact_jacobian_dot(R, w, task.wall.R_WC, params.p_ee_B_m, ct), atol=1e-14
+            )
 
 
 def test_kernel_small_solver_matches_numpy_and_reports_singular() -> None:
@@ -76,8 +79,16 @@ def test_jerk_qp_rows_are_the_plants_jerk_equation_at_rest_in_hover() -> None:
     ctrl = make_controller(ControllerModel.nominal(params), ControllerConfig(level="jerk"))
     w2 = hover_omega2(params)
     om = np.sqrt(w2)
-    meas = Measurement(0.0, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3),
-                       np.array([0.0, 0.0, 9.81]), om, None)
+    meas = Measurement(
+        0.0,
+        np.zeros(3),
+        np.zeros(3),
+        np.array([1.0, 0, 0, 0]),
+        np.zeros(3),
+        np.array([0.0, 0.0, 9.81]),
+        om,
+        None,
+    )
     ctrl.reset(meas)
     ref = load_task("unconstrained").reference().at(0.0)
     ctrl.step(meas, ref)

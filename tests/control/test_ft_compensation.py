@@ -32,8 +32,9 @@ P_TOOL_S = np.array([0.20, 0.03, -0.02])  # m, beyond the sensor along the stick
 @pytest.fixture(scope="module")
 def tooled() -> VehicleParams:
     p = default_vehicle()
-    return replace(p, tool_mass_kg=M_TOOL, p_tool_S_m=P_TOOL_S,
-                   R_B_ft=rpy_to_rot(np.radians([10.0, -5.0, 30.0])))
+    return replace(
+        p, tool_mass_kg=M_TOOL, p_tool_S_m=P_TOOL_S, R_B_ft=rpy_to_rot(np.radians([10.0, -5.0, 30.0]))
+    )
 
 
 def test_level_hover_reads_the_tool_weight_and_its_moment() -> None:
@@ -45,8 +46,7 @@ def test_level_hover_reads_the_tool_weight_and_its_moment() -> None:
     np.testing.assert_allclose(w, [0, 0, mg, 0, -0.2 * mg, 0], atol=1e-12)
 
 
-@pytest.mark.parametrize("rpy_deg", [(0, 0, 0), (20, 0, 0), (0, -30, 45), (60, 40, -120),
-                                     (180, 0, 0)])
+@pytest.mark.parametrize("rpy_deg", [(0, 0, 0), (20, 0, 0), (0, -30, 45), (60, 40, -120), (180, 0, 0)])
 def test_static_equilibrium_at_any_attitude(tooled: VehicleParams, rpy_deg: tuple) -> None:
     """At rest the sensor holds the tool's weight: the force is −m g_W seen in S, its norm m g,
     the moment (r − p_S) × F; the compensation (from the accelerometer's specific force alone)
@@ -104,9 +104,13 @@ def test_inertial_term_matches_finite_differences(tooled: VehicleParams) -> None
 def test_round_trip_plant_model_then_compensation_is_the_contact_wrench(tooled: VehicleParams) -> None:
     """A plant pushing on a tilted wall while rotating: the sensor with tool, bias and drift,
     compensated with the true bias (ω̇ measured), equals the sensor without them."""
-    wall = Wall(point_W=np.array([0.594, 0.0, 0.0]),
-                R_WC=rpy_to_rot(np.radians([0.0, 5.0, 10.0])), stiffness_N_m=1e3,
-                damping_N_s_m=50.0, viscous_friction_N_s_m=2.0)
+    wall = Wall(
+        point_W=np.array([0.594, 0.0, 0.0]),
+        R_WC=rpy_to_rot(np.radians([0.0, 5.0, 10.0])),
+        stiffness_N_m=1e3,
+        damping_N_s_m=50.0,
+        viscous_friction_N_s_m=2.0,
+    )
     cfg = SensorConfig(wdot_enabled=True)
     off = FtOffset((1.0, -0.5, 0.3, 0.02, 0.0, -0.01), (0.01, 0.0, 0.0, 0.0, 0.0, 0.0))
     plain = replace(tooled, tool_mass_kg=0.0)
@@ -115,12 +119,16 @@ def test_round_trip_plant_model_then_compensation_is_the_contact_wrench(tooled: 
         plant = Plant(params, wall=wall)
         q = rot_to_quat(rpy_to_rot(np.radians([3.0, -2.0, 4.0])))
         w2 = hover_omega2(params, quat_to_rot(q)) * 1.02
-        plant.reset(np.zeros(3), q, v_W=np.array([0.05, 0.0, 0.0]), w_B=np.array([0.2, -0.1, 0.3]),
-                    omega_rad_s=np.sqrt(w2))
+        plant.reset(
+            np.zeros(3),
+            q,
+            v_W=np.array([0.05, 0.0, 0.0]),
+            w_B=np.array([0.2, -0.1, 0.3]),
+            omega_rad_s=np.sqrt(w2),
+        )
         for _ in range(30):
             plant.step(np.sqrt(w2))
-        res.append(SensorSuite(params, cfg, np.random.default_rng(0), 1e-3, ft_offset=offset)
-                   .measure(plant))
+        res.append(SensorSuite(params, cfg, np.random.default_rng(0), 1e-3, ft_offset=offset).measure(plant))
     m_tool, m_plain = res
     assert plant.in_contact() and abs(m_plain.ft_S[0]) > 0.5
     comp = FtCompensator(ToolModel.of(tooled), 1e-3)
@@ -148,15 +156,22 @@ def test_tare_gives_the_bias_when_steady_and_refuses_motion(tooled: VehicleParam
     g = np.zeros((n, 3))
     g[10, 2] = 0.3
     assert "rotation rate" in tare(ft, tw, np.zeros((n, 3)), g, f_B, 0.2).reason
-    assert "specific force" in tare(ft, tw, np.zeros((n, 3)), np.zeros((n, 3)), f_B * 1.2,
-                                    0.2).reason
+    assert "specific force" in tare(ft, tw, np.zeros((n, 3)), np.zeros((n, 3)), f_B * 1.2, 0.2).reason
 
 
 def _meas(t: float, ft: np.ndarray, v: float = 0.0):  # a level hover sample
     from thex_sitl.types import Measurement
 
-    return Measurement(t, np.zeros(3), np.array([v, 0, 0]), np.array([1.0, 0, 0, 0]),
-                       np.zeros(3), np.array([0.0, 0.0, GRAVITY_M_S2]), np.zeros(6), ft)
+    return Measurement(
+        t,
+        np.zeros(3),
+        np.array([v, 0, 0]),
+        np.array([1.0, 0, 0, 0]),
+        np.zeros(3),
+        np.array([0.0, 0.0, GRAVITY_M_S2]),
+        np.zeros(6),
+        ft,
+    )
 
 
 def test_compensator_retries_windows_and_reports_a_tare_never_done(tooled: VehicleParams) -> None:
@@ -186,6 +201,7 @@ def test_no_tool_no_offset_leaves_the_sensor_bit_for_bit() -> None:
     plant = Plant(p)
     plant.reset(np.zeros(3), np.array([1.0, 0, 0, 0]))
     a = SensorSuite(p, SensorConfig(), np.random.default_rng(3), 1e-3).measure(plant)
-    b = SensorSuite(p, SensorConfig(), np.random.default_rng(3), 1e-3,
-                    ft_offset=FtOffset((0.0,) * 6)).measure(plant)
+    b = SensorSuite(
+        p, SensorConfig(), np.random.default_rng(3), 1e-3, ft_offset=FtOffset((0.0,) * 6)
+    ).measure(plant)
     assert a.ft_S.tobytes() == b.ft_S.tobytes()

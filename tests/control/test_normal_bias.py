@@ -45,7 +45,8 @@ def _steady_force_error(spec: RunSpec) -> float:
 
 @pytest.mark.parametrize("level", ["acc", "jerk"])
 def test_estimate_errors_along_the_normal_do_not_bias_the_force(
-        monkeypatch: pytest.MonkeyPatch, level: str) -> None:
+    monkeypatch: pytest.MonkeyPatch, level: str
+) -> None:
     _with_ekf_like_errors(monkeypatch)
     spec = RunSpec(task="constrained", level=level, control_rate_hz=250.0)
     assert abs(_steady_force_error(spec)) < 0.002

@@ -39,8 +39,14 @@ def _w(t: float) -> np.ndarray:
 
 def test_normal_jerk_terms_match_finite_differences_in_fast_rotation() -> None:
     p = default_vehicle()
-    wall = Wall(point_W=np.array([1.6, 0.0, 0.0]), R_WC=rpy_to_rot(np.radians([10.0, -20.0, 35.0])),
-                stiffness_N_m=1e4, damping_N_s_m=150.0, viscous_friction_N_s_m=2.0, coulomb_mu=0.0)
+    wall = Wall(
+        point_W=np.array([1.6, 0.0, 0.0]),
+        R_WC=rpy_to_rot(np.radians([10.0, -20.0, 35.0])),
+        stiffness_N_m=1e4,
+        damping_N_s_m=150.0,
+        viscous_friction_N_s_m=2.0,
+        coulomb_mu=0.0,
+    )
     ctrl = make_controller(ControllerModel.nominal(p, wall, ContactParams()), ControllerConfig())
     K = ctrl._K
     n = wall.R_WC[:, 0]

@@ -205,8 +205,11 @@ def test_hold_outside_the_waypoints() -> None:
 def test_results_do_not_alias_between_calls() -> None:
     ref = _random_trajectory(7)
     a = ref.at(1.0)
-    saved = {f.name: np.copy(getattr(a, f.name)) for f in dataclasses.fields(a)
-             if isinstance(getattr(a, f.name), np.ndarray)}
+    saved = {
+        f.name: np.copy(getattr(a, f.name))
+        for f in dataclasses.fields(a)
+        if isinstance(getattr(a, f.name), np.ndarray)
+    }
     ref.at(2.0)
     ref.at(100.0)
     for k, v in saved.items():

@@ -248,9 +248,7 @@ def test_free_flight_bounds_active_all_agree() -> None:
         prob = scaled(controller_problem(np.random.default_rng(4), a_star=np.array(a_star)))
         out = solve_all(prob, solvers)
         ref = out["quadprog"]
-        on_bound = np.isclose(ref[6:12], W2_MIN, rtol=1e-9) | np.isclose(
-            ref[6:12], W2_MAX, rtol=1e-9
-        )
+        on_bound = np.isclose(ref[6:12], W2_MIN, rtol=1e-9) | np.isclose(ref[6:12], W2_MAX, rtol=1e-9)
         assert on_bound.any(), ref[6:12]
         # The demanded acceleration is not met: the box binds.
         assert np.max(np.abs(ref[:6] - np.array(a_star))) > 1.0

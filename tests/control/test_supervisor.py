@@ -20,8 +20,15 @@ from thex_sitl.types import Measurement
 
 SPEC = RunSpec(task="constrained", level="jerk", duration_s=1.0)
 FIELDS = ("p_W", "v_W", "q_WB", "gyro_B", "accel_B", "omega_rad_s", "ft_S")
-GROUP = {"p_W": "pose", "v_W": "pose", "q_WB": "pose", "gyro_B": "imu", "accel_B": "imu",
-         "omega_rad_s": "esc", "ft_S": "ft"}
+GROUP = {
+    "p_W": "pose",
+    "v_W": "pose",
+    "q_WB": "pose",
+    "gyro_B": "imu",
+    "accel_B": "imu",
+    "omega_rad_s": "esc",
+    "ft_S": "ft",
+}
 
 
 def _loop(level: str = "jerk") -> tuple[SimSide, ControllerSide, list[Measurement]]:
@@ -114,17 +121,30 @@ def test_config_rejects_fast_retreat() -> None:
         SupervisorConfig(retreat_speed_m_s=0.5)
 
 
-_value = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
-                   st.floats(-5.0, 5.0), st.sampled_from([0.0, 1e300, -1e300]))
+_value = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.floats(-5.0, 5.0),
+    st.sampled_from([0.0, 1e300, -1e300]),
+)
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(st.tuples(st.sampled_from((*FIELDS, "t_s", "drop", "solver", "none")),
-                          st.integers(0, 5), _value, st.sampled_from(["pose", "imu", "ft", "esc"])),
-                min_size=60, max_size=60),
-       st.sampled_from(["jerk", "acc"]))
-def test_property_no_nan_within_limits_and_rate_limits(events: list[tuple[str, int, float, str]],
-                                                         level: str) -> None:
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from((*FIELDS, "t_s", "drop", "solver", "none")),
+            st.integers(0, 5),
+            _value,
+            st.sampled_from(["pose", "imu", "ft", "esc"]),
+        ),
+        min_size=60,
+        max_size=60,
+    ),
+    st.sampled_from(["jerk", "acc"]),
+)
+def test_property_no_nan_within_limits_and_rate_limits(
+    events: list[tuple[str, int, float, str]], level: str
+) -> None:
     sim, ctl, _ = _loop(level)
     sup = ctl.ctrl
     assert isinstance(sup, SafetySupervisor)
@@ -192,6 +212,7 @@ def test_invalid_wdot_is_dropped_not_passed_on() -> None:
 
 # -- the compiled kernels against straightforward numpy references ------------------------------
 
+
 def _sup() -> SafetySupervisor:
     _, ctl, _ = _loop()
     sup = ctl.ctrl
@@ -199,24 +220,49 @@ def _sup() -> SafetySupervisor:
     return sup
 
 
-def _reference_reasons(sup: SafetySupervisor, p: np.ndarray, v: np.ndarray, q: np.ndarray,
-                       gyro: np.ndarray, accel: np.ndarray, om: np.ndarray,
-                       ft: np.ndarray) -> tuple[str, str, str, str]:
+def _reference_reasons(
+    sup: SafetySupervisor,
+    p: np.ndarray,
+    v: np.ndarray,
+    q: np.ndarray,
+    gyro: np.ndarray,
+    accel: np.ndarray,
+    om: np.ndarray,
+    ft: np.ndarray,
+) -> tuple[str, str, str, str]:
     cfg, par = sup.cfg, sup.controller.model.params
     with np.errstate(over="ignore", invalid="ignore"):
+
         def norm2(x: np.ndarray) -> float:
             return float(np.sum(x * x))
 
-        pose = ("nonfinite" if not all(math.isfinite(norm2(x)) for x in (p, v, q))
-                else "p_out_of_range" if norm2(p) >= cfg.p_max_m**2
-                else "v_out_of_range" if norm2(v) >= cfg.v_max_m_s**2
-                else "q_norm" if abs(math.sqrt(norm2(q)) - 1.0) > cfg.quat_tol else "")
-        imu = ("nonfinite" if not (math.isfinite(norm2(gyro)) and math.isfinite(norm2(accel)))
-               else "gyro_out_of_range" if norm2(gyro) >= cfg.gyro_max_rad_s**2
-               else "accel_out_of_range" if norm2(accel) >= cfg.accel_max_m_s2**2 else "")
-        esc = ("nonfinite" if not np.all(np.isfinite(om))
-               else "out_of_range" if om.min() < 0 or om.max() > cfg.esc_factor * par.omega_max_rad_s
-               else "")
+        pose = (
+            "nonfinite"
+            if not all(math.isfinite(norm2(x)) for x in (p, v, q))
+            else "p_out_of_range"
+            if norm2(p) >= cfg.p_max_m**2
+            else "v_out_of_range"
+            if norm2(v) >= cfg.v_max_m_s**2
+            else "q_norm"
+            if abs(math.sqrt(norm2(q)) - 1.0) > cfg.quat_tol
+            else ""
+        )
+        imu = (
+            "nonfinite"
+            if not (math.isfinite(norm2(gyro)) and math.isfinite(norm2(accel)))
+            else "gyro_out_of_range"
+            if norm2(gyro) >= cfg.gyro_max_rad_s**2
+            else "accel_out_of_range"
+            if norm2(accel) >= cfg.accel_max_m_s2**2
+            else ""
+        )
+        esc = (
+            "nonfinite"
+            if not np.all(np.isfinite(om))
+            else "out_of_range"
+            if om.min() < 0 or om.max() > cfg.esc_factor * par.omega_max_rad_s
+            else ""
+        )
         rng = np.array([par.ft_force_range_N] * 3 + [par.ft_torque_range_N_m] * 3)
         ftr = ""
         for x, r in zip(ft, rng, strict=True):
@@ -238,12 +284,21 @@ def test_validation_kernel_matches_a_numpy_reference() -> None:
     par = sup.controller.model.params
     rng = np.random.default_rng(3)
     specials = [math.nan, math.inf, -math.inf, 1e300, 1e200, -1e155]
-    scale = {"p": 1.2e3, "v": 60.0, "q": 1.0, "g": 40.0, "a": 180.0,
-             "om": 1.3 * par.omega_max_rad_s, "ft": 1.1 * par.ft_force_range_N}
+    scale = {
+        "p": 1.2e3,
+        "v": 60.0,
+        "q": 1.0,
+        "g": 40.0,
+        "a": 180.0,
+        "om": 1.3 * par.omega_max_rad_s,
+        "ft": 1.1 * par.ft_force_range_N,
+    }
     n_bad = 0
     for _ in range(3000):
-        x = {k: rng.uniform(-1, 1, n) * s / math.sqrt(n)
-             for (k, s), n in zip(scale.items(), (3, 3, 4, 3, 3, 6, 6), strict=True)}
+        x = {
+            k: rng.uniform(-1, 1, n) * s / math.sqrt(n)
+            for (k, s), n in zip(scale.items(), (3, 3, 4, 3, 3, 6, 6), strict=True)
+        }
         x["q"] = x["q"] / np.linalg.norm(x["q"]) * (1 + rng.choice([0, 1e-13, 5e-4, 2e-3]))
         x["om"] = np.abs(x["om"]) * rng.choice([1.0, -1.0], 6, p=[0.97, 0.03])
         x["ft"][3:] *= par.ft_torque_range_N_m / par.ft_force_range_N
@@ -253,10 +308,15 @@ def test_validation_kernel_matches_a_numpy_reference() -> None:
         if rng.random() < 0.1:  # at the FT range: saturated
             i = int(rng.integers(6))
             x["ft"][i] = par.ft_force_range_N if i < 3 else par.ft_torque_range_N_m
-        code = S._check_groups(x["p"], x["v"], x["q"], x["g"], x["a"], x["om"], x["ft"],
-                               sup._buf, 1 | 2 | 4 | 8)
-        got = (S._POSE_REASONS[code & 0xF], S._IMU_REASONS[code >> 4 & 0xF],
-               S._ESC_REASONS[code >> 8 & 0xF], S._FT_REASONS[code >> 12 & 0xF])
+        code = S._check_groups(
+            x["p"], x["v"], x["q"], x["g"], x["a"], x["om"], x["ft"], sup._buf, 1 | 2 | 4 | 8
+        )
+        got = (
+            S._POSE_REASONS[code & 0xF],
+            S._IMU_REASONS[code >> 4 & 0xF],
+            S._ESC_REASONS[code >> 8 & 0xF],
+            S._FT_REASONS[code >> 12 & 0xF],
+        )
         want = _reference_reasons(sup, x["p"], x["v"], x["q"], x["g"], x["a"], x["om"], x["ft"])
         assert got == want, (x, got, want)
         n_bad += any(got)
@@ -282,8 +342,7 @@ def test_tip_depth_kernels_match_numpy() -> None:
         want = float((p + R @ p_ee - wall.point_W) @ wall.normal_W)
         assert S._ref_tip_depth(p, R, sup._buf) == pytest.approx(want, rel=1e-12, abs=1e-14)
         assert S._tip_depth_q(p, q, 1.0, sup._buf) == pytest.approx(want, rel=1e-12, abs=1e-14)
-        assert S._tip_depth_q(p, 1.0004 * q, 1.0004, sup._buf) == pytest.approx(want, rel=1e-12,
-                                                                               abs=1e-14)
+        assert S._tip_depth_q(p, 1.0004 * q, 1.0004, sup._buf) == pytest.approx(want, rel=1e-12, abs=1e-14)
 
 
 @pytest.mark.parametrize("level", ["jerk", "acc"])

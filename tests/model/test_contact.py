@@ -96,9 +96,7 @@ def test_jacobian_matches_finite_differences_of_tip_motion(seed: int) -> None:
         twist_fd = np.concatenate([v_fd, w_fd])
         J = ee_jacobian_full(Rs[k], R_WC, p_ee)
         np.testing.assert_allclose(J @ nu, twist_fd, atol=1e-6)
-        np.testing.assert_allclose(
-            ee_twist_C(v_W(ts[k]), Rs[k], w_B(ts[k]), R_WC, p_ee), J @ nu, atol=1e-12
-        )
+        np.testing.assert_allclose(ee_twist_C(v_W(ts[k]), Rs[k], w_B(ts[k]), R_WC, p_ee), J @ nu, atol=1e-12)
         for ct in TYPES:
             Jc = contact_jacobian(Rs[k], R_WC, p_ee, ct)
             assert Jc.shape == (len(ct.selected), 6)
@@ -411,9 +409,7 @@ def test_friction_image_touches_disk_on_axes_and_diagonals_only() -> None:
     fx = 10.0
     for ang, in_image in ((0.0, True), (math.pi / 4, True), (math.pi / 8, False)):
         r = 0.9999 * p.mu_s * fx
-        _, projected = gamma_inverse_checked(
-            np.array([fx, r * math.cos(ang), r * math.sin(ang)]), p, ct
-        )
+        _, projected = gamma_inverse_checked(np.array([fx, r * math.cos(ang), r * math.sin(ang)]), p, ct)
         assert projected is (not in_image), ang
 
 
@@ -494,9 +490,7 @@ def test_projection_details() -> None:
     assert math.isclose(math.atan2(g[2], g[1]), ang, abs_tol=1e-5)
     assert 0.9 * p.mu_s * F < math.hypot(g[1], g[2]) < p.mu_s * F
     # CoP beyond z_max -> at (just inside) z_max; NaN -> centre of the rectangle, no friction.
-    g = gamma(
-        gamma_inverse(np.array([F, 0, 0, 0, 1.0, 0]), p, ContactType.FULL), p, ContactType.FULL
-    )
+    g = gamma(gamma_inverse(np.array([F, 0, 0, 0, 1.0, 0]), p, ContactType.FULL), p, ContactType.FULL)
     assert math.isclose(g[4] / g[0], p.z_range_m[1], rel_tol=1e-5)
     xi, projected = gamma_inverse_checked(np.full(6, np.nan), p, ContactType.FULL)
     assert projected

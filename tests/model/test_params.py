@@ -114,8 +114,11 @@ def test_unknown_or_misspelt_keys_and_sections_are_refused(tmp_path: Path) -> No
     text = Path(data_path("fiber_thex", "vehicle.toml")).read_text()
     bad = tmp_path / "v.toml"
     bad.write_text(text.replace("torque_range_N_m = 10.0", "torque_range_N_m = 10.0\ntool_mas_kg = 0.2"))
-    with pytest.raises(ParameterError, match=r"\[ft_sensor\]: unknown key\(s\) 'tool_mas_kg' "
-                       r"\(did you mean 'tool_mass_kg'\?\)"):
+    with pytest.raises(
+        ParameterError,
+        match=r"\[ft_sensor\]: unknown key\(s\) 'tool_mas_kg' "
+        r"\(did you mean 'tool_mass_kg'\?\)",
+    ):
         load_vehicle(bad)
     bad.write_text(text + "\n[battery]\ncells = 6\n")
     with pytest.raises(ParameterError, match=r"v.toml: unknown section\(s\) 'battery'"):
@@ -123,6 +126,10 @@ def test_unknown_or_misspelt_keys_and_sections_are_refused(tmp_path: Path) -> No
     bad.write_text(text.replace("mass_kg = 2.0", "mass_kg = 2.0\nmass_g = 2000"))
     with pytest.raises(ParameterError, match=r"\[body\]: unknown key\(s\) 'mass_g'"):
         load_vehicle(bad)
-    bad.write_text(text.replace("torque_range_N_m = 10.0", "torque_range_N_m = 10.0\n"
-                                "tool_mass_kg = 0.2\ntool_com_S_m = [0.05, 0, 0]"))
+    bad.write_text(
+        text.replace(
+            "torque_range_N_m = 10.0",
+            "torque_range_N_m = 10.0\ntool_mass_kg = 0.2\ntool_com_S_m = [0.05, 0, 0]",
+        )
+    )
     assert load_vehicle(bad).tool_mass_kg == 0.2  # every documented key still loads

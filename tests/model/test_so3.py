@@ -47,8 +47,7 @@ def test_quaternion_product_matches_rotation_product():
     for _ in range(20):
         a, b = rng.normal(size=4), rng.normal(size=4)
         a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
-        np.testing.assert_allclose(quat_to_rot(quat_mul(a, b)), quat_to_rot(a) @ quat_to_rot(b),
-                                   atol=1e-12)
+        np.testing.assert_allclose(quat_to_rot(quat_mul(a, b)), quat_to_rot(a) @ quat_to_rot(b), atol=1e-12)
 
 
 def test_quaternion_derivative_matches_rdot_equals_r_hat_w():

@@ -447,8 +447,10 @@ def test_campaign_vehicle_key_is_resolved_and_reaches_every_run(tmp_path: Path) 
     (tmp_path / "vehicles").mkdir()
     text = data_path("fiber_thex", "vehicle.toml").read_text()
     (tmp_path / "vehicles" / "mine.toml").write_text(text.replace('name = "fiber_thex"', 'name = "mine"'))
-    doc = {"campaign": {"seed": 1, "runs": 1, "duration_s": 0.05, "vehicle": "vehicles/mine.toml"},
-           "grid": [{"levels": "acc", "tasks": "constrained"}]}
+    doc = {
+        "campaign": {"seed": 1, "runs": 1, "duration_s": 0.05, "vehicle": "vehicles/mine.toml"},
+        "grid": [{"levels": "acc", "tasks": "constrained"}],
+    }
     c = parse_campaign(doc, source=str(tmp_path / "c.toml"))
     (item,) = c.items()
     assert item.spec.vehicle == str(tmp_path / "vehicles" / "mine.toml")
@@ -469,20 +471,32 @@ def test_every_vehicle_task_and_setup_is_checked_before_the_first_run(tmp_path: 
     src = str(tmp_path / "c.toml")
     base = {"campaign": {"seed": 1, "runs": 1}, "grid": [{"levels": "acc", "tasks": "constrained"}]}
     doc = {**base, "campaign": {**base["campaign"], "vehicle": "bad.toml"}}
-    with pytest.raises(CampaignError, match=r"c.toml \[campaign\].vehicle: .*bad.toml \[body\]: "
-                       r"unknown key\(s\) 'mas_kg'"):
+    with pytest.raises(
+        CampaignError,
+        match=r"c.toml \[campaign\].vehicle: .*bad.toml \[body\]: "
+        r"unknown key\(s\) 'mas_kg'",
+    ):
         parse_campaign(doc, source=src)
-    doc = {**base, "setup": {"heavy": {"vehicle": "bad.toml"}},
-           "grid": [{"levels": "acc", "tasks": "constrained", "setups": ["default", "heavy"]}]}
+    doc = {
+        **base,
+        "setup": {"heavy": {"vehicle": "bad.toml"}},
+        "grid": [{"levels": "acc", "tasks": "constrained", "setups": ["default", "heavy"]}],
+    }
     with pytest.raises(CampaignError, match=r"\[setup.heavy\].vehicle: .*unknown key\(s\) 'mas_kg'"):
         parse_campaign(doc, source=src)
     # a setup no grid row uses (its vehicle would silently never fly)
     doc = {**base, "setup": {"spare": {"vehicle": "ok.toml"}}}
-    with pytest.raises(CampaignError, match=r"\[setup.spare\] \(vehicle .*ok.toml\) is defined "
-                       r"but no \[\[grid\]\] lists it"):
+    with pytest.raises(
+        CampaignError,
+        match=r"\[setup.spare\] \(vehicle .*ok.toml\) is defined "
+        r"but no \[\[grid\]\] lists it",
+    ):
         parse_campaign(doc, source=src)
     # a task file in the list is named as written (it was 't-push3p8.toml')
     doc = {**base, "grid": [{"levels": "acc", "tasks": "t_push3p8.toml"}]}
-    with pytest.raises(CampaignError, match=r"unknown task 't_push3p8.toml' \(task files are not "
-                       r"taken"):
+    with pytest.raises(
+        CampaignError,
+        match=r"unknown task 't_push3p8.toml' \(task files are not "
+        r"taken",
+    ):
         parse_campaign(doc, source=src)

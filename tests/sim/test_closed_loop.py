@@ -94,12 +94,10 @@ def test_jerk_level_is_continuous_through_contact_and_acc_level_is_not(task: str
 
 
 def test_same_seed_same_run_bit_for_bit_with_noise() -> None:
-    spec = RunSpec(task="constrained", level="jerk", noise="ft", model_error="M", seed=7,
-                   duration_s=5.0)
+    spec = RunSpec(task="constrained", level="jerk", noise="ft", model_error="M", seed=7, duration_s=5.0)
     a, b = run(spec), run(spec)
     np.testing.assert_array_equal(a.log.omega_cmd, b.log.omega_cmd)
-    c = run(RunSpec(task="constrained", level="jerk", noise="ft", model_error="M", seed=8,
-                    duration_s=5.0))
+    c = run(RunSpec(task="constrained", level="jerk", noise="ft", model_error="M", seed=8, duration_s=5.0))
     assert not np.array_equal(a.log.omega_cmd, c.log.omega_cmd)
 
 
@@ -121,17 +119,17 @@ def test_first_order_motors_still_fly_the_task() -> None:
 @pytest.mark.parametrize("holonomic", ["a_con", "equality", "inequality", "task"])
 def test_every_holonomic_option_of_the_acceleration_level_makes_stable_contact(holonomic: str) -> None:
     """Thesis 3.2.4's four ways to handle J_con a = −J̇_con ν all push 2.5 N."""
-    res = run(RunSpec(task="constrained", level="acc", duration_s=7.4,
-                      controller={"holonomic": holonomic}))
+    res = run(RunSpec(task="constrained", level="acc", duration_s=7.4, controller={"holonomic": holonomic}))
     log = res.log
     hold = (log.wrench_ref_C[:, 0] > 2.5 - 1e-9) & log.ctrl_contact
     assert res.metrics.solver_failures == 0 and hold.sum() > 500
     np.testing.assert_allclose(log.wrench_true_C[hold, 0], 2.5, atol=0.1)
 
 
-@pytest.mark.parametrize(("option", "value"), [("omega2_source", "measured"),
-                                               ("wdot_source", "differentiated"),
-                                               ("wdot_source", "measured")])
+@pytest.mark.parametrize(
+    ("option", "value"),
+    [("omega2_source", "measured"), ("wdot_source", "differentiated"), ("wdot_source", "measured")],
+)
 def test_jerk_level_feedback_sources_all_fly_the_contact_task(option: str, value: str) -> None:
     res = run(RunSpec(task="constrained", level="jerk", duration_s=7.4, controller={option: value}))
     log = res.log
@@ -158,8 +156,7 @@ def test_measured_angular_acceleration_is_the_one_the_jerk_level_uses() -> None:
 def test_ignoring_the_holonomic_constraint_mistracks_the_force() -> None:
     """Thesis 3.2.4: without it the QP's a* (towards the press-through reference) violates the
     contact and the controller pushes harder than asked (measured: 3.8 N for 2.5 N)."""
-    log = run(RunSpec(task="constrained", level="acc", duration_s=7.4,
-                      controller={"holonomic": "none"})).log
+    log = run(RunSpec(task="constrained", level="acc", duration_s=7.4, controller={"holonomic": "none"})).log
     hold = (log.wrench_ref_C[:, 0] > 2.5 - 1e-9) & log.ctrl_contact
     assert np.abs(log.wrench_true_C[hold, 0] - 2.5).mean() > 0.5
 
@@ -191,8 +188,9 @@ def test_steady_push_has_no_force_bias(level: str) -> None:
     f = _steady(_run("push-and-slide", level).log)
     assert f.size > 300
     np.testing.assert_allclose(f, 2.5, atol=0.005)
-    thesis = run(RunSpec(task="push-and-slide", level=level, duration_s=7.0,
-                         controller={"normal_target": "surface"}))
+    thesis = run(
+        RunSpec(task="push-and-slide", level=level, duration_s=7.0, controller={"normal_target": "surface"})
+    )
     f_th = _steady(thesis.log)
     assert f_th.size > 150
     assert 0.02 < 2.5 - float(f_th.mean()) < 0.04

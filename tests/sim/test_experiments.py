@@ -50,7 +50,8 @@ def _parse(campaign: str = "", tables: str = "", grid: str = "", source: str | N
 
 def test_setups_override_the_run_and_keep_default_rows_and_seeds() -> None:
     plain = _parse()
-    c = _parse(tables="""
+    c = _parse(
+        tables="""
 [setup.fast]
 control_rate_hz = 500
 motors = "first_order"
@@ -58,7 +59,9 @@ model_error_max = 0.21
 initial_offset_m = [0.01, 0, -0.02]
 initial_offset_rpy_deg = [1, 2, 3]
 vehicle = "vehicles/fiber_thex_fast_rotors.toml"
-""", grid='setups = ["default", "fast"]')
+""",
+        grid='setups = ["default", "fast"]',
+    )
     # the default setup's rows, run ids and seeds are those of a file without setups
     plain_items = {it.run_id: it.spec.seed for it in plain.items()}
     items = {it.run_id: it for it in c.items()}
@@ -76,22 +79,28 @@ vehicle = "vehicles/fiber_thex_fast_rotors.toml"
         assert s.initial_offset_m == (0.01, 0.0, -0.02)
         assert s.initial_offset_rpy_deg == (1.0, 2.0, 3.0)
         assert s.vehicle is not None and Path(s.vehicle).is_file()
-    assert all(it.spec.control_rate_hz is None and it.spec.vehicle is None
-               for it in c.items() if it.row.setup == "default")
+    assert all(
+        it.spec.control_rate_hz is None and it.spec.vehicle is None
+        for it in c.items()
+        if it.row.setup == "default"
+    )
 
 
-@pytest.mark.parametrize("table, msg", [
-    ("[setup.a]\nrate = 3", "unknown key(s) 'rate'"),
-    ("[setup.a]\ncontrol_rate_hz = 0", "control_rate_hz: expected Hz > 0"),
-    ("[setup.a]\nmotors = 'fast'", "unknown value 'fast'"),
-    ("[setup.a]\nmodel_error_max = 1.5", "model_error_max: expected 0 <= value < 1"),
-    ("[setup.a]\ninitial_offset_m = [0, 1]", "initial_offset_m: expected three finite numbers"),
-    ("[setup.a]\ninitial_offset_rpy_deg = [0, 'x', 1]", "expected three finite numbers"),
-    ("[setup.a]\nvehicle = 'nope.toml'", "vehicle: no such file"),
-    ("[setup.default]\nmotors = 'ideal'", "'default' is the campaign's own setup"),
-    ("[setup.a.b]\nmotors = 'ideal'", "a name may not contain '.'"),
-    ("[gains.a.b]\nacc_kR = 1.0", "a name may not contain '.'"),
-])
+@pytest.mark.parametrize(
+    "table, msg",
+    [
+        ("[setup.a]\nrate = 3", "unknown key(s) 'rate'"),
+        ("[setup.a]\ncontrol_rate_hz = 0", "control_rate_hz: expected Hz > 0"),
+        ("[setup.a]\nmotors = 'fast'", "unknown value 'fast'"),
+        ("[setup.a]\nmodel_error_max = 1.5", "model_error_max: expected 0 <= value < 1"),
+        ("[setup.a]\ninitial_offset_m = [0, 1]", "initial_offset_m: expected three finite numbers"),
+        ("[setup.a]\ninitial_offset_rpy_deg = [0, 'x', 1]", "expected three finite numbers"),
+        ("[setup.a]\nvehicle = 'nope.toml'", "vehicle: no such file"),
+        ("[setup.default]\nmotors = 'ideal'", "'default' is the campaign's own setup"),
+        ("[setup.a.b]\nmotors = 'ideal'", "a name may not contain '.'"),
+        ("[gains.a.b]\nacc_kR = 1.0", "a name may not contain '.'"),
+    ],
+)
 def test_bad_setups_are_refused_naming_the_table_and_key(table: str, msg: str) -> None:
     with pytest.raises(CampaignError, match=r"x\.toml") as ei:
         _parse(tables=table, grid='setups = ["default"]')
@@ -115,9 +124,11 @@ def test_columns_table_combines_each_column_by_its_kind() -> None:
     records = {}
     for it in c.items():
         k = it.index + 1.0
-        records[it.run_id] = {"run_id": it.run_id, "status": "ok",
-                              "metrics": {"rms_z": k, "peak_normal_force_N": k,
-                                          "impact_speed_m_s": k}}
+        records[it.run_id] = {
+            "run_id": it.run_id,
+            "status": "ok",
+            "metrics": {"rms_z": k, "peak_normal_force_N": k, "impact_speed_m_s": k},
+        }
     text = columns_table(c, records)
     rms = np.sqrt((1 + 4 + 9) / 3)
     line = f"| acc | Constrained | – | M | default | default | 3 | {rms:.3e} | 3.000e+00 | 2.000e+00 |"
@@ -157,8 +168,9 @@ def test_contact_diagnostics_split_the_wrench_error_on_synthetic_series() -> Non
     assert d["early_contact_mode_steps"] == 50
     assert d["dropped_contact_mode_steps"] == 20
     assert d["peak_normal_force_N"] == pytest.approx(2.6)
-    none = contact_diagnostics(t, err, np.zeros_like(wants), touch,
-                               ContactSeries(f_ref, f_true, v_n, ctrl, 1.0))
+    none = contact_diagnostics(
+        t, err, np.zeros_like(wants), touch, ContactSeries(f_ref, f_true, v_n, ctrl, 1.0)
+    )
     assert none == {}
 
 
@@ -167,14 +179,15 @@ def test_contact_diagnostics_split_the_wrench_error_on_synthetic_series() -> Non
 
 def test_initial_offsets_displace_the_vehicle_not_the_reference() -> None:
     task = load_task("unconstrained")
-    sim = SimSide(RunSpec(task="unconstrained", initial_offset_m=(0.01, -0.02, 0.03),
-                          initial_offset_rpy_deg=(1.0, 2.0, 3.0)))
+    sim = SimSide(
+        RunSpec(
+            task="unconstrained", initial_offset_m=(0.01, -0.02, 0.03), initial_offset_rpy_deg=(1.0, 2.0, 3.0)
+        )
+    )
     st = sim.plant.state
-    np.testing.assert_allclose(st.p_W, task.initial_position_W + np.array([0.01, -0.02, 0.03]),
-                               atol=1e-12)
+    np.testing.assert_allclose(st.p_W, task.initial_position_W + np.array([0.01, -0.02, 0.03]), atol=1e-12)
     R0 = quat_to_rot(task.initial_q_WB)
-    np.testing.assert_allclose(quat_to_rot(st.q_WB), R0 @ rpy_to_rot(np.radians([1.0, 2.0, 3.0])),
-                               atol=1e-12)
+    np.testing.assert_allclose(quat_to_rot(st.q_WB), R0 @ rpy_to_rot(np.radians([1.0, 2.0, 3.0])), atol=1e-12)
     np.testing.assert_allclose(st.v_W, 0.0)
     with pytest.raises(ValueError, match="initial_offset_m must be three finite numbers"):
         RunSpec(initial_offset_m=(0.0, float("nan"), 0.0))
@@ -183,8 +196,9 @@ def test_initial_offsets_displace_the_vehicle_not_the_reference() -> None:
 def test_an_equal_offset_on_every_axis_gives_equal_rms_on_every_axis() -> None:
     """Thesis-signature check (difference 5): decoupled axes with equal gains decay an equal
     initial offset equally, so RMS_x = RMS_y = RMS_z (hover start: the reference rests 1 s)."""
-    m = run(RunSpec(task="unconstrained", level="acc", duration_s=0.8,
-                    initial_offset_m=(0.01, 0.01, 0.01))).metrics
+    m = run(
+        RunSpec(task="unconstrained", level="acc", duration_s=0.8, initial_offset_m=(0.01, 0.01, 0.01))
+    ).metrics
     xyz = np.array([m.rms_x, m.rms_y, m.rms_z])
     assert np.ptp(xyz) < 0.02 * xyz.max()
     # (s + 10)², 0.8 s: RMS = δ √(∫ e² / T) with ∫ e² = δ² 5/(4·10) (1 − tiny tail)
@@ -201,9 +215,12 @@ def test_contact_entry_window_follows_the_reference_not_the_force() -> None:
     ft_big, ft_zero = np.array([5.0, 0, 0, 0, 0, 0]), np.zeros(6)
     R, w = np.empty((3, 3)), np.empty(6)
     for entry, expect in (("detect", (False, True, False)), ("window", (True, True, False))):
-        ctrl = make_controller(ControllerModel.nominal(params, task.wall, task.contact),
-                               ControllerConfig(contact_entry=entry))
-        got = (kernels.measure_contact(q, ft_zero, True, True, False, ctrl._K, R, w),
-               kernels.measure_contact(q, ft_big, True, True, False, ctrl._K, R, w),
-               kernels.measure_contact(q, ft_big, True, False, True, ctrl._K, R, w))
+        ctrl = make_controller(
+            ControllerModel.nominal(params, task.wall, task.contact), ControllerConfig(contact_entry=entry)
+        )
+        got = (
+            kernels.measure_contact(q, ft_zero, True, True, False, ctrl._K, R, w),
+            kernels.measure_contact(q, ft_big, True, True, False, ctrl._K, R, w),
+            kernels.measure_contact(q, ft_big, True, False, True, ctrl._K, R, w),
+        )
         assert got == expect, entry

@@ -21,25 +21,48 @@ EE_X = float(P.p_ee_B_m[0])
 
 
 def _task(duration_s: float = 3.0) -> Task:
-    wp = [(0.0, 0.97, 0.0), (0.6, 1.02, 0.0), (1.2, 1.02, 2.5), (3.0, 1.02, 2.5),
-          (3.5, 1.02, 0.0), (4.5, 0.8, 0.0)]
+    wp = [
+        (0.0, 0.97, 0.0),
+        (0.6, 1.02, 0.0),
+        (1.2, 1.02, 2.5),
+        (3.0, 1.02, 2.5),
+        (3.5, 1.02, 0.0),
+        (4.5, 0.8, 0.0),
+    ]
     doc = {
-        "name": "near-wall", "duration_s": max(duration_s, 4.5),
+        "name": "near-wall",
+        "duration_s": max(duration_s, 4.5),
         "initial": {"position_W_m": [0.97, 0.0, 1.0], "rpy_deg": [0.0, 0.0, 0.0]},
-        "wall": {"point_W_m": [WALL_X, 0.0, 0.0], "rpy_WC_deg": [0.0, 0.0, 0.0],
-                 "stiffness_N_m": 1.0e4, "damping_N_s_m": 150.0, "viscous_friction_N_s_m": 2.0,
-                 "coulomb_mu": 0.0},
-        "contact": {"type": "normal", "f_min_N": 0.5, "mu_s": 0.5, "cone_sides": 8,
-                    "detect_on_N": 1.0, "detect_off_N": 0.3, "windows_s": [[0.3, 3.5]]},
-        "waypoint": [{"t_s": t, "position_W_m": [x, 0.0, 1.0], "rpy_deg": [0.0, 0.0, 0.0],
-                      "force_C_N": [f, 0.0, 0.0]} for t, x, f in wp],
+        "wall": {
+            "point_W_m": [WALL_X, 0.0, 0.0],
+            "rpy_WC_deg": [0.0, 0.0, 0.0],
+            "stiffness_N_m": 1.0e4,
+            "damping_N_s_m": 150.0,
+            "viscous_friction_N_s_m": 2.0,
+            "coulomb_mu": 0.0,
+        },
+        "contact": {
+            "type": "normal",
+            "f_min_N": 0.5,
+            "mu_s": 0.5,
+            "cone_sides": 8,
+            "detect_on_N": 1.0,
+            "detect_off_N": 0.3,
+            "windows_s": [[0.3, 3.5]],
+        },
+        "waypoint": [
+            {"t_s": t, "position_W_m": [x, 0.0, 1.0], "rpy_deg": [0.0, 0.0, 0.0], "force_C_N": [f, 0.0, 0.0]}
+            for t, x, f in wp
+        ],
     }
     return parse_task(doc)
 
 
 def _run(faults: tuple = (), duration_s: float = 3.0, level: str = "jerk", **kw: object) -> RunResult:
-    return run(RunSpec(task="constrained", level=level, duration_s=duration_s, faults=faults, **kw),
-               task=_task(duration_s))
+    return run(
+        RunSpec(task="constrained", level=level, duration_s=duration_s, faults=faults, **kw),
+        task=_task(duration_s),
+    )
 
 
 def _flags(res: RunResult) -> np.ndarray:
@@ -96,7 +119,7 @@ def test_ft_loss_in_contact_backs_off_slowly_then_recovers() -> None:
     k_deg = K_F + 5  # hold 5 periods, then degraded
     assert not (fl[K_F:k_deg] & FaultFlag.RETREAT).any() and (fl[K_F:k_deg] & FaultFlag.FT_HOLD).all()
     assert (fl[k_deg:2500] & FaultFlag.RETREAT).all()
-    assert not res.log.ctrl_contact[k_deg + 1:2500].any()  # contact mode left
+    assert not res.log.ctrl_contact[k_deg + 1 : 2500].any()  # contact mode left
     assert v[K_F:2690, 0].max() < 0.02  # no lunge toward the wall while backing off
     assert -0.2 < v[K_F:2690, 0].min() < -0.05  # backing off at about 0.1 m/s
     assert _tip_x(res)[2690] < WALL_X - 0.03
@@ -112,7 +135,7 @@ def test_ft_saturation_in_contact_backs_off() -> None:
     res = _run(((T_F, 2.5, "ft_saturation", {}),))
     assert res.supervisor is not None and res.supervisor.rejected["ft:saturated"] == 500
     fl, v = _flags(res), res.log.v_W
-    assert (fl[K_F + 5:2500] & FaultFlag.RETREAT).all()
+    assert (fl[K_F + 5 : 2500] & FaultFlag.RETREAT).all()
     assert v[K_F:2690, 0].max() < 0.02
     assert _tip_x(res)[2690] < WALL_X - 0.03
     _finite_and_bounded(res)
@@ -127,8 +150,8 @@ def test_wall_removed_while_pushing_no_runaway() -> None:
     assert [e[2] for e in _events(res, "retreat")] == ["contact_lost"]
     # flagged once the controller has stayed out of contact mode for contact_lost_s (50 ms): a
     # noisy FT sample below the off threshold is not a lost wall
-    assert (_flags(res)[K_F + 5 + 50:] & FaultFlag.CONTACT_LOST).all()
-    assert not res.log.true_contact[K_F + 1:].any()
+    assert (_flags(res)[K_F + 5 + 50 :] & FaultFlag.CONTACT_LOST).all()
+    assert not res.log.true_contact[K_F + 1 :].any()
     _finite_and_bounded(res)
     _rate_ok(res)
 
@@ -136,8 +159,10 @@ def test_wall_removed_while_pushing_no_runaway() -> None:
 def test_wall_guard_clamps_reference_without_supervisor_runaway() -> None:
     """Unsupervised, the same fault drives the tip to the reference 2 cm past the wall; the
     supervisor's guard and retreat are what keep it out (control for the test above)."""
-    raw = run(RunSpec(task="constrained", duration_s=3.0, faults=((T_F, 10.0, "remove_wall"),),
-                      supervised=False), task=_task())
+    raw = run(
+        RunSpec(task="constrained", duration_s=3.0, faults=((T_F, 10.0, "remove_wall"),), supervised=False),
+        task=_task(),
+    )
     assert _tip_x(raw)[K_F:].max() > WALL_X + 0.01
 
 
@@ -151,7 +176,7 @@ def test_telemetry_timeout_tiers_and_recovery(group: str) -> None:
     assert ev["ok"] == pytest.approx(2.8, abs=1.5e-3)
     fl = _flags(res)
     hold, deg, safe = (FaultFlag[f"{group.upper()}_{x}"] for x in ("HOLD", "DEGRADED", "SAFE"))
-    assert (fl[K_F:K_F + 5] & hold).all() and (fl[K_F + 6:2499] & deg).all()
+    assert (fl[K_F : K_F + 5] & hold).all() and (fl[K_F + 6 : 2499] & deg).all()
     assert (fl[2501:2799] & safe).all() and not (fl[2801:] & (hold | deg | safe)).any()
     p = res.log.p_W
     assert np.abs(p[K_F:, 1:] - p[K_F, 1:]).max() < 0.03  # no drift beyond 3 cm while blind
@@ -167,8 +192,13 @@ def test_telemetry_timeout_tiers_and_recovery(group: str) -> None:
 
 
 def test_ft_timeout_in_free_flight_tiers_no_retreat() -> None:
-    res = run(RunSpec(task="constrained", duration_s=1.0,  # contact wanted from 3.8 s only
-                      faults=((0.05, 0.7, "drop", {"group": "ft"}),)))
+    res = run(
+        RunSpec(
+            task="constrained",
+            duration_s=1.0,  # contact wanted from 3.8 s only
+            faults=((0.05, 0.7, "drop", {"group": "ft"}),),
+        )
+    )
     assert [e[2] for e in _events(res, "ft")] == ["hold", "degraded", "safe", "ok"]
     assert not _events(res, "retreat")  # not in contact, the task does not want it yet
 
@@ -178,7 +208,7 @@ def test_qp_failure_hold_then_hover_allocation_within_limits() -> None:
     st = res.statuses
     assert st["hold_previous(max_iter)"] == 20 and st["hover_allocation(max_iter)"] == 80
     om = res.log.omega_cmd
-    np.testing.assert_array_equal(om[K_F:K_F + 20], np.repeat(om[K_F - 1:K_F], 20, axis=0))
+    np.testing.assert_array_equal(om[K_F : K_F + 20], np.repeat(om[K_F - 1 : K_F], 20, axis=0))
     fl = _flags(res)
     assert (fl[K_F:2100] & FaultFlag.QP_FALLBACK).all()
     assert not (fl[2101:] & FaultFlag.QP_FALLBACK).any()
@@ -214,9 +244,14 @@ def test_overweight_plant_bounded_and_saturation_flagged(factor: float, saturate
         assert np.array_equal(sat, res.log.saturation != 0)
 
 
-@pytest.mark.parametrize("kind,reason", [("timestamp_back", "sample:timestamp_back"),
-                                         ("timestamp_repeat", "sample:timestamp_repeat"),
-                                         ("timestamp_jump", "sample:timestamp_jump")])
+@pytest.mark.parametrize(
+    "kind,reason",
+    [
+        ("timestamp_back", "sample:timestamp_back"),
+        ("timestamp_repeat", "sample:timestamp_repeat"),
+        ("timestamp_jump", "sample:timestamp_jump"),
+    ],
+)
 def test_bad_timestamps_rejected_and_counted(kind: str, reason: str) -> None:
     res = _run(((0.5, 0.503, kind, {}),), duration_s=0.8)
     sup = res.supervisor
@@ -228,8 +263,9 @@ def test_bad_timestamps_rejected_and_counted(kind: str, reason: str) -> None:
 
 
 def test_schedule_from_tuples_and_validation() -> None:
-    s = FaultSchedule.of([(0.0, 1.0, "drop", {"group": "ft"}),
-                          Fault(0.0, 1.0, "overweight", {"factor": 2.0})])
+    s = FaultSchedule.of(
+        [(0.0, 1.0, "drop", {"group": "ft"}), Fault(0.0, 1.0, "overweight", {"factor": 2.0})]
+    )
     assert len(s.faults) == 2 and s.plant_params(P).mass_kg == pytest.approx(2 * P.mass_kg)
     with pytest.raises(ValueError):
         Fault(0.0, 1.0, "drop", {"group": "gps"})

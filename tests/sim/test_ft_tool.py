@@ -38,10 +38,17 @@ def test_tool_and_bias_compensated_push_like_the_ideal_sensor(tmp_path: Path, le
     veh = tool_vehicle(tmp_path)
     base = RunSpec(task="push-and-slide", level=level, duration_s=7.0)
     ideal = run(base)
-    comp = run(RunSpec(task="push-and-slide", level=level, duration_s=7.0, vehicle=veh,
-                       ft_bias_S=BIAS, ft_compensation=True))
-    raw = run(RunSpec(task="push-and-slide", level=level, duration_s=7.0, vehicle=veh,
-                      ft_bias_S=BIAS))
+    comp = run(
+        RunSpec(
+            task="push-and-slide",
+            level=level,
+            duration_s=7.0,
+            vehicle=veh,
+            ft_bias_S=BIAS,
+            ft_compensation=True,
+        )
+    )
+    raw = run(RunSpec(task="push-and-slide", level=level, duration_s=7.0, vehicle=veh, ft_bias_S=BIAS))
     e_ideal = abs(steady_push_N(ideal.log) - F_REF)
     e_comp = abs(steady_push_N(comp.log) - F_REF)
     e_raw = abs(steady_push_N(raw.log) - F_REF)

@@ -124,9 +124,7 @@ def test_state_round_trip_through_jsbsim_initial_conditions() -> None:
 def test_accelerations_equal_the_core_model_at_the_same_state(in_wall: bool) -> None:
     """JSBSim's own ẋ (read back) equals the core EoM: mass, inertia, rotor geometry, drag
     torques, the contact force at the tip and every frame/unit conversion in one check."""
-    wall = Wall(
-        point_W=np.array([0.35, 0.0, 0.0]), R_WC=expm_so3(np.array([0.0, 0.1, 0.2])), coulomb_mu=0.3
-    )
+    wall = Wall(point_W=np.array([0.35, 0.0, 0.0]), R_WC=expm_so3(np.array([0.0, 0.1, 0.2])), coulomb_mu=0.3)
     jsb, core = JsbsimPlant(P, wall=wall), Plant(P, wall=wall)
     rng = np.random.default_rng(7)
     for _ in range(4):
@@ -239,8 +237,7 @@ def test_open_loop_trajectories_agree_with_the_core_plant() -> None:
     touching_a, touching_b = a[:, 15] > 0.0, b[:, 15] > 0.0
     assert touching_a.sum() > 900  # the sequence really pushes on the wall for ~1 s
     rot = max(
-        _angle(ra.reshape(3, 3), rb.reshape(3, 3))
-        for ra, rb in zip(a[:, 6:15], b[:, 6:15], strict=True)
+        _angle(ra.reshape(3, 3), rb.reshape(3, 3)) for ra, rb in zip(a[:, 6:15], b[:, 6:15], strict=True)
     )
     assert rot > 0.0 and _angle(a[-1, 6:15].reshape(3, 3), np.eye(3)) > 0.1  # it did rotate
     assert np.abs(a[:, 0:3] - b[:, 0:3]).max() < 1e-3
@@ -252,9 +249,7 @@ def test_open_loop_trajectories_agree_with_the_core_plant() -> None:
     np.testing.assert_allclose(b[-1, 15:], a[-1, 15:], atol=0.02)
 
 
-CLOSED_LOOP = [
-    (t, lv) for t in ("unconstrained", "constrained", "push-and-slide") for lv in ("acc", "jerk")
-]
+CLOSED_LOOP = [(t, lv) for t in ("unconstrained", "constrained", "push-and-slide") for lv in ("acc", "jerk")]
 
 
 @pytest.mark.slow

@@ -185,8 +185,9 @@ def test_rhs_kernel_matches_a_numpy_reference(params: VehicleParams, mu: float) 
         consts = dynamics_constants(params, w, 1e-3)
         for _ in range(20):
             q = rng.normal(size=4)
-            x = np.concatenate([rng.normal(size=3) * 1e-3, rng.normal(size=3), q / np.linalg.norm(q),
-                                rng.normal(size=3)])
+            x = np.concatenate(
+                [rng.normal(size=3) * 1e-3, rng.normal(size=3), q / np.linalg.norm(q), rng.normal(size=3)]
+            )
             x[6:10] = rot_to_quat(rpy_to_rot(np.array([0.0, 0.0, 0.1]) + 0.02 * rng.normal(size=3)))
             u = rng.normal(size=6) * np.array([3, 3, 20, 0.1, 0.1, 0.1])
             out = np.empty(13)
@@ -442,12 +443,14 @@ def test_plant_uses_its_motor_model(params: VehicleParams) -> None:
     decay = math.exp(-1e-3 / params.motor_time_constant_s)
     np.testing.assert_allclose(st.omega_rad_s, w_h + 5.0 * (1.0 - decay), rtol=1e-12)
     # atol: the kernel sums G ω² in index order, BLAS may round the ~0 entries differently
-    np.testing.assert_allclose(plant.body_wrench_B, wrench_map(params) @ st.omega_rad_s**2,
-                               rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(
+        plant.body_wrench_B, wrench_map(params) @ st.omega_rad_s**2, rtol=1e-12, atol=1e-12
+    )
 
 
-def _first_order_reference(params: VehicleParams, w: list[float], cmd: list[float],
-                           dt: float) -> tuple[list[float], bool]:
+def _first_order_reference(
+    params: VehicleParams, w: list[float], cmd: list[float], dt: float
+) -> tuple[list[float], bool]:
     """The first-order motor step of the FirstOrderMotors docstring, plain Python."""
     lo, hi = params.omega_min_rad_s, params.omega_max_rad_s
     decay = math.exp(-dt / params.motor_time_constant_s)
@@ -488,8 +491,7 @@ def test_motor_kernels_match_a_python_reference(params: VehicleParams) -> None:
         ideal.step([1.0] * 7, 1e-3)
 
 
-def test_shared_or_subclassed_motor_models_still_step_through_their_own_step(
-        params: VehicleParams) -> None:
+def test_shared_or_subclassed_motor_models_still_step_through_their_own_step(params: VehicleParams) -> None:
     """A motor object already driven by another plant, or a subclass, is stepped by its own
     ``step`` (not fused into the plant kernel) and gives the same speeds."""
 
@@ -541,11 +543,11 @@ def test_landing_gear_in_the_vehicle_file_is_checked(tmp_path: Path) -> None:
     from thex_sitl.model.params import DEFAULT_FEET_B_M, ParameterError, load_vehicle
 
     text = open(data_path("fiber_thex", "vehicle.toml")).read()
-    assert np.array_equal(load_vehicle(data_path("fiber_thex", "vehicle.toml")).feet_B_m,
-                          DEFAULT_FEET_B_M)
+    assert np.array_equal(load_vehicle(data_path("fiber_thex", "vehicle.toml")).feet_B_m, DEFAULT_FEET_B_M)
     ok = tmp_path / "ok.toml"
-    ok.write_text(text + "\n[landing_gear]\nfeet_B_m = [[0.1, 0.0, -0.2], [-0.1, 0.1, -0.2], "
-                         "[-0.1, -0.1, -0.2]]\n")
+    ok.write_text(
+        text + "\n[landing_gear]\nfeet_B_m = [[0.1, 0.0, -0.2], [-0.1, 0.1, -0.2], [-0.1, -0.1, -0.2]]\n"
+    )
     assert load_vehicle(ok).feet_B_m.shape == (3, 3)
     bad = tmp_path / "bad.toml"
     bad.write_text(text + "\n[landing_gear]\nfeet_B_m = [[0.1, 0.0, 0.2]]\n")

@@ -141,9 +141,7 @@ def test_attitude_noise_is_a_small_body_rotation_of_the_given_std(params: Vehicl
     q = rot_to_quat(rpy_to_rot(np.array([0.05, -0.03, 0.7])))
     plant = hovering(params, q)
     sigma = 0.01
-    suite = SensorSuite(
-        params, SensorConfig(attitude=NoiseSpec(std=sigma)), np.random.default_rng(5), DT
-    )
+    suite = SensorSuite(params, SensorConfig(attitude=NoiseSpec(std=sigma)), np.random.default_rng(5), DT)
     R = quat_to_rot(q)
     errs = []
     for _ in range(5000):
@@ -161,9 +159,7 @@ def test_bias_is_a_constant_offset(params: VehicleParams) -> None:
     for _ in range(3):
         m = suite.measure(plant)
         np.testing.assert_allclose(m.gyro_B, true.gyro_B + 0.1, rtol=0, atol=1e-15)
-        np.testing.assert_allclose(
-            m.accel_B, true.accel_B + np.array([0.0, 0.5, -0.5]), rtol=0, atol=1e-14
-        )
+        np.testing.assert_allclose(m.accel_B, true.accel_B + np.array([0.0, 0.5, -0.5]), rtol=0, atol=1e-14)
 
 
 # ---------------------------------------------------------------------------- reproducibility
@@ -229,10 +225,7 @@ def test_zero_noise_gives_exact_true_values(params: VehicleParams) -> None:
     ):
         np.testing.assert_array_equal(got, want)
     np.testing.assert_array_equal(m.accel_B, R.T @ (a_W - np.array([0.0, 0.0, -9.81])))
-    assert (
-        SensorSuite(params, SensorConfig(), np.random.default_rng(0), DT).measure(plant).wdot_B
-        is None
-    )
+    assert SensorSuite(params, SensorConfig(), np.random.default_rng(0), DT).measure(plant).wdot_B is None
     no_ft = SensorSuite(params, SensorConfig(ft_enabled=False), np.random.default_rng(0), DT)
     assert no_ft.measure(plant).ft_S is None
 
@@ -380,17 +373,40 @@ NOISY = SensorConfig(
 )
 
 
-def _reference_measurement(params: VehicleParams, plant: Plant, cfg: SensorConfig,
-                           z: Array) -> Array:
+def _reference_measurement(params: VehicleParams, plant: Plant, cfg: SensorConfig, z: Array) -> Array:
     """The documented sensor model with numpy, from the block z of 30 standard normals."""
-    std = np.concatenate([np.full(n, getattr(cfg, c).std_at(DT)) for c, n in
-                          (("position", 3), ("velocity", 3), ("attitude", 3), ("gyro", 3),
-                           ("accel", 3), ("omega", 6), ("ft_force", 3), ("ft_torque", 3),
-                           ("wdot", 3))])
-    bias = np.concatenate([getattr(cfg, c).bias_vector(n) for c, n in
-                           (("position", 3), ("velocity", 3), ("attitude", 3), ("gyro", 3),
-                            ("accel", 3), ("omega", 6), ("ft_force", 3), ("ft_torque", 3),
-                            ("wdot", 3))])
+    std = np.concatenate(
+        [
+            np.full(n, getattr(cfg, c).std_at(DT))
+            for c, n in (
+                ("position", 3),
+                ("velocity", 3),
+                ("attitude", 3),
+                ("gyro", 3),
+                ("accel", 3),
+                ("omega", 6),
+                ("ft_force", 3),
+                ("ft_torque", 3),
+                ("wdot", 3),
+            )
+        ]
+    )
+    bias = np.concatenate(
+        [
+            getattr(cfg, c).bias_vector(n)
+            for c, n in (
+                ("position", 3),
+                ("velocity", 3),
+                ("attitude", 3),
+                ("gyro", 3),
+                ("accel", 3),
+                ("omega", 6),
+                ("ft_force", 3),
+                ("ft_torque", 3),
+                ("wdot", 3),
+            )
+        ]
+    )
     e = std * z + bias
     st = plant.state
     a_W, wdot_B = plant.accelerations()
@@ -407,9 +423,18 @@ def _reference_measurement(params: VehicleParams, plant: Plant, cfg: SensorConfi
     ft = np.concatenate([R_ft @ f_B, R_ft @ np.cross(params.p_ee_B_m - params.p_ft_B_m, f_B)])
     rng_ft = np.array([params.ft_force_range_N] * 3 + [params.ft_torque_range_N_m] * 3)
     ft = np.clip(ft + e[21:27], -rng_ft, rng_ft)
-    return np.concatenate([st.p_W + e[0:3], st.v_W + e[3:6], q / np.linalg.norm(q),
-                           st.w_B + e[9:12], R.T @ (a_W - np.array([0, 0, -GRAVITY_M_S2])) + e[12:15],
-                           st.omega_rad_s + e[15:21], ft, wdot_B + e[27:30]])
+    return np.concatenate(
+        [
+            st.p_W + e[0:3],
+            st.v_W + e[3:6],
+            q / np.linalg.norm(q),
+            st.w_B + e[9:12],
+            R.T @ (a_W - np.array([0, 0, -GRAVITY_M_S2])) + e[12:15],
+            st.omega_rad_s + e[15:21],
+            ft,
+            wdot_B + e[27:30],
+        ]
+    )
 
 
 @pytest.mark.parametrize("yaw", [0.0, 0.7])

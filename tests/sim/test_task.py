@@ -245,9 +245,7 @@ def test_missing_file_and_invalid_toml(tmp_path: Path) -> None:
 
 
 def test_contact_windows_from_the_file(tmp_path: Path) -> None:
-    path = _write_variant(
-        tmp_path, "windows_s = [[3.8, 8.5]]", "windows_s = [[4.0, 4.5]]"
-    )
+    path = _write_variant(tmp_path, "windows_s = [[3.8, 8.5]]", "windows_s = [[4.0, 4.5]]")
     task = load_task(path)
     assert task.contact_windows_s == ((4.0, 4.5),)
     ref = task.reference()

@@ -47,8 +47,9 @@ class ControllerModel:
     contact_off_N: float = 0.3  # leave it below this (hysteresis)
 
     @staticmethod
-    def nominal(params: VehicleParams, wall: Wall | None = None,
-                contact: ContactParams | None = None) -> ControllerModel:
+    def nominal(
+        params: VehicleParams, wall: Wall | None = None, contact: ContactParams | None = None
+    ) -> ControllerModel:
         return ControllerModel(params, wrench_map(params), wall, contact or ContactParams())
 
 
@@ -145,8 +146,11 @@ class QpController(ABC):
     # -- lifecycle -------------------------------------------------------------------------
     def reset(self, meas: Measurement) -> None:
         self.mem = _Memory()
-        om = np.clip(np.asarray(meas.omega_rad_s, dtype=float), self.model.params.omega_min_rad_s,
-                     self.model.params.omega_max_rad_s)
+        om = np.clip(
+            np.asarray(meas.omega_rad_s, dtype=float),
+            self.model.params.omega_min_rad_s,
+            self.model.params.omega_max_rad_s,
+        )
         self.mem.omega_cmd = om.copy()
         self.mem.omega2 = om * om
         self.solver = make_solver(self.cfg.solver) if self.solver is None else self.solver
@@ -158,8 +162,11 @@ class QpController(ABC):
             return meas
         st = self.mem.filtered
         changes: dict[str, Any] = {}
-        for name, hz in (("gyro_B", cfg.imu_filter_hz), ("accel_B", cfg.imu_filter_hz),
-                         ("ft_S", cfg.ft_filter_hz)):
+        for name, hz in (
+            ("gyro_B", cfg.imu_filter_hz),
+            ("accel_B", cfg.imu_filter_hz),
+            ("ft_S", cfg.ft_filter_hz),
+        ):
             x = getattr(meas, name)
             if hz <= 0.0 or x is None:
                 continue
@@ -193,8 +200,13 @@ class QpController(ABC):
         the estimate is flown as it is."""
         mem, cfg, wall = self.mem, self.cfg, self.model.wall
         tau = cfg.normal_bias_tau_s
-        if not contact or tau <= 0.0 or wall is None or meas.ft_S is None \
-                or cfg.normal_target != "deflection":
+        if (
+            not contact
+            or tau <= 0.0
+            or wall is None
+            or meas.ft_S is None
+            or cfg.normal_target != "deflection"
+        ):
             mem.normal_bias_m = mem.normal_bias_rate_m_s = mem.normal_vbias_m_s = 0.0
             mem.normal_d_ft_m = math.nan
             return meas.p_W, meas.v_W
@@ -229,8 +241,15 @@ class QpController(ABC):
         w = np.empty(6)
         mem = self.mem
         mem.in_contact = kernels.measure_contact(
-            meas.q_WB, self._zeros6 if ft is None else ft, ft is not None, ref.contact,
-            mem.in_contact, self._K, self._R, w)
+            meas.q_WB,
+            self._zeros6 if ft is None else ft,
+            ft is not None,
+            ref.contact,
+            mem.in_contact,
+            self._K,
+            self._R,
+            w,
+        )
         self.last_contact_wrench_meas_C = w
         return mem.in_contact
 
@@ -239,8 +258,16 @@ class QpController(ABC):
         without a wall or an FT sample): the FT sample through the sensor-to-tip transform."""
         w = np.empty(6)
         ft = meas.ft_S
-        kernels.measure_contact(meas.q_WB, self._zeros6 if ft is None else ft, ft is not None,
-                                False, False, self._K, np.empty((3, 3)), w)
+        kernels.measure_contact(
+            meas.q_WB,
+            self._zeros6 if ft is None else ft,
+            ft is not None,
+            False,
+            False,
+            self._K,
+            np.empty((3, 3)),
+            w,
+        )
         return w
 
     def _hover_omega2(self, R: Array, w_B: Array) -> Array:
@@ -250,8 +277,16 @@ class QpController(ABC):
         rhs[3:] += cross3(w_B, self.inertia @ w_B)
         return np.clip(np.linalg.solve(Gv, rhs), self.omega2_min, self.omega2_max)
 
-    def _finish(self, t_s: float, u: Array | None, info: SolveInfo, base: Array, dt: float,
-                rate_limited: bool, faces: int = 0) -> Command:
+    def _finish(
+        self,
+        t_s: float,
+        u: Array | None,
+        info: SolveInfo,
+        base: Array,
+        dt: float,
+        rate_limited: bool,
+        faces: int = 0,
+    ) -> Command:
         """Turn a solved QP (ω² = base + s₂ u[6:12] dt) into a bounded command, or apply the
         documented fallback: the previous command for ``hold_last_command_periods`` failed
         periods, then the hover allocation (rate-limited at the jerk level)."""
@@ -272,10 +307,14 @@ class QpController(ABC):
                 target = self._hover_omega2(self._R, self._w_B)
                 if rate_limited:  # move towards hover within the rotor-rate limits
                     dt_s = self.cfg.dt_s
-                    target = np.clip(target, mem.omega2 + self.model.params.omega2_rate_min * dt_s,
-                                     mem.omega2 + self.model.params.omega2_rate_max * dt_s)
-            info = SolveInfo(status, info.iterations, info.eq_residual, info.solve_time_us,
-                             info.build_time_us)
+                    target = np.clip(
+                        target,
+                        mem.omega2 + self.model.params.omega2_rate_min * dt_s,
+                        mem.omega2 + self.model.params.omega2_rate_max * dt_s,
+                    )
+            info = SolveInfo(
+                status, info.iterations, info.eq_residual, info.solve_time_us, info.build_time_us
+            )
             flag = kernels.clip_command(np.asarray(target, dtype=float), self._K, omega2, omega)
             if flag < 0:  # no finite fallback either (non-finite attitude): keep the last command
                 omega, omega2, flag = mem.omega_cmd.copy(), mem.omega2.copy(), 0
@@ -289,8 +328,7 @@ class QpController(ABC):
     def _solve(self, problem: QpProblem, build_us: float) -> tuple[Array | None, SolveInfo]:
         """Solve (u in the problem's scaled variables) and attach the build time."""
         u, info = self.solver.solve(problem)
-        return u, SolveInfo(info.status, info.iterations, info.eq_residual, info.solve_time_us,
-                            build_us)
+        return u, SolveInfo(info.status, info.iterations, info.eq_residual, info.solve_time_us, build_us)
 
     @abstractmethod
     def step(self, meas: Measurement, ref: Reference) -> Command:
@@ -316,8 +354,17 @@ class _Workspace:
         self.lb_A = np.full(n_in, -np.inf)
         self.ub_A = np.full(n_in, np.inf)
         self.scale = scale
-        self.problem = QpProblem(H=self.H, c=self.c, A_eq=self.A_eq, b_eq=self.b_eq, lb_u=self.lb,
-                                 ub_u=self.ub, A_in=self.A_in, lb_A=self.lb_A, ub_A=self.ub_A)
+        self.problem = QpProblem(
+            H=self.H,
+            c=self.c,
+            A_eq=self.A_eq,
+            b_eq=self.b_eq,
+            lb_u=self.lb,
+            ub_u=self.ub,
+            A_in=self.A_in,
+            lb_A=self.lb_A,
+            ub_A=self.ub_A,
+        )
 
 
 class AccelerationController(QpController):
@@ -330,8 +377,9 @@ class AccelerationController(QpController):
         s2, sf = self.omega2_scale, FORCE_SCALE_N
         reg = cfg.w_regularization
         W = cfg.w_motion
-        self._free = _Workspace(self, 0, 0, np.concatenate([W, np.full(6, reg)]),
-                                np.concatenate([np.ones(6), np.full(6, s2)]))
+        self._free = _Workspace(
+            self, 0, 0, np.concatenate([W, np.full(6, reg)]), np.concatenate([np.ones(6), np.full(6, s2)])
+        )
         self._free.lb[6:12] = self.omega2_min / s2
         self._free.ub[6:12] = self.omega2_max / s2
         self._contact: _Workspace | None = None
@@ -343,8 +391,13 @@ class AccelerationController(QpController):
             n_c = self.n_c
             n_hol = n_c if cfg.holonomic in ("equality", "inequality") else 0
             w_H = np.concatenate([W, np.full(6, reg), np.full(n_c, cfg.w_wrench * sf * sf)])
-            ws = _Workspace(self, n_c, C.shape[0] + n_hol, w_H,
-                            np.concatenate([np.ones(6), np.full(6, s2), np.full(n_c, sf)]))
+            ws = _Workspace(
+                self,
+                n_c,
+                C.shape[0] + n_hol,
+                w_H,
+                np.concatenate([np.ones(6), np.full(6, s2), np.full(n_c, sf)]),
+            )
             ws.lb[6:12] = self.omega2_min / s2
             ws.ub[6:12] = self.omega2_max / s2
             ws.A_in[: C.shape[0], 12:] = C * sf
@@ -361,17 +414,48 @@ class AccelerationController(QpController):
         contact = self._begin(meas, ref) and self._contact is not None
         ws = self._contact if contact and self._contact is not None else self._free
         p_W, v_W = self._normal_corrected(meas, contact)
-        kernels.acc_build(self._K, self._R, self.last_contact_wrench_meas_C, contact, p_W,
-                          v_W, meas.gyro_B, self.mem.omega2, ref.p_W, ref.v_W, ref.a_W,
-                          ref.R_WB_ref, ref.w_B_ref, ref.wdot_B_ref, ref.wrench_C, ws.H,
-                          self._H_base, self._n_stab, ws.A_eq, ws.b_eq, ws.c, ws.A_in, ws.lb_A,
-                          ws.ub_A)
+        kernels.acc_build(
+            self._K,
+            self._R,
+            self.last_contact_wrench_meas_C,
+            contact,
+            p_W,
+            v_W,
+            meas.gyro_B,
+            self.mem.omega2,
+            ref.p_W,
+            ref.v_W,
+            ref.a_W,
+            ref.R_WB_ref,
+            ref.w_B_ref,
+            ref.wdot_B_ref,
+            ref.wrench_C,
+            ws.H,
+            self._H_base,
+            self._n_stab,
+            ws.A_eq,
+            ws.b_eq,
+            ws.c,
+            ws.A_in,
+            ws.lb_A,
+            ws.ub_A,
+        )
         u, info = self._solve(ws.problem, (time.perf_counter_ns() - t0) / 1e3)
         faces = 0
         if u is not None and info.ok:
-            faces = kernels.active_faces(u, ws.lb, ws.ub, ws.A_in, ws.lb_A, ws.ub_A,
-                                         self._n_stab if contact else 0, 0, False,
-                                         float(ref.wrench_C[0]), self._K)
+            faces = kernels.active_faces(
+                u,
+                ws.lb,
+                ws.ub,
+                ws.A_in,
+                ws.lb_A,
+                ws.ub_A,
+                self._n_stab if contact else 0,
+                0,
+                False,
+                float(ref.wrench_C[0]),
+                self._K,
+            )
         return self._finish(meas.t_s, u, info, self._zeros6, 1.0, rate_limited=False, faces=faces)
 
 
@@ -386,13 +470,19 @@ class JerkController(QpController):
         s2 = self.omega2_scale
         reg = cfg.w_regularization
         W = cfg.w_motion
-        self._free = _Workspace(self, 0, 0, np.concatenate([W, np.full(6, reg)]),
-                                np.concatenate([np.ones(6), np.full(6, s2)]))
+        self._free = _Workspace(
+            self, 0, 0, np.concatenate([W, np.full(6, reg)]), np.concatenate([np.ones(6), np.full(6, s2)])
+        )
         self._contact: _Workspace | None = None
         if model.wall is not None:
             n_c = self.n_c
-            ws = _Workspace(self, n_c, 0, np.concatenate([W, np.full(6, reg), np.full(n_c, cfg.w_wrench)]),
-                            np.concatenate([np.ones(6), np.full(6, s2), np.ones(n_c)]))
+            ws = _Workspace(
+                self,
+                n_c,
+                0,
+                np.concatenate([W, np.full(6, reg), np.full(n_c, cfg.w_wrench)]),
+                np.concatenate([np.ones(6), np.full(6, s2), np.ones(n_c)]),
+            )
             ws.lb[12:] = -cfg.jerk_xi_dot_max
             ws.ub[12:] = cfg.jerk_xi_dot_max
             self._contact = ws
@@ -413,25 +503,50 @@ class JerkController(QpController):
             omega2 = mem.omega2
         wdot = meas.wdot_B
         p_W, v_W = self._normal_corrected(meas, contact)
-        kernels.jerk_build(self._K, self._R, self.last_contact_wrench_meas_C, contact, p_W,
-                           v_W, meas.gyro_B, meas.accel_B, omega2,
-                           self._zeros6 if wdot is None else wdot, wdot is not None,
-                           mem.gyro_prev, mem.has_gyro_prev, mem.wdot_filtered,
-                           ref.p_W, ref.v_W, ref.a_W, ref.j_W, ref.R_WB_ref, ref.w_B_ref,
-                           ref.wdot_B_ref, ref.wddot_B_ref, ref.wrench_C, ref.wrench_dot_C,
-                           ws.A_eq, ws.b_eq, ws.lb, ws.ub, ws.c)
+        kernels.jerk_build(
+            self._K,
+            self._R,
+            self.last_contact_wrench_meas_C,
+            contact,
+            p_W,
+            v_W,
+            meas.gyro_B,
+            meas.accel_B,
+            omega2,
+            self._zeros6 if wdot is None else wdot,
+            wdot is not None,
+            mem.gyro_prev,
+            mem.has_gyro_prev,
+            mem.wdot_filtered,
+            ref.p_W,
+            ref.v_W,
+            ref.a_W,
+            ref.j_W,
+            ref.R_WB_ref,
+            ref.w_B_ref,
+            ref.wdot_B_ref,
+            ref.wddot_B_ref,
+            ref.wrench_C,
+            ref.wrench_dot_C,
+            ws.A_eq,
+            ws.b_eq,
+            ws.lb,
+            ws.ub,
+            ws.c,
+        )
         mem.has_gyro_prev = self._differentiated
         u, info = self._solve(ws.problem, (time.perf_counter_ns() - t0) / 1e3)
         faces = 0
         if u is not None and info.ok:
-            faces = kernels.active_faces(u, ws.lb, ws.ub, ws.A_in, ws.lb_A, ws.ub_A, 0,
-                                         self.n_c if contact else 0, True, 0.0, self._K)
-        return self._finish(meas.t_s, u, info, omega2, self.cfg.dt_s, rate_limited=True,
-                            faces=faces)
+            faces = kernels.active_faces(
+                u, ws.lb, ws.ub, ws.A_in, ws.lb_A, ws.ub_A, 0, self.n_c if contact else 0, True, 0.0, self._K
+            )
+        return self._finish(meas.t_s, u, info, omega2, self.cfg.dt_s, rate_limited=True, faces=faces)
 
 
-def make_controller(model: ControllerModel, cfg: ControllerConfig,
-                    solver: QpSolver | None = None) -> QpController:
+def make_controller(
+    model: ControllerModel, cfg: ControllerConfig, solver: QpSolver | None = None
+) -> QpController:
     """The controller of ``cfg.level``."""
     if cfg.level == "acc":
         return AccelerationController(model, cfg, solver)

@@ -47,9 +47,12 @@ class ToolModel:
 
     @staticmethod
     def of(params: VehicleParams) -> ToolModel:
-        return ToolModel(float(params.tool_mass_kg), np.asarray(params.p_tool_B_m, dtype=float),
-                         np.asarray(params.p_ft_B_m, dtype=float),
-                         np.asarray(params.R_B_ft, dtype=float))
+        return ToolModel(
+            float(params.tool_mass_kg),
+            np.asarray(params.p_tool_B_m, dtype=float),
+            np.asarray(params.p_ft_B_m, dtype=float),
+            np.asarray(params.R_B_ft, dtype=float),
+        )
 
 
 def tool_wrench_S(tool: ToolModel, f_B: Array, w_B: Array, wdot_B: Array) -> Array:
@@ -81,8 +84,15 @@ class TareResult:
     reason: str
 
 
-def tare(ft_S: Array, tool_S: Array, v_W: Array, gyro_B: Array, f_B: Array, t_s: float,
-         cfg: TareConfig = TareConfig()) -> TareResult:
+def tare(
+    ft_S: Array,
+    tool_S: Array,
+    v_W: Array,
+    gyro_B: Array,
+    f_B: Array,
+    t_s: float,
+    cfg: TareConfig = TareConfig(),
+) -> TareResult:
     """Bias from a window of N samples ((N, 6) ft and tool wrench, (N, 3) motion), or the reason
     it is refused (the vehicle moved, rotated or accelerated)."""
     v = float(np.max(np.linalg.norm(v_W, axis=1)))
@@ -90,15 +100,20 @@ def tare(ft_S: Array, tool_S: Array, v_W: Array, gyro_B: Array, f_B: Array, t_s:
         return TareResult(t_s, None, f"not steady: speed up to {v:.3f} m/s > {cfg.v_max_m_s:g} m/s")
     w = float(np.max(np.linalg.norm(gyro_B, axis=1)))
     if w > cfg.gyro_max_rad_s:
-        return TareResult(t_s, None, f"not steady: rotation rate up to {w:.3f} rad/s > "
-                                     f"{cfg.gyro_max_rad_s:g} rad/s")
+        return TareResult(
+            t_s, None, f"not steady: rotation rate up to {w:.3f} rad/s > {cfg.gyro_max_rad_s:g} rad/s"
+        )
     a = abs(float(np.linalg.norm(np.mean(f_B, axis=0))) - GRAVITY_M_S2)
     if a > cfg.accel_tol_m_s2:
-        return TareResult(t_s, None, f"not steady: mean specific force off g by {a:.2f} m/s² > "
-                                     f"{cfg.accel_tol_m_s2:g} m/s²")
+        return TareResult(
+            t_s, None, f"not steady: mean specific force off g by {a:.2f} m/s² > {cfg.accel_tol_m_s2:g} m/s²"
+        )
     bias = np.mean(np.asarray(ft_S) - np.asarray(tool_S), axis=0)
-    return TareResult(t_s, bias, f"tared over {len(ft_S)} samples: bias force "
-                                 f"[{bias[0]:+.3f}, {bias[1]:+.3f}, {bias[2]:+.3f}] N")
+    return TareResult(
+        t_s,
+        bias,
+        f"tared over {len(ft_S)} samples: bias force [{bias[0]:+.3f}, {bias[1]:+.3f}, {bias[2]:+.3f}] N",
+    )
 
 
 @dataclass
@@ -136,18 +151,26 @@ class FtCompensator:
             if wants_contact:
                 self.closed = True
                 last = self.results[-1].reason if self.results else "no complete window"
-                self.results.append(TareResult(meas.t_s, None, "contact wanted before a tare "
-                                               f"succeeded ({last}): bias left at zero"))
+                self.results.append(
+                    TareResult(
+                        meas.t_s, None, f"contact wanted before a tare succeeded ({last}): bias left at zero"
+                    )
+                )
             else:
                 self._collect(meas, tool)
         ft = np.asarray(meas.ft_S, dtype=float) - self.bias_S - tool
         return replace(meas, ft_S=ft)
 
     def _collect(self, meas: Measurement, tool: Array) -> None:
-        self._win.append((np.asarray(meas.ft_S, dtype=float).copy(), tool,
-                          np.asarray(meas.v_W, dtype=float).copy(),
-                          np.asarray(meas.gyro_B, dtype=float).copy(),
-                          np.asarray(meas.accel_B, dtype=float).copy()))
+        self._win.append(
+            (
+                np.asarray(meas.ft_S, dtype=float).copy(),
+                tool,
+                np.asarray(meas.v_W, dtype=float).copy(),
+                np.asarray(meas.gyro_B, dtype=float).copy(),
+                np.asarray(meas.accel_B, dtype=float).copy(),
+            )
+        )
         if len(self._win) < self._n:
             return
         cols = [np.array(c) for c in zip(*self._win, strict=True)]

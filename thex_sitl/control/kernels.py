@@ -233,8 +233,16 @@ def contact_jacobians(R: Array, w_B: Array, K: ModelRecord, J: Array, Jd: Array)
 
 
 @njit(cache=True)
-def measure_contact(q: Array, ft: Array, has_ft: bool, ref_contact: bool, in_contact: bool,
-                    K: ModelRecord, R: Array, w_meas_C: Array) -> bool:
+def measure_contact(
+    q: Array,
+    ft: Array,
+    has_ft: bool,
+    ref_contact: bool,
+    in_contact: bool,
+    K: ModelRecord,
+    R: Array,
+    w_meas_C: Array,
+) -> bool:
     """R = R_WB(q); w_meas_C = measured wrench applied to the environment (C frame, moments about
     the tip; zero without a wall, without an FT sample or for an all-zero sample); returns the
     new contact mode (enter above contact_on_N, leave below contact_off_N, only while the
@@ -294,9 +302,20 @@ def _constrain_normal(des: Array, n_W: Array, lever: Array, target: float) -> No
 
 
 @njit(cache=True)
-def _rotational_feedback(R: Array, R_r: Array, w_r: Array, wd_r: Array, wdd_r: Array,
-                         w_B: Array, wdot: Array, kR: Array, kw: Array, kwdot: Array,
-                         jerk: bool, out: Array) -> None:
+def _rotational_feedback(
+    R: Array,
+    R_r: Array,
+    w_r: Array,
+    wd_r: Array,
+    wdd_r: Array,
+    w_B: Array,
+    wdot: Array,
+    kR: Array,
+    kw: Array,
+    kwdot: Array,
+    jerk: bool,
+    out: Array,
+) -> None:
     """Rotational part of a* (eq. 15) or j* (eq. 42), with R_e = Rᵀ R_ref."""
     Re = np.empty((3, 3))
     _mtm3(R, R_r, Re)
@@ -320,9 +339,20 @@ def _rotational_feedback(R: Array, R_r: Array, w_r: Array, wd_r: Array, wdd_r: A
 
 
 @njit(cache=True)
-def desired_acceleration_into(K: ModelRecord, R: Array, p: Array, v: Array, w_B: Array, p_r: Array,
-                              v_r: Array, a_r: Array, R_r: Array, w_r: Array, wd_r: Array,
-                              out: Array) -> None:
+def desired_acceleration_into(
+    K: ModelRecord,
+    R: Array,
+    p: Array,
+    v: Array,
+    w_B: Array,
+    p_r: Array,
+    v_r: Array,
+    a_r: Array,
+    R_r: Array,
+    w_r: Array,
+    wd_r: Array,
+    out: Array,
+) -> None:
     """a* = [a_ref + K_v(v_ref − v) + K_p(p_ref − p);  R_e ω̇_ref + K_ω(R_e ω_ref − ω) + K_R vmap]
     (eq. 15)."""
     k = K[0]
@@ -332,15 +362,29 @@ def desired_acceleration_into(K: ModelRecord, R: Array, p: Array, v: Array, w_B:
 
 
 @njit(cache=True)
-def desired_jerk_into(K: ModelRecord, R: Array, p: Array, v: Array, a_W: Array, w_B: Array,
-                      wdot: Array, p_r: Array, v_r: Array, a_r: Array, j_r: Array, R_r: Array,
-                      w_r: Array, wd_r: Array, wdd_r: Array, out: Array) -> None:
+def desired_jerk_into(
+    K: ModelRecord,
+    R: Array,
+    p: Array,
+    v: Array,
+    a_W: Array,
+    w_B: Array,
+    wdot: Array,
+    p_r: Array,
+    v_r: Array,
+    a_r: Array,
+    j_r: Array,
+    R_r: Array,
+    w_r: Array,
+    wd_r: Array,
+    wdd_r: Array,
+    out: Array,
+) -> None:
     """j* = [j_ref + K_a(a_ref − a) + K_v(v_ref − v) + K_p(p_ref − p);
     R_e ω̈_ref + K_ω̇(R_e ω̇_ref − ω̇) + K_ω(R_e ω_ref − ω) + K_R vmap]  (eq. 42)."""
     k = K[0]
     for i in range(3):
-        out[i] = (j_r[i] + k.ka[i] * (a_r[i] - a_W[i]) + k.kv[i] * (v_r[i] - v[i])
-                  + k.kp[i] * (p_r[i] - p[i]))
+        out[i] = j_r[i] + k.ka[i] * (a_r[i] - a_W[i]) + k.kv[i] * (v_r[i] - v[i]) + k.kp[i] * (p_r[i] - p[i])
     _rotational_feedback(R, R_r, w_r, wd_r, wdd_r, w_B, wdot, k.kR, k.kw, k.kwdot, True, out)
 
 
@@ -375,13 +419,37 @@ def normal_jerk_bias(R: Array, w_B: Array, wdot: Array, K: ModelRecord) -> float
 
 
 @njit(cache=True)
-def jerk_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
-               p: Array, v: Array, w_B: Array, accel: Array, omega2: Array,
-               wdot_meas: Array, has_wdot: bool, gyro_prev: Array, has_gyro_prev: bool,
-               wdot_filtered: Array,
-               p_r: Array, v_r: Array, a_r: Array, j_r: Array, R_r: Array, w_r: Array,
-               wd_r: Array, wdd_r: Array, f_r: Array, fd_r: Array,
-               A_eq: Array, b_eq: Array, lb: Array, ub: Array, c: Array) -> None:
+def jerk_build(
+    K: ModelRecord,
+    R: Array,
+    w_meas_C: Array,
+    contact: bool,
+    p: Array,
+    v: Array,
+    w_B: Array,
+    accel: Array,
+    omega2: Array,
+    wdot_meas: Array,
+    has_wdot: bool,
+    gyro_prev: Array,
+    has_gyro_prev: bool,
+    wdot_filtered: Array,
+    p_r: Array,
+    v_r: Array,
+    a_r: Array,
+    j_r: Array,
+    R_r: Array,
+    w_r: Array,
+    wd_r: Array,
+    wdd_r: Array,
+    f_r: Array,
+    fd_r: Array,
+    A_eq: Array,
+    b_eq: Array,
+    lb: Array,
+    ub: Array,
+    c: Array,
+) -> None:
     """Fill the jerk-level QP (eq. 37 and the wrench task 38-41 in contact) in place.
 
     ``omega2`` is the ω² the period starts from (last command or measured); ``gyro_prev`` and
@@ -447,8 +515,7 @@ def jerk_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
         _mv3(k.inertia_inv, tau, wdot)
 
     j_star = np.empty(6)
-    desired_jerk_into(K, R, p, v, a_W, w_B, wdot, p_r, v_r, a_r, j_r, R_r, w_r, wd_r, wdd_r,
-                      j_star)
+    desired_jerk_into(K, R, p, v, a_W, w_B, wdot, p_r, v_r, a_r, j_r, R_r, w_r, wd_r, wdd_r, j_star)
 
     # Equality rows: M j − G_v d(ω²)/dt [+ J_conᵀ Φ ξ̇] = Ġ_v ω² + ẇ_c − J̇_conᵀ w_con (eq. 37).
     f_B = np.empty(3)
@@ -530,13 +597,22 @@ def jerk_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
         for i in range(6):
             vn += J[0, i] * nu[i]
             jdn += Jd[0, i] * nu[i]
-        an = (J[0, 0] * a_W[0] + J[0, 1] * a_W[1] + J[0, 2] * a_W[2]
-              + (J[0, 3] * wdot[0] + J[0, 4] * wdot[1] + J[0, 5] * wdot[2]) + jdn)
+        an = (
+            J[0, 0] * a_W[0]
+            + J[0, 1] * a_W[1]
+            + J[0, 2] * a_W[2]
+            + (J[0, 3] * wdot[0] + J[0, 4] * wdot[1] + J[0, 5] * wdot[2])
+            + jdn
+        )
         # Deflection that carries the (floored) force reference, and its rate.
         d_ref = w_ref[0] * k.wall_compliance
         vn_ref = w_ref_dot[0] * k.wall_compliance
-        target = (-k.ka[0] * an - k.kv[0] * (vn - vn_ref) - k.kp[0] * (d - d_ref)
-                  - normal_jerk_bias(R, w_B, wdot, K))
+        target = (
+            -k.ka[0] * an
+            - k.kv[0] * (vn - vn_ref)
+            - k.kp[0] * (d - d_ref)
+            - normal_jerk_bias(R, w_B, wdot, K)
+        )
         _constrain_normal(j_star, k.R_WC[:, 0], J[0, 3:], target)
 
     for i in range(6):
@@ -547,11 +623,32 @@ def jerk_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
 
 
 @njit(cache=True)
-def acc_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
-              p: Array, v: Array, w_B: Array, omega2: Array,
-              p_r: Array, v_r: Array, a_r: Array, R_r: Array, w_r: Array, wd_r: Array, f_r: Array,
-              H: Array, H_base: Array, n_stab: int,
-              A_eq: Array, b_eq: Array, c: Array, A_in: Array, lb_A: Array, ub_A: Array) -> None:
+def acc_build(
+    K: ModelRecord,
+    R: Array,
+    w_meas_C: Array,
+    contact: bool,
+    p: Array,
+    v: Array,
+    w_B: Array,
+    omega2: Array,
+    p_r: Array,
+    v_r: Array,
+    a_r: Array,
+    R_r: Array,
+    w_r: Array,
+    wd_r: Array,
+    f_r: Array,
+    H: Array,
+    H_base: Array,
+    n_stab: int,
+    A_eq: Array,
+    b_eq: Array,
+    c: Array,
+    A_in: Array,
+    lb_A: Array,
+    ub_A: Array,
+) -> None:
     """Fill the acceleration-level QP (eq. 11/14; in contact the wrench task 17-19, the
     linearised K rows (constant, filled once) and the holonomic option of 3.2.4) in place."""
     k = K[0]
@@ -635,8 +732,9 @@ def acc_build(K: ModelRecord, R: Array, w_meas_C: Array, contact: bool,
 
 
 @njit(cache=True)
-def bound_command(u: Array, base: Array, scale: float, dt: float, K: ModelRecord, omega2_out: Array,
-                  omega_out: Array) -> int:
+def bound_command(
+    u: Array, base: Array, scale: float, dt: float, K: ModelRecord, omega2_out: Array, omega_out: Array
+) -> int:
     """ω² = base + (scale · u[6:12]) · dt from a solved QP, then :func:`clip_command`.
 
     Acceleration level: base = 0, dt = 1 (u holds ω²/s₂); jerk level: base = ω² of the period,
@@ -670,8 +768,19 @@ def clip_command(w2: Array, K: ModelRecord, omega2_out: Array, omega_out: Array)
 
 
 @njit(cache=True)
-def active_faces(u: Array, lb: Array, ub: Array, A_in: Array, lb_A: Array, ub_A: Array,
-                 n_stab: int, n_c: int, jerk: bool, f_ref_n: float, K: ModelRecord) -> int:
+def active_faces(
+    u: Array,
+    lb: Array,
+    ub: Array,
+    A_in: Array,
+    lb_A: Array,
+    ub_A: Array,
+    n_stab: int,
+    n_c: int,
+    jerk: bool,
+    f_ref_n: float,
+    K: ModelRecord,
+) -> int:
     """Bits of the bounds a solved QP sits on (thex_sitl.types.SAT_RATE, SAT_CONTACT): at the
     jerk level a rotor's d(ω²)/dt on a bound that is the hardware thrust-rate limit (not the
     speed-range bound of eqs. 33-34, which :func:`clip_command` reports as a speed limit), or a

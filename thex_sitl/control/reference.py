@@ -77,9 +77,7 @@ def rest_to_rest(tau: float, T: float) -> tuple[float, float, float, float]:
     return s, sd, sdd, sddd
 
 
-def quintic_coeffs(
-    p0: Array, v0: Array, a0: Array, pf: Array, vf: Array, af: Array, T: float
-) -> Array:
+def quintic_coeffs(p0: Array, v0: Array, a0: Array, pf: Array, vf: Array, af: Array, T: float) -> Array:
     """Coefficients c_0..c_5 (rows) of p(t) = Σ c_i t^i, t ∈ [0, T], matching p, ṗ, p̈ at both ends.
 
     docs/facts.md §4: c₀ = p₀, c₁ = v₀, c₂ = a₀/2,
@@ -260,8 +258,7 @@ _NCOL = 42
 
 
 @njit(cache=True)
-def _evaluate(t: float, times: Array, T: Array, theta: Array, M: Array, hold: Array,
-              y: Array) -> None:
+def _evaluate(t: float, times: Array, T: Array, theta: Array, M: Array, hold: Array, y: Array) -> None:
     """y = the reference row at t: the held first/last waypoint outside [t_0, t_N], else
     u(t) M_k on segment k with u = [1, dt, dt², dt³, dt⁴, dt⁵, sin sθ, 1 − cos sθ]."""
     if t <= times[0]:

@@ -107,8 +107,18 @@ def _copy_if_changed(H: Array, H_loaded: Array) -> bool:
 
 
 @njit(cache=True)
-def _daqp_pack(lb_u: Array, ub_u: Array, b_eq: Array, lb_A: Array, ub_A: Array, A_eq: Array,
-               A_in: Array, bl: Array, bu: Array, A: Array) -> None:
+def _daqp_pack(
+    lb_u: Array,
+    ub_u: Array,
+    b_eq: Array,
+    lb_A: Array,
+    ub_A: Array,
+    A_eq: Array,
+    A_in: Array,
+    bl: Array,
+    bu: Array,
+    A: Array,
+) -> None:
     """DAQP's layout: simple bounds, then the rows [A_eq; A_in] with their bounds."""
     n, m, p = lb_u.shape[0], b_eq.shape[0], lb_A.shape[0]
     for i in range(n):
@@ -127,8 +137,18 @@ def _daqp_pack(lb_u: Array, ub_u: Array, b_eq: Array, lb_A: Array, ub_A: Array, 
 
 
 @njit(cache=True)
-def _within_tol_kernel(b_eq: Array, lb_u: Array, ub_u: Array, A_in: Array, lb_A: Array,
-                       ub_A: Array, u: Array, eq: float, feas_tol: float, full: bool) -> bool:
+def _within_tol_kernel(
+    b_eq: Array,
+    lb_u: Array,
+    ub_u: Array,
+    A_in: Array,
+    lb_A: Array,
+    ub_A: Array,
+    u: Array,
+    eq: float,
+    feas_tol: float,
+    full: bool,
+) -> bool:
     """Residuals within feas_tol · (1 + size of the constrained quantity)? Always the equality
     residual ``eq``; with ``full`` also the box and the general rows."""
     if b_eq.shape[0]:
@@ -175,9 +195,18 @@ def _finish(
         return None, SolveInfo(
             "numerical_error" if status == SOLVED else status, iterations, math.inf, t_ns * 1e-3
         )
-    if status == SOLVED and not _within_tol_kernel(problem.b_eq, problem.lb_u, problem.ub_u,
-                                                   problem.A_in, problem.lb_A, problem.ub_A, u,
-                                                   eq, feas_tol, full_check):
+    if status == SOLVED and not _within_tol_kernel(
+        problem.b_eq,
+        problem.lb_u,
+        problem.ub_u,
+        problem.A_in,
+        problem.lb_A,
+        problem.ub_A,
+        u,
+        eq,
+        feas_tol,
+        full_check,
+    ):
         status = "inaccurate"
     return u, SolveInfo(status, iterations, eq, t_ns * 1e-3)
 
@@ -223,11 +252,15 @@ class _DaqpWorkspace:
         self.ready = False  # setup() done and the last solve left a usable active set
 
     def load(self, pr: QpProblem) -> None:
-        if (pr.lb_u.shape[0] != self.n or pr.b_eq.shape[0] != self.m or pr.lb_A.shape[0] != self.p
-                or pr.A_eq.shape != (self.m, self.n) or pr.A_in.shape != (self.p, self.n)):
+        if (
+            pr.lb_u.shape[0] != self.n
+            or pr.b_eq.shape[0] != self.m
+            or pr.lb_A.shape[0] != self.p
+            or pr.A_eq.shape != (self.m, self.n)
+            or pr.A_in.shape != (self.p, self.n)
+        ):
             raise ValueError("problem shapes do not match the workspace")
-        _daqp_pack(pr.lb_u, pr.ub_u, pr.b_eq, pr.lb_A, pr.ub_A, pr.A_eq, pr.A_in, self.bl,
-                   self.bu, self.A)
+        _daqp_pack(pr.lb_u, pr.ub_u, pr.b_eq, pr.lb_A, pr.ub_A, pr.A_eq, pr.A_in, self.bl, self.bu, self.A)
 
     def rows(self, pr: QpProblem) -> Array:
         # Without inequality rows A_eq is passed as is (no copy).
@@ -281,8 +314,18 @@ class DaqpSolver:
             # A problem object seen before (a controller re-fills the same arrays every period):
             # its shapes were checked then and cannot have changed (frozen, arrays not resized).
             ws = known[1]
-            _daqp_pack(problem.lb_u, problem.ub_u, problem.b_eq, problem.lb_A, problem.ub_A,
-                       problem.A_eq, problem.A_in, ws.bl, ws.bu, ws.A)
+            _daqp_pack(
+                problem.lb_u,
+                problem.ub_u,
+                problem.b_eq,
+                problem.lb_A,
+                problem.ub_A,
+                problem.A_eq,
+                problem.A_in,
+                ws.bl,
+                ws.bu,
+                ws.A,
+            )
         else:
             ws = self._workspace(problem.shape_key)
             try:
@@ -499,9 +542,7 @@ class QuadprogSolver:
                 -eye[hi_u],
             ]
         ).T
-        b = np.concatenate(
-            [pr.b_eq, lA[fix_A], lb[fix_u], lA[lo_A], -uA[hi_A], lb[lo_u], -ub[hi_u]]
-        )
+        b = np.concatenate([pr.b_eq, lA[fix_A], lb[fix_u], lA[lo_A], -uA[hi_A], lb[lo_u], -ub[hi_u]])
         meq = pr.n_eq + int(fix_A.sum()) + int(fix_u.sum())
         t0 = time.perf_counter_ns()
         try:
@@ -512,9 +553,7 @@ class QuadprogSolver:
             status = "infeasible" if "inconsistent" in msg else "numerical_error"
             return _failed(status, t_ns)
         t_ns = time.perf_counter_ns() - t0
-        return _finish(
-            pr, np.asarray(x), SOLVED, int(iters[0]), t_ns, self.feas_tol, self.full_check
-        )
+        return _finish(pr, np.asarray(x), SOLVED, int(iters[0]), t_ns, self.feas_tol, self.full_check)
 
 
 # ============================================================================ factory

@@ -147,9 +147,17 @@ _TIER_BITS: dict[str, tuple[int, int, int, int]] = {
     "esc": (0, int(FaultFlag.ESC_STALE), int(FaultFlag.ESC_STALE), int(FaultFlag.ESC_STALE)),
 }
 # Flags whose transitions are events (tiers are logged as tier events instead).
-_EVENT_FLAGS = tuple((int(f), str(f.name).lower()) for f in (
-    FaultFlag.CONTACT_LOST, FaultFlag.BLEND, FaultFlag.SAFE_HOVER,
-    FaultFlag.QP_FALLBACK, FaultFlag.QP_OVER_BUDGET, FaultFlag.MOTOR_SATURATED))
+_EVENT_FLAGS = tuple(
+    (int(f), str(f.name).lower())
+    for f in (
+        FaultFlag.CONTACT_LOST,
+        FaultFlag.BLEND,
+        FaultFlag.SAFE_HOVER,
+        FaultFlag.QP_FALLBACK,
+        FaultFlag.QP_OVER_BUDGET,
+        FaultFlag.MOTOR_SATURATED,
+    )
+)
 
 
 @dataclass(frozen=True)
@@ -220,8 +228,19 @@ _B_PP, _B_VV, _B_QTOL, _B_GG, _B_AA, _B_ESC_HI = 0, 1, 2, 3, 4, 5  # squared nor
 _B_FT_OUT, _B_FT_SAT = 6, 12  # per FT axis: out of range above, saturated at or above
 _B_DT, _B_HOLD, _B_SAFE, _B_OVERRUN, _B_GUARD = 18, 19, 20, 21, 22
 _B_PEE, _B_WALL_P, _B_WALL_N, _B_HAS_WALL = 23, 26, 29, 32  # the wall's plane, when known
-(_B_OM_MIN, _B_OM_MAX, _B_W2_MIN, _B_W2_MAX, _B_RATE_LO, _B_RATE_HI, _B_RATE_LO_TOL,
- _B_RATE_HI_TOL, _B_SAT_HI, _B_SAT_LO, _B_JERK) = range(33, 44)  # output guard
+(
+    _B_OM_MIN,
+    _B_OM_MAX,
+    _B_W2_MIN,
+    _B_W2_MAX,
+    _B_RATE_LO,
+    _B_RATE_HI,
+    _B_RATE_LO_TOL,
+    _B_RATE_HI_TOL,
+    _B_SAT_HI,
+    _B_SAT_LO,
+    _B_JERK,
+) = range(33, 44)  # output guard
 _B_STATE = 44
 _B_CLOCK = 44  # this period's supervisor clock, s
 _B_T_GOOD = 45  # + group: clock of its last good sample (NaN: none yet)
@@ -251,9 +270,10 @@ def _sum_squares(x: Array) -> float:
 @njit(cache=True)
 def _depth(p: Array, r0: float, r1: float, r2: float, buf: Array) -> float:
     """Signed penetration of p + r along the wall normal (> 0: inside the wall)."""
-    return ((((p[0] + r0) - buf[_B_WALL_P]) * buf[_B_WALL_N]
-             + ((p[1] + r1) - buf[_B_WALL_P + 1]) * buf[_B_WALL_N + 1])
-            + ((p[2] + r2) - buf[_B_WALL_P + 2]) * buf[_B_WALL_N + 2])
+    return (
+        ((p[0] + r0) - buf[_B_WALL_P]) * buf[_B_WALL_N]
+        + ((p[1] + r1) - buf[_B_WALL_P + 1]) * buf[_B_WALL_N + 1]
+    ) + ((p[2] + r2) - buf[_B_WALL_P + 2]) * buf[_B_WALL_N + 2]
 
 
 @njit(cache=True)
@@ -264,8 +284,9 @@ def _tip_depth_q(p: Array, q: Array, nq: float, buf: Array) -> float:
         w, x, y, z = w / nq, x / nq, y / nq, z / nq
     vx, vy, vz = buf[_B_PEE], buf[_B_PEE + 1], buf[_B_PEE + 2]
     tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-    return _depth(p, vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz,
-                  vz + w * tz + x * ty - y * tx, buf)
+    return _depth(
+        p, vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz, vz + w * tz + x * ty - y * tx, buf
+    )
 
 
 @njit(cache=True)
@@ -274,14 +295,19 @@ def _tip_depth_R(p: Array, R: Array, buf: Array) -> float:
     if p.shape[0] != 3 or R.shape[0] != 3 or R.shape[1] != 3:
         raise ValueError("reference p_W and R_WB_ref must have shapes (3,) and (3, 3)")
     e0, e1, e2 = buf[_B_PEE], buf[_B_PEE + 1], buf[_B_PEE + 2]
-    return _depth(p, R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2,
-                  R[1, 0] * e0 + R[1, 1] * e1 + R[1, 2] * e2,
-                  R[2, 0] * e0 + R[2, 1] * e1 + R[2, 2] * e2, buf)
+    return _depth(
+        p,
+        R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2,
+        R[1, 0] * e0 + R[1, 1] * e1 + R[1, 2] * e2,
+        R[2, 0] * e0 + R[2, 1] * e1 + R[2, 2] * e2,
+        buf,
+    )
 
 
 @njit(cache=True)
-def _check_groups(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega: Array,
-                  ft: Array, buf: Array, gate: int) -> int:
+def _check_groups(
+    p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega: Array, ft: Array, buf: Array, gate: int
+) -> int:
     """Reason codes of the gated groups (0 = good), packed 4 bits per group, and _R_RENORM."""
     code = 0
     if gate & 1:
@@ -353,11 +379,27 @@ def _check_groups(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega
     return code
 
 
-@njit([types.int64(*(types.float64[::1],) * 9, types.float64[:, ::1], _BUF, types.int64),
-       types.int64(*(_VEC_ANY,) * 9, _MAT_ANY, _BUF, types.int64)], cache=True)
-def _period_kernel(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega: Array,
-                   ft: Array, wdot: Array, ref_p: Array, ref_R: Array, buf: Array,
-                   gate: int) -> int:
+@njit(
+    [
+        types.int64(*(types.float64[::1],) * 9, types.float64[:, ::1], _BUF, types.int64),
+        types.int64(*(_VEC_ANY,) * 9, _MAT_ANY, _BUF, types.int64),
+    ],
+    cache=True,
+)
+def _period_kernel(
+    p: Array,
+    v: Array,
+    q: Array,
+    gyro: Array,
+    accel: Array,
+    omega: Array,
+    ft: Array,
+    wdot: Array,
+    ref_p: Array,
+    ref_R: Array,
+    buf: Array,
+    gate: int,
+) -> int:
     """Validate the gated groups, age all four, check the measured and reference tips.
 
     gate: bit per group index that arrived this period (_GATE). buf[_B_CLOCK] is this period's
@@ -423,8 +465,10 @@ def _period_kernel(p: Array, v: Array, q: Array, gyro: Array, accel: Array, omeg
     return code
 
 
-@njit([types.float64(types.float64[::1], types.float64[:, ::1], _BUF),
-       types.float64(_VEC_ANY, _MAT_ANY, _BUF)], cache=True)
+@njit(
+    [types.float64(types.float64[::1], types.float64[:, ::1], _BUF), types.float64(_VEC_ANY, _MAT_ANY, _BUF)],
+    cache=True,
+)
 def _ref_tip_depth(p: Array, R: Array, buf: Array) -> float:
     """Penetration of the reference tip p + R p_ee."""
     return _tip_depth_R(p, R, buf)
@@ -436,7 +480,7 @@ def _guard_kernel(om: Array, buf: Array) -> int:
 
     Returns bit 0: non-finite (last command kept), bit 1: changed, bit 2: a speed at a bound.
     """
-    sent = buf[_B_SENT:_B_SENT + 6]
+    sent = buf[_B_SENT : _B_SENT + 6]
     x = np.empty(6)
     s = 0.0
     for i in range(6):
@@ -531,18 +575,18 @@ class SafetySupervisor:
             b[_B_FT_OUT + i], b[_B_FT_SAT + i] = r * (1.0 + 1e-9), r * sat
         b[_B_DT], b[_B_HOLD], b[_B_SAFE] = self.dt_s, cfg.hold_periods, self._safe_periods
         b[_B_OVERRUN], b[_B_GUARD] = cfg.overrun_m, cfg.wall_guard_m
-        b[_B_PEE:_B_PEE + 3] = self._p_ee
+        b[_B_PEE : _B_PEE + 3] = self._p_ee
         b[_B_OM_MIN], b[_B_OM_MAX] = self._om_min, self._om_max
         b[_B_W2_MIN], b[_B_W2_MAX] = self._w2_min, self._w2_max
         b[_B_RATE_LO], b[_B_RATE_HI] = self._rate_lo, self._rate_hi
         b[_B_RATE_LO_TOL], b[_B_RATE_HI_TOL] = self._rate_lo - cfg.rate_tol, self._rate_hi + cfg.rate_tol
         b[_B_SAT_HI], b[_B_SAT_LO] = self._om_max * (1 - 1e-4), self._om_min * (1 + 1e-4)
         b[_B_JERK] = 1.0 if self.level == "jerk" else 0.0
-        self._omega_sent = b[_B_SENT:_B_SENT + 6]  # a view: the output guard updates it in place
+        self._omega_sent = b[_B_SENT : _B_SENT + 6]  # a view: the output guard updates it in place
         # Views of the measurement state (see _B_P): hand out copies only.
-        self._p, self._v, self._q = b[_B_P:_B_P + 3], b[_B_V:_B_V + 3], b[_B_Q:_B_Q + 4]
-        self._gyro, self._accel = b[_B_GYRO:_B_GYRO + 3], b[_B_ACCEL:_B_ACCEL + 3]
-        self._ft_held = b[_B_FT:_B_FT + 6]
+        self._p, self._v, self._q = b[_B_P : _B_P + 3], b[_B_V : _B_V + 3], b[_B_Q : _B_Q + 4]
+        self._gyro, self._accel = b[_B_GYRO : _B_GYRO + 3], b[_B_ACCEL : _B_ACCEL + 3]
+        self._ft_held = b[_B_FT : _B_FT + 6]
         self._wall: Any = None  # the wall whose plane is in the buffer
         self._init_state()
 
@@ -585,7 +629,7 @@ class SafetySupervisor:
         self._jump_count = 0
         b = self._buf
         b[_B_STATE:] = 0.0
-        b[_B_T_GOOD:_B_T_GOOD + 4] = math.nan
+        b[_B_T_GOOD : _B_T_GOOD + 4] = math.nan
         b[_B_QNORM] = 1.0
         b[_B_Q] = 1.0  # identity attitude until the first good pose
         self._override: _Override | None = None
@@ -598,12 +642,20 @@ class SafetySupervisor:
     def reset(self, meas: Measurement) -> None:
         """Reset the supervisor and the controller from a measurement that must be valid."""
         self._init_state()
-        p, v, q, g, a, om = (_as_vec(x, copy=True) for x in (meas.p_W, meas.v_W, meas.q_WB,
-                                                              meas.gyro_B, meas.accel_B,
-                                                              meas.omega_rad_s))
+        p, v, q, g, a, om = (
+            _as_vec(x, copy=True)
+            for x in (meas.p_W, meas.v_W, meas.q_WB, meas.gyro_B, meas.accel_B, meas.omega_rad_s)
+        )
         code = _check_groups(p, v, q, g, a, om, _NO_FT, self._buf, 1 | 2 | 8)
-        reasons = [r for r in (_POSE_REASONS[code & 0xF], _IMU_REASONS[(code >> 4) & 0xF],
-                               _ESC_REASONS[(code >> 8) & 0xF]) if r]
+        reasons = [
+            r
+            for r in (
+                _POSE_REASONS[code & 0xF],
+                _IMU_REASONS[(code >> 4) & 0xF],
+                _ESC_REASONS[(code >> 8) & 0xF],
+            )
+            if r
+        ]
         if not reasons and code & _R_RENORM:
             self._count(self.counters, "quat_renormalised")
         if reasons or not math.isfinite(meas.t_s):
@@ -657,8 +709,8 @@ class SafetySupervisor:
         if wall is None:
             b[_B_HAS_WALL] = 0.0
         else:
-            b[_B_WALL_P:_B_WALL_P + 3] = np.asarray(wall.point_W, dtype=float)
-            b[_B_WALL_N:_B_WALL_N + 3] = np.asarray(wall.normal_W, dtype=float)
+            b[_B_WALL_P : _B_WALL_P + 3] = np.asarray(wall.point_W, dtype=float)
+            b[_B_WALL_N : _B_WALL_N + 3] = np.asarray(wall.normal_W, dtype=float)
             b[_B_HAS_WALL] = 1.0
         self._wall = wall
 
@@ -667,8 +719,12 @@ class SafetySupervisor:
         if code & _R_RENORM:
             self._count(self.counters, "quat_renormalised")
         if code & 0xFFFF:
-            for shift, group, names in ((0, "pose", _POSE_REASONS), (4, "imu", _IMU_REASONS),
-                                        (8, "esc", _ESC_REASONS), (12, "ft", _FT_REASONS)):
+            for shift, group, names in (
+                (0, "pose", _POSE_REASONS),
+                (4, "imu", _IMU_REASONS),
+                (8, "esc", _ESC_REASONS),
+                (12, "ft", _FT_REASONS),
+            ):
                 r = (code >> shift) & 0xF
                 if r:
                     self._reject(f"{group}:{names[r]}")
@@ -677,9 +733,19 @@ class SafetySupervisor:
                 if code >> (_R_TIER_CHANGED + i) & 1:
                     self._event(g, TIERS[code >> (_R_TIERS + 2 * i) & 3])
 
-    def _measurement(self, meas: Measurement, code: int, converted: bool,
-                     missing: Collection[str], p: Array, v: Array, gyro: Array, accel: Array,
-                     omega: Array, ft: Array) -> tuple[Measurement, int, int, int]:
+    def _measurement(
+        self,
+        meas: Measurement,
+        code: int,
+        converted: bool,
+        missing: Collection[str],
+        p: Array,
+        v: Array,
+        gyro: Array,
+        accel: Array,
+        omega: Array,
+        ft: Array,
+    ) -> tuple[Measurement, int, int, int]:
         """Records of the period code; the controller's measurement from good, held or
         predicted values, and the pose (3 = safe when IMU is also lost), IMU and FT tiers."""
         dt, buf = self.dt_s, self._buf
@@ -696,7 +762,7 @@ class SafetySupervisor:
             self._accel[:] = (self._G_f @ (self._omega_sent * self._omega_sent)) / self._mass
         if pose_good:
             if imu_t >= 2 and buf[_B_Q_PREV_OK]:
-                self._gyro[:] = _gyro_from_quats(buf[_B_Q_PREV:_B_Q_PREV + 4], self._q, dt)
+                self._gyro[:] = _gyro_from_quats(buf[_B_Q_PREV : _B_Q_PREV + 4], self._q, dt)
         else:
             if pose_t >= 2 and imu_t <= 1:  # dead reckoning on the IMU
                 self._v[:] = self._v + (quat_to_rot(self._q) @ self._accel + G_W) * dt
@@ -708,9 +774,14 @@ class SafetySupervisor:
             self._reject("imu:wdot_invalid")
             wdot = None
         esc_good = not code >> (_R_TIERS + 6) & 3
-        if (pose_good and imu_t == 0 and esc_good and not converted
-                and not code & (_R_WDOT_INVALID | _R_RENORM)
-                and (ft_t == 0 or (meas.ft_S is None and ft_c is None and "ft" not in missing))):
+        if (
+            pose_good
+            and imu_t == 0
+            and esc_good
+            and not converted
+            and not code & (_R_WDOT_INVALID | _R_RENORM)
+            and (ft_t == 0 or (meas.ft_S is None and ft_c is None and "ft" not in missing))
+        ):
             return meas, pose_t, imu_t, ft_t
         # This period's good arrays as they are, the held or predicted state as copies.
         if pose_good:
@@ -718,9 +789,22 @@ class SafetySupervisor:
         else:
             p_c, v_c = self._p.copy(), self._v.copy()
         gyro_c, accel_c = (gyro, accel) if imu_t == 0 else (self._gyro.copy(), self._accel.copy())
-        return (Measurement(self._t_clock, p_c, v_c, self._q.copy(), gyro_c, accel_c,
-                            omega if esc_good else self._omega_sent.copy(), ft_c, wdot),
-                pose_t, imu_t, ft_t)
+        return (
+            Measurement(
+                self._t_clock,
+                p_c,
+                v_c,
+                self._q.copy(),
+                gyro_c,
+                accel_c,
+                omega if esc_good else self._omega_sent.copy(),
+                ft_c,
+                wdot,
+            ),
+            pose_t,
+            imu_t,
+            ft_t,
+        )
 
     # -- the period ------------------------------------------------------------------------
     def step(self, meas: Measurement, ref: Reference, missing: Collection[str] = ()) -> Command:
@@ -761,21 +845,48 @@ class SafetySupervisor:
         if wall is not self._wall:
             self._set_wall(wall)
         buf[_B_CLOCK] = self._t_clock
-        p, v, q, gyro, accel, omega = (meas.p_W, meas.v_W, meas.q_WB, meas.gyro_B, meas.accel_B,
-                                       meas.omega_rad_s)
+        p, v, q, gyro, accel, omega = (
+            meas.p_W,
+            meas.v_W,
+            meas.q_WB,
+            meas.gyro_B,
+            meas.accel_B,
+            meas.omega_rad_s,
+        )
         ft = _NO_FT if ft_in is None else ft_in
         converted = False
         try:
-            code = _period_kernel(p, v, q, gyro, accel, omega, ft,
-                                  _NO_WDOT if wdot_in is None else wdot_in,
-                                  ref.p_W, ref.R_WB_ref, buf, gate)
+            code = _period_kernel(
+                p,
+                v,
+                q,
+                gyro,
+                accel,
+                omega,
+                ft,
+                _NO_WDOT if wdot_in is None else wdot_in,
+                ref.p_W,
+                ref.R_WB_ref,
+                buf,
+                gate,
+            )
         except TypeError:  # not float64 vectors: convert (an empty array = malformed)
             p, v, q, gyro, accel, omega = (_as_vec(x) for x in (p, v, q, gyro, accel, omega))
             ft = _NO_FT if ft_in is None else _as_vec(ft_in)
-            code = _period_kernel(p, v, q, gyro, accel, omega, ft,
-                                  _NO_WDOT if wdot_in is None else _as_vec(wdot_in),
-                                  _as_vec(ref.p_W),
-                                  np.ascontiguousarray(ref.R_WB_ref, dtype=float), buf, gate)
+            code = _period_kernel(
+                p,
+                v,
+                q,
+                gyro,
+                accel,
+                omega,
+                ft,
+                _NO_WDOT if wdot_in is None else _as_vec(wdot_in),
+                _as_vec(ref.p_W),
+                np.ascontiguousarray(ref.R_WB_ref, dtype=float),
+                buf,
+                gate,
+            )
             converted = True
         if not code and not converted:
             # The nominal path: every group good and ok, nothing to predict or override; the
@@ -783,8 +894,9 @@ class SafetySupervisor:
             pose_t = imu_t = ft_t = 0
             meas_c = meas
         else:
-            meas_c, pose_t, imu_t, ft_t = self._measurement(meas, code, converted, missing, p, v,
-                                                            gyro, accel, omega, ft)
+            meas_c, pose_t, imu_t, ft_t = self._measurement(
+                meas, code, converted, missing, p, v, gyro, accel, omega, ft
+            )
             if code & 0xFFFF:
                 flags |= _CHANNEL_REJECTED
             flags |= code >> _R_FLAGS
@@ -850,15 +962,22 @@ class SafetySupervisor:
             if info.solve_time_us + info.build_time_us > cfg.qp_budget_us:
                 flags |= _QP_OVER_BUDGET
                 self._count(counters, "qp_over_budget")
-            wants = (wall is not None and ref_c.contact and ft_t == 0
-                     and float(ref.wrench_C[0]) >= ctrl.model.contact_on_N)
+            wants = (
+                wall is not None
+                and ref_c.contact
+                and ft_t == 0
+                and float(ref.wrench_C[0]) >= ctrl.model.contact_on_N
+            )
             if not wants or ctrl.in_contact:
                 self._out_of_contact_since = None
             elif was_contact and self._out_of_contact_since is None:
                 self._out_of_contact_since = self._t_clock
-            if (wall is not None and self._out_of_contact_since is not None
-                    and self._t_clock - self._out_of_contact_since >= cfg.contact_lost_s - 1e-9
-                    and self._override is None):
+            if (
+                wall is not None
+                and self._out_of_contact_since is not None
+                and self._t_clock - self._out_of_contact_since >= cfg.contact_lost_s - 1e-9
+                and self._override is None
+            ):
                 self._out_of_contact_since = None
                 self._start_retreat("contact_lost", ref, wall.normal_W)
 
@@ -867,8 +986,11 @@ class SafetySupervisor:
         try:
             r = _guard_kernel(om, buf)
         except TypeError:  # not a float64 vector
-            x = (np.asarray(om, dtype=float) if isinstance(om, np.ndarray) and om.shape == (6,)
-                 else np.full(6, math.nan))  # not a speed vector: keep the last command
+            x = (
+                np.asarray(om, dtype=float)
+                if isinstance(om, np.ndarray) and om.shape == (6,)
+                else np.full(6, math.nan)
+            )  # not a speed vector: keep the last command
             r = _guard_kernel(np.ascontiguousarray(x), buf)
         saturation = cmd.saturation | (SAT_SPEED if r & 4 else 0)
         sat = cmd.saturated or saturation != 0
@@ -891,8 +1013,7 @@ class SafetySupervisor:
             flags |= _MOTOR_SATURATED
         else:
             self._sat_clean += 1
-            if (self._persist & _MOTOR_SATURATED
-                    and self._sat_clean < cfg.saturation_clear_periods):
+            if self._persist & _MOTOR_SATURATED and self._sat_clean < cfg.saturation_clear_periods:
                 flags |= _MOTOR_SATURATED
         changed = flags ^ self._persist
         if changed:
@@ -934,10 +1055,20 @@ class SafetySupervisor:
         cfg = self.cfg
         moving = cfg.retreat_speed_m_s * (self._t_clock - ov.t0) < cfg.retreat_distance_m
         z = np.zeros(3)
-        return replace(ref, p_W=self._retreat_position(ov),
-                       v_W=-ov.n * cfg.retreat_speed_m_s if moving else z, a_W=z, j_W=z,
-                       R_WB_ref=ov.R, w_B_ref=z, wdot_B_ref=z, wddot_B_ref=z,
-                       wrench_C=np.zeros(6), wrench_dot_C=np.zeros(6), contact=False)
+        return replace(
+            ref,
+            p_W=self._retreat_position(ov),
+            v_W=-ov.n * cfg.retreat_speed_m_s if moving else z,
+            a_W=z,
+            j_W=z,
+            R_WB_ref=ov.R,
+            w_B_ref=z,
+            wdot_B_ref=z,
+            wddot_B_ref=z,
+            wrench_C=np.zeros(6),
+            wrench_dot_C=np.zeros(6),
+            contact=False,
+        )
 
     def _blend_ref(self, ref: Reference) -> Reference:
         """Task reference plus an offset e shrinking at blend_speed (|ė| = blend speed)."""
@@ -956,8 +1087,7 @@ class SafetySupervisor:
         try:
             d = _ref_tip_depth(ref.p_W, ref.R_WB_ref, self._buf)
         except TypeError:
-            d = _ref_tip_depth(_as_vec(ref.p_W), np.ascontiguousarray(ref.R_WB_ref, dtype=float),
-                               self._buf)
+            d = _ref_tip_depth(_as_vec(ref.p_W), np.ascontiguousarray(ref.R_WB_ref, dtype=float), self._buf)
         if d <= self.cfg.wall_guard_m:
             return ref, False
         n = wall.normal_W
@@ -978,16 +1108,21 @@ class SafetySupervisor:
         w2 = np.linalg.solve(Gv, rhs)
         om = np.sqrt(np.clip(w2, self._w2_min, self._w2_max))
         self._count(self.counters, "safe_hover")
-        return Command(self._t_clock, om, self.level, SolveInfo("safe_hover", 0, 0.0, 0.0),
-                       False, False)
+        return Command(self._t_clock, om, self.level, SolveInfo("safe_hover", 0, 0.0, 0.0), False, False)
 
 
 def _integrate_quat(q: Array, w: Array, dt: float) -> Array:
     """q ⊗ exp(½ w dt) to first order, renormalised."""
     qw, qx, qy, qz = q.tolist()
     hx, hy, hz = (0.5 * dt * float(c) for c in w)
-    out = np.array([qw - qx * hx - qy * hy - qz * hz, qx + qw * hx + qy * hz - qz * hy,
-                    qy + qw * hy - qx * hz + qz * hx, qz + qw * hz + qx * hy - qy * hx])
+    out = np.array(
+        [
+            qw - qx * hx - qy * hy - qz * hz,
+            qx + qw * hx + qy * hz - qz * hy,
+            qy + qw * hy - qx * hz + qz * hx,
+            qz + qw * hz + qx * hy - qy * hx,
+        ]
+    )
     return out / math.sqrt(float(out @ out))
 
 

@@ -40,8 +40,7 @@ def _rx(t: float) -> Array:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-def rotor_layout(arm_length_m: float, tilt_rad: float,
-                 first_arm_azimuth_rad: float) -> tuple[Array, Array]:
+def rotor_layout(arm_length_m: float, tilt_rad: float, first_arm_azimuth_rad: float) -> tuple[Array, Array]:
     """(positions (6,3) m, unit thrust axes (6,3)) in the body frame: rotor i at azimuth
     ψ_0 + i·60°, tilted by (−1)^i α about its arm."""
     pos = np.zeros((6, 3))
@@ -54,8 +53,9 @@ def rotor_layout(arm_length_m: float, tilt_rad: float,
     return pos, axes
 
 
-def wrench_map_of(c_f: float, c_tau: float, spin: Array, arm_length_m: float, tilt_rad: float,
-                  first_arm_azimuth_rad: float) -> Array:
+def wrench_map_of(
+    c_f: float, c_tau: float, spin: Array, arm_length_m: float, tilt_rad: float, first_arm_azimuth_rad: float
+) -> Array:
     """G (6x6): body wrench [f_B; τ_B] = G ω² (eq. 47); c_f N/(rad/s)², c_tau N m/(rad/s)²."""
     pos, axes = rotor_layout(arm_length_m, tilt_rad, first_arm_azimuth_rad)
     G = np.zeros((6, 6))
@@ -65,21 +65,20 @@ def wrench_map_of(c_f: float, c_tau: float, spin: Array, arm_length_m: float, ti
     return G
 
 
-def margin_box(omega2_min: float, omega2_max: float,
-               margin: float = THRUST_MARGIN) -> tuple[float, float]:
+def margin_box(omega2_min: float, omega2_max: float, margin: float = THRUST_MARGIN) -> tuple[float, float]:
     """[ω_min², ω_max²] shrunk by ``margin`` of its width at each end."""
     w = omega2_max - omega2_min
     return omega2_min + margin * w, omega2_max - margin * w
 
 
-def static_rhs(mass_kg: float, R_WB: Array, p_ee_B: Array, R_WC: Array,
-               w_con_C: Array, g: float = GRAVITY_M_S2) -> Array:
+def static_rhs(
+    mass_kg: float, R_WB: Array, p_ee_B: Array, R_WC: Array, w_con_C: Array, g: float = GRAVITY_M_S2
+) -> Array:
     """Right-hand side [f_W; τ_B] of G_v ω² for hovering at rest at R_WB while applying w_con_C
     (C frame, moments about the tip) to the environment: [m g e_z; 0] + J_fullᵀ w_con."""
     R_CW = R_WC.T
     R_CB = R_CW @ R_WB
-    px = np.array([[0.0, -p_ee_B[2], p_ee_B[1]], [p_ee_B[2], 0.0, -p_ee_B[0]],
-                   [-p_ee_B[1], p_ee_B[0], 0.0]])
+    px = np.array([[0.0, -p_ee_B[2], p_ee_B[1]], [p_ee_B[2], 0.0, -p_ee_B[0]], [-p_ee_B[1], p_ee_B[0], 0.0]])
     J = np.zeros((6, 6))
     J[:3, :3] = R_CW
     J[:3, 3:] = -R_CB @ px

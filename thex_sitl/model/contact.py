@@ -54,11 +54,8 @@ _SEL_INDEX: dict[ContactType, NDArray[np.intp]] = {
 }
 # Which parts of the wrench a type carries: (friction f_y,f_z; torsion M_x; CoP M_y; CoP M_z).
 _PARTS: dict[ContactType, tuple[bool, bool, bool, bool]] = {
-    ct: (1 in ct.selected, 3 in ct.selected, 4 in ct.selected, 5 in ct.selected)
-    for ct in ContactType
+    ct: (1 in ct.selected, 3 in ct.selected, 4 in ct.selected, 5 in ct.selected) for ct in ContactType
 }
-
-
 
 
 def _type(params: ContactParams, contact_type: ContactType | None) -> ContactType:
@@ -169,9 +166,7 @@ def embed_selected(w_sel: Array, contact_type: ContactType) -> Array:
 # --------------------------------------------------------------------------------------------
 
 
-def ft_to_contact(
-    ft_S: Array, R: Array, R_WC: Array, p_ft_B: Array, R_B_ft: Array, p_ee_B: Array
-) -> Array:
+def ft_to_contact(ft_S: Array, R: Array, R_WC: Array, p_ft_B: Array, R_B_ft: Array, p_ee_B: Array) -> Array:
     """Contact wrench w_C (C frame, moments about the tip) from an FT reading.
 
     Inputs: ft_S = [f_S (N); m_S (N m)], the wrench applied to the environment, in the sensor
@@ -191,9 +186,7 @@ def ft_to_contact(
     return out
 
 
-def contact_to_ft(
-    w_C: Array, R: Array, R_WC: Array, p_ft_B: Array, R_B_ft: Array, p_ee_B: Array
-) -> Array:
+def contact_to_ft(w_C: Array, R: Array, R_WC: Array, p_ft_B: Array, R_B_ft: Array, p_ee_B: Array) -> Array:
     """Inverse of :func:`ft_to_contact`: the ideal FT reading (sensor frame and origin) of the
     contact wrench w_C (C frame, moments about the tip)."""
     R_BC = R.T @ R_WC
@@ -343,15 +336,24 @@ CP_F_MIN, CP_MU_S, CP_MU_X, CP_DZ, CP_DZ0, CP_DY, CP_DY0 = range(7)
 
 
 @lru_cache(maxsize=64)
-def packed_contact(params: ContactParams, contact_type: ContactType | None = None
-                   ) -> tuple[Array, tuple[bool, bool, bool, bool]]:
+def packed_contact(
+    params: ContactParams, contact_type: ContactType | None = None
+) -> tuple[Array, tuple[bool, bool, bool, bool]]:
     """(cp, parts) of a contact model for the compiled kernels (cached; cp is read-only)."""
     ct = _type(params, contact_type)
     z_min, z_max = params.z_range_m
     y_min, y_max = params.y_range_m
-    cp = np.array([params.f_min_N, params.mu_s, params.mu_torsion_m,
-                   0.5 * (z_max - z_min), 0.5 * (z_max + z_min),
-                   0.5 * (y_max - y_min), 0.5 * (y_max + y_min)])
+    cp = np.array(
+        [
+            params.f_min_N,
+            params.mu_s,
+            params.mu_torsion_m,
+            0.5 * (z_max - z_min),
+            0.5 * (z_max + z_min),
+            0.5 * (y_max - y_min),
+            0.5 * (y_max + y_min),
+        ]
+    )
     cp.flags.writeable = False
     return cp, _PARTS[ct]
 
@@ -369,8 +371,7 @@ def gamma_normal(xi_1: float, f_min_N: float) -> float:
 
 
 @njit(cache=True)
-def gamma_into(xi: Array, cp: Array, fric: bool, tors: bool, cz: bool, cy: bool,
-               out: Array) -> None:
+def gamma_into(xi: Array, cp: Array, fric: bool, tors: bool, cz: bool, cy: bool, out: Array) -> None:
     """out = γ(ξ) (see :func:`gamma`), compiled."""
     F = math.exp(xi[0]) + cp[CP_F_MIN]
     out[0] = F
@@ -392,8 +393,7 @@ def gamma_into(xi: Array, cp: Array, fric: bool, tors: bool, cz: bool, cy: bool,
 
 
 @njit(cache=True)
-def gamma_jacobian_into(xi: Array, cp: Array, fric: bool, tors: bool, cz: bool, cy: bool,
-                        Phi: Array) -> None:
+def gamma_jacobian_into(xi: Array, cp: Array, fric: bool, tors: bool, cz: bool, cy: bool, Phi: Array) -> None:
     """Phi = ∂γ/∂ξ (see :func:`gamma_jacobian`), compiled; Phi is (n_c, n_c)."""
     Phi[:, :] = 0.0
     E = math.exp(xi[0])
@@ -448,9 +448,7 @@ def gamma(xi: Array, params: ContactParams, contact_type: ContactType | None = N
     return out
 
 
-def gamma_jacobian(
-    xi: Array, params: ContactParams, contact_type: ContactType | None = None
-) -> Array:
+def gamma_jacobian(xi: Array, params: ContactParams, contact_type: ContactType | None = None) -> Array:
     """Φ(ξ) = ∂γ/∂ξ (n_c x n_c, eq. 71), analytic.
 
     Structure: column 0 is ∂w/∂ξ₁ = (e^{ξ₁}/F) w (every component is proportional to F,
@@ -523,8 +521,9 @@ def gamma_inverse_normal_checked(
 
 
 @njit(cache=True)
-def gamma_inverse_into(w: Array, cp: Array, fric: bool, tors: bool, cz: bool, cy: bool,
-                       eps_f_N: float, xi: Array) -> bool:
+def gamma_inverse_into(
+    w: Array, cp: Array, fric: bool, tors: bool, cz: bool, cy: bool, eps_f_N: float, xi: Array
+) -> bool:
     """xi = γ⁻¹(w) after the projection of :func:`gamma_inverse_checked`; returns ``projected``.
     Compiled; ``w`` and ``xi`` have length n_c."""
     n = w.shape[0]

@@ -34,8 +34,7 @@ class ParameterError(ValueError):
 
 # Four feet of a skid gear 0.40 m square, 0.15 m below the CoM (below the rotor plane and the
 # stick): the default when a vehicle file has no [landing_gear]
-DEFAULT_FEET_B_M = np.array([[0.2, 0.2, -0.15], [0.2, -0.2, -0.15], [-0.2, 0.2, -0.15],
-                             [-0.2, -0.2, -0.15]])
+DEFAULT_FEET_B_M = np.array([[0.2, 0.2, -0.15], [0.2, -0.2, -0.15], [-0.2, 0.2, -0.15], [-0.2, -0.2, -0.15]])
 
 
 @dataclass(frozen=True)
@@ -116,8 +115,9 @@ def _get(table: dict[str, Any], key: str, where: str) -> Any:
     return table[key]
 
 
-def _number(table: dict[str, Any], key: str, where: str, *, positive: bool = False,
-            nonnegative: bool = False) -> float:
+def _number(
+    table: dict[str, Any], key: str, where: str, *, positive: bool = False, nonnegative: bool = False
+) -> float:
     v = _get(table, key, where)
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise ParameterError(f"{where}: '{key}' must be a number, got {type(v).__name__} {v!r}")
@@ -153,13 +153,29 @@ def _section(doc: dict[str, Any], name: str, where: str) -> dict[str, Any]:
 VEHICLE_KEYS: dict[str, set[str]] = {
     "": {"name", "body", "rotors", "end_effector", "ft_sensor", "landing_gear"},
     "body": {"mass_kg", "inertia_diag_kg_m2"},
-    "rotors": {"count", "arm_length_m", "tilt_deg", "first_arm_azimuth_deg",
-               "thrust_coeff_N_per_rps2", "drag_to_thrust_m", "spin", "speed_min_rps",
-               "speed_max_rps", "thrust_rate_min_N_s", "thrust_rate_max_N_s",
-               "motor_time_constant_s"},
+    "rotors": {
+        "count",
+        "arm_length_m",
+        "tilt_deg",
+        "first_arm_azimuth_deg",
+        "thrust_coeff_N_per_rps2",
+        "drag_to_thrust_m",
+        "spin",
+        "speed_min_rps",
+        "speed_max_rps",
+        "thrust_rate_min_N_s",
+        "thrust_rate_max_N_s",
+        "motor_time_constant_s",
+    },
     "end_effector": {"position_B_m"},
-    "ft_sensor": {"position_B_m", "rpy_B_deg", "force_range_N", "torque_range_N_m",
-                  "tool_mass_kg", "tool_com_S_m"},
+    "ft_sensor": {
+        "position_B_m",
+        "rpy_B_deg",
+        "force_range_N",
+        "torque_range_N_m",
+        "tool_mass_kg",
+        "tool_com_S_m",
+    },
     "landing_gear": {"feet_B_m"},
 }
 
@@ -168,20 +184,24 @@ def _check_keys(table: dict[str, Any], section: str, source: str) -> None:
     allowed = VEHICLE_KEYS[section]
     unknown = sorted(set(table) - allowed)
     if unknown:
-        what = "section(s)" if not section and all(isinstance(table[k], dict) for k in unknown) \
-            else "key(s)"
+        what = "section(s)" if not section and all(isinstance(table[k], dict) for k in unknown) else "key(s)"
         where = f"{source} [{section}]" if section else source
         near = [difflib.get_close_matches(k, allowed, n=1) for k in unknown]
-        hint = "; ".join((f"did you mean {m[0]!r}?" if len(unknown) == 1 else
-                          f"{k!r}: did you mean {m[0]!r}?")
-                         for k, m in zip(unknown, near, strict=True) if m)
-        raise ParameterError(f"{where}: unknown {what} {', '.join(repr(k) for k in unknown)}"
-                             f"{' (' + hint + ')' if hint else ''}; valid: "
-                             f"{', '.join(sorted(allowed))}")
+        hint = "; ".join(
+            (f"did you mean {m[0]!r}?" if len(unknown) == 1 else f"{k!r}: did you mean {m[0]!r}?")
+            for k, m in zip(unknown, near, strict=True)
+            if m
+        )
+        raise ParameterError(
+            f"{where}: unknown {what} {', '.join(repr(k) for k in unknown)}"
+            f"{' (' + hint + ')' if hint else ''}; valid: "
+            f"{', '.join(sorted(allowed))}"
+        )
 
 
-def parse_vehicle(doc: dict[str, Any], source: str = "<memory>", *,
-                  allow_ill_conditioned: bool = False) -> VehicleParams:
+def parse_vehicle(
+    doc: dict[str, Any], source: str = "<memory>", *, allow_ill_conditioned: bool = False
+) -> VehicleParams:
     """Validate a parsed vehicle TOML document (keys, fields, then :func:`check_vehicle`);
     errors name ``source`` and the key. Unknown sections and keys are errors."""
     _check_keys(doc, "", source)
@@ -192,8 +212,12 @@ def parse_vehicle(doc: dict[str, Any], source: str = "<memory>", *,
     rot = _section(doc, "rotors", source)
     ee = _section(doc, "end_effector", source)
     ft = _section(doc, "ft_sensor", source)
-    wb, wr, we, wf = (f"{source} [body]", f"{source} [rotors]", f"{source} [end_effector]",
-                      f"{source} [ft_sensor]")
+    wb, wr, we, wf = (
+        f"{source} [body]",
+        f"{source} [rotors]",
+        f"{source} [end_effector]",
+        f"{source} [ft_sensor]",
+    )
 
     count = _get(rot, "count", wr)
     if count != 6 or isinstance(count, bool):
@@ -238,8 +262,7 @@ def parse_vehicle(doc: dict[str, Any], source: str = "<memory>", *,
         R_B_ft=rpy_to_rot(np.radians(_vector(ft, "rpy_B_deg", wf, 3))),
         ft_force_range_N=_number(ft, "force_range_N", wf, positive=True),
         ft_torque_range_N_m=_number(ft, "torque_range_N_m", wf, positive=True),
-        tool_mass_kg=(_number(ft, "tool_mass_kg", wf, nonnegative=True)
-                      if "tool_mass_kg" in ft else 0.0),
+        tool_mass_kg=(_number(ft, "tool_mass_kg", wf, nonnegative=True) if "tool_mass_kg" in ft else 0.0),
         p_tool_S_m=_vector(ft, "tool_com_S_m", wf, 3) if "tool_com_S_m" in ft else np.zeros(3),
         feet_B_m=_feet(doc, source),
         source=source,
@@ -266,8 +289,9 @@ def _feet(doc: dict[str, Any], source: str) -> Array:
     return feet
 
 
-def check_vehicle(p: VehicleParams, rotors: dict[str, Any] | None = None, *,
-                  allow_ill_conditioned: bool = False) -> None:
+def check_vehicle(
+    p: VehicleParams, rotors: dict[str, Any] | None = None, *, allow_ill_conditioned: bool = False
+) -> None:
     """Refuse a geometry that cannot fly: G rank-deficient, cond(G) above COND_G_MAX (unless
     ``allow_ill_conditioned``), or a level hover outside the speed box shrunk by THRUST_MARGIN.
     Errors name the file, the key and the number."""
@@ -276,8 +300,10 @@ def check_vehicle(p: VehicleParams, rotors: dict[str, Any] | None = None, *,
     G = wrench_map_of(p.c_f, p.c_tau, p.spin, p.arm_length_m, p.tilt_rad, p.first_arm_azimuth_rad)
     tilt = math.degrees(p.tilt_rad)
     if np.linalg.matrix_rank(G) < 6:
-        raise ParameterError(f"{wr}: 'tilt_deg' = {tilt:g}: the rotor geometry gives a "
-                             "rank-deficient wrench map G (the vehicle is under-actuated)")
+        raise ParameterError(
+            f"{wr}: 'tilt_deg' = {tilt:g}: the rotor geometry gives a "
+            "rank-deficient wrench map G (the vehicle is under-actuated)"
+        )
     cond = float(np.linalg.cond(G))
     if cond > COND_G_MAX and not allow_ill_conditioned:
         # Each rotor's yaw torque ∝ c_τ cos α − L c_f sin α (alternating spin and tilt).
@@ -286,7 +312,8 @@ def check_vehicle(p: VehicleParams, rotors: dict[str, Any] | None = None, *,
             f"{wr}: 'tilt_deg' = {tilt:g}: cond(G) = {cond:.3g} exceeds {COND_G_MAX:g}, the "
             f"vehicle is nearly under-actuated (the rotors' yaw torque vanishes at a tilt of "
             f"{a0:.3f} deg with this arm length and drag_to_thrust_m); pass "
-            "--allow-ill-conditioned to fly it anyway")
+            "--allow-ill-conditioned to fly it anyway"
+        )
     lo, hi = p.omega_min_rad_s**2, p.omega_max_rad_s**2
     mlo, mhi = margin_box(lo, hi)
     lift = np.array([0.0, 0.0, GRAVITY_M_S2, 0.0, 0.0, 0.0])
@@ -300,14 +327,16 @@ def check_vehicle(p: VehicleParams, rotors: dict[str, Any] | None = None, *,
             f"{math.sqrt(w2[i]):.1f} rad/s ({math.sqrt(w2[i]) / RPS_TO_RAD_S:.2f} rev/s), above "
             f"speed_max_rps = {p.omega_max_rad_s / RPS_TO_RAD_S:g} less the {pct} thrust margin "
             f"({math.sqrt(mhi) / RPS_TO_RAD_S:.2f} rev/s); with that margin it lifts at most "
-            f"{m_hi:.2f} kg")
+            f"{m_hi:.2f} kg"
+        )
     if float(w2.min()) < mlo:
         i = int(np.argmin(w2))
         raise ParameterError(
             f"{wb}: 'mass_kg' = {p.mass_kg:g}: the vehicle cannot hover: rotor {i} needs "
             f"{math.sqrt(max(w2[i], 0.0)):.1f} rad/s, below speed_min_rps = "
             f"{p.omega_min_rad_s / RPS_TO_RAD_S:g} plus the {pct} thrust margin "
-            f"({math.sqrt(mlo) / RPS_TO_RAD_S:.2f} rev/s); it needs at least {m_lo:.2f} kg")
+            f"({math.sqrt(mlo) / RPS_TO_RAD_S:.2f} rev/s); it needs at least {m_lo:.2f} kg"
+        )
 
 
 def cond_G(p: VehicleParams) -> float:
@@ -318,8 +347,11 @@ def cond_G(p: VehicleParams) -> float:
 
 def load_vehicle(path: str | Path, *, allow_ill_conditioned: bool = False) -> VehicleParams:
     """Load and validate a vehicle parameter file."""
-    return parse_vehicle(read_toml(path, "vehicle file", ParameterError), source=str(Path(path)),
-                         allow_ill_conditioned=allow_ill_conditioned)
+    return parse_vehicle(
+        read_toml(path, "vehicle file", ParameterError),
+        source=str(Path(path)),
+        allow_ill_conditioned=allow_ill_conditioned,
+    )
 
 
 def default_vehicle() -> VehicleParams:

@@ -23,8 +23,7 @@ def rotor_geometry(p: VehicleParams) -> tuple[Array, Array]:
 
 def wrench_map(p: VehicleParams) -> Array:
     """G (6x6): body-frame wrench [f_B; τ_B] = G ω² (eq. 47)."""
-    return wrench_map_of(p.c_f, p.c_tau, p.spin, p.arm_length_m, p.tilt_rad,
-                         p.first_arm_azimuth_rad)
+    return wrench_map_of(p.c_f, p.c_tau, p.spin, p.arm_length_m, p.tilt_rad, p.first_arm_azimuth_rad)
 
 
 def G_v(G: Array, R: Array) -> Array:
@@ -53,9 +52,7 @@ def coriolis_wrench(inertia: Array, w_B: Array) -> Array:
 
 def coriolis_wrench_dot(inertia: Array, w_B: Array, wdot_B: Array) -> Array:
     """ẇ_c = [0; -ω̇ × Iω - ω × Iω̇] (eq. 46)."""
-    return np.concatenate(
-        [np.zeros(3), -np.cross(wdot_B, inertia @ w_B) - np.cross(w_B, inertia @ wdot_B)]
-    )
+    return np.concatenate([np.zeros(3), -np.cross(wdot_B, inertia @ w_B) - np.cross(w_B, inertia @ wdot_B)])
 
 
 def hover_omega2(p: VehicleParams, R: Array | None = None) -> Array:

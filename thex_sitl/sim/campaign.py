@@ -47,10 +47,29 @@ from thex_sitl.sim.report import write_report
 from thex_sitl.sim.runner import RunSpec
 
 __all__ = [
-    "CORE_NOISE_POWER", "DEFAULT_RUNNER", "EXECUTOR_CHOICES", "FORMAT_VERSION", "LEVEL_CHOICES",
-    "META_FILE", "RUNS_FILE", "TASK_CHOICES", "Campaign", "CampaignError", "CampaignOutcome",
-    "ResultStore", "Row", "RunItem", "campaign_hash", "default_workers", "execute_run",
-    "load_campaign", "parse_campaign", "payload_of", "resolve_runner", "run_campaign", "spawn_seed",
+    "CORE_NOISE_POWER",
+    "DEFAULT_RUNNER",
+    "EXECUTOR_CHOICES",
+    "FORMAT_VERSION",
+    "LEVEL_CHOICES",
+    "META_FILE",
+    "RUNS_FILE",
+    "TASK_CHOICES",
+    "Campaign",
+    "CampaignError",
+    "CampaignOutcome",
+    "ResultStore",
+    "Row",
+    "RunItem",
+    "campaign_hash",
+    "default_workers",
+    "execute_run",
+    "load_campaign",
+    "parse_campaign",
+    "payload_of",
+    "resolve_runner",
+    "run_campaign",
+    "spawn_seed",
 ]
 
 EXECUTOR_CHOICES = ("local", "dask", "inline")

@@ -63,8 +63,14 @@ _GRID_KEYS = {"levels", "tasks", "noise", "model_error", "gains", "setups", "run
 _TOP_KEYS = {"campaign", "noise_power", "gains", "setup", "grid", "report"}
 _REPORT_KEYS = {"trace_task", "columns"}
 # [setup.<name>]: RunSpec fields a setup may set (the others come from [campaign]).
-SETUP_KEYS = ("control_rate_hz", "motors", "model_error_max", "vehicle", "initial_offset_m",
-              "initial_offset_rpy_deg")
+SETUP_KEYS = (
+    "control_rate_hz",
+    "motors",
+    "model_error_max",
+    "vehicle",
+    "initial_offset_m",
+    "initial_offset_rpy_deg",
+)
 MOTOR_CHOICES = ("ideal", "first_order")
 
 
@@ -154,8 +160,11 @@ class Campaign:
                     duration_s=self.duration_s,
                     controller=dict(self.gains[row.gains]),
                     vehicle=setup.get("vehicle", self.vehicle),
-                    **{k: setup[k] for k in ("control_rate_hz", "initial_offset_m",
-                                             "initial_offset_rpy_deg") if k in setup},
+                    **{
+                        k: setup[k]
+                        for k in ("control_rate_hz", "initial_offset_m", "initial_offset_rpy_deg")
+                        if k in setup
+                    },
                 )
                 out.append(RunItem(f"{row.key}/{i:03d}", row, i, spec, sim_s))
         return out
@@ -230,14 +239,18 @@ def _no_dotted_name(table: dict[str, Any], where: str) -> None:
     """A sub-table inside [gains.<name>] / [setup.<name>] means a '.' in the name."""
     for k, v in table.items():
         if isinstance(v, dict):
-            raise CampaignError(f"{where}.{k}: a table inside a named set; a name may not contain "
-                                "'.' (TOML reads [gains.a.b] as table b inside a): write a_b")
+            raise CampaignError(
+                f"{where}.{k}: a table inside a named set; a name may not contain "
+                "'.' (TOML reads [gains.a.b] as table b inside a): write a_b"
+            )
 
 
 def _vec3(v: Any, where: str) -> tuple[float, float, float]:
-    if (not isinstance(v, list) or len(v) != 3
-            or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-                       for x in v)):
+    if (
+        not isinstance(v, list)
+        or len(v) != 3
+        or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+    ):
         raise CampaignError(f"{where}: expected three finite numbers, got {v!r}")
     return (float(v[0]), float(v[1]), float(v[2]))
 
@@ -275,8 +288,9 @@ def parse_setups(doc: Any, source: str) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _check_inputs(vehicle: str | None, setups: dict[str, dict[str, Any]],
-                  rows: dict[str, tuple[Row, int]], source: str) -> None:
+def _check_inputs(
+    vehicle: str | None, setups: dict[str, dict[str, Any]], rows: dict[str, tuple[Row, int]], source: str
+) -> None:
     """Every vehicle file the runs would fly and every task, validated before the first run
     (a bad file fails here in one line, not in every run)."""
     from thex_sitl.model.params import ParameterError, load_vehicle
@@ -286,8 +300,7 @@ def _check_inputs(vehicle: str | None, setups: dict[str, dict[str, Any]],
         path = st.get("vehicle")
         if path is None:
             continue
-        where = f"{source} [campaign].vehicle" if name == "campaign" else \
-            f"{source} [setup.{name}].vehicle"
+        where = f"{source} [campaign].vehicle" if name == "campaign" else f"{source} [setup.{name}].vehicle"
         try:
             load_vehicle(path)
         except ParameterError as exc:
@@ -376,17 +389,22 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
         tasks = [t.replace("_", "-") for t in written]  # push_and_slide: push-and-slide
         for t, t_written in zip(tasks, written, strict=True):
             if t not in TASK_CHOICES:
-                kind = ("task files are not taken in a campaign, only the shipped tasks: "
-                        if t_written.endswith(".toml") else "")
-                raise CampaignError(f"{where}.tasks: unknown task {t_written!r} ({kind}valid: "
-                                    f"{', '.join(TASK_CHOICES)})")
+                kind = (
+                    "task files are not taken in a campaign, only the shipped tasks: "
+                    if t_written.endswith(".toml")
+                    else ""
+                )
+                raise CampaignError(
+                    f"{where}.tasks: unknown task {t_written!r} ({kind}valid: {', '.join(TASK_CHOICES)})"
+                )
         noises = _strs(g.get("noise", "none"), f"{where}.noise", NOISE_CHOICES)
         models = _strs(g.get("model_error", "none"), f"{where}.model_error", MODEL_ERROR_CHOICES)
         gsets = _strs(g.get("gains", "default"), f"{where}.gains", gains)
         ssets = _strs(g.get("setups", "default"), f"{where}.setups", setups)
         g_runs = _int(g.get("runs", runs), f"{where}.runs", 1)
-        for level, task, noise, model, gs, st in itertools.product(levels, tasks, noises, models,
-                                                                    gsets, ssets):
+        for level, task, noise, model, gs, st in itertools.product(
+            levels, tasks, noises, models, gsets, ssets
+        ):
             n = g_runs
             if det_runs is not None and noise == "none" and model == "none":
                 n = det_runs
@@ -401,8 +419,10 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
     used = {r.setup for r, _ in rows.values()}
     unused = sorted(set(setups) - used - {"default"})
     if unused:
-        what = ", ".join(f"[setup.{n}]" + (f" (vehicle {setups[n]['vehicle']})"
-                                            if "vehicle" in setups[n] else "") for n in unused)
+        what = ", ".join(
+            f"[setup.{n}]" + (f" (vehicle {setups[n]['vehicle']})" if "vehicle" in setups[n] else "")
+            for n in unused
+        )
         raise CampaignError(f"{source}: {what} is defined but no [[grid]] lists it in 'setups'")
     _check_inputs(vehicle, setups, rows, source)
 

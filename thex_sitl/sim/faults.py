@@ -40,11 +40,26 @@ from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array
 from thex_sitl.types import Measurement, SolveInfo
 
-FAULT_KINDS = ("drop", "nan", "inf", "out_of_range", "timestamp_back", "timestamp_repeat",
-               "timestamp_jump", "ft_saturation", "remove_wall", "solver_failure", "solver_slow",
-               "overweight")
-GROUP_FIELDS = {"pose": ("p_W", "v_W", "q_WB"), "imu": ("gyro_B", "accel_B"),
-                "ft": ("ft_S",), "esc": ("omega_rad_s",)}
+FAULT_KINDS = (
+    "drop",
+    "nan",
+    "inf",
+    "out_of_range",
+    "timestamp_back",
+    "timestamp_repeat",
+    "timestamp_jump",
+    "ft_saturation",
+    "remove_wall",
+    "solver_failure",
+    "solver_slow",
+    "overweight",
+)
+GROUP_FIELDS = {
+    "pose": ("p_W", "v_W", "q_WB"),
+    "imu": ("gyro_B", "accel_B"),
+    "ft": ("ft_S",),
+    "esc": ("omega_rad_s",),
+}
 MEAS_FIELDS = ("p_W", "v_W", "q_WB", "gyro_B", "accel_B", "omega_rad_s", "ft_S", "wdot_B")
 
 
@@ -139,15 +154,19 @@ class FaultInjector:
     ``injected`` (kind → periods) so a test can check the supervisor saw every injection.
     """
 
-    def __init__(self, schedule: FaultSchedule, plant: Any = None, controller: Any = None,
-                 ft_range: tuple[float, float] = (100.0, 10.0)) -> None:
+    def __init__(
+        self,
+        schedule: FaultSchedule,
+        plant: Any = None,
+        controller: Any = None,
+        ft_range: tuple[float, float] = (100.0, 10.0),
+    ) -> None:
         self.schedule = schedule
         self.plant = plant
         self._wall = getattr(plant, "wall", None)
         self._wall_removed = False
         self.solver: FaultySolver | None = None
-        if controller is not None and (schedule.of_kind("solver_failure")
-                                       or schedule.of_kind("solver_slow")):
+        if controller is not None and (schedule.of_kind("solver_failure") or schedule.of_kind("solver_slow")):
             self.solver = FaultySolver(controller.solver)
             controller.solver = self.solver
         self._ft_range = ft_range
@@ -175,8 +194,7 @@ class FaultInjector:
                 missing.add(g)
                 for name in GROUP_FIELDS[g]:
                     prev = None if self._last is None else getattr(self._last, name)
-                    changes[name] = None if g == "ft" else (prev if prev is not None
-                                                            else getattr(meas, name))
+                    changes[name] = None if g == "ft" else (prev if prev is not None else getattr(meas, name))
             elif k in ("nan", "inf", "out_of_range"):
                 name = prm["field"]
                 x = changes.get(name, getattr(meas, name))

@@ -106,12 +106,8 @@ def aircraft_xml(params: VehicleParams) -> str:
         f"<description>{params.name}: rigid-body tilted hexarotor, all loads external"
         "</description></fileheader>",
         "  <metrics>",
-        '    <wingarea unit="FT2">1</wingarea><wingspan unit="FT">1</wingspan>'
-        '<chord unit="FT">1</chord>',
-        "    "
-        + _xyz("location", (0.0, 0.0, 0.0), "IN").replace(
-            "<location", '<location name="AERORP"', 1
-        ),
+        '    <wingarea unit="FT2">1</wingarea><wingspan unit="FT">1</wingspan><chord unit="FT">1</chord>',
+        "    " + _xyz("location", (0.0, 0.0, 0.0), "IN").replace("<location", '<location name="AERORP"', 1),
         "  </metrics>",
         "  <mass_balance>",
         f'    <ixx unit="SLUG*FT2">{_f(ixx)}</ixx><iyy unit="SLUG*FT2">{_f(iyy)}</iyy>'
@@ -119,8 +115,7 @@ def aircraft_xml(params: VehicleParams) -> str:
         f'    <ixy unit="SLUG*FT2">{_f(ixy)}</ixy><ixz unit="SLUG*FT2">{_f(ixz)}</ixz>'
         f'<iyz unit="SLUG*FT2">{_f(iyz)}</iyz>',
         f'    <emptywt unit="LBS">{_f(weight_lbs)}</emptywt>',
-        "    "
-        + _xyz("location", (0.0, 0.0, 0.0), "IN").replace("<location", '<location name="CG"', 1),
+        "    " + _xyz("location", (0.0, 0.0, 0.0), "IN").replace("<location", '<location name="CG"', 1),
         "  </mass_balance>",
         "  <ground_reactions/>",
         "  <propulsion/>",
@@ -193,16 +188,22 @@ def main(argv: list[str] | None = None) -> int:
 
     from thex_sitl.model.params import default_vehicle, load_vehicle
 
-    ap = argparse.ArgumentParser(prog="python -m thex_sitl.sim.jsbsim_model",
-                                 description="JSBSim aircraft and planet files from a vehicle.toml")
+    ap = argparse.ArgumentParser(
+        prog="python -m thex_sitl.sim.jsbsim_model",
+        description="JSBSim aircraft and planet files from a vehicle.toml",
+    )
     ap.add_argument("--vehicle", default=None, help="vehicle .toml (default: the shipped one)")
     ap.add_argument("--out", default=None, help="output directory (default sitl_models/jsbsim)")
-    ap.add_argument("--allow-ill-conditioned", action="store_true",
-                    help="accept a vehicle whose cond(G) exceeds 100")
+    ap.add_argument(
+        "--allow-ill-conditioned", action="store_true", help="accept a vehicle whose cond(G) exceeds 100"
+    )
     ns = ap.parse_args(argv)
     try:
-        p = (default_vehicle() if ns.vehicle is None
-             else load_vehicle(ns.vehicle, allow_ill_conditioned=ns.allow_ill_conditioned))
+        p = (
+            default_vehicle()
+            if ns.vehicle is None
+            else load_vehicle(ns.vehicle, allow_ill_conditioned=ns.allow_ill_conditioned)
+        )
     except ValueError as exc:  # ParameterError: names the file, the key and the number
         print(f"jsbsim_model: error: {exc}", file=sys.stderr)
         return 2

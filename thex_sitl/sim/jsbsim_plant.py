@@ -212,9 +212,7 @@ class JsbsimPlant:
                     fdm.disable_output()
                     ok = fdm.load_planet(str(planet), False) and fdm.load_model(name)
                 except Exception as exc:  # JSBSim raises its BaseError (a RuntimeError)
-                    raise JsbsimModelError(
-                        f"JSBSim failed to load {aircraft}: {exc}".strip()
-                    ) from exc
+                    raise JsbsimModelError(f"JSBSim failed to load {aircraft}: {exc}".strip()) from exc
                 if not ok:
                     detail = "; ".join(log.lines) or "no detail from JSBSim"
                     raise JsbsimModelError(f"JSBSim failed to load {aircraft}: {detail}")
@@ -236,8 +234,7 @@ class JsbsimPlant:
             J = np.array(np.asarray(f.get_mass_balance().get_J()), dtype=float).reshape(3, 3)
         J_ref = inertia_frd_slug_ft2(params)
         if not (
-            math.isclose(m, params.mass_kg, rel_tol=1e-9)
-            and np.allclose(J, J_ref, rtol=1e-9, atol=1e-12)
+            math.isclose(m, params.mass_kg, rel_tol=1e-9) and np.allclose(J, J_ref, rtol=1e-9, atol=1e-12)
         ):
             raise JsbsimModelError(
                 f"the JSBSim model's mass {m:.6g} kg / inertia {np.diag(J).tolist()} slug ft² "

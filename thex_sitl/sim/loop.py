@@ -33,8 +33,14 @@ class LoopController(Protocol):
 
     def reset(self, meas: Measurement) -> None: ...
 
-    def step(self, k: int, meas: Measurement, truth: Any, t_ref_s: float | None = None,
-             missing: frozenset[str] = frozenset()) -> Command: ...
+    def step(
+        self,
+        k: int,
+        meas: Measurement,
+        truth: Any,
+        t_ref_s: float | None = None,
+        missing: frozenset[str] = frozenset(),
+    ) -> Command: ...
 
 
 class LoopPlant(Protocol):
@@ -44,8 +50,9 @@ class LoopPlant(Protocol):
 
     def reset(self) -> Measurement: ...
 
-    def period(self, k: int, meas: Measurement
-               ) -> tuple[int, Measurement, Any, float | None, frozenset[str]] | None: ...
+    def period(
+        self, k: int, meas: Measurement
+    ) -> tuple[int, Measurement, Any, float | None, frozenset[str]] | None: ...
 
     def step(self, command: Command, last: bool = False) -> Measurement | None: ...
 

@@ -83,9 +83,19 @@ def _rms(x: Array) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
 
 
-def compute_metrics(t_s: Array, p_err: Array, att_err: Array, wrench_err_norm: Array,
-                    wants_contact: Array, omega_cmd: Array, true_contact: Array, qp_us: Array,
-                    solved: Array, saturated: Array, saturation: Array | None = None) -> RunMetrics:
+def compute_metrics(
+    t_s: Array,
+    p_err: Array,
+    att_err: Array,
+    wrench_err_norm: Array,
+    wants_contact: Array,
+    omega_cmd: Array,
+    true_contact: Array,
+    qp_us: Array,
+    solved: Array,
+    saturated: Array,
+    saturation: Array | None = None,
+) -> RunMetrics:
     """All arrays are per control step (length N); p_err and att_err are (N, 3); ``saturation``
     holds the bits of thex_sitl.types.SAT_* per step."""
     bits = np.zeros(len(t_s), dtype=np.int64) if saturation is None else saturation.astype(np.int64)
@@ -98,13 +108,17 @@ def compute_metrics(t_s: Array, p_err: Array, att_err: Array, wrench_err_norm: A
         half = max(1, round(CONTACT_WINDOW_S / dt))
         mask = np.zeros(len(d_om), dtype=bool)
         for e in events:
-            mask[max(0, e - 1 - half): e - 1 + half] = True
+            mask[max(0, e - 1 - half) : e - 1 + half] = True
         contact_max = float(d_om[mask].max())
     wants = np.asarray(wants_contact, dtype=bool)
     rms_w = _rms(wrench_err_norm[wants]) if np.any(wants) else None
     return RunMetrics(
-        rms_x=_rms(p_err[:, 0]), rms_y=_rms(p_err[:, 1]), rms_z=_rms(p_err[:, 2]),
-        rms_phi=_rms(att_err[:, 0]), rms_theta=_rms(att_err[:, 1]), rms_psi=_rms(att_err[:, 2]),
+        rms_x=_rms(p_err[:, 0]),
+        rms_y=_rms(p_err[:, 1]),
+        rms_z=_rms(p_err[:, 2]),
+        rms_phi=_rms(att_err[:, 0]),
+        rms_theta=_rms(att_err[:, 1]),
+        rms_psi=_rms(att_err[:, 2]),
         rms_wrench=rms_w,
         max_domega_rad_s=float(d_om.max()),
         max_omega_dot_rad_s2=float(d_om.max() / dt),
@@ -134,8 +148,9 @@ class ContactSeries:
     loaded_floor_N: float  # samples with f_ref_n at or above this are "loaded"
 
 
-def contact_diagnostics(t_s: Array, wrench_err_norm: Array, wants_contact: Array,
-                        true_contact: Array, cs: ContactSeries) -> dict[str, Any]:
+def contact_diagnostics(
+    t_s: Array, wrench_err_norm: Array, wants_contact: Array, true_contact: Array, cs: ContactSeries
+) -> dict[str, Any]:
     """The contact-diagnostic fields of :class:`RunMetrics` (module docstring)."""
     out: dict[str, Any] = {}
     wants: Any = np.asarray(wants_contact, dtype=bool)
@@ -151,8 +166,9 @@ def contact_diagnostics(t_s: Array, wrench_err_norm: Array, wants_contact: Array
         out["impact_speed_m_s"] = float(cs.v_n[k0])
         out["early_contact_mode_steps"] = int(np.count_nonzero(cs.ctrl_contact[:k0]))
         touching = np.logical_and(wants, np.asarray(true_contact, dtype=bool))
-        out["dropped_contact_mode_steps"] = int(np.count_nonzero(
-            np.logical_and(touching, np.logical_not(cs.ctrl_contact))))
+        out["dropped_contact_mode_steps"] = int(
+            np.count_nonzero(np.logical_and(touching, np.logical_not(cs.ctrl_contact)))
+        )
     else:  # never touched: everything the task wanted is "rest"
         out["rms_wrench_rest"] = _rms(wrench_err_norm[wants])
         out["early_contact_mode_steps"] = int(np.count_nonzero(cs.ctrl_contact))
@@ -169,6 +185,7 @@ def contact_diagnostics(t_s: Array, wrench_err_norm: Array, wants_contact: Array
 
 def format_summary(m: RunMetrics, title: str) -> str:
     """One screen of text: the thesis' columns, continuity, QP time."""
+
     def f(x: float | None) -> str:
         return "      -   " if x is None else f"{x:10.4e}"
 
@@ -176,8 +193,10 @@ def format_summary(m: RunMetrics, title: str) -> str:
         title,
         *([f"  vehicle {m.vehicle} ({m.vehicle_file})"] if m.vehicle else []),
         "  RMS_x      RMS_y      RMS_z      RMS_phi    RMS_theta  RMS_psi    RMS_wrench",
-        "  " + " ".join(f(v) for v in (m.rms_x, m.rms_y, m.rms_z, m.rms_phi, m.rms_theta,
-                                       m.rms_psi, m.rms_wrench)),
+        "  "
+        + " ".join(
+            f(v) for v in (m.rms_x, m.rms_y, m.rms_z, m.rms_phi, m.rms_theta, m.rms_psi, m.rms_wrench)
+        ),
         f"  propeller speeds: max |Δω| per step {m.max_domega_rad_s:.3f} rad/s "
         f"(max |ω̇| {m.max_omega_dot_rad_s2:.0f} rad/s²)",
         f"  around {m.contact_events} contact make/break events: max |Δω| per step "
@@ -189,7 +208,9 @@ def format_summary(m: RunMetrics, title: str) -> str:
     ]
     share = m.saturated_steps / m.steps if m.steps else 0.0
     if share > SATURATION_WARN_SHARE:
-        lines.append(f"  WARNING: {100 * share:.1f} % of the steps saturated (more than "
-                     f"{100 * SATURATION_WARN_SHARE:g} %): the task asks for more than the vehicle "
-                     "or the contact can give; the figures above are limited by the bounds")
+        lines.append(
+            f"  WARNING: {100 * share:.1f} % of the steps saturated (more than "
+            f"{100 * SATURATION_WARN_SHARE:g} %): the task asks for more than the vehicle "
+            "or the contact can give; the figures above are limited by the bounds"
+        )
     return "\n".join(lines)

@@ -40,8 +40,18 @@ def log_columns() -> list[tuple[str, str]]:
         ("wrench_meas_C", [f"wrench_meas_C_{w}" for w in _W]),
     ):
         cols += [(name, f"{attr}[{i}]") for i, name in enumerate(names)]
-    for attr in ("wants_contact", "true_contact", "ctrl_contact", "qp_solved", "qp_iterations",
-                 "qp_eq_residual", "qp_build_us", "qp_solve_us", "saturated", "saturation"):
+    for attr in (
+        "wants_contact",
+        "true_contact",
+        "ctrl_contact",
+        "qp_solved",
+        "qp_iterations",
+        "qp_eq_residual",
+        "qp_build_us",
+        "qp_solve_us",
+        "saturated",
+        "saturation",
+    ):
         cols.append((attr, attr))
     return cols
 
@@ -61,8 +71,7 @@ def write_log_csv(result: RunResult, path: Path) -> None:
     np.savetxt(path, data, delimiter=",", header=",".join(header), comments="", fmt="%.9g")
 
 
-def write_metrics_json(result: RunResult, path: Path,
-                       flight: dict[str, Any] | None = None) -> None:
+def write_metrics_json(result: RunResult, path: Path, flight: dict[str, Any] | None = None) -> None:
     """``flight``: how a process-level flight ended (``ended``: completed / interrupted /
     autopilot, ``interrupted``, ``reason``), when the caller knows."""
     spec = result.spec
@@ -79,8 +88,9 @@ def write_metrics_json(result: RunResult, path: Path,
     path.write_text(json.dumps(doc, indent=2, default=str) + "\n")
 
 
-def write_outputs(result: RunResult, out_dir: Path, plots: bool = True,
-                  flight: dict[str, Any] | None = None) -> list[Path]:
+def write_outputs(
+    result: RunResult, out_dir: Path, plots: bool = True, flight: dict[str, Any] | None = None
+) -> list[Path]:
     """Write log, metrics and (optionally) plots to ``out_dir``; return the paths written."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / "log.csv", out_dir / "metrics.json"]

@@ -51,13 +51,22 @@ COULOMB_SMOOTHING_M_S = pk.COULOMB_SMOOTHING_M_S  # v_ε of the tanh regularisat
 ContactForce = Callable[[float, float, float, float], tuple[float, float, float]]
 
 
-def dynamics_constants(params: VehicleParams, wall: Wall | None, h_s: float = 0.0,
-                       ground: Ground | None = None) -> Array:
+def dynamics_constants(
+    params: VehicleParams, wall: Wall | None, h_s: float = 0.0, ground: Ground | None = None
+) -> Array:
     """The constants array of the compiled dynamics (:mod:`thex_sitl.sim.plant_kernels`) for a
     vehicle, a wall and a ground (or None) and the RK4 step ``h_s``."""
-    return pk.plant_constants(params.inertia_kg_m2, params.mass_kg, GRAVITY_M_S2,
-                              params.p_ee_B_m, wrench_map(params), h_s, wall, ground,
-                              params.feet_B_m)
+    return pk.plant_constants(
+        params.inertia_kg_m2,
+        params.mass_kg,
+        GRAVITY_M_S2,
+        params.p_ee_B_m,
+        wrench_map(params),
+        h_s,
+        wall,
+        ground,
+        params.feet_B_m,
+    )
 
 
 def contact_law(params: VehicleParams, wall: Wall) -> ContactForce:
@@ -72,9 +81,14 @@ def contact_law(params: VehicleParams, wall: Wall) -> ContactForce:
     return contact_force
 
 
-def initial_state(params: VehicleParams, p_W: Array, q_WB: Array, v_W: Array | None,
-                  w_B: Array | None, omega_rad_s: Array | None
-                  ) -> tuple[Array, Array, Array, Array, Array]:
+def initial_state(
+    params: VehicleParams,
+    p_W: Array,
+    q_WB: Array,
+    v_W: Array | None,
+    w_B: Array | None,
+    omega_rad_s: Array | None,
+) -> tuple[Array, Array, Array, Array, Array]:
     """Checked (p, unit q, v, w, ω) for ``reset``: v and w default to rest, ω to the level-hover
     speeds √(hover ω²). Shared by every plant backend."""
     p = as_array(p_W, 3, "p_W")
@@ -126,9 +140,12 @@ class Plant:
         # the built-in motor models step inside the plant's kernel (one call per period)
         self._fused: IdealMotors | FirstOrderMotors | None = None
         mot = cast(IdealMotors | FirstOrderMotors, self._motors)
-        if type(mot) in (IdealMotors, FirstOrderMotors) and mot.adopt_storage(  # not subclasses
-            self._store[pk.P_MOTOR_W : pk.P_MOTOR_W + 6],
-            self._store[pk.P_MOTOR_M : pk.P_MOTOR_M + pk.N_MOTOR],
+        if (
+            type(mot) in (IdealMotors, FirstOrderMotors)
+            and mot.adopt_storage(  # not subclasses
+                self._store[pk.P_MOTOR_W : pk.P_MOTOR_W + 6],
+                self._store[pk.P_MOTOR_M : pk.P_MOTOR_M + pk.N_MOTOR],
+            )
         ):
             self._fused = mot
         self._wall: Wall | None = None
@@ -213,14 +230,12 @@ class Plant:
             fused.prepare(self.dt_s)
             cmd = command_array(omega_cmd_rad_s)
             truth = np.empty(pk.N_TRUTH)
-            fused._saturated = pk.advance_motors(self._store, cmd, fused.KERNEL, self.substeps,
-                                                 truth)
+            fused._saturated = pk.advance_motors(self._store, cmd, fused.KERNEL, self.substeps, truth)
             self._truth = truth
             self._state = None
             self._acc = None
         else:
-            self._update(self._motors.step(omega_cmd_rad_s, self.dt_s), pk.U_FROM_OMEGA,
-                         self.substeps)
+            self._update(self._motors.step(omega_cmd_rad_s, self.dt_s), pk.U_FROM_OMEGA, self.substeps)
         self._t += self.dt_s
         return self.state
 
@@ -247,8 +262,14 @@ class Plant:
         if self._state is None:
             b = self._truth  # views of the truth's state copy: the caller may write to them
             o = pk.T_STATE
-            self._state = State(self._t, b[o : o + 3], b[o + 3 : o + 6], b[o + 6 : o + 10],
-                                b[o + 10 : o + 13], b[o + 13 : o + 19])
+            self._state = State(
+                self._t,
+                b[o : o + 3],
+                b[o + 3 : o + 6],
+                b[o + 6 : o + 10],
+                b[o + 10 : o + 13],
+                b[o + 13 : o + 19],
+            )
         return self._state
 
     def truth_vector(self) -> Array:

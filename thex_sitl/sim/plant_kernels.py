@@ -85,9 +85,17 @@ U_FROM_OMEGA2 = 1  # u = G ω², ω² given (ω = √ω²)
 U_KEEP = 2  # keep u and ω (e.g. after a wall change)
 
 
-def plant_constants(inertia: Array, mass_kg: float, gravity_m_s2: float, p_ee_B: Array,
-                    G: Array, h_s: float, wall: Wall | None, ground: Ground | None = None,
-                    feet_B: Array | None = None) -> Array:
+def plant_constants(
+    inertia: Array,
+    mass_kg: float,
+    gravity_m_s2: float,
+    p_ee_B: Array,
+    G: Array,
+    h_s: float,
+    wall: Wall | None,
+    ground: Ground | None = None,
+    feet_B: Array | None = None,
+) -> Array:
     """The constants array of :func:`advance` (``wall``, ``ground``: or None; ``feet_B`` the
     landing gear's feet, (n, 3) m in B, with a ground)."""
     c = np.zeros(N_CONSTS)
@@ -127,8 +135,7 @@ def plant_constants(inertia: Array, mass_kg: float, gravity_m_s2: float, p_ee_B:
 
 
 @njit(cache=True, error_model="numpy")
-def contact_force(d_: float, vex_: float, vey_: float, vez_: float,
-                  c: Array) -> tuple[float, float, float]:
+def contact_force(d_: float, vex_: float, vey_: float, vez_: float, c: Array) -> tuple[float, float, float]:
     """Force of the wall on the robot (W, N) at penetration d_ > 0 and tip velocity v_ee."""
     nx, ny, nz = c[C_N], c[C_N + 1], c[C_N + 2]
     dd_ = vex_ * nx + vey_ * ny + vez_ * nz
@@ -157,9 +164,25 @@ def contact_force(d_: float, vex_: float, vey_: float, vez_: float,
 
 
 @njit(cache=True, error_model="numpy")
-def _ground_wrench(pz: float, vx: float, vy: float, vz: float, wx: float, wy: float, wz: float,
-                   R00: float, R01: float, R02: float, R10: float, R11: float, R12: float,
-                   R20: float, R21: float, R22: float, c: Array) -> tuple[float, ...]:
+def _ground_wrench(
+    pz: float,
+    vx: float,
+    vy: float,
+    vz: float,
+    wx: float,
+    wy: float,
+    wz: float,
+    R00: float,
+    R01: float,
+    R02: float,
+    R10: float,
+    R11: float,
+    R12: float,
+    R20: float,
+    R21: float,
+    R22: float,
+    c: Array,
+) -> tuple[float, ...]:
     """The floor's force on the robot (W, N) and its moment about the CoM (B, N m), summed over
     the feet below z_ground: normal k d + c ḋ (≥ 0, d the foot's depth), tangential viscous and
     tanh-smoothed Coulomb friction on the foot's horizontal velocity."""
@@ -203,9 +226,28 @@ def _ground_wrench(pz: float, vx: float, vy: float, vz: float, wx: float, wy: fl
 
 
 @njit(cache=True, error_model="numpy")
-def _rhs(px: float, py: float, pz: float, vx: float, vy: float, vz: float, qw: float,
-         qx: float, qy: float, qz: float, wx: float, wy: float, wz: float, fbx: float, fby: float,
-         fbz: float, tbx: float, tby: float, tbz: float, c: Array) -> tuple[float, ...]:
+def _rhs(
+    px: float,
+    py: float,
+    pz: float,
+    vx: float,
+    vy: float,
+    vz: float,
+    qw: float,
+    qx: float,
+    qy: float,
+    qz: float,
+    wx: float,
+    wy: float,
+    wz: float,
+    fbx: float,
+    fby: float,
+    fbz: float,
+    tbx: float,
+    tby: float,
+    tbz: float,
+    c: Array,
+) -> tuple[float, ...]:
     """ẋ of the 13 states under the held body wrench. R is built from q/|q| so RK4 stage states
     with a slightly non-unit q still see a proper rotation."""
     minv = c[C_MINV]
@@ -228,9 +270,12 @@ def _rhs(px: float, py: float, pz: float, vx: float, vy: float, vz: float, qw: f
     tx_, ty_, tz_ = tbx, tby, tbz
     if c[C_HAS_WALL] != 0.0:
         pex, pey, pez = c[C_PE], c[C_PE + 1], c[C_PE + 2]
-        d_ = ((px + R00 * pex + R01 * pey + R02 * pez) * c[C_N]
-              + (py + R10 * pex + R11 * pey + R12 * pez) * c[C_N + 1]
-              + (pz + R20 * pex + R21 * pey + R22 * pez) * c[C_N + 2] - c[C_C0])
+        d_ = (
+            (px + R00 * pex + R01 * pey + R02 * pez) * c[C_N]
+            + (py + R10 * pex + R11 * pey + R12 * pez) * c[C_N + 1]
+            + (pz + R20 * pex + R21 * pey + R22 * pez) * c[C_N + 2]
+            - c[C_C0]
+        )
         if d_ > 0.0:
             cx_ = wy * pez - wz * pey
             cy_ = wz * pex - wx * pez
@@ -249,8 +294,9 @@ def _rhs(px: float, py: float, pz: float, vx: float, vy: float, vz: float, qw: f
             ty_ += pez * bx_ - pex * bz_
             tz_ += pex * by_ - pey * bx_
     if c[C_HAS_GROUND] != 0.0:
-        Gx_, Gy_, Gz_, gx_, gy_, gz_ = _ground_wrench(pz, vx, vy, vz, wx, wy, wz, R00, R01, R02,
-                                                     R10, R11, R12, R20, R21, R22, c)
+        Gx_, Gy_, Gz_, gx_, gy_, gz_ = _ground_wrench(
+            pz, vx, vy, vz, wx, wy, wz, R00, R01, R02, R10, R11, R12, R20, R21, R22, c
+        )
         dvx += Gx_ * minv
         dvy += Gy_ * minv
         dvz += Gz_ * minv
@@ -278,8 +324,28 @@ def _rhs(px: float, py: float, pz: float, vx: float, vy: float, vz: float, qw: f
 @njit(cache=True, error_model="numpy")
 def rhs(x: Array, u: Array, c: Array, out: Array) -> None:
     """out[:13] = ẋ(x, u) (x: 13 states, u: body wrench [f_B; τ_B])."""
-    k = _rhs(x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8], x[9], x[10], x[11], x[12],
-             u[0], u[1], u[2], u[3], u[4], u[5], c)
+    k = _rhs(
+        x[0],
+        x[1],
+        x[2],
+        x[3],
+        x[4],
+        x[5],
+        x[6],
+        x[7],
+        x[8],
+        x[9],
+        x[10],
+        x[11],
+        x[12],
+        u[0],
+        u[1],
+        u[2],
+        u[3],
+        u[4],
+        u[5],
+        c,
+    )
     for i in range(13):
         out[i] = k[i]
 
@@ -294,39 +360,125 @@ def integrate(x: Array, u: Array, c: Array, n: int) -> None:
     f0, f1, f2, f3, f4, f5 = u[0], u[1], u[2], u[3], u[4], u[5]
     x0 = (x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8], x[9], x[10], x[11], x[12])
     for _ in range(n):
-        k1 = _rhs(x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6], x0[7], x0[8], x0[9], x0[10],
-                  x0[11], x0[12], f0, f1, f2, f3, f4, f5, c)
-        k2 = _rhs(x0[0] + hh * k1[0], x0[1] + hh * k1[1], x0[2] + hh * k1[2],
-                  x0[3] + hh * k1[3], x0[4] + hh * k1[4], x0[5] + hh * k1[5],
-                  x0[6] + hh * k1[6], x0[7] + hh * k1[7], x0[8] + hh * k1[8],
-                  x0[9] + hh * k1[9], x0[10] + hh * k1[10], x0[11] + hh * k1[11],
-                  x0[12] + hh * k1[12], f0, f1, f2, f3, f4, f5, c)
-        k3 = _rhs(x0[0] + hh * k2[0], x0[1] + hh * k2[1], x0[2] + hh * k2[2],
-                  x0[3] + hh * k2[3], x0[4] + hh * k2[4], x0[5] + hh * k2[5],
-                  x0[6] + hh * k2[6], x0[7] + hh * k2[7], x0[8] + hh * k2[8],
-                  x0[9] + hh * k2[9], x0[10] + hh * k2[10], x0[11] + hh * k2[11],
-                  x0[12] + hh * k2[12], f0, f1, f2, f3, f4, f5, c)
-        k4 = _rhs(x0[0] + h * k3[0], x0[1] + h * k3[1], x0[2] + h * k3[2],
-                  x0[3] + h * k3[3], x0[4] + h * k3[4], x0[5] + h * k3[5],
-                  x0[6] + h * k3[6], x0[7] + h * k3[7], x0[8] + h * k3[8],
-                  x0[9] + h * k3[9], x0[10] + h * k3[10], x0[11] + h * k3[11],
-                  x0[12] + h * k3[12], f0, f1, f2, f3, f4, f5, c)
-        y = (x0[0] + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0]),
-             x0[1] + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1]),
-             x0[2] + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2]),
-             x0[3] + h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3]),
-             x0[4] + h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4]),
-             x0[5] + h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5]),
-             x0[6] + h6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6]),
-             x0[7] + h6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7]),
-             x0[8] + h6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8]),
-             x0[9] + h6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9]),
-             x0[10] + h6 * (k1[10] + 2.0 * (k2[10] + k3[10]) + k4[10]),
-             x0[11] + h6 * (k1[11] + 2.0 * (k2[11] + k3[11]) + k4[11]),
-             x0[12] + h6 * (k1[12] + 2.0 * (k2[12] + k3[12]) + k4[12]))
+        k1 = _rhs(
+            x0[0],
+            x0[1],
+            x0[2],
+            x0[3],
+            x0[4],
+            x0[5],
+            x0[6],
+            x0[7],
+            x0[8],
+            x0[9],
+            x0[10],
+            x0[11],
+            x0[12],
+            f0,
+            f1,
+            f2,
+            f3,
+            f4,
+            f5,
+            c,
+        )
+        k2 = _rhs(
+            x0[0] + hh * k1[0],
+            x0[1] + hh * k1[1],
+            x0[2] + hh * k1[2],
+            x0[3] + hh * k1[3],
+            x0[4] + hh * k1[4],
+            x0[5] + hh * k1[5],
+            x0[6] + hh * k1[6],
+            x0[7] + hh * k1[7],
+            x0[8] + hh * k1[8],
+            x0[9] + hh * k1[9],
+            x0[10] + hh * k1[10],
+            x0[11] + hh * k1[11],
+            x0[12] + hh * k1[12],
+            f0,
+            f1,
+            f2,
+            f3,
+            f4,
+            f5,
+            c,
+        )
+        k3 = _rhs(
+            x0[0] + hh * k2[0],
+            x0[1] + hh * k2[1],
+            x0[2] + hh * k2[2],
+            x0[3] + hh * k2[3],
+            x0[4] + hh * k2[4],
+            x0[5] + hh * k2[5],
+            x0[6] + hh * k2[6],
+            x0[7] + hh * k2[7],
+            x0[8] + hh * k2[8],
+            x0[9] + hh * k2[9],
+            x0[10] + hh * k2[10],
+            x0[11] + hh * k2[11],
+            x0[12] + hh * k2[12],
+            f0,
+            f1,
+            f2,
+            f3,
+            f4,
+            f5,
+            c,
+        )
+        k4 = _rhs(
+            x0[0] + h * k3[0],
+            x0[1] + h * k3[1],
+            x0[2] + h * k3[2],
+            x0[3] + h * k3[3],
+            x0[4] + h * k3[4],
+            x0[5] + h * k3[5],
+            x0[6] + h * k3[6],
+            x0[7] + h * k3[7],
+            x0[8] + h * k3[8],
+            x0[9] + h * k3[9],
+            x0[10] + h * k3[10],
+            x0[11] + h * k3[11],
+            x0[12] + h * k3[12],
+            f0,
+            f1,
+            f2,
+            f3,
+            f4,
+            f5,
+            c,
+        )
+        y = (
+            x0[0] + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0]),
+            x0[1] + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1]),
+            x0[2] + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2]),
+            x0[3] + h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3]),
+            x0[4] + h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4]),
+            x0[5] + h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5]),
+            x0[6] + h6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6]),
+            x0[7] + h6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7]),
+            x0[8] + h6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8]),
+            x0[9] + h6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9]),
+            x0[10] + h6 * (k1[10] + 2.0 * (k2[10] + k3[10]) + k4[10]),
+            x0[11] + h6 * (k1[11] + 2.0 * (k2[11] + k3[11]) + k4[11]),
+            x0[12] + h6 * (k1[12] + 2.0 * (k2[12] + k3[12]) + k4[12]),
+        )
         r_ = 1.0 / math.sqrt(y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9])
-        x0 = (y[0], y[1], y[2], y[3], y[4], y[5], y[6] * r_, y[7] * r_, y[8] * r_, y[9] * r_,
-              y[10], y[11], y[12])
+        x0 = (
+            y[0],
+            y[1],
+            y[2],
+            y[3],
+            y[4],
+            y[5],
+            y[6] * r_,
+            y[7] * r_,
+            y[8] * r_,
+            y[9] * r_,
+            y[10],
+            y[11],
+            y[12],
+        )
     for i in range(13):
         x[i] = x0[i]
 
@@ -348,15 +500,22 @@ def _contact_at(x: Array, c: Array) -> tuple[float, float, float, float]:
     R20 = 2.0 * (qx * qz - qw * qy)
     R21 = 2.0 * (qy * qz + qw * qx)
     R22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-    d = ((px + R00 * pex + R01 * pey + R02 * pez) * c[C_N]
-         + (py + R10 * pex + R11 * pey + R12 * pez) * c[C_N + 1]
-         + (pz + R20 * pex + R21 * pey + R22 * pez) * c[C_N + 2] - c[C_C0])
+    d = (
+        (px + R00 * pex + R01 * pey + R02 * pez) * c[C_N]
+        + (py + R10 * pex + R11 * pey + R12 * pez) * c[C_N + 1]
+        + (pz + R20 * pex + R21 * pey + R22 * pez) * c[C_N + 2]
+        - c[C_C0]
+    )
     if not d > 0.0:
         return d, 0.0, 0.0, 0.0
     cx, cy, cz = wy * pez - wz * pey, wz * pex - wx * pez, wx * pey - wy * pex
-    Fx, Fy, Fz = contact_force(d, vx + R00 * cx + R01 * cy + R02 * cz,
-                               vy + R10 * cx + R11 * cy + R12 * cz,
-                               vz + R20 * cx + R21 * cy + R22 * cz, c)
+    Fx, Fy, Fz = contact_force(
+        d,
+        vx + R00 * cx + R01 * cy + R02 * cz,
+        vy + R10 * cx + R11 * cy + R12 * cz,
+        vz + R20 * cx + R21 * cy + R22 * cz,
+        c,
+    )
     return d, Fx, Fy, Fz
 
 
@@ -381,7 +540,7 @@ def _advance(work: Array, w_in: Array, mode: int, nsub: int, c: Array, truth: Ar
                     s = s + c[C_G + 6 * i + j] * wj
             work[W_U + i] = s
     if nsub > 0:
-        integrate(work[:13], work[W_U:W_U + 6], c, nsub)
+        integrate(work[:13], work[W_U : W_U + 6], c, nsub)
     for i in range(13):
         truth[T_X + i] = work[i]
         truth[T_STATE + i] = work[i]
@@ -389,9 +548,28 @@ def _advance(work: Array, w_in: Array, mode: int, nsub: int, c: Array, truth: Ar
         truth[T_OMEGA + i] = work[W_OMEGA + i]
         truth[T_STATE + 13 + i] = work[W_OMEGA + i]
         truth[T_U + i] = work[W_U + i]
-    k = _rhs(work[0], work[1], work[2], work[3], work[4], work[5], work[6], work[7], work[8],
-             work[9], work[10], work[11], work[12], work[W_U], work[W_U + 1], work[W_U + 2],
-             work[W_U + 3], work[W_U + 4], work[W_U + 5], c)
+    k = _rhs(
+        work[0],
+        work[1],
+        work[2],
+        work[3],
+        work[4],
+        work[5],
+        work[6],
+        work[7],
+        work[8],
+        work[9],
+        work[10],
+        work[11],
+        work[12],
+        work[W_U],
+        work[W_U + 1],
+        work[W_U + 2],
+        work[W_U + 3],
+        work[W_U + 4],
+        work[W_U + 5],
+        c,
+    )
     for i in range(3):
         truth[T_ACC + i] = k[3 + i]
         truth[T_WDOT + i] = k[10 + i]
@@ -528,15 +706,17 @@ def _ft_true(R: tuple[float, ...], w: Array, o: int, s: Array, out: Array) -> in
         return -1
     W = S_R_WC
     # A = Rᵀ R_WC (C -> B)
-    A = (R[0] * s[W] + R[3] * s[W + 3] + R[6] * s[W + 6],
-         R[0] * s[W + 1] + R[3] * s[W + 4] + R[6] * s[W + 7],
-         R[0] * s[W + 2] + R[3] * s[W + 5] + R[6] * s[W + 8],
-         R[1] * s[W] + R[4] * s[W + 3] + R[7] * s[W + 6],
-         R[1] * s[W + 1] + R[4] * s[W + 4] + R[7] * s[W + 7],
-         R[1] * s[W + 2] + R[4] * s[W + 5] + R[7] * s[W + 8],
-         R[2] * s[W] + R[5] * s[W + 3] + R[8] * s[W + 6],
-         R[2] * s[W + 1] + R[5] * s[W + 4] + R[8] * s[W + 7],
-         R[2] * s[W + 2] + R[5] * s[W + 5] + R[8] * s[W + 8])
+    A = (
+        R[0] * s[W] + R[3] * s[W + 3] + R[6] * s[W + 6],
+        R[0] * s[W + 1] + R[3] * s[W + 4] + R[6] * s[W + 7],
+        R[0] * s[W + 2] + R[3] * s[W + 5] + R[6] * s[W + 8],
+        R[1] * s[W] + R[4] * s[W + 3] + R[7] * s[W + 6],
+        R[1] * s[W + 1] + R[4] * s[W + 4] + R[7] * s[W + 7],
+        R[1] * s[W + 2] + R[4] * s[W + 5] + R[7] * s[W + 8],
+        R[2] * s[W] + R[5] * s[W + 3] + R[8] * s[W + 6],
+        R[2] * s[W + 1] + R[5] * s[W + 4] + R[8] * s[W + 7],
+        R[2] * s[W + 2] + R[5] * s[W + 5] + R[8] * s[W + 8],
+    )
     fB0 = A[0] * w[o] + A[1] * w[o + 1] + A[2] * w[o + 2]
     fB1 = A[3] * w[o] + A[4] * w[o + 1] + A[5] * w[o + 2]
     fB2 = A[6] * w[o] + A[7] * w[o + 1] + A[8] * w[o + 2]
@@ -546,17 +726,26 @@ def _ft_true(R: tuple[float, ...], w: Array, o: int, s: Array, out: Array) -> in
     F, M = S_R_FT_B, S_M_FT
     for i in range(3):
         out[i] = s[F + 3 * i] * fB0 + s[F + 3 * i + 1] * fB1 + s[F + 3 * i + 2] * fB2
-        out[3 + i] = ((s[M + 3 * i] * fB0 + s[M + 3 * i + 1] * fB1 + s[M + 3 * i + 2] * fB2)
-                      + (s[F + 3 * i] * mB0 + s[F + 3 * i + 1] * mB1 + s[F + 3 * i + 2] * mB2))
+        out[3 + i] = (s[M + 3 * i] * fB0 + s[M + 3 * i + 1] * fB1 + s[M + 3 * i + 2] * fB2) + (
+            s[F + 3 * i] * mB0 + s[F + 3 * i + 1] * mB1 + s[F + 3 * i + 2] * mB2
+        )
     return 0
 
 
 @njit(cache=True, error_model="numpy")
 def _rot(qw: float, qx: float, qy: float, qz: float) -> tuple[float, ...]:
     """R_WB (row-major) of a unit quaternion."""
-    return (1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy),
-            2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx),
-            2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy))
+    return (
+        1.0 - 2.0 * (qy * qy + qz * qz),
+        2.0 * (qx * qy - qw * qz),
+        2.0 * (qx * qz + qw * qy),
+        2.0 * (qx * qy + qw * qz),
+        1.0 - 2.0 * (qx * qx + qz * qz),
+        2.0 * (qy * qz - qw * qx),
+        2.0 * (qx * qz - qw * qy),
+        2.0 * (qy * qz + qw * qx),
+        1.0 - 2.0 * (qx * qx + qy * qy),
+    )
 
 
 @njit(cache=True, error_model="numpy")
@@ -571,8 +760,17 @@ def rot_into(q: Array, out: Array) -> None:
 @njit(cache=True, error_model="numpy")
 def ft_true(R_WB: Array, w_C: Array, s: Array, out: Array) -> int:
     """out (6,) = noise-free, unsaturated FT wrench from the contact wrench w_C (see _ft_true)."""
-    R = (R_WB[0, 0], R_WB[0, 1], R_WB[0, 2], R_WB[1, 0], R_WB[1, 1], R_WB[1, 2],
-         R_WB[2, 0], R_WB[2, 1], R_WB[2, 2])
+    R = (
+        R_WB[0, 0],
+        R_WB[0, 1],
+        R_WB[0, 2],
+        R_WB[1, 0],
+        R_WB[1, 1],
+        R_WB[1, 2],
+        R_WB[2, 0],
+        R_WB[2, 1],
+        R_WB[2, 2],
+    )
     return _ft_true(R, w_C, 0, s, out)
 
 

@@ -4,7 +4,6 @@ How a row's runs are combined: :mod:`thex_sitl.sim.report_tables`; the plots:
 :mod:`thex_sitl.sim.report_plots`; the thesis' own figures: :mod:`thex_sitl.sim.report_thesis`.
 """
 
-
 from __future__ import annotations
 
 import json
@@ -24,8 +23,16 @@ from thex_sitl.sim.report_tables import (
 from thex_sitl.sim.report_thesis import RMS_COLS, THESIS_ROW_ORDER, THESIS_TABLES
 
 __all__ = [
-    "RMS_COLS", "THESIS_ROW_ORDER", "THESIS_TABLES", "TIMING_KEYS", "RowSummary", "aggregate",
-    "combine_rms", "markdown_tables", "write_csv", "write_report",
+    "RMS_COLS",
+    "THESIS_ROW_ORDER",
+    "THESIS_TABLES",
+    "TIMING_KEYS",
+    "RowSummary",
+    "aggregate",
+    "combine_rms",
+    "markdown_tables",
+    "write_csv",
+    "write_report",
 ]
 
 

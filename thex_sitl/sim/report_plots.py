@@ -57,8 +57,7 @@ def plot_bars(summaries: list[RowSummary], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     conds = _conditions(summaries)
-    by = {(s.row.level, s.row.task, s.row.noise, s.row.model_error, _variant(s.row)): s
-          for s in summaries}
+    by = {(s.row.level, s.row.task, s.row.noise, s.row.model_error, _variant(s.row)): s for s in summaries}
     fig, axes = plt.subplots(len(RMS_COLS), 1, figsize=(max(8.0, 0.7 * len(conds) + 2), 17), sharex=True)
     x = np.arange(len(conds))
     width = 0.2
@@ -92,9 +91,7 @@ def plot_bars(summaries: list[RowSummary], path: Path) -> Path:
         ax.set_axisbelow(True)
     axes[0].legend(ncol=4, fontsize=8, loc="lower left", bbox_to_anchor=(0, 1.02))
     axes[-1].set_xticks(x)
-    axes[-1].set_xticklabels(
-        [_cond_label(c) for c in conds], rotation=35, ha="right", fontsize=8
-    )
+    axes[-1].set_xticklabels([_cond_label(c) for c in conds], rotation=35, ha="right", fontsize=8)
     fig.suptitle(
         f"RMS errors per condition (task / noise / model error); log scale, axes cut at {BAR_FLOOR:g}",
         y=0.995,
@@ -112,8 +109,7 @@ def plot_continuity(summaries: list[RowSummary], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     conds = _conditions(summaries)
-    by = {(s.row.level, s.row.task, s.row.noise, s.row.model_error, _variant(s.row)): s
-          for s in summaries}
+    by = {(s.row.level, s.row.task, s.row.noise, s.row.model_error, _variant(s.row)): s for s in summaries}
     panels = [
         ("max_domega_rad_s", "max |Δω| per step [rad/s]"),
         ("contact_max_domega_rad_s", "max |Δω| per step,\n±50 ms of contact [rad/s]"),
@@ -138,9 +134,7 @@ def plot_continuity(summaries: list[RowSummary], path: Path) -> Path:
         ax.set_axisbelow(True)
     axes[0].legend(fontsize=8)
     axes[-1].set_xticks(x)
-    axes[-1].set_xticklabels(
-        [_cond_label(c) for c in conds], rotation=35, ha="right", fontsize=8
-    )
+    axes[-1].set_xticklabels([_cond_label(c) for c in conds], rotation=35, ha="right", fontsize=8)
     fig.suptitle("Propeller-speed continuity and QP time per condition")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -13,7 +13,6 @@ medians and the median of their 99th percentiles (build + solve, µs, on the cam
 with all workers busy; a single run's p99 is at the mercy of the OS scheduler, hence the median).
 """
 
-
 from __future__ import annotations
 
 import csv
@@ -111,9 +110,11 @@ def aggregate(campaign: Campaign, records: dict[str, dict[str, Any]]) -> list[Ro
                 sum(int(m["solver_failures"]) for m in ok),
                 sum(int(m["saturated_steps"]) for m in ok),
                 errs,
-                (sum(int(m.get("saturated_speed_steps", 0)) for m in ok),
-                 sum(int(m.get("saturated_rate_steps", 0)) for m in ok),
-                 sum(int(m.get("saturated_contact_steps", 0)) for m in ok)),
+                (
+                    sum(int(m.get("saturated_speed_steps", 0)) for m in ok),
+                    sum(int(m.get("saturated_rate_steps", 0)) for m in ok),
+                    sum(int(m.get("saturated_contact_steps", 0)) for m in ok),
+                ),
                 sum(int(m["steps"]) for m in ok),
             )
         )
@@ -157,12 +158,16 @@ def markdown_tables(campaign: Campaign, summaries: list[RowSummary]) -> str:
     variants = sorted({(s.row.gains, s.row.setup) for s in summaries})
     for level in ("acc", "jerk"):
         for gs, st in variants:
-            rows = _order([s for s in summaries
-                           if s.row.level == level and (s.row.gains, s.row.setup) == (gs, st)])
+            rows = _order(
+                [s for s in summaries if s.row.level == level and (s.row.gains, s.row.setup) == (gs, st)]
+            )
             if not rows:
                 continue
-            title = (LEVEL_TITLE[level] + ("" if gs == "default" else f", gains '{gs}'")
-                     + ("" if st == "default" else f", setup '{st}'"))
+            title = (
+                LEVEL_TITLE[level]
+                + ("" if gs == "default" else f", gains '{gs}'")
+                + ("" if st == "default" else f", setup '{st}'")
+            )
             lines += [
                 f"### {title}",
                 "",
@@ -184,8 +189,7 @@ def markdown_tables(campaign: Campaign, summaries: list[RowSummary]) -> str:
                 )
                 th = s.thesis
                 if th is not None:
-                    lines.append("| | | | thesis | " + " | ".join(_f(v) for v in th)
-                                 + " | | | | | | 25 |")
+                    lines.append("| | | | thesis | " + " | ".join(_f(v) for v in th) + " | | | | | | 25 |")
             lines.append("")
     # Degradation relative to each task's baseline: what the thesis' conclusions are about.
     lines += [
@@ -259,9 +263,11 @@ def columns_table(campaign: Campaign, records: dict[str, dict[str, Any]]) -> str
         for c in cols:
             vals = [float(m[c]) for m in ms if m.get(c) is not None]
             cells.append(_f(combine_column(c, vals)) if vals else "–")
-        lines.append(f"| {row.level} | {TASK_TITLE[row.task]} | {NOISE_TITLE[row.noise] or '–'} | "
-                     f"{MODEL_TITLE[row.model_error] or '–'} | {row.gains} | {row.setup} | "
-                     f"{len(ms)} | " + " | ".join(cells) + " |")
+        lines.append(
+            f"| {row.level} | {TASK_TITLE[row.task]} | {NOISE_TITLE[row.noise] or '–'} | "
+            f"{MODEL_TITLE[row.model_error] or '–'} | {row.gains} | {row.setup} | "
+            f"{len(ms)} | " + " | ".join(cells) + " |"
+        )
     lines.append("")
     return "\n".join(lines)
 

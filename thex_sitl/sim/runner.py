@@ -83,9 +83,11 @@ class RunSpec:
             object.__setattr__(self, name, v)
         if self.control_rate_hz is not None and not self.control_rate_hz > 0:
             raise ValueError(f"control_rate_hz must be > 0 Hz; got {self.control_rate_hz!r}")
-        for name, value, valid in (("noise", self.noise, NOISE_CHOICES),
-                                   ("model_error", self.model_error, MODEL_ERROR_CHOICES),
-                                   ("plant", self.plant, PLANT_CHOICES)):
+        for name, value, valid in (
+            ("noise", self.noise, NOISE_CHOICES),
+            ("model_error", self.model_error, MODEL_ERROR_CHOICES),
+            ("plant", self.plant, PLANT_CHOICES),
+        ):
             if value not in valid:
                 raise ValueError(f"{name} must be one of {', '.join(valid)}; got {value!r}")
 
@@ -129,17 +131,33 @@ class RunLog:
         cols = {name: block[:, a:b] if b - a > 1 else block[:, a] for name, (a, b) in _FLOAT_COLS.items()}
         fl = np.zeros((n, len(_FLAG_NAMES)), dtype=bool) if flags is None else flags
         cols.update((name, fl[:, i]) for i, name in enumerate(_FLAG_NAMES))
-        return RunLog(**cols, qp_iterations=np.zeros(n, dtype=np.int32),
-                      saturation=np.zeros(n, dtype=np.int8))
+        return RunLog(
+            **cols, qp_iterations=np.zeros(n, dtype=np.int32), saturation=np.zeros(n, dtype=np.int8)
+        )
 
 
 # Float columns of RunLog in the row block: name -> (first, end) column; computed after the run:
 # rpy_ref, rpy, att_err_B (from the logged R_ref and q).
-_FLOAT_SIZES = (("t_s", 1), ("p_ref_W", 3), ("p_W", 3), ("v_W", 3), ("p_meas_W", 3),
-                ("accel_meas_B", 3), ("gyro_meas_B", 3), ("omega_cmd", 6), ("omega_true", 6),
-                ("wrench_ref_C", 6), ("wrench_true_C", 6), ("wrench_meas_C", 6),
-                ("qp_eq_residual", 1), ("qp_build_us", 1), ("qp_solve_us", 1),
-                ("rpy_ref", 3), ("rpy", 3), ("att_err_B", 3))
+_FLOAT_SIZES = (
+    ("t_s", 1),
+    ("p_ref_W", 3),
+    ("p_W", 3),
+    ("v_W", 3),
+    ("p_meas_W", 3),
+    ("accel_meas_B", 3),
+    ("gyro_meas_B", 3),
+    ("omega_cmd", 6),
+    ("omega_true", 6),
+    ("wrench_ref_C", 6),
+    ("wrench_true_C", 6),
+    ("wrench_meas_C", 6),
+    ("qp_eq_residual", 1),
+    ("qp_build_us", 1),
+    ("qp_solve_us", 1),
+    ("rpy_ref", 3),
+    ("rpy", 3),
+    ("att_err_B", 3),
+)
 _FLOAT_COLS: dict[str, tuple[int, int]] = {}
 _c = 0
 for _name, _size in _FLOAT_SIZES:
@@ -165,13 +183,38 @@ def _f8_all(xs: _LogVectors) -> _LogVectors:
 
 
 @njit(cache=True)
-def _write_row(k: int, block: Array, flags: Array, iterations: Array, logged: Array,
-               R_ref_log: Array, q_log: Array,
-               t: float, p_ref: Array, p: Array, v: Array, p_meas: Array, accel: Array,
-               gyro: Array, omega_cmd: Array, omega_true: Array, w_ref: Array, w_true: Array,
-               w_meas: Array, eq_res: float, build_us: float, solve_us: float, R_ref: Array,
-               q: Array, wants: bool, true_contact: bool, ctrl_contact: bool, solved: bool,
-               saturated: bool, n_iter: int) -> None:
+def _write_row(
+    k: int,
+    block: Array,
+    flags: Array,
+    iterations: Array,
+    logged: Array,
+    R_ref_log: Array,
+    q_log: Array,
+    t: float,
+    p_ref: Array,
+    p: Array,
+    v: Array,
+    p_meas: Array,
+    accel: Array,
+    gyro: Array,
+    omega_cmd: Array,
+    omega_true: Array,
+    w_ref: Array,
+    w_true: Array,
+    w_meas: Array,
+    eq_res: float,
+    build_us: float,
+    solve_us: float,
+    R_ref: Array,
+    q: Array,
+    wants: bool,
+    true_contact: bool,
+    ctrl_contact: bool,
+    solved: bool,
+    saturated: bool,
+    n_iter: int,
+) -> None:
     """Row k of the log: the float block in the order of _FLOAT_SIZES, the flag columns in the
     order of _FLAG_NAMES, the iteration count, R_ref and q."""
     row = block[k]
@@ -216,10 +259,19 @@ def estimate_metrics(log: RunLog, task: Task) -> dict[str, float | None]:
     logged)."""
     sel = list(task.contact.contact_type.selected)
     werr = np.linalg.norm(log.wrench_meas_C[:, sel] - log.wrench_ref_C[:, sel], axis=1)
-    m = compute_metrics(log.t_s, log.p_ref_W - log.p_meas_W, log.att_err_B, werr,
-                        log.wants_contact, log.omega_cmd, log.true_contact,
-                        log.qp_build_us + log.qp_solve_us, log.qp_solved, log.saturated,
-                        log.saturation)
+    m = compute_metrics(
+        log.t_s,
+        log.p_ref_W - log.p_meas_W,
+        log.att_err_B,
+        werr,
+        log.wants_contact,
+        log.omega_cmd,
+        log.true_contact,
+        log.qp_build_us + log.qp_solve_us,
+        log.qp_solved,
+        log.saturated,
+        log.saturation,
+    )
     return {"rms_x": m.rms_x, "rms_y": m.rms_y, "rms_z": m.rms_z, "rms_wrench": m.rms_wrench}
 
 
@@ -233,17 +285,29 @@ def build_plant(spec: RunSpec, params: VehicleParams, task: Task) -> Plant:
     return Plant(params, wall=task.wall, motors=motors, dt_s=dt)
 
 
-def build_controller(spec: RunSpec, params: VehicleParams, task: Task,
-                     rng: np.random.Generator) -> QpController:
+def build_controller(
+    spec: RunSpec, params: VehicleParams, task: Task, rng: np.random.Generator
+) -> QpController:
     cfg = ControllerConfig(level=spec.level, dt_s=1.0 / task.control_rate_hz, solver=spec.solver)
     if spec.controller:
         from thex_sitl.control.config import config_from_dict
 
-        cfg = config_from_dict(spec.controller, source="controller overrides", level=spec.level,
-                               dt_s=cfg.dt_s, solver=spec.solver)
+        cfg = config_from_dict(
+            spec.controller,
+            source="controller overrides",
+            level=spec.level,
+            dt_s=cfg.dt_s,
+            solver=spec.solver,
+        )
     ctrl_params, ctrl_G = perturb_model(params, spec.model_error, spec.model_error_max, rng)
-    model = ControllerModel(ctrl_params, ctrl_G, task.wall, task.contact,
-                            contact_on_N=task.contact_on_N, contact_off_N=task.contact_off_N)
+    model = ControllerModel(
+        ctrl_params,
+        ctrl_G,
+        task.wall,
+        task.contact,
+        contact_on_N=task.contact_on_N,
+        contact_off_N=task.contact_off_N,
+    )
     return make_controller(model, cfg)
 
 
@@ -276,8 +340,9 @@ def spawn_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     return rng_model, rng_sensors
 
 
-def load_inputs(spec: RunSpec, params: VehicleParams | None = None,
-                task: Task | None = None) -> tuple[VehicleParams, Task]:
+def load_inputs(
+    spec: RunSpec, params: VehicleParams | None = None, task: Task | None = None
+) -> tuple[VehicleParams, Task]:
     """(vehicle, task) of a run: those given, else loaded from the spec (vehicle: ``spec.vehicle``,
     else the task file's ``vehicle`` key, else the shipped one), checked against each other
     before anything flies (:func:`thex_sitl.sim.task.check_reachable`; the vehicle's own checks
@@ -285,8 +350,11 @@ def load_inputs(spec: RunSpec, params: VehicleParams | None = None,
     task = task or task_of(spec)
     if params is None:
         path = spec.vehicle or task.vehicle_path
-        params = (default_vehicle() if path is None
-                  else load_vehicle(path, allow_ill_conditioned=spec.allow_ill_conditioned))
+        params = (
+            default_vehicle()
+            if path is None
+            else load_vehicle(path, allow_ill_conditioned=spec.allow_ill_conditioned)
+        )
     check_reachable(task, params)
     return params, task
 
@@ -307,8 +375,7 @@ class SimSide:
     ``meas`` is the current measurement; ``step(ω)`` advances one control period and returns
     the next one. The MAVLink plant process and the PX4 simulator wrap this same object."""
 
-    def __init__(self, spec: RunSpec, params: VehicleParams | None = None,
-                 task: Task | None = None) -> None:
+    def __init__(self, spec: RunSpec, params: VehicleParams | None = None, task: Task | None = None) -> None:
         self.spec = spec
         self.params, self.task = load_inputs(spec, params, task)
         self.dt_s = 1.0 / self.task.control_rate_hz
@@ -324,9 +391,14 @@ class SimSide:
         sensing = thesis_noise(spec.noise)
         if spec.controller.get("wdot_source") == "measured":  # the vehicle has that sensor
             sensing = replace(sensing, wdot_enabled=True)
-        self.sensors = SensorSuite(self.params, sensing, rng_sensors, self.dt_s,
-                                   wall=self.task.wall,
-                                   ft_offset=FtOffset(spec.ft_bias_S, spec.ft_drift_S_per_s))
+        self.sensors = SensorSuite(
+            self.params,
+            sensing,
+            rng_sensors,
+            self.dt_s,
+            wall=self.task.wall,
+            ft_offset=FtOffset(spec.ft_bias_S, spec.ft_drift_S_per_s),
+        )
         self.k = 0
         self.meas: Measurement = self.sensors.measure(self.plant)
 
@@ -344,13 +416,14 @@ class SimSide:
         self.plant.set_ground(Ground(z_m=float(ground_z_m)))
         p0 = self.task.initial_position_W
         if spawn == "ground":
-            self.plant.reset(np.array([p0[0], p0[1], self.plant.resting_height_m()]),
-                             self.task.initial_q_WB,
-                             omega_rad_s=np.full(6, self.params.omega_min_rad_s))
+            self.plant.reset(
+                np.array([p0[0], p0[1], self.plant.resting_height_m()]),
+                self.task.initial_q_WB,
+                omega_rad_s=np.full(6, self.params.omega_min_rad_s),
+            )
             self.meas = self.sensors.measure(self.plant)
         elif ground_z_m > p0[2]:
-            raise ValueError(f"--ground {ground_z_m:g} m is above the task's start "
-                             f"(z = {p0[2]:g} m)")
+            raise ValueError(f"--ground {ground_z_m:g} m is above the task's start (z = {p0[2]:g} m)")
 
     def step(self, omega_rad_s: Array) -> Measurement:
         self.plant.step(omega_rad_s)
@@ -360,26 +433,30 @@ class SimSide:
 
     def truth(self) -> Truth:
         st = self.plant.state
-        return Truth(st.t_s, st.p_W, st.v_W, st.q_WB, st.omega_rad_s,
-                     self.plant.contact_wrench_C(), self.plant.in_contact())
+        return Truth(
+            st.t_s,
+            st.p_W,
+            st.v_W,
+            st.q_WB,
+            st.omega_rad_s,
+            self.plant.contact_wrench_C(),
+            self.plant.in_contact(),
+        )
 
 
 class ControllerSide:
     """The control half of the loop: the controller (same object in every loop), the task's
     reference, and the run's log, filled row by row."""
 
-    def __init__(self, spec: RunSpec, params: VehicleParams | None = None,
-                 task: Task | None = None) -> None:
+    def __init__(self, spec: RunSpec, params: VehicleParams | None = None, task: Task | None = None) -> None:
         self.spec = spec
         self.params, self.task = load_inputs(spec, params, task)
         self.dt_s = 1.0 / self.task.control_rate_hz
         rng_model, _ = spawn_rngs(spec.seed)
-        self.ctrl: QpController | SafetySupervisor = build_controller(spec, self.params, self.task,
-                                                                      rng_model)
+        self.ctrl: QpController | SafetySupervisor = build_controller(spec, self.params, self.task, rng_model)
         if spec.supervised:
             self.ctrl = SafetySupervisor(self.ctrl, SupervisorConfig(**spec.supervisor))
-        self.ft_comp = (FtCompensator(ToolModel.of(self.params), self.dt_s)
-                        if spec.ft_compensation else None)
+        self.ft_comp = FtCompensator(ToolModel.of(self.params), self.dt_s) if spec.ft_compensation else None
         self.traj = self.task.reference()
         self.n = n_steps(spec, self.task)
         self._block = np.zeros((self.n, FLOAT_WIDTH))  # the float columns of the log view it
@@ -396,8 +473,14 @@ class ControllerSide:
             meas = self.ft_comp.apply(meas, wants_contact=False)
         self.ctrl.reset(meas)
 
-    def step(self, k: int, meas: Measurement, truth: Truth | None,
-             t_ref_s: float | None = None, missing: frozenset[str] = frozenset()) -> Command:
+    def step(
+        self,
+        k: int,
+        meas: Measurement,
+        truth: Truth | None,
+        t_ref_s: float | None = None,
+        missing: frozenset[str] = frozenset(),
+    ) -> Command:
         """Control period k: reference at k·dt (or at ``t_ref_s``), one controller step, log row k.
         ``missing``: channel groups that did not arrive (used by the supervisor)."""
         ref = self.traj.at(k * self.dt_s if t_ref_s is None else t_ref_s)
@@ -411,34 +494,73 @@ class ControllerSide:
             self.log_row(k, ref, meas, cmd, truth)
         return cmd
 
-    def log_row(self, k: int, ref: Reference, meas: Measurement, cmd: Command,
-                truth: Truth | None) -> None:
+    def log_row(self, k: int, ref: Reference, meas: Measurement, cmd: Command, truth: Truth | None) -> None:
         w_meas_C = self.ctrl.last_contact_wrench_meas_C
         if truth is None:  # a real vehicle: log what the controller believes
-            truth = Truth(meas.t_s, meas.p_W, meas.v_W, meas.q_WB, meas.omega_rad_s, w_meas_C,
-                          bool(self.ctrl.in_contact))
+            truth = Truth(
+                meas.t_s,
+                meas.p_W,
+                meas.v_W,
+                meas.q_WB,
+                meas.omega_rad_s,
+                w_meas_C,
+                bool(self.ctrl.in_contact),
+            )
         info = cmd.info
-        vecs = (ref.p_W, truth.p_W, truth.v_W, meas.p_W, meas.accel_B, meas.gyro_B,
-                cmd.omega_rad_s, truth.omega_rad_s, ref.wrench_C, truth.wrench_C, w_meas_C)
+        vecs = (
+            ref.p_W,
+            truth.p_W,
+            truth.v_W,
+            meas.p_W,
+            meas.accel_B,
+            meas.gyro_B,
+            cmd.omega_rad_s,
+            truth.omega_rad_s,
+            ref.wrench_C,
+            truth.wrench_C,
+            w_meas_C,
+        )
         R, q, t = ref.R_WB_ref, truth.q_WB, truth.t_s
         flags = (ref.contact, truth.in_contact, cmd.in_contact, info.ok, cmd.saturated)
         try:
             self._write(k, t, vecs, R, q, flags, cmd)
         except (TypeError, NumbaError):  # not float64 arrays (e.g. lists from a test harness)
             b = tuple(bool(f) for f in flags)
-            self._write(k, float(t), _f8_all(vecs), _f8(R), _f8(q), (b[0], b[1], b[2], b[3], b[4]),
-                        cmd)
+            self._write(k, float(t), _f8_all(vecs), _f8(R), _f8(q), (b[0], b[1], b[2], b[3], b[4]), cmd)
         self.log.saturation[k] = cmd.saturation
         self.statuses[info.status] = self.statuses.get(info.status, 0) + 1
         if k >= self.rows:
             self.rows = k + 1
 
-    def _write(self, k: int, t: float, vecs: _LogVectors, R: Any, q: Any,
-               flags: tuple[bool, bool, bool, bool, bool], cmd: Command) -> None:
+    def _write(
+        self,
+        k: int,
+        t: float,
+        vecs: _LogVectors,
+        R: Any,
+        q: Any,
+        flags: tuple[bool, bool, bool, bool, bool],
+        cmd: Command,
+    ) -> None:
         info = cmd.info
-        _write_row(k, self._block, self._flags, self.log.qp_iterations, self._logged, self._R_ref,
-                   self._q_true, t, *vecs, info.eq_residual, info.build_time_us,
-                   info.solve_time_us, R, q, *flags, int(info.iterations))
+        _write_row(
+            k,
+            self._block,
+            self._flags,
+            self.log.qp_iterations,
+            self._logged,
+            self._R_ref,
+            self._q_true,
+            t,
+            *vecs,
+            info.eq_residual,
+            info.build_time_us,
+            info.solve_time_us,
+            R,
+            q,
+            *flags,
+            int(info.iterations),
+        )
 
     def result(self) -> RunResult:
         """RunResult of the rows logged so far: a flight cut short keeps its first rows, periods
@@ -454,8 +576,11 @@ class ControllerSide:
         log.rpy_ref[:] = rots_to_rpy(R_ref)
         log.rpy[:] = rots_to_rpy(R_true)
         sup = self.ctrl if isinstance(self.ctrl, SafetySupervisor) else None
-        m = replace(metrics_of(log, self.task), vehicle=self.params.name,
-                    vehicle_file=vehicle_label(self.spec, self.task))
+        m = replace(
+            metrics_of(log, self.task),
+            vehicle=self.params.name,
+            vehicle_file=vehicle_label(self.spec, self.task),
+        )
         tare = tuple(r.reason for r in self.ft_comp.results) if self.ft_comp is not None else ()
         return RunResult(self.spec, log, m, dict(self.statuses), sup, tare)
 
@@ -464,16 +589,31 @@ def metrics_of(log: RunLog, task: Task) -> RunMetrics:
     """The run's metrics from its log (thex_sitl.sim.metrics documents the definitions)."""
     sel = list(task.contact.contact_type.selected)
     werr = np.linalg.norm(log.wrench_true_C[:, sel] - log.wrench_ref_C[:, sel], axis=1)
-    m = compute_metrics(log.t_s, log.p_ref_W - log.p_W, log.att_err_B, werr, log.wants_contact,
-                        log.omega_cmd, log.true_contact, log.qp_build_us + log.qp_solve_us,
-                        log.qp_solved, log.saturated, log.saturation)
+    m = compute_metrics(
+        log.t_s,
+        log.p_ref_W - log.p_W,
+        log.att_err_B,
+        werr,
+        log.wants_contact,
+        log.omega_cmd,
+        log.true_contact,
+        log.qp_build_us + log.qp_solve_us,
+        log.qp_solved,
+        log.saturated,
+        log.saturation,
+    )
     if task.wall is None:
         return m
     # Loaded: the normal-force reference at or above the jerk level's default floor (f_min + its
     # margin), where neither level's floor shapes what it pushes.
     floor = task.contact.f_min_N + ControllerConfig().jerk_force_margin_N
-    cs = ContactSeries(log.wrench_ref_C[:, 0], log.wrench_true_C[:, 0],
-                       log.v_W @ task.wall.R_WC[:, 0], log.ctrl_contact, floor)
+    cs = ContactSeries(
+        log.wrench_ref_C[:, 0],
+        log.wrench_true_C[:, 0],
+        log.v_W @ task.wall.R_WC[:, 0],
+        log.ctrl_contact,
+        floor,
+    )
     return replace(m, **contact_diagnostics(log.t_s, werr, log.wants_contact, log.true_contact, cs))
 
 
@@ -490,8 +630,9 @@ class SimPlant:
     def reset(self) -> Measurement:
         return self.sim.meas
 
-    def period(self, k: int, meas: Measurement
-               ) -> tuple[int, Measurement, Truth, float | None, frozenset[str]]:
+    def period(
+        self, k: int, meas: Measurement
+    ) -> tuple[int, Measurement, Truth, float | None, frozenset[str]]:
         missing: frozenset[str] = frozenset()
         if self.inj is not None:
             meas, missing = self.inj.apply(k * self.sim.dt_s, meas)
@@ -508,8 +649,11 @@ def run(spec: RunSpec, params: VehicleParams | None = None, task: Task | None = 
     ctl = ControllerSide(spec, params, task)
     schedule = FaultSchedule.of(spec.faults)
     inner = ctl.ctrl.controller if isinstance(ctl.ctrl, SafetySupervisor) else ctl.ctrl
-    inj = FaultInjector(schedule, sim.plant, inner, (params.ft_force_range_N,
-                                                     params.ft_torque_range_N_m)) if schedule else None
+    inj = (
+        FaultInjector(schedule, sim.plant, inner, (params.ft_force_range_N, params.ft_torque_range_N_m))
+        if schedule
+        else None
+    )
     with frozen_heap():
         fly(ctl, SimPlant(sim, inj))
     return ctl.result()
@@ -559,9 +703,14 @@ def vmaps(R_ref: Array, R: Array) -> Array:
 
 def rots_to_rpy(R: Array) -> Array:
     """Row-wise :func:`thex_sitl.model.so3.rot_to_rpy` for (N, 3, 3) stacks."""
-    return np.stack([np.arctan2(R[:, 2, 1], R[:, 2, 2]),
-                     np.arcsin(np.clip(-R[:, 2, 0], -1.0, 1.0)),
-                     np.arctan2(R[:, 1, 0], R[:, 0, 0])], axis=1)
+    return np.stack(
+        [
+            np.arctan2(R[:, 2, 1], R[:, 2, 2]),
+            np.arcsin(np.clip(-R[:, 2, 0], -1.0, 1.0)),
+            np.arctan2(R[:, 1, 0], R[:, 0, 0]),
+        ],
+        axis=1,
+    )
 
 
 def with_overrides(spec: RunSpec, **kw: Any) -> RunSpec:

@@ -333,8 +333,9 @@ class SensorSuite:
         if self._ft_extra and cfg.ft_enabled:
             ft = b[22:28]
             R = _rot(truth[6:10])
-            ft += tool_load_S(self.params, R, truth[10:13], truth[pk.T_ACC : pk.T_ACC + 3],
-                              truth[pk.T_WDOT : pk.T_WDOT + 3])
+            ft += tool_load_S(
+                self.params, R, truth[10:13], truth[pk.T_ACC : pk.T_ACC + 3], truth[pk.T_WDOT : pk.T_WDOT + 3]
+            )
             if self._ft_offset is not None:
                 ft += self._ft_offset.at(t_s)
             np.clip(ft, -self._ft_range, self._ft_range, out=ft)

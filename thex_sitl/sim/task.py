@@ -230,9 +230,7 @@ def _number(
     return x
 
 
-def _vector(
-    table: dict[str, Any], key: str, where: str, n: int, default: Array | None = None
-) -> Array:
+def _vector(table: dict[str, Any], key: str, where: str, n: int, default: Array | None = None) -> Array:
     if key not in table and default is not None:
         return default.copy()
     v = _get(table, key, where)
@@ -270,9 +268,7 @@ def _table(doc: dict[str, Any], key: str, where: str, required: bool) -> dict[st
     return t
 
 
-def _pair(
-    table: dict[str, Any], key: str, where: str, default: tuple[float, float]
-) -> tuple[float, float]:
+def _pair(table: dict[str, Any], key: str, where: str, default: tuple[float, float]) -> tuple[float, float]:
     if key not in table:
         return default
     v = _vector(table, key, where, 2)
@@ -333,18 +329,14 @@ def _parse_contact(
     type_name = _string(t, "type", where)
     valid = [c.value for c in ContactType]
     if type_name not in valid:
-        raise TaskError(
-            f"{where}: 'type' = {type_name!r} is not a contact type; valid: {', '.join(valid)}"
-        )
+        raise TaskError(f"{where}: 'type' = {type_name!r} is not a contact type; valid: {', '.join(valid)}")
     base = ContactParams()
     try:
         params = ContactParams(
             contact_type=ContactType(type_name),
             f_min_N=_number(t, "f_min_N", where, nonnegative=True),
             mu_s=_number(t, "mu_s", where, positive=True),
-            mu_torsion_m=_number(
-                t, "mu_torsion_m", where, positive=True, default=base.mu_torsion_m
-            ),
+            mu_torsion_m=_number(t, "mu_torsion_m", where, positive=True, default=base.mu_torsion_m),
             y_range_m=_pair(t, "y_range_m", where, base.y_range_m),
             z_range_m=_pair(t, "z_range_m", where, base.z_range_m),
             cone_sides=_integer(t, "cone_sides", where, base.cone_sides),
@@ -366,9 +358,7 @@ def _parse_contact(
     for i, w in enumerate(raw):
         v = _vector({"w": w}, "w", where, 2) if isinstance(w, list) and len(w) == 2 else None
         if v is None or not v[0] < v[1]:
-            raise TaskError(
-                f"{where}: 'windows_s[{i}]' must be [begin_s, end_s] with begin < end, got {w!r}"
-            )
+            raise TaskError(f"{where}: 'windows_s[{i}]' must be [begin_s, end_s] with begin < end, got {w!r}")
         a, b = float(v[0]), float(v[1])
         windows.append((a, b))
     return params, ContactDetection(f_on, f_off), tuple(windows)
@@ -385,8 +375,10 @@ def parse_task(doc: dict[str, Any], source: str = "<memory>") -> Task:
     if "vehicle" in doc:
         vehicle_path = str(Path(source).parent / _string(doc, "vehicle", source))
         if not Path(vehicle_path).is_file():
-            raise TaskError(f"{source}: 'vehicle' = {doc['vehicle']!r}: no such file "
-                            f"({vehicle_path}; relative paths start at the task file)")
+            raise TaskError(
+                f"{source}: 'vehicle' = {doc['vehicle']!r}: no such file "
+                f"({vehicle_path}; relative paths start at the task file)"
+            )
 
     w_init = f"{source} [initial]"
     initial = _table(doc, "initial", source, required=True)
@@ -435,9 +427,7 @@ def parse_task(doc: dict[str, Any], source: str = "<memory>") -> Task:
         if wall is None and (np.any(f != 0) or np.any(m != 0)):
             raise TaskError(f"{where}: a nonzero contact wrench needs a [wall]")
         if f[0] < 0:
-            raise TaskError(
-                f"{where}: 'force_C_N'[0] = {f[0]} < 0; a wall can only be pushed (f_x >= 0)"
-            )
+            raise TaskError(f"{where}: 'force_C_N'[0] = {f[0]} < 0; a wall can only be pushed (f_x >= 0)")
         wrench_list.append(np.concatenate([f, m]))
         v_list.append(_vector(wp, "velocity_W_m_s", where, 3, default=zero3))
     if wall is None and windows:
@@ -483,8 +473,7 @@ def load_task(name_or_path: str | Path) -> Task:
         path = Path(name_or_path)
         if path.suffix != ".toml" and not path.exists():
             raise TaskError(
-                f"unknown task {key!r}; valid names: {', '.join(TASK_FILES)}, "
-                "or a path to a .toml task file"
+                f"unknown task {key!r}; valid names: {', '.join(TASK_FILES)}, or a path to a .toml task file"
             )
     return parse_task(read_toml(path, "task file", TaskError), source=str(path))
 
@@ -495,24 +484,34 @@ def check_reachable(task: Task, vehicle: VehicleParams, margin: float = THRUST_M
     rotor inside [ω_min², ω_max²] shrunk by ``margin`` of its width at each end (the static
     allocation of :mod:`thex_sitl.model.allocation`, exact 1-D LP along the wrench). The error
     names the waypoint, the key, the number and the achievable maximum."""
-    G = wrench_map_of(vehicle.c_f, vehicle.c_tau, vehicle.spin, vehicle.arm_length_m,
-                      vehicle.tilt_rad, vehicle.first_arm_azimuth_rad)
+    G = wrench_map_of(
+        vehicle.c_f,
+        vehicle.c_tau,
+        vehicle.spin,
+        vehicle.arm_length_m,
+        vehicle.tilt_rad,
+        vehicle.first_arm_azimuth_rad,
+    )
     lo, hi = margin_box(vehicle.omega_min_rad_s**2, vehicle.omega_max_rad_s**2, margin)
     R_WC = np.eye(3) if task.wall is None else task.wall.R_WC
     pct = f"{100 * margin:g} %"
     who = f"vehicle {vehicle.name!r}"
     zero = np.zeros(6)
     poses = [(f"{task.source} [initial]", task.R0_WB, zero)]
-    poses += [(f"{task.source} [[waypoint]] #{i}", task.waypoint_R_WB[i], task.waypoint_wrench_C[i])
-              for i in range(len(task.waypoint_t_s))]
+    poses += [
+        (f"{task.source} [[waypoint]] #{i}", task.waypoint_R_WB[i], task.waypoint_wrench_C[i])
+        for i in range(len(task.waypoint_t_s))
+    ]
     for where, R, w in poses:
         Gv = G_v_of(G, R)
         b0 = static_rhs(vehicle.mass_kg, R, vehicle.p_ee_B_m, R_WC, zero)
         rpy = np.round(np.degrees(rot_to_rpy(R)), 3).tolist()
         s_lo, s_hi = ray_interval(Gv, b0, np.zeros(6), lo, hi)
         if not s_lo <= 0.0 <= s_hi:
-            raise TaskError(f"{where}: 'rpy_deg' = {rpy}: {who} cannot hover at this attitude "
-                            f"with every rotor inside its speed range less the {pct} thrust margin")
+            raise TaskError(
+                f"{where}: 'rpy_deg' = {rpy}: {who} cannot hover at this attitude "
+                f"with every rotor inside its speed range less the {pct} thrust margin"
+            )
         if not np.any(w != 0):
             continue
         b1 = static_rhs(0.0, R, vehicle.p_ee_B_m, R_WC, w)
@@ -524,4 +523,5 @@ def check_reachable(task: Task, vehicle: VehicleParams, margin: float = THRUST_M
                 f"{where}: 'force_C_N' = {f} N (torque_C_N_m = {np.round(w[3:], 4).tolist()}) is "
                 f"out of reach of {who} at 'rpy_deg' = {rpy}: along this wrench it can push at "
                 f"most {cap * float(np.linalg.norm(w[:3])):.3f} N ({100 * cap:.0f} % of the "
-                f"reference) with every rotor inside its speed range less the {pct} thrust margin")
+                f"reference) with every rotor inside its speed range less the {pct} thrust margin"
+            )
