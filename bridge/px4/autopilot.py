@@ -41,6 +41,9 @@ MODE_NAMES = {
 _ARMING_COMMANDS = ((176, "offboard mode"), (400, "arming"))  # MAV_CMD_DO_SET_MODE, ..._ARM_DISARM
 ARM_ATTEMPTS = 5  # in-step sequences tried before a refusal ends the flight
 ARM_RETRY_US = 2_000_000  # autopilot time between their starts
+PROBE_LEAD_US = 3_000_000  # the Zenoh probe's sample: this long before offboard (autopilot clock)
+PROBE_WAIT_US = 500_000  # an unanswered probe is sent again after this (autopilot clock)
+PROBE_ATTEMPTS = 3
 
 
 def _refusal_reason(link: Link, fell_back: bool) -> str:
@@ -57,6 +60,70 @@ def _refusal_reason(link: Link, fell_back: bool) -> str:
         "subscriptions to this session once and they did not take; restart PX4 with this "
         "side listening"
     )
+
+
+def _require_subscribed(io: Px4Io) -> None:
+    assert io.sink is not None
+    missing = io.sink.unsubscribed()
+    if missing:
+        raise ControllerError(
+            f"PX4 has not subscribed to {', '.join(missing)} over Zenoh: its "
+            "commands and offboard signal would go nowhere (PX4's zenoh-pico "
+            "declares its subscriptions once, when it connects; lost, e.g. over "
+            "UDP on a loaded machine, they never come back): restart PX4 with "
+            "this side listening"
+        )
+
+
+class ZenohProbe:
+    """Does PX4 hear what we publish on Zenoh? Before the arming sequence, a disarm
+    (MAV_CMD_COMPONENT_ARM_DISARM 0: accepted, and nothing happens while disarmed) goes as a
+    vehicle_command over Zenoh; PX4 answers it with a COMMAND_ACK over MAVLink. Unanswered
+    within ``PROBE_WAIT_US`` of PX4's clock, our publishers are declared again
+    (:meth:`bridge.px4.zenoh_px4.Px4MotorSink.redeclare`) and the probe is sent again,
+    ``PROBE_ATTEMPTS`` times at most; then the flight ends before arming, saying why."""
+
+    def __init__(self, due_us: int) -> None:
+        self.due_us = due_us
+        self.sent_us: int | None = None
+        self.attempts = 0
+        self.done = False
+
+    def step(self, link: Link, io: Px4Io, t_us: int) -> None:
+        """At each new sample ``t_us`` until :attr:`done`."""
+        assert io.sink is not None
+        if self.sent_us is None:
+            if t_us >= self.due_us:
+                _require_subscribed(io)
+                link.acks.pop(MAV_CMD_COMPONENT_ARM_DISARM, None)
+                io.sink.send_command(t_us, MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), (245, 190), link.target)
+                self.sent_us = t_us
+                self.attempts += 1
+            return
+        if link.acks.pop(MAV_CMD_COMPONENT_ARM_DISARM, None) is not None:
+            self.done = True
+            if self.attempts > 1:
+                link.log(
+                    f"PX4 answered our Zenoh probe once our publishers were declared again "
+                    f"(probe {self.attempts} of {PROBE_ATTEMPTS})"
+                )
+            return
+        if t_us - self.sent_us < PROBE_WAIT_US:
+            return
+        if self.attempts >= PROBE_ATTEMPTS:
+            raise ControllerError(
+                f"PX4 answered none of our commands over Zenoh ({self.attempts} probes from "
+                f"t = {self.due_us * 1e-6:.3f} s of its clock, our publishers declared again "
+                "after each): it gets none of our Zenoh samples either; restart PX4 with this "
+                "side listening"
+            )
+        io.sink.redeclare()
+        link.log(
+            f"PX4 did not answer our Zenoh probe of t = {self.sent_us * 1e-6:.3f} s within "
+            f"{PROBE_WAIT_US * 1e-6:g} s of its clock: our Zenoh publishers declared again "
+            f"(probe {self.attempts + 1} of {PROBE_ATTEMPTS})"
+        )
+        self.sent_us, self.due_us = None, t_us
 
 
 def _arming_schedule(t_mode_us: int) -> tuple[list[tuple[int, int, tuple[float, ...]]], int]:
@@ -154,6 +221,7 @@ class Px4Autopilot:
             "and the flight 0.2 s later (over Zenoh, in step with the samples)"
         )
         sched, t_fly = _arming_schedule(t_mode)
+        probe = ZenohProbe(t_mode - PROBE_LEAD_US)
         attempts = 1
         answered = -1
         acks = link.acks
@@ -204,16 +272,17 @@ class Px4Autopilot:
                     )
                 if (problem := io.key_problem()) is not None:
                     raise ControllerError(problem)  # PX4's keys are not ours (zenoh_keys)
-                if sched and t >= sched[0][0]:
-                    missing = io.sink.unsubscribed()
-                    if missing:
-                        raise ControllerError(
-                            f"PX4 has not subscribed to {', '.join(missing)} over Zenoh: its "
-                            "commands and offboard signal would go nowhere (PX4's zenoh-pico "
-                            "declares its subscriptions once, when it connects; lost, e.g. over "
-                            "UDP on a loaded machine, they never come back): restart PX4 with "
-                            "this side listening"
+                if not probe.done:
+                    probe.step(link, io, t)
+                    if probe.done and t >= sched[0][0]:  # probed late: the sequence from the next sample
+                        t_mode = t + 1
+                        sched, t_fly = _arming_schedule(t_mode)
+                        link.log(
+                            f"offboard moved to t = {t_mode * 1e-6:.3f} s, after the Zenoh probe "
+                            "(this run's start is not reproducible)"
                         )
+                elif sched and t >= sched[0][0]:
+                    _require_subscribed(io)
                     _, cmd, params = sched.pop(0)
                     acks.pop(cmd, None)
                     io.sink.send_command(t, cmd, params, (245, 190), link.target)

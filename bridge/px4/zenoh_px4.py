@@ -382,8 +382,21 @@ class Px4MotorSink:
             self.pubs[topic] = self.session.declare_publisher(
                 keys.inputs[topic], allowed_destination=_zenoh_remote()
             )
-            if keys.scheme != "plain":
+            if keys.scheme != "plain" and topic not in self.attach:  # one GID per topic for good
                 self.attach[topic] = RmwAttachment(os.urandom(16))
+
+    def redeclare(self) -> None:
+        """Our publishers undeclared and declared again on the same keys (the attachments keep
+        their GID and sequence). A real PX4 v1.17 on a loaded machine sometimes declared its
+        subscriptions, the publishers' matching status said so, and yet this session sent PX4
+        nothing (a capture of the UDP link: only keep-alives to PX4's port, while px4-sim, the
+        other client, got every sample; docs/px4.md "PX4 deaf to our samples"). A new
+        publisher routes from the tables as they are now."""
+        assert self.keys is not None
+        for pub in self.pubs.values():
+            pub.undeclare()
+        self.pubs.clear()
+        self._declare(self.keys)
 
     def ready(self) -> bool:
         """The keys are known (for ``auto``: PX4 has shown its scheme) and declared."""

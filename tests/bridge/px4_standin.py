@@ -145,12 +145,16 @@ class StandInPx4:
         csv_dir: Path | None = None,
         airframe: Path = AIRFRAME,
         deaf: bool = False,
+        deaf_commands: int = 0,
     ) -> None:
         self.params = airframe_params(airframe.read_text())  # what PARAM_REQUEST_READ answers
         self.deny_arming = deny_arming  # refuse this many arming requests (a health check failing)
         # deaf: subscriptions and tokens declared, yet none of our samples arrive (a real PX4 v1.17
         # under load: no vehicle_command over Zenoh, offboard_control_signal_lost, arming denied)
         self.deaf = deaf
+        # deaf_commands: deaf until this many vehicle_commands were lost (the real PX4 heard us
+        # once the controller declared its publishers again: a probe, unanswered, then answered)
+        self.deaf_commands = deaf_commands
         self.sim = Endpoint(f"tcp:127.0.0.1:{sim_port}", 1, 1)
         self.api = Endpoint(f"udp:127.0.0.1:{api_bind}:{api_port}", 1, 1)
         self.d = self.sim.d
@@ -224,6 +228,10 @@ class StandInPx4:
             topic = by_key.get(str(sample.key_expr))
             if topic is None or self.deaf:
                 return  # not a subscribed input (our own outputs, other parties), or deaf
+            if self.deaf_commands > 0:
+                if topic == "vehicle_command":
+                    self.deaf_commands -= 1
+                return
             self.zq.put((topic, bytes(sample.payload.to_bytes())))
             try:
                 os.write(self.wfd, b"\x01")
@@ -529,6 +537,13 @@ def main() -> int:
         "real PX4 v1.17 did under load (arming denied: no offboard signal)",
     )
     ap.add_argument(
+        "--deaf-commands",
+        type=int,
+        default=0,
+        help="take none of the samples until this many vehicle_commands were lost (a PX4 that "
+        "hears the controller once it declares its publishers again)",
+    )
+    ap.add_argument(
         "--generation",
         choices=("2025-07", "v1.17"),
         default="2025-07",
@@ -559,6 +574,7 @@ def main() -> int:
         csv_dir=a.csv_dir,
         airframe=a.airframe,
         deaf=a.deaf,
+        deaf_commands=a.deaf_commands,
     )
     try:
         px4.run(a.seconds)

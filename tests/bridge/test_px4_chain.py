@@ -199,20 +199,38 @@ def test_px4_without_its_zenoh_subscriptions_is_named_before_arming(
 
 
 @pytest.mark.slow
-def test_px4_deaf_to_our_zenoh_samples_is_named_when_arming_is_refused(
+def test_px4_deaf_to_our_zenoh_samples_is_named_before_arming(
     procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A real PX4 v1.17 on a loaded machine declared its subscriptions but took none of our
-    samples: no COMMAND_ACK over Zenoh, the commands sent again over MAVLink, arming denied for
-    the lost offboard signal, five times. The controller's last line says what is wrong."""
+    samples. The controller's Zenoh probe (a disarm, before the arming sequence) goes
+    unanswered; our publishers are declared again after each probe; after three the flight
+    ends before arming and the last line says what is wrong."""
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")
     code, text, m = fly(procs, tmp_path, duration=1.0, extra=("--arm-at", "5"), standin=("--deaf",))
     assert code != 0 and not m, text
-    assert "no COMMAND_ACK for vehicle_command 176 over Zenoh: sending it over MAVLink" in text
+    assert "our Zenoh publishers declared again (probe 2 of 3)" in text, text
+    assert "(probe 3 of 3)" in text, text
     last = text.rstrip().splitlines()[-1]
-    assert "arming refused (MAV_RESULT 1) 5 times" in last, text
-    assert "Resolve system health failures" in last, text  # PX4's STATUSTEXT, quoted
-    assert "PX4 answered none of our commands over Zenoh" in last and "restart PX4" in last
+    assert "PX4 answered none of our commands over Zenoh (3 probes from t = " in last, text
+    assert "restart PX4" in last, text
+    assert "arming" not in last, text  # it ended before the arming sequence
+
+
+@pytest.mark.slow
+def test_px4_that_hears_us_once_we_declare_again_flies(
+    procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The real PX4 that took none of our samples heard us once our publishers were declared
+    again: the first probe is lost, the second answered, and the flight is the flight."""
+    monkeypatch.setenv("THEX_ZENOH_PORT", "0")
+    code, text, m = fly(
+        procs, tmp_path, duration=1.0, extra=("--arm-at", "5"), standin=("--deaf-commands", "1")
+    )
+    assert code == 0 and m, text
+    assert "our Zenoh publishers declared again (probe 2 of 3)" in text, text
+    assert "PX4 answered our Zenoh probe once our publishers were declared again (probe 2 of 3)" in text
+    assert "not reproducible" not in text, text  # probed well before offboard at 5 s
 
 
 @pytest.mark.slow

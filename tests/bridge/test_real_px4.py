@@ -11,6 +11,7 @@ time and need those ports free.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import signal
@@ -142,6 +143,7 @@ def _fly_chain(
 ) -> tuple[int, str]:
     common = ["--task", task, "--level", level]
     out.mkdir(parents=True, exist_ok=True)
+    udp_before = _udp_counters()
     ctl = procs.start(
         cli(
             "controller",
@@ -188,9 +190,19 @@ def _fly_chain(
     sim_text = sim.communicate(timeout=30)[0]
     (out / "controller.txt").write_text(text)
     (out / "px4-sim.txt").write_text(sim_text)
+    udp = {k: v - udp_before.get(k, 0) for k, v in _udp_counters().items()}
+    (out / "udp.json").write_text(json.dumps(udp))
     if ctl.returncode != 0:
         text += "\n[px4-sim, last lines]\n" + "\n".join(sim_text.splitlines()[-12:])
+        text += f"\n[UDP counters of the run's network namespace] {udp}"
     return ctl.returncode, text
+
+
+def _udp_counters() -> dict[str, int]:
+    """The kernel's UDP counters (``/proc/net/snmp``, per network namespace): Zenoh to PX4 runs
+    over UDP, and ``RcvbufErrors`` counts datagrams dropped because a reader fell behind."""
+    lines = [ln.split() for ln in Path("/proc/net/snmp").read_text().splitlines() if ln.startswith("Udp:")]
+    return dict(zip(lines[0][1:], map(int, lines[1][1:]), strict=True))
 
 
 def _print_beside(what: str, level: str, m: dict[str, float], ref: Any) -> None:
