@@ -41,6 +41,7 @@ speeds (hover speeds before the first command).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import queue
@@ -104,7 +105,17 @@ def session_config(locator: str = DEFAULT_LOCATOR, role: str = "listen") -> Any:
 def open_session(locator: str = DEFAULT_LOCATOR, role: str = "listen") -> Any:
     import zenoh
 
+    _zenoh_log()
     return zenoh.open(session_config(locator, role))
+
+
+@functools.cache
+def _zenoh_log() -> None:
+    """Zenoh's own log on stderr, errors by default, more with ``RUST_LOG`` (e.g.
+    ``RUST_LOG=zenoh_transport=trace`` names every sample its transmission queue drops)."""
+    import zenoh
+
+    zenoh.init_log_from_env_or("error")
 
 
 def _zenoh_remote() -> Any:
