@@ -79,12 +79,13 @@ class ZenohProbe:
     """Does PX4 hear what we publish on Zenoh? Before the arming sequence, a disarm
     (MAV_CMD_COMPONENT_ARM_DISARM 0: accepted, and nothing happens while disarmed) goes as a
     vehicle_command over Zenoh; PX4 answers it with a COMMAND_ACK over MAVLink. Unanswered
-    within ``PROBE_WAIT_US`` of PX4's clock, our publishers are declared again
-    (:meth:`bridge.px4.zenoh_px4.Px4MotorSink.redeclare`) and the probe is sent again,
-    ``PROBE_ATTEMPTS`` times at most; then the flight ends before arming, saying why."""
+    within ``PROBE_WAIT_US`` of PX4's clock it is sent again, ``PROBE_ATTEMPTS`` times at
+    most; then the flight ends before arming, saying why (instead of five refused armings:
+    a PX4 that takes none of our samples never gets the offboard signal it arms on)."""
 
     def __init__(self, due_us: int) -> None:
         self.due_us = due_us
+        self.first_us = -1  # the first probe's sample
         self.sent_us: int | None = None
         self.attempts = 0
         self.done = False
@@ -97,31 +98,27 @@ class ZenohProbe:
                 _require_subscribed(io)
                 link.acks.pop(MAV_CMD_COMPONENT_ARM_DISARM, None)
                 io.sink.send_command(t_us, MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), (245, 190), link.target)
+                self.first_us = t_us if self.first_us < 0 else self.first_us
                 self.sent_us = t_us
                 self.attempts += 1
             return
         if link.acks.pop(MAV_CMD_COMPONENT_ARM_DISARM, None) is not None:
             self.done = True
             if self.attempts > 1:
-                link.log(
-                    f"PX4 answered our Zenoh probe once our publishers were declared again "
-                    f"(probe {self.attempts} of {PROBE_ATTEMPTS})"
-                )
+                link.log(f"PX4 answered our Zenoh probe {self.attempts} of {PROBE_ATTEMPTS}")
             return
         if t_us - self.sent_us < PROBE_WAIT_US:
             return
         if self.attempts >= PROBE_ATTEMPTS:
             raise ControllerError(
                 f"PX4 answered none of our commands over Zenoh ({self.attempts} probes from "
-                f"t = {self.due_us * 1e-6:.3f} s of its clock, our publishers declared again "
-                "after each): it gets none of our Zenoh samples either; restart PX4 with this "
-                "side listening"
+                f"t = {self.first_us * 1e-6:.3f} s of its clock): it gets none of our Zenoh "
+                "samples either; restart PX4 with this side listening"
             )
-        io.sink.redeclare()
         link.log(
             f"PX4 did not answer our Zenoh probe of t = {self.sent_us * 1e-6:.3f} s within "
-            f"{PROBE_WAIT_US * 1e-6:g} s of its clock: our Zenoh publishers declared again "
-            f"(probe {self.attempts + 1} of {PROBE_ATTEMPTS})"
+            f"{PROBE_WAIT_US * 1e-6:g} s of its clock: sent again (probe {self.attempts + 1} "
+            f"of {PROBE_ATTEMPTS})"
         )
         self.sent_us, self.due_us = None, t_us
 

@@ -124,6 +124,12 @@ def _zenoh_remote() -> Any:
     return zenoh.Locality.REMOTE
 
 
+def _zenoh_block() -> Any:
+    import zenoh
+
+    return zenoh.CongestionControl.BLOCK
+
+
 # ---------------------------------------------------------------- pure encode / decode
 def motor_controls(omega_rad_s: Any, omega_max_rad_s: float) -> list[float]:
     """actuator_motors.control[12]: u_i = clip(ω_i/ω_max, 0, 1) for 6 motors, NaN for 6..11."""
@@ -389,25 +395,16 @@ class Px4MotorSink:
             if topic not in keys.inputs:
                 continue  # a handover topic PX4 does not subscribe to
             # remote only: PX4 is the audience, and "matching" (unsubscribed) must not count this
-            # session's own wildcard subscriber (the key discovery's)
+            # session's own wildcard subscriber (the key discovery's). Blocking, not dropping:
+            # zenoh's default (drop a sample that finds its transmission queue full) left PX4's
+            # face of this session dropping every later sample for good on a loaded machine
+            # (docs/px4.md "PX4 deaf to our samples"); a blocking sample waits for the queue,
+            # which drains at once over UDP.
             self.pubs[topic] = self.session.declare_publisher(
-                keys.inputs[topic], allowed_destination=_zenoh_remote()
+                keys.inputs[topic], allowed_destination=_zenoh_remote(), congestion_control=_zenoh_block()
             )
             if keys.scheme != "plain" and topic not in self.attach:  # one GID per topic for good
                 self.attach[topic] = RmwAttachment(os.urandom(16))
-
-    def redeclare(self) -> None:
-        """Our publishers undeclared and declared again on the same keys (the attachments keep
-        their GID and sequence). A real PX4 v1.17 on a loaded machine sometimes declared its
-        subscriptions, the publishers' matching status said so, and yet this session sent PX4
-        nothing (a capture of the UDP link: only keep-alives to PX4's port, while px4-sim, the
-        other client, got every sample; docs/px4.md "PX4 deaf to our samples"). A new
-        publisher routes from the tables as they are now."""
-        assert self.keys is not None
-        for pub in self.pubs.values():
-            pub.undeclare()
-        self.pubs.clear()
-        self._declare(self.keys)
 
     def ready(self) -> bool:
         """The keys are known (for ``auto``: PX4 has shown its scheme) and declared."""

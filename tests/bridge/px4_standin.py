@@ -152,8 +152,8 @@ class StandInPx4:
         # deaf: subscriptions and tokens declared, yet none of our samples arrive (a real PX4 v1.17
         # under load: no vehicle_command over Zenoh, offboard_control_signal_lost, arming denied)
         self.deaf = deaf
-        # deaf_commands: deaf until this many vehicle_commands were lost (the real PX4 heard us
-        # once the controller declared its publishers again: a probe, unanswered, then answered)
+        # deaf_commands: deaf until this many vehicle_commands were lost (a probe lost, the next
+        # one answered)
         self.deaf_commands = deaf_commands
         self.sim = Endpoint(f"tcp:127.0.0.1:{sim_port}", 1, 1)
         self.api = Endpoint(f"udp:127.0.0.1:{api_bind}:{api_port}", 1, 1)
@@ -540,8 +540,7 @@ def main() -> int:
         "--deaf-commands",
         type=int,
         default=0,
-        help="take none of the samples until this many vehicle_commands were lost (a PX4 that "
-        "hears the controller once it declares its publishers again)",
+        help="take none of the samples until this many vehicle_commands were lost",
     )
     ap.add_argument(
         "--generation",

@@ -204,13 +204,11 @@ def test_px4_deaf_to_our_zenoh_samples_is_named_before_arming(
 ) -> None:
     """A real PX4 v1.17 on a loaded machine declared its subscriptions but took none of our
     samples. The controller's Zenoh probe (a disarm, before the arming sequence) goes
-    unanswered; our publishers are declared again after each probe; after three the flight
-    ends before arming and the last line says what is wrong."""
+    unanswered three times; the flight ends before arming and the last line says why."""
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")
     code, text, m = fly(procs, tmp_path, duration=1.0, extra=("--arm-at", "5"), standin=("--deaf",))
     assert code != 0 and not m, text
-    assert "our Zenoh publishers declared again (probe 2 of 3)" in text, text
-    assert "(probe 3 of 3)" in text, text
+    assert "sent again (probe 2 of 3)" in text and "sent again (probe 3 of 3)" in text, text
     last = text.rstrip().splitlines()[-1]
     assert "PX4 answered none of our commands over Zenoh (3 probes from t = " in last, text
     assert "restart PX4" in last, text
@@ -218,18 +216,16 @@ def test_px4_deaf_to_our_zenoh_samples_is_named_before_arming(
 
 
 @pytest.mark.slow
-def test_px4_that_hears_us_once_we_declare_again_flies(
+def test_a_lost_probe_is_sent_again_and_the_chain_flies(
     procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The real PX4 that took none of our samples heard us once our publishers were declared
-    again: the first probe is lost, the second answered, and the flight is the flight."""
+    """A probe lost (the first), the next one answered: the flight is the flight."""
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")
     code, text, m = fly(
         procs, tmp_path, duration=1.0, extra=("--arm-at", "5"), standin=("--deaf-commands", "1")
     )
     assert code == 0 and m, text
-    assert "our Zenoh publishers declared again (probe 2 of 3)" in text, text
-    assert "PX4 answered our Zenoh probe once our publishers were declared again (probe 2 of 3)" in text
+    assert "sent again (probe 2 of 3)" in text and "PX4 answered our Zenoh probe 2 of 3" in text, text
     assert "not reproducible" not in text, text  # probed well before offboard at 5 s
 
 
