@@ -173,6 +173,9 @@ class MavlinkPlant:
         # real-time autopilot's: ArduPilot's physics runs on while its telemetry comes) has
         # sent newer ones by the time an IMU sample arrives; the sample's own is taken from here
         self.truth_hist: deque[tuple[int, Any]] = deque(maxlen=256)
+        # --ft-sync stamp: the FT samples by stamp, for a sensor faster than the IMU stream
+        # (ardupilot-sim publishes one per physics frame, 1 kHz, ArduPilot streams 200 Hz)
+        self.ft_hist: deque[tuple[int, Any]] = deque(maxlen=64)
         self.wall0 = 0.0
 
     def bind(self, side: Any) -> None:
@@ -253,6 +256,8 @@ class MavlinkPlant:
                 if self.opts.ft_sync == "arrival":  # fresh as long as samples keep coming
                     self.ft_age_us.append(time.time() * 1e6 - t_us)
                     t_us = max(self.tel.imu_usec, 0)
+                else:
+                    self.ft_hist.append((t_us, ft))
                 self.tel.set_ft(t_us, ft)
         period = ap.take()
         if period is not None:
@@ -529,7 +534,10 @@ class MavlinkPlant:
         if self.stats.truth and tel.truth_usec < tel.imu_usec and tel.truth_usec >= in_step and not late:
             return False  # (a newer truth than the sample: its own is in truth_hist or lost)
         if self.opts.ft == "zenoh" and self.opts.ft_sync == "stamp" and tel.ft_usec != tel.imu_usec:
-            return time.perf_counter() - self.imu_arrival > self.opts.ft_wait_s
+            own = next((ft for t, ft in reversed(self.ft_hist) if t == tel.imu_usec), None)
+            if own is None:  # not here yet (or lost): wait for it, as long as --ft-wait
+                return time.perf_counter() - self.imu_arrival > self.opts.ft_wait_s
+            tel.set_ft(tel.imu_usec, own)  # the sample's own, newer ones came in before it
         return True
 
     def wait_sample(self, strict_after: int, timeout_s: float) -> bool:

@@ -225,11 +225,16 @@ def test_ardupilots_failsafe_ends_the_flight_with_the_results_written(procs: Pro
     not os.environ.get("THEX_ARDUPILOT_BIN"),
     reason="needs a real ArduPilot SITL: set THEX_ARDUPILOT_BIN to its arducopter binary (docs/ardupilot.md)",
 )
-def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> None:
+@pytest.mark.parametrize("task", ["push-and-slide", "constrained", "unconstrained"])
+@pytest.mark.parametrize("level", ["jerk", "acc"])
+def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path, task: str, level: str) -> None:
     """controller ⇄ real ArduCopter (thex.parm, the THEX scripts) ⇄ ardupilot-sim: the
     controller arms ArduPilot in mode 30 once its pre-arm checks pass and flies the task on
     ArduPilot's clock (ArduPilot's ports are fixed: run in a private network namespace).
-    --arm-at 50: its LOCAL_POSITION_NED, and so the controller's first sample, came at 40 s."""
+    --arm-at 50: its LOCAL_POSITION_NED, and so the controller's first sample, came at 40 s.
+    Every task at both levels; the issue's bar (RMS x, ψ and wrench within 2× of the
+    in-process run at the same rate) on push-and-slide at the jerk level, the steady true
+    force within 2 % of the reference on the contact tasks."""
     from real_ardupilot import ArduPilotInstance
 
     truth_port = free_port()
@@ -237,7 +242,7 @@ def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> Non
         cli(
             "ardupilot-sim",
             "--task",
-            "push-and-slide",
+            task,
             "--ft",
             "none",
             "--ft-link",
@@ -263,9 +268,9 @@ def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> Non
                 "--heartbeat-timeout",
                 "60",
                 "--task",
-                "push-and-slide",
+                task,
                 "--level",
-                "jerk",
+                level,
                 "--duration",
                 "10",
                 "--out",
@@ -291,9 +296,9 @@ def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> Non
         cli(
             "simulate",
             "--task",
-            "push-and-slide",
+            task,
             "--level",
-            "jerk",
+            level,
             "--seed",
             "0",
             "--rate",
@@ -309,6 +314,10 @@ def test_the_chain_through_a_real_ardupilot(procs: Procs, tmp_path: Path) -> Non
         timeout=300,
     )
     ref = read_metrics(ref_out)
-    ratios = {k: m[k] / ref[k] for k in ("rms_x", "rms_psi", "rms_wrench")}
-    print("chain / in-process at", rate_hz, "Hz:", ratios)
-    assert all(r <= 2.0 for r in ratios.values()), (ratios, m, ref)
+    keys = ("rms_x", "rms_y", "rms_z", "rms_psi") + (("rms_wrench",) if task != "unconstrained" else ())
+    ratios = {k: m[k] / ref[k] for k in keys}
+    print(f"{task} {level}: chain / in-process at {rate_hz} Hz: {ratios}; metrics {m}")
+    if task == "push-and-slide" and level == "jerk":
+        assert all(ratios[k] <= 2.0 for k in ("rms_x", "rms_psi", "rms_wrench")), (ratios, m, ref)
+    if task != "unconstrained":  # pushing with the chosen force, on the simulator's truth
+        assert abs(m["force_bias_steady_N"]) <= 0.02 * 2.5, (m, ref)  # both push 2.5 N
