@@ -20,6 +20,7 @@ as ``simulate`` builds it.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 import signal
@@ -27,10 +28,18 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from bridge.cli_options import (
+    events_option,
+    quiet_option,
+    signing_key_option,
+    zenoh_config_option,
+    zenoh_key_option,
+)
 from bridge.controller_autopilot import ControllerError
 from bridge.controller_plant import MavlinkPlant
 from bridge.controller_report import print_summary
 from bridge.loop import ControllerSide
+from thex_sitl.cli_fields import Group, option
 from thex_sitl.sim.loop import fly
 from thex_sitl.sim.runner import RunResult, RunSpec, frozen_heap
 from thex_sitl.warmup import warm_up
@@ -40,53 +49,228 @@ __all__ = ["ControllerError", "ControllerNode", "ControllerOptions", "main"]
 EXIT_AUTOPILOT_ENDED = 3  # the autopilot disarmed or left offboard before the task's end
 
 
+def origin_arg(text: str) -> str | tuple[float, ...]:
+    """``task``, ``none`` or ``X,Y,Z`` (m, in W)."""
+    if text in ("task", "none"):
+        return text
+    vals = tuple(float(x) for x in text.split(","))
+    if len(vals) != 3:
+        raise argparse.ArgumentTypeError(f"expected 3 comma-separated numbers, got {text!r}")
+    return vals
+
+
 @dataclass
 class ControllerOptions:
-    url: str
-    ft: str = "mavlink"
-    shadow: bool = False
-    out: str | None = None
-    plots: bool = True
-    zenoh_config: str | None = None
-    zenoh_key: str | None = None
-    heartbeat_timeout_s: float = 20.0
-    stall_timeout_s: float = 5.0
-    tlog: str | None = None
-    quiet: bool = False
-    max_steps: int | None = None  # shadow: stop after this many samples
-    commands: str = "mavlink"  # or "px4-zenoh" (bridge.px4.zenoh_px4)
-    telemetry: str = "mavlink"  # or "px4-zenoh"
-    px4_locator: str | None = None
-    px4_xcdr1: bool = False
-    # PX4's Zenoh key scheme (bridge.px4.zenoh_keys): auto | plain (2025-07) | rmw (v1.17+) | humble
-    px4_keys: str = "auto"
-    px4_type_hashes: str | None = None  # a PX4 build's type descriptions (rmw without tokens)
-    px4_domain: int | None = None  # PX4's ZENOH_DOMAIN_ID (default: what PX4 declares, else 0)
-    px4_zenoh: str = "listen"  # listen: PX4 connects to us; router: both are a router's clients
+    """``thex-sitl controller``: the link to the autopilot, the FT input, what is sent, recorded
+    and refused (the run itself: RunOptions)."""
+
+    url: str = option(
+        "--connect",
+        default="udp:127.0.0.1:14540",
+        env="connect",
+        group=Group.LINK,
+        help="udp:HOST:PORT (listen, PX4 streams to it), udpout:, tcp:, /dev/ttyACM0, serial:DEVICE:BAUD",
+    )
+    ft: str = option("--ft", choices=("mavlink", "zenoh"), default="mavlink", env="ft", group=Group.FT)
+    zenoh_config: str | None = zenoh_config_option()
+    zenoh_key: str | None = zenoh_key_option()
+    # Zenoh FT: "stamp" (the sample of the IMU sample's time, waited for at most ft_wait_s) or
+    # "arrival" (the newest sample as it comes: a real sensor stamped on the host's clock)
+    ft_sync: str = option(
+        "--ft-sync",
+        choices=("stamp", "arrival"),
+        default="stamp",
+        env="ft_sync",
+        group=Group.FT,
+        help="zenoh FT: 'stamp' pairs each sample with the IMU sample of the same "
+        "time (simulation, autopilot-clock stamps); 'arrival' takes the newest "
+        "sample as it comes (a real sensor: ft-node --stamp host)",
+    )
+    ft_wait_s: float = option(
+        "--ft-wait",
+        type=float,
+        default=0.2,
+        group=Group.FT,
+        help="--ft-sync stamp: wait at most this long (s) for a period's FT sample",
+    )
+    shadow: bool = option(
+        "--shadow",
+        action="store_true",
+        group=Group.SAFETY,
+        help="compute and log commands from live telemetry, send nothing, never arm",
+    )
+    # Is the autopilot's vehicle ours (PX4: its CA_ROTOR* geometry against vehicle.toml)? "warn"
+    # says so in one line and flies, "refuse" stops before anything is armed, "off" does not ask
+    vehicle_check: str = option(
+        "--vehicle-check",
+        choices=("warn", "refuse", "off"),
+        default="warn",
+        env="vehicle_check",
+        group=Group.SAFETY,
+        help="compare the autopilot's vehicle (PX4: its CA_ROTOR* geometry) with the "
+        "run's vehicle.toml before flying: warn in one line (default), refuse "
+        "to fly, or off",
+    )
+    ros2_state: str | None = option(  # ROS 2 namespace of the state topics (bridge.ros2)
+        "--ros2-state",
+        default=None,
+        env="ros2_state",
+        metavar="NAMESPACE",
+        group=Group.OUTPUT,
+        help="publish NAMESPACE/contact_wrench and NAMESPACE/contact_wrench_ref as ROS 2 "
+        "topics (geometry_msgs/msg/WrenchStamped over rmw_zenoh, domain 0; "
+        "bridge/ros2.py) each period",
+    )
+    ros2_router: str = option(
+        "--ros2-router",
+        default="tcp/127.0.0.1:7447",
+        env="ros2_router",
+        metavar="LOCATOR",
+        group=Group.OUTPUT,
+        help="the Zenoh router of the ROS 2 nodes (rmw_zenoh's default tcp/127.0.0.1:7447)",
+    )
+    out: str | None = option(
+        "--out", default=None, env="out", group=Group.OUTPUT, help="directory for log, metrics, plots"
+    )
+    plots: bool = option(
+        "--no-plots", inverted=True, default=True, group=Group.OUTPUT, help="skip the PNG plots"
+    )
+    tlog: str | None = option(
+        "--tlog", default=None, group=Group.OUTPUT, help="record the link to this .tlog"
+    )
+    heartbeat_timeout_s: float = option(
+        "--heartbeat-timeout",
+        type=float,
+        default=20.0,
+        group=Group.TIMING,
+        help="wait at most this long (s) for the autopilot's first HEARTBEAT",
+    )
+    events: str | None = events_option()  # event log (default: next to the tlog)
+    signing_key: str | None = signing_key_option()  # key file (bridge.signing.load_key)
+    peer: str = option(  # "SYS:COMP", or lock onto the first autopilot HEARTBEAT
+        "--peer",
+        default="auto",
+        env="peer",
+        metavar="SYS:COMP",
+        group=Group.LINK,
+        help="the autopilot's ids (default auto: the first autopilot HEARTBEAT)",
+    )
+    resend_timeout_s: float = option(  # lockstep: resend the setpoint after this long without data
+        "--resend-timeout",
+        type=float,
+        default=0.5,
+        group=Group.TIMING,
+        help="lockstep: resend the last setpoint after this many s without telemetry",
+    )
+    quiet: bool = quiet_option()
+    # PX4 over Zenoh (bridge.px4.zenoh_px4): commands and telemetry as uORB topics
+    commands: str = option(
+        "--commands",
+        choices=("mavlink", "px4-zenoh"),
+        default="mavlink",
+        env="commands",
+        group=Group.PX4,
+        help="px4-zenoh: offboard_control_mode{direct_actuator} + actuator_motors "
+        "(u = ω/ω_max) over PX4's Zenoh bridge; arming and mode stay on MAVLink",
+    )
+    telemetry: str = option(
+        "--telemetry",
+        choices=("mavlink", "px4-zenoh"),
+        default="mavlink",
+        env="telemetry",
+        group=Group.PX4,
+        help="px4-zenoh: sensor_combined, vehicle_odometry, vehicle_attitude from PX4's Zenoh bridge",
+    )
+    px4_locator: str | None = option(
+        "--px4-locator",
+        default=None,
+        env="px4_locator",
+        group=Group.PX4,
+        help="Zenoh locator this side listens on for PX4 (default udp/127.0.0.1:7447)",
+    )
+    px4_xcdr1: bool = option(
+        "--px4-xcdr1",
+        action="store_true",
+        group=Group.PX4,
+        help="8-byte fields aligned to 8 (later upstream PX4) instead of 4 (2025-07)",
+    )
     # the simulator's ground truth on a link of its own (px4-sim --ft-link): the chain's truth
-    truth_link: str | None = None
-    ros2_state: str | None = None  # ROS 2 namespace of the state topics (bridge.ros2)
-    ros2_router: str = "tcp/127.0.0.1:7447"
-    signing_key: str | None = None  # key file (bridge.signing.load_key)
-    peer: str = "auto"  # "SYS:COMP", or lock onto the first autopilot HEARTBEAT
-    events: str | None = None  # event log (default: next to the tlog)
-    resend_timeout_s: float = 0.5  # lockstep: resend the setpoint after this long without data
+    truth_link: str | None = option(
+        "--truth-link",
+        default=None,
+        env="truth_link",
+        metavar="URL",
+        group=Group.PX4,
+        help="a MAVLink link on which the simulator's SIM_GROUND_TRUTH arrives (px4-sim "
+        "--ft-link), e.g. udpin:127.0.0.1:14600: metrics on the truth, beside the estimates",
+    )
+    # PX4's Zenoh key scheme (bridge.px4.zenoh_keys): auto | plain (2025-07) | rmw (v1.17+) | humble
+    px4_keys: str = option(
+        "--px4-keys",
+        choices=("auto", "plain", "rmw", "humble"),
+        default="auto",
+        env="px4_keys",
+        group=Group.PX4,
+        help="PX4's Zenoh key scheme: plain = the CSV topic (PX4 main of 2025-07), rmw = "
+        "<domain><topic>/px4_msgs::msg::dds_::<Type>_/RIHS01_<hash> (PX4 v1.17+, hashes from its "
+        "liveliness tokens or --px4-type-hashes), humble = rmw without hash; auto (default) "
+        "takes what PX4 declares",
+    )
+    px4_type_hashes: str | None = option(  # a PX4 build's type descriptions (rmw without tokens)
+        "--px4-type-hashes",
+        default=None,
+        env="px4_type_hashes",
+        metavar="DIR",
+        group=Group.PX4,
+        help="a PX4 build directory (or its uORB/idl/px4/msg): the type hashes of rmw keys, "
+        "for a PX4 that declares no liveliness tokens",
+    )
+    px4_domain: int | None = option(  # PX4's ZENOH_DOMAIN_ID (default: what PX4 declares, else 0)
+        "--px4-domain",
+        type=int,
+        default=None,
+        env="px4_domain",
+        metavar="N",
+        group=Group.PX4,
+        help="PX4's ZENOH_DOMAIN_ID (default: the one PX4 declares, else 0)",
+    )
+    px4_zenoh: str = option(  # listen: PX4 connects to us; router: both are a router's clients
+        "--px4-zenoh",
+        choices=("listen", "router"),
+        default="listen",
+        env="px4_zenoh",
+        group=Group.PX4,
+        help="listen (default): PX4's zenoh-pico connects to this side on --px4-locator; router: "
+        "this side is a client of a Zenoh router there (zenohd or thex-sitl zenoh-router), "
+        "which PX4 connects to as well",
+    )
+    # PX4 over Zenoh: switch to offboard at this time of the autopilot's clock (s), arm 0.1 s and
+    # fly 0.2 s later — a lockstep chain then repeats to the last digit (default: when ready)
+    arm_at_s: float | None = option(
+        "--arm-at",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        group=Group.PX4,
+        help="with --commands px4-zenoh: offboard at this time of the autopilot's clock, arming "
+        "0.1 s and the flight 0.2 s later (a lockstep chain then repeats exactly)",
+    )
+    # Where the autopilot's local position is zero, in W: "task" (its start position, where a SITL
+    # spawns and a PX4 boots), "none" (W's origin) or an explicit (x, y, z) in metres.
+    origin: str | tuple[float, float, float] = option(
+        "--origin",
+        type=origin_arg,
+        default="task",
+        metavar="task|none|X,Y,Z",
+        group=Group.PX4,
+        help="where the autopilot's local position is zero, in the task frame W (default: the "
+        "task's start position, where a SITL spawns and a PX4 initialises its EKF)",
+    )
+    stall_timeout_s: float = 5.0
+    max_steps: int | None = None  # shadow: stop after this many samples
     # Telemetry rate to request (Hz); default the control rate. A serial link may not carry
     # the control rate: hil-check's shadow run listens at the rate it measured the link at.
     stream_rate_hz: float | None = None
-    # Where the autopilot's local position is zero, in W: "task" (its start position, where a SITL
-    # spawns and a PX4 boots), "none" (W's origin) or an explicit (x, y, z) in metres.
-    origin: str | tuple[float, float, float] = "task"
-    # PX4 over Zenoh: switch to offboard at this time of the autopilot's clock (s), arm 0.1 s and
-    # fly 0.2 s later — a lockstep chain then repeats to the last digit (default: when ready)
-    arm_at_s: float | None = None
-    # Zenoh FT: "stamp" (the sample of the IMU sample's time, waited for at most ft_wait_s) or
-    # "arrival" (the newest sample as it comes: a real sensor stamped on the host's clock)
-    ft_sync: str = "stamp"
-    ft_wait_s: float = 0.2
-    # Is the autopilot's vehicle ours (PX4: its CA_ROTOR* geometry against vehicle.toml)? "warn"
-    # says so in one line and flies, "refuse" stops before anything is armed, "off" does not ask
-    vehicle_check: str = "warn"
 
 
 class ControllerNode:

@@ -7,13 +7,54 @@ Both processes are killed on any exit path.
 
 from __future__ import annotations
 
-import argparse
 import os
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 
+from bridge.cli_options import CpuOptions
 from bridge.link import free_port
+from thex_sitl.cli_fields import Group, option
+from thex_sitl.run_options import (
+    allow_ill_conditioned_option,
+    config_option,
+    duration_option,
+    level_option,
+    seed_option,
+    task_option,
+    vehicle_option,
+)
+
+
+@dataclass
+class DemoOptions(CpuOptions):
+    """``thex-sitl demo``: what the pair flies and where its results go (and, CpuOptions, the
+    CPU both processes share)."""
+
+    out: str = option(
+        "--out", default="out/demo", group=Group.OUTPUT, help="directory for log, metrics, plots"
+    )
+    level: str = level_option(help="controller level")
+    task: str = task_option(help="a shipped task or a task .toml file (default push-and-slide)")
+    vehicle: str | None = vehicle_option()
+    allow_ill_conditioned: bool = allow_ill_conditioned_option()
+    seed: int = seed_option(help="seed of the run's random generator")
+    duration: float | None = duration_option(help="seconds (default: the task's)")
+    plots: bool = option(
+        "--no-plots", inverted=True, default=True, group=Group.OUTPUT, help="skip the PNG plots"
+    )
+    config: str | None = config_option(
+        help="TOML with a [controller] table of gain/option overrides (as simulate's)"
+    )
+    ft: str = option(
+        "--ft",
+        choices=("mavlink", "netft"),
+        default="mavlink",
+        group=Group.FT,
+        help="FT path: MAVLink (default), or netft: the plant serves it as an ATI Net "
+        "F/T (RDT emulator), thex-sitl ft-node publishes it on Zenoh",
+    )
 
 
 def _cmd(*args: str) -> list[str]:
@@ -39,41 +80,41 @@ def spawn_pair(
     return plant, [*ctrl_args, "--connect", f"udp:127.0.0.1:{p_ctrl}"]
 
 
-def demo(args: argparse.Namespace) -> int:
+def demo(opts: DemoOptions) -> int:
     from bridge.cpu import resolve
 
-    common = ["--task", args.task, "--level", args.level, "--seed", str(args.seed)]
-    cpu = resolve(args.cpu)  # both halves on one CPU: they take turns (bridge/cpu.py)
+    common = ["--task", opts.task, "--level", opts.level, "--seed", str(opts.seed)]
+    cpu = resolve(opts.cpu)  # both halves on one CPU: they take turns (bridge/cpu.py)
     if cpu is not None:
         common += ["--cpu", str(cpu)]
-    if args.duration is not None:
-        common += ["--duration", str(args.duration)]
-    if args.vehicle is not None:
-        common += ["--vehicle", os.path.abspath(args.vehicle)]
-    if args.allow_ill_conditioned:
+    if opts.duration is not None:
+        common += ["--duration", str(opts.duration)]
+    if opts.vehicle is not None:
+        common += ["--vehicle", os.path.abspath(opts.vehicle)]
+    if opts.allow_ill_conditioned:
         common += ["--allow-ill-conditioned"]
-    if args.config is not None:
-        from thex_sitl.cli import controller_overrides
+    if opts.config is not None:
+        from thex_sitl.run_options import controller_overrides
 
-        controller_overrides(args.config)  # a bad file stops here, once, naming the key
-        common += ["--config", os.path.abspath(args.config)]
+        controller_overrides(opts.config)  # a bad file stops here, once, naming the key
+        common += ["--config", os.path.abspath(opts.config)]
     # Vehicle and task checked here, once, before any process starts (each process would
     # refuse them again, both printing the same error after the other had started)
     from thex_sitl.sim.runner import RunSpec, load_inputs
 
     load_inputs(
         RunSpec(
-            task=args.task,
-            level=args.level,
-            seed=args.seed,
-            vehicle=os.path.abspath(args.vehicle) if args.vehicle else None,
-            allow_ill_conditioned=bool(args.allow_ill_conditioned),
+            task=opts.task,
+            level=opts.level,
+            seed=opts.seed,
+            vehicle=os.path.abspath(opts.vehicle) if opts.vehicle else None,
+            allow_ill_conditioned=bool(opts.allow_ill_conditioned),
         )
     )
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in [os.getcwd(), env.get("PYTHONPATH", "")] if p)
     print(
-        f"thex-sitl demo: {args.task} at the {args.level} level, plant and controller as two "
+        f"thex-sitl demo: {opts.task} at the {opts.level} level, plant and controller as two "
         "processes over MAVLink (UDP loopback, lockstep"
         + (f", both on CPU {cpu})" if cpu is not None else ")"),
         flush=True,
@@ -91,7 +132,7 @@ def demo(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     plant_args, ctrl_extra = list(common), []
     node = None
-    if args.ft == "netft":  # plant → RDT (emulated ATI Net F/T) → ft-node → Zenoh → controller
+    if opts.ft == "netft":  # plant → RDT (emulated ATI Net F/T) → ft-node → Zenoh → controller
         import socket
 
         rport = free_port()
@@ -106,7 +147,7 @@ def demo(args: argparse.Namespace) -> int:
     plant, ctrl_args = spawn_pair(plant_args, common, env)
     ctrl = None
     try:
-        if args.ft == "netft":
+        if opts.ft == "netft":
             node = subprocess.Popen(
                 _cmd(
                     "ft-node",
@@ -122,7 +163,7 @@ def demo(args: argparse.Namespace) -> int:
                 ),
                 env=env,
             )
-        out = ["--out", args.out] + (["--no-plots"] if args.no_plots else [])
+        out = ["--out", opts.out] + ([] if opts.plots else ["--no-plots"])
         ctrl = subprocess.Popen(_cmd("controller", *ctrl_args, *ctrl_extra, *out), env=env)
         rc = ctrl.wait()
         try:

@@ -46,7 +46,10 @@ from typing import Any
 import numpy as np
 
 import bridge  # noqa: F401  (MAVLINK20=1)
+from bridge.cli_options import zenoh_config_option, zenoh_key_option
 from bridge.link import Endpoint
+from thex_sitl.cli_fields import Group, option, options_from
+from thex_sitl.run_options import task_option, vehicle_option
 
 STREAM_IDS = {
     "HIGHRES_IMU": 105,
@@ -232,18 +235,42 @@ class Probe:
 
 @dataclass
 class HilOptions:
-    url: str
-    task: str = "push-and-slide"
-    vehicle: str | None = None  # vehicle .toml (None: the task's, else the shipped one)
-    ft: str = "mavlink"
-    zenoh_config: str | None = None
-    zenoh_key: str | None = None
-    duration_s: float = 3.0
-    rate_hz: float = 250.0
-    max_gap_s: float = 0.1  # FT stream: longest silence that still counts as healthy
-    min_rate_fraction: float = RATE_FRACTION_MIN  # achieved / requested stream rate that passes
+    """``thex-sitl hil-check``: which link, what the vehicle flies, and what passes."""
+
+    url: str = option("--connect", group=Group.LINK, help="DEVICE, serial:DEVICE:BAUD, udp:..., tcp:...")
+    task: str = task_option(help="the task of the shadow run (default push-and-slide)")
+    vehicle: str | None = vehicle_option()  # vehicle .toml (None: the task's, else the shipped one)
+    ft: str = option("--ft", choices=("mavlink", "zenoh"), default="mavlink", group=Group.FT)
+    zenoh_config: str | None = zenoh_config_option()
+    zenoh_key: str | None = zenoh_key_option()
+    duration_s: float = option(
+        "--duration", type=float, default=3.0, group=Group.TIMING, help="seconds per measurement"
+    )
+    rate_hz: float = option(
+        "--rate", type=float, default=250.0, group=Group.LINK, help="requested stream rate, Hz"
+    )
+    max_gap_s: float = option(  # FT stream: longest silence that still counts as healthy
+        "--max-gap",
+        type=float,
+        default=0.1,
+        group=Group.FT,
+        help="FT stream: longest gap between samples that still passes, s",
+    )
+    min_rate_fraction: float = option(  # achieved / requested stream rate that passes
+        "--min-rate",
+        type=float,
+        default=RATE_FRACTION_MIN,
+        group=Group.LINK,
+        help="achieved/requested stream rate that still passes (fraction)",
+    )
+    esc: bool = option(  # require ESC_STATUS (omega2_source = measured)
+        "--esc",
+        action="store_true",
+        group=Group.LINK,
+        help="also require ESC_STATUS at the rate (the controller needs it only with "
+        "omega2_source = measured; a PX4 without ESC telemetry has none)",
+    )
     heartbeat_timeout_s: float = 5.0
-    esc: bool = False  # require ESC_STATUS (omega2_source = measured)
     results: dict[str, Any] = field(default_factory=dict)
 
 
@@ -586,19 +613,7 @@ def main(args: argparse.Namespace) -> int:
     from thex_sitl.warmup import warm_up
 
     warm_up()  # load/compile every kernel before a link opens and a clock runs
-    opts = HilOptions(
-        url=args.connect,
-        task=args.task,
-        vehicle=args.vehicle,
-        ft=args.ft,
-        zenoh_config=args.zenoh_config,
-        zenoh_key=args.zenoh_key,
-        duration_s=args.duration,
-        rate_hz=args.rate,
-        max_gap_s=args.max_gap,
-        min_rate_fraction=args.min_rate,
-        esc=args.esc,
-    )
+    opts = options_from(HilOptions, args)
     print(
         f"thex-sitl hil-check on {opts.url}: {opts.duration_s:.1f} s per measurement, "
         f"streams requested at {opts.rate_hz:.0f} Hz",

@@ -44,6 +44,7 @@ from bridge import codec, dialect, hotpath
 from bridge import signing as S
 from bridge.perf import PeriodSplit
 from bridge.record import Tlog
+from thex_sitl.errors import InputError
 
 _BAUDS = {
     b: getattr(termios, f"B{b}")
@@ -148,7 +149,7 @@ def parse_url(url: str) -> tuple[str, list[str]]:
     kind, _, rest = url.partition(":")
     if kind in ("udp", "udpin", "udpout", "tcp", "tcpin", "serial"):
         return kind, rest.split(":") if kind != "serial" else rest.rsplit(":", 1)
-    raise ValueError(f"unknown connection string {url!r} (udp:, udpout:, tcp:, tcpin:, serial:)")
+    raise InputError(f"unknown connection string {url!r} (udp:, udpout:, tcp:, tcpin:, serial:)")
 
 
 class _Channel:

@@ -48,12 +48,20 @@ from bridge.autopilot import (
     encode_param,
     param_allowed,
 )
+from bridge.cli_options import (
+    events_option,
+    quiet_option,
+    signing_key_option,
+    zenoh_config_option,
+    zenoh_key_option,
+)
 from bridge.fallback import FallbackController
 from bridge.link import Endpoint
 from bridge.loop import SimSide
 from bridge.perf import PeriodSplit
 from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
+from thex_sitl.cli_fields import Group, option
 from thex_sitl.sim.runner import RunSpec, frozen_heap
 from thex_sitl.warmup import warm_up
 
@@ -134,25 +142,101 @@ def px4_uint8(x: float) -> int | None:
     return int(x)
 
 
+# the links of a PX4 SITL: its API link (offboard) and its GCS link, as PX4 opens them
+PX4_LINKS = ("udp:127.0.0.1:14580:14540", "udp:127.0.0.1:18570:14550")
+
+
 @dataclass
 class PlantOptions:
-    links: list[str]
-    clock: str = "lockstep"
-    ft: str = "mavlink"  # mavlink, zenoh, both, netft (an RDT emulator: bridge.ft.rdt_emulator)
-    rdt_port: int = 49152  # --ft netft: the emulated sensor's RDT port, its faults, calibration
-    rdt_faults: tuple[str, ...] = ()
-    rdt_counts: tuple[float, float] = (1_000_000.0, 1_000_000.0)  # per N, per N·m
-    rdt_http_port: int | None = None
-    zenoh_config: str | None = None
-    zenoh_key: str | None = None
+    """``thex-sitl plant``: the PX4-like autopilot emulator's links, clock, FT output, records."""
+
+    # None: THEX_LINK (comma-separated) on the command line, else PX4_LINKS (an appending
+    # option cannot take a list default: argparse would append to it)
+    links: list[str] | None = option(
+        "--link",
+        action="append",
+        default=None,
+        group=Group.LINK,
+        help="MAVLink link, repeatable: udp:HOST:PORT[:REMOTE_PORT], tcpin:HOST:PORT, "
+        "tcp:HOST:PORT, serial:DEVICE[:BAUD] (default PX4's two UDP links " + ", ".join(PX4_LINKS) + ")",
+    )
+    clock: str = option(
+        "--clock", choices=("lockstep", "realtime"), default="lockstep", env="clock", group=Group.TIMING
+    )
+    real_time: bool = option(  # lockstep, paced: a period's telemetry no earlier than its wall time
+        "--real-time",
+        action="store_true",
+        group=Group.TIMING,
+        help="lockstep paced to the wall clock: no faster than real time, still "
+        "deterministic (to watch a flight in a GCS, or run beside real time work)",
+    )
+    ft: str = option(  # netft: an RDT emulator (bridge.ft.rdt_emulator)
+        "--ft",
+        choices=("mavlink", "zenoh", "both", "netft"),
+        default="mavlink",
+        env="ft",
+        group=Group.FT,
+        help="where the FT sensor is published (netft: as an emulated ATI Net F/T, "
+        "RDT over UDP, for thex-sitl ft-node)",
+    )
+    zenoh_config: str | None = zenoh_config_option()
+    zenoh_key: str | None = zenoh_key_option()
+    # --ft netft: the emulated sensor's RDT port, HTTP calibration page, faults, calibration
+    rdt_port: int = option(
+        "--rdt-port", type=int, default=49152, group=Group.FT, help="--ft netft: RDT UDP port"
+    )
+    rdt_http_port: int | None = option(
+        "--rdt-http-port",
+        type=int,
+        default=None,
+        group=Group.FT,
+        help="--ft netft: also serve /netftapi2.xml on this TCP port",
+    )
+    rdt_faults: list[str] = option(
+        "--rdt-fault",
+        action="append",
+        default_factory=list,
+        metavar="KIND:T0:T1[:ARG]",
+        group=Group.FT,
+        help="--ft netft: stall, gap, saturate, status at simulation times "
+        "(bridge/ft/rdt_emulator.py), repeatable",
+    )
+    rdt_counts_per_force: float = option(
+        "--rdt-counts-per-force",
+        type=float,
+        default=1_000_000.0,
+        group=Group.FT,
+        help="--ft netft: counts per N",
+    )
+    rdt_counts_per_torque: float = option(
+        "--rdt-counts-per-torque",
+        type=float,
+        default=1_000_000.0,
+        group=Group.FT,
+        help="--ft netft: counts per N·m",
+    )
+    exit_after_flight: bool = option(
+        "--exit-after-flight",
+        action="store_true",
+        env="exit_after_flight",
+        group=Group.TIMING,
+        help="exit when disarmed after having flown",
+    )
+    tlog: str | None = option(
+        "--tlog", default=None, group=Group.OUTPUT, help="record the first link to this .tlog"
+    )
+    events: str | None = events_option()  # event log (default: next to the tlog)
+    signing_key: str | None = signing_key_option()  # key file (bridge.signing.load_key)
+    peers: list[str] | None = option(  # "SYS:COMP" accepted senders (None: anyone, as PX4)
+        "--peer",
+        action="append",
+        default=None,
+        metavar="SYS:COMP",
+        group=Group.LINK,
+        help="accept MAVLink only from these ids, repeatable (default: anyone)",
+    )
+    quiet: bool = quiet_option()
     sysid: int = 1
-    exit_after_flight: bool = False
-    real_time: bool = False  # lockstep, paced: a period's telemetry no earlier than its wall time
-    tlog: str | None = None
-    quiet: bool = False
-    signing_key: str | None = None  # key file (bridge.signing.load_key)
-    peers: list[str] | None = None  # "SYS:COMP" accepted senders (None: anyone, as PX4)
-    events: str | None = None  # event log (default: next to the tlog)
 
 
 def parse_peer(text: str) -> tuple[int, int]:
@@ -174,7 +258,8 @@ class PlantNode:
         peers = {parse_peer(x) for x in opts.peers} if opts.peers else None
         reject = self.events.reject if self.events is not None else None  # into the record
         self.eps: list[Endpoint] = [
-            Endpoint(u, opts.sysid, 1, signing_key=key, peers=peers, on_reject=reject) for u in opts.links
+            Endpoint(u, opts.sysid, 1, signing_key=key, peers=peers, on_reject=reject)
+            for u in opts.links or PX4_LINKS
         ]
         if opts.tlog:
             self.eps[0].open_tlog(opts.tlog)
@@ -759,7 +844,7 @@ class PlantNode:
     def run(self) -> int:
         self.log(
             f"task {self.spec.task}, {self.opts.clock} clock, seed {self.spec.seed}, "
-            f"noise {self.spec.noise}, links {', '.join(self.opts.links)}"
+            f"noise {self.spec.noise}, links {', '.join(self.opts.links or PX4_LINKS)}"
         )
         for ep in self.eps:
             text = "link " + ep.describe()

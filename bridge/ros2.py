@@ -22,6 +22,7 @@ import json
 from typing import Any
 
 from bridge.px4.zenoh_keys import HUMBLE_HASH
+from thex_sitl.errors import InputError
 
 ROUTER_DEFAULT = "tcp/127.0.0.1:7447"  # where rmw_zenoh's nodes find their router
 # type_description_interfaces/msg/FieldType ids (REP 2011)
@@ -99,7 +100,7 @@ def topic_key(domain: int, topic: str, type_name: str, type_hash: str | None) ->
     wildcard that takes Jazzy's RIHS01 and Humble's ``TypeHashNotSupported`` alike)."""
     name = topic.strip("/")
     if not name or "//" in name:
-        raise ValueError(f"ROS 2 topic: a name like /thex/ft/wrench, got {topic!r}")
+        raise InputError(f"ROS 2 topic: a name like /thex/ft/wrench, got {topic!r}")
     return f"{domain}/{name}/{dds_type(type_name)}/{type_hash or '*'}"
 
 

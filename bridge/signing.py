@@ -27,6 +27,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from thex_sitl.errors import InputError
+
 EPOCH_2015_S = 1420070400  # MAVLink signing epoch, Unix seconds
 UNSIGNED_OK = frozenset({0, 109})  # HEARTBEAT, RADIO_STATUS (PX4 accepts them unsigned)
 NEW_STREAM_MAX_LAG = 60 * 100_000  # 60 s in 10 µs units
@@ -37,7 +39,10 @@ IFLAG_SIGNED = 0x01
 
 def load_key(path: str | Path) -> bytes:
     """The 32-byte secret from a key file (32 raw bytes or 64 hex characters)."""
-    data = Path(path).read_bytes()
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:  # the user's file (--signing-key): one line, as a bad one is
+        raise InputError(f"{path}: cannot read the signing key ({exc.strerror})") from exc
     if len(data) == 32:
         return data
     text = data.strip()
@@ -46,7 +51,7 @@ def load_key(path: str | Path) -> bytes:
             return bytes.fromhex(text.decode("ascii"))
         except (UnicodeDecodeError, ValueError):
             pass
-    raise ValueError(f"{path}: a signing key is 32 raw bytes or 64 hex characters (got {len(data)} bytes)")
+    raise InputError(f"{path}: a signing key is 32 raw bytes or 64 hex characters (got {len(data)} bytes)")
 
 
 def clock_timestamp(now_s: float | None = None) -> int:

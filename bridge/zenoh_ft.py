@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from bridge.zenoh_rx import Check, DecodeError, SampleGate
+from thex_sitl.errors import InputError
 
 DEFAULT_KEY = "rt/thex/ft/wrench"
 DEFAULT_PORT = 7447
@@ -49,9 +50,9 @@ def ros2_topic(key: str | None) -> tuple[int, str] | None:
     try:
         domain = int(dom) if dom else 0
     except ValueError:
-        raise ValueError(f"--zenoh-key {key!r}: the ROS 2 domain after '@' must be an integer") from None
+        raise InputError(f"--zenoh-key {key!r}: the ROS 2 domain after '@' must be an integer") from None
     if not 0 <= domain <= 232:
-        raise ValueError(f"--zenoh-key {key!r}: ROS 2 domain ids are 0..232")
+        raise InputError(f"--zenoh-key {key!r}: ROS 2 domain ids are 0..232")
     return domain, topic
 
 

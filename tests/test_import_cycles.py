@@ -1,6 +1,7 @@
-"""No import cycle inside ``bridge`` or ``thex_sitl``, and no upward import (core → bridge, but
-for the ``thex-sitl`` command registering the bridge's subcommands), counting every import: at
-module level, inside functions and under ``TYPE_CHECKING``."""
+"""No import cycle inside ``bridge`` or ``thex_sitl``, nor through both (the command line once
+went thex_sitl.cli → bridge.cli → bridge.cli_options → thex_sitl.cli), and no upward import (core
+→ bridge, but for the ``thex-sitl`` command registering the bridge's subcommands), counting
+every import: at module level, inside functions and under ``TYPE_CHECKING``."""
 
 from __future__ import annotations
 
@@ -105,6 +106,19 @@ def test_no_import_cycle(package: str) -> None:
 COMMAND = "thex_sitl.cli"
 
 
+def test_no_import_cycle_through_both_packages() -> None:
+    cycle = find_cycle(import_graph("thex_sitl", "bridge"))
+    assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+
+
+def test_the_cycle_finder_sees_a_cycle_through_the_command_line() -> None:
+    # the joint graph as it was: the one allowed core → bridge edge closes a cycle when a
+    # bridge module imports the command back
+    graph = import_graph("thex_sitl", "bridge")
+    graph["bridge.cli_options"] = graph["bridge.cli_options"] | {COMMAND}
+    assert find_cycle(graph) is not None
+
+
 def test_the_core_imports_nothing_of_the_bridge() -> None:
     graph = import_graph("thex_sitl", "bridge")
     upward = sorted(
@@ -116,3 +130,21 @@ def test_the_core_imports_nothing_of_the_bridge() -> None:
     )
     assert upward == []
     assert graph[COMMAND] & {b for b in graph if b.startswith("bridge")} == {"bridge.cli"}
+
+
+def test_no_private_name_is_imported_from_another_package() -> None:
+    """``from thex_sitl.cli import _add_run_options`` in bridge (as the CLI once did): a private
+    helper is its module's own; what another package needs is public."""
+    crossing = []
+    for pkg in ("thex_sitl", "bridge"):
+        for path in (ROOT / pkg).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                    other = node.module.split(".")[0]
+                    if other in ("thex_sitl", "bridge") and other != pkg:
+                        crossing += [
+                            f"{_module_name(path)}: from {node.module} import {a.name}"
+                            for a in node.names
+                            if a.name.startswith("_")
+                        ]
+    assert crossing == []

@@ -34,7 +34,7 @@ import signal
 import socket
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,9 +43,20 @@ import numpy as np
 from bridge import codec as C
 from bridge.ardupilot import json_wire as J
 from bridge.ardupilot.params import PWM_MAX_US, PWM_MIN_US
+from bridge.cli_options import (
+    ground_option,
+    hil_noise_option,
+    quiet_option,
+    simulator_ft_option,
+    spawn_option,
+    zenoh_config_option,
+    zenoh_key_option,
+)
 from bridge.link import Endpoint
 from bridge.px4.sensor_models import HilNoise, hil_noise_rng
 from bridge.truth_log import TruthLog
+from thex_sitl.cli_fields import Group, option
+from thex_sitl.errors import InputError
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.sim.runner import RunSpec, SimSide, frozen_heap, task_of
 from thex_sitl.sim.task import Task
@@ -54,21 +65,69 @@ from thex_sitl.warmup import warm_up
 
 @dataclass
 class ArduPilotSimOptions:
-    host: str = "127.0.0.1"
-    port: int = 9002
+    """``thex-sitl ardupilot-sim``: where ArduPilot's servo packets arrive, the world and IMU
+    noise, the FT output, pacing and time-outs (the run itself: RunOptions)."""
+
+    host: str = option(
+        "--host",
+        default="127.0.0.1",
+        env="ardupilot_sim_host",
+        group=Group.SIMULATOR,
+        help="address to bind (0.0.0.0 for an ArduPilot on another host)",
+    )
+    port: int = option(
+        "--port",
+        type=int,
+        default=9002,
+        env="ardupilot_sim_port",
+        group=Group.SIMULATOR,
+        help="UDP port ArduPilot sends its servo packets to (its default 9002)",
+    )
+    ground_z_m: float | None = ground_option(
+        "the floor under the landing gear at z_W = Z m (default 0), or none"
+    )
+    spawn: str = spawn_option(  # task | ground (px4-sim's meaning)
+        "task (default): at the task's start pose, held there until ArduPilot "
+        "arms; ground: standing on the floor below it, for ArduPilot's own take-off"
+    )
+    hil_noise: HilNoise | None = hil_noise_option(
+        "white noise on the IMU ArduPilot reads, σ accel m/s², gyro rad/s (px4-sim's; "
+        "mag and baro σ go to ArduPilot's SIM_MAG_RND/SIM_BARO_RND in thex.parm)"
+    )
+    ft: str = simulator_ft_option()  # zenoh | none
+    zenoh_config: str | None = zenoh_config_option()
+    zenoh_key: str | None = zenoh_key_option()
+    ft_link: str | None = option(
+        "--ft-link",
+        default=None,
+        env="ft_link",
+        group=Group.FT,
+        help="optional MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH each step, e.g. "
+        "udpout:127.0.0.1:14600 to the controller's --truth-link",
+    )
+    out: str | None = option(
+        "--out",
+        default=None,
+        env="out",
+        metavar="DIR",
+        group=Group.OUTPUT,
+        help="write DIR/truth.csv: the true state, contact wrench and FT sample each step",
+    )
+    real_time: bool = option(  # not faster than the wall clock (ArduPilot at --speedup 1 is not either)
+        "--real-time", action="store_true", group=Group.TIMING, help="answer no faster than the wall clock"
+    )
+    idle_timeout_s: float = option(
+        "--idle-timeout",
+        type=float,
+        default=5.0,
+        group=Group.TIMING,
+        help="wall seconds without a servo packet, once ArduPilot started, before stopping",
+    )
+    max_steps: int | None = option(
+        "--max-steps", type=int, default=None, group=Group.TIMING, help="stop after this many steps"
+    )
+    quiet: bool = quiet_option()
     rate_hz: float | None = None  # physics rate (1/dt); default: the spec's / task's
-    hil_noise: HilNoise | None = field(default_factory=HilNoise)
-    ground_z_m: float | None = 0.0
-    spawn: str = "task"  # task | ground (px4-sim's meaning)
-    ft: str = "zenoh"  # zenoh | none
-    zenoh_config: str | None = None
-    zenoh_key: str | None = None
-    ft_link: str | None = None
-    out: str | None = None
-    real_time: bool = False  # not faster than the wall clock (ArduPilot at --speedup 1 is not either)
-    idle_timeout_s: float = 5.0
-    max_steps: int | None = None
-    quiet: bool = False
 
 
 @dataclass
@@ -128,7 +187,10 @@ class ArduPilotSim:
         if opts.rate_hz is not None:
             task = dataclasses.replace(task, control_rate_hz=float(opts.rate_hz))
         self.sim = SimSide(spec, params, task)
-        self.sim.place(opts.spawn, opts.ground_z_m)
+        try:
+            self.sim.place(opts.spawn, opts.ground_z_m)
+        except ValueError as exc:  # the options' spawn and ground refused (SimSide.place says why)
+            raise InputError(str(exc)) from exc
         p = self.sim.params
         self.omega_lo = float(p.omega_min_rad_s)
         self.omega_span = float(p.omega_max_rad_s) - self.omega_lo

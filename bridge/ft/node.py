@@ -28,6 +28,7 @@ median / p99 µs, lost, errors, saturated, stalls), and ``--stats FILE`` (JSON) 
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import signal
@@ -36,8 +37,11 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from bridge.cli_options import quiet_option, zenoh_config_option, zenoh_key_option
 from bridge.ft import rdt
 from bridge.ft.driver import FtDriver, FtSample, NetFtDriver
+from thex_sitl.cli_fields import Group, option, options_from
+from thex_sitl.run_options import vehicle_option
 
 
 @dataclass
@@ -91,14 +95,97 @@ def _pct(sorted_vals: list[float], q: float) -> float:
 
 @dataclass
 class NodeOptions:
-    stamp: str = "host"  # or "sequence"
-    sequence_rate_hz: float = 7000.0
+    """How the node stamps, checks and reports the samples (``range_SI``: the vehicle's)."""
+
+    stamp: str = option(
+        "--stamp",
+        choices=("host", "sequence"),
+        default="host",
+        group=Group.TIMING,
+        help="host: realtime clock at reception; sequence: sensor counter / rate (lockstep simulation)",
+    )
+    sequence_rate_hz: float = option(
+        "--sequence-rate",
+        type=float,
+        default=7000.0,
+        group=Group.TIMING,
+        help="Hz of the sensor's sample counter (--stamp sequence; Net F/T 7000)",
+    )
+    stall_timeout_s: float = option(
+        "--stall-timeout",
+        type=float,
+        default=0.1,
+        group=Group.TIMING,
+        help="no sample this long (s) counts as a stall",
+    )
+    duration_s: float | None = option(
+        "--duration", type=float, default=None, group=Group.TIMING, help="stop after this many seconds"
+    )
+    report_every_s: float = option(
+        "--report-every", type=float, default=5.0, group=Group.OUTPUT, help="seconds between stats lines"
+    )
+    quiet: bool = quiet_option()
     range_SI: tuple[float, ...] = (100.0,) * 3 + (10.0,) * 3
-    stall_timeout_s: float = 0.1
-    duration_s: float | None = None
-    report_every_s: float = 5.0
-    quiet: bool = False
     max_latencies: int = 1_000_000
+
+
+@dataclass
+class SensorOptions:
+    """Which sensor, its calibration and status bits, the vehicle it sits on and where its
+    samples go."""
+
+    sensor: str = option(
+        "--sensor",
+        metavar="netft:HOST[:PORT]",
+        group=Group.FT,
+        help="ATI Net F/T / Axia at HOST, RDT UDP port (default 49152)",
+    )
+    counts_per_force: float | None = option(
+        "--counts-per-force",
+        type=float,
+        default=None,
+        group=Group.FT,
+        help="calibration counts per force unit (default: read netftapi2.xml)",
+    )
+    counts_per_torque: float | None = option(
+        "--counts-per-torque",
+        type=float,
+        default=None,
+        group=Group.FT,
+        help="calibration counts per torque unit (default: read netftapi2.xml)",
+    )
+    force_units: str = option(
+        "--force-units", default="N", group=Group.FT, help="with --counts-per-*: N, lbf, kgf, ..."
+    )
+    torque_units: str = option(
+        "--torque-units", default="N-m", group=Group.FT, help="with --counts-per-*: N-m, N-mm, lbf-in, ..."
+    )
+    calibration_port: int = option(
+        "--calibration-port",
+        type=int,
+        default=80,
+        group=Group.FT,
+        help="HTTP port of the sensor's netftapi2.xml (default 80)",
+    )
+    saturated_bits: int = option(
+        "--saturated-bits",
+        type=lambda s: int(s, 0),
+        default=rdt.STATUS_SATURATED,
+        group=Group.FT,
+        help=f"status bits that mean 'saturated' (others are errors); default 0x{rdt.STATUS_SATURATED:x}",
+    )
+    bias_on_start: bool = option(
+        "--bias-on-start",
+        action="store_true",
+        group=Group.FT,
+        help="send the sensor's set-bias command before streaming",
+    )
+    stats: str | None = option(
+        "--stats", default=None, metavar="FILE", group=Group.OUTPUT, help="write the final stats as JSON"
+    )
+    vehicle: str | None = vehicle_option()  # its [ft_sensor] ranges: a saturated axis's value
+    zenoh_config: str | None = zenoh_config_option()
+    zenoh_key: str | None = zenoh_key_option()
 
 
 class FtNode:
@@ -199,28 +286,29 @@ def parse_sensor(text: str) -> tuple[str, str, int]:
         raise ValueError(f"--sensor {text!r}: PORT must be an integer") from None
 
 
-def calibration_of(args: Any, host: str) -> rdt.Calibration:
+def calibration_of(args: SensorOptions, host: str) -> rdt.Calibration:
     cpf, cpt = args.counts_per_force, args.counts_per_torque
     if (cpf is None) != (cpt is None):
         raise ValueError(
             "give both --counts-per-force and --counts-per-torque, or neither (read "
             "from the sensor's netftapi2.xml)"
         )
-    if cpf is not None:
+    if cpf is not None and cpt is not None:
         return rdt.Calibration(cpf, cpt, args.force_units, args.torque_units)
     return rdt.fetch_calibration(host, args.calibration_port)
 
 
-def ranges_of(args: Any) -> tuple[float, ...]:
+def ranges_of(args: SensorOptions) -> tuple[float, ...]:
     from thex_sitl.model.params import default_vehicle, load_vehicle
 
     p = load_vehicle(args.vehicle) if args.vehicle else default_vehicle()
     return (float(p.ft_force_range_N),) * 3 + (float(p.ft_torque_range_N_m),) * 3
 
 
-def main(args: Any) -> int:
+def main(ns: argparse.Namespace) -> int:
     from bridge.zenoh_ft import FtPublisher
 
+    args = options_from(SensorOptions, ns)
     try:
         _, host, port = parse_sensor(args.sensor)
         cal = calibration_of(args, host)
@@ -228,15 +316,7 @@ def main(args: Any) -> int:
     except (ValueError, OSError) as exc:
         print(f"thex-sitl ft-node: error: {exc}", file=sys.stderr)
         return 2
-    opts = NodeOptions(
-        stamp=args.stamp,
-        sequence_rate_hz=args.sequence_rate,
-        range_SI=rng,
-        stall_timeout_s=args.stall_timeout,
-        duration_s=args.duration,
-        report_every_s=args.report_every,
-        quiet=args.quiet,
-    )
+    opts = options_from(NodeOptions, ns, range_SI=rng)
     driver = NetFtDriver(
         host, cal, port, range_SI=rng, saturated_bits=args.saturated_bits, bias_on_open=args.bias_on_start
     )
@@ -251,7 +331,7 @@ def main(args: Any) -> int:
         )
         return 2
     node = FtNode(driver, pub, opts)
-    if not args.quiet:
+    if not opts.quiet:
         print(
             f"thex-sitl ft-node: {driver.name}, calibration {cal.counts_per_force:g} counts/"
             f"{cal.force_units}, {cal.counts_per_torque:g} counts/{cal.torque_units}; publishing "
@@ -278,60 +358,3 @@ def main(args: Any) -> int:
         with open(args.stats, "w") as fh:
             json.dump(summary, fh)
     return 0
-
-
-def add_arguments(p: Any) -> None:
-    p.add_argument(
-        "--sensor",
-        required=True,
-        metavar="netft:HOST[:PORT]",
-        help="ATI Net F/T / Axia at HOST, RDT UDP port (default 49152)",
-    )
-    p.add_argument(
-        "--counts-per-force",
-        type=float,
-        default=None,
-        help="calibration counts per force unit (default: read netftapi2.xml)",
-    )
-    p.add_argument(
-        "--counts-per-torque",
-        type=float,
-        default=None,
-        help="calibration counts per torque unit (default: read netftapi2.xml)",
-    )
-    p.add_argument("--force-units", default="N", help="with --counts-per-*: N, lbf, kgf, ...")
-    p.add_argument("--torque-units", default="N-m", help="with --counts-per-*: N-m, N-mm, lbf-in, ...")
-    p.add_argument(
-        "--calibration-port",
-        type=int,
-        default=80,
-        help="HTTP port of the sensor's netftapi2.xml (default 80)",
-    )
-    p.add_argument(
-        "--stamp",
-        choices=("host", "sequence"),
-        default="host",
-        help="host: realtime clock at reception; sequence: sensor counter / rate (lockstep simulation)",
-    )
-    p.add_argument(
-        "--sequence-rate",
-        type=float,
-        default=7000.0,
-        help="Hz of the sensor's sample counter (--stamp sequence; Net F/T 7000)",
-    )
-    p.add_argument(
-        "--saturated-bits",
-        type=lambda s: int(s, 0),
-        default=rdt.STATUS_SATURATED,
-        help=f"status bits that mean 'saturated' (others are errors); default 0x{rdt.STATUS_SATURATED:x}",
-    )
-    p.add_argument(
-        "--bias-on-start", action="store_true", help="send the sensor's set-bias command before streaming"
-    )
-    p.add_argument(
-        "--stall-timeout", type=float, default=0.1, help="no sample this long (s) counts as a stall"
-    )
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    p.add_argument("--report-every", type=float, default=5.0, help="seconds between stats lines")
-    p.add_argument("--stats", default=None, metavar="FILE", help="write the final stats as JSON")
-    p.add_argument("--quiet", action="store_true")

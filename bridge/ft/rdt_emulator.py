@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from bridge.ft import rdt
+from thex_sitl.errors import InputError
 
 FAULT_KINDS = ("stall", "gap", "saturate", "status")
 INTERNAL_RATE_HZ = 7000.0  # the Net F/T's internal sample rate (ft_sequence counts these)
@@ -71,23 +72,23 @@ def parse_fault(text: str) -> EmuFault:
     """``KIND:T0:T1[:ARG]`` (module docstring); ValueError naming what is wrong."""
     parts = text.split(":")
     if len(parts) not in (3, 4) or parts[0] not in FAULT_KINDS:
-        raise ValueError(f"RDT fault {text!r}: KIND:T0:T1[:ARG] with KIND one of " + ", ".join(FAULT_KINDS))
+        raise InputError(f"RDT fault {text!r}: KIND:T0:T1[:ARG] with KIND one of " + ", ".join(FAULT_KINDS))
     try:
         t0, t1 = float(parts[1]), float(parts[2])
     except ValueError:
-        raise ValueError(f"RDT fault {text!r}: T0 and T1 must be numbers (s)") from None
+        raise InputError(f"RDT fault {text!r}: T0 and T1 must be numbers (s)") from None
     if not t1 > t0:
-        raise ValueError(f"RDT fault {text!r}: T1 must be > T0")
+        raise InputError(f"RDT fault {text!r}: T1 must be > T0")
     kind = parts[0]
     default = {"gap": 2, "saturate": 0, "status": rdt.STATUS_ERROR, "stall": 0}[kind]
     try:
         arg = int(parts[3], 0) if len(parts) == 4 else default
     except ValueError:
-        raise ValueError(f"RDT fault {text!r}: ARG must be an integer") from None
+        raise InputError(f"RDT fault {text!r}: ARG must be an integer") from None
     if kind == "gap" and arg < 1:
-        raise ValueError(f"RDT fault {text!r}: gap N must be >= 1")
+        raise InputError(f"RDT fault {text!r}: gap N must be >= 1")
     if kind == "saturate" and not 0 <= arg <= 5:
-        raise ValueError(f"RDT fault {text!r}: saturate axis must be 0..5")
+        raise InputError(f"RDT fault {text!r}: saturate axis must be 0..5")
     return EmuFault(kind, t0, t1, arg)
 
 
@@ -292,7 +293,7 @@ def plant_server(opts: Any, params: Any) -> RdtServer:
     ranges are the vehicle's ``[ft_sensor]`` ones)."""
     rng = (float(params.ft_force_range_N),) * 3 + (float(params.ft_torque_range_N_m),) * 3
     server = RdtServer(
-        rdt.Calibration(*opts.rdt_counts),
+        rdt.Calibration(opts.rdt_counts_per_force, opts.rdt_counts_per_torque),
         port=opts.rdt_port,
         faults=tuple(parse_fault(f) for f in opts.rdt_faults),
         range_SI=rng,

@@ -46,13 +46,24 @@ import signal
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from bridge import codec as C
+from bridge.cli_options import (
+    floats_arg,
+    ground_option,
+    hil_noise_option,
+    mocap_arg,
+    quiet_option,
+    simulator_ft_option,
+    spawn_option,
+    zenoh_config_option,
+    zenoh_key_option,
+)
 from bridge.link import Endpoint
 from bridge.loop import SimSide
 from bridge.px4.sensor_models import (
@@ -69,6 +80,8 @@ from bridge.px4.sensor_models import (
 )
 from bridge.px4.sync import ControllerSync, controls_match, quantised_controls
 from bridge.truth_log import TruthLog
+from thex_sitl.cli_fields import Group, option
+from thex_sitl.errors import InputError
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.sim.runner import RunSpec, frozen_heap, task_of
 from thex_sitl.sim.task import Task
@@ -102,45 +115,157 @@ ARMED_FLAG = 128
 
 @dataclass
 class Px4SimOptions:
-    host: str = "127.0.0.1"
-    port: int = 4560  # + instance
-    instance: int = 0
-    home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)  # PX4's default home
+    """``thex-sitl px4-sim``: where PX4 connects, the world it flies in, the sensors it reads,
+    the lockstep's pacing and time-outs (the run itself: RunOptions)."""
+
+    host: str = option(
+        "--host",
+        default="127.0.0.1",
+        env="px4_sim_host",
+        group=Group.SIMULATOR,
+        help="address to listen on (0.0.0.0 for a PX4 on another host)",
+    )
+    port: int = option(  # + instance
+        "--port",
+        type=int,
+        default=4560,
+        env="px4_sim_port",
+        group=Group.SIMULATOR,
+        help="base TCP port (PX4 connects to 4560 + instance)",
+    )
+    instance: int = option("--instance", type=int, default=0, env="px4_instance", group=Group.SIMULATOR)
+    home: tuple[float, float, float] = option(  # PX4's default home
+        "--home",
+        type=floats_arg(3),
+        default=(47.397742, 8.545594, 488.0),
+        group=Group.SIMULATOR,
+        help="home lat,lon (deg), alt (m AMSL): the origin of W",
+    )
     # The field PX4 itself expects at the default home (its world magnetic model tables, the
     # same in PX4 main of 2025-07 and 2026-03): |B| 0.4824 G, inclination 63.16°, declination
     # 3.41° E. EKF2 turns the measured field into a heading with that declination, so a field
     # of another declination is a heading error of the difference: 2.91° (the value used
     # before) flew PX4 with a true yaw 4–8 mrad off (docs/px4.md)
-    mag_ned_gauss: tuple[float, float, float] = (0.2174, 0.0129, 0.4304)
+    mag_ned_gauss: tuple[float, float, float] = option(
+        "--mag-ned",
+        type=floats_arg(3),
+        default=(0.2174, 0.0129, 0.4304),
+        group=Group.SIMULATOR,
+        help="earth magnetic field N,E,D in gauss (default: PX4's world magnetic model at the "
+        "default home; with another --home give PX4's values there, or EKF2's heading is off by "
+        "the declination difference)",
+    )
+    boot_period_s: float | None = option(  # wall period of HIL_SENSOR before lockstep; default dt
+        "--boot-period",
+        type=float,
+        default=None,
+        group=Group.TIMING,
+        help="wall seconds between HIL_SENSOR before PX4's first actuator message "
+        "(default: one simulation period, i.e. real time)",
+    )
+    ft: str = simulator_ft_option()  # zenoh | none
+    zenoh_config: str | None = zenoh_config_option()
+    zenoh_key: str | None = zenoh_key_option()
+    ft_link: str | None = option(  # MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH
+        "--ft-link",
+        default=None,
+        env="ft_link",
+        group=Group.FT,
+        help="optional MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH, e.g. "
+        "udpout:127.0.0.1:14600 to the controller's --truth-link (the chain's true errors)",
+    )
+    # the floor under the landing gear, z_W in m (None: no floor); and where the vehicle starts:
+    # "task" = the task's start pose, held there (a test stand) until PX4 arms; "ground" =
+    # standing on the floor below it, under physics from boot (PX4's own take-off)
+    ground_z_m: float | None = ground_option(
+        "the floor under the landing gear at z_W = Z m (default 0: the tasks start 1 m above it), or none"
+    )
+    spawn: str = spawn_option(
+        "task (default): at the task's start pose, held there until PX4 arms (a test "
+        "stand; the chain arms in offboard at hover); ground: standing on the floor below it, "
+        "for PX4's own take-off"
+    )
+    out: str | None = option(  # directory for truth.csv (bridge.truth_log)
+        "--out",
+        default=None,
+        env="out",
+        metavar="DIR",
+        group=Group.OUTPUT,
+        help="write DIR/truth.csv: the plant's true state, contact wrench and FT sample each "
+        "step, on the simulation clock (= PX4's)",
+    )
+    hil_noise: HilNoise | None = hil_noise_option(  # None: noise-free HIL_SENSOR
+        "white noise on what PX4 reads, σ accel m/s², gyro rad/s, mag gauss, baro m "
+        "(default px4 = 0.02,0.002,0.002,0.1; PX4 flags repeated values STALE and will not arm)"
+    )
+    mocap: MocapModel | None = option(  # motion capture as ODOMETRY (EKF2 external vision)
+        "--mocap",
+        type=mocap_arg,
+        default=None,
+        env="mocap",
+        metavar="off|vicon|HZ,POS,ATT[,DELAY]",
+        group=Group.SIMULATOR,
+        help="motion capture to PX4 as ODOMETRY (EKF2 external vision): rate Hz, σ position m, "
+        "σ attitude rad, delay s (vicon = 100,0.0005,0.002,0); PX4 needs the EKF2 parameters "
+        "px4-sim prints (docs/px4.md)",
+    )
+    sync_locator: str | None = option(  # follow the controller's actuator_motors (bridge.px4.sync)
+        "--sync-controller",
+        nargs="?",
+        const="udp/127.0.0.1:7447",
+        default=None,
+        env="sync_controller",
+        metavar="LOCATOR",
+        group=Group.TIMING,
+        help="deterministic chain: hold the clock until the controller's actuator_motors for "
+        "each sample has gone through PX4 (Zenoh locator of the controller's PX4 peer, "
+        "default udp/127.0.0.1:7447)",
+    )
+    sync_timeout_s: float = option(
+        "--sync-timeout",
+        type=float,
+        default=1.0,
+        group=Group.TIMING,
+        help="wall seconds without the controller's command before PX4 flies alone",
+    )
+    # Lockstep: PX4 skipped its answer to a sample (it does above its rate-loop rate): step on
+    # with its last outputs after this long instead of waiting forever.
+    answer_timeout_s: float = option(
+        "--answer-timeout",
+        type=float,
+        default=0.1,
+        group=Group.TIMING,
+        help="wall seconds before stepping on when PX4 skips a lockstep answer",
+    )
+    xcdr1: bool = option(
+        "--px4-xcdr1",
+        action="store_true",
+        group=Group.PX4,
+        help="8-byte CDR fields aligned to 8 (later upstream PX4) instead of 4",
+    )
+    # Lockstep no faster than real time (a GCS, hil-check or a human sees real rates); the
+    # chain still waits for whoever is slower
+    real_time: bool = option(
+        "--real-time",
+        action="store_true",
+        group=Group.TIMING,
+        help="pace the lockstep to the wall clock (never faster than real time)",
+    )
+    max_steps: int | None = option(
+        "--max-steps", type=int, default=None, group=Group.TIMING, help="stop after this many steps"
+    )
+    exit_on_disconnect: bool = option(
+        "--keep-listening",
+        inverted=True,
+        default=True,
+        group=Group.TIMING,
+        help="accept a new PX4 connection after a disconnect instead of exiting",
+    )
+    quiet: bool = quiet_option()
     mag_rate_hz: float = 100.0
     baro_rate_hz: float = 50.0
     gps_rate_hz: float = 10.0
     rate_hz: float | None = None  # simulation (HIL_SENSOR) rate; default: the spec's / task's
-    hil_noise: HilNoise | None = field(default_factory=HilNoise)  # None: noise-free HIL_SENSOR
-    mocap: MocapModel | None = None  # motion capture as ODOMETRY (EKF2 external vision)
-    # Lockstep: PX4 skipped its answer to a sample (it does above its rate-loop rate): step on
-    # with its last outputs after this long instead of waiting forever.
-    answer_timeout_s: float = 0.1
-    sync_locator: str | None = None  # follow the controller's actuator_motors (bridge.px4.sync)
-    sync_timeout_s: float = 1.0
-    xcdr1: bool = False
-    # Lockstep no faster than real time (a GCS, hil-check or a human sees real rates); the
-    # chain still waits for whoever is slower
-    real_time: bool = False
-    boot_period_s: float | None = None  # wall period of HIL_SENSOR before lockstep; default dt
-    ft: str = "zenoh"  # zenoh | none
-    zenoh_config: str | None = None
-    zenoh_key: str | None = None
-    ft_link: str | None = None  # MAVLink link for FT_SAMPLE + SIM_GROUND_TRUTH
-    out: str | None = None  # directory for truth.csv (bridge.truth_log)
-    # the floor under the landing gear, z_W in m (None: no floor); and where the vehicle starts:
-    # "task" = the task's start pose, held there (a test stand) until PX4 arms; "ground" =
-    # standing on the floor below it, under physics from boot (PX4's own take-off)
-    ground_z_m: float | None = 0.0
-    spawn: str = "task"
-    max_steps: int | None = None
-    exit_on_disconnect: bool = True
-    quiet: bool = False
 
 
 @dataclass
@@ -178,7 +303,10 @@ class Px4Simulator:
             )
         )
         self.sim = SimSide(spec, params, task)
-        self.sim.place(opts.spawn, opts.ground_z_m)
+        try:
+            self.sim.place(opts.spawn, opts.ground_z_m)
+        except ValueError as exc:  # the options' spawn and ground refused (SimSide.place says why)
+            raise InputError(str(exc)) from exc
         self.free_when_disarmed = opts.spawn == "ground"
         p = self.sim.params
         self.omega_min, self.omega_max = float(p.omega_min_rad_s), float(p.omega_max_rad_s)

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from thex_sitl.errors import InputError
 from thex_sitl.model.allocation import (
     COND_G_MAX,
     GRAVITY_M_S2,
@@ -28,7 +29,7 @@ from thex_sitl.tomlio import read_toml
 RPS_TO_RAD_S = 2.0 * math.pi
 
 
-class ParameterError(ValueError):
+class ParameterError(InputError):
     """A parameter file is missing a key, or holds a value of the wrong type or range."""
 
 

@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from thex_sitl.control.solvers import DEFAULT_SOLVER, SOLVER_NAMES
+from thex_sitl.errors import InputError
 from thex_sitl.sim.runner import MODEL_ERROR_CHOICES, NOISE_CHOICES, PLANT_CHOICES, RunSpec
 from thex_sitl.tomlio import read_toml
 
@@ -74,7 +76,7 @@ SETUP_KEYS = (
 MOTOR_CHOICES = ("ideal", "first_order")
 
 
-class CampaignError(ValueError):
+class CampaignError(InputError):
     """A campaign file or output directory the user has to fix (printed without traceback)."""
 
 
@@ -334,7 +336,7 @@ def parse_campaign(doc: dict[str, Any], source: str = "<memory>") -> Campaign:
     dur = c.get("duration_s")
     if dur is not None and (not isinstance(dur, int | float) or not dur > 0):
         raise CampaignError(f"{source} [campaign].duration_s: expected seconds > 0, got {dur!r}")
-    solver = _strs(c.get("solver", "daqp"), f"{source} [campaign].solver", ("daqp", "osqp", "quadprog"))[0]
+    solver = _strs(c.get("solver", DEFAULT_SOLVER), f"{source} [campaign].solver", SOLVER_NAMES)[0]
     motors = _strs(c.get("motors", "ideal"), f"{source} [campaign].motors", MOTOR_CHOICES)[0]
     plant = _strs(c.get("plant", "native"), f"{source} [campaign].plant", PLANT_CHOICES)[0]
     vehicle = _vehicle(c.get("vehicle"), source, f"{source} [campaign].vehicle")

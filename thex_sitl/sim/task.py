@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from thex_sitl.control.reference import ReferenceTrajectory
+from thex_sitl.errors import InputError
 from thex_sitl.model.allocation import (
     THRUST_MARGIN,
     G_v_of,
@@ -69,7 +70,7 @@ from thex_sitl.tomlio import read_toml
 from thex_sitl.types import State
 
 
-class TaskError(ValueError):
+class TaskError(InputError):
     """A task name is unknown, or a task file is missing a key or holds a bad value."""
 
 
