@@ -90,7 +90,9 @@ class CampaignOptions:
         group=Group.PROCESS,
         help="dask scheduler address (default: start a LocalCluster on loopback)",
     )
-    retry_failed: bool = option("--retry-failed", action="store_true", help="rerun runs recorded as failed")
+    retry_failed: bool = option(
+        "--retry-failed", action="store_true", group=Group.PROCESS, help="rerun runs recorded as failed"
+    )
     report_only: bool = option(
         "--report-only",
         action="store_true",

@@ -31,16 +31,24 @@ class ZenohRouterOptions:
 class Px4SetupOptions:
     build: str = option(help="build/px4_sitl_zenoh (or its bin/px4)")
     rootfs: str | None = option(
-        "--rootfs", default=None, metavar="DIR", help="the PX4 instance's working directory (px4 -w DIR)"
+        "--rootfs",
+        default=None,
+        metavar="DIR",
+        group=Group.PX4,
+        help="the PX4 instance's working directory (px4 -w DIR)",
     )
     generation: str | None = option(
         "--generation",
         choices=("2025-07", "v1.17"),
         default=None,
+        group=Group.PX4,
         help="the Zenoh module's generation (default: told from the binary)",
     )
     locator: str | None = option(
-        "--locator", default=None, help="Zenoh locator PX4 connects to (net.txt; default udp/127.0.0.1:7447)"
+        "--locator",
+        default=None,
+        group=Group.PX4,
+        help="Zenoh locator PX4 connects to (net.txt; default udp/127.0.0.1:7447)",
     )
 
 
