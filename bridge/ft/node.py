@@ -286,44 +286,44 @@ def parse_sensor(text: str) -> tuple[str, str, int]:
         raise ValueError(f"--sensor {text!r}: PORT must be an integer") from None
 
 
-def calibration_of(args: SensorOptions, host: str) -> rdt.Calibration:
-    cpf, cpt = args.counts_per_force, args.counts_per_torque
+def calibration_of(sensor: SensorOptions, host: str) -> rdt.Calibration:
+    cpf, cpt = sensor.counts_per_force, sensor.counts_per_torque
     if (cpf is None) != (cpt is None):
         raise ValueError(
             "give both --counts-per-force and --counts-per-torque, or neither (read "
             "from the sensor's netftapi2.xml)"
         )
     if cpf is not None and cpt is not None:
-        return rdt.Calibration(cpf, cpt, args.force_units, args.torque_units)
-    return rdt.fetch_calibration(host, args.calibration_port)
+        return rdt.Calibration(cpf, cpt, sensor.force_units, sensor.torque_units)
+    return rdt.fetch_calibration(host, sensor.calibration_port)
 
 
-def ranges_of(args: SensorOptions) -> tuple[float, ...]:
+def ranges_of(sensor: SensorOptions) -> tuple[float, ...]:
     from thex_sitl.model.params import default_vehicle, load_vehicle
 
-    p = load_vehicle(args.vehicle) if args.vehicle else default_vehicle()
+    p = load_vehicle(sensor.vehicle) if sensor.vehicle else default_vehicle()
     return (float(p.ft_force_range_N),) * 3 + (float(p.ft_torque_range_N_m),) * 3
 
 
 def main(ns: argparse.Namespace) -> int:
     from bridge.zenoh_ft import FtPublisher
 
-    args = options_from(SensorOptions, ns)
+    sensor = options_from(SensorOptions, ns)
     try:
-        _, host, port = parse_sensor(args.sensor)
-        cal = calibration_of(args, host)
-        rng = ranges_of(args)
+        _, host, port = parse_sensor(sensor.sensor)
+        cal = calibration_of(sensor, host)
+        rng = ranges_of(sensor)
     except (ValueError, OSError) as exc:
         print(f"thex-sitl ft-node: error: {exc}", file=sys.stderr)
         return 2
     opts = options_from(NodeOptions, ns, range_SI=rng)
     driver = NetFtDriver(
-        host, cal, port, range_SI=rng, saturated_bits=args.saturated_bits, bias_on_open=args.bias_on_start
+        host, cal, port, range_SI=rng, saturated_bits=sensor.saturated_bits, bias_on_open=sensor.bias_on_start
     )
     try:
-        pub = FtPublisher(args.zenoh_config, args.zenoh_key)
+        pub = FtPublisher(sensor.zenoh_config, sensor.zenoh_key)
     except Exception as exc:  # zenoh's errors: a listener port in use, a bad config file
-        where = args.zenoh_config or "the loopback default (THEX_ZENOH_PORT)"
+        where = sensor.zenoh_config or "the loopback default (THEX_ZENOH_PORT)"
         print(
             f"thex-sitl ft-node: error: cannot open the Zenoh session with {where}: {exc} "
             "(another FT node or plant on the same port?)",
@@ -354,7 +354,7 @@ def main(ns: argparse.Namespace) -> int:
     summary = st.summary()
     summary.update(malformed=driver.malformed, out_of_order=driver.out_of_order)
     print(f"thex-sitl ft-node: {st.line()}; malformed {driver.malformed}", flush=True)
-    if args.stats:
-        with open(args.stats, "w") as fh:
+    if sensor.stats:
+        with open(sensor.stats, "w") as fh:
             json.dump(summary, fh)
     return 0
