@@ -25,7 +25,8 @@ _KEY = "thex_sitl.cli_fields"  # the field metadata key that holds a field's Cli
 
 
 class Group:
-    """Titles of the ``--help`` sections, one per concern, in the order they first appear."""
+    """Titles of the ``--help`` sections, one per concern, listed in this order in every
+    command's ``--help``."""
 
     TASK = "task"  # what is flown: task, level, seed, duration, rate, noise
     VEHICLE = "vehicle"  # which vehicle, plant and motor model, FT sensor errors
@@ -86,6 +87,9 @@ def env_value(name: str) -> str | None:
     return os.environ.get(f"THEX_{name.upper()}") or None
 
 
+GROUP_ORDER = [v for k, v in vars(Group).items() if not k.startswith("_")]
+
+
 def _group(parser: argparse.ArgumentParser, title: str | None) -> Any:
     if title is None:
         return parser
@@ -93,6 +97,13 @@ def _group(parser: argparse.ArgumentParser, title: str | None) -> Any:
         if g.title == title:
             return g
     return parser.add_argument_group(title)
+
+
+def _open_groups(parser: argparse.ArgumentParser, titles: set[str]) -> None:
+    """Create the help groups of ``titles`` in Group's order (then any other, by name)."""
+    rank = {t: i for i, t in enumerate(GROUP_ORDER)}
+    for title in sorted(titles, key=lambda t: (rank.get(t, len(rank)), t)):
+        _group(parser, title)
 
 
 def _field_default(f: dataclasses.Field[Any]) -> Any:
@@ -115,6 +126,7 @@ def add_options(
     250 Hz IMU rate); an environment variable still wins. ``use_env=False``: no ``THEX_*``
     defaults (``simulate``, as before the environment configured the services)."""
     defaults = dict(defaults or {})
+    _open_groups(parser, {f.metadata[_KEY].group for c in classes for f in cli_fields(c)} - {None})
     for cls in classes:
         for f in cli_fields(cls):
             opt: CliOption = f.metadata[_KEY]
