@@ -95,6 +95,14 @@ class CpuOptions:
         pin(self.cpu)
 
 
+def peer_arg(text: str) -> str:
+    """A MAVLink peer's ids, ``SYS[:COMP]`` (``auto``: the controller's first autopilot)."""
+    sysid, _, comp = text.partition(":")
+    if text != "auto" and not (sysid.isdigit() and (comp.isdigit() or not comp)):
+        raise argparse.ArgumentTypeError(f"SYS:COMP (two integers), got {text!r}")
+    return text
+
+
 def floats_arg(n: int) -> Any:
     """An argparse type: ``n`` comma-separated numbers, as a tuple."""
 

@@ -30,6 +30,7 @@ from typing import Any
 
 from bridge.cli_options import (
     events_option,
+    peer_arg,
     quiet_option,
     signing_key_option,
     zenoh_config_option,
@@ -150,6 +151,7 @@ class ControllerOptions:
     peer: str = option(  # "SYS:COMP", or lock onto the first autopilot HEARTBEAT
         "--peer",
         default="auto",
+        type=peer_arg,
         env="peer",
         metavar="SYS:COMP",
         group=Group.LINK,

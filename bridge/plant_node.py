@@ -50,6 +50,7 @@ from bridge.autopilot import (
 )
 from bridge.cli_options import (
     events_option,
+    peer_arg,
     quiet_option,
     signing_key_option,
     zenoh_config_option,
@@ -230,6 +231,7 @@ class PlantOptions:
     peers: list[str] | None = option(  # "SYS:COMP" accepted senders (None: anyone, as PX4)
         "--peer",
         action="append",
+        type=peer_arg,
         default=None,
         metavar="SYS:COMP",
         group=Group.LINK,
