@@ -184,3 +184,22 @@ def test_only_the_user_s_errors_are_one_line(
     monkeypatch.setattr("bridge.controller_node.main", raising(ValueError("a bug deep in the code")))
     with pytest.raises(ValueError, match="a bug deep in the code"):
         main(["controller"])
+
+
+def test_a_missing_optional_extra_is_one_line_any_other_import_a_traceback(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from thex_sitl.cli import main
+
+    def missing(module: str) -> object:
+        def cmd(spec: object, opts: object) -> int:
+            raise ModuleNotFoundError(f"No module named '{module}'", name=module)
+
+        return cmd
+
+    monkeypatch.setattr("bridge.controller_node.main", missing("zenoh"))
+    assert main(["controller"]) == 2
+    assert capsys.readouterr().err == "thex-sitl: No module named 'zenoh' (pip install 'thex-sitl[zenoh]')\n"
+    monkeypatch.setattr("bridge.controller_node.main", missing("thex_sitl.no_such_module"))
+    with pytest.raises(ModuleNotFoundError):
+        main(["controller"])

@@ -13,6 +13,17 @@ from thex_sitl.cli_fields import Group, add_options, option, options_from
 from thex_sitl.errors import InputError, UserError
 from thex_sitl.run_options import RunOptions, describe_vehicle
 
+# The optional extras' modules (pyproject.toml [project.optional-dependencies]) and their extra
+OPTIONAL_MODULES = {
+    "pymavlink": "mavlink",
+    "serial": "mavlink",
+    "zenoh": "zenoh",
+    "mavsdk": "mavsdk",
+    "jsbsim": "jsbsim",
+    "dask": "dask",
+    "distributed": "dask",
+}
+
 
 @dataclass
 class SimulateOptions(RunOptions):
@@ -177,9 +188,12 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"thex-sitl: {exc}", file=sys.stderr)
         return 2
-    except ImportError as exc:
-        # Optional extras (jsbsim, pymavlink, zenoh, dask) say which package to install.
-        print(f"thex-sitl: {exc}", file=sys.stderr)
+    except ModuleNotFoundError as exc:
+        # an optional extra not installed is the user's to fix; any other import failing is a bug
+        extra = OPTIONAL_MODULES.get((exc.name or "").partition(".")[0])
+        if extra is None:
+            raise
+        print(f"thex-sitl: {exc} (pip install 'thex-sitl[{extra}]')", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("thex-sitl: interrupted", file=sys.stderr)

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from thex_sitl.errors import UserError
 from thex_sitl.model.environment import Wall
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array, quat_to_rot, rot_to_quat
@@ -63,8 +64,9 @@ R0_M = PLANET_RADIUS_FT * FT_M  # planet radius, m
 _AB3, _BUSS2 = 4, 7
 
 
-class JsbsimUnavailableError(ImportError):
-    """The optional JSBSim backend was requested but the ``jsbsim`` package is not installed."""
+class JsbsimUnavailableError(UserError, ImportError):
+    """The optional JSBSim backend was requested but the ``jsbsim`` package is not installed
+    (the user's to fix: one line naming the install command)."""
 
 
 class JsbsimModelError(RuntimeError):
