@@ -32,6 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from thex_sitl.errors import InputError
+
 SCHEMES = ("auto", "plain", "rmw", "humble")
 MSG_PREFIX = "px4_msgs::msg::dds_::"
 HUMBLE_HASH = "TypeHashNotSupported"
@@ -43,8 +45,9 @@ RMW_IN, RMW_OUT = "/fmu/in/", "/fmu/out/"
 MISMATCH_AFTER_S = 3.0
 
 
-class ZenohKeyError(ValueError):
-    """PX4's Zenoh keys and ours cannot meet; the message names what PX4 declared."""
+class ZenohKeyError(InputError):
+    """PX4's Zenoh keys and ours cannot meet (the options or the PX4 build do not match); the
+    message names what PX4 declared."""
 
 
 def type_name(topic: str) -> str:
