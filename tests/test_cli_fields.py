@@ -119,7 +119,7 @@ def test_the_compose_file_s_environment_reaches_each_service(monkeypatch: pytest
         "CPU": "none",
         "EXIT_AFTER_FLIGHT": "1",
         "CLOCK": "realtime",
-        "OUT": "/tmp/out",
+        "OUT": "/out/compose",
         "PX4_DOMAIN": "5",
         "GROUND": "none",
         "HIL_NOISE": "off",
@@ -130,7 +130,7 @@ def test_the_compose_file_s_environment_reaches_each_service(monkeypatch: pytest
     assert (run.task, run.level, run.seed, run.noise, run.duration) == ("unconstrained", "acc", 3, "ft", None)
     assert (ctrl.url, ctrl.out, ctrl.px4_domain, options_from(CpuOptions, args).cpu) == (
         "udpout:127.0.0.1:14580",
-        "/tmp/out",
+        "/out/compose",
         5,
         "none",
     )
