@@ -215,3 +215,14 @@ def test_demo_checks_its_vehicle_before_starting_anything(tmp_path: Path, capsys
     err = capsys.readouterr().err.strip()
     assert err.count("unknown key(s) 'tool_mas_kg'") == 1 and "\n" not in err
     assert started == [] and not (tmp_path / "out").exists()
+
+
+def test_an_output_path_that_cannot_be_written_is_one_line(tmp_path: Path, capsys) -> None:
+    """A path of the user's that the system refuses (here an output directory under a file) is
+    one line naming the path, not a traceback."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    code = main(["simulate", "--task", "unconstrained", "--duration", "0.05", "--out", str(blocker / "out")])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, err
+    assert err.startswith("thex-sitl: error: ") and str(blocker) in err, err

@@ -188,6 +188,11 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"thex-sitl: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        if exc.filename is None:  # not a path of the user's: a bug or the machine's, traceback
+            raise
+        print(f"thex-sitl: error: {exc.strerror}: {exc.filename}", file=sys.stderr)
+        return 2
     except ModuleNotFoundError as exc:
         # an optional extra not installed is the user's to fix; any other import failing is a bug
         extra = OPTIONAL_MODULES.get((exc.name or "").partition(".")[0])
