@@ -13,6 +13,7 @@ import pytest
 from thex_sitl.cli import main
 
 
+@pytest.mark.slow
 def test_simulate_prints_summary_and_writes_documented_outputs(tmp_path: Path, capsys) -> None:
     out = tmp_path / "run"
     assert (
@@ -74,6 +75,7 @@ def test_controller_config_file_is_used_and_checked(tmp_path: Path, capsys) -> N
     assert "holonomic must be one of a_con" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_bad_task_file_is_one_line_error_without_traceback(tmp_path: Path) -> None:
     task = tmp_path / "task.toml"
     task.write_text("name = 'x'\nduration_s = -1\n")
@@ -94,6 +96,7 @@ def _edited(src: Path, dst: Path, old: str, new: str, count: int = 1) -> Path:
     return dst
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("what", "needle"),
     [

@@ -172,6 +172,7 @@ class FakeArduPilot:
         self.ep.close()
 
 
+@pytest.mark.mavlink
 @pytest.mark.slow
 def test_a_flight_through_ardupilot_ends_cleanly_when_its_failsafe_takes_over(
     monkeypatch: pytest.MonkeyPatch, capsys: Any
@@ -218,6 +219,7 @@ def test_a_flight_through_ardupilot_ends_cleanly_when_its_failsafe_takes_over(
     assert "holds position" in node.final_state
 
 
+@pytest.mark.mavlink
 @pytest.mark.slow
 @pytest.mark.parametrize(("link", "rate_hz"), [("udp", 100.0), ("pty", 100.0), ("udp", 1000.0)])
 def test_hil_check_and_shadow_know_ardupilot(link: str, rate_hz: float) -> None:

@@ -25,7 +25,7 @@ from bridge.link import free_port
 
 HERE = Path(__file__).resolve().parent
 STANDIN = HERE / "ardupilot_standin.py"
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.mavlink]
 
 
 def _wait_line(proc: subprocess.Popen[str], text: str, timeout_s: float = 90) -> list[str]:
@@ -221,6 +221,7 @@ def test_ardupilots_failsafe_ends_the_flight_with_the_results_written(procs: Pro
     assert "after the stop: autopilot ARMED, BRAKE" in text, text
 
 
+@pytest.mark.ardupilot
 @pytest.mark.skipif(
     not os.environ.get("THEX_ARDUPILOT_BIN"),
     reason="needs a real ArduPilot SITL: set THEX_ARDUPILOT_BIN to its arducopter binary (docs/ardupilot.md)",

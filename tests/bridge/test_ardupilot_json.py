@@ -172,6 +172,7 @@ def _exchange(sock: socket.socket, port: int, frame: int, pwm: list[int]) -> J.J
     return J.decode_state(data)
 
 
+@pytest.mark.slow
 def test_ardupilot_sim_answers_in_lockstep_on_a_stand_then_flies(tmp_path: Path) -> None:
     from bridge.ardupilot.params import motor_output_of_omega, pwm_of_motor_output
     from thex_sitl.model.params import default_vehicle
@@ -229,6 +230,7 @@ def test_the_simulators_pwm_map_is_the_parameter_files() -> None:
     assert sim.omega_of(pwm) == pytest.approx(omega_of_pwm(pwm, p), rel=1e-15)
 
 
+@pytest.mark.slow
 def test_ardupilot_sim_refuses_a_port_in_use(tmp_path: Path) -> None:
     blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     blocker.bind(("127.0.0.1", 0))

@@ -25,6 +25,9 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+pytest.importorskip(
+    "pymavlink", reason="needs the mavlink extra (pip install -e '.[mavlink]'): no module pymavlink"
+)
 
 from ardupilot_client import MODE_BRAKE, MODE_GUIDED, MODE_THEX, Client, first_text, hover_u
 from real_ardupilot import ARDUPILOT_ENV, ArduPilotInstance, ardupilot_binary
@@ -34,6 +37,7 @@ from bridge.truth_log import read_truth
 
 pytestmark = [
     pytest.mark.slow,
+    pytest.mark.ardupilot,
     pytest.mark.skipif(
         ardupilot_binary() is None,
         reason=f"needs a real ArduPilot SITL: set {ARDUPILOT_ENV} to its arducopter "

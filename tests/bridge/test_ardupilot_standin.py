@@ -15,6 +15,9 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+pytest.importorskip(
+    "pymavlink", reason="needs the mavlink extra (pip install -e '.[mavlink]'): no module pymavlink"
+)
 
 from ardupilot_client import MODE_BRAKE, MODE_THEX, Client, first_text, hover_u
 from ardupilot_standin import THEX_LOSS_MS

@@ -15,6 +15,8 @@ from bridge.autopilot import MODE_HOLD, MODE_OFFBOARD, MODE_POSITION
 from bridge.hilcheck import Probe
 from bridge.link import free_port
 
+pytestmark = pytest.mark.mavlink
+
 INT32, REAL32 = 6, 9
 
 

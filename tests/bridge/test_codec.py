@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -11,6 +12,9 @@ from bridge import dialect, zenoh_ft
 from thex_sitl.model.so3 import quat_to_rot
 from thex_sitl.types import Command, Measurement, SolveInfo
 
+pytest.importorskip(
+    "pymavlink", reason="needs the mavlink extra (pip install -e '.[mavlink]'): no module pymavlink"
+)
 D = dialect.load()
 T = np.diag([1.0, -1.0, -1.0])
 

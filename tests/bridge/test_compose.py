@@ -179,6 +179,7 @@ def _service_proc(procs: Procs, svc: dict[str, Any], env: dict[str, str]) -> Any
     return p
 
 
+@pytest.mark.mavlink
 @pytest.mark.slow
 def test_compose_services_fly_together_on_loopback(procs: Procs, tmp_path: Path) -> None:
     gcs_udp, gcs_tcp = free_port(), free_port(1)
@@ -253,6 +254,7 @@ def _read_until(p: Any, marker: str) -> str:
     return seen
 
 
+@pytest.mark.mavlink
 @pytest.mark.slow
 def test_sigterm_after_the_flight_is_not_an_error_and_during_it_is_130(procs: Procs, tmp_path: Path) -> None:
     """What compose does to the controller when another container ends first: SIGTERM. While it
@@ -310,6 +312,7 @@ def test_sigterm_after_the_flight_is_not_an_error_and_during_it_is_130(procs: Pr
         plant.wait(timeout=15)
 
 
+@pytest.mark.mavlink
 @pytest.mark.slow
 def test_sigterm_as_the_plant_exits_on_the_disarm_is_not_an_interrupted_flight(
     procs: Procs, tmp_path: Path

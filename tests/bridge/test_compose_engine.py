@@ -60,7 +60,11 @@ def _why_not() -> str | None:
 
 
 _REASON = _why_not()
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(_REASON is not None, reason=str(_REASON))]
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.docker,
+    pytest.mark.skipif(_REASON is not None, reason=str(_REASON)),
+]
 
 
 def _copy_checkout(dst: Path) -> None:
@@ -207,6 +211,7 @@ def test_image_is_slim_and_loads_its_kernels_for_any_uid(stack: Stack) -> None:
     assert r.stdout.split() == ["1000"], r.stdout  # no source/build leftovers, no vtk; not root
 
 
+@pytest.mark.mavlink
 def test_gcs_profile_flies_and_records_mavproxys_tlog(stack: Stack) -> None:
     from bridge.link import free_port
 

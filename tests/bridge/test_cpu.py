@@ -42,6 +42,7 @@ def test_pin_sets_the_affinity_of_this_process_only() -> None:
     assert pin("none") is None and os.sched_getaffinity(0) == before
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["plant", "controller", "px4-sim", "demo"])
 def test_a_bad_cpu_is_refused_before_anything_starts(command: str) -> None:
     bad = str(max(allowed()) + 1)
@@ -51,6 +52,7 @@ def test_a_bad_cpu_is_refused_before_anything_starts(command: str) -> None:
     assert "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_a_plant_started_with_cpu_runs_on_that_cpu(procs: Procs) -> None:
     cpu = allowed()[0]
     p1, p2 = free_port(), free_port()

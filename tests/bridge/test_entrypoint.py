@@ -121,6 +121,7 @@ def test_entrypoint_runs_the_command_unchanged_when_not_root_or_says_what_is_mis
     assert r.returncode == 127 and "cannot run 'no-such-command-xyz'" in r.stderr
 
 
+@pytest.mark.slow
 def test_bad_level_or_task_is_one_line_before_anything_runs() -> None:
     import subprocess
     import sys

@@ -19,6 +19,7 @@ import select
 from typing import Any
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -29,6 +30,9 @@ from bridge.link import Endpoint, free_port
 from thex_sitl.sim.runner import Truth
 from thex_sitl.types import Measurement
 
+pytest.importorskip(
+    "pymavlink", reason="needs the mavlink extra (pip install -e '.[mavlink]'): no module pymavlink"
+)
 D = dialect.load()
 LAYOUTS = C.hot_layouts(D)
 KEY = bytes(range(7, 39))
@@ -139,7 +143,7 @@ def _scan_case(name: str) -> Any:
 
 
 for _name in sorted(C.HOT_WIRE):
-    globals()[f"test_scan_equals_pymavlink_{_name.lower()}"] = _scan_case(_name)
+    globals()[f"test_scan_equals_pymavlink_{_name.lower()}"] = pytest.mark.slow(_scan_case(_name))
 
 
 def test_scan_declines_every_corruption_of_a_frame() -> None:
@@ -222,7 +226,7 @@ def _fold_case(name: str) -> Any:
 
 
 for _name in ("HIGHRES_IMU", "ODOMETRY", "ESC_STATUS", "FT_SAMPLE", "SIM_GROUND_TRUTH"):
-    globals()[f"test_fold_equals_pymavlink_{_name.lower()}"] = _fold_case(_name)
+    globals()[f"test_fold_equals_pymavlink_{_name.lower()}"] = pytest.mark.slow(_fold_case(_name))
 
 
 # ---------------------------------------------------------------------- pack_telemetry
@@ -286,6 +290,7 @@ def _pymavlink_frames(
     return out
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(period=periods(), seq=st.integers(0, 255), signed=st.booleans())
 def test_telemetry_batch_bytes_equal_pymavlink(period: Any, seq: int, signed: bool) -> None:

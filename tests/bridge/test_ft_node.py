@@ -245,6 +245,7 @@ def test_ft_node_input_errors_are_one_line(
     assert err.startswith("thex-sitl ft-node: error:") and text in err and err.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_ft_node_process_refuses_a_zenoh_port_in_use() -> None:
     """A listener already on the port (another FT node): exit 2, one line, no traceback."""
     taken = socket.socket()
@@ -274,6 +275,8 @@ def test_ft_node_process_refuses_a_zenoh_port_in_use() -> None:
     assert "cannot open the Zenoh session" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.mavlink
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_ft_node_process_publishes_on_zenoh(tmp_path: Path) -> None:
     """RDT emulator (its own process, HTTP calibration) → ft-node process → Zenoh → FtSubscriber."""

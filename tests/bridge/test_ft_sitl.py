@@ -27,6 +27,8 @@ from bridge.loop import run_wire
 from bridge.record import read_events
 from thex_sitl.sim.runner import RunSpec
 
+pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh]
+
 CPF = 1000.0  # counts per N and per N·m: 1 mN resolution
 
 

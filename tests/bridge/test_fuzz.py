@@ -29,6 +29,8 @@ from bridge.loop import run_wire
 from bridge.record import events_path_for, read_events
 from thex_sitl.sim.runner import RunSpec
 
+pytestmark = pytest.mark.mavlink
+
 N_FRAMES = 100_000  # per receiver
 RATE_HZ = 5000.0  # per receiver, paced so that loopback does not overflow the socket buffer
 # (and a loaded 2-core CI machine keeps the genuine lockstep exchange going meanwhile)

@@ -13,6 +13,8 @@ from bridge import dialect
 from bridge.hilcheck import signing_state
 from bridge.link import free_port
 
+pytestmark = pytest.mark.mavlink
+
 CHECKS = (
     "heartbeat",
     "identity",

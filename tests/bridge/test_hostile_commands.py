@@ -28,6 +28,8 @@ from bridge.loop import run_wire
 from bridge.record import read_events
 from thex_sitl.sim.runner import RunSpec
 
+pytestmark = pytest.mark.mavlink
+
 NAN, INF = math.nan, math.inf
 
 

@@ -27,6 +27,9 @@ from bridge import signing as S
 from bridge.link import Endpoint, free_port
 from thex_sitl.types import Measurement
 
+pytest.importorskip(
+    "pymavlink", reason="needs the mavlink extra (pip install -e '.[mavlink]'): no module pymavlink"
+)
 D = dialect.load()
 LAYOUTS = C.hot_layouts(D)
 KEY = bytes(range(1, 33))
@@ -350,6 +353,7 @@ def _fuzz_datagrams(rng: random.Random, n: int) -> list[tuple[str, bytes]]:
 HEADER = 12  # a payload byte of every hot frame (header is 10 bytes)
 
 
+@pytest.mark.slow
 def test_fuzz_hot_and_pymavlink_receivers_agree_and_count_every_bad_datagram() -> None:
     rng = random.Random(11)
     grams = _fuzz_datagrams(rng, 6000)

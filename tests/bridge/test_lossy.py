@@ -28,6 +28,8 @@ from bridge.loop import run_wire
 from bridge.record import events_path_for, read_events, read_tlog
 from thex_sitl.sim.runner import RunSpec
 
+pytestmark = pytest.mark.mavlink
+
 MODE_POSITION = 3 << 16
 RESEND_S = "0.02"
 _REF: dict[float, dict[str, Any]] = {}

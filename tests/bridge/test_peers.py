@@ -18,6 +18,8 @@ from bridge import dialect
 from bridge.link import free_port
 from thex_sitl.sim.task import load_task
 
+pytestmark = pytest.mark.mavlink
+
 BIN = Path(sys.executable).parent
 
 
@@ -30,6 +32,7 @@ def _poll(fn, ok, timeout_s: float = 10.0):  # type: ignore[no-untyped-def]
         time.sleep(0.05)
 
 
+@pytest.mark.mavsdk
 @pytest.mark.slow
 def test_mavsdk_discovers_reads_and_arms_the_plant(procs: Procs) -> None:
     from mavsdk import ComponentType, Configuration, Mavsdk
@@ -215,6 +218,7 @@ def test_dronekit2_connects_with_wait_ready_and_reads_position_heading_battery(p
         v.close()
 
 
+@pytest.mark.mavsdk
 @pytest.mark.slow
 def test_mavsdk_telemetry_position_and_battery(procs: Procs) -> None:
     from mavsdk import ComponentType, Configuration, Mavsdk

@@ -16,6 +16,8 @@ from bridge_helpers import Procs, cli, read_metrics, wait_listening
 
 from bridge.link import free_port
 
+pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh]
+
 STANDIN = Path(__file__).with_name("px4_standin.py")
 
 

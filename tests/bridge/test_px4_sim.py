@@ -128,6 +128,7 @@ def hover_u(sim: S.Px4Simulator) -> list[float]:
     return [float(w) / sim.omega_max for w in sim.sim.plant.state.omega_rad_s]
 
 
+@pytest.mark.mavlink
 def test_fields_units_and_groups(make_sim: Any) -> None:
     sim = make_sim()
     p0 = sim.sim.plant.state.p_W.copy()
@@ -166,6 +167,7 @@ def test_fields_units_and_groups(make_sim: Any) -> None:
     assert st[0].zacc == pytest.approx(-1000 * 9.81 / 9.80665, abs=1)  # mG, specific force FRD
 
 
+@pytest.mark.mavlink
 def test_lockstep_one_step_per_answer(make_sim: Any) -> None:
     sim = make_sim()
     px4 = StandIn(sim.opts.port, hover_u(sim), delay_every=25)
@@ -179,6 +181,7 @@ def test_lockstep_one_step_per_answer(make_sim: Any) -> None:
     assert st.sensors_sent == 151
 
 
+@pytest.mark.mavlink
 def test_hover_equilibrium_and_climb(make_sim: Any) -> None:
     sim = make_sim()
     p0 = sim.sim.plant.state.p_W.copy()
@@ -200,6 +203,7 @@ def test_hover_equilibrium_and_climb(make_sim: Any) -> None:
     assert vd[0] == 0 and vd[-1] == pytest.approx(-100 * a_expect * 0.5, rel=0.05)  # cm/s at 0.5 s
 
 
+@pytest.mark.mavlink
 def test_disarmed_plant_is_frozen_while_time_runs(make_sim: Any) -> None:
     sim = make_sim()
     p0 = sim.sim.plant.state.p_W.copy()
@@ -228,6 +232,7 @@ def sensor_groups(sens: list[Any]) -> dict[str, list[Any]]:
     }
 
 
+@pytest.mark.mavlink
 def test_noise_free_sensors_go_stale_in_px4(make_sim: Any) -> None:
     """The failure a real PX4 showed: disarmed, the plant is frozen and noise-free sensors repeat
     exactly, which PX4's DataValidator flags STALE after 100 samples (then it will not arm)."""
@@ -238,6 +243,7 @@ def test_noise_free_sensors_go_stale_in_px4(make_sim: Any) -> None:
     assert all(longest_repeat(v) >= STALE_REPEAT_COUNT for v in groups.values())
 
 
+@pytest.mark.mavlink
 def test_default_hil_noise_keeps_px4_sensors_alive(make_sim: Any) -> None:
     assert S.Px4SimOptions().hil_noise == S.HilNoise()  # on by default
     noise = S.HilNoise()
@@ -261,6 +267,7 @@ def test_default_hil_noise_keeps_px4_sensors_alive(make_sim: Any) -> None:
     assert np.array_equal(sim.sim.meas.accel_B, meas0.accel_B)
 
 
+@pytest.mark.mavlink
 def test_same_seed_same_hil_noise(make_sim: Any) -> None:
     runs = []
     for seed in (5, 5, 6):
@@ -276,6 +283,8 @@ def test_same_seed_same_hil_noise(make_sim: Any) -> None:
     assert runs[0] == runs[1] and runs[0] != runs[2]
 
 
+@pytest.mark.slow
+@pytest.mark.mavlink
 def test_no_deadlock_when_px4_skips_answers(make_sim: Any) -> None:
     """At the tasks' 1 kHz a real PX4 answers only the samples its 400 Hz rate loop runs on;
     px4-sim steps on after ``answer_timeout_s`` instead of waiting forever. At 250 Hz (the
@@ -305,6 +314,8 @@ def test_pure_models() -> None:
     assert b == pytest.approx((0.2 * math.cos(0.6), -0.2 * math.sin(0.6), 0.4))
 
 
+@pytest.mark.mavlink
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_px4_sim_process_with_ft_over_zenoh(procs: Procs, monkeypatch: pytest.MonkeyPatch) -> None:
     from bridge import zenoh_ft
@@ -355,6 +366,7 @@ def test_px4_sim_process_with_ft_over_zenoh(procs: Procs, monkeypatch: pytest.Mo
     assert [t for t, _ in got] == sorted(t for t, _ in got)
 
 
+@pytest.mark.mavlink
 def test_mocap_sends_the_delayed_true_pose_as_vision_odometry(make_sim: Any) -> None:
     """--mocap: ODOMETRY (estimator VISION, local NED / body FRD) at its rate, after the
     HIL_SENSOR of the same time, carrying the true pose of ``delay_s`` before, σ² on the
@@ -377,6 +389,7 @@ def test_mocap_sends_the_delayed_true_pose_as_vision_odometry(make_sim: Any) -> 
     assert -odo[-1].z > -odo[3].z + 0.01  # it climbed, and the mocap saw it
 
 
+@pytest.mark.mavlink
 def test_mocap_noise_is_seeded_and_of_its_sigma() -> None:
     from bridge.px4.sensor_models import MocapModel
 
@@ -417,6 +430,7 @@ def test_the_documented_mocap_parameters_are_the_ones_px4_sim_prints() -> None:
     assert documented == MocapModel().ekf2_params()
 
 
+@pytest.mark.mavlink
 def test_spawned_on_the_ground_it_rests_there_until_px4_lifts_it(make_sim: Any) -> None:
     """``--spawn ground``: the vehicle stands on the floor under the task's start, under physics
     from boot: disarmed it stays there (accelerometer: 1 g up, as PX4's land detector expects),

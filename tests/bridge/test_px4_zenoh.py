@@ -31,6 +31,7 @@ def _collect(session: Any, key: str) -> queue.Queue[bytes]:
     return q
 
 
+@pytest.mark.zenoh
 def test_sink_bytes_on_the_wire() -> None:
     loc = _locator()
     ctrl = Z.open_session(loc, "listen")
@@ -54,6 +55,7 @@ def test_sink_bytes_on_the_wire() -> None:
         px4.close()
 
 
+@pytest.mark.zenoh
 def test_controller_node_dispatch() -> None:
     from bridge.controller_node import ControllerNode, ControllerOptions
 
@@ -101,6 +103,8 @@ def test_controller_node_dispatch() -> None:
         px4.close()
 
 
+@pytest.mark.mavlink
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_closed_loop_through_a_standin_px4() -> None:
     """Controller → actuator_motors over Zenoh → stand-in PX4 (u → ω, core plant) →

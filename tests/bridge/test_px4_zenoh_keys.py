@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("zenoh", reason="the zenoh extra (eclipse-zenoh) is not installed")
+pytest.importorskip("zenoh", reason="needs the zenoh extra (pip install -e '.[zenoh]'): no module zenoh")
 
 from bridge.link import free_port
 from bridge.px4 import zenoh_keys as K
@@ -186,6 +186,7 @@ def test_sink_puts_rmw_attachments_on_rmw_keys() -> None:
         px4.close()  # type: ignore[attr-defined]
 
 
+@pytest.mark.px4
 @pytest.mark.skipif(not os.environ.get("THEX_PX4_BIN"), reason="no PX4 build: set THEX_PX4_BIN")
 def test_hashes_of_the_real_build_are_read() -> None:
     build = Path(os.environ["THEX_PX4_BIN"]).parent.parent

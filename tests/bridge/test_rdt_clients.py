@@ -178,6 +178,7 @@ def test_buffered_streaming_bad_requests_and_the_summary(
     assert "'start_buffered': 2" in out, out
 
 
+@pytest.mark.slow
 def test_help_describes_the_sources_the_parser_takes() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "bridge.ft.rdt_emulator", "--help"],

@@ -31,6 +31,8 @@ from thex_sitl.sim.runner import RunSpec, run
 
 pytestmark = [
     pytest.mark.slow,
+    pytest.mark.px4,
+    pytest.mark.mavlink,
     pytest.mark.skipif(
         px4_binary() is None,
         reason=f"no PX4 SITL binary: set {PX4_ENV} to build/px4_sitl_*/bin/px4 of a "

@@ -33,6 +33,7 @@ def test_records_are_flushed_on_a_bounded_interval(tmp_path: Path) -> None:
     assert events_path_for("d/flight.tlog") == Path("d/flight.events.jsonl")
 
 
+@pytest.mark.mavlink
 @pytest.mark.slow
 def test_sigkill_leaves_readable_records_and_controller_loss_triggers_failsafe(
     procs: Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch

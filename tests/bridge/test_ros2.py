@@ -46,6 +46,7 @@ def test_type_hashes_published_by_ros2() -> None:
     )
 
 
+@pytest.mark.px4
 @pytest.mark.skipif(not os.environ.get("THEX_PX4_BIN"), reason="no PX4 build: set THEX_PX4_BIN")
 def test_rihs01_reproduces_every_hash_of_a_px4_build() -> None:
     msg = Path(os.environ["THEX_PX4_BIN"]).parent.parent / "uORB" / "idl" / "px4" / "msg"
@@ -99,6 +100,7 @@ def test_topic_keys_and_tokens() -> None:
         ros2.topic_key(0, "//", "geometry_msgs/msg/WrenchStamped", h)
 
 
+@pytest.mark.zenoh
 @pytest.mark.parametrize("type_hash", [ros2.WRENCH_STAMPED_HASH, ros2.HUMBLE_HASH])
 def test_ft_from_a_ros2_node_over_rmw_zenoh(type_hash: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """A ROS 2 node (Jazzy or Humble rmw_zenoh) publishing WrenchStamped on /thex/ft/wrench: the
@@ -143,6 +145,7 @@ def test_ft_from_a_ros2_node_over_rmw_zenoh(type_hash: str, monkeypatch: pytest.
         node.close()
 
 
+@pytest.mark.zenoh
 def test_ft_publisher_as_a_ros2_publisher(monkeypatch: pytest.MonkeyPatch) -> None:
     """``--zenoh-key ros2:/thex/ft/wrench`` on px4-sim / ft-node: what a ROS 2 node subscribing
     to the topic receives (the Jazzy key, rosbags decodes the CDR, the rmw attachment)."""

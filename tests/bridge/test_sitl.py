@@ -43,6 +43,7 @@ def _fly(
 
 @pytest.mark.slow
 # pinned to one CPU (bridge/cpu.py) or left to the scheduler: the flight is the same
+@pytest.mark.mavlink
 @pytest.mark.parametrize(("level", "cpu"), [("acc", "none"), ("jerk", "auto")])
 def test_lockstep_sitl_equals_in_process(procs: Procs, tmp_path: Path, level: str, cpu: str) -> None:
     dur = "4.5"  # approach + touch: the contact switch is inside the window
@@ -70,6 +71,7 @@ def test_lockstep_sitl_equals_in_process(procs: Procs, tmp_path: Path, level: st
     assert ref["contact_events"] >= 1
 
 
+@pytest.mark.mavlink
 @pytest.mark.slow
 def test_a_controller_config_file_reaches_the_sitl_flight(procs: Procs, tmp_path: Path) -> None:
     """``--config`` on plant and controller flies the overridden controller (it used to be
@@ -101,6 +103,7 @@ def test_a_controller_config_file_reaches_the_sitl_flight(procs: Procs, tmp_path
     assert sitl["rms_x"] != pytest.approx(default["rms_x"], rel=1e-3)
 
 
+@pytest.mark.mavlink
 def test_wire_loop_without_codec_is_run_bit_for_bit() -> None:
     spec = RunSpec(task="push-and-slide", level="jerk", duration_s=0.5, noise="imu", seed=5)
     a, b = run(spec), run_wire(spec, codec=False)
@@ -109,6 +112,7 @@ def test_wire_loop_without_codec_is_run_bit_for_bit() -> None:
             assert b.metrics.to_dict()[k] == v, k
 
 
+@pytest.mark.mavlink
 @pytest.mark.slow
 def test_tcp_transport(procs: Procs, tmp_path: Path) -> None:
     port = free_port(1)
@@ -122,6 +126,7 @@ def test_tcp_transport(procs: Procs, tmp_path: Path) -> None:
     assert m["steps"] == 500 and m["rms_x"] < 0.05
 
 
+@pytest.mark.mavlink
 @pytest.mark.slow
 def test_serial_pty_transport(procs: Procs, tmp_path: Path) -> None:
     dev_plant, dev_ctrl, stop = pty_pair()
@@ -138,6 +143,8 @@ def test_serial_pty_transport(procs: Procs, tmp_path: Path) -> None:
     assert m["steps"] == 300 and m["rms_x"] < 0.05
 
 
+@pytest.mark.mavlink
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_ft_over_zenoh(procs: Procs, tmp_path: Path) -> None:
     zport = str(free_port(1))
@@ -156,6 +163,7 @@ def test_ft_over_zenoh(procs: Procs, tmp_path: Path) -> None:
     assert m["rms_x"] == pytest.approx(ref.rms_x, rel=0.2, abs=1e-4)
 
 
+@pytest.mark.mavlink
 @pytest.mark.slow
 def test_lockstep_paced_to_real_time_is_the_same_flight_no_faster(procs: Procs, tmp_path: Path) -> None:
     """``plant --real-time``: each period's telemetry waits for its wall time, so 1.5 s of
@@ -205,6 +213,7 @@ def test_lockstep_paced_to_real_time_is_the_same_flight_no_faster(procs: Procs, 
     assert_same_flight(read_metrics(tmp_path), wire)
 
 
+@pytest.mark.slow
 def test_real_time_pacing_is_refused_with_the_real_time_clock() -> None:
     import subprocess
 

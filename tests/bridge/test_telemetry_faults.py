@@ -18,6 +18,8 @@ from bridge.hilcheck import Probe
 from bridge.link import free_port
 from bridge.record import events_path_for, read_events
 
+pytestmark = pytest.mark.mavlink
+
 ODOMETRY = 331
 
 

@@ -126,6 +126,7 @@ def _check(
         px4.close()
 
 
+@pytest.mark.mavlink
 def test_a_px4_flying_another_vehicle_is_named_in_one_line(capsys: Any) -> None:
     other = airframe_params(render_airframe(other_vehicle(), "x"))
     same, out = _check(other, "warn", capsys)
@@ -139,6 +140,8 @@ def test_a_px4_flying_another_vehicle_is_named_in_one_line(capsys: Any) -> None:
     assert isinstance(err, ControllerError) and "is not" in str(err) and "CA_ROTOR0_PX" in str(err)
 
 
+@pytest.mark.slow
+@pytest.mark.mavlink
 def test_the_same_vehicle_passes_and_an_autopilot_without_the_parameters_is_said(capsys: Any) -> None:
     shipped = airframe_params((ROOT / "sitl_models" / "px4" / "10090_none_thex").read_text())
     same, out = _check(shipped, "refuse", capsys)
@@ -151,6 +154,7 @@ def test_the_same_vehicle_passes_and_an_autopilot_without_the_parameters_is_said
     assert same[0] is None and "did not answer CA_ROTOR_COUNT" in same[1]
 
 
+@pytest.mark.mavlink
 def test_off_asks_nothing(capsys: Any) -> None:
     ctl_port, ap_port = free_port(), free_port()
     px4 = FakePx4(ap_port, ctl_port, {})
@@ -168,6 +172,7 @@ def test_off_asks_nothing(capsys: Any) -> None:
         px4.close()
 
 
+@pytest.mark.mavlink
 @pytest.mark.slow
 def test_the_stand_in_px4_with_another_airframe_is_refused_before_arming(
     procs: Any, tmp_path: Any, monkeypatch: pytest.MonkeyPatch
@@ -197,6 +202,7 @@ def test_the_stand_in_px4_with_another_airframe_is_refused_before_arming(
     assert "armed in offboard" not in text, text
 
 
+@pytest.mark.mavlink
 def test_ardupilots_frame_and_motor_parameters_are_compared(capsys: Any) -> None:
     """ArduPilot (HEARTBEAT autopilot 3; parameters as floats): FRAME_CLASS, MOT_PWM_MIN/MAX,
     MOT_THST_EXPO and SERVOn_FUNCTION against bridge/ardupilot/params.py's for the vehicle."""

@@ -22,6 +22,8 @@ import pytest
 from bridge import zenoh_ft
 from bridge.link import free_port
 
+pytestmark = pytest.mark.zenoh
+
 BRIDGE = Path(zenoh_ft.__file__).parent
 GOOD = (1.0, 2.0, 3.0, 0.1, 0.2, 0.3)
 

@@ -317,6 +317,7 @@ def _until_delivered(
     return k
 
 
+@pytest.mark.zenoh
 def test_issue_17_five_byte_payload_then_valid_samples_all_arrive(tmp_path: Path) -> None:
     node, sub, _ = _ft_pair(tmp_path)
     try:
@@ -384,6 +385,7 @@ def _check_counts(gate: zenoh_rx.SampleGate, n_genuine: int, n_fuzz: int, n_deta
     assert c["floods"] >= 1 and c["resyncs"] == 0, c
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_fuzz_ft_subscriber_burst(tmp_path: Path) -> None:
     import zenoh
@@ -466,6 +468,7 @@ def _px4_source(loc: str) -> tuple[Any, Any, Z.Px4TelemetrySource]:
     return ctrl, px4, Z.Px4TelemetrySource(ctrl)
 
 
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_fuzz_px4_telemetry_source_burst() -> None:
     import zenoh
@@ -626,6 +629,8 @@ def _ft_flight(procs: Procs, tmp: Path, fuzz: bool) -> tuple[dict[str, Any], dic
     return read_metrics(tmp), {"events": read_events(events_path_for(ct)), **info}
 
 
+@pytest.mark.mavlink
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_fuzz_ft_subscriber_during_a_flight(procs: Procs, tmp_path: Path) -> None:
     ref, ref_rec = _ft_flight(procs, tmp_path / "ref", fuzz=False)
@@ -742,6 +747,8 @@ def _standin_flight(fuzz_per_sample: int) -> tuple[Any, dict[str, Any]]:
     return res, {"sent": sent, "counters": counters}
 
 
+@pytest.mark.mavlink
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_fuzz_px4_telemetry_during_a_standin_flight() -> None:
     ref, ref_c = _standin_flight(0)

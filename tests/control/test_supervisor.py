@@ -142,6 +142,7 @@ _value = st.one_of(
     ),
     st.sampled_from(["jerk", "acc"]),
 )
+@pytest.mark.slow
 def test_property_no_nan_within_limits_and_rate_limits(
     events: list[tuple[str, int, float, str]], level: str
 ) -> None:
@@ -277,6 +278,7 @@ def _reference_reasons(
     return pose, imu, esc, ftr
 
 
+@pytest.mark.slow
 def test_validation_kernel_matches_a_numpy_reference() -> None:
     from thex_sitl.control import supervisor as S
 

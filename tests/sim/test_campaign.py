@@ -133,6 +133,8 @@ def test_combined_rms_is_rms_over_all_samples() -> None:
     assert math.isclose(combine_rms(per_run), float(np.sqrt(np.mean(allv * allv))))
 
 
+@pytest.mark.slow
+@pytest.mark.dask
 def test_local_pool_and_dask_give_identical_metrics(
     tmp_path: Path, reference: dict[str, dict[str, Any]]
 ) -> None:
@@ -170,6 +172,7 @@ def test_local_pool_and_dask_give_identical_metrics(
     assert os.getpid() not in pids
 
 
+@pytest.mark.slow
 def test_killed_campaign_resumes_without_recomputing(
     tmp_path: Path, reference: dict[str, dict[str, Any]]
 ) -> None:
@@ -233,6 +236,7 @@ def test_killed_campaign_resumes_without_recomputing(
     assert _metrics(out) == reference
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path, reference: dict[str, dict[str, Any]]) -> None:
     cfile = _write(tmp_path, 'runner = "test_campaign:counting_run"')
     out = tmp_path / "out"
@@ -300,6 +304,7 @@ def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path, reference: dict[str, d
     assert _metrics(out) == reference
 
 
+@pytest.mark.slow
 def test_failing_run_recorded_others_complete(tmp_path: Path, reference: dict[str, dict[str, Any]]) -> None:
     sys.path.insert(0, str(HERE))  # the spawned workers import the hook from this module
     try:
@@ -329,6 +334,7 @@ def test_failing_run_recorded_others_complete(tmp_path: Path, reference: dict[st
     assert again.ran == 0
 
 
+@pytest.mark.slow
 def test_report_has_thesis_layout_and_numbers(tmp_path: Path) -> None:
     c = load_campaign(_write(tmp_path))
     run_campaign(c, tmp_path / "o", executor="inline", progress=False, report=True, plots=True)
@@ -344,6 +350,7 @@ def test_report_has_thesis_layout_and_numbers(tmp_path: Path) -> None:
     assert len(rows) == 1 + 6
 
 
+@pytest.mark.slow
 def test_edited_campaign_is_detected(tmp_path: Path) -> None:
     cfile = _write(tmp_path)
     run_campaign(load_campaign(cfile), tmp_path / "o", executor="inline", progress=False, report=False)
@@ -360,6 +367,7 @@ def test_edited_campaign_is_detected(tmp_path: Path) -> None:
     )
 
 
+@pytest.mark.slow
 def test_torn_last_line_is_ignored_and_rerun(tmp_path: Path) -> None:
     cfile = _write(tmp_path)
     out = tmp_path / "o"

@@ -8,11 +8,14 @@ import json
 import math
 from pathlib import Path
 
+import pytest
+
 from thex_sitl.sim.metrics import format_summary
 from thex_sitl.sim.output import write_outputs
 from thex_sitl.sim.runner import RunSpec, run
 
 
+@pytest.mark.slow
 def test_a_run_without_steps_has_metrics_and_writes_its_files(tmp_path: Path) -> None:
     result = run(RunSpec(task="unconstrained", duration_s=0.0005))  # shorter than one period
     m = result.metrics

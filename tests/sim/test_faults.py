@@ -97,6 +97,7 @@ def nominal() -> RunResult:
     return _run()
 
 
+@pytest.mark.slow
 def test_nominal_run_makes_contact_and_supervisor_is_transparent(nominal: RunResult) -> None:
     log = nominal.log
     assert log.ctrl_contact[1500:].all()  # contact made and held
@@ -113,6 +114,7 @@ T_F = 2.0  # fault start, s (in steady pushing at 2.5 N)
 K_F = 2000
 
 
+@pytest.mark.slow
 def test_ft_loss_in_contact_backs_off_slowly_then_recovers() -> None:
     res = _run(((T_F, 2.5, "drop", {"group": "ft"}),))
     fl, v = _flags(res), res.log.v_W
@@ -131,6 +133,7 @@ def test_ft_loss_in_contact_backs_off_slowly_then_recovers() -> None:
     _rate_ok(res)
 
 
+@pytest.mark.slow
 def test_ft_saturation_in_contact_backs_off() -> None:
     res = _run(((T_F, 2.5, "ft_saturation", {}),))
     assert res.supervisor is not None and res.supervisor.rejected["ft:saturated"] == 500
@@ -141,6 +144,7 @@ def test_ft_saturation_in_contact_backs_off() -> None:
     _finite_and_bounded(res)
 
 
+@pytest.mark.slow
 def test_wall_removed_while_pushing_no_runaway() -> None:
     res = _run(((T_F, 10.0, "remove_wall", {}),))
     tip, v = _tip_x(res), res.log.v_W
@@ -203,6 +207,7 @@ def test_ft_timeout_in_free_flight_tiers_no_retreat() -> None:
     assert not _events(res, "retreat")  # not in contact, the task does not want it yet
 
 
+@pytest.mark.slow
 def test_qp_failure_hold_then_hover_allocation_within_limits() -> None:
     res = _run(((T_F, 2.1, "solver_failure", {"status": "max_iter"}),))
     st = res.statuses
@@ -273,6 +278,7 @@ def test_schedule_from_tuples_and_validation() -> None:
         Fault(1.0, 1.0, "nan", {"field": "p_W"})
 
 
+@pytest.mark.slow
 def test_thesis_ft_noise_is_not_mistaken_for_a_lost_wall() -> None:
     """σ = 3.16 N FT noise on a 2.5 N push often dips below the contact-off threshold for a
     sample or two: the supervisor must not abort the push (it would retreat from the wall)."""

@@ -69,6 +69,7 @@ def test_shipped_jsbsim_model_is_up_to_date() -> None:
     assert "GENERATED" in aircraft.read_text()
 
 
+@pytest.mark.jsbsim
 def test_generated_model_follows_params(tmp_path: Path) -> None:
     heavy = P.scaled(1.3, np.array([1.1, 1.2, 0.9]))
     assert aircraft_xml(heavy) != aircraft_xml(P)
@@ -86,6 +87,7 @@ def test_missing_jsbsim_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None
     assert INSTALL_HINT == "pip install 'thex-sitl[jsbsim]'"
 
 
+@pytest.mark.jsbsim
 def test_malformed_model_gives_clear_error(tmp_path: Path) -> None:
     files = write_model(P, tmp_path)
     files.aircraft_xml.write_text("<fdm_config name='x'><mass_balance><ixx>")
@@ -93,17 +95,20 @@ def test_malformed_model_gives_clear_error(tmp_path: Path) -> None:
         JsbsimPlant(P, model_dir=tmp_path)
 
 
+@pytest.mark.jsbsim
 def test_missing_model_file_gives_clear_error(tmp_path: Path) -> None:
     with pytest.raises(JsbsimModelError, match="not found; generate it"):
         JsbsimPlant(P, model_dir=tmp_path)
 
 
+@pytest.mark.jsbsim
 def test_model_that_disagrees_with_params_is_rejected() -> None:
     with pytest.raises(JsbsimModelError, match="do not match"):
         JsbsimPlant(P.scaled(1.1), model_dir=shipped_model_dir())
 
 
 # ---------------------------------------------------------------------- units and frames
+@pytest.mark.jsbsim
 def test_state_round_trip_through_jsbsim_initial_conditions() -> None:
     plant = JsbsimPlant(P, model_dir=shipped_model_dir())
     rng = np.random.default_rng(3)
@@ -120,6 +125,7 @@ def test_state_round_trip_through_jsbsim_initial_conditions() -> None:
         assert s.t_s == 1.5
 
 
+@pytest.mark.jsbsim
 @pytest.mark.parametrize("in_wall", [False, True])
 def test_accelerations_equal_the_core_model_at_the_same_state(in_wall: bool) -> None:
     """JSBSim's own ẋ (read back) equals the core EoM: mass, inertia, rotor geometry, drag
@@ -145,6 +151,7 @@ def test_accelerations_equal_the_core_model_at_the_same_state(in_wall: bool) -> 
         np.testing.assert_allclose(wd_j, wd_c, atol=1e-9)
 
 
+@pytest.mark.jsbsim
 def test_free_fall_is_gravity() -> None:
     plant = JsbsimPlant(P)
     plant.reset(np.array([0.0, 0.0, 5.0]), np.array([1.0, 0.0, 0.0, 0.0]))
@@ -155,6 +162,7 @@ def test_free_fall_is_gravity() -> None:
     np.testing.assert_allclose(s.v_W, [0.0, 0.0, -9.81 * 0.5], atol=1e-5)
 
 
+@pytest.mark.jsbsim
 def test_loads_act_in_the_period_they_are_commanded() -> None:
     """No actuation delay or advance: JSBSim integrates with the previous run's derivative unless
     the plant re-evaluates it (a one-period delay), and Adams-Bashforth alone would apply a load
@@ -171,6 +179,7 @@ def test_loads_act_in_the_period_they_are_commanded() -> None:
         assert vj == pytest.approx(vc, rel=0.11 if k == 1 else 1e-9)
 
 
+@pytest.mark.jsbsim
 def test_motor_model_runs_in_python() -> None:
     motors_j, motors_c = FirstOrderMotors(P), FirstOrderMotors(P)
     jsb = JsbsimPlant(P, motors=motors_j)
@@ -185,6 +194,7 @@ def test_motor_model_runs_in_python() -> None:
     np.testing.assert_allclose(jsb.state.p_W, core.state.p_W, atol=1e-6)
 
 
+@pytest.mark.jsbsim
 def test_hover_drifts_less_than_a_millimetre_in_ten_seconds() -> None:
     plant = JsbsimPlant(P)
     p0 = np.array([0.0, 0.0, 1.0])
@@ -197,6 +207,7 @@ def test_hover_drifts_less_than_a_millimetre_in_ten_seconds() -> None:
     assert _angle(quat_to_rot(s.q_WB), np.eye(3)) < 1e-9
 
 
+@pytest.mark.jsbsim
 def test_set_wall_none_removes_contact() -> None:
     wall = Wall(point_W=np.array([0.5, 0.0, 0.0]), R_WC=np.eye(3))
     plant = JsbsimPlant(P, wall=wall)
@@ -231,6 +242,7 @@ def _open_loop(plant: Plant | JsbsimPlant) -> np.ndarray:
     return np.array(rows)
 
 
+@pytest.mark.jsbsim
 def test_open_loop_trajectories_agree_with_the_core_plant() -> None:
     a = _open_loop(Plant(P, wall=WALL))
     b = _open_loop(JsbsimPlant(P, wall=WALL))
@@ -252,6 +264,7 @@ def test_open_loop_trajectories_agree_with_the_core_plant() -> None:
 CLOSED_LOOP = [(t, lv) for t in ("unconstrained", "constrained", "push-and-slide") for lv in ("acc", "jerk")]
 
 
+@pytest.mark.jsbsim
 @pytest.mark.slow
 @pytest.mark.parametrize(("task", "level"), CLOSED_LOOP)
 def test_closed_loop_metrics_agree_between_backends(task: str, level: str) -> None:

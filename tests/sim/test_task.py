@@ -82,6 +82,7 @@ def test_wall_geometry_tip_touches_when_com_at_one_metre(name: str) -> None:
     assert (wall.viscous_friction_N_s_m, wall.coulomb_mu) == (2.0, 0.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["constrained", "push-and-slide"])
 def test_force_only_with_tip_on_the_wall_and_contact_made_then_broken(name: str) -> None:
     task = load_task(name)
