@@ -119,6 +119,9 @@ def test_a_test_importing_an_extra_is_marked_with_it() -> None:
             if isinstance(n, ast.Assign) and any(getattr(t, "id", None) == "pytestmark" for t in n.targets):
                 module_marks |= _marks(n)
         guarded = _importorskipped(tree)
+        for m in guarded & set(extra_of):
+            if extra_of[m] not in module_marks:
+                unmarked.append(f"{path.name}: importorskip {m}, no pytestmark {extra_of[m]}")
         top = top_level(tree)
         top |= {m for h in top & set(helpers) for m in helpers[h]}
         for m in top & set(extra_of):

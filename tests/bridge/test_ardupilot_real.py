@@ -38,6 +38,7 @@ from bridge.truth_log import read_truth
 pytestmark = [
     pytest.mark.slow,
     pytest.mark.ardupilot,
+    pytest.mark.mavlink,
     pytest.mark.skipif(
         ardupilot_binary() is None,
         reason=f"needs a real ArduPilot SITL: set {ARDUPILOT_ENV} to its arducopter "

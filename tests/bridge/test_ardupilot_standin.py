@@ -26,7 +26,7 @@ from bridge.ardupilot.params import pwm_of_motor_output
 from bridge.truth_log import read_truth
 
 HERE = Path(__file__).resolve().parent
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.mavlink]
 
 
 def _port(kind: int) -> int:

@@ -15,6 +15,7 @@ from thex_sitl.types import Command, Measurement, SolveInfo
 pytest.importorskip(
     "pymavlink", reason="needs the mavlink extra (pip install -e '.[mavlink]'): no module pymavlink"
 )
+pytestmark = pytest.mark.mavlink
 D = dialect.load()
 T = np.diag([1.0, -1.0, -1.0])
 

@@ -33,6 +33,7 @@ from thex_sitl.types import Measurement
 pytest.importorskip(
     "pymavlink", reason="needs the mavlink extra (pip install -e '.[mavlink]'): no module pymavlink"
 )
+pytestmark = pytest.mark.mavlink
 D = dialect.load()
 LAYOUTS = C.hot_layouts(D)
 KEY = bytes(range(7, 39))

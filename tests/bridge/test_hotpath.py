@@ -30,6 +30,7 @@ from thex_sitl.types import Measurement
 pytest.importorskip(
     "pymavlink", reason="needs the mavlink extra (pip install -e '.[mavlink]'): no module pymavlink"
 )
+pytestmark = pytest.mark.mavlink
 D = dialect.load()
 LAYOUTS = C.hot_layouts(D)
 KEY = bytes(range(1, 33))

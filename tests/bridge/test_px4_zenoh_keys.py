@@ -17,6 +17,8 @@ from bridge.link import free_port
 from bridge.px4 import zenoh_keys as K
 from bridge.px4 import zenoh_px4 as Z
 
+pytestmark = pytest.mark.zenoh
+
 # As a stock PX4 main of 2026-03 (02e73e3b) declared them (docs/px4.md): hash cut for the test,
 # the format is what matters
 HASH = "RIHS01_78573ab1" + "0" * 56
