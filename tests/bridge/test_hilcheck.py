@@ -98,6 +98,7 @@ def test_hil_check_passes_on_the_plant_over_a_pty(procs: Procs) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.zenoh
 def test_hil_check_fails_the_missing_ft_stream_only(procs: Procs, monkeypatch: pytest.MonkeyPatch) -> None:
     # FT published on Zenoh only: the autopilot ACKs the FT_SAMPLE rate but never sends it
     monkeypatch.setenv("THEX_ZENOH_PORT", str(free_port(1)))

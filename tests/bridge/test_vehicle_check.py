@@ -173,6 +173,7 @@ def test_off_asks_nothing(capsys: Any) -> None:
 
 
 @pytest.mark.mavlink
+@pytest.mark.zenoh
 @pytest.mark.slow
 def test_the_stand_in_px4_with_another_airframe_is_refused_before_arming(
     procs: Any, tmp_path: Any, monkeypatch: pytest.MonkeyPatch
