@@ -15,6 +15,9 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+pytest.importorskip(
+    "pymavlink", reason="needs the mavlink extra (pip install -e '.[mavlink]'): no module pymavlink"
+)
 
 from ardupilot_client import MODE_BRAKE, MODE_THEX, Client, first_text, hover_u
 from ardupilot_standin import THEX_LOSS_MS
@@ -23,7 +26,7 @@ from bridge.ardupilot.params import pwm_of_motor_output
 from bridge.truth_log import read_truth
 
 HERE = Path(__file__).resolve().parent
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.mavlink]
 
 
 def _port(kind: int) -> int:
