@@ -73,11 +73,13 @@ Records: ``rejected`` (``group:reason`` → count), ``counters`` (statuses, fall
 ``flag_log`` (one int per step); ``tiers`` gives each group's current tier.
 
 Implementation (the loop runs at 1 kHz): steps 2-3, the overrun check of 4 and the wall guard's
-test run in one compiled kernel (:func:`_period_kernel`, numba) that returns a packed code, 0 on
-the nominal path; step 6 is a second kernel (:func:`_guard_kernel`). Limits and state live in one
-float64 buffer. On the nominal path the controller gets the arriving measurement unchanged and no
-array is allocated; a non-zero code takes the Python path that names the reasons, records the
-events and builds the held or predicted measurement.
+test run in one compiled kernel (:func:`~thex_sitl.control.supervisor_checks.period_kernel`,
+numba) that returns a packed code, 0 on the nominal path; step 6 is a second kernel
+(:func:`~thex_sitl.control.supervisor_checks.guard_kernel`). Limits and state live in one record
+(:data:`~thex_sitl.control.supervisor_checks.SUPERVISOR_DTYPE`, named fields, passed to the
+kernels as its float64 view). On the nominal path the controller gets the arriving measurement
+unchanged and no array is allocated; a non-zero code takes the Python path that names the
+reasons, records the events and builds the held or predicted measurement.
 """
 
 from __future__ import annotations
@@ -85,48 +87,64 @@ from __future__ import annotations
 import math
 from collections.abc import Collection
 from dataclasses import dataclass, fields, replace
-from enum import IntFlag
 from typing import Any
 
 import numpy as np
-from numba import njit, types
 
 from thex_sitl.control.controllers import QpController
 from thex_sitl.control.reference import Reference
+from thex_sitl.control.supervisor_checks import (
+    CODE_GUARD,
+    CODE_OVERRUN,
+    CODE_RENORM,
+    CODE_WDOT_INVALID,
+    DEGRADED,
+    FT,
+    GATE,
+    GATE_ESC,
+    GATE_FT,
+    GATE_IMU,
+    GATE_POSE,
+    GATE_WDOT,
+    GROUPS,
+    HOLD,
+    IMU,
+    OK,
+    OUT_AT_BOUND,
+    OUT_CHANGED,
+    OUT_NONFINITE,
+    REASON_MASK,
+    REASONS_ALL,
+    SAFE,
+    SHIFT_ESC,
+    SHIFT_FLAGS,
+    SHIFT_FT,
+    SHIFT_IMU,
+    SHIFT_POSE,
+    SHIFT_TIER_CHANGED,
+    SHIFT_TIERS,
+    STATE_START,
+    TIER_CHANGED_ALL,
+    TIER_MASK,
+    TIERS,
+    FaultFlag,
+    new_record,
+    slot,
+)
+from thex_sitl.control.supervisor_checks import ESC_REASONS as _ESC_REASONS
+from thex_sitl.control.supervisor_checks import FT_REASONS as _FT_REASONS
+from thex_sitl.control.supervisor_checks import IMU_REASONS as _IMU_REASONS
+from thex_sitl.control.supervisor_checks import POSE_REASONS as _POSE_REASONS
+from thex_sitl.control.supervisor_checks import check_groups as _check_groups
+from thex_sitl.control.supervisor_checks import guard_kernel as _guard_kernel
+from thex_sitl.control.supervisor_checks import period_kernel as _period_kernel
+from thex_sitl.control.supervisor_checks import ref_tip_depth as _ref_tip_depth
+from thex_sitl.control.supervisor_checks import tip_depth_q as _tip_depth_q  # noqa: F401 (tests)
 from thex_sitl.model.so3 import Array, quat_to_rot
 from thex_sitl.model.wrench import G_W
 from thex_sitl.types import SAT_SPEED, Command, Measurement, SolveInfo
 
-GROUPS = ("pose", "imu", "ft", "esc")
-TIERS = ("ok", "hold", "degraded", "safe")
-
-
-class FaultFlag(IntFlag):
-    """Bits of :attr:`SafetySupervisor.fault_flags` (one period)."""
-
-    NONE = 0
-    POSE_HOLD = 1 << 0
-    POSE_DEGRADED = 1 << 1
-    POSE_SAFE = 1 << 2
-    IMU_HOLD = 1 << 3
-    IMU_DEGRADED = 1 << 4
-    IMU_SAFE = 1 << 5
-    FT_HOLD = 1 << 6
-    FT_DEGRADED = 1 << 7
-    FT_SAFE = 1 << 8
-    ESC_STALE = 1 << 9
-    SAMPLE_REJECTED = 1 << 10  # the whole sample (timestamp) was rejected this period
-    CHANNEL_REJECTED = 1 << 11  # at least one group was rejected this period
-    RETREAT = 1 << 12
-    CONTACT_LOST = 1 << 13
-    WALL_GUARD = 1 << 14  # the reference was clamped by the wall guard
-    BLEND = 1 << 15
-    SAFE_HOVER = 1 << 16
-    QP_FALLBACK = 1 << 17
-    QP_OVER_BUDGET = 1 << 18
-    MOTOR_SATURATED = 1 << 19
-    OUTPUT_CLAMPED = 1 << 20
-
+__all__ = ["GROUPS", "TIERS", "FaultFlag", "SafetySupervisor", "SupervisorConfig"]
 
 # FaultFlag values as plain ints: enum arithmetic costs microseconds per operation.
 _SAMPLE_REJECTED = int(FaultFlag.SAMPLE_REJECTED)
@@ -140,12 +158,6 @@ _QP_FALLBACK = int(FaultFlag.QP_FALLBACK)
 _QP_OVER_BUDGET = int(FaultFlag.QP_OVER_BUDGET)
 _OUTPUT_CLAMPED = int(FaultFlag.OUTPUT_CLAMPED)
 _MOTOR_SATURATED = int(FaultFlag.MOTOR_SATURATED)
-_TIER_BITS: dict[str, tuple[int, int, int, int]] = {
-    "pose": (0, int(FaultFlag.POSE_HOLD), int(FaultFlag.POSE_DEGRADED), int(FaultFlag.POSE_SAFE)),
-    "imu": (0, int(FaultFlag.IMU_HOLD), int(FaultFlag.IMU_DEGRADED), int(FaultFlag.IMU_SAFE)),
-    "ft": (0, int(FaultFlag.FT_HOLD), int(FaultFlag.FT_DEGRADED), int(FaultFlag.FT_SAFE)),
-    "esc": (0, int(FaultFlag.ESC_STALE), int(FaultFlag.ESC_STALE), int(FaultFlag.ESC_STALE)),
-}
 # Flags whose transitions are events (tiers are logged as tier events instead).
 _EVENT_FLAGS = tuple(
     (int(f), str(f.name).lower())
@@ -158,6 +170,18 @@ _EVENT_FLAGS = tuple(
         FaultFlag.MOTOR_SATURATED,
     )
 )
+# The reason tables by position in the packed code (group name for ``rejected``).
+_REASON_TABLES = (
+    (SHIFT_POSE, "pose", _POSE_REASONS),
+    (SHIFT_IMU, "imu", _IMU_REASONS),
+    (SHIFT_ESC, "esc", _ESC_REASONS),
+    (SHIFT_FT, "ft", _FT_REASONS),
+)
+_GATE_ALL_BUT_FT = GATE_POSE | GATE_IMU | GATE_ESC
+_GATE_ALL = _GATE_ALL_BUT_FT | GATE_FT
+# The record's flat float64 slots written on the hot path (a field write by name costs more).
+_CLOCK = slot("clock")
+_B_JERK = slot("jerk")  # the jerk-level switch of the output guard
 
 
 @dataclass(frozen=True)
@@ -199,323 +223,12 @@ class SupervisorConfig:
             raise ValueError("retreat_speed_m_s must be <= 0.1 m/s (no lunge)")
 
 
-# -- compiled per-period checks ------------------------------------------------------------------
-# One kernel validates every channel group, ages the groups and checks the measured and the
-# reference tip against the wall, returning one packed int (0 on the nominal path); a second one
-# guards the output. Limits and state live in one float64 buffer (see _B_*): few arguments, cheap
-# dispatch. Explicit signatures: C-contiguous writable arrays match exactly (the fast dispatch);
-# read-only or strided float64 arrays convert to the second signature; anything else raises
-# TypeError and the caller converts it first. Arithmetic is the float code it replaced, in the same
-# order (no fastmath), so results are bit-identical.
-
-# Reason codes per group (index = code), as counted in ``rejected``.
-_POSE_REASONS = ("", "malformed", "nonfinite", "p_out_of_range", "v_out_of_range", "q_norm")
-_IMU_REASONS = ("", "malformed", "nonfinite", "gyro_out_of_range", "accel_out_of_range")
-_ESC_REASONS = ("", "malformed", "nonfinite", "out_of_range")
-_FT_REASONS = ("", "malformed", "nonfinite", "out_of_range", "saturated")
-# Packed code of _period_kernel: reasons in bits 0-15 (4 bits each: pose, imu, esc, ft), then:
-_R_WDOT_INVALID = 1 << 16
-_R_RENORM = 1 << 17  # accepted quaternion not unit within 1e-12: renormalise
-_R_OVERRUN = 1 << 18  # measured tip more than overrun_m past the wall plane
-_R_GUARD = 1 << 19  # the task reference's tip more than wall_guard_m past the wall plane
-_R_TIER_CHANGED = 20  # + group index (GROUPS order)
-_R_TIERS = 24  # + 2 x group index, 2 bits each
-_R_FLAGS = 32  # the tier FaultFlag bits (0-9)
-_GATE = {"pose": 1, "imu": 2, "ft": 4, "esc": 8}  # bit per group index; 16: a wdot sample came
-
-# The buffer: constants first (written once), then the state.
-_B_PP, _B_VV, _B_QTOL, _B_GG, _B_AA, _B_ESC_HI = 0, 1, 2, 3, 4, 5  # squared norms, limits
-_B_FT_OUT, _B_FT_SAT = 6, 12  # per FT axis: out of range above, saturated at or above
-_B_DT, _B_HOLD, _B_SAFE, _B_OVERRUN, _B_GUARD = 18, 19, 20, 21, 22
-_B_PEE, _B_WALL_P, _B_WALL_N, _B_HAS_WALL = 23, 26, 29, 32  # the wall's plane, when known
-(
-    _B_OM_MIN,
-    _B_OM_MAX,
-    _B_W2_MIN,
-    _B_W2_MAX,
-    _B_RATE_LO,
-    _B_RATE_HI,
-    _B_RATE_LO_TOL,
-    _B_RATE_HI_TOL,
-    _B_SAT_HI,
-    _B_SAT_LO,
-    _B_JERK,
-) = range(33, 44)  # output guard
-_B_STATE = 44
-_B_CLOCK = 44  # this period's supervisor clock, s
-_B_T_GOOD = 45  # + group: clock of its last good sample (NaN: none yet)
-_B_QNORM = 49  # norm of the accepted quaternion
-_B_AGE, _B_TIER, _B_OK_RUN = 50, 54, 58  # + group: periods since good, tier, ok periods in a row
-_B_SENT = 62  # the last command sent, rad/s (6)
-# The state the controller's measurement is built from: copies of the last good values (written
-# by the kernel, so an input array reused by its producer cannot change them), or predictions.
-_B_P, _B_V, _B_Q, _B_GYRO, _B_ACCEL, _B_FT = 68, 71, 74, 78, 81, 84
-_B_Q_PREV = 90  # the good quaternion of the previous period, when _B_Q_PREV_OK
-_B_Q_PREV_OK, _B_POSE_LAST, _B_HAS_FT = 94, 95, 96  # flags (0/1)
-_B_N = 97
-
-_VEC_ANY = types.Array(types.float64, 1, "A", readonly=True)
-_MAT_ANY = types.Array(types.float64, 2, "A", readonly=True)
-_BUF = types.float64[::1]
-
-
-@njit(cache=True)
-def _sum_squares(x: Array) -> float:
-    total = 0.0  # in order, like the Python float loop: inf/NaN propagate
-    for i in range(x.shape[0]):
-        total += x[i] * x[i]
-    return total
-
-
-@njit(cache=True)
-def _depth(p: Array, r0: float, r1: float, r2: float, buf: Array) -> float:
-    """Signed penetration of p + r along the wall normal (> 0: inside the wall)."""
-    return (
-        ((p[0] + r0) - buf[_B_WALL_P]) * buf[_B_WALL_N]
-        + ((p[1] + r1) - buf[_B_WALL_P + 1]) * buf[_B_WALL_N + 1]
-    ) + ((p[2] + r2) - buf[_B_WALL_P + 2]) * buf[_B_WALL_N + 2]
-
-
-@njit(cache=True)
-def _tip_depth_q(p: Array, q: Array, nq: float, buf: Array) -> float:
-    """Penetration of the tip p + R(q/nq) p_ee (rotation by the unit quaternion (w, x, y, z))."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    if nq != 1.0:
-        w, x, y, z = w / nq, x / nq, y / nq, z / nq
-    vx, vy, vz = buf[_B_PEE], buf[_B_PEE + 1], buf[_B_PEE + 2]
-    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-    return _depth(
-        p, vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz, vz + w * tz + x * ty - y * tx, buf
-    )
-
-
-@njit(cache=True)
-def _tip_depth_R(p: Array, R: Array, buf: Array) -> float:
-    """Penetration of the tip p + R p_ee."""
-    if p.shape[0] != 3 or R.shape[0] != 3 or R.shape[1] != 3:
-        raise ValueError("reference p_W and R_WB_ref must have shapes (3,) and (3, 3)")
-    e0, e1, e2 = buf[_B_PEE], buf[_B_PEE + 1], buf[_B_PEE + 2]
-    return _depth(
-        p,
-        R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2,
-        R[1, 0] * e0 + R[1, 1] * e1 + R[1, 2] * e2,
-        R[2, 0] * e0 + R[2, 1] * e1 + R[2, 2] * e2,
-        buf,
-    )
-
-
-@njit(cache=True)
-def _check_groups(
-    p: Array, v: Array, q: Array, gyro: Array, accel: Array, omega: Array, ft: Array, buf: Array, gate: int
-) -> int:
-    """Reason codes of the gated groups (0 = good), packed 4 bits per group, and _R_RENORM."""
-    code = 0
-    if gate & 1:
-        r = 0
-        if p.shape[0] != 3 or v.shape[0] != 3 or q.shape[0] != 4:
-            r = 1
-        else:
-            pp, vv, qq = _sum_squares(p), _sum_squares(v), _sum_squares(q)
-            if not (math.isfinite(pp) and math.isfinite(vv) and math.isfinite(qq)):
-                r = 2  # huge values overflow to inf: rejected here too
-            elif pp >= buf[_B_PP]:
-                r = 3
-            elif vv >= buf[_B_VV]:
-                r = 4
-            else:
-                nq = math.sqrt(qq)
-                if abs(nq - 1.0) > buf[_B_QTOL]:
-                    r = 5
-                else:
-                    buf[_B_QNORM] = nq
-                    if abs(nq - 1.0) >= 1e-12:
-                        code |= _R_RENORM
-        code |= r
-    if gate & 2:
-        r = 0
-        if gyro.shape[0] != 3 or accel.shape[0] != 3:
-            r = 1
-        else:
-            gg, aa = _sum_squares(gyro), _sum_squares(accel)
-            if not (math.isfinite(gg) and math.isfinite(aa)):
-                r = 2
-            elif gg >= buf[_B_GG]:
-                r = 3
-            elif aa >= buf[_B_AA]:
-                r = 4
-        code |= r << 4
-    if gate & 8:
-        r = 0
-        if omega.shape[0] != 6:
-            r = 1
-        else:
-            lo, hi = math.inf, -math.inf
-            for i in range(6):
-                x = omega[i]
-                if not math.isfinite(x):
-                    r = 2
-                    break
-                lo, hi = min(lo, x), max(hi, x)
-            if r == 0 and (lo < 0.0 or hi > buf[_B_ESC_HI]):
-                r = 3
-        code |= r << 8
-    if gate & 4:
-        r = 0
-        if ft.shape[0] != 6:
-            r = 1
-        else:
-            for i in range(6):  # the first non-finite or out-of-range axis decides
-                x = ft[i]
-                if not math.isfinite(x):
-                    r = 2
-                    break
-                ax = abs(x)
-                if ax > buf[_B_FT_OUT + i]:
-                    r = 3
-                    break
-                if ax >= buf[_B_FT_SAT + i]:
-                    r = 4  # saturated, unless a later axis is worse
-        code |= r << 12
-    return code
-
-
-@njit(
-    [
-        types.int64(*(types.float64[::1],) * 9, types.float64[:, ::1], _BUF, types.int64),
-        types.int64(*(_VEC_ANY,) * 9, _MAT_ANY, _BUF, types.int64),
-    ],
-    cache=True,
-)
-def _period_kernel(
-    p: Array,
-    v: Array,
-    q: Array,
-    gyro: Array,
-    accel: Array,
-    omega: Array,
-    ft: Array,
-    wdot: Array,
-    ref_p: Array,
-    ref_R: Array,
-    buf: Array,
-    gate: int,
-) -> int:
-    """Validate the gated groups, age all four, check the measured and reference tips.
-
-    gate: bit per group index that arrived this period (_GATE). buf[_B_CLOCK] is this period's
-    supervisor clock. Returns the packed code (_R_*); 0 when everything is nominal.
-    """
-    chk = _check_groups(p, v, q, gyro, accel, omega, ft, buf, gate)
-    code = chk
-    # reasons are packed pose, imu, esc, ft; GROUPS order is pose, imu, ft, esc
-    reasons = (chk & 0xF, (chk >> 4) & 0xF, (chk >> 12) & 0xF, (chk >> 8) & 0xF)
-    t_clock = buf[_B_CLOCK]
-    hold, safe = buf[_B_HOLD], buf[_B_SAFE]
-    for g in range(4):
-        if (gate >> g) & 1 and reasons[g] == 0:
-            age = 0.0
-            buf[_B_T_GOOD + g] = t_clock
-        else:
-            # Periods by the clock, not by steps taken: a loop that falls behind (real time)
-            # must not stretch the tiers. (np.rint rounds half to even, like round().)
-            t_good = buf[_B_T_GOOD + g]
-            by_clock = 0.0 if math.isnan(t_good) else np.rint((t_clock - t_good) / buf[_B_DT])
-            age = max(buf[_B_AGE + g] + 1.0, by_clock)
-        buf[_B_AGE + g] = age
-        tier = 0 if age == 0.0 else 1 if age <= hold else 2 if age <= safe else 3
-        if tier != buf[_B_TIER + g]:
-            code |= 1 << (_R_TIER_CHANGED + g)
-            buf[_B_TIER + g] = tier
-        buf[_B_OK_RUN + g] = buf[_B_OK_RUN + g] + 1.0 if tier == 0 else 0.0
-        if tier > 0:
-            code |= tier << (_R_TIERS + 2 * g)
-            # FaultFlag: hold, degraded, safe bits per group; esc has the one ESC_STALE bit
-            code |= (1 << 9 if g == 3 else 1 << (3 * g + tier - 1)) << _R_FLAGS
-    if buf[_B_TIER] == 0.0:  # keep copies of the good values (renormalised quaternion)
-        nq = buf[_B_QNORM] if code & _R_RENORM else 1.0
-        ok = buf[_B_POSE_LAST] != 0.0
-        for i in range(4):
-            if ok:
-                buf[_B_Q_PREV + i] = buf[_B_Q + i]
-            buf[_B_Q + i] = q[i] / nq if nq != 1.0 else q[i]
-        for i in range(3):
-            buf[_B_P + i] = p[i]
-            buf[_B_V + i] = v[i]
-        buf[_B_Q_PREV_OK] = 1.0 if ok else 0.0
-        buf[_B_POSE_LAST] = 1.0
-    else:
-        buf[_B_POSE_LAST] = 0.0
-    if buf[_B_TIER + 1] == 0.0:
-        for i in range(3):
-            buf[_B_GYRO + i] = gyro[i]
-            buf[_B_ACCEL + i] = accel[i]
-        if gate & 16 and (wdot.shape[0] != 3 or not math.isfinite(_sum_squares(wdot))):
-            code |= _R_WDOT_INVALID
-    if buf[_B_TIER + 2] == 0.0:
-        for i in range(6):
-            buf[_B_FT + i] = ft[i]
-        buf[_B_HAS_FT] = 1.0
-    if buf[_B_HAS_WALL] != 0.0:
-        if buf[_B_TIER] == 0.0:
-            d = _tip_depth_q(p, q, buf[_B_QNORM] if code & _R_RENORM else 1.0, buf)
-            if d > buf[_B_OVERRUN]:
-                code |= _R_OVERRUN
-        if not _tip_depth_R(ref_p, ref_R, buf) <= buf[_B_GUARD]:
-            code |= _R_GUARD
-    return code
-
-
-@njit(
-    [types.float64(types.float64[::1], types.float64[:, ::1], _BUF), types.float64(_VEC_ANY, _MAT_ANY, _BUF)],
-    cache=True,
-)
-def _ref_tip_depth(p: Array, R: Array, buf: Array) -> float:
-    """Penetration of the reference tip p + R p_ee."""
-    return _tip_depth_R(p, R, buf)
-
-
-@njit([types.int64(types.float64[::1], _BUF), types.int64(_VEC_ANY, _BUF)], cache=True)
-def _guard_kernel(om: Array, buf: Array) -> int:
-    """Guard a (6,) command against the last one sent, buf[_B_SENT:], overwritten with the result.
-
-    Returns bit 0: non-finite (last command kept), bit 1: changed, bit 2: a speed at a bound.
-    """
-    sent = buf[_B_SENT : _B_SENT + 6]
-    x = np.empty(6)
-    s = 0.0
-    for i in range(6):
-        s += om[i]
-    nonfinite = not math.isfinite(s)
-    for i in range(6):
-        x[i] = sent[i] if nonfinite else om[i]
-    changed = nonfinite
-    lo, hi = x.min(), x.max()
-    om_min, om_max = buf[_B_OM_MIN], buf[_B_OM_MAX]
-    if lo < om_min or hi > om_max:
-        for i in range(6):
-            x[i] = min(max(x[i], om_min), om_max)
-        changed = True
-    if buf[_B_JERK] != 0.0:
-        d = np.empty(6)
-        for i in range(6):
-            d[i] = x[i] * x[i] - sent[i] * sent[i]
-        if d.min() < buf[_B_RATE_LO_TOL] or d.max() > buf[_B_RATE_HI_TOL]:
-            for i in range(6):
-                dw = min(max(d[i], buf[_B_RATE_LO]), buf[_B_RATE_HI])
-                x[i] = math.sqrt(min(max(sent[i] * sent[i] + dw, buf[_B_W2_MIN]), buf[_B_W2_MAX]))
-            changed = True
-    if changed:
-        lo, hi = x.min(), x.max()
-    for i in range(6):
-        sent[i] = x[i]
-    sat = hi >= buf[_B_SAT_HI] or lo <= buf[_B_SAT_LO]
-    return int(nonfinite) | int(changed) << 1 | int(sat) << 2
-
-
 _EMPTY = np.zeros(0)
 _NO_FT = np.zeros(6)
 _NO_WDOT = np.zeros(3)
-_NO_R = np.eye(3)
+
+# The six vectors of a period the kernel checked (p, v, gyro, accel, omega, ft), as given or converted.
+_Vectors = tuple[Array, Array, Array, Array, Array, Array]
 
 
 def _as_vec(x: object, copy: bool = False) -> Array:
@@ -565,29 +278,33 @@ class SafetySupervisor:
         self._recovery_periods = round(cfg.recovery_s / self.dt_s)
         self._max_jump = float(cfg.max_time_jump_s)
         self._qp_keys: dict[str, str] = {}  # status -> "qp:" + status
-        b = self._buf = np.zeros(_B_N)
-        b[_B_PP], b[_B_VV], b[_B_QTOL] = cfg.p_max_m**2, cfg.v_max_m_s**2, cfg.quat_tol
-        b[_B_GG], b[_B_AA] = cfg.gyro_max_rad_s**2, cfg.accel_max_m_s2**2
-        b[_B_ESC_HI] = cfg.esc_factor * self._om_max
-        ft_range = [float(p.ft_force_range_N)] * 3 + [float(p.ft_torque_range_N_m)] * 3
-        sat = 1.0 - cfg.ft_saturation_rel
-        for i, r in enumerate(ft_range):
-            b[_B_FT_OUT + i], b[_B_FT_SAT + i] = r * (1.0 + 1e-9), r * sat
-        b[_B_DT], b[_B_HOLD], b[_B_SAFE] = self.dt_s, cfg.hold_periods, self._safe_periods
-        b[_B_OVERRUN], b[_B_GUARD] = cfg.overrun_m, cfg.wall_guard_m
-        b[_B_PEE : _B_PEE + 3] = self._p_ee
-        b[_B_OM_MIN], b[_B_OM_MAX] = self._om_min, self._om_max
-        b[_B_W2_MIN], b[_B_W2_MAX] = self._w2_min, self._w2_max
-        b[_B_RATE_LO], b[_B_RATE_HI] = self._rate_lo, self._rate_hi
-        b[_B_RATE_LO_TOL], b[_B_RATE_HI_TOL] = self._rate_lo - cfg.rate_tol, self._rate_hi + cfg.rate_tol
-        b[_B_SAT_HI], b[_B_SAT_LO] = self._om_max * (1 - 1e-4), self._om_min * (1 + 1e-4)
-        b[_B_JERK] = 1.0 if self.level == "jerk" else 0.0
-        self._omega_sent = b[_B_SENT : _B_SENT + 6]  # a view: the output guard updates it in place
-        # Views of the measurement state (see _B_P): hand out copies only.
-        self._p, self._v, self._q = b[_B_P : _B_P + 3], b[_B_V : _B_V + 3], b[_B_Q : _B_Q + 4]
-        self._gyro, self._accel = b[_B_GYRO : _B_GYRO + 3], b[_B_ACCEL : _B_ACCEL + 3]
-        self._ft_held = b[_B_FT : _B_FT + 6]
-        self._wall: Any = None  # the wall whose plane is in the buffer
+        # The record (limits and state, supervisor_checks.SUPERVISOR_DTYPE) and its float64 view
+        # (what the kernels take).
+        self._rec, self._buf = new_record()
+        r = self._rec[0]
+        r["p_max2"], r["v_max2"], r["quat_tol"] = cfg.p_max_m**2, cfg.v_max_m_s**2, cfg.quat_tol
+        r["gyro_max2"], r["accel_max2"] = cfg.gyro_max_rad_s**2, cfg.accel_max_m_s2**2
+        r["esc_hi"] = cfg.esc_factor * self._om_max
+        ft_range = np.array([float(p.ft_force_range_N)] * 3 + [float(p.ft_torque_range_N_m)] * 3)
+        r["ft_out"], r["ft_sat"] = ft_range * (1.0 + 1e-9), ft_range * (1.0 - cfg.ft_saturation_rel)
+        r["dt"], r["hold"], r["safe"] = self.dt_s, cfg.hold_periods, self._safe_periods
+        r["overrun"], r["guard"] = cfg.overrun_m, cfg.wall_guard_m
+        r["p_ee"] = self._p_ee
+        r["om_min"], r["om_max"] = self._om_min, self._om_max
+        r["w2_min"], r["w2_max"] = self._w2_min, self._w2_max
+        r["rate_lo"], r["rate_hi"] = self._rate_lo, self._rate_hi
+        r["rate_lo_tol"], r["rate_hi_tol"] = self._rate_lo - cfg.rate_tol, self._rate_hi + cfg.rate_tol
+        r["sat_hi"], r["sat_lo"] = self._om_max * (1 - 1e-4), self._om_min * (1 + 1e-4)
+        r["jerk"] = 1.0 if self.level == "jerk" else 0.0
+        # Views of the record's state fields (the kernels update them in place); the measurement
+        # state (p, v, q, gyro, accel, ft) is handed out as copies only.
+        rec = self._rec
+        self._omega_sent = rec["sent"][0]  # the output guard writes it
+        self._p, self._v, self._q = rec["p"][0], rec["v"][0], rec["q"][0]
+        self._gyro, self._accel = rec["gyro"][0], rec["accel"][0]
+        self._ft_held, self._q_prev = rec["ft"][0], rec["q_prev"][0]
+        self._tier, self._ok_run = rec["tier"][0], rec["ok_run"][0]
+        self._wall: Any = None  # the wall whose plane is in the record
         self._init_state()
 
     # -- delegation ------------------------------------------------------------------------
@@ -604,7 +321,7 @@ class SafetySupervisor:
     @property
     def tiers(self) -> dict[str, str]:
         """The current tier of each group."""
-        return {g: TIERS[int(self._buf[_B_TIER + i])] for i, g in enumerate(GROUPS)}
+        return {g: TIERS[int(self._tier[i])] for i, g in enumerate(GROUPS)}
 
     @property
     def in_contact(self) -> bool:
@@ -627,11 +344,11 @@ class SafetySupervisor:
         self._t_jump: float | None = None
         self._first = True
         self._jump_count = 0
-        b = self._buf
-        b[_B_STATE:] = 0.0
-        b[_B_T_GOOD : _B_T_GOOD + 4] = math.nan
-        b[_B_QNORM] = 1.0
-        b[_B_Q] = 1.0  # identity attitude until the first good pose
+        self._buf[STATE_START:] = 0.0
+        r = self._rec[0]
+        r["t_good"] = math.nan
+        r["q_norm"] = 1.0
+        self._q[0] = 1.0  # identity attitude until the first good pose
         self._override: _Override | None = None
         self._out_of_contact_since: float | None = None  # supervisor clock, s
         self._blend: Array | None = None
@@ -646,17 +363,17 @@ class SafetySupervisor:
             _as_vec(x, copy=True)
             for x in (meas.p_W, meas.v_W, meas.q_WB, meas.gyro_B, meas.accel_B, meas.omega_rad_s)
         )
-        code = _check_groups(p, v, q, g, a, om, _NO_FT, self._buf, 1 | 2 | 8)
+        code = _check_groups(p, v, q, g, a, om, _NO_FT, self._buf, _GATE_ALL_BUT_FT)
         reasons = [
             r
             for r in (
-                _POSE_REASONS[code & 0xF],
-                _IMU_REASONS[(code >> 4) & 0xF],
-                _ESC_REASONS[(code >> 8) & 0xF],
+                _POSE_REASONS[(code >> SHIFT_POSE) & REASON_MASK],
+                _IMU_REASONS[(code >> SHIFT_IMU) & REASON_MASK],
+                _ESC_REASONS[(code >> SHIFT_ESC) & REASON_MASK],
             )
             if r
         ]
-        if not reasons and code & _R_RENORM:
+        if not reasons and code & CODE_RENORM:
             self._count(self.counters, "quat_renormalised")
         if reasons or not math.isfinite(meas.t_s):
             raise ValueError(f"cannot initialise from an invalid measurement: {reasons}")
@@ -677,7 +394,54 @@ class SafetySupervisor:
     def _reject(self, key: str) -> None:
         self._count(self.rejected, key)
 
-    # -- validation ------------------------------------------------------------------------
+    # -- the period ------------------------------------------------------------------------
+    def step(self, meas: Measurement, ref: Reference, missing: Collection[str] = ()) -> Command:
+        """One supervised control period (see the module docstring): the sample's timestamp,
+        the compiled checks, contact safety, the command, the output guard, the period's flags."""
+        accepted = self._accept_time(meas)
+        flags = 0 if accepted else _SAMPLE_REJECTED
+        wall = self.controller.model.wall
+        if wall is not self._wall:
+            self._set_wall(wall)
+        code, converted, vecs = self._check(meas, ref, accepted, missing)
+        if not code and not converted:
+            # The nominal path: every group good and ok, nothing to predict or override; the
+            # controller sees exactly what arrived.
+            pose_t = imu_t = ft_t = OK
+            meas_c = meas
+        else:
+            meas_c, pose_t, imu_t, ft_t = self._measurement(meas, code, converted, missing, vecs)
+            if code & REASONS_ALL:
+                flags |= _CHANNEL_REJECTED
+            flags |= code >> SHIFT_FLAGS
+        ref_c, f_ref = self._contact_safety(ref, code, imu_t, ft_t, wall)
+        cmd, status, f_cmd = self._command(meas_c, ref, ref_c, pose_t, ft_t, wall)
+        cmd, f_out = self._guard_output(cmd, status)
+        self._close_period(flags | f_ref | f_cmd | f_out)
+        return cmd
+
+    # -- 1. timestamp ----------------------------------------------------------------------
+    def _accept_time(self, meas: Measurement) -> bool:
+        """Advance the supervisor clock: to the sample's time when it is accepted, else by dt
+        (the rejection counted)."""
+        try:
+            t_in = float(meas.t_s)
+        except (TypeError, ValueError):
+            t_in = math.nan
+        t_last = self._t_last
+        if t_last is not None and 1e-9 < t_in - t_last <= self._max_jump:  # the common case
+            t_reason = None
+            self._t_jump = None
+        else:
+            t_reason = self._check_time(t_in) if t_last is not None else "uninitialised"
+        self._first = False
+        if t_reason is None:
+            self._t_last = self._t_clock = t_in
+            return True
+        self._t_clock += self.dt_s
+        self._reject("sample:" + t_reason)
+        return False
+
     def _check_time(self, t: float) -> str | None:
         if not math.isfinite(t):
             return "timestamp_nonfinite"
@@ -704,147 +468,35 @@ class SafetySupervisor:
         self._t_jump = None
         return None
 
+    # -- 2.-3. validation and tiers (one kernel call) --------------------------------------
     def _set_wall(self, wall: Any) -> None:
-        b = self._buf
+        r = self._rec[0]
         if wall is None:
-            b[_B_HAS_WALL] = 0.0
+            r["has_wall"] = 0.0
         else:
-            b[_B_WALL_P : _B_WALL_P + 3] = np.asarray(wall.point_W, dtype=float)
-            b[_B_WALL_N : _B_WALL_N + 3] = np.asarray(wall.normal_W, dtype=float)
-            b[_B_HAS_WALL] = 1.0
+            r["wall_point"] = np.asarray(wall.point_W, dtype=float)
+            r["wall_normal"] = np.asarray(wall.normal_W, dtype=float)
+            r["has_wall"] = 1.0
         self._wall = wall
 
-    def _record_code(self, code: int) -> None:
-        """Counters, rejections and tier events of a non-zero period code."""
-        if code & _R_RENORM:
-            self._count(self.counters, "quat_renormalised")
-        if code & 0xFFFF:
-            for shift, group, names in (
-                (0, "pose", _POSE_REASONS),
-                (4, "imu", _IMU_REASONS),
-                (8, "esc", _ESC_REASONS),
-                (12, "ft", _FT_REASONS),
-            ):
-                r = (code >> shift) & 0xF
-                if r:
-                    self._reject(f"{group}:{names[r]}")
-        if code >> _R_TIER_CHANGED & 0xF:
-            for i, g in enumerate(GROUPS):
-                if code >> (_R_TIER_CHANGED + i) & 1:
-                    self._event(g, TIERS[code >> (_R_TIERS + 2 * i) & 3])
-
-    def _measurement(
-        self,
-        meas: Measurement,
-        code: int,
-        converted: bool,
-        missing: Collection[str],
-        p: Array,
-        v: Array,
-        gyro: Array,
-        accel: Array,
-        omega: Array,
-        ft: Array,
-    ) -> tuple[Measurement, int, int, int]:
-        """Records of the period code; the controller's measurement from good, held or
-        predicted values, and the pose (3 = safe when IMU is also lost), IMU and FT tiers."""
-        dt, buf = self.dt_s, self._buf
-        if code:
-            self._record_code(code)
-        pose_t = code >> _R_TIERS & 3
-        imu_t = code >> (_R_TIERS + 2) & 3
-        ft_t = code >> (_R_TIERS + 4) & 3
-        pose_good = pose_t == 0
-        if pose_t >= 2 and imu_t >= 2:
-            pose_t = 3
-        # Good groups are in the state already (the kernel copied them).
-        if imu_t >= 2:
-            self._accel[:] = (self._G_f @ (self._omega_sent * self._omega_sent)) / self._mass
-        if pose_good:
-            if imu_t >= 2 and buf[_B_Q_PREV_OK]:
-                self._gyro[:] = _gyro_from_quats(buf[_B_Q_PREV : _B_Q_PREV + 4], self._q, dt)
-        else:
-            if pose_t >= 2 and imu_t <= 1:  # dead reckoning on the IMU
-                self._v[:] = self._v + (quat_to_rot(self._q) @ self._accel + G_W) * dt
-            self._p[:] = self._p + self._v * dt
-            self._q[:] = _integrate_quat(self._q, self._gyro, dt)
-        ft_c = ft if ft_t == 0 else self._ft_held.copy() if ft_t == 1 and buf[_B_HAS_FT] else None
-        wdot = meas.wdot_B if imu_t == 0 else None
-        if code & _R_WDOT_INVALID:
-            self._reject("imu:wdot_invalid")
-            wdot = None
-        esc_good = not code >> (_R_TIERS + 6) & 3
-        if (
-            pose_good
-            and imu_t == 0
-            and esc_good
-            and not converted
-            and not code & (_R_WDOT_INVALID | _R_RENORM)
-            and (ft_t == 0 or (meas.ft_S is None and ft_c is None and "ft" not in missing))
-        ):
-            return meas, pose_t, imu_t, ft_t
-        # This period's good arrays as they are, the held or predicted state as copies.
-        if pose_good:
-            p_c, v_c = p, v
-        else:
-            p_c, v_c = self._p.copy(), self._v.copy()
-        gyro_c, accel_c = (gyro, accel) if imu_t == 0 else (self._gyro.copy(), self._accel.copy())
-        return (
-            Measurement(
-                self._t_clock,
-                p_c,
-                v_c,
-                self._q.copy(),
-                gyro_c,
-                accel_c,
-                omega if esc_good else self._omega_sent.copy(),
-                ft_c,
-                wdot,
-            ),
-            pose_t,
-            imu_t,
-            ft_t,
-        )
-
-    # -- the period ------------------------------------------------------------------------
-    def step(self, meas: Measurement, ref: Reference, missing: Collection[str] = ()) -> Command:
-        """One supervised control period (see the module docstring)."""
-        cfg, dt, ctrl, buf = self.cfg, self.dt_s, self.controller, self._buf
-        flags = 0
-        try:
-            t_in = float(meas.t_s)
-        except (TypeError, ValueError):
-            t_in = math.nan
-        t_last = self._t_last
-        if t_last is not None and 1e-9 < t_in - t_last <= self._max_jump:  # the common case
-            t_reason = None
-            self._t_jump = None
-        else:
-            t_reason = self._check_time(t_in) if t_last is not None else "uninitialised"
-        self._first = False
-        if t_reason is None:
-            self._t_last = self._t_clock = t_in
-        else:
-            self._t_clock += dt
-            self._reject("sample:" + t_reason)
-            flags |= _SAMPLE_REJECTED
-
-        # One kernel call: validate the groups that arrived (a group missing, rejected or in a
-        # rejected sample ages), age all four, check the measured and reference tips.
+    def _check(
+        self, meas: Measurement, ref: Reference, accepted: bool, missing: Collection[str]
+    ) -> tuple[int, bool, _Vectors]:
+        """Validate the groups that arrived (a group missing, rejected or in a rejected sample
+        ages), age all four, check the measured and reference tips: the packed period code,
+        whether the inputs had to be converted, and the vectors checked."""
         ft_in, wdot_in = meas.ft_S, meas.wdot_B
         gate = 0
-        if t_reason is None:
-            gate = 11 if ft_in is None else 15  # pose | imu | esc (| ft)
+        if accepted:
+            gate = _GATE_ALL_BUT_FT if ft_in is None else _GATE_ALL
             if wdot_in is not None:
-                gate |= 16
+                gate |= GATE_WDOT
             if missing:
                 for g in GROUPS:
                     if g in missing:
-                        gate &= ~_GATE[g]
-        wall = ctrl.model.wall
-        if wall is not self._wall:
-            self._set_wall(wall)
-        buf[_B_CLOCK] = self._t_clock
+                        gate &= ~GATE[g]
+        buf = self._buf
+        buf[_CLOCK] = self._t_clock
         p, v, q, gyro, accel, omega = (
             meas.p_W,
             meas.v_W,
@@ -854,7 +506,6 @@ class SafetySupervisor:
             meas.omega_rad_s,
         )
         ft = _NO_FT if ft_in is None else ft_in
-        converted = False
         try:
             code = _period_kernel(
                 p,
@@ -870,6 +521,7 @@ class SafetySupervisor:
                 buf,
                 gate,
             )
+            return code, False, (p, v, gyro, accel, omega, ft)
         except TypeError:  # not float64 vectors: convert (an empty array = malformed)
             p, v, q, gyro, accel, omega = (_as_vec(x) for x in (p, v, q, gyro, accel, omega))
             ft = _NO_FT if ft_in is None else _as_vec(ft_in)
@@ -887,37 +539,110 @@ class SafetySupervisor:
                 buf,
                 gate,
             )
-            converted = True
-        if not code and not converted:
-            # The nominal path: every group good and ok, nothing to predict or override; the
-            # controller sees exactly what arrived.
-            pose_t = imu_t = ft_t = 0
-            meas_c = meas
-        else:
-            meas_c, pose_t, imu_t, ft_t = self._measurement(
-                meas, code, converted, missing, p, v, gyro, accel, omega, ft
-            )
-            if code & 0xFFFF:
-                flags |= _CHANNEL_REJECTED
-            flags |= code >> _R_FLAGS
+            return code, True, (p, v, gyro, accel, omega, ft)
 
-        # Contact safety: retreat triggers and releases, then blend and wall guard.
+    def _record_code(self, code: int) -> None:
+        """Counters, rejections and tier events of a non-zero period code."""
+        if code & CODE_RENORM:
+            self._count(self.counters, "quat_renormalised")
+        if code & REASONS_ALL:
+            for shift, group, names in _REASON_TABLES:
+                r = (code >> shift) & REASON_MASK
+                if r:
+                    self._reject(f"{group}:{names[r]}")
+        if code & TIER_CHANGED_ALL:
+            for i, g in enumerate(GROUPS):
+                if code >> (SHIFT_TIER_CHANGED + i) & 1:
+                    self._event(g, TIERS[code >> (SHIFT_TIERS + 2 * i) & TIER_MASK])
+
+    def _measurement(
+        self, meas: Measurement, code: int, converted: bool, missing: Collection[str], vecs: _Vectors
+    ) -> tuple[Measurement, int, int, int]:
+        """Records of the period code; the controller's measurement from good, held or
+        predicted values, and the pose (SAFE when IMU is also lost), IMU and FT tiers."""
+        p, v, gyro, accel, omega, ft = vecs
+        dt = self.dt_s
+        if code:
+            self._record_code(code)
+        pose_t = code >> SHIFT_TIERS & TIER_MASK
+        imu_t = code >> (SHIFT_TIERS + 2 * IMU) & TIER_MASK
+        ft_t = code >> (SHIFT_TIERS + 2 * FT) & TIER_MASK
+        esc_good = not code >> (SHIFT_TIERS + 2 * 3) & TIER_MASK
+        pose_good = pose_t == OK
+        if pose_t >= DEGRADED and imu_t >= DEGRADED:
+            pose_t = SAFE
+        # Good groups are in the state already (the kernel copied them).
+        if imu_t >= DEGRADED:
+            self._accel[:] = (self._G_f @ (self._omega_sent * self._omega_sent)) / self._mass
+        if pose_good:
+            if imu_t >= DEGRADED and self._rec[0]["q_prev_ok"]:
+                self._gyro[:] = _gyro_from_quats(self._q_prev, self._q, dt)
+        else:
+            if pose_t >= DEGRADED and imu_t <= HOLD:  # dead reckoning on the IMU
+                self._v[:] = self._v + (quat_to_rot(self._q) @ self._accel + G_W) * dt
+            self._p[:] = self._p + self._v * dt
+            self._q[:] = _integrate_quat(self._q, self._gyro, dt)
+        has_ft = self._rec[0]["has_ft"]
+        ft_c = ft if ft_t == OK else self._ft_held.copy() if ft_t == HOLD and has_ft else None
+        wdot = meas.wdot_B if imu_t == OK else None
+        if code & CODE_WDOT_INVALID:
+            self._reject("imu:wdot_invalid")
+            wdot = None
+        if (
+            pose_good
+            and imu_t == OK
+            and esc_good
+            and not converted
+            and not code & (CODE_WDOT_INVALID | CODE_RENORM)
+            and (ft_t == OK or (meas.ft_S is None and ft_c is None and "ft" not in missing))
+        ):
+            return meas, pose_t, imu_t, ft_t
+        # This period's good arrays as they are, the held or predicted state as copies.
+        if pose_good:
+            p_c, v_c = p, v
+        else:
+            p_c, v_c = self._p.copy(), self._v.copy()
+        gyro_c, accel_c = (gyro, accel) if imu_t == OK else (self._gyro.copy(), self._accel.copy())
+        return (
+            Measurement(
+                self._t_clock,
+                p_c,
+                v_c,
+                self._q.copy(),
+                gyro_c,
+                accel_c,
+                omega if esc_good else self._omega_sent.copy(),
+                ft_c,
+                wdot,
+            ),
+            pose_t,
+            imu_t,
+            ft_t,
+        )
+
+    # -- 4. contact safety -----------------------------------------------------------------
+    def _contact_safety(
+        self, ref: Reference, code: int, imu_t: int, ft_t: int, wall: Any
+    ) -> tuple[Reference, int]:
+        """Retreat triggers and releases, then blend and wall guard: the reference the
+        controller gets and the flags they set."""
+        ctrl, flags = self.controller, 0
         if wall is not None:
             why = None
             if code:
-                if ft_t >= 2 and (ctrl.in_contact or ref.contact):
+                if ft_t >= DEGRADED and (ctrl.in_contact or ref.contact):
                     why = "ft_lost"
-                elif imu_t >= 2 and (ctrl.in_contact or ref.contact):
+                elif imu_t >= DEGRADED and (ctrl.in_contact or ref.contact):
                     why = "imu_lost"
-                elif code & _R_OVERRUN:
+                elif code & CODE_OVERRUN:
                     why = "wall_overrun"
             if why is not None and self._override is None:
                 self._start_retreat(why, ref, wall.normal_W)
             ov = self._override
             if ov is not None and why is None:
-                if ov.reason == "ft_lost" and buf[_B_OK_RUN + 2] >= self._recovery_periods:
+                if ov.reason == "ft_lost" and self._ok_run[FT] >= self._recovery_periods:
                     self._release(ref)
-                elif ov.reason == "imu_lost" and buf[_B_OK_RUN + 1] >= self._recovery_periods:
+                elif ov.reason == "imu_lost" and self._ok_run[IMU] >= self._recovery_periods:
                     self._release(ref)
                 elif ov.reason in ("contact_lost", "wall_overrun") and not ref.contact:
                     self._release(ref)
@@ -930,72 +655,81 @@ class SafetySupervisor:
         elif self._blend is not None:
             ref_c = self._blend_ref(ref)
             flags |= _BLEND
-        if wall is not None and (code & _R_GUARD or ref_c is not ref):
+        if wall is not None and (code & CODE_GUARD or ref_c is not ref):
             ref_c, clamped = self._wall_guard(ref_c, wall)
             if clamped:
                 flags |= _WALL_GUARD
                 self._count(self.counters, "wall_guard")
+        return ref_c, flags
 
-        # The command: safe hover without pose, else the (possibly overridden) controller.
+    # -- 5. the command --------------------------------------------------------------------
+    def _command(
+        self, meas_c: Measurement, ref: Reference, ref_c: Reference, pose_t: int, ft_t: int, wall: Any
+    ) -> tuple[Command, str, int]:
+        """Safe hover without pose, else the (possibly overridden) controller; the QP's record
+        and the contact-lost trigger. Returns the command, its status and the flags set."""
+        cfg, ctrl, flags = self.cfg, self.controller, 0
         was_contact = ctrl.in_contact
-        if pose_t >= 3:
-            cmd = self._safe_hover()
-            status = "safe_hover"
-            flags |= _SAFE_HOVER
+        if pose_t >= SAFE:
             self._blend = None
             self._pose_safe_seen = True
-        else:
-            if self._pose_safe_seen:  # recovered: blend back from here
-                self._pose_safe_seen = False
-                self._blend = self._p - ref.p_W
-                ref_c = self._blend_ref(ref)
-            cmd = ctrl.step(meas_c, ref_c)
-            info = cmd.info
-            status = info.status
-            key = self._qp_keys.get(status)
-            if key is None:
-                key = self._qp_keys[status] = "qp:" + status
-            counters = self.counters
-            counters[key] = counters.get(key, 0) + 1
-            if not info.ok:
-                flags |= _QP_FALLBACK
-            if info.solve_time_us + info.build_time_us > cfg.qp_budget_us:
-                flags |= _QP_OVER_BUDGET
-                self._count(counters, "qp_over_budget")
-            wants = (
-                wall is not None
-                and ref_c.contact
-                and ft_t == 0
-                and float(ref.wrench_C[0]) >= ctrl.model.contact_on_N
-            )
-            if not wants or ctrl.in_contact:
-                self._out_of_contact_since = None
-            elif was_contact and self._out_of_contact_since is None:
-                self._out_of_contact_since = self._t_clock
-            if (
-                wall is not None
-                and self._out_of_contact_since is not None
-                and self._t_clock - self._out_of_contact_since >= cfg.contact_lost_s - 1e-9
-                and self._override is None
-            ):
-                self._out_of_contact_since = None
-                self._start_retreat("contact_lost", ref, wall.normal_W)
+            return self._safe_hover(), "safe_hover", _SAFE_HOVER
+        if self._pose_safe_seen:  # recovered: blend back from here
+            self._pose_safe_seen = False
+            self._blend = self._p - ref.p_W
+            ref_c = self._blend_ref(ref)
+        cmd = ctrl.step(meas_c, ref_c)
+        info = cmd.info
+        status = info.status
+        key = self._qp_keys.get(status)
+        if key is None:
+            key = self._qp_keys[status] = "qp:" + status
+        counters = self.counters
+        counters[key] = counters.get(key, 0) + 1
+        if not info.ok:
+            flags |= _QP_FALLBACK
+        if info.solve_time_us + info.build_time_us > cfg.qp_budget_us:
+            flags |= _QP_OVER_BUDGET
+            self._count(counters, "qp_over_budget")
+        wants = (
+            wall is not None
+            and ref_c.contact
+            and ft_t == OK
+            and float(ref.wrench_C[0]) >= ctrl.model.contact_on_N
+        )
+        if not wants or ctrl.in_contact:
+            self._out_of_contact_since = None
+        elif was_contact and self._out_of_contact_since is None:
+            self._out_of_contact_since = self._t_clock
+        if (
+            wall is not None
+            and self._out_of_contact_since is not None
+            and self._t_clock - self._out_of_contact_since >= cfg.contact_lost_s - 1e-9
+            and self._override is None
+        ):
+            self._out_of_contact_since = None
+            self._start_retreat("contact_lost", ref, wall.normal_W)
+        return cmd, status, flags
 
-        # Output guard (see the module docstring, 6.) and the period's flags.
+    # -- 6. output guard and the period's flags --------------------------------------------
+    def _guard_output(self, cmd: Command, status: str) -> tuple[Command, int]:
+        """The guarded command (see the module docstring, 6.) and the flags it sets."""
+        flags = 0
         om = cmd.omega_rad_s
         try:
-            r = _guard_kernel(om, buf)
+            r = _guard_kernel(om, self._buf)
         except TypeError:  # not a float64 vector
             x = (
                 np.asarray(om, dtype=float)
                 if isinstance(om, np.ndarray) and om.shape == (6,)
                 else np.full(6, math.nan)
             )  # not a speed vector: keep the last command
-            r = _guard_kernel(np.ascontiguousarray(x), buf)
-        saturation = cmd.saturation | (SAT_SPEED if r & 4 else 0)
+            r = _guard_kernel(np.ascontiguousarray(x), self._buf)
+        saturation = cmd.saturation | (SAT_SPEED if r & OUT_AT_BOUND else 0)
         sat = cmd.saturated or saturation != 0
-        if r & 3:  # changed: send (and keep the controller's memory equal to) the guarded command
-            if r & 1:
+        if r & (OUT_NONFINITE | OUT_CHANGED):
+            # changed: send (and keep the controller's memory equal to) the guarded command
+            if r & OUT_NONFINITE:
                 self._count(self.counters, "nonfinite_command")
             om = self._omega_sent.copy()
             self._sync_memory(om)
@@ -1013,8 +747,12 @@ class SafetySupervisor:
             flags |= _MOTOR_SATURATED
         else:
             self._sat_clean += 1
-            if self._persist & _MOTOR_SATURATED and self._sat_clean < cfg.saturation_clear_periods:
+            if self._persist & _MOTOR_SATURATED and self._sat_clean < self.cfg.saturation_clear_periods:
                 flags |= _MOTOR_SATURATED
+        return cmd, flags
+
+    def _close_period(self, flags: int) -> None:
+        """Events of the flags that changed; the period's flags."""
         changed = flags ^ self._persist
         if changed:
             for f, name in _EVENT_FLAGS:
@@ -1023,7 +761,6 @@ class SafetySupervisor:
             self._persist = flags
         self._flags = flags
         self.flag_log.append(flags)
-        return cmd
 
     def _sync_memory(self, om: Array) -> None:
         mem = self.controller.mem
