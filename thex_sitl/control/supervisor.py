@@ -398,49 +398,60 @@ class SafetySupervisor:
     def step(self, meas: Measurement, ref: Reference, missing: Collection[str] = ()) -> Command:
         """One supervised control period (see the module docstring): the sample's timestamp,
         the compiled checks, contact safety, the command, the output guard, the period's flags."""
-        accepted = self._accept_time(meas)
-        flags = 0 if accepted else _SAMPLE_REJECTED
-        wall = self.controller.model.wall
-        if wall is not self._wall:
-            self._set_wall(wall)
-        code, converted, vecs = self._check(meas, ref, accepted, missing)
-        if not code and not converted:
-            # The nominal path: every group good and ok, nothing to predict or override; the
-            # controller sees exactly what arrived.
-            pose_t = imu_t = ft_t = OK
-            meas_c = meas
-        else:
-            meas_c, pose_t, imu_t, ft_t = self._measurement(meas, code, converted, missing, vecs)
-            if code & REASONS_ALL:
-                flags |= _CHANNEL_REJECTED
-            flags |= code >> SHIFT_FLAGS
-        ref_c, f_ref = self._contact_safety(ref, code, imu_t, ft_t, wall)
-        cmd, status, f_cmd = self._command(meas_c, ref, ref_c, pose_t, ft_t, wall)
-        cmd, f_out = self._guard_output(cmd, status)
-        self._close_period(flags | f_ref | f_cmd | f_out)
-        return cmd
-
-    # -- 1. timestamp ----------------------------------------------------------------------
-    def _accept_time(self, meas: Measurement) -> bool:
-        """Advance the supervisor clock: to the sample's time when it is accepted, else by dt
-        (the rejection counted)."""
         try:
             t_in = float(meas.t_s)
         except (TypeError, ValueError):
             t_in = math.nan
         t_last = self._t_last
         if t_last is not None and 1e-9 < t_in - t_last <= self._max_jump:  # the common case
-            t_reason = None
             self._t_jump = None
+            self._first = False
+            self._t_last = self._t_clock = t_in
+            flags = 0
         else:
-            t_reason = self._check_time(t_in) if t_last is not None else "uninitialised"
+            flags = self._accept_time(t_in)
+        wall = self.controller.model.wall
+        if wall is not self._wall:
+            self._set_wall(wall)
+        code, converted = self._check(meas, ref, not flags, missing)
+        if not code and not converted:
+            # The nominal path: every group good and ok, nothing to predict or override; the
+            # controller sees exactly what arrived.
+            pose_t = imu_t = ft_t = OK
+            meas_c = meas
+        else:
+            meas_c, pose_t, imu_t, ft_t = self._measurement(meas, code, converted, missing)
+            if code & REASONS_ALL:
+                flags |= _CHANNEL_REJECTED
+            flags |= code >> SHIFT_FLAGS
+        if code or self._override is not None or self._blend is not None:
+            ref_c, f_ref = self._contact_safety(ref, code, imu_t, ft_t, wall)
+            flags |= f_ref
+        else:  # nothing to trigger, release, blend or clamp
+            ref_c = ref
+        cmd, status, f_cmd = self._command(meas_c, ref, ref_c, pose_t, ft_t, wall)
+        cmd, f_out = self._guard_output(cmd, status)
+        flags |= f_cmd | f_out
+        changed = flags ^ self._persist
+        if changed:
+            self._flag_events(flags, changed)
+        self._flags = flags
+        self.flag_log.append(flags)
+        return cmd
+
+    # -- 1. timestamp ----------------------------------------------------------------------
+    def _accept_time(self, t_in: float) -> int:
+        """The sample time outside the common case (``step`` handles that: a step forward of at
+        most max_time_jump_s): advance the supervisor clock to it when it is accepted (returns 0),
+        else by dt (the rejection counted; returns the SAMPLE_REJECTED flag)."""
+        t_reason = self._check_time(t_in) if self._t_last is not None else "uninitialised"
         self._first = False
         if t_reason is None:
             self._t_last = self._t_clock = t_in
-            return True
+            return 0
         self._t_clock += self.dt_s
         self._reject("sample:" + t_reason)
-        return False
+        return _SAMPLE_REJECTED
 
     def _check_time(self, t: float) -> str | None:
         if not math.isfinite(t):
@@ -481,10 +492,10 @@ class SafetySupervisor:
 
     def _check(
         self, meas: Measurement, ref: Reference, accepted: bool, missing: Collection[str]
-    ) -> tuple[int, bool, _Vectors]:
+    ) -> tuple[int, bool]:
         """Validate the groups that arrived (a group missing, rejected or in a rejected sample
-        ages), age all four, check the measured and reference tips: the packed period code,
-        whether the inputs had to be converted, and the vectors checked."""
+        ages), age all four, check the measured and reference tips: the packed period code and
+        whether the inputs had to be converted (then :meth:`_vectors` converts them again)."""
         ft_in, wdot_in = meas.ft_S, meas.wdot_B
         gate = 0
         if accepted:
@@ -521,7 +532,7 @@ class SafetySupervisor:
                 buf,
                 gate,
             )
-            return code, False, (p, v, gyro, accel, omega, ft)
+            return code, False
         except TypeError:  # not float64 vectors: convert (an empty array = malformed)
             p, v, q, gyro, accel, omega = (_as_vec(x) for x in (p, v, q, gyro, accel, omega))
             ft = _NO_FT if ft_in is None else _as_vec(ft_in)
@@ -539,7 +550,15 @@ class SafetySupervisor:
                 buf,
                 gate,
             )
-            return code, True, (p, v, gyro, accel, omega, ft)
+            return code, True
+
+    @staticmethod
+    def _vectors(meas: Measurement, converted: bool) -> _Vectors:
+        """The vectors the kernel checked: p, v, gyro, accel, omega, ft (zeros when absent)."""
+        xs = (meas.p_W, meas.v_W, meas.gyro_B, meas.accel_B, meas.omega_rad_s)
+        p, v, gyro, accel, omega = (_as_vec(x) for x in xs) if converted else xs
+        ft = _NO_FT if meas.ft_S is None else _as_vec(meas.ft_S) if converted else meas.ft_S
+        return p, v, gyro, accel, omega, ft
 
     def _record_code(self, code: int) -> None:
         """Counters, rejections and tier events of a non-zero period code."""
@@ -556,11 +575,11 @@ class SafetySupervisor:
                     self._event(g, TIERS[code >> (SHIFT_TIERS + 2 * i) & TIER_MASK])
 
     def _measurement(
-        self, meas: Measurement, code: int, converted: bool, missing: Collection[str], vecs: _Vectors
+        self, meas: Measurement, code: int, converted: bool, missing: Collection[str]
     ) -> tuple[Measurement, int, int, int]:
         """Records of the period code; the controller's measurement from good, held or
         predicted values, and the pose (SAFE when IMU is also lost), IMU and FT tiers."""
-        p, v, gyro, accel, omega, ft = vecs
+        p, v, gyro, accel, omega, ft = self._vectors(meas, converted)
         dt = self.dt_s
         if code:
             self._record_code(code)
@@ -751,16 +770,12 @@ class SafetySupervisor:
                 flags |= _MOTOR_SATURATED
         return cmd, flags
 
-    def _close_period(self, flags: int) -> None:
-        """Events of the flags that changed; the period's flags."""
-        changed = flags ^ self._persist
-        if changed:
-            for f, name in _EVENT_FLAGS:
-                if changed & f:
-                    self._event(name, "set" if flags & f else "cleared")
-            self._persist = flags
-        self._flags = flags
-        self.flag_log.append(flags)
+    def _flag_events(self, flags: int, changed: int) -> None:
+        """Events of the flags that changed; the flags persist until they change again."""
+        for f, name in _EVENT_FLAGS:
+            if changed & f:
+                self._event(name, "set" if flags & f else "cleared")
+        self._persist = flags
 
     def _sync_memory(self, om: Array) -> None:
         mem = self.controller.mem

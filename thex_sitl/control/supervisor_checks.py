@@ -3,8 +3,11 @@
 :class:`~thex_sitl.control.supervisor.SafetySupervisor` (its module docstring describes the
 behaviour) keeps its limits and state in one record of :data:`SUPERVISOR_DTYPE`, fields named like
 the quantities they hold. Every field is a float64, so the record's memory is also one C-contiguous
-float64 array: the kernels take that array (numba's fast dispatch, one argument) and view it as
-the record (:func:`_record`, no copy, no allocation).
+float64 array: the kernels take that array (numba's fast dispatch, one argument) and address a
+field by its slot, ``buf[F.age + g]`` (:data:`F`: field name -> index in the float64 view,
+computed from the dtype; numba folds it into a constant). Passing the structured array itself
+(its dispatch) or viewing the buffer as the record inside a kernel (``buf.view(dtype)``) each
+cost about 1 µs per call (measured), hence the slots.
 
 :func:`period_kernel` validates every channel group, ages the groups and checks the measured and
 the reference tip against the wall, returning one packed code (0 on the nominal path; bit layout
@@ -17,6 +20,7 @@ float code in a fixed order (no fastmath), so results are reproducible bit for b
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 from enum import IntFlag
 from typing import Any
 
@@ -167,6 +171,11 @@ def slot(name: str) -> int:
     return int(SUPERVISOR_DTYPE.fields[name][1]) // 8  # type: ignore[index]
 
 
+#: The slot of every field (``F.age + g``: group g's age), a constant inside the kernels.
+_Slots = namedtuple("_Slots", SUPERVISOR_DTYPE.names or ())  # type: ignore[misc]
+F: Any = _Slots(*(slot(name) for name in SUPERVISOR_DTYPE.names or ()))
+
+
 def new_record() -> tuple[np.ndarray[Any, np.dtype[np.void]], Array]:
     """A zeroed record (a one-element array of SUPERVISOR_DTYPE) and its flat float64 view."""
     rec = np.zeros(1, dtype=SUPERVISOR_DTYPE)
@@ -176,12 +185,6 @@ def new_record() -> tuple[np.ndarray[Any, np.dtype[np.void]], Array]:
 _VEC_ANY = types.Array(types.float64, 1, "A", readonly=True)
 _MAT_ANY = types.Array(types.float64, 2, "A", readonly=True)
 _BUF = types.float64[::1]
-
-
-@njit(cache=True, inline="always")
-def _record(buf: Array) -> Any:
-    """The flat float64 view as the record (a view: writes go to buf)."""
-    return buf.view(SUPERVISOR_DTYPE)[0]
 
 
 @njit(cache=True)
@@ -195,9 +198,10 @@ def _sum_squares(x: Array) -> float:
 @njit(cache=True)
 def _depth(p: Array, r0: float, r1: float, r2: float, buf: Array) -> float:
     """Signed penetration of p + r along the wall normal (> 0: inside the wall)."""
-    s = _record(buf)
-    wp, wn = s.wall_point, s.wall_normal
-    return (((p[0] + r0) - wp[0]) * wn[0] + ((p[1] + r1) - wp[1]) * wn[1]) + ((p[2] + r2) - wp[2]) * wn[2]
+    wp, wn = F.wall_point, F.wall_normal
+    return (((p[0] + r0) - buf[wp]) * buf[wn] + ((p[1] + r1) - buf[wp + 1]) * buf[wn + 1]) + (
+        (p[2] + r2) - buf[wp + 2]
+    ) * buf[wn + 2]
 
 
 @njit(cache=True)
@@ -206,8 +210,7 @@ def tip_depth_q(p: Array, q: Array, nq: float, buf: Array) -> float:
     w, x, y, z = q[0], q[1], q[2], q[3]
     if nq != 1.0:
         w, x, y, z = w / nq, x / nq, y / nq, z / nq
-    pee = _record(buf).p_ee
-    vx, vy, vz = pee[0], pee[1], pee[2]
+    vx, vy, vz = buf[F.p_ee], buf[F.p_ee + 1], buf[F.p_ee + 2]
     tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
     return _depth(
         p, vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz, vz + w * tz + x * ty - y * tx, buf
@@ -219,8 +222,7 @@ def _tip_depth_R(p: Array, R: Array, buf: Array) -> float:
     """Penetration of the tip p + R p_ee."""
     if p.shape[0] != 3 or R.shape[0] != 3 or R.shape[1] != 3:
         raise ValueError("reference p_W and R_WB_ref must have shapes (3,) and (3, 3)")
-    pee = _record(buf).p_ee
-    e0, e1, e2 = pee[0], pee[1], pee[2]
+    e0, e1, e2 = buf[F.p_ee], buf[F.p_ee + 1], buf[F.p_ee + 2]
     return _depth(
         p,
         R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2,
@@ -230,42 +232,40 @@ def _tip_depth_R(p: Array, R: Array, buf: Array) -> float:
     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _check_pose(p: Array, v: Array, q: Array, buf: Array) -> int:
     """Reason code of the pose group (0 = good), | CODE_RENORM; the accepted norm in q_norm."""
-    s = _record(buf)
     if p.shape[0] != 3 or v.shape[0] != 3 or q.shape[0] != 4:
         return MALFORMED
     pp, vv, qq = _sum_squares(p), _sum_squares(v), _sum_squares(q)
     if not (math.isfinite(pp) and math.isfinite(vv) and math.isfinite(qq)):
         return NONFINITE  # huge values overflow to inf: rejected here too
-    if pp >= s.p_max2:
+    if pp >= buf[F.p_max2]:
         return P_OUT_OF_RANGE
-    if vv >= s.v_max2:
+    if vv >= buf[F.v_max2]:
         return V_OUT_OF_RANGE
     nq = math.sqrt(qq)
-    if abs(nq - 1.0) > s.quat_tol:
+    if abs(nq - 1.0) > buf[F.quat_tol]:
         return Q_NORM
-    s.q_norm = nq
+    buf[F.q_norm] = nq
     return CODE_RENORM if abs(nq - 1.0) >= 1e-12 else 0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _check_imu(gyro: Array, accel: Array, buf: Array) -> int:
-    s = _record(buf)
     if gyro.shape[0] != 3 or accel.shape[0] != 3:
         return MALFORMED
     gg, aa = _sum_squares(gyro), _sum_squares(accel)
     if not (math.isfinite(gg) and math.isfinite(aa)):
         return NONFINITE
-    if gg >= s.gyro_max2:
+    if gg >= buf[F.gyro_max2]:
         return GYRO_OUT_OF_RANGE
-    if aa >= s.accel_max2:
+    if aa >= buf[F.accel_max2]:
         return ACCEL_OUT_OF_RANGE
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _check_esc(omega: Array, buf: Array) -> int:
     if omega.shape[0] != 6:
         return MALFORMED
@@ -275,25 +275,24 @@ def _check_esc(omega: Array, buf: Array) -> int:
         if not math.isfinite(x):
             return NONFINITE
         lo, hi = min(lo, x), max(hi, x)
-    if lo < 0.0 or hi > _record(buf).esc_hi:
+    if lo < 0.0 or hi > buf[F.esc_hi]:
         return ESC_OUT_OF_RANGE
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _check_ft(ft: Array, buf: Array) -> int:
     if ft.shape[0] != 6:
         return MALFORMED
-    s = _record(buf)
     r = 0
     for i in range(6):  # the first non-finite or out-of-range axis decides
         x = ft[i]
         if not math.isfinite(x):
             return NONFINITE
         ax = abs(x)
-        if ax > s.ft_out[i]:
+        if ax > buf[F.ft_out + i]:
             return FT_OUT_OF_RANGE
-        if ax >= s.ft_sat[i]:
+        if ax >= buf[F.ft_sat + i]:
             r = FT_SATURATED  # saturated, unless a later axis is worse
     return r
 
@@ -315,10 +314,9 @@ def check_groups(
     return code
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _age_groups(chk: int, gate: int, buf: Array) -> int:
     """Age all four groups by the check's reasons; the tier bits of the packed code."""
-    s = _record(buf)
     code = 0
     # reasons are packed pose, imu, esc, ft; GROUPS order is pose, imu, ft, esc
     reasons = (
@@ -327,24 +325,24 @@ def _age_groups(chk: int, gate: int, buf: Array) -> int:
         (chk >> SHIFT_FT) & REASON_MASK,
         (chk >> SHIFT_ESC) & REASON_MASK,
     )
-    t_clock = s.clock
-    hold, safe = s.hold, s.safe
+    t_clock = buf[F.clock]
+    hold, safe = buf[F.hold], buf[F.safe]
     for g in range(4):
         if (gate >> g) & 1 and reasons[g] == 0:
             age = 0.0
-            s.t_good[g] = t_clock
+            buf[F.t_good + g] = t_clock
         else:
             # Periods by the clock, not by steps taken: a loop that falls behind (real time)
             # must not stretch the tiers. (np.rint rounds half to even, like round().)
-            t_good = s.t_good[g]
-            by_clock = 0.0 if math.isnan(t_good) else np.rint((t_clock - t_good) / s.dt)
-            age = max(s.age[g] + 1.0, by_clock)
-        s.age[g] = age
+            t_good = buf[F.t_good + g]
+            by_clock = 0.0 if math.isnan(t_good) else np.rint((t_clock - t_good) / buf[F.dt])
+            age = max(buf[F.age + g] + 1.0, by_clock)
+        buf[F.age + g] = age
         tier = OK if age == 0.0 else HOLD if age <= hold else DEGRADED if age <= safe else SAFE
-        if tier != s.tier[g]:
+        if tier != buf[F.tier + g]:
             code |= 1 << (SHIFT_TIER_CHANGED + g)
-            s.tier[g] = tier
-        s.ok_run[g] = s.ok_run[g] + 1.0 if tier == OK else 0.0
+            buf[F.tier + g] = tier
+        buf[F.ok_run + g] = buf[F.ok_run + g] + 1.0 if tier == OK else 0.0
         if tier > OK:
             code |= tier << (SHIFT_TIERS + 2 * g)
             flag = _ESC_STALE if g == ESC else 1 << (_TIER_FLAGS_PER_GROUP * g + tier - 1)
@@ -352,7 +350,7 @@ def _age_groups(chk: int, gate: int, buf: Array) -> int:
     return code
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _keep_good(
     p: Array,
     v: Array,
@@ -366,32 +364,31 @@ def _keep_good(
     buf: Array,
 ) -> int:
     """Copy the good groups' values into the state (renormalised quaternion); CODE_WDOT_INVALID."""
-    s = _record(buf)
     out = 0
-    if s.tier[POSE] == 0.0:
-        nq = s.q_norm if code & CODE_RENORM else 1.0
-        ok = s.pose_last != 0.0
+    if buf[F.tier + POSE] == 0.0:
+        nq = buf[F.q_norm] if code & CODE_RENORM else 1.0
+        ok = buf[F.pose_last] != 0.0
         for i in range(4):
             if ok:
-                s.q_prev[i] = s.q[i]
-            s.q[i] = q[i] / nq if nq != 1.0 else q[i]
+                buf[F.q_prev + i] = buf[F.q + i]
+            buf[F.q + i] = q[i] / nq if nq != 1.0 else q[i]
         for i in range(3):
-            s.p[i] = p[i]
-            s.v[i] = v[i]
-        s.q_prev_ok = 1.0 if ok else 0.0
-        s.pose_last = 1.0
+            buf[F.p + i] = p[i]
+            buf[F.v + i] = v[i]
+        buf[F.q_prev_ok] = 1.0 if ok else 0.0
+        buf[F.pose_last] = 1.0
     else:
-        s.pose_last = 0.0
-    if s.tier[IMU] == 0.0:
+        buf[F.pose_last] = 0.0
+    if buf[F.tier + IMU] == 0.0:
         for i in range(3):
-            s.gyro[i] = gyro[i]
-            s.accel[i] = accel[i]
+            buf[F.gyro + i] = gyro[i]
+            buf[F.accel + i] = accel[i]
         if gate & GATE_WDOT and (wdot.shape[0] != 3 or not math.isfinite(_sum_squares(wdot))):
             out |= CODE_WDOT_INVALID
-    if s.tier[FT] == 0.0:
+    if buf[F.tier + FT] == 0.0:
         for i in range(6):
-            s.ft[i] = ft[i]
-        s.has_ft = 1.0
+            buf[F.ft + i] = ft[i]
+        buf[F.has_ft] = 1.0
     return out
 
 
@@ -424,13 +421,12 @@ def period_kernel(
     code = check_groups(p, v, q, gyro, accel, omega, ft, buf, gate)
     code |= _age_groups(code, gate, buf)
     code |= _keep_good(p, v, q, gyro, accel, ft, wdot, code, gate, buf)
-    s = _record(buf)
-    if s.has_wall != 0.0:
-        if s.tier[POSE] == 0.0:
-            d = tip_depth_q(p, q, s.q_norm if code & CODE_RENORM else 1.0, buf)
-            if d > s.overrun:
+    if buf[F.has_wall] != 0.0:
+        if buf[F.tier + POSE] == 0.0:
+            d = tip_depth_q(p, q, buf[F.q_norm] if code & CODE_RENORM else 1.0, buf)
+            if d > buf[F.overrun]:
                 code |= CODE_OVERRUN
-        if not _tip_depth_R(ref_p, ref_R, buf) <= s.guard:
+        if not _tip_depth_R(ref_p, ref_R, buf) <= buf[F.guard]:
             code |= CODE_GUARD
     return code
 
@@ -448,8 +444,7 @@ def ref_tip_depth(p: Array, R: Array, buf: Array) -> float:
 def guard_kernel(om: Array, buf: Array) -> int:
     """Guard a (6,) command against the last one sent (the record's ``sent``, overwritten with
     the result). Returns OUT_NONFINITE | OUT_CHANGED | OUT_AT_BOUND bits."""
-    s = _record(buf)
-    sent = s.sent
+    sent = buf[F.sent : F.sent + 6]
     x = np.empty(6)
     total = 0.0
     for i in range(6):
@@ -459,25 +454,25 @@ def guard_kernel(om: Array, buf: Array) -> int:
         x[i] = sent[i] if nonfinite else om[i]
     changed = nonfinite
     lo, hi = x.min(), x.max()
-    om_min, om_max = s.om_min, s.om_max
+    om_min, om_max = buf[F.om_min], buf[F.om_max]
     if lo < om_min or hi > om_max:
         for i in range(6):
             x[i] = min(max(x[i], om_min), om_max)
         changed = True
-    if s.jerk != 0.0:
+    if buf[F.jerk] != 0.0:
         d = np.empty(6)
         for i in range(6):
             d[i] = x[i] * x[i] - sent[i] * sent[i]
-        if d.min() < s.rate_lo_tol or d.max() > s.rate_hi_tol:
+        if d.min() < buf[F.rate_lo_tol] or d.max() > buf[F.rate_hi_tol]:
             for i in range(6):
-                dw = min(max(d[i], s.rate_lo), s.rate_hi)
-                x[i] = math.sqrt(min(max(sent[i] * sent[i] + dw, s.w2_min), s.w2_max))
+                dw = min(max(d[i], buf[F.rate_lo]), buf[F.rate_hi])
+                x[i] = math.sqrt(min(max(sent[i] * sent[i] + dw, buf[F.w2_min]), buf[F.w2_max]))
             changed = True
     if changed:
         lo, hi = x.min(), x.max()
     for i in range(6):
         sent[i] = x[i]
-    sat = hi >= s.sat_hi or lo <= s.sat_lo
+    sat = hi >= buf[F.sat_hi] or lo <= buf[F.sat_lo]
     return (
         (OUT_NONFINITE if nonfinite else 0) | (OUT_CHANGED if changed else 0) | (OUT_AT_BOUND if sat else 0)
     )
