@@ -17,8 +17,11 @@ from dataclasses import replace
 import numpy as np
 
 from thex_sitl.model.params import default_vehicle
-from thex_sitl.sim.runner import RunSpec, _hover, build_controller, build_plant, run
+from thex_sitl.sim.builders import build_controller, build_plant
+from thex_sitl.sim.builders import start_hover as _hover
+from thex_sitl.sim.runner import run
 from thex_sitl.sim.sensors import SensorSuite, thesis_noise
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.sim.task import load_task
 
 
@@ -60,7 +63,7 @@ def time_steps(level: str, solver: str, ms: list, refs: list, ctx: tuple) -> dic
 
 def breakdown(n: int = 5000) -> dict[str, tuple[float, float]]:
     """Median/p99 µs of each part of a period, timed on the same state (repeated calls)."""
-    from thex_sitl.sim.runner import ControllerSide, SimSide
+    from thex_sitl.sim.sides import ControllerSide, SimSide
 
     spec = RunSpec(task="push-and-slide", level="jerk")
     sim, ctl = SimSide(spec), ControllerSide(spec)

@@ -16,7 +16,8 @@ import tempfile
 from pathlib import Path
 
 from sitl_models import data_path
-from thex_sitl.sim.runner import RunSpec, run
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.spec import RunSpec
 
 
 def main() -> None:

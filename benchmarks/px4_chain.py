@@ -279,7 +279,8 @@ def main() -> int:
     )
     ap.add_argument("--no-real-time", action="store_true", help="skip the paced chain")
     a = ap.parse_args()
-    from thex_sitl.sim.runner import RunSpec, run
+    from thex_sitl.sim.runner import run
+    from thex_sitl.sim.spec import RunSpec
     from thex_sitl.warmup import warm_up
 
     warm_up()

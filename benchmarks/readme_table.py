@@ -8,7 +8,8 @@ prints the Markdown rows to paste under the README's table header. Figures, neve
 
 from __future__ import annotations
 
-from thex_sitl.sim.runner import RunSpec, run
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.spec import RunSpec
 
 
 def _g(x: float | None, fmt: str = ".1e") -> str:

@@ -31,7 +31,7 @@ from bridge import dialect  # noqa: E402
 from bridge.link import free_port  # noqa: E402
 from bridge.loop import run_wire  # noqa: E402
 from bridge.record import read_events  # noqa: E402
-from thex_sitl.sim.runner import RunSpec  # noqa: E402
+from thex_sitl.sim.spec import RunSpec  # noqa: E402
 
 
 def main() -> int:

@@ -44,7 +44,8 @@ sys.path.insert(0, str(ROOT))
 from bridge.cpu import allowed, resolve  # noqa: E402
 from bridge.link import free_port  # noqa: E402
 from sitl_models import data_path  # noqa: E402
-from thex_sitl.sim.runner import RunSpec, run  # noqa: E402
+from thex_sitl.sim.runner import run  # noqa: E402
+from thex_sitl.sim.spec import RunSpec  # noqa: E402
 from thex_sitl.sim.task import TASK_FILES  # noqa: E402
 from thex_sitl.warmup import warm_up  # noqa: E402
 
@@ -146,7 +147,8 @@ def floor_x(task: str, seconds: float, cpus: tuple[int, int]) -> float:
 
     import numpy as np
 
-    from thex_sitl.sim.runner import ControllerSide, SimSide, load_inputs
+    from thex_sitl.sim.builders import load_inputs
+    from thex_sitl.sim.sides import ControllerSide, SimSide
 
     spec = RunSpec(task=task, duration_s=seconds)
     params, tk = load_inputs(spec, None, None)

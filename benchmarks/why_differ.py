@@ -37,9 +37,9 @@ import numpy as np
 from thex_sitl.control.config import ControllerConfig, config_from_dict
 from thex_sitl.model.params import default_vehicle
 from thex_sitl.model.wrench import hover_omega2, wrench_map
+from thex_sitl.sim.builders import spawn_rngs
 from thex_sitl.sim.campaign import Campaign, load_campaign
 from thex_sitl.sim.model_error import perturb_model
-from thex_sitl.sim.runner import spawn_rngs
 
 
 def _records(out_dir: str) -> dict[str, dict[str, Any]]:

@@ -16,7 +16,7 @@ def _env(name: str, default: Any) -> Any:
 
 def _spec(args: argparse.Namespace) -> Any:
     from thex_sitl.cli import controller_overrides, run_spec_vehicle
-    from thex_sitl.sim.runner import RunSpec
+    from thex_sitl.sim.spec import RunSpec
 
     return RunSpec(
         task=args.task,

@@ -31,8 +31,9 @@ from bridge.controller_autopilot import ControllerError
 from bridge.controller_plant import MavlinkPlant
 from bridge.controller_report import print_summary
 from bridge.loop import ControllerSide
-from thex_sitl.sim.loop import fly
-from thex_sitl.sim.runner import RunResult, RunSpec, frozen_heap
+from thex_sitl.sim.loop import fly, frozen_heap
+from thex_sitl.sim.result import RunResult
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.warmup import warm_up
 
 __all__ = ["ControllerError", "ControllerNode", "ControllerOptions", "main"]

@@ -401,7 +401,7 @@ class MavlinkPlant:
         mode = getattr(self.opts, "vehicle_check", "warn")
         if mode == "off":
             return
-        from thex_sitl.sim.runner import vehicle_label
+        from thex_sitl.sim.builders import vehicle_label
 
         label = vehicle_label(self.side.spec, self.side.task)
         same, text = self.autopilot.check_vehicle(self, self.side.params, label)

@@ -43,7 +43,8 @@ def print_summary(opts: Any, plant: Any, result: Any) -> None:
         flush=True,
     )
     if st.truth:  # the RMS above are the truth; what the controller believed, beside them
-        from thex_sitl.sim.runner import estimate_metrics, task_of
+        from thex_sitl.sim.builders import task_of
+        from thex_sitl.sim.metrics import estimate_metrics
 
         e = estimate_metrics(result.log, task_of(result.spec))
         wr = "-" if e["rms_wrench"] is None else f"{e['rms_wrench']:.4e}"

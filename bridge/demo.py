@@ -59,7 +59,8 @@ def demo(args: argparse.Namespace) -> int:
         common += ["--config", os.path.abspath(args.config)]
     # Vehicle and task checked here, once, before any process starts (each process would
     # refuse them again, both printing the same error after the other had started)
-    from thex_sitl.sim.runner import RunSpec, load_inputs
+    from thex_sitl.sim.builders import load_inputs
+    from thex_sitl.sim.spec import RunSpec
 
     load_inputs(
         RunSpec(

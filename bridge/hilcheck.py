@@ -499,7 +499,7 @@ def _shadow_check(opts: HilOptions, stream_hz: float) -> Check:
     """The shadow run for ``opts.duration_s`` at ``stream_hz`` (the rate the streams were asked
     at, at most the control rate)."""
     from bridge.controller_node import ControllerError, ControllerNode, ControllerOptions
-    from thex_sitl.sim.runner import RunSpec
+    from thex_sitl.sim.spec import RunSpec
 
     spec = RunSpec(task=opts.task, vehicle=opts.vehicle)
     req = "≥ 90 % steps, all QP solved, ω finite in bounds, p99 solve < dt, not another vehicle"

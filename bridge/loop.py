@@ -16,18 +16,12 @@ from typing import Any
 import numpy as np
 
 from thex_sitl.model.params import VehicleParams
+from thex_sitl.sim.builders import load_inputs, n_steps, spawn_rngs
 from thex_sitl.sim.loop import fly
-from thex_sitl.sim.runner import (
-    ControllerSide,
-    RunResult,
-    RunSpec,
-    SimSide,
-    Truth,
-    load_inputs,
-    metrics_of,
-    n_steps,
-    spawn_rngs,
-)
+from thex_sitl.sim.metrics import metrics_of
+from thex_sitl.sim.result import RunResult
+from thex_sitl.sim.sides import ControllerSide, SimSide, Truth
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.sim.task import Task
 from thex_sitl.types import Command, Measurement
 

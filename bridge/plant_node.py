@@ -54,7 +54,8 @@ from bridge.loop import SimSide
 from bridge.perf import PeriodSplit
 from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
-from thex_sitl.sim.runner import RunSpec, frozen_heap
+from thex_sitl.sim.loop import frozen_heap
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.warmup import warm_up
 
 STREAM_IDS = {

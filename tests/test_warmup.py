@@ -10,7 +10,8 @@ import pytest
 import thex_sitl
 from thex_sitl import warmup
 from thex_sitl.sim.faults import FAULT_KINDS, Fault
-from thex_sitl.sim.runner import RunSpec, run
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.spec import RunSpec
 
 # One fault of each kind (the parameters each needs), active for 5 ms.
 _PARAMS = {

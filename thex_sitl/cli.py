@@ -86,7 +86,7 @@ def describe_vehicle(params: object, label: str, allow_ill_conditioned: bool) ->
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
-    from thex_sitl.sim.runner import MODEL_ERROR_CHOICES, NOISE_CHOICES, PLANT_CHOICES
+    from thex_sitl.sim.spec import MODEL_ERROR_CHOICES, NOISE_CHOICES, PLANT_CHOICES
 
     p.add_argument(
         "--task",
@@ -190,9 +190,11 @@ def controller_overrides(path: str | None) -> dict[str, object]:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from thex_sitl.sim.builders import load_inputs, vehicle_label
     from thex_sitl.sim.metrics import format_summary
     from thex_sitl.sim.output import write_outputs
-    from thex_sitl.sim.runner import RunSpec, load_inputs, run, vehicle_label
+    from thex_sitl.sim.runner import run
+    from thex_sitl.sim.spec import RunSpec
 
     spec = RunSpec(
         task=args.task,

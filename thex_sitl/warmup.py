@@ -23,9 +23,9 @@ KERNEL_MODULES = (
     "thex_sitl.control.kernels",
     "thex_sitl.control.solvers",
     "thex_sitl.control.reference",
-    "thex_sitl.control.supervisor",
+    "thex_sitl.control.supervisor_checks",
     "thex_sitl.sim.plant_kernels",
-    "thex_sitl.sim.runner",
+    "thex_sitl.sim.runlog",
 )
 
 _done = False
@@ -39,7 +39,8 @@ def warm_up() -> float:
         return 0.0
     t0 = time.perf_counter()
     from thex_sitl.sim.faults import Fault
-    from thex_sitl.sim.runner import RunSpec, run
+    from thex_sitl.sim.runner import run
+    from thex_sitl.sim.spec import RunSpec
 
     # Nominal paths of both levels, in and out of contact, with noise (the sensors' noisy path)
     # and first-order motors; then the supervisor's fault paths (rejected samples, held and

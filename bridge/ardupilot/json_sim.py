@@ -47,7 +47,10 @@ from bridge.link import Endpoint
 from bridge.px4.sensor_models import HilNoise, hil_noise_rng
 from bridge.truth_log import TruthLog
 from thex_sitl.model.params import VehicleParams
-from thex_sitl.sim.runner import RunSpec, SimSide, frozen_heap, task_of
+from thex_sitl.sim.builders import task_of
+from thex_sitl.sim.loop import frozen_heap
+from thex_sitl.sim.sides import SimSide
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.sim.task import Task
 from thex_sitl.warmup import warm_up
 

@@ -70,7 +70,9 @@ from bridge.px4.sensor_models import (
 from bridge.px4.sync import ControllerSync, controls_match, quantised_controls
 from bridge.truth_log import TruthLog
 from thex_sitl.model.params import VehicleParams
-from thex_sitl.sim.runner import RunSpec, frozen_heap, task_of
+from thex_sitl.sim.builders import task_of
+from thex_sitl.sim.loop import frozen_heap
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.sim.task import Task
 from thex_sitl.warmup import warm_up
 

@@ -25,7 +25,7 @@ from bridge.ardupilot.autopilot import (
 )
 from bridge.controller_node import ControllerNode, ControllerOptions
 from bridge.link import Endpoint, free_port
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.spec import RunSpec
 
 
 def test_motor_outputs_follow_the_contract() -> None:

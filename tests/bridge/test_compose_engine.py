@@ -140,7 +140,8 @@ def test_up_exits_0_twice_keeps_the_results_for_the_user_builds_once_pulls_nothi
         assert (out_dir / "log.csv").stat().st_size > 0
         assert any(out_dir.glob("*.png"))
     # the same flight in one process: the containers fly the same controller on the same plant
-    from thex_sitl.sim.runner import RunSpec, run
+    from thex_sitl.sim.runner import run
+    from thex_sitl.sim.spec import RunSpec
 
     ref = run(RunSpec(task="push-and-slide", level="jerk", seed=0, duration_s=3.0)).metrics
     assert m["rms_x"] == pytest.approx(ref.rms_x, rel=1e-3)

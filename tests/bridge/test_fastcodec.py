@@ -26,7 +26,7 @@ from bridge import codec as C
 from bridge import dialect, fastcodec, hotpath
 from bridge import signing as S
 from bridge.link import Endpoint, free_port
-from thex_sitl.sim.runner import Truth
+from thex_sitl.sim.sides import Truth
 from thex_sitl.types import Measurement
 
 D = dialect.load()

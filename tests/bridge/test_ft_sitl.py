@@ -25,7 +25,7 @@ from bridge.ft import rdt
 from bridge.link import free_port
 from bridge.loop import run_wire
 from bridge.record import read_events
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.spec import RunSpec
 
 CPF = 1000.0  # counts per N and per N·m: 1 mN resolution
 

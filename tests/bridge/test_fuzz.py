@@ -27,7 +27,7 @@ from bridge import signing as S
 from bridge.link import free_port
 from bridge.loop import run_wire
 from bridge.record import events_path_for, read_events
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.spec import RunSpec
 
 N_FRAMES = 100_000  # per receiver
 RATE_HZ = 5000.0  # per receiver, paced so that loopback does not overflow the socket buffer

@@ -26,7 +26,7 @@ from bridge.hilcheck import Probe
 from bridge.link import free_port
 from bridge.loop import run_wire
 from bridge.record import read_events
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.spec import RunSpec
 
 NAN, INF = math.nan, math.inf
 

@@ -26,7 +26,7 @@ from bridge import dialect
 from bridge.link import free_port
 from bridge.loop import run_wire
 from bridge.record import events_path_for, read_events, read_tlog
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.spec import RunSpec
 
 MODE_POSITION = 3 << 16
 RESEND_S = "0.02"

@@ -125,7 +125,8 @@ def test_chain_is_deterministic_and_flies_on_px4s_terms(
     assert m["rms_z"] < 5e-3 and m["rms_y"] < 5e-3
     # no more saturation than the in-process run at the same rate (the stand-in's estimates are
     # the plant's state; the thrust-rate bound at the wall is the same in both)
-    from thex_sitl.sim.runner import RunSpec, run
+    from thex_sitl.sim.runner import run
+    from thex_sitl.sim.spec import RunSpec
 
     ref = run(RunSpec(task="constrained", level="jerk", duration_s=5.0, control_rate_hz=250.0))
     assert m["saturated_steps"] <= ref.metrics.saturated_steps + 5, (m, ref.metrics.saturated_steps)

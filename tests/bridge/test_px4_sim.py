@@ -25,7 +25,7 @@ from bridge import dialect
 from bridge.link import free_port
 from bridge.px4 import simulator as S
 from bridge.px4.sensor_models import STALE_REPEAT_COUNT
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.spec import RunSpec
 
 DT_US = 1000  # the tasks run at 1 kHz
 

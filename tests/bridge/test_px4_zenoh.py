@@ -18,7 +18,8 @@ from bridge.link import free_port
 from bridge.loop import ControllerSide, SimSide
 from bridge.px4 import cdr
 from bridge.px4 import zenoh_px4 as Z
-from thex_sitl.sim.runner import RunSpec, run
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.spec import RunSpec
 
 
 def _locator() -> str:

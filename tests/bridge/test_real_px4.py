@@ -27,7 +27,8 @@ from real_px4 import PX4_ENV, Px4Instance, px4_binary
 
 from bridge.link import Endpoint
 from bridge.px4.sensor_models import MocapModel
-from thex_sitl.sim.runner import RunSpec, run
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.spec import RunSpec
 
 pytestmark = [
     pytest.mark.slow,

@@ -26,7 +26,7 @@ from bridge import signing as S
 from bridge.link import free_port
 from bridge.loop import run_wire
 from bridge.record import read_events
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.spec import RunSpec
 
 CTRL_IDS = (245, 190)
 MODE_HOLD = 50593792

@@ -12,7 +12,8 @@ from bridge_helpers import Procs, assert_same_flight, cli, pty_pair, read_metric
 
 from bridge.link import free_port
 from bridge.loop import run_wire
-from thex_sitl.sim.runner import RunSpec, run
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.spec import RunSpec
 
 TIMING = ("qp_time_median_us", "qp_time_p99_us")
 # Wire is float32: positions ~1 m carry ~6e-8 m of rounding; we allow 1e-3 relative + 2e-6 abs.

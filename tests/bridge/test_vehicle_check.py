@@ -21,7 +21,7 @@ from bridge.link import Endpoint, free_port
 from bridge.px4.airframe import render_airframe, rotor_params
 from bridge.px4.autopilot import geometry_differences, geometry_params
 from thex_sitl.model.params import load_vehicle
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.spec import RunSpec
 
 VEHICLE = ROOT / "sitl_models" / "fiber_thex" / "vehicle.toml"
 

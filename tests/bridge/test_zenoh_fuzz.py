@@ -665,7 +665,7 @@ def _standin_flight(fuzz_per_sample: int) -> tuple[Any, dict[str, Any]]:
 
     from bridge import codec as C
     from bridge.loop import ControllerSide, SimSide
-    from thex_sitl.sim.runner import RunSpec
+    from thex_sitl.sim.spec import RunSpec
 
     spec = RunSpec(task="unconstrained", duration_s=0.3, seed=1)
     loc = _tcp()

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from thex_sitl.sim import sensors
-from thex_sitl.sim.runner import RunSpec, run
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.types import Measurement
 
 pytestmark = pytest.mark.slow

@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 
 from thex_sitl.control.supervisor import FaultFlag, SafetySupervisor, SupervisorConfig
 from thex_sitl.sim.faults import FaultySolver
-from thex_sitl.sim.runner import ControllerSide, RunSpec, SimSide
+from thex_sitl.sim.sides import ControllerSide, SimSide
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.types import Measurement
 
 SPEC = RunSpec(task="constrained", level="jerk", duration_s=1.0)

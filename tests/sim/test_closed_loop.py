@@ -15,7 +15,11 @@ import pytest
 from thex_sitl.model.params import default_vehicle
 from thex_sitl.model.so3 import expm_so3, rot_to_quat
 from thex_sitl.model.wrench import wrench_map
-from thex_sitl.sim.runner import RunResult, RunSpec, SimSide, quats_to_rots, run
+from thex_sitl.sim.result import RunResult
+from thex_sitl.sim.runlog import quats_to_rots
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.sides import SimSide
+from thex_sitl.sim.spec import RunSpec
 
 pytestmark = pytest.mark.slow
 
@@ -166,7 +170,8 @@ def test_run_leaves_the_garbage_collector_as_it_found_it() -> None:
     runs hundreds of runs: frozen garbage would never be freed)."""
     import gc
 
-    from thex_sitl.sim.runner import RunSpec, run
+    from thex_sitl.sim.runner import run
+    from thex_sitl.sim.spec import RunSpec
 
     assert gc.get_freeze_count() == 0
     run(RunSpec(task="constrained", level="jerk", duration_s=0.05))

@@ -10,7 +10,8 @@ from pathlib import Path
 
 from thex_sitl.sim.metrics import format_summary
 from thex_sitl.sim.output import write_outputs
-from thex_sitl.sim.runner import RunSpec, run
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.spec import RunSpec
 
 
 def test_a_run_without_steps_has_metrics_and_writes_its_files(tmp_path: Path) -> None:

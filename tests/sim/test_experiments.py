@@ -17,7 +17,9 @@ from thex_sitl.model.so3 import quat_to_rot, rpy_to_rot
 from thex_sitl.sim.campaign import CampaignError, load_campaign, parse_campaign
 from thex_sitl.sim.metrics import TRANSIENT_S, ContactSeries, contact_diagnostics
 from thex_sitl.sim.report_tables import columns_table, combine_column
-from thex_sitl.sim.runner import RunSpec, SimSide, run
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.sides import SimSide
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.sim.task import load_task
 
 REPO = Path(__file__).resolve().parents[2]

@@ -12,7 +12,9 @@ import pytest
 from thex_sitl.control.supervisor import FaultFlag
 from thex_sitl.model.params import default_vehicle
 from thex_sitl.sim.faults import Fault, FaultSchedule
-from thex_sitl.sim.runner import RunResult, RunSpec, run
+from thex_sitl.sim.result import RunResult
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.sim.task import Task, parse_task
 
 WALL_X = 1.6

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from sitl_models import data_path
-from thex_sitl.sim.runner import RunSpec, run
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.spec import RunSpec
 
 BIAS = (1.0, 1.0, 1.0)  # N, on fx, fy, fz of the sensor
 F_REF = 2.5  # N, push-and-slide's hold from 6 s to 7 s

@@ -255,7 +255,8 @@ CLOSED_LOOP = [(t, lv) for t in ("unconstrained", "constrained", "push-and-slide
 @pytest.mark.slow
 @pytest.mark.parametrize(("task", "level"), CLOSED_LOOP)
 def test_closed_loop_metrics_agree_between_backends(task: str, level: str) -> None:
-    from thex_sitl.sim.runner import RunSpec, run
+    from thex_sitl.sim.runner import run
+    from thex_sitl.sim.spec import RunSpec
 
     native = run(RunSpec(task=task, level=level, plant="native")).metrics
     jsb = run(RunSpec(task=task, level=level, plant="jsbsim")).metrics

@@ -44,7 +44,7 @@ from thex_sitl.sim.campaign_spec import (
 )
 from thex_sitl.sim.campaign_store import FORMAT_VERSION, META_FILE, RUNS_FILE, ResultStore
 from thex_sitl.sim.report import write_report
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.spec import RunSpec
 
 __all__ = [
     "CORE_NOISE_POWER",

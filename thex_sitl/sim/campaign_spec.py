@@ -31,11 +31,22 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
-from thex_sitl.sim.runner import MODEL_ERROR_CHOICES, NOISE_CHOICES, PLANT_CHOICES, RunSpec
+from thex_sitl.sim.spec import (
+    MODEL_ERROR_CHOICES,
+    NOISE_CHOICES,
+    PLANT_CHOICES,
+    Level,
+    ModelError,
+    Motors,
+    Noise,
+    PlantBackend,
+    RunSpec,
+    Solver,
+)
 from thex_sitl.tomlio import read_toml
 
 LEVEL_CHOICES = ("acc", "jerk")
@@ -147,16 +158,17 @@ class Campaign:
             sim_s = self.duration_s or durations[row.task]
             setup = self.setups[row.setup]
             for i in range(row.runs):
+                # the parser checked every choice (casts: the file's strings as RunSpec's Literals)
                 spec = RunSpec(
                     task=row.task,
-                    level=row.level,
-                    noise=row.noise,
-                    model_error=row.model_error,
+                    level=cast(Level, row.level),
+                    noise=cast(Noise, row.noise),
+                    model_error=cast(ModelError, row.model_error),
                     model_error_max=setup.get("model_error_max", self.model_error_max),
                     seed=self.run_seed(row, i),
-                    solver=self.solver,
-                    motors=setup.get("motors", self.motors),
-                    plant=self.plant,
+                    solver=cast(Solver, self.solver),
+                    motors=cast(Motors, setup.get("motors", self.motors)),
+                    plant=cast(PlantBackend, self.plant),
                     duration_s=self.duration_s,
                     controller=dict(self.gains[row.gains]),
                     vehicle=setup.get("vehicle", self.vehicle),

@@ -21,13 +21,16 @@ A plant, as the loop sees it (:class:`LoopPlant`):
 
 from __future__ import annotations
 
+import gc
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, Protocol
 
 from thex_sitl.types import Command, Measurement
 
 
 class LoopController(Protocol):
-    """The control half (``thex_sitl.sim.runner.ControllerSide``): controller, reference, log."""
+    """The control half (``thex_sitl.sim.sides.ControllerSide``): controller, reference, log."""
 
     n: int
 
@@ -79,3 +82,16 @@ def fly(controller: LoopController, plant: LoopPlant, steps: int | None = None) 
             break
         meas = nxt
     return k
+
+
+@contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Keep the objects that exist now out of the cyclic garbage collector while the loop runs
+    (gc.freeze): its full collections, every few thousand periods, would traverse all of them
+    (numba, numpy, the run's set-up) and cost ~6 % of the loop. Unfrozen afterwards, so garbage
+    among them is collected as usual and nothing leaks across the runs of a campaign."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()

@@ -25,12 +25,15 @@ Definitions (documented in the README):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
 
+from thex_sitl.control.config import ControllerConfig
 from thex_sitl.model.so3 import Array
+from thex_sitl.sim.runlog import RunLog
+from thex_sitl.sim.task import Task
 from thex_sitl.types import SAT_CONTACT, SAT_RATE, SAT_SPEED
 
 CONTACT_WINDOW_S = 0.05
@@ -63,7 +66,7 @@ class RunMetrics:
     saturated_rate_steps: int = 0  # a rotor's d(ω²)/dt at the thrust-rate limit (jerk level)
     saturated_contact_steps: int = 0  # a face of the contact-stability set (K rows / ξ̇ bound)
     vehicle: str = ""  # VehicleParams.name
-    vehicle_file: str = ""  # the vehicle file as named by the user (thex_sitl.sim.runner.vehicle_label)
+    vehicle_file: str = ""  # the vehicle file as named by the user (thex_sitl.sim.builders.vehicle_label)
     # Contact diagnostics (module docstring); None without contact or without such samples.
     rms_wrench_transient: float | None = None
     rms_wrench_rest: float | None = None
@@ -214,3 +217,57 @@ def format_summary(m: RunMetrics, title: str) -> str:
             "or the contact can give; the figures above are limited by the bounds"
         )
     return "\n".join(lines)
+
+
+def estimate_metrics(log: RunLog, task: Task) -> dict[str, float | None]:
+    """The RMS on what the controller flew on (its position estimate, its FT reading) beside
+    the true ones: the gap is the estimator's share of the error (attitude estimates are not
+    logged)."""
+    sel = list(task.contact.contact_type.selected)
+    werr = np.linalg.norm(log.wrench_meas_C[:, sel] - log.wrench_ref_C[:, sel], axis=1)
+    m = compute_metrics(
+        log.t_s,
+        log.p_ref_W - log.p_meas_W,
+        log.att_err_B,
+        werr,
+        log.wants_contact,
+        log.omega_cmd,
+        log.true_contact,
+        log.qp_build_us + log.qp_solve_us,
+        log.qp_solved,
+        log.saturated,
+        log.saturation,
+    )
+    return {"rms_x": m.rms_x, "rms_y": m.rms_y, "rms_z": m.rms_z, "rms_wrench": m.rms_wrench}
+
+
+def metrics_of(log: RunLog, task: Task) -> RunMetrics:
+    """The run's metrics from its log (thex_sitl.sim.metrics documents the definitions)."""
+    sel = list(task.contact.contact_type.selected)
+    werr = np.linalg.norm(log.wrench_true_C[:, sel] - log.wrench_ref_C[:, sel], axis=1)
+    m = compute_metrics(
+        log.t_s,
+        log.p_ref_W - log.p_W,
+        log.att_err_B,
+        werr,
+        log.wants_contact,
+        log.omega_cmd,
+        log.true_contact,
+        log.qp_build_us + log.qp_solve_us,
+        log.qp_solved,
+        log.saturated,
+        log.saturation,
+    )
+    if task.wall is None:
+        return m
+    # Loaded: the normal-force reference at or above the jerk level's default floor (f_min + its
+    # margin), where neither level's floor shapes what it pushes.
+    floor = task.contact.f_min_N + ControllerConfig().jerk_force_margin_N
+    cs = ContactSeries(
+        log.wrench_ref_C[:, 0],
+        log.wrench_true_C[:, 0],
+        log.v_W @ task.wall.R_WC[:, 0],
+        log.ctrl_contact,
+        floor,
+    )
+    return replace(m, **contact_diagnostics(log.t_s, werr, log.wants_contact, log.true_contact, cs))

@@ -13,7 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from thex_sitl.sim.runner import RunResult, estimate_metrics, task_of
+from thex_sitl.sim.builders import task_of
+from thex_sitl.sim.metrics import estimate_metrics
+from thex_sitl.sim.result import RunResult
 
 _AX = ("x", "y", "z")
 _RPY = ("roll", "pitch", "yaw")

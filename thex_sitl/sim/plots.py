@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from thex_sitl.sim.runner import RunResult
+from thex_sitl.sim.result import RunResult
 
 
 def _shade_contact(ax: plt.Axes, t: np.ndarray, contact: np.ndarray) -> None:
