@@ -21,6 +21,7 @@ from numba.core.registry import CPUDispatcher
 KERNEL_MODULES = (
     "thex_sitl.model.contact",
     "thex_sitl.control.kernels",
+    "thex_sitl.control.qp_build",
     "thex_sitl.control.solvers",
     "thex_sitl.control.reference",
     "thex_sitl.control.supervisor_checks",

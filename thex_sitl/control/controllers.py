@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from thex_sitl.control import kernels
+from thex_sitl.control import kernels, qp_build
 from thex_sitl.control.config import ControllerConfig
 from thex_sitl.control.qp import QpProblem
 from thex_sitl.control.reference import Reference
@@ -414,7 +414,7 @@ class AccelerationController(QpController):
         contact = self._begin(meas, ref) and self._contact is not None
         ws = self._contact if contact and self._contact is not None else self._free
         p_W, v_W = self._normal_corrected(meas, contact)
-        kernels.acc_build(
+        qp_build.acc_build(
             self._K,
             self._R,
             self.last_contact_wrench_meas_C,
@@ -503,7 +503,7 @@ class JerkController(QpController):
             omega2 = mem.omega2
         wdot = meas.wdot_B
         p_W, v_W = self._normal_corrected(meas, contact)
-        kernels.jerk_build(
+        qp_build.jerk_build(
             self._K,
             self._R,
             self.last_contact_wrench_meas_C,
