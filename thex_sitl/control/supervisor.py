@@ -140,6 +140,14 @@ from thex_sitl.control.supervisor_checks import guard_kernel as _guard_kernel
 from thex_sitl.control.supervisor_checks import period_kernel as _period_kernel
 from thex_sitl.control.supervisor_checks import ref_tip_depth as _ref_tip_depth
 from thex_sitl.control.supervisor_checks import tip_depth_q as _tip_depth_q  # noqa: F401 (tests)
+from thex_sitl.control.supervisor_overrides import (
+    Retreat,
+    blend_toward,
+    clamp_to_wall,
+    gyro_from_quats,
+    hover_speeds,
+    integrate_quat,
+)
 from thex_sitl.model.so3 import Array, quat_to_rot
 from thex_sitl.model.wrench import G_W
 from thex_sitl.types import SAT_SPEED, Command, Measurement, SolveInfo
@@ -240,19 +248,6 @@ def _as_vec(x: object, copy: bool = False) -> Array:
     return a if a.ndim == 1 else _EMPTY
 
 
-class _Override:
-    """A reference override (retreat) started at t0 from p0."""
-
-    __slots__ = ("R", "n", "p0", "reason", "t0")
-
-    def __init__(self, reason: str, t0: float, p0: Array, R: Array, n: Array) -> None:
-        self.reason = reason
-        self.t0 = t0
-        self.p0 = p0.copy()
-        self.R = R.copy()
-        self.n = n.copy()
-
-
 class SafetySupervisor:
     """Wraps a controller: validated inputs, timeout tiers, contact safety, bounded outputs.
 
@@ -349,7 +344,7 @@ class SafetySupervisor:
         r["t_good"] = math.nan
         r["q_norm"] = 1.0
         self._q[0] = 1.0  # identity attitude until the first good pose
-        self._override: _Override | None = None
+        self._override: Retreat | None = None
         self._out_of_contact_since: float | None = None  # supervisor clock, s
         self._blend: Array | None = None
         self._sat_clean = 0
@@ -595,12 +590,12 @@ class SafetySupervisor:
             self._accel[:] = (self._G_f @ (self._omega_sent * self._omega_sent)) / self._mass
         if pose_good:
             if imu_t >= DEGRADED and self._rec[0]["q_prev_ok"]:
-                self._gyro[:] = _gyro_from_quats(self._q_prev, self._q, dt)
+                self._gyro[:] = gyro_from_quats(self._q_prev, self._q, dt)
         else:
             if pose_t >= DEGRADED and imu_t <= HOLD:  # dead reckoning on the IMU
                 self._v[:] = self._v + (quat_to_rot(self._q) @ self._accel + G_W) * dt
             self._p[:] = self._p + self._v * dt
-            self._q[:] = _integrate_quat(self._q, self._gyro, dt)
+            self._q[:] = integrate_quat(self._q, self._gyro, dt)
         has_ft = self._rec[0]["has_ft"]
         ft_c = ft if ft_t == OK else self._ft_held.copy() if ft_t == HOLD and has_ft else None
         wdot = meas.wdot_B if imu_t == OK else None
@@ -784,7 +779,7 @@ class SafetySupervisor:
 
     # -- overrides -------------------------------------------------------------------------
     def _start_retreat(self, reason: str, ref: Reference, n_W: Array) -> None:
-        self._override = _Override(reason, self._t_clock, self._p, ref.R_WB_ref, n_W)
+        self._override = Retreat(reason, self._t_clock, self._p, ref.R_WB_ref, n_W)
         self._blend = None
         self._count(self.counters, "retreat:" + reason)
         self._event("retreat", reason)
@@ -793,47 +788,21 @@ class SafetySupervisor:
         ov = self._override
         assert ov is not None
         self._override = None
-        self._blend = self._retreat_position(ov) - ref.p_W  # blend from where the retreat is
+        cfg = self.cfg  # blend from where the retreat is
+        self._blend = ov.position(self._t_clock, cfg.retreat_speed_m_s, cfg.retreat_distance_m) - ref.p_W
         self._event("retreat", "released")
-
-    def _retreat_position(self, ov: _Override) -> Array:
-        s = min(self.cfg.retreat_speed_m_s * (self._t_clock - ov.t0), self.cfg.retreat_distance_m)
-        p: Array = ov.p0 - ov.n * s
-        return p
 
     def _retreat_ref(self, ref: Reference) -> Reference:
         ov = self._override
         assert ov is not None
-        cfg = self.cfg
-        moving = cfg.retreat_speed_m_s * (self._t_clock - ov.t0) < cfg.retreat_distance_m
-        z = np.zeros(3)
-        return replace(
-            ref,
-            p_W=self._retreat_position(ov),
-            v_W=-ov.n * cfg.retreat_speed_m_s if moving else z,
-            a_W=z,
-            j_W=z,
-            R_WB_ref=ov.R,
-            w_B_ref=z,
-            wdot_B_ref=z,
-            wddot_B_ref=z,
-            wrench_C=np.zeros(6),
-            wrench_dot_C=np.zeros(6),
-            contact=False,
-        )
+        return ov.reference(ref, self._t_clock, self.cfg.retreat_speed_m_s, self.cfg.retreat_distance_m)
 
     def _blend_ref(self, ref: Reference) -> Reference:
-        """Task reference plus an offset e shrinking at blend_speed (|ė| = blend speed)."""
+        """Task reference plus the blend offset, which shrinks at blend_speed."""
         e = self._blend
         assert e is not None
-        ne = math.sqrt(float(e @ e))
-        step = self.cfg.blend_speed_m_s * self.dt_s
-        if ne <= step:
-            self._blend = None
-            return ref
-        e_dot = e * (-self.cfg.blend_speed_m_s / ne)
-        self._blend = e * (1.0 - step / ne)
-        return replace(ref, p_W=ref.p_W + e, v_W=ref.v_W + e_dot)
+        ref_b, self._blend = blend_toward(ref, e, self.cfg.blend_speed_m_s, self.dt_s)
+        return ref_b
 
     def _wall_guard(self, ref: Reference, wall: Any) -> tuple[Reference, bool]:
         try:
@@ -842,49 +811,12 @@ class SafetySupervisor:
             d = _ref_tip_depth(_as_vec(ref.p_W), np.ascontiguousarray(ref.R_WB_ref, dtype=float), self._buf)
         if d <= self.cfg.wall_guard_m:
             return ref, False
-        n = wall.normal_W
-        out = {"p_W": ref.p_W - n * (d - self.cfg.wall_guard_m)}
-        for name in ("v_W", "a_W", "j_W"):
-            x = getattr(ref, name)
-            xn = float(x @ n)
-            out[name] = x - n * xn if xn > 0.0 else x
-        return replace(ref, **out), True
+        return clamp_to_wall(ref, wall.normal_W, d, self.cfg.wall_guard_m), True
 
     # -- outputs ---------------------------------------------------------------------------
     def _safe_hover(self) -> Command:
         """Hover allocation at the last attitude, thrust = factor · m g, zero torque."""
-        R = quat_to_rot(self._q)
-        Gv = self._G.copy()
-        Gv[:3] = R @ self._G[:3]
-        rhs = np.array([0.0, 0.0, self.cfg.safe_thrust_factor * self._mass * 9.81, 0, 0, 0])
-        w2 = np.linalg.solve(Gv, rhs)
-        om = np.sqrt(np.clip(w2, self._w2_min, self._w2_max))
+        thrust = self.cfg.safe_thrust_factor * self._mass * 9.81
+        om = hover_speeds(self._q, self._G, thrust, self._w2_min, self._w2_max)
         self._count(self.counters, "safe_hover")
         return Command(self._t_clock, om, self.level, SolveInfo("safe_hover", 0, 0.0, 0.0), False, False)
-
-
-def _integrate_quat(q: Array, w: Array, dt: float) -> Array:
-    """q ⊗ exp(½ w dt) to first order, renormalised."""
-    qw, qx, qy, qz = q.tolist()
-    hx, hy, hz = (0.5 * dt * float(c) for c in w)
-    out = np.array(
-        [
-            qw - qx * hx - qy * hy - qz * hz,
-            qx + qw * hx + qy * hz - qz * hy,
-            qy + qw * hy - qx * hz + qz * hx,
-            qz + qw * hz + qx * hy - qy * hx,
-        ]
-    )
-    return out / math.sqrt(float(out @ out))
-
-
-def _gyro_from_quats(q0: Array, q1: Array, dt: float) -> Array:
-    """Body rate that turns q0 into q1 in dt: 2 vec(q0* ⊗ q1) / dt (sign-consistent)."""
-    aw, ax, ay, az = q0.tolist()
-    bw, bx, by, bz = q1.tolist()
-    w = aw * bw + ax * bx + ay * by + az * bz
-    x = aw * bx - ax * bw - ay * bz + az * by
-    y = aw * by + ax * bz - ay * bw - az * bx
-    z = aw * bz - ax * by + ay * bx - az * bw
-    s = 2.0 / dt if w >= 0 else -2.0 / dt
-    return np.array([x * s, y * s, z * s])
