@@ -187,6 +187,8 @@ _REASON_TABLES = (
 )
 _GATE_ALL_BUT_FT = GATE_POSE | GATE_IMU | GATE_ESC
 _GATE_ALL = _GATE_ALL_BUT_FT | GATE_FT
+# Beside the kernel's code (bits 0-41): the inputs were not float64 vectors and were converted.
+_CONVERTED = 1 << 62
 # The record's flat float64 slots written on the hot path (a field write by name costs more).
 _CLOCK = slot("clock")
 _B_JERK = slot("jerk")  # the jerk-level switch of the output guard
@@ -408,13 +410,15 @@ class SafetySupervisor:
         wall = self.controller.model.wall
         if wall is not self._wall:
             self._set_wall(wall)
-        code, converted = self._check(meas, ref, not flags, missing)
-        if not code and not converted:
+        code = self._check(meas, ref, not flags, missing)
+        if not code:
             # The nominal path: every group good and ok, nothing to predict or override; the
             # controller sees exactly what arrived.
             pose_t = imu_t = ft_t = OK
             meas_c = meas
         else:
+            converted = bool(code & _CONVERTED)
+            code &= ~_CONVERTED
             meas_c, pose_t, imu_t, ft_t = self._measurement(meas, code, converted, missing)
             if code & REASONS_ALL:
                 flags |= _CHANNEL_REJECTED
@@ -424,8 +428,8 @@ class SafetySupervisor:
             flags |= f_ref
         else:  # nothing to trigger, release, blend or clamp
             ref_c = ref
-        cmd, status, f_cmd = self._command(meas_c, ref, ref_c, pose_t, ft_t, wall)
-        cmd, f_out = self._guard_output(cmd, status)
+        cmd, f_cmd = self._command(meas_c, ref, ref_c, pose_t, ft_t, wall)
+        cmd, f_out = self._guard_output(cmd, pose_t >= SAFE)
         flags |= f_cmd | f_out
         changed = flags ^ self._persist
         if changed:
@@ -485,12 +489,10 @@ class SafetySupervisor:
             r["has_wall"] = 1.0
         self._wall = wall
 
-    def _check(
-        self, meas: Measurement, ref: Reference, accepted: bool, missing: Collection[str]
-    ) -> tuple[int, bool]:
+    def _check(self, meas: Measurement, ref: Reference, accepted: bool, missing: Collection[str]) -> int:
         """Validate the groups that arrived (a group missing, rejected or in a rejected sample
-        ages), age all four, check the measured and reference tips: the packed period code and
-        whether the inputs had to be converted (then :meth:`_vectors` converts them again)."""
+        ages), age all four, check the measured and reference tips: the packed period code, with
+        the _CONVERTED bit when the inputs had to be converted (:meth:`_vectors` does it again)."""
         ft_in, wdot_in = meas.ft_S, meas.wdot_B
         gate = 0
         if accepted:
@@ -527,7 +529,7 @@ class SafetySupervisor:
                 buf,
                 gate,
             )
-            return code, False
+            return code
         except TypeError:  # not float64 vectors: convert (an empty array = malformed)
             p, v, q, gyro, accel, omega = (_as_vec(x) for x in (p, v, q, gyro, accel, omega))
             ft = _NO_FT if ft_in is None else _as_vec(ft_in)
@@ -545,7 +547,7 @@ class SafetySupervisor:
                 buf,
                 gate,
             )
-            return code, True
+            return code | _CONVERTED
 
     @staticmethod
     def _vectors(meas: Measurement, converted: bool) -> _Vectors:
@@ -679,15 +681,15 @@ class SafetySupervisor:
     # -- 5. the command --------------------------------------------------------------------
     def _command(
         self, meas_c: Measurement, ref: Reference, ref_c: Reference, pose_t: int, ft_t: int, wall: Any
-    ) -> tuple[Command, str, int]:
+    ) -> tuple[Command, int]:
         """Safe hover without pose, else the (possibly overridden) controller; the QP's record
-        and the contact-lost trigger. Returns the command, its status and the flags set."""
+        and the contact-lost trigger. Returns the command and the flags set."""
         cfg, ctrl, flags = self.cfg, self.controller, 0
         was_contact = ctrl.in_contact
         if pose_t >= SAFE:
             self._blend = None
             self._pose_safe_seen = True
-            return self._safe_hover(), "safe_hover", _SAFE_HOVER
+            return self._safe_hover(), _SAFE_HOVER
         if self._pose_safe_seen:  # recovered: blend back from here
             self._pose_safe_seen = False
             self._blend = self._p - ref.p_W
@@ -723,10 +725,10 @@ class SafetySupervisor:
         ):
             self._out_of_contact_since = None
             self._start_retreat("contact_lost", ref, wall.normal_W)
-        return cmd, status, flags
+        return cmd, flags
 
     # -- 6. output guard and the period's flags --------------------------------------------
-    def _guard_output(self, cmd: Command, status: str) -> tuple[Command, int]:
+    def _guard_output(self, cmd: Command, safe_hover: bool) -> tuple[Command, int]:
         """The guarded command (see the module docstring, 6.) and the flags it sets."""
         flags = 0
         om = cmd.omega_rad_s
@@ -751,7 +753,7 @@ class SafetySupervisor:
             self._count(self.counters, "output_clamped")
             cmd = replace(cmd, omega_rad_s=om, saturated=sat, saturation=saturation)
         else:
-            if status == "safe_hover":
+            if safe_hover:
                 self._sync_memory(om)
             if sat != cmd.saturated or saturation != cmd.saturation:
                 cmd = replace(cmd, saturated=sat, saturation=saturation)
