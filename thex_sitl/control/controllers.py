@@ -61,9 +61,8 @@ class _Memory:
         self.omega_cmd = np.zeros(6)  # last command, rad/s
         self.in_contact = False
         self.failures = 0
-        self.gyro_prev = np.zeros(3)  # state of the "differentiated" ω̇ source
-        self.has_gyro_prev = False
-        self.wdot_filtered = np.zeros(3)
+        # state of the "differentiated" ω̇ source (qp_build.WDOT_*): previous gyro, filtered ω̇
+        self.wdot_state = np.zeros(qp_build.WDOT_STATE_SIZE)
         self.filtered: dict[str, Array] = {}  # low-pass states of the pre-filter
         self.normal_bias_m = 0.0  # position estimate − FT-implied position, along the normal
         self.normal_bias_rate_m_s = 0.0  # the drift rate of normal_bias_m (alpha-beta filter)
@@ -343,13 +342,12 @@ class _Workspace:
         self.n = n
         self.H = np.zeros((n, n))
         self.H[np.diag_indices(n)] = w_H
-        self.c = np.zeros(n)
-        self.A_eq = np.zeros((6, n))
+        self.qp = np.zeros(qp_build.qp_size(n))  # what the builders fill: c, A_eq, b_eq, lb, ub
+        self.c, self.A_eq, self.b_eq, self.lb, self.ub = qp_build.qp_views(self.qp)
         self.A_eq[:, :6] = ctrl.M
         self.A_eq[3:, 6:12] = -ctrl.G[3:] * ctrl.omega2_scale
-        self.b_eq = np.zeros(6)
-        self.lb = np.full(n, -np.inf)
-        self.ub = np.full(n, np.inf)
+        self.lb[:] = -np.inf
+        self.ub[:] = np.inf
         self.A_in = np.zeros((n_in, n))
         self.lb_A = np.full(n_in, -np.inf)
         self.ub_A = np.full(n_in, np.inf)
@@ -433,9 +431,7 @@ class AccelerationController(QpController):
             ws.H,
             self._H_base,
             self._n_stab,
-            ws.A_eq,
-            ws.b_eq,
-            ws.c,
+            ws.qp,
             ws.A_in,
             ws.lb_A,
             ws.ub_A,
@@ -515,9 +511,7 @@ class JerkController(QpController):
             omega2,
             self._zeros6 if wdot is None else wdot,
             wdot is not None,
-            mem.gyro_prev,
-            mem.has_gyro_prev,
-            mem.wdot_filtered,
+            mem.wdot_state,
             ref.p_W,
             ref.v_W,
             ref.a_W,
@@ -528,13 +522,9 @@ class JerkController(QpController):
             ref.wddot_B_ref,
             ref.wrench_C,
             ref.wrench_dot_C,
-            ws.A_eq,
-            ws.b_eq,
-            ws.lb,
-            ws.ub,
-            ws.c,
+            ws.qp,
         )
-        mem.has_gyro_prev = self._differentiated
+        mem.wdot_state[qp_build.WDOT_HAS_GYRO_PREV] = self._differentiated
         u, info = self._solve(ws.problem, (time.perf_counter_ns() - t0) / 1e3)
         faces = 0
         if u is not None and info.ok:

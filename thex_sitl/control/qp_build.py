@@ -29,6 +29,50 @@ from thex_sitl.model.contact import gamma_into, gamma_inverse_into, gamma_jacobi
 from thex_sitl.model.so3 import Array
 from thex_sitl.model.wrench import GRAVITY_M_S2
 
+# ------------------------------------------------------------------------------ records
+# The QP data a builder fills, as one float64 record per workspace (n variables): c (n), A_eq
+# (6, n), b_eq (6), lb (n), ub (n), in this order. One argument for five (numba's dispatch costs
+# ~0.1 µs per array argument; a tuple or a structured record costs more).
+QP_EQ_ROWS = 6
+
+
+def qp_size(n: int) -> int:
+    """Length of the QP data record of a problem with n variables."""
+    return (2 + QP_EQ_ROWS) * n + QP_EQ_ROWS + n
+
+
+def qp_views(qp: Array) -> tuple[Array, Array, Array, Array, Array]:
+    """(c, A_eq, b_eq, lb, ub): views of a QP data record (Python side)."""
+    n = (qp.shape[0] - QP_EQ_ROWS) // (QP_EQ_ROWS + 3)
+    e = (QP_EQ_ROWS + 1) * n
+    return (
+        qp[:n],
+        qp[n:e].reshape(QP_EQ_ROWS, n),
+        qp[e : e + QP_EQ_ROWS],
+        qp[e + 6 : e + 6 + n],
+        qp[e + 6 + n :],
+    )
+
+
+@njit(cache=True, inline="always")
+def _qp_views(qp: Array) -> tuple[Array, Array, Array, Array, Array]:
+    """(c, A_eq, b_eq, lb, ub): views of a QP data record (no copy)."""
+    n = (qp.shape[0] - QP_EQ_ROWS) // (QP_EQ_ROWS + 3)
+    e = (QP_EQ_ROWS + 1) * n
+    return (
+        qp[:n],
+        qp[n:e].reshape((QP_EQ_ROWS, n)),
+        qp[e : e + QP_EQ_ROWS],
+        qp[e + 6 : e + 6 + n],
+        qp[e + 6 + n :],
+    )
+
+
+# The state of the "differentiated" ω̇ source, one float64 record: the previous gyro (3), the
+# filtered ω̇ (3), whether the previous gyro is valid (0/1).
+WDOT_GYRO_PREV, WDOT_FILTERED, WDOT_HAS_GYRO_PREV, WDOT_STATE_SIZE = 0, 3, 6, 7
+
+
 # ------------------------------------------------------------------------------ jerk level
 
 
@@ -45,9 +89,7 @@ def jerk_build(
     omega2: Array,
     wdot_meas: Array,
     has_wdot: bool,
-    gyro_prev: Array,
-    has_gyro_prev: bool,
-    wdot_filtered: Array,
+    wdot_state: Array,
     p_r: Array,
     v_r: Array,
     a_r: Array,
@@ -58,18 +100,19 @@ def jerk_build(
     wdd_r: Array,
     f_r: Array,
     fd_r: Array,
-    A_eq: Array,
-    b_eq: Array,
-    lb: Array,
-    ub: Array,
-    c: Array,
+    qp: Array,
 ) -> None:
     """Fill the jerk-level QP (eq. 37 and the wrench task 38-41 in contact) in place.
 
-    ``omega2`` is the ω² the period starts from (last command or measured); ``gyro_prev`` and
-    ``wdot_filtered`` are the state of the "differentiated" ω̇ source (updated in place).
+    ``omega2`` is the ω² the period starts from (last command or measured); ``wdot_state`` is the
+    state of the "differentiated" ω̇ source (WDOT_*, updated in place); ``qp`` the QP data record
+    filled (c, A_eq, b_eq, lb, ub: :func:`qp_views`).
     """
     k = K[0]
+    c, A_eq, b_eq, lb, ub = _qp_views(qp)
+    gyro_prev = wdot_state[WDOT_GYRO_PREV : WDOT_GYRO_PREV + 3]
+    wdot_filtered = wdot_state[WDOT_FILTERED : WDOT_FILTERED + 3]
+    has_gyro_prev = wdot_state[WDOT_HAS_GYRO_PREV] != 0.0
     dt, s2 = k.dt, k.s2
     n_c = k.n_c
     a_W = np.empty(3)
@@ -256,9 +299,7 @@ def acc_build(
     H: Array,
     H_base: Array,
     n_stab: int,
-    A_eq: Array,
-    b_eq: Array,
-    c: Array,
+    qp: Array,
     A_in: Array,
     lb_A: Array,
     ub_A: Array,
@@ -266,6 +307,7 @@ def acc_build(
     """Fill the acceleration-level QP (eq. 11/14; in contact the wrench task 17-19, the
     linearised K rows (constant, filled once) and the holonomic option of 3.2.4) in place."""
     k = K[0]
+    c, A_eq, b_eq, _, _ = _qp_views(qp)
     s2, sf = k.s2, k.sf
     n_c = k.n_c
     a_star = np.empty(6)
