@@ -191,7 +191,7 @@ _GATE_ALL = _GATE_ALL_BUT_FT | GATE_FT
 _CONVERTED = 1 << 62
 # The record's flat float64 slots written on the hot path (a field write by name costs more).
 _CLOCK = slot("clock")
-_B_JERK = slot("jerk")  # the jerk-level switch of the output guard
+_B_JERK = slot("jerk")  # the output guard's jerk-level switch (the guard kernel test sets it)
 
 
 @dataclass(frozen=True)
