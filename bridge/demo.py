@@ -25,6 +25,7 @@ from thex_sitl.run_options import (
     task_option,
     vehicle_option,
 )
+from thex_sitl.sim.spec import Level
 
 
 @dataclass
@@ -35,7 +36,7 @@ class DemoOptions(CpuOptions):
     out: str = option(
         "--out", default="out/demo", group=Group.OUTPUT, help="directory for log, metrics, plots"
     )
-    level: str = level_option(help="controller level")
+    level: Level = level_option(help="controller level")
     task: str = task_option(help="a shipped task or a task .toml file (default push-and-slide)")
     vehicle: str | None = vehicle_option()
     allow_ill_conditioned: bool = allow_ill_conditioned_option()
@@ -100,7 +101,8 @@ def demo(opts: DemoOptions) -> int:
         common += ["--config", os.path.abspath(opts.config)]
     # Vehicle and task checked here, once, before any process starts (each process would
     # refuse them again, both printing the same error after the other had started)
-    from thex_sitl.sim.runner import RunSpec, load_inputs
+    from thex_sitl.sim.builders import load_inputs
+    from thex_sitl.sim.spec import RunSpec
 
     load_inputs(
         RunSpec(

@@ -63,7 +63,8 @@ from bridge.perf import PeriodSplit
 from bridge.record import EventLog, event_log_for
 from bridge.signing import load_key
 from thex_sitl.cli_fields import Group, option
-from thex_sitl.sim.runner import RunSpec, frozen_heap
+from thex_sitl.sim.loop import frozen_heap
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.warmup import warm_up
 
 STREAM_IDS = {

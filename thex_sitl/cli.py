@@ -38,9 +38,10 @@ class SimulateOptions(RunOptions):
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from thex_sitl.sim.builders import load_inputs, vehicle_label
     from thex_sitl.sim.metrics import format_summary
     from thex_sitl.sim.output import write_outputs
-    from thex_sitl.sim.runner import load_inputs, run, vehicle_label
+    from thex_sitl.sim.runner import run
 
     opts = options_from(SimulateOptions, args)
     spec = opts.spec()

@@ -2,7 +2,7 @@
 command that flies one: ``simulate`` and the bridge's ``plant``, ``controller``, ``px4-sim``,
 ``ardupilot-sim`` (``demo``, ``hil-check`` and ``ft-node`` take some of them).
 
-:class:`RunOptions` is the command line's side of :class:`thex_sitl.sim.runner.RunSpec`
+:class:`RunOptions` is the command line's side of :class:`thex_sitl.sim.spec.RunSpec`
 (:meth:`RunOptions.spec`); the ``*_option`` functions are the fields other commands reuse."""
 
 from __future__ import annotations
@@ -16,7 +16,18 @@ from thex_sitl.cli_fields import Group, option
 from thex_sitl.control.solvers import DEFAULT_SOLVER, SOLVER_NAMES
 from thex_sitl.errors import InputError, UserError
 from thex_sitl.sim.campaign_spec import LEVEL_CHOICES, TASK_CHOICES
-from thex_sitl.sim.runner import MODEL_ERROR_CHOICES, NOISE_CHOICES, PLANT_CHOICES, RunSpec
+from thex_sitl.sim.spec import (
+    MODEL_ERROR_CHOICES,
+    NOISE_CHOICES,
+    PLANT_CHOICES,
+    Level,
+    ModelError,
+    Motors,
+    Noise,
+    PlantBackend,
+    RunSpec,
+    Solver,
+)
 
 
 def task_arg(value: str) -> str:
@@ -106,8 +117,8 @@ class RunOptions:
     """What a run flies: the command line's side of RunSpec (:meth:`spec`)."""
 
     task: str = task_option(type=task_arg, env="task")
-    level: str = level_option(help="controller level", env="level")
-    noise: str = option(
+    level: Level = level_option(help="controller level", env="level")
+    noise: Noise = option(
         "--noise",
         choices=NOISE_CHOICES,
         default="none",
@@ -115,7 +126,7 @@ class RunOptions:
         group=Group.TASK,
         help="thesis noise condition: FT power 0.01 or IMU power 0.001",
     )
-    model_error: str = option(
+    model_error: ModelError = option(
         "--model-error",
         choices=MODEL_ERROR_CHOICES,
         default="none",
@@ -123,17 +134,17 @@ class RunOptions:
         help="controller-side error on M or G (up to ±7%%, one draw per seed)",
     )
     seed: int = seed_option(help="seed of the run's random generator", env="seed")
-    solver: str = option(
+    solver: Solver = option(
         "--solver", choices=SOLVER_NAMES, default=DEFAULT_SOLVER, group=Group.CONTROLLER, help="QP solver"
     )
-    motors: str = option(
+    motors: Motors = option(
         "--motors",
         choices=("ideal", "first_order"),
         default="ideal",
         group=Group.VEHICLE,
         help="plant motor model (the thesis used ideal actuators)",
     )
-    plant: str = option(
+    plant: PlantBackend = option(
         "--plant", choices=PLANT_CHOICES, default="native", group=Group.VEHICLE, help="plant backend"
     )
     duration: float | None = duration_option(help="seconds (default: the task's)", env="duration")

@@ -58,7 +58,10 @@ from bridge.truth_log import TruthLog
 from thex_sitl.cli_fields import Group, option
 from thex_sitl.errors import InputError
 from thex_sitl.model.params import VehicleParams
-from thex_sitl.sim.runner import RunSpec, SimSide, frozen_heap, task_of
+from thex_sitl.sim.builders import task_of
+from thex_sitl.sim.loop import frozen_heap
+from thex_sitl.sim.sides import SimSide
+from thex_sitl.sim.spec import RunSpec
 from thex_sitl.sim.task import Task
 from thex_sitl.warmup import warm_up
 

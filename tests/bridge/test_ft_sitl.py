@@ -25,7 +25,7 @@ from bridge.ft import rdt
 from bridge.link import free_port
 from bridge.loop import run_wire
 from bridge.record import read_events
-from thex_sitl.sim.runner import RunSpec
+from thex_sitl.sim.spec import RunSpec
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh]
 

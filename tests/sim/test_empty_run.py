@@ -12,7 +12,8 @@ import pytest
 
 from thex_sitl.sim.metrics import format_summary
 from thex_sitl.sim.output import write_outputs
-from thex_sitl.sim.runner import RunSpec, run
+from thex_sitl.sim.runner import run
+from thex_sitl.sim.spec import RunSpec
 
 
 @pytest.mark.slow
