@@ -107,12 +107,11 @@ LOCKSTEP_FLAG = 1
 # Sync: how long PX4's answer may differ from the controller's command before it is flown as it
 # is (PX4 ramps its outputs for 0.5 s after arming; its answer to a command comes in < 1 ms).
 MATCH_GRACE_S = 0.02
-# The chain is stuck when the sync was held this many times in a row and the controller's
-# newest command is no newer than at the hold before (a departed controller holds once and never
-# re-engages; a dead-locked one re-engages and holds again each time, its commands standing
-# still). A controller that is merely slow (a loaded machine: its commands keep coming, late)
-# is waited for: counting steps between holds stopped such a chain at boot.
+# The chain is stuck when the sync was held this many times in a row with fewer than
+# STUCK_PROGRESS_STEPS controller-commanded steps between two holds (a departed controller
+# holds once and never re-engages; a dead-locked one re-engages and holds again each time)
 STUCK_HOLDS = 5
+STUCK_PROGRESS_STEPS = 3
 ARMED_FLAG = 128
 
 
@@ -350,7 +349,7 @@ class Px4Simulator:
         self.t_disengaged = -math.inf
         self.cmd_prev: tuple[float, ...] | None = None  # the command the last sync step flew
         self.send_due = False  # real-time pacing: the next sample waits for its wall time
-        self.newest_at_hold = -1  # the controller's newest command stamp (µs) at the last hold
+        self.sync_steps_at_hold = 0
         self.stuck_holds = 0
         self.stuck = False
         self.t_wall0 = 0.0
@@ -688,13 +687,13 @@ class Px4Simulator:
             # A controller that is there (its commands re-engage the sync) but never answers
             # the sample it is held for: the chain no longer advances. Stop with what each
             # side last did, rather than creep one sample per time-out for ever.
-            newest = sync.newest_stamp() or 0
-            self.stuck_holds = self.stuck_holds + 1 if newest <= self.newest_at_hold else 0
-            self.newest_at_hold = max(self.newest_at_hold, newest)
+            progress = self.stats.sync_steps - self.sync_steps_at_hold
+            self.sync_steps_at_hold = self.stats.sync_steps
+            self.stuck_holds = self.stuck_holds + 1 if progress < STUCK_PROGRESS_STEPS else 0
             if self.stuck_holds >= STUCK_HOLDS:
                 self.log(
-                    f"chain stuck: {self.stuck_holds} holds in a row without a newer command "
-                    f"from the controller; the controller's newest "
+                    f"chain stuck: {self.stuck_holds} holds in a row with fewer than "
+                    f"{STUCK_PROGRESS_STEPS} steps between them; the controller's newest "
                     f"command is for t = {(sync.newest_stamp() or 0) * 1e-6:.3f} s, PX4's "
                     f"last answer {'armed' if self.stats.armed else 'disarmed'}, "
                     f"{sync.received} commands received; stopping"

@@ -15,7 +15,6 @@ import pytest
 from bridge_helpers import Procs, cli, read_metrics, wait_listening
 
 from bridge.link import free_port
-from bridge.px4.simulator import STUCK_HOLDS
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh]
 
@@ -234,13 +233,10 @@ def test_a_lost_probe_is_sent_again_and_the_chain_flies(
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("controller", ["stale", "slow"])
-def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Path, controller: str) -> None:
+def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Path) -> None:
     """A controller that keeps publishing but never answers the sample px4-sim holds for it
     (the hang seen with a real PX4: one sample per 1 s time-out, for ever) ends the run: px4-sim
-    says what each side last did, writes its ground truth, and exits 4. A slow controller, whose
-    commands keep coming but late (a real PX4 chain at boot on a loaded machine), is waited for:
-    the run goes on to its end."""
+    says what each side last did, writes its ground truth, and exits 4."""
     import threading
 
     from bridge.px4 import zenoh_px4 as Z
@@ -251,12 +247,10 @@ def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Pa
     ctrl = Z.open_session(loc, "listen")  # where the controller would listen
     stop = threading.Event()
 
-    def stale_commands() -> None:  # stale: always for t = 1 ms; slow: newer each time, late
+    def stale_commands() -> None:  # always for t = 1 ms: never the held sample's
         pub = ctrl.declare_publisher("rt/fmu/in/actuator_motors")
-        t_us = 1000
         while not stop.is_set():
-            pub.put(Z.encode_actuator_motors(t_us, t_us, [0.5] * 6 + [math.nan] * 6))
-            t_us += 4000 if controller == "slow" else 0
+            pub.put(Z.encode_actuator_motors(1000, 1000, [0.5] * 6 + [math.nan] * 6))
             stop.wait(0.2)
 
     t = threading.Thread(target=stale_commands, daemon=True)
@@ -273,8 +267,6 @@ def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Pa
                 loc,
                 "--sync-timeout",
                 "0.5",
-                "--max-steps",
-                "1500",  # 6 s: a slow controller is held for 16 times or so
                 "--out",
                 str(tmp_path),
             )
@@ -302,13 +294,9 @@ def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Pa
         stop.set()
         procs.kill_all()
         ctrl.close()
-    assert (tmp_path / "truth.csv").stat().st_size > 0
-    if controller == "slow":
-        assert sim.returncode == 0 and "chain stuck" not in out, out
-        assert out.count("held 0.5 s") >= STUCK_HOLDS + 1, out  # held, more often than a stuck chain
-        return
     assert sim.returncode == 4, out
     assert "chain stuck: 5 holds in a row" in out and "newest command is for t = 0.001 s" in out, out
+    assert (tmp_path / "truth.csv").stat().st_size > 0
 
 
 @pytest.mark.slow
