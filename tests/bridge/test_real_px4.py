@@ -460,9 +460,12 @@ def _serial_px4(px4_run: Any, baud: int | None = None, drop: float = 0.0) -> tup
 
 
 def test_hil_check_over_a_serial_pty(px4_run: Any, procs: Procs) -> None:
+    """At 200 Hz: over the serial link (921600 baud, PX4's data-rate budget 92 kB/s) PX4 gave
+    198.3-199.9 Hz of HIGHRES_IMU when 250 Hz was asked, right at hil-check's 80 % bar, and so
+    passed or failed by a tenth of a hertz (2026-12-22, both generations); docs/px4.md."""
     dev, stop = _serial_px4(px4_run)
     try:
-        code, out = _hil(procs, f"serial:{dev}:921600")
+        code, out = _hil(procs, f"serial:{dev}:921600", ("--rate", "200"))
     finally:
         stop.set()
     assert code == 0, out
