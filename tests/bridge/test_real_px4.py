@@ -460,12 +460,14 @@ def _serial_px4(px4_run: Any, baud: int | None = None, drop: float = 0.0) -> tup
 
 
 def test_hil_check_over_a_serial_pty(px4_run: Any, procs: Procs) -> None:
-    """At 200 Hz: over the serial link (921600 baud, PX4's data-rate budget 92 kB/s) PX4 gave
-    198.3-199.9 Hz of HIGHRES_IMU when 250 Hz was asked, right at hil-check's 80 % bar, and so
-    passed or failed by a tenth of a hertz (2026-12-22, both generations); docs/px4.md."""
+    """Judged at 75 % of the 250 Hz asked: over the serial link (921600 baud, PX4's data-rate
+    budget 92 kB/s) PX4 gave 198.3-199.9 Hz of HIGHRES_IMU, right at hil-check's default 80 %
+    bar, so the test passed or failed by a tenth of a hertz (2026-12-22, both generations).
+    Asking 200 Hz instead gives 124.7 Hz: PX4 sends a 5 ms stream on its 4 ms samples every
+    other one (docs/px4.md). The 57600-baud link still fails on rate."""
     dev, stop = _serial_px4(px4_run)
     try:
-        code, out = _hil(procs, f"serial:{dev}:921600", ("--rate", "200"))
+        code, out = _hil(procs, f"serial:{dev}:921600", ("--min-rate", "0.75"))
     finally:
         stop.set()
     assert code == 0, out
