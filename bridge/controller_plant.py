@@ -534,7 +534,7 @@ class MavlinkPlant:
         if self.stats.truth and tel.truth_usec < tel.imu_usec and tel.truth_usec >= in_step and not late:
             return False  # (a newer truth than the sample: its own is in truth_hist or lost)
         if self.opts.ft == "zenoh" and self.opts.ft_sync == "stamp" and tel.ft_usec != tel.imu_usec:
-            own = next((ft for t, ft in reversed(self.ft_hist) if t == tel.imu_usec), None)
+            own = _at_stamp(self.ft_hist, tel.imu_usec)
             if own is None:  # not here yet (or lost): wait for it, as long as --ft-wait
                 return time.perf_counter() - self.imu_arrival > self.opts.ft_wait_s
             tel.set_ft(tel.imu_usec, own)  # the sample's own, newer ones came in before it
@@ -581,7 +581,7 @@ class MavlinkPlant:
         tel = self.tel
         if self.stats.truth and tel.truth is not None:
             if tel.truth_usec != tel.imu_usec:  # the sample's own, if the link ran on past it
-                own = next((tr for t, tr in reversed(self.truth_hist) if t == tel.imu_usec), None)
+                own = _at_stamp(self.truth_hist, tel.imu_usec)
                 if own is not None:
                     return truth_of(SimpleNamespace(truth=own, truth_usec=tel.imu_usec))
             return truth_of(tel)
@@ -754,3 +754,8 @@ def _rot(q: Any) -> Any:
     from thex_sitl.model.so3 import quat_to_rot
 
     return quat_to_rot(np.asarray(q, dtype=float))
+
+
+def _at_stamp(hist: deque[tuple[int, Any]], t_usec: int) -> Any:
+    """The newest entry of ``hist`` (stamp, value) stamped ``t_usec``, None if none is."""
+    return next((v for t, v in reversed(hist) if t == t_usec), None)

@@ -403,7 +403,7 @@ class Px4MotorSink:
             self.pubs[topic] = self.session.declare_publisher(
                 keys.inputs[topic], allowed_destination=_zenoh_remote(), congestion_control=_zenoh_block()
             )
-            if keys.scheme != "plain" and topic not in self.attach:  # one GID per topic for good
+            if keys.scheme != "plain":
                 self.attach[topic] = RmwAttachment(os.urandom(16))
 
     def ready(self) -> bool:
