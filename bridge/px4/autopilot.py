@@ -380,7 +380,8 @@ class Px4Autopilot:
         return [
             f"  PX4 Zenoh telemetry: {io.superseded} IMU samples superseded before they "
             f"completed, {io.attitude_late} without their attitude (waited "
-            f"{1e3 * ATTITUDE_WAIT_S:g} ms)"
+            f"{1e3 * ATTITUDE_WAIT_S:g} ms), {io.attitude_behind} with EKF2's attitude of the sample "
+            "before (carried forward)"
         ]
 
     def close(self) -> None:

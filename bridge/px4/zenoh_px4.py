@@ -27,7 +27,9 @@ deterministic (PX4 publishes, per IMU sample, ``sensor_combined`` then EKF2's at
 every other sample — odometry, and its Zenoh module forwards in pub.csv order):
 
 - ``sensor_combined`` at t_k opens the sample; it completes with ``vehicle_attitude`` of the
-  same t_k (or after :data:`ATTITUDE_WAIT_S`, with the newest older attitude);
+  same t_k, or with the attitude EKF2 published at t_k for the sample before (EKF2 one sample
+  behind, docs/px4.md "The hang"), carried forward to t_k with the gyro; else after
+  :data:`ATTITUDE_WAIT_S` with the newest older attitude;
 - the odometry is the newest with ``timestamp_sample`` < t_k (EKF2 published it before
   t_k's sensors existed, so it has arrived; one of t_k itself may or may not have), its
   position and velocity carried forward to t_k with the IMU's acceleration
@@ -64,6 +66,7 @@ from bridge.px4.zenoh_keys import (
     topic_of_key,
 )
 from bridge.zenoh_rx import Check, DecodeError, SampleGate
+from thex_sitl.control.supervisor_overrides import integrate_quat
 from thex_sitl.model.allocation import GRAVITY_M_S2
 from thex_sitl.model.so3 import quat_to_rot
 
@@ -264,9 +267,25 @@ def decode_sensor_combined(buf: bytes, xcdr1: bool = False) -> ImuSample:
     return ImuSample(int(m["timestamp"]), C.frd_to_flu(m["accelerometer_m_s2"]), C.frd_to_flu(m["gyro_rad"]))
 
 
-def decode_attitude(buf: bytes, xcdr1: bool = False) -> tuple[int, tuple[float, ...]]:
+@dataclass(frozen=True)
+class AttitudeSample:
+    t_usec: int  # timestamp_sample: the IMU sample EKF2 computed it from
+    published_usec: int  # timestamp: PX4's clock when EKF2 published it
+    q_WB: tuple[float, float, float, float]
+
+
+def decode_attitude(buf: bytes, xcdr1: bool = False) -> AttitudeSample:
     m = cdr.VEHICLE_ATTITUDE.with_rule(xcdr1).decode(buf)
-    return int(m["timestamp_sample"] or m["timestamp"]), C.q_ned_frd_to_wb(m["q"])
+    t_pub = int(m["timestamp"])
+    return AttitudeSample(int(m["timestamp_sample"] or t_pub), t_pub, C.q_ned_frd_to_wb(m["q"]))
+
+
+def carry_attitude(att: AttitudeSample, imu: ImuSample) -> tuple[float, ...]:
+    """q_WB of ``att`` carried to ``imu``'s time with its body rates (one sample: ~1e-5 rad)."""
+    dt = (imu.t_usec - att.t_usec) * 1e-6
+    if dt <= 0.0:
+        return att.q_WB
+    return tuple(integrate_quat(np.asarray(att.q_WB), np.asarray(imu.gyro_B), dt).tolist())
 
 
 # encoders of PX4's outputs (what a PX4 publishes; used by stand-ins and fixtures)
@@ -511,7 +530,7 @@ ODOM_LIMIT = 1e5  # m, m/s, rad/s
 
 
 def _stamp_us(s: Any) -> int:
-    return int(s.t_usec) if not isinstance(s, tuple) else int(s[0])
+    return int(s.t_usec)
 
 
 def px4_gates(xcdr1: bool = False, out: queue.Queue[tuple[str, Any]] | None = None) -> list[SampleGate]:
@@ -536,7 +555,11 @@ def px4_gates(xcdr1: bool = False, out: queue.Queue[tuple[str, Any]] | None = No
             decode_odometry,
             Check(_stamp_us, lambda s: (*s.p_W, *s.v_W, *s.q_WB, *s.w_B), ODOM_LIMIT, lambda s: (s.q_WB,)),
         ),
-        gate("vehicle_attitude", decode_attitude, Check(_stamp_us, lambda s: s[1], 2.0, lambda s: (s[1],))),
+        gate(
+            "vehicle_attitude",
+            decode_attitude,
+            Check(_stamp_us, lambda s: s.q_WB, 2.0, lambda s: (s.q_WB,)),
+        ),
     ]
 
 
@@ -606,9 +629,10 @@ class Px4Io:
         self.pending: ImuSample | None = None  # sensor_combined waiting for its attitude
         self.t_pending = 0.0
         self.odoms: deque[OdomSample] = deque(maxlen=8)
-        self.attitudes: deque[tuple[int, tuple[float, ...]]] = deque(maxlen=8)
+        self.attitudes: deque[AttitudeSample] = deque(maxlen=8)
         self.superseded = 0
         self.attitude_late = 0
+        self.attitude_behind = 0  # completed by EKF2's attitude of the sample before (carried)
         self.imu_stamps: list[int] = []
         self.q_last: Any = None  # the latest attitude PX4 reported (the handover's q_d)
         self._t_key_check = 0.0
@@ -686,28 +710,51 @@ class Px4Io:
         imu = self.pending
         if imu is None:
             return None
-        att = next((a for a in reversed(self.attitudes) if a[0] == imu.t_usec), None)
-        if att is None and time.perf_counter() - self.t_pending < ATTITUDE_WAIT_S:
+        q_att = self._attitude_for(imu)
+        if q_att is None and time.perf_counter() - self.t_pending < ATTITUDE_WAIT_S:
             return None
         self.pending = None
-        if att is None:
+        if q_att is None:
             self.attitude_late += 1
-            att = next((a for a in reversed(self.attitudes) if a[0] < imu.t_usec), None)
+            older = next((a for a in reversed(self.attitudes) if a.t_usec < imu.t_usec), None)
+            q_att = older.q_WB if older is not None else None
         odom = next((o for o in reversed(self.odoms) if o.t_usec < imu.t_usec), None)
         pose = None
         if odom is not None:
             p_W, v_W = propagate_odometry(
-                odom, imu.t_usec, imu.accel_B, att[1] if att is not None else odom.q_WB
+                odom, imu.t_usec, imu.accel_B, q_att if q_att is not None else odom.q_WB
             )
             # held with this sample while recent; an odometry stream that stopped shows its age
             odom_usec = imu.t_usec if imu.t_usec - odom.t_usec <= ODOM_MAX_AGE_US else odom.t_usec
             pose = (odom_usec, p_W, v_W, odom.q_WB)
-        period = Px4Period(imu, pose, att[1] if att is not None else None, list(self.omega_last))
+        period = Px4Period(imu, pose, q_att, list(self.omega_last))
         # the attitude the telemetry holds after this period (a period without one keeps the
         # previous, initially Telemetry's identity)
         q = period.q_WB()
         self.q_last = q if q is not None else (self.q_last if self.q_last is not None else C.Telemetry().q_WB)
         return period  # the FT sample keeps its own time: the controller waits for t_k's
+
+    def _attitude_for(self, imu: ImuSample) -> tuple[float, ...] | None:
+        """EKF2's attitude of ``imu``'s time: the one of the same sample, else the one it published
+        at that time for the sample before, carried forward with the gyro. In a lockstep chain an
+        EKF2 one sample behind (real v1.17 at boot on a loaded machine) publishes the same
+        sample's attitude only after the next HIL_SENSOR, which waits for our answer: waiting
+        for it cost every sample ATTITUDE_WAIT_S and stalled the chain (docs/px4.md)."""
+        exact = next((a for a in reversed(self.attitudes) if a.t_usec == imu.t_usec), None)
+        if exact is not None:
+            return exact.q_WB
+        behind = next(
+            (
+                a
+                for a in reversed(self.attitudes)
+                if a.published_usec >= imu.t_usec > a.t_usec >= imu.t_usec - ODOM_MAX_AGE_US
+            ),
+            None,
+        )
+        if behind is None:
+            return None
+        self.attitude_behind += 1
+        return carry_attitude(behind, imu)
 
     def close(self) -> None:
         if self.sink is not None:

@@ -15,6 +15,8 @@ Each behaviour below was measured on the real PX4 and each one broke the chain o
 - Estimator: the local frame's origin is where the vehicle was when the estimator started;
   per IMU sample the Zenoh bridge forwards ``sensor_combined``, then ``vehicle_attitude``, then
   every other sample ``vehicle_odometry`` (EKF2's filter rate), in that order.
+  A real v1.17 under load sometimes has EKF2 one sample behind (``--attitude-lag``): the
+  attitude published at t is of the sample before (docs/px4.md "The hang").
 - Commander: commands over MAVLink or as ``vehicle_command`` over Zenoh (taken at the next
   sample, acknowledged by MAVLink COMMAND_ACK); arming by MAV_CMD_COMPONENT_ARM_DISARM (denied
   while a sensor is stale); offboard by DO_SET_MODE(1, 6) only with
@@ -146,6 +148,7 @@ class StandInPx4:
         airframe: Path = AIRFRAME,
         deaf: bool = False,
         deaf_commands: int = 0,
+        attitude_lag: bool = False,
     ) -> None:
         self.params = airframe_params(airframe.read_text())  # what PARAM_REQUEST_READ answers
         self.deny_arming = deny_arming  # refuse this many arming requests (a health check failing)
@@ -155,6 +158,10 @@ class StandInPx4:
         # deaf_commands: deaf until this many vehicle_commands were lost (a probe lost, the next
         # one answered)
         self.deaf_commands = deaf_commands
+        # attitude_lag: EKF2 one IMU sample behind (a real PX4 v1.17 at boot on a loaded machine,
+        # from its log: vehicle_attitude published at t with timestamp_sample t - 4 ms)
+        self.attitude_lag = attitude_lag
+        self.att_prev: tuple[int, tuple[float, ...]] | None = None
         self.sim = Endpoint(f"tcp:127.0.0.1:{sim_port}", 1, 1)
         self.api = Endpoint(f"udp:127.0.0.1:{api_bind}:{api_port}", 1, 1)
         self.d = self.sim.d
@@ -335,13 +342,16 @@ class StandInPx4:
         gyro = C.frd_to_flu((imu.xgyro, imu.ygyro, imu.zgyro))
         self.put("sensor_combined", Z.encode_sensor_combined(t, accel, gyro, 4000, x))
         q_wb = C.q_ned_frd_to_wb(tuple(st.attitude_quaternion))
+        att = (t, tuple(st.attitude_quaternion))
+        if self.attitude_lag:
+            att, self.att_prev = (self.att_prev or att), att
         self.put(
             "vehicle_attitude",
             cdr.VEHICLE_ATTITUDE.with_rule(x).encode(
                 {
                     "timestamp": t,
-                    "timestamp_sample": t,
-                    "q": tuple(st.attitude_quaternion),
+                    "timestamp_sample": att[0],
+                    "q": att[1],
                     "delta_q_reset": (0.0, 0.0, 0.0, 0.0),
                 }
             ),
@@ -543,6 +553,12 @@ def main() -> int:
         help="take none of the samples until this many vehicle_commands were lost",
     )
     ap.add_argument(
+        "--attitude-lag",
+        action="store_true",
+        help="publish vehicle_attitude one IMU sample behind (timestamp_sample of the sample "
+        "before), as a real PX4 v1.17's EKF2 did at boot on a loaded machine",
+    )
+    ap.add_argument(
         "--generation",
         choices=("2025-07", "v1.17"),
         default="2025-07",
@@ -574,6 +590,7 @@ def main() -> int:
         airframe=a.airframe,
         deaf=a.deaf,
         deaf_commands=a.deaf_commands,
+        attitude_lag=a.attitude_lag,
     )
     try:
         px4.run(a.seconds)

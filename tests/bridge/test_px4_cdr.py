@@ -155,8 +155,9 @@ def test_sensor_combined_fixture_to_core_frames() -> None:
 
 def test_attitude_fixture() -> None:
     fix = _buf(49, ("Q", 0, 1), ("Q", 8, 2), ("4f", 16, [0.0, 1.0, 0.0, 0.0]))
-    t, q = Z.decode_attitude(fix)
-    assert t == 2 and q == pytest.approx((0.0, 1.0, 0.0, 0.0))  # roll π is the same in both
+    att = Z.decode_attitude(fix)
+    assert att.t_usec == 2 and att.published_usec == 1
+    assert att.q_WB == pytest.approx((0.0, 1.0, 0.0, 0.0))  # roll π is the same in both
 
 
 def test_motor_mapping_is_the_airframe_thrust_model() -> None:

@@ -233,6 +233,34 @@ def test_a_lost_probe_is_sent_again_and_the_chain_flies(
 
 
 @pytest.mark.slow
+def test_ekf2_one_sample_behind_keeps_the_chain_in_step(procs: Procs, tmp_path: Path) -> None:
+    """The hang's trigger, from a real PX4 v1.17's log: EKF2 one sample behind, so the attitude of
+    a sample comes only after the next HIL_SENSOR, which px4-sim holds for our answer. Waiting
+    for it cost every sample 50 ms of wall time (0.07x real time here; on a real PX4, holds of
+    1 s, then px4-sim's stuck stop). The sample completes with the attitude PX4 published at its
+    time instead, and the flight is the one without the lag."""
+    runs = {}
+    for lag in (False, True):
+        code, text, m = fly(
+            procs,
+            tmp_path / f"lag{int(lag)}",
+            duration=1.0,
+            extra=("--arm-at", "5"),
+            standin=("--attitude-lag",) if lag else (),
+        )
+        assert code == 0, text
+        runs[lag] = (text, m)
+    text, m = runs[True]
+    assert "0 without their attitude" in text, text
+    behind = int(text.split(" with EKF2's attitude of the sample before")[0].rsplit(" ", 1)[-1])
+    assert behind >= 1250, text  # every sample from boot to the end of the flight
+    assert m["steps"] == 250
+    ref = runs[False][1]
+    for k in ("rms_x", "rms_y", "rms_z"):  # 4 ms of gyro propagation: the same flight
+        assert m[k] == pytest.approx(ref[k], rel=0.05, abs=2e-6), (k, m, ref)
+
+
+@pytest.mark.slow
 def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Path) -> None:
     """A controller that keeps publishing but never answers the sample px4-sim holds for it
     (the hang seen with a real PX4: one sample per 1 s time-out, for ever) ends the run: px4-sim

@@ -173,6 +173,38 @@ def test_closed_loop_through_a_standin_px4() -> None:
     assert io.superseded == 0 and io.attitude_late == 0
 
 
+@pytest.mark.zenoh
+def test_an_attitude_one_sample_behind_completes_the_sample_carried_forward() -> None:
+    """A real PX4 v1.17 whose EKF2 fell one sample behind (its log: vehicle_attitude published at
+    t with timestamp_sample t - 4 ms) publishes t's attitude only after the next HIL_SENSOR, which
+    in a lockstep chain waits for our answer to t: the sample completes with the attitude PX4
+    published at t, carried forward with the gyro, instead of waiting for one that cannot come.
+    The attitude of the sample's own time is preferred when it is there."""
+    from thex_sitl.control.supervisor_overrides import integrate_quat
+
+    io = Z.Px4Io(1000.0, np.zeros(6), False, True, _locator())
+    try:
+        q0 = (1.0, 0.0, 0.0, 0.0)
+        gyro = (0.0, 0.0, 0.5)  # rad/s yaw: 2 mrad over the 4 ms
+        io.source.queue.put(("vehicle_attitude", Z.AttitudeSample(4000, 8000, q0)))
+        io.source.queue.put(("sensor_combined", Z.ImuSample(8000, (0.0, 0.0, 9.81), gyro)))
+        period = io.take()
+        assert period is not None, "waited for an attitude EKF2 publishes only after our answer"
+        assert (io.attitude_behind, io.attitude_late) == (1, 0)
+        carried = integrate_quat(np.array(q0), np.array(gyro), 0.004)
+        assert period.q_att_WB == pytest.approx(tuple(carried), abs=1e-12)
+        assert carried[3] == pytest.approx(math.sin(0.001), rel=1e-6)  # half of 2 mrad
+
+        q1 = (0.0, 1.0, 0.0, 0.0)
+        io.source.queue.put(("vehicle_attitude", Z.AttitudeSample(8000, 12000, q0)))
+        io.source.queue.put(("vehicle_attitude", Z.AttitudeSample(12000, 12000, q1)))
+        io.source.queue.put(("sensor_combined", Z.ImuSample(12000, (0.0, 0.0, 9.81), gyro)))
+        period = io.take()
+        assert period is not None and period.q_att_WB == q1 and io.attitude_behind == 1
+    finally:
+        io.close()
+
+
 def test_odometry_is_carried_forward_to_the_imu_sample_exactly_under_constant_acceleration() -> None:
     """EKF2's odometry is 4-8 ms older than the IMU sample it completes: position and velocity
     are propagated with the IMU's specific force (exact for constant acceleration)."""
