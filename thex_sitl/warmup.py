@@ -26,6 +26,7 @@ KERNEL_MODULES = (
     "thex_sitl.control.reference",
     "thex_sitl.control.supervisor_checks",
     "thex_sitl.sim.plant_kernels",
+    "thex_sitl.sim.sensor_kernels",
     "thex_sitl.sim.runlog",
 )
 

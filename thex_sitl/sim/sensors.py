@@ -35,6 +35,7 @@ from thex_sitl.model.environment import Wall
 from thex_sitl.model.params import VehicleParams
 from thex_sitl.model.so3 import Array, hat
 from thex_sitl.sim import plant_kernels as pk
+from thex_sitl.sim import sensor_kernels as sk
 from thex_sitl.sim.plant import Plant
 from thex_sitl.types import Measurement, State
 
@@ -208,7 +209,7 @@ def tool_load_S(params: VehicleParams, R_WB: Array, w_B: Array, a_W: Array, wdot
 def _rot(q: Array) -> Array:
     """R_WB of a unit quaternion."""
     R = np.empty((3, 3))
-    pk.rot_into(np.ascontiguousarray(q, dtype=float), R)
+    sk.rot_into(np.ascontiguousarray(q, dtype=float), R)
     return R
 
 
@@ -228,7 +229,7 @@ class SensorSuite:
       ±``ft_torque_range_N_m`` after the noise;
     - optional ω̇_B (true angular acceleration), off by default.
 
-    :meth:`measure` is one compiled kernel (:func:`thex_sitl.sim.plant_kernels.sense`) on the
+    :meth:`measure` is one compiled kernel (:func:`thex_sitl.sim.sensor_kernels.sense`) on the
     plant's truth vector (read directly from a :class:`~thex_sitl.sim.plant.Plant`, assembled
     from the :class:`SensedPlant` protocol otherwise); the fields of a Measurement are views of
     one fresh buffer.
@@ -273,17 +274,17 @@ class SensorSuite:
         r = np.asarray(params.p_ee_B_m, dtype=float) - np.asarray(params.p_ft_B_m, dtype=float)
         self._M_ft = self._R_ft_B @ hat(r)
         self._ft_range = np.array([params.ft_force_range_N] * 3 + [params.ft_torque_range_N_m] * 3)
-        c = np.zeros(pk.N_SENSOR)
-        c[pk.S_STD : pk.S_STD + 30] = self._std
-        c[pk.S_BIAS : pk.S_BIAS + 30] = self._bias
-        c[pk.S_R_FT_B : pk.S_R_FT_B + 9] = self._R_ft_B.ravel()
-        c[pk.S_M_FT : pk.S_M_FT + 9] = self._M_ft.ravel()
-        c[pk.S_FT_RANGE : pk.S_FT_RANGE + 6] = self._ft_range
-        c[pk.S_ATT_NOISY] = float(self._attitude_noisy)
-        c[pk.S_FT] = float(config.ft_enabled)
+        c = np.zeros(sk.N_SENSOR)
+        c[sk.S_STD : sk.S_STD + 30] = self._std
+        c[sk.S_BIAS : sk.S_BIAS + 30] = self._bias
+        c[sk.S_R_FT_B : sk.S_R_FT_B + 9] = self._R_ft_B.ravel()
+        c[sk.S_M_FT : sk.S_M_FT + 9] = self._M_ft.ravel()
+        c[sk.S_FT_RANGE : sk.S_FT_RANGE + 6] = self._ft_range
+        c[sk.S_ATT_NOISY] = float(self._attitude_noisy)
+        c[sk.S_FT] = float(config.ft_enabled)
         self._consts = c
         self._consts_wall: object = False  # the wall whose R_WC is in _consts (False: none yet)
-        self._z = c[pk.S_Z : pk.S_Z + _N_NOISE]  # the standard-normal block, drawn in place
+        self._z = c[sk.S_Z : sk.S_Z + _N_NOISE]  # the standard-normal block, drawn in place
         self._truth = np.empty(pk.N_TRUTH)  # truth vector of plants other than Plant
 
     def _use_wall(self, plant: SensedPlant) -> None:
@@ -292,9 +293,9 @@ class SensorSuite:
         if wall is self._consts_wall:
             return
         c = self._consts
-        c[pk.S_HAS_WALL] = 0.0 if wall is None else 1.0
+        c[sk.S_HAS_WALL] = 0.0 if wall is None else 1.0
         if wall is not None:
-            c[pk.S_R_WC : pk.S_R_WC + 9] = np.asarray(wall.R_WC, dtype=float).ravel()
+            c[sk.S_R_WC : sk.S_R_WC + 9] = np.asarray(wall.R_WC, dtype=float).ravel()
         self._consts_wall = wall
 
     def _truth_of(self, plant: SensedPlant) -> tuple[float, Array]:
@@ -317,7 +318,7 @@ class SensorSuite:
         self._use_wall(plant)
         R = _rot(plant.state.q_WB) if R_WB is None else np.asarray(R_WB, dtype=float)
         out = np.empty(6)
-        if pk.ft_true(R, w_C, self._consts, out) != 0:
+        if sk.ft_true(R, w_C, self._consts, out) != 0:
             raise ValueError("SensorSuite: the plant reports a contact wrench but no wall is known")
         return out
 
@@ -326,8 +327,8 @@ class SensorSuite:
         t_s, truth = self._truth_of(plant)
         self._use_wall(plant)
         self._rng.standard_normal(out=self._z)
-        b = np.empty(pk.N_MEAS)
-        if pk.sense(truth, self._consts, b) != 0:
+        b = np.empty(sk.N_MEAS)
+        if sk.sense(truth, self._consts, b) != 0:
             raise ValueError("SensorSuite: the plant reports a contact wrench but no wall is known")
         cfg = self.config
         if self._ft_extra and cfg.ft_enabled:
