@@ -25,6 +25,7 @@ from thex_sitl.control.kernels import (
     penetration,
     solve_small,
 )
+from thex_sitl.control.reference import Reference
 from thex_sitl.model.contact import gamma_into, gamma_inverse_into, gamma_jacobian_into
 from thex_sitl.model.so3 import Array
 from thex_sitl.model.wrench import GRAVITY_M_S2
@@ -76,38 +77,69 @@ WDOT_GYRO_PREV, WDOT_FILTERED, WDOT_HAS_GYRO_PREV, WDOT_STATE_SIZE = 0, 3, 6, 7
 # ------------------------------------------------------------------------------ jerk level
 
 
+# The per-period inputs of a build, as tuples of arrays in a fixed order (made by the functions
+# below, unpacked at the top of each build): one argument each instead of ten (a tuple costs
+# ~0.04 µs per array more than separate arguments in numba's dispatch; ~0.4 µs a period).
+JerkMeasurement = tuple[Array, Array, Array, Array, Array, Array]
+JerkReference = tuple[Array, Array, Array, Array, Array, Array, Array, Array, Array, Array]
+AccMeasurement = tuple[Array, Array, Array, Array]
+AccReference = tuple[Array, Array, Array, Array, Array, Array, Array]
+
+
+def jerk_measurement(
+    p_W: Array, v_W: Array, gyro_B: Array, accel_B: Array, omega2: Array, wdot_B: Array
+) -> JerkMeasurement:
+    """(p, v, ω_B, specific force, ω² the period starts from, measured ω̇ or zeros)."""
+    return (p_W, v_W, gyro_B, accel_B, omega2, wdot_B)
+
+
+def jerk_reference(ref: Reference) -> JerkReference:
+    """The reference's p, v, a, j, R, ω, ω̇, ω̈, wrench, wrench rate."""
+    return (
+        ref.p_W,
+        ref.v_W,
+        ref.a_W,
+        ref.j_W,
+        ref.R_WB_ref,
+        ref.w_B_ref,
+        ref.wdot_B_ref,
+        ref.wddot_B_ref,
+        ref.wrench_C,
+        ref.wrench_dot_C,
+    )
+
+
+def acc_measurement(p_W: Array, v_W: Array, gyro_B: Array, omega2: Array) -> AccMeasurement:
+    """(p, v, ω_B, ω² the period starts from)."""
+    return (p_W, v_W, gyro_B, omega2)
+
+
+def acc_reference(ref: Reference) -> AccReference:
+    """The reference's p, v, a, R, ω, ω̇, wrench."""
+    return (ref.p_W, ref.v_W, ref.a_W, ref.R_WB_ref, ref.w_B_ref, ref.wdot_B_ref, ref.wrench_C)
+
+
 @njit(cache=True)
 def jerk_build(
     K: ModelRecord,
     R: Array,
     w_meas_C: Array,
     contact: bool,
-    p: Array,
-    v: Array,
-    w_B: Array,
-    accel: Array,
-    omega2: Array,
-    wdot_meas: Array,
+    meas: JerkMeasurement,
     has_wdot: bool,
     wdot_state: Array,
-    p_r: Array,
-    v_r: Array,
-    a_r: Array,
-    j_r: Array,
-    R_r: Array,
-    w_r: Array,
-    wd_r: Array,
-    wdd_r: Array,
-    f_r: Array,
-    fd_r: Array,
+    ref: JerkReference,
     qp: Array,
 ) -> None:
     """Fill the jerk-level QP (eq. 37 and the wrench task 38-41 in contact) in place.
 
-    ``omega2`` is the ω² the period starts from (last command or measured); ``wdot_state`` is the
-    state of the "differentiated" ω̇ source (WDOT_*, updated in place); ``qp`` the QP data record
-    filled (c, A_eq, b_eq, lb, ub: :func:`qp_views`).
+    ``meas`` and ``ref`` as :func:`jerk_measurement` and :func:`jerk_reference` make them (ω² is
+    the one the period starts from: last command or measured; ``has_wdot``: the measured ω̇ is
+    valid); ``wdot_state`` is the state of the "differentiated" ω̇ source (WDOT_*, updated in
+    place); ``qp`` the QP data record filled (c, A_eq, b_eq, lb, ub: :func:`qp_views`).
     """
+    p, v, w_B, accel, omega2, wdot_meas = meas
+    p_r, v_r, a_r, j_r, R_r, w_r, wd_r, wdd_r, f_r, fd_r = ref
     k = K[0]
     c, A_eq, b_eq, lb, ub = _qp_views(qp)
     gyro_prev = wdot_state[WDOT_GYRO_PREV : WDOT_GYRO_PREV + 3]
@@ -285,17 +317,8 @@ def acc_build(
     R: Array,
     w_meas_C: Array,
     contact: bool,
-    p: Array,
-    v: Array,
-    w_B: Array,
-    omega2: Array,
-    p_r: Array,
-    v_r: Array,
-    a_r: Array,
-    R_r: Array,
-    w_r: Array,
-    wd_r: Array,
-    f_r: Array,
+    meas: AccMeasurement,
+    ref: AccReference,
     H: Array,
     H_base: Array,
     n_stab: int,
@@ -305,7 +328,11 @@ def acc_build(
     ub_A: Array,
 ) -> None:
     """Fill the acceleration-level QP (eq. 11/14; in contact the wrench task 17-19, the
-    linearised K rows (constant, filled once) and the holonomic option of 3.2.4) in place."""
+    linearised K rows (constant, filled once) and the holonomic option of 3.2.4) in place.
+
+    ``meas`` and ``ref`` as :func:`acc_measurement` and :func:`acc_reference` make them."""
+    p, v, w_B, omega2 = meas
+    p_r, v_r, a_r, R_r, w_r, wd_r, f_r = ref
     k = K[0]
     c, A_eq, b_eq, _, _ = _qp_views(qp)
     s2, sf = k.s2, k.sf
