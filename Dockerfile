@@ -42,7 +42,7 @@ COPY --from=build /opt/thex-sitl/venv /opt/thex-sitl/venv
 # image fixes; the cache folders are writable by any uid (numba refuses a read-only cache folder
 # and would compile again), so the kernels load whoever the container runs as. (No chmod -R of
 # the venv: it would copy every file into this layer.)
-RUN PYTHONDONTWRITEBYTECODE= python3 -c "import bridge.dialect as d, thex_sitl.warmup as w; \
+RUN PYTHONDONTWRITEBYTECODE= python3 -c "import bridge.mavlink.dialect as d, thex_sitl.warmup as w; \
 d.load(); print(f'thex-sitl: numba kernels compiled in {w.warm_up():.0f} s')" \
     && find /opt/thex-sitl/numba-cache /opt/thex-sitl/cache -type d -exec chmod 1777 {} + \
     && find /opt/thex-sitl/numba-cache /opt/thex-sitl/cache -type f -exec chmod a+r {} + \

@@ -58,8 +58,8 @@ def cpu_s(pid: int) -> float:
 def bench(rate_hz: float, seconds: float) -> dict[str, float]:
     import zenoh
 
-    from bridge.link import free_port
-    from bridge.zenoh_ft import decode_wrench_stamped, make_config
+    from bridge.mavlink.link import free_port
+    from bridge.zenoh.ft import decode_wrench_stamped, make_config
 
     zport = free_port(socket.SOCK_STREAM)
     env = dict(

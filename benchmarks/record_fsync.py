@@ -1,4 +1,4 @@
-"""Cost of fsync'ing the flight record (``bridge/record.py``): a controller-like load, per
+"""Cost of fsync'ing the flight record (``bridge/mavlink/record.py``): a controller-like load, per
 1 kHz step 2 MAVLink frames into the .tlog (~60 B each) and every 100 steps a ``qp`` batch
 into the events log, with fsync off (flush every 0.1 s only) and on (every 1.0 s and every
 0.1 s, background thread). Prints per-step write cost (median / p99 / max µs), the mean cost
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.record import EventLog, Tlog
+from bridge.mavlink.record import EventLog, Tlog
 
 
 def run(d: Path, steps: int, fsync_s: float, paced: bool) -> dict[str, float]:

@@ -27,10 +27,10 @@ from bridge_helpers import TIMING_METRICS, cli, env, wait_event  # noqa: E402
 from hostile_frames import GCS, PLANT, controller_frame, plant_frame  # noqa: E402
 from hypothesis import HealthCheck, Phase, given, settings  # noqa: E402
 
-from bridge import dialect  # noqa: E402
-from bridge.link import free_port  # noqa: E402
 from bridge.loop import run_wire  # noqa: E402
-from bridge.record import read_events  # noqa: E402
+from bridge.mavlink import dialect  # noqa: E402
+from bridge.mavlink.link import free_port  # noqa: E402
+from bridge.mavlink.record import read_events  # noqa: E402
 from thex_sitl.sim.spec import RunSpec  # noqa: E402
 
 

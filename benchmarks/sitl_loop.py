@@ -5,7 +5,7 @@ Prints, with the machine's load average at the start and the end:
   wall seconds of the controller's flight loop), the in-process loop's (``thex_sitl.sim.runner.run``
   in this process after ``warm_up``, measured just before and just after the SITL run, averaged)
   and their ratio; the per-period time split of each process (compute / codec / syscalls /
-  waiting / other, mean µs per period, from ``bridge.perf`` counters). Flown with both processes
+  waiting / other, mean µs per period, from ``bridge.mavlink.perf`` counters). Flown with both processes
   on one CPU (``--cpu``, as ``demo`` runs them) and, at 1 kHz, once more where the scheduler puts
   them (unpinned);
 - the two-process floor: the same two halves (``SimSide``, ``ControllerSide``) in two processes
@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bridge.cpu import allowed, resolve  # noqa: E402
-from bridge.link import free_port  # noqa: E402
+from bridge.mavlink.link import free_port  # noqa: E402
 from sitl_models import data_path  # noqa: E402
 from thex_sitl.sim.runner import run  # noqa: E402
 from thex_sitl.sim.spec import RunSpec  # noqa: E402
@@ -222,11 +222,11 @@ def codec_per_period(n: int = 2000) -> tuple[float, float, float]:
     builds and frames its telemetry datagram (truth + control streams, 7 frames), the controller
     parses it into its telemetry and a Measurement, and the setpoint goes back; pymavlink's
     messages, the Python hot path (values tuples, ``struct``, one object per frame) and the
-    compiled one (bridge/fastcodec.py: one call frames the datagram, one scans it, one folds
+    compiled one (bridge/mavlink/fastcodec.py: one call frames the datagram, one scans it, one folds
     each frame into the telemetry arrays)."""
-    from bridge import codec as C
-    from bridge import dialect, hotpath
     from bridge.loop import SimSide, truth_of
+    from bridge.mavlink import codec as C
+    from bridge.mavlink import dialect, hotpath
 
     d = dialect.load()
     sim = SimSide(RunSpec(task="push-and-slide", duration_s=1.0))

@@ -16,11 +16,11 @@ from typing import Any
 import bridge  # noqa: F401  (sets MAVLINK20=1 before pymavlink is imported)
 from bridge.ardupilot.cli import add_ardupilot_commands
 from bridge.cli_options import CpuOptions
-from bridge.controller_node import ControllerOptions
+from bridge.controller.hilcheck import HilOptions
+from bridge.controller.node import ControllerOptions
 from bridge.demo import DemoOptions
 from bridge.ft.node import NodeOptions, SensorOptions
-from bridge.hilcheck import HilOptions
-from bridge.plant_node import PX4_LINKS, PlantOptions
+from bridge.plant.node import PX4_LINKS, PlantOptions
 from bridge.px4.cli import add_px4_commands
 from thex_sitl.cli_fields import add_options, env_value, options_from
 from thex_sitl.errors import UserError
@@ -28,7 +28,7 @@ from thex_sitl.run_options import RunOptions
 
 
 def cmd_plant(args: argparse.Namespace) -> int:
-    from bridge.plant_node import main
+    from bridge.plant.node import main
 
     opts = options_from(PlantOptions, args)
     if opts.real_time and opts.clock != "lockstep":
@@ -40,7 +40,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
 
 
 def cmd_controller(args: argparse.Namespace) -> int:
-    from bridge.controller_node import main
+    from bridge.controller.node import main
 
     options_from(CpuOptions, args).pin()
     return main(options_from(RunOptions, args).spec(), options_from(ControllerOptions, args))
@@ -59,7 +59,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_hil_check(args: argparse.Namespace) -> int:
-    from bridge.hilcheck import main
+    from bridge.controller.hilcheck import main
 
     return main(args)
 

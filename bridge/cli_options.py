@@ -20,7 +20,7 @@ def zenoh_config_option() -> Any:
         default=None,
         env="zenoh_config",
         group=Group.FT,
-        help="Zenoh JSON5 config (default: loopback-only peer, bridge/zenoh_loopback.json5)",
+        help="Zenoh JSON5 config (default: loopback-only peer, bridge/zenoh/zenoh_loopback.json5)",
     )
 
 

@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 
 from bridge.cli_options import CpuOptions
-from bridge.link import free_port
+from bridge.mavlink.link import free_port
 from thex_sitl.cli_fields import Group, option
 from thex_sitl.run_options import (
     allow_ill_conditioned_option,

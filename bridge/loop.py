@@ -49,8 +49,8 @@ def run_wire(
     packed and parsed), which is what a lockstep SITL computes. ``ft_wire``: the FT samples
     take this path instead of FT_SAMPLE (float64 as on Zenoh; e.g. an RDT round trip, what
     ``plant --ft netft`` → ``ft-node`` → ``controller --ft zenoh`` computes)."""
-    from bridge import codec as C
-    from bridge import dialect
+    from bridge.mavlink import codec as C
+    from bridge.mavlink import dialect
 
     params, task = load_inputs(spec, params, task)
     sim = SimSide(spec, params, task)

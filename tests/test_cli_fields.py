@@ -103,8 +103,8 @@ def test_every_option_of_every_subcommand_is_in_a_help_group() -> None:
 
 def test_the_compose_file_s_environment_reaches_each_service(monkeypatch: pytest.MonkeyPatch) -> None:
     from bridge.cli_options import CpuOptions
-    from bridge.controller_node import ControllerOptions
-    from bridge.plant_node import PlantOptions
+    from bridge.controller.node import ControllerOptions
+    from bridge.plant.node import PlantOptions
     from bridge.px4.simulator import Px4SimOptions
     from thex_sitl.cli import build_parser
     from thex_sitl.run_options import RunOptions
@@ -143,7 +143,7 @@ def test_the_compose_file_s_environment_reaches_each_service(monkeypatch: pytest
 
 
 def test_plant_links_come_from_the_command_line_else_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
-    from bridge.plant_node import PX4_LINKS
+    from bridge.plant.node import PX4_LINKS
 
     seen = []
 
@@ -151,7 +151,7 @@ def test_plant_links_come_from_the_command_line_else_the_environment(monkeypatch
         seen.append(opts.links)  # type: ignore[attr-defined]
         return 0
 
-    monkeypatch.setattr("bridge.plant_node.main", fake_main)
+    monkeypatch.setattr("bridge.plant.node.main", fake_main)
     from thex_sitl.cli import main
 
     assert main(["plant"]) == 0
@@ -175,13 +175,13 @@ def test_only_the_user_s_errors_are_one_line(
 
         return cmd
 
-    monkeypatch.setattr("bridge.controller_node.main", raising(InputError("v.toml: 'mass_kg' = 7")))
+    monkeypatch.setattr("bridge.controller.node.main", raising(InputError("v.toml: 'mass_kg' = 7")))
     assert main(["controller"]) == 2
     assert capsys.readouterr().err == "thex-sitl: error: v.toml: 'mass_kg' = 7\n"
-    monkeypatch.setattr("bridge.controller_node.main", raising(UserError("--real-time paces ...")))
+    monkeypatch.setattr("bridge.controller.node.main", raising(UserError("--real-time paces ...")))
     assert main(["controller"]) == 2
     assert capsys.readouterr().err == "thex-sitl: --real-time paces ...\n"
-    monkeypatch.setattr("bridge.controller_node.main", raising(ValueError("a bug deep in the code")))
+    monkeypatch.setattr("bridge.controller.node.main", raising(ValueError("a bug deep in the code")))
     with pytest.raises(ValueError, match="a bug deep in the code"):
         main(["controller"])
 
@@ -197,9 +197,9 @@ def test_a_missing_optional_extra_is_one_line_any_other_import_a_traceback(
 
         return cmd
 
-    monkeypatch.setattr("bridge.controller_node.main", missing("zenoh"))
+    monkeypatch.setattr("bridge.controller.node.main", missing("zenoh"))
     assert main(["controller"]) == 2
     assert capsys.readouterr().err == "thex-sitl: No module named 'zenoh' (pip install 'thex-sitl[zenoh]')\n"
-    monkeypatch.setattr("bridge.controller_node.main", missing("thex_sitl.no_such_module"))
+    monkeypatch.setattr("bridge.controller.node.main", missing("thex_sitl.no_such_module"))
     with pytest.raises(ModuleNotFoundError):
         main(["controller"])

@@ -1,5 +1,5 @@
 """ArduPilot (ArduCopter) as the controller process's autopilot
-(:class:`bridge.controller_autopilot.Autopilot`).
+(:class:`bridge.autopilot.Autopilot`).
 
 The command path is docs/ardupilot.md's contract with the Lua script on ArduPilot
 (``sitl_models/ardupilot/scripts/thex_offboard.lua``): one ``SET_ACTUATOR_CONTROL_TARGET`` (139)
@@ -39,8 +39,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from bridge import codec as C
-from bridge.controller_autopilot import (
+from bridge.autopilot import (
     MAV_AUTOPILOT_ARDUPILOTMEGA,
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
@@ -50,6 +49,7 @@ from bridge.controller_autopilot import (
     arming_start_us,
     result_name,
 )
+from bridge.mavlink import codec as C
 from thex_sitl.types import Command, Measurement
 
 MODE_THEX = 30  # the Lua script's custom mode "THEX Offboard" (docs/ardupilot.md)

@@ -40,7 +40,6 @@ from typing import Any
 
 import numpy as np
 
-from bridge import codec as C
 from bridge.ardupilot import json_wire as J
 from bridge.ardupilot.params import PWM_MAX_US, PWM_MIN_US
 from bridge.cli_options import (
@@ -52,9 +51,10 @@ from bridge.cli_options import (
     zenoh_config_option,
     zenoh_key_option,
 )
-from bridge.link import Endpoint
+from bridge.mavlink import codec as C
+from bridge.mavlink.link import Endpoint
+from bridge.plant.truth_log import TruthLog
 from bridge.px4.sensor_models import HilNoise, hil_noise_rng
-from bridge.truth_log import TruthLog
 from thex_sitl.cli_fields import Group, option
 from thex_sitl.errors import InputError
 from thex_sitl.model.params import VehicleParams
@@ -218,7 +218,7 @@ class ArduPilotSim:
             ) from exc
         self.zpub: Any = None
         if opts.ft == "zenoh":
-            from bridge import zenoh_ft
+            from bridge.zenoh import ft as zenoh_ft
 
             self.zpub = zenoh_ft.FtPublisher(opts.zenoh_config, opts.zenoh_key)
         self.ft_ep = Endpoint(opts.ft_link, 1, 1) if opts.ft_link else None

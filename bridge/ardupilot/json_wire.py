@@ -16,7 +16,7 @@ with compact separators, e.g.::
 - ``quaternion``: the attitude, NED ← FRD, (w, x, y, z).
 
 Ours: world W is (x, y, z up) with z_W = 0 the floor, body B is FLU (docs of thex_sitl.model).
-W → NED and FLU → FRD are both (x, −y, −z) (:mod:`bridge.codec`), q_WB → q_NED_FRD is
+W → NED and FLU → FRD are both (x, −y, −z) (:mod:`bridge.mavlink.codec`), q_WB → q_NED_FRD is
 (w, x, −y, −z); W's origin is ArduPilot's home (its --home altitude is the floor).
 """
 
@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from bridge import codec as C
+from bridge.mavlink import codec as C
 
 MAGIC_16 = 18458
 MAGIC_32 = 29569

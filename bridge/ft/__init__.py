@@ -5,7 +5,7 @@
 - :mod:`bridge.ft.driver`: the driver interface (:class:`~bridge.ft.driver.FtDriver`: open,
   read → :class:`~bridge.ft.driver.FtSample` with health, close) and the Net F/T driver;
 - :mod:`bridge.ft.node`: ``thex-sitl ft-node``, driver → ``geometry_msgs/WrenchStamped`` on
-  ``rt/thex/ft/wrench`` (the encoding :mod:`bridge.zenoh_ft` decodes), health and timing stats;
+  ``rt/thex/ft/wrench`` (the encoding :mod:`bridge.zenoh.ft` decodes), health and timing stats;
 - :mod:`bridge.ft.rdt_emulator`: an RDT server on loopback (CSV, simulated wrench, or fed by the
   plant each period) with stalls, sequence gaps, saturation and status errors on demand, and a
   minimal ``netftapi2.xml`` over HTTP.

@@ -2,7 +2,7 @@
 
 Reads samples from a driver (:mod:`bridge.ft.driver`; first: ATI Net F/T / Axia over RDT) and
 publishes each as ``geometry_msgs/WrenchStamped`` CDR on ``rt/thex/ft/wrench``
-(:class:`bridge.zenoh_ft.FtPublisher`: the loopback peer by default, ``--zenoh-config`` for a
+(:class:`bridge.zenoh.ft.FtPublisher`: the loopback peer by default, ``--zenoh-config`` for a
 vehicle network with the deployment ACL files, the same as ``plant --ft zenoh``).
 
 Health, mapped onto the controller's supervisor (which sees only what arrives):
@@ -306,7 +306,7 @@ def ranges_of(sensor: SensorOptions) -> tuple[float, ...]:
 
 
 def main(ns: argparse.Namespace) -> int:
-    from bridge.zenoh_ft import FtPublisher
+    from bridge.zenoh.ft import FtPublisher
 
     sensor = options_from(SensorOptions, ns)
     try:

@@ -278,7 +278,7 @@ class RdtServer:
         threading.Thread(target=self.http.serve_forever, daemon=True).start()
 
     def publish(self, t_s: float, ft_SI: tuple[float, ...] | list[float]) -> None:
-        """The plant's FT output (as :class:`bridge.zenoh_ft.FtPublisher`'s): one record."""
+        """The plant's FT output (as :class:`bridge.zenoh.ft.FtPublisher`'s): one record."""
         self.serve(t_s, ft_SI)
 
     def close(self) -> None:

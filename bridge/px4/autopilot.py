@@ -1,9 +1,9 @@
-"""PX4 as the controller process's autopilot (:class:`bridge.controller_autopilot.Autopilot`):
+"""PX4 as the controller process's autopilot (:class:`bridge.autopilot.Autopilot`):
 offboard, arming (over MAVLink, or in step with the samples over PX4's Zenoh bridge), Hold and
 disarm at the stop, PX4's mode numbers and the ages of its samples.
 
 Also the autopilot of our own MAVLink plant (``thex-sitl plant``), which emulates PX4's MAVLink
-conventions (``bridge/autopilot.py``). What a real PX4 taught is in docs/facts.md §9–11 and
+conventions (``bridge/plant/px4_conventions.py``). What a real PX4 taught is in docs/facts.md §9–11 and
 docs/px4.md.
 """
 
@@ -14,8 +14,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from bridge import codec as C
-from bridge.controller_autopilot import (
+from bridge.autopilot import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
     ControllerError,
@@ -23,6 +22,7 @@ from bridge.controller_autopilot import (
     arming_start_us,
     result_name,
 )
+from bridge.mavlink import codec as C
 from bridge.px4.zenoh_px4 import ATTITUDE_WAIT_S, ODOM_MAX_AGE_US, Px4Io
 from thex_sitl.types import Command, Measurement
 
@@ -435,7 +435,7 @@ def check_px4_vehicle(link: Any, p: Any, label: str) -> tuple[bool | None, str]:
     """(same vehicle?, one line) from PX4's control-allocation parameters read over ``link``
     (``read_params``); None when they cannot be read (not a PX4 that has them)."""
     names = geometry_params()
-    from bridge.autopilot import decode_param  # PX4's byte-wise integers
+    from bridge.plant.px4_conventions import decode_param  # PX4's byte-wise integers
 
     def read(which: list[str], retries: int = 2) -> dict[str, float]:
         got = link.read_params(which, timeout_s=0.5, retries=retries)

@@ -20,7 +20,7 @@ import struct
 from dataclasses import dataclass, field
 from typing import Any
 
-from bridge.zenoh_rx import DecodeError
+from bridge.zenoh.rx import DecodeError
 
 HEADER = b"\x00\x01\x00\x00"  # CDR_LE encapsulation, options 0
 
@@ -112,7 +112,7 @@ class MsgLayout:
 
     def decode(self, buf: bytes) -> dict[str, Any]:
         """Fields of a payload (header checked; trailing bytes beyond ``size`` are ignored).
-        :class:`bridge.zenoh_rx.DecodeError` (a ``ValueError``) names what is wrong."""
+        :class:`bridge.zenoh.rx.DecodeError` (a ``ValueError``) names what is wrong."""
         if len(buf) < 4 + self.size:
             raise DecodeError("truncated", f"{self.topic}: payload of {len(buf)} B, need {4 + self.size}")
         if buf[:2] != HEADER[:2]:

@@ -41,7 +41,7 @@ def geodetic(home: tuple[float, float, float], ned: Any) -> tuple[float, float, 
 
 def mag_body_frd(q_ned_frd: Any, b_ned_gauss: Any) -> tuple[float, float, float]:
     """Body-FRD field (gauss): Bᴮ = R_NED_FRDᵀ B_NED."""
-    from bridge import codec as C
+    from bridge.mavlink import codec as C
 
     return C._rotate_inv(q_ned_frd, b_ned_gauss)
 

@@ -17,7 +17,7 @@ on TCP 4560 + instance; PX4 connects, sends HEARTBEAT and MAV_CMD_SET_MESSAGE_IN
   q FRD→NED, rates FRD, lat/lon/alt, NED velocity cm/s, body specific force in mG.
 
 Everything comes from the core plant and sensor suite of the run (same noise models and seed
-as ``simulate``); frames through :mod:`bridge.codec` (W→NED and FLU→FRD are (x, −y, −z)).
+as ``simulate``); frames through :mod:`bridge.mavlink.codec` (W→NED and FLU→FRD are (x, −y, −z)).
 
 Actuators. PX4 answers with HIL_ACTUATOR_CONTROLS (93): controls[0..5] = motor outputs
 u ∈ [0, 1], ``mode`` bit 128 armed, ``flags`` bit 0 lockstep. Propeller speed command
@@ -33,7 +33,7 @@ one (its answer's time_usec, PX4's clock, is not older than that sensor). Withou
 flag the simulation runs on the wall clock holding the last controls.
 
 FT. The wall and the FT sensor stay ours: each FT sample goes out over Zenoh
-(``rt/thex/ft/wrench``, :mod:`bridge.zenoh_ft`) and, with ``ft_link``, as FT_SAMPLE (plus
+(``rt/thex/ft/wrench``, :mod:`bridge.zenoh.ft`) and, with ``ft_link``, as FT_SAMPLE (plus
 SIM_GROUND_TRUTH) on a separate MAVLink link.
 """
 
@@ -52,7 +52,6 @@ from typing import Any
 
 import numpy as np
 
-from bridge import codec as C
 from bridge.cli_options import (
     floats_arg,
     ground_option,
@@ -64,8 +63,10 @@ from bridge.cli_options import (
     zenoh_config_option,
     zenoh_key_option,
 )
-from bridge.link import Endpoint
 from bridge.loop import SimSide
+from bridge.mavlink import codec as C
+from bridge.mavlink.link import Endpoint
+from bridge.plant.truth_log import TruthLog
 from bridge.px4.sensor_models import (
     EARTH_RADIUS_M,
     HilNoise,
@@ -79,7 +80,6 @@ from bridge.px4.sensor_models import (
     perturb_quaternion,
 )
 from bridge.px4.sync import ControllerSync, controls_match, quantised_controls
-from bridge.truth_log import TruthLog
 from thex_sitl.cli_fields import Group, option
 from thex_sitl.errors import InputError
 from thex_sitl.model.params import VehicleParams
@@ -187,7 +187,7 @@ class Px4SimOptions:
         "stand; the chain arms in offboard at hover); ground: standing on the floor below it, "
         "for PX4's own take-off"
     )
-    out: str | None = option(  # directory for truth.csv (bridge.truth_log)
+    out: str | None = option(  # directory for truth.csv (bridge.plant.truth_log)
         "--out",
         default=None,
         env="out",
@@ -360,7 +360,7 @@ class Px4Simulator:
         )
         self.zpub: Any = None
         if opts.ft == "zenoh":
-            from bridge import zenoh_ft
+            from bridge.zenoh import ft as zenoh_ft
 
             self.zpub = zenoh_ft.FtPublisher(opts.zenoh_config, opts.zenoh_key)
         self.ft_ep = Endpoint(opts.ft_link, 1, 1) if opts.ft_link else None
@@ -407,7 +407,7 @@ class Px4Simulator:
             fields |= BARO_BITS
             h = alt + (noise.baro_alt_m * rng.standard_normal() if noise and rng else 0.0)
             press, p_alt, temp = isa_pressure_hpa(h), h, isa_temperature_c(alt)
-        # hot path (bridge/hotpath.py): (name, wire-order values), framed without pymavlink
+        # hot path (bridge/mavlink/hotpath.py): (name, wire-order values), framed without pymavlink
         out: list[Any] = [
             (
                 "HIL_SENSOR",

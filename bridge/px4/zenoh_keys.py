@@ -25,18 +25,17 @@ both generations' keys (``rt/fmu/out/<t>`` and ``0/fmu/out/<t>/<type>/<hash>``).
 from __future__ import annotations
 
 import json
-import struct
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bridge.zenoh.ros2 import HUMBLE_HASH
 from thex_sitl.errors import InputError
 
 SCHEMES = ("auto", "plain", "rmw", "humble")
 MSG_PREFIX = "px4_msgs::msg::dds_::"
-HUMBLE_HASH = "TypeHashNotSupported"
 LIVELINESS_SELECTOR = "@ros2_lv/**"
 TELEMETRY_SELECTOR = "*/fmu/out/**"  # 'rt' (2025-07 CSVs) or the domain id is the first chunk
 PLAIN_IN, PLAIN_OUT = "rt/fmu/in/", "rt/fmu/out/"
@@ -171,27 +170,6 @@ class Px4Keys:
                 for t in (*topics, *known)
             },
         )
-
-
-class RmwAttachment:
-    """rmw_zenoh's per-sample attachment (33 B: i64 sequence number, i64 source time in ns,
-    u8 GID length 16, 16-byte GID), as ROS 2 nodes and PX4 v1.17+ send it."""
-
-    def __init__(self, gid: bytes) -> None:
-        assert len(gid) == 16
-        self.gid = gid
-        self.seq = 0
-
-    def next(self) -> bytes:
-        self.seq += 1
-        return struct.pack("<qqB16s", self.seq, time.time_ns(), 16, self.gid)
-
-
-def decode_attachment(buf: bytes) -> tuple[int, int, bytes]:
-    if len(buf) != 33 or buf[16] != 16:
-        raise ValueError(f"not an rmw attachment ({len(buf)} B)")
-    seq, t_ns, _, gid = struct.unpack("<qqB16s", buf)
-    return seq, t_ns, gid
 
 
 class KeyDiscovery:

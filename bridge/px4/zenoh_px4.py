@@ -18,7 +18,7 @@ normalised collective thrust with THR_MDL_FAC 0; hover ≈ MPC_THR_HOVER): PX4's
 reads "low throttle" from that topic, which nothing in PX4 publishes in direct-actuator offboard,
 and without it PX4 declares the flying vehicle landed and disarms it (docs/facts.md §11).
 
-Telemetry (frames via :mod:`bridge.codec`: NED→W and FRD→FLU are (x, −y, −z), q_NED_FRD ↔ q_WB
+Telemetry (frames via :mod:`bridge.mavlink.codec`: NED→W and FRD→FLU are (x, −y, −z), q_NED_FRD ↔ q_WB
 flips the y and z components): ``sensor_combined`` → accel_B (specific force), gyro_B;
 ``vehicle_odometry`` → p_W (local to PX4's EKF origin; the controller adds its origin), v_W (NED
 or body-FRD velocity frame), q_WB, ω_B; ``vehicle_attitude`` → q_WB. PX4's topics are not
@@ -54,18 +54,18 @@ from typing import Any
 
 import numpy as np
 
-from bridge import codec as C
+from bridge.mavlink import codec as C
 from bridge.px4 import cdr
 from bridge.px4.zenoh_keys import (
     TELEMETRY_SELECTOR,
     KeyDiscovery,
     Px4Keys,
-    RmwAttachment,
     ZenohKeyError,
     hashes_from_build,
     topic_of_key,
 )
-from bridge.zenoh_rx import Check, DecodeError, SampleGate
+from bridge.zenoh.ros2 import RmwAttachment
+from bridge.zenoh.rx import Check, DecodeError, SampleGate
 from thex_sitl.control.supervisor_overrides import integrate_quat
 from thex_sitl.model.allocation import GRAVITY_M_S2
 from thex_sitl.model.so3 import quat_to_rot
@@ -487,7 +487,7 @@ class Px4MotorSink:
 class Px4TelemetrySource:
     """Subscribes to PX4's output topics; decoded samples land in ``queue`` as (kind, sample).
 
-    Every payload goes through its topic's :class:`bridge.zenoh_rx.SampleGate` (``gates``,
+    Every payload goes through its topic's :class:`bridge.zenoh.rx.SampleGate` (``gates``,
     :func:`px4_gates`) in zenoh's callback: refused samples are counted by reason and never
     queued; nothing a payload holds can raise out of the callback."""
 
@@ -596,7 +596,7 @@ class Px4Io:
 
     ``send`` returns True when commands go to PX4 over Zenoh (the MAVLink setpoint is then not
     sent); ``ignores`` drops MAVLink telemetry that PX4's Zenoh topics replace; ``pump`` folds
-    queued Zenoh samples into a :class:`bridge.codec.Telemetry` and returns True when a new
+    queued Zenoh samples into a :class:`bridge.mavlink.codec.Telemetry` and returns True when a new
     ``sensor_combined`` sample completed a period.
     """
 

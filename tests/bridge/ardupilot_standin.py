@@ -61,7 +61,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from bridge.ardupilot import json_wire as J
 from bridge.ardupilot import params as P
-from bridge.link import Endpoint
+from bridge.mavlink.link import Endpoint
 
 ROOT = Path(__file__).resolve().parents[2]
 PARM = ROOT / "sitl_models" / "ardupilot" / "thex.parm"

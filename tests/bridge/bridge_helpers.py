@@ -105,7 +105,7 @@ def pty_pair(baud: int | None = None, drop: float = 0.0, seed: int = 0) -> tuple
 def wait_event(path: Path, ev: str, timeout_s: float, **match: Any) -> dict[str, Any] | None:
     """The first record of kind ``ev`` (with the given field values) in the events log at
     ``path``, polled until ``timeout_s``; None if it never appears."""
-    from bridge.record import read_events
+    from bridge.mavlink.record import read_events
 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

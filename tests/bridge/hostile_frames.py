@@ -19,8 +19,8 @@ from typing import Any
 
 from hypothesis import strategies as st
 
-from bridge.autopilot import PARAM_LIMITS, default_params
-from bridge.plant_node import STREAM_IDS
+from bridge.plant.node import STREAM_IDS
+from bridge.plant.px4_conventions import PARAM_LIMITS, default_params
 
 NAN, INF = math.nan, math.inf
 F32_MAX = 3.4028234663852886e38

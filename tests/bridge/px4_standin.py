@@ -60,13 +60,14 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from bridge import codec as C
-from bridge.autopilot import INT32, REAL32, encode_param
-from bridge.link import Endpoint
+from bridge.mavlink import codec as C
+from bridge.mavlink.link import Endpoint
+from bridge.plant.px4_conventions import INT32, REAL32, encode_param
 from bridge.px4 import cdr
 from bridge.px4 import zenoh_keys as K
 from bridge.px4 import zenoh_px4 as Z
 from bridge.px4.sensor_models import EARTH_RADIUS_M
+from bridge.zenoh import ros2
 
 ROOT = Path(__file__).resolve().parents[2]
 AIRFRAME = ROOT / "sitl_models" / "px4" / "10090_none_thex"
@@ -176,11 +177,11 @@ class StandInPx4:
         zid = str(self.session.zid())[:32].rjust(32, "0")
         self.tokens = []
         self.pubs = {}
-        self.attach: dict[str, K.RmwAttachment] = {}
+        self.attach: dict[str, ros2.RmwAttachment] = {}
         for csv_topic, topic, _ in read_csv(csv_dir / "pub.csv"):
             self.pubs[topic] = self.session.declare_publisher(self.keys.key(csv_topic, topic))
             if generation != "2025-07":
-                self.attach[topic] = K.RmwAttachment(os.urandom(16))
+                self.attach[topic] = ros2.RmwAttachment(os.urandom(16))
                 self.tokens.append(
                     self.session.liveliness().declare_token(self.keys.token(zid, "MP", csv_topic, topic))
                 )

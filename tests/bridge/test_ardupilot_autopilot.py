@@ -23,8 +23,8 @@ from bridge.ardupilot.autopilot import (
     ArduPilotAutopilot,
     motor_outputs,
 )
-from bridge.controller_node import ControllerNode, ControllerOptions
-from bridge.link import Endpoint, free_port
+from bridge.controller.node import ControllerNode, ControllerOptions
+from bridge.mavlink.link import Endpoint, free_port
 from thex_sitl.sim.spec import RunSpec
 
 
@@ -229,7 +229,7 @@ def test_hil_check_and_shadow_know_ardupilot(link: str, rate_hz: float) -> None:
     5 ms (ArduPilot DENIES 1 ms) and judged against 200 Hz."""
     from bridge_helpers import pty_pair
 
-    from bridge.hilcheck import HilOptions, format_table, run_checks
+    from bridge.controller.hilcheck import HilOptions, format_table, run_checks
 
     ctl_port, ap_port = free_port(), free_port()
     stop = None

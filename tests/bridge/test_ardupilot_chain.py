@@ -21,7 +21,7 @@ from typing import Any
 import pytest
 from bridge_helpers import Procs, cli, read_metrics
 
-from bridge.link import free_port
+from bridge.mavlink.link import free_port
 
 HERE = Path(__file__).resolve().parent
 STANDIN = HERE / "ardupilot_standin.py"

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bridge.ardupilot import json_wire as J
-from bridge.truth_log import read_truth
+from bridge.plant.truth_log import read_truth
 from thex_sitl.model.so3 import quat_to_rot, rot_to_quat, rpy_to_rot
 
 

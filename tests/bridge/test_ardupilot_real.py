@@ -33,7 +33,7 @@ from ardupilot_client import MODE_BRAKE, MODE_GUIDED, MODE_THEX, Client, first_t
 from real_ardupilot import ARDUPILOT_ENV, ArduPilotInstance, ardupilot_binary
 
 from bridge.ardupilot.params import pwm_of_motor_output
-from bridge.truth_log import read_truth
+from bridge.plant.truth_log import read_truth
 
 pytestmark = [
     pytest.mark.slow,
@@ -216,7 +216,7 @@ def test_hil_check_and_shadow_over_udp_and_a_serial_pty(procs: Any, tmp_path: Pa
     judged at 200 Hz. Read-only: ArduPilot stays disarmed in its initial mode."""
     from bridge_helpers import cli, pty_pair, read_metrics
 
-    from bridge.link import free_port
+    from bridge.mavlink.link import free_port
 
     udp = free_port()
     sim = procs.start(

@@ -23,7 +23,7 @@ from ardupilot_client import MODE_BRAKE, MODE_THEX, Client, first_text, hover_u
 from ardupilot_standin import THEX_LOSS_MS
 
 from bridge.ardupilot.params import pwm_of_motor_output
-from bridge.truth_log import read_truth
+from bridge.plant.truth_log import read_truth
 
 HERE = Path(__file__).resolve().parent
 pytestmark = [pytest.mark.slow, pytest.mark.mavlink]

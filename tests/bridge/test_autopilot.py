@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from bridge_helpers import Procs, cli
 
-from bridge.autopilot import MODE_HOLD, MODE_OFFBOARD, MODE_POSITION
-from bridge.hilcheck import Probe
-from bridge.link import free_port
+from bridge.controller.hilcheck import Probe
+from bridge.mavlink.link import free_port
+from bridge.plant.px4_conventions import MODE_HOLD, MODE_OFFBOARD, MODE_POSITION
 
 pytestmark = pytest.mark.mavlink
 

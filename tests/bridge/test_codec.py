@@ -7,8 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge import codec as C
-from bridge import dialect, zenoh_ft
+from bridge.mavlink import codec as C
+from bridge.mavlink import dialect
+from bridge.zenoh import ft as zenoh_ft
 from thex_sitl.model.so3 import quat_to_rot
 from thex_sitl.types import Command, Measurement, SolveInfo
 

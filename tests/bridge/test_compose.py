@@ -21,8 +21,8 @@ import pytest
 import yaml
 from bridge_helpers import ROOT, Procs, read_metrics
 
-from bridge.hilcheck import Probe
-from bridge.link import free_port
+from bridge.controller.hilcheck import Probe
+from bridge.mavlink.link import free_port
 
 COMPOSE = ROOT / "docker-compose.yml"
 BIN = Path(sys.executable).parent

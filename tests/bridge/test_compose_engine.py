@@ -214,7 +214,7 @@ def test_image_is_slim_and_loads_its_kernels_for_any_uid(stack: Stack) -> None:
 
 @pytest.mark.mavlink
 def test_gcs_profile_flies_and_records_mavproxys_tlog(stack: Stack) -> None:
-    from bridge.link import free_port
+    from bridge.mavlink.link import free_port
 
     env = {**SHORT, "THEX_GCS_TCP_PORT": str(free_port())}
     r = stack.up("--profile", "gcs", env=env)

@@ -11,7 +11,7 @@ import pytest
 from bridge_helpers import Procs, cli, env
 
 from bridge.cpu import allowed, pin, resolve
-from bridge.link import free_port
+from bridge.mavlink.link import free_port
 
 
 def test_resolve_accepts_numbers_auto_none_and_names_what_is_wrong() -> None:

@@ -1,4 +1,4 @@
-"""The compiled hot path (bridge/fastcodec.py) against pymavlink, for every message it handles.
+"""The compiled hot path (bridge/mavlink/fastcodec.py) against pymavlink, for every message it handles.
 
 - scan: for every hot message, frames pymavlink packs from random fields (hypothesis), signed or
   not, truncated (trailing zero fields: MAVLink 2 trims the payload) or full, with random compat
@@ -23,10 +23,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bridge import codec as C
-from bridge import dialect, fastcodec, hotpath
-from bridge import signing as S
-from bridge.link import Endpoint, free_port
+from bridge.mavlink import codec as C
+from bridge.mavlink import dialect, fastcodec, hotpath
+from bridge.mavlink import signing as S
+from bridge.mavlink.link import Endpoint, free_port
 from thex_sitl.sim.sides import Truth
 from thex_sitl.types import Measurement
 

@@ -282,8 +282,8 @@ def test_ft_node_process_publishes_on_zenoh(tmp_path: Path) -> None:
     """RDT emulator (its own process, HTTP calibration) → ft-node process → Zenoh → FtSubscriber."""
     import os
 
-    from bridge.link import free_port
-    from bridge.zenoh_ft import FtSubscriber
+    from bridge.mavlink.link import free_port
+    from bridge.zenoh.ft import FtSubscriber
 
     rport, hport, zport = free_port(), free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
     e = env()

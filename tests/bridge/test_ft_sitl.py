@@ -22,9 +22,9 @@ import pytest
 from bridge_helpers import Procs, assert_same_flight, cli, read_metrics
 
 from bridge.ft import rdt
-from bridge.link import free_port
 from bridge.loop import run_wire
-from bridge.record import read_events
+from bridge.mavlink.link import free_port
+from bridge.mavlink.record import read_events
 from thex_sitl.sim.spec import RunSpec
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh]

@@ -21,12 +21,12 @@ from pathlib import Path
 import pytest
 from bridge_helpers import Procs, assert_same_flight, cli, read_metrics
 
-from bridge import codec as C
-from bridge import dialect
-from bridge import signing as S
-from bridge.link import free_port
 from bridge.loop import run_wire
-from bridge.record import events_path_for, read_events
+from bridge.mavlink import codec as C
+from bridge.mavlink import dialect
+from bridge.mavlink import signing as S
+from bridge.mavlink.link import free_port
+from bridge.mavlink.record import events_path_for, read_events
 from thex_sitl.sim.spec import RunSpec
 
 pytestmark = pytest.mark.mavlink

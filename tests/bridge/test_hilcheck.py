@@ -9,9 +9,9 @@ import time
 import pytest
 from bridge_helpers import Procs, cli, pty_pair
 
-from bridge import dialect
-from bridge.hilcheck import signing_state
-from bridge.link import free_port
+from bridge.controller.hilcheck import signing_state
+from bridge.mavlink import dialect
+from bridge.mavlink.link import free_port
 
 pytestmark = pytest.mark.mavlink
 
@@ -136,9 +136,9 @@ def test_a_message_that_precedes_the_ack_in_an_earlier_datagram_is_kept() -> Non
     request: the wait for the ACK must keep it for the wait that follows."""
     import socket
 
-    from bridge import dialect
-    from bridge.hilcheck import Probe
-    from bridge.link import free_port
+    from bridge.controller.hilcheck import Probe
+    from bridge.mavlink import dialect
+    from bridge.mavlink.link import free_port
 
     port = free_port()
     probe = Probe(f"udpin:127.0.0.1:{port}")

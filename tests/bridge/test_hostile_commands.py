@@ -21,11 +21,11 @@ from bridge_helpers import Procs, assert_same_flight, cli, read_metrics, wait_ev
 from hostile_frames import GCS, PLANT, controller_frame, plant_frame
 from hypothesis import HealthCheck, Phase, given, settings
 
-from bridge import dialect
-from bridge.hilcheck import Probe
-from bridge.link import free_port
+from bridge.controller.hilcheck import Probe
 from bridge.loop import run_wire
-from bridge.record import read_events
+from bridge.mavlink import dialect
+from bridge.mavlink.link import free_port
+from bridge.mavlink.record import read_events
 from thex_sitl.sim.spec import RunSpec
 
 pytestmark = pytest.mark.mavlink

@@ -1,4 +1,4 @@
-"""The MAVLink 2 hot path (bridge/hotpath.py) against pymavlink, byte for byte and value for value.
+"""The MAVLink 2 hot path (bridge/mavlink/hotpath.py) against pymavlink, byte for byte and value for value.
 
 - Encoder: for every hot message, random field values (every field type, NaN/±inf floats,
   integer extremes), unsigned and signed, with and without trailing zero fields (MAVLink 2
@@ -21,10 +21,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bridge import codec as C
-from bridge import dialect, hotpath
-from bridge import signing as S
-from bridge.link import Endpoint, free_port
+from bridge.mavlink import codec as C
+from bridge.mavlink import dialect, hotpath
+from bridge.mavlink import signing as S
+from bridge.mavlink.link import Endpoint, free_port
 from thex_sitl.types import Measurement
 
 pytest.importorskip(

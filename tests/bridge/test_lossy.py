@@ -1,4 +1,4 @@
-"""Packet loss and outages between controller and plant through ``bridge.lossy`` (UDP loopback).
+"""Packet loss and outages between controller and plant through ``tests/bridge/lossy.py`` (UDP loopback).
 
 Topology: plant ``udp:127.0.0.1:P1:R`` → relay ``--listen 127.0.0.1:R --forward 127.0.0.1:P2``
 → controller ``udp:127.0.0.1:P2``. The relay starts dropping when the plant has armed
@@ -22,16 +22,17 @@ from typing import Any
 import pytest
 from bridge_helpers import Procs, assert_same_flight, cli, read_metrics, wait_event
 
-from bridge import dialect
-from bridge.link import free_port
 from bridge.loop import run_wire
-from bridge.record import events_path_for, read_events, read_tlog
+from bridge.mavlink import dialect
+from bridge.mavlink.link import free_port
+from bridge.mavlink.record import events_path_for, read_events, read_tlog
 from thex_sitl.sim.spec import RunSpec
 
 pytestmark = pytest.mark.mavlink
 
 MODE_POSITION = 3 << 16
 RESEND_S = "0.02"
+LOSSY = Path(__file__).with_name("lossy.py")  # the relay: test tooling, run as a script
 _REF: dict[float, dict[str, Any]] = {}
 
 
@@ -59,8 +60,7 @@ class Flight:
         self.relay = procs.start(
             [
                 sys.executable,
-                "-m",
-                "bridge.lossy",
+                str(LOSSY),
                 "--listen",
                 f"127.0.0.1:{r}",
                 "--forward",
@@ -282,7 +282,7 @@ def test_messages_of_another_dialect_are_rejected_but_not_counted_as_lost() -> N
     import socket
     import struct
 
-    from bridge.link import Endpoint
+    from bridge.mavlink.link import Endpoint
 
     port = free_port()
     ep = Endpoint(f"udpin:127.0.0.1:{port}", 255, 190)

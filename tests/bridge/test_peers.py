@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from bridge_helpers import Procs, cli, read_metrics
 
-from bridge import codec as C
-from bridge import dialect
-from bridge.link import free_port
+from bridge.mavlink import codec as C
+from bridge.mavlink import dialect
+from bridge.mavlink.link import free_port
 from thex_sitl.sim.task import load_task
 
 pytestmark = pytest.mark.mavlink

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 from bridge_helpers import Procs, cli, read_metrics, wait_listening
 
-from bridge.link import free_port
+from bridge.mavlink.link import free_port
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh]
 
@@ -339,8 +339,8 @@ def test_controller_state_as_ros2_topics(
     import zenoh
     from rosbags.typesys import Stores, get_typestore
 
-    from bridge import ros2
     from bridge.px4 import zenoh_px4 as Z
+    from bridge.zenoh import ros2
 
     monkeypatch.setenv("THEX_ZENOH_PORT", "0")
     port = free_port(socket.SOCK_STREAM)

@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 from bridge_helpers import Procs, cli
 
-from bridge import codec as C
-from bridge import dialect
-from bridge.link import free_port
+from bridge.mavlink import codec as C
+from bridge.mavlink import dialect
+from bridge.mavlink.link import free_port
 from bridge.px4 import simulator as S
 from bridge.px4.sensor_models import STALE_REPEAT_COUNT
 from thex_sitl.sim.spec import RunSpec
@@ -318,7 +318,7 @@ def test_pure_models() -> None:
 @pytest.mark.zenoh
 @pytest.mark.slow
 def test_px4_sim_process_with_ft_over_zenoh(procs: Procs, monkeypatch: pytest.MonkeyPatch) -> None:
-    from bridge import zenoh_ft
+    from bridge.zenoh import ft as zenoh_ft
 
     port, zport = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
     monkeypatch.setenv("THEX_ZENOH_PORT", str(zport))  # Procs passes os.environ on

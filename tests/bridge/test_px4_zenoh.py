@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bridge import codec as C
-from bridge.link import free_port
 from bridge.loop import ControllerSide, SimSide
+from bridge.mavlink import codec as C
+from bridge.mavlink.link import free_port
 from bridge.px4 import cdr
 from bridge.px4 import zenoh_px4 as Z
 from thex_sitl.sim.runner import run
@@ -58,7 +58,7 @@ def test_sink_bytes_on_the_wire() -> None:
 
 @pytest.mark.zenoh
 def test_controller_node_dispatch() -> None:
-    from bridge.controller_node import ControllerNode, ControllerOptions
+    from bridge.controller.node import ControllerNode, ControllerOptions
 
     loc = _locator()
     spec = RunSpec(task="unconstrained")

@@ -13,9 +13,10 @@ import pytest
 
 pytest.importorskip("zenoh", reason="needs the zenoh extra (pip install -e '.[zenoh]'): no module zenoh")
 
-from bridge.link import free_port
+from bridge.mavlink.link import free_port
 from bridge.px4 import zenoh_keys as K
 from bridge.px4 import zenoh_px4 as Z
+from bridge.zenoh import ros2
 
 pytestmark = pytest.mark.zenoh
 
@@ -55,10 +56,10 @@ def test_telemetry_keys_of_both_generations() -> None:
 
 
 def test_rmw_attachment_round_trip() -> None:
-    att = K.RmwAttachment(bytes(range(16)))
+    att = ros2.RmwAttachment(bytes(range(16)))
     a, b = att.next(), att.next()
     assert len(a) == 33  # what PX4 v1.17 attaches to each sample
-    seq, t_ns, gid = K.decode_attachment(b)
+    seq, t_ns, gid = ros2.decode_attachment(b)
     assert seq == 2 and gid == bytes(range(16)) and abs(t_ns - time.time_ns()) < 5e9
 
 
@@ -180,7 +181,7 @@ def test_sink_puts_rmw_attachments_on_rmw_keys() -> None:
             keys.inputs[t] for t in ("offboard_control_mode", "vehicle_thrust_setpoint", "actuator_motors")
         }
         for _, att in got:
-            assert att is not None and K.decode_attachment(att)[0] == 1
+            assert att is not None and ros2.decode_attachment(att)[0] == 1
         sink.close()
         sub.undeclare()
     finally:

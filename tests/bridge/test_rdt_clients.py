@@ -17,7 +17,7 @@ from bridge_helpers import env
 
 from bridge.ft import rdt
 from bridge.ft.rdt_emulator import simulated_source
-from bridge.link import free_port
+from bridge.mavlink.link import free_port
 
 CPF, CPT = 1234567.0, 7654321.0  # counts per N, per N·m: not representable in 6 digits
 WRENCH = (1.5, -2.25, 10.0, 0.125, -0.3, 0.07)

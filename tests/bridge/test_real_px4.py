@@ -26,7 +26,7 @@ import pytest
 from bridge_helpers import Procs, cli, pty_pair, read_metrics, wait_listening
 from real_px4 import PX4_ENV, Px4Instance, px4_binary
 
-from bridge.link import Endpoint
+from bridge.mavlink.link import Endpoint
 from bridge.px4.sensor_models import MocapModel
 from thex_sitl.sim.runner import run
 from thex_sitl.sim.spec import RunSpec
@@ -110,7 +110,7 @@ def test_px4_arms_and_takes_off_on_px4_sim(px4_run: Any, tmp_path: Path) -> None
         ep.close()
     sim.terminate()
     sim.communicate(timeout=20)
-    from bridge.truth_log import read_truth
+    from bridge.plant.truth_log import read_truth
 
     tr = read_truth(tmp_path / "sim" / "truth.csv")
     z0 = tr["p_W_z_m"][0]  # standing on the floor (z_W = 0) on its feet
@@ -399,7 +399,7 @@ def test_px4_failsafe_after_the_controller_is_killed(px4_run: Any, procs: Procs,
         assert 1.0 <= dt_s <= 1.0 + 0.5, sim_out[-2000:]
         # What physically happened after the loss (px4-sim's truth, not PX4's estimate): Hold
         # keeps the vehicle where it was, no descent, for the 20 s after the last command
-        from bridge.truth_log import read_truth
+        from bridge.plant.truth_log import read_truth
 
         tr = read_truth(tmp_path / "sim" / "truth.csv")
         t_loss = float(held.group(1))

@@ -13,9 +13,9 @@ from typing import Any
 import pytest
 from bridge_helpers import Procs, cli, wait_event
 
-from bridge import dialect
-from bridge.link import free_port
-from bridge.record import EventLog, Tlog, events_path_for, read_events, read_tlog
+from bridge.mavlink import dialect
+from bridge.mavlink.link import free_port
+from bridge.mavlink.record import EventLog, Tlog, events_path_for, read_events, read_tlog
 
 
 def test_records_are_flushed_on_a_bounded_interval(tmp_path: Path) -> None:
@@ -118,7 +118,7 @@ def test_records_are_fsynced_at_the_stated_interval_and_at_close(tmp_path: Path,
     ``fsync_interval_s``; nothing flushed, no fsync; ``close`` flushes and fsyncs."""
     import os
 
-    from bridge import record
+    from bridge.mavlink import record
 
     synced: list[int] = []
     real = os.fsync

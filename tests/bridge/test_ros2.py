@@ -1,4 +1,4 @@
-"""ROS 2 on the same wire (bridge/ros2.py, bridge/zenoh_ft.py "ros2:" keys): type hashes against
+"""ROS 2 on the same wire (bridge/zenoh/ros2.py, bridge/zenoh/ft.py "ros2:" keys): type hashes against
 rosbags (an independent implementation of REP 2011 and CDR) and a PX4 build's own, the FT sample
 as geometry_msgs/msg/WrenchStamped from and to a ROS 2-style publisher over rmw_zenoh keys.
 No ROS 2 installation is reachable here: the node is played by a Zenoh session that does what
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge import ros2
+from bridge.zenoh import ros2
 
 rosbags = pytest.importorskip("rosbags", reason="the test extra's rosbags is not installed")
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
@@ -72,7 +72,7 @@ def _wrench_stamped(sec: int, nsec: int, frame: str, ft: list[float]) -> object:
 
 @pytest.mark.parametrize("frame", ["thex_ft", "ft_sensor_link", "s"])
 def test_our_cdr_is_rosbags_cdr(frame: str) -> None:
-    from bridge import zenoh_ft as Z
+    from bridge.zenoh import ft as Z
 
     ft = [2.5, -0.25, 0.125, 0.01, -0.02, 0.03]
     ours = Z.encode_wrench_stamped(12.25, ft, frame)
@@ -107,8 +107,8 @@ def test_ft_from_a_ros2_node_over_rmw_zenoh(type_hash: str, monkeypatch: pytest.
     controller's FT subscriber takes it, stamp and values, and shows in the ROS 2 graph."""
     import zenoh
 
-    from bridge import zenoh_ft as Z
-    from bridge.link import free_port
+    from bridge.mavlink.link import free_port
+    from bridge.zenoh import ft as Z
 
     monkeypatch.setenv("THEX_ZENOH_PORT", str(free_port()))
     node = zenoh.open(Z.make_config(None, "listen"))  # the node first: the subscriber connects
@@ -151,8 +151,8 @@ def test_ft_publisher_as_a_ros2_publisher(monkeypatch: pytest.MonkeyPatch) -> No
     to the topic receives (the Jazzy key, rosbags decodes the CDR, the rmw attachment)."""
     import zenoh
 
-    from bridge import zenoh_ft as Z
-    from bridge.link import free_port
+    from bridge.mavlink.link import free_port
+    from bridge.zenoh import ft as Z
 
     monkeypatch.setenv("THEX_ZENOH_PORT", str(free_port()))
     pub = Z.FtPublisher(key="ros2:/thex/ft/wrench")

@@ -4,7 +4,7 @@ Real processes on UDP loopback and real MAVLink 2 frames. A third party that kno
 controller's ids (245:190) but not the key sends unsigned, wrong-key, MAVLink 1, replayed and
 timestamp-poisoning frames at a signed plant; none is answered, none has an effect, each is
 counted by reason in the plant's event log; the genuine signed peer keeps full control.
-The unit tests show why :class:`bridge.signing.Verifier` exists: pymavlink 2.4.50's own
+The unit tests show why :class:`bridge.mavlink.signing.Verifier` exists: pymavlink 2.4.50's own
 ``check_signature`` is locked out by one forged frame with timestamp 2⁴⁸−1.
 """
 
@@ -21,11 +21,11 @@ from typing import Any
 import pytest
 from bridge_helpers import Procs, assert_same_flight, cli, read_metrics, wait_event
 
-from bridge import dialect
-from bridge import signing as S
-from bridge.link import free_port
 from bridge.loop import run_wire
-from bridge.record import read_events
+from bridge.mavlink import dialect
+from bridge.mavlink import signing as S
+from bridge.mavlink.link import free_port
+from bridge.mavlink.record import read_events
 from thex_sitl.sim.spec import RunSpec
 
 pytestmark = pytest.mark.mavlink
@@ -390,7 +390,7 @@ def test_forged_telemetry_at_the_controller_rejected_flight_unchanged(procs: Pro
     assert wait_event(pt.with_name("plant.events.jsonl"), "arm", 60.0, armed=True) is not None
     time.sleep(0.2)  # the plant's tlog holds signed telemetry by now (flushed every 0.1 s)
     d = dialect.load()
-    from bridge.record import read_tlog
+    from bridge.mavlink.record import read_tlog
 
     genuine = next(
         f

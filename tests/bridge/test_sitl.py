@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 from bridge_helpers import Procs, assert_same_flight, cli, pty_pair, read_metrics
 
-from bridge.link import free_port
 from bridge.loop import run_wire
+from bridge.mavlink.link import free_port
 from thex_sitl.sim.runner import run
 from thex_sitl.sim.spec import RunSpec
 

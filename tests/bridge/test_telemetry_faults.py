@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 from bridge_helpers import Procs, cli
 
-from bridge.hilcheck import Probe
-from bridge.link import free_port
-from bridge.record import events_path_for, read_events
+from bridge.controller.hilcheck import Probe
+from bridge.mavlink.link import free_port
+from bridge.mavlink.record import events_path_for, read_events
 
 pytestmark = pytest.mark.mavlink
 

@@ -15,9 +15,9 @@ import pytest
 from bridge_helpers import ROOT
 from px4_standin import airframe_params
 
-from bridge.autopilot import encode_param
-from bridge.controller_node import ControllerError, ControllerNode, ControllerOptions
-from bridge.link import Endpoint, free_port
+from bridge.controller.node import ControllerError, ControllerNode, ControllerOptions
+from bridge.mavlink.link import Endpoint, free_port
+from bridge.plant.px4_conventions import encode_param
 from bridge.px4.airframe import render_airframe, rotor_params
 from bridge.px4.autopilot import geometry_differences, geometry_params
 from thex_sitl.model.params import load_vehicle

@@ -1,10 +1,10 @@
 """Zenoh access control: a peer outside the ACL cannot publish FT samples the controller accepts.
 
-The controller-side subscriber (:class:`bridge.zenoh_ft.FtSubscriber`) runs the shipped example
-``bridge/zenoh_deployment.json5`` with only its listen endpoint (loopback, a free port) and its
+The controller-side subscriber (:class:`bridge.zenoh.ft.FtSubscriber`) runs the shipped example
+``bridge/zenoh/zenoh_deployment.json5`` with only its listen endpoint (loopback, a free port) and its
 user/password dictionary path replaced: user/password authentication on every session plus an
 ACL (default deny) that lets only user ``ft_node`` put on ``rt/thex/ft/**``. Publishers are the
-real :class:`bridge.zenoh_ft.FtPublisher` built from ``zenoh_deployment_ft_node.json5`` with
+real :class:`bridge.zenoh.ft.FtPublisher` built from ``zenoh_deployment_ft_node.json5`` with
 the endpoint (and credentials) replaced. On loopback the subject that identifies a peer is its
 authenticated username (every peer shares the ``lo`` interface, so ``interfaces`` cannot tell
 them apart). A control run without the ACL shows that the denied peer's samples *would* arrive.
@@ -19,8 +19,8 @@ from typing import Any
 
 import pytest
 
-from bridge import zenoh_ft
-from bridge.link import free_port
+from bridge.mavlink.link import free_port
+from bridge.zenoh import ft as zenoh_ft
 
 pytestmark = pytest.mark.zenoh
 

@@ -1,5 +1,5 @@
 """Bad payloads at every Zenoh receiver: the FT subscriber and PX4's sensor_combined /
-vehicle_odometry / vehicle_attitude (:mod:`bridge.zenoh_rx` gates).
+vehicle_odometry / vehicle_attitude (:mod:`bridge.zenoh.rx` gates).
 
 Burst tests: a real Zenoh session on loopback TCP, ≥ 10⁵ fuzzed payloads per key interleaved
 with the genuine stream (ten per genuine sample, ~10× a 1 kHz sensor's rate and above the flood
@@ -32,11 +32,12 @@ import numpy as np
 import pytest
 from bridge_helpers import Procs, assert_same_flight, cli, read_metrics, wait_event
 
-from bridge import zenoh_ft, zenoh_rx
-from bridge.link import free_port
+from bridge.mavlink.link import free_port
+from bridge.mavlink.record import events_path_for, read_events
 from bridge.px4 import cdr
 from bridge.px4 import zenoh_px4 as Z
-from bridge.record import events_path_for, read_events
+from bridge.zenoh import ft as zenoh_ft
+from bridge.zenoh import rx as zenoh_rx
 
 N_FUZZ = 100_000  # per key (burst tests)
 PER_GENUINE = 10  # fuzzed payloads after each genuine sample
@@ -457,7 +458,7 @@ def _px4_genuine(topic: str, t_us: int, k: int) -> bytes:
 
 
 def C_q_ned(q_WB: Any) -> Any:
-    from bridge import codec as C
+    from bridge.mavlink import codec as C
 
     return C.q_wb_to_ned_frd(q_WB)
 
@@ -668,8 +669,8 @@ def _standin_flight(fuzz_per_sample: int) -> tuple[Any, dict[str, Any]]:
     from the stand-in's own session (so they arrive after the sample they derive from)."""
     import zenoh
 
-    from bridge import codec as C
     from bridge.loop import ControllerSide, SimSide
+    from bridge.mavlink import codec as C
     from thex_sitl.sim.spec import RunSpec
 
     spec = RunSpec(task="unconstrained", duration_s=0.3, seed=1)

@@ -2,7 +2,7 @@
 
 The same function flies the in-process simulation (:class:`thex_sitl.sim.runner.SimPlant`), the
 codec'd single-process loop (``bridge.loop.run_wire``), the MAVLink SITL, PX4, ArduPilot and the
-controller's ``--shadow`` mode (``bridge.controller_plant``: a plant that sends nothing). The
+controller's ``--shadow`` mode (``bridge.controller.plant``: a plant that sends nothing). The
 controller is the same object in every loop; only the plant changes.
 
 A plant, as the loop sees it (:class:`LoopPlant`):

@@ -1,27 +1,27 @@
 """The per-period MAVLink 2 frames compiled with numba: framing, CRC and fields in one call.
 
-:mod:`bridge.hotpath` frames and parses the per-period messages with one ``struct`` call per
+:mod:`bridge.mavlink.hotpath` frames and parses the per-period messages with one ``struct`` call per
 message, but every frame still costs a dozen Python operations (header, trimming, two CRC calls,
 slices, a tuple of values); at 1 kHz the plant's telemetry and the controller's decoding of it
 took as long as the controller's own step (issue 26). Here the same wire format (documented in
-:mod:`bridge.hotpath`) is written and read by compiled kernels over preallocated ``uint8``
+:mod:`bridge.mavlink.hotpath`) is written and read by compiled kernels over preallocated ``uint8``
 buffers:
 
 - :func:`scan` validates the hot frames at the start of a datagram (magic, known incompat
   flags, hot id, length within the datagram, CRC-16/MCRF4XX with CRC_EXTRA) in one call and
-  returns where each starts and ends — exactly the frames :class:`bridge.hotpath.Decoder`
+  returns where each starts and ends — exactly the frames :class:`bridge.mavlink.hotpath.Decoder`
   accepts, in the same order (the decoder uses it);
-- :func:`fold` reads one telemetry frame straight into :class:`bridge.codec.Telemetry`'s arrays,
+- :func:`fold` reads one telemetry frame straight into :class:`bridge.mavlink.codec.Telemetry`'s arrays,
   NED/FRD → W/FLU included, zero-extending a truncated payload (MAVLink 2 trailing-zero
   trimming), with the same floating-point operations, in the same order, as the Python decoder;
 - :func:`pack_telemetry` builds the plant's whole telemetry datagram (SIM_GROUND_TRUTH and the
   control streams) from the measurement's arrays: values, wire layout, trailing-zero trimming,
-  header, sequence numbers and CRC, the same bytes as :func:`bridge.codec.telemetry_values`
-  framed by :class:`bridge.hotpath.Encoder`;
+  header, sequence numbers and CRC, the same bytes as :func:`bridge.mavlink.codec.telemetry_values`
+  framed by :class:`bridge.mavlink.hotpath.Encoder`;
 - :func:`finish` frames a payload packed in place (``struct.pack_into``: the setpoint, the
   HIL messages), :func:`pack_frame` one given as an array.
 
-Signed frames are left to :class:`bridge.hotpath.Encoder` (SHA-256 stays with hashlib): the
+Signed frames are left to :class:`bridge.mavlink.hotpath.Encoder` (SHA-256 stays with hashlib): the
 callers take that path whenever the link signs. Integers travel as int64 here; the float64
 values that reach :func:`pack_telemetry` are exact in float32 or get rounded to it as
 ``struct.pack("f")`` rounds (to nearest, ties to even).
@@ -196,7 +196,7 @@ def scan(data: np.ndarray, start: Any, ids: np.ndarray, crc_extra: np.ndarray, m
     """The hot frames back to back at data[start:]: for frame j, meta[j] = (slot, start, end);
     returns how many (at most len(meta)). Stops at the first byte that does not start a
     complete, CRC-valid MAVLink 2 frame of a hot id with known incompat flags — the frames
-    :meth:`bridge.hotpath.Decoder.take` accepts."""
+    :meth:`bridge.mavlink.hotpath.Decoder.take` accepts."""
     n = data.shape[0]
     k = 0
     s = start
@@ -233,7 +233,7 @@ def scan(data: np.ndarray, start: Any, ids: np.ndarray, crc_extra: np.ndarray, m
     return k
 
 
-# Telemetry arrays (bridge.codec.Telemetry): float64 values in core frames and units, int64 times
+# Telemetry arrays (bridge.mavlink.codec.Telemetry): float64 values in core frames and units, int64 times
 F_ACCEL, F_GYRO, F_P, F_V, F_Q, F_OMEGA, F_FT = 0, 3, 6, 9, 12, 16, 22
 F_TP, F_TV, F_TQ, F_TW, F_TOMEGA, F_TWRENCH, F_TCONTACT = 28, 31, 34, 38, 41, 47, 53
 NF = 54
@@ -256,7 +256,7 @@ def _f32s(buf: np.ndarray, p0: Any, plen: Any, o: int, dst: np.ndarray, at: int,
 @njit(cache=True)
 def fold(tf: np.ndarray, ti: np.ndarray, buf: np.ndarray, s: int, kind: int) -> None:
     """One telemetry frame (starting at buf[s], already validated) into the Telemetry arrays.
-    The offsets are those of bridge.codec.HOT_WIRE (checked against the dialect at start-up)."""
+    The offsets are those of bridge.mavlink.codec.HOT_WIRE (checked against the dialect at start-up)."""
     p0 = s + HEADER_LEN
     plen = np.int64(buf[s + 1])
     if kind == K_IMU:  # HIGHRES_IMU: time_usec u64, xacc.. f32
@@ -274,7 +274,7 @@ def fold(tf: np.ndarray, ti: np.ndarray, buf: np.ndarray, s: int, kind: int) -> 
         vy = _get_f32(buf, p0, plen, 40)
         vz = _get_f32(buf, p0, plen, 44)
         if _get_uint(buf, p0, plen, 229, 1) == MAV_FRAME_BODY_FRD:  # child_frame_id
-            # bridge.codec._rotate, the same operations in the same order
+            # bridge.mavlink.codec._rotate, the same operations in the same order
             tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
             vx, vy, vz = (
                 vx + w * tx + (y * tz - z * ty),
@@ -359,7 +359,7 @@ def pack_telemetry(
     Returns the number of frames. ``tab`` rows: message id, CRC_EXTRA, payload size of each
     stream kind (columns S_*). ``flags``: bit 0 an FT sample is given, bit 1 in contact. The
     ``t*`` arrays: SIM_GROUND_TRUTH's fields in core frames (p, v, q, w, ω, contact wrench).
-    The same numbers as bridge.codec.telemetry_values / truth_values."""
+    The same numbers as bridge.mavlink.codec.telemetry_values / truth_values."""
     has_ft = flags & 1 != 0
     pos = 0
     k = 0
@@ -408,7 +408,7 @@ def pack_telemetry(
                 _put_f32(out, p0 + 24, qx)
                 _put_f32(out, p0 + 28, qy)
                 _put_f32(out, p0 + 32, qz)
-                # bridge.codec._rotate_inv(q, w_to_ned(v_W)): the same operations, same order
+                # bridge.mavlink.codec._rotate_inv(q, w_to_ned(v_W)): the same operations, same order
                 vx, vy, vz = v_W[0], -v_W[1], -v_W[2]
                 w, x, y, z = qw, -qx, -qy, -qz
                 tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
@@ -444,7 +444,7 @@ def pack_telemetry(
                 _put_f32(out, p0 + 16, v_W[0])
                 _put_f32(out, p0 + 20, -v_W[1])
                 _put_f32(out, p0 + 24, -v_W[2])
-            elif s == S_ATT:  # bridge.codec._euler_frd
+            elif s == S_ATT:  # bridge.mavlink.codec._euler_frd
                 _put_int(out, p0, 4, boot_ms)
                 roll = math.atan2(2 * (qw * qx + qy * qz), 1 - 2 * (qx * qx + qy * qy))
                 sp = 2 * (qw * qy - qz * qx)

@@ -2,7 +2,7 @@
 
 Anything that can open a session on the key can publish there (with the loopback default and no
 ACL: any local process), so a receiver must survive any payload and say what it refused.
-:class:`SampleGate` is shared by :class:`bridge.zenoh_ft.FtSubscriber` and
+:class:`SampleGate` is shared by :class:`bridge.zenoh.ft.FtSubscriber` and
 :class:`bridge.px4.zenoh_px4.Px4TelemetrySource` (one gate per key). ``feed(payload)`` never
 raises; in order it:
 
@@ -259,7 +259,7 @@ class SampleGate:
 
 
 def record(events: Any, gates: Iterable[SampleGate]) -> None:
-    """Write the gates' pending rejections to an :class:`bridge.record.EventLog` as ``reject``
+    """Write the gates' pending rejections to an :class:`bridge.mavlink.record.EventLog` as ``reject``
     events (``source`` "zenoh", ``key``, ``reason``, ``len``, ``head``), as the MAVLink links'."""
     if events is None:
         return
@@ -298,7 +298,7 @@ def gates_of(receivers: Iterable[Any]) -> list[SampleGate]:
 
 def record_receivers(events: Any, receivers: Iterable[Any]) -> None:
     """:func:`record` for the receivers' gates, plus their pending warnings (``warning``
-    events: ``take_warnings()`` of :class:`bridge.zenoh_ft.FtSubscriber`)."""
+    events: ``take_warnings()`` of :class:`bridge.zenoh.ft.FtSubscriber`)."""
     if events is None:
         return
     receivers = [r for r in receivers if r is not None]

@@ -2,10 +2,10 @@
 sees a plant.
 
 :class:`MavlinkPlant` owns the link and is the one writer of the telemetry it assembles
-(:class:`bridge.codec.Telemetry`): MAVLink messages, the simulator's ground truth on its own link,
+(:class:`bridge.mavlink.codec.Telemetry`): MAVLink messages, the simulator's ground truth on its own link,
 FT samples over Zenoh and the autopilot's own telemetry source (PX4's Zenoh topics) all go in
 here. ``reset()`` waits for the autopilot, asks for its streams, streams hold setpoints and has
-the autopilot (:mod:`bridge.controller_autopilot`) arm and enter the mode that flies our
+the autopilot (:mod:`bridge.autopilot`) arm and enter the mode that flies our
 setpoints; ``step(command)`` sends the period's setpoint and waits for the next sample,
 resending it when the link lost it and raising after a stall; ``ended`` says why the autopilot
 ended a flight (it disarmed, or left that mode). With ``shadow`` it is a plant that sends
@@ -32,14 +32,14 @@ from typing import Any
 
 import numpy as np
 
-from bridge import codec as C
-from bridge.controller_autopilot import ARMED_BIT, Autopilot, ControllerError
-from bridge.controller_record import FlightRecord
-from bridge.controller_report import LoopStats
-from bridge.link import Endpoint
+from bridge.autopilot import ARMED_BIT, Autopilot, ControllerError
+from bridge.controller.record import FlightRecord
+from bridge.controller.report import LoopStats
 from bridge.loop import Truth, truth_of
-from bridge.record import EventLog, event_log_for
-from bridge.signing import load_key
+from bridge.mavlink import codec as C
+from bridge.mavlink.link import Endpoint
+from bridge.mavlink.record import EventLog, event_log_for
+from bridge.mavlink.signing import load_key
 from thex_sitl.model.wrench import hover_omega2
 from thex_sitl.types import Command, Measurement
 
@@ -154,12 +154,12 @@ class MavlinkPlant:
         self.ft_age_us: list[float] = []  # --ft-sync arrival: host-clock age of each FT sample
         self.zsub: Any = None
         if opts.ft == "zenoh":
-            from bridge import zenoh_ft
+            from bridge.zenoh import ft as zenoh_ft
 
             self.zsub = zenoh_ft.FtSubscriber(opts.zenoh_config, opts.zenoh_key)
         self.ros2: Any = None
         if opts.ros2_state:
-            from bridge.controller_ros2 import StatePublisher
+            from bridge.controller.ros2 import StatePublisher
 
             self.ros2 = StatePublisher(opts.ros2_state, opts.ros2_router)
         # the period being flown (fly's k), its measurement's time and the flight's start time

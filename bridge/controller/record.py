@@ -1,4 +1,4 @@
-"""What the controller writes into its flight record (``bridge.record.EventLog``) while it flies:
+"""What the controller writes into its flight record (``bridge.mavlink.record.EventLog``) while it flies:
 the QP status and solve time of every step (in batches at most 0.1 s old, so a killed process
 loses ~0.1 s of them), the supervisor's events, the Zenoh receivers' rejections, and the link
 counters once a second. Rejected frames go in from the link itself (``EventLog.reject``)."""
@@ -9,9 +9,9 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from bridge import codec as C
-from bridge import zenoh_rx
-from bridge.record import EventLog
+from bridge.mavlink import codec as C
+from bridge.mavlink.record import EventLog
+from bridge.zenoh import rx as zenoh_rx
 
 QP_BATCH_MAX = 100  # steps per "qp" event
 QP_BATCH_AGE_S = 0.1  # ... or at most this old

@@ -11,7 +11,7 @@ Connection strings (the same for ``thex-sitl plant --link`` and ``controller --c
 
 Frames are parsed with the dialect's own ``MAVLink`` class with robust parsing (junk becomes a
 counted bad-data event, never a stall), except the per-period messages, which
-:mod:`bridge.hotpath` frames and parses (complete, CRC-valid frames only; whatever it declines
+:mod:`bridge.mavlink.hotpath` frames and parses (complete, CRC-valid frames only; whatever it declines
 goes to pymavlink's parser). Sequence gaps per (sysid, compid) are counted as lost.
 
 Receive pipeline (``read``), every rejection counted in ``stats.rejected[reason]`` and passed to
@@ -22,7 +22,7 @@ version's extension fields and is accepted, as MAVLink 2 requires), ``bad_flags`
 (unknown incompat flags), ``bad_decode``, ``unknown_msg`` (id not in the dialect: its CRC cannot
 be checked), ``foreign_sender`` (sysid/compid not in ``peers``), and with signing
 ``mavlink1``, ``unsigned``, ``bad_signature``, ``replay``, ``stale_stream``
-(:mod:`bridge.signing`). After a bad frame the parser rescans from the byte after its start
+(:mod:`bridge.mavlink.signing`). After a bad frame the parser rescans from the byte after its start
 (a corrupted length cannot swallow the next genuine frame); a UDP datagram is parsed on its
 own (a truncated frame never joins the next datagram). Nothing received can raise.
 A UDP peer address is learned only from a datagram that held an accepted frame.
@@ -40,10 +40,10 @@ from dataclasses import dataclass, field
 from types import ModuleType
 from typing import Any
 
-from bridge import codec, dialect, hotpath
-from bridge import signing as S
-from bridge.perf import PeriodSplit
-from bridge.record import Tlog
+from bridge.mavlink import codec, dialect, hotpath
+from bridge.mavlink import signing as S
+from bridge.mavlink.perf import PeriodSplit
+from bridge.mavlink.record import Tlog
 from thex_sitl.errors import InputError
 
 _BAUDS = {
@@ -180,9 +180,9 @@ class Endpoint:
         hot: bool = True,
     ) -> None:
         """``signing_key``: sign every frame sent, verify every frame received
-        (:class:`bridge.signing.Verifier`); ``peers``: accept only these (sysid, compid)
+        (:class:`bridge.mavlink.signing.Verifier`); ``peers``: accept only these (sysid, compid)
         (None: anyone); ``on_reject(reason, frame_bytes, msg_or_None)``: called per rejection;
-        ``hot``: parse the per-period messages with :mod:`bridge.hotpath` (False: pymavlink only)."""
+        ``hot``: parse the per-period messages with :mod:`bridge.mavlink.hotpath` (False: pymavlink only)."""
         self.d: ModuleType = dialect.load()
         self.layouts = codec.hot_layouts(self.d)
         self._hot_rx = hotpath.Decoder(self.layouts.values()) if hot else None
@@ -203,7 +203,7 @@ class Endpoint:
         if signing_key is not None:
             S.setup_outgoing(self._tx, signing_key)
         self._hot_tx = hotpath.Encoder(self._tx)  # shares _tx's sequence and signing state
-        self.split = PeriodSplit()  # where the time goes (bridge.perf); a node may share one
+        self.split = PeriodSplit()  # where the time goes (bridge.mavlink.perf); a node may share one
         self.tlog: Tlog | None = None
         if self.kind in ("udp", "udpin"):
             host, port = args[0] or "127.0.0.1", int(args[1])
@@ -303,9 +303,9 @@ class Endpoint:
     def send_many(self, msgs: list[Any]) -> None:
         """Pack several messages into one write (one datagram on UDP). Each item is a pymavlink
         message or, for the hot path, ``(name, flat wire-order values)`` of a hot message
-        (:data:`bridge.codec.HOT_WIRE`, e.g. from :func:`bridge.codec.telemetry_values`), or a
-        :class:`bridge.hotpath.Batch` of them framed by one compiled call (e.g.
-        :func:`bridge.codec.telemetry_batch`)."""
+        (:data:`bridge.mavlink.codec.HOT_WIRE`, e.g. from :func:`bridge.mavlink.codec.telemetry_values`), or a
+        :class:`bridge.mavlink.hotpath.Batch` of them framed by one compiled call (e.g.
+        :func:`bridge.mavlink.codec.telemetry_batch`)."""
         split = self.split
         split.mark("other")
         self._sync_sign_clock()
@@ -444,7 +444,7 @@ class Endpoint:
         hot = self._hot_rx
         while True:
             if hot is not None and pending and mav.buf_len() == 0:
-                # hot frames first (bridge.hotpath); the first byte it declines, and everything
+                # hot frames first (bridge.mavlink.hotpath); the first byte it declines, and everything
                 # after it, goes to pymavlink's parser, which accepts or rejects it as it always did
                 frames, i = hot.take_all(pending)
                 if frames:
@@ -568,7 +568,7 @@ class Endpoint:
     # ------------------------------------------------------------------ telemetry log
     def open_tlog(self, path: str) -> None:
         """Record every frame sent and received, in MAVProxy's .tlog format (µs stamp + frame),
-        append-only, flushed at least every 0.1 s (:class:`bridge.record.Tlog`)."""
+        append-only, flushed at least every 0.1 s (:class:`bridge.mavlink.record.Tlog`)."""
         self.tlog = Tlog(path)
 
     def close(self) -> None:

@@ -2,7 +2,7 @@
 
 With rmw_zenoh (ROS 2 Jazzy and later; docs/facts.md §12) a topic ``/ns/name`` of type
 ``pkg/msg/T`` travels on the Zenoh key ``<domain>/ns/name/pkg::msg::dds_::T_/RIHS01_<hash>``
-as CDR, each sample with a 33-byte attachment (:class:`bridge.px4.zenoh_keys.RmwAttachment`),
+as CDR, each sample with a 33-byte attachment (:class:`RmwAttachment`),
 and every publisher and subscriber declares a liveliness token under ``@ros2_lv/`` that the ROS 2
 graph (``ros2 topic list``) is built from. Humble's rmw_zenoh writes ``TypeHashNotSupported``
 in place of the hash.
@@ -19,11 +19,13 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import struct
+import time
 from typing import Any
 
-from bridge.px4.zenoh_keys import HUMBLE_HASH
 from thex_sitl.errors import InputError
 
+HUMBLE_HASH = "TypeHashNotSupported"  # the type-hash chunk of a Humble-era key
 ROUTER_DEFAULT = "tcp/127.0.0.1:7447"  # where rmw_zenoh's nodes find their router
 # type_description_interfaces/msg/FieldType ids (REP 2011)
 NESTED, INT32, UINT32, DOUBLE, STRING = 1, 6, 7, 11, 17
@@ -124,11 +126,34 @@ def liveliness_token(
     )
 
 
+class RmwAttachment:
+    """rmw_zenoh's per-sample attachment (33 B: i64 sequence number, i64 source time in ns,
+    u8 GID length 16, 16-byte GID), as ROS 2 nodes and PX4 v1.17+ send it."""
+
+    def __init__(self, gid: bytes) -> None:
+        assert len(gid) == 16
+        self.gid = gid
+        self.seq = 0
+
+    def next(self) -> bytes:
+        self.seq += 1
+        return struct.pack("<qqB16s", self.seq, time.time_ns(), 16, self.gid)
+
+
+def decode_attachment(buf: bytes) -> tuple[int, int, bytes]:
+    if len(buf) != 33 or buf[16] != 16:
+        raise ValueError(f"not an rmw attachment ({len(buf)} B)")
+    seq, t_ns, _, gid = struct.unpack("<qqB16s", buf)
+    return seq, t_ns, gid
+
+
 WRENCH_STAMPED_HASH = rihs01(description("geometry_msgs/msg/WrenchStamped"))
 __all__ = [
     "HUMBLE_HASH",
     "WRENCH_STAMPED_HASH",
+    "RmwAttachment",
     "dds_type",
+    "decode_attachment",
     "description",
     "liveliness_token",
     "rihs01",

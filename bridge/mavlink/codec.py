@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from bridge import fastcodec as F
-from bridge.hotpath import Batch, HotFrame, Layout
+from bridge.mavlink import fastcodec as F
+from bridge.mavlink.hotpath import Batch, HotFrame, Layout
 from thex_sitl.model.so3 import Array
 from thex_sitl.types import Command, Measurement, SolveInfo
 
@@ -223,7 +223,7 @@ def _euler_frd(q: tuple[float, float, float, float]) -> tuple[float, float, floa
 
 # ---------------------------------------------------------------- hot path: wire-order values
 # The per-period messages, (field, count) in MAVLink 2 wire order (fields sorted by type size,
-# extensions last). bridge.hotpath.Layout checks each against the generated dialect at start-up;
+# extensions last). bridge.mavlink.hotpath.Layout checks each against the generated dialect at start-up;
 # the encoders below and Telemetry's decoder index their flat tuples through HOT_INDEX.
 HOT_WIRE: dict[str, tuple[tuple[str, int], ...]] = {
     "HIGHRES_IMU": (
@@ -565,7 +565,7 @@ class _BatchTables:
     _one: _BatchTables | None = None
 
     def __init__(self) -> None:
-        from bridge import dialect
+        from bridge.mavlink import dialect
 
         self.layouts = hot_layouts(dialect.load())
         self.tab = np.zeros((3, len(_STREAM_KIND)), np.int64)  # id, CRC_EXTRA, size per kind
@@ -585,11 +585,11 @@ _Z6 = np.zeros(6)
 
 
 class TelemetryBatch(Batch):
-    """One period's telemetry datagram, framed by one compiled call (:func:`bridge.fastcodec.
+    """One period's telemetry datagram, framed by one compiled call (:func:`bridge.mavlink.fastcodec.
     pack_telemetry`): SIM_GROUND_TRUTH first when ``truth`` is given, then the streams of
     ``names`` (:data:`ALL_STREAMS` members, in that order; other names are left out). The same
     frames as :func:`truth_values` + :func:`telemetry_values` through
-    :class:`bridge.hotpath.Encoder` (:meth:`items`, the path a signing link takes).
+    :class:`bridge.mavlink.hotpath.Encoder` (:meth:`items`, the path a signing link takes).
     ``truth``: ``(Truth, w_B)``, the plant's ground truth and body rates."""
 
     __slots__ = ("meas", "names", "origin_W", "t_us", "truth")
@@ -685,7 +685,7 @@ def telemetry_batch(
     truth: tuple[Any, Any] | None = None,
 ) -> TelemetryBatch:
     """The compiled form of ``[truth_values(...)] + telemetry_values(...)`` for
-    :meth:`bridge.link.Endpoint.send_many` (one item, one compiled call, one datagram)."""
+    :meth:`bridge.mavlink.link.Endpoint.send_many` (one item, one compiled call, one datagram)."""
     return TelemetryBatch(meas, time_usec, names, origin_W, truth)
 
 
@@ -703,7 +703,7 @@ class Telemetry:
     """Latest decoded telemetry, core frames and units (mutable accumulator, no I/O).
 
     The values live in two arrays (``_f`` float64, ``_i`` int64 times and flags; layout in
-    :mod:`bridge.fastcodec`) that hot frames are folded into by a compiled kernel, straight from
+    :mod:`bridge.mavlink.fastcodec`) that hot frames are folded into by a compiled kernel, straight from
     the received datagram; the attributes (``imu_usec``, ``p_W``, ``omega_rad_s``, ``truth``, ...)
     read and write the same arrays. ``omega_rad_s``, ``ft_S`` and ``truth`` are None until a
     sample of theirs arrived (or was set)."""

@@ -7,7 +7,7 @@ autopilot refuses it and the log then holds the estimates); wait for the first c
 measurement; with no ``--rate``, follow the autopilot's IMU rate (a PX4's 250 Hz rebuilds the
 controller at the measured rate before the flight); stream hold setpoints, enter the stack's
 external-control mode (PX4's offboard, ArduPilot's THEX mode), arm; then one controller step per
-new measurement (:func:`thex_sitl.sim.loop.fly` on a :class:`bridge.controller_plant.MavlinkPlant`).
+new measurement (:func:`thex_sitl.sim.loop.fly` on a :class:`bridge.controller.plant.MavlinkPlant`).
 At the end of the task, or on Ctrl-C / SIGTERM: hover setpoints, the stack's safe stop (PX4:
 Hold, disarm), files closed, summary printed. A flight ends, with hover setpoints and the results
 written, when the autopilot disarms or leaves that mode; the reason (and its last STATUSTEXT) is
@@ -28,6 +28,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from bridge.autopilot import ControllerError
 from bridge.cli_options import (
     events_option,
     peer_arg,
@@ -36,9 +37,8 @@ from bridge.cli_options import (
     zenoh_config_option,
     zenoh_key_option,
 )
-from bridge.controller_autopilot import ControllerError
-from bridge.controller_plant import MavlinkPlant
-from bridge.controller_report import print_summary
+from bridge.controller.plant import MavlinkPlant
+from bridge.controller.report import print_summary
 from bridge.loop import ControllerSide
 from thex_sitl.cli_fields import Group, option
 from thex_sitl.sim.loop import fly, frozen_heap
@@ -113,7 +113,7 @@ class ControllerOptions:
         "run's vehicle.toml before flying: warn in one line (default), refuse "
         "to fly, or off",
     )
-    ros2_state: str | None = option(  # ROS 2 namespace of the state topics (bridge.ros2)
+    ros2_state: str | None = option(  # ROS 2 namespace of the state topics (bridge.zenoh.ros2)
         "--ros2-state",
         default=None,
         env="ros2_state",
@@ -121,7 +121,7 @@ class ControllerOptions:
         group=Group.OUTPUT,
         help="publish NAMESPACE/contact_wrench and NAMESPACE/contact_wrench_ref as ROS 2 "
         "topics (geometry_msgs/msg/WrenchStamped over rmw_zenoh, domain 0; "
-        "bridge/ros2.py) each period",
+        "bridge/zenoh/ros2.py) each period",
     )
     ros2_router: str = option(
         "--ros2-router",
@@ -148,7 +148,7 @@ class ControllerOptions:
         help="wait at most this long (s) for the autopilot's first HEARTBEAT",
     )
     events: str | None = events_option()  # event log (default: next to the tlog)
-    signing_key: str | None = signing_key_option()  # key file (bridge.signing.load_key)
+    signing_key: str | None = signing_key_option()  # key file (bridge.mavlink.signing.load_key)
     peer: str = option(  # "SYS:COMP", or lock onto the first autopilot HEARTBEAT
         "--peer",
         default="auto",
@@ -278,7 +278,7 @@ class ControllerOptions:
 
 class ControllerNode:
     """The controller process: the control half (``ControllerSide``, built as ``simulate``
-    builds it), the plant it flies (:class:`bridge.controller_plant.MavlinkPlant`, with the
+    builds it), the plant it flies (:class:`bridge.controller.plant.MavlinkPlant`, with the
     autopilot that HEARTBEAT names, or PX4 over Zenoh when the options say so) and the loop
     (:func:`thex_sitl.sim.loop.fly`) between them."""
 

@@ -29,9 +29,23 @@ from typing import Any
 
 import numpy as np
 
-from bridge import codec as C
-from bridge import dialect
-from bridge.autopilot import (
+from bridge.cli_options import (
+    events_option,
+    peer_arg,
+    quiet_option,
+    signing_key_option,
+    zenoh_config_option,
+    zenoh_key_option,
+)
+from bridge.loop import SimSide
+from bridge.mavlink import codec as C
+from bridge.mavlink import dialect
+from bridge.mavlink.link import Endpoint
+from bridge.mavlink.perf import PeriodSplit
+from bridge.mavlink.record import EventLog, event_log_for
+from bridge.mavlink.signing import load_key
+from bridge.plant.fallback import FallbackController
+from bridge.plant.px4_conventions import (
     BASE_BITS,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
@@ -48,20 +62,6 @@ from bridge.autopilot import (
     encode_param,
     param_allowed,
 )
-from bridge.cli_options import (
-    events_option,
-    peer_arg,
-    quiet_option,
-    signing_key_option,
-    zenoh_config_option,
-    zenoh_key_option,
-)
-from bridge.fallback import FallbackController
-from bridge.link import Endpoint
-from bridge.loop import SimSide
-from bridge.perf import PeriodSplit
-from bridge.record import EventLog, event_log_for
-from bridge.signing import load_key
 from thex_sitl.cli_fields import Group, option
 from thex_sitl.sim.loop import frozen_heap
 from thex_sitl.sim.spec import RunSpec
@@ -228,7 +228,7 @@ class PlantOptions:
         "--tlog", default=None, group=Group.OUTPUT, help="record the first link to this .tlog"
     )
     events: str | None = events_option()  # event log (default: next to the tlog)
-    signing_key: str | None = signing_key_option()  # key file (bridge.signing.load_key)
+    signing_key: str | None = signing_key_option()  # key file (bridge.mavlink.signing.load_key)
     peers: list[str] | None = option(  # "SYS:COMP" accepted senders (None: anyone, as PX4)
         "--peer",
         action="append",
@@ -303,7 +303,7 @@ class PlantNode:
         self.running = True
         self.zpub: Any = None
         if opts.ft in ("zenoh", "both"):
-            from bridge import zenoh_ft
+            from bridge.zenoh import ft as zenoh_ft
 
             self.zpub = zenoh_ft.FtPublisher(opts.zenoh_config, opts.zenoh_key)
         elif opts.ft == "netft":  # FT goes out as RDT records, one per period (ft-node reads it)
@@ -377,7 +377,7 @@ class PlantNode:
     def stream_msgs(self, names: list[str]) -> list[Any]:
         """The messages of ``names`` for :meth:`Endpoint.send_many`: HOME_POSITION (if named),
         then SIM_GROUND_TRUTH and the telemetry in the order of ``names`` as one compiled batch
-        (:func:`bridge.codec.telemetry_batch`: the same frames as the hot-path values), then the
+        (:func:`bridge.mavlink.codec.telemetry_batch`: the same frames as the hot-path values), then the
         STATUS_STREAMS named, as single frames (slow rates: not worth compiling)."""
         t = self.t_usec()
         out: list[Any] = [self.home_msg()] if "HOME_POSITION" in names else []

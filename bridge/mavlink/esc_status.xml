@@ -1,6 +1,6 @@
 <?xml version="1.0"?>
 <!-- MAVLink common ESC_STATUS (291), verbatim field layout (CRC extra 10). pymavlink releases
-     whose common.xml lacks it get it from here; bridge/dialect.py replaces this include by an
+     whose common.xml lacks it get it from here; bridge/mavlink/dialect.py replaces this include by an
      empty one when common.xml already defines it. -->
 <mavlink>
   <messages>

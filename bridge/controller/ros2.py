@@ -1,13 +1,13 @@
 """The controller's state as ROS 2 topics over rmw_zenoh (``controller --ros2-state NS``): the
-ROS 2 naming of :mod:`bridge.ros2` with the FT topic's ``WrenchStamped`` encoding
-(:mod:`bridge.zenoh_ft`)."""
+ROS 2 naming of :mod:`bridge.zenoh.ros2` with the FT topic's ``WrenchStamped`` encoding
+(:mod:`bridge.zenoh.ft`)."""
 
 from __future__ import annotations
 
 from typing import Any
 
-from bridge.ros2 import ROUTER_DEFAULT, WRENCH_STAMPED_HASH, liveliness_token, topic_key
-from bridge.zenoh_ft import encode_wrench_stamped
+from bridge.zenoh.ft import encode_wrench_stamped
+from bridge.zenoh.ros2 import ROUTER_DEFAULT, WRENCH_STAMPED_HASH, liveliness_token, topic_key
 
 
 class StatePublisher:
@@ -28,8 +28,8 @@ class StatePublisher:
 
         import zenoh
 
-        from bridge.px4.zenoh_keys import RmwAttachment
         from bridge.px4.zenoh_px4 import session_config
+        from bridge.zenoh.ros2 import RmwAttachment
 
         ns = "/" + namespace.strip("/")
         try:

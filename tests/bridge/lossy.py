@@ -1,4 +1,4 @@
-"""A lossy UDP relay for tests: ``python -m bridge.lossy --listen H:P --forward H:P [...]``.
+"""A lossy UDP relay for tests: ``python tests/bridge/lossy.py --listen H:P --forward H:P [...]``.
 
 Topology: the plant streams to ``--listen`` (its link ``udp:127.0.0.1:PLANT:LISTEN``); the relay
 forwards every datagram, unless dropped, to ``--forward`` (the controller's port) from its own

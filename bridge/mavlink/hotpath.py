@@ -5,7 +5,7 @@ setpoint. pymavlink builds a Python object per message, packs fields one by one 
 checksum in Python; here each hot message is one precompiled ``struct`` call plus a compiled CRC,
 and parsing yields one small :class:`HotFrame` (header fields and the unpacked payload tuple).
 Everything else (commands, parameters, tlog reading) stays with the full pymavlink dialect, and
-:class:`bridge.link.Endpoint` hands every frame this module does not accept to pymavlink's own
+:class:`bridge.mavlink.link.Endpoint` hands every frame this module does not accept to pymavlink's own
 parser, so what is rejected, and why, does not change.
 
 Wire format (MAVLink 2, as pymavlink and the C library write it)::
@@ -22,7 +22,7 @@ Wire format (MAVLink 2, as pymavlink and the C library write it)::
   CRC_EXTRA byte.
 - signature: incompat bit 0 set; the first 6 bytes of SHA-256(key ‖ frame up to and including
   the timestamp); the timestamp increases by at least one per frame on a link
-  (:mod:`bridge.signing` verifies).
+  (:mod:`bridge.mavlink.signing` verifies).
 
 CRC implementation. ``fastcrc`` (a compiled Rust extension, already required by pymavlink ≥ 2.4.4x,
 which uses it for the same checksum): 0.22 µs per 60-byte frame here. Without it, the stdlib's
@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from bridge import fastcodec
+from bridge.mavlink import fastcodec
 
 MAGIC_V2 = 0xFD
 IFLAG_SIGNED = 0x01
@@ -87,7 +87,7 @@ class Layout:
         if have != wire_fields:
             raise RuntimeError(
                 f"dialect's {self.name} wire layout {have} differs from the hot "
-                f"path's {wire_fields} (bridge/codec.py HOT_WIRE)"
+                f"path's {wire_fields} (bridge/mavlink/codec.py HOT_WIRE)"
             )
         self.index: dict[str, int | slice] = {}
         i = 0
@@ -103,8 +103,8 @@ class Layout:
 
 
 class Batch:
-    """Several hot frames built by one compiled call (:mod:`bridge.fastcodec`), e.g. the
-    plant's telemetry of a period (:class:`bridge.codec.TelemetryBatch`). ``pack`` writes the
+    """Several hot frames built by one compiled call (:mod:`bridge.mavlink.fastcodec`), e.g. the
+    plant's telemetry of a period (:class:`bridge.mavlink.codec.TelemetryBatch`). ``pack`` writes the
     unsigned frames back to back into ``out`` from offset 0 with sequence numbers from ``seq``,
     frame j ending at ``ends[j]``, and returns their number; ``items`` gives the same frames as
     ``(Layout, wire-order values)`` for :meth:`Encoder.frame` (the signed path)."""
@@ -199,7 +199,7 @@ class Encoder:
 class HotFrame:
     """A parsed hot frame: header fields, the raw frame (for signature checks and tlogs) and the
     payload unpacked in wire order (``_values``, unpacked on first use: the telemetry the
-    controller folds in is read straight from the datagram by :func:`bridge.fastcodec.fold`,
+    controller folds in is read straight from the datagram by :func:`bridge.mavlink.fastcodec.fold`,
     through ``_data``/``_off``, the received datagram and the frame's start in it). Quacks like a
     pymavlink message for the link's bookkeeping (``get_type``, ``get_srcSystem``, ...) and for
     field access by name. Its own attributes start with ``_``, as pymavlink's do: no MAVLink
@@ -282,8 +282,8 @@ class Decoder:
     matches; otherwise ``(None, start)``: anything else — a non-hot id, MAVLink 1, junk, a
     truncated or corrupted frame — is left to pymavlink's robust parser, which counts and
     rejects it exactly as before. Signatures are checked by the caller
-    (:class:`bridge.signing.Verifier`), as for pymavlink's messages. Never raises on any input.
-    The checks run compiled, a whole datagram per call (:func:`bridge.fastcodec.scan`).
+    (:class:`bridge.mavlink.signing.Verifier`), as for pymavlink's messages. Never raises on any input.
+    The checks run compiled, a whole datagram per call (:func:`bridge.mavlink.fastcodec.scan`).
     """
 
     def __init__(self, layouts: Iterable[Layout]) -> None:

@@ -85,7 +85,7 @@ def sign_frame(
     buf = bytearray(frame[:-2])
     buf[2] |= IFLAG_SIGNED
     if crc_extra is None:
-        from bridge import dialect
+        from bridge.mavlink import dialect
 
         msg_id = buf[7] | buf[8] << 8 | buf[9] << 16
         crc_extra = int(dialect.load().mavlink_map[msg_id].crc_extra)

@@ -1,5 +1,5 @@
 """The controller process's closing report: the flight's metrics, the link's latency and loss,
-where each period's time went (:mod:`bridge.perf`), and the Zenoh receivers' counts."""
+where each period's time went (:mod:`bridge.mavlink.perf`), and the Zenoh receivers' counts."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from bridge import zenoh_rx
+from bridge.zenoh import rx as zenoh_rx
 
 
 @dataclass
@@ -24,7 +24,7 @@ class LoopStats:
 
 def print_summary(opts: Any, plant: Any, result: Any) -> None:
     """What a controller run did, for a person (and for benchmarks/sitl_loop.py's parser):
-    ``opts`` its ControllerOptions, ``plant`` the :class:`bridge.controller_plant.MavlinkPlant`
+    ``opts`` its ControllerOptions, ``plant`` the :class:`bridge.controller.plant.MavlinkPlant`
     it flew (its stats, link, autopilot, FT ages and Zenoh receivers)."""
     from thex_sitl.sim.metrics import format_summary
 

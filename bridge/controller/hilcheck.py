@@ -47,7 +47,7 @@ import numpy as np
 
 import bridge  # noqa: F401  (MAVLINK20=1)
 from bridge.cli_options import zenoh_config_option, zenoh_key_option
-from bridge.link import Endpoint
+from bridge.mavlink.link import Endpoint
 from thex_sitl.cli_fields import Group, option, options_from
 from thex_sitl.run_options import task_option, vehicle_option
 
@@ -356,7 +356,7 @@ def run_checks(opts: HilOptions) -> list[Check]:
         acks = {n: probe.command(511, STREAM_IDS[n], interval_us) for n in streams}
         zsub: Any = None
         if opts.ft == "zenoh":
-            from bridge import zenoh_ft
+            from bridge.zenoh import ft as zenoh_ft
 
             zsub = zenoh_ft.FtSubscriber(opts.zenoh_config, opts.zenoh_key)
         t_settle = time.monotonic() + 0.3
@@ -525,7 +525,7 @@ def _ft_check(opts: HilOptions, samples: list[tuple[float, Any]], zsub: Any, win
 def _shadow_check(opts: HilOptions, stream_hz: float) -> Check:
     """The shadow run for ``opts.duration_s`` at ``stream_hz`` (the rate the streams were asked
     at, at most the control rate)."""
-    from bridge.controller_node import ControllerError, ControllerNode, ControllerOptions
+    from bridge.controller.node import ControllerError, ControllerNode, ControllerOptions
     from thex_sitl.sim.spec import RunSpec
 
     spec = RunSpec(task=opts.task, vehicle=opts.vehicle)

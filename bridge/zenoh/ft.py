@@ -10,7 +10,7 @@ Sessions default to a loopback-only peer configuration (``zenoh_loopback.json5``
 multicast or gossip scouting, listen and connect on 127.0.0.1). Receiving goes through Zenoh's
 FIFO channel drained by a thread into a ``queue.Queue`` (the control loop never spins on a
 callback holding the GIL; docs/facts.md §8). Every payload is judged by :func:`ft_gate`
-(:mod:`bridge.zenoh_rx`: malformed, oversized, non-finite, stale or far-future samples are
+(:mod:`bridge.zenoh.rx`: malformed, oversized, non-finite, stale or far-future samples are
 refused and counted by reason; the drain thread survives any payload).
 """
 
@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bridge.zenoh_rx import Check, DecodeError, SampleGate
+from bridge.zenoh.rx import Check, DecodeError, SampleGate
 from thex_sitl.errors import InputError
 
 DEFAULT_KEY = "rt/thex/ft/wrench"
@@ -69,7 +69,7 @@ def encode_wrench_stamped(t_s: float, ft: Any, frame_id: str = FRAME_ID) -> byte
 
 
 def decode_wrench_stamped(buf: bytes) -> tuple[float, str, tuple[float, ...]]:
-    """(t_s, frame_id, (fx, fy, fz, mx, my, mz)); :class:`bridge.zenoh_rx.DecodeError` for
+    """(t_s, frame_id, (fx, fy, fz, mx, my, mz)); :class:`bridge.zenoh.rx.DecodeError` for
     anything that is not exactly one well-formed little-endian ``WrenchStamped``."""
     if len(buf) < 16:
         raise DecodeError("truncated", f"WrenchStamped: {len(buf)} B, need at least 16")
@@ -121,8 +121,8 @@ class FtPublisher:
     def __init__(self, config: str | None = None, key: str | None = None) -> None:
         import zenoh
 
-        from bridge import ros2
-        from bridge.px4.zenoh_keys import RmwAttachment
+        from bridge.zenoh import ros2
+        from bridge.zenoh.ros2 import RmwAttachment
 
         self._zenoh = zenoh
         ros = ros2_topic(key)
@@ -165,7 +165,7 @@ class FtPublisher:
 
 
 def ft_gate(key: str = DEFAULT_KEY, frame_id: str | None = FRAME_ID) -> SampleGate:
-    """The validation of :class:`FtSubscriber` (``bridge.zenoh_rx``): accepted samples are
+    """The validation of :class:`FtSubscriber` (``bridge.zenoh.rx``): accepted samples are
     ``(time_usec, (fx, fy, fz, mx, my, mz))`` with ``frame_id`` as given (None: any)."""
 
     def decode(buf: bytes) -> tuple[int, tuple[float, ...]]:
@@ -198,7 +198,7 @@ class FtSubscriber:
     ) -> None:
         import zenoh
 
-        from bridge import ros2
+        from bridge.zenoh import ros2
 
         ros = ros2_topic(key)
         self.key = key or DEFAULT_KEY
@@ -276,7 +276,7 @@ class FtSubscriber:
             text = (
                 f"{len(pubs)} publishers on {self.key}: {', '.join(sorted(pubs))}; only one "
                 "FT node should publish (close the key with the deployment ACL, "
-                "bridge/zenoh_deployment.json5)"
+                "bridge/zenoh/zenoh_deployment.json5)"
             )
             self._warnings.append(text)
         self._warn(text)

@@ -1,4 +1,4 @@
-"""The generated pymavlink module of ``bridge/thex.xml`` (built lazily, cached, never checked in).
+"""The generated pymavlink module of ``bridge/mavlink/thex.xml`` (built lazily, cached, never checked in).
 
 The XML includes ``common.xml``; mavgen resolves includes relative to the XML's folder, so the
 dialect and pymavlink's own message definitions are copied side by side into a cache folder
@@ -76,7 +76,7 @@ def generate(out_py: Path) -> Path:
         with contextlib.redirect_stdout(io.StringIO()):  # mavgen chats on stdout
             ok = mavgen.mavgen(opts, [str(t / "thex.xml")])
         if not ok:
-            raise RuntimeError("mavgen failed on bridge/thex.xml")
+            raise RuntimeError("mavgen failed on bridge/mavlink/thex.xml")
         tmp_out = out_py.with_name(f".{out_py.name}.{os.getpid()}")
         shutil.copy(t / "thex_gen.py", tmp_out)
         os.replace(tmp_out, out_py)  # atomic: concurrent generators agree on the content
