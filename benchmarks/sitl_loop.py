@@ -227,6 +227,7 @@ def codec_per_period(n: int = 2000) -> tuple[float, float, float]:
     from bridge.loop import SimSide, truth_of
     from bridge.mavlink import codec as C
     from bridge.mavlink import dialect, hotpath
+    from bridge.mavlink.batch import telemetry_batch
 
     d = dialect.load()
     sim = SimSide(RunSpec(task="push-and-slide", duration_s=1.0))
@@ -281,7 +282,7 @@ def codec_per_period(n: int = 2000) -> tuple[float, float, float]:
         C.omega_from_setpoint(dec.take(enc.frame(lays[name], v))[0])
 
     def period_compiled() -> None:
-        batch = C.telemetry_batch(sim.meas, 1000, names, (0.0, 0.0, 0.0), (sim.truth(), sim.plant.state.w_B))
+        batch = telemetry_batch(sim.meas, 1000, names, (0.0, 0.0, 0.0), (sim.truth(), sim.plant.state.w_B))
         data, _ = enc.batch_bytes(batch)
         tel = C.Telemetry()
         for f in dec.take_all(data)[0]:

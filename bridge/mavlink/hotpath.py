@@ -104,7 +104,7 @@ class Layout:
 
 class Batch:
     """Several hot frames built by one compiled call (:mod:`bridge.mavlink.fastcodec`), e.g. the
-    plant's telemetry of a period (:class:`bridge.mavlink.codec.TelemetryBatch`). ``pack`` writes the
+    plant's telemetry of a period (:class:`bridge.mavlink.batch.TelemetryBatch`). ``pack`` writes the
     unsigned frames back to back into ``out`` from offset 0 with sequence numbers from ``seq``,
     frame j ending at ``ends[j]``, and returns their number; ``items`` gives the same frames as
     ``(Layout, wire-order values)`` for :meth:`Encoder.frame` (the signed path)."""

@@ -305,7 +305,7 @@ class Endpoint:
         message or, for the hot path, ``(name, flat wire-order values)`` of a hot message
         (:data:`bridge.mavlink.codec.HOT_WIRE`, e.g. from :func:`bridge.mavlink.codec.telemetry_values`), or a
         :class:`bridge.mavlink.hotpath.Batch` of them framed by one compiled call (e.g.
-        :func:`bridge.mavlink.codec.telemetry_batch`)."""
+        :func:`bridge.mavlink.batch.telemetry_batch`)."""
         split = self.split
         split.mark("other")
         self._sync_sign_clock()

@@ -40,6 +40,7 @@ from bridge.cli_options import (
 from bridge.loop import SimSide
 from bridge.mavlink import codec as C
 from bridge.mavlink import dialect
+from bridge.mavlink.batch import telemetry_batch
 from bridge.mavlink.link import Endpoint
 from bridge.mavlink.perf import PeriodSplit
 from bridge.mavlink.record import EventLog, event_log_for
@@ -377,14 +378,14 @@ class PlantNode:
     def stream_msgs(self, names: list[str]) -> list[Any]:
         """The messages of ``names`` for :meth:`Endpoint.send_many`: HOME_POSITION (if named),
         then SIM_GROUND_TRUTH and the telemetry in the order of ``names`` as one compiled batch
-        (:func:`bridge.mavlink.codec.telemetry_batch`: the same frames as the hot-path values), then the
+        (:func:`bridge.mavlink.batch.telemetry_batch`: the same frames as the hot-path values), then the
         STATUS_STREAMS named, as single frames (slow rates: not worth compiling)."""
         t = self.t_usec()
         out: list[Any] = [self.home_msg()] if "HOME_POSITION" in names else []
         truth = None
         if "SIM_GROUND_TRUTH" in names:
             truth = (self.sim.truth(), self.sim.plant.state.w_B)
-        out.append(C.telemetry_batch(self.sim.meas, t, names, self.origin_W, truth))
+        out.append(telemetry_batch(self.sim.meas, t, names, self.origin_W, truth))
         out += [self.status_msg(n, t) for n in names if n in STATUS_STREAMS]
         return out
 

@@ -26,6 +26,7 @@ from hypothesis import strategies as st
 from bridge.mavlink import codec as C
 from bridge.mavlink import dialect, fastcodec, hotpath
 from bridge.mavlink import signing as S
+from bridge.mavlink.batch import telemetry_batch
 from bridge.mavlink.link import Endpoint, free_port
 from thex_sitl.sim.sides import Truth
 from thex_sitl.types import Measurement
@@ -303,7 +304,7 @@ def test_telemetry_batch_bytes_equal_pymavlink(period: Any, seq: int, signed: bo
         ours.signing.timestamp = ref.signing.timestamp
     ref.seq = ours.seq = seq
     want = _pymavlink_frames(ref, m, t_us, origin, names, truth, w_B)
-    batch = C.telemetry_batch(m, t_us, names, origin, None if truth is None else (truth, w_B))
+    batch = telemetry_batch(m, t_us, names, origin, None if truth is None else (truth, w_B))
     enc = hotpath.Encoder(ours)
     frames = enc.batch(batch)
     assert b"".join(frames) == want
@@ -337,7 +338,7 @@ def test_batch_takes_lists_and_tuples_without_compiling() -> None:
         omega_rad_s=[600.0] * 6,
         ft_S=None,
     )
-    a = hotpath.Encoder(D.MAVLink(None, 1, 1)).batch(C.telemetry_batch(m, 123, C.ALL_STREAMS))
+    a = hotpath.Encoder(D.MAVLink(None, 1, 1)).batch(telemetry_batch(m, 123, C.ALL_STREAMS))
     want = _pymavlink_frames(D.MAVLink(None, 1, 1), m, 123, (0.0, 0.0, 0.0), C.ALL_STREAMS, None, None)
     assert b"".join(a) == want
     assert sigs == {k: len(getattr(fastcodec, k).signatures) for k in sigs}
@@ -363,7 +364,7 @@ def test_batch_over_real_udp_to_pymavlink_with_a_tlog(tmp_path: Any) -> None:
         for tlog in (False, True):
             if tlog:
                 tx.open_tlog(str(tmp_path / "tx.tlog"))
-            tx.send_many([C.telemetry_batch(m, 1000, C.CONTROL_STREAMS)])
+            tx.send_many([telemetry_batch(m, 1000, C.CONTROL_STREAMS)])
             select.select(rx.fds(), [], [], 2.0)
             got = rx.read(rx.fds()[0])
             assert [g.get_type() for g in got] == [
