@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from bridge import fastcodec as F
-from bridge.hotpath import Batch, HotFrame, Layout
+from bridge.mavlink import fastcodec as F
+from bridge.mavlink.hotpath import HotFrame, Layout
 from thex_sitl.model.so3 import Array
 from thex_sitl.types import Command, Measurement, SolveInfo
 
@@ -223,7 +223,7 @@ def _euler_frd(q: tuple[float, float, float, float]) -> tuple[float, float, floa
 
 # ---------------------------------------------------------------- hot path: wire-order values
 # The per-period messages, (field, count) in MAVLink 2 wire order (fields sorted by type size,
-# extensions last). bridge.hotpath.Layout checks each against the generated dialect at start-up;
+# extensions last). bridge.mavlink.hotpath.Layout checks each against the generated dialect at start-up;
 # the encoders below and Telemetry's decoder index their flat tuples through HOT_INDEX.
 HOT_WIRE: dict[str, tuple[tuple[str, int], ...]] = {
     "HIGHRES_IMU": (
@@ -546,149 +546,6 @@ def status_values(cmd: Command, time_usec: int, extra_faults: int = 0) -> tuple[
     )
 
 
-# ------------------------------------------------------------ plant side: compiled batches
-_STREAM_KIND = {
-    "SIM_GROUND_TRUTH": F.S_TRUTH,
-    "HIGHRES_IMU": F.S_IMU,
-    "ODOMETRY": F.S_ODOM,
-    "ESC_STATUS": F.S_ESC,
-    "FT_SAMPLE": F.S_FT,
-    "LOCAL_POSITION_NED": F.S_LPOS,
-    "ATTITUDE": F.S_ATT,
-    "ATTITUDE_QUATERNION": F.S_ATTQ,
-}
-
-
-class _BatchTables:
-    """The hot layouts of the thex dialect as the compiled batch kernel reads them."""
-
-    _one: _BatchTables | None = None
-
-    def __init__(self) -> None:
-        from bridge import dialect
-
-        self.layouts = hot_layouts(dialect.load())
-        self.tab = np.zeros((3, len(_STREAM_KIND)), np.int64)  # id, CRC_EXTRA, size per kind
-        for name, kind in _STREAM_KIND.items():
-            lay = self.layouts[name]
-            self.tab[:, kind] = (lay.msg_id, lay.crc_extra, lay.size)
-        self.streams: dict[tuple[Any, ...], np.ndarray] = {}
-
-    @classmethod
-    def get(cls) -> _BatchTables:
-        if cls._one is None:
-            cls._one = _BatchTables()
-        return cls._one
-
-
-_Z6 = np.zeros(6)
-
-
-class TelemetryBatch(Batch):
-    """One period's telemetry datagram, framed by one compiled call (:func:`bridge.fastcodec.
-    pack_telemetry`): SIM_GROUND_TRUTH first when ``truth`` is given, then the streams of
-    ``names`` (:data:`ALL_STREAMS` members, in that order; other names are left out). The same
-    frames as :func:`truth_values` + :func:`telemetry_values` through
-    :class:`bridge.hotpath.Encoder` (:meth:`items`, the path a signing link takes).
-    ``truth``: ``(Truth, w_B)``, the plant's ground truth and body rates."""
-
-    __slots__ = ("meas", "names", "origin_W", "t_us", "truth")
-
-    def __init__(
-        self,
-        meas: Measurement,
-        time_usec: int,
-        names: Any = ALL_STREAMS,
-        origin_W: Any = (0.0, 0.0, 0.0),
-        truth: tuple[Any, Any] | None = None,
-    ) -> None:
-        self.meas, self.t_us, self.origin_W, self.truth = meas, time_usec, origin_W, truth
-        self.names = names
-
-    def items(self) -> list[tuple[Layout, tuple[Any, ...]]]:
-        lays = _BatchTables.get().layouts
-        out: list[tuple[str, tuple[Any, ...]]] = []
-        if self.truth is not None:
-            tr, w_B = self.truth
-            out.append(
-                truth_values(
-                    self.t_us, tr.p_W, tr.v_W, tr.q_WB, w_B, tr.omega_rad_s, tr.wrench_C, tr.in_contact
-                )
-            )
-        out += telemetry_values(self.meas, self.t_us, self.names, self.origin_W)
-        return [(lays[n], v) for n, v in out]
-
-    def pack(self, out: np.ndarray, seq: int, sysid: int, compid: int, ends: np.ndarray) -> int:
-        tb = _BatchTables.get()
-        truth = self.truth
-        key = (truth is not None, *self.names)
-        streams = tb.streams.get(key)
-        if streams is None:
-            kinds = ([F.S_TRUTH] if truth is not None else []) + [
-                _STREAM_KIND[n] for n in self.names if n in ALL_STREAMS
-            ]
-            streams = tb.streams[key] = np.array(kinds, np.int64)
-        m = self.meas
-        flags = 0 if m.ft_S is None else 1
-        if truth is not None:
-            tr, w_B = truth
-            flags |= 2 if tr.in_contact else 0
-            targs = (tr.p_W, tr.v_W, tr.q_WB, w_B, tr.omega_rad_s, tr.wrench_C)
-        else:
-            targs = (m.p_W, m.v_W, m.q_WB, m.gyro_B, _Z6, _Z6)  # unused
-        org = self.origin_W
-        if type(org) is not np.ndarray:
-            org = self.origin_W = _f8(org)
-        args = (
-            out,
-            streams,
-            tb.tab,
-            self.t_us,
-            m.p_W,
-            org,
-            m.v_W,
-            m.q_WB,
-            m.gyro_B,
-            m.accel_B,
-            m.omega_rad_s,
-            _Z6 if m.ft_S is None else m.ft_S,
-            *targs,
-            flags,
-            seq,
-            sysid,
-            compid,
-            ends,
-        )
-        kernel: Any = F.pack_telemetry
-        try:
-            return int(kernel(*args))
-        except TypeError:  # not all float64 arrays (lists, tuples, other dtypes): convert
-            return int(
-                kernel(
-                    *[
-                        _f8(a) if isinstance(a, list | tuple | np.ndarray) and i not in (0, 1, 2, 22) else a
-                        for i, a in enumerate(args)
-                    ]
-                )
-            )
-
-
-def _f8(a: Any) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64)
-
-
-def telemetry_batch(
-    meas: Measurement,
-    time_usec: int,
-    names: Any = ALL_STREAMS,
-    origin_W: Any = (0.0, 0.0, 0.0),
-    truth: tuple[Any, Any] | None = None,
-) -> TelemetryBatch:
-    """The compiled form of ``[truth_values(...)] + telemetry_values(...)`` for
-    :meth:`bridge.link.Endpoint.send_many` (one item, one compiled call, one datagram)."""
-    return TelemetryBatch(meas, time_usec, names, origin_W, truth)
-
-
 # ------------------------------------------------------------ controller side: wire → Measurement
 _FOLD = {
     "HIGHRES_IMU": F.K_IMU,
@@ -703,7 +560,7 @@ class Telemetry:
     """Latest decoded telemetry, core frames and units (mutable accumulator, no I/O).
 
     The values live in two arrays (``_f`` float64, ``_i`` int64 times and flags; layout in
-    :mod:`bridge.fastcodec`) that hot frames are folded into by a compiled kernel, straight from
+    :mod:`bridge.mavlink.fastcodec`) that hot frames are folded into by a compiled kernel, straight from
     the received datagram; the attributes (``imu_usec``, ``p_W``, ``omega_rad_s``, ``truth``, ...)
     read and write the same arrays. ``omega_rad_s``, ``ft_S`` and ``truth`` are None until a
     sample of theirs arrived (or was set)."""
