@@ -377,7 +377,7 @@ class Px4Simulator:
 
     def omega_of(self, controls: Any) -> np.ndarray:
         """ω = clip(u ω_max, ω_min, ω_max) for motors 0..5 (NaN = off → ω_min)."""
-        from bridge.px4.zenoh_px4 import omega_from_controls
+        from bridge.px4.payloads import omega_from_controls
 
         return omega_from_controls(controls, self.omega_min, self.omega_max)
 

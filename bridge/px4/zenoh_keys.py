@@ -230,7 +230,10 @@ class KeyDiscovery:
                 self.foreign.append(key)
 
     def note_telemetry(self, key: str) -> None:
-        """A telemetry sample's key (from the telemetry subscriber, which sees PX4 first)."""
+        """A telemetry sample's key (from the telemetry subscriber, which sees PX4 first: a
+        command sent on its first sample must not wait for this session's wildcard callback)."""
+        if self.settled:
+            return
         topic = topic_of_key(key)
         if topic is None:
             return

@@ -7,6 +7,9 @@ PX4 side (docs/facts.md §10; shipped in ``sitl_models/px4/``): ``zenoh/sub.csv`
 is a *client* that connects once and does not reconnect, so this side opens a peer session that
 *listens* on the locator (start it before PX4).
 
+The payloads themselves (encoders, decoders, the motor mapping) are
+:mod:`bridge.px4.payloads`; this module holds the sessions, the endpoints and the sample rule.
+
 Commands. Each propeller-speed command ω (rad/s) becomes ``offboard_control_mode`` with
 ``direct_actuator = true`` and ``actuator_motors`` with ``control[i] = clip(ω_i / ω_max, 0, 1)``
 for the six motors and NaN (motor off / unused) for 6..11. This is the airframe's thrust model:
@@ -49,6 +52,7 @@ import os
 import queue
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -56,6 +60,21 @@ import numpy as np
 
 from bridge.mavlink import codec as C
 from bridge.px4 import cdr
+from bridge.px4.payloads import (
+    AttitudeSample,
+    ImuSample,
+    OdomSample,
+    carry_attitude,
+    decode_attitude,
+    decode_odometry,
+    decode_sensor_combined,
+    encode_actuator_motors,
+    encode_handover,
+    encode_offboard_mode,
+    encode_thrust_setpoint,
+    encode_vehicle_command,
+    motor_controls,
+)
 from bridge.px4.zenoh_keys import (
     TELEMETRY_SELECTOR,
     KeyDiscovery,
@@ -65,8 +84,7 @@ from bridge.px4.zenoh_keys import (
     topic_of_key,
 )
 from bridge.zenoh.ros2 import RmwAttachment
-from bridge.zenoh.rx import Check, DecodeError, SampleGate
-from thex_sitl.control.supervisor_overrides import integrate_quat
+from bridge.zenoh.rx import Check, SampleGate
 from thex_sitl.model.allocation import GRAVITY_M_S2
 from thex_sitl.model.so3 import quat_to_rot
 
@@ -83,7 +101,6 @@ HANDOVER_EVERY = 25  # commands: 10 Hz at PX4's 250 Hz
 ATTITUDE_WAIT_S = 0.05
 ODOM_MAX_AGE_US = 25_000  # EKF2's odometry comes every 2-3 IMU samples (~125 Hz)
 PUB_TOPICS = ("vehicle_odometry", "sensor_combined", "vehicle_attitude")
-N_MOTORS = 6
 
 
 # ---------------------------------------------------------------- sessions
@@ -131,208 +148,6 @@ def _zenoh_block() -> Any:
     import zenoh
 
     return zenoh.CongestionControl.BLOCK
-
-
-# ---------------------------------------------------------------- pure encode / decode
-def motor_controls(omega_rad_s: Any, omega_max_rad_s: float) -> list[float]:
-    """actuator_motors.control[12]: u_i = clip(ω_i/ω_max, 0, 1) for 6 motors, NaN for 6..11."""
-    inv = 1.0 / omega_max_rad_s
-    u = [min(1.0, max(0.0, float(w) * inv)) for w in omega_rad_s[:N_MOTORS]]
-    return u + [math.nan] * (cdr.NUM_CONTROLS - N_MOTORS)
-
-
-def omega_from_controls(control: Any, omega_min_rad_s: float, omega_max_rad_s: float) -> np.ndarray:
-    """ω_i = u_i ω_max clipped to [ω_min, ω_max] (NaN = motor off → the lower limit)."""
-    out = np.empty(N_MOTORS)
-    for i in range(N_MOTORS):
-        u = float(control[i])
-        w = 0.0 if math.isnan(u) else u * omega_max_rad_s
-        out[i] = min(omega_max_rad_s, max(omega_min_rad_s, w))
-    return out
-
-
-def encode_offboard_mode(t_usec: int, xcdr1: bool = False) -> bytes:
-    return cdr.OFFBOARD_CONTROL_MODE.with_rule(xcdr1).encode({"timestamp": t_usec, "direct_actuator": True})
-
-
-def encode_thrust_setpoint(t_usec: int, control: list[float], xcdr1: bool = False) -> bytes:
-    """vehicle_thrust_setpoint: the normalised collective, −mean(u) along body z (FRD)."""
-    u = [c for c in control[:N_MOTORS] if not math.isnan(c)]
-    collective = sum(u) / N_MOTORS if u else 0.0
-    return cdr.VEHICLE_THRUST_SETPOINT.with_rule(xcdr1).encode(
-        {"timestamp": t_usec, "timestamp_sample": t_usec, "xyz": (0.0, 0.0, -collective)}
-    )
-
-
-def encode_handover(t_usec: int, control: list[float], q_WB: Any, xcdr1: bool = False) -> tuple[bytes, bytes]:
-    """vehicle_attitude_setpoint (q_d = the current attitude, NED/FRD) and vehicle_rates_setpoint
-    (zero rates), both with the collective −mean(u) along body z: where PX4's attitude and
-    rate controllers start when a failsafe hands them the vehicle (bridge.px4.cdr)."""
-    u = [c for c in control[:N_MOTORS] if not math.isnan(c)]
-    thrust = (0.0, 0.0, -(sum(u) / N_MOTORS if u else 0.0))
-    att = cdr.VEHICLE_ATTITUDE_SETPOINT.with_rule(xcdr1).encode(
-        {"timestamp": t_usec, "yaw_sp_move_rate": 0.0, "q_d": C.q_wb_to_ned_frd(q_WB), "thrust_body": thrust}
-    )
-    rates = cdr.VEHICLE_RATES_SETPOINT.with_rule(xcdr1).encode(
-        {
-            "timestamp": t_usec,
-            "roll": 0.0,
-            "pitch": 0.0,
-            "yaw": 0.0,
-            "thrust_body": thrust,
-            "reset_integral": False,
-        }
-    )
-    return att, rates
-
-
-def encode_vehicle_command(
-    t_usec: int,
-    command: int,
-    params: Any,
-    source: tuple[int, int],
-    target: tuple[int, int] = (1, 1),
-    xcdr1: bool = False,
-) -> bytes:
-    """vehicle_command as the commander takes it from any source; its ACK goes out as MAVLink
-    COMMAND_ACK to ``source`` (PX4 forwards acks to a component it has seen on a link)."""
-    p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
-    return cdr.VEHICLE_COMMAND.with_rule(xcdr1).encode(
-        {
-            "timestamp": t_usec,
-            "param1": p[0],
-            "param2": p[1],
-            "param3": p[2],
-            "param4": p[3],
-            "param5": p[4],
-            "param6": p[5],
-            "param7": p[6],
-            "command": command,
-            "target_system": target[0],
-            "target_component": target[1],
-            "source_system": source[0],
-            "source_component": source[1],
-            "confirmation": 0,
-            "from_external": True,
-        }
-    )
-
-
-def encode_actuator_motors(
-    t_usec: int, t_sample_usec: int, control: list[float], xcdr1: bool = False
-) -> bytes:
-    return cdr.ACTUATOR_MOTORS.with_rule(xcdr1).encode(
-        {"timestamp": t_usec, "timestamp_sample": t_sample_usec, "reversible_flags": 0, "control": control}
-    )
-
-
-@dataclass(frozen=True)
-class OdomSample:
-    t_usec: int
-    p_W: tuple[float, float, float]
-    v_W: tuple[float, float, float]
-    q_WB: tuple[float, float, float, float]
-    w_B: tuple[float, float, float]
-
-
-@dataclass(frozen=True)
-class ImuSample:
-    t_usec: int
-    accel_B: tuple[float, float, float]  # m/s², specific force, FLU
-    gyro_B: tuple[float, float, float]  # rad/s, FLU
-
-
-def decode_odometry(buf: bytes, xcdr1: bool = False) -> OdomSample:
-    """vehicle_odometry (pose NED, velocity NED or body FRD) → core frames."""
-    m = cdr.VEHICLE_ODOMETRY.with_rule(xcdr1).decode(buf)
-    if m["pose_frame"] not in (cdr.POSE_FRAME_NED, cdr.POSE_FRAME_FRD):
-        raise DecodeError("bad_frame", f"vehicle_odometry: unsupported pose_frame {m['pose_frame']}")
-    q_ned = m["q"]
-    v = m["velocity"]
-    if m["velocity_frame"] == cdr.VELOCITY_FRAME_BODY_FRD:
-        v = C._rotate(q_ned, v)
-    elif m["velocity_frame"] not in (cdr.VELOCITY_FRAME_NED, cdr.VELOCITY_FRAME_FRD):
-        raise DecodeError("bad_frame", f"vehicle_odometry: unsupported velocity_frame {m['velocity_frame']}")
-    return OdomSample(
-        int(m["timestamp_sample"] or m["timestamp"]),
-        C.ned_to_w(m["position"]),
-        C.ned_to_w(v),
-        C.q_ned_frd_to_wb(q_ned),
-        C.frd_to_flu(m["angular_velocity"]),
-    )
-
-
-def decode_sensor_combined(buf: bytes, xcdr1: bool = False) -> ImuSample:
-    m = cdr.SENSOR_COMBINED.with_rule(xcdr1).decode(buf)
-    return ImuSample(int(m["timestamp"]), C.frd_to_flu(m["accelerometer_m_s2"]), C.frd_to_flu(m["gyro_rad"]))
-
-
-@dataclass(frozen=True)
-class AttitudeSample:
-    t_usec: int  # timestamp_sample: the IMU sample EKF2 computed it from
-    published_usec: int  # timestamp: PX4's clock when EKF2 published it
-    q_WB: tuple[float, float, float, float]
-
-
-def decode_attitude(buf: bytes, xcdr1: bool = False) -> AttitudeSample:
-    m = cdr.VEHICLE_ATTITUDE.with_rule(xcdr1).decode(buf)
-    t_pub = int(m["timestamp"])
-    return AttitudeSample(int(m["timestamp_sample"] or t_pub), t_pub, C.q_ned_frd_to_wb(m["q"]))
-
-
-def carry_attitude(att: AttitudeSample, imu: ImuSample) -> tuple[float, ...]:
-    """q_WB of ``att`` carried to ``imu``'s time with its body rates (one sample: ~1e-5 rad)."""
-    dt = (imu.t_usec - att.t_usec) * 1e-6
-    if dt <= 0.0:
-        return att.q_WB
-    return tuple(integrate_quat(np.asarray(att.q_WB), np.asarray(imu.gyro_B), dt).tolist())
-
-
-# encoders of PX4's outputs (what a PX4 publishes; used by stand-ins and fixtures)
-def encode_odometry(
-    t_usec: int,
-    p_W: Any,
-    v_W: Any,
-    q_WB: Any,
-    w_B: Any,
-    velocity_frame: int = cdr.VELOCITY_FRAME_NED,
-    xcdr1: bool = False,
-) -> bytes:
-    q = C.q_wb_to_ned_frd(q_WB)
-    v = C.w_to_ned(v_W)
-    if velocity_frame == cdr.VELOCITY_FRAME_BODY_FRD:
-        v = C._rotate_inv(q, v)
-    nan3 = [math.nan] * 3
-    return cdr.VEHICLE_ODOMETRY.with_rule(xcdr1).encode(
-        {
-            "timestamp": t_usec,
-            "timestamp_sample": t_usec,
-            "pose_frame": cdr.POSE_FRAME_NED,
-            "position": C.w_to_ned(p_W),
-            "q": q,
-            "velocity_frame": velocity_frame,
-            "velocity": v,
-            "angular_velocity": C.flu_to_frd(w_B),
-            "position_variance": nan3,
-            "orientation_variance": nan3,
-            "velocity_variance": nan3,
-        }
-    )
-
-
-def encode_sensor_combined(
-    t_usec: int, accel_B: Any, gyro_B: Any, dt_usec: int = 4000, xcdr1: bool = False
-) -> bytes:
-    return cdr.SENSOR_COMBINED.with_rule(xcdr1).encode(
-        {
-            "timestamp": t_usec,
-            "gyro_rad": C.flu_to_frd(gyro_B),
-            "gyro_integral_dt": dt_usec,
-            "accelerometer_timestamp_relative": 0,
-            "accelerometer_m_s2": C.flu_to_frd(accel_B),
-            "accelerometer_integral_dt": dt_usec,
-        }
-    )
 
 
 class WakePipe:
@@ -491,7 +306,9 @@ class Px4TelemetrySource:
     :func:`px4_gates`) in zenoh's callback: refused samples are counted by reason and never
     queued; nothing a payload holds can raise out of the callback."""
 
-    def __init__(self, session: Any, xcdr1: bool = False) -> None:
+    def __init__(
+        self, session: Any, xcdr1: bool = False, on_key: Callable[[str], None] | None = None
+    ) -> None:
         self.queue: queue.Queue[tuple[str, Any]] = queue.Queue()
         self.wake = WakePipe()  # the control loop's select wakes on each sample
         self.gates = px4_gates(xcdr1, self.queue)
@@ -500,7 +317,9 @@ class Px4TelemetrySource:
         # PX4's publication order (one subscriber per topic would race on zenoh's threads, and
         # the sample rule of Px4Io — odometry older than t_k has arrived — would not hold).
         # Its selector matches both generations' keys (bridge.px4.zenoh_keys).
-        self.subs = [session.declare_subscriber(TELEMETRY_SELECTOR, self._handler(by_topic, self.wake))]
+        self.subs = [
+            session.declare_subscriber(TELEMETRY_SELECTOR, self._handler(by_topic, self.wake, on_key))
+        ]
 
     @property
     def errors(self) -> int:
@@ -508,9 +327,14 @@ class Px4TelemetrySource:
         return sum(sum(g.counters()["rejected"].values()) for g in self.gates)
 
     @staticmethod
-    def _handler(by_topic: dict[str, SampleGate], wake: WakePipe) -> Any:
+    def _handler(
+        by_topic: dict[str, SampleGate], wake: WakePipe, on_key: Callable[[str], None] | None
+    ) -> Any:
         def on_sample(sample: Any) -> None:
-            topic = topic_of_key(str(sample.key_expr))
+            key = str(sample.key_expr)
+            if on_key is not None:
+                on_key(key)  # the key scheme is PX4's from its first sample on
+            topic = topic_of_key(key)
             gate = by_topic.get(topic) if topic is not None else None
             if gate is not None:  # PX4 topics we do not decode (pub.csv may list more) pass by
                 gate.feed(sample.payload)  # never raises
@@ -624,7 +448,11 @@ class Px4Io:
         self.sink = (
             Px4MotorSink(self.session, omega_max_rad_s, self.discovery, xcdr1=xcdr1) if commands else None
         )
-        self.source = Px4TelemetrySource(self.session, xcdr1=xcdr1) if telemetry else None
+        self.source = (
+            Px4TelemetrySource(self.session, xcdr1=xcdr1, on_key=self.discovery.note_telemetry)
+            if telemetry
+            else None
+        )
         self.omega_last = [float(w) for w in omega_hover_rad_s]
         self.pending: ImuSample | None = None  # sensor_combined waiting for its attitude
         self.t_pending = 0.0

@@ -64,6 +64,7 @@ from bridge.mavlink import codec as C
 from bridge.mavlink.link import Endpoint
 from bridge.plant.px4_conventions import INT32, REAL32, encode_param
 from bridge.px4 import cdr
+from bridge.px4 import payloads as P
 from bridge.px4 import zenoh_keys as K
 from bridge.px4 import zenoh_px4 as Z
 from bridge.px4.sensor_models import EARTH_RADIUS_M
@@ -341,7 +342,7 @@ class StandInPx4:
         imu, st, t, x = self.imu, self.state, self.t_us, self.xcdr1
         accel = C.frd_to_flu((imu.xacc, imu.yacc, imu.zacc))
         gyro = C.frd_to_flu((imu.xgyro, imu.ygyro, imu.zgyro))
-        self.put("sensor_combined", Z.encode_sensor_combined(t, accel, gyro, 4000, x))
+        self.put("sensor_combined", P.encode_sensor_combined(t, accel, gyro, 4000, x))
         q_wb = C.q_ned_frd_to_wb(tuple(st.attitude_quaternion))
         att = (t, tuple(st.attitude_quaternion))
         if self.attitude_lag:
@@ -361,7 +362,7 @@ class StandInPx4:
             p_w = C.ned_to_w(self.local_ned(st))
             v_w = C.ned_to_w((st.vx * 0.01, st.vy * 0.01, st.vz * 0.01))
             w_b = C.frd_to_flu((st.rollspeed, st.pitchspeed, st.yawspeed))
-            self.put("vehicle_odometry", Z.encode_odometry(t, p_w, v_w, q_wb, w_b, xcdr1=x))
+            self.put("vehicle_odometry", P.encode_odometry(t, p_w, v_w, q_wb, w_b, xcdr1=x))
 
     def put(self, topic: str, payload: bytes) -> None:
         att = self.attach.get(topic)

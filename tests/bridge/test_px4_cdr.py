@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from bridge.px4 import cdr
-from bridge.px4 import zenoh_px4 as Z
+from bridge.px4 import payloads as P
 from thex_sitl.model.params import default_vehicle
 from thex_sitl.model.wrench import hover_omega2
 
@@ -27,7 +27,7 @@ def _buf(size: int, *items: tuple[str, int, object]) -> bytes:
 @pytest.mark.parametrize("xcdr1", [False, True])
 def test_offboard_control_mode_bytes(xcdr1: bool) -> None:
     want = _buf(15, ("Q", 0, 123456789), ("?", 14, True))  # direct_actuator is the 7th bool
-    got = Z.encode_offboard_mode(123456789, xcdr1)
+    got = P.encode_offboard_mode(123456789, xcdr1)
     assert got == want and len(got) == 4 + 15
 
 
@@ -35,7 +35,7 @@ def test_offboard_control_mode_bytes(xcdr1: bool) -> None:
 def test_actuator_motors_bytes(xcdr1: bool) -> None:
     u = [0.1 * i for i in range(6)] + [math.nan] * 6
     want = _buf(68, ("Q", 0, 1000), ("Q", 8, 990), ("H", 16, 0), ("12f", 20, u))
-    got = Z.encode_actuator_motors(1000, 990, u, xcdr1)
+    got = P.encode_actuator_motors(1000, 990, u, xcdr1)
     assert got == want and len(got) == 72
 
 
@@ -120,7 +120,7 @@ def test_odometry_fixture_to_core_frames() -> None:
         ("3f", 88, nan3),
         ("3f", 100, nan3),
     )
-    o = Z.decode_odometry(fix)
+    o = P.decode_odometry(fix)
     assert o.t_usec == 4990
     assert o.p_W == pytest.approx((1.0, -2.0, 3.0))  # W = north-west-up
     # forward 1 m/s in body FRD with the nose east → east in NED → −y_W
@@ -131,10 +131,10 @@ def test_odometry_fixture_to_core_frames() -> None:
     ned = bytearray(fix)
     struct.pack_into("<B", ned, 4 + 48, 1)
     struct.pack_into("<3f", ned, 4 + 52, 0.0, 2.0, 0.5)
-    assert Z.decode_odometry(bytes(ned)).v_W == pytest.approx((0.0, -2.0, -0.5))
+    assert P.decode_odometry(bytes(ned)).v_W == pytest.approx((0.0, -2.0, -0.5))
     # our encoder (used by stand-ins) writes the same layout
-    enc = Z.encode_odometry(4990, o.p_W, o.v_W, o.q_WB, o.w_B, velocity_frame=cdr.VELOCITY_FRAME_BODY_FRD)
-    assert Z.decode_odometry(enc).v_W == pytest.approx(o.v_W, abs=1e-6)
+    enc = P.encode_odometry(4990, o.p_W, o.v_W, o.q_WB, o.w_B, velocity_frame=cdr.VELOCITY_FRAME_BODY_FRD)
+    assert P.decode_odometry(enc).v_W == pytest.approx(o.v_W, abs=1e-6)
 
 
 def test_sensor_combined_fixture_to_core_frames() -> None:
@@ -147,7 +147,7 @@ def test_sensor_combined_fixture_to_core_frames() -> None:
         ("3f", 28, [0.5, -0.5, -9.81]),
         ("I", 40, 4000),
     )
-    imu = Z.decode_sensor_combined(fix)
+    imu = P.decode_sensor_combined(fix)
     assert imu.t_usec == 8000
     assert imu.gyro_B == pytest.approx((0.1, -0.2, -0.3))
     assert imu.accel_B == pytest.approx((0.5, 0.5, 9.81))  # hover: +g along body z (up)
@@ -155,7 +155,7 @@ def test_sensor_combined_fixture_to_core_frames() -> None:
 
 def test_attitude_fixture() -> None:
     fix = _buf(49, ("Q", 0, 1), ("Q", 8, 2), ("4f", 16, [0.0, 1.0, 0.0, 0.0]))
-    att = Z.decode_attitude(fix)
+    att = P.decode_attitude(fix)
     assert att.t_usec == 2 and att.published_usec == 1
     assert att.q_WB == pytest.approx((0.0, 1.0, 0.0, 0.0))  # roll π is the same in both
 
@@ -163,12 +163,12 @@ def test_attitude_fixture() -> None:
 def test_motor_mapping_is_the_airframe_thrust_model() -> None:
     p = default_vehicle()
     w = np.sqrt(hover_omega2(p))
-    u = Z.motor_controls([*list(w), 0.0], p.omega_max_rad_s)
+    u = P.motor_controls([*list(w), 0.0], p.omega_max_rad_s)
     assert len(u) == 12 and all(math.isnan(x) for x in u[6:])
     ct = p.c_f * p.omega_max_rad_s**2
     assert np.array(u[:6]) ** 2 * ct == pytest.approx(p.c_f * w**2, rel=1e-12)  # CT u² = c_f ω²
-    assert Z.motor_controls([2e3, -5.0] + [1.0] * 4, p.omega_max_rad_s)[:2] == [1.0, 0.0]
-    back = Z.omega_from_controls(u, p.omega_min_rad_s, p.omega_max_rad_s)
+    assert P.motor_controls([2e3, -5.0] + [1.0] * 4, p.omega_max_rad_s)[:2] == [1.0, 0.0]
+    back = P.omega_from_controls(u, p.omega_min_rad_s, p.omega_max_rad_s)
     assert back == pytest.approx(w, rel=1e-12)
-    clipped = Z.omega_from_controls([0.0, math.nan, 1.5, 0.5, 0.5, 0.5], p.omega_min_rad_s, p.omega_max_rad_s)
+    clipped = P.omega_from_controls([0.0, math.nan, 1.5, 0.5, 0.5, 0.5], p.omega_min_rad_s, p.omega_max_rad_s)
     assert clipped[:3] == pytest.approx([p.omega_min_rad_s, p.omega_min_rad_s, p.omega_max_rad_s])

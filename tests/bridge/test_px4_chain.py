@@ -267,6 +267,7 @@ def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Pa
     says what each side last did, writes its ground truth, and exits 4."""
     import threading
 
+    from bridge.px4 import payloads as P
     from bridge.px4 import zenoh_px4 as Z
 
     sim_port = free_port(socket.SOCK_STREAM)
@@ -278,7 +279,7 @@ def test_a_chain_that_stops_advancing_stops_by_itself(procs: Procs, tmp_path: Pa
     def stale_commands() -> None:  # always for t = 1 ms: never the held sample's
         pub = ctrl.declare_publisher("rt/fmu/in/actuator_motors")
         while not stop.is_set():
-            pub.put(Z.encode_actuator_motors(1000, 1000, [0.5] * 6 + [math.nan] * 6))
+            pub.put(P.encode_actuator_motors(1000, 1000, [0.5] * 6 + [math.nan] * 6))
             stop.wait(0.2)
 
     t = threading.Thread(target=stale_commands, daemon=True)

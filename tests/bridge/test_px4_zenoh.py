@@ -17,6 +17,7 @@ from bridge.loop import ControllerSide, SimSide
 from bridge.mavlink import codec as C
 from bridge.mavlink.link import free_port
 from bridge.px4 import cdr
+from bridge.px4 import payloads as P
 from bridge.px4 import zenoh_px4 as Z
 from thex_sitl.sim.runner import run
 from thex_sitl.sim.spec import RunSpec
@@ -87,9 +88,9 @@ def test_controller_node_dispatch() -> None:
             (0.0, 0.0, -0.25)
         )
         # PX4 telemetry → the node's measurement (core frames), commanded ω as speeds
-        pub_odo.put(Z.encode_odometry(9000, (1.0, 2.0, 3.0), (0.1, 0.0, 0.0), (1, 0, 0, 0), (0, 0, 0)))
+        pub_odo.put(P.encode_odometry(9000, (1.0, 2.0, 3.0), (0.1, 0.0, 0.0), (1, 0, 0, 0), (0, 0, 0)))
         time.sleep(0.05)
-        pub_imu.put(Z.encode_sensor_combined(10_000, (0.0, 0.0, 9.81), (0.0, 0.1, 0.0)))
+        pub_imu.put(P.encode_sensor_combined(10_000, (0.0, 0.0, 9.81), (0.0, 0.1, 0.0)))
         assert node.plant.wait_sample(-1, 5.0)
         meas = node.plant.tel.measurement()
         # PX4's local frame starts at the task's start position (0, 0, 1): W = local + origin;
@@ -128,13 +129,13 @@ def test_closed_loop_through_a_standin_px4() -> None:
         def publish() -> None:  # PX4's order per IMU sample: sensors, EKF2 attitude, odometry
             m, st = sim.meas, sim.plant.state
             t = C.usec(m.t_s)
-            pub_imu.put(Z.encode_sensor_combined(t, m.accel_B, m.gyro_B, 1000))
+            pub_imu.put(P.encode_sensor_combined(t, m.accel_B, m.gyro_B, 1000))
             pub_att.put(
                 cdr.VEHICLE_ATTITUDE.encode(
                     {"timestamp": t, "timestamp_sample": t, "q": C.q_wb_to_ned_frd(m.q_WB)}
                 )
             )
-            pub_odo.put(Z.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B))
+            pub_odo.put(P.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B))
 
         tel = C.Telemetry()
 
@@ -148,7 +149,7 @@ def test_closed_loop_through_a_standin_px4() -> None:
         # EKF2 had an estimate before the first IMU sample of the flight (the node waits for one)
         m0 = sim.meas
         io.odoms.append(
-            Z.OdomSample(-1, tuple(m0.p_W), tuple(m0.v_W), tuple(m0.q_WB), tuple(sim.plant.state.w_B))
+            P.OdomSample(-1, tuple(m0.p_W), tuple(m0.v_W), tuple(m0.q_WB), tuple(sim.plant.state.w_B))
         )
         publish()
         meas = sample(-1)
@@ -157,7 +158,7 @@ def test_closed_loop_through_a_standin_px4() -> None:
             cmd = side.step(k, meas, None)
             io.send(cmd.omega_rad_s, C.usec(meas.t_s))
             m = cdr.ACTUATOR_MOTORS.decode(cmds.get(timeout=5))
-            sim.step(Z.omega_from_controls(m["control"], p.omega_min_rad_s, p.omega_max_rad_s))
+            sim.step(P.omega_from_controls(m["control"], p.omega_min_rad_s, p.omega_max_rad_s))
             publish()
             meas = sample(C.usec(meas.t_s))
         res = side.result()
@@ -186,8 +187,8 @@ def test_an_attitude_one_sample_behind_completes_the_sample_carried_forward() ->
     try:
         q0 = (1.0, 0.0, 0.0, 0.0)
         gyro = (0.0, 0.0, 0.5)  # rad/s yaw: 2 mrad over the 4 ms
-        io.source.queue.put(("vehicle_attitude", Z.AttitudeSample(4000, 8000, q0)))
-        io.source.queue.put(("sensor_combined", Z.ImuSample(8000, (0.0, 0.0, 9.81), gyro)))
+        io.source.queue.put(("vehicle_attitude", P.AttitudeSample(4000, 8000, q0)))
+        io.source.queue.put(("sensor_combined", P.ImuSample(8000, (0.0, 0.0, 9.81), gyro)))
         period = io.take()
         assert period is not None, "waited for an attitude EKF2 publishes only after our answer"
         assert (io.attitude_behind, io.attitude_late) == (1, 0)
@@ -196,9 +197,9 @@ def test_an_attitude_one_sample_behind_completes_the_sample_carried_forward() ->
         assert carried[3] == pytest.approx(math.sin(0.001), rel=1e-6)  # half of 2 mrad
 
         q1 = (0.0, 1.0, 0.0, 0.0)
-        io.source.queue.put(("vehicle_attitude", Z.AttitudeSample(8000, 12000, q0)))
-        io.source.queue.put(("vehicle_attitude", Z.AttitudeSample(12000, 12000, q1)))
-        io.source.queue.put(("sensor_combined", Z.ImuSample(12000, (0.0, 0.0, 9.81), gyro)))
+        io.source.queue.put(("vehicle_attitude", P.AttitudeSample(8000, 12000, q0)))
+        io.source.queue.put(("vehicle_attitude", P.AttitudeSample(12000, 12000, q1)))
+        io.source.queue.put(("sensor_combined", P.ImuSample(12000, (0.0, 0.0, 9.81), gyro)))
         period = io.take()
         assert period is not None and period.q_att_WB == q1 and io.attitude_behind == 1
     finally:
@@ -210,7 +211,8 @@ def test_odometry_is_carried_forward_to_the_imu_sample_exactly_under_constant_ac
     are propagated with the IMU's specific force (exact for constant acceleration)."""
     import numpy as np
 
-    from bridge.px4.zenoh_px4 import OdomSample, propagate_odometry
+    from bridge.px4.payloads import OdomSample
+    from bridge.px4.zenoh_px4 import propagate_odometry
     from thex_sitl.model.allocation import GRAVITY_M_S2
     from thex_sitl.model.so3 import quat_to_rot, rot_to_quat, rpy_to_rot
 

@@ -35,6 +35,7 @@ from bridge_helpers import Procs, assert_same_flight, cli, read_metrics, wait_ev
 from bridge.mavlink.link import free_port
 from bridge.mavlink.record import events_path_for, read_events
 from bridge.px4 import cdr
+from bridge.px4 import payloads as P
 from bridge.px4 import zenoh_px4 as Z
 from bridge.zenoh import ft as zenoh_ft
 from bridge.zenoh import rx as zenoh_rx
@@ -249,13 +250,13 @@ def test_ft_gate_stale_future_and_duplicate() -> None:
 
 def test_px4_gates_refuse_nan_bad_quaternion_and_frames() -> None:
     imu, odo, att = Z.px4_gates()
-    assert imu.feed(Z.encode_sensor_combined(1000, (0, 0, 9.81), (0, 0, 0))) is not None
-    assert imu.feed(Z.encode_sensor_combined(2000, (0, 0, math.nan), (0, 0, 0))) is None
-    assert imu.feed(Z.encode_sensor_combined(3000, (0, 0, 9.81), (1e6, 0, 0))) is None
-    ok = Z.encode_odometry(1000, (1, 2, 3), (0, 0, 0), (1, 0, 0, 0), (0, 0, 0))
+    assert imu.feed(P.encode_sensor_combined(1000, (0, 0, 9.81), (0, 0, 0))) is not None
+    assert imu.feed(P.encode_sensor_combined(2000, (0, 0, math.nan), (0, 0, 0))) is None
+    assert imu.feed(P.encode_sensor_combined(3000, (0, 0, 9.81), (1e6, 0, 0))) is None
+    ok = P.encode_odometry(1000, (1, 2, 3), (0, 0, 0), (1, 0, 0, 0), (0, 0, 0))
     assert odo.feed(ok) is not None
-    assert odo.feed(Z.encode_odometry(2000, (1, 2, 3), (0, 0, 0), (0, 0, 0, 0), (0, 0, 0))) is None
-    bad_frame = bytearray(Z.encode_odometry(3000, (1, 2, 3), (0, 0, 0), (1, 0, 0, 0), (0, 0, 0)))
+    assert odo.feed(P.encode_odometry(2000, (1, 2, 3), (0, 0, 0), (0, 0, 0, 0), (0, 0, 0))) is None
+    bad_frame = bytearray(P.encode_odometry(3000, (1, 2, 3), (0, 0, 0), (1, 0, 0, 0), (0, 0, 0)))
     bad_frame[4 + cdr.VEHICLE_ODOMETRY.offset("pose_frame")] = 9
     assert odo.feed(bytes(bad_frame)) is None
     assert odo.feed(ok[:30]) is None and odo.feed(ok + bytes(300)) is None
@@ -450,10 +451,10 @@ def test_fuzz_ft_subscriber_burst(tmp_path: Path) -> None:
 def _px4_genuine(topic: str, t_us: int, k: int) -> bytes:
     a = 0.01 * (k % 100)
     if topic == "sensor_combined":
-        return Z.encode_sensor_combined(t_us, (a, -a, 9.81), (0.1 * a, 0.0, -0.2 * a))
+        return P.encode_sensor_combined(t_us, (a, -a, 9.81), (0.1 * a, 0.0, -0.2 * a))
     q = (math.cos(a / 2), 0.0, 0.0, math.sin(a / 2))
     if topic == "vehicle_odometry":
-        return Z.encode_odometry(t_us, (1.0, 2.0 + a, 3.0), (a, 0.0, -a), q, (0.0, a, 0.0))
+        return P.encode_odometry(t_us, (1.0, 2.0 + a, 3.0), (a, 0.0, -a), q, (0.0, a, 0.0))
     return cdr.VEHICLE_ATTITUDE.encode({"timestamp": t_us, "timestamp_sample": t_us, "q": C_q_ned(q)})
 
 
@@ -520,9 +521,9 @@ def test_fuzz_px4_telemetry_source_burst() -> None:
             got[kind].append(s)
         for t in Z.PUB_TOPICS:
             dec = {
-                "sensor_combined": Z.decode_sensor_combined,
-                "vehicle_odometry": Z.decode_odometry,
-                "vehicle_attitude": Z.decode_attitude,
+                "sensor_combined": P.decode_sensor_combined,
+                "vehicle_odometry": P.decode_odometry,
+                "vehicle_attitude": P.decode_attitude,
             }[t]
             want = [dec(_px4_genuine(t, 1_000_000 + 1000 * k, k)) for k in range(n0, n0 + len(got[t]))]
             assert len(got[t]) == N_FUZZ // PER_GENUINE and got[t] == want, t
@@ -696,11 +697,11 @@ def _standin_flight(fuzz_per_sample: int) -> tuple[Any, dict[str, Any]]:
             m, st = sim.meas, sim.plant.state
             t = C.usec(m.t_s)
             genuine = {
-                "vehicle_odometry": Z.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B),
+                "vehicle_odometry": P.encode_odometry(t, m.p_W, m.v_W, m.q_WB, st.w_B),
                 "vehicle_attitude": cdr.VEHICLE_ATTITUDE.encode(
                     {"timestamp": t, "timestamp_sample": t, "q": C.q_wb_to_ned_frd(m.q_WB)}
                 ),
-                "sensor_combined": Z.encode_sensor_combined(t, m.accel_B, m.gyro_B, 1000),
+                "sensor_combined": P.encode_sensor_combined(t, m.accel_B, m.gyro_B, 1000),
             }
             for topic in ("vehicle_odometry", "vehicle_attitude"):
                 pubs[topic].put(genuine[topic])
@@ -734,7 +735,7 @@ def _standin_flight(fuzz_per_sample: int) -> tuple[Any, dict[str, Any]]:
             cmd = side.step(k, meas, None)
             io.send(cmd.omega_rad_s, C.usec(meas.t_s))
             m = cdr.ACTUATOR_MOTORS.decode(cmds.get(timeout=5))
-            sim.step(Z.omega_from_controls(m["control"], p.omega_min_rad_s, p.omega_max_rad_s))
+            sim.step(P.omega_from_controls(m["control"], p.omega_min_rad_s, p.omega_max_rad_s))
             publish()
             meas = sample(C.usec(meas.t_s))
         gates = io.source.gates
