@@ -101,6 +101,7 @@ HANDOVER_EVERY = 25  # commands: 10 Hz at PX4's 250 Hz
 ATTITUDE_WAIT_S = 0.05
 ODOM_MAX_AGE_US = 25_000  # EKF2's odometry comes every 2-3 IMU samples (~125 Hz)
 PUB_TOPICS = ("vehicle_odometry", "sensor_combined", "vehicle_attitude")
+CLIENT_CONNECT_TIMEOUT_MS = 10_000  # a client's wait for its router (zenoh's default: none)
 
 
 # ---------------------------------------------------------------- sessions
@@ -113,6 +114,8 @@ def session_config(locator: str = DEFAULT_LOCATOR, role: str = "listen") -> Any:
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"client"' if role == "client" else '"peer"')
     cfg.insert_json5("listen/endpoints" if role == "listen" else "connect/endpoints", f'["{locator}"]')
+    if role == "client":  # a router started beside us may take seconds to listen (loaded machine):
+        cfg.insert_json5("connect/timeout_ms", str(CLIENT_CONNECT_TIMEOUT_MS))  # retried, not refused
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
     # PX4's zenoh-pico keeps its link alive on PX4's clock, which in a lockstep SITL can run far

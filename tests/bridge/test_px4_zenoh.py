@@ -228,3 +228,35 @@ def test_odometry_is_carried_forward_to_the_imu_sample_exactly_under_constant_ac
     p, v = propagate_odometry(odom, 1_008_000, quat_to_rot(q).T @ np.array([0, 0, GRAVITY_M_S2]), q)
     assert np.allclose(p, p0 + v0 * dt, atol=1e-12) and np.allclose(v, v0, atol=1e-12)
     assert propagate_odometry(odom, 1_000_000, f_B, q) == (odom.p_W, odom.v_W)  # no gap, no change
+
+
+@pytest.mark.zenoh
+def test_a_client_session_waits_for_its_router() -> None:
+    """--px4-zenoh router: the controller is a client of a Zenoh router; one started beside it
+    that is not listening yet (seconds, on a loaded machine) is waited for, not refused
+    (zenoh's default for a client: "Unable to connect", at once)."""
+    import threading
+
+    import zenoh
+
+    loc = _locator()
+    routers: list[Any] = []
+
+    def late_router() -> None:
+        time.sleep(1.0)
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"router"')
+        cfg.insert_json5("listen/endpoints", f'["{loc}"]')
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        routers.append(zenoh.open(cfg))
+
+    t = threading.Thread(target=late_router, daemon=True)
+    t.start()
+    try:
+        session = Z.open_session(loc, "client")
+        session.close()
+    finally:
+        t.join(timeout=10)
+        for r in routers:
+            r.close()
+    assert routers, "the router never came up"
