@@ -282,6 +282,7 @@ class SimStats:
     sync_steps: int = 0  # steps taken on the controller's command (ControllerSync)
     outputs_not_command: int = 0  # ... of which PX4's outputs were not the command (ramp, failsafe)
     lagging_answers: int = 0  # ... of which PX4's answer carried the previous command
+    behind_steps: int = 0  # ... on the command of the sample before: PX4's sensors a sample behind
 
 
 class Px4Simulator:
@@ -640,6 +641,8 @@ class Px4Simulator:
                     self.stats.outputs_not_command += 1
             self.cmd_prev = cmd[0]
             self.stats.sync_steps += 1
+            if sync.processed_at(self.last_sent_us) != self.last_sent_us:
+                self.stats.behind_steps += 1  # PX4's sensors a sample behind (sync.py, rule 1)
         self.step_and_send(armed, controls)
 
     def step_and_send(self, armed: bool, controls: Any) -> None:
@@ -792,7 +795,8 @@ class Px4Simulator:
             + (
                 f", {st.sync_steps} steps on the controller's command ({st.lagging_answers} with "
                 f"PX4's answer a step late, {st.outputs_not_command} with PX4's outputs other than "
-                f"the command), {self.sync.disengagements} controller time-outs"
+                f"the command, {st.behind_steps} on the command of the sample before: PX4's sensors a "
+                f"sample behind), {self.sync.disengagements} controller time-outs"
                 if self.sync is not None
                 else ""
             )

@@ -8,7 +8,11 @@ the controller commands PX4 with (``actuator_motors``, :data:`SYNC_SELECTOR`) an
 the simulation clock until
 
 1. the controller's command for sample k has arrived (``timestamp_sample`` ≥ t_k − dt/2: the
-   controller stamps its command with the ``sensor_combined`` time it answers), and
+   controller stamps its command with the ``sensor_combined`` time it answers) — or, when PX4's
+   sensor pipeline runs one sample behind (its ``vehicle_attitude`` published at t_k is of the
+   sample before, :data:`ESTIMATE_SELECTOR`), the command for that sample: PX4 publishes t_k's
+   IMU sample only after the next HIL_SENSOR, so no command for t_k can come before we step
+   (docs/px4.md "The hang"), and
 2. while PX4 is armed, PX4's HIL_ACTUATOR_CONTROLS carries that command (PX4's PWM stage
    quantises u to 1/1000: matched within :data:`MATCH_TOL`), i.e. the command went through PX4.
 
@@ -32,6 +36,7 @@ from bridge.px4 import cdr
 # the controller's actuator_motors under either generation's key (bridge.px4.zenoh_keys):
 # rt/fmu/in/actuator_motors (2025-07), 0/fmu/in/actuator_motors/px4_msgs::…/RIHS01_… (v1.17+)
 SYNC_SELECTOR = "*/fmu/in/actuator_motors/**"
+ESTIMATE_SELECTOR = "*/fmu/out/vehicle_attitude/**"  # PX4's output, same two schemes
 MATCH_TOL = 1.5e-3  # PX4 PWM outputs: integer µs over 1000..2000 → u in steps of 1e-3
 N_MOTORS = 6
 
@@ -68,6 +73,8 @@ class ControllerSync:
         self.timeout_s = timeout_s
         self._lock = threading.Lock()
         self._cmds: deque[tuple[int, tuple[float, ...], float]] = deque(maxlen=64)
+        self.att_layout = cdr.VEHICLE_ATTITUDE.with_rule(xcdr1)
+        self._behind: deque[tuple[int, int]] = deque(maxlen=64)  # (published, sample) µs, sample < published
         self.rejected = 0
         self.received = 0
         self.engaged = False
@@ -76,6 +83,7 @@ class ControllerSync:
         self.rfd = self.wake.rfd
         self.session = open_session(locator, "connect")
         self.sub = self.session.declare_subscriber(key, self._on_sample)
+        self.est_sub = self.session.declare_subscriber(ESTIMATE_SELECTOR, self._on_estimate)
 
     def _on_sample(self, sample: Any) -> None:
         try:
@@ -92,14 +100,38 @@ class ControllerSync:
             self.received += 1
         self.wake.notify()
 
+    def _on_estimate(self, sample: Any) -> None:
+        try:
+            m = self.att_layout.decode(bytes(sample.payload.to_bytes()))
+            t_pub, t_sample = int(m["timestamp"]), int(m["timestamp_sample"])
+        except (ValueError, TypeError, KeyError):
+            return  # not ours to judge: the controller's gates count PX4's bad samples
+        if 0 < t_sample < t_pub:
+            with self._lock:
+                self._behind.append((t_pub, t_sample))
+            self.wake.notify()
+
+    def processed_at(self, t_usec: int) -> int:
+        """The newest IMU sample PX4 has processed at its clock ``t_usec``: ``t_usec`` itself, or
+        the sample of the attitude it published then when its pipeline is behind."""
+        with self._lock:
+            for t_pub, t_sample in reversed(self._behind):
+                if t_pub == t_usec:
+                    return t_sample
+                if t_pub < t_usec:
+                    break
+        return t_usec
+
     def drain_wakeups(self) -> None:
         self.wake.drain()
 
     def command_for(self, t_usec: int, half_dt_usec: int) -> tuple[tuple[float, ...], float] | None:
-        """(u, arrival time) of the newest command for the sample at ``t_usec``, else None."""
+        """(u, arrival time) of the newest command for the sample at ``t_usec`` (or for the sample
+        PX4 had processed by then, :meth:`processed_at`), else None."""
+        t_need = self.processed_at(t_usec)
         with self._lock:
             for t, u, arrived in reversed(self._cmds):
-                if t >= t_usec - half_dt_usec:
+                if t >= t_need - half_dt_usec:
                     return u, arrived
         return None
 
@@ -115,6 +147,7 @@ class ControllerSync:
     def close(self) -> None:
         try:
             self.sub.undeclare()
+            self.est_sub.undeclare()
             self.session.close()
         finally:
             self.wake.close()

@@ -15,8 +15,9 @@ Each behaviour below was measured on the real PX4 and each one broke the chain o
 - Estimator: the local frame's origin is where the vehicle was when the estimator started;
   per IMU sample the Zenoh bridge forwards ``sensor_combined``, then ``vehicle_attitude``, then
   every other sample ``vehicle_odometry`` (EKF2's filter rate), in that order.
-  A real v1.17 under load sometimes has EKF2 one sample behind (``--attitude-lag``): the
-  attitude published at t is of the sample before (docs/px4.md "The hang").
+  A real PX4 under load sometimes has its sensor pipeline one sample behind (``--sensors-behind``):
+  at t it publishes the sample before's ``sensor_combined``, and EKF2's attitude of it stamped
+  ``timestamp`` t, ``timestamp_sample`` t − 4 ms (docs/px4.md "The hang").
 - Commander: commands over MAVLink or as ``vehicle_command`` over Zenoh (taken at the next
   sample, acknowledged by MAVLink COMMAND_ACK); arming by MAV_CMD_COMPONENT_ARM_DISARM (denied
   while a sensor is stale); offboard by DO_SET_MODE(1, 6) only with
@@ -150,7 +151,7 @@ class StandInPx4:
         airframe: Path = AIRFRAME,
         deaf: bool = False,
         deaf_commands: int = 0,
-        attitude_lag: bool = False,
+        sensors_behind: bool = False,
     ) -> None:
         self.params = airframe_params(airframe.read_text())  # what PARAM_REQUEST_READ answers
         self.deny_arming = deny_arming  # refuse this many arming requests (a health check failing)
@@ -160,10 +161,12 @@ class StandInPx4:
         # deaf_commands: deaf until this many vehicle_commands were lost (a probe lost, the next
         # one answered)
         self.deaf_commands = deaf_commands
-        # attitude_lag: EKF2 one IMU sample behind (a real PX4 v1.17 at boot on a loaded machine,
-        # from its log: vehicle_attitude published at t with timestamp_sample t - 4 ms)
-        self.attitude_lag = attitude_lag
-        self.att_prev: tuple[int, tuple[float, ...]] | None = None
+        # sensors_behind: PX4's sensors and EKF2 one IMU sample behind (real PX4s of both
+        # generations on a loaded machine: a capture of the Zenoh link showed sensor_combined of t
+        # and EKF2's attitude of t sent after HIL_SENSOR of t + 4 ms)
+        self.sensors_behind = sensors_behind
+        self.prev_sample: tuple[Any, Any, int] | None = None  # (imu, state, t) not yet published
+        self.published_us = -1  # the newest sample whose sensor_combined went out
         self.sim = Endpoint(f"tcp:127.0.0.1:{sim_port}", 1, 1)
         self.api = Endpoint(f"udp:127.0.0.1:{api_bind}:{api_port}", 1, 1)
         self.d = self.sim.d
@@ -171,7 +174,7 @@ class StandInPx4:
         self.zq: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.rfd, self.wfd = os.pipe()
         os.set_blocking(self.rfd, False)
-        self.session = Z.open_session(locator, "connect")
+        self.session = Z.open_session(locator, "client")  # PX4's zenoh-pico is a client
         self.generation = generation
         self.keys = Keys(generation)
         csv_dir = csv_dir or ROOT / "sitl_models" / "px4" / f"zenoh-{generation}"
@@ -309,7 +312,7 @@ class StandInPx4:
     def on_sim(self, m: Any) -> None:
         t = m.get_type()
         if t == "HIL_SENSOR":
-            self.await_controller(self.last_sensor_us)
+            self.await_controller(self.published_us)
             self.t_us = int(m.time_usec)
             self.last_sensor_us = self.t_us
             self.imu = m
@@ -339,21 +342,25 @@ class StandInPx4:
         return n, e, -(m.alt * 1e-3 - alt0)
 
     def publish_estimates(self) -> None:
-        imu, st, t, x = self.imu, self.state, self.t_us, self.xcdr1
+        t_pub, x = self.t_us, self.xcdr1
+        imu, st, t = self.imu, self.state, self.t_us
+        if self.sensors_behind:  # this sample's values go out at the next one
+            prev, self.prev_sample = self.prev_sample, (imu, st, t)
+            if prev is None:
+                return
+            imu, st, t = prev
         accel = C.frd_to_flu((imu.xacc, imu.yacc, imu.zacc))
         gyro = C.frd_to_flu((imu.xgyro, imu.ygyro, imu.zgyro))
         self.put("sensor_combined", P.encode_sensor_combined(t, accel, gyro, 4000, x))
+        self.published_us = t
         q_wb = C.q_ned_frd_to_wb(tuple(st.attitude_quaternion))
-        att = (t, tuple(st.attitude_quaternion))
-        if self.attitude_lag:
-            att, self.att_prev = (self.att_prev or att), att
         self.put(
             "vehicle_attitude",
             cdr.VEHICLE_ATTITUDE.with_rule(x).encode(
                 {
-                    "timestamp": t,
-                    "timestamp_sample": att[0],
-                    "q": att[1],
+                    "timestamp": t_pub,
+                    "timestamp_sample": t,
+                    "q": tuple(st.attitude_quaternion),
                     "delta_q_reset": (0.0, 0.0, 0.0, 0.0),
                 }
             ),
@@ -555,10 +562,10 @@ def main() -> int:
         help="take none of the samples until this many vehicle_commands were lost",
     )
     ap.add_argument(
-        "--attitude-lag",
+        "--sensors-behind",
         action="store_true",
-        help="publish vehicle_attitude one IMU sample behind (timestamp_sample of the sample "
-        "before), as a real PX4 v1.17's EKF2 did at boot on a loaded machine",
+        help="publish each sample's sensor_combined and EKF2 attitude after the next HIL_SENSOR "
+        "(attitude timestamp t, timestamp_sample t - 4 ms), as real PX4s did on a loaded machine",
     )
     ap.add_argument(
         "--generation",
@@ -592,7 +599,7 @@ def main() -> int:
         airframe=a.airframe,
         deaf=a.deaf,
         deaf_commands=a.deaf_commands,
-        attitude_lag=a.attitude_lag,
+        sensors_behind=a.sensors_behind,
     )
     try:
         px4.run(a.seconds)

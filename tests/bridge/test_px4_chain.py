@@ -34,6 +34,7 @@ def start_chain(
     standin: tuple[str, ...] = (),
     generation: str = "2025-07",
     router: bool = False,
+    sim_quiet: bool = True,
 ) -> dict[str, Any]:
     sim_port = free_port(socket.SOCK_STREAM)
     api_port, api_bind = free_port(), free_port()
@@ -68,7 +69,14 @@ def start_chain(
             *extra,
         )
     )
-    sim_args = ["px4-sim", "--port", str(sim_port), "--quiet", "--keep-listening", *common]
+    sim_args = [
+        "px4-sim",
+        "--port",
+        str(sim_port),
+        *(["--quiet"] if sim_quiet else []),
+        "--keep-listening",
+        *common,
+    ]
     if sync:
         sim_args += ["--sync-controller", loc]
     sim = procs.start(cli(*sim_args))
@@ -233,31 +241,41 @@ def test_a_lost_probe_is_sent_again_and_the_chain_flies(
 
 
 @pytest.mark.slow
-def test_ekf2_one_sample_behind_keeps_the_chain_in_step(procs: Procs, tmp_path: Path) -> None:
-    """The hang's trigger, from a real PX4 v1.17's log: EKF2 one sample behind, so the attitude of
-    a sample comes only after the next HIL_SENSOR, which px4-sim holds for our answer. Waiting
-    for it cost every sample 50 ms of wall time (0.07x real time here; on a real PX4, holds of
-    1 s, then px4-sim's stuck stop). The sample completes with the attitude PX4 published at its
-    time instead, and the flight is the one without the lag."""
+def test_px4_sensors_a_sample_behind_keep_the_chain_in_step(procs: Procs, tmp_path: Path) -> None:
+    """The hang, from a capture of the Zenoh link of a real PX4 (2025-07, loaded machine): PX4's
+    sensor pipeline one sample behind, so it sends t's sensor_combined (and EKF2's attitude of t,
+    stamped t + 4 ms) only after the HIL_SENSOR of t + 4 ms, which px4-sim held for our answer to
+    t + 4 ms: one sample per 1 s time-out, then px4-sim's stuck stop. px4-sim now takes the
+    command for the sample PX4 has processed when its attitude says it is a sample behind; the
+    chain flies every sample, one sample late, the flight the one without the lag within that."""
     runs = {}
-    for lag in (False, True):
-        code, text, m = fly(
+    for behind in (False, True):
+        out = tmp_path / f"behind{int(behind)}"
+        chain = start_chain(
             procs,
-            tmp_path / f"lag{int(lag)}",
+            out,
             duration=1.0,
             extra=("--arm-at", "5"),
-            standin=("--attitude-lag",) if lag else (),
+            standin=("--sensors-behind",) if behind else (),
+            sim_quiet=False,
         )
-        assert code == 0, text
-        runs[lag] = (text, m)
-    text, m = runs[True]
-    assert "0 without their attitude" in text, text
-    behind = int(text.split(" with EKF2's attitude of the sample before")[0].rsplit(" ", 1)[-1])
-    assert behind >= 1250, text  # every sample from boot to the end of the flight
+        try:
+            text, _ = chain["controller"].communicate(timeout=240)
+        finally:
+            procs.kill_all()
+        sim_text = chain["sim"].communicate(timeout=30)[0]
+        assert chain["controller"].returncode == 0, text + sim_text
+        runs[behind] = (text, read_metrics(out), sim_text)
+    text, m, sim_text = runs[True]
+    # no hold but the one at the end, when the controller stops answering
+    assert "chain stuck" not in sim_text and sim_text.count("held 1 s") <= 1, sim_text
+    behind_steps = int(sim_text.split(" on the command of the sample before")[0].rsplit(" ", 1)[-1])
+    assert behind_steps >= 1200, sim_text  # from the first command to the end of the flight
+    assert " 0 on the command of the sample before" in runs[False][2], runs[False][2]
     assert m["steps"] == 250
     ref = runs[False][1]
-    for k in ("rms_x", "rms_y", "rms_z"):  # 4 ms of gyro propagation: the same flight
-        assert m[k] == pytest.approx(ref[k], rel=0.05, abs=2e-6), (k, m, ref)
+    for k in ("rms_x", "rms_y", "rms_z"):  # one sample (4 ms) more latency: the same flight
+        assert m[k] == pytest.approx(ref[k], rel=0.25, abs=2e-6), (k, m, ref)
 
 
 @pytest.mark.slow
